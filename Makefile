@@ -1,0 +1,44 @@
+# Quick start: `make demo` runs the whole job on the embedded default town; `make test` runs the tests.
+# Both create .venv and install what they need (idempotent).
+
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+DEMO_OUT ?= out/demo
+# System libraries: libusb for Open3D, EGL + Mesa (llvmpipe) for the headless GL renderer.
+APT_LIBS := libusb-1.0-0 libegl1 libegl-mesa0 libgl1-mesa-dri libgomp1
+
+.PHONY: all install sysdeps demo test bench clean
+
+all: install
+
+sysdeps:
+	@missing=""; for p in $(APT_LIBS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing system packages:$$missing"; \
+	  SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
+	fi
+
+$(STAMP): pyproject.toml
+	$(MAKE) sysdeps
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+demo: install
+	$(VENV)/bin/slamsteer demo --out $(DEMO_OUT)
+
+test: install
+	$(PY) -m pytest tests
+
+bench: install
+	$(PY) eval/bench_render.py
+
+clean:
+	rm -rf $(VENV) out

@@ -1,0 +1,94 @@
+"""Rigid-body helpers. Poses are 4x4 float64 ``a_from_b`` matrices (map points of frame b into a).
+
+Frames (DESIGN.md section 2):
+- camera: OpenCV, x right, y down, z forward;
+- vehicle: x forward, y left, z up, origin on the ground below the rear axle;
+- world (simulator and map): z up, metres.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+#: Rotation taking camera-frame vectors into the vehicle frame (camera looking along vehicle +x).
+VEHICLE_FROM_CAM_ROT = np.array(
+    [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], dtype=np.float64
+)
+
+
+def make_pose(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """4x4 pose from a 3x3 rotation and a 3-vector translation."""
+    pose = np.eye(4)
+    pose[:3, :3] = rotation
+    pose[:3, 3] = np.asarray(translation, dtype=np.float64).reshape(3)
+    return pose
+
+
+def invert(pose: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 pose (or a stack of them, shape (..., 4, 4))."""
+    pose = np.asarray(pose, dtype=np.float64)
+    out = np.zeros_like(pose)
+    rot_t = np.swapaxes(pose[..., :3, :3], -1, -2)
+    out[..., :3, :3] = rot_t
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", rot_t, pose[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    """3x3 rotation about +z by ``yaw`` radians (counter-clockwise seen from above)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def world_from_vehicle(x: float, y: float, yaw: float, z: float = 0.0) -> np.ndarray:
+    """Pose of a vehicle on the ground plane: position (x, y, z) in metres, heading ``yaw`` rad."""
+    return make_pose(rot_z(yaw), (x, y, z))
+
+
+def vehicle_from_cam(forward: float, left: float, up: float,
+                     pitch: float = 0.0) -> np.ndarray:
+    """Mounting of a camera on the vehicle: offset in metres, ``pitch`` rad (positive looks down)."""
+    pitch_rot = np.array(
+        [[np.cos(pitch), 0.0, np.sin(pitch)], [0.0, 1.0, 0.0], [-np.sin(pitch), 0.0, np.cos(pitch)]]
+    )
+    return make_pose(pitch_rot @ VEHICLE_FROM_CAM_ROT, (forward, left, up))
+
+
+def yaw_from_rotation(rotation: np.ndarray) -> float:
+    """Heading (rad) of a world_from_vehicle rotation: angle of the vehicle x axis in world xy."""
+    return float(np.arctan2(rotation[1, 0], rotation[0, 0]))
+
+
+def quat_wxyz_from_matrix(rotation: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of a 3x3 rotation, or (N, 4) for (N, 3, 3)."""
+    q_xyzw = Rotation.from_matrix(rotation).as_quat()
+    return np.roll(q_xyzw, 1, axis=-1)
+
+
+def matrix_from_quat_wxyz(quat_wxyz: np.ndarray) -> np.ndarray:
+    """3x3 rotation of a (w, x, y, z) quaternion, or (N, 3, 3) for (N, 4)."""
+    return Rotation.from_quat(np.roll(np.asarray(quat_wxyz, dtype=np.float64), -1, axis=-1)).as_matrix()
+
+
+def interpolate_poses(times: np.ndarray, poses: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Poses at ``query`` times: linear in translation, SLERP in rotation.
+
+    ``times`` (N,) strictly increasing, ``poses`` (N, 4, 4); query times are clipped to the range.
+    Returns (M, 4, 4).
+    """
+    times = np.asarray(times, dtype=np.float64)
+    query = np.clip(np.asarray(query, dtype=np.float64), times[0], times[-1])
+    slerp = Slerp(times, Rotation.from_matrix(poses[:, :3, :3]))
+    out = np.tile(np.eye(4), (len(query), 1, 1))
+    out[:, :3, :3] = slerp(query).as_matrix()
+    for k in range(3):
+        out[:, k, 3] = np.interp(query, times, poses[:, k, 3])
+    return out
+
+
+def rotation_angle(rotation: np.ndarray) -> np.ndarray:
+    """Angle (rad) of a rotation matrix (3, 3) or stack (..., 3, 3)."""
+    trace = np.trace(rotation, axis1=-2, axis2=-1)
+    return np.arccos(np.clip((trace - 1.0) / 2.0, -1.0, 1.0))
