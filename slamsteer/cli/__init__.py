@@ -10,9 +10,11 @@ from slamsteer.errors import UserError
 
 # Command modules register their commands on ``app`` when imported.
 from slamsteer.cli import sim as _sim  # noqa: F401,E402
+from slamsteer.cli import render as _render  # noqa: F401,E402
 from slamsteer.cli import mapping as _mapping  # noqa: F401,E402
 from slamsteer.cli import metrics as _metrics  # noqa: F401,E402
 from slamsteer.cli import labels as _labels  # noqa: F401,E402
+from slamsteer.cli import demo as _demo  # noqa: F401,E402
 
 
 def main() -> None:
