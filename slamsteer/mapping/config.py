@@ -1,0 +1,72 @@
+"""Configuration of ``slamsteer build-map``: pose graph noise, loop detection, verification."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from slamsteer.config import StageConfig
+
+
+class LoopConfig(StageConfig):
+    """Appearance-based loop detection (bag of binary words) and its geometric check."""
+
+    enabled: bool = True
+    vocabulary_words: int = Field(256, ge=8, description="ORB words (k-majority clusters)")
+    vocabulary_iterations: int = Field(8, ge=1, description="k-majority iterations")
+    vocabulary_max_descriptors: int = Field(
+        20000, ge=100, description="descriptors sampled from the run to train the words"
+    )
+    vocabulary_seed: int = 0
+    min_keyframe_gap: int = Field(
+        20, ge=1, description="skip candidates whose keyframe id is within this gap (temporal neighbours)"
+    )
+    min_time_gap_s: float = Field(5.0, ge=0.0, description="and whose timestamp is within this many seconds")
+    top_k: int = Field(3, ge=1, description="candidates verified per keyframe")
+    min_score: float = Field(0.05, ge=0.0, le=1.0, description="tf-idf cosine score to consider a candidate")
+    min_score_ratio: float = Field(
+        0.0, ge=0.0, description="candidate score / best neighbour score (0 disables the test)"
+    )
+    match_max_hamming: int = Field(64, ge=1, le=256, description="ORB descriptor distance (bits)")
+    match_ratio: float = Field(0.8, gt=0.0, le=1.0, description="Lowe ratio test")
+    ransac_max_error_px: float = Field(3.0, gt=0.0)
+    min_inliers: int = Field(40, ge=6, description="PnP inliers to accept a loop")
+    min_inlier_ratio: float = Field(0.35, ge=0.0, le=1.0, description="inliers / putative matches")
+    max_depth_m: float = Field(60.0, gt=0.0, description="ignore stereo points farther than this")
+
+
+class PoseGraphConfig(StageConfig):
+    """Noise models of the pose graph (sigmas: radians and metres) and the optimiser."""
+
+    prior_sigma_rot_rad: float = Field(1e-4, gt=0.0)
+    prior_sigma_trans_m: float = Field(1e-4, gt=0.0)
+    odometry_covariance_floor: float = Field(
+        1e-8, ge=0.0, description="added to the diagonal of each VO covariance (keeps it positive definite)"
+    )
+    loop_sigma_rot_rad: float = Field(0.01, gt=0.0)
+    loop_sigma_trans_m: float = Field(0.05, gt=0.0)
+    robust_kernel: Literal["cauchy", "huber", "none"] = "cauchy"
+    robust_k: float = Field(1.0, gt=0.0, description="kernel width in whitened units (sigmas)")
+    robust_k_start: float = Field(
+        100.0, gt=0.0,
+        description="graduated non-convexity: LM runs with the kernel width shrinking geometrically "
+        "from this to robust_k, so a true loop far from the drifted initial guess is not lost",
+    )
+    graduated_steps: int = Field(4, ge=1, description="LM runs of the schedule (1: robust_k only)")
+    max_iterations: int = Field(100, ge=1)
+    relative_error_tol: float = Field(1e-6, gt=0.0)
+    absolute_error_tol: float = Field(1e-9, gt=0.0)
+
+
+class MapConfig(StageConfig):
+    """Everything ``slamsteer build-map`` needs, saved as ``config.yaml`` in the map folder.
+
+    ``vo`` is handed to the VO stage's own config class (validated there); empty means its
+    defaults.
+    """
+
+    vo: dict = Field(default_factory=dict, description="visual odometry config (slamsteer.vo)")
+    loops: LoopConfig = Field(default_factory=LoopConfig)
+    graph: PoseGraphConfig = Field(default_factory=PoseGraphConfig)
+    colmap_format: Literal["text", "binary"] = "text"

@@ -1,0 +1,249 @@
+"""Keyframe pose graph in GTSAM: odometry and loop-closure ``BetweenFactorPose3``s, a prior on
+the first keyframe, Levenberg-Marquardt.
+
+Poses are 4x4 float64 ``world_from_cam`` (``gtsam.Pose3`` of the same matrix); an edge
+``a_from_b`` is ``BetweenFactorPose3(key_a, key_b, a_from_b)``, i.e. ``world_from_a^-1 @
+world_from_b``. Covariances are 6x6 in GTSAM's tangent order (rx, ry, rz, tx, ty, tz).
+
+Keys: ``X(run_index * KEYS_PER_RUN + keyframe_id)`` (``gtsam.symbol_shorthand.X``), so the
+graph of several runs (multi-session) has one key range per run and ``graph.g2o`` keeps them
+apart (``writeG2o`` writes the symbol's index).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import X
+
+from slamsteer.mapping.config import PoseGraphConfig
+from slamsteer.vo.types import FrameEstimate, Keyframe, OdometryEdge
+
+#: Keyframe ids of one run live in ``[run_index * KEYS_PER_RUN, (run_index + 1) * KEYS_PER_RUN)``.
+KEYS_PER_RUN = 1_000_000
+
+
+def pose_key(keyframe_id: int, run_index: int = 0) -> int:
+    """GTSAM key of a keyframe pose: ``X(run_index * KEYS_PER_RUN + keyframe_id)``."""
+    if not 0 <= keyframe_id < KEYS_PER_RUN:
+        raise ValueError(f"keyframe id {keyframe_id} outside [0, {KEYS_PER_RUN})")
+    return X(run_index * KEYS_PER_RUN + keyframe_id)
+
+
+def key_to_run_keyframe(key: int) -> tuple[int, int]:
+    """Inverse of :func:`pose_key`: ``(run_index, keyframe_id)``."""
+    index = gtsam.Symbol(key).index()
+    return int(index // KEYS_PER_RUN), int(index % KEYS_PER_RUN)
+
+
+@dataclass(frozen=True)
+class NoiseModels:
+    """The graph's named noise models, made once from the config."""
+
+    PRIOR: gtsam.noiseModel.Base
+    LOOP: gtsam.noiseModel.Base
+    LOOP_ROBUST: gtsam.noiseModel.Base
+    odometry_floor: float
+
+    @staticmethod
+    def from_config(config: PoseGraphConfig) -> "NoiseModels":
+        prior = gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([config.prior_sigma_rot_rad] * 3 + [config.prior_sigma_trans_m] * 3)
+        )
+        loop = gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([config.loop_sigma_rot_rad] * 3 + [config.loop_sigma_trans_m] * 3)
+        )
+        return NoiseModels(prior, loop, robust(loop, config), config.odometry_covariance_floor)
+
+    def odometry(self, covariance: np.ndarray) -> gtsam.noiseModel.Base:
+        """Gaussian of a VO edge's 6x6 covariance (symmetrised, diagonal floor added)."""
+        cov = np.asarray(covariance, dtype=np.float64).reshape(6, 6)
+        cov = 0.5 * (cov + cov.T) + self.odometry_floor * np.eye(6)
+        return gtsam.noiseModel.Gaussian.Covariance(cov)
+
+
+def robust(base: gtsam.noiseModel.Base, config: PoseGraphConfig,
+           k: float | None = None) -> gtsam.noiseModel.Base:
+    """``base`` wrapped in the configured M-estimator (Cauchy or Huber) of width ``k``
+    (default ``config.robust_k``), in whitened units."""
+    if config.robust_kernel == "none":
+        return base
+    kernel = {
+        "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
+        "huber": gtsam.noiseModel.mEstimator.Huber,
+    }[config.robust_kernel].Create(config.robust_k if k is None else k)
+    return gtsam.noiseModel.Robust.Create(kernel, base)
+
+
+def kernel_schedule(config: PoseGraphConfig) -> list[float]:
+    """Kernel widths of the graduated LM runs: geometric from ``robust_k_start`` to ``robust_k``."""
+    if config.robust_kernel == "none" or config.graduated_steps == 1:
+        return [config.robust_k]
+    start = max(config.robust_k_start, config.robust_k)
+    return [float(k) for k in np.geomspace(start, config.robust_k, config.graduated_steps)]
+
+
+def with_kernel_width(graph: gtsam.NonlinearFactorGraph, config: PoseGraphConfig,
+                      k: float) -> gtsam.NonlinearFactorGraph:
+    """A copy of ``graph`` whose robust factors use kernel width ``k``."""
+    out = gtsam.NonlinearFactorGraph()
+    for i in range(graph.size()):
+        factor = graph.at(i)
+        model = factor.noiseModel() if hasattr(factor, "noiseModel") else None
+        if isinstance(model, gtsam.noiseModel.Robust):
+            factor = factor.cloneWithNewNoiseModel(robust(model.noise(), config, k))
+        out.add(factor)
+    return out
+
+
+def build_graph(
+    edges: Iterable[OdometryEdge],
+    noise: NoiseModels,
+    prior_keyframe: Keyframe | None = None,
+    run_index: int = 0,
+    loop_run_indices: dict[int, tuple[int, int]] | None = None,
+) -> gtsam.NonlinearFactorGraph:
+    """Factor graph of one run: a prior on ``prior_keyframe`` (at its pose), an odometry
+    between-factor per VO edge (its covariance), a robust between-factor per loop edge
+    (``kind == "loop"``, noise ``LOOP_ROBUST``).
+
+    ``loop_run_indices`` maps a loop edge's position in ``edges`` to the (run of a, run of b)
+    when a loop joins two runs; by default both ends are in ``run_index``.
+    """
+    graph = gtsam.NonlinearFactorGraph()
+    if prior_keyframe is not None:
+        graph.add(gtsam.PriorFactorPose3(
+            pose_key(prior_keyframe.id, run_index), gtsam.Pose3(prior_keyframe.world_from_cam), noise.PRIOR
+        ))
+    for i, edge in enumerate(edges):
+        run_a, run_b = (loop_run_indices or {}).get(i, (run_index, run_index))
+        model = noise.LOOP_ROBUST if edge.kind == "loop" else noise.odometry(edge.covariance)
+        graph.add(gtsam.BetweenFactorPose3(
+            pose_key(edge.a, run_a), pose_key(edge.b, run_b), gtsam.Pose3(edge.a_from_b), model
+        ))
+    return graph
+
+
+def initial_values(keyframes: Iterable[Keyframe], run_index: int = 0,
+                   values: gtsam.Values | None = None) -> gtsam.Values:
+    """Initial estimate: every keyframe at its VO pose (added to ``values`` when given)."""
+    values = gtsam.Values() if values is None else values
+    for kf in keyframes:
+        values.insert(pose_key(kf.id, run_index), gtsam.Pose3(np.asarray(kf.world_from_cam, dtype=np.float64)))
+    return values
+
+
+@dataclass
+class OptimizationReport:
+    """``graph.error`` before and after LM (0.5 * sum of squared whitened, robustified residuals)."""
+
+    error_before: float
+    error_after: float
+    iterations: int
+    loop_whitened_residuals: list[float] = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return {
+            "error_before": self.error_before,
+            "error_after": self.error_after,
+            "iterations": self.iterations,
+            "loop_whitened_residuals": self.loop_whitened_residuals,
+        }
+
+
+def lm_params(config: PoseGraphConfig) -> gtsam.LevenbergMarquardtParams:
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(config.max_iterations)
+    params.setRelativeErrorTol(config.relative_error_tol)
+    params.setAbsoluteErrorTol(config.absolute_error_tol)
+    return params
+
+
+def optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values,
+             config: PoseGraphConfig) -> tuple[gtsam.Values, OptimizationReport]:
+    """Levenberg-Marquardt on ``graph`` from ``initial``; returns the optimised values and the
+    errors before/after plus, per loop factor (robust ones), its whitened residual norm after.
+
+    The robust kernels are graduated (:func:`kernel_schedule`): LM runs first with wide kernels,
+    which admit a true loop however far the drift put its ends apart, then with narrower ones,
+    each run starting from the last; the final run uses ``graph`` as given (width ``robust_k``).
+    The errors are those of ``graph``.
+    """
+    error_before = float(graph.error(initial))
+    result, iterations = initial, 0
+    schedule = kernel_schedule(config)
+    for step, k in enumerate(schedule):
+        stage = graph if step == len(schedule) - 1 else with_kernel_width(graph, config, k)
+        optimizer = gtsam.LevenbergMarquardtOptimizer(stage, result, lm_params(config))
+        result = optimizer.optimize()
+        iterations += int(optimizer.iterations())
+    residuals = []
+    for i in range(graph.size()):
+        factor = graph.at(i)
+        if isinstance(factor, gtsam.BetweenFactorPose3) and isinstance(factor.noiseModel(), gtsam.noiseModel.Robust):
+            residuals.append(loop_residual(factor, result))
+    return result, OptimizationReport(error_before, float(graph.error(result)), iterations, residuals)
+
+
+def loop_residual(factor: gtsam.BetweenFactorPose3, values: gtsam.Values) -> float:
+    """Norm of a between-factor's whitened residual (in sigmas of its Gaussian base model)."""
+    error = factor.unwhitenedError(values)
+    base = factor.noiseModel()
+    if isinstance(base, gtsam.noiseModel.Robust):
+        base = base.noise()
+    return float(np.linalg.norm(base.whiten(np.asarray(error))))
+
+
+def keyframe_poses(values: gtsam.Values, keyframe_ids: Sequence[int], run_index: int = 0) -> dict[int, np.ndarray]:
+    """Optimised ``world_from_cam`` (4x4) of each keyframe id."""
+    return {int(k): values.atPose3(pose_key(int(k), run_index)).matrix() for k in keyframe_ids}
+
+
+def frame_poses(frames: Sequence[FrameEstimate], world_from_kf: dict[int, np.ndarray]) -> np.ndarray:
+    """Every frame's pose after optimisation: ``world_from_kf_optimised @ kf_from_cam``.
+
+    A frame whose keyframe is not in ``world_from_kf`` keeps its VO pose. Returns (N, 4, 4).
+    """
+    out = np.empty((len(frames), 4, 4))
+    for i, frame in enumerate(frames):
+        kf_pose = world_from_kf.get(int(frame.keyframe_id))
+        out[i] = frame.world_from_cam if kf_pose is None else kf_pose @ frame.kf_from_cam
+    return out
+
+
+def gaussian_copy(graph: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGraph:
+    """The same between/prior factors with robust models replaced by their Gaussian base (the
+    g2o format has no kernels)."""
+    out = gtsam.NonlinearFactorGraph()
+    for i in range(graph.size()):
+        factor = graph.at(i)
+        model = factor.noiseModel()
+        if isinstance(model, gtsam.noiseModel.Robust):
+            model = model.noise()
+        keys = factor.keys()
+        if isinstance(factor, gtsam.BetweenFactorPose3):
+            out.add(gtsam.BetweenFactorPose3(keys[0], keys[1], factor.measured(), model))
+        elif isinstance(factor, gtsam.PriorFactorPose3):
+            out.add(gtsam.PriorFactorPose3(keys[0], factor.prior(), model))
+    return out
+
+
+def write_g2o(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, path: str | os.PathLike) -> None:
+    """``gtsam.writeG2o`` of the graph (robust kernels dropped: g2o has none) atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        gtsam.writeG2o(gaussian_copy(graph), values, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
