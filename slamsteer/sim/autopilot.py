@@ -1,0 +1,394 @@
+"""The autopilot: pure pursuit along a driver-specific path inside the right-hand lane.
+
+A :class:`Driver` has a constant lateral preference (m, positive LEFT of the lane centre) plus a
+slow sinusoidal sway along the route; both are drawn from a seed (:meth:`Driver.from_seed`).
+The wanted lateral offset of the car BODY (the centre of its footprint box) is that preference,
+clipped to the room the lane leaves for the body: on a straight ``(lane_width - car width) / 2``
+minus a margin; in a turn less, because a car on an arc sweeps a wider band than its width (the
+outer front corner swings out). The rear axle, the point pure pursuit steers, is then shifted
+toward the inside of the turn by half the swing-out, so the swept band stays centred where the
+driver wants the body (:func:`swept_band`).
+
+Pure pursuit (Coulter 1992) on the rear axle: the goal is the path point ``lookahead`` metres
+ahead (along the route) of the car's projection, and ``delta = atan(2 L sin(alpha) / d)`` with
+``alpha`` the angle of the goal in the vehicle frame and ``d`` its distance. On a circle of
+constant curvature pure pursuit is exact in steady state; on straights it converges to the path.
+
+Speed: a cruise speed (default 5 m/s) lowered before sharp turns so the lateral acceleration
+stays under ``max_lateral_accel`` (2.5 m/s^2: a lane-centre radius of 10 m allows 5 m/s, 6 m
+allows 3.9 m/s); the curvature is previewed ``preview_s`` seconds ahead so the car has slowed
+by the time it enters the turn. Throttle is the feed-forward throttle of the wanted speed plus
+a proportional term.
+
+Frames and units: world xy metres, yaw rad counter-clockwise, steering rad positive LEFT.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from slamsteer.sim.vehicle import Bicycle, VehicleParams, VehicleState
+
+
+class RouteLike(Protocol):
+    """What the autopilot needs of ``slamsteer.sim.town.Route`` (lane-centre samples)."""
+
+    points: np.ndarray  # (N, 2) lane-centre xy, m
+    s: np.ndarray  # (N,) arc length, m
+    heading: np.ndarray  # (N,) rad
+    curvature: np.ndarray  # (N,) 1/m, positive = left turn
+    length: float
+    closed: bool
+
+
+@dataclass(frozen=True)
+class Driver:
+    """A driver's lateral habit: body offset ``preference + sway_amplitude * sin(2 pi s /
+    sway_wavelength + sway_phase)`` metres LEFT of the lane centre at route arc length ``s``."""
+
+    preference: float = 0.0
+    sway_amplitude: float = 0.0
+    sway_wavelength: float = 80.0
+    sway_phase: float = 0.0
+
+    def offset(self, s: np.ndarray | float) -> np.ndarray:
+        """Wanted body offset (m, positive left) at arc length(s) ``s`` (m), before lane limits."""
+        s = np.asarray(s, dtype=np.float64)
+        return self.preference + self.sway_amplitude * np.sin(
+            2.0 * np.pi * s / self.sway_wavelength + self.sway_phase)
+
+    @staticmethod
+    def from_seed(seed: int | np.random.SeedSequence, max_preference: float = 0.6,
+                  sway_amplitude: tuple[float, float] = (0.05, 0.15),
+                  sway_wavelength: tuple[float, float] = (40.0, 120.0)) -> "Driver":
+        """A driver drawn from a seed: preference uniform in ``±max_preference`` m, sway amplitude
+        and wavelength (m) uniform in the given ranges, phase uniform."""
+        rng = np.random.default_rng(seed)
+        return Driver(
+            preference=float(rng.uniform(-max_preference, max_preference)),
+            sway_amplitude=float(rng.uniform(*sway_amplitude)),
+            sway_wavelength=float(rng.uniform(*sway_wavelength)),
+            sway_phase=float(rng.uniform(0.0, 2.0 * np.pi)),
+        )
+
+    def as_dict(self) -> dict[str, float]:
+        return {"preference_m": self.preference, "sway_amplitude_m": self.sway_amplitude,
+                "sway_wavelength_m": self.sway_wavelength, "sway_phase_rad": self.sway_phase}
+
+
+def swept_band(curvature: np.ndarray | float, params: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
+    """Band swept by the car body when its rear axle drives a circle of signed ``curvature`` (1/m).
+
+    Returns ``(shift, width)`` in metres: ``width`` of the band (the car's width on a straight)
+    and ``shift``, how far the band's centre lies toward the OUTSIDE of the turn from the rear
+    axle path, signed like a lateral offset (positive left, so negative in a left turn).
+    The band spans radii ``R - w/2`` (inner side at the axle) to ``hypot(R + w/2, f)`` (outer
+    front corner, ``f`` = body length ahead of the rear axle).
+    """
+    k = np.abs(np.asarray(curvature, dtype=np.float64))
+    w = params.width
+    f = params.length - params.rear_overhang
+    u = 1.0 + k * w / 2.0
+    # (hypot(R + w/2, f) - (R + w/2)) / 2 written without dividing by k.
+    half_swing = f * f * k / (2.0 * (np.sqrt(u * u + (f * k) ** 2) + u))
+    return -np.sign(curvature) * half_swing, w + 2.0 * half_swing
+
+
+class AutopilotConfig:
+    """Plain holder of the autopilot's tunables (see the module docstring for their meaning)."""
+
+    def __init__(self, cruise_speed: float = 5.0, max_lateral_accel: float = 2.5,
+                 lookahead_min: float = 3.0, lookahead_time: float = 0.6,
+                 preview_s: float = 2.0, lane_margin: float = 0.15,
+                 curvature_smoothing: float = 2.0, speed_gain: float = 0.5,
+                 feed_forward: bool = True) -> None:
+        self.cruise_speed = cruise_speed
+        self.max_lateral_accel = max_lateral_accel
+        self.lookahead_min = lookahead_min
+        self.lookahead_time = lookahead_time
+        self.preview_s = preview_s
+        self.lane_margin = lane_margin
+        self.curvature_smoothing = curvature_smoothing
+        self.speed_gain = speed_gain
+        self.feed_forward = feed_forward
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(vars(self))
+
+
+def _smooth(values: np.ndarray, s: np.ndarray, half_width: float, closed: bool) -> np.ndarray:
+    """Moving average of ``values`` sampled at arc lengths ``s`` over ``±half_width`` metres."""
+    if half_width <= 0 or len(values) < 3:
+        return values.copy()
+    step = float(np.median(np.diff(s)))
+    n = max(1, int(round(half_width / max(step, 1e-6))))
+    kernel = np.ones(2 * n + 1) / (2 * n + 1)
+    padded = np.pad(values, n, mode="wrap" if closed else "edge")
+    return np.convolve(padded, kernel, mode="valid")
+
+
+@dataclass
+class DriverPath:
+    """The rear-axle path a driver follows: route samples shifted by ``axle_offset`` (m, left).
+
+    ``body_offset`` (N,) is the wanted offset of the body centre, after the lane limits;
+    ``points`` (N, 2) the rear-axle path xy; ``max_speed`` (N,) the speed limit from curvature.
+    """
+
+    route: RouteLike
+    body_offset: np.ndarray
+    axle_offset: np.ndarray
+    points: np.ndarray
+    max_speed: np.ndarray
+    curvature: np.ndarray = field(repr=False)
+    heading: np.ndarray = field(repr=False, default=None)  # (N,) rad, of the rear-axle path
+    path_curvature: np.ndarray = field(repr=False, default=None)  # (N,) 1/m, of the rear-axle path
+
+    @staticmethod
+    def build(route: RouteLike, driver: Driver, lane_width: float,
+              params: VehicleParams, config: AutopilotConfig) -> "DriverPath":
+        s = np.asarray(route.s, dtype=np.float64)
+        kappa = _smooth(np.asarray(route.curvature, dtype=np.float64), s,
+                        config.curvature_smoothing, route.closed)
+        shift, band = swept_band(kappa, params)
+        room = np.maximum((lane_width - band) / 2.0 - config.lane_margin, 0.0)
+        # Narrow the room early and widen it late (moving minimum over +-2 car lengths, then a
+        # moving mean over +-1): never wider than the raw room, and the body offset changes
+        # gently enough to be tracked.
+        room = _smooth(_moving_min(room, s, 2.0 * params.length, route.closed), s,
+                       params.length, route.closed)
+        body = np.clip(driver.offset(s), -room, room)
+        axle = body - shift
+        heading = np.asarray(route.heading, dtype=np.float64)
+        normal = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
+        points = np.asarray(route.points, dtype=np.float64) + axle[:, None] * normal
+        path_heading, path_kappa = _heading_curvature(points, route.closed)
+        path_kappa = _smooth(path_kappa, s, config.curvature_smoothing / 2.0, route.closed)
+        # Radius of the body path: the lane centre radius minus the offset toward the centre.
+        k_abs = np.abs(kappa)
+        radius = np.where(k_abs > 1e-6, 1.0 / np.maximum(k_abs, 1e-9) - np.sign(kappa) * body, np.inf)
+        vmax = np.minimum(config.cruise_speed,
+                          np.sqrt(config.max_lateral_accel * np.maximum(radius, 1e-3)))
+        return DriverPath(route, body, axle, points, vmax, kappa, path_heading, path_kappa)
+
+    def interp(self, values: np.ndarray, s: float | np.ndarray) -> np.ndarray:
+        """Linear interpolation of per-sample ``values`` at arc length(s) ``s`` (wraps if closed)."""
+        rs = np.asarray(self.route.s, dtype=np.float64)
+        s = np.asarray(s, dtype=np.float64)
+        if self.route.closed:
+            s = np.mod(s, self.route.length)
+            rs_ext = np.append(rs, self.route.length)
+            values = np.concatenate([values, values[:1]], axis=0)
+            return _interp_rows(rs_ext, values, s)
+        return _interp_rows(rs, values, np.clip(s, rs[0], rs[-1]))
+
+    def interp_angle(self, angles: np.ndarray, s: float | np.ndarray) -> np.ndarray:
+        """Interpolated angle (rad) at arc length(s) ``s``, safe across the +-pi wrap."""
+        vec = self.interp(np.stack([np.cos(angles), np.sin(angles)], axis=1), s)
+        return np.arctan2(vec[..., 1], vec[..., 0])
+
+    def point_at(self, s: float) -> np.ndarray:
+        """Rear-axle path xy (2,) at route arc length ``s`` (m)."""
+        return self.interp(self.points, s)
+
+
+def _moving_min(values: np.ndarray, s: np.ndarray, half_width: float, closed: bool) -> np.ndarray:
+    """Moving minimum of ``values`` (sampled at arc lengths ``s``) over ``±half_width`` m."""
+    from scipy.ndimage import minimum_filter1d
+
+    step = float(np.median(np.diff(s)))
+    n = max(1, int(round(half_width / max(step, 1e-6))))
+    return minimum_filter1d(values, 2 * n + 1, mode="wrap" if closed else "nearest")
+
+
+def _heading_curvature(points: np.ndarray, closed: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Heading (rad) and curvature (1/m) of a polyline (N, 2) by central differences."""
+    if closed:
+        ext = np.vstack([points[-1:], points, points[:1]])
+    else:
+        ext = np.vstack([2 * points[:1] - points[1:2], points, 2 * points[-1:] - points[-2:-1]])
+    d = np.diff(ext, axis=0)
+    seg_heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    seg_len = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    heading = 0.5 * (seg_heading[:-1] + seg_heading[1:])
+    kappa = (seg_heading[1:] - seg_heading[:-1]) / (0.5 * (seg_len[:-1] + seg_len[1:]))
+    return np.mod(heading + np.pi, 2 * np.pi) - np.pi, kappa
+
+
+def _interp_rows(xp: np.ndarray, fp: np.ndarray, x: np.ndarray) -> np.ndarray:
+    if fp.ndim == 1:
+        return np.interp(x, xp, fp)
+    return np.stack([np.interp(x, xp, fp[:, k]) for k in range(fp.shape[1])], axis=-1)
+
+
+def project_local(route: RouteLike, xy: np.ndarray, s_guess: float, window: float = 8.0) -> tuple[float, float]:
+    """Project a point onto the route near ``s_guess`` (m): returns ``(s, lateral)``, lateral in
+    metres positive LEFT of the route direction. Searches ``±window`` m of arc length only, so a
+    route that crosses itself (a loop through one intersection twice) is projected unambiguously.
+    On a closed route ``s`` is unwrapped to lie within half a loop of ``s_guess``."""
+    rs = np.asarray(route.s, dtype=np.float64)
+    pts = np.asarray(route.points, dtype=np.float64)
+    n = len(rs)
+    if route.closed:
+        lap, s_mod = divmod(s_guess, route.length)
+        c = int(np.searchsorted(rs, s_mod))
+        w = int(np.searchsorted(rs, min(window, route.length / 2)))+ 1
+        ext = np.arange(c - w, c + w + 1)
+        idx = np.mod(ext, n)
+        seg_s = rs[idx] + np.floor_divide(ext, n) * route.length + lap * route.length
+    else:
+        c = int(np.searchsorted(rs, s_guess))
+        lo = int(np.searchsorted(rs, s_guess - window))
+        hi = int(np.searchsorted(rs, s_guess + window))
+        idx = np.arange(max(min(lo, c) - 1, 0), min(max(hi, c) + 2, n))
+        seg_s = rs[idx]
+    a, b = pts[idx[:-1]], pts[idx[1:]]
+    d = b - a
+    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-12)
+    t = np.clip(np.einsum("ij,ij->i", xy - a, d) / dd, 0.0, 1.0)
+    foot = a + t[:, None] * d
+    rel = xy - foot
+    dist2 = np.einsum("ij,ij->i", rel, rel)
+    j = int(np.argmin(dist2))
+    s = float(seg_s[j] + t[j] * (seg_s[j + 1] - seg_s[j]))
+    if route.closed:
+        s = s_guess + math.remainder(s - s_guess, route.length)
+    side = d[j, 0] * rel[j, 1] - d[j, 1] * rel[j, 0]
+    return s, float(math.copysign(math.sqrt(dist2[j]), side))
+
+
+class Autopilot:
+    """Steers a :class:`Bicycle` along a :class:`DriverPath`; one verb: :meth:`control`."""
+
+    def __init__(self, path: DriverPath, params: VehicleParams | None = None,
+                 config: AutopilotConfig | None = None) -> None:
+        self.path = path
+        self.params = params or VehicleParams()
+        self.config = config or AutopilotConfig()
+        self.bicycle = Bicycle(self.params)
+
+    def lookahead(self, speed: float) -> float:
+        """Pure-pursuit lookahead distance (m) at ``speed`` (m/s)."""
+        return max(self.config.lookahead_min, self.config.lookahead_time * speed)
+
+    def wanted_speed(self, s: float, speed: float) -> float:
+        """Speed (m/s) for route arc length ``s``: the lowest curvature limit over the preview."""
+        horizon = self.config.preview_s * max(speed, self.config.cruise_speed) + 2.0
+        probe = s + np.linspace(0.0, horizon, 16)
+        return float(np.min(self.path.interp(self.path.max_speed, probe)))
+
+    def _pursuit_curvature(self, x: float, y: float, yaw: float, goal: np.ndarray) -> float:
+        """Pure-pursuit curvature 2 sin(alpha) / d = 2 left / d^2 (1/m) toward ``goal`` (2,)."""
+        dx, dy = goal[0] - x, goal[1] - y
+        c, sn = math.cos(yaw), math.sin(yaw)
+        fwd, left = c * dx + sn * dy, -sn * dx + c * dy
+        return 2.0 * left / max(fwd * fwd + left * left, 1e-6)
+
+    def control(self, state: VehicleState, s: float) -> tuple[float, float]:
+        """(steering rad, throttle [0, 1]) for the car at ``state`` whose projection on the
+        route is at arc length ``s`` (m).
+
+        Curvature = pure pursuit from the car, corrected by a feed-forward term: the path's own
+        curvature minus what pure pursuit would command from the path point itself. On the path
+        the car therefore follows the path's curvature exactly (no corner cutting where the
+        curvature changes); off the path the pure-pursuit term pulls it back.
+        """
+        ld = self.lookahead(state.speed)
+        goal = self.path.point_at(s + ld)
+        kappa = self._pursuit_curvature(state.x, state.y, state.yaw, goal)
+        if self.config.feed_forward:
+            here = self.path.point_at(s)
+            heading_here = float(self.path.interp_angle(self.path.heading, s))
+            kappa += float(self.path.interp(self.path.path_curvature, s)) - self._pursuit_curvature(
+                here[0], here[1], heading_here, goal)
+        steering = self.bicycle.clamp_steering(math.atan(self.params.wheelbase * kappa))
+        v_want = self.wanted_speed(s, state.speed)
+        throttle = self.params.throttle_for_speed(
+            v_want + self.config.speed_gain * (v_want - state.speed) * self.params.speed_tau)
+        return steering, throttle
+
+
+@dataclass
+class DriveLog:
+    """A simulated drive sampled at the frames: arrays of shape (N,) each.
+
+    ``time`` s; ``x``, ``y`` rear-axle position m; ``yaw`` rad; ``speed`` m/s; ``steering``
+    rad (the angle applied over the interval that follows the frame; positive left);
+    ``route_s`` arc length of the rear axle's projection on the route m (unwrapped: it grows past
+    ``route.length`` on a closed loop); ``lateral`` rear-axle offset from the lane centre m
+    (positive left).
+    """
+
+    time: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    yaw: np.ndarray
+    speed: np.ndarray
+    steering: np.ndarray
+    route_s: np.ndarray
+    lateral: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.time)
+
+    def state(self, k: int) -> VehicleState:
+        return VehicleState(float(self.x[k]), float(self.y[k]), float(self.yaw[k]), float(self.speed[k]))
+
+    def world_from_vehicle(self) -> np.ndarray:
+        """(N, 4, 4) world_from_vehicle poses (rear axle on the ground, z = 0)."""
+        n = len(self)
+        out = np.tile(np.eye(4), (n, 1, 1))
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = c, -s, s, c
+        out[:, 0, 3], out[:, 1, 3] = self.x, self.y
+        return out
+
+
+def start_state(path: DriverPath, s0: float, speed: float) -> VehicleState:
+    """The car on its path at route arc length ``s0`` (m), aligned with the path, at ``speed``."""
+    p0 = path.point_at(s0)
+    p1 = path.point_at(s0 + 0.5)
+    yaw = math.atan2(p1[1] - p0[1], p1[0] - p0[0])
+    return VehicleState(float(p0[0]), float(p0[1]), yaw, speed)
+
+
+def simulate_drive(autopilot: Autopilot, start: VehicleState, s0: float, fps: float,
+                   n_frames: int | None = None, distance: float | None = None,
+                   control_hz: float = 60.0) -> DriveLog:
+    """Drive from ``start`` (projected on the route at about ``s0`` m) and sample every frame.
+
+    Runs ``n_frames`` frames at ``fps``, or until the route progress reaches ``s0 + distance``
+    metres (whichever is given; with both, the first reached; an open route also ends
+    ``lookahead`` metres before its end). Control runs at ``ceil(control_hz / fps) * fps`` Hz so
+    that frames fall on control steps. Deterministic.
+    """
+    if n_frames is None and distance is None:
+        raise ValueError("give n_frames or distance")
+    route = autopilot.path.route
+    substeps = max(1, math.ceil(control_hz / fps - 1e-9))
+    dt = 1.0 / (fps * substeps)
+    end_s = s0 + distance if distance is not None else math.inf
+    if not route.closed:
+        end_s = min(end_s, route.length - autopilot.lookahead(autopilot.config.cruise_speed) - 0.5)
+    cols: dict[str, list[float]] = {k: [] for k in
+                                    ("time", "x", "y", "yaw", "speed", "steering", "route_s", "lateral")}
+    state = start
+    s, lateral = project_local(route, np.array([state.x, state.y]), s0)
+    k = 0
+    while (n_frames is None or k < n_frames) and s < end_s:
+        steering, throttle = autopilot.control(state, s)
+        for name, value in (("time", k / fps), ("x", state.x), ("y", state.y), ("yaw", state.yaw),
+                            ("speed", state.speed), ("steering", steering), ("route_s", s),
+                            ("lateral", lateral)):
+            cols[name].append(value)
+        for sub in range(substeps):
+            if sub:
+                steering, throttle = autopilot.control(state, s)
+            state = autopilot.bicycle.step(state, steering, throttle, dt)
+            s, lateral = project_local(route, np.array([state.x, state.y]), s)
+        k += 1
+    return DriveLog(**{name: np.asarray(v, dtype=np.float64) for name, v in cols.items()})
