@@ -1,0 +1,242 @@
+"""Relocalization: PnP pose and covariance conversion, and whole synthetic runs into a map.
+
+Synthetic world: a straight road along world +x (z up) between two textured walls; every 3D
+point has its own random 32-byte descriptor. The map's keyframes see these points from a
+reference drive; the other run sees the same points (same descriptors, a few bits flipped) from a
+path offset to the left, plus clutter keypoints with random descriptors.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from slamsteer.geometry import invert, make_pose, rot_z, rotation_angle, vehicle_from_cam, world_from_vehicle
+from slamsteer.io.calib import StereoCalib
+from slamsteer.mapping.multisession import MultiSessionConfig, optimize_multisession
+from slamsteer.mapping.relocalize import (
+    MapIndex,
+    RelocalizeConfig,
+    colmap_camera,
+    gtsam_covariance_from_colmap,
+    relocalize_frame,
+    relocalize_run,
+)
+from slamsteer.vo.types import FrameEstimate, Keyframe, TrackStatus, VOResult
+
+CALIB = StereoCalib.from_intrinsics(fx=400.0, cx=320.0, cy=240.0, baseline=0.5, width=640, height=480)
+VEHICLE_FROM_CAM = vehicle_from_cam(1.5, 0.0, 1.5)
+
+
+def make_world(seed: int, n: int = 5000, wall_y: float = 7.0) -> tuple[np.ndarray, np.ndarray]:
+    """Points (n, 3) on two walls and the ground along x in [-10, 120], descriptors (n, 32)."""
+    rng = np.random.default_rng(seed)
+    side = rng.choice([-1.0, 1.0], n)
+    pts = np.c_[rng.uniform(-10, 120, n), side * wall_y + rng.normal(0, 0.3, n), rng.uniform(0.0, 6.0, n)]
+    return pts, rng.integers(0, 256, (n, 32), dtype=np.uint8)
+
+
+def cam_pose(x: float, y: float, yaw: float) -> np.ndarray:
+    """world_from_cam of the left camera of a car at (x, y) heading ``yaw``."""
+    return world_from_vehicle(x, y, yaw) @ VEHICLE_FROM_CAM
+
+
+def visible(points: np.ndarray, world_from_cam: np.ndarray, max_depth: float = 35.0):
+    cam_from_world = invert(world_from_cam)
+    pc = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    z = np.maximum(pc[:, 2], 1e-9)
+    uv = np.c_[CALIB.fx * pc[:, 0] / z + CALIB.cx, CALIB.fy * pc[:, 1] / z + CALIB.cy]
+    ok = (pc[:, 2] > 1.0) & (pc[:, 2] < max_depth) & (uv[:, 0] >= 0) & (uv[:, 0] < CALIB.width) \
+        & (uv[:, 1] >= 0) & (uv[:, 1] < CALIB.height)
+    return ok, pc, uv
+
+
+def flip_bits(desc: np.ndarray, rng: np.random.Generator, n_bits: int = 3) -> np.ndarray:
+    out = desc.copy()
+    rows = np.repeat(np.arange(len(out)), n_bits)
+    bits = rng.integers(0, 256, len(rows))
+    np.bitwise_xor.at(out, (rows, bits // 8), (1 << (bits % 8)).astype(np.uint8))
+    return out
+
+
+def make_map(points: np.ndarray, descs: np.ndarray, xs: np.ndarray, rng) -> list[Keyframe]:
+    kfs = []
+    for k, x in enumerate(xs):
+        wc = cam_pose(x, 0.2 * np.sin(x / 15.0), 0.02 * np.cos(x / 15.0))
+        ok, pc, uv = visible(points, wc)
+        idx = np.flatnonzero(ok)
+        # stereo triangulation error of the map: a few mm at 10 m
+        noise = rng.normal(0, 1, (len(idx), 3)) * (0.0005 * pc[idx, 2:3] ** 2 / 5.0)
+        kfs.append(Keyframe(id=k, frame_index=k, timestamp=float(k), world_from_cam=wc,
+                            keypoints=uv[idx].astype(np.float32), descriptors=descs[idx],
+                            points_cam=pc[idx] + noise, landmark_ids=idx.astype(np.int64)))
+    return kfs
+
+
+def make_run(points, descs, gt_world_from_cam: np.ndarray, rng, yaw_drift_per_frame: float = 2e-4,
+             clutter: int = 150):
+    """A run's VOResult (own VO frame, drifting in yaw) and its per-frame features."""
+    n = len(gt_world_from_cam)
+    vo = [np.eye(4)]
+    for i in range(1, n):
+        rel = invert(gt_world_from_cam[i - 1]) @ gt_world_from_cam[i]
+        drift = make_pose(rot_z(yaw_drift_per_frame), (0.0, 0.0, 0.0))
+        vo.append(vo[-1] @ rel @ invert(VEHICLE_FROM_CAM) @ drift @ VEHICLE_FROM_CAM)
+    frames = [FrameEstimate(i, i / 10.0, vo[i], TrackStatus.TRACKED, 200, 0, np.eye(4)) for i in range(n)]
+    feats = []
+    for wc in gt_world_from_cam:
+        ok, _, uv = visible(points, wc)
+        idx = np.flatnonzero(ok)
+        kp = uv[idx] + rng.normal(0, 0.5, (len(idx), 2))
+        d = flip_bits(descs[idx], rng)
+        kp = np.r_[kp, rng.uniform([0, 0], [CALIB.width, CALIB.height], (clutter, 2))]
+        d = np.r_[d, rng.integers(0, 256, (clutter, 32), dtype=np.uint8)]
+        perm = rng.permutation(len(kp))
+        feats.append((kp[perm].astype(np.float32), d[perm]))
+    return VOResult(frames=frames, keyframes=[], edges=[], landmarks_world=np.zeros((0, 3)),
+                    landmark_descriptors=np.zeros((0, 32), np.uint8)), feats
+
+
+def lateral_error(est: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """|error| along world y (the lateral direction of this straight road), metres."""
+    return np.abs(est[:, 1, 3] - gt[:, 1, 3])
+
+
+# ---------------------------------------------------------------------------- PnP and covariance
+
+
+def test_pnp_recovers_pose_and_covariance_matches_reprojection_jacobian():
+    import gtsam
+    import pycolmap
+
+    rng = np.random.default_rng(1)
+    points, descs = make_world(1)
+    wc = cam_pose(20.0, 0.4, 0.05)
+    ok, _, uv = visible(points, wc)
+    idx = np.flatnonzero(ok)
+    uv_noisy = uv[idx] + rng.normal(0, 1e-3, (len(idx), 2))
+    kf = Keyframe(0, 0, 0.0, np.eye(4), uv_noisy.astype(np.float32), descs[idx], points[idx],
+                  idx.astype(np.int64))
+    index = MapIndex.from_keyframes([kf])
+    reloc = relocalize_frame(uv_noisy, descs[idx], index, CALIB, RelocalizeConfig(), candidates=[0])
+    assert reloc is not None and reloc.inliers == len(idx)
+    dt = np.linalg.norm(reloc.world_from_cam[:3, 3] - wc[:3, 3])
+    dr = np.degrees(rotation_angle(reloc.world_from_cam[:3, :3].T @ wc[:3, :3]))
+    assert dt < 1e-3 and dr < 1e-3
+
+    # covariance of a right perturbation of world_from_cam (GTSAM order) = (J^T J)^-1 of the
+    # reprojection residuals, J by finite differences through gtsam.Pose3 retract.
+    pw = points[idx]
+    pose = gtsam.Pose3(reloc.world_from_cam)
+
+    def residuals(p):
+        cw = invert(p.matrix())
+        pc = pw @ cw[:3, :3].T + cw[:3, 3]
+        return (np.c_[CALIB.fx * pc[:, 0] / pc[:, 2] + CALIB.cx, CALIB.fy * pc[:, 1] / pc[:, 2] + CALIB.cy]
+                - uv_noisy).ravel()
+
+    jac = np.zeros((2 * len(idx), 6))
+    h = 1e-6
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        jac[:, k] = (residuals(pose.retract(d)) - residuals(pose.retract(-d))) / (2 * h)
+    expected = np.linalg.inv(jac.T @ jac)
+    assert np.allclose(reloc.covariance, expected, rtol=1e-3, atol=1e-3 * np.abs(expected).max())
+    # and pixel_sigma scales it by sigma^2
+    reloc2 = relocalize_frame(uv_noisy, descs[idx], index, CALIB, RelocalizeConfig(pixel_sigma=2.0), candidates=[0])
+    assert np.allclose(reloc2.covariance, 4.0 * reloc.covariance, rtol=1e-6)
+
+    # the conversion alone, on pycolmap's raw output
+    raw = pycolmap.estimate_and_refine_absolute_pose(uv_noisy, pw, colmap_camera(CALIB), return_covariance=True)
+    cfw = np.eye(4)
+    cfw[:3, :] = raw["cam_from_world"].matrix()
+    wrong = raw["covariance"]  # taken as is, the rotation block is 4x too small
+    assert not np.allclose(wrong[:3, :3], expected[:3, :3], rtol=0.1)
+    assert np.allclose(gtsam_covariance_from_colmap(raw["covariance"], cfw), expected, rtol=1e-3,
+                       atol=1e-3 * np.abs(expected).max())
+
+
+def test_relocalize_frame_rejects_unrelated_descriptors():
+    points, descs = make_world(2)
+    other_points, other_descs = make_world(99)
+    wc = cam_pose(30.0, 0.0, 0.0)
+    ok, _, uv = visible(points, wc)
+    idx = np.flatnonzero(ok)
+    kf = Keyframe(0, 0, 0.0, np.eye(4), uv[idx].astype(np.float32), descs[idx], points[idx], idx.astype(np.int64))
+    index = MapIndex.from_keyframes([kf])
+    ok2, _, uv2 = visible(other_points, wc)
+    assert relocalize_frame(uv2[ok2], other_descs[ok2], index, CALIB, candidates=[0]) is None
+
+
+# ---------------------------------------------------------------------------- whole runs
+
+
+@pytest.fixture(scope="module")
+def world():
+    rng = np.random.default_rng(3)
+    points, descs = make_world(3)
+    kfs = make_map(points, descs, np.arange(0.0, 90.0, 3.0), rng)
+    return points, descs, MapIndex.from_keyframes(kfs)
+
+
+def run_gt(n: int = 120, offset_left: float = 0.45, start: float = 2.0, step: float = 0.5, reverse=False):
+    xs = start + step * np.arange(n)
+    if reverse:
+        xs = xs[::-1]
+    ys = 0.2 * np.sin(xs / 15.0) + offset_left + 0.1 * np.sin(xs / 7.0)
+    yaw = 0.02 * np.cos(xs / 15.0) + (np.pi if reverse else 0.0)
+    return np.stack([cam_pose(x, y, a) for x, y, a in zip(xs, ys, yaw)])
+
+
+def test_second_run_lands_at_its_offset(world):
+    points, descs, index = world
+    rng = np.random.default_rng(4)
+    gt = run_gt()
+    run, feats = make_run(points, descs, gt, rng)
+    out = relocalize_run(index, run, CALIB, RelocalizeConfig(), features=feats, progress=False)
+    assert out.accepted.mean() >= 0.95, out.stats
+    res = optimize_multisession(run, out.relocs, MultiSessionConfig())
+    assert res.relocalized, res.report
+    assert res.statuses.count(TrackStatus.RELOCALIZED) == out.accepted.sum()
+    lat = lateral_error(res.world_from_cam, gt)
+    pos = np.linalg.norm(res.world_from_cam[:, :3, 3] - gt[:, :3, 3], axis=1)
+    heading = np.degrees(rotation_angle(np.einsum("nji,njk->nik", res.world_from_cam[:, :3, :3], gt[:, :3, :3])))
+    assert np.median(lat) < 0.02 and np.median(pos) < 0.03 and np.median(heading) < 0.1
+    assert pos.max() < 0.15
+    # the 0.45 m lateral offset of the drive is recovered, not the map's own path
+    assert np.allclose(res.world_from_cam[:, 1, 3] - (0.2 * np.sin(gt[:, 0, 3] / 15.0)),
+                       gt[:, 1, 3] - (0.2 * np.sin(gt[:, 0, 3] / 15.0)), atol=0.1)
+
+
+def test_keyframes_only_when_no_features(world):
+    """Without per-frame features the run's keyframes are relocalized with their own features."""
+    points, descs, index = world
+    rng = np.random.default_rng(5)
+    gt = run_gt(n=80)
+    run, feats = make_run(points, descs, gt, rng)
+    kf_frames = list(range(0, 80, 4))
+    run.keyframes = [Keyframe(k, i, i / 10.0, run.frames[i].world_from_cam, feats[i][0], feats[i][1],
+                              np.zeros((len(feats[i][0]), 3)), np.full(len(feats[i][0]), -1))
+                     for k, i in enumerate(kf_frames)]
+    out = relocalize_run(index, run, CALIB, features=None, progress=False)
+    assert set(np.flatnonzero(out.accepted)) <= set(kf_frames)
+    assert out.accepted.sum() >= 0.9 * len(kf_frames)
+    res = optimize_multisession(run, out.relocs)
+    assert res.relocalized
+    assert res.statuses[1] == TrackStatus.INTERPOLATED
+    assert np.median(np.linalg.norm(res.world_from_cam[:, :3, 3] - gt[:, :3, 3], axis=1)) < 0.05
+
+
+def test_run_of_another_road_is_not_merged(world):
+    _, _, index = world
+    rng = np.random.default_rng(6)
+    other_points, other_descs = make_world(77)
+    gt = run_gt(n=60)
+    run, feats = make_run(other_points, other_descs, gt, rng)
+    out = relocalize_run(index, run, CALIB, features=feats, progress=False)
+    res = optimize_multisession(run, out.relocs)
+    assert not res.relocalized
+    assert out.accepted.sum() == 0, out.stats
+    assert all(s == TrackStatus.LOST for s in res.statuses)
+
