@@ -47,7 +47,7 @@ class MultiSessionConfig(StageConfig):
     outlier_trans_m: float = Field(0.3, gt=0, description="relocalization residual after the solve that makes an outlier")
     outlier_rot_deg: float = Field(2.0, gt=0)
     min_relocalized: int = Field(10, ge=1, description="fewer accepted relocalizations: the run is not relocalized")
-    min_relocalized_fraction: float = Field(0.2, ge=0, le=1)
+    min_relocalized_fraction: float = Field(0.05, ge=0, le=1, description="... or fewer than this fraction of the frames")
     max_iterations: int = Field(100, ge=1)
 
 
