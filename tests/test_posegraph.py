@@ -1,14 +1,26 @@
 """Pose graph: a loop closure fixes drift around a square; a wrong loop is down-weighted by the
-robust kernel; keys, frame attachment and g2o output."""
+robust kernel; keys, frame attachment and g2o output. Loop detection on the real KITTI frames:
+vocabulary + tf-idf ranking finds the nearby keyframe, PnP verification recovers the relative
+pose of a true revisit and rejects a false one."""
 
 from __future__ import annotations
 
+import cv2
 import gtsam
 import numpy as np
 import pytest
 
-from slamsteer.geometry import invert, make_pose, rot_z
-from slamsteer.mapping.config import PoseGraphConfig
+from slamsteer.geometry import invert, make_pose, rot_z, rotation_angle
+from slamsteer.io.sequence import open_sequence
+from slamsteer.mapping.config import LoopConfig, PoseGraphConfig
+from slamsteer.mapping.loops import (
+    BowDatabase,
+    Vocabulary,
+    detect_loops,
+    loop_covariance,
+    match_descriptors,
+    verify_loop,
+)
 from slamsteer.mapping.posegraph import (
     NoiseModels,
     build_graph,
@@ -128,3 +140,86 @@ def test_keys_per_run_and_frame_attachment(tmp_path):
     assert values2.size() == len(kfs)
     assert graph2.size() == len(edges) + 1  # between factors (the prior is not a g2o edge)
     np.testing.assert_allclose(values2.atPose3(3).matrix(), est[3], atol=1e-4)  # g2o text precision
+
+
+def stereo_keyframe(seq, index: int, kf_id: int) -> Keyframe:
+    """A keyframe made with plain OpenCV (independent of the VO): ORB on both images, matches
+    on the same row (|dv| < 1.5 px) with positive disparity, stereo triangulation."""
+    frame = seq[index]
+    left, right = frame.gray()
+    orb = cv2.ORB_create(1500)
+    kl, dl = orb.detectAndCompute(left, None)
+    kr, dr = orb.detectAndCompute(right, None)
+    pl = np.array([k.pt for k in kl], np.float32)
+    pr = np.array([k.pt for k in kr], np.float32)
+    pts_cam = np.full((len(kl), 3), np.nan)
+    for m in cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(dl, dr):
+        (ul, vl), (ur, vr) = pl[m.queryIdx], pr[m.trainIdx]
+        disparity = ul - ur
+        if m.distance < 50 and abs(vl - vr) < 1.5 and disparity > 1.0:
+            z = frame.calib.fx * frame.calib.baseline / disparity
+            pts_cam[m.queryIdx] = [(ul - frame.calib.cx) * z / frame.calib.fx, (vl - frame.calib.cy) * z / frame.calib.fy, z]
+    return Keyframe(kf_id, index, frame.timestamp, seq.gt_world_from_cam[index], pl, dl, pts_cam,
+                    np.full(len(kl), -1, np.int64))
+
+
+@pytest.fixture(scope="module")
+def keyframes(kitti_seq1):
+    seq = open_sequence(kitti_seq1)
+    return seq, {i: stereo_keyframe(seq, i, i) for i in (0, 3, 10, 20, 21, 30, 40, 50)}
+
+
+def test_vocabulary_and_tfidf_rank_the_nearby_keyframe(keyframes):
+    seq, kfs = keyframes
+    vocab = Vocabulary.train(np.concatenate([kfs[i].descriptors for i in (0, 10, 20, 30, 40, 50)]),
+                             words=512, iterations=5)
+    assert len(vocab) == 512 and vocab.words.dtype == np.uint8
+    ids = vocab.transform(kfs[21].descriptors)
+    assert ids.min() >= 0 and ids.max() < 512 and len(np.unique(ids)) > 100
+    db = BowDatabase(vocab)
+    for i in (0, 10, 20, 30, 40, 50):
+        db.add(i, kfs[i].descriptors)
+    ranked = db.query(kfs[21].descriptors, top_k=3)
+    assert ranked[0][0] == 20
+    assert ranked[0][1] > ranked[1][1]
+    assert db.query(kfs[21].descriptors, top_k=3, allowed=lambda k: k != 20)[0][0] != 20
+
+
+def test_verification_recovers_a_true_revisit_and_rejects_a_false_one(keyframes):
+    seq, kfs = keyframes
+    config = LoopConfig(min_inliers=30)
+    good = verify_loop(kfs[3], kfs[0], seq.calib, config)
+    assert good.accepted, good.reason
+    truth = invert(seq.gt_world_from_cam[0]) @ seq.gt_world_from_cam[3]
+    assert np.linalg.norm(good.old_from_new[:3, 3] - truth[:3, 3]) < 0.15
+    assert np.degrees(rotation_angle(good.old_from_new[:3, :3].T @ truth[:3, :3])) < 1.0
+    bad = verify_loop(kfs[50], kfs[0], seq.calib, config)
+    assert not bad.accepted and bad.old_from_new is None
+
+
+def test_match_descriptors_is_one_to_one():
+    rng = np.random.default_rng(0)
+    train = rng.integers(0, 256, (50, 32), dtype=np.uint8)
+    query = train[[3, 3, 7, 9]].copy()
+    query[1, 0] ^= 1  # a near-duplicate of 3 competes for the same train descriptor
+    pairs = match_descriptors(query, train)
+    assert len(np.unique(pairs[:, 1])) == len(pairs)
+    assert {tuple(p) for p in pairs} == {(0, 3), (2, 7), (3, 9)}
+
+
+def test_detect_loops_skips_temporal_neighbours_and_accepts_a_revisit(keyframes):
+    seq, kfs = keyframes
+    # A run that "comes back": keyframe 5 is a second visit of frame 3's place.
+    order = [kfs[0], kfs[10], kfs[20], kfs[30], kfs[40]]
+    revisit = stereo_keyframe(seq, 3, 5)
+    revisit.timestamp = 100.0
+    run = [Keyframe(i, k.frame_index, float(10 * i), k.world_from_cam, k.keypoints, k.descriptors,
+                    k.points_cam, k.landmark_ids) for i, k in enumerate(order)] + [revisit]
+    config = LoopConfig(vocabulary_words=512, min_keyframe_gap=2, min_time_gap_s=5.0, min_inliers=30, top_k=2)
+    search = detect_loops(run, seq.calib, config, loop_covariance(0.01, 0.05), progress=False)
+    assert search.accepted == 1
+    edge = search.edges[0]
+    assert (edge.a, edge.b, edge.kind) == (0, 5, "loop")
+    truth = invert(seq.gt_world_from_cam[0]) @ seq.gt_world_from_cam[3]
+    assert np.linalg.norm(edge.a_from_b[:3, 3] - truth[:3, 3]) < 0.15
+    assert all(c.new - c.old >= 2 for c in search.checks)

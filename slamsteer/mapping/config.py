@@ -7,13 +7,14 @@ from typing import Literal
 from pydantic import Field
 
 from slamsteer.config import StageConfig
+from slamsteer.vo.config import VOConfig
 
 
 class LoopConfig(StageConfig):
     """Appearance-based loop detection (bag of binary words) and its geometric check."""
 
     enabled: bool = True
-    vocabulary_words: int = Field(256, ge=8, description="ORB words (k-majority clusters)")
+    vocabulary_words: int = Field(1000, ge=8, description="ORB words (k-majority clusters)")
     vocabulary_iterations: int = Field(8, ge=1, description="k-majority iterations")
     vocabulary_max_descriptors: int = Field(
         20000, ge=100, description="descriptors sampled from the run to train the words"
@@ -25,9 +26,6 @@ class LoopConfig(StageConfig):
     min_time_gap_s: float = Field(5.0, ge=0.0, description="and whose timestamp is within this many seconds")
     top_k: int = Field(3, ge=1, description="candidates verified per keyframe")
     min_score: float = Field(0.05, ge=0.0, le=1.0, description="tf-idf cosine score to consider a candidate")
-    min_score_ratio: float = Field(
-        0.0, ge=0.0, description="candidate score / best neighbour score (0 disables the test)"
-    )
     match_max_hamming: int = Field(64, ge=1, le=256, description="ORB descriptor distance (bits)")
     match_ratio: float = Field(0.8, gt=0.0, le=1.0, description="Lowe ratio test")
     ransac_max_error_px: float = Field(3.0, gt=0.0)
@@ -60,13 +58,10 @@ class PoseGraphConfig(StageConfig):
 
 
 class MapConfig(StageConfig):
-    """Everything ``slamsteer build-map`` needs, saved as ``config.yaml`` in the map folder.
+    """Everything ``slamsteer build-map`` needs, saved as ``config.yaml`` in the map folder
+    (the VO stage's own config included)."""
 
-    ``vo`` is handed to the VO stage's own config class (validated there); empty means its
-    defaults.
-    """
-
-    vo: dict = Field(default_factory=dict, description="visual odometry config (slamsteer.vo)")
+    vo: VOConfig = Field(default_factory=VOConfig)
     loops: LoopConfig = Field(default_factory=LoopConfig)
     graph: PoseGraphConfig = Field(default_factory=PoseGraphConfig)
     colmap_format: Literal["text", "binary"] = "text"
