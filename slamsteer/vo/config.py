@@ -1,0 +1,67 @@
+"""Configuration of the stereo visual odometry stage (front end, motion, keyframes, local BA)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from slamsteer.config import StageConfig
+
+
+class VOConfig(StageConfig):
+    """Every knob of :class:`slamsteer.vo.odometry.StereoOdometry`. Pixels are left-image pixels
+    at full resolution, distances metres, angles degrees, times seconds."""
+
+    # --- features (FAST corners, one grid of buckets, oriented ORB descriptors on keyframes)
+    max_features: int = Field(800, ge=10, description="target number of tracked features per frame")
+    grid_cell_px: int = Field(40, ge=8, description="bucket size of the feature grid")
+    fast_threshold: int = Field(12, ge=1, description="FAST intensity threshold")
+    fast_threshold_min: int = Field(4, ge=1, description="retry threshold on low-texture images")
+    border_px: int = Field(10, ge=0, description="no features this close to the image border")
+    min_corner_distance_px: float = Field(6.0, ge=0, description="new features keep this far from tracked ones")
+
+    # --- KLT tracking (temporal, left(t-1) -> left(t))
+    klt_window: int = Field(11, ge=5, description="KLT window side (odd, px)")
+    klt_levels: int = Field(3, ge=0, description="KLT pyramid levels for temporal tracking")
+    klt_iterations: int = Field(10, ge=1)
+    klt_fb_check: bool = Field(True, description="forward-backward consistency check of KLT tracks")
+    klt_fb_max_px: float = Field(1.0, gt=0)
+
+    # --- stereo (KLT from left to right along the rows, sub-pixel)
+    stereo_levels: int = Field(4, ge=0, description="pyramid levels for the left->right search")
+    stereo_max_dy_px: float = Field(1.0, gt=0, description="max row offset of a rectified match")
+    stereo_lr_check: bool = Field(True, description="right->left consistency check of stereo matches")
+    stereo_lr_max_px: float = Field(0.5, gt=0)
+    min_disparity_px: float = Field(1.0, gt=0, description="closer than fx*b/this only")
+    max_disparity_px: float = Field(250.0, gt=0)
+
+    # --- motion (PnP in RANSAC + Levenberg-Marquardt refinement)
+    pnp_reprojection_px: float = Field(2.0, gt=0, description="RANSAC inlier threshold")
+    pnp_iterations: int = Field(100, ge=10)
+    pnp_confidence: float = Field(0.999, gt=0, lt=1)
+    min_inliers: int = Field(20, ge=6, description="fewer PnP inliers: the frame is LOST")
+    max_speed_mps: float = Field(40.0, gt=0, description="faster motion is implausible: LOST")
+    max_rotation_rate_dps: float = Field(180.0, gt=0, description="faster turning is implausible: LOST")
+
+    # --- keyframes
+    kf_max_frames: int = Field(8, ge=1, description="a keyframe at least every this many frames")
+    kf_max_translation_m: float = Field(2.0, gt=0)
+    kf_max_rotation_deg: float = Field(8.0, gt=0)
+    kf_min_tracked_ratio: float = Field(0.6, gt=0, le=1, description="inliers / keyframe landmarks")
+    kf_min_inliers: int = Field(120, ge=0)
+
+    # --- local bundle adjustment (GTSAM, GenericStereoFactor3D, batch LM over a window)
+    ba_enabled: bool = True
+    ba_window: int = Field(6, ge=2, description="keyframes in the sliding window")
+    ba_iterations: int = Field(6, ge=1)
+    ba_sigma_px: float = Field(1.0, gt=0, description="stereo measurement sigma (uL, uR, v)")
+    ba_robust: Literal["huber", "cauchy"] = "huber"
+    ba_robust_k: float = Field(1.345, gt=0, description="robust kernel width in sigmas")
+    ba_max_landmarks: int = Field(1500, ge=10, description="cap on landmarks in one window")
+    covariance: Literal["marginals", "model"] = Field(
+        "marginals", description="odometry edge covariance: BA marginals or a fixed model"
+    )
+    model_sigma_rot_deg: float = Field(0.1, gt=0, description="'model' rotation sigma per metre")
+    model_sigma_trans_m: float = Field(0.02, gt=0, description="'model' translation sigma per metre")
+    lost_sigma_scale: float = Field(100.0, gt=1, description="edge covariance inflation across a loss")

@@ -1,0 +1,158 @@
+"""Sliding-window stereo bundle adjustment with GTSAM.
+
+Keyframe poses are ``X(k)`` (gtsam.Pose3, ``world_from_cam`` of the left camera), landmarks
+``L(j)`` (gtsam.Point3, world metres). Each stereo observation (uL, uR, v) in pixels is a
+``GenericStereoFactor3D`` with a robust (Huber or Cauchy) isotropic noise model; the oldest
+keyframe of the window is held by a tight prior (the gauge). Optimised by batch
+Levenberg-Marquardt over the window, which on windows of 5-10 keyframes is faster in Python
+than an incremental smoother and exact.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import L, X
+
+from slamsteer.io.calib import StereoCalib
+from slamsteer.vo.config import VOConfig
+
+#: Sigma of the gauge prior on the oldest window keyframe (rad, m).
+GAUGE_SIGMA = 1e-6
+
+
+@dataclass
+class StereoObservations:
+    """The stereo measurements of one keyframe: ``landmark_ids`` (n,) int64 and ``uv`` (n, 3)
+    float64 columns uL, uR, v in pixels."""
+
+    landmark_ids: np.ndarray
+    uv: np.ndarray
+
+
+@dataclass
+class BAResult:
+    """Optimised window. ``poses`` keyframe id -> 4x4 world_from_cam; ``landmarks`` id -> (3,)
+    world metres; ``relative_covariances`` (a, b) -> 6x6 covariance of ``a_from_b`` in GTSAM
+    tangent order (rx, ry, rz, tx, ty, tz) for consecutive window keyframes (when asked)."""
+
+    poses: dict[int, np.ndarray]
+    landmark_ids: np.ndarray
+    landmarks_world: np.ndarray
+    error_before: float
+    error_after: float
+    iterations: int
+    factors: int
+    relative_covariances: dict[tuple[int, int], np.ndarray] = field(default_factory=dict)
+
+
+def stereo_calibration(calib: StereoCalib) -> gtsam.Cal3_S2Stereo:
+    """GTSAM stereo calibration (fx, fy, skew 0, cx, cy, baseline metres)."""
+    return gtsam.Cal3_S2Stereo(calib.fx, calib.fy, 0.0, calib.cx, calib.cy, calib.baseline)
+
+
+def measurement_noise(config: VOConfig) -> gtsam.noiseModel.Base:
+    """Robust isotropic 3-D stereo measurement noise (pixels) from the config."""
+    base = gtsam.noiseModel.Isotropic.Sigma(3, config.ba_sigma_px)
+    kernel = (gtsam.noiseModel.mEstimator.Huber if config.ba_robust == "huber"
+              else gtsam.noiseModel.mEstimator.Cauchy).Create(config.ba_robust_k)
+    return gtsam.noiseModel.Robust.Create(kernel, base)
+
+
+def build_graph(calib: StereoCalib, kf_poses: dict[int, np.ndarray],
+                observations: dict[int, StereoObservations], landmark_ids: np.ndarray,
+                config: VOConfig) -> gtsam.NonlinearFactorGraph:
+    """Factor graph of the window: stereo factors of the selected landmarks seen by the
+    keyframes of ``kf_poses``, plus a tight gauge prior on the oldest keyframe."""
+    kf_ids = sorted(kf_poses)
+    K = stereo_calibration(calib)
+    noise = measurement_noise(config)
+    graph = gtsam.NonlinearFactorGraph()
+    selected = set(int(j) for j in landmark_ids)
+    for k in kf_ids:
+        obs = observations[k]
+        xk = X(k)
+        for j, (ul, ur, v) in zip(obs.landmark_ids.tolist(), obs.uv.tolist()):
+            if j in selected:
+                graph.add(gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(ul, ur, v), noise, xk, L(j), K))
+    prior = gtsam.noiseModel.Isotropic.Sigma(6, GAUGE_SIGMA)
+    graph.add(gtsam.PriorFactorPose3(X(kf_ids[0]), gtsam.Pose3(kf_poses[kf_ids[0]]), prior))
+    return graph
+
+
+def select_landmarks(kf_ids: list[int], observations: dict[int, StereoObservations],
+                     max_landmarks: int) -> np.ndarray:
+    """Landmarks seen by at least two window keyframes (the ones that constrain poses), the most
+    observed first, at most ``max_landmarks``. Returns (M,) int64 ids."""
+    if not kf_ids:
+        return np.zeros(0, np.int64)
+    ids = np.concatenate([observations[k].landmark_ids for k in kf_ids])
+    uniq, counts = np.unique(ids, return_counts=True)
+    multi = counts >= 2
+    uniq, counts = uniq[multi], counts[multi]
+    if len(uniq) > max_landmarks:
+        keep = np.argsort(-counts, kind="stable")[:max_landmarks]
+        uniq = np.sort(uniq[keep])
+    return uniq.astype(np.int64)
+
+
+def relative_covariance(a_pose: gtsam.Pose3, b_pose: gtsam.Pose3, cov_aa: np.ndarray,
+                        cov_ab: np.ndarray, cov_bb: np.ndarray) -> np.ndarray:
+    """6x6 covariance of ``a_from_b = a^-1 b`` from the joint marginal of (a, b).
+
+    With right perturbations ``a Exp(da)``, ``b Exp(db)``: ``d(a_from_b) = db - Ad(b^-1 a) da``.
+    """
+    rel = a_pose.between(b_pose)
+    Ha = -rel.inverse().AdjointMap()
+    J = np.hstack([Ha, np.eye(6)])
+    joint = np.block([[cov_aa, cov_ab], [cov_ab.T, cov_bb]])
+    cov = J @ joint @ J.T
+    return 0.5 * (cov + cov.T)
+
+
+def local_bundle_adjustment(calib: StereoCalib, kf_poses: dict[int, np.ndarray],
+                            observations: dict[int, StereoObservations], landmarks_world: np.ndarray,
+                            config: VOConfig, covariances: bool = False) -> BAResult | None:
+    """Bundle-adjust the keyframes of ``kf_poses`` (id -> 4x4 world_from_cam, oldest first held
+    fixed) and the landmarks they share; ``landmarks_world`` (M_all, 3) is the landmark table
+    indexed by landmark id (initial values). Returns None when the window has fewer than two
+    keyframes or no shared landmark. With ``covariances``, also the marginal covariances of the
+    relative poses of consecutive keyframes (one GTSAM ``Marginals`` elimination)."""
+    kf_ids = sorted(kf_poses)
+    if len(kf_ids) < 2:
+        return None
+    landmark_ids = select_landmarks(kf_ids, observations, config.ba_max_landmarks)
+    if len(landmark_ids) < 3:
+        return None
+    graph = build_graph(calib, kf_poses, observations, landmark_ids, config)
+    values = gtsam.Values()
+    for k in kf_ids:
+        values.insert(X(k), gtsam.Pose3(kf_poses[k]))
+    for j in landmark_ids.tolist():
+        values.insert(L(j), gtsam.Point3(*landmarks_world[j]))
+    error_before = graph.error(values)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(config.ba_iterations)
+    params.setRelativeErrorTol(1e-4)
+    params.setAbsoluteErrorTol(1e-6)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    result = optimizer.optimize()
+    error_after = graph.error(result)
+    poses = {k: result.atPose3(X(k)).matrix() for k in kf_ids}
+    points = np.array([result.atPoint3(L(j)) for j in landmark_ids.tolist()], dtype=np.float64)
+    out = BAResult(poses, landmark_ids, points.reshape(-1, 3), float(error_before), float(error_after),
+                   int(optimizer.iterations()), int(graph.size()))
+    if covariances:
+        try:
+            marginals = gtsam.Marginals(graph, result)
+            cov = {k: marginals.marginalCovariance(X(k)) for k in kf_ids}
+            for a, b in zip(kf_ids[:-1], kf_ids[1:]):
+                joint = marginals.jointMarginalCovariance(gtsam.KeyVector([X(a), X(b)]))
+                cov_ab = joint.at(X(a), X(b))
+                out.relative_covariances[(a, b)] = relative_covariance(
+                    result.atPose3(X(a)), result.atPose3(X(b)), cov[a], cov_ab, cov[b])
+        except RuntimeError:
+            pass  # indeterminant system: the caller falls back to the model covariance
+    return out
