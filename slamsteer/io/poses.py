@@ -44,6 +44,12 @@ def read_tum_poses(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
         raise UserError(f"{path}: not a readable TUM trajectory ({exc})") from None
     if data.size == 0 or data.shape[1] != 8:
         raise UserError(f"{path}: expected 8 numbers a line (TUM: t x y z qx qy qz qw)")
+    if not np.all(np.isfinite(data)):
+        raise UserError(f"{path}: trajectory holds NaN or infinite values")
+    norms = np.linalg.norm(data[:, 4:8], axis=1)
+    if np.any(norms < 1e-6):
+        line = int(np.argmax(norms < 1e-6)) + 1
+        raise UserError(f"{path}: quaternion of pose {line} is zero (qx qy qz qw must be a rotation)")
     poses = np.tile(np.eye(4), (len(data), 1, 1))
     poses[:, :3, 3] = data[:, 1:4]
     quat_wxyz = np.concatenate([data[:, 7:8], data[:, 4:7]], axis=1)
@@ -54,9 +60,12 @@ def read_tum_poses(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
 def write_tum_poses(path: str | os.PathLike, times: np.ndarray, world_from_cam: np.ndarray) -> None:
     """Write a TUM trajectory (``t x y z qx qy qz qw``), atomically."""
     world_from_cam = np.asarray(world_from_cam)
+    times = np.asarray(times, dtype=np.float64).reshape(-1)
+    if len(times) != len(world_from_cam):
+        raise ValueError(f"{len(times)} times for {len(world_from_cam)} poses")
     quat_wxyz = quat_wxyz_from_matrix(world_from_cam[:, :3, :3]).reshape(-1, 4)
     lines = []
-    for t, pose, q in zip(np.asarray(times), world_from_cam, quat_wxyz):
+    for t, pose, q in zip(times, world_from_cam, quat_wxyz):
         x, y, z = pose[:3, 3]
         lines.append(f"{t:.9f} {x:.9f} {y:.9f} {z:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f} {q[0]:.9f}\n")
     write_text(path, "".join(lines))
@@ -70,8 +79,11 @@ def read_poses(path: str | os.PathLike) -> tuple[np.ndarray | None, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{path}: no such trajectory file")
-    with open(path) as handle:
-        first = next((ln for ln in handle if ln.strip() and not ln.startswith("#")), "")
+    try:
+        with open(path) as handle:
+            first = next((ln for ln in handle if ln.strip() and not ln.lstrip().startswith("#")), "")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: not a readable text trajectory ({exc.__class__.__name__})") from None
     count = len(first.split())
     if count == 12:
         return None, read_kitti_poses(path)

@@ -83,6 +83,8 @@ class StereoSequence(Protocol):
 
 
 def _list_images(folder: Path) -> list[Path]:
+    if not folder.is_dir():
+        raise UserError(f"{folder}: image folder not found")
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
 
 
@@ -139,8 +141,10 @@ def _read_times(path: Path, count: int, fps: float) -> np.ndarray:
     if path.is_file():
         try:
             times = np.loadtxt(path, dtype=np.float64, ndmin=1)
-        except ValueError:
+        except (ValueError, OSError):
             raise UserError(f"{path}: timestamps are not numbers") from None
+        if times.ndim != 1:
+            raise UserError(f"{path}: expected one number a line (seconds), got {times.shape[1]}")
         if len(times) != count:
             raise UserError(f"{path}: {len(times)} timestamps for {count} frames")
         if np.any(np.diff(times) <= 0):
@@ -227,27 +231,47 @@ def _open_kitti_raw(path: Path) -> FolderSequence:
     calib = path / "calib_cam_to_cam.txt"
     if not calib.is_file():
         calib = path.parent / "calib_cam_to_cam.txt"
+    if not calib.is_file():
+        raise UserError(f"{path}: calib_cam_to_cam.txt not found here nor in {path.parent}")
     left = path / f"image_{cam:02d}"
     seq = _build(path, "kitti_raw", left / "data", path / f"image_{cam + 1:02d}" / "data", calib,
                  Path("/nonexistent"), None, KITTI_FPS, cam)
     stamps = left / "timestamps.txt"
     if stamps.is_file():
-        import datetime as dt
-
-        rows = [ln.strip() for ln in stamps.read_text().splitlines() if ln.strip()]
-        if len(rows) == len(seq):
-            parsed = [dt.datetime.fromisoformat(r[:26]) for r in rows]
-            seq.timestamps = np.array([(p - parsed[0]).total_seconds() for p in parsed])
+        seq.timestamps = _read_raw_timestamps(stamps, len(seq))
     return seq
+
+
+def _read_raw_timestamps(path: Path, count: int) -> np.ndarray:
+    """KITTI raw ``timestamps.txt`` (``2011-09-26 13:02:25.964389445`` a line) as seconds from the first."""
+    import datetime as dt
+
+    try:
+        rows = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: unreadable timestamps ({exc.__class__.__name__})") from None
+    if len(rows) != count:
+        raise UserError(f"{path}: {len(rows)} timestamps for {count} frames")
+    whole: list[dt.datetime] = []
+    fractions: list[float] = []
+    for i, row in enumerate(rows):
+        date, _, frac = row.partition(".")
+        try:
+            whole.append(dt.datetime.fromisoformat(date))
+            fractions.append(float("0." + frac) if frac else 0.0)
+        except ValueError:
+            raise UserError(f"{path}: line {i + 1} {row!r} is not a 'YYYY-MM-DD hh:mm:ss.fff' time") from None
+    # Whole seconds and fractions apart: nanosecond stamps keep their precision in float64.
+    times = np.array([(w - whole[0]).total_seconds() + f - fractions[0] for w, f in zip(whole, fractions)])
+    if np.any(np.diff(times) <= 0):
+        raise UserError(f"{path}: timestamps are not strictly increasing")
+    return times
 
 
 #: Layout name -> (detector, opener). Detection runs in this order.
 LOADERS: dict[str, tuple[Callable[[Path], bool], Callable[[Path], FolderSequence]]] = {
     "run": (lambda p: (p / "image_2").is_dir() and (p / "meta.json").is_file(), _open_run),
-    "kitti_odometry": (
-        lambda p: ((p / "image_0").is_dir() or (p / "image_2").is_dir()) and (p / "calib.txt").is_file(),
-        _open_kitti_odometry,
-    ),
+    "kitti_odometry": (lambda p: (p / "image_0").is_dir() or (p / "image_2").is_dir(), _open_kitti_odometry),
     "lr": (lambda p: (p / "image_l").is_dir(), _open_lr),
     "kitti_raw": (lambda p: (p / "image_00").is_dir() or (p / "image_02").is_dir(), _open_kitti_raw),
 }
