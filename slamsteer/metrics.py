@@ -381,18 +381,17 @@ def kitti_errors(gt: np.ndarray, est: np.ndarray, lengths: Sequence[float] = KIT
     if not lengths or min(lengths) <= 0:
         raise ValueError(f"segment lengths must be positive, got {lengths}")
     dist = path_distances(gt)
-    firsts, lasts, lens = [], [], []
-    for first in range(0, len(gt), step_frames):
-        for length in lengths:
-            last = last_frame_from_segment_length(dist, first, length)
-            if last != -1:
-                firsts.append(first)
-                lasts.append(last)
-                lens.append(length)
-    if not firsts:
+    # lastFrameFromSegmentLength for every (start, length) at once: dist is non-decreasing, so the
+    # first frame strictly beyond dist[first] + length is a right-sided binary search.
+    starts = np.arange(0, len(gt), step_frames)
+    a = np.repeat(starts, len(lengths))
+    seg_len = np.tile(np.array(lengths), len(starts))
+    b = np.searchsorted(dist, dist[a] + seg_len, side="right")
+    keep = b < len(gt)
+    a, b, seg_len = a[keep], b[keep], seg_len[keep]
+    if a.size == 0:
         nan = float("nan")
         return KittiResult(nan, nan, lengths, step_frames, 0, {}, ())
-    a, b, seg_len = np.array(firsts), np.array(lasts), np.array(lens)
     # General inverses, as the devkit's Matrix::inv (file poses are not exactly orthonormal).
     delta_gt = np.linalg.inv(gt[a]) @ gt[b]
     delta_est = np.linalg.inv(est[a]) @ est[b]
@@ -473,25 +472,39 @@ def final_drift(gt: np.ndarray, est: np.ndarray) -> DriftResult:
 
 def trajectory_metrics(gt: np.ndarray, est: np.ndarray, align: AlignMode = "se3",
                        segments: Sequence[float] | str = "auto", step_frames: int = KITTI_STEP_FRAMES,
-                       rpe_delta: float = 1, rpe_unit: Literal["frames", "m"] = "frames") -> dict:
+                       rpe_delta: float = 1, rpe_unit: Literal["frames", "m"] = "frames",
+                       valid: np.ndarray | None = None) -> dict:
     """All metrics of ``est`` against ``gt`` ((N, 4, 4) world_from_cam, frame-associated).
 
     ``segments``: lengths in metres, or ``"kitti"``, ``"short"``, ``"auto"`` (:func:`auto_lengths`).
-    Returns a JSON-ready dict (the content of a ``metrics.json``)::
+    ``valid`` (N,) bool: the frames to evaluate (e.g. not lost); by default every frame whose
+    ``est`` and ``gt`` poses are finite. The other frames are dropped before every metric (the
+    devkit then counts its 10-frame starts on the kept frames) and counted in ``num_dropped``.
+    Returns a JSON-ready dict (the content of a ``metrics.json``; NaN is written as null)::
 
-        {"num_poses", "path_length_m",
+        {"num_poses", "num_dropped", "path_length_m",
          "kitti": {"t_rel_pct", "r_rel_deg_per_100m", "lengths_m", "num_segments", ...},
          "ate": {"align", "rmse_m", "trans_m": {...}, "rot_deg": {...}, "alignment": {...}},
          "rpe": {"delta", "unit", "trans_m": {...}, "rot_deg": {...}, ...},
          "drift": {"trans_m", "trans_pct", "rot_deg", "path_m"}, "units": {...}}
     """
-    gt, est = _check_pair(gt, est)
+    gt = np.asarray(gt, dtype=np.float64)
+    est = np.asarray(est, dtype=np.float64)
+    if gt.shape != est.shape:
+        raise ValueError(f"gt has shape {gt.shape} but est {est.shape}; associate them first")
+    finite = np.isfinite(gt).all(axis=(1, 2)) & np.isfinite(est).all(axis=(1, 2))
+    keep = finite if valid is None else np.asarray(valid, dtype=bool) & finite
+    if keep.shape != (len(gt),):
+        raise ValueError(f"valid has shape {np.shape(valid)}, expected ({len(gt)},)")
+    num_dropped = int(len(gt) - keep.sum())
+    gt, est = _check_pair(gt[keep], est[keep])
     if isinstance(segments, str):
         lengths = auto_lengths(gt) if segments.strip().lower() == "auto" else parse_segments(segments)
     else:
         lengths = tuple(float(v) for v in segments)
     kitti = kitti_errors(gt, est, lengths, step_frames)
-    out: dict = {"num_poses": len(gt), "path_length_m": float(path_distances(gt)[-1])}
+    out: dict = {"num_poses": len(gt), "num_dropped": num_dropped,
+                 "path_length_m": float(path_distances(gt)[-1])}
     out["kitti"] = kitti.as_dict()
     ate_res = ate(gt, est, align) if len(gt) >= 3 or align == "none" else None
     out["ate"] = {"align": align, **ate_res.as_dict()} if ate_res else {"align": align, "rmse_m": None}

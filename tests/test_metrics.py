@@ -261,6 +261,11 @@ def test_devkit_frame_independent_and_empty_when_too_short():
     b = M.kitti_errors(gt, world @ est, (20.0, 40.0))
     assert a.t_rel_pct == pytest.approx(b.t_rel_pct, rel=1e-9)
     assert a.r_rel_deg_per_100m == pytest.approx(b.r_rel_deg_per_100m, rel=1e-6)
+    dist = M.path_distances(gt)
+    for seg in a.segments:
+        assert seg.last_frame == M.last_frame_from_segment_length(dist, seg.first_frame, seg.length_m)
+    assert len(a.segments) == sum(M.last_frame_from_segment_length(dist, f, s) != -1
+                                  for f in range(0, 200, 10) for s in (20.0, 40.0))
     short = M.kitti_errors(straight_line(20, 1.0), straight_line(20, 1.0), M.KITTI_LENGTHS)
     assert short.num_segments == 0 and math.isnan(short.t_rel_pct)
 
@@ -302,6 +307,14 @@ def test_trajectory_metrics_dict_is_strict_json(kitti_gt):
     assert out["ate"]["rmse_m"] == pytest.approx(M.ate(kitti_gt, est).rmse_m)
     assert out["rpe"]["trans_m"]["rmse"] == pytest.approx(M.rpe(kitti_gt, est).trans_m["rmse"])
     assert out["drift"]["trans_pct"] == pytest.approx(M.final_drift(kitti_gt, est).trans_pct)
+    lost = est.copy()
+    lost[[3, 20]] = np.nan  # frames the estimator lost are dropped, and counted
+    mask = np.ones(51, bool)
+    mask[7] = False
+    dropped = M.trajectory_metrics(kitti_gt, lost, valid=mask)
+    assert dropped["num_poses"] == 48 and dropped["num_dropped"] == 3
+    keep = np.setdiff1d(np.arange(51), [3, 7, 20])
+    assert dropped["ate"]["rmse_m"] == pytest.approx(M.ate(kitti_gt[keep], est[keep]).rmse_m)
     kitti_lengths = M.trajectory_metrics(kitti_gt, est, segments="kitti", align="none")
     assert kitti_lengths["kitti"]["t_rel_pct"] is None  # no 100 m segment in 60 m: null, not NaN
     assert kitti_lengths["kitti"]["num_segments"] == 0
