@@ -1,0 +1,106 @@
+"""COLMAP export of a map: one PINHOLE camera (the left camera), every keyframe a registered
+image (``cam_from_world`` of its optimised pose) whose 2D points are its features, linked to 3D
+points (the landmarks, map frame) where the VO associated them.
+
+Pixel convention: slamsteer/OpenCV put the centre of the top-left pixel at (0, 0), COLMAP at
+(0.5, 0.5); the export adds 0.5 to the principal point and to every keypoint, so projections
+agree exactly in both conventions. Image names are ``<run>/<left image path in the run>``, so
+COLMAP finds the images with ``--image_path`` set to the folder holding the runs.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from slamsteer.geometry import invert
+
+if TYPE_CHECKING:
+    from slamsteer.mapping.store import Map
+
+COLMAP_PIXEL_OFFSET = 0.5
+CAMERA_ID = 1
+
+
+def map_to_reconstruction(m: "Map"):
+    """A ``pycolmap.Reconstruction`` of the map (see the module docstring). 3D point ids are
+    ``1 + landmark index`` (landmark indices of later runs offset by the earlier runs' counts);
+    landmarks no keyframe observes are left out."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction()
+    c = m.calib
+    rec.add_camera_with_trivial_rig(pycolmap.Camera(
+        model="PINHOLE", width=c.width, height=c.height, camera_id=CAMERA_ID,
+        params=[c.fx, c.fy, c.cx + COLMAP_PIXEL_OFFSET, c.cy + COLMAP_PIXEL_OFFSET],
+    ))
+    image_id = 0
+    landmark_offset = 0
+    for run in m.runs.values():
+        tracks: dict[int, list[tuple[int, int]]] = {}
+        for kf in run.keyframes:
+            image_id += 1
+            name = f"{run.name}/{run.image_names[kf.frame_index]}" if kf.frame_index < len(run.image_names) \
+                else f"{run.name}/keyframe_{kf.id:06d}"
+            keypoints = np.asarray(kf.keypoints, np.float64).reshape(-1, 2) + COLMAP_PIXEL_OFFSET
+            image = pycolmap.Image(name=name, keypoints=keypoints, camera_id=CAMERA_ID, image_id=image_id)
+            rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(invert(kf.world_from_cam)[:3, :4]))
+            seen: set[int] = set()
+            for idx, lid in enumerate(np.asarray(kf.landmark_ids)):
+                lid = int(lid)
+                if lid < 0 or lid in seen:
+                    continue
+                seen.add(lid)
+                tracks.setdefault(lid, []).append((image_id, idx))
+        for lid in sorted(tracks):
+            track = pycolmap.Track()
+            for iid, idx in tracks[lid]:
+                track.add_element(iid, idx)
+            point = pycolmap.Point3D(xyz=np.asarray(run.landmarks_world[lid], np.float64), track=track,
+                                     color=np.array([128, 128, 128], np.uint8))
+            rec.add_point3D_with_id(1 + landmark_offset + lid, point)
+        landmark_offset += len(run.landmarks_world)
+    return rec
+
+
+def _colour_from_images(rec, m: "Map") -> bool:
+    """Colour the points from the keyframe images when all runs sit in one parent folder."""
+    parents = {Path(run.path).resolve().parent for run in m.runs.values()}
+    if len(parents) != 1:
+        return False
+    parent = parents.pop()
+    if not all((parent / image.name).is_file() for image in rec.images.values()):
+        return False
+    return bool(rec.extract_colors_for_all_images(str(parent)))
+
+
+def export_colmap(m: "Map", folder: str | os.PathLike, fmt: str = "text", colour: bool = True) -> Path:
+    """Write the map as a COLMAP model into ``folder`` (``cameras/images/points3D`` + rigs and
+    frames, ``.txt`` for ``fmt="text"``, ``.bin`` for ``"binary"``); read it back with
+    ``pycolmap.Reconstruction(folder)``. The model is written into a sibling temp folder first and
+    renamed into place."""
+    folder = Path(folder)
+    rec = map_to_reconstruction(m)
+    if colour:
+        _colour_from_images(rec, m)
+    tmp = folder.parent / f".{folder.name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        if fmt == "text":
+            rec.write_text(str(tmp))
+        elif fmt == "binary":
+            rec.write_binary(str(tmp))
+        else:
+            raise ValueError(f"colmap format {fmt!r}: text or binary")
+        if folder.exists():
+            shutil.rmtree(folder)
+        os.replace(tmp, folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return folder

@@ -1,0 +1,403 @@
+"""The map folder (DESIGN.md section 5): save and load, exactly and atomically.
+
+Layout written by :func:`save_map`::
+
+    map.json                  manifest: version, runs [{name, path, frames, keyframes, ...}],
+                              reference_run, calibration (P_left, P_right, width, height),
+                              created, slamsteer version, stats
+    graph.g2o                 gtsam.writeG2o of the keyframe pose graph (Gaussian models)
+    loops.json                accepted loop closures (keyframe ids, relative pose, inliers)
+    vocabulary.npz            the ORB words of the loop detector (words (K, 32) uint8)
+    metrics.json              trajectory metrics against ground truth, when a run has it
+    config.yaml               the resolved MapConfig
+    colmap/                   pycolmap.Reconstruction: the camera, keyframes, landmarks
+    runs/<run>/poses_kitti.txt, poses_tum.txt   every frame, map frame (optimised)
+    runs/<run>/poses_vo_kitti.txt               every frame, VO only (same frame)
+    runs/<run>/status.csv     frame, status, inliers, keyframe
+    runs/<run>/frames.npz     exact per-frame arrays (poses, keyframe links, status, images)
+    runs/<run>/keyframes.npz  keyframes (concatenated features with offsets) and VO edges
+    runs/<run>/landmarks.npz  landmarks_world (M, 3) map frame, descriptors (M, 32) uint8
+
+The whole folder is written into a temp folder beside ``out`` and renamed into place, so an
+interrupted build leaves either the old map or the new one, never a mix.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from slamsteer import __version__
+from slamsteer.errors import UserError
+from slamsteer.io.atomic import atomic_open, write_json, write_text
+from slamsteer.io.calib import StereoCalib
+from slamsteer.io.poses import write_kitti_poses, write_tum_poses
+from slamsteer.vo.types import Keyframe, OdometryEdge, TrackStatus
+
+MAP_VERSION = 1
+
+
+@dataclass
+class MapLoop:
+    """An accepted loop closure between keyframe ``a`` of run ``run_a`` and ``b`` of ``run_b``:
+    ``a_from_b`` (4x4), 6x6 covariance (rx, ry, rz, tx, ty, tz), PnP inliers/matches, appearance
+    score and the whitened residual (sigmas) it kept after optimisation."""
+
+    run_a: str
+    a: int
+    run_b: str
+    b: int
+    a_from_b: np.ndarray
+    covariance: np.ndarray
+    inliers: int = 0
+    matches: int = 0
+    score: float = 0.0
+    residual_sigma: float = float("nan")
+
+    def edge(self) -> OdometryEdge:
+        return OdometryEdge(self.a, self.b, self.a_from_b, self.covariance, kind="loop")
+
+    def as_dict(self) -> dict:
+        return {"run_a": self.run_a, "a": self.a, "run_b": self.run_b, "b": self.b,
+                "a_from_b": self.a_from_b.tolist(), "covariance": self.covariance.tolist(),
+                "inliers": self.inliers, "matches": self.matches, "score": self.score,
+                "residual_sigma": None if not np.isfinite(self.residual_sigma) else self.residual_sigma}
+
+    @staticmethod
+    def from_dict(d: dict) -> "MapLoop":
+        res = d.get("residual_sigma")
+        return MapLoop(d["run_a"], int(d["a"]), d["run_b"], int(d["b"]), np.array(d["a_from_b"], np.float64),
+                       np.array(d["covariance"], np.float64), int(d["inliers"]), int(d["matches"]),
+                       float(d["score"]), float("nan") if res is None else float(res))
+
+
+@dataclass
+class RunMap:
+    """One run inside a map. Poses are 4x4 ``world_from_cam`` of the left camera in the MAP
+    frame; per frame (N): ``timestamps`` s, ``world_from_cam`` (optimised), ``vo_world_from_cam``
+    (VO only), ``status`` (TrackStatus values), ``inliers``, ``frame_keyframe`` (keyframe id),
+    ``kf_from_cam`` (N, 4, 4), ``image_names`` (left image path relative to ``path``).
+    ``landmark_ids`` of the keyframes index ``landmarks_world`` (M, 3) / ``landmark_descriptors``
+    (M, 32) of this run."""
+
+    name: str
+    path: Path
+    timestamps: np.ndarray
+    world_from_cam: np.ndarray
+    vo_world_from_cam: np.ndarray
+    status: np.ndarray
+    inliers: np.ndarray
+    frame_keyframe: np.ndarray
+    kf_from_cam: np.ndarray
+    image_names: list[str]
+    keyframes: list[Keyframe]
+    edges: list[OdometryEdge]
+    landmarks_world: np.ndarray
+    landmark_descriptors: np.ndarray
+    layout: str = ""
+
+    @property
+    def frames(self) -> int:
+        return len(self.timestamps)
+
+
+@dataclass
+class Map:
+    """A map: calibration of the (single) rig, runs by name (insertion order = key order of the
+    pose graph), the reference run, loops, the loop detector's vocabulary and summary numbers."""
+
+    calib: StereoCalib
+    runs: dict[str, RunMap]
+    reference_run: str
+    loops: list[MapLoop] = field(default_factory=list)
+    vocabulary_words: np.ndarray | None = None
+    created: str = ""
+    version: int = MAP_VERSION
+    stats: dict = field(default_factory=dict)
+    metrics: dict = field(default_factory=dict)
+
+    def run_index(self, name: str) -> int:
+        """Position of a run (its key range in the pose graph)."""
+        return list(self.runs).index(name)
+
+    @property
+    def reference(self) -> RunMap:
+        return self.runs[self.reference_run]
+
+
+# ---------------------------------------------------------------------------------- save
+
+
+def _savez(path: Path, **arrays: np.ndarray) -> None:
+    with atomic_open(path, "wb") as handle:
+        np.savez(handle, **arrays)
+
+
+def _keyframe_arrays(keyframes: list[Keyframe], edges: list[OdometryEdge]) -> dict[str, np.ndarray]:
+    counts = [len(kf.keypoints) for kf in keyframes]
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+
+    def cat(name: str, shape: tuple, dtype) -> np.ndarray:
+        parts = [np.asarray(getattr(kf, name), dtype=dtype).reshape((-1,) + shape) for kf in keyframes]
+        return np.concatenate(parts) if parts else np.zeros((0,) + shape, dtype)
+
+    globals_ = [kf.global_descriptor for kf in keyframes]
+    has_global = bool(keyframes) and all(g is not None for g in globals_)
+    out = {
+        "ids": np.array([kf.id for kf in keyframes], np.int64),
+        "frame_index": np.array([kf.frame_index for kf in keyframes], np.int64),
+        "timestamps": np.array([kf.timestamp for kf in keyframes], np.float64),
+        "world_from_cam": np.array([kf.world_from_cam for kf in keyframes], np.float64).reshape(-1, 4, 4),
+        "offsets": offsets,
+        "keypoints": cat("keypoints", (2,), np.float32),
+        "descriptors": cat("descriptors", (32,), np.uint8),
+        "points_cam": cat("points_cam", (3,), np.float64),
+        "landmark_ids": cat("landmark_ids", (), np.int64),
+        "edge_a": np.array([e.a for e in edges], np.int64),
+        "edge_b": np.array([e.b for e in edges], np.int64),
+        "edge_a_from_b": np.array([e.a_from_b for e in edges], np.float64).reshape(-1, 4, 4),
+        "edge_covariance": np.array([e.covariance for e in edges], np.float64).reshape(-1, 6, 6),
+        "edge_kind": np.array([e.kind for e in edges], dtype=str),
+    }
+    if has_global:
+        out["global_descriptors"] = np.stack([np.asarray(g) for g in globals_])
+    return out
+
+
+def write_status_csv(path: Path, run: RunMap) -> None:
+    """``frame,status,inliers,keyframe`` a line per frame, atomically."""
+    lines = ["frame,status,inliers,keyframe\n"]
+    lines += [f"{i},{s},{int(n)},{int(k)}\n" for i, (s, n, k) in
+              enumerate(zip(run.status, run.inliers, run.frame_keyframe))]
+    write_text(path, "".join(lines))
+
+
+def _manifest(m: Map) -> dict:
+    return {
+        "version": m.version,
+        "slamsteer": __version__,
+        "created": m.created,
+        "reference_run": m.reference_run,
+        "runs": [
+            {"name": r.name, "path": str(Path(r.path).resolve()), "layout": r.layout, "frames": r.frames,
+             "keyframes": len(r.keyframes), "landmarks": len(r.landmarks_world)}
+            for r in m.runs.values()
+        ],
+        "calibration": {"P_left": m.calib.P_left.tolist(), "P_right": m.calib.P_right.tolist(),
+                        "width": m.calib.width, "height": m.calib.height,
+                        "baseline_m": m.calib.baseline},
+        "loops": len(m.loops),
+        "stats": m.stats,
+    }
+
+
+def write_run(folder: Path, run: RunMap) -> None:
+    """Write one run's files into ``folder`` (``runs/<run>/`` of a map)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    write_kitti_poses(folder / "poses_kitti.txt", run.world_from_cam)
+    write_tum_poses(folder / "poses_tum.txt", run.timestamps, run.world_from_cam)
+    write_kitti_poses(folder / "poses_vo_kitti.txt", run.vo_world_from_cam)
+    write_status_csv(folder / "status.csv", run)
+    _savez(folder / "frames.npz", timestamps=np.asarray(run.timestamps, np.float64),
+           world_from_cam=np.asarray(run.world_from_cam, np.float64),
+           vo_world_from_cam=np.asarray(run.vo_world_from_cam, np.float64),
+           status=np.asarray(run.status, dtype=str), inliers=np.asarray(run.inliers, np.int64),
+           frame_keyframe=np.asarray(run.frame_keyframe, np.int64),
+           kf_from_cam=np.asarray(run.kf_from_cam, np.float64), image_names=np.asarray(run.image_names, dtype=str))
+    _savez(folder / "keyframes.npz", **_keyframe_arrays(run.keyframes, run.edges))
+    _savez(folder / "landmarks.npz", landmarks_world=np.asarray(run.landmarks_world, np.float64).reshape(-1, 3),
+           descriptors=np.asarray(run.landmark_descriptors, np.uint8).reshape(-1, 32))
+
+
+def save_map(m: Map, out: str | os.PathLike, config=None, graph=None, values=None,
+             colmap_format: str = "text") -> Path:
+    """Write the map folder ``out`` (see the module docstring) via a temp folder and a rename.
+
+    ``config`` (a StageConfig) is saved as ``config.yaml``; ``graph``/``values`` (GTSAM) as
+    ``graph.g2o`` (built from the map's edges and loops when not given). An existing ``out``
+    that is not a map folder is refused rather than replaced.
+    """
+    from slamsteer.mapping.colmap_export import export_colmap
+    from slamsteer.mapping.posegraph import write_g2o
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / "map.json").is_file():
+        raise UserError(f"{out}: folder exists and is not a map (no map.json); refusing to overwrite it")
+    if m.reference_run not in m.runs:
+        raise ValueError(f"reference run {m.reference_run!r} is not among the runs {list(m.runs)}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not m.created:
+        m.created = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        for run in m.runs.values():
+            write_run(tmp / "runs" / run.name, run)
+        write_json(tmp / "loops.json", [loop.as_dict() for loop in m.loops])
+        if m.vocabulary_words is not None:
+            _savez(tmp / "vocabulary.npz", words=np.asarray(m.vocabulary_words, np.uint8))
+        if m.metrics:
+            write_json(tmp / "metrics.json", m.metrics)
+        if config is not None:
+            config.save(tmp / "config.yaml")
+        if graph is None or values is None:
+            graph, values = map_graph(m)
+        write_g2o(graph, values, tmp / "graph.g2o")
+        export_colmap(m, tmp / "colmap", fmt=colmap_format)
+        write_json(tmp / "map.json", _manifest(m))  # last: its presence marks a complete map
+        _swap_into_place(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def _swap_into_place(tmp: Path, out: Path) -> None:
+    """Rename the finished temp folder to ``out``; an old ``out`` is moved aside first and removed
+    after (a crash between the two renames leaves ``.<name>.old-*`` beside ``out``)."""
+    if out.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        os.replace(out, old / out.name)
+        os.replace(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
+    _fsync_dir(out.parent)
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def map_graph(m: Map, config=None):
+    """The pose graph of a map (GTSAM graph + values at the map's keyframe poses): a prior on the
+    reference run's first keyframe, each run's odometry edges, the loops. ``config`` is a
+    PoseGraphConfig (defaults when None)."""
+    from slamsteer.mapping.config import PoseGraphConfig
+    from slamsteer.mapping.posegraph import NoiseModels, build_graph, initial_values
+
+    import gtsam
+
+    config = config or PoseGraphConfig()
+    noise = NoiseModels.from_config(config)
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for name, run in m.runs.items():
+        index = m.run_index(name)
+        prior = run.keyframes[0] if name == m.reference_run and run.keyframes else None
+        graph.push_back(build_graph(run.edges, noise, prior, index))
+        initial_values(run.keyframes, index, values)
+    ends = {i: (m.run_index(lp.run_a), m.run_index(lp.run_b)) for i, lp in enumerate(m.loops)}
+    graph.push_back(build_graph([lp.edge() for lp in m.loops], noise, None, 0, ends))
+    return graph, values
+
+
+# ---------------------------------------------------------------------------------- load
+
+
+def _load_npz(path: Path) -> dict[str, np.ndarray]:
+    if not path.is_file():
+        raise UserError(f"{path}: missing map file")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{path}: unreadable map file ({exc})") from None
+
+
+def _require(data: dict, keys: tuple[str, ...], path: Path) -> None:
+    missing = [k for k in keys if k not in data]
+    if missing:
+        raise UserError(f"{path}: missing arrays {', '.join(missing)}")
+
+
+def _read_keyframes(path: Path) -> tuple[list[Keyframe], list[OdometryEdge]]:
+    d = _load_npz(path)
+    _require(d, ("ids", "frame_index", "timestamps", "world_from_cam", "offsets", "keypoints", "descriptors",
+                 "points_cam", "landmark_ids", "edge_a", "edge_b", "edge_a_from_b", "edge_covariance",
+                 "edge_kind"), path)
+    off = d["offsets"]
+    glob = d.get("global_descriptors")
+    keyframes = [
+        Keyframe(int(d["ids"][k]), int(d["frame_index"][k]), float(d["timestamps"][k]), d["world_from_cam"][k].copy(),
+                 d["keypoints"][off[k]:off[k + 1]].copy(), d["descriptors"][off[k]:off[k + 1]].copy(),
+                 d["points_cam"][off[k]:off[k + 1]].copy(), d["landmark_ids"][off[k]:off[k + 1]].copy(),
+                 None if glob is None else glob[k].copy())
+        for k in range(len(d["ids"]))
+    ]
+    edges = [OdometryEdge(int(a), int(b), T.copy(), C.copy(), str(kind)) for a, b, T, C, kind in
+             zip(d["edge_a"], d["edge_b"], d["edge_a_from_b"], d["edge_covariance"], d["edge_kind"])]
+    return keyframes, edges
+
+
+def load_map(path: str | os.PathLike) -> Map:
+    """Read a map folder written by :func:`save_map`; problems are one-line UserErrors."""
+    path = Path(path)
+    manifest_path = path / "map.json"
+    if not path.is_dir():
+        raise UserError(f"{path}: not a folder")
+    if not manifest_path.is_file():
+        raise UserError(f"{path}: not a map (no map.json)")
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise UserError(f"{manifest_path}: unreadable manifest ({exc})") from None
+    if manifest.get("version") != MAP_VERSION:
+        raise UserError(f"{manifest_path}: map version {manifest.get('version')!r}, this slamsteer reads {MAP_VERSION}")
+    try:
+        cal = manifest["calibration"]
+        calib = StereoCalib(np.array(cal["P_left"], np.float64), np.array(cal["P_right"], np.float64),
+                            int(cal["width"]), int(cal["height"]))
+        run_entries = manifest["runs"]
+        reference = manifest["reference_run"]
+    except (KeyError, TypeError) as exc:
+        raise UserError(f"{manifest_path}: missing key {exc}") from None
+    runs: dict[str, RunMap] = {}
+    for entry in run_entries:
+        folder = path / "runs" / entry["name"]
+        fr = _load_npz(folder / "frames.npz")
+        _require(fr, ("timestamps", "world_from_cam", "vo_world_from_cam", "status", "inliers", "frame_keyframe",
+                      "kf_from_cam", "image_names"), folder / "frames.npz")
+        keyframes, edges = _read_keyframes(folder / "keyframes.npz")
+        lm = _load_npz(folder / "landmarks.npz")
+        _require(lm, ("landmarks_world", "descriptors"), folder / "landmarks.npz")
+        runs[entry["name"]] = RunMap(
+            name=entry["name"], path=Path(entry["path"]), timestamps=fr["timestamps"],
+            world_from_cam=fr["world_from_cam"], vo_world_from_cam=fr["vo_world_from_cam"],
+            status=fr["status"], inliers=fr["inliers"], frame_keyframe=fr["frame_keyframe"],
+            kf_from_cam=fr["kf_from_cam"], image_names=[str(s) for s in fr["image_names"]],
+            keyframes=keyframes, edges=edges, landmarks_world=lm["landmarks_world"],
+            landmark_descriptors=lm["descriptors"], layout=entry.get("layout", ""),
+        )
+    if reference not in runs:
+        raise UserError(f"{manifest_path}: reference_run {reference!r} is not among the runs")
+    loops_path = path / "loops.json"
+    loops = [MapLoop.from_dict(d) for d in json.loads(loops_path.read_text())] if loops_path.is_file() else []
+    vocab_path = path / "vocabulary.npz"
+    words = _load_npz(vocab_path)["words"] if vocab_path.is_file() else None
+    metrics_path = path / "metrics.json"
+    metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
+    return Map(calib=calib, runs=runs, reference_run=reference, loops=loops, vocabulary_words=words,
+               created=manifest.get("created", ""), version=manifest["version"], stats=manifest.get("stats", {}),
+               metrics=metrics)
+
+
+def frame_status_counts(run: RunMap) -> dict[str, int]:
+    """Frames per TrackStatus value."""
+    return {s.value: int(np.sum(run.status == s.value)) for s in TrackStatus}
