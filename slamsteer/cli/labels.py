@@ -1,3 +1,48 @@
-"""CLI commands of this stage (filled in by its issue)."""
+"""``slamsteer labels``: steering labels from a map's poses (DESIGN.md sections 3 and 5)."""
 
-from slamsteer.cli.app import app  # noqa: F401
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from slamsteer.cli.app import app
+
+
+@app.command("labels")
+def labels_command(
+    map_dir: Path = typer.Argument(..., help="map folder from 'slamsteer build-map' (holds map.json)"),
+    out: Path = typer.Option(..., "--out", "-o", help="dataset folder to write"),
+    dx: Optional[float] = typer.Option(None, "--dx", help="fixed path distance of the paired poses, metres"),
+    alpha: Optional[float] = typer.Option(
+        None, "--alpha", help="delta = atan(alpha*dy), 1/m (default: wheelbase/dx^2; 2*wheelbase/dx^2 for --frame camera)"),
+    frame: Optional[str] = typer.Option(
+        None, "--frame", help="local frame: 'motion' (previous relative translation, the paper) or 'camera' (heading)"),
+    wheelbase: Optional[float] = typer.Option(None, "--wheelbase", help="wheelbase L of the bicycle model, metres"),
+    config: Optional[Path] = typer.Option(None, "--config", help="LabelConfig YAML; flags override its keys"),
+    no_images: bool = typer.Option(False, "--no-images", help="write labels and report only, no 128x128 images"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing dataset in --out"),
+) -> None:
+    """Label every frame of every run of a map: fixed-dx pairs, local frame, dy to the reference
+    run, steering atan(alpha*dy), command; writes labels.parquet, images/, report.json/.png, config.yaml."""
+    from slamsteer.errors import UserError
+    from slamsteer.labels.config import LabelConfig
+    from slamsteer.labels.dataset import build_dataset
+
+    cfg = LabelConfig.load(config) if config else LabelConfig()
+    updates = {k: v for k, v in {"dx_m": dx, "alpha": alpha, "frame": frame, "wheelbase_m": wheelbase}.items()
+               if v is not None}
+    cfg = LabelConfig.from_dict({**cfg.model_dump(), **updates}, source="command line")
+    if frame is not None and frame not in ("motion", "camera"):
+        raise UserError(f"--frame {frame!r}: use 'motion' or 'camera'")
+    report = build_dataset(map_dir, out, cfg, overwrite=overwrite, images=not no_images)
+    o = report["overall"]
+    typer.echo(f"{report['frames_labelled']} of {report['frames_total']} frames labelled "
+               f"(reference run {report['reference_run']}, dx {cfg.dx_m:g} m, alpha {report['alpha']:.4f} 1/m) -> {out}")
+    if o.get("dy_mae_m") is not None:
+        typer.echo(f"dy vs GT: MAE {100 * o['dy_mae_m']:.2f} cm, correlation {o.get('dy_correlation')}")
+    if o.get("sign_agreement_turning") is not None:
+        typer.echo(f"steering sign agreement on {o['frames_turning']} turning frames: "
+                   f"{100 * o['sign_agreement_turning']:.1f} %")
+    typer.echo(f"commands: {report['commands']}")

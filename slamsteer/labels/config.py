@@ -1,0 +1,65 @@
+"""Configuration of the labels stage (saved as ``config.yaml`` beside every dataset)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from slamsteer.config import StageConfig
+
+#: Wheelbase (m) assumed when the config does not name one; CARLA 0.8's default car is ~2.9 m.
+DEFAULT_WHEELBASE_M = 2.7
+
+
+class LabelConfig(StageConfig):
+    """How poses become steering labels (DESIGN.md section 3).
+
+    Distances are metres along the path in the ground plane; angles in degrees only where the
+    name says ``_deg``.
+    """
+
+    dx_m: float = Field(3.0, gt=0.0, description="fixed path distance between the paired poses (m)")
+    frame: Literal["motion", "camera"] = Field(
+        "motion",
+        description="local frame x' axis: 'motion' = previous relative translation V^t (chord from the "
+        "pose dx behind), 'camera' = the camera's optical axis projected onto the ground plane",
+    )
+    wheelbase_m: float = Field(DEFAULT_WHEELBASE_M, gt=0.0, description="L of the bicycle model (m)")
+    alpha: float | None = Field(
+        None,
+        gt=0.0,
+        description="delta = atan(alpha * dy) (1/m); default L/dx^2 for frame=motion (the paper) and "
+        "2L/dx^2 for frame=camera (pure-pursuit geometry: the chord ahead of the heading has half the lateral offset)",
+    )
+    max_gap_m: float = Field(
+        1.0, gt=0.0, description="interpolation tolerance: no pose is interpolated across a path gap longer than this (m)"
+    )
+    max_lateral_m: float = Field(
+        3.0, gt=0.0, description="frames of other runs farther than this from the reference path get no label (m)"
+    )
+    max_heading_diff_deg: float = Field(
+        60.0, gt=0.0, le=180.0,
+        description="the closest reference point must have a path direction within this of the frame's motion",
+    )
+    command_horizon_m: float = Field(15.0, gt=0.0, description="path distance ahead for the command's heading change (m)")
+    turn_threshold_deg: float = Field(30.0, gt=0.0, description="heading change ahead above which the command is left/right")
+    drop_statuses: list[str] = Field(["lost"], description="status.csv values whose frames get no label")
+    repeated_poses: Literal["error", "keep"] = Field(
+        "error",
+        description="a map pose bit-identical to the previous one: 'error' (a VO that held its pose; mark "
+        "the frames lost) or 'keep' (a car at rest)",
+    )
+    image_size: int = Field(128, ge=8, description="stored images are image_size x image_size RGB (cv2.INTER_AREA)")
+    png_compression: int = Field(1, ge=0, le=9, description="PNG compression level of the stored images")
+    workers: int = Field(2, ge=1, description="threads that read and downscale images")
+    report_dx_m: list[float] = Field(
+        [1.0, 2.0, 3.0, 4.0, 6.0], description="dx values the report compares (GT columns needed)"
+    )
+
+    def steering_alpha(self) -> float:
+        """alpha (1/m) of delta = atan(alpha * dy) for this config."""
+        if self.alpha is not None:
+            return float(self.alpha)
+        factor = 1.0 if self.frame == "motion" else 2.0
+        return factor * self.wheelbase_m / self.dx_m**2

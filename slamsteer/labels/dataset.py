@@ -1,0 +1,307 @@
+"""The labels runner: a map folder in, a training dataset out.
+
+``DATASET/`` holds (DESIGN.md section 5):
+
+- ``labels.parquet``: a row per labelled frame, columns ``run, frame, timestamp, image,
+  image_index, dx, dy, steering_rad, command, command_id, heading_change_rad,
+  lateral_to_reference_m, status, is_reference, weather, gt_dy, gt_steering_rad``. ``image`` is
+  the PNG path relative to the dataset; ``image_index`` the row of the same image in
+  ``images/<run>.npy``. ``gt_*`` are for analysis only and null (never NaN) without ground truth.
+  Frames whose status is lost, that lack a pose dx behind/ahead, or (other runs) that are off the
+  reference path get no row; ``report.json`` counts them per reason.
+- ``images/<run>/%06d.png`` 128x128 RGB (cv2.INTER_AREA from the left image), and
+  ``images/<run>.npy`` the same images as one uint8 (M, 128, 128, 3) stack in row order, for
+  ``np.load(..., mmap_mode="r")``;
+- ``report.json``, ``report.png`` (label quality vs ground truth, dx sweep), ``config.yaml``.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from slamsteer.errors import UserError
+from slamsteer.io.atomic import atomic_open, write_json
+from slamsteer.labels.command import COMMANDS
+from slamsteer.labels.config import LabelConfig
+from slamsteer.labels.label import RunLabels, label_runs
+from slamsteer.labels.local import estimate_ground_plane
+from slamsteer.labels.mapfolder import MapFolder, read_gt_poses, read_gt_steering, read_map
+from slamsteer.labels.reference import choose_reference
+from slamsteer.labels.report import (TARGET_DY_MAE_M, TARGET_SIGN_AGREEMENT, choose_dx,
+                                     command_counts, label_metrics, plot_report)
+
+OUTPUTS = ("labels.parquet", "report.json", "report.png", "config.yaml", "images")
+
+
+def _keep(folder: MapFolder, config: LabelConfig) -> dict[str, np.ndarray]:
+    return {n: ~np.isin(r.status, config.drop_statuses) for n, r in folder.runs.items()}
+
+
+def gt_label_columns(gt_poses: dict[str, np.ndarray], reference: str, config: LabelConfig
+                     ) -> tuple[dict[str, np.ndarray], dict]:
+    """``gt_dy`` per frame (NaN where no GT label) for runs with ground truth, from the GT poses
+    with the same reference run. Returns (run -> (N,) gt_dy, notes)."""
+    if reference not in gt_poses:
+        return {}, {"gt_labels": f"reference run {reference} has no gt/poses.txt; no gt_dy"}
+    gt_config = config.model_copy(update={"repeated_poses": "keep"})
+    labels, plane = label_runs(gt_poses, reference, gt_config)
+    out = {}
+    for name, lab in labels.items():
+        col = np.full(len(gt_poses[name]), np.nan)
+        col[lab.frames] = lab.dy
+        out[name] = col
+    return out, {"gt_ground_plane": plane.as_dict()}
+
+
+def _sweep(folder: MapFolder, gt_poses: dict[str, np.ndarray], gt_steer: dict[str, np.ndarray],
+           reference: str, config: LabelConfig) -> list[dict]:
+    """Label quality for each dx of ``config.report_dx_m`` (label math only, no images)."""
+    keep = _keep(folder, config)
+    trajectories = {n: r.world_from_cam for n, r in folder.runs.items()}
+    plane = estimate_ground_plane([trajectories[n][keep[n]] for n in trajectories])
+    rows = []
+    for dx in config.report_dx_m:
+        cfg = config.model_copy(update={"dx_m": float(dx)})
+        try:
+            labels, _ = label_runs(trajectories, reference, cfg, keep, plane)
+            gt_cols, _ = gt_label_columns(gt_poses, reference, cfg)
+        except UserError as exc:
+            rows.append({"dx_m": float(dx), "error": str(exc)})
+            continue
+        cols = _join(labels, gt_cols, gt_steer, reference)
+        row = {"dx_m": float(dx), "alpha": cfg.steering_alpha(), **label_metrics(*cols[:4])}
+        ref_m = cols[4]
+        ref_metrics = label_metrics(*(c[ref_m] for c in cols[:4]))
+        row["reference_steering_mae_deg"] = ref_metrics.get("steering_mae_deg")
+        row["reference_sign_agreement_turning"] = ref_metrics.get("sign_agreement_turning")
+        rows.append(row)
+    return rows
+
+
+def _join(labels: dict[str, RunLabels], gt_cols: dict[str, np.ndarray], gt_steer: dict[str, np.ndarray],
+          reference: str) -> tuple[np.ndarray, ...]:
+    """(dy, gt_dy, steering, gt_steering, is_reference) over all labelled frames; NaN = no GT."""
+    dy, gdy, st, gst, is_ref = [], [], [], [], []
+    for name, lab in labels.items():
+        m = len(lab)
+        dy.append(lab.dy)
+        st.append(lab.steering_rad)
+        gdy.append(gt_cols[name][lab.frames] if name in gt_cols else np.full(m, np.nan))
+        gst.append(gt_steer[name][lab.frames] if name in gt_steer else np.full(m, np.nan))
+        is_ref.append(np.full(m, name == reference))
+    return tuple(np.concatenate(c) for c in (dy, gdy, st, gst, is_ref))
+
+
+def _prepare_out(out_dir: Path, overwrite: bool) -> None:
+    existing = [name for name in OUTPUTS if (out_dir / name).exists()]
+    if existing and not overwrite:
+        raise UserError(f"{out_dir}: already holds a dataset ({', '.join(existing)}); pass --overwrite to replace it")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if overwrite and (out_dir / "images").is_dir():
+        shutil.rmtree(out_dir / "images")
+
+
+def write_images(run_name: str, run_path: Path, frames: np.ndarray, out_dir: Path, config: LabelConfig,
+                 progress: bool = True) -> list[str]:
+    """Downscale the left images of ``frames`` to ``image_size``^2 RGB (cv2.INTER_AREA); write
+    ``images/<run>/%06d.png`` and the stack ``images/<run>.npy``. Returns the PNG paths relative
+    to ``out_dir``, in the order of ``frames``."""
+    import cv2
+    from tqdm import tqdm
+
+    from slamsteer.io.atomic import write_image
+    from slamsteer.io.sequence import open_sequence, read_image
+
+    seq = open_sequence(run_path)
+    if len(seq) <= int(frames.max(initial=-1)):
+        raise UserError(f"{run_path}: {len(seq)} images but the map has poses up to frame {int(frames.max())} "
+                        f"for run {run_name}")
+    size = config.image_size
+    rel = [f"images/{run_name}/{int(f):06d}.png" for f in frames]
+    (out_dir / "images" / run_name).mkdir(parents=True, exist_ok=True)
+    npy_path = out_dir / "images" / f"{run_name}.npy"
+    fd, tmp = tempfile.mkstemp(prefix=f".{npy_path.name}.", suffix=".tmp", dir=npy_path.parent)
+    os.close(fd)
+    try:
+        stack = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(len(frames), size, size, 3))
+
+        def work(k: int) -> None:
+            image = read_image(seq.left_paths[int(frames[k])], color=True)
+            small = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
+            stack[k] = small
+            write_image(out_dir / rel[k], small, png_compression=config.png_compression)
+
+        with ThreadPoolExecutor(max_workers=config.workers) as pool:
+            for _ in tqdm(pool.map(work, range(len(frames))), total=len(frames), desc=f"images {run_name}",
+                          disable=not progress, leave=False):
+                pass
+        stack.flush()
+        del stack
+        os.replace(tmp, npy_path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return rel
+
+
+def _write_parquet(path: Path, columns: dict[str, list | np.ndarray]) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    arrays = {}
+    for name, values in columns.items():
+        if name in ("gt_dy", "gt_steering_rad", "timestamp"):
+            v = np.asarray(values, dtype=np.float64)
+            arrays[name] = pa.array(v, mask=~np.isfinite(v), type=pa.float64())
+        else:
+            arrays[name] = pa.array(values)
+    table = pa.table(arrays)
+    with atomic_open(path, "wb") as handle:
+        pq.write_table(table, handle)
+
+
+def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config: LabelConfig | None = None,
+                  overwrite: bool = False, images: bool = True, progress: bool | None = None) -> dict:
+    """Label every run of a map and write the dataset (layout in the module docstring).
+
+    Returns the report (also written to ``report.json``). ``images=False`` skips the images
+    (the ``image`` column is then empty strings) - for benchmarks of the label math.
+    """
+    import sys
+
+    config = config or LabelConfig()
+    progress = sys.stderr.isatty() if progress is None else progress
+    t0 = time.perf_counter()
+    map_dir, out_dir = Path(map_dir), Path(out_dir)
+    folder = read_map(map_dir)
+    _prepare_out(out_dir, overwrite)
+    keep = _keep(folder, config)
+    trajectories = {n: r.world_from_cam for n, r in folder.runs.items()}
+    reference_table = None
+    reference = folder.reference_run
+    if reference is None:
+        reference, reference_table = choose_reference({n: t[keep[n]] for n, t in trajectories.items()},
+                                                      max_heading_diff_deg=config.max_heading_diff_deg)
+    labels, plane = label_runs(trajectories, reference, config, keep)
+    gt_poses = {}
+    gt_steer = {}
+    for name, run in folder.runs.items():
+        gp = read_gt_poses(run.path, len(run.world_from_cam))
+        if gp is not None:
+            gt_poses[name] = gp
+        gs = read_gt_steering(run.path, len(run.world_from_cam))
+        if gs is not None:
+            gt_steer[name] = gs
+    gt_cols, gt_notes = gt_label_columns(gt_poses, reference, config)
+    t_labels = time.perf_counter() - t0
+
+    columns: dict[str, list] = {k: [] for k in (
+        "run", "frame", "timestamp", "image", "image_index", "dx", "dy", "steering_rad", "command", "command_id",
+        "heading_change_rad", "lateral_to_reference_m", "status", "is_reference", "weather", "gt_dy",
+        "gt_steering_rad")}
+    per_run = {}
+    t_img = 0.0
+    for name, lab in labels.items():
+        run = folder.runs[name]
+        meta, times = _run_meta(run.path, len(run.world_from_cam))
+        weather = str(meta.get("weather", "unknown"))
+        t1 = time.perf_counter()
+        paths = write_images(name, run.path, lab.frames, out_dir, config, progress) if images and len(lab) else \
+            [""] * len(lab)
+        t_img += time.perf_counter() - t1
+        m = len(lab)
+        gdy = gt_cols[name][lab.frames] if name in gt_cols else np.full(m, np.nan)
+        gst = gt_steer[name][lab.frames] if name in gt_steer else np.full(m, np.nan)
+        columns["run"] += [name] * m
+        columns["frame"] += lab.frames.astype(np.int64).tolist()
+        columns["timestamp"] += (times[lab.frames] if times is not None else np.full(m, np.nan)).tolist()
+        columns["image"] += paths
+        columns["image_index"] += list(range(m))
+        columns["dx"] += lab.dx.tolist()
+        columns["dy"] += lab.dy.tolist()
+        columns["steering_rad"] += lab.steering_rad.tolist()
+        columns["command"] += [COMMANDS[c] for c in lab.command]
+        columns["command_id"] += lab.command.astype(np.int64).tolist()
+        columns["heading_change_rad"] += lab.heading_change_rad.tolist()
+        columns["lateral_to_reference_m"] += lab.lateral_to_reference_m.tolist()
+        columns["status"] += run.status[lab.frames].astype(str).tolist()
+        columns["is_reference"] += [name == reference] * m
+        columns["weather"] += [weather] * m
+        columns["gt_dy"] += gdy.tolist()
+        columns["gt_steering_rad"] += gst.tolist()
+        per_run[name] = {
+            "frames": int(len(run.world_from_cam)), "labelled": m, "dropped": lab.dropped, "weather": weather,
+            "is_reference": name == reference, "has_gt_poses": name in gt_poses, "has_gt_steering": name in gt_steer,
+            "commands": command_counts([COMMANDS[c] for c in lab.command]),
+            "dy_mean_m": float(lab.dy.mean()) if m else None,
+            "lateral_to_reference_mean_abs_m": float(np.abs(lab.lateral_to_reference_m).mean()) if m else None,
+            **{k: v for k, v in label_metrics(lab.dy, gdy, lab.steering_rad, gst).items() if k != "frames"},
+        }
+    _write_parquet(out_dir / "labels.parquet", columns)
+
+    rows = {k: np.asarray(v) for k, v in columns.items()}
+    overall = label_metrics(rows["dy"], rows["gt_dy"], rows["steering_rad"], rows["gt_steering_rad"])
+    ref_m = rows["is_reference"].astype(bool)
+    reference_metrics = label_metrics(rows["dy"][ref_m], rows["gt_dy"][ref_m], rows["steering_rad"][ref_m],
+                                      rows["gt_steering_rad"][ref_m])
+    sweep = _sweep(folder, gt_poses, gt_steer, reference, config) if gt_poses else []
+    total = time.perf_counter() - t0
+    n = len(rows["run"])
+    report = {
+        "map": str(map_dir.resolve()),
+        "reference_run": reference,
+        "reference_chosen_here": reference_table is not None,
+        "reference_table": reference_table,
+        "ground_plane": plane.as_dict(),
+        "alpha": config.steering_alpha(),
+        "frames_total": int(sum(len(r.world_from_cam) for r in folder.runs.values())),
+        "frames_labelled": n,
+        "commands": command_counts(rows["command"]),
+        "overall": overall,
+        "reference_run_metrics": reference_metrics,
+        "per_run": per_run,
+        "targets": {
+            "dy_mae_m<=": TARGET_DY_MAE_M,
+            "dy_mae_met": None if overall.get("dy_mae_m") is None else overall["dy_mae_m"] <= TARGET_DY_MAE_M,
+            "sign_agreement>=": TARGET_SIGN_AGREEMENT,
+            "sign_agreement_met": None if overall.get("sign_agreement_turning") is None
+            else overall["sign_agreement_turning"] >= TARGET_SIGN_AGREEMENT,
+        },
+        "dx_sweep": sweep,
+        "dx_choice": {**choose_dx(sweep), "dx_used_m": config.dx_m},
+        "timing_s": {"labels": t_labels, "images": t_img, "total": total,
+                     "labelled_frames_per_s": n / total if total > 0 else None},
+        **gt_notes,
+    }
+    write_json(out_dir / "report.json", report)
+    plot_report(out_dir / "report.png", rows, sweep)
+    config.save(out_dir / "config.yaml")
+    return report
+
+
+def _run_meta(run_path: Path, count: int) -> tuple[dict, np.ndarray | None]:
+    """``meta.json`` of a run (or {}) and its ``times.txt`` if it has one line per frame."""
+    import json
+
+    meta = {}
+    meta_path = run_path / "meta.json"
+    if meta_path.is_file():
+        try:
+            meta = json.loads(meta_path.read_text())
+        except json.JSONDecodeError as exc:
+            raise UserError(f"{meta_path}: not valid JSON ({exc.msg})") from None
+    times = None
+    times_path = run_path / "times.txt"
+    if times_path.is_file():
+        t = np.loadtxt(times_path, ndmin=1)
+        if len(t) == count:
+            times = t
+    return meta, times
