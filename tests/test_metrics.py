@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -394,3 +396,17 @@ def test_cli_user_errors(tmp_path, kitti_gt):
     assert isinstance(result.exception, UserError) and "--segments" in str(result.exception)
     result = runner.invoke(cli_app(), ["metrics", str(tmp_path / "gt.txt"), str(tmp_path / "nope.txt")])
     assert isinstance(result.exception, UserError) and "nope.txt" in str(result.exception)
+
+
+def test_slamsteer_entry_point(tmp_path, kitti_gt):
+    """The installed ``slamsteer`` entry: a table on success, one stderr line and exit 1 on a user error."""
+    write_kitti_poses(tmp_path / "gt.txt", kitti_gt)
+    write_kitti_poses(tmp_path / "est.txt", kitti_gt[:-1])
+    cmd = [sys.executable, "-c", "from slamsteer.cli import main; main()", "metrics", str(tmp_path / "gt.txt")]
+    bad = subprocess.run(cmd + [str(tmp_path / "est.txt")], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 1
+    assert bad.stderr.count("\n") == 1 and "est.txt" in bad.stderr and "Traceback" not in bad.stderr
+    good = subprocess.run(cmd + [str(tmp_path / "gt.txt"), "--align", "none"], capture_output=True,
+                          text=True, timeout=60)
+    assert good.returncode == 0, good.stderr
+    assert "ATE RMSE (none)" in good.stdout and "0.0000" in good.stdout

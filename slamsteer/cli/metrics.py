@@ -58,6 +58,8 @@ def metrics_command(
         raise UserError(f"--rpe-delta {rpe_delta:g}: must be a positive whole number of frames with --rpe-unit frames")
     if rpe_delta <= 0:
         raise UserError(f"--rpe-delta {rpe_delta:g}: must be positive")
+    if json_out is not None and json_out.is_dir():
+        raise UserError(f"--json {json_out}: is a folder; give a file name such as {json_out / 'metrics.json'}")
     seg = segments if segments.strip().lower() == "auto" else parse_segments(segments)
     pair = load_pose_pair(gt, est, max_time_diff)
     if align is not Align.none and len(pair.gt) < 3:
