@@ -118,7 +118,8 @@ def test_pnp_recovers_pose_and_covariance_matches_reprojection_jacobian():
     kf = Keyframe(0, 0, 0.0, np.eye(4), uv_noisy.astype(np.float32), descs[idx], points[idx],
                   idx.astype(np.int64))
     index = MapIndex.from_keyframes([kf])
-    reloc = relocalize_frame(uv_noisy, descs[idx], index, CALIB, RelocalizeConfig(), candidates=[0])
+    config = RelocalizeConfig(max_pnp_points=100_000)  # the covariance of all points
+    reloc = relocalize_frame(uv_noisy, descs[idx], index, CALIB, config, candidates=[0])
     assert reloc is not None and reloc.inliers == len(idx)
     dt = np.linalg.norm(reloc.world_from_cam[:3, 3] - wc[:3, 3])
     dr = np.degrees(rotation_angle(reloc.world_from_cam[:3, :3].T @ wc[:3, :3]))
@@ -144,7 +145,8 @@ def test_pnp_recovers_pose_and_covariance_matches_reprojection_jacobian():
     expected = np.linalg.inv(jac.T @ jac)
     assert np.allclose(reloc.covariance, expected, rtol=1e-3, atol=1e-3 * np.abs(expected).max())
     # and pixel_sigma scales it by sigma^2
-    reloc2 = relocalize_frame(uv_noisy, descs[idx], index, CALIB, RelocalizeConfig(pixel_sigma=2.0), candidates=[0])
+    reloc2 = relocalize_frame(uv_noisy, descs[idx], index, CALIB, RelocalizeConfig(pixel_sigma=2.0, max_pnp_points=100_000),
+                              candidates=[0])
     assert np.allclose(reloc2.covariance, 4.0 * reloc.covariance, rtol=1e-6)
 
     # the conversion alone, on pycolmap's raw output

@@ -57,11 +57,14 @@ class RelocalizeConfig(StageConfig):
     # matching
     ratio: float = Field(0.8, gt=0, le=1, description="Lowe ratio on Hamming distances")
     max_hamming: int = Field(64, ge=1, le=256)
-    guided_window_px: float = Field(40.0, ge=0, description="max distance of a match to its landmark projected with the predicted pose (0: off)")
+    guided_window_px: float = Field(20.0, ge=0, description="guided search: match only landmarks projected (predicted pose) within this of a keypoint (0: brute force)")
     # PnP
     ransac_max_error_px: float = Field(3.0, gt=0)
     ransac_confidence: float = Field(0.9999, gt=0, lt=1)
+    ransac_min_trials: int = Field(30, ge=1, description="RANSAC trials at least (its dynamic count stops earlier at high inlier ratios)")
     ransac_max_trials: int = Field(2000, ge=10)
+    max_pnp_points: int = Field(150, ge=6, description="matches handed to PnP (random subset); inliers are counted on all")
+    refine_max_iterations: int = Field(20, ge=1)
     refine_loss_scale_px: float = Field(1.0, gt=0, description="Cauchy scale of the pose refinement")
     pixel_sigma: float = Field(1.0, gt=0, description="keypoint noise (px) that scales pycolmap's unit covariance")
     seed: int = 0
@@ -323,6 +326,60 @@ def match_descriptors(query: np.ndarray, train: np.ndarray, ratio: float, max_ha
     return qi[keep], ti[keep]
 
 
+def guided_match(keypoints: np.ndarray, descriptors: np.ndarray, uv_pred: np.ndarray, train_desc: np.ndarray,
+                 window_px: float, ratio: float, max_hamming: int) -> tuple[np.ndarray, np.ndarray]:
+    """Match keypoints to map points predicted at ``uv_pred`` (M, 2) pixels: each keypoint is
+    compared (Hamming) only with the points projected within ``window_px`` of it, through a grid
+    of ``window_px`` cells; Lowe's ratio among those, then one keypoint per map point.
+
+    ``keypoints`` (N, 2), ``descriptors`` (N, 32) uint8, ``train_desc`` (M, 32) uint8. Returns
+    (query indices, train indices), both (K,) int64.
+    """
+    empty = np.zeros(0, np.int64), np.zeros(0, np.int64)
+    if len(keypoints) == 0 or len(uv_pred) == 0:
+        return empty
+    cell = float(window_px)
+    big = np.int64(1 << 20)
+    kc = np.floor(keypoints / cell).astype(np.int64)
+    kkey = kc[:, 0] * big + kc[:, 1]
+    order = np.argsort(kkey, kind="stable")
+    sorted_keys = kkey[order]
+    lc = np.floor(uv_pred / cell).astype(np.int64)
+    off = np.array([-1, 0, 1], np.int64)
+    nb = ((lc[:, 0, None, None] + off[None, :, None]) * big + (lc[:, 1, None, None] + off[None, None, :])).reshape(len(lc), 9)
+    start = np.searchsorted(sorted_keys, nb, "left").ravel()
+    counts = np.searchsorted(sorted_keys, nb, "right").ravel() - start
+    total = int(counts.sum())
+    if total == 0:
+        return empty
+    ti = np.repeat(np.repeat(np.arange(len(lc)), 9), counts)
+    qi = order[np.repeat(start - (np.cumsum(counts) - counts), counts) + np.arange(total)]
+    kp32, uv32 = keypoints.astype(np.float32), uv_pred.astype(np.float32)
+    dxy = kp32[qi] - uv32[ti]
+    near = np.einsum("ij,ij->i", dxy, dxy) <= np.float32(window_px) ** 2
+    qi, ti = qi[near], ti[near]
+    q64 = np.ascontiguousarray(descriptors).view(np.uint64)
+    t64 = np.ascontiguousarray(train_desc).view(np.uint64)
+    ham = np.bitwise_count(q64[qi] ^ t64[ti]).sum(axis=1, dtype=np.int64)
+    # best and second best map point per keypoint (one sort on keypoint * 512 + distance)
+    o = np.argsort(qi * 512 + ham)
+    qi, ti, ham = qi[o], ti[o], ham[o]
+    first = np.ones(len(qi), bool)
+    first[1:] = qi[1:] != qi[:-1]
+    best = np.flatnonzero(first)
+    nxt = best + 1
+    has_second = nxt < len(qi)
+    has_second[has_second] = qi[nxt[has_second]] == qi[best[has_second]]
+    second_ham = np.where(has_second, ham[np.minimum(nxt, len(qi) - 1)], 1 << 30)
+    good = (ham[best] <= max_hamming) & (ham[best] < ratio * second_ham)
+    qi, ti, ham = qi[best[good]], ti[best[good]], ham[best[good]]
+    # one keypoint per map point
+    o = np.argsort(ti * 512 + ham)
+    keep = np.ones(len(o), bool)
+    keep[1:] = ti[o][1:] != ti[o][:-1]
+    return qi[o[keep]], ti[o[keep]]
+
+
 def project(points_world: np.ndarray, world_from_cam: np.ndarray, calib: StereoCalib) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (P, 2) of map points seen from a camera pose, and depth (P,) along its z."""
     cam_from_world = invert(world_from_cam)
@@ -373,39 +430,47 @@ def relocalize_frame(
         visible = (z > 0.1) & (uv_pred[:, 0] > -margin) & (uv_pred[:, 0] < calib.width + margin) \
             & (uv_pred[:, 1] > -margin) & (uv_pred[:, 1] < calib.height + margin)
         train_desc, train_pts, uv_pred = train_desc[visible], train_pts[visible], uv_pred[visible]
-    qi, ti = match_descriptors(descriptors, np.ascontiguousarray(train_desc), config.ratio, config.max_hamming, matcher)
-    if prior_world_from_cam is not None and config.guided_window_px > 0 and len(qi):
-        near = np.linalg.norm(keypoints[qi] - uv_pred[ti], axis=1) <= config.guided_window_px
-        qi, ti = qi[near], ti[near]
+    if prior_world_from_cam is not None and config.guided_window_px > 0:
+        qi, ti = guided_match(keypoints, descriptors, uv_pred, train_desc, config.guided_window_px,
+                              config.ratio, config.max_hamming)
+    else:
+        qi, ti = match_descriptors(descriptors, np.ascontiguousarray(train_desc), config.ratio,
+                                   config.max_hamming, matcher)
     if len(qi) < config.min_inliers:
         return None
+    pts2d_all, pts3d_all = keypoints[qi], train_pts[ti]
+    pick = np.arange(len(qi))
+    if len(qi) > config.max_pnp_points:
+        pick = np.sort(np.random.default_rng(config.seed).choice(len(qi), config.max_pnp_points, replace=False))
     est = pycolmap.AbsolutePoseEstimationOptions()
     est.ransac.max_error = config.ransac_max_error_px
     est.ransac.confidence = config.ransac_confidence
-    est.ransac.max_num_trials = config.ransac_max_trials
+    est.ransac.min_num_trials = config.ransac_min_trials
+    est.ransac.max_num_trials = max(config.ransac_max_trials, config.ransac_min_trials)
     est.ransac.min_inlier_ratio = max(0.01, min(config.min_inlier_ratio, 0.5) * 0.5)
     est.ransac.random_seed = config.seed
     ref = pycolmap.AbsolutePoseRefinementOptions()
     ref.loss_function_scale = config.refine_loss_scale_px
-    pts2d, pts3d = keypoints[qi], train_pts[ti]
+    ref.max_num_iterations = config.refine_max_iterations
     result = pycolmap.estimate_and_refine_absolute_pose(
-        pts2d, pts3d, camera or colmap_camera(calib), est, ref, return_covariance=True
+        pts2d_all[pick], pts3d_all[pick], camera or colmap_camera(calib), est, ref, return_covariance=True
     )
     if result is None:
         return None
-    inliers = int(result["num_inliers"])
+    cam_from_world = np.eye(4)
+    cam_from_world[:3, :] = result["cam_from_world"].matrix()
+    world_from_cam = invert(cam_from_world)
+    uv, z = project(pts3d_all, world_from_cam, calib)
+    err2 = np.sum((uv - pts2d_all) ** 2, axis=1)
+    mask = (z > 0) & (err2 <= config.ransac_max_error_px**2)
+    inliers = int(mask.sum())
     ratio = inliers / len(qi)
     if inliers < config.min_inliers or ratio < config.min_inlier_ratio:
         return None
-    cam_from_world = np.eye(4)
-    cam_from_world[:3, :] = result["cam_from_world"].matrix()
     cov = gtsam_covariance_from_colmap(result["covariance"], cam_from_world) * config.pixel_sigma**2
     if not np.isfinite(cov).all():
         return None
-    world_from_cam = invert(cam_from_world)
-    mask = np.asarray(result["inlier_mask"], dtype=bool)
-    uv, _ = project(pts3d[mask], world_from_cam, calib)
-    rms = float(np.sqrt(np.mean(np.sum((uv - pts2d[mask]) ** 2, axis=1))))
+    rms = float(np.sqrt(np.mean(err2[mask])))
     return Relocalization(world_from_cam, cov, inliers, int(len(qi)), float(ratio), kf_ids, rms)
 
 
