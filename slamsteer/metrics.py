@@ -135,11 +135,17 @@ class Alignment:
         return poses
 
     def as_dict(self) -> dict:
-        return {"mode": self.mode, "scale": float(self.scale),
-                "rotation": self.rotation.tolist(), "translation_m": self.translation.tolist()}
+        return {
+            "mode": self.mode,
+            "scale": float(self.scale),
+            "rotation": self.rotation.tolist(),
+            "translation_m": self.translation.tolist(),
+        }
 
 
-def umeyama_alignment(gt_xyz: np.ndarray, est_xyz: np.ndarray, mode: AlignMode = "se3") -> Alignment:
+def umeyama_alignment(
+    gt_xyz: np.ndarray, est_xyz: np.ndarray, mode: AlignMode = "se3"
+) -> Alignment:
     """Least-squares similarity (Umeyama 1991) taking ``est_xyz`` (N, 3) onto ``gt_xyz`` (N, 3).
 
     ``mode``: ``se3`` (rotation + translation), ``sim3`` (also scale) or ``none`` (identity).
@@ -167,7 +173,9 @@ def umeyama_alignment(gt_xyz: np.ndarray, est_xyz: np.ndarray, mode: AlignMode =
     return Alignment(rotation, translation, scale, mode)
 
 
-def align_trajectory(gt: np.ndarray, est: np.ndarray, mode: AlignMode = "se3") -> tuple[np.ndarray, Alignment]:
+def align_trajectory(
+    gt: np.ndarray, est: np.ndarray, mode: AlignMode = "se3"
+) -> tuple[np.ndarray, Alignment]:
     """``est`` (N, 4, 4) moved into the frame of ``gt`` by :func:`umeyama_alignment` on positions."""
     gt, est = _check_pair(gt, est)
     alignment = umeyama_alignment(gt[:, :3, 3], est[:, :3, 3], mode)
@@ -198,8 +206,13 @@ class ATEResult:
         return self.trans_m["rmse"]
 
     def as_dict(self) -> dict:
-        return {"rmse_m": self.rmse_m, "trans_m": self.trans_m, "rot_deg": self.rot_deg,
-                "num_poses": self.num_poses, "alignment": self.alignment.as_dict()}
+        return {
+            "rmse_m": self.rmse_m,
+            "trans_m": self.trans_m,
+            "rot_deg": self.rot_deg,
+            "num_poses": self.num_poses,
+            "alignment": self.alignment.as_dict(),
+        }
 
 
 def ate(gt: np.ndarray, est: np.ndarray, align: AlignMode = "se3") -> ATEResult:
@@ -227,8 +240,13 @@ def path_distances(world_from_cam: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(steps)])
 
 
-def rpe_pairs(gt: np.ndarray, delta: float, unit: Literal["frames", "m"] = "frames",
-              all_pairs: bool = False, rel_tol: float = 0.1) -> list[tuple[int, int]]:
+def rpe_pairs(
+    gt: np.ndarray,
+    delta: float,
+    unit: Literal["frames", "m"] = "frames",
+    all_pairs: bool = False,
+    rel_tol: float = 0.1,
+) -> list[tuple[int, int]]:
     """Frame pairs (i, j) of the RPE, chosen on the ground truth ``gt`` (N, 4, 4).
 
     ``unit="frames"``: j = i + delta; consecutive pairs start every ``delta`` frames, or every
@@ -255,7 +273,7 @@ def rpe_pairs(gt: np.ndarray, delta: float, unit: Literal["frames", "m"] = "fram
         tol = delta * rel_tol
         pairs = []
         for i in range(n - 1):
-            ahead = dist[i + 1:] - dist[i]
+            ahead = dist[i + 1 :] - dist[i]
             k = int(np.argmin(np.abs(ahead - delta)))
             if abs(ahead[k] - delta) <= tol:
                 pairs.append((i, i + 1 + k))
@@ -286,12 +304,24 @@ class RPEResult:
     num_pairs: int
 
     def as_dict(self) -> dict:
-        return {"delta": self.delta, "unit": self.unit, "all_pairs": self.all_pairs,
-                "num_pairs": self.num_pairs, "trans_m": self.trans_m, "rot_deg": self.rot_deg}
+        return {
+            "delta": self.delta,
+            "unit": self.unit,
+            "all_pairs": self.all_pairs,
+            "num_pairs": self.num_pairs,
+            "trans_m": self.trans_m,
+            "rot_deg": self.rot_deg,
+        }
 
 
-def rpe(gt: np.ndarray, est: np.ndarray, delta: float = 1, unit: Literal["frames", "m"] = "frames",
-        all_pairs: bool = False, rel_tol: float = 0.1) -> RPEResult:
+def rpe(
+    gt: np.ndarray,
+    est: np.ndarray,
+    delta: float = 1,
+    unit: Literal["frames", "m"] = "frames",
+    all_pairs: bool = False,
+    rel_tol: float = 0.1,
+) -> RPEResult:
     """RPE of ``est`` against ``gt`` ((N, 4, 4) world_from_cam each) for a delta in frames or metres.
 
     Pairs are chosen on the ground truth (:func:`rpe_pairs`; evo with
@@ -301,7 +331,9 @@ def rpe(gt: np.ndarray, est: np.ndarray, delta: float = 1, unit: Literal["frames
     gt, est = _check_pair(gt, est)
     pairs = rpe_pairs(gt, delta, unit, all_pairs, rel_tol)
     if not pairs:
-        return RPEResult(_stats(np.array([])), _stats(np.array([])), float(delta), unit, all_pairs, 0)
+        return RPEResult(
+            _stats(np.array([])), _stats(np.array([])), float(delta), unit, all_pairs, 0
+        )
     i, j = np.array(pairs).T
     gt_rel = invert(gt[i]) @ gt[j]
     est_rel = invert(est[i]) @ est[j]
@@ -358,17 +390,25 @@ class KittiResult:
     segments: tuple[KittiSegment, ...]
 
     def as_dict(self, with_segments: bool = False) -> dict:
-        out = {"t_rel_pct": self.t_rel_pct, "r_rel_deg_per_100m": self.r_rel_deg_per_100m,
-               "lengths_m": list(self.lengths_m), "step_frames": self.step_frames,
-               "num_segments": self.num_segments,
-               "per_length": {f"{k:g}": v for k, v in self.per_length.items()}}
+        out = {
+            "t_rel_pct": self.t_rel_pct,
+            "r_rel_deg_per_100m": self.r_rel_deg_per_100m,
+            "lengths_m": list(self.lengths_m),
+            "step_frames": self.step_frames,
+            "num_segments": self.num_segments,
+            "per_length": {f"{k:g}": v for k, v in self.per_length.items()},
+        }
         if with_segments:
             out["segments"] = [dataclasses.asdict(s) for s in self.segments]
         return out
 
 
-def kitti_errors(gt: np.ndarray, est: np.ndarray, lengths: Sequence[float] = KITTI_LENGTHS,
-                 step_frames: int = KITTI_STEP_FRAMES) -> KittiResult:
+def kitti_errors(
+    gt: np.ndarray,
+    est: np.ndarray,
+    lengths: Sequence[float] = KITTI_LENGTHS,
+    step_frames: int = KITTI_STEP_FRAMES,
+) -> KittiResult:
     """KITTI odometry devkit t_rel / r_rel of ``est`` against ``gt`` ((N, 4, 4) world_from_cam).
 
     Segments start every ``step_frames`` frames and have the given ``lengths`` (m, measured on
@@ -402,13 +442,24 @@ def kitti_errors(gt: np.ndarray, est: np.ndarray, lengths: Sequence[float] = KIT
     for length in lengths:
         sel = seg_len == length
         if sel.any():
-            per_length[length] = {"t_rel_pct": float(100.0 * t_err[sel].mean()),
-                                  "r_rel_deg_per_100m": float(np.degrees(r_err[sel].mean()) * 100.0),
-                                  "num_segments": int(sel.sum())}
-    segments = tuple(KittiSegment(int(f), int(l), float(s), float(t), float(r))
-                     for f, l, s, t, r in zip(a, b, seg_len, t_err, r_err))
-    return KittiResult(float(100.0 * t_err.mean()), float(np.degrees(r_err.mean()) * 100.0),
-                       lengths, step_frames, len(segments), per_length, segments)
+            per_length[length] = {
+                "t_rel_pct": float(100.0 * t_err[sel].mean()),
+                "r_rel_deg_per_100m": float(np.degrees(r_err[sel].mean()) * 100.0),
+                "num_segments": int(sel.sum()),
+            }
+    segments = tuple(
+        KittiSegment(int(f), int(l), float(s), float(t), float(r))
+        for f, l, s, t, r in zip(a, b, seg_len, t_err, r_err)
+    )
+    return KittiResult(
+        float(100.0 * t_err.mean()),
+        float(np.degrees(r_err.mean()) * 100.0),
+        lengths,
+        step_frames,
+        len(segments),
+        per_length,
+        segments,
+    )
 
 
 def parse_segments(text: str) -> tuple[float, ...]:
@@ -421,7 +472,9 @@ def parse_segments(text: str) -> tuple[float, ...]:
     try:
         lengths = tuple(float(v) for v in key.split(",") if v.strip())
     except ValueError:
-        raise UserError(f"--segments {text!r}: expected 'kitti', 'short' or lengths in metres like 100,200") from None
+        raise UserError(
+            f"--segments {text!r}: expected 'kitti', 'short' or lengths in metres like 100,200"
+        ) from None
     if not lengths or min(lengths) <= 0:
         raise UserError(f"--segments {text!r}: segment lengths must be positive metres")
     return lengths
@@ -470,10 +523,16 @@ def final_drift(gt: np.ndarray, est: np.ndarray) -> DriftResult:
 # everything at once
 
 
-def trajectory_metrics(gt: np.ndarray, est: np.ndarray, align: AlignMode = "se3",
-                       segments: Sequence[float] | str = "auto", step_frames: int = KITTI_STEP_FRAMES,
-                       rpe_delta: float = 1, rpe_unit: Literal["frames", "m"] = "frames",
-                       valid: np.ndarray | None = None) -> dict:
+def trajectory_metrics(
+    gt: np.ndarray,
+    est: np.ndarray,
+    align: AlignMode = "se3",
+    segments: Sequence[float] | str = "auto",
+    step_frames: int = KITTI_STEP_FRAMES,
+    rpe_delta: float = 1,
+    rpe_unit: Literal["frames", "m"] = "frames",
+    valid: np.ndarray | None = None,
+) -> dict:
     """All metrics of ``est`` against ``gt`` ((N, 4, 4) world_from_cam, frame-associated).
 
     ``segments``: lengths in metres, or ``"kitti"``, ``"short"``, ``"auto"`` (:func:`auto_lengths`).
@@ -499,20 +558,31 @@ def trajectory_metrics(gt: np.ndarray, est: np.ndarray, align: AlignMode = "se3"
     num_dropped = int(len(gt) - keep.sum())
     gt, est = _check_pair(gt[keep], est[keep])
     if isinstance(segments, str):
-        lengths = auto_lengths(gt) if segments.strip().lower() == "auto" else parse_segments(segments)
+        lengths = (
+            auto_lengths(gt) if segments.strip().lower() == "auto" else parse_segments(segments)
+        )
     else:
         lengths = tuple(float(v) for v in segments)
     kitti = kitti_errors(gt, est, lengths, step_frames)
-    out: dict = {"num_poses": len(gt), "num_dropped": num_dropped,
-                 "path_length_m": float(path_distances(gt)[-1])}
+    out: dict = {
+        "num_poses": len(gt),
+        "num_dropped": num_dropped,
+        "path_length_m": float(path_distances(gt)[-1]),
+    }
     out["kitti"] = kitti.as_dict()
     ate_res = ate(gt, est, align) if len(gt) >= 3 or align == "none" else None
-    out["ate"] = {"align": align, **ate_res.as_dict()} if ate_res else {"align": align, "rmse_m": None}
+    out["ate"] = (
+        {"align": align, **ate_res.as_dict()} if ate_res else {"align": align, "rmse_m": None}
+    )
     out["rpe"] = rpe(gt, est, rpe_delta, rpe_unit).as_dict()
     out["drift"] = final_drift(gt, est).as_dict()
-    out["units"] = {"t_rel_pct": "percent of segment length", "r_rel_deg_per_100m": "degrees per 100 m",
-                    "ate": "metres / degrees", "rpe": "metres / degrees per pair",
-                    "drift": "metres, percent of GT path length, degrees"}
+    out["units"] = {
+        "t_rel_pct": "percent of segment length",
+        "r_rel_deg_per_100m": "degrees per 100 m",
+        "ate": "metres / degrees",
+        "rpe": "metres / degrees per pair",
+        "drift": "metres, percent of GT path length, degrees",
+    }
     return _jsonable(out)  # type: ignore[return-value]
 
 
@@ -520,8 +590,9 @@ def trajectory_metrics(gt: np.ndarray, est: np.ndarray, align: AlignMode = "se3"
 # files
 
 
-def associate_by_time(times_a: np.ndarray, times_b: np.ndarray,
-                      max_diff: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+def associate_by_time(
+    times_a: np.ndarray, times_b: np.ndarray, max_diff: float = 0.01
+) -> tuple[np.ndarray, np.ndarray]:
     """Indices (ia, ib) pairing each stamp of ``times_a`` (s) with the nearest of ``times_b``.
 
     A pair is kept when the two stamps differ by at most ``max_diff`` seconds; each stamp of ``b``
@@ -558,8 +629,9 @@ class PosePair:
     est_count: int
 
 
-def load_pose_pair(gt_path: str | os.PathLike, est_path: str | os.PathLike,
-                   max_time_diff: float = 0.01) -> PosePair:
+def load_pose_pair(
+    gt_path: str | os.PathLike, est_path: str | os.PathLike, max_time_diff: float = 0.01
+) -> PosePair:
     """Read two KITTI or TUM files (auto-detected) and associate them frame by frame.
 
     Two TUM files are associated by timestamp (nearest within ``max_time_diff`` s); otherwise
@@ -575,10 +647,12 @@ def load_pose_pair(gt_path: str | os.PathLike, est_path: str | os.PathLike,
         if len(ig) < 2:
             raise UserError(
                 f"{gt_path} and {est_path}: {len(ig)} poses match in time within {max_time_diff} s "
-                f"(GT {gt_times[0]:.3f}..{gt_times[-1]:.3f} s, estimate {est_times[0]:.3f}..{est_times[-1]:.3f} s)")
+                f"(GT {gt_times[0]:.3f}..{gt_times[-1]:.3f} s, estimate {est_times[0]:.3f}..{est_times[-1]:.3f} s)"
+            )
         return PosePair(gt[ig], est[ie], gt_times[ig], len(gt), len(est))
     if len(gt) != len(est):
         raise UserError(
             f"{gt_path} has {len(gt)} poses but {est_path} has {len(est)}; KITTI files must have one pose "
-            "per frame each (give both as TUM files to associate them by timestamp)")
+            "per frame each (give both as TUM files to associate them by timestamp)"
+        )
     return PosePair(gt, est, gt_times if gt_times is not None else est_times, len(gt), len(est))

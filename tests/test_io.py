@@ -12,8 +12,13 @@ from scipy.spatial.transform import Rotation
 
 from slamsteer.errors import UserError
 from slamsteer.io.calib import StereoCalib, read_calib, read_projection_pair
-from slamsteer.io.poses import (read_kitti_poses, read_poses, read_tum_poses, write_kitti_poses,
-                                write_tum_poses)
+from slamsteer.io.poses import (
+    read_kitti_poses,
+    read_poses,
+    read_tum_poses,
+    write_kitti_poses,
+    write_tum_poses,
+)
 from slamsteer.io.sequence import open_sequence
 
 
@@ -59,7 +64,9 @@ def test_tum_round_trip_exact_to_printed_precision(tmp_path):
     write_tum_poses(tmp_path / "b.txt", back_times, back)
     assert (tmp_path / "a.txt").read_text() == (tmp_path / "b.txt").read_text()
     # A header comment (as evo and the TUM tools write) is skipped by the reader and the detector.
-    (tmp_path / "c.txt").write_text("# timestamp tx ty tz qx qy qz qw\n" + (tmp_path / "a.txt").read_text())
+    (tmp_path / "c.txt").write_text(
+        "# timestamp tx ty tz qx qy qz qw\n" + (tmp_path / "a.txt").read_text()
+    )
     detected_times, detected = read_poses(tmp_path / "c.txt")
     np.testing.assert_array_equal(detected_times, back_times)
     np.testing.assert_array_equal(detected, back)
@@ -81,15 +88,18 @@ def test_write_tum_rejects_count_mismatch(tmp_path):
     assert not (tmp_path / "t.txt").exists()
 
 
-@pytest.mark.parametrize("content,needle", [
-    ("", "neither KITTI"),
-    ("1 2 3 4 5 6\n", "neither KITTI"),
-    ("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1\n", "KITTI"),
-    ("1 0 0 0 0 1 0 0 0 0 1 nan\n", "NaN"),
-    ("0 0 0 0 0 0 0 1\n1 0 0 0 nan 0 0 1\n", "NaN"),
-    ("0 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 0\n", "quaternion"),
-    ("0 0 0 0 0 0 0 1\n1 0 0 0 0 0 zero 1\n", "TUM"),
-])
+@pytest.mark.parametrize(
+    "content,needle",
+    [
+        ("", "neither KITTI"),
+        ("1 2 3 4 5 6\n", "neither KITTI"),
+        ("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1\n", "KITTI"),
+        ("1 0 0 0 0 1 0 0 0 0 1 nan\n", "NaN"),
+        ("0 0 0 0 0 0 0 1\n1 0 0 0 nan 0 0 1\n", "NaN"),
+        ("0 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 0\n", "quaternion"),
+        ("0 0 0 0 0 0 0 1\n1 0 0 0 0 0 zero 1\n", "TUM"),
+    ],
+)
 def test_read_poses_bad_files_name_the_file(tmp_path, content, needle):
     path = tmp_path / "traj.txt"
     path.write_text(content)
@@ -130,14 +140,16 @@ def kitti_raw_calib_text() -> str:
     """A calib_cam_to_cam.txt as KITTI raw ships it (unrectified K/D/R/T, then rectified P_rect)."""
     lines = ["calib_time: 09-Jan-2012 13:57:47", "corner_dist: 9.950000e-02"]
     for cam, key in enumerate(("P0", "P1", "P2", "P3")):
-        lines += [f"S_0{cam}: 1.392000e+03 5.120000e+02",
-                  f"K_0{cam}: 9.842439e+02 0.000000e+00 6.900000e+02 0.000000e+00 9.808141e+02 2.331966e+02 0.000000e+00 0.000000e+00 1.000000e+00",
-                  f"D_0{cam}: -3.728755e-01 2.037299e-01 2.219027e-03 1.383707e-03 -7.233722e-02",
-                  f"R_0{cam}: 1.000000e+00 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00",
-                  f"T_0{cam}: 2.573699e-16 -1.059758e-16 1.614870e-16",
-                  f"S_rect_0{cam}: 1.242000e+03 3.750000e+02",
-                  f"R_rect_0{cam}: 1.000000e+00 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00",
-                  f"P_rect_0{cam}: {KITTI00[key]}"]
+        lines += [
+            f"S_0{cam}: 1.392000e+03 5.120000e+02",
+            f"K_0{cam}: 9.842439e+02 0.000000e+00 6.900000e+02 0.000000e+00 9.808141e+02 2.331966e+02 0.000000e+00 0.000000e+00 1.000000e+00",
+            f"D_0{cam}: -3.728755e-01 2.037299e-01 2.219027e-03 1.383707e-03 -7.233722e-02",
+            f"R_0{cam}: 1.000000e+00 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00",
+            f"T_0{cam}: 2.573699e-16 -1.059758e-16 1.614870e-16",
+            f"S_rect_0{cam}: 1.242000e+03 3.750000e+02",
+            f"R_rect_0{cam}: 1.000000e+00 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00",
+            f"P_rect_0{cam}: {KITTI00[key]}",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -154,7 +166,9 @@ def test_calib_labelled_picks_the_requested_pair(tmp_path):
     path.write_text(kitti_odometry_calib_text())
     assert read_calib(path, 1241, 376, left=0).baseline == pytest.approx(BASELINE_01, rel=1e-9)
     assert read_calib(path, 1241, 376, left=2).baseline == pytest.approx(BASELINE_23, rel=1e-9)
-    assert read_calib(path, 1241, 376).baseline == pytest.approx(BASELINE_23, rel=1e-9)  # prefers 2/3
+    assert read_calib(path, 1241, 376).baseline == pytest.approx(
+        BASELINE_23, rel=1e-9
+    )  # prefers 2/3
     raw = tmp_path / "calib_cam_to_cam.txt"
     raw.write_text(kitti_raw_calib_text())
     left, right = read_projection_pair(raw, 0)
@@ -169,15 +183,25 @@ def test_calib_text_round_trip(tmp_path):
     np.testing.assert_array_equal(back.P_right, calib.P_right)
 
 
-@pytest.mark.parametrize("content,needle", [
-    (None, "not found"),
-    ("P0: 1 2 3\nP1: 1 2 3\n", "12"),
-    ("P0: 7 0 6 0 0 7 1 0 0 0 1 x\nP1: 7 0 6 0 0 7 1 0 0 0 1 0\n", "not a number"),
-    ("P2: " + KITTI00["P2"] + "\n", "no stereo pair"),
-    ("P0: " + KITTI00["P1"] + "\nP1: " + KITTI00["P0"] + "\n", "swapped"),
-    ("P0: " + KITTI00["P0"] + "\nP1: " + KITTI00["P1"].replace("7.188560000000e+02", "6.0e+02", 1) + "\n", "not rectified"),
-    (b"\xff\xfe\x00garbage\x00" * 10, "unreadable"),
-])
+@pytest.mark.parametrize(
+    "content,needle",
+    [
+        (None, "not found"),
+        ("P0: 1 2 3\nP1: 1 2 3\n", "12"),
+        ("P0: 7 0 6 0 0 7 1 0 0 0 1 x\nP1: 7 0 6 0 0 7 1 0 0 0 1 0\n", "not a number"),
+        ("P2: " + KITTI00["P2"] + "\n", "no stereo pair"),
+        ("P0: " + KITTI00["P1"] + "\nP1: " + KITTI00["P0"] + "\n", "swapped"),
+        (
+            "P0: "
+            + KITTI00["P0"]
+            + "\nP1: "
+            + KITTI00["P1"].replace("7.188560000000e+02", "6.0e+02", 1)
+            + "\n",
+            "not rectified",
+        ),
+        (b"\xff\xfe\x00garbage\x00" * 10, "unreadable"),
+    ],
+)
 def test_calib_errors_name_the_file(tmp_path, content, needle):
     path = tmp_path / "calib.txt"
     if isinstance(content, bytes):
@@ -211,8 +235,9 @@ def test_shared_kitti_excerpt_opens(kitti_seq1):
         seq[51]
 
 
-def copy_frames(src: Path, dst: Path, count: int, start: int = 0, name: str = "{:06d}.png",
-                color: bool = False) -> None:
+def copy_frames(
+    src: Path, dst: Path, count: int, start: int = 0, name: str = "{:06d}.png", color: bool = False
+) -> None:
     dst.mkdir(parents=True, exist_ok=True)
     for k in range(count):
         image = cv2.imread(str(src / f"{start + k:06d}.png"), cv2.IMREAD_GRAYSCALE)
@@ -270,7 +295,8 @@ def test_kitti_raw_layout(tmp_path, kitti_seq1):
     copy_frames(kitti_seq1 / "image_r", drive / "image_01" / "data", 3, name="{:010d}.png")
     (date / "calib_cam_to_cam.txt").write_text(kitti_raw_calib_text())
     (drive / "image_00" / "timestamps.txt").write_text(
-        "2011-09-26 13:02:25.964389445\n2011-09-26 13:02:26.074347689\n2011-09-26 13:02:26.174262462\n")
+        "2011-09-26 13:02:25.964389445\n2011-09-26 13:02:26.074347689\n2011-09-26 13:02:26.174262462\n"
+    )
     seq = open_sequence(drive)
     assert seq.layout == "kitti_raw" and len(seq) == 3
     assert seq.calib.baseline == pytest.approx(BASELINE_01, rel=1e-9)
@@ -278,7 +304,9 @@ def test_kitti_raw_layout(tmp_path, kitti_seq1):
     np.testing.assert_allclose(seq.timestamps, [0.0, 0.109958, 0.209873], atol=2e-6)
     assert seq[2].left.shape == (370, 1226)
     # Calibration beside the drive wins over the one of the date folder.
-    (drive / "calib_cam_to_cam.txt").write_text(kitti_raw_calib_text().replace("-3.861448000000e+02", "-3.6e+02"))
+    (drive / "calib_cam_to_cam.txt").write_text(
+        kitti_raw_calib_text().replace("-3.861448000000e+02", "-3.6e+02")
+    )
     assert open_sequence(drive).calib.baseline == pytest.approx(360 / 718.856, rel=1e-9)
 
 
@@ -338,7 +366,11 @@ def test_left_right_count_and_name_mismatch(tmp_path, kitti_seq1):
     (root / "image_r" / "000002.png").unlink()
     with pytest.raises(UserError) as err:
         open_sequence(root)
-    assert "3 left images" in one_line(err) and "2 right" in str(err.value) and str(root) in str(err.value)
+    assert (
+        "3 left images" in one_line(err)
+        and "2 right" in str(err.value)
+        and str(root) in str(err.value)
+    )
     (root / "image_l" / "000002.png").rename(root / "image_l" / "000007.png")
     (root / "image_r" / "000001.png").rename(root / "image_r" / "000002.png")
     shutil.copy(root / "image_r" / "000002.png", root / "image_r" / "000001.png")
@@ -385,12 +417,15 @@ def test_unreadable_image_is_named(tmp_path, kitti_seq1):
     assert str(first) in one_line(err)
 
 
-@pytest.mark.parametrize("times,needle", [
-    ("0.0\n0.1\n", "2 timestamps for 3 frames"),
-    ("0.0\n0.1\n0.1\n", "strictly increasing"),
-    ("0.0\nabc\n0.2\n", "not numbers"),
-    ("0.0 1\n0.1 2\n0.2 3\n", "one number a line"),
-])
+@pytest.mark.parametrize(
+    "times,needle",
+    [
+        ("0.0\n0.1\n", "2 timestamps for 3 frames"),
+        ("0.0\n0.1\n0.1\n", "strictly increasing"),
+        ("0.0\nabc\n0.2\n", "not numbers"),
+        ("0.0 1\n0.1 2\n0.2 3\n", "one number a line"),
+    ],
+)
 def test_timestamp_problems_name_the_file(tmp_path, kitti_seq1, times, needle):
     root = make_lr(tmp_path / "seq", kitti_seq1, count=3)
     (root / "times.txt").write_text(times)

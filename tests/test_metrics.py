@@ -28,19 +28,24 @@ def random_trajectory(n: int, seed: int) -> np.ndarray:
     """A smooth random walk of (n, 4, 4) world_from_cam poses."""
     rng = np.random.default_rng(seed)
     poses = np.tile(np.eye(4), (n, 1, 1))
-    poses[:, :3, :3] = Rotation.from_rotvec(np.cumsum(rng.normal(0, 0.05, (n, 3)), axis=0)).as_matrix()
+    poses[:, :3, :3] = Rotation.from_rotvec(
+        np.cumsum(rng.normal(0, 0.05, (n, 3)), axis=0)
+    ).as_matrix()
     poses[:, :3, 3] = np.cumsum(rng.normal(0, 1.0, (n, 3)) + [0.0, 0.0, 1.0], axis=0)
     return poses
 
 
-def perturb(gt: np.ndarray, seed: int, scale: float = 1.0, noise_m: float = 0.1,
-            noise_rad: float = 0.01) -> np.ndarray:
+def perturb(
+    gt: np.ndarray, seed: int, scale: float = 1.0, noise_m: float = 0.1, noise_rad: float = 0.01
+) -> np.ndarray:
     """``gt`` moved into another world frame, scaled and noisy (an 'estimate')."""
     rng = np.random.default_rng(seed)
     world = make_pose(Rotation.random(random_state=seed).as_matrix(), rng.normal(0, 10, 3))
     est = gt.copy()
     est[:, :3, 3] = scale * est[:, :3, 3] + rng.normal(0, noise_m, (len(gt), 3))
-    est[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, noise_rad, (len(gt), 3))).as_matrix() @ est[:, :3, :3]
+    est[:, :3, :3] = (
+        Rotation.from_rotvec(rng.normal(0, noise_rad, (len(gt), 3))).as_matrix() @ est[:, :3, :3]
+    )
     return world @ est
 
 
@@ -54,8 +59,10 @@ def evo_ape(gt, est, mode):
     if mode != "none":
         e.align(ref, correct_scale=mode == "sim3")
     out = {}
-    for name, relation in (("t", evo_metrics.PoseRelation.translation_part),
-                           ("r", evo_metrics.PoseRelation.rotation_angle_deg)):
+    for name, relation in (
+        ("t", evo_metrics.PoseRelation.translation_part),
+        ("r", evo_metrics.PoseRelation.rotation_angle_deg),
+    ):
         ape = evo_metrics.APE(relation)
         ape.process_data((ref, e))
         out[name] = ape.get_all_statistics()
@@ -66,8 +73,10 @@ def evo_rpe(gt, est, delta, unit, all_pairs):
     ref, e = PosePath3D(poses_se3=list(gt)), PosePath3D(poses_se3=list(est))
     evo_unit = evo_metrics.Unit.frames if unit == "frames" else evo_metrics.Unit.meters
     out = {}
-    for name, relation in (("t", evo_metrics.PoseRelation.translation_part),
-                           ("r", evo_metrics.PoseRelation.rotation_angle_deg)):
+    for name, relation in (
+        ("t", evo_metrics.PoseRelation.translation_part),
+        ("r", evo_metrics.PoseRelation.rotation_angle_deg),
+    ):
         rpe = evo_metrics.RPE(relation, delta, evo_unit, 0.1, all_pairs, pairs_from_reference=True)
         rpe.process_data((ref, e))
         out[name] = (rpe.get_all_statistics(), len(rpe.error))
@@ -106,7 +115,9 @@ def test_ate_matches_evo_on_kitti(kitti_gt, mode):
 
 def test_ate_alignment_recovers_world_and_scale():
     gt = random_trajectory(80, 5)
-    world = make_pose(Rotation.from_euler("zyx", [40, -10, 5], degrees=True).as_matrix(), [3.0, -2.0, 1.0])
+    world = make_pose(
+        Rotation.from_euler("zyx", [40, -10, 5], degrees=True).as_matrix(), [3.0, -2.0, 1.0]
+    )
     est = gt.copy()
     est[:, :3, 3] *= 0.5
     est = world @ est
@@ -133,10 +144,17 @@ def test_ate_needs_three_poses_and_rejects_bad_shapes():
 # ---------------------------------------------------------------------------------- RPE
 
 
-@pytest.mark.parametrize("delta,unit,all_pairs", [
-    (1, "frames", False), (7, "frames", False), (7, "frames", True),
-    (10.0, "m", False), (10.0, "m", True), (3.5, "m", True),
-])
+@pytest.mark.parametrize(
+    "delta,unit,all_pairs",
+    [
+        (1, "frames", False),
+        (7, "frames", False),
+        (7, "frames", True),
+        (10.0, "m", False),
+        (10.0, "m", True),
+        (3.5, "m", True),
+    ],
+)
 def test_rpe_matches_evo_on_random(delta, unit, all_pairs):
     gt = random_trajectory(120, 2)
     est = perturb(gt, 4, scale=1.1)
@@ -147,7 +165,9 @@ def test_rpe_matches_evo_on_random(delta, unit, all_pairs):
     assert_stats_close(ours.rot_deg, theirs["r"][0])
 
 
-@pytest.mark.parametrize("delta,unit,all_pairs", [(1, "frames", False), (5, "frames", True), (10.0, "m", False)])
+@pytest.mark.parametrize(
+    "delta,unit,all_pairs", [(1, "frames", False), (5, "frames", True), (10.0, "m", False)]
+)
 def test_rpe_matches_evo_on_kitti(kitti_gt, delta, unit, all_pairs):
     gt = kitti_gt
     est = perturb(gt, 6, scale=0.98, noise_m=0.03, noise_rad=0.001)
@@ -217,7 +237,9 @@ def test_devkit_rotation_rate_by_hand():
     assert res.r_rel_deg_per_100m == pytest.approx(math.degrees(11 * omega / 10) * 100, rel=1e-6)
 
 
-def devkit_literal(poses_gt: np.ndarray, poses_result: np.ndarray, lengths, step_size=10) -> tuple[float, float]:
+def devkit_literal(
+    poses_gt: np.ndarray, poses_result: np.ndarray, lengths, step_size=10
+) -> tuple[float, float]:
     """Line-by-line port of calcSequenceErrors of evaluate_odometry.cpp (float32 like the C++)."""
     f32 = np.float32
     dist = [f32(0)]
@@ -265,9 +287,14 @@ def test_devkit_frame_independent_and_empty_when_too_short():
     assert a.r_rel_deg_per_100m == pytest.approx(b.r_rel_deg_per_100m, rel=1e-6)
     dist = M.path_distances(gt)
     for seg in a.segments:
-        assert seg.last_frame == M.last_frame_from_segment_length(dist, seg.first_frame, seg.length_m)
-    assert len(a.segments) == sum(M.last_frame_from_segment_length(dist, f, s) != -1
-                                  for f in range(0, 200, 10) for s in (20.0, 40.0))
+        assert seg.last_frame == M.last_frame_from_segment_length(
+            dist, seg.first_frame, seg.length_m
+        )
+    assert len(a.segments) == sum(
+        M.last_frame_from_segment_length(dist, f, s) != -1
+        for f in range(0, 200, 10)
+        for s in (20.0, 40.0)
+    )
     short = M.kitti_errors(straight_line(20, 1.0), straight_line(20, 1.0), M.KITTI_LENGTHS)
     assert short.num_segments == 0 and math.isnan(short.t_rel_pct)
 
@@ -305,7 +332,9 @@ def test_trajectory_metrics_dict_is_strict_json(kitti_gt):
     assert json.loads(text) == out
     assert out["num_poses"] == 51
     assert out["kitti"]["lengths_m"] == list(M.SHORT_LENGTHS)
-    assert out["kitti"]["t_rel_pct"] == pytest.approx(M.kitti_errors(kitti_gt, est, M.SHORT_LENGTHS).t_rel_pct)
+    assert out["kitti"]["t_rel_pct"] == pytest.approx(
+        M.kitti_errors(kitti_gt, est, M.SHORT_LENGTHS).t_rel_pct
+    )
     assert out["ate"]["rmse_m"] == pytest.approx(M.ate(kitti_gt, est).rmse_m)
     assert out["rpe"]["trans_m"]["rmse"] == pytest.approx(M.rpe(kitti_gt, est).trans_m["rmse"])
     assert out["drift"]["trans_pct"] == pytest.approx(M.final_drift(kitti_gt, est).trans_pct)
@@ -342,7 +371,9 @@ def test_load_pose_pair(tmp_path, kitti_gt):
     write_kitti_poses(tmp_path / "short.txt", est[:40])
     with pytest.raises(UserError) as err:
         M.load_pose_pair(tmp_path / "gt.txt", tmp_path / "short.txt")
-    assert "gt.txt" in str(err.value) and "short.txt" in str(err.value) and "\n" not in str(err.value)
+    assert (
+        "gt.txt" in str(err.value) and "short.txt" in str(err.value) and "\n" not in str(err.value)
+    )
     times = np.arange(51) * 0.1
     write_tum_poses(tmp_path / "gt_tum.txt", times, kitti_gt)
     write_tum_poses(tmp_path / "est_tum.txt", times[5:] + 0.004, est[5:])
@@ -353,7 +384,9 @@ def test_load_pose_pair(tmp_path, kitti_gt):
     write_tum_poses(tmp_path / "late.txt", times + 100.0, est)
     with pytest.raises(UserError, match="match in time"):
         M.load_pose_pair(tmp_path / "gt_tum.txt", tmp_path / "late.txt")
-    mixed = M.load_pose_pair(tmp_path / "gt.txt", tmp_path / "gt_tum.txt")  # KITTI + TUM, same count
+    mixed = M.load_pose_pair(
+        tmp_path / "gt.txt", tmp_path / "gt_tum.txt"
+    )  # KITTI + TUM, same count
     assert len(mixed.gt) == 51
 
 
@@ -373,8 +406,20 @@ def test_cli_prints_table_and_writes_json(tmp_path, kitti_gt):
     write_kitti_poses(tmp_path / "gt.txt", kitti_gt)
     write_kitti_poses(tmp_path / "est.txt", est)
     out_json = tmp_path / "out" / "metrics.json"
-    result = CliRunner().invoke(cli_app(), ["metrics", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt"),
-                                            "--align", "sim3", "--segments", "10,20", "--json", str(out_json)])
+    result = CliRunner().invoke(
+        cli_app(),
+        [
+            "metrics",
+            str(tmp_path / "gt.txt"),
+            str(tmp_path / "est.txt"),
+            "--align",
+            "sim3",
+            "--segments",
+            "10,20",
+            "--json",
+            str(out_json),
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert "t_rel" in result.output and "ATE RMSE (sim3)" in result.output
     data = json.loads(out_json.read_text())
@@ -389,12 +434,18 @@ def test_cli_user_errors(tmp_path, kitti_gt):
     write_kitti_poses(tmp_path / "gt.txt", kitti_gt)
     write_kitti_poses(tmp_path / "est.txt", kitti_gt[:10])
     runner = CliRunner()
-    result = runner.invoke(cli_app(), ["metrics", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt")])
+    result = runner.invoke(
+        cli_app(), ["metrics", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt")]
+    )
     assert isinstance(result.exception, UserError) and "est.txt" in str(result.exception)
-    result = runner.invoke(cli_app(), ["metrics", str(tmp_path / "gt.txt"), str(tmp_path / "gt.txt"),
-                                       "--segments", "ten"])
+    result = runner.invoke(
+        cli_app(),
+        ["metrics", str(tmp_path / "gt.txt"), str(tmp_path / "gt.txt"), "--segments", "ten"],
+    )
     assert isinstance(result.exception, UserError) and "--segments" in str(result.exception)
-    result = runner.invoke(cli_app(), ["metrics", str(tmp_path / "gt.txt"), str(tmp_path / "nope.txt")])
+    result = runner.invoke(
+        cli_app(), ["metrics", str(tmp_path / "gt.txt"), str(tmp_path / "nope.txt")]
+    )
     assert isinstance(result.exception, UserError) and "nope.txt" in str(result.exception)
 
 
@@ -402,11 +453,23 @@ def test_slamsteer_entry_point(tmp_path, kitti_gt):
     """The installed ``slamsteer`` entry: a table on success, one stderr line and exit 1 on a user error."""
     write_kitti_poses(tmp_path / "gt.txt", kitti_gt)
     write_kitti_poses(tmp_path / "est.txt", kitti_gt[:-1])
-    cmd = [sys.executable, "-c", "from slamsteer.cli import main; main()", "metrics", str(tmp_path / "gt.txt")]
-    bad = subprocess.run(cmd + [str(tmp_path / "est.txt")], capture_output=True, text=True, timeout=60)
+    cmd = [
+        sys.executable,
+        "-c",
+        "from slamsteer.cli import main; main()",
+        "metrics",
+        str(tmp_path / "gt.txt"),
+    ]
+    bad = subprocess.run(
+        cmd + [str(tmp_path / "est.txt")], capture_output=True, text=True, timeout=60
+    )
     assert bad.returncode == 1
     assert bad.stderr.count("\n") == 1 and "est.txt" in bad.stderr and "Traceback" not in bad.stderr
-    good = subprocess.run(cmd + [str(tmp_path / "gt.txt"), "--align", "none"], capture_output=True,
-                          text=True, timeout=60)
+    good = subprocess.run(
+        cmd + [str(tmp_path / "gt.txt"), "--align", "none"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert good.returncode == 0, good.stderr
     assert "ATE RMSE (none)" in good.stdout and "0.0000" in good.stdout
