@@ -8,8 +8,9 @@ live in different world frames: ATE aligns them (Umeyama), the relative metrics 
 Units (also in every key name):
 
 - ``t_rel_pct``: KITTI devkit translational error, percent (metres of error per 100 m driven);
-- ``r_rel_deg_per_100m``: KITTI devkit rotational error, degrees per 100 m driven (the unit of
-  the KITTI odometry leader board; the devkit itself stores radians per metre);
+- ``r_rel_deg_per_100m``: KITTI devkit rotational error, degrees per 100 m driven, the unit most
+  papers report (the devkit itself stores radians per metre, the KITTI web table shows deg/m:
+  divide by 100);
 - ATE / RPE translation in metres, rotation in degrees;
 - final drift in percent of the ground-truth path length (and degrees).
 

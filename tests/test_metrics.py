@@ -473,3 +473,27 @@ def test_slamsteer_entry_point(tmp_path, kitti_gt):
     )
     assert good.returncode == 0, good.stderr
     assert "ATE RMSE (none)" in good.stdout and "0.0000" in good.stdout
+
+
+def test_tum_association_matches_evo(tmp_path):
+    """Two TUM files with different rates and a time offset: our association + ATE equals evo's."""
+    from evo.core import sync
+    from evo.tools import file_interface
+
+    gt = random_trajectory(120, 11)
+    est = perturb(gt, 12, noise_m=0.05)
+    gt_times = np.arange(120) * 0.05
+    keep = np.arange(0, 120, 3)  # the estimate at a third of the rate, 2 ms late
+    write_tum_poses(tmp_path / "gt.txt", gt_times, gt)
+    write_tum_poses(tmp_path / "est.txt", gt_times[keep] + 0.002, est[keep])
+    pair = M.load_pose_pair(tmp_path / "gt.txt", tmp_path / "est.txt", max_time_diff=0.01)
+    assert len(pair.gt) == len(keep)
+    ours = M.ate(pair.gt, pair.est, "se3")
+    ref = file_interface.read_tum_trajectory_file(str(tmp_path / "gt.txt"))
+    est_traj = file_interface.read_tum_trajectory_file(str(tmp_path / "est.txt"))
+    ref, est_traj = sync.associate_trajectories(ref, est_traj, max_diff=0.01)
+    est_traj.align(ref)
+    ape = evo_metrics.APE(evo_metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est_traj))
+    assert ours.rmse_m == pytest.approx(ape.get_statistic(evo_metrics.StatisticsType.rmse), abs=TOL)
+    assert ours.rmse_m > 0.01
