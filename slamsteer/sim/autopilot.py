@@ -26,7 +26,7 @@ Frames and units: world xy metres, yaw rad counter-clockwise, steering rad posit
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -136,7 +136,9 @@ class DriverPath:
     """The rear-axle path a driver follows: route samples shifted by ``axle_offset`` (m, left).
 
     ``body_offset`` (N,) is the wanted offset of the body centre, after the lane limits;
-    ``points`` (N, 2) the rear-axle path xy; ``max_speed`` (N,) the speed limit from curvature.
+    ``points`` (N, 2) the rear-axle path xy; ``max_speed`` (N,) the speed limit from curvature;
+    ``driver`` the driver as used (on a closed route its sway wavelength is rounded to a whole
+    number of periods per lap).
     """
 
     route: RouteLike
@@ -147,11 +149,18 @@ class DriverPath:
     curvature: np.ndarray = field(repr=False)
     heading: np.ndarray = field(repr=False, default=None)  # (N,) rad, of the rear-axle path
     path_curvature: np.ndarray = field(repr=False, default=None)  # (N,) 1/m, of the rear-axle path
+    driver: Driver | None = None
+    _ext: dict = field(repr=False, default_factory=dict)
+    _table: tuple | None = field(repr=False, default=None)
 
     @staticmethod
     def build(route: RouteLike, driver: Driver, lane_width: float,
               params: VehicleParams, config: AutopilotConfig) -> "DriverPath":
         s = np.asarray(route.s, dtype=np.float64)
+        if route.closed and driver.sway_amplitude:
+            # A whole number of sway periods per lap, so the path has no step at the seam.
+            laps = max(1, int(round(route.length / driver.sway_wavelength)))
+            driver = replace(driver, sway_wavelength=route.length / laps)
         kappa = _smooth(np.asarray(route.curvature, dtype=np.float64), s,
                         config.curvature_smoothing, route.closed)
         shift, band = swept_band(kappa, params)
@@ -173,23 +182,106 @@ class DriverPath:
         radius = np.where(k_abs > 1e-6, 1.0 / np.maximum(k_abs, 1e-9) - np.sign(kappa) * body, np.inf)
         vmax = np.minimum(config.cruise_speed,
                           np.sqrt(config.max_lateral_accel * np.maximum(radius, 1e-3)))
-        return DriverPath(route, body, axle, points, vmax, kappa, path_heading, path_kappa)
+        return DriverPath(route, body, axle, points, vmax, kappa, path_heading, path_kappa,
+                          driver=driver)
 
     def interp(self, values: np.ndarray, s: float | np.ndarray) -> np.ndarray:
-        """Linear interpolation of per-sample ``values`` at arc length(s) ``s`` (wraps if closed)."""
-        rs = np.asarray(self.route.s, dtype=np.float64)
+        """Linear interpolation of per-sample ``values`` ((N,) or (N, C)) at arc length(s) ``s``
+        (m); wraps around a closed route, clamps on an open one."""
+        key = id(values)
+        cached = self._ext.get(key)
+        if cached is None or cached[0] is not values:
+            rs = np.asarray(self.route.s, dtype=np.float64)
+            vals = np.asarray(values, dtype=np.float64)
+            if self.route.closed:
+                rs = np.append(rs, self.route.length)
+                vals = np.concatenate([vals, vals[:1]], axis=0)
+            cached = (values, rs, vals.reshape(len(rs), -1).T.copy())
+            self._ext[key] = cached
+        _, rs, cols = cached
         s = np.asarray(s, dtype=np.float64)
-        if self.route.closed:
-            s = np.mod(s, self.route.length)
-            rs_ext = np.append(rs, self.route.length)
-            values = np.concatenate([values, values[:1]], axis=0)
-            return _interp_rows(rs_ext, values, s)
-        return _interp_rows(rs, values, np.clip(s, rs[0], rs[-1]))
+        s = np.mod(s, self.route.length) if self.route.closed else np.clip(s, rs[0], rs[-1])
+        out = [np.interp(s, rs, c) for c in cols]
+        return out[0] if np.ndim(values) == 1 else np.stack(out, axis=-1)
 
     def interp_angle(self, angles: np.ndarray, s: float | np.ndarray) -> np.ndarray:
         """Interpolated angle (rad) at arc length(s) ``s``, safe across the +-pi wrap."""
-        vec = self.interp(np.stack([np.cos(angles), np.sin(angles)], axis=1), s)
+        key = ("unit", id(angles))
+        unit = self._ext.get(key)
+        if unit is None or unit[0] is not angles:
+            unit = (angles, np.stack([np.cos(angles), np.sin(angles)], axis=1))
+            self._ext[key] = unit
+        vec = self.interp(unit[1], s)
         return np.arctan2(vec[..., 1], vec[..., 0])
+
+    #: Spacing (m) of the uniform lookup table used by the controller.
+    TABLE_STEP = 0.05
+
+    def _build_table(self) -> None:
+        route = self.route
+        length = float(route.length) if route.closed else float(route.s[-1])
+        n = max(int(math.ceil(length / self.TABLE_STEP)), 2)
+        step = length / n if route.closed else length / (n - 1)
+        grid = np.arange(n + 1 if route.closed else n) * step
+        rh = np.asarray(route.heading, dtype=np.float64)
+        cols = np.column_stack([
+            self.interp(self.points, grid),
+            self.interp_unit(self.heading, grid),
+            self.interp(self.path_curvature, grid),
+            self.interp(self.max_speed, grid),
+            self.interp(np.asarray(route.points, dtype=np.float64), grid),
+            self.interp_unit(rh, grid),
+        ])
+        self._table = (step, len(grid), cols, [tuple(row) for row in cols.tolist()])
+
+    def sample(self, s: float) -> tuple[float, ...]:
+        """Fast scalar lookup at route arc length ``s`` (m): (path x, path y, path cos heading,
+        path sin heading, path curvature, max speed, lane-centre x, y, cos heading, sin heading);
+        headings as unit-vector components (not renormalised; close to unit)."""
+        if getattr(self, "_table", None) is None:
+            self._build_table()
+        step, n, _, rows = self._table
+        u = s / step
+        if self.route.closed:
+            u %= n - 1
+        else:
+            u = min(max(u, 0.0), n - 1.000001)
+        i = int(u)
+        f = u - i
+        a, b = rows[i], rows[i + 1]
+        return tuple(x + f * (y - x) for x, y in zip(a, b))
+
+    def sample_column(self, column: int, s: np.ndarray) -> np.ndarray:
+        """Vectorised lookup of one column of :meth:`sample` at arc lengths ``s`` (m)."""
+        if getattr(self, "_table", None) is None:
+            self._build_table()
+        step, n, cols, _ = self._table
+        u = np.asarray(s, dtype=np.float64) / step
+        u = np.mod(u, n - 1) if self.route.closed else np.clip(u, 0.0, n - 1.000001)
+        i = u.astype(np.int64)
+        f = u - i
+        return cols[i, column] * (1.0 - f) + cols[i + 1, column] * f
+
+    def track(self, x: float, y: float, s_guess: float, iterations: int = 3) -> tuple[float, float]:
+        """Project the point (x, y) on the route near ``s_guess`` (m) by Gauss-Newton along the
+        lane centre: returns (s unwrapped, lateral m positive left). Cheap; for small moves."""
+        s = s_guess
+        lateral = 0.0
+        for _ in range(iterations):
+            r = self.sample(s)
+            cx, cy, tx, ty = r[6], r[7], r[8], r[9]
+            norm = math.hypot(tx, ty)
+            tx, ty = tx / norm, ty / norm
+            along = (x - cx) * tx + (y - cy) * ty
+            lateral = tx * (y - cy) - ty * (x - cx)
+            s += along
+            if abs(along) < 1e-6:
+                break
+        return s, lateral
+
+    def interp_unit(self, angles: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """(M, 2) interpolated unit-vector components (cos, sin) of ``angles`` at ``s``."""
+        return self.interp(np.stack([np.cos(angles), np.sin(angles)], axis=1), s)
 
     def point_at(self, s: float) -> np.ndarray:
         """Rear-axle path xy (2,) at route arc length ``s`` (m)."""
@@ -279,13 +371,14 @@ class Autopilot:
         """Speed (m/s) for route arc length ``s``: the lowest curvature limit over the preview."""
         horizon = self.config.preview_s * max(speed, self.config.cruise_speed) + 2.0
         probe = s + np.linspace(0.0, horizon, 16)
-        return float(np.min(self.path.interp(self.path.max_speed, probe)))
+        return float(np.min(self.path.sample_column(5, probe)))
 
-    def _pursuit_curvature(self, x: float, y: float, yaw: float, goal: np.ndarray) -> float:
-        """Pure-pursuit curvature 2 sin(alpha) / d = 2 left / d^2 (1/m) toward ``goal`` (2,)."""
-        dx, dy = goal[0] - x, goal[1] - y
-        c, sn = math.cos(yaw), math.sin(yaw)
-        fwd, left = c * dx + sn * dy, -sn * dx + c * dy
+    @staticmethod
+    def _pursuit_curvature(x: float, y: float, cos_yaw: float, sin_yaw: float,
+                           gx: float, gy: float) -> float:
+        """Pure-pursuit curvature 2 sin(alpha) / d = 2 left / d^2 (1/m) from pose to goal."""
+        dx, dy = gx - x, gy - y
+        fwd, left = cos_yaw * dx + sin_yaw * dy, -sin_yaw * dx + cos_yaw * dy
         return 2.0 * left / max(fwd * fwd + left * left, 1e-6)
 
     def control(self, state: VehicleState, s: float) -> tuple[float, float]:
@@ -298,13 +391,15 @@ class Autopilot:
         curvature changes); off the path the pure-pursuit term pulls it back.
         """
         ld = self.lookahead(state.speed)
-        goal = self.path.point_at(s + ld)
-        kappa = self._pursuit_curvature(state.x, state.y, state.yaw, goal)
+        goal = self.path.sample(s + ld)
+        gx, gy = goal[0], goal[1]
+        kappa = self._pursuit_curvature(state.x, state.y, math.cos(state.yaw), math.sin(state.yaw),
+                                        gx, gy)
         if self.config.feed_forward:
-            here = self.path.point_at(s)
-            heading_here = float(self.path.interp_angle(self.path.heading, s))
-            kappa += float(self.path.interp(self.path.path_curvature, s)) - self._pursuit_curvature(
-                here[0], here[1], heading_here, goal)
+            here = self.path.sample(s)
+            norm = math.hypot(here[2], here[3])
+            kappa += here[4] - self._pursuit_curvature(here[0], here[1], here[2] / norm,
+                                                       here[3] / norm, gx, gy)
         steering = self.bicycle.clamp_steering(math.atan(self.params.wheelbase * kappa))
         v_want = self.wanted_speed(s, state.speed)
         throttle = self.params.throttle_for_speed(
@@ -350,10 +445,8 @@ class DriveLog:
 
 def start_state(path: DriverPath, s0: float, speed: float) -> VehicleState:
     """The car on its path at route arc length ``s0`` (m), aligned with the path, at ``speed``."""
-    p0 = path.point_at(s0)
-    p1 = path.point_at(s0 + 0.5)
-    yaw = math.atan2(p1[1] - p0[1], p1[0] - p0[0])
-    return VehicleState(float(p0[0]), float(p0[1]), yaw, speed)
+    r = path.sample(s0)
+    return VehicleState(float(r[0]), float(r[1]), math.atan2(r[3], r[2]), speed)
 
 
 def simulate_drive(autopilot: Autopilot, start: VehicleState, s0: float, fps: float,
@@ -389,6 +482,6 @@ def simulate_drive(autopilot: Autopilot, start: VehicleState, s0: float, fps: fl
             if sub:
                 steering, throttle = autopilot.control(state, s)
             state = autopilot.bicycle.step(state, steering, throttle, dt)
-            s, lateral = project_local(route, np.array([state.x, state.y]), s)
+            s, lateral = autopilot.path.track(state.x, state.y, s)
         k += 1
     return DriveLog(**{name: np.asarray(v, dtype=np.float64) for name, v in cols.items()})

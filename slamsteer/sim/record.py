@@ -1,0 +1,509 @@
+"""Record stereo drives through a town: the autopilot drives, the renderer draws, PNGs are
+written in the background.
+
+Output (DESIGN.md section 5), one folder per drive ``DIR/run_000``, ``DIR/run_001``, ...::
+
+    image_2/%06d.png  image_3/%06d.png   left / right RGB
+    calib.txt                            P2:/P3: lines (StereoCalib.to_kitti_text())
+    times.txt                            one timestamp a line, seconds (frame / fps)
+    meta.json                            town, route, weather, seeds, driver, rig, fps, size,
+                                         version, ``complete`` flag, frame count
+    gt/poses.txt                         KITTI, world_from_cam of the LEFT camera, a line a frame
+    gt/poses_tum.txt                     the same as TUM (t x y z qx qy qz qw), for evo
+    gt/vehicle.csv                       frame,time,x,y,yaw,speed,steering_rad,lateral_offset_m,route_s_m
+
+``gt/vehicle.csv``: ``x``, ``y`` (m), ``yaw`` (rad) are the REAR AXLE on the ground (the vehicle
+frame origin), ``speed`` m/s, ``steering_rad`` the front-wheel angle (positive left) applied from
+that frame on, ``lateral_offset_m`` the rear axle's offset from the lane centre (positive left),
+``route_s_m`` its arc length along the route (unwrapped). ``DIR/config.yaml`` holds the
+:class:`RecordConfig`.
+
+Resume and refusal. A run's ``meta.json`` is written first with ``complete: false`` and rewritten
+(atomically) with ``complete: true`` only after the last PNG is on disk, so readers
+(:func:`slamsteer.io.sequence.open_sequence`) refuse a half-written run. The whole drive is
+simulated before rendering (no images needed, about a second per 1,000 frames), so the car's
+state at frame k is reproducible: an interrupted run with the same config continues after its
+last complete frame (a frame is complete when both PNGs exist and end with the PNG ``IEND``
+chunk) and re-renders everything after it. A folder holding a different recording (another
+town file, weather, seed or content setting) is refused unless ``overwrite``.
+
+PNGs are encoded and written by a thread pool (``cv2.imencode`` releases the GIL) while the
+renderer draws the next batch; each file is written to a temp name and renamed (no fsync per
+frame, for speed; a truncated file is caught by the IEND check on resume).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+import numpy as np
+from pydantic import Field, field_validator
+
+import slamsteer
+from slamsteer.config import StageConfig
+from slamsteer.errors import UserError
+from slamsteer.io.atomic import write_json, write_text
+from slamsteer.io.poses import write_kitti_poses, write_tum_poses
+from slamsteer.sim.autopilot import (Autopilot, AutopilotConfig, DriveLog, Driver, DriverPath,
+                                     simulate_drive, start_state)
+from slamsteer.sim.vehicle import VehicleParams
+
+#: Bytes every complete PNG ends with (the IEND chunk: length 0, type, CRC).
+PNG_TAIL = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+RUN_PREFIX = "run_"
+
+
+class RecordConfig(StageConfig):
+    """Config of ``slamsteer record`` (saved as ``DIR/config.yaml``).
+
+    ``seconds``: length of every run (None: one whole lap of the route, or its end when open).
+    ``size``: square image side in pixels. ``png_compression`` 0-9 (zlib level; 1 is much faster
+    than the default 3 of OpenCV for about 10% more disk), ``workers`` PNG writer threads and
+    ``batch`` stereo pairs per render call change speed only, never pixels.
+    """
+
+    town: str = "town1"
+    runs: int = Field(5, ge=1, le=1000)
+    weather: str = "CloudyNoon"
+    seconds: float | None = Field(None, gt=0.0)
+    seed: int = Field(0, ge=0)
+    fps: float = Field(30.0, gt=0.0, le=240.0)
+    size: int = Field(512, ge=16, le=4096)
+    hfov_deg: float = Field(90.0, gt=10.0, lt=170.0)
+    baseline: float = Field(0.5, gt=0.0)
+    cruise_speed: float = Field(5.0, gt=0.0, le=15.0)
+    max_preference: float = Field(0.6, ge=0.0, le=1.0)
+    start_spread_m: float = Field(10.0, ge=0.0)
+    png_compression: int = Field(1, ge=0, le=9)
+    workers: int = Field(2, ge=1, le=32)
+    batch: int = Field(4, ge=1, le=16)
+
+    @field_validator("town", "weather")
+    @classmethod
+    def _not_empty(cls, value: str) -> str:
+        if not value.strip():
+            raise ValueError("must not be empty")
+        return value
+
+    def content_keys(self) -> dict[str, Any]:
+        """The settings that change a run's content (all but ``runs`` and the speed knobs)."""
+        skip = {"runs", "png_compression", "workers", "batch"}
+        return {k: v for k, v in self.model_dump(mode="json").items() if k not in skip}
+
+
+class RendererLike(Protocol):
+    """What the recorder needs of :class:`slamsteer.sim.render.Renderer` (batched render)."""
+
+    def render(self, world_from_cam: np.ndarray, weather: Any = ..., seed: Any = ...,
+               frame: Any = ..., *, K: np.ndarray | None = ..., width: int | None = ...,
+               height: int | None = ..., eye: Any = ...) -> Any: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass
+class RunPlan:
+    """Everything about run ``index`` that exists before a pixel is drawn.
+
+    ``world_from_vehicle`` / ``world_from_left`` (N, 4, 4): rear axle on the ground / left
+    camera (OpenCV frame) per frame.
+    """
+
+    index: int
+    name: str
+    seed: int
+    driver: Driver
+    start_s: float
+    log: DriveLog
+    world_from_vehicle: np.ndarray
+    world_from_left: np.ndarray
+    world_from_right: np.ndarray
+
+    @property
+    def frames(self) -> int:
+        return len(self.log)
+
+
+def run_seed(seed: int, index: int) -> int:
+    """The seed of run ``index`` of a recording with ``seed`` (drivers, start, rain and noise)."""
+    return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
+
+
+def make_rig(config: RecordConfig):
+    """The :class:`~slamsteer.sim.render.StereoRig` of a config (its default mount at the front)."""
+    from slamsteer.sim.render import StereoRig
+
+    return StereoRig(width=config.size, height=config.size, hfov_deg=config.hfov_deg,
+                     baseline=config.baseline)
+
+
+def default_renderer(town, width: int, height: int, K: np.ndarray) -> RendererLike:
+    """The real renderer (:class:`slamsteer.sim.render.Renderer`) of ``town.scene()``."""
+    from slamsteer.sim.render import Renderer
+
+    return Renderer(town.scene(), width, height, K)
+
+
+def plan_run(config: RecordConfig, index: int, town, route, rig,
+             params: VehicleParams | None = None) -> RunPlan:
+    """Draw run ``index``'s driver and start from the seed and simulate its whole drive."""
+    params = params or VehicleParams()
+    seed = run_seed(config.seed, index)
+    rng = np.random.default_rng(seed)
+    driver = Driver.from_seed(rng.integers(2**32), max_preference=config.max_preference)
+    start_s = float(rng.uniform(0.0, config.start_spread_m)) if config.start_spread_m > 0 else 0.0
+    ap_config = AutopilotConfig(cruise_speed=config.cruise_speed)
+    path = DriverPath.build(route, driver, town.lane_width, params, ap_config)
+    autopilot = Autopilot(path, params, ap_config)
+    n_frames = None if config.seconds is None else max(1, int(round(config.seconds * config.fps)))
+    distance = route.length if config.seconds is None else None
+    log = simulate_drive(autopilot, start_state(path, start_s, config.cruise_speed), start_s,
+                         config.fps, n_frames=n_frames, distance=distance)
+    if len(log) == 0:
+        raise UserError(f"town {town.name!r}: the route is too short to drive ({route.length:.1f} m)")
+    wfv = log.world_from_vehicle()
+    return RunPlan(index, f"{RUN_PREFIX}{index:03d}", seed, path.driver, start_s, log, wfv,
+                   rig.world_from_left(wfv), rig.world_from_right(wfv))
+
+
+# ----------------------------------------------------------------------------- files
+
+def png_complete(path: Path) -> bool:
+    """Whether ``path`` is a whole PNG file (exists and ends with the IEND chunk)."""
+    try:
+        size = path.stat().st_size
+        if size < 57:
+            return False
+        with open(path, "rb") as handle:
+            handle.seek(size - len(PNG_TAIL))
+            return handle.read() == PNG_TAIL
+    except OSError:
+        return False
+
+
+def frame_name(k: int) -> str:
+    return f"{k:06d}.png"
+
+
+def complete_prefix(run_dir: Path, frames: int) -> int:
+    """Number of leading frames whose left AND right PNGs are complete."""
+    for k in range(frames):
+        name = frame_name(k)
+        if not (png_complete(run_dir / "image_2" / name) and png_complete(run_dir / "image_3" / name)):
+            return k
+    return frames
+
+
+def _write_png(path: Path, rgb: np.ndarray, compression: int) -> None:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]),
+                           [cv2.IMWRITE_PNG_COMPRESSION, compression])
+    if not ok:
+        raise OSError(f"{path}: could not encode PNG")
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as handle:
+        handle.write(buf.tobytes())
+    os.replace(tmp, path)
+
+
+class FrameWriter:
+    """PNG writes on a thread pool with a bounded queue (at most ``max_pending`` images in RAM)."""
+
+    def __init__(self, workers: int, compression: int, max_pending: int | None = None) -> None:
+        self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="png")
+        self.compression = compression
+        self.max_pending = max_pending or 4 * workers + 4
+        self.pending: deque[Future] = deque()
+        self.bytes_written = 0
+
+    def submit(self, path: Path, rgb: np.ndarray) -> None:
+        while len(self.pending) >= self.max_pending:
+            self.pending.popleft().result()
+        self.pending.append(self.pool.submit(_write_png, path, rgb, self.compression))
+
+    def drain(self) -> None:
+        """Wait for every queued write; re-raises the first write error."""
+        while self.pending:
+            self.pending.popleft().result()
+
+    def close(self, wait: bool = True) -> None:
+        if wait:
+            try:
+                self.drain()
+            finally:
+                self.pool.shutdown(wait=True)
+        else:
+            for f in self.pending:
+                f.cancel()
+            self.pool.shutdown(wait=True)
+
+
+def town_file_sha256(town) -> str | None:
+    """SHA-256 of the town's file, so a changed town file counts as a different recording."""
+    source = getattr(town, "_source", None) or getattr(town, "source", None)
+    if source and Path(source).is_file():
+        return hashlib.sha256(Path(source).read_bytes()).hexdigest()
+    return None
+
+
+def identity(config: RecordConfig, index: int, town) -> dict[str, Any]:
+    """What must match for a run folder to be resumed or reused: content settings, run index,
+    town file hash and the recorder's format version."""
+    return {"config": config.content_keys(), "run_index": index,
+            "town_sha256": town_file_sha256(town), "format": 1}
+
+
+def _read_meta(run_dir: Path) -> dict | None:
+    path = run_dir / "meta.json"
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def _differences(old: dict, new: dict) -> list[str]:
+    out = []
+    oc, nc = old.get("config", {}), new.get("config", {})
+    for key in sorted(set(oc) | set(nc)):
+        if oc.get(key) != nc.get(key):
+            out.append(f"{key} {oc.get(key)!r} -> {nc.get(key)!r}")
+    for key in ("run_index", "town_sha256", "format"):
+        if key != "config" and old.get(key) != new.get(key):
+            out.append("town file changed" if key == "town_sha256" else
+                       f"{key} {old.get(key)!r} -> {new.get(key)!r}")
+    return out
+
+
+def check_run_dir(run_dir: Path, ident: dict) -> str:
+    """State of a run folder for a recording ``ident``: ``"new"`` (absent or empty),
+    ``"same"`` (same identity: resume or skip) or a one-line reason it holds something else."""
+    if not run_dir.exists():
+        return "new"
+    if not run_dir.is_dir():
+        return "is a file, not a run folder"
+    if not any(run_dir.iterdir()):
+        return "new"
+    meta = _read_meta(run_dir)
+    if meta is None:
+        return "holds files but no meta.json (not a slamsteer recording)"
+    if not meta:
+        return "meta.json is unreadable"
+    old = meta.get("identity")
+    if not isinstance(old, dict):
+        return "meta.json has no recording identity"
+    diff = _differences(old, ident)
+    return "same" if not diff else "holds a different recording (" + "; ".join(diff) + ")"
+
+
+def _vehicle_csv(log: DriveLog) -> str:
+    lines = ["frame,time,x,y,yaw,speed,steering_rad,lateral_offset_m,route_s_m\n"]
+    for k in range(len(log)):
+        lines.append(f"{k},{log.time[k]:.6f},{log.x[k]:.6f},{log.y[k]:.6f},{log.yaw[k]:.9f},"
+                     f"{log.speed[k]:.6f},{log.steering[k]:.9f},{log.lateral[k]:.6f},"
+                     f"{log.route_s[k]:.6f}\n")
+    return "".join(lines)
+
+
+def _meta(config: RecordConfig, plan: RunPlan, town, route, rig, ident: dict, complete: bool,
+          extra: dict | None = None) -> dict:
+    log = plan.log
+    meta = {
+        "complete": complete,
+        "frames": plan.frames,
+        "town": town.name,
+        "town_seed": getattr(town, "seed", None),
+        "route": {"nodes": list(getattr(route, "nodes", []) or []), "length_m": route.length,
+                  "closed": route.closed, "start_s_m": plan.start_s,
+                  "distance_m": float(log.route_s[-1] - log.route_s[0]) if len(log) else 0.0},
+        "weather": config.weather,
+        "seed": plan.seed,
+        "record_seed": config.seed,
+        "run_index": plan.index,
+        "driver": plan.driver.as_dict(),
+        "camera_rig": {**rig.to_dict(), "K": rig.K.tolist(),
+                       "vehicle_frame": "x forward, y left, z up, origin on the ground under the rear axle"},
+        "fps": config.fps,
+        "image_size": [config.size, config.size],
+        "duration_s": plan.frames / config.fps,
+        "cruise_speed_mps": config.cruise_speed,
+        "slamsteer_version": slamsteer.__version__,
+        "gt_vehicle_csv": "x,y,yaw of the rear axle on the ground; lateral_offset_m of the rear "
+                          "axle from the lane centre, positive left; steering_rad positive left",
+        "identity": ident,
+    }
+    meta.update(extra or {})
+    return meta
+
+
+def _write_run_files(run_dir: Path, config: RecordConfig, plan: RunPlan, town, route, rig,
+                     ident: dict) -> None:
+    """meta.json (complete: false) first, then calibration, times and ground truth."""
+    (run_dir / "image_2").mkdir(parents=True, exist_ok=True)
+    (run_dir / "image_3").mkdir(parents=True, exist_ok=True)
+    write_json(run_dir / "meta.json", _meta(config, plan, town, route, rig, ident, False))
+    write_text(run_dir / "calib.txt", rig.calib.to_kitti_text())
+    write_text(run_dir / "times.txt", "".join(f"{t:.6f}\n" for t in plan.log.time))
+    write_kitti_poses(run_dir / "gt" / "poses.txt", plan.world_from_left)
+    write_tum_poses(run_dir / "gt" / "poses_tum.txt", plan.log.time, plan.world_from_left)
+    write_text(run_dir / "gt" / "vehicle.csv", _vehicle_csv(plan.log))
+
+
+def _remove_temp_files(run_dir: Path) -> None:
+    for sub in ("image_2", "image_3"):
+        folder = run_dir / sub
+        if folder.is_dir():
+            for tmp in folder.glob(".*.tmp"):
+                tmp.unlink(missing_ok=True)
+
+
+@dataclass
+class RunResult:
+    """What :func:`record` did with one run: ``status`` is ``recorded``, ``resumed`` or
+    ``skipped`` (already complete); ``rendered`` frames drawn now; ``seconds`` wall time of
+    rendering and writing; ``bytes`` size of the run folder."""
+
+    path: Path
+    status: str
+    frames: int
+    rendered: int
+    seconds: float
+    bytes: int
+
+
+def folder_bytes(path: Path) -> int:
+    """Total size (bytes) of the files under ``path``."""
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+def record(config: RecordConfig, out: str | os.PathLike, overwrite: bool = False,
+           progress: bool | None = None, town=None,
+           renderer_factory: Callable[..., RendererLike] | None = None,
+           stop_after: int | None = None) -> list[RunResult]:
+    """Record ``config.runs`` drives into ``out/run_000`` ...; see the module docstring.
+
+    ``town``: a loaded town (default ``load_town(config.town)``); ``renderer_factory(town,
+    width, height, K)`` builds the renderer (default :func:`default_renderer`), created only if
+    some frame must be drawn. ``progress``: tqdm bars (None: only on a
+    terminal). ``stop_after``: raise KeyboardInterrupt after that many rendered frames (to test
+    interruption). Raises :class:`UserError` for unknown names and refused folders; nothing is
+    written before every run folder has been checked.
+    """
+    from slamsteer.sim.weather import get_weather
+
+    out = Path(out)
+    get_weather(config.weather)
+    if town is None:
+        from slamsteer.sim.town import load_town
+
+        town = load_town(config.town)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a folder")
+    route = town.route()
+    rig = make_rig(config)
+
+    # Check every run folder (also stale ones beyond config.runs) before writing anything.
+    wanted = {f"{RUN_PREFIX}{i:03d}": i for i in range(config.runs)}
+    existing = sorted(p for p in out.glob(f"{RUN_PREFIX}*")) if out.is_dir() else []
+    doomed: list[Path] = []
+    for run_dir in sorted(set(existing) | {out / n for n in wanted}):
+        index = wanted.get(run_dir.name)
+        if index is None:
+            try:
+                index = int(run_dir.name[len(RUN_PREFIX):])
+            except ValueError:
+                continue
+        state = check_run_dir(run_dir, identity(config, index, town))
+        if state in ("new", "same"):
+            continue
+        if not overwrite:
+            raise UserError(f"{run_dir}: {state}; pass --overwrite to replace it")
+        doomed.append(run_dir)
+    for run_dir in doomed:
+        shutil.rmtree(run_dir) if run_dir.is_dir() else run_dir.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    config.save(out / "config.yaml")
+
+    show = sys.stderr.isatty() if progress is None else progress
+    renderer: RendererLike | None = None
+    weather = get_weather(config.weather)
+    results: list[RunResult] = []
+    rendered_total = 0
+    try:
+        for name, index in wanted.items():
+            run_dir = out / name
+            ident = identity(config, index, town)
+            plan = plan_run(config, index, town, route, rig)
+            meta = _read_meta(run_dir) if run_dir.is_dir() else None
+            done = complete_prefix(run_dir, plan.frames) if meta else 0
+            if meta and meta.get("complete") is True and done == plan.frames:
+                results.append(RunResult(run_dir, "skipped", plan.frames, 0, 0.0, folder_bytes(run_dir)))
+                continue
+            status = "resumed" if meta and done > 0 else "recorded"
+            _remove_temp_files(run_dir)
+            _write_run_files(run_dir, config, plan, town, route, rig, ident)
+            if renderer is None and done < plan.frames:
+                renderer = (renderer_factory or default_renderer)(town, config.size, config.size, rig.K)
+            t0 = time.perf_counter()
+            writer = FrameWriter(config.workers, config.png_compression)
+            ok = False
+            try:
+                from tqdm import tqdm
+
+                bar = tqdm(total=plan.frames, initial=done, desc=name, unit="frame",
+                           disable=not show, leave=True, dynamic_ncols=True)
+                for k0 in range(done, plan.frames, config.batch):
+                    ks = list(range(k0, min(k0 + config.batch, plan.frames)))
+                    poses = np.empty((2 * len(ks), 4, 4))
+                    poses[0::2] = plan.world_from_left[ks]
+                    poses[1::2] = plan.world_from_right[ks]
+                    frames = np.repeat(ks, 2)
+                    eyes = np.tile([0, 1], len(ks))
+                    result = renderer.render(poses, weather, seed=plan.seed, frame=frames,
+                                             K=rig.K, width=rig.width, height=rig.height, eye=eyes)
+                    for i, k in enumerate(ks):
+                        writer.submit(run_dir / "image_2" / frame_name(k), result.rgb[2 * i])
+                        writer.submit(run_dir / "image_3" / frame_name(k), result.rgb[2 * i + 1])
+                        rendered_total += 1
+                        if stop_after is not None and rendered_total >= stop_after:
+                            raise KeyboardInterrupt(f"stop_after={stop_after}")
+                    bar.update(len(ks))
+                bar.close()
+                writer.drain()
+                ok = True
+            finally:
+                writer.close(wait=ok)
+            seconds = time.perf_counter() - t0
+            write_json(run_dir / "meta.json", _meta(
+                config, plan, town, route, rig, ident, True,
+                {"record_seconds": round(seconds, 3),
+                 "record_fps": round((plan.frames - done) / seconds, 3) if seconds > 0 else None}))
+            results.append(RunResult(run_dir, status, plan.frames, plan.frames - done, seconds,
+                                     folder_bytes(run_dir)))
+    finally:
+        if renderer is not None:
+            renderer.close()
+    return results
+
+
+def extrapolate_bytes(result: RunResult, frames_target: int) -> float:
+    """Disk size (bytes) of a run of ``frames_target`` frames, scaled linearly from ``result``."""
+    return result.bytes * frames_target / max(result.frames, 1)
+
+
+def lap_frames(route_length: float, speed: float, fps: float) -> int:
+    """Frames of one lap of ``route_length`` m at ``speed`` m/s and ``fps``."""
+    return int(math.ceil(route_length / speed * fps))
