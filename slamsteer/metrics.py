@@ -127,6 +127,9 @@ class Alignment:
     translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
     scale: float = 1.0
     mode: str = "none"
+    #: The positions span less than a plane (a straight drive): the rotation about the line is
+    #: not determined by the data (any choice gives the same, minimal, ATE).
+    degenerate: bool = False
 
     def apply(self, world_from_cam: np.ndarray) -> np.ndarray:
         """Move (N, 4, 4) estimated poses into the ground-truth world (rotation stays orthonormal)."""
@@ -141,6 +144,7 @@ class Alignment:
             "scale": float(self.scale),
             "rotation": self.rotation.tolist(),
             "translation_m": self.translation.tolist(),
+            "degenerate": self.degenerate,
         }
 
 
@@ -150,7 +154,8 @@ def umeyama_alignment(
     """Least-squares similarity (Umeyama 1991) taking ``est_xyz`` (N, 3) onto ``gt_xyz`` (N, 3).
 
     ``mode``: ``se3`` (rotation + translation), ``sim3`` (also scale) or ``none`` (identity).
-    Raises ``ValueError`` when the points are degenerate (fewer than two independent directions).
+    Collinear points (a straight drive), where evo refuses to align, give one of the equally good
+    solutions and ``degenerate=True``; identical estimated points keep scale 1.
     """
     if mode not in ALIGN_MODES:
         raise ValueError(f"align mode {mode!r}; valid: {', '.join(ALIGN_MODES)}")
@@ -163,15 +168,16 @@ def umeyama_alignment(
     sigma_x = float(np.mean(np.sum(xc**2, axis=1)))
     cov = yc.T @ xc / len(x)
     u, d, vt = np.linalg.svd(cov)
-    if np.count_nonzero(d > np.finfo(d.dtype).eps) < 2:
-        raise ValueError("degenerate point sets (a single point or all on a line?); cannot align")
+    degenerate = bool(np.count_nonzero(d > np.finfo(d.dtype).eps) < 2)
     s = np.eye(3)
     if np.linalg.det(u) * np.linalg.det(vt) < 0.0:
         s[2, 2] = -1.0
     rotation = u @ s @ vt
-    scale = float(np.trace(np.diag(d) @ s) / sigma_x) if mode == "sim3" else 1.0
+    scale = 1.0
+    if mode == "sim3" and sigma_x > np.finfo(np.float64).tiny:
+        scale = float(np.trace(np.diag(d) @ s) / sigma_x)
     translation = mean_y - scale * rotation @ mean_x
-    return Alignment(rotation, translation, scale, mode)
+    return Alignment(rotation, translation, scale, mode, degenerate)
 
 
 def align_trajectory(

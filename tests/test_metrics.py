@@ -130,6 +130,21 @@ def test_ate_alignment_recovers_world_and_scale():
     assert M.ate(gt, world @ gt, "none").rmse_m > 1.0
 
 
+def test_ate_on_a_straight_drive_is_defined():
+    # Collinear positions: evo refuses to align; the ATE is still well defined (minimal).
+    gt = straight_line(30, 1.0)
+    world = make_pose(Rotation.from_euler("z", 30, degrees=True).as_matrix(), [5.0, 1.0, 0.0])
+    est = world @ straight_line(30, 1.0, scale=0.8)
+    res = M.ate(gt, est, "sim3")
+    assert res.alignment.degenerate and res.rmse_m < 1e-9
+    assert res.alignment.scale == pytest.approx(1.25)
+    se3 = M.ate(gt, est, "se3")
+    # Best rigid fit of a 0.8-scaled line: errors 0.2 * |k - 14.5| m.
+    assert se3.rmse_m == pytest.approx(0.2 * np.sqrt(np.mean((np.arange(30) - 14.5) ** 2)))
+    still = M.ate(gt, np.tile(np.eye(4), (30, 1, 1)), "sim3")  # an estimate that never moved
+    assert still.alignment.scale == 1.0 and np.isfinite(still.rmse_m)
+
+
 def test_ate_needs_three_poses_and_rejects_bad_shapes():
     gt = random_trajectory(2, 0)
     with pytest.raises(ValueError, match="at least 3"):
