@@ -1,3 +1,59 @@
-"""CLI commands of this stage (filled in by its issue)."""
+"""``slamsteer build-map``: stereo VO, loop closure and a GTSAM pose graph into a map folder."""
 
-from slamsteer.cli.app import app  # noqa: F401
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from slamsteer.cli.app import app
+
+
+@app.command("build-map")
+def build_map_command(
+    runs: list[Path] = typer.Argument(..., help="Run folder (our runs, KITTI odometry/raw, image_l/image_r)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Map folder to write (replaced atomically)."),
+    rerun: Optional[Path] = typer.Option(None, "--rerun", help="Also write a rerun recording (.rrd) here."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="MapConfig YAML (defaults otherwise)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
+) -> None:
+    """Build a map: VO -> loop closures (bag of ORB words + PnP) -> pose graph -> map folder with
+    poses (KITTI, TUM), status, landmarks, graph.g2o, a COLMAP model and metrics when the run
+    has ground truth."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from slamsteer.mapping.build import build_map
+    from slamsteer.mapping.config import MapConfig
+
+    cfg = MapConfig.load(config) if config else MapConfig()
+    report = build_map(runs, out, cfg, rerun=rerun, progress=not quiet)
+
+    table = Table(title=f"map {report.out}", show_header=False)
+    t = report.timings_s
+    g = report.optimization
+    rows = [
+        ("frames", f"{report.frames}"),
+        ("keyframes", f"{report.keyframes}"),
+        ("landmarks", f"{report.landmarks}"),
+        ("loop candidates verified", f"{report.loop_candidates}"),
+        ("loops accepted (PnP)", f"{report.loops_accepted}"),
+        ("loops kept (< 3 sigma after LM)", f"{report.loops_kept}"),
+        ("lost frames", f"{report.lost_frames}"),
+        ("graph error before -> after", f"{g.error_before:.4g} -> {g.error_after:.4g} ({g.iterations} LM iterations)"),
+        ("time: vo / loops / graph / write", f"{t.get('vo', 0):.2f} / {t.get('loops', 0):.2f} / "
+                                             f"{t.get('graph', 0):.2f} / {t.get('write', 0):.2f} s"),
+        ("fps (whole build)", f"{report.fps:.2f}"),
+    ]
+    for key, label in (("vo", "VO only"), ("loop_closed", "loop closed")):
+        mt = report.metrics.get(key)
+        if mt:
+            rows.append((f"{label}: ATE rmse / t_rel / r_rel",
+                         f"{mt['ate']['rmse_m']:.3f} m / {mt['kitti']['t_rel_pct']:.2f} % / "
+                         f"{mt['kitti']['r_rel_deg_per_100m']:.3f} deg/100m"))
+    if report.rerun:
+        rows.append(("rerun", str(report.rerun)))
+    for key, value in rows:
+        table.add_row(key, value)
+    Console(stderr=False).print(table)

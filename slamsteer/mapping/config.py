@@ -15,9 +15,9 @@ class LoopConfig(StageConfig):
 
     enabled: bool = True
     vocabulary_words: int = Field(1000, ge=8, description="ORB words (k-majority clusters)")
-    vocabulary_iterations: int = Field(8, ge=1, description="k-majority iterations")
+    vocabulary_iterations: int = Field(6, ge=1, description="k-majority iterations")
     vocabulary_max_descriptors: int = Field(
-        20000, ge=100, description="descriptors sampled from the run to train the words"
+        6000, ge=100, description="descriptors sampled from the run to train the words"
     )
     vocabulary_seed: int = 0
     min_keyframe_gap: int = Field(

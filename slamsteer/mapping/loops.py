@@ -69,8 +69,12 @@ class Vocabulary:
         k = min(words, len(unique))
         centers = unique[rng.choice(len(unique), k, replace=False)]
         bits = _bits(descriptors)
+        labels_prev = None
         for _ in range(iterations):
             labels = np.argmin(hamming_to_words(descriptors, _bits(centers)), axis=1)
+            if labels_prev is not None and np.mean(labels != labels_prev) < 0.005:
+                break
+            labels_prev = labels
             counts = np.bincount(labels, minlength=k).astype(np.float32)
             sums = np.zeros((k, bits.shape[1]), np.float32)
             np.add.at(sums, labels, bits)
@@ -79,8 +83,6 @@ class Vocabulary:
             empty = counts == 0
             if empty.any():
                 new[empty] = descriptors[rng.choice(len(descriptors), int(empty.sum()), replace=False)]
-            if np.array_equal(new, centers):
-                break
             centers = new
         return Vocabulary(centers)
 

@@ -238,6 +238,9 @@ def save_map(m: Map, out: str | os.PathLike, config=None, graph=None, values=Non
     if not m.created:
         m.created = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; the map is an ordinary folder
     try:
         for run in m.runs.values():
             write_run(tmp / "runs" / run.name, run)
