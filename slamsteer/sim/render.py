@@ -1,0 +1,669 @@
+"""Headless CPU renderer of a town :class:`~slamsteer.sim.scene.Scene`: moderngl on EGL (Mesa llvmpipe).
+
+Why GL and not ray casting: on this class of machine (2 cores, no GPU) Open3D's Embree
+``RaycastingScene`` casts about 7.5 M rays/s, i.e. at most ~14 stereo pairs/s at 512x512 before any
+shading, while llvmpipe rasterises the same town, fully shaded, several times faster
+(``eval/bench_render.py`` measures both on the same triangles and prints the ratio).
+
+Geometry and conventions
+------------------------
+- Poses are 4x4 float64 ``world_from_cam``; the camera frame is OpenCV (x right, y down,
+  z forward). A point ``X_cam = (x, y, z)`` lands on pixel ``u = fx x / z + cx``,
+  ``v = fy y / z + cy``, with the centre of pixel (0, 0) at (0, 0), exactly: the GL projection maps
+  it to window coordinate ``(u + 0.5, v + 0.5)`` and window row ``v`` is image row ``v`` (the
+  framebuffer is read bottom-up, so no row flip is needed and none is done).
+- ``depth`` is metric depth along the camera z axis (float32 metres, ``inf`` on the sky), from
+  the depth buffer; ``material`` the :class:`~slamsteer.sim.scene.Material` id per pixel
+  (0 = sky), from a second colour attachment sampled nearest.
+- Textures are filtered by distance: trilinear mip-mapping with 16x anisotropic filtering
+  (mip levels chosen from the pixel footprint), so distant texture does not shimmer from frame to
+  frame; the ground raster is mip-mapped the same way. The material/kerb rasters are read
+  nearest, so kerb steps and ids stay crisp.
+
+Speed
+-----
+Cameras are batched: a ``(B, 4, 4)`` stack of poses renders as ONE instanced draw into one tall
+framebuffer (tile ``b`` in rows ``b*H .. (b+1)*H``, each instance clipped to its tile with
+``gl_ClipDistance``) and comes back with ONE ``glReadPixels`` into a preallocated buffer, so the
+fixed per-frame cost of llvmpipe is shared. A stereo pair is a batch of two.
+
+Weather (``weather.py``): sun/sky/ambient lighting, a sun shadow map (rendered once per sun
+direction, 2x2 PCF), wet roads (darker albedo, Fresnel sky reflection and a Blinn-Phong sun
+highlight on sealed ground texels, puddle patches), haze by distance; a post pass adds blur,
+contrast loss, screen-space rain streaks and sensor noise, both deterministic from
+``(seed, frame, eye)`` (so rain differs between the left and right image, as real rain does).
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Sequence
+
+import numpy as np
+
+from slamsteer.geometry import make_pose, vehicle_from_cam as _vehicle_from_cam
+from slamsteer.io.calib import StereoCalib
+from slamsteer.sim import textures as tx
+from slamsteer.sim.scene import Mesh, Scene
+from slamsteer.sim.weather import Weather, get_weather
+
+#: Cameras per instanced draw call (uniform arrays in the shaders have this size).
+MAX_TILES = 32
+#: Largest framebuffer height in pixels (llvmpipe allows 16384; keep memory moderate).
+MAX_STACK_PIXELS = 8192
+#: Most tiles stacked in one framebuffer.
+MAX_STACK = 256
+NEAR = 0.1
+FAR = 3000.0
+GL_CLIP_DISTANCE0 = 0x3000
+GL_CLIP_DISTANCE1 = 0x3001
+_GROUND_ROAD = 254.0
+_GROUND_KERB = 255.0
+
+
+# ----------------------------------------------------------------------------- camera model
+
+def gl_projection(K: np.ndarray, width: int, height: int, near: float = NEAR,
+                  far: float = FAR) -> np.ndarray:
+    """4x4 clip_from_cam of an OpenCV pinhole ``K`` (3x3 pixels) for a ``width`` x ``height`` image.
+
+    Maps the OpenCV camera frame (x right, y down, z forward) so that pixel ``(u, v)`` of
+    ``u = fx x/z + cx`` has window coordinates ``(u + 0.5, v + 0.5)`` (GL pixel centres), window
+    y growing with v; depth in [near, far] metres goes to NDC z in [-1, 1].
+    """
+    fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    P = np.zeros((4, 4))
+    P[0, 0] = 2.0 * fx / width
+    P[0, 1] = 2.0 * skew / width
+    P[0, 2] = (2.0 * cx + 1.0) / width - 1.0
+    P[1, 1] = 2.0 * fy / height
+    P[1, 2] = (2.0 * cy + 1.0) / height - 1.0
+    P[2, 2] = (far + near) / (far - near)
+    P[2, 3] = -2.0 * far * near / (far - near)
+    P[3, 2] = 1.0
+    return P
+
+
+def depth_from_window_z(d: np.ndarray, near: float = NEAR, far: float = FAR) -> np.ndarray:
+    """Metric depth along camera z (float32 metres) from window depth in [0, 1]; 1 -> inf."""
+    z_ndc = 2.0 * d.astype(np.float64) - 1.0
+    with np.errstate(divide="ignore"):
+        z = 2.0 * far * near / ((far + near) - z_ndc * (far - near))
+    z = z.astype(np.float32)
+    z[d >= 1.0] = np.inf
+    return z
+
+
+@dataclass
+class StereoRig:
+    """A rectified stereo pair at the front of the car.
+
+    ``vehicle_from_cam`` is the mount of the LEFT camera (vehicle frame: x forward, y left,
+    z up, origin on the ground under the rear axle; camera frame OpenCV); the right camera sits
+    ``baseline`` metres along the left camera's +x (to the right). Square pixels, principal point
+    at the image centre ``((W-1)/2, (H-1)/2)``, ``fx = W / (2 tan(hfov/2))``.
+    """
+
+    width: int = 512
+    height: int = 512
+    hfov_deg: float = 90.0
+    baseline: float = 0.5
+    vehicle_from_cam: np.ndarray = field(
+        default_factory=lambda: _vehicle_from_cam(forward=1.6, left=0.25, up=1.5))
+
+    @property
+    def fx(self) -> float:
+        return self.width / (2.0 * np.tan(np.radians(self.hfov_deg) / 2.0))
+
+    @property
+    def K(self) -> np.ndarray:
+        """3x3 intrinsics (pixels) of both cameras."""
+        return self.calib.K
+
+    @property
+    def calib(self) -> StereoCalib:
+        """KITTI-style rectified calibration (``P_left``, ``P_right`` 3x4)."""
+        return StereoCalib.from_intrinsics(self.fx, (self.width - 1) / 2.0,
+                                           (self.height - 1) / 2.0, self.baseline,
+                                           self.width, self.height)
+
+    @property
+    def left_from_right(self) -> np.ndarray:
+        return make_pose(np.eye(3), (self.baseline, 0.0, 0.0))
+
+    def world_from_left(self, world_from_vehicle: np.ndarray) -> np.ndarray:
+        """4x4 world_from_cam of the left camera for a 4x4 world_from_vehicle (or (N,4,4))."""
+        return np.asarray(world_from_vehicle, np.float64) @ self.vehicle_from_cam
+
+    def world_from_right(self, world_from_vehicle: np.ndarray) -> np.ndarray:
+        """4x4 world_from_cam of the right camera."""
+        return self.world_from_left(world_from_vehicle) @ self.left_from_right
+
+    def to_dict(self) -> dict:
+        """JSON-able description (for ``meta.json``)."""
+        return {"width": self.width, "height": self.height, "hfov_deg": self.hfov_deg,
+                "baseline": self.baseline, "vehicle_from_cam": self.vehicle_from_cam.tolist()}
+
+
+@dataclass
+class RenderOutput:
+    """Images of a batch of B cameras.
+
+    ``rgb`` (B, H, W, 3) uint8; ``depth`` (B, H, W) float32 metres along camera z (inf on sky) or
+    None; ``material`` (B, H, W) uint8 Material ids (0 sky) or None.
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray | None = None
+    material: np.ndarray | None = None
+
+
+# ----------------------------------------------------------------------------- helpers
+
+def _shader_source(name: str) -> str:
+    return resources.files("slamsteer.sim").joinpath("shaders", name).read_text()
+
+
+def _stream_hash(seed: np.ndarray, frame: np.ndarray, eye: np.ndarray) -> np.ndarray:
+    """uint32 random stream id per tile from (seed, frame, eye) (splitmix-like, numpy)."""
+    x = (seed.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)
+         ^ frame.astype(np.uint64) * np.uint64(0xBF58476D1CE4E5B9)
+         ^ eye.astype(np.uint64) * np.uint64(0x94D049BB133111EB))
+    x ^= x >> np.uint64(31)
+    x *= np.uint64(0xD6E8FEB86659FD93)
+    x ^= x >> np.uint64(32)
+    return (x & np.uint64(0xFFFFFFFF)).astype(np.uint32)
+
+
+def _ground_vertices(scene: Scene) -> np.ndarray:
+    """Two quads over the ground raster: road level (z=0) and kerb level (z=curb_height)."""
+    x0, y0, x1, y1 = scene.ground.extent
+    out = []
+    for z, code in ((0.0, _GROUND_ROAD), (scene.curb_height, _GROUND_KERB)):
+        corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y0), (x1, y1), (x0, y1)]
+        for (x, y) in corners:
+            out.append([x, y, z, 0, 0, 1, x, y, 1, 1, 1, code, 0])
+    return np.asarray(out, np.float32)
+
+
+def _vertex_data(scene: Scene) -> tuple[np.ndarray, int]:
+    """Interleaved (N, 13) float32 vertices: pos3 normal3 uv2 colour3 material style; and the
+    number of mesh vertices (the ground quads follow them)."""
+    m = scene.mesh
+    n = len(m.positions)
+    mesh = np.empty((n, 13), np.float32)
+    if n:
+        mesh[:, 0:3] = m.positions
+        mesh[:, 3:6] = m.normals
+        mesh[:, 6:8] = m.uv
+        mesh[:, 8:11] = m.color
+        mesh[:, 11] = m.material
+        mesh[:, 12] = m.style
+    return np.concatenate([mesh, _ground_vertices(scene)]), n
+
+
+def _scene_bounds(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    x0, y0, x1, y1 = scene.ground.extent
+    lo = np.array([x0, y0, 0.0])
+    hi = np.array([x1, y1, scene.curb_height])
+    if len(scene.mesh.positions):
+        lo = np.minimum(lo, scene.mesh.positions.min(axis=0))
+        hi = np.maximum(hi, scene.mesh.positions.max(axis=0))
+    return lo, hi
+
+
+def sun_direction(weather: Weather) -> np.ndarray:
+    """Unit vector toward the sun in the world frame (z up; azimuth from +x counter-clockwise)."""
+    el, az = np.radians(weather.sun_elevation_deg), np.radians(weather.sun_azimuth_deg)
+    return np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+
+
+class _Target:
+    """Framebuffers and readback buffers for a stack of ``tiles`` images of ``width`` x ``height``."""
+
+    def __init__(self, ctx, width: int, height: int, tiles: int):
+        size = (width, height * tiles)
+        self.width, self.height, self.tiles = width, height, tiles
+        self.color = ctx.texture(size, 4)
+        self.color.filter = (ctx.LINEAR, ctx.LINEAR)  # bilinear blur taps
+        self.color.repeat_x = self.color.repeat_y = False
+        self.material = ctx.texture(size, 1)
+        self.depth = ctx.depth_texture(size)
+        self.scene_fbo = ctx.framebuffer([self.color, self.material], self.depth)
+        self.out = ctx.texture(size, 4)
+        self.out_fbo = ctx.framebuffer([self.out])
+        self.rgb = np.empty((tiles, height, width, 3), np.uint8)
+
+    def release(self) -> None:
+        for obj in (self.scene_fbo, self.out_fbo, self.color, self.material, self.depth, self.out):
+            obj.release()
+
+
+class Renderer:
+    """Renders a :class:`Scene` headless on the CPU (moderngl + EGL + llvmpipe); one per process.
+
+    ``width``, ``height`` (pixels) and ``K`` (3x3 OpenCV intrinsics) are the defaults of
+    :meth:`render`; other sizes and intrinsics can be passed per call (framebuffers are cached per
+    size). Deterministic: the same (scene, poses, weather, seed, frame, eye) give the same pixels.
+    """
+
+    def __init__(self, scene: Scene, width: int = 128, height: int = 128,
+                 K: np.ndarray | None = None, shadows: bool = True):
+        import moderngl
+
+        self.scene = scene
+        self.width, self.height = int(width), int(height)
+        if K is None:
+            f = self.width / 2.0
+            K = np.array([[f, 0, (self.width - 1) / 2], [0, f, (self.height - 1) / 2], [0, 0, 1]])
+        self.K = np.asarray(K, np.float64)
+        self.shadows = shadows
+        self._lock = threading.Lock()
+        self.ctx = moderngl.create_context(standalone=True, backend="egl")
+        self.ctx.enable_direct(GL_CLIP_DISTANCE0)
+        self.ctx.enable_direct(GL_CLIP_DISTANCE1)
+        self._build_programs()
+        self._upload_scene()
+        self._targets: dict[tuple[int, int, int], _Target] = {}
+        self._weather: Weather | None = None
+        self._shadow_sun: tuple | None = None
+
+    # ------------------------------------------------------------------ setup
+    def _program(self, vert: str, frag: str, defines: dict[str, int]):
+        head = "#version 410 core\n" + "".join(f"#define {k} {v}\n" for k, v in defines.items())
+        common = _shader_source("common.glsl")
+        return self.ctx.program(vertex_shader=head + _shader_source(vert),
+                                fragment_shader=head + common + _shader_source(frag))
+
+    def _build_programs(self) -> None:
+        defs = {"MAX_TILES": MAX_TILES, "LAYER_COUNT": len(tx.LAYERS), "MAX_STACK": MAX_STACK}
+        self.scene_prog = self._program("scene.vert", "scene.frag", defs)
+        self.sky_prog = self._program("sky.vert", "sky.frag", defs)
+        self.post_prog = self._program("post.vert", "post.frag", defs)
+        self.shadow_prog = self.ctx.program(
+            vertex_shader="#version 410 core\n" + _shader_source("shadow.vert"),
+            fragment_shader="#version 410 core\n" + _shader_source("shadow.frag"))
+
+    @staticmethod
+    def _set(prog, name: str, value) -> None:
+        """Set a uniform if the shader uses it (the GLSL compiler drops unused ones)."""
+        if name in prog:
+            prog[name].value = value
+
+    @staticmethod
+    def _write(prog, name: str, data: np.ndarray) -> None:
+        if name in prog:
+            prog[name].write(np.ascontiguousarray(data).tobytes())
+
+    def _upload_scene(self) -> None:
+        ctx, scene = self.ctx, self.scene
+        g = scene.ground
+        gh, gw = g.material.shape
+        limit = ctx.info["GL_MAX_TEXTURE_SIZE"]
+        if max(gh, gw) > limit:
+            from slamsteer.errors import UserError
+            raise UserError(f"scene {scene.name!r}: ground raster {gw}x{gh} exceeds the GL "
+                            f"texture limit {limit}; use a coarser resolution")
+        verts, self._n_mesh_vertices = _vertex_data(scene)
+        self._n_vertices = len(verts)
+        self.vbo = ctx.buffer(np.ascontiguousarray(verts).tobytes())
+        attribs = [("in_pos", 3), ("in_normal", 3), ("in_uv", 2), ("in_color", 3), ("in_matstyle", 2)]
+        fmt, names = [], []
+        for name, k in attribs:  # attributes the compiler dropped become padding
+            fmt.append(f"{k}f" if name in self.scene_prog else f"{4 * k}x")
+            names += [name] if name in self.scene_prog else []
+        self.scene_vao = ctx.vertex_array(self.scene_prog, [(self.vbo, " ".join(fmt), *names)])
+        self.shadow_vao = ctx.vertex_array(self.shadow_prog, [(self.vbo, "3f 40x", "in_pos")])
+        self.empty_vao_sky = ctx.vertex_array(self.sky_prog, [])
+        self.empty_vao_post = ctx.vertex_array(self.post_prog, [])
+
+        # texture array: trilinear + anisotropic
+        layers = tx.build_texture_array()
+        self.tex = ctx.texture_array((tx.TEX_SIZE, tx.TEX_SIZE, len(layers)), 4, layers.tobytes())
+        self.tex.build_mipmaps()
+        self.tex.filter = (0x2703, 0x2601)  # LINEAR_MIPMAP_LINEAR, LINEAR
+        self.tex.anisotropy = 16.0
+        # ground raster: albedo (sRGB) + sealed mask, mip-mapped; id raster nearest
+        albedo = np.empty((gh, gw, 4), np.uint8)
+        albedo[..., :3] = g.albedo
+        albedo[..., 3] = g.wet
+        self.ground_albedo = ctx.texture((gw, gh), 4, albedo.tobytes())
+        self.ground_albedo.build_mipmaps()
+        self.ground_albedo.filter = (0x2703, 0x2601)
+        self.ground_albedo.anisotropy = 16.0
+        self.ground_albedo.repeat_x = self.ground_albedo.repeat_y = False
+        ids = np.empty((gh, gw, 2), np.uint8)
+        ids[..., 0] = g.material
+        ids[..., 1] = g.raised.astype(np.uint8) * 255
+        self.ground_id = ctx.texture((gw, gh), 2, ids.tobytes())
+        self.ground_id.filter = (0x2600, 0x2600)  # NEAREST
+
+        # shadow map
+        self.shadow_size = 4096
+        self.shadow_tex = ctx.depth_texture((self.shadow_size, self.shadow_size))
+        self.shadow_tex.compare_func = "<="
+        self.shadow_tex.filter = (0x2601, 0x2601)
+        self.shadow_fbo = ctx.framebuffer(depth_attachment=self.shadow_tex)
+
+        base, count = tx.material_table()
+        sp = self.scene_prog
+        self._set(sp, "u_layer_base", tuple(int(v) for v in base))
+        self._set(sp, "u_layer_count", tuple(int(v) for v in count))
+        self._write(sp, "u_layer_scale", tx.layer_scales())
+        self._set(sp, "u_puddle_layer", tx.LAYER_INDEX["puddles"])
+        self._set(sp, "u_facade_ground_offset", tx.N_FACADE_STYLES)
+        self._set(sp, "u_ground_floor_height", tx.GROUND_FLOOR_HEIGHT)
+        self._set(sp, "u_ground_origin", tuple(float(v) for v in g.origin_xy))
+        self._set(sp, "u_ground_size", (gw * g.resolution, gh * g.resolution))
+        self._set(sp, "u_ground_texels", (gw, gh))
+        for prog in (sp, self.sky_prog):
+            self._set(prog, "u_clouds_layer", tx.LAYER_INDEX["clouds"])
+        # texture units: 0 array, 1 ground albedo, 2 ground ids, 3 shadow, 4 scene colour
+        for prog in (sp, self.sky_prog):
+            self._set(prog, "u_tex", 0)
+        self._set(sp, "u_ground_albedo", 1)
+        self._set(sp, "u_ground_id", 2)
+        self._set(sp, "u_shadow", 3)
+        self._set(self.post_prog, "u_scene", 4)
+
+    def _target(self, width: int, height: int, tiles: int) -> _Target:
+        key = (width, height, tiles)
+        if key not in self._targets:
+            if len(self._targets) > 8:
+                for t in self._targets.values():
+                    t.release()
+                self._targets.clear()
+            self._targets[key] = _Target(self.ctx, width, height, tiles)
+        return self._targets[key]
+
+    # ------------------------------------------------------------------ weather
+    def _apply_weather(self, w: Weather) -> None:
+        if w == self._weather:
+            return
+        sun = sun_direction(w)
+        sun_rgb = tuple(float(c) * w.sun_intensity for c in w.sun_color)
+        for prog in (self.scene_prog, self.sky_prog):
+            self._set(prog, "u_sun_dir", tuple(float(v) for v in sun))
+            self._set(prog, "u_sun_color", sun_rgb)
+            self._set(prog, "u_ambient", float(w.ambient_intensity))
+            self._set(prog, "u_sky_zenith", tuple(w.sky_zenith))
+            self._set(prog, "u_sky_horizon", tuple(w.sky_horizon))
+            self._set(prog, "u_cloudiness", float(w.cloudiness))
+            self._set(prog, "u_cloud_color", tuple(w.cloud_color))
+            self._set(prog, "u_fog_density", float(w.fog_density))
+            self._set(prog, "u_fog_color", tuple(w.fog_color))
+            self._set(prog, "u_exposure", float(w.exposure))
+        self._set(self.scene_prog, "u_wetness", float(w.wetness))
+        self._set(self.scene_prog, "u_puddles", float(w.puddles))
+        grey = np.sqrt(np.clip(np.asarray(w.fog_color) * (0.35 + 0.5 * w.ambient_intensity), 0, 1))
+        # camera effects: in the post pass when one runs (blur/rain), else in the geometry pass
+        self._post = w.rain > 0.0 or w.blur_px > 0.0
+        for prog in (self.scene_prog, self.sky_prog, self.post_prog):
+            active = (prog is self.post_prog) == self._post
+            self._set(prog, "u_contrast", float(w.contrast) if active else 1.0)
+            self._set(prog, "u_grey", tuple(float(v) for v in grey))
+            self._set(prog, "u_noise", float(w.noise_sigma) / 255.0 if active else 0.0)
+        self._set(self.post_prog, "u_rain", float(w.rain))
+        use_shadow = self.shadows and w.sun_intensity > 0.2 and len(self.scene.mesh.positions) > 0
+        self._set(self.scene_prog, "u_shadow_on", 1.0 if use_shadow else 0.0)
+        if use_shadow:
+            self._render_shadow_map(sun)
+        self._weather = w
+
+    def _render_shadow_map(self, sun: np.ndarray) -> None:
+        key = tuple(np.round(sun, 9))
+        if key == self._shadow_sun:
+            return
+        lo, hi = _scene_bounds(self.scene)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                            for z in (lo[2], hi[2])])
+        fwd = -sun
+        up = np.array([0.0, 0.0, 1.0]) if abs(fwd[2]) < 0.99 else np.array([1.0, 0.0, 0.0])
+        e1 = np.cross(fwd, up)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(e1, fwd)
+        basis = np.stack([e1, e2, fwd])
+        p = corners @ basis.T
+        pmin, pmax = p.min(axis=0) - 1.0, p.max(axis=0) + 1.0
+        scale = 2.0 / (pmax - pmin)
+        M = np.eye(4)
+        M[:3, :3] = basis * scale[:, None]
+        M[:3, 3] = -(pmin + pmax) / 2.0 * scale
+        self._shadow_from_world = M
+        self._write(self.shadow_prog, "u_shadow_from_world", M.T.astype(np.float32))
+        self._write(self.scene_prog, "u_shadow_from_world", M.T.astype(np.float32))
+        # 6 cm of bias in depth units ([0, 1] covers pmax - pmin metres), more at grazing suns
+        bias = 0.06 / (pmax[2] - pmin[2]) / max(abs(sun[2]), 0.15)
+        self._set(self.scene_prog, "u_shadow_bias", float(bias))
+        self.shadow_fbo.use()
+        self.shadow_fbo.clear(depth=1.0)
+        self.ctx.enable(self.ctx.DEPTH_TEST)
+        self.ctx.depth_func = "<"
+        self.shadow_vao.render(vertices=self._n_mesh_vertices)
+        self.ctx.finish()
+        self._shadow_sun = key
+
+    # ------------------------------------------------------------------ rendering
+    def render(self, world_from_cam: np.ndarray, weather: "str | Weather" = "ClearNoon",
+               seed: "int | Sequence[int]" = 0, frame: "int | Sequence[int]" = 0,
+               depth: bool = False, material: bool = False, K: np.ndarray | None = None,
+               width: int | None = None, height: int | None = None,
+               eye: "int | Sequence[int]" = 0) -> RenderOutput:
+        """Render B cameras in one pass.
+
+        ``world_from_cam``: (4, 4) or (B, 4, 4) float64 poses (OpenCV camera frame).
+        ``weather``: a CARLA 0.8 name or a :class:`Weather`. ``seed``, ``frame``, ``eye``: ints or
+        (B,) sequences; rain streaks and sensor noise of tile b are a function of
+        ``(seed[b], frame[b], eye[b])`` only. ``K`` (3x3), ``width``, ``height``: override the
+        renderer's defaults. Returns :class:`RenderOutput` with arrays of leading size B.
+        """
+        w = get_weather(weather)
+        poses = np.asarray(world_from_cam, np.float64)
+        if poses.shape == (4, 4):
+            poses = poses[None]
+        if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+            raise ValueError(f"world_from_cam must be (4,4) or (B,4,4), got {poses.shape}")
+        B = len(poses)
+        W = int(width or self.width)
+        H = int(height or self.height)
+        K = self.K if K is None else np.asarray(K, np.float64)
+        seeds = np.broadcast_to(np.asarray(seed, np.int64), (B,))
+        frames = np.broadcast_to(np.asarray(frame, np.int64), (B,))
+        eyes = np.broadcast_to(np.asarray(eye, np.int64), (B,))
+        if not np.isfinite(poses).all():
+            raise ValueError("world_from_cam holds non-finite values")
+        per_stack = max(1, min(MAX_STACK_PIXELS // H, MAX_STACK))
+        with self._lock:
+            self._apply_weather(w)
+            rgb = np.empty((B, H, W, 3), np.uint8)
+            dep = np.empty((B, H, W), np.float32) if depth else None
+            mat = np.empty((B, H, W), np.uint8) if material else None
+            for s0 in range(0, B, per_stack):
+                s1 = min(B, s0 + per_stack)
+                self._render_stack(poses[s0:s1], w, K, W, H, seeds[s0:s1], frames[s0:s1],
+                                   eyes[s0:s1], rgb[s0:s1],
+                                   None if dep is None else dep[s0:s1],
+                                   None if mat is None else mat[s0:s1])
+        return RenderOutput(rgb, dep, mat)
+
+    def _render_stack(self, poses, w: Weather, K, W, H, seeds, frames, eyes, rgb_out,
+                      depth_out, mat_out) -> None:
+        ctx = self.ctx
+        n = len(poses)
+        tgt = self._target(W, H, n)
+        proj = gl_projection(K, W, H)
+        cam_from_world = np.linalg.inv(poses)
+        clip_from_world = proj[None] @ cam_from_world
+        sp, sky = self.scene_prog, self.sky_prog
+
+        streams = np.zeros(MAX_STACK, np.uint32)
+        streams[:n] = _stream_hash(seeds, frames, eyes)
+        for prog in (sp, sky, self.post_prog):
+            self._write(prog, "u_streams", streams)
+            self._set(prog, "u_tile_height", H)
+        tgt.scene_fbo.use()
+        ctx.viewport = (0, 0, W, H * n)
+        tgt.scene_fbo.clear(0.0, 0.0, 0.0, 1.0, depth=1.0)
+        ctx.enable(ctx.DEPTH_TEST)
+        ctx.disable(ctx.CULL_FACE)
+        self.tex.use(0)
+        self.ground_albedo.use(1)
+        self.ground_id.use(2)
+        self.shadow_tex.use(3)
+        intr = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float32)
+        self._set(sp, "u_tiles_total", n)
+        self._set(sky, "u_tiles_total", n)
+        for c0 in range(0, n, MAX_TILES):
+            c1 = min(n, c0 + MAX_TILES)
+            m = c1 - c0
+            cfw = np.zeros((MAX_TILES, 4, 4), np.float32)
+            cfw[:m] = clip_from_world[c0:c1]
+            self._write(sp, "u_clip_from_world", np.ascontiguousarray(cfw.transpose(0, 2, 1)))
+            cam = np.zeros((MAX_TILES, 3), np.float32)
+            cam[:m] = poses[c0:c1, :3, 3]
+            self._write(sp, "u_cam_pos", cam)
+            self._set(sp, "u_tile_offset", c0)
+            ctx.depth_func = "<"
+            self.scene_vao.render(vertices=self._n_vertices, instances=m)
+            # sky behind everything (depth test LEQUAL at the far plane)
+            rot = np.zeros((MAX_TILES, 3, 3), np.float32)
+            rot[:m] = poses[c0:c1, :3, :3]
+            self._write(sky, "u_world_from_cam_rot", np.ascontiguousarray(rot.transpose(0, 2, 1)))
+            self._write(sky, "u_intrinsics", np.tile(intr, (MAX_TILES, 1)))
+            self._set(sky, "u_tile_offset", c0)
+            ctx.depth_func = "<="
+            self.empty_vao_sky.render(vertices=3, instances=m)
+
+        if self._post:  # blur, rain, contrast and noise over the whole stack
+            ctx.disable(ctx.DEPTH_TEST)
+            tgt.out_fbo.use()
+            ctx.viewport = (0, 0, W, H * n)
+            tgt.color.use(4)
+            pp = self.post_prog
+            self._set(pp, "u_blur", float(w.blur_px) * H / 512.0)
+            self._set(pp, "u_scale", H / 512.0)
+            self.empty_vao_post.render(vertices=3)
+            tgt.out_fbo.read_into(rgb_out, components=3)
+        else:
+            tgt.scene_fbo.read_into(rgb_out, components=3, attachment=0)
+        if depth_out is not None:
+            tgt.scene_fbo.read_into(depth_out, attachment=-1, dtype="f4")
+            depth_out[:] = depth_from_window_z(depth_out)
+        if mat_out is not None:
+            tgt.scene_fbo.read_into(mat_out, components=1, attachment=1)
+
+    def render_stereo(self, rig: StereoRig, world_from_vehicle: np.ndarray,
+                      weather: "str | Weather" = "ClearNoon", seed: int = 0,
+                      frame: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Left and right (H, W, 3) uint8 images of ``rig`` on the car at ``world_from_vehicle``
+        (4x4), rendered as one batch of two (one pass, one readback)."""
+        poses = np.stack([rig.world_from_left(world_from_vehicle),
+                          rig.world_from_right(world_from_vehicle)])
+        out = self.render(poses, weather, seed, frame, K=rig.K, width=rig.width,
+                          height=rig.height, eye=(0, 1))
+        return out.rgb[0], out.rgb[1]
+
+    def close(self) -> None:
+        """Release the GL context and its buffers."""
+        for t in self._targets.values():
+            t.release()
+        self._targets.clear()
+        self.ctx.release()
+
+    def __enter__(self) -> "Renderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ----------------------------------------------------------------------------- a small scene
+
+def box_mesh(lo: Sequence[float], hi: Sequence[float], material: int, style: int = 0,
+             color: Sequence[float] = (1.0, 1.0, 1.0)) -> "Mesh":
+    """An axis-aligned box (world metres) as 12 triangles, outward normals, uv in metres
+    (u along the face, v = height above the box bottom on the side faces)."""
+    from slamsteer.sim.scene import Mesh
+
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    x0, y0, z0 = lo
+    x1, y1, z1 = hi
+    faces = [  # corners counter-clockwise seen from outside, normal
+        ([(x0, y0, z0), (x1, y0, z0), (x1, y0, z1), (x0, y0, z1)], (0, -1, 0)),
+        ([(x1, y0, z0), (x1, y1, z0), (x1, y1, z1), (x1, y0, z1)], (1, 0, 0)),
+        ([(x1, y1, z0), (x0, y1, z0), (x0, y1, z1), (x1, y1, z1)], (0, 1, 0)),
+        ([(x0, y1, z0), (x0, y0, z0), (x0, y0, z1), (x0, y1, z1)], (-1, 0, 0)),
+        ([(x0, y0, z1), (x1, y0, z1), (x1, y1, z1), (x0, y1, z1)], (0, 0, 1)),
+        ([(x0, y1, z0), (x1, y1, z0), (x1, y0, z0), (x0, y0, z0)], (0, 0, -1)),
+    ]
+    pos, nrm, uv = [], [], []
+    for corners, n in faces:
+        c = np.asarray(corners)
+        if n[2] == 0:
+            along = np.linalg.norm(c[1, :2] - c[0, :2])
+            quad_uv = [(0, 0), (along, 0), (along, z1 - z0), (0, z1 - z0)]
+        else:
+            quad_uv = [tuple(p[:2]) for p in c]
+        for i in (0, 1, 2, 0, 2, 3):
+            pos.append(c[i])
+            nrm.append(n)
+            uv.append(quad_uv[i])
+    k = len(pos)
+    return Mesh(np.asarray(pos, np.float32), np.asarray(nrm, np.float32),
+                np.asarray(uv, np.float32), np.full(k, material, np.uint8),
+                np.full(k, style, np.uint8), np.tile(np.asarray(color, np.float32), (k, 1)))
+
+
+def synthetic_scene(size_m: float = 80.0, resolution: float = 0.1, seed: int = 0) -> Scene:
+    """A small deterministic street scene for tests and benchmarks, independent of the town:
+    a 10 m wide road along world x through the centre (y = 0), raised sidewalks, grass beyond,
+    a row of facade boxes on both sides, a few poles and signs. Ground raster centred on (0, 0).
+    """
+    from slamsteer.sim.scene import GroundRaster, Material, Mesh
+
+    rng = np.random.default_rng(seed)
+    n = int(round(size_m / resolution))
+    half = size_m / 2.0
+    y = -half + (np.arange(n) + 0.5) * resolution
+    x = -half + (np.arange(n) + 0.5) * resolution
+    Y, X = np.meshgrid(y, x, indexing="ij")
+    material = np.full((n, n), int(Material.GRASS), np.uint8)
+    material[np.abs(Y) < 9.0] = Material.SIDEWALK
+    material[np.abs(Y) < 5.0] = Material.ASPHALT
+    dash = (np.abs(Y) < 0.08) & ((X % 6.0) < 3.0)
+    material[dash] = Material.MARKING
+    edge = (np.abs(np.abs(Y) - 4.6) < 0.07)
+    material[edge] = Material.MARKING
+    raised = np.abs(Y) >= 5.0
+    albedo = np.zeros((n, n, 3), np.uint8)
+    palette = {Material.ASPHALT: (70, 70, 72), Material.MARKING: (225, 225, 220),
+               Material.SIDEWALK: (160, 155, 150), Material.GRASS: (70, 110, 45)}
+    for mat, col in palette.items():
+        albedo[material == mat] = col
+    wet = np.where(material == Material.GRASS, 0, 255).astype(np.uint8)
+    ground = GroundRaster((-half, -half), resolution, albedo, wet, material, raised)
+
+    meshes = [box_mesh((-half, -5.0, 0.0), (half, -4.9, 0.15), Material.CURB),
+              box_mesh((-half, 4.9, 0.0), (half, 5.0, 0.15), Material.CURB)]
+    for side in (-1, 1):
+        xs = -half + 2.0
+        style = 0
+        while xs < half - 6.0:
+            length = float(rng.uniform(8.0, 16.0))
+            height = float(rng.uniform(6.0, 18.0))
+            y0 = side * 10.0
+            y1 = side * (10.0 + rng.uniform(8.0, 12.0))
+            color = rng.uniform(0.55, 1.0, 3)
+            meshes.append(box_mesh((xs, min(y0, y1), 0.0), (xs + length, max(y0, y1), height),
+                                   Material.FACADE, style % 8, color))
+            xs += length + float(rng.uniform(1.0, 4.0))
+            style += 1
+        for px in np.arange(-half + 6.0, half - 6.0, 15.0):
+            meshes.append(box_mesh((px - 0.06, side * 7.0 - 0.06, 0.15),
+                                   (px + 0.06, side * 7.0 + 0.06, 3.0), Material.POLE))
+            meshes.append(box_mesh((px - 0.4, side * 7.0 - 0.03, 2.2),
+                                   (px + 0.4, side * 7.0 + 0.03, 3.0), Material.SIGN,
+                                   int(px) % 4))
+    return Scene("synthetic", ground, Mesh.concat(meshes), curb_height=0.15, seed=seed)

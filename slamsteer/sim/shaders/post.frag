@@ -1,0 +1,62 @@
+// Camera effects on the whole stack of tiles: blur, contrast, rain streaks, sensor noise.
+uniform sampler2D u_scene;           // sRGB colour of the geometry + sky passes
+uniform int u_width;
+uniform float u_blur;                // radius in pixels of this image size
+uniform float u_rain;
+uniform float u_scale;               // image height / 512
+out vec4 out_color;
+
+float streaks(vec2 p, uint stream, float rain) {
+    // p: pixel position in a 512-high reference frame. Three layers of slanted streaks.
+    float a = 0.0;
+    const float slant = 0.2;                       // dx per dy (wind)
+    for (int k = 0; k < 3; ++k) {
+        float cw = 5.0 + 4.0 * float(k);           // column width (px)
+        float len = 28.0 + 30.0 * float(k);        // streak length (px)
+        float dens = rain * (0.10 + 0.05 * float(k));
+        vec2 q = vec2(p.x + slant * p.y, p.y);
+        float col = floor(q.x / cw);
+        uint ck = hash3(uint(int(col) + 100000), uint(k), stream);
+        float yoff = to_unit(ck) * len;
+        float cell = floor((q.y + yoff) / len);
+        uint h = hash3(uint(int(cell) + 100000), ck, 0x9e3779b9u);
+        if (to_unit(h) < dens) {
+            float cx = 0.5 + (to_unit(hash_u(h)) - 0.5) * 0.5;
+            float dx = (fract(q.x / cw) - cx) * cw;
+            float along = fract((q.y + yoff) / len);
+            float w = 0.45 + 0.35 * float(k);
+            a = max(a, exp(-dx * dx / (w * w)) * sin(3.14159 * along) * (0.35 + 0.2 * float(k)));
+        }
+    }
+    return a;
+}
+
+void main() {
+    ivec2 pix = ivec2(gl_FragCoord.xy);
+    int tile = pix.y / u_tile_height;
+    vec2 size = vec2(textureSize(u_scene, 0));
+    vec3 c;
+    if (u_blur > 0.01) {
+        float y0 = float(tile * u_tile_height) + 0.5;
+        float y1 = float((tile + 1) * u_tile_height) - 0.5;
+        vec2 base = gl_FragCoord.xy;
+        c = texelFetch(u_scene, pix, 0).rgb * 0.25;
+        const vec2 offs[8] = vec2[](vec2(1, 0), vec2(-1, 0), vec2(0, 1), vec2(0, -1),
+                                    vec2(0.7071, 0.7071), vec2(-0.7071, 0.7071),
+                                    vec2(0.7071, -0.7071), vec2(-0.7071, -0.7071));
+        for (int i = 0; i < 8; ++i) {
+            vec2 q = base + offs[i] * u_blur;
+            q.y = clamp(q.y, y0, y1);
+            c += texture(u_scene, q / size).rgb * 0.09375;
+        }
+    } else {
+        c = texelFetch(u_scene, pix, 0).rgb;
+    }
+    uint stream = u_streams[tile];
+    if (u_rain > 0.0) {
+        vec2 p = vec2(gl_FragCoord.x, gl_FragCoord.y - float(u_tile_height * tile)) / u_scale;
+        float a = streaks(p, stream, u_rain);
+        c = mix(c, vec3(0.82, 0.84, 0.88), a);
+    }
+    out_color = vec4(camera_effects(c, pix, tile), 1.0);
+}
