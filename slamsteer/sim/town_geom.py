@@ -156,16 +156,25 @@ class Intersection:
     opening: np.ndarray
     #: (road index, end point (2,), unit tangent leaving the node (2,)) of every road end
     ends: list[tuple[int, np.ndarray, np.ndarray]] = field(default_factory=list)
+    #: roadway half width (m) the polygon was built for
+    half_width: float = 0.0
 
     def patch(self, half_width: float) -> np.ndarray:
-        """Convex polygon (K, 2) spanning the road ends at lateral +-``half_width`` (e.g. the
-        sidewalk's outer edge), counter-clockwise."""
+        """Convex polygon (K, 2), counter-clockwise, spanning the road ends at lateral
+        +-``half_width`` and the roadway polygon grown by ``half_width - roadway half width``
+        (e.g. the sidewalk's outer edge around the patch)."""
         from scipy.spatial import ConvexHull
 
         pts = []
         for _, p, t in self.ends:
             n = np.array([-t[1], t[0]])
             pts += [p + half_width * n, p - half_width * n]
+        grow = half_width - self.half_width
+        pts += list(self.polygon)
+        if grow > 0:
+            ang = np.linspace(0.0, 2 * np.pi, 16, endpoint=False)
+            ring = grow * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+            pts += list((self.polygon[:, None, :] + ring[None]).reshape(-1, 2))
         pts = np.asarray(pts)
         return pts[ConvexHull(pts).vertices]
 
@@ -312,8 +321,30 @@ def build_network(spec: TownSpec, source: str) -> RoadNetwork:
                 owner += [k, k]
                 ends.append((k, p, t))
                 cuts[(k, node)] = spec.intersection_size
+            # every turning lane path (with its lane band) must lie on the patch
+            extra = []
+            for ki, pi, ti in ends:
+                ni = np.array([-ti[1], ti[0]])
+                a = pi + ni * (spec.lane_width / 2)       # arriving lane end (travel along -ti)
+                for kj, pj, tj in ends:
+                    if kj == ki:
+                        continue
+                    nj = np.array([-tj[1], tj[0]])
+                    b = pj - nj * (spec.lane_width / 2)   # departing lane start (along +tj)
+                    path = bezier_join(a, -ti, b, tj)
+                    sp = polyline_length(path)
+                    inner = (sp > 1.0) & (sp < sp[-1] - 1.0)
+                    band = left_normals(path)[inner] * (spec.lane_width / 2 + 0.25)
+                    extra += [path[inner] + band, path[inner] - band]
+            n_end = len(pts)
+            if extra:
+                extra_pts = np.concatenate(extra)
+                pts = list(pts) + list(extra_pts)
+                owner = list(owner) + list(-1 - np.arange(len(extra_pts)))
+            del n_end
             intersections[node] = _hull_patch(node, np.asarray(pts), np.asarray(owner))
             intersections[node].ends = ends
+            intersections[node].half_width = hw
         else:
             cuts[(ks[0], node)] = 0.0
 

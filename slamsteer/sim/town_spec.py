@@ -123,8 +123,11 @@ def parse_town(data: object, source: str) -> TownSpec:
     try:
         spec = TownSpec.model_validate(data)
     except ValidationError as exc:
-        err = exc.errors()[0]
-        raise UserError(f"{source}: key {_key(err['loc'])}: {err['msg']}") from None
+        errors = exc.errors()
+        # a misspelt key shows up as "extra" plus "missing": name the misspelt one
+        err = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
+        more = f" (and {len(errors) - 1} more problem{'s' if len(errors) > 2 else ''})" if len(errors) > 1 else ""
+        raise UserError(f"{source}: key {_key(err['loc'])}: {err['msg']}{more}") from None
     if len(spec.nodes) < 2:
         raise UserError(f"{source}: key nodes: a town needs at least two nodes")
     seen_ids: set[str] = set()
