@@ -29,6 +29,7 @@ class VOConfig(StageConfig):
     klt_fb_max_px: float = Field(1.0, gt=0)
 
     # --- stereo (KLT from left to right along the rows, sub-pixel)
+    stereo_window: int = Field(11, ge=5, description="KLT window side of the left->right search")
     stereo_levels: int = Field(4, ge=0, description="pyramid levels for the left->right search")
     stereo_max_dy_px: float = Field(1.0, gt=0, description="max row offset of a rectified match")
     stereo_lr_check: bool = Field(True, description="right->left consistency check of stereo matches")
@@ -46,7 +47,7 @@ class VOConfig(StageConfig):
 
     # --- keyframes
     kf_max_frames: int = Field(8, ge=1, description="a keyframe at least every this many frames")
-    kf_max_translation_m: float = Field(2.0, gt=0)
+    kf_max_translation_m: float = Field(5.0, gt=0)
     kf_max_rotation_deg: float = Field(8.0, gt=0)
     kf_min_tracked_ratio: float = Field(0.6, gt=0, le=1, description="inliers / keyframe landmarks")
     kf_min_inliers: int = Field(120, ge=0)

@@ -98,14 +98,14 @@ def stereo_match(left: Pyramid, right: Pyramid, pts: np.ndarray, disparity_guess
     guess = pts.copy()
     guess[:, 0] -= np.broadcast_to(np.asarray(disparity_guess, dtype=np.float32), (n,))
     h, w = right.image.shape[:2]
-    nxt, ok = _klt(left, right, pts, guess, config.klt_window, config.stereo_levels, config.klt_iterations)
+    nxt, ok = _klt(left, right, pts, guess, config.stereo_window, config.stereo_levels, config.klt_iterations)
     disparity = (pts[:, 0] - nxt[:, 0]).astype(np.float64)
     ok &= np.abs(nxt[:, 1] - pts[:, 1]) <= config.stereo_max_dy_px
     ok &= (disparity >= config.min_disparity_px) & (disparity <= config.max_disparity_px)
     ok &= _inside(nxt, w, h, 1.0)
     if config.stereo_lr_check and ok.any():
         idx = np.flatnonzero(ok)
-        back, ok_back = _klt(right, left, nxt[idx], pts[idx], config.klt_window, 1, config.klt_iterations)
+        back, ok_back = _klt(right, left, nxt[idx], pts[idx], config.stereo_window, 1, config.klt_iterations)
         err = np.abs(back[:, 0] - pts[idx, 0]) + np.abs(back[:, 1] - pts[idx, 1])
         ok[idx[~(ok_back & (err <= config.stereo_lr_max_px))]] = False
     return disparity, ok
