@@ -83,6 +83,13 @@ def test_colmap_and_rerun_outputs(built):
     assert rec.compute_mean_reprojection_error() < 2.0  # landmarks are BA-refined, keypoints measured
     rrd = out.parent / "kitti.rrd"
     assert report.rerun == rrd and rrd.stat().st_size > 10_000
+    import rerun as rr
+
+    summary = str(rr.chunk.RrdReader(str(rrd)).store().summary())
+    for entity in ("/world/kitti_seq1/cam ", "/world/kitti_seq1/landmarks", "/world/kitti_seq1/trajectory"):
+        assert entity in summary, entity
+    assert "Pinhole:image_from_camera" in summary and "EncodedImage:blob" in summary
+    assert "/world/kitti_seq1/cam rows=51 static=False" in summary  # a camera pose per frame
 
 
 def test_bad_input_is_one_line_user_error(tmp_path, kitti_seq1):

@@ -223,3 +223,35 @@ def test_detect_loops_skips_temporal_neighbours_and_accepts_a_revisit(keyframes)
     truth = invert(seq.gt_world_from_cam[0]) @ seq.gt_world_from_cam[3]
     assert np.linalg.norm(edge.a_from_b[:3, 3] - truth[:3, 3]) < 0.15
     assert all(c.new - c.old >= 2 for c in search.checks)
+
+
+def revisit_sequence(kitti, folder, order):
+    """A stereo folder (``lr`` layout, symlinks to the KITTI frames) that drives ``order``:
+    going back to frame 0 makes the VO lose track (a 'teleport'), a loop closure must fix it."""
+    for side in ("image_l", "image_r"):
+        (folder / side).mkdir(parents=True)
+        for j, i in enumerate(order):
+            (folder / side / f"{j:06d}.png").symlink_to(kitti / side / f"{i:06d}.png")
+    (folder / "calib.txt").write_text((kitti / "calib.txt").read_text())
+    np.savetxt(folder / "poses.txt", np.loadtxt(kitti / "poses.txt")[order])
+    np.savetxt(folder / "times.txt", 0.1 * np.arange(len(order)))
+    return folder
+
+
+def test_build_map_closes_a_real_loop(kitti_seq1, tmp_path):
+    from slamsteer.mapping.build import build_map
+    from slamsteer.mapping.config import MapConfig
+
+    order = list(range(25)) + list(range(10))
+    seq = revisit_sequence(kitti_seq1, tmp_path / "revisit", order)
+    config = MapConfig(loops=LoopConfig(vocabulary_words=256, min_keyframe_gap=5, min_time_gap_s=1.0))
+    report = build_map([seq], tmp_path / "map", config, progress=False)
+    assert report.lost_frames >= 1  # the jump back to the start
+    assert report.loops_accepted >= 1 and report.loops_kept == report.loops_accepted
+    vo, closed = report.metrics["vo"], report.metrics["loop_closed"]
+    assert vo["ate"]["rmse_m"] > 3.0
+    assert closed["ate"]["rmse_m"] < 0.3
+    loop = report.map.loops[0]
+    frame_a = report.map.reference.keyframes[loop.a].frame_index
+    frame_b = report.map.reference.keyframes[loop.b].frame_index
+    assert order[frame_b] < 10 and frame_b >= 25 and frame_a < 25

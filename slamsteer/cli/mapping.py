@@ -41,7 +41,7 @@ def build_map_command(
         ("loops accepted (PnP)", f"{report.loops_accepted}"),
         ("loops kept (< 3 sigma after LM)", f"{report.loops_kept}"),
         ("lost frames", f"{report.lost_frames}"),
-        ("graph error before -> after", f"{g.error_before:.4g} -> {g.error_after:.4g} ({g.iterations} LM iterations)"),
+        ("graph error (robust) before -> after", f"{g.error_before:.4g} -> {g.error_after:.4g} ({g.iterations} LM iterations)"),
         ("time: vo / loops / graph / write", f"{t.get('vo', 0):.2f} / {t.get('loops', 0):.2f} / "
                                              f"{t.get('graph', 0):.2f} / {t.get('write', 0):.2f} s"),
         ("fps (whole build)", f"{report.fps:.2f}"),

@@ -141,7 +141,11 @@ def initial_values(keyframes: Iterable[Keyframe], run_index: int = 0,
 
 @dataclass
 class OptimizationReport:
-    """``graph.error`` before and after LM (0.5 * sum of squared whitened, robustified residuals)."""
+    """``graph.error`` before and after LM (0.5 * sum of squared whitened residuals, robust
+    factors through their kernel). The kernel caps what an unsatisfied loop costs, so when the
+    initial guess violates loops by many sigmas (large drift) the error after closing them can be
+    higher than before; ``loop_whitened_residuals`` (sigmas, one per robust factor, after LM)
+    says whether each loop was satisfied."""
 
     error_before: float
     error_after: float
