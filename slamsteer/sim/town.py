@@ -127,6 +127,7 @@ class Route:
             d = np.gradient(pts, axis=0)
         self.heading = np.arctan2(d[:, 1], d[:, 0])
         self.curvature = self._curvature()
+        self._tan = np.stack([np.cos(self.heading), np.sin(self.heading)], axis=1)
         self._tree = cKDTree(pts)
 
     def _curvature(self, window: float = 1.0) -> np.ndarray:
@@ -172,18 +173,49 @@ class Route:
         route direction) of ``xy`` (2,) or (M, 2). Returns scalars for a single point."""
         xy = np.asarray(xy, np.float64)
         single = xy.ndim == 1
-        q = xy.reshape(-1, 2)
-        _, i = self._tree.query(q)
-        c, h = self.points[i], self.heading[i]
-        t = np.stack([np.cos(h), np.sin(h)], axis=1)
-        rel = q - c
-        along = np.sum(rel * t, axis=1)
-        lateral = t[:, 0] * rel[:, 1] - t[:, 1] * rel[:, 0]
-        s = self.s[i] + along
-        s = np.mod(s, self.length) if self.closed else np.clip(s, 0.0, self.length)
+        _, s, lateral = self._nearest(xy.reshape(-1, 2))
         if single:
             return s[0], lateral[0]
         return s, lateral
+
+    def _nearest(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Index of the nearest sample, arc length and lateral offset of points (M, 2)."""
+        _, i = self._tree.query(q)
+        c = self.points[i]
+        t = self._tan[i]
+        rel = q - c
+        along = rel[:, 0] * t[:, 0] + rel[:, 1] * t[:, 1]
+        lateral = t[:, 0] * rel[:, 1] - t[:, 1] * rel[:, 0]
+        s = self.s[i] + along
+        s = np.mod(s, self.length) if self.closed else np.clip(s, 0.0, self.length)
+        return i, s, lateral
+
+    def _match(self, x: float, y: float, yaw: float, k: int = 24) -> int:
+        """Index of the route sample nearest to (x, y) among those heading within 60 degrees of
+        ``yaw`` (so a self-crossing route is matched to the right pass); the nearest otherwise."""
+        _, idx = self._tree.query([x, y], k=min(k, len(self.points)))
+        idx = np.atleast_1d(idx)
+        ok = np.cos(self.heading[idx] - yaw) > 0.5
+        return int(idx[np.argmax(ok)] if ok.any() else idx[0])
+
+    def _local_lateral(self, q: np.ndarray, j: int, half_window: float, k: int = 8) -> np.ndarray:
+        """Lateral offsets (M,) of points q (M, 2) from the route stretch within
+        ``half_window`` m of sample ``j`` (the nearest of the ``k`` nearest samples that lies in
+        that stretch; the plain nearest if none does)."""
+        n = len(self.points)
+        if len(q) == 0:
+            return np.zeros(0)
+        w = half_window / max(self.length / n, 1e-6)
+        _, idx = self._tree.query(q, k=min(k, n))
+        idx = idx.reshape(len(q), -1)
+        di = np.abs(idx - j)
+        if self.closed:
+            di = np.minimum(di, n - di)
+        ok = di <= w
+        m = idx[np.arange(len(q)), np.argmax(ok, axis=1)]
+        rel = q - self.points[m]
+        tm = self._tan[m]
+        return tm[:, 0] * rel[:, 1] - tm[:, 1] * rel[:, 0]
 
     def turns(self, min_angle_deg: float = 45.0,
               min_curvature: float = 1.0 / 40.0) -> list[tuple[float, float]]:
@@ -294,24 +326,36 @@ class Town:
         self._lane_tan = np.concatenate(tan)
         self._lane_road = np.concatenate(road)
         self._lane_tree = cKDTree(self._lane_pts)
-        self._polys = [ix.polygon for ix in self.net.intersections.values()]
+        self._polys = []
+        for ix in self.net.intersections.values():
+            poly = tg.simplify_convex(ix.polygon)
+            ctr = poly.mean(axis=0)
+            self._polys.append((poly, ctr, float(np.max(np.linalg.norm(poly - ctr, axis=1)))))
+        self._grid_cache: dict[tuple, np.ndarray] = {}
 
     def _in_intersection(self, xy: np.ndarray) -> np.ndarray:
         inside = np.zeros(len(xy), bool)
-        for poly in self._polys:
-            inside |= tg.points_in_convex(poly, xy)
+        for poly, ctr, rad in self._polys:
+            near = np.nonzero(np.sum((xy - ctr) ** 2, axis=1) <= rad * rad)[0]
+            if len(near):
+                inside[near] |= tg.points_in_convex(poly, xy[near])
         return inside
 
     def _classify(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """For points (M, 2): nearest centreline sample index, lateral offset from the road
-        centreline (m, left of the road's a->b direction), on a road body, in an intersection."""
+        centreline (m, left of the road's a->b direction), on a road body, and in an
+        intersection patch (only evaluated where not on a road body; False there)."""
         _, i = self._lane_tree.query(xy)
         rel = xy - self._lane_pts[i]
         t = self._lane_tan[i]
-        along = np.sum(rel * t, axis=1)
+        along = rel[:, 0] * t[:, 0] + rel[:, 1] * t[:, 1]
         lat = t[:, 0] * rel[:, 1] - t[:, 1] * rel[:, 0]
         on_body = (np.abs(lat) <= self.lane_width) & (np.abs(along) <= tg.SAMPLE_STEP)
-        return i, lat, on_body, self._in_intersection(xy)
+        in_ix = np.zeros(len(xy), bool)
+        off = np.nonzero(~on_body)[0]
+        if len(off):
+            in_ix[off] = self._in_intersection(xy[off])
+        return i, lat, on_body, in_ix
 
     def lane_at(self, x: float, y: float, yaw: float) -> LaneInfo | None:
         """The lane at a pose: on the nearest road, the lane whose travel direction is aligned with
@@ -326,7 +370,7 @@ class Town:
         lateral = d * lat[0] + self.lane_width / 2.0
         heading = float(np.arctan2(d * t[1], d * t[0]))
         return LaneInfo(self.net.roads[self._lane_road[i[0]]].id, d, float(lateral), heading,
-                        bool(in_ix[0] and not on_body[0]))
+                        bool(in_ix[0]))
 
     def footprint(self, x: float, y: float, yaw: float, route: Route | None = None,
                   length: float = 4.5, width: float = 1.9, nx: int = 9, ny: int = 5) -> Footprint:
@@ -338,28 +382,34 @@ class Town:
         of half width ``lane_width / 2`` around the route's lane path (all road counts as own lane
         there without a route); intersection road outside that band counts as other lane.
         """
+        key = (length, width, nx, ny)
+        grid = self._grid_cache.get(key)
+        if grid is None:
+            uu, vv = np.meshgrid(np.linspace(-length / 2, length / 2, nx), np.linspace(-width / 2, width / 2, ny))
+            grid = self._grid_cache[key] = np.stack([uu.ravel(), vv.ravel()], axis=1)
         c, s = np.cos(yaw), np.sin(yaw)
-        u = np.linspace(-length / 2, length / 2, nx)
-        v = np.linspace(-width / 2, width / 2, ny)
-        uu, vv = np.meshgrid(u, v)
-        xy = np.stack([x + c * uu.ravel() - s * vv.ravel(), y + s * uu.ravel() + c * vv.ravel()], axis=1)
-        i, lat, on_body, in_ix = self._classify(xy)
+        xy = np.empty((len(grid) + 1, 2))
+        xy[:-1, 0] = x + c * grid[:, 0] - s * grid[:, 1]
+        xy[:-1, 1] = y + s * grid[:, 0] + c * grid[:, 1]
+        xy[-1] = (x, y)
+        i, lat, on_body, in_ix = self._classify(xy[:-1])
         if route is not None:
-            _, lat_route = route.project(xy)
-            s_car, _ = route.project(np.array([x, y]))
-            _, _, travel = route.pose_at(s_car)
-            travel = float(travel)
+            j = route._match(x, y, yaw)
+            travel = float(route.heading[j])
         else:
-            lat_route = None
             travel = yaw
         t = self._lane_tan[i]
         d = np.where(t[:, 0] * np.cos(travel) + t[:, 1] * np.sin(travel) >= 0, 1.0, -1.0)
-        own_body = on_body & (d * lat <= 0.0)
-        own = np.where(in_ix & ~on_body,
-                       (np.abs(lat_route) <= self.lane_width / 2.0) if lat_route is not None else True,
-                       own_body)
+        own = on_body & (d * lat <= 0.0)
+        ix_only = np.nonzero(in_ix)[0]  # in_ix is only set off the road bodies
+        if len(ix_only):
+            if route is not None:
+                lat_route = route._local_lateral(xy[ix_only], j, length + 10.0)
+                own[ix_only] = np.abs(lat_route) <= self.lane_width / 2.0
+            else:
+                own[ix_only] = True
         road = on_body | in_ix
-        n = len(xy)
+        n = len(grid)
         off = float(np.count_nonzero(~road)) / n
         other = float(np.count_nonzero(road & ~own)) / n
         return Footprint(bool(off == 0.0 and other == 0.0), other, off)

@@ -382,6 +382,21 @@ def points_in_convex(poly: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return np.all(cross >= -1e-9, axis=1)
 
 
+def simplify_convex(poly: np.ndarray, tol: float = 0.01) -> np.ndarray:
+    """Drop nearly collinear vertices (within ``tol`` m) of a convex polygon (K, 2); the result
+    keeps a subset of the vertices, so it stays convex and counter-clockwise."""
+    out = cv2_approx(poly, tol)
+    return out if len(out) >= 3 else poly
+
+
+def cv2_approx(poly: np.ndarray, tol: float) -> np.ndarray:
+    import cv2
+
+    o = poly.mean(axis=0)
+    res = cv2.approxPolyDP((poly - o).astype(np.float32).reshape(-1, 1, 2), tol, True)
+    return res.reshape(-1, 2).astype(np.float64) + o
+
+
 def route_polyline(net: RoadNetwork, node_path: list[str]) -> tuple[np.ndarray, np.ndarray, bool]:
     """Right-hand lane path along a node path. Returns (points (N, 2) resampled at
     ``SAMPLE_STEP``, in_intersection (N,) bool, closed)."""

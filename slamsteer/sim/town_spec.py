@@ -161,9 +161,10 @@ def parse_town(data: object, source: str) -> TownSpec:
         lo, hi = getattr(spec.buildings, name)
         if not 0.0 <= lo <= hi:
             raise UserError(f"{source}: key buildings.{name}: need 0 <= min <= max, got [{lo}, {hi}]")
-    for key, styles in (("buildings.styles", spec.buildings.styles), ("signs.styles", spec.signs.styles)):
-        if not styles or any(not 0 <= s <= 7 for s in styles):
-            raise UserError(f"{source}: key {key}: need a non-empty list of style ids in 0..7")
+    for key, styles, lo in (("buildings.styles", spec.buildings.styles, 0),
+                            ("signs.styles", spec.signs.styles, 1)):
+        if not styles or any(not lo <= s <= 7 for s in styles):
+            raise UserError(f"{source}: key {key}: need a non-empty list of style ids in {lo}..7")
     return spec
 
 
