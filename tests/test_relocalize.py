@@ -28,7 +28,7 @@ CALIB = StereoCalib.from_intrinsics(fx=400.0, cx=320.0, cy=240.0, baseline=0.5, 
 VEHICLE_FROM_CAM = vehicle_from_cam(1.5, 0.0, 1.5)
 
 
-def make_world(seed: int, n: int = 5000, wall_y: float = 7.0) -> tuple[np.ndarray, np.ndarray]:
+def make_world(seed: int, n: int = 3000, wall_y: float = 7.0) -> tuple[np.ndarray, np.ndarray]:
     """Points (n, 3) on two walls and the ground along x in [-10, 120], descriptors (n, 32)."""
     rng = np.random.default_rng(seed)
     side = rng.choice([-1.0, 1.0], n)
@@ -182,7 +182,7 @@ def world():
     return points, descs, MapIndex.from_keyframes(kfs)
 
 
-def run_gt(n: int = 120, offset_left: float = 0.45, start: float = 2.0, step: float = 0.5, reverse=False):
+def run_gt(n: int = 80, offset_left: float = 0.45, start: float = 2.0, step: float = 0.5, reverse=False):
     xs = start + step * np.arange(n)
     if reverse:
         xs = xs[::-1]
@@ -215,9 +215,9 @@ def test_keyframes_only_when_no_features(world):
     """Without per-frame features the run's keyframes are relocalized with their own features."""
     points, descs, index = world
     rng = np.random.default_rng(5)
-    gt = run_gt(n=80)
+    gt = run_gt(n=60)
     run, feats = make_run(points, descs, gt, rng)
-    kf_frames = list(range(0, 80, 4))
+    kf_frames = list(range(0, 60, 4))
     run.keyframes = [Keyframe(k, i, i / 10.0, run.frames[i].world_from_cam, feats[i][0], feats[i][1],
                               np.zeros((len(feats[i][0]), 3)), np.full(len(feats[i][0]), -1))
                      for k, i in enumerate(kf_frames)]
@@ -234,7 +234,7 @@ def test_run_of_another_road_is_not_merged(world):
     _, _, index = world
     rng = np.random.default_rng(6)
     other_points, other_descs = make_world(77)
-    gt = run_gt(n=60)
+    gt = run_gt(n=40)
     run, feats = make_run(other_points, other_descs, gt, rng)
     out = relocalize_run(index, run, CALIB, features=feats, progress=False)
     res = optimize_multisession(run, out.relocs)

@@ -53,11 +53,12 @@ class RelocalizeConfig(StageConfig):
     n_candidates_appearance: int = Field(6, ge=1, description="keyframes tried by appearance when not locked")
     n_candidates_odometry: int = Field(4, ge=1, description="keyframes nearest to the predicted pose when locked")
     candidate_max_angle_deg: float = Field(60.0, gt=0, description="max viewing-direction difference to a candidate")
-    vocabulary_size: int = Field(512, ge=16, description="words of the stand-in bag of binary words")
+    vocabulary_words: int = Field(500, ge=8, description="bag-of-words vocabulary size when the map brings none")
     # matching
     ratio: float = Field(0.8, gt=0, le=1, description="Lowe ratio on Hamming distances")
     max_hamming: int = Field(64, ge=1, le=256)
-    guided_window_px: float = Field(20.0, ge=0, description="guided search: match only landmarks projected (predicted pose) within this of a keypoint (0: brute force)")
+    guided_min_matches: int = Field(80, ge=0, description="fewer guided matches: brute-force matching instead")
+    guided_window_px: float = Field(12.0, ge=0, description="guided search: match only landmarks projected (predicted pose) within this of a keypoint (0: brute force)")
     # PnP
     ransac_max_error_px: float = Field(3.0, gt=0)
     ransac_confidence: float = Field(0.9999, gt=0, lt=1)
@@ -175,39 +176,27 @@ def sequence_features(sequence, config: RelocalizeConfig) -> Callable[[int], Fea
 # ---------------------------------------------------------------------------- map index
 
 
-class BagOfBinaryWords:
-    """Stand-in appearance index: a flat vocabulary of binary words sampled from the map's
-    descriptors, tf-idf histograms per keyframe, cosine scores. Swap for the bag of words of
-    ``slamsteer.mapping.loops`` through :attr:`MapIndex.appearance`."""
+class AppearanceIndex:
+    """Candidate keyframes by appearance: the bag of binary words of
+    :mod:`slamsteer.mapping.loops` (k-majority ORB vocabulary trained on the map's descriptors,
+    tf-idf database of the keyframes). Callable as ``(descriptors (N, 32), k) -> keyframe
+    indices`` (into the map's keyframe list), best first."""
 
-    def __init__(self, keyframe_descriptors: Sequence[np.ndarray], size: int, seed: int = 0):
-        rng = np.random.default_rng(seed)
+    def __init__(self, keyframe_descriptors: Sequence[np.ndarray], words: int, iterations: int = 6,
+                 max_descriptors: int = 6000, seed: int = 0, vocabulary=None):
+        from slamsteer.mapping.loops import BowDatabase, Vocabulary
+
         stacked = np.concatenate([d for d in keyframe_descriptors if len(d)] or [np.zeros((0, 32), np.uint8)])
         if len(stacked) == 0:
             raise UserError("map: keyframes hold no descriptors; nothing to relocalize against")
-        pick = rng.choice(len(stacked), size=min(size, len(stacked)), replace=False)
-        self.words = np.ascontiguousarray(stacked[pick])
-        self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
-        counts = np.stack([self._counts(d) for d in keyframe_descriptors])
-        df = np.count_nonzero(counts, axis=0)
-        self.idf = np.log((len(keyframe_descriptors) + 1.0) / (df + 1.0)).astype(np.float64)
-        self.vectors = np.stack([self._normalise(c) for c in counts])
+        vocabulary = vocabulary or Vocabulary.train(stacked, words=words, iterations=iterations,
+                                                    max_descriptors=max_descriptors, seed=seed)
+        self.database = BowDatabase(vocabulary)
+        for k, d in enumerate(keyframe_descriptors):
+            self.database.add(k, d)
 
-    def _counts(self, descriptors: np.ndarray) -> np.ndarray:
-        counts = np.zeros(len(self.words))
-        if len(descriptors):
-            words = [m.trainIdx for m in self.matcher.match(descriptors, self.words)]
-            np.add.at(counts, words, 1.0)
-        return counts
-
-    def _normalise(self, counts: np.ndarray) -> np.ndarray:
-        v = counts * self.idf
-        n = np.linalg.norm(v)
-        return v / n if n > 0 else v
-
-    def query(self, descriptors: np.ndarray, k: int) -> np.ndarray:
-        """Indices (into the keyframe list) of the ``k`` best-scoring keyframes, best first."""
-        scores = self.vectors @ self._normalise(self._counts(descriptors))
+    def __call__(self, descriptors: np.ndarray, k: int) -> np.ndarray:
+        scores = self.database.scores(descriptors)
         return np.argsort(-scores, kind="stable")[:k]
 
 
@@ -230,8 +219,10 @@ class MapIndex:
     appearance: Callable[[np.ndarray, int], np.ndarray]
 
     @classmethod
-    def from_keyframes(cls, keyframes: Sequence[Keyframe], config: RelocalizeConfig | None = None) -> "MapIndex":
-        """Index map keyframes (their ``world_from_cam`` in the map frame)."""
+    def from_keyframes(cls, keyframes: Sequence[Keyframe], config: RelocalizeConfig | None = None,
+                       vocabulary=None) -> "MapIndex":
+        """Index map keyframes (their ``world_from_cam`` in the map frame). ``vocabulary``: a
+        trained :class:`slamsteer.mapping.loops.Vocabulary` to reuse (else one is trained)."""
         config = config or RelocalizeConfig()
         if not keyframes:
             raise UserError("map: no keyframes to relocalize against")
@@ -248,7 +239,7 @@ class MapIndex:
             lid = np.asarray(kf.landmark_ids, dtype=np.int64).reshape(-1)
             lids.append(lid[ok] if len(lid) == len(pc) else np.full(int(ok.sum()), -1, np.int64))
             offsets.append(offsets[-1] + int(ok.sum()))
-        bow = BagOfBinaryWords(descs, config.vocabulary_size, config.seed)
+        bow = AppearanceIndex(descs, config.vocabulary_words, seed=config.seed, vocabulary=vocabulary)
         return cls(
             keyframe_ids=np.array([kf.id for kf in keyframes], dtype=np.int64),
             world_from_cam=np.stack([np.asarray(kf.world_from_cam, dtype=np.float64) for kf in keyframes]),
@@ -256,7 +247,7 @@ class MapIndex:
             descriptors=np.ascontiguousarray(np.concatenate(descs)),
             points_world=np.concatenate(pts),
             landmark_ids=np.concatenate(lids),
-            appearance=bow.query,
+            appearance=bow,
         )
 
     def __len__(self) -> int:
@@ -430,10 +421,11 @@ def relocalize_frame(
         visible = (z > 0.1) & (uv_pred[:, 0] > -margin) & (uv_pred[:, 0] < calib.width + margin) \
             & (uv_pred[:, 1] > -margin) & (uv_pred[:, 1] < calib.height + margin)
         train_desc, train_pts, uv_pred = train_desc[visible], train_pts[visible], uv_pred[visible]
+    qi = ti = np.zeros(0, np.int64)
     if prior_world_from_cam is not None and config.guided_window_px > 0:
         qi, ti = guided_match(keypoints, descriptors, uv_pred, train_desc, config.guided_window_px,
                               config.ratio, config.max_hamming)
-    else:
+    if len(qi) < config.guided_min_matches:  # no prior, or a poor one: brute force
         qi, ti = match_descriptors(descriptors, np.ascontiguousarray(train_desc), config.ratio,
                                    config.max_hamming, matcher)
     if len(qi) < config.min_inliers:
