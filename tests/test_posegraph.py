@@ -255,3 +255,18 @@ def test_build_map_closes_a_real_loop(kitti_seq1, tmp_path):
     frame_a = report.map.reference.keyframes[loop.a].frame_index
     frame_b = report.map.reference.keyframes[loop.b].frame_index
     assert order[frame_b] < 10 and frame_b >= 25 and frame_a < 25
+
+
+def test_bow_database_grows_and_batches_agree():
+    rng = np.random.default_rng(3)
+    vocab = Vocabulary(rng.integers(0, 256, (200, 32), dtype=np.uint8))
+    sets = [rng.integers(0, 256, (n, 32), dtype=np.uint8) for n in rng.integers(20, 80, 40)]
+    batch = vocab.histograms(sets)
+    db = BowDatabase(vocab)
+    for i, (d, tf) in enumerate(zip(sets, batch)):
+        np.testing.assert_allclose(tf, vocab.histogram(d))
+        db.add(("run", i), tf=tf)
+    assert len(db) == 40
+    for i in (0, 17, 39):
+        (key, score), *_ = db.query(sets[i], top_k=3)
+        assert key == ("run", i) and score == pytest.approx(1.0)

@@ -53,7 +53,7 @@ class PoseGraphConfig(StageConfig):
     )
     graduated_steps: int = Field(4, ge=1, description="LM runs of the schedule (1: robust_k only)")
     max_iterations: int = Field(100, ge=1)
-    relative_error_tol: float = Field(1e-6, gt=0.0)
+    relative_error_tol: float = Field(1e-5, gt=0.0)
     absolute_error_tol: float = Field(1e-9, gt=0.0)
 
 

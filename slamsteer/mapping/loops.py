@@ -90,8 +90,8 @@ class Vocabulary:
         """Word id (N,) int64 of each (N, 32) uint8 descriptor (nearest word by Hamming)."""
         descriptors = np.asarray(descriptors, dtype=np.uint8).reshape(-1, DESCRIPTOR_BYTES)
         out = np.empty(len(descriptors), np.int64)
-        for s in range(0, len(descriptors), chunk):
-            out[s:s + chunk] = np.argmin(hamming_to_words(descriptors[s:s + chunk], self._words_bits), axis=1)
+        for start in range(0, len(descriptors), chunk):
+            out[start:start + chunk] = np.argmin(hamming_to_words(descriptors[start:start + chunk], self._words_bits), axis=1)
         return out
 
     def histogram(self, descriptors: np.ndarray) -> np.ndarray:
@@ -99,6 +99,16 @@ class Vocabulary:
         ids = self.transform(descriptors)
         hist = np.bincount(ids, minlength=len(self)).astype(np.float64)
         return hist / max(len(ids), 1)
+
+    def histograms(self, descriptor_sets: Sequence[np.ndarray]) -> np.ndarray:
+        """Term frequencies (S, K) of several descriptor sets, words assigned in one batch."""
+        sets = [np.asarray(d, dtype=np.uint8).reshape(-1, DESCRIPTOR_BYTES) for d in descriptor_sets]
+        counts = np.array([len(d) for d in sets], np.int64)
+        ids = self.transform(np.concatenate(sets)) if counts.sum() else np.zeros(0, np.int64)
+        rows = np.repeat(np.arange(len(sets)), counts)
+        hist = np.zeros((len(sets), len(self)))
+        np.add.at(hist, (rows, ids), 1.0)
+        return hist / np.maximum(counts, 1)[:, None]
 
     def save(self, path: str | os.PathLike) -> None:
         with atomic_open(path, "wb") as handle:
@@ -117,17 +127,22 @@ class BowDatabase:
     def __init__(self, vocabulary: Vocabulary) -> None:
         self.vocabulary = vocabulary
         self.keys: list[Hashable] = []
-        self._tf = np.zeros((0, len(vocabulary)))
+        self._tf = np.zeros((16, len(vocabulary)))
         self._df = np.zeros(len(vocabulary))
 
     def __len__(self) -> int:
         return len(self.keys)
 
-    def add(self, key: Hashable, descriptors: np.ndarray) -> np.ndarray:
-        """Store a keyframe's descriptors (N, 32) under ``key``; returns its term frequencies."""
-        tf = self.vocabulary.histogram(descriptors)
+    def add(self, key: Hashable, descriptors: np.ndarray | None = None, tf: np.ndarray | None = None) -> np.ndarray:
+        """Store a keyframe under ``key`` by its descriptors (N, 32) uint8 or its term frequencies
+        ``tf`` (K,) from :meth:`Vocabulary.histogram`; returns the term frequencies."""
+        if tf is None:
+            tf = self.vocabulary.histogram(descriptors)
+        n = len(self.keys)
+        if n == len(self._tf):
+            self._tf = np.vstack([self._tf, np.zeros_like(self._tf)])
+        self._tf[n] = tf
         self.keys.append(key)
-        self._tf = np.vstack([self._tf, tf[None]])
         self._df += tf > 0
         return tf
 
@@ -146,16 +161,17 @@ class BowDatabase:
             return np.zeros(0)
         idf = self.idf()
         q = tf * idf
-        db = self._tf * idf[None]
+        db = self._tf[: len(self.keys)] * idf[None]
         denom = np.linalg.norm(db, axis=1) * np.linalg.norm(q)
         return np.where(denom > 0, db @ q / np.maximum(denom, 1e-300), 0.0)
 
-    def query(self, descriptors: np.ndarray, top_k: int = 5,
+    def query(self, descriptors: np.ndarray | None = None, top_k: int = 5,
               allowed: Callable[[Hashable], bool] | None = None,
-              min_score: float = 0.0) -> list[tuple[Hashable, float]]:
-        """The ``top_k`` stored keys best matching ``descriptors`` (N, 32) uint8, best first, as
-        ``(key, score)``; ``allowed(key)`` filters candidates (e.g. skip temporal neighbours)."""
-        scores = self.scores(descriptors)
+              min_score: float = 0.0, tf: np.ndarray | None = None) -> list[tuple[Hashable, float]]:
+        """The ``top_k`` stored keys best matching ``descriptors`` (N, 32) uint8 (or their term
+        frequencies ``tf``), best first, as ``(key, score)``; ``allowed(key)`` filters candidates
+        (e.g. skip temporal neighbours)."""
+        scores = self.scores(descriptors, tf)
         order = np.argsort(-scores, kind="stable")
         out = []
         for i in order:
@@ -334,7 +350,9 @@ def detect_loops(keyframes: Sequence[Keyframe], calib: StereoCalib, config: Loop
     database = BowDatabase(vocabulary)
     by_id = {kf.id: kf for kf in keyframes}
     show = progress and _is_tty()
-    for kf in tqdm(keyframes, desc="loops", unit="kf", disable=not show, leave=False):
+    all_tf = vocabulary.histograms([kf.descriptors for kf in keyframes])
+    for kf, tf in tqdm(zip(keyframes, all_tf), total=len(keyframes), desc="loops", unit="kf",
+                       disable=not show, leave=False):
         if len(database):
 
             def allowed(key: Hashable, kf: Keyframe = kf) -> bool:
@@ -342,7 +360,7 @@ def detect_loops(keyframes: Sequence[Keyframe], calib: StereoCalib, config: Loop
                 return (kf.id - old.id >= config.min_keyframe_gap
                         and abs(kf.timestamp - old.timestamp) >= config.min_time_gap_s)
 
-            candidates = database.query(kf.descriptors, config.top_k, allowed, config.min_score)
+            candidates = database.query(None, config.top_k, allowed, config.min_score, tf=tf)
             best: LoopCheck | None = None
             for key, score in candidates:
                 check = verify_loop(kf, by_id[key], calib, config, score)
@@ -352,7 +370,7 @@ def detect_loops(keyframes: Sequence[Keyframe], calib: StereoCalib, config: Loop
             if best is not None:
                 search.edges.append(OdometryEdge(best.old, best.new, best.old_from_new,
                                                  loop_covariance_6x6.copy(), kind="loop"))
-        database.add(kf.id, kf.descriptors)
+        database.add(kf.id, tf=tf)
     return search
 
 

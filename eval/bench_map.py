@@ -1,0 +1,165 @@
+"""Benchmark of the mapping stage (``slamsteer build-map``), measured on this machine.
+
+1. build-map on the real KITTI excerpt (51 frames, no loop): stage timings, fps, ATE.
+2. build-map on a KITTI "revisit" (frames 0..50 then 0..15 again: VO loses track at the jump
+   back, loop closures must bring the revisit onto the first pass): loops, ATE VO vs closed.
+3. The pose graph alone: a synthetic drive of N keyframes around a loop with M loop closures,
+   graph building + graduated LM time.
+4. The bag of words alone: vocabulary training and queries.
+
+Usage: ``python eval/bench_map.py [--kitti PATH] [--json OUT.json] [--quick]``.
+Timings are wall-clock seconds on a shared machine (other jobs may run): treat them as noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from slamsteer.geometry import invert, make_pose, rot_z  # noqa: E402
+from slamsteer.mapping.build import build_map  # noqa: E402
+from slamsteer.mapping.config import MapConfig, PoseGraphConfig  # noqa: E402
+from slamsteer.mapping.loops import BowDatabase, Vocabulary  # noqa: E402
+from slamsteer.mapping.posegraph import NoiseModels, build_graph, initial_values, optimize  # noqa: E402
+from slamsteer.vo.types import Keyframe, OdometryEdge  # noqa: E402
+
+DEFAULT_KITTI = Path(os.environ.get("SLAMSTEER_SHARED", REPO.parent / "shared")) / "data" / "kitti_seq1"
+
+
+def make_revisit(kitti: Path, folder: Path, order: list[int]) -> Path:
+    """An ``lr`` folder of symlinks to the KITTI frames in ``order`` (GT and times included)."""
+    for side in ("image_l", "image_r"):
+        (folder / side).mkdir(parents=True)
+        for j, i in enumerate(order):
+            (folder / side / f"{j:06d}.png").symlink_to(kitti / side / f"{i:06d}.png")
+    (folder / "calib.txt").write_text((kitti / "calib.txt").read_text())
+    np.savetxt(folder / "poses.txt", np.loadtxt(kitti / "poses.txt")[order])
+    np.savetxt(folder / "times.txt", 0.1 * np.arange(len(order)))
+    return folder
+
+
+def bench_build(run: Path, out: Path) -> dict:
+    t0 = time.perf_counter()
+    report = build_map([run], out, MapConfig(), progress=False)
+    wall = time.perf_counter() - t0
+    row = {"run": run.name, "wall_s": wall, **report.as_dict()}
+    for key in ("vo", "loop_closed"):
+        if key in report.metrics:
+            mt = report.metrics[key]
+            row[f"ate_{key}_m"] = mt["ate"]["rmse_m"]
+            row[f"t_rel_{key}_pct"] = mt["kitti"]["t_rel_pct"]
+            row[f"drift_{key}_m"] = mt["drift"]["trans_m"]
+    return row
+
+
+def synthetic_loop_drive(n: int, loops: int, seed: int = 0) -> tuple[list[Keyframe], list[OdometryEdge]]:
+    """N keyframes 1 m apart around a circle, odometry with noise and a yaw bias, and ``loops``
+    loop edges between the first and the last lap (two laps)."""
+    rng = np.random.default_rng(seed)
+    lap = n // 2
+    truth = [make_pose(rot_z(2 * np.pi * i / lap), (lap / (2 * np.pi) * np.sin(2 * np.pi * i / lap),
+                                                  lap / (2 * np.pi) * (1 - np.cos(2 * np.pi * i / lap)), 0.0))
+             for i in range(n)]
+    cov = np.diag([1e-4] * 3 + [1e-3] * 3)
+    poses, edges = [truth[0]], []
+    for i in range(n - 1):
+        rel = invert(truth[i]) @ truth[i + 1]
+        noisy = rel @ make_pose(rot_z(rng.normal(0.002, 0.005)), rng.normal(0, 0.02, 3))
+        edges.append(OdometryEdge(i, i + 1, noisy, cov))
+        poses.append(poses[-1] @ noisy)
+    for j in np.linspace(0, lap - 1, loops).astype(int):
+        edges.append(OdometryEdge(int(j), int(j + lap), invert(truth[j]) @ truth[j + lap], np.eye(6), kind="loop"))
+    empty = np.zeros((0, 2), np.float32)
+    kfs = [Keyframe(i, i, float(i), p, empty, np.zeros((0, 32), np.uint8), np.zeros((0, 3)), np.zeros(0, np.int64))
+           for i, p in enumerate(poses)]
+    return kfs, edges
+
+
+def bench_graph(n: int, loops: int) -> dict:
+    kfs, edges = synthetic_loop_drive(n, loops)
+    config = PoseGraphConfig()
+    t0 = time.perf_counter()
+    graph = build_graph(edges, NoiseModels.from_config(config), prior_keyframe=kfs[0])
+    values = initial_values(kfs)
+    t_build = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    _, report = optimize(graph, values, config)
+    t_opt = time.perf_counter() - t0
+    return {"keyframes": n, "loops": loops, "build_s": t_build, "optimize_s": t_opt,
+            "iterations": report.iterations, "error_before": report.error_before, "error_after": report.error_after,
+            "loops_kept": int(sum(r < 3.0 for r in report.loop_whitened_residuals))}
+
+
+def bench_bow(n_desc: int, words: int, n_kf: int, per_kf: int) -> dict:
+    rng = np.random.default_rng(0)
+    desc = rng.integers(0, 256, (n_desc, 32), dtype=np.uint8)
+    t0 = time.perf_counter()
+    vocab = Vocabulary.train(desc, words, iterations=6, max_descriptors=n_desc)
+    t_train = time.perf_counter() - t0
+    db = BowDatabase(vocab)
+    kf_desc = [rng.integers(0, 256, (per_kf, 32), dtype=np.uint8) for _ in range(n_kf)]
+    t0 = time.perf_counter()
+    for i, d in enumerate(kf_desc):
+        db.add(i, d)
+    t_add = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for d in kf_desc[:50]:
+        db.query(d, 5)
+    t_query = (time.perf_counter() - t0) / 50
+    return {"descriptors": n_desc, "words": words, "train_s": t_train, "keyframes": n_kf,
+            "add_ms_per_kf": 1e3 * t_add / n_kf, "query_ms": 1e3 * t_query}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--kitti", type=Path, default=DEFAULT_KITTI)
+    parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--quick", action="store_true", help="skip the larger synthetic graphs")
+    args = parser.parse_args()
+    results: dict = {"cpu_count": os.cpu_count()}
+    tmp = Path(tempfile.mkdtemp(prefix="bench_map_"))
+    try:
+        print(f"# build-map on {args.kitti}")
+        results["kitti"] = row = bench_build(args.kitti, tmp / "map_kitti")
+        print(json.dumps({k: row[k] for k in ("frames", "keyframes", "loops_accepted", "fps", "wall_s", "timings_s",
+                                               "ate_vo_m", "ate_loop_closed_m")}, indent=1))
+        order = list(range(51)) + list(range(16))
+        revisit = make_revisit(args.kitti, tmp / "kitti_revisit", order)
+        print("# build-map on the KITTI revisit (0..50, then 0..15)")
+        results["revisit"] = row = bench_build(revisit, tmp / "map_revisit")
+        print(json.dumps({k: row[k] for k in ("frames", "keyframes", "loop_candidates", "loops_accepted",
+                                               "loops_kept", "lost_frames", "fps", "wall_s", "timings_s",
+                                               "ate_vo_m", "ate_loop_closed_m", "drift_vo_m", "drift_loop_closed_m")},
+                         indent=1))
+        sizes = [(200, 10), (1000, 50)] if args.quick else [(200, 10), (1000, 50), (5000, 200)]
+        results["graph"] = []
+        print("# pose graph alone (two laps, loops between them)")
+        for n, loops in sizes:
+            row = bench_graph(n, loops)
+            results["graph"].append(row)
+            print(f"  {n:5d} keyframes {loops:4d} loops: build {row['build_s']:.3f} s, graduated LM "
+                  f"{row['optimize_s']:.3f} s ({row['iterations']} it), loops kept {row['loops_kept']}/{loops}")
+        print("# bag of words alone")
+        results["bow"] = row = bench_bow(6000, 1000, 500, 500)
+        print(f"  train {row['descriptors']} desc -> {row['words']} words: {row['train_s']:.2f} s; "
+              f"add {row['add_ms_per_kf']:.1f} ms/kf; query over {row['keyframes']} kf: {row['query_ms']:.1f} ms")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2, default=float) + "\n")
+        print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
