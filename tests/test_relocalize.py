@@ -13,7 +13,7 @@ import pytest
 
 from slamsteer.geometry import invert, make_pose, rot_z, rotation_angle, vehicle_from_cam, world_from_vehicle
 from slamsteer.io.calib import StereoCalib
-from slamsteer.mapping.multisession import MultiSessionConfig, optimize_multisession
+from slamsteer.mapping.multisession import MultiSessionConfig, merge_run, optimize_multisession
 from slamsteer.mapping.relocalize import (
     MapIndex,
     RelocalizeConfig,
@@ -221,10 +221,9 @@ def test_keyframes_only_when_no_features(world):
     run.keyframes = [Keyframe(k, i, i / 10.0, run.frames[i].world_from_cam, feats[i][0], feats[i][1],
                               np.zeros((len(feats[i][0]), 3)), np.full(len(feats[i][0]), -1))
                      for k, i in enumerate(kf_frames)]
-    out = relocalize_run(index, run, CALIB, features=None, progress=False)
+    out, res = merge_run(index, run, CALIB, sequence=None, progress=False)
     assert set(np.flatnonzero(out.accepted)) <= set(kf_frames)
     assert out.accepted.sum() >= 0.9 * len(kf_frames)
-    res = optimize_multisession(run, out.relocs)
     assert res.relocalized
     assert res.statuses[1] == TrackStatus.INTERPOLATED
     assert np.median(np.linalg.norm(res.world_from_cam[:, :3, 3] - gt[:, :3, 3], axis=1)) < 0.05

@@ -185,3 +185,22 @@ def optimize_multisession(run: VOResult, relocs: Sequence[Relocalization | None]
     )
     inliers[~use] = 0
     return MultiSessionResult(poses, statuses, inliers, True, report)
+
+
+def merge_run(map_index, run: VOResult, calib, sequence=None, reloc_config=None,
+              config: MultiSessionConfig | None = None, progress: bool = True):
+    """Relocalize ``run`` into the map and solve its multi-session graph, in one call.
+
+    ``map_index``: a :class:`slamsteer.mapping.relocalize.MapIndex` (see ``map_index_from_map``)
+    or the map's keyframes; ``sequence``: the run's stereo sequence, whose left images give ORB
+    features to every frame (without it only the run's keyframes are relocalized). Returns
+    ``(RunRelocalization, MultiSessionResult)``.
+    """
+    from slamsteer.mapping.relocalize import RelocalizeConfig, relocalize_run, sequence_features
+
+    reloc_config = reloc_config or RelocalizeConfig()
+    features = sequence_features(sequence, reloc_config) if sequence is not None else None
+    out = relocalize_run(map_index, run, calib, reloc_config, features=features, progress=progress)
+    result = optimize_multisession(run, out.relocs, config)
+    result.report["relocalization"] = out.stats
+    return out, result

@@ -578,3 +578,17 @@ def relocalize_run(
             last, pending, disagreements = i, [], 0
     stats["accepted_fraction"] = stats["accepted"] / n if n else 0.0
     return RunRelocalization(relocs, attempts, stats)
+
+
+def map_index_from_map(slam_map, config: RelocalizeConfig | None = None, runs: Sequence[str] | None = None) -> MapIndex:
+    """The :class:`MapIndex` of a loaded map (:class:`slamsteer.mapping.store.Map`): the
+    keyframes of the reference run (or of ``runs``), reusing the map's vocabulary if it has one."""
+    from slamsteer.mapping.loops import Vocabulary
+
+    names = list(runs) if runs is not None else [slam_map.reference_run]
+    missing = [n for n in names if n not in slam_map.runs]
+    if missing:
+        raise UserError(f"map: no run named {missing[0]!r} (runs: {', '.join(slam_map.runs)})")
+    keyframes = [kf for n in names for kf in slam_map.runs[n].keyframes]
+    vocabulary = Vocabulary(slam_map.vocabulary_words) if slam_map.vocabulary_words is not None else None
+    return MapIndex.from_keyframes(keyframes, config, vocabulary=vocabulary)
