@@ -107,3 +107,16 @@ def test_bad_input_is_one_line_user_error(tmp_path, kitti_seq1):
                           str(broken), "--out", str(tmp_path / "m")], capture_output=True, text=True)
     assert cli.returncode == 1
     assert cli.stderr.strip().count("\n") == 0 and "calibration file not found" in cli.stderr
+
+
+def test_bad_config_and_several_runs_are_user_errors(tmp_path, kitti_seq1):
+    bad = tmp_path / "map.yaml"
+    bad.write_text("loops:\n  min_inliers: 3\n")
+    cli = subprocess.run([sys.executable, "-c", "from slamsteer.cli import main; main()", "build-map",
+                          str(kitti_seq1), "--out", str(tmp_path / "m"), "--config", str(bad)],
+                         capture_output=True, text=True)
+    assert cli.returncode == 1 and cli.stderr.count("\n") == 1
+    assert "map.yaml: key 'loops.min_inliers'" in cli.stderr
+    with pytest.raises(UserError, match="2 runs given"):
+        build_map([kitti_seq1, kitti_seq1], tmp_path / "m", progress=False)
+    assert not (tmp_path / "m").exists()

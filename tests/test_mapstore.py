@@ -176,3 +176,18 @@ def test_load_errors_are_one_line(tmp_path):
     with pytest.raises(UserError, match="version 99"):
         load_map(out)
     assert store.MAP_VERSION == 1
+
+
+def test_reference_json_and_stale_temps_of_killed_builds(tmp_path):
+    m = synthetic_map(tmp_path)
+    dead = tmp_path / ".map.tmp-999999999-abc"  # no such process: a killed build's leftovers
+    dead.mkdir()
+    (dead / "map.json").write_text("{}")
+    alive = tmp_path / f".map.tmp-{__import__('os').getpid()}-xyz"  # a build still running
+    alive.mkdir()
+    out = save_map(m, tmp_path / "map")
+    assert not dead.exists() and alive.exists()
+    ref = json.loads((out / "reference.json").read_text())
+    assert ref["reference_run"] == "run_a" and ref["summed_lateral_distance_m"] == {"run_a": 0.0}
+    assert load_map(out).reference_choice == ref
+    assert load_map(out).reference.name == "run_a"

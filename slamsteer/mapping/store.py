@@ -7,6 +7,7 @@ Layout written by :func:`save_map`::
                               created, slamsteer version, stats
     graph.g2o                 gtsam.writeG2o of the keyframe pose graph (Gaussian models)
     loops.json                accepted loop closures (keyframe ids, relative pose, inliers)
+    reference.json            the reference run and the summed lateral distances behind it
     vocabulary.npz            the ORB words of the loop detector (words (K, 32) uint8)
     metrics.json              trajectory metrics against ground truth, when a run has it
     config.yaml               the resolved MapConfig
@@ -111,7 +112,9 @@ class RunMap:
 @dataclass
 class Map:
     """A map: calibration of the (single) rig, runs by name (insertion order = key order of the
-    pose graph), the reference run, loops, the loop detector's vocabulary and summary numbers."""
+    pose graph), the reference run, loops, the loop detector's vocabulary and summary numbers.
+    ``reference_choice`` (``reference.json``) records why the reference was chosen: the summed
+    lateral distance of each run to the others, metres; with one run it is that run, sum 0."""
 
     calib: StereoCalib
     runs: dict[str, RunMap]
@@ -122,6 +125,7 @@ class Map:
     version: int = MAP_VERSION
     stats: dict = field(default_factory=dict)
     metrics: dict = field(default_factory=dict)
+    reference_choice: dict = field(default_factory=dict)
 
     def run_index(self, name: str) -> int:
         """Position of a run (its key range in the pose graph)."""
@@ -129,6 +133,7 @@ class Map:
 
     @property
     def reference(self) -> RunMap:
+        """The reference run's :class:`RunMap`."""
         return self.runs[self.reference_run]
 
 
@@ -169,6 +174,14 @@ def _keyframe_arrays(keyframes: list[Keyframe], edges: list[OdometryEdge]) -> di
     if has_global:
         out["global_descriptors"] = np.stack([np.asarray(g) for g in globals_])
     return out
+
+
+def single_run_reference(m: Map) -> dict:
+    """``reference.json`` of a map whose reference was not chosen among several runs."""
+    if len(m.runs) != 1:
+        raise ValueError("a map of several runs needs its reference_choice (summed lateral distances)")
+    return {"reference_run": m.reference_run, "summed_lateral_distance_m": {m.reference_run: 0.0},
+            "method": "single run: it is the reference"}
 
 
 def write_status_csv(path: Path, run: RunMap) -> None:
@@ -237,7 +250,8 @@ def save_map(m: Map, out: str | os.PathLike, config=None, graph=None, values=Non
     out.parent.mkdir(parents=True, exist_ok=True)
     if not m.created:
         m.created = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    _remove_stale_temps(out)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-{os.getpid()}-", dir=out.parent))
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; the map is an ordinary folder
@@ -245,6 +259,7 @@ def save_map(m: Map, out: str | os.PathLike, config=None, graph=None, values=Non
         for run in m.runs.values():
             write_run(tmp / "runs" / run.name, run)
         write_json(tmp / "loops.json", [loop.as_dict() for loop in m.loops])
+        write_json(tmp / "reference.json", m.reference_choice or single_run_reference(m))
         if m.vocabulary_words is not None:
             _savez(tmp / "vocabulary.npz", words=np.asarray(m.vocabulary_words, np.uint8))
         if m.metrics:
@@ -267,13 +282,29 @@ def _swap_into_place(tmp: Path, out: Path) -> None:
     """Rename the finished temp folder to ``out``; an old ``out`` is moved aside first and removed
     after (a crash between the two renames leaves ``.<name>.old-*`` beside ``out``)."""
     if out.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-{os.getpid()}-", dir=out.parent))
         os.replace(out, old / out.name)
         os.replace(tmp, out)
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(tmp, out)
     _fsync_dir(out.parent)
+
+
+def _remove_stale_temps(out: Path) -> None:
+    """Remove ``.<name>.tmp-<pid>-*`` / ``.<name>.old-<pid>-*`` left by builds that were killed
+    (their process is gone); those of running builds are left alone."""
+    for leftover in out.parent.glob(f".{out.name}.*-*-*"):
+        kind, _, rest = leftover.name[len(out.name) + 2:].partition("-")
+        pid = rest.split("-", 1)[0]
+        if kind not in ("tmp", "old") or not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(leftover, ignore_errors=True)
+        except PermissionError:
+            pass
 
 
 def _fsync_dir(path: Path) -> None:
@@ -396,9 +427,11 @@ def load_map(path: str | os.PathLike) -> Map:
     words = _load_npz(vocab_path)["words"] if vocab_path.is_file() else None
     metrics_path = path / "metrics.json"
     metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
+    reference_path = path / "reference.json"
+    reference_choice = json.loads(reference_path.read_text()) if reference_path.is_file() else {}
     return Map(calib=calib, runs=runs, reference_run=reference, loops=loops, vocabulary_words=words,
                created=manifest.get("created", ""), version=manifest["version"], stats=manifest.get("stats", {}),
-               metrics=metrics)
+               metrics=metrics, reference_choice=reference_choice)
 
 
 def frame_status_counts(run: RunMap) -> dict[str, int]:
