@@ -238,15 +238,15 @@ class FrameWriter:
         while self.pending:
             self.pending.popleft().result()
 
-    def close(self, wait: bool = True) -> None:
-        if wait:
-            try:
-                self.drain()
-            finally:
-                self.pool.shutdown(wait=True)
-        else:
-            for f in self.pending:
-                f.cancel()
+    def close(self, failed: bool = False) -> None:
+        """Finish the queued writes (so an interrupted run keeps every frame it drew) and stop
+        the threads. After a failure, write errors are not raised again."""
+        try:
+            self.drain()
+        except Exception:
+            if not failed:
+                raise
+        finally:
             self.pool.shutdown(wait=True)
 
 
@@ -485,7 +485,7 @@ def record(config: RecordConfig, out: str | os.PathLike, overwrite: bool = False
                 writer.drain()
                 ok = True
             finally:
-                writer.close(wait=ok)
+                writer.close(failed=not ok)
             seconds = time.perf_counter() - t0
             write_json(run_dir / "meta.json", _meta(
                 config, plan, town, route, rig, ident, True,

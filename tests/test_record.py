@@ -1,0 +1,245 @@
+"""``slamsteer record``: run layout read back by ``open_sequence``, refusal, resume, CLI errors.
+
+Most tests draw with a tiny stand-in renderer (pixels a pure function of pose, seed, frame and
+eye, like the real one) so they are fast; one test records with the real renderer at 64x64.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from slamsteer.errors import UserError
+from slamsteer.geometry import world_from_vehicle
+from slamsteer.io.sequence import open_sequence
+from slamsteer.sim.record import RecordConfig, complete_prefix, png_complete, record
+
+SLAMSTEER = Path(sys.executable).with_name("slamsteer")
+
+
+class StandInRenderer:
+    """Deterministic images from the pose, seed, frame and eye (the Renderer.render contract)."""
+
+    def __init__(self, town, width, height, K):
+        self.calls = 0
+        self.closed = False
+
+    def render(self, world_from_cam, weather="ClearNoon", seed=0, frame=0, *, K=None,
+               width=None, height=None, eye=0):
+        poses = np.asarray(world_from_cam)
+        B = len(poses)
+        frames = np.broadcast_to(np.asarray(frame), (B,))
+        eyes = np.broadcast_to(np.asarray(eye), (B,))
+        rgb = np.empty((B, height, width, 3), np.uint8)
+        for b in range(B):
+            key = [int(seed), int(frames[b]), int(eyes[b])] + [
+                int(v * 1000) % 2**31 for v in poses[b, :3, 3]]
+            rgb[b] = np.random.default_rng(key).integers(0, 256, (height, width, 3), dtype=np.uint8)
+        self.calls += 1
+        return SimpleNamespace(rgb=rgb)
+
+    def close(self):
+        self.closed = True
+
+
+@pytest.fixture(scope="module")
+def town1():
+    from slamsteer.sim.town import load_town
+
+    return load_town("town1")
+
+
+def small(**kw) -> RecordConfig:
+    base = dict(town="town1", runs=2, seconds=0.3, size=32, fps=30.0, batch=2, workers=2)
+    base.update(kw)
+    return RecordConfig(**base)
+
+
+def tree_bytes(root: Path) -> dict[str, bytes]:
+    """Every file under ``root`` except meta.json's timing fields, by relative path."""
+    out = {}
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            data = p.read_bytes()
+            if p.name == "meta.json":
+                meta = json.loads(data)
+                meta.pop("record_seconds", None)
+                meta.pop("record_fps", None)
+                data = json.dumps(meta, sort_keys=True).encode()
+            out[str(p.relative_to(root))] = data
+    return out
+
+
+def test_real_render_run_reads_back_with_calibration_times_and_gt(tmp_path, town1):
+    cfg = RecordConfig(town="town1", runs=1, seconds=3 / 30, size=64, batch=2, seed=7)
+    [res] = record(cfg, tmp_path / "rec", town=town1)
+    assert res.status == "recorded" and res.frames == 3
+    seq = open_sequence(tmp_path / "rec" / "run_000")
+    assert seq.layout == "run" and len(seq) == 3
+    assert (seq.calib.width, seq.calib.height) == (64, 64)
+    assert seq.calib.fx == pytest.approx(32.0)  # hfov 90 deg: fx = W / 2
+    assert seq.calib.baseline == pytest.approx(0.5)
+    assert np.allclose(seq.timestamps, np.arange(3) / 30.0, atol=1e-6)
+    frame = seq[1]
+    assert frame.left.shape == (64, 64, 3) and frame.left.std() > 5
+    assert not np.array_equal(frame.left, frame.right)
+
+    # gt poses = rig mount on the vehicle poses of vehicle.csv (rear axle on the ground)
+    meta = seq.meta
+    assert meta["complete"] is True and meta["frames"] == 3 and meta["weather"] == "CloudyNoon"
+    mount = np.array(meta["camera_rig"]["vehicle_from_cam"])
+    rows = np.loadtxt(tmp_path / "rec" / "run_000" / "gt" / "vehicle.csv", delimiter=",", skiprows=1)
+    for k in range(3):
+        expect = world_from_vehicle(rows[k, 2], rows[k, 3], rows[k, 4]) @ mount
+        assert np.allclose(seq.gt_world_from_cam[k], expect, atol=1e-6)
+    cam_z = seq.gt_world_from_cam[:, :3, 2]  # optical axis in the world: level, along the heading
+    assert np.allclose(cam_z[:, 2], 0.0, atol=1e-9)
+    assert np.allclose(np.arctan2(cam_z[:, 1], cam_z[:, 0]), rows[:, 4], atol=1e-9)
+    step = np.linalg.norm(np.diff(seq.gt_world_from_cam[:, :3, 3], axis=0), axis=1)
+    assert np.allclose(step, 5.0 / 30.0, rtol=0.02)  # cruising at 5 m/s
+
+    # the batched frames are the frames render_stereo gives one by one
+    from slamsteer.sim.record import make_rig, plan_run
+    from slamsteer.sim.render import Renderer
+
+    rig = make_rig(cfg)
+    plan = plan_run(cfg, 0, town1, town1.route(), rig)
+    assert np.allclose(plan.world_from_left, seq.gt_world_from_cam, atol=1e-6)
+    with Renderer(town1.scene(), 64, 64, rig.K) as r:
+        left, right = r.render_stereo(rig, plan.world_from_vehicle[2], "CloudyNoon", meta["seed"], 2)
+    assert np.abs(seq[2].left.astype(int) - left).max() == 0
+    assert np.abs(seq[2].right.astype(int) - right).max() == 0
+
+
+def test_run_layout_and_driver_preferences_differ(tmp_path, town1):
+    results = record(small(runs=3, seconds=1.0), tmp_path, town=town1, renderer_factory=StandInRenderer)
+    assert [r.status for r in results] == ["recorded"] * 3
+    prefs, starts = [], []
+    for r in results:
+        for name in ("calib.txt", "times.txt", "meta.json", "gt/poses.txt", "gt/vehicle.csv",
+                     "gt/poses_tum.txt", "image_2/000029.png", "image_3/000029.png"):
+            assert (r.path / name).is_file(), name
+        meta = json.loads((r.path / "meta.json").read_text())
+        prefs.append(meta["driver"]["preference_m"])
+        starts.append(meta["route"]["start_s_m"])
+        lat = np.loadtxt(r.path / "gt" / "vehicle.csv", delimiter=",", skiprows=1)[:, 7]
+        # the run starts on its driver's line: the offset is the preference plus the sway
+        assert abs(lat.mean() - meta["driver"]["preference_m"]) <= meta["driver"]["sway_amplitude_m"] + 0.35
+    assert len(set(prefs)) == 3 and len(set(starts)) == 3
+    assert max(starts) - min(starts) <= 10.0  # all runs drive the same road section
+    assert RecordConfig.load(tmp_path / "config.yaml") == small(runs=3, seconds=1.0)
+    seq = open_sequence(results[0].path)
+    assert len(seq) == 30 and seq.calib.fx == pytest.approx(16.0)
+
+
+def test_other_config_is_refused_and_overwrite_replaces(tmp_path, town1):
+    record(small(), tmp_path, town=town1, renderer_factory=StandInRenderer)
+    before = tree_bytes(tmp_path)
+    with pytest.raises(UserError, match=r"run_000.*weather 'CloudyNoon' -> 'HardRainNoon'.*--overwrite"):
+        record(small(weather="HardRainNoon"), tmp_path, town=town1, renderer_factory=StandInRenderer)
+    with pytest.raises(UserError, match="seed 0 -> 1"):
+        record(small(seed=1, runs=1), tmp_path, town=town1, renderer_factory=StandInRenderer)
+    assert tree_bytes(tmp_path) == before  # refused before writing anything
+
+    # the same config again: nothing to do
+    res = record(small(), tmp_path, town=town1, renderer_factory=StandInRenderer)
+    assert [r.status for r in res] == ["skipped", "skipped"]
+
+    res = record(small(weather="HardRainNoon", runs=1), tmp_path, overwrite=True, town=town1,
+                 renderer_factory=StandInRenderer)
+    assert res[0].status == "recorded"
+    assert open_sequence(tmp_path / "run_000").meta["weather"] == "HardRainNoon"
+    assert not (tmp_path / "run_001").exists()  # the other recording's run went with it
+
+    (tmp_path / "run_005").mkdir()
+    (tmp_path / "run_005" / "notes.txt").write_text("mine")
+    with pytest.raises(UserError, match="run_005: holds files but no meta.json"):
+        record(small(weather="HardRainNoon", runs=1), tmp_path, town=town1, renderer_factory=StandInRenderer)
+
+
+def test_interrupted_recording_is_marked_and_resumes_to_identical_output(tmp_path, town1):
+    cfg = small(runs=2, seconds=0.5)  # 15 frames a run
+    ref = tmp_path / "ref"
+    record(cfg, ref, town=town1, renderer_factory=StandInRenderer)
+
+    out = tmp_path / "out"
+    with pytest.raises(KeyboardInterrupt):
+        record(cfg, out, town=town1, renderer_factory=StandInRenderer, stop_after=20)
+    meta = json.loads((out / "run_001" / "meta.json").read_text())
+    assert meta["complete"] is False
+    assert json.loads((out / "run_000" / "meta.json").read_text())["complete"] is True
+    assert complete_prefix(out / "run_001", 15) == 5  # every frame drawn before the stop is kept
+    with pytest.raises(UserError, match="incomplete"):
+        open_sequence(out / "run_001")
+
+    res = record(cfg, out, town=town1, renderer_factory=StandInRenderer)
+    assert [r.status for r in res] == ["skipped", "resumed"]
+    assert res[1].rendered == 10
+    assert tree_bytes(out) == tree_bytes(ref)
+
+    # a truncated frame (a crash mid-write without the rename) is found and redrawn
+    victim = out / "run_000" / "image_3" / "000007.png"
+    victim.write_bytes(victim.read_bytes()[:100])
+    meta_path = out / "run_000" / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    meta["complete"] = False
+    meta_path.write_text(json.dumps(meta))
+    assert not png_complete(victim)
+    res = record(cfg, out, town=town1, renderer_factory=StandInRenderer)
+    assert res[0].status == "resumed" and res[0].rendered == 15 - 7
+    assert tree_bytes(out) == tree_bytes(ref)
+
+
+def test_speed_settings_do_not_change_pixels(tmp_path, town1):
+    a, b = tmp_path / "a", tmp_path / "b"
+    record(small(runs=1), a, town=town1, renderer_factory=StandInRenderer)
+    record(small(runs=1, batch=3, workers=1, png_compression=6), b, town=town1,
+           renderer_factory=StandInRenderer)
+    sa, sb = open_sequence(a / "run_000"), open_sequence(b / "run_000")
+    for k in range(len(sa)):
+        assert np.array_equal(sa[k].left, sb[k].left) and np.array_equal(sa[k].right, sb[k].right)
+    # and a folder recorded with other speed settings counts as the same recording
+    assert record(small(runs=1, batch=1), a, town=town1, renderer_factory=StandInRenderer)[0].status == "skipped"
+
+
+def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = dict(os.environ, COLUMNS="200")
+    return subprocess.run([str(SLAMSTEER), *args], capture_output=True, text=True, cwd=cwd,
+                          env=env, timeout=120)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--weather", "Sunny"], "unknown weather 'Sunny'; valid names: Default, ClearNoon"),
+    (["--town", "atlantis"], "unknown town 'atlantis'; valid towns: "),
+    (["--size", "4"], "size"),
+    (["--png-compression", "12"], "png_compression"),
+])
+def test_cli_errors_are_one_line_and_exit_1(tmp_path, args, needle):
+    proc = run_cli("record", "--out", str(tmp_path / "o"), *args, cwd=tmp_path)
+    assert proc.returncode == 1, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_refuses_a_folder_of_another_recording(tmp_path, town1):
+    record(small(runs=1, seconds=0.1), tmp_path / "o", town=town1, renderer_factory=StandInRenderer)
+    proc = run_cli("record", "--out", str(tmp_path / "o"), "--runs", "1", "--seconds", "0.1",
+                   "--size", "32", "--weather", "WetNoon", cwd=tmp_path)
+    assert proc.returncode == 1
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "holds a different recording" in lines[0] and "--overwrite" in lines[0]
+
+
+def test_cli_towns_lists_town1(tmp_path):
+    proc = run_cli("towns", cwd=tmp_path)
+    assert proc.returncode == 0
+    assert any(line.startswith("town1: route ") and " m (loop" in line for line in proc.stdout.splitlines())
