@@ -27,14 +27,16 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from slamsteer.geometry import invert, make_pose, rot_z  # noqa: E402
-from slamsteer.mapping.build import build_map  # noqa: E402
-from slamsteer.mapping.config import MapConfig, PoseGraphConfig  # noqa: E402
-from slamsteer.mapping.loops import BowDatabase, Vocabulary  # noqa: E402
-from slamsteer.mapping.posegraph import NoiseModels, build_graph, initial_values, optimize  # noqa: E402
-from slamsteer.vo.types import Keyframe, OdometryEdge  # noqa: E402
+from slamsteer.geometry import invert, make_pose, rot_z
+from slamsteer.mapping.build import build_map
+from slamsteer.mapping.config import MapConfig, PoseGraphConfig
+from slamsteer.mapping.loops import BowDatabase, Vocabulary
+from slamsteer.mapping.posegraph import NoiseModels, build_graph, initial_values, optimize
+from slamsteer.vo.types import Keyframe, OdometryEdge
 
-DEFAULT_KITTI = Path(os.environ.get("SLAMSTEER_SHARED", REPO.parent / "shared")) / "data" / "kitti_seq1"
+DEFAULT_KITTI = (
+    Path(os.environ.get("SLAMSTEER_SHARED", REPO.parent / "shared")) / "data" / "kitti_seq1"
+)
 
 
 def make_revisit(kitti: Path, folder: Path, order: list[int]) -> Path:
@@ -63,14 +65,24 @@ def bench_build(run: Path, out: Path) -> dict:
     return row
 
 
-def synthetic_loop_drive(n: int, loops: int, seed: int = 0) -> tuple[list[Keyframe], list[OdometryEdge]]:
+def synthetic_loop_drive(
+    n: int, loops: int, seed: int = 0
+) -> tuple[list[Keyframe], list[OdometryEdge]]:
     """N keyframes 1 m apart around a circle, odometry with noise and a yaw bias, and ``loops``
     loop edges between the first and the last lap (two laps)."""
     rng = np.random.default_rng(seed)
     lap = n // 2
-    truth = [make_pose(rot_z(2 * np.pi * i / lap), (lap / (2 * np.pi) * np.sin(2 * np.pi * i / lap),
-                                                  lap / (2 * np.pi) * (1 - np.cos(2 * np.pi * i / lap)), 0.0))
-             for i in range(n)]
+    truth = [
+        make_pose(
+            rot_z(2 * np.pi * i / lap),
+            (
+                lap / (2 * np.pi) * np.sin(2 * np.pi * i / lap),
+                lap / (2 * np.pi) * (1 - np.cos(2 * np.pi * i / lap)),
+                0.0,
+            ),
+        )
+        for i in range(n)
+    ]
     cov = np.diag([1e-4] * 3 + [1e-3] * 3)
     poses, edges = [truth[0]], []
     for i in range(n - 1):
@@ -79,10 +91,25 @@ def synthetic_loop_drive(n: int, loops: int, seed: int = 0) -> tuple[list[Keyfra
         edges.append(OdometryEdge(i, i + 1, noisy, cov))
         poses.append(poses[-1] @ noisy)
     for j in np.linspace(0, lap - 1, loops).astype(int):
-        edges.append(OdometryEdge(int(j), int(j + lap), invert(truth[j]) @ truth[j + lap], np.eye(6), kind="loop"))
+        edges.append(
+            OdometryEdge(
+                int(j), int(j + lap), invert(truth[j]) @ truth[j + lap], np.eye(6), kind="loop"
+            )
+        )
     empty = np.zeros((0, 2), np.float32)
-    kfs = [Keyframe(i, i, float(i), p, empty, np.zeros((0, 32), np.uint8), np.zeros((0, 3)), np.zeros(0, np.int64))
-           for i, p in enumerate(poses)]
+    kfs = [
+        Keyframe(
+            i,
+            i,
+            float(i),
+            p,
+            empty,
+            np.zeros((0, 32), np.uint8),
+            np.zeros((0, 3)),
+            np.zeros(0, np.int64),
+        )
+        for i, p in enumerate(poses)
+    ]
     return kfs, edges
 
 
@@ -96,9 +123,16 @@ def bench_graph(n: int, loops: int) -> dict:
     t0 = time.perf_counter()
     _, report = optimize(graph, values, config)
     t_opt = time.perf_counter() - t0
-    return {"keyframes": n, "loops": loops, "build_s": t_build, "optimize_s": t_opt,
-            "iterations": report.iterations, "error_before": report.error_before, "error_after": report.error_after,
-            "loops_kept": int(sum(r < 3.0 for r in report.loop_whitened_residuals))}
+    return {
+        "keyframes": n,
+        "loops": loops,
+        "build_s": t_build,
+        "optimize_s": t_opt,
+        "iterations": report.iterations,
+        "error_before": report.error_before,
+        "error_after": report.error_after,
+        "loops_kept": int(sum(r < 3.0 for r in report.loop_whitened_residuals)),
+    }
 
 
 def bench_bow(n_desc: int, words: int, n_kf: int, per_kf: int) -> dict:
@@ -117,8 +151,14 @@ def bench_bow(n_desc: int, words: int, n_kf: int, per_kf: int) -> dict:
     for d in kf_desc[:50]:
         db.query(d, 5)
     t_query = (time.perf_counter() - t0) / 50
-    return {"descriptors": n_desc, "words": words, "train_s": t_train, "keyframes": n_kf,
-            "add_ms_per_kf": 1e3 * t_add / n_kf, "query_ms": 1e3 * t_query}
+    return {
+        "descriptors": n_desc,
+        "words": words,
+        "train_s": t_train,
+        "keyframes": n_kf,
+        "add_ms_per_kf": 1e3 * t_add / n_kf,
+        "query_ms": 1e3 * t_query,
+    }
 
 
 def main() -> None:
@@ -132,28 +172,67 @@ def main() -> None:
     try:
         print(f"# build-map on {args.kitti}")
         results["kitti"] = row = bench_build(args.kitti, tmp / "map_kitti")
-        print(json.dumps({k: row[k] for k in ("frames", "keyframes", "loops_accepted", "fps", "wall_s", "timings_s",
-                                               "ate_vo_m", "ate_loop_closed_m")}, indent=1))
+        print(
+            json.dumps(
+                {
+                    k: row[k]
+                    for k in (
+                        "frames",
+                        "keyframes",
+                        "loops_accepted",
+                        "fps",
+                        "wall_s",
+                        "timings_s",
+                        "ate_vo_m",
+                        "ate_loop_closed_m",
+                    )
+                },
+                indent=1,
+            )
+        )
         order = list(range(51)) + list(range(16))
         revisit = make_revisit(args.kitti, tmp / "kitti_revisit", order)
         print("# build-map on the KITTI revisit (0..50, then 0..15)")
         results["revisit"] = row = bench_build(revisit, tmp / "map_revisit")
-        print(json.dumps({k: row[k] for k in ("frames", "keyframes", "loop_candidates", "loops_accepted",
-                                               "loops_kept", "lost_frames", "fps", "wall_s", "timings_s",
-                                               "ate_vo_m", "ate_loop_closed_m", "drift_vo_m", "drift_loop_closed_m")},
-                         indent=1))
+        print(
+            json.dumps(
+                {
+                    k: row[k]
+                    for k in (
+                        "frames",
+                        "keyframes",
+                        "loop_candidates",
+                        "loops_accepted",
+                        "loops_kept",
+                        "lost_frames",
+                        "fps",
+                        "wall_s",
+                        "timings_s",
+                        "ate_vo_m",
+                        "ate_loop_closed_m",
+                        "drift_vo_m",
+                        "drift_loop_closed_m",
+                    )
+                },
+                indent=1,
+            )
+        )
         sizes = [(200, 10), (1000, 50)] if args.quick else [(200, 10), (1000, 50), (5000, 200)]
         results["graph"] = []
         print("# pose graph alone (two laps, loops between them)")
         for n, loops in sizes:
             row = bench_graph(n, loops)
             results["graph"].append(row)
-            print(f"  {n:5d} keyframes {loops:4d} loops: build {row['build_s']:.3f} s, graduated LM "
-                  f"{row['optimize_s']:.3f} s ({row['iterations']} it), loops kept {row['loops_kept']}/{loops}")
+            print(
+                f"  {n:5d} keyframes {loops:4d} loops: build {row['build_s']:.3f} s, graduated LM "
+                f"{row['optimize_s']:.3f} s ({row['iterations']} it), loops kept {row['loops_kept']}/{loops}"
+            )
         print("# bag of words alone")
         results["bow"] = row = bench_bow(6000, 1000, 500, 500)
-        print(f"  train {row['descriptors']} desc -> {row['words']} words: {row['train_s']:.2f} s; "
-              f"add {row['add_ms_per_kf']:.1f} ms/kf; query over {row['keyframes']} kf: {row['query_ms']:.1f} ms")
+        print(
+            f"  train {row['descriptors']} desc -> {row['words']} words: {row['train_s']:.2f} s; "
+            f"add {row['add_ms_per_kf']:.1f} ms/kf; query over {row['keyframes']} kf: {row['query_ms']:.1f} ms"
+        )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     if args.json:

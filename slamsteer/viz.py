@@ -39,7 +39,9 @@ def _rerun():
     return rr
 
 
-def log_map(m: "Map", rrd_path: str | os.PathLike, images: bool = True, max_landmarks: int = 200_000) -> Path:
+def log_map(
+    m: Map, rrd_path: str | os.PathLike, images: bool = True, max_landmarks: int = 200_000
+) -> Path:
     """Write a ``.rrd`` recording of a map: calibration, per-frame camera poses, trajectories,
     landmarks, loops and, when the run folders are readable and ``images``, the keyframes' left
     images (PNG bytes as they are on disk). Returns the path written."""
@@ -53,15 +55,31 @@ def log_map(m: "Map", rrd_path: str | os.PathLike, images: bool = True, max_land
     rr.log("world", rr.ViewCoordinates.RDF, static=True)
     for run in m.runs.values():
         base = f"world/{run.name}"
-        rr.log(f"{base}/cam/left", rr.Pinhole(image_from_camera=c.K, resolution=[c.width, c.height],
-                                              camera_xyz=rr.ViewCoordinates.RDF), static=True)
-        rr.log(f"{base}/trajectory", rr.LineStrips3D([run.world_from_cam[:, :3, 3]], colors=[(60, 200, 90)]), static=True)
-        rr.log(f"{base}/trajectory_vo", rr.LineStrips3D([run.vo_world_from_cam[:, :3, 3]], colors=[(160, 160, 160)]),
-               static=True)
+        rr.log(
+            f"{base}/cam/left",
+            rr.Pinhole(
+                image_from_camera=c.K,
+                resolution=[c.width, c.height],
+                camera_xyz=rr.ViewCoordinates.RDF,
+            ),
+            static=True,
+        )
+        rr.log(
+            f"{base}/trajectory",
+            rr.LineStrips3D([run.world_from_cam[:, :3, 3]], colors=[(60, 200, 90)]),
+            static=True,
+        )
+        rr.log(
+            f"{base}/trajectory_vo",
+            rr.LineStrips3D([run.vo_world_from_cam[:, :3, 3]], colors=[(160, 160, 160)]),
+            static=True,
+        )
         lms = np.asarray(run.landmarks_world)
         if len(lms) > max_landmarks:
             lms = lms[np.linspace(0, len(lms) - 1, max_landmarks).astype(int)]
-        rr.log(f"{base}/landmarks", rr.Points3D(lms, radii=0.05, colors=[(200, 200, 255)]), static=True)
+        rr.log(
+            f"{base}/landmarks", rr.Points3D(lms, radii=0.05, colors=[(200, 200, 255)]), static=True
+        )
         kf_by_frame = {kf.frame_index: kf for kf in run.keyframes}
         for i in range(run.frames):
             rr.set_time("frame", sequence=i)
@@ -73,8 +91,14 @@ def log_map(m: "Map", rrd_path: str | os.PathLike, images: bool = True, max_land
                 image = Path(run.path) / run.image_names[i] if i < len(run.image_names) else None
                 if images and image is not None and image.is_file():
                     rr.log(f"{base}/cam/left", rr.EncodedImage(path=image))
-                rr.log(f"{base}/cam/left/features", rr.Points2D(np.asarray(kf.keypoints), radii=1.5,
-                                                                colors=[STATUS_COLOURS.get(str(run.status[i]), (255, 255, 255))]))
+                rr.log(
+                    f"{base}/cam/left/features",
+                    rr.Points2D(
+                        np.asarray(kf.keypoints),
+                        radii=1.5,
+                        colors=[STATUS_COLOURS.get(str(run.status[i]), (255, 255, 255))],
+                    ),
+                )
     if m.loops:
         segments = []
         for loop in m.loops:

@@ -19,16 +19,31 @@ from slamsteer.mapping.config import LoopConfig, MapConfig
 from slamsteer.mapping.store import load_map
 from slamsteer.metrics import trajectory_metrics
 
-LAYOUT = ("map.json", "graph.g2o", "loops.json", "vocabulary.npz", "metrics.json", "config.yaml",
-          "colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt",
-          "runs/kitti_seq1/poses_kitti.txt", "runs/kitti_seq1/poses_tum.txt", "runs/kitti_seq1/status.csv",
-          "runs/kitti_seq1/frames.npz", "runs/kitti_seq1/keyframes.npz", "runs/kitti_seq1/landmarks.npz")
+LAYOUT = (
+    "map.json",
+    "graph.g2o",
+    "loops.json",
+    "vocabulary.npz",
+    "metrics.json",
+    "config.yaml",
+    "colmap/cameras.txt",
+    "colmap/images.txt",
+    "colmap/points3D.txt",
+    "runs/kitti_seq1/poses_kitti.txt",
+    "runs/kitti_seq1/poses_tum.txt",
+    "runs/kitti_seq1/status.csv",
+    "runs/kitti_seq1/frames.npz",
+    "runs/kitti_seq1/keyframes.npz",
+    "runs/kitti_seq1/landmarks.npz",
+)
 
 
 @pytest.fixture(scope="module")
 def built(kitti_seq1, tmp_path_factory):
     out = tmp_path_factory.mktemp("maps") / "kitti_map"
-    config = MapConfig(loops=LoopConfig(vocabulary_words=256))  # a smaller vocabulary keeps it quick
+    config = MapConfig(
+        loops=LoopConfig(vocabulary_words=256)
+    )  # a smaller vocabulary keeps it quick
     report = build_map([kitti_seq1], out, config, rerun=out.parent / "kitti.rrd", progress=False)
     return kitti_seq1, out, report, config
 
@@ -39,16 +54,29 @@ def test_build_map_writes_the_whole_layout(built):
         assert (out / name).is_file(), name
     manifest = json.loads((out / "map.json").read_text())
     assert manifest["reference_run"] == "kitti_seq1"
-    assert manifest["runs"][0] == {**manifest["runs"][0], "name": "kitti_seq1", "path": str(kitti.resolve()),
-                                   "frames": 51, "keyframes": report.keyframes}
-    assert manifest["calibration"]["width"] == 1226 and abs(manifest["calibration"]["baseline_m"] - 0.537) < 1e-3
+    assert manifest["runs"][0] == {
+        **manifest["runs"][0],
+        "name": "kitti_seq1",
+        "path": str(kitti.resolve()),
+        "frames": 51,
+        "keyframes": report.keyframes,
+    }
+    assert (
+        manifest["calibration"]["width"] == 1226
+        and abs(manifest["calibration"]["baseline_m"] - 0.537) < 1e-3
+    )
     poses = read_kitti_poses(out / "runs/kitti_seq1/poses_kitti.txt")
     times, tum = read_tum_poses(out / "runs/kitti_seq1/poses_tum.txt")
     assert poses.shape == (51, 4, 4) and len(times) == 51
     np.testing.assert_allclose(tum, poses, atol=1e-6)
     status = (out / "runs/kitti_seq1/status.csv").read_text().splitlines()
     assert status[0] == "frame,status,inliers,keyframe" and len(status) == 52
-    assert {ln.split(",")[1] for ln in status[1:]} <= {"tracked", "relocalized", "interpolated", "lost"}
+    assert {ln.split(",")[1] for ln in status[1:]} <= {
+        "tracked",
+        "relocalized",
+        "interpolated",
+        "lost",
+    }
     m = load_map(out)
     run = m.runs["kitti_seq1"]
     assert len(run.keyframes) == report.keyframes >= 5 and report.frames == 51
@@ -56,37 +84,53 @@ def test_build_map_writes_the_whole_layout(built):
     # every frame hangs off its optimised keyframe
     kf = {k.id: k.world_from_cam for k in run.keyframes}
     for i in (0, 17, 50):
-        np.testing.assert_allclose(run.world_from_cam[i], kf[run.frame_keyframe[i]] @ run.kf_from_cam[i], atol=1e-9)
+        np.testing.assert_allclose(
+            run.world_from_cam[i], kf[run.frame_keyframe[i]] @ run.kf_from_cam[i], atol=1e-9
+        )
     assert MapConfig.load(out / "config.yaml") == config
 
 
 def test_metrics_are_against_ground_truth(built):
-    kitti, out, report, config = built
+    kitti, out, report, _config = built
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics) >= {"vo", "loop_closed"}
     gt = read_kitti_poses(kitti / "poses.txt")
     est = read_kitti_poses(out / "runs/kitti_seq1/poses_kitti.txt")
     expected = trajectory_metrics(gt, est)
-    assert metrics["loop_closed"]["ate"]["rmse_m"] == pytest.approx(expected["ate"]["rmse_m"], rel=1e-4, abs=1e-6)
+    assert metrics["loop_closed"]["ate"]["rmse_m"] == pytest.approx(
+        expected["ate"]["rmse_m"], rel=1e-4, abs=1e-6
+    )
     assert metrics["loop_closed"]["ate"]["rmse_m"] < 1.0  # about 60 m of real driving
     assert report.lost_frames == 0
 
 
 def test_colmap_and_rerun_outputs(built):
-    kitti, out, report, config = built
+    _kitti, out, report, _config = built
     rec = pycolmap.Reconstruction(str(out / "colmap"))
     m = load_map(out)
     run = m.runs["kitti_seq1"]
-    observed = np.unique(np.concatenate([k.landmark_ids[k.landmark_ids >= 0] for k in run.keyframes]))
-    assert (rec.num_cameras(), rec.num_images(), rec.num_points3D()) == (1, len(run.keyframes), len(observed))
+    observed = np.unique(
+        np.concatenate([k.landmark_ids[k.landmark_ids >= 0] for k in run.keyframes])
+    )
+    assert (rec.num_cameras(), rec.num_images(), rec.num_points3D()) == (
+        1,
+        len(run.keyframes),
+        len(observed),
+    )
     assert rec.find_image_with_name("kitti_seq1/image_l/000000.png") is not None
-    assert rec.compute_mean_reprojection_error() < 2.0  # landmarks are BA-refined, keypoints measured
+    assert (
+        rec.compute_mean_reprojection_error() < 2.0
+    )  # landmarks are BA-refined, keypoints measured
     rrd = out.parent / "kitti.rrd"
     assert report.rerun == rrd and rrd.stat().st_size > 10_000
     import rerun as rr
 
     summary = str(rr.chunk.RrdReader(str(rrd)).store().summary())
-    for entity in ("/world/kitti_seq1/cam ", "/world/kitti_seq1/landmarks", "/world/kitti_seq1/trajectory"):
+    for entity in (
+        "/world/kitti_seq1/cam ",
+        "/world/kitti_seq1/landmarks",
+        "/world/kitti_seq1/trajectory",
+    ):
         assert entity in summary, entity
     assert "Pinhole:image_from_camera" in summary and "EncodedImage:blob" in summary
     assert "/world/kitti_seq1/cam rows=51 static=False" in summary  # a camera pose per frame
@@ -103,8 +147,20 @@ def test_bad_input_is_one_line_user_error(tmp_path, kitti_seq1):
     with pytest.raises(UserError, match="calib.txt: calibration file not found"):
         build_map([broken], tmp_path / "m", progress=False)
     assert not (tmp_path / "m").exists()
-    cli = subprocess.run([sys.executable, "-c", "from slamsteer.cli import main; main()", "build-map",
-                          str(broken), "--out", str(tmp_path / "m")], capture_output=True, text=True)
+    cli = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from slamsteer.cli import main; main()",
+            "build-map",
+            str(broken),
+            "--out",
+            str(tmp_path / "m"),
+        ],
+        capture_output=True,
+        check=False,
+        text=True,
+    )
     assert cli.returncode == 1
     assert cli.stderr.strip().count("\n") == 0 and "calibration file not found" in cli.stderr
 
@@ -112,9 +168,22 @@ def test_bad_input_is_one_line_user_error(tmp_path, kitti_seq1):
 def test_bad_config_and_several_runs_are_user_errors(tmp_path, kitti_seq1):
     bad = tmp_path / "map.yaml"
     bad.write_text("loops:\n  min_inliers: 3\n")
-    cli = subprocess.run([sys.executable, "-c", "from slamsteer.cli import main; main()", "build-map",
-                          str(kitti_seq1), "--out", str(tmp_path / "m"), "--config", str(bad)],
-                         capture_output=True, text=True)
+    cli = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from slamsteer.cli import main; main()",
+            "build-map",
+            str(kitti_seq1),
+            "--out",
+            str(tmp_path / "m"),
+            "--config",
+            str(bad),
+        ],
+        capture_output=True,
+        check=False,
+        text=True,
+    )
     assert cli.returncode == 1 and cli.stderr.count("\n") == 1
     assert "map.yaml: key 'loops.min_inliers'" in cli.stderr
     with pytest.raises(UserError, match="2 runs given"):

@@ -24,7 +24,9 @@ def synthetic_run(name: str, tmp_path, n_kf: int = 5, seed: int = 0) -> RunMap:
     """Keyframes 2 m apart looking along +z at random landmarks; keypoints are the exact
     projections (OpenCV pixel convention), plus 3 features with no landmark per keyframe."""
     rng = np.random.default_rng(seed)
-    landmarks = np.column_stack([rng.uniform(-8, 8, 300), rng.uniform(-3, 3, 300), rng.uniform(4, 30, 300)])
+    landmarks = np.column_stack(
+        [rng.uniform(-8, 8, 300), rng.uniform(-3, 3, 300), rng.uniform(4, 30, 300)]
+    )
     lm_desc = rng.integers(0, 256, (300, 32), dtype=np.uint8)
     K = CALIB.K
     keyframes, edges = [], []
@@ -33,7 +35,9 @@ def synthetic_run(name: str, tmp_path, n_kf: int = 5, seed: int = 0) -> RunMap:
         cam = (landmarks - world_from_cam[:3, 3]) @ world_from_cam[:3, :3]
         uv = cam @ K.T
         uv = uv[:, :2] / uv[:, 2:]
-        vis = np.flatnonzero((cam[:, 2] > 1) & (uv[:, 0] > 0) & (uv[:, 0] < 640) & (uv[:, 1] > 0) & (uv[:, 1] < 480))
+        vis = np.flatnonzero(
+            (cam[:, 2] > 1) & (uv[:, 0] > 0) & (uv[:, 0] < 640) & (uv[:, 1] > 0) & (uv[:, 1] < 480)
+        )
         kp = np.vstack([uv[vis], rng.uniform(0, 480, (3, 2))]).astype(np.float32)
         desc = np.vstack([lm_desc[vis], rng.integers(0, 256, (3, 32), dtype=np.uint8)])
         pts = np.vstack([cam[vis], np.full((3, 3), np.nan)])
@@ -47,39 +51,88 @@ def synthetic_run(name: str, tmp_path, n_kf: int = 5, seed: int = 0) -> RunMap:
     kf_from_cam = np.array([make_pose(np.eye(3), (0.0, 0.0, 0.6 * (i % 3))) for i in range(n)])
     poses = np.array([keyframes[frame_kf[i]].world_from_cam @ kf_from_cam[i] for i in range(n)])
     return RunMap(
-        name=name, path=tmp_path / name, timestamps=0.1 * np.arange(n), world_from_cam=poses,
-        vo_world_from_cam=poses + 1e-3, status=np.array(["tracked"] * (n - 1) + ["lost"]),
-        inliers=rng.integers(0, 500, n), frame_keyframe=frame_kf, kf_from_cam=kf_from_cam,
-        image_names=[f"image_2/{i:06d}.png" for i in range(n)], keyframes=keyframes, edges=edges,
-        landmarks_world=landmarks, landmark_descriptors=lm_desc, layout="run",
+        name=name,
+        path=tmp_path / name,
+        timestamps=0.1 * np.arange(n),
+        world_from_cam=poses,
+        vo_world_from_cam=poses + 1e-3,
+        status=np.array(["tracked"] * (n - 1) + ["lost"]),
+        inliers=rng.integers(0, 500, n),
+        frame_keyframe=frame_kf,
+        kf_from_cam=kf_from_cam,
+        image_names=[f"image_2/{i:06d}.png" for i in range(n)],
+        keyframes=keyframes,
+        edges=edges,
+        landmarks_world=landmarks,
+        landmark_descriptors=lm_desc,
+        layout="run",
     )
 
 
 def synthetic_map(tmp_path) -> Map:
     run = synthetic_run("run_a", tmp_path)
-    loop = MapLoop("run_a", 0, "run_a", 4, invert(run.keyframes[0].world_from_cam) @ run.keyframes[4].world_from_cam,
-                   np.eye(6) * 1e-4, inliers=80, matches=120, score=0.4, residual_sigma=0.3)
-    return Map(calib=CALIB, runs={"run_a": run}, reference_run="run_a", loops=[loop],
-               vocabulary_words=np.arange(64 * 32, dtype=np.uint8).reshape(64, 32),
-               stats={"frames": run.frames}, metrics={"vo": {"ate": {"rmse_m": 0.1}}})
+    loop = MapLoop(
+        "run_a",
+        0,
+        "run_a",
+        4,
+        invert(run.keyframes[0].world_from_cam) @ run.keyframes[4].world_from_cam,
+        np.eye(6) * 1e-4,
+        inliers=80,
+        matches=120,
+        score=0.4,
+        residual_sigma=0.3,
+    )
+    return Map(
+        calib=CALIB,
+        runs={"run_a": run},
+        reference_run="run_a",
+        loops=[loop],
+        vocabulary_words=np.arange(64 * 32, dtype=np.uint8).reshape(64, 32),
+        stats={"frames": run.frames},
+        metrics={"vo": {"ate": {"rmse_m": 0.1}}},
+    )
 
 
 def assert_maps_equal(a: Map, b: Map) -> None:
     np.testing.assert_array_equal(a.calib.P_left, b.calib.P_left)
     np.testing.assert_array_equal(a.calib.P_right, b.calib.P_right)
-    assert (a.calib.width, a.calib.height, a.reference_run, a.created) == (b.calib.width, b.calib.height, b.reference_run, b.created)
+    assert (a.calib.width, a.calib.height, a.reference_run, a.created) == (
+        b.calib.width,
+        b.calib.height,
+        b.reference_run,
+        b.created,
+    )
     assert list(a.runs) == list(b.runs)
     for name in a.runs:
         ra, rb = a.runs[name], b.runs[name]
-        for attr in ("timestamps", "world_from_cam", "vo_world_from_cam", "status", "inliers", "frame_keyframe",
-                     "kf_from_cam", "landmarks_world", "landmark_descriptors"):
+        for attr in (
+            "timestamps",
+            "world_from_cam",
+            "vo_world_from_cam",
+            "status",
+            "inliers",
+            "frame_keyframe",
+            "kf_from_cam",
+            "landmarks_world",
+            "landmark_descriptors",
+        ):
             np.testing.assert_array_equal(getattr(ra, attr), getattr(rb, attr), err_msg=attr)
-            assert np.asarray(getattr(ra, attr)).dtype == np.asarray(getattr(rb, attr)).dtype or attr == "status"
+            assert (
+                np.asarray(getattr(ra, attr)).dtype == np.asarray(getattr(rb, attr)).dtype
+                or attr == "status"
+            )
         assert ra.image_names == rb.image_names and ra.layout == rb.layout
         assert len(ra.keyframes) == len(rb.keyframes)
         for ka, kb in zip(ra.keyframes, rb.keyframes):
             assert (ka.id, ka.frame_index, ka.timestamp) == (kb.id, kb.frame_index, kb.timestamp)
-            for attr in ("world_from_cam", "keypoints", "descriptors", "points_cam", "landmark_ids"):
+            for attr in (
+                "world_from_cam",
+                "keypoints",
+                "descriptors",
+                "points_cam",
+                "landmark_ids",
+            ):
                 np.testing.assert_array_equal(getattr(ka, attr), getattr(kb, attr), err_msg=attr)
                 assert getattr(ka, attr).dtype == getattr(kb, attr).dtype, attr
         for ea, eb in zip(ra.edges, rb.edges, strict=True):
@@ -89,8 +142,15 @@ def assert_maps_equal(a: Map, b: Map) -> None:
     assert len(a.loops) == len(b.loops)
     for la, lb in zip(a.loops, b.loops):
         np.testing.assert_array_equal(la.a_from_b, lb.a_from_b)
-        assert (la.run_a, la.a, la.run_b, la.b, la.inliers, la.score, la.residual_sigma) == \
-               (lb.run_a, lb.a, lb.run_b, lb.b, lb.inliers, lb.score, lb.residual_sigma)
+        assert (la.run_a, la.a, la.run_b, la.b, la.inliers, la.score, la.residual_sigma) == (
+            lb.run_a,
+            lb.a,
+            lb.run_b,
+            lb.b,
+            lb.inliers,
+            lb.score,
+            lb.residual_sigma,
+        )
     np.testing.assert_array_equal(a.vocabulary_words, b.vocabulary_words)
     assert a.metrics == b.metrics
 
@@ -102,15 +162,29 @@ def test_save_load_round_trip_is_exact(tmp_path):
     manifest = json.loads((out / "map.json").read_text())
     assert manifest["runs"][0]["path"] == str((tmp_path / "run_a").resolve())
     assert manifest["runs"][0]["frames"] == 15 and manifest["runs"][0]["keyframes"] == 5
-    for f in ("graph.g2o", "loops.json", "vocabulary.npz", "metrics.json", "runs/run_a/poses_kitti.txt",
-              "runs/run_a/poses_tum.txt", "runs/run_a/status.csv", "colmap/images.txt"):
+    for f in (
+        "graph.g2o",
+        "loops.json",
+        "vocabulary.npz",
+        "metrics.json",
+        "runs/run_a/poses_kitti.txt",
+        "runs/run_a/poses_tum.txt",
+        "runs/run_a/status.csv",
+        "colmap/images.txt",
+    ):
         assert (out / f).is_file(), f
-    np.testing.assert_allclose(read_kitti_poses(out / "runs/run_a/poses_kitti.txt"), m.runs["run_a"].world_from_cam, atol=1e-7)
-    times, tum = read_tum_poses(out / "runs/run_a/poses_tum.txt")
+    np.testing.assert_allclose(
+        read_kitti_poses(out / "runs/run_a/poses_kitti.txt"),
+        m.runs["run_a"].world_from_cam,
+        atol=1e-7,
+    )
+    _times, tum = read_tum_poses(out / "runs/run_a/poses_tum.txt")
     np.testing.assert_allclose(tum, m.runs["run_a"].world_from_cam, atol=1e-7)
     lines = (out / "runs/run_a/status.csv").read_text().splitlines()
     assert lines[0] == "frame,status,inliers,keyframe" and lines[-1].startswith("14,lost,")
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".map.")], "temp folders left behind"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".map.")], (
+        "temp folders left behind"
+    )
 
 
 def test_colmap_export_reads_back(tmp_path):
@@ -118,14 +192,20 @@ def test_colmap_export_reads_back(tmp_path):
     out = save_map(m, tmp_path / "map")
     rec = pycolmap.Reconstruction(str(out / "colmap"))
     run = m.runs["run_a"]
-    observed = np.unique(np.concatenate([kf.landmark_ids[kf.landmark_ids >= 0] for kf in run.keyframes]))
+    observed = np.unique(
+        np.concatenate([kf.landmark_ids[kf.landmark_ids >= 0] for kf in run.keyframes])
+    )
     assert rec.num_cameras() == 1 and rec.num_images() == 5 and rec.num_reg_images() == 5
     assert rec.num_points3D() == len(observed)
-    assert rec.compute_num_observations() == sum(int((kf.landmark_ids >= 0).sum()) for kf in run.keyframes)
+    assert rec.compute_num_observations() == sum(
+        int((kf.landmark_ids >= 0).sum()) for kf in run.keyframes
+    )
     # exact projections in, exact projections out: poses, intrinsics and the pixel offset agree
     assert rec.compute_mean_reprojection_error() < 1e-3
     image = rec.find_image_with_name("run_a/image_2/000006.png")
-    np.testing.assert_allclose(image.cam_from_world().matrix(), invert(run.keyframes[2].world_from_cam)[:3], atol=1e-9)
+    np.testing.assert_allclose(
+        image.cam_from_world().matrix(), invert(run.keyframes[2].world_from_cam)[:3], atol=1e-9
+    )
     assert image.num_points2D() == len(run.keyframes[2].keypoints)
     pid = int(observed[0])
     np.testing.assert_allclose(rec.points3D[pid + 1].xyz, run.landmarks_world[pid])

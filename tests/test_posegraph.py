@@ -62,7 +62,9 @@ def noisy_run(truth: np.ndarray, seed: int = 0) -> tuple[list[Keyframe], list[Od
     for i in range(len(truth) - 1):
         rel = invert(truth[i]) @ truth[i + 1]
         noise = make_pose(
-            gtsam.Rot3.Expmap(rng.normal(0, SIGMA_ROT / 2, 3) + np.array([0.0, 0.004, 0.0])).matrix(),
+            gtsam.Rot3.Expmap(
+                rng.normal(0, SIGMA_ROT / 2, 3) + np.array([0.0, 0.004, 0.0])
+            ).matrix(),
             rng.normal(0, SIGMA_TRANS / 2, 3),
         )
         meas = rel @ noise
@@ -70,7 +72,16 @@ def noisy_run(truth: np.ndarray, seed: int = 0) -> tuple[list[Keyframe], list[Od
         poses.append(poses[-1] @ meas)
     empty = np.zeros((0, 2), np.float32)
     kfs = [
-        Keyframe(i, i, float(i), p, empty, np.zeros((0, 32), np.uint8), np.zeros((0, 3)), np.zeros(0, np.int64))
+        Keyframe(
+            i,
+            i,
+            float(i),
+            p,
+            empty,
+            np.zeros((0, 32), np.uint8),
+            np.zeros((0, 3)),
+            np.zeros(0, np.int64),
+        )
         for i, p in enumerate(poses)
     ]
     return kfs, edges
@@ -96,7 +107,7 @@ def loop_edge(truth, a, b, a_from_b=None) -> OdometryEdge:
 def test_loop_closure_recovers_the_square():
     truth = square_truth()
     kfs, edges = noisy_run(truth)
-    vo_only, report_vo, *_ = solve(kfs, edges)
+    vo_only, _report_vo, *_ = solve(kfs, edges)
     assert position_errors(vo_only, truth)[-1] > 1.5, "odometry should drift without a loop"
     closed, report, *_ = solve(kfs, edges + [loop_edge(truth, 0, len(truth) - 1)])
     err = position_errors(closed, truth)
@@ -104,9 +115,12 @@ def test_loop_closure_recovers_the_square():
     assert err.max() < 0.4
     assert report.iterations > 0 and np.isfinite(report.error_after)
     assert report.loop_whitened_residuals and report.loop_whitened_residuals[0] < 3.0
-    single, report_single, *_ = solve(kfs, edges + [loop_edge(truth, 0, len(truth) - 1)],
-                                      PoseGraphConfig(graduated_steps=1))
-    assert report_single.loop_whitened_residuals[0] > 10.0, "a narrow kernel alone drops the drifted loop"
+    _single, report_single, *_ = solve(
+        kfs, edges + [loop_edge(truth, 0, len(truth) - 1)], PoseGraphConfig(graduated_steps=1)
+    )
+    assert report_single.loop_whitened_residuals[0] > 10.0, (
+        "a narrow kernel alone drops the drifted loop"
+    )
 
 
 def test_wrong_loop_is_rejected_by_the_robust_kernel():
@@ -129,9 +143,13 @@ def test_keys_per_run_and_frame_attachment(tmp_path):
         pose_key(-1)
     truth = square_truth(per_side=3)
     kfs, edges = noisy_run(truth)
-    est, report, graph, values = solve(kfs, edges + [loop_edge(truth, 0, len(truth) - 1)])
+    est, _report, graph, values = solve(kfs, edges + [loop_edge(truth, 0, len(truth) - 1)])
     kf_from_cam = make_pose(rot_z(0.1), (0.2, 0.0, 1.0))
-    frames = [FrameEstimate(0, 0.0, kfs[3].world_from_cam @ kf_from_cam, TrackStatus.TRACKED, 50, 3, kf_from_cam)]
+    frames = [
+        FrameEstimate(
+            0, 0.0, kfs[3].world_from_cam @ kf_from_cam, TrackStatus.TRACKED, 50, 3, kf_from_cam
+        )
+    ]
     poses = frame_poses(frames, keyframe_poses(values, [k.id for k in kfs]))
     np.testing.assert_allclose(poses[0], est[3] @ kf_from_cam, atol=1e-12)
     path = tmp_path / "graph.g2o"
@@ -158,9 +176,21 @@ def stereo_keyframe(seq, index: int, kf_id: int) -> Keyframe:
         disparity = ul - ur
         if m.distance < 50 and abs(vl - vr) < 1.5 and disparity > 1.0:
             z = frame.calib.fx * frame.calib.baseline / disparity
-            pts_cam[m.queryIdx] = [(ul - frame.calib.cx) * z / frame.calib.fx, (vl - frame.calib.cy) * z / frame.calib.fy, z]
-    return Keyframe(kf_id, index, frame.timestamp, seq.gt_world_from_cam[index], pl, dl, pts_cam,
-                    np.full(len(kl), -1, np.int64))
+            pts_cam[m.queryIdx] = [
+                (ul - frame.calib.cx) * z / frame.calib.fx,
+                (vl - frame.calib.cy) * z / frame.calib.fy,
+                z,
+            ]
+    return Keyframe(
+        kf_id,
+        index,
+        frame.timestamp,
+        seq.gt_world_from_cam[index],
+        pl,
+        dl,
+        pts_cam,
+        np.full(len(kl), -1, np.int64),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -170,9 +200,12 @@ def keyframes(kitti_seq1):
 
 
 def test_vocabulary_and_tfidf_rank_the_nearby_keyframe(keyframes):
-    seq, kfs = keyframes
-    vocab = Vocabulary.train(np.concatenate([kfs[i].descriptors for i in (0, 10, 20, 30, 40, 50)]),
-                             words=512, iterations=5)
+    _seq, kfs = keyframes
+    vocab = Vocabulary.train(
+        np.concatenate([kfs[i].descriptors for i in (0, 10, 20, 30, 40, 50)]),
+        words=512,
+        iterations=5,
+    )
     assert len(vocab) == 512 and vocab.words.dtype == np.uint8
     ids = vocab.transform(kfs[21].descriptors)
     assert ids.min() >= 0 and ids.max() < 512 and len(np.unique(ids)) > 100
@@ -213,9 +246,22 @@ def test_detect_loops_skips_temporal_neighbours_and_accepts_a_revisit(keyframes)
     order = [kfs[0], kfs[10], kfs[20], kfs[30], kfs[40]]
     revisit = stereo_keyframe(seq, 3, 5)
     revisit.timestamp = 100.0
-    run = [Keyframe(i, k.frame_index, float(10 * i), k.world_from_cam, k.keypoints, k.descriptors,
-                    k.points_cam, k.landmark_ids) for i, k in enumerate(order)] + [revisit]
-    config = LoopConfig(vocabulary_words=512, min_keyframe_gap=2, min_time_gap_s=5.0, min_inliers=30, top_k=2)
+    run = [
+        Keyframe(
+            i,
+            k.frame_index,
+            float(10 * i),
+            k.world_from_cam,
+            k.keypoints,
+            k.descriptors,
+            k.points_cam,
+            k.landmark_ids,
+        )
+        for i, k in enumerate(order)
+    ] + [revisit]
+    config = LoopConfig(
+        vocabulary_words=512, min_keyframe_gap=2, min_time_gap_s=5.0, min_inliers=30, top_k=2
+    )
     search = detect_loops(run, seq.calib, config, loop_covariance(0.01, 0.05), progress=False)
     assert search.accepted == 1
     edge = search.edges[0]
@@ -244,7 +290,9 @@ def test_build_map_closes_a_real_loop(kitti_seq1, tmp_path):
 
     order = list(range(25)) + list(range(10))
     seq = revisit_sequence(kitti_seq1, tmp_path / "revisit", order)
-    config = MapConfig(loops=LoopConfig(vocabulary_words=256, min_keyframe_gap=5, min_time_gap_s=1.0))
+    config = MapConfig(
+        loops=LoopConfig(vocabulary_words=256, min_keyframe_gap=5, min_time_gap_s=1.0)
+    )
     report = build_map([seq], tmp_path / "map", config, progress=False)
     assert report.lost_frames >= 1  # the jump back to the start
     assert report.loops_accepted >= 1 and report.loops_kept == report.loops_accepted

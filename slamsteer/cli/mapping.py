@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -12,10 +11,16 @@ from slamsteer.cli.app import app
 
 @app.command("build-map")
 def build_map_command(
-    runs: list[Path] = typer.Argument(..., help="Run folder (our runs, KITTI odometry/raw, image_l/image_r)."),
+    runs: list[Path] = typer.Argument(
+        ..., help="Run folder (our runs, KITTI odometry/raw, image_l/image_r)."
+    ),
     out: Path = typer.Option(..., "--out", "-o", help="Map folder to write (replaced atomically)."),
-    rerun: Optional[Path] = typer.Option(None, "--rerun", help="Also write a rerun recording (.rrd) here."),
-    config: Optional[Path] = typer.Option(None, "--config", "-c", help="MapConfig YAML (defaults otherwise)."),
+    rerun: Path | None = typer.Option(
+        None, "--rerun", help="Also write a rerun recording (.rrd) here."
+    ),
+    config: Path | None = typer.Option(
+        None, "--config", "-c", help="MapConfig YAML (defaults otherwise)."
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
     """Build a map: VO -> loop closures (bag of ORB words + PnP) -> pose graph -> map folder with
@@ -41,17 +46,31 @@ def build_map_command(
         ("loops accepted (PnP)", f"{report.loops_accepted}"),
         ("loops kept (< 3 sigma after LM)", f"{report.loops_kept}"),
         ("lost frames", f"{report.lost_frames}"),
-        ("graph error (robust) before -> after", f"{g.error_before:.4g} -> {g.error_after:.4g} ({g.iterations} LM iterations)"),
-        ("time: vo / loops / graph / write", f"{t.get('vo', 0):.2f} / {t.get('loops', 0):.2f} / "
-                                             f"{t.get('graph', 0):.2f} / {t.get('write', 0):.2f} s"),
+        (
+            "graph error (robust) before -> after",
+            f"{g.error_before:.4g} -> {g.error_after:.4g} ({g.iterations} LM iterations)",
+        ),
+        (
+            "time: vo / loops / graph / write",
+            (
+                f"{t.get('vo', 0):.2f} / {t.get('loops', 0):.2f} / "
+                f"{t.get('graph', 0):.2f} / {t.get('write', 0):.2f} s"
+            ),
+        ),
         ("fps (whole build)", f"{report.fps:.2f}"),
     ]
     for key, label in (("vo", "VO only"), ("loop_closed", "loop closed")):
         mt = report.metrics.get(key)
         if mt:
-            rows.append((f"{label}: ATE rmse / t_rel / r_rel",
-                         f"{mt['ate']['rmse_m']:.3f} m / {mt['kitti']['t_rel_pct']:.2f} % / "
-                         f"{mt['kitti']['r_rel_deg_per_100m']:.3f} deg/100m"))
+            rows.append(
+                (
+                    f"{label}: ATE rmse / t_rel / r_rel",
+                    (
+                        f"{mt['ate']['rmse_m']:.3f} m / {mt['kitti']['t_rel_pct']:.2f} % / "
+                        f"{mt['kitti']['r_rel_deg_per_100m']:.3f} deg/100m"
+                    ),
+                )
+            )
     if report.rerun:
         rows.append(("rerun", str(report.rerun)))
     for key, value in rows:

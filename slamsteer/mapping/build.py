@@ -11,9 +11,9 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -62,10 +62,18 @@ class BuildReport:
         return self.frames / total if total > 0 else float("nan")
 
     def as_dict(self) -> dict:
-        return {"frames": self.frames, "keyframes": self.keyframes, "landmarks": self.landmarks,
-                "loop_candidates": self.loop_candidates, "loops_accepted": self.loops_accepted,
-                "loops_kept": self.loops_kept, "lost_frames": self.lost_frames, "fps": self.fps,
-                "timings_s": self.timings_s, "graph": self.optimization.as_dict()}
+        return {
+            "frames": self.frames,
+            "keyframes": self.keyframes,
+            "landmarks": self.landmarks,
+            "loop_candidates": self.loop_candidates,
+            "loops_accepted": self.loops_accepted,
+            "loops_kept": self.loops_kept,
+            "lost_frames": self.lost_frames,
+            "fps": self.fps,
+            "timings_s": self.timings_s,
+            "graph": self.optimization.as_dict(),
+        }
 
 
 def correct_landmarks(vo: VOResult, world_from_kf: dict[int, np.ndarray]) -> np.ndarray:
@@ -99,8 +107,16 @@ class RunMapping:
     report: OptimizationReport
 
 
-def map_run(name: str, path: Path, vo: VOResult, sequence, config: MapConfig, run_index: int = 0,
-            progress: bool = True, timings: dict[str, float] | None = None) -> RunMapping:
+def map_run(
+    name: str,
+    path: Path,
+    vo: VOResult,
+    sequence,
+    config: MapConfig,
+    run_index: int = 0,
+    progress: bool = True,
+    timings: dict[str, float] | None = None,
+) -> RunMapping:
     """Loop-close one run: detect loops among its keyframes, optimise its pose graph (prior on
     its first keyframe, keys of ``run_index``), attach every frame to its optimised keyframe and
     move the landmarks with their keyframes. Poses end up in the map frame (this run's VO frame)."""
@@ -108,13 +124,19 @@ def map_run(name: str, path: Path, vo: VOResult, sequence, config: MapConfig, ru
     if not vo.keyframes:
         raise UserError(f"{path}: visual odometry produced no keyframe (no stereo features?)")
     t0 = time.perf_counter()
-    search = detect_loops(vo.keyframes, sequence.calib, config.loops,
-                          loop_covariance(config.graph.loop_sigma_rot_rad, config.graph.loop_sigma_trans_m),
-                          progress=progress)
+    search = detect_loops(
+        vo.keyframes,
+        sequence.calib,
+        config.loops,
+        loop_covariance(config.graph.loop_sigma_rot_rad, config.graph.loop_sigma_trans_m),
+        progress=progress,
+    )
     timings["loops"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     noise = NoiseModels.from_config(config.graph)
-    graph = build_graph(list(vo.edges) + search.edges, noise, prior_keyframe=vo.keyframes[0], run_index=run_index)
+    graph = build_graph(
+        list(vo.edges) + search.edges, noise, prior_keyframe=vo.keyframes[0], run_index=run_index
+    )
     values, report = optimize(graph, initial_values(vo.keyframes, run_index), config.graph)
     world_from_kf = keyframe_poses(values, [kf.id for kf in vo.keyframes], run_index)
     timings["graph"] = time.perf_counter() - t0
@@ -123,24 +145,47 @@ def map_run(name: str, path: Path, vo: VOResult, sequence, config: MapConfig, ru
     map_loops = []
     for edge, residual in zip(search.edges, report.loop_whitened_residuals):
         c = checks[(edge.a, edge.b)]
-        map_loops.append(MapLoop(name, edge.a, name, edge.b, edge.a_from_b, edge.covariance, c.inliers,
-                                 c.matches, c.score, residual))
+        map_loops.append(
+            MapLoop(
+                name,
+                edge.a,
+                name,
+                edge.b,
+                edge.a_from_b,
+                edge.covariance,
+                c.inliers,
+                c.matches,
+                c.score,
+                residual,
+            )
+        )
 
     n = len(vo.frames)
     left_paths = getattr(sequence, "left_paths", None)
-    image_names = [str(Path(p).relative_to(sequence.path)) for p in left_paths] if left_paths else \
-        [f"{i:06d}" for i in range(n)]
+    image_names = (
+        [str(Path(p).relative_to(sequence.path)) for p in left_paths]
+        if left_paths
+        else [f"{i:06d}" for i in range(n)]
+    )
     run = RunMap(
-        name=name, path=Path(path).resolve(),
+        name=name,
+        path=Path(path).resolve(),
         timestamps=np.array([f.timestamp for f in vo.frames], np.float64),
         world_from_cam=frame_poses(vo.frames, world_from_kf),
-        vo_world_from_cam=np.array([f.world_from_cam for f in vo.frames], np.float64).reshape(-1, 4, 4),
+        vo_world_from_cam=np.array([f.world_from_cam for f in vo.frames], np.float64).reshape(
+            -1, 4, 4
+        ),
         status=np.array([f.status.value for f in vo.frames], dtype=str),
         inliers=np.array([f.inliers for f in vo.frames], np.int64),
         frame_keyframe=np.array([f.keyframe_id for f in vo.frames], np.int64),
         kf_from_cam=np.array([f.kf_from_cam for f in vo.frames], np.float64).reshape(-1, 4, 4),
-        image_names=[image_names[f.index] if f.index < len(image_names) else f"{f.index:06d}" for f in vo.frames],
-        keyframes=[dataclasses.replace(kf, world_from_cam=world_from_kf[kf.id]) for kf in vo.keyframes],
+        image_names=[
+            image_names[f.index] if f.index < len(image_names) else f"{f.index:06d}"
+            for f in vo.frames
+        ],
+        keyframes=[
+            dataclasses.replace(kf, world_from_cam=world_from_kf[kf.id]) for kf in vo.keyframes
+        ],
         edges=list(vo.edges),
         landmarks_world=correct_landmarks(vo, world_from_kf),
         landmark_descriptors=np.asarray(vo.landmark_descriptors, np.uint8).reshape(-1, 32),
@@ -163,8 +208,13 @@ def run_metrics(gt_world_from_cam: np.ndarray | None, run: RunMap) -> dict:
     }
 
 
-def build_map(runs: Sequence[str | os.PathLike], out: str | os.PathLike, config: MapConfig | None = None,
-              rerun: str | os.PathLike | None = None, progress: bool = True) -> BuildReport:
+def build_map(
+    runs: Sequence[str | os.PathLike],
+    out: str | os.PathLike,
+    config: MapConfig | None = None,
+    rerun: str | os.PathLike | None = None,
+    progress: bool = True,
+) -> BuildReport:
     """Build a map from one run folder (any layout :func:`open_sequence` reads) into ``out``.
 
     Runs VO, loop detection and the pose graph, then writes the map folder atomically (see
@@ -175,8 +225,10 @@ def build_map(runs: Sequence[str | os.PathLike], out: str | os.PathLike, config:
     if not paths:
         raise UserError("build-map: give a run folder")
     if len(paths) > 1:
-        raise UserError(f"build-map: {len(paths)} runs given; a map is built from one run here "
-                        "(other runs are added by relocalization)")
+        raise UserError(
+            f"build-map: {len(paths)} runs given; a map is built from one run here "
+            "(other runs are added by relocalization)"
+        )
     path = paths[0]
     t_start = time.perf_counter()
     sequence = open_sequence(path)
@@ -198,13 +250,23 @@ def build_map(runs: Sequence[str | os.PathLike], out: str | os.PathLike, config:
     kept = sum(1 for lp in mapped.map_loops if lp.residual_sigma < LOOP_KEPT_SIGMA)
     timings["total_before_write"] = time.perf_counter() - t_start
     m = Map(
-        calib=sequence.calib, runs={run.name: run}, reference_run=run.name, loops=mapped.map_loops,
+        calib=sequence.calib,
+        runs={run.name: run},
+        reference_run=run.name,
+        loops=mapped.map_loops,
         vocabulary_words=None if mapped.loops.vocabulary is None else mapped.loops.vocabulary.words,
         metrics=metrics,
-        stats={"frames": run.frames, "keyframes": len(run.keyframes), "landmarks": len(run.landmarks_world),
-               "loop_candidates": mapped.loops.candidates, "loops_accepted": mapped.loops.accepted,
-               "loops_kept": kept, "lost_frames": lost, "graph": mapped.report.as_dict(),
-               "vo": {k: v for k, v in vo.stats.items() if k != "timing_s"}},
+        stats={
+            "frames": run.frames,
+            "keyframes": len(run.keyframes),
+            "landmarks": len(run.landmarks_world),
+            "loop_candidates": mapped.loops.candidates,
+            "loops_accepted": mapped.loops.accepted,
+            "loops_kept": kept,
+            "lost_frames": lost,
+            "graph": mapped.report.as_dict(),
+            "vo": {k: v for k, v in vo.stats.items() if k != "timing_s"},
+        },
     )
     t0 = time.perf_counter()
     out = save_map(m, out, config, mapped.graph, mapped.values, config.colmap_format)
@@ -217,7 +279,18 @@ def build_map(runs: Sequence[str | os.PathLike], out: str | os.PathLike, config:
         t0 = time.perf_counter()
         rrd = log_map(m, rerun)
         timings["rerun"] = time.perf_counter() - t0
-    return BuildReport(out=Path(out), map=m, frames=run.frames, keyframes=len(run.keyframes),
-                       landmarks=len(run.landmarks_world), loop_candidates=mapped.loops.candidates,
-                       loops_accepted=mapped.loops.accepted, loops_kept=kept, lost_frames=lost,
-                       optimization=mapped.report, timings_s=timings, metrics=metrics, rerun=rrd)
+    return BuildReport(
+        out=Path(out),
+        map=m,
+        frames=run.frames,
+        keyframes=len(run.keyframes),
+        landmarks=len(run.landmarks_world),
+        loop_candidates=mapped.loops.candidates,
+        loops_accepted=mapped.loops.accepted,
+        loops_kept=kept,
+        lost_frames=lost,
+        optimization=mapped.report,
+        timings_s=timings,
+        metrics=metrics,
+        rerun=rrd,
+    )

@@ -26,7 +26,7 @@ COLMAP_PIXEL_OFFSET = 0.5
 CAMERA_ID = 1
 
 
-def map_to_reconstruction(m: "Map"):
+def map_to_reconstruction(m: Map):
     """A ``pycolmap.Reconstruction`` of the map (see the module docstring). 3D point ids are
     ``1 + landmark index`` (landmark indices of later runs offset by the earlier runs' counts);
     landmarks no keyframe observes are left out."""
@@ -34,21 +34,33 @@ def map_to_reconstruction(m: "Map"):
 
     rec = pycolmap.Reconstruction()
     c = m.calib
-    rec.add_camera_with_trivial_rig(pycolmap.Camera(
-        model="PINHOLE", width=c.width, height=c.height, camera_id=CAMERA_ID,
-        params=[c.fx, c.fy, c.cx + COLMAP_PIXEL_OFFSET, c.cy + COLMAP_PIXEL_OFFSET],
-    ))
+    rec.add_camera_with_trivial_rig(
+        pycolmap.Camera(
+            model="PINHOLE",
+            width=c.width,
+            height=c.height,
+            camera_id=CAMERA_ID,
+            params=[c.fx, c.fy, c.cx + COLMAP_PIXEL_OFFSET, c.cy + COLMAP_PIXEL_OFFSET],
+        )
+    )
     image_id = 0
     landmark_offset = 0
     for run in m.runs.values():
         tracks: dict[int, list[tuple[int, int]]] = {}
         for kf in run.keyframes:
             image_id += 1
-            name = f"{run.name}/{run.image_names[kf.frame_index]}" if kf.frame_index < len(run.image_names) \
+            name = (
+                f"{run.name}/{run.image_names[kf.frame_index]}"
+                if kf.frame_index < len(run.image_names)
                 else f"{run.name}/keyframe_{kf.id:06d}"
+            )
             keypoints = np.asarray(kf.keypoints, np.float64).reshape(-1, 2) + COLMAP_PIXEL_OFFSET
-            image = pycolmap.Image(name=name, keypoints=keypoints, camera_id=CAMERA_ID, image_id=image_id)
-            rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(invert(kf.world_from_cam)[:3, :4]))
+            image = pycolmap.Image(
+                name=name, keypoints=keypoints, camera_id=CAMERA_ID, image_id=image_id
+            )
+            rec.add_image_with_trivial_frame(
+                image, pycolmap.Rigid3d(invert(kf.world_from_cam)[:3, :4])
+            )
             seen: set[int] = set()
             for idx, lid in enumerate(np.asarray(kf.landmark_ids)):
                 lid = int(lid)
@@ -60,14 +72,17 @@ def map_to_reconstruction(m: "Map"):
             track = pycolmap.Track()
             for iid, idx in tracks[lid]:
                 track.add_element(iid, idx)
-            point = pycolmap.Point3D(xyz=np.asarray(run.landmarks_world[lid], np.float64), track=track,
-                                     color=np.array([128, 128, 128], np.uint8))
+            point = pycolmap.Point3D(
+                xyz=np.asarray(run.landmarks_world[lid], np.float64),
+                track=track,
+                color=np.array([128, 128, 128], np.uint8),
+            )
             rec.add_point3D_with_id(1 + landmark_offset + lid, point)
         landmark_offset += len(run.landmarks_world)
     return rec
 
 
-def _colour_from_images(rec, m: "Map") -> bool:
+def _colour_from_images(rec, m: Map) -> bool:
     """Colour the points from the keyframe images when all runs sit in one parent folder."""
     parents = {Path(run.path).resolve().parent for run in m.runs.values()}
     if len(parents) != 1:
@@ -78,7 +93,9 @@ def _colour_from_images(rec, m: "Map") -> bool:
     return bool(rec.extract_colors_for_all_images(str(parent)))
 
 
-def export_colmap(m: "Map", folder: str | os.PathLike, fmt: str = "text", colour: bool = True) -> Path:
+def export_colmap(
+    m: Map, folder: str | os.PathLike, fmt: str = "text", colour: bool = True
+) -> Path:
     """Write the map as a COLMAP model into ``folder`` (``cameras/images/points3D`` + rigs and
     frames, ``.txt`` for ``fmt="text"``, ``.bin`` for ``"binary"``); read it back with
     ``pycolmap.Reconstruction(folder)``. The model is written into a sibling temp folder first and

@@ -21,11 +21,17 @@ class LoopConfig(StageConfig):
     )
     vocabulary_seed: int = 0
     min_keyframe_gap: int = Field(
-        20, ge=1, description="skip candidates whose keyframe id is within this gap (temporal neighbours)"
+        20,
+        ge=1,
+        description="skip candidates whose keyframe id is within this gap (temporal neighbours)",
     )
-    min_time_gap_s: float = Field(5.0, ge=0.0, description="and whose timestamp is within this many seconds")
+    min_time_gap_s: float = Field(
+        5.0, ge=0.0, description="and whose timestamp is within this many seconds"
+    )
     top_k: int = Field(3, ge=1, description="candidates verified per keyframe")
-    min_score: float = Field(0.05, ge=0.0, le=1.0, description="tf-idf cosine score to consider a candidate")
+    min_score: float = Field(
+        0.05, ge=0.0, le=1.0, description="tf-idf cosine score to consider a candidate"
+    )
     match_max_hamming: int = Field(64, ge=1, le=256, description="ORB descriptor distance (bits)")
     match_ratio: float = Field(0.8, gt=0.0, le=1.0, description="Lowe ratio test")
     ransac_max_error_px: float = Field(3.0, gt=0.0)
@@ -40,14 +46,17 @@ class PoseGraphConfig(StageConfig):
     prior_sigma_rot_rad: float = Field(1e-4, gt=0.0)
     prior_sigma_trans_m: float = Field(1e-4, gt=0.0)
     odometry_covariance_floor: float = Field(
-        1e-8, ge=0.0, description="added to the diagonal of each VO covariance (keeps it positive definite)"
+        1e-8,
+        ge=0.0,
+        description="added to the diagonal of each VO covariance (keeps it positive definite)",
     )
     loop_sigma_rot_rad: float = Field(0.01, gt=0.0)
     loop_sigma_trans_m: float = Field(0.05, gt=0.0)
     robust_kernel: Literal["cauchy", "huber", "none"] = "cauchy"
     robust_k: float = Field(1.0, gt=0.0, description="kernel width in whitened units (sigmas)")
     robust_k_start: float = Field(
-        100.0, gt=0.0,
+        100.0,
+        gt=0.0,
         description="graduated non-convexity: LM runs with the kernel width shrinking geometrically "
         "from this to robust_k, so a true loop far from the drifted initial guess is not lost",
     )

@@ -12,9 +12,9 @@ loop is the relative pose ``old_from_new`` (4x4) between the two keyframe camera
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Hashable, Sequence
 
 import cv2
 import numpy as np
@@ -31,7 +31,9 @@ DESCRIPTOR_BYTES = 32
 
 def _bits(descriptors: np.ndarray) -> np.ndarray:
     """(N, 32) uint8 -> (N, 256) float32 of 0/1 bits."""
-    return np.unpackbits(np.ascontiguousarray(descriptors, dtype=np.uint8), axis=1).astype(np.float32)
+    return np.unpackbits(np.ascontiguousarray(descriptors, dtype=np.uint8), axis=1).astype(
+        np.float32
+    )
 
 
 def hamming_to_words(descriptors: np.ndarray, words_bits: np.ndarray) -> np.ndarray:
@@ -55,11 +57,18 @@ class Vocabulary:
         return len(self.words)
 
     @staticmethod
-    def train(descriptors: np.ndarray, words: int = 256, iterations: int = 8,
-              max_descriptors: int = 20000, seed: int = 0) -> "Vocabulary":
+    def train(
+        descriptors: np.ndarray,
+        words: int = 256,
+        iterations: int = 8,
+        max_descriptors: int = 20000,
+        seed: int = 0,
+    ) -> Vocabulary:
         """k-majority clustering (k-means for binary strings: Hamming assignment, bitwise
         majority update) of (N, 32) uint8 descriptors into ``words`` words."""
-        descriptors = np.ascontiguousarray(descriptors, dtype=np.uint8).reshape(-1, DESCRIPTOR_BYTES)
+        descriptors = np.ascontiguousarray(descriptors, dtype=np.uint8).reshape(
+            -1, DESCRIPTOR_BYTES
+        )
         if len(descriptors) == 0:
             raise ValueError("no descriptors to train a vocabulary on")
         rng = np.random.default_rng(seed)
@@ -82,7 +91,9 @@ class Vocabulary:
             new = np.packbits(majority.astype(np.uint8), axis=1)
             empty = counts == 0
             if empty.any():
-                new[empty] = descriptors[rng.choice(len(descriptors), int(empty.sum()), replace=False)]
+                new[empty] = descriptors[
+                    rng.choice(len(descriptors), int(empty.sum()), replace=False)
+                ]
             centers = new
         return Vocabulary(centers)
 
@@ -91,7 +102,9 @@ class Vocabulary:
         descriptors = np.asarray(descriptors, dtype=np.uint8).reshape(-1, DESCRIPTOR_BYTES)
         out = np.empty(len(descriptors), np.int64)
         for start in range(0, len(descriptors), chunk):
-            out[start:start + chunk] = np.argmin(hamming_to_words(descriptors[start:start + chunk], self._words_bits), axis=1)
+            out[start : start + chunk] = np.argmin(
+                hamming_to_words(descriptors[start : start + chunk], self._words_bits), axis=1
+            )
         return out
 
     def histogram(self, descriptors: np.ndarray) -> np.ndarray:
@@ -102,7 +115,9 @@ class Vocabulary:
 
     def histograms(self, descriptor_sets: Sequence[np.ndarray]) -> np.ndarray:
         """Term frequencies (S, K) of several descriptor sets, words assigned in one batch."""
-        sets = [np.asarray(d, dtype=np.uint8).reshape(-1, DESCRIPTOR_BYTES) for d in descriptor_sets]
+        sets = [
+            np.asarray(d, dtype=np.uint8).reshape(-1, DESCRIPTOR_BYTES) for d in descriptor_sets
+        ]
         counts = np.array([len(d) for d in sets], np.int64)
         ids = self.transform(np.concatenate(sets)) if counts.sum() else np.zeros(0, np.int64)
         rows = np.repeat(np.arange(len(sets)), counts)
@@ -115,7 +130,7 @@ class Vocabulary:
             np.savez(handle, words=self.words)
 
     @staticmethod
-    def load(path: str | os.PathLike) -> "Vocabulary":
+    def load(path: str | os.PathLike) -> Vocabulary:
         with np.load(Path(path)) as data:
             return Vocabulary(data["words"])
 
@@ -133,7 +148,9 @@ class BowDatabase:
     def __len__(self) -> int:
         return len(self.keys)
 
-    def add(self, key: Hashable, descriptors: np.ndarray | None = None, tf: np.ndarray | None = None) -> np.ndarray:
+    def add(
+        self, key: Hashable, descriptors: np.ndarray | None = None, tf: np.ndarray | None = None
+    ) -> np.ndarray:
         """Store a keyframe under ``key`` by its descriptors (N, 32) uint8 or its term frequencies
         ``tf`` (K,) from :meth:`Vocabulary.histogram`; returns the term frequencies."""
         if tf is None:
@@ -152,7 +169,9 @@ class BowDatabase:
         n = max(len(self.keys), 1)
         return np.where(self._df > 0, np.log(n / np.maximum(self._df, 1)), 0.0)
 
-    def scores(self, descriptors: np.ndarray | None = None, tf: np.ndarray | None = None) -> np.ndarray:
+    def scores(
+        self, descriptors: np.ndarray | None = None, tf: np.ndarray | None = None
+    ) -> np.ndarray:
         """Cosine scores (len(self),) in [0, 1] of the tf-idf vector of ``descriptors`` (or of
         a given histogram ``tf``) against every stored keyframe."""
         if tf is None:
@@ -165,9 +184,14 @@ class BowDatabase:
         denom = np.linalg.norm(db, axis=1) * np.linalg.norm(q)
         return np.where(denom > 0, db @ q / np.maximum(denom, 1e-300), 0.0)
 
-    def query(self, descriptors: np.ndarray | None = None, top_k: int = 5,
-              allowed: Callable[[Hashable], bool] | None = None,
-              min_score: float = 0.0, tf: np.ndarray | None = None) -> list[tuple[Hashable, float]]:
+    def query(
+        self,
+        descriptors: np.ndarray | None = None,
+        top_k: int = 5,
+        allowed: Callable[[Hashable], bool] | None = None,
+        min_score: float = 0.0,
+        tf: np.ndarray | None = None,
+    ) -> list[tuple[Hashable, float]]:
         """The ``top_k`` stored keys best matching ``descriptors`` (N, 32) uint8 (or their term
         frequencies ``tf``), best first, as ``(key, score)``; ``allowed(key)`` filters candidates
         (e.g. skip temporal neighbours)."""
@@ -184,8 +208,9 @@ class BowDatabase:
         return out
 
 
-def match_descriptors(query: np.ndarray, train: np.ndarray, max_hamming: int = 64,
-                      ratio: float = 0.8) -> np.ndarray:
+def match_descriptors(
+    query: np.ndarray, train: np.ndarray, max_hamming: int = 64, ratio: float = 0.8
+) -> np.ndarray:
     """Ratio-test matching of binary descriptors. Returns (M, 2) int64 pairs
     ``(query_index, train_index)``, each train index used at most once (best kept)."""
     if len(query) < 2 or len(train) < 2:
@@ -210,8 +235,13 @@ def colmap_camera(calib: StereoCalib):
     """The left camera as a ``pycolmap.Camera`` (PINHOLE: fx, fy, cx, cy), id 1."""
     import pycolmap
 
-    return pycolmap.Camera(model="PINHOLE", width=calib.width, height=calib.height,
-                           params=[calib.fx, calib.fy, calib.cx, calib.cy], camera_id=1)
+    return pycolmap.Camera(
+        model="PINHOLE",
+        width=calib.width,
+        height=calib.height,
+        params=[calib.fx, calib.fy, calib.cx, calib.cy],
+        camera_id=1,
+    )
 
 
 @dataclass
@@ -229,8 +259,13 @@ class PnPResult:
         return self.inliers / max(self.matches, 1)
 
 
-def estimate_pose_pnp(points2d: np.ndarray, points3d: np.ndarray, calib: StereoCalib,
-                      max_error_px: float = 3.0, seed: int = 0) -> PnPResult | None:
+def estimate_pose_pnp(
+    points2d: np.ndarray,
+    points3d: np.ndarray,
+    calib: StereoCalib,
+    max_error_px: float = 3.0,
+    seed: int = 0,
+) -> PnPResult | None:
     """Camera pose from 2D pixels (M, 2) in the left image and their 3D points (M, 3) in any
     frame P: LO-RANSAC P3P then refinement, ``pycolmap.estimate_and_refine_absolute_pose``.
     Returns ``cam_from_P`` or None when no pose is found."""
@@ -243,7 +278,10 @@ def estimate_pose_pnp(points2d: np.ndarray, points3d: np.ndarray, calib: StereoC
     options.ransac.max_error = float(max_error_px)
     options.ransac.random_seed = int(seed)
     result = pycolmap.estimate_and_refine_absolute_pose(
-        np.asarray(points2d, np.float64), np.asarray(points3d, np.float64), colmap_camera(calib), options
+        np.asarray(points2d, np.float64),
+        np.asarray(points3d, np.float64),
+        colmap_camera(calib),
+        options,
     )
     if result is None:
         return None
@@ -267,9 +305,16 @@ class LoopCheck:
     reason: str = ""
 
     def as_dict(self) -> dict:
-        return {"old": self.old, "new": self.new, "score": self.score, "matches": self.matches,
-                "inliers": self.inliers, "accepted": self.accepted, "reason": self.reason,
-                "old_from_new": None if self.old_from_new is None else self.old_from_new.tolist()}
+        return {
+            "old": self.old,
+            "new": self.new,
+            "score": self.score,
+            "matches": self.matches,
+            "inliers": self.inliers,
+            "accepted": self.accepted,
+            "reason": self.reason,
+            "old_from_new": None if self.old_from_new is None else self.old_from_new.tolist(),
+        }
 
 
 def valid_points(kf: Keyframe, max_depth_m: float) -> np.ndarray:
@@ -278,20 +323,27 @@ def valid_points(kf: Keyframe, max_depth_m: float) -> np.ndarray:
     return np.isfinite(pts).all(1) & (pts[:, 2] > 0) & (pts[:, 2] < max_depth_m)
 
 
-def verify_loop(new: Keyframe, old: Keyframe, calib: StereoCalib, config: LoopConfig,
-                score: float = 0.0) -> LoopCheck:
+def verify_loop(
+    new: Keyframe, old: Keyframe, calib: StereoCalib, config: LoopConfig, score: float = 0.0
+) -> LoopCheck:
     """Match ``new``'s descriptors to ``old``'s stereo 3D points and solve PnP-RANSAC; accept when
     the inliers reach ``min_inliers`` and ``min_inlier_ratio`` of the matches. The accepted
     relative pose is ``old_from_new = inv(new_cam_from_old_cam)``."""
     mask = valid_points(old, config.max_depth_m)
     idx_old = np.flatnonzero(mask)
-    pairs = match_descriptors(new.descriptors, old.descriptors[idx_old], config.match_max_hamming, config.match_ratio)
+    pairs = match_descriptors(
+        new.descriptors, old.descriptors[idx_old], config.match_max_hamming, config.match_ratio
+    )
     check = LoopCheck(old.id, new.id, score, len(pairs), 0, False)
     if len(pairs) < config.min_inliers:
         check.reason = f"{len(pairs)} matches < {config.min_inliers}"
         return check
-    pnp = estimate_pose_pnp(new.keypoints[pairs[:, 0]], old.points_cam[idx_old[pairs[:, 1]]], calib,
-                            config.ransac_max_error_px)
+    pnp = estimate_pose_pnp(
+        new.keypoints[pairs[:, 0]],
+        old.points_cam[idx_old[pairs[:, 1]]],
+        calib,
+        config.ransac_max_error_px,
+    )
     if pnp is None:
         check.reason = "PnP failed"
         return check
@@ -329,9 +381,14 @@ def loop_covariance(sigma_rot_rad: float, sigma_trans_m: float) -> np.ndarray:
     return np.diag([sigma_rot_rad**2] * 3 + [sigma_trans_m**2] * 3)
 
 
-def detect_loops(keyframes: Sequence[Keyframe], calib: StereoCalib, config: LoopConfig,
-                 loop_covariance_6x6: np.ndarray, progress: bool = True,
-                 vocabulary: Vocabulary | None = None) -> LoopSearch:
+def detect_loops(
+    keyframes: Sequence[Keyframe],
+    calib: StereoCalib,
+    config: LoopConfig,
+    loop_covariance_6x6: np.ndarray,
+    progress: bool = True,
+    vocabulary: Vocabulary | None = None,
+) -> LoopSearch:
     """Find loops in one run: train a vocabulary on its keyframe descriptors (unless given),
     then for each keyframe in order query the keyframes added before it, skip those within
     ``min_keyframe_gap`` ids or ``min_time_gap_s`` seconds, verify the ``top_k`` best by PnP and
@@ -343,22 +400,34 @@ def detect_loops(keyframes: Sequence[Keyframe], calib: StereoCalib, config: Loop
     if not all_desc:
         return search
     if vocabulary is None:
-        vocabulary = Vocabulary.train(np.concatenate(all_desc), config.vocabulary_words,
-                                      config.vocabulary_iterations, config.vocabulary_max_descriptors,
-                                      config.vocabulary_seed)
+        vocabulary = Vocabulary.train(
+            np.concatenate(all_desc),
+            config.vocabulary_words,
+            config.vocabulary_iterations,
+            config.vocabulary_max_descriptors,
+            config.vocabulary_seed,
+        )
     search.vocabulary = vocabulary
     database = BowDatabase(vocabulary)
     by_id = {kf.id: kf for kf in keyframes}
     show = progress and _is_tty()
     all_tf = vocabulary.histograms([kf.descriptors for kf in keyframes])
-    for kf, tf in tqdm(zip(keyframes, all_tf), total=len(keyframes), desc="loops", unit="kf",
-                       disable=not show, leave=False):
+    for kf, tf in tqdm(
+        zip(keyframes, all_tf),
+        total=len(keyframes),
+        desc="loops",
+        unit="kf",
+        disable=not show,
+        leave=False,
+    ):
         if len(database):
 
             def allowed(key: Hashable, kf: Keyframe = kf) -> bool:
                 old = by_id[key]
-                return (kf.id - old.id >= config.min_keyframe_gap
-                        and abs(kf.timestamp - old.timestamp) >= config.min_time_gap_s)
+                return (
+                    kf.id - old.id >= config.min_keyframe_gap
+                    and abs(kf.timestamp - old.timestamp) >= config.min_time_gap_s
+                )
 
             candidates = database.query(None, config.top_k, allowed, config.min_score, tf=tf)
             best: LoopCheck | None = None
@@ -368,8 +437,15 @@ def detect_loops(keyframes: Sequence[Keyframe], calib: StereoCalib, config: Loop
                 if check.accepted and (best is None or check.inliers > best.inliers):
                     best = check
             if best is not None:
-                search.edges.append(OdometryEdge(best.old, best.new, best.old_from_new,
-                                                 loop_covariance_6x6.copy(), kind="loop"))
+                search.edges.append(
+                    OdometryEdge(
+                        best.old,
+                        best.new,
+                        best.old_from_new,
+                        loop_covariance_6x6.copy(),
+                        kind="loop",
+                    )
+                )
         database.add(kf.id, tf=tf)
     return search
 

@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import gtsam
 import numpy as np
@@ -52,7 +52,7 @@ class NoiseModels:
     odometry_floor: float
 
     @staticmethod
-    def from_config(config: PoseGraphConfig) -> "NoiseModels":
+    def from_config(config: PoseGraphConfig) -> NoiseModels:
         prior = gtsam.noiseModel.Diagonal.Sigmas(
             np.array([config.prior_sigma_rot_rad] * 3 + [config.prior_sigma_trans_m] * 3)
         )
@@ -68,8 +68,9 @@ class NoiseModels:
         return gtsam.noiseModel.Gaussian.Covariance(cov)
 
 
-def robust(base: gtsam.noiseModel.Base, config: PoseGraphConfig,
-           k: float | None = None) -> gtsam.noiseModel.Base:
+def robust(
+    base: gtsam.noiseModel.Base, config: PoseGraphConfig, k: float | None = None
+) -> gtsam.noiseModel.Base:
     """``base`` wrapped in the configured M-estimator (Cauchy or Huber) of width ``k``
     (default ``config.robust_k``), in whitened units."""
     if config.robust_kernel == "none":
@@ -89,8 +90,9 @@ def kernel_schedule(config: PoseGraphConfig) -> list[float]:
     return [float(k) for k in np.geomspace(start, config.robust_k, config.graduated_steps)]
 
 
-def with_kernel_width(graph: gtsam.NonlinearFactorGraph, config: PoseGraphConfig,
-                      k: float) -> gtsam.NonlinearFactorGraph:
+def with_kernel_width(
+    graph: gtsam.NonlinearFactorGraph, config: PoseGraphConfig, k: float
+) -> gtsam.NonlinearFactorGraph:
     """A copy of ``graph`` whose robust factors use kernel width ``k``."""
     out = gtsam.NonlinearFactorGraph()
     for i in range(graph.size()):
@@ -118,24 +120,33 @@ def build_graph(
     """
     graph = gtsam.NonlinearFactorGraph()
     if prior_keyframe is not None:
-        graph.add(gtsam.PriorFactorPose3(
-            pose_key(prior_keyframe.id, run_index), gtsam.Pose3(prior_keyframe.world_from_cam), noise.PRIOR
-        ))
+        graph.add(
+            gtsam.PriorFactorPose3(
+                pose_key(prior_keyframe.id, run_index),
+                gtsam.Pose3(prior_keyframe.world_from_cam),
+                noise.PRIOR,
+            )
+        )
     for i, edge in enumerate(edges):
         run_a, run_b = (loop_run_indices or {}).get(i, (run_index, run_index))
         model = noise.LOOP_ROBUST if edge.kind == "loop" else noise.odometry(edge.covariance)
-        graph.add(gtsam.BetweenFactorPose3(
-            pose_key(edge.a, run_a), pose_key(edge.b, run_b), gtsam.Pose3(edge.a_from_b), model
-        ))
+        graph.add(
+            gtsam.BetweenFactorPose3(
+                pose_key(edge.a, run_a), pose_key(edge.b, run_b), gtsam.Pose3(edge.a_from_b), model
+            )
+        )
     return graph
 
 
-def initial_values(keyframes: Iterable[Keyframe], run_index: int = 0,
-                   values: gtsam.Values | None = None) -> gtsam.Values:
+def initial_values(
+    keyframes: Iterable[Keyframe], run_index: int = 0, values: gtsam.Values | None = None
+) -> gtsam.Values:
     """Initial estimate: every keyframe at its VO pose (added to ``values`` when given)."""
     values = gtsam.Values() if values is None else values
     for kf in keyframes:
-        values.insert(pose_key(kf.id, run_index), gtsam.Pose3(np.asarray(kf.world_from_cam, dtype=np.float64)))
+        values.insert(
+            pose_key(kf.id, run_index), gtsam.Pose3(np.asarray(kf.world_from_cam, dtype=np.float64))
+        )
     return values
 
 
@@ -169,8 +180,9 @@ def lm_params(config: PoseGraphConfig) -> gtsam.LevenbergMarquardtParams:
     return params
 
 
-def optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values,
-             config: PoseGraphConfig) -> tuple[gtsam.Values, OptimizationReport]:
+def optimize(
+    graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: PoseGraphConfig
+) -> tuple[gtsam.Values, OptimizationReport]:
     """Levenberg-Marquardt on ``graph`` from ``initial``; returns the optimised values and the
     errors before/after plus, per loop factor (robust ones), its whitened residual norm after.
 
@@ -190,9 +202,13 @@ def optimize(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values,
     residuals = []
     for i in range(graph.size()):
         factor = graph.at(i)
-        if isinstance(factor, gtsam.BetweenFactorPose3) and isinstance(factor.noiseModel(), gtsam.noiseModel.Robust):
+        if isinstance(factor, gtsam.BetweenFactorPose3) and isinstance(
+            factor.noiseModel(), gtsam.noiseModel.Robust
+        ):
             residuals.append(loop_residual(factor, result))
-    return result, OptimizationReport(error_before, float(graph.error(result)), iterations, residuals)
+    return result, OptimizationReport(
+        error_before, float(graph.error(result)), iterations, residuals
+    )
 
 
 def loop_residual(factor: gtsam.BetweenFactorPose3, values: gtsam.Values) -> float:
@@ -204,12 +220,16 @@ def loop_residual(factor: gtsam.BetweenFactorPose3, values: gtsam.Values) -> flo
     return float(np.linalg.norm(base.whiten(np.asarray(error))))
 
 
-def keyframe_poses(values: gtsam.Values, keyframe_ids: Sequence[int], run_index: int = 0) -> dict[int, np.ndarray]:
+def keyframe_poses(
+    values: gtsam.Values, keyframe_ids: Sequence[int], run_index: int = 0
+) -> dict[int, np.ndarray]:
     """Optimised ``world_from_cam`` (4x4) of each keyframe id."""
     return {int(k): values.atPose3(pose_key(int(k), run_index)).matrix() for k in keyframe_ids}
 
 
-def frame_poses(frames: Sequence[FrameEstimate], world_from_kf: dict[int, np.ndarray]) -> np.ndarray:
+def frame_poses(
+    frames: Sequence[FrameEstimate], world_from_kf: dict[int, np.ndarray]
+) -> np.ndarray:
     """Every frame's pose after optimisation: ``world_from_kf_optimised @ kf_from_cam``.
 
     A frame whose keyframe is not in ``world_from_kf`` keeps its VO pose. Returns (N, 4, 4).
@@ -238,7 +258,9 @@ def gaussian_copy(graph: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGra
     return out
 
 
-def write_g2o(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, path: str | os.PathLike) -> None:
+def write_g2o(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, path: str | os.PathLike
+) -> None:
     """``gtsam.writeG2o`` of the graph (robust kernels dropped: g2o has none) atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

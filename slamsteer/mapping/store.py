@@ -66,17 +66,34 @@ class MapLoop:
         return OdometryEdge(self.a, self.b, self.a_from_b, self.covariance, kind="loop")
 
     def as_dict(self) -> dict:
-        return {"run_a": self.run_a, "a": self.a, "run_b": self.run_b, "b": self.b,
-                "a_from_b": self.a_from_b.tolist(), "covariance": self.covariance.tolist(),
-                "inliers": self.inliers, "matches": self.matches, "score": self.score,
-                "residual_sigma": None if not np.isfinite(self.residual_sigma) else self.residual_sigma}
+        return {
+            "run_a": self.run_a,
+            "a": self.a,
+            "run_b": self.run_b,
+            "b": self.b,
+            "a_from_b": self.a_from_b.tolist(),
+            "covariance": self.covariance.tolist(),
+            "inliers": self.inliers,
+            "matches": self.matches,
+            "score": self.score,
+            "residual_sigma": None if not np.isfinite(self.residual_sigma) else self.residual_sigma,
+        }
 
     @staticmethod
-    def from_dict(d: dict) -> "MapLoop":
+    def from_dict(d: dict) -> MapLoop:
         res = d.get("residual_sigma")
-        return MapLoop(d["run_a"], int(d["a"]), d["run_b"], int(d["b"]), np.array(d["a_from_b"], np.float64),
-                       np.array(d["covariance"], np.float64), int(d["inliers"]), int(d["matches"]),
-                       float(d["score"]), float("nan") if res is None else float(res))
+        return MapLoop(
+            d["run_a"],
+            int(d["a"]),
+            d["run_b"],
+            int(d["b"]),
+            np.array(d["a_from_b"], np.float64),
+            np.array(d["covariance"], np.float64),
+            int(d["inliers"]),
+            int(d["matches"]),
+            float(d["score"]),
+            float("nan") if res is None else float(res),
+        )
 
 
 @dataclass
@@ -150,7 +167,9 @@ def _keyframe_arrays(keyframes: list[Keyframe], edges: list[OdometryEdge]) -> di
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
 
     def cat(name: str, shape: tuple, dtype) -> np.ndarray:
-        parts = [np.asarray(getattr(kf, name), dtype=dtype).reshape((-1,) + shape) for kf in keyframes]
+        parts = [
+            np.asarray(getattr(kf, name), dtype=dtype).reshape((-1,) + shape) for kf in keyframes
+        ]
         return np.concatenate(parts) if parts else np.zeros((0,) + shape, dtype)
 
     globals_ = [kf.global_descriptor for kf in keyframes]
@@ -159,7 +178,9 @@ def _keyframe_arrays(keyframes: list[Keyframe], edges: list[OdometryEdge]) -> di
         "ids": np.array([kf.id for kf in keyframes], np.int64),
         "frame_index": np.array([kf.frame_index for kf in keyframes], np.int64),
         "timestamps": np.array([kf.timestamp for kf in keyframes], np.float64),
-        "world_from_cam": np.array([kf.world_from_cam for kf in keyframes], np.float64).reshape(-1, 4, 4),
+        "world_from_cam": np.array([kf.world_from_cam for kf in keyframes], np.float64).reshape(
+            -1, 4, 4
+        ),
         "offsets": offsets,
         "keypoints": cat("keypoints", (2,), np.float32),
         "descriptors": cat("descriptors", (32,), np.uint8),
@@ -179,16 +200,23 @@ def _keyframe_arrays(keyframes: list[Keyframe], edges: list[OdometryEdge]) -> di
 def single_run_reference(m: Map) -> dict:
     """``reference.json`` of a map whose reference was not chosen among several runs."""
     if len(m.runs) != 1:
-        raise ValueError("a map of several runs needs its reference_choice (summed lateral distances)")
-    return {"reference_run": m.reference_run, "summed_lateral_distance_m": {m.reference_run: 0.0},
-            "method": "single run: it is the reference"}
+        raise ValueError(
+            "a map of several runs needs its reference_choice (summed lateral distances)"
+        )
+    return {
+        "reference_run": m.reference_run,
+        "summed_lateral_distance_m": {m.reference_run: 0.0},
+        "method": "single run: it is the reference",
+    }
 
 
 def write_status_csv(path: Path, run: RunMap) -> None:
     """``frame,status,inliers,keyframe`` a line per frame, atomically."""
     lines = ["frame,status,inliers,keyframe\n"]
-    lines += [f"{i},{s},{int(n)},{int(k)}\n" for i, (s, n, k) in
-              enumerate(zip(run.status, run.inliers, run.frame_keyframe))]
+    lines += [
+        f"{i},{s},{int(n)},{int(k)}\n"
+        for i, (s, n, k) in enumerate(zip(run.status, run.inliers, run.frame_keyframe))
+    ]
     write_text(path, "".join(lines))
 
 
@@ -199,13 +227,23 @@ def _manifest(m: Map) -> dict:
         "created": m.created,
         "reference_run": m.reference_run,
         "runs": [
-            {"name": r.name, "path": str(Path(r.path).resolve()), "layout": r.layout, "frames": r.frames,
-             "keyframes": len(r.keyframes), "landmarks": len(r.landmarks_world)}
+            {
+                "name": r.name,
+                "path": str(Path(r.path).resolve()),
+                "layout": r.layout,
+                "frames": r.frames,
+                "keyframes": len(r.keyframes),
+                "landmarks": len(r.landmarks_world),
+            }
             for r in m.runs.values()
         ],
-        "calibration": {"P_left": m.calib.P_left.tolist(), "P_right": m.calib.P_right.tolist(),
-                        "width": m.calib.width, "height": m.calib.height,
-                        "baseline_m": m.calib.baseline},
+        "calibration": {
+            "P_left": m.calib.P_left.tolist(),
+            "P_right": m.calib.P_right.tolist(),
+            "width": m.calib.width,
+            "height": m.calib.height,
+            "baseline_m": m.calib.baseline,
+        },
         "loops": len(m.loops),
         "stats": m.stats,
     }
@@ -218,19 +256,33 @@ def write_run(folder: Path, run: RunMap) -> None:
     write_tum_poses(folder / "poses_tum.txt", run.timestamps, run.world_from_cam)
     write_kitti_poses(folder / "poses_vo_kitti.txt", run.vo_world_from_cam)
     write_status_csv(folder / "status.csv", run)
-    _savez(folder / "frames.npz", timestamps=np.asarray(run.timestamps, np.float64),
-           world_from_cam=np.asarray(run.world_from_cam, np.float64),
-           vo_world_from_cam=np.asarray(run.vo_world_from_cam, np.float64),
-           status=np.asarray(run.status, dtype=str), inliers=np.asarray(run.inliers, np.int64),
-           frame_keyframe=np.asarray(run.frame_keyframe, np.int64),
-           kf_from_cam=np.asarray(run.kf_from_cam, np.float64), image_names=np.asarray(run.image_names, dtype=str))
+    _savez(
+        folder / "frames.npz",
+        timestamps=np.asarray(run.timestamps, np.float64),
+        world_from_cam=np.asarray(run.world_from_cam, np.float64),
+        vo_world_from_cam=np.asarray(run.vo_world_from_cam, np.float64),
+        status=np.asarray(run.status, dtype=str),
+        inliers=np.asarray(run.inliers, np.int64),
+        frame_keyframe=np.asarray(run.frame_keyframe, np.int64),
+        kf_from_cam=np.asarray(run.kf_from_cam, np.float64),
+        image_names=np.asarray(run.image_names, dtype=str),
+    )
     _savez(folder / "keyframes.npz", **_keyframe_arrays(run.keyframes, run.edges))
-    _savez(folder / "landmarks.npz", landmarks_world=np.asarray(run.landmarks_world, np.float64).reshape(-1, 3),
-           descriptors=np.asarray(run.landmark_descriptors, np.uint8).reshape(-1, 32))
+    _savez(
+        folder / "landmarks.npz",
+        landmarks_world=np.asarray(run.landmarks_world, np.float64).reshape(-1, 3),
+        descriptors=np.asarray(run.landmark_descriptors, np.uint8).reshape(-1, 32),
+    )
 
 
-def save_map(m: Map, out: str | os.PathLike, config=None, graph=None, values=None,
-             colmap_format: str = "text") -> Path:
+def save_map(
+    m: Map,
+    out: str | os.PathLike,
+    config=None,
+    graph=None,
+    values=None,
+    colmap_format: str = "text",
+) -> Path:
     """Write the map folder ``out`` (see the module docstring) via a temp folder and a rename.
 
     ``config`` (a StageConfig) is saved as ``config.yaml``; ``graph``/``values`` (GTSAM) as
@@ -244,12 +296,14 @@ def save_map(m: Map, out: str | os.PathLike, config=None, graph=None, values=Non
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not (out / "map.json").is_file():
-        raise UserError(f"{out}: folder exists and is not a map (no map.json); refusing to overwrite it")
+        raise UserError(
+            f"{out}: folder exists and is not a map (no map.json); refusing to overwrite it"
+        )
     if m.reference_run not in m.runs:
         raise ValueError(f"reference run {m.reference_run!r} is not among the runs {list(m.runs)}")
     out.parent.mkdir(parents=True, exist_ok=True)
     if not m.created:
-        m.created = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+        m.created = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
     _remove_stale_temps(out)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-{os.getpid()}-", dir=out.parent))
     umask = os.umask(0)
@@ -295,7 +349,7 @@ def _remove_stale_temps(out: Path) -> None:
     """Remove ``.<name>.tmp-<pid>-*`` / ``.<name>.old-<pid>-*`` left by builds that were killed
     (their process is gone); those of running builds are left alone."""
     for leftover in out.parent.glob(f".{out.name}.*-*-*"):
-        kind, _, rest = leftover.name[len(out.name) + 2:].partition("-")
+        kind, _, rest = leftover.name[len(out.name) + 2 :].partition("-")
         pid = rest.split("-", 1)[0]
         if kind not in ("tmp", "old") or not pid.isdigit():
             continue
@@ -324,10 +378,10 @@ def map_graph(m: Map, config=None):
     """The pose graph of a map (GTSAM graph + values at the map's keyframe poses): a prior on the
     reference run's first keyframe, each run's odometry edges, the loops. ``config`` is a
     PoseGraphConfig (defaults when None)."""
+    import gtsam
+
     from slamsteer.mapping.config import PoseGraphConfig
     from slamsteer.mapping.posegraph import NoiseModels, build_graph, initial_values
-
-    import gtsam
 
     config = config or PoseGraphConfig()
     noise = NoiseModels.from_config(config)
@@ -363,20 +417,48 @@ def _require(data: dict, keys: tuple[str, ...], path: Path) -> None:
 
 def _read_keyframes(path: Path) -> tuple[list[Keyframe], list[OdometryEdge]]:
     d = _load_npz(path)
-    _require(d, ("ids", "frame_index", "timestamps", "world_from_cam", "offsets", "keypoints", "descriptors",
-                 "points_cam", "landmark_ids", "edge_a", "edge_b", "edge_a_from_b", "edge_covariance",
-                 "edge_kind"), path)
+    _require(
+        d,
+        (
+            "ids",
+            "frame_index",
+            "timestamps",
+            "world_from_cam",
+            "offsets",
+            "keypoints",
+            "descriptors",
+            "points_cam",
+            "landmark_ids",
+            "edge_a",
+            "edge_b",
+            "edge_a_from_b",
+            "edge_covariance",
+            "edge_kind",
+        ),
+        path,
+    )
     off = d["offsets"]
     glob = d.get("global_descriptors")
     keyframes = [
-        Keyframe(int(d["ids"][k]), int(d["frame_index"][k]), float(d["timestamps"][k]), d["world_from_cam"][k].copy(),
-                 d["keypoints"][off[k]:off[k + 1]].copy(), d["descriptors"][off[k]:off[k + 1]].copy(),
-                 d["points_cam"][off[k]:off[k + 1]].copy(), d["landmark_ids"][off[k]:off[k + 1]].copy(),
-                 None if glob is None else glob[k].copy())
+        Keyframe(
+            int(d["ids"][k]),
+            int(d["frame_index"][k]),
+            float(d["timestamps"][k]),
+            d["world_from_cam"][k].copy(),
+            d["keypoints"][off[k] : off[k + 1]].copy(),
+            d["descriptors"][off[k] : off[k + 1]].copy(),
+            d["points_cam"][off[k] : off[k + 1]].copy(),
+            d["landmark_ids"][off[k] : off[k + 1]].copy(),
+            None if glob is None else glob[k].copy(),
+        )
         for k in range(len(d["ids"]))
     ]
-    edges = [OdometryEdge(int(a), int(b), T.copy(), C.copy(), str(kind)) for a, b, T, C, kind in
-             zip(d["edge_a"], d["edge_b"], d["edge_a_from_b"], d["edge_covariance"], d["edge_kind"])]
+    edges = [
+        OdometryEdge(int(a), int(b), T.copy(), C.copy(), str(kind))
+        for a, b, T, C, kind in zip(
+            d["edge_a"], d["edge_b"], d["edge_a_from_b"], d["edge_covariance"], d["edge_kind"]
+        )
+    ]
     return keyframes, edges
 
 
@@ -393,11 +475,17 @@ def load_map(path: str | os.PathLike) -> Map:
     except (OSError, json.JSONDecodeError) as exc:
         raise UserError(f"{manifest_path}: unreadable manifest ({exc})") from None
     if manifest.get("version") != MAP_VERSION:
-        raise UserError(f"{manifest_path}: map version {manifest.get('version')!r}, this slamsteer reads {MAP_VERSION}")
+        raise UserError(
+            f"{manifest_path}: map version {manifest.get('version')!r}, this slamsteer reads {MAP_VERSION}"
+        )
     try:
         cal = manifest["calibration"]
-        calib = StereoCalib(np.array(cal["P_left"], np.float64), np.array(cal["P_right"], np.float64),
-                            int(cal["width"]), int(cal["height"]))
+        calib = StereoCalib(
+            np.array(cal["P_left"], np.float64),
+            np.array(cal["P_right"], np.float64),
+            int(cal["width"]),
+            int(cal["height"]),
+        )
         run_entries = manifest["runs"]
         reference = manifest["reference_run"]
     except (KeyError, TypeError) as exc:
@@ -406,32 +494,66 @@ def load_map(path: str | os.PathLike) -> Map:
     for entry in run_entries:
         folder = path / "runs" / entry["name"]
         fr = _load_npz(folder / "frames.npz")
-        _require(fr, ("timestamps", "world_from_cam", "vo_world_from_cam", "status", "inliers", "frame_keyframe",
-                      "kf_from_cam", "image_names"), folder / "frames.npz")
+        _require(
+            fr,
+            (
+                "timestamps",
+                "world_from_cam",
+                "vo_world_from_cam",
+                "status",
+                "inliers",
+                "frame_keyframe",
+                "kf_from_cam",
+                "image_names",
+            ),
+            folder / "frames.npz",
+        )
         keyframes, edges = _read_keyframes(folder / "keyframes.npz")
         lm = _load_npz(folder / "landmarks.npz")
         _require(lm, ("landmarks_world", "descriptors"), folder / "landmarks.npz")
         runs[entry["name"]] = RunMap(
-            name=entry["name"], path=Path(entry["path"]), timestamps=fr["timestamps"],
-            world_from_cam=fr["world_from_cam"], vo_world_from_cam=fr["vo_world_from_cam"],
-            status=fr["status"], inliers=fr["inliers"], frame_keyframe=fr["frame_keyframe"],
-            kf_from_cam=fr["kf_from_cam"], image_names=[str(s) for s in fr["image_names"]],
-            keyframes=keyframes, edges=edges, landmarks_world=lm["landmarks_world"],
-            landmark_descriptors=lm["descriptors"], layout=entry.get("layout", ""),
+            name=entry["name"],
+            path=Path(entry["path"]),
+            timestamps=fr["timestamps"],
+            world_from_cam=fr["world_from_cam"],
+            vo_world_from_cam=fr["vo_world_from_cam"],
+            status=fr["status"],
+            inliers=fr["inliers"],
+            frame_keyframe=fr["frame_keyframe"],
+            kf_from_cam=fr["kf_from_cam"],
+            image_names=[str(s) for s in fr["image_names"]],
+            keyframes=keyframes,
+            edges=edges,
+            landmarks_world=lm["landmarks_world"],
+            landmark_descriptors=lm["descriptors"],
+            layout=entry.get("layout", ""),
         )
     if reference not in runs:
         raise UserError(f"{manifest_path}: reference_run {reference!r} is not among the runs")
     loops_path = path / "loops.json"
-    loops = [MapLoop.from_dict(d) for d in json.loads(loops_path.read_text())] if loops_path.is_file() else []
+    loops = (
+        [MapLoop.from_dict(d) for d in json.loads(loops_path.read_text())]
+        if loops_path.is_file()
+        else []
+    )
     vocab_path = path / "vocabulary.npz"
     words = _load_npz(vocab_path)["words"] if vocab_path.is_file() else None
     metrics_path = path / "metrics.json"
     metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else {}
     reference_path = path / "reference.json"
     reference_choice = json.loads(reference_path.read_text()) if reference_path.is_file() else {}
-    return Map(calib=calib, runs=runs, reference_run=reference, loops=loops, vocabulary_words=words,
-               created=manifest.get("created", ""), version=manifest["version"], stats=manifest.get("stats", {}),
-               metrics=metrics, reference_choice=reference_choice)
+    return Map(
+        calib=calib,
+        runs=runs,
+        reference_run=reference,
+        loops=loops,
+        vocabulary_words=words,
+        created=manifest.get("created", ""),
+        version=manifest["version"],
+        stats=manifest.get("stats", {}),
+        metrics=metrics,
+        reference_choice=reference_choice,
+    )
 
 
 def frame_status_counts(run: RunMap) -> dict[str, int]:
