@@ -88,6 +88,23 @@ def test_circle_gives_bicycle_steering(radius):
     assert np.all(lab.steering_rad < np.arctan(L / radius))
 
 
+def test_rear_axle_label_point_from_the_rig_gives_the_axle_circle():
+    from slamsteer.labels.local import move_to_point, rear_axle_in_camera
+
+    radius, dx = 10.0, 3.0
+    poses = circle(radius, np.arange(0, 40, 0.17), mount=CAM_FRONT)
+    camera_lab = single(poses, LabelConfig(dx_m=dx))
+    point = rear_axle_in_camera({"camera_rig": {"vehicle_from_cam": CAM_FRONT.tolist()}})
+    moved = move_to_point(poses, point)
+    np.testing.assert_allclose(moved[:, :2, 3], circle(radius, np.arange(0, 40, 0.17))[:, :2, 3], atol=1e-12)
+    axle_lab = single(moved, LabelConfig(dx_m=dx))
+    exact = 2 * radius * np.sin(dx / (2 * radius)) * np.sin(dx / radius)
+    np.testing.assert_allclose(axle_lab.dy, exact, atol=1e-4)
+    rc = np.hypot(radius, 1.6)     # the camera, 1.6 m ahead of the axle, drives a wider circle
+    np.testing.assert_allclose(camera_lab.dy, 2 * rc * np.sin(dx / (2 * rc)) * np.sin(dx / rc), atol=1e-4)
+    assert rear_axle_in_camera({"weather": "CloudyNoon"}) is None
+
+
 def test_camera_frame_option_matches_bicycle_with_pure_pursuit_alpha():
     radius, dx = 15.0, 3.0
     lab = single(circle(radius, np.arange(0, 50, 0.17)), LabelConfig(dx_m=dx, frame="camera"))

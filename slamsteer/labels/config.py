@@ -25,6 +25,12 @@ class LabelConfig(StageConfig):
         description="local frame x' axis: 'motion' = previous relative translation V^t (chord from the "
         "pose dx behind), 'camera' = the camera's optical axis projected onto the ground plane",
     )
+    label_point: Literal["rear_axle", "camera"] = Field(
+        "rear_axle",
+        description="the point whose path is labelled: 'rear_axle' (the bicycle model's point A; needs "
+        "camera_rig.vehicle_from_cam in the run's meta.json, else the camera is used and the report says so) "
+        "or 'camera' (the left camera centre)",
+    )
     wheelbase_m: float = Field(DEFAULT_WHEELBASE_M, gt=0.0, description="L of the bicycle model (m)")
     alpha: float | None = Field(
         None,

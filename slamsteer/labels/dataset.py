@@ -31,7 +31,7 @@ from slamsteer.io.atomic import atomic_open, write_json
 from slamsteer.labels.command import COMMANDS
 from slamsteer.labels.config import LabelConfig
 from slamsteer.labels.label import RunLabels, label_runs
-from slamsteer.labels.local import estimate_ground_plane
+from slamsteer.labels.local import estimate_ground_plane, move_to_point, rear_axle_in_camera
 from slamsteer.labels.mapfolder import MapFolder, read_gt_poses, read_gt_steering, read_map
 from slamsteer.labels.reference import choose_reference
 from slamsteer.labels.report import (TARGET_DY_MAE_M, TARGET_SIGN_AGREEMENT, choose_dx,
@@ -60,11 +60,9 @@ def gt_label_columns(gt_poses: dict[str, np.ndarray], reference: str, config: La
     return out, {"gt_ground_plane": plane.as_dict()}
 
 
-def _sweep(folder: MapFolder, gt_poses: dict[str, np.ndarray], gt_steer: dict[str, np.ndarray],
-           reference: str, config: LabelConfig) -> list[dict]:
+def _sweep(trajectories: dict[str, np.ndarray], keep: dict[str, np.ndarray], gt_poses: dict[str, np.ndarray],
+           gt_steer: dict[str, np.ndarray], reference: str, config: LabelConfig) -> list[dict]:
     """Label quality for each dx of ``config.report_dx_m`` (label math only, no images)."""
-    keep = _keep(folder, config)
-    trajectories = {n: r.world_from_cam for n, r in folder.runs.items()}
     plane = estimate_ground_plane([trajectories[n][keep[n]] for n in trajectories])
     rows = []
     for dx in config.report_dx_m:
@@ -184,7 +182,15 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
     folder = read_map(map_dir)
     _prepare_out(out_dir, overwrite)
     keep = _keep(folder, config)
-    trajectories = {n: r.world_from_cam for n, r in folder.runs.items()}
+    metas = {n: _run_meta(r.path, len(r.world_from_cam)) for n, r in folder.runs.items()}
+    points = {n: rear_axle_in_camera(m[0]) if config.label_point == "rear_axle" else None
+              for n, m in metas.items()}
+    label_point = {n: "rear_axle" if p is not None else "camera" for n, p in points.items()}
+
+    def move(n: str, poses: np.ndarray) -> np.ndarray:
+        return poses if points[n] is None else move_to_point(poses, points[n])
+
+    trajectories = {n: move(n, r.world_from_cam) for n, r in folder.runs.items()}
     reference_table = None
     reference = folder.reference_run
     if reference is None:
@@ -196,7 +202,7 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
     for name, run in folder.runs.items():
         gp = read_gt_poses(run.path, len(run.world_from_cam))
         if gp is not None:
-            gt_poses[name] = gp
+            gt_poses[name] = move(name, gp)
         gs = read_gt_steering(run.path, len(run.world_from_cam))
         if gs is not None:
             gt_steer[name] = gs
@@ -211,7 +217,7 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
     t_img = 0.0
     for name, lab in labels.items():
         run = folder.runs[name]
-        meta, times = _run_meta(run.path, len(run.world_from_cam))
+        meta, times = metas[name]
         weather = str(meta.get("weather", "unknown"))
         t1 = time.perf_counter()
         paths = write_images(name, run.path, lab.frames, out_dir, config, progress) if images and len(lab) else \
@@ -239,7 +245,7 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
         columns["gt_steering_rad"] += gst.tolist()
         per_run[name] = {
             "frames": int(len(run.world_from_cam)), "labelled": m, "dropped": lab.dropped, "weather": weather,
-            "is_reference": name == reference, "has_gt_poses": name in gt_poses, "has_gt_steering": name in gt_steer,
+            "is_reference": name == reference, "label_point": label_point[name], "has_gt_poses": name in gt_poses, "has_gt_steering": name in gt_steer,
             "commands": command_counts([COMMANDS[c] for c in lab.command]),
             "dy_mean_m": float(lab.dy.mean()) if m else None,
             "lateral_to_reference_mean_abs_m": float(np.abs(lab.lateral_to_reference_m).mean()) if m else None,
@@ -252,7 +258,7 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
     ref_m = rows["is_reference"].astype(bool)
     reference_metrics = label_metrics(rows["dy"][ref_m], rows["gt_dy"][ref_m], rows["steering_rad"][ref_m],
                                       rows["gt_steering_rad"][ref_m])
-    sweep = _sweep(folder, gt_poses, gt_steer, reference, config) if gt_poses else []
+    sweep = _sweep(trajectories, keep, gt_poses, gt_steer, reference, config) if gt_poses else []
     total = time.perf_counter() - t0
     n = len(rows["run"])
     report = {
@@ -262,6 +268,7 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
         "reference_table": reference_table,
         "ground_plane": plane.as_dict(),
         "alpha": config.steering_alpha(),
+        "label_point": label_point,
         "frames_total": int(sum(len(r.world_from_cam) for r in folder.runs.values())),
         "frames_labelled": n,
         "commands": command_counts(rows["command"]),

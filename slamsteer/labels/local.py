@@ -107,3 +107,24 @@ def signed_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
     dot = (a * b).sum(axis=1)
     return np.arctan2(cross, dot)
+
+
+def move_to_point(world_from_cam: np.ndarray, point_cam: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) poses with the same orientation whose origin is moved to ``point_cam`` (3,),
+    a point fixed in the camera frame (metres), e.g. the rear axle: ``cam_from_vehicle[:3, 3]``."""
+    out = np.array(world_from_cam, dtype=np.float64, copy=True)
+    out[:, :3, 3] = out[:, :3, 3] + out[:, :3, :3] @ np.asarray(point_cam, dtype=np.float64).reshape(3)
+    return out
+
+
+def rear_axle_in_camera(meta: dict) -> np.ndarray | None:
+    """(3,) rear-axle point (vehicle-frame origin) in the camera frame, metres, from a run's
+    ``meta.json`` key ``camera_rig.vehicle_from_cam`` (4x4); None when the run has no rig."""
+    rig = meta.get("camera_rig") if isinstance(meta, dict) else None
+    if not isinstance(rig, dict) or "vehicle_from_cam" not in rig:
+        return None
+    vfc = np.asarray(rig["vehicle_from_cam"], dtype=np.float64)
+    if vfc.shape != (4, 4) or not np.isfinite(vfc).all():
+        raise UserError("meta.json: camera_rig.vehicle_from_cam must be a finite 4x4 matrix")
+    R, t = vfc[:3, :3], vfc[:3, 3]
+    return -R.T @ t
