@@ -12,20 +12,26 @@ from slamsteer.cli.app import app
 @app.command("build-map")
 def build_map_command(
     runs: list[Path] = typer.Argument(
-        ..., help="Run folder (our runs, KITTI odometry/raw, image_l/image_r)."
+        ...,
+        metavar="RUN",
+        help="Run folder (our runs, KITTI odometry/raw, image_l/image_r).",
     ),
-    out: Path = typer.Option(..., "--out", "-o", help="Map folder to write (replaced atomically)."),
+    out: Path = typer.Option(
+        ..., "--out", "-o", metavar="MAP", help="Map folder to write (replaced atomically)."
+    ),
     rerun: Path | None = typer.Option(
-        None, "--rerun", help="Also write a rerun recording (.rrd) here."
+        None, "--rerun", metavar="FILE.rrd", help="Also write a rerun recording (.rrd) here."
     ),
     config: Path | None = typer.Option(
-        None, "--config", "-c", help="MapConfig YAML (defaults otherwise)."
+        None, "--config", "-c", metavar="FILE.yaml", help="MapConfig YAML (defaults otherwise)."
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
-    """Build a map: VO -> loop closures (bag of ORB words + PnP) -> pose graph -> map folder with
-    poses (KITTI, TUM), status, landmarks, graph.g2o, a COLMAP model and metrics when the run
-    has ground truth."""
+    """Build a map from a stereo run: VO, loop closures, GTSAM pose graph.
+
+    Writes poses (KITTI, TUM), status, keyframes and landmarks, graph.g2o, a COLMAP model and,
+    when the run has ground truth, metrics.json.
+    """
     from rich.console import Console
     from rich.table import Table
 

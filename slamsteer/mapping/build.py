@@ -266,6 +266,7 @@ def build_map(
             "lost_frames": lost,
             "graph": mapped.report.as_dict(),
             "vo": {k: v for k, v in vo.stats.items() if k != "timing_s"},
+            "timings_s": dict(timings),
         },
     )
     t0 = time.perf_counter()
