@@ -189,3 +189,14 @@ def test_bad_config_and_several_runs_are_user_errors(tmp_path, kitti_seq1):
     with pytest.raises(UserError, match="2 runs given"):
         build_map([kitti_seq1, kitti_seq1], tmp_path / "m", progress=False)
     assert not (tmp_path / "m").exists()
+
+
+def test_mapping_keeps_its_walls():
+    code = (
+        "import sys, slamsteer.mapping.build, slamsteer.mapping.store, slamsteer.mapping.loops, "
+        "slamsteer.mapping.colmap_export, slamsteer.viz, slamsteer.cli.mapping\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'rerun') "
+        "or m.startswith('slamsteer.sim')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

@@ -318,3 +318,16 @@ def test_bow_database_grows_and_batches_agree():
     for i in (0, 17, 39):
         (key, score), *_ = db.query(sets[i], top_k=3)
         assert key == ("run", i) and score == pytest.approx(1.0)
+
+
+def test_vocabulary_save_load(tmp_path):
+    rng = np.random.default_rng(5)
+    desc = rng.integers(0, 256, (400, 32), dtype=np.uint8)
+    vocab = Vocabulary.train(desc, words=32, iterations=3)
+    vocab.save(tmp_path / "vocabulary.npz")
+    again = Vocabulary.load(tmp_path / "vocabulary.npz")
+    np.testing.assert_array_equal(again.words, vocab.words)
+    np.testing.assert_array_equal(again.transform(desc), vocab.transform(desc))
+    # every descriptor goes to its nearest word
+    dist = np.unpackbits(desc[:, None, :] ^ vocab.words[None], axis=2).sum(2)
+    np.testing.assert_array_equal(dist[np.arange(400), vocab.transform(desc)], dist.min(1))
