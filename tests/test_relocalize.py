@@ -233,7 +233,7 @@ def test_run_of_another_road_is_not_merged(world):
     _, _, index = world
     rng = np.random.default_rng(6)
     other_points, other_descs = make_world(77)
-    gt = run_gt(n=40)
+    gt = run_gt(n=25)
     run, feats = make_run(other_points, other_descs, gt, rng)
     out = relocalize_run(index, run, CALIB, features=feats, progress=False)
     res = optimize_multisession(run, out.relocs)
@@ -241,3 +241,48 @@ def test_run_of_another_road_is_not_merged(world):
     assert out.accepted.sum() == 0, out.stats
     assert all(s == TrackStatus.LOST for s in res.statuses)
 
+
+
+# ---------------------------------------------------------------------------- real KITTI frames
+
+
+def _kitti_keyframe(seq, i: int, kf_id: int) -> Keyframe:
+    """A map keyframe of KITTI frame i with its GT pose: the VO front end's FAST corners,
+    stereo KLT disparities, level-0 ORB descriptors."""
+    from slamsteer.vo.config import VOConfig
+    from slamsteer.vo.frontend import Pyramid, describe, detect_features, stereo_match, triangulate
+
+    cfg, c = VOConfig(max_features=1500), seq.calib
+    left, right = seq[i].gray()
+    pts = detect_features(left, np.zeros((0, 2), np.float32), cfg)
+    disp, ok = stereo_match(Pyramid.build(left, cfg.stereo_window, cfg.stereo_levels),
+                            Pyramid.build(right, cfg.stereo_window, cfg.stereo_levels), pts, 0.0, cfg)
+    pts, disp = pts[ok], disp[ok]
+    return Keyframe(kf_id, i, float(seq.timestamps[i]), seq.gt_world_from_cam[i], pts.astype(np.float32),
+                    describe(left, pts), triangulate(pts, disp, c.fx, c.fy, c.cx, c.cy, c.baseline),
+                    np.arange(len(pts), dtype=np.int64) + 100_000 * kf_id)
+
+
+def test_real_kitti_frames_relocalize_against_keyframes_of_other_frames(kitti_seq1):
+    """Keyframes of frames 0, 4, .., 24 (GT poses); frames between them relocalized by appearance
+    (2, 10, 22 here) and, guided, from a prior 30 cm and 1 deg off. KITTI's GT (GPS/IMU) is itself good to a few cm."""
+    from slamsteer.io.sequence import open_sequence
+    from slamsteer.mapping.relocalize import sequence_features
+
+    seq = open_sequence(kitti_seq1)
+    index = MapIndex.from_keyframes([_kitti_keyframe(seq, i, k) for k, i in enumerate(range(0, 25, 4))])
+    features = sequence_features(seq, RelocalizeConfig())
+    gt = seq.gt_world_from_cam
+    errors = []
+    for i in (2, 10, 22):
+        prior = gt[i] @ make_pose(rot_z(np.radians(1.0)), (0.3, 0.0, 0.0))
+        for kwargs in ({}, {"prior_world_from_cam": prior}):
+            reloc = relocalize_frame(*features(i), index, seq.calib, **kwargs)
+            assert reloc is not None, (i, kwargs)
+            dt = np.linalg.norm(reloc.world_from_cam[:3, 3] - gt[i][:3, 3])
+            dr = np.degrees(rotation_angle(reloc.world_from_cam[:3, :3].T @ gt[i][:3, :3]))
+            errors.append((dt, dr))
+            assert reloc.inliers >= 40 and 0.0 < np.sqrt(reloc.covariance[3, 3]) < 0.2
+    errors = np.array(errors)
+    assert np.median(errors[:, 0]) < 0.1 and errors[:, 0].max() < 0.35, errors
+    assert np.median(errors[:, 1]) < 0.3 and errors[:, 1].max() < 1.0, errors

@@ -47,11 +47,11 @@ class RelocalizeConfig(StageConfig):
     # ORB extraction for frames that bring their own images (sequence given)
     n_features: int = Field(2000, ge=100, description="ORB features per frame")
     orb_scale_factor: float = Field(1.2, gt=1.0)
-    orb_levels: int = Field(8, ge=1)
+    orb_levels: int = Field(1, ge=1, description="1: level-0 descriptors, as the VO's keyframes describe their corners")
     orb_fast_threshold: int = Field(12, ge=1)
     # candidate keyframes
-    n_candidates_appearance: int = Field(6, ge=1, description="keyframes tried by appearance when not locked")
-    n_candidates_odometry: int = Field(4, ge=1, description="keyframes nearest to the predicted pose when locked")
+    n_candidates_appearance: int = Field(3, ge=1, description="best keyframes by appearance tried (each with its neighbours) when not locked")
+    n_candidates_odometry: int = Field(3, ge=1, description="keyframes nearest to the predicted pose (or to an appearance candidate)")
     candidate_max_angle_deg: float = Field(60.0, gt=0, description="max viewing-direction difference to a candidate")
     vocabulary_words: int = Field(500, ge=8, description="bag-of-words vocabulary size when the map brings none")
     # matching
@@ -71,7 +71,7 @@ class RelocalizeConfig(StageConfig):
     seed: int = 0
     # acceptance
     min_inliers: int = Field(40, ge=6)
-    min_inlier_ratio: float = Field(0.35, ge=0, le=1, description="PnP inliers / ratio-test matches")
+    min_inlier_ratio: float = Field(0.2, ge=0, le=1, description="PnP inliers / ratio-test matches")
     lock_count: int = Field(3, ge=1, description="consecutive mutually consistent relocalizations needed to lock on")
     lock_max_gap: int = Field(5, ge=1, description="max frames between two relocalizations of a lock-on")
     agree_trans_m: float = Field(0.15, gt=0, description="max disagreement with the odometry prediction")
@@ -262,19 +262,22 @@ class MapIndex:
         order = np.argsort(dist, kind="stable")[:k]
         return order[np.isfinite(dist[order])]
 
-    def gather(self, kf_indices: Iterable[int]) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    def gather(self, kf_indices: Iterable[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]:
         """Descriptors (P, 32) and map points (P, 3) of the given keyframes, one row per
-        landmark (the first keyframe in the list wins), and the keyframe ids used."""
+        landmark id (the first keyframe in the list wins), the position (P,) of each row's
+        keyframe in ``kf_indices``, and the keyframe ids used."""
         kf_indices = [int(k) for k in kf_indices]
         if not kf_indices:
-            return np.zeros((0, 32), np.uint8), np.zeros((0, 3)), []
+            return np.zeros((0, 32), np.uint8), np.zeros((0, 3)), np.zeros(0, np.int64), []
         rows = np.concatenate([np.arange(self.offsets[k], self.offsets[k + 1]) for k in kf_indices])
+        group = np.repeat(np.arange(len(kf_indices)), [self.offsets[k + 1] - self.offsets[k] for k in kf_indices])
         lid = self.landmark_ids[rows]
         keep = lid < 0
         _, first = np.unique(lid[~keep], return_index=True)
         keep[np.flatnonzero(~keep)[first]] = True
-        rows = rows[keep]
-        return self.descriptors[rows], self.points_world[rows], [int(self.keyframe_ids[k]) for k in kf_indices]
+        rows, group = rows[keep], group[keep]
+        return (self.descriptors[rows], self.points_world[rows], group,
+                [int(self.keyframe_ids[k]) for k in kf_indices])
 
 
 # ---------------------------------------------------------------------------- one frame
@@ -291,34 +294,46 @@ def colmap_camera(calib: StereoCalib):
 
 
 def match_descriptors(query: np.ndarray, train: np.ndarray, ratio: float, max_hamming: int,
-                      matcher: cv2.DescriptorMatcher | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Brute-force Hamming k=2 matching with Lowe's ratio test and one-to-one filtering.
+                      matcher: cv2.DescriptorMatcher | None = None,
+                      group: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Brute-force Hamming k=2 matching with Lowe's ratio test, then one match per query and one
+    per train descriptor (the smallest distance wins).
 
-    Returns (query indices, train indices), both (M,) int64.
+    With ``group`` (len(train),) the ratio test runs inside each group (a keyframe) separately,
+    so that one point seen by two keyframes is not its own second-best. Returns (query indices,
+    train indices), both (M,) int64.
     """
     empty = np.zeros(0, np.int64), np.zeros(0, np.int64)
     if len(query) == 0 or len(train) < 2:
         return empty
     matcher = matcher or cv2.BFMatcher(cv2.NORM_HAMMING)
-    knn = matcher.knnMatch(query, train, k=2)
+    query = np.ascontiguousarray(query)
+    groups = [np.arange(len(train))] if group is None else [np.flatnonzero(group == g) for g in np.unique(group)]
     qi, ti, d = [], [], []
-    for pair in knn:
-        if len(pair) == 2 and pair[0].distance <= max_hamming and pair[0].distance < ratio * pair[1].distance:
-            qi.append(pair[0].queryIdx)
-            ti.append(pair[0].trainIdx)
-            d.append(pair[0].distance)
+    for rows in groups:
+        if len(rows) < 2:
+            continue
+        for pair in matcher.knnMatch(query, np.ascontiguousarray(train[rows]), k=2):
+            if len(pair) == 2 and pair[0].distance <= max_hamming and pair[0].distance < ratio * pair[1].distance:
+                qi.append(pair[0].queryIdx)
+                ti.append(rows[pair[0].trainIdx])
+                d.append(pair[0].distance)
     if not qi:
         return empty
     qi, ti, d = np.array(qi, np.int64), np.array(ti, np.int64), np.array(d)
-    order = np.lexsort((d, ti))
-    first = np.ones(len(order), bool)
-    first[1:] = ti[order][1:] != ti[order][:-1]
-    keep = order[first]
-    return qi[keep], ti[keep]
+    for by_train in (False, True):  # one per query, then one per train
+        key = ti if by_train else qi
+        order = np.lexsort((d, key))
+        first = np.ones(len(order), bool)
+        first[1:] = key[order][1:] != key[order][:-1]
+        keep = order[first]
+        qi, ti, d = qi[keep], ti[keep], d[keep]
+    return qi, ti
 
 
 def guided_match(keypoints: np.ndarray, descriptors: np.ndarray, uv_pred: np.ndarray, train_desc: np.ndarray,
-                 window_px: float, ratio: float, max_hamming: int) -> tuple[np.ndarray, np.ndarray]:
+                 window_px: float, ratio: float, max_hamming: int,
+                 duplicate_px: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
     """Match keypoints to map points predicted at ``uv_pred`` (M, 2) pixels: each keypoint is
     compared (Hamming) only with the points projected within ``window_px`` of it, through a grid
     of ``window_px`` cells; Lowe's ratio among those, then one keypoint per map point.
@@ -358,10 +373,14 @@ def guided_match(keypoints: np.ndarray, descriptors: np.ndarray, uv_pred: np.nda
     first = np.ones(len(qi), bool)
     first[1:] = qi[1:] != qi[:-1]
     best = np.flatnonzero(first)
-    nxt = best + 1
-    has_second = nxt < len(qi)
-    has_second[has_second] = qi[nxt[has_second]] == qi[best[has_second]]
-    second_ham = np.where(has_second, ham[np.minimum(nxt, len(qi) - 1)], 1 << 30)
+    # the second best is the best of the others that are not the same point seen by another
+    # keyframe (projected within ``duplicate_px`` of the best)
+    group = np.cumsum(first) - 1
+    dup = np.sum((uv32[ti] - uv32[ti[best[group]]]) ** 2, axis=1) <= np.float32(duplicate_px) ** 2
+    rival = np.flatnonzero(~first & ~dup)
+    second_ham = np.full(len(best), 1 << 30, np.int64)
+    g, at = np.unique(group[rival], return_index=True)
+    second_ham[g] = ham[rival[at]]
     good = (ham[best] <= max_hamming) & (ham[best] < ratio * second_ham)
     qi, ti, ham = qi[best[good]], ti[best[good]], ham[best[good]]
     # one keypoint per map point
@@ -396,7 +415,9 @@ def relocalize_frame(
 
     ``keypoints`` (N, 2) pixels, ``descriptors`` (N, 32) uint8. Candidate keyframes are
     ``candidates`` (indices into ``map_index``) if given, else those nearest to
-    ``prior_world_from_cam`` (map frame, 4x4) if given, else the best by appearance. With a prior,
+    ``prior_world_from_cam`` (map frame, 4x4) if given, else, for each of the
+    ``n_candidates_appearance`` best keyframes by appearance, that keyframe and its map neighbours
+    (the attempt with most inliers is returned). With a prior,
     matches farther than ``guided_window_px`` from their landmark's predicted projection are
     dropped. Returns None unless inliers >= ``min_inliers`` and inliers / matches >=
     ``min_inlier_ratio``.
@@ -413,21 +434,36 @@ def relocalize_frame(
             candidates = map_index.nearest(prior_world_from_cam, config.n_candidates_odometry,
                                            config.candidate_max_angle_deg)
         else:
-            candidates = map_index.appearance(descriptors, config.n_candidates_appearance)
-    train_desc, train_pts, kf_ids = map_index.gather(candidates)
+            # each of the best keyframes by appearance, with its map neighbours; the best PnP wins
+            best = None
+            seen: set[tuple[int, ...]] = set()
+            for seed in map_index.appearance(descriptors, config.n_candidates_appearance):
+                near = tuple(int(k) for k in map_index.nearest(map_index.world_from_cam[seed],
+                                                               config.n_candidates_odometry,
+                                                               config.candidate_max_angle_deg))
+                if near in seen:
+                    continue
+                seen.add(near)
+                r = relocalize_frame(keypoints, descriptors, map_index, calib, config,
+                                     candidates=near, camera=camera, matcher=matcher)
+                if r is not None and (best is None or r.inliers > best.inliers):
+                    best = r
+            return best
+    train_desc, train_pts, train_group, kf_ids = map_index.gather(candidates)
     if prior_world_from_cam is not None and len(train_pts):
         uv_pred, z = project(train_pts, prior_world_from_cam, calib)
         margin = config.guided_window_px if config.guided_window_px > 0 else 1e9
         visible = (z > 0.1) & (uv_pred[:, 0] > -margin) & (uv_pred[:, 0] < calib.width + margin) \
             & (uv_pred[:, 1] > -margin) & (uv_pred[:, 1] < calib.height + margin)
         train_desc, train_pts, uv_pred = train_desc[visible], train_pts[visible], uv_pred[visible]
+        train_group = train_group[visible]
     qi = ti = np.zeros(0, np.int64)
     if prior_world_from_cam is not None and config.guided_window_px > 0:
         qi, ti = guided_match(keypoints, descriptors, uv_pred, train_desc, config.guided_window_px,
                               config.ratio, config.max_hamming)
     if len(qi) < config.guided_min_matches:  # no prior, or a poor one: brute force
-        qi, ti = match_descriptors(descriptors, np.ascontiguousarray(train_desc), config.ratio,
-                                   config.max_hamming, matcher)
+        qi, ti = match_descriptors(descriptors, train_desc, config.ratio, config.max_hamming, matcher,
+                                   group=train_group)
     if len(qi) < config.min_inliers:
         return None
     pts2d_all, pts3d_all = keypoints[qi], train_pts[ti]
