@@ -169,10 +169,11 @@ def orb_angles(gray: np.ndarray, pts: np.ndarray) -> np.ndarray:
         return np.zeros(0, np.float32)
     r = ORB_HALF_PATCH
     padded = cv2.copyMakeBorder(gray, r, r, r, r, cv2.BORDER_REFLECT_101)
+    windows = np.lib.stride_tricks.sliding_window_view(padded, (2 * r + 1, 2 * r + 1))
     ij = np.round(pts).astype(np.int64)
-    xs = np.clip(ij[:, 0], 0, gray.shape[1] - 1)[:, None] + (_PATCH_X.ravel() + r)[None, :]
-    ys = np.clip(ij[:, 1], 0, gray.shape[0] - 1)[:, None] + (_PATCH_Y.ravel() + r)[None, :]
-    patches = padded[ys, xs].astype(np.float32)
+    x = np.clip(ij[:, 0], 0, gray.shape[1] - 1)
+    y = np.clip(ij[:, 1], 0, gray.shape[0] - 1)
+    patches = windows[y, x].reshape(len(pts), -1).astype(np.float32)
     m10 = patches @ _WEIGHT_X
     m01 = patches @ _WEIGHT_Y
     return (np.degrees(np.arctan2(m01, m10)) % 360.0).astype(np.float32)
