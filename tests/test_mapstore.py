@@ -142,15 +142,11 @@ def assert_maps_equal(a: Map, b: Map) -> None:
     assert len(a.loops) == len(b.loops)
     for la, lb in zip(a.loops, b.loops):
         np.testing.assert_array_equal(la.a_from_b, lb.a_from_b)
-        assert (la.run_a, la.a, la.run_b, la.b, la.inliers, la.score, la.residual_sigma) == (
-            lb.run_a,
-            lb.a,
-            lb.run_b,
-            lb.b,
-            lb.inliers,
-            lb.score,
-            lb.residual_sigma,
+        np.testing.assert_equal(  # residual_sigma may be NaN (never optimised)
+            (la.run_a, la.a, la.run_b, la.b, la.inliers, la.matches, la.score, la.residual_sigma),
+            (lb.run_a, lb.a, lb.run_b, lb.b, lb.inliers, lb.matches, lb.score, lb.residual_sigma),
         )
+        np.testing.assert_array_equal(la.covariance, lb.covariance)
     np.testing.assert_array_equal(a.vocabulary_words, b.vocabulary_words)
     assert a.metrics == b.metrics
 
@@ -271,3 +267,65 @@ def test_reference_json_and_stale_temps_of_killed_builds(tmp_path):
     assert ref["reference_run"] == "run_a" and ref["summed_lateral_distance_m"] == {"run_a": 0.0}
     assert load_map(out).reference_choice == ref
     assert load_map(out).reference.name == "run_a"
+
+
+def test_two_runs_keep_their_own_keys_landmarks_and_colmap_ids(tmp_path):
+    import gtsam
+
+    from slamsteer.mapping.posegraph import KEYS_PER_RUN, key_to_run_keyframe
+
+    a, b = (
+        synthetic_run("run_a", tmp_path, n_kf=4, seed=1),
+        synthetic_run("run_b", tmp_path, n_kf=3, seed=2),
+    )
+    cross = MapLoop(
+        "run_a",
+        1,
+        "run_b",
+        0,
+        invert(a.keyframes[1].world_from_cam) @ b.keyframes[0].world_from_cam,
+        np.eye(6) * 1e-4,
+        inliers=50,
+        matches=60,
+        score=0.3,
+    )
+    m = Map(calib=CALIB, runs={"run_a": a, "run_b": b}, reference_run="run_a", loops=[cross])
+    graph, values = store.map_graph(m)
+    assert sorted(key_to_run_keyframe(k) for k in values.keys()) == [
+        (0, 0),
+        (0, 1),
+        (0, 2),
+        (0, 3),
+        (1, 0),
+        (1, 1),
+        (1, 2),
+    ]
+    assert graph.size() == 1 + 3 + 2 + 1  # prior, odometry of both runs, the cross-run loop
+    out = save_map(m, tmp_path / "map")
+    assert_maps_equal(m, load_map(out))
+    _, g2o_values = gtsam.readG2o(str(out / "graph.g2o"), True)
+    assert sorted(g2o_values.keys()) == [
+        0,
+        1,
+        2,
+        3,
+        KEYS_PER_RUN,
+        KEYS_PER_RUN + 1,
+        KEYS_PER_RUN + 2,
+    ]
+    rec = pycolmap.Reconstruction(str(out / "colmap"))
+    observed = [
+        np.unique(np.concatenate([k.landmark_ids[k.landmark_ids >= 0] for k in r.keyframes]))
+        for r in (a, b)
+    ]
+    assert rec.num_images() == 7 and rec.num_points3D() == len(observed[0]) + len(observed[1])
+    pid_b = int(observed[1][0])
+    np.testing.assert_allclose(
+        rec.points3D[1 + len(a.landmarks_world) + pid_b].xyz, b.landmarks_world[pid_b]
+    )
+    assert rec.compute_mean_reprojection_error() < 1e-3
+    ref = json.loads((out / "reference.json").read_text())
+    assert ref["reference_run"] == "run_a" and ref["summed_lateral_distance_m"] == {
+        "run_a": None,
+        "run_b": None,
+    }

@@ -198,15 +198,19 @@ def _keyframe_arrays(keyframes: list[Keyframe], edges: list[OdometryEdge]) -> di
 
 
 def single_run_reference(m: Map) -> dict:
-    """``reference.json`` of a map whose reference was not chosen among several runs."""
-    if len(m.runs) != 1:
-        raise ValueError(
-            "a map of several runs needs its reference_choice (summed lateral distances)"
-        )
+    """``reference.json`` of a map whose reference was not chosen by lateral distances: with one
+    run it is that run (sum 0); with several the distances are unknown (null) and the choice is
+    the one given."""
+    if len(m.runs) == 1:
+        return {
+            "reference_run": m.reference_run,
+            "summed_lateral_distance_m": {m.reference_run: 0.0},
+            "method": "single run: it is the reference",
+        }
     return {
         "reference_run": m.reference_run,
-        "summed_lateral_distance_m": {m.reference_run: 0.0},
-        "method": "single run: it is the reference",
+        "summed_lateral_distance_m": {name: None for name in m.runs},
+        "method": "given (not chosen by lateral distance)",
     }
 
 
