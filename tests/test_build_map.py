@@ -200,3 +200,14 @@ def test_mapping_keeps_its_walls():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_refuses_to_write_over_a_foreign_folder_before_working(tmp_path, kitti_seq1, monkeypatch):
+    import slamsteer.vo.odometry as odometry
+
+    def no_vo(*args, **kwargs):
+        raise AssertionError("VO ran although the output folder was refused")
+
+    monkeypatch.setattr(odometry, "run_odometry", no_vo)
+    with pytest.raises(UserError, match="is not a map"):
+        build_map([kitti_seq1], kitti_seq1, progress=False)

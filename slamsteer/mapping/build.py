@@ -31,7 +31,14 @@ from slamsteer.mapping.posegraph import (
     keyframe_poses,
     optimize,
 )
-from slamsteer.mapping.store import Map, MapLoop, RunMap, frame_status_counts, save_map
+from slamsteer.mapping.store import (
+    Map,
+    MapLoop,
+    RunMap,
+    check_map_destination,
+    frame_status_counts,
+    save_map,
+)
 from slamsteer.vo.types import VOResult
 
 #: A loop whose whitened residual after optimisation is below this (sigmas) counts as kept.
@@ -230,6 +237,7 @@ def build_map(
             "(other runs are added by relocalization)"
         )
     path = paths[0]
+    check_map_destination(out)
     t_start = time.perf_counter()
     sequence = open_sequence(path)
     if len(sequence) < 2:

@@ -279,6 +279,19 @@ def write_run(folder: Path, run: RunMap) -> None:
     )
 
 
+def check_map_destination(out: str | os.PathLike) -> Path:
+    """``out`` as a Path if a map may be written there (absent, empty, or an existing map);
+    otherwise a UserError, so a build can refuse before its work rather than after."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not (out / "map.json").is_file():
+        raise UserError(
+            f"{out}: folder exists and is not a map (no map.json); refusing to overwrite it"
+        )
+    return out
+
+
 def save_map(
     m: Map,
     out: str | os.PathLike,
@@ -296,13 +309,7 @@ def save_map(
     from slamsteer.mapping.colmap_export import export_colmap
     from slamsteer.mapping.posegraph import write_g2o
 
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"{out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not (out / "map.json").is_file():
-        raise UserError(
-            f"{out}: folder exists and is not a map (no map.json); refusing to overwrite it"
-        )
+    out = check_map_destination(out)
     if m.reference_run not in m.runs:
         raise ValueError(f"reference run {m.reference_run!r} is not among the runs {list(m.runs)}")
     out.parent.mkdir(parents=True, exist_ok=True)
