@@ -15,7 +15,9 @@ from slamsteer.io.sequence import open_sequence
 from slamsteer.mapping.config import LoopConfig, PoseGraphConfig
 from slamsteer.mapping.loops import (
     BowDatabase,
+    LoopCheck,
     Vocabulary,
+    consistent_loops,
     detect_loops,
     loop_covariance,
     match_descriptors,
@@ -262,6 +264,10 @@ def test_detect_loops_skips_temporal_neighbours_and_accepts_a_revisit(keyframes)
     config = LoopConfig(
         vocabulary_words=512, min_keyframe_gap=2, min_time_gap_s=5.0, min_inliers=30, top_k=2
     )
+    lone = detect_loops(run, seq.calib, config, loop_covariance(0.01, 0.05), progress=False)
+    assert lone.accepted == 0  # one look at the old place: no neighbouring loop confirms it
+    assert any("consistent" in c.reason for c in lone.checks)
+    config.min_consistent = 0
     search = detect_loops(run, seq.calib, config, loop_covariance(0.01, 0.05), progress=False)
     assert search.accepted == 1
     edge = search.edges[0]
@@ -331,3 +337,16 @@ def test_vocabulary_save_load(tmp_path):
     # every descriptor goes to its nearest word
     dist = np.unpackbits(desc[:, None, :] ^ vocab.words[None], axis=2).sum(2)
     np.testing.assert_array_equal(dist[np.arange(400), vocab.transform(desc)], dist.min(1))
+
+
+def test_consistent_loops_need_neighbouring_support():
+    def check(old, new):
+        return LoopCheck(old, new, 0.5, 100, 80, True, np.eye(4))
+
+    run_of_loops = [check(0, 30), check(1, 31), check(3, 33)]
+    stray = check(12, 60)  # a look-alike far from the others
+    kept = consistent_loops(run_of_loops + [stray], min_support=1, window=3)
+    assert kept == run_of_loops
+    assert not stray.accepted and "0 consistent" in stray.reason
+    assert consistent_loops([check(0, 30), check(1, 31)], min_support=2, window=3) == []
+    assert len(consistent_loops([stray], min_support=0, window=3)) == 1

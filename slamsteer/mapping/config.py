@@ -38,6 +38,10 @@ class LoopConfig(StageConfig):
     min_inliers: int = Field(40, ge=6, description="PnP inliers to accept a loop")
     min_inlier_ratio: float = Field(0.35, ge=0.0, le=1.0, description="inliers / putative matches")
     max_depth_m: float = Field(60.0, gt=0.0, description="ignore stereo points farther than this")
+    min_consistent: int = Field(
+        1, ge=0, description="other verified loops (neighbouring keyframes) a loop needs; 0: none"
+    )
+    consistency_window: int = Field(3, ge=1, description="keyframe ids apart for loops to agree")
 
 
 class PoseGraphConfig(StageConfig):

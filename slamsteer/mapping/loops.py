@@ -392,7 +392,8 @@ def detect_loops(
     """Find loops in one run: train a vocabulary on its keyframe descriptors (unless given),
     then for each keyframe in order query the keyframes added before it, skip those within
     ``min_keyframe_gap`` ids or ``min_time_gap_s`` seconds, verify the ``top_k`` best by PnP and
-    keep the best accepted one (most inliers)."""
+    keep the best accepted one (most inliers); finally keep the loops that neighbouring loops
+    confirm (:func:`consistent_loops`)."""
     search = LoopSearch()
     if not config.enabled or len(keyframes) < 2:
         return search
@@ -412,6 +413,7 @@ def detect_loops(
     by_id = {kf.id: kf for kf in keyframes}
     show = progress and _is_tty()
     all_tf = vocabulary.histograms([kf.descriptors for kf in keyframes])
+    best_checks: list[LoopCheck] = []
     for kf, tf in tqdm(
         zip(keyframes, all_tf),
         total=len(keyframes),
@@ -437,17 +439,37 @@ def detect_loops(
                 if check.accepted and (best is None or check.inliers > best.inliers):
                     best = check
             if best is not None:
-                search.edges.append(
-                    OdometryEdge(
-                        best.old,
-                        best.new,
-                        best.old_from_new,
-                        loop_covariance_6x6.copy(),
-                        kind="loop",
-                    )
-                )
+                best_checks.append(best)
         database.add(kf.id, tf=tf)
+    for check in consistent_loops(best_checks, config.min_consistent, config.consistency_window):
+        search.edges.append(
+            OdometryEdge(
+                check.old, check.new, check.old_from_new, loop_covariance_6x6.copy(), kind="loop"
+            )
+        )
     return search
+
+
+def consistent_loops(checks: Sequence[LoopCheck], min_support: int, window: int) -> list[LoopCheck]:
+    """The verified loops that ``min_support`` other verified loops back up: a supporter's new
+    keyframe is within ``window`` ids of this one's and its old keyframe within ``2 * window``
+    (a place revisited for a while, not one look-alike view). The others are marked not
+    accepted, with the reason."""
+    kept = []
+    for check in checks:
+        support = sum(
+            1
+            for other in checks
+            if other is not check
+            and abs(other.new - check.new) <= window
+            and abs(other.old - check.old) <= 2 * window
+        )
+        if support >= min_support:
+            kept.append(check)
+        else:
+            check.accepted = False
+            check.reason = f"{support} consistent neighbouring loops < {min_support}"
+    return kept
 
 
 def _is_tty() -> bool:
