@@ -143,6 +143,7 @@ def build_ground(town: "Town", rng: np.random.Generator) -> tuple[GroundRaster, 
     rem *= 1.0 - a_side
     weights = ((rem, _GRASS, 0.09, 6.0), (w_side, _SIDEWALK, 0.05, 5.0), (w_curb, _CURB, 0.04, 4.0),
                (w_road, _ASPHALT, 0.08, 7.0), (w_paint, _MARKING, 0.03, 6.0))
+    del a_side, a_curb, a_road, a_paint
     amp = sum(wt * a for wt, _, a, _ in weights)
     grain = sum(wt * g for wt, _, _, g in weights)
     yy = (np.arange(h, dtype=np.float32) + 0.5) * res + cv.origin[1]
@@ -400,12 +401,31 @@ def _buildings(town: "Town", rng: np.random.Generator, occ: _Occupancy, mb: _Mes
     return count
 
 
-def _near_intersection(town: "Town", xy: np.ndarray, extra: float) -> bool:
-    d = town.spec.intersection_size + extra
-    return any(np.linalg.norm(xy - town.net.nodes[n]) < d for n in town.net.intersections)
+class _IntersectionGuard:
+    """Keeps props off and clear of intersections: :meth:`near` is True within
+    ``intersection_size`` of a node or within ``extra`` m of its roadway patch."""
+
+    def __init__(self, town: "Town") -> None:
+        self.town = town
+        self._polys: dict[float, list[np.ndarray]] = {}
+
+    def near(self, xy: np.ndarray, extra: float) -> bool:
+        net, spec = self.town.net, self.town.spec
+        if extra not in self._polys:
+            self._polys[extra] = [ix.patch(spec.lane_width + spec.curb_width + extra)
+                                  for ix in net.intersections.values()]
+        for node, poly in zip(net.intersections, self._polys[extra]):
+            if np.linalg.norm(xy - net.nodes[node]) < spec.intersection_size:
+                return True
+            if tg.points_in_convex(poly, xy[None])[0]:
+                return True
+        return False
 
 
-def _tree(mb: _MeshBuilder, rng: np.random.Generator, xy: np.ndarray, conifer: bool) -> None:
+def _tree(mb: _MeshBuilder, rng: np.random.Generator, xy: np.ndarray, conifer: bool,
+          max_radius: float = 3.0) -> None:
+    """A tree at ``xy``: hexagonal trunk and an icosahedron crown (above head height, radius
+    <= ``max_radius`` + 1 m), or a cone (conifer, base radius <= ``max_radius``)."""
     trunk_r = rng.uniform(0.12, 0.22)
     ang = np.linspace(0, 2 * np.pi, 6, endpoint=False) + rng.uniform(0, np.pi)
     ring = xy + trunk_r * np.column_stack([np.cos(ang), np.sin(ang)])
@@ -415,7 +435,7 @@ def _tree(mb: _MeshBuilder, rng: np.random.Generator, xy: np.ndarray, conifer: b
         h_trunk = rng.uniform(1.0, 1.8)
         mb.prism(ring, 0.0, h_trunk, Material.TRUNK, 0, (0.9, 0.85, 0.8), cap=False)
         top = rng.uniform(6.0, 10.0)
-        rad = rng.uniform(1.6, 2.6)
+        rad = min(rng.uniform(1.6, 2.6), max_radius)
         k = 8
         a2 = np.linspace(0, 2 * np.pi, k, endpoint=False) + rng.uniform(0, np.pi)
         base = np.column_stack([xy + rad * np.column_stack([np.cos(a2), np.sin(a2)]), np.full(k, h_trunk * 0.8)])
@@ -431,7 +451,7 @@ def _tree(mb: _MeshBuilder, rng: np.random.Generator, xy: np.ndarray, conifer: b
         return
     h_trunk = rng.uniform(2.0, 3.2)
     mb.prism(ring, 0.0, h_trunk + 0.5, Material.TRUNK, 0, (0.9, 0.85, 0.8), cap=False)
-    rad = rng.uniform(1.6, 3.0)
+    rad = min(rng.uniform(1.6, 3.0), max_radius + 1.0)
     ctr = np.array([xy[0], xy[1], h_trunk + rad * 0.8])
     v, f = _ICOSA
     verts = v * rad * np.array([1.0, 1.0, rng.uniform(0.75, 1.05)]) * rng.uniform(0.85, 1.15, (len(v), 1)) + ctr
@@ -455,7 +475,8 @@ def _icosahedron() -> tuple[np.ndarray, np.ndarray]:
 _ICOSA = _icosahedron()
 
 
-def _trees(town: "Town", rng: np.random.Generator, occ: _Occupancy, mb: _MeshBuilder) -> int:
+def _trees(town: "Town", rng: np.random.Generator, occ: _Occupancy, mb: _MeshBuilder,
+           guard: _IntersectionGuard) -> int:
     """Street trees on the outer part of the sidewalks, and trees in free grass."""
     spec, net = town.spec, town.net
     ts = spec.trees
@@ -472,9 +493,9 @@ def _trees(town: "Town", rng: np.random.Generator, occ: _Occupancy, mb: _MeshBui
                 conifer = rng.random() < ts.conifer_share
                 p, t = tg.point_at(c, s1)
                 xy = p + side * lat * np.array([-t[1], t[0]])
-                if _near_intersection(town, xy, 3.0):
+                if guard.near(xy, 3.0):
                     continue
-                _tree(mb, rng, xy, conifer)
+                _tree(mb, rng, xy, conifer, max_radius=lat - spec.lane_width - spec.curb_width - 0.1)
                 count += 1
     x0, y0, x1, y1 = occ.inner
     tries = 0
@@ -491,7 +512,8 @@ def _trees(town: "Town", rng: np.random.Generator, occ: _Occupancy, mb: _MeshBui
     return count + placed
 
 
-def _poles(town: "Town", rng: np.random.Generator, mb: _MeshBuilder) -> int:
+def _poles(town: "Town", rng: np.random.Generator, mb: _MeshBuilder,
+           guard: _IntersectionGuard) -> int:
     """Street lights: square poles on the sidewalk near the curb, alternating sides, with an arm."""
     spec, net = town.spec, town.net
     ps = spec.poles
@@ -505,7 +527,7 @@ def _poles(town: "Town", rng: np.random.Generator, mb: _MeshBuilder) -> int:
             p, t = tg.point_at(c, s0)
             n = np.array([-t[1], t[0]])
             xy = p + side * lat * n
-            if not _near_intersection(town, xy, 1.0):
+            if not guard.near(xy, 1.0):
                 ring = _rect(xy, t, 0.08, 0.08)
                 mb.prism(ring, 0.0, ps.height, Material.POLE, 0, (0.8, 0.8, 0.82))
                 arm_ctr = xy - side * n * 0.9
@@ -555,8 +577,9 @@ def build_scene(town: "Town") -> Scene:
     _curbs(town, mb)
     occ = _Occupancy(town)
     n_build = _buildings(town, np.random.default_rng([town.seed, 2]), occ, mb)
-    n_trees = _trees(town, np.random.default_rng([town.seed, 3]), occ, mb)
-    n_poles = _poles(town, np.random.default_rng([town.seed, 4]), mb)
+    guard = _IntersectionGuard(town)
+    n_trees = _trees(town, np.random.default_rng([town.seed, 3]), occ, mb, guard)
+    n_poles = _poles(town, np.random.default_rng([town.seed, 4]), mb, guard)
     n_signs = _signs(town, np.random.default_rng([town.seed, 5]), mb)
     del rng
     mesh = mb.mesh()
