@@ -86,6 +86,18 @@ def gl_projection(K: np.ndarray, width: int, height: int, near: float = NEAR,
     return P
 
 
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Intrinsics of the same camera resampled by (sx, sy), pixel-centre convention kept:
+    ``cx' = (cx + 0.5) * sx - 0.5``."""
+    K2 = np.asarray(K, np.float64).copy()
+    K2[0, 0] *= sx
+    K2[0, 1] *= sx
+    K2[1, 1] *= sy
+    K2[0, 2] = (K2[0, 2] + 0.5) * sx - 0.5
+    K2[1, 2] = (K2[1, 2] + 0.5) * sy - 0.5
+    return K2
+
+
 def depth_from_window_z(d: np.ndarray, near: float = NEAR, far: float = FAR) -> np.ndarray:
     """Metric depth along camera z (float32 metres) from window depth in [0, 1]; 1 -> inf."""
     z_ndc = 2.0 * d.astype(np.float64) - 1.0
@@ -247,10 +259,14 @@ class Renderer:
     ``width``, ``height`` (pixels) and ``K`` (3x3 OpenCV intrinsics) are the defaults of
     :meth:`render`; other sizes and intrinsics can be passed per call (framebuffers are cached per
     size). Deterministic: the same (scene, poses, weather, seed, frame, eye) give the same pixels.
+
+    ``shadows``: sun shadow map (rendered once per sun direction). ``anisotropy``: GL anisotropic
+    filtering on top of trilinear mip-mapping; 1 (off) by default because llvmpipe's anisotropic
+    path costs several times the whole frame here (``eval/bench_render.py`` measures it).
     """
 
     def __init__(self, scene: Scene, width: int = 128, height: int = 128,
-                 K: np.ndarray | None = None, shadows: bool = True):
+                 K: np.ndarray | None = None, shadows: bool = True, anisotropy: float = 1.0):
         import moderngl
 
         self.scene = scene
@@ -260,12 +276,14 @@ class Renderer:
             K = np.array([[f, 0, (self.width - 1) / 2], [0, f, (self.height - 1) / 2], [0, 0, 1]])
         self.K = np.asarray(K, np.float64)
         self.shadows = shadows
+        self.anisotropy = float(anisotropy)
         self._lock = threading.Lock()
         self.ctx = moderngl.create_context(standalone=True, backend="egl")
-        self.ctx.enable_direct(GL_CLIP_DISTANCE0)
-        self.ctx.enable_direct(GL_CLIP_DISTANCE1)
-        self._build_programs()
-        self._upload_scene()
+        with self.ctx:
+            self.ctx.enable_direct(GL_CLIP_DISTANCE0)
+            self.ctx.enable_direct(GL_CLIP_DISTANCE1)
+            self._build_programs()
+            self._upload_scene()
         self._targets: dict[tuple[int, int, int], _Target] = {}
         self._weather: Weather | None = None
         self._shadow_sun: tuple | None = None
@@ -279,12 +297,12 @@ class Renderer:
 
     def _build_programs(self) -> None:
         defs = {"MAX_TILES": MAX_TILES, "LAYER_COUNT": len(tx.LAYERS), "MAX_STACK": MAX_STACK}
-        self.scene_prog = self._program("scene.vert", "scene.frag", defs)
-        self.sky_prog = self._program("sky.vert", "sky.frag", defs)
-        self.post_prog = self._program("post.vert", "post.frag", defs)
+        self.scene_prog = self._program("scene_vert.glsl", "scene_frag.glsl", defs)
+        self.sky_prog = self._program("sky_vert.glsl", "sky_frag.glsl", defs)
+        self.post_prog = self._program("post_vert.glsl", "post_frag.glsl", defs)
         self.shadow_prog = self.ctx.program(
-            vertex_shader="#version 410 core\n" + _shader_source("shadow.vert"),
-            fragment_shader="#version 410 core\n" + _shader_source("shadow.frag"))
+            vertex_shader="#version 410 core\n" + _shader_source("shadow_vert.glsl"),
+            fragment_shader="#version 410 core\n" + _shader_source("shadow_frag.glsl"))
 
     @staticmethod
     def _set(prog, name: str, value) -> None:
@@ -324,7 +342,7 @@ class Renderer:
         self.tex = ctx.texture_array((tx.TEX_SIZE, tx.TEX_SIZE, len(layers)), 4, layers.tobytes())
         self.tex.build_mipmaps()
         self.tex.filter = (0x2703, 0x2601)  # LINEAR_MIPMAP_LINEAR, LINEAR
-        self.tex.anisotropy = 16.0
+        self.tex.anisotropy = self.anisotropy
         # ground raster: albedo (sRGB) + sealed mask, mip-mapped; id raster nearest
         albedo = np.empty((gh, gw, 4), np.uint8)
         albedo[..., :3] = g.albedo
@@ -332,7 +350,7 @@ class Renderer:
         self.ground_albedo = ctx.texture((gw, gh), 4, albedo.tobytes())
         self.ground_albedo.build_mipmaps()
         self.ground_albedo.filter = (0x2703, 0x2601)
-        self.ground_albedo.anisotropy = 16.0
+        self.ground_albedo.anisotropy = self.anisotropy
         self.ground_albedo.repeat_x = self.ground_albedo.repeat_y = False
         ids = np.empty((gh, gw, 2), np.uint8)
         ids[..., 0] = g.material
@@ -457,7 +475,8 @@ class Renderer:
         ``weather``: a CARLA 0.8 name or a :class:`Weather`. ``seed``, ``frame``, ``eye``: ints or
         (B,) sequences; rain streaks and sensor noise of tile b are a function of
         ``(seed[b], frame[b], eye[b])`` only. ``K`` (3x3), ``width``, ``height``: override the
-        renderer's defaults. Returns :class:`RenderOutput` with arrays of leading size B.
+        renderer's defaults (a new size without ``K`` scales the default ``K`` to the same field
+        of view). Returns :class:`RenderOutput` with arrays of leading size B.
         """
         w = get_weather(weather)
         poses = np.asarray(world_from_cam, np.float64)
@@ -468,14 +487,16 @@ class Renderer:
         B = len(poses)
         W = int(width or self.width)
         H = int(height or self.height)
-        K = self.K if K is None else np.asarray(K, np.float64)
+        if K is None:
+            K = scale_intrinsics(self.K, W / self.width, H / self.height)
+        K = np.asarray(K, np.float64)
         seeds = np.broadcast_to(np.asarray(seed, np.int64), (B,))
         frames = np.broadcast_to(np.asarray(frame, np.int64), (B,))
         eyes = np.broadcast_to(np.asarray(eye, np.int64), (B,))
         if not np.isfinite(poses).all():
             raise ValueError("world_from_cam holds non-finite values")
         per_stack = max(1, min(MAX_STACK_PIXELS // H, MAX_STACK))
-        with self._lock:
+        with self._lock, self.ctx:  # make this renderer's context current (several may exist)
             self._apply_weather(w)
             rgb = np.empty((B, H, W, 3), np.uint8)
             dep = np.empty((B, H, W), np.float32) if depth else None
@@ -567,10 +588,14 @@ class Renderer:
 
     def close(self) -> None:
         """Release the GL context and its buffers."""
-        for t in self._targets.values():
-            t.release()
-        self._targets.clear()
+        if self.ctx is None:
+            return
+        with self.ctx:
+            for t in self._targets.values():
+                t.release()
+            self._targets.clear()
         self.ctx.release()
+        self.ctx = None
 
     def __enter__(self) -> "Renderer":
         return self
