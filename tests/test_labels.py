@@ -382,7 +382,11 @@ def test_build_dataset_end_to_end(small_map):
     assert (out / "config.yaml").is_file() and (out / "report.png").stat().st_size > 1000
     assert LabelConfig.load(out / "config.yaml").dx_m == 2.0
     assert [r["dx_m"] for r in report["dx_sweep"]] == [1.0, 2.0]
-    json.loads((out / "report.json").read_text())
+    text = (out / "report.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    json.loads(text)
+    for name, values in table.items():             # NaN-free: unknown values are nulls
+        assert not any(isinstance(v, float) and not np.isfinite(v) for v in values), name
     with pytest.raises(UserError, match="--overwrite"):
         build_dataset(map_dir, out, LabelConfig(dx_m=2.0), progress=False)
 

@@ -19,7 +19,13 @@ class LabelConfig(StageConfig):
     name says ``_deg``.
     """
 
-    dx_m: float = Field(3.0, gt=0.0, description="fixed path distance between the paired poses (m)")
+    dx_m: float = Field(
+        4.0, gt=0.0,
+        description="fixed path distance between the paired poses (m); 4 m from the dx sweep of "
+        "eval/bench_labels.py: the smallest steering error on the reference run among the dx whose "
+        "sign agreement with the true steering is >= 98 % (shorter dx: other runs' pull back to the "
+        "reference outweighs the curve; longer: the small-angle bicycle model fails in tight turns)",
+    )
     frame: Literal["motion", "camera"] = Field(
         "motion",
         description="local frame x' axis: 'motion' = previous relative translation V^t (chord from the "

@@ -79,14 +79,14 @@ def choose_dx(sweep: list[dict]) -> dict:
 
 def plot_report(path, rows: dict, sweep: list[dict]) -> None:
     """A 2x2 PNG: dy vs gt_dy, steering vs true steering, command counts, dx sweep."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     from slamsteer.io.atomic import atomic_open
 
-    fig, axes = plt.subplots(2, 2, figsize=(11, 9))
+    fig = Figure(figsize=(11, 9))   # no pyplot: headless, no global state, fast import
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(2, 2)
     runs = np.asarray(rows["run"], dtype=object)
     gt_dy = np.asarray(rows["gt_dy"], float)
     gt_st = np.asarray(rows["gt_steering_rad"], float)
@@ -122,7 +122,6 @@ def plot_report(path, rows: dict, sweep: list[dict]) -> None:
         ax.legend(fontsize=8)
     ax.set_xlabel("dx (m)")
     ax.set_title("dx sweep")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.07, top=0.95, wspace=0.25, hspace=0.3)
     with atomic_open(path, "wb") as handle:
         fig.savefig(handle, format="png", dpi=90)
-    plt.close(fig)
