@@ -29,8 +29,15 @@ import cv2
 import numpy as np
 
 from slamsteer.io.sequence import open_sequence
-from slamsteer.sim.record import (RecordConfig, _vehicle_csv, default_renderer, folder_bytes,
-                                  make_rig, plan_run, record)
+from slamsteer.sim.record import (
+    RecordConfig,
+    _vehicle_csv,
+    default_renderer,
+    folder_bytes,
+    make_rig,
+    plan_run,
+    record,
+)
 from slamsteer.sim.town import load_town
 
 
@@ -68,17 +75,26 @@ def main() -> None:
 
     town = load_town(args.town)
     route = town.route()
-    lap_cfg = RecordConfig(town=args.town, runs=1, weather=args.weather, size=args.size,
-                           fps=args.fps, png_compression=args.png_compression,
-                           batch=args.batch, workers=args.workers)
+    lap_cfg = RecordConfig(
+        town=args.town,
+        runs=1,
+        weather=args.weather,
+        size=args.size,
+        fps=args.fps,
+        png_compression=args.png_compression,
+        batch=args.batch,
+        workers=args.workers,
+    )
     rig = make_rig(lap_cfg)
     t0 = time.perf_counter()
     lap = plan_run(lap_cfg, 0, town, route, rig)
     plan_s = time.perf_counter() - t0
     lap_frames = lap.frames
     lap_m = float(lap.log.route_s[-1] - lap.log.route_s[0])
-    print(f"route {route.length:.0f} m; one lap at {args.fps:g} fps = {lap_frames} frames "
-          f"({lap_m:.0f} m driven); planning the lap (no rendering): {plan_s:.2f} s")
+    print(
+        f"route {route.length:.0f} m; one lap at {args.fps:g} fps = {lap_frames} frames "
+        f"({lap_m:.0f} m driven); planning the lap (no rendering): {plan_s:.2f} s"
+    )
 
     timed: dict[str, TimedRenderer] = {}
     init_s = [0.0]
@@ -99,44 +115,73 @@ def main() -> None:
         render_s = timed["r"].seconds
         record_s = res.seconds
         print(f"renderer start-up (scene build + GL context): {init_s[0]:.1f} s")
-        print(f"recorded {n} stereo frames at {args.size}x{args.size}, png level {args.png_compression}, "
-              f"batch {args.batch}, {args.workers} writer threads: {record_s:.2f} s -> "
-              f"{n / record_s:.3f} frames/s (stereo pairs); inside Renderer.render {render_s:.2f} s "
-              f"({n / render_s:.3f} pairs/s), everything else (queueing, waiting for writes) "
-              f"{record_s - render_s:.2f} s; whole call incl. planning and start-up {total_s:.1f} s")
+        print(
+            f"recorded {n} stereo frames at {args.size}x{args.size}, png level {args.png_compression}, "
+            f"batch {args.batch}, {args.workers} writer threads: {record_s:.2f} s -> "
+            f"{n / record_s:.3f} frames/s (stereo pairs); inside Renderer.render {render_s:.2f} s "
+            f"({n / render_s:.3f} pairs/s), everything else (queueing, waiting for writes) "
+            f"{record_s - render_s:.2f} s; whole call incl. planning and start-up {total_s:.1f} s"
+        )
 
         seq = open_sequence(run_dir)
         images = [seq[k].left for k in range(n)] + [seq[k].right for k in range(n)]
         levels = {}
         for level in (0, 1, 3, 6, 9):
             t = time.perf_counter()
-            sizes = [len(cv2.imencode(".png", im[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, level])[1])
-                     for im in images]
+            sizes = [
+                len(cv2.imencode(".png", im[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, level])[1])
+                for im in images
+            ]
             ms = (time.perf_counter() - t) / len(images) * 1e3
             levels[level] = {"ms_per_image": ms, "bytes_per_image": float(np.mean(sizes))}
-            print(f"  png level {level}: {ms:6.1f} ms/image (one thread), {np.mean(sizes) / 1e3:7.1f} kB/image")
+            print(
+                f"  png level {level}: {ms:6.1f} ms/image (one thread), {np.mean(sizes) / 1e3:7.1f} kB/image"
+            )
 
-        image_bytes = sum(p.stat().st_size for d in ("image_2", "image_3")
-                          for p in (run_dir / d).glob("*.png"))
+        image_bytes = sum(
+            p.stat().st_size for d in ("image_2", "image_3") for p in (run_dir / d).glob("*.png")
+        )
         run_bytes = folder_bytes(run_dir)
     per_frame = image_bytes / n
-    text_bytes = (len(_vehicle_csv(lap.log)) + lap_frames * (12 * 16 + 1) + lap_frames * 9
-                  + lap_frames * 90 + 8_000)
+    text_bytes = (
+        len(_vehicle_csv(lap.log))
+        + lap_frames * (12 * 16 + 1)
+        + lap_frames * 9
+        + lap_frames * 90
+        + 8_000
+    )
     lap_bytes = per_frame * lap_frames + text_bytes
-    print(f"disk: measured {run_bytes / 1e6:.2f} MB for {n} frames ({per_frame / 1e3:.0f} kB a "
-          f"stereo frame); EXTRAPOLATED linearly to the {lap_frames}-frame lap: "
-          f"{lap_bytes / 1e9:.2f} GB (images {per_frame * lap_frames / 1e9:.2f} GB + text "
-          f"~{text_bytes / 1e6:.1f} MB)")
+    print(
+        f"disk: measured {run_bytes / 1e6:.2f} MB for {n} frames ({per_frame / 1e3:.0f} kB a "
+        f"stereo frame); EXTRAPOLATED linearly to the {lap_frames}-frame lap: "
+        f"{lap_bytes / 1e9:.2f} GB (images {per_frame * lap_frames / 1e9:.2f} GB + text "
+        f"~{text_bytes / 1e6:.1f} MB)"
+    )
     for level, v in levels.items():
-        print(f"  at png level {level}: ~{2 * v['bytes_per_image'] * lap_frames / 1e9:.2f} GB of images a lap")
+        print(
+            f"  at png level {level}: ~{2 * v['bytes_per_image'] * lap_frames / 1e9:.2f} GB of images a lap"
+        )
     hours = lap_frames / (n / record_s) / 3600
     print(f"a whole lap at the measured rate would take {hours:.1f} h")
     if args.json:
-        args.json.write_text(json.dumps({
-            "size": args.size, "frames": n, "record_s": record_s, "render_s": render_s,
-            "frames_per_s": n / record_s, "renderer_init_s": init_s[0], "plan_lap_s": plan_s,
-            "lap_frames": lap_frames, "bytes_per_frame": per_frame, "lap_bytes_extrapolated": lap_bytes,
-            "png_levels": levels}, indent=2))
+        args.json.write_text(
+            json.dumps(
+                {
+                    "size": args.size,
+                    "frames": n,
+                    "record_s": record_s,
+                    "render_s": render_s,
+                    "frames_per_s": n / record_s,
+                    "renderer_init_s": init_s[0],
+                    "plan_lap_s": plan_s,
+                    "lap_frames": lap_frames,
+                    "bytes_per_frame": per_frame,
+                    "lap_bytes_extrapolated": lap_bytes,
+                    "png_levels": levels,
+                },
+                indent=2,
+            )
+        )
 
 
 if __name__ == "__main__":

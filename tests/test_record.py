@@ -31,8 +31,18 @@ class StandInRenderer:
         self.calls = 0
         self.closed = False
 
-    def render(self, world_from_cam, weather="ClearNoon", seed=0, frame=0, *, K=None,
-               width=None, height=None, eye=0):
+    def render(
+        self,
+        world_from_cam,
+        weather="ClearNoon",
+        seed=0,
+        frame=0,
+        *,
+        K=None,
+        width=None,
+        height=None,
+        eye=0,
+    ):
         poses = np.asarray(world_from_cam)
         B = len(poses)
         frames = np.broadcast_to(np.asarray(frame), (B,))
@@ -40,7 +50,8 @@ class StandInRenderer:
         rgb = np.empty((B, height, width, 3), np.uint8)
         for b in range(B):
             key = [int(seed), int(frames[b]), int(eyes[b])] + [
-                int(v * 1000) % 2**31 for v in poses[b, :3, 3]]
+                int(v * 1000) % 2**31 for v in poses[b, :3, 3]
+            ]
             rgb[b] = np.random.default_rng(key).integers(0, 256, (height, width, 3), dtype=np.uint8)
         self.calls += 1
         return SimpleNamespace(rgb=rgb)
@@ -95,7 +106,9 @@ def test_real_render_run_reads_back_with_calibration_times_and_gt(tmp_path, town
     meta = seq.meta
     assert meta["complete"] is True and meta["frames"] == 3 and meta["weather"] == "CloudyNoon"
     mount = np.array(meta["camera_rig"]["vehicle_from_cam"])
-    rows = np.loadtxt(tmp_path / "rec" / "run_000" / "gt" / "vehicle.csv", delimiter=",", skiprows=1)
+    rows = np.loadtxt(
+        tmp_path / "rec" / "run_000" / "gt" / "vehicle.csv", delimiter=",", skiprows=1
+    )
     for k in range(3):
         expect = world_from_vehicle(rows[k, 2], rows[k, 3], rows[k, 4]) @ mount
         assert np.allclose(seq.gt_world_from_cam[k], expect, atol=1e-6)
@@ -105,7 +118,8 @@ def test_real_render_run_reads_back_with_calibration_times_and_gt(tmp_path, town
     step = np.linalg.norm(np.diff(seq.gt_world_from_cam[:, :3, 3], axis=0), axis=1)
     assert np.allclose(step, 5.0 / 30.0, rtol=0.02)  # cruising at 5 m/s
 
-    # the batched frames are the frames render_stereo gives one by one
+    # the recorder hands the renderer the rig's poses, the run seed, frame and eye: frame 2 (alone
+    # in the second batch of two) is what render_stereo draws for the car's pose at frame 2
     from slamsteer.sim.record import make_rig, plan_run
     from slamsteer.sim.render import Renderer
 
@@ -113,25 +127,39 @@ def test_real_render_run_reads_back_with_calibration_times_and_gt(tmp_path, town
     plan = plan_run(cfg, 0, town1, town1.route(), rig)
     assert np.allclose(plan.world_from_left, seq.gt_world_from_cam, atol=1e-6)
     with Renderer(town1.scene(), 64, 64, rig.K) as r:
-        left, right = r.render_stereo(rig, plan.world_from_vehicle[2], "CloudyNoon", meta["seed"], 2)
-    assert np.abs(seq[2].left.astype(int) - left).max() == 0
-    assert np.abs(seq[2].right.astype(int) - right).max() == 0
+        left, right = r.render_stereo(
+            rig, plan.world_from_vehicle[2], "CloudyNoon", meta["seed"], 2
+        )
+    assert np.array_equal(seq[2].left, left) and np.array_equal(seq[2].right, right)
 
 
 def test_run_layout_and_driver_preferences_differ(tmp_path, town1):
-    results = record(small(runs=3, seconds=1.0), tmp_path, town=town1, renderer_factory=StandInRenderer)
+    results = record(
+        small(runs=3, seconds=1.0), tmp_path, town=town1, renderer_factory=StandInRenderer
+    )
     assert [r.status for r in results] == ["recorded"] * 3
     prefs, starts = [], []
     for r in results:
-        for name in ("calib.txt", "times.txt", "meta.json", "gt/poses.txt", "gt/vehicle.csv",
-                     "gt/poses_tum.txt", "image_2/000029.png", "image_3/000029.png"):
+        for name in (
+            "calib.txt",
+            "times.txt",
+            "meta.json",
+            "gt/poses.txt",
+            "gt/vehicle.csv",
+            "gt/poses_tum.txt",
+            "image_2/000029.png",
+            "image_3/000029.png",
+        ):
             assert (r.path / name).is_file(), name
         meta = json.loads((r.path / "meta.json").read_text())
         prefs.append(meta["driver"]["preference_m"])
         starts.append(meta["route"]["start_s_m"])
         lat = np.loadtxt(r.path / "gt" / "vehicle.csv", delimiter=",", skiprows=1)[:, 7]
         # the run starts on its driver's line: the offset is the preference plus the sway
-        assert abs(lat.mean() - meta["driver"]["preference_m"]) <= meta["driver"]["sway_amplitude_m"] + 0.35
+        assert (
+            abs(lat.mean() - meta["driver"]["preference_m"])
+            <= meta["driver"]["sway_amplitude_m"] + 0.35
+        )
     assert len(set(prefs)) == 3 and len(set(starts)) == 3
     assert max(starts) - min(starts) <= 10.0  # all runs drive the same road section
     assert RecordConfig.load(tmp_path / "config.yaml") == small(runs=3, seconds=1.0)
@@ -142,8 +170,12 @@ def test_run_layout_and_driver_preferences_differ(tmp_path, town1):
 def test_other_config_is_refused_and_overwrite_replaces(tmp_path, town1):
     record(small(), tmp_path, town=town1, renderer_factory=StandInRenderer)
     before = tree_bytes(tmp_path)
-    with pytest.raises(UserError, match=r"run_000.*weather 'CloudyNoon' -> 'HardRainNoon'.*--overwrite"):
-        record(small(weather="HardRainNoon"), tmp_path, town=town1, renderer_factory=StandInRenderer)
+    with pytest.raises(
+        UserError, match=r"run_000.*weather 'CloudyNoon' -> 'HardRainNoon'.*--overwrite"
+    ):
+        record(
+            small(weather="HardRainNoon"), tmp_path, town=town1, renderer_factory=StandInRenderer
+        )
     with pytest.raises(UserError, match="seed 0 -> 1"):
         record(small(seed=1, runs=1), tmp_path, town=town1, renderer_factory=StandInRenderer)
     assert tree_bytes(tmp_path) == before  # refused before writing anything
@@ -152,8 +184,13 @@ def test_other_config_is_refused_and_overwrite_replaces(tmp_path, town1):
     res = record(small(), tmp_path, town=town1, renderer_factory=StandInRenderer)
     assert [r.status for r in res] == ["skipped", "skipped"]
 
-    res = record(small(weather="HardRainNoon", runs=1), tmp_path, overwrite=True, town=town1,
-                 renderer_factory=StandInRenderer)
+    res = record(
+        small(weather="HardRainNoon", runs=1),
+        tmp_path,
+        overwrite=True,
+        town=town1,
+        renderer_factory=StandInRenderer,
+    )
     assert res[0].status == "recorded"
     assert open_sequence(tmp_path / "run_000").meta["weather"] == "HardRainNoon"
     assert not (tmp_path / "run_001").exists()  # the other recording's run went with it
@@ -161,7 +198,12 @@ def test_other_config_is_refused_and_overwrite_replaces(tmp_path, town1):
     (tmp_path / "run_005").mkdir()
     (tmp_path / "run_005" / "notes.txt").write_text("mine")
     with pytest.raises(UserError, match="run_005: holds files but no meta.json"):
-        record(small(weather="HardRainNoon", runs=1), tmp_path, town=town1, renderer_factory=StandInRenderer)
+        record(
+            small(weather="HardRainNoon", runs=1),
+            tmp_path,
+            town=town1,
+            renderer_factory=StandInRenderer,
+        )
 
 
 def test_interrupted_recording_is_marked_and_resumes_to_identical_output(tmp_path, town1):
@@ -181,7 +223,7 @@ def test_interrupted_recording_is_marked_and_resumes_to_identical_output(tmp_pat
 
     res = record(cfg, out, town=town1, renderer_factory=StandInRenderer)
     assert [r.status for r in res] == ["skipped", "resumed"]
-    assert res[1].rendered == 10
+    assert res[1].rendered == 11  # from frame 4: batches of 2 start at even frames
     assert tree_bytes(out) == tree_bytes(ref)
 
     # a truncated frame (a crash mid-write without the rename) is found and redrawn
@@ -193,34 +235,44 @@ def test_interrupted_recording_is_marked_and_resumes_to_identical_output(tmp_pat
     meta_path.write_text(json.dumps(meta))
     assert not png_complete(victim)
     res = record(cfg, out, town=town1, renderer_factory=StandInRenderer)
-    assert res[0].status == "resumed" and res[0].rendered == 15 - 7
+    assert res[0].status == "resumed" and res[0].rendered == 15 - 6
     assert tree_bytes(out) == tree_bytes(ref)
 
 
 def test_speed_settings_do_not_change_pixels(tmp_path, town1):
     a, b = tmp_path / "a", tmp_path / "b"
     record(small(runs=1), a, town=town1, renderer_factory=StandInRenderer)
-    record(small(runs=1, batch=3, workers=1, png_compression=6), b, town=town1,
-           renderer_factory=StandInRenderer)
+    record(
+        small(runs=1, workers=1, png_compression=6), b, town=town1, renderer_factory=StandInRenderer
+    )
     sa, sb = open_sequence(a / "run_000"), open_sequence(b / "run_000")
     for k in range(len(sa)):
         assert np.array_equal(sa[k].left, sb[k].left) and np.array_equal(sa[k].right, sb[k].right)
     # and a folder recorded with other speed settings counts as the same recording
-    assert record(small(runs=1, batch=1), a, town=town1, renderer_factory=StandInRenderer)[0].status == "skipped"
+    assert (
+        record(small(runs=1, workers=1), a, town=town1, renderer_factory=StandInRenderer)[0].status
+        == "skipped"
+    )
+    with pytest.raises(UserError, match="batch 2 -> 3"):
+        record(small(runs=1, batch=3), a, town=town1, renderer_factory=StandInRenderer)
 
 
 def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     env = dict(os.environ, COLUMNS="200")
-    return subprocess.run([str(SLAMSTEER), *args], capture_output=True, text=True, cwd=cwd,
-                          env=env, timeout=120)
+    return subprocess.run(
+        [str(SLAMSTEER), *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=120
+    )
 
 
-@pytest.mark.parametrize("args, needle", [
-    (["--weather", "Sunny"], "unknown weather 'Sunny'; valid names: Default, ClearNoon"),
-    (["--town", "atlantis"], "unknown town 'atlantis'; valid towns: "),
-    (["--size", "4"], "size"),
-    (["--png-compression", "12"], "png_compression"),
-])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--weather", "Sunny"], "unknown weather 'Sunny'; valid names: Default, ClearNoon"),
+        (["--town", "atlantis"], "unknown town 'atlantis'; valid towns: "),
+        (["--size", "4"], "size"),
+        (["--png-compression", "12"], "png_compression"),
+    ],
+)
 def test_cli_errors_are_one_line_and_exit_1(tmp_path, args, needle):
     proc = run_cli("record", "--out", str(tmp_path / "o"), *args, cwd=tmp_path)
     assert proc.returncode == 1, proc.stderr
@@ -232,14 +284,30 @@ def test_cli_errors_are_one_line_and_exit_1(tmp_path, args, needle):
 
 def test_cli_refuses_a_folder_of_another_recording(tmp_path, town1):
     record(small(runs=1, seconds=0.1), tmp_path / "o", town=town1, renderer_factory=StandInRenderer)
-    proc = run_cli("record", "--out", str(tmp_path / "o"), "--runs", "1", "--seconds", "0.1",
-                   "--size", "32", "--weather", "WetNoon", cwd=tmp_path)
+    proc = run_cli(
+        "record",
+        "--out",
+        str(tmp_path / "o"),
+        "--runs",
+        "1",
+        "--seconds",
+        "0.1",
+        "--size",
+        "32",
+        "--weather",
+        "WetNoon",
+        cwd=tmp_path,
+    )
     assert proc.returncode == 1
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and "holds a different recording" in lines[0] and "--overwrite" in lines[0]
+    assert (
+        len(lines) == 1 and "holds a different recording" in lines[0] and "--overwrite" in lines[0]
+    )
 
 
 def test_cli_towns_lists_town1(tmp_path):
     proc = run_cli("towns", cwd=tmp_path)
     assert proc.returncode == 0
-    assert any(line.startswith("town1: route ") and " m (loop" in line for line in proc.stdout.splitlines())
+    assert any(
+        line.startswith("town1: route ") and " m (loop" in line for line in proc.stdout.splitlines()
+    )

@@ -8,8 +8,16 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from slamsteer.sim.autopilot import (Autopilot, AutopilotConfig, Driver, DriverPath,
-                                     project_local, simulate_drive, start_state, swept_band)
+from slamsteer.sim.autopilot import (
+    Autopilot,
+    AutopilotConfig,
+    Driver,
+    DriverPath,
+    project_local,
+    simulate_drive,
+    start_state,
+    swept_band,
+)
 from slamsteer.sim.vehicle import Bicycle, VehicleParams, VehicleState
 
 
@@ -112,7 +120,9 @@ def test_swept_band_grows_in_turns_and_shifts_outward():
     f = params.length - params.rear_overhang
     outer = math.hypot(r + params.width / 2, f)
     assert width == pytest.approx(outer - (r - params.width / 2))
-    assert shift == pytest.approx(-((outer + r - params.width / 2) / 2 - r))  # left turn: outward = right
+    assert shift == pytest.approx(
+        -((outer + r - params.width / 2) / 2 - r)
+    )  # left turn: outward = right
     assert swept_band(-1 / r, params)[0] == pytest.approx(-shift)
 
 
@@ -181,12 +191,14 @@ def test_autopilot_stays_in_its_lane_on_town1(town1, preference):
     params = VehicleParams()
     driver = Driver(preference=preference, sway_amplitude=0.15, sway_wavelength=60.0)
     path = DriverPath.build(route, driver, town1.lane_width, params, AutopilotConfig())
-    log = simulate_drive(Autopilot(path, params), start_state(path, 0.0, 5.0), 0.0, fps=30,
-                         distance=route.length)
+    log = simulate_drive(
+        Autopilot(path, params), start_state(path, 0.0, 5.0), 0.0, fps=30, distance=route.length
+    )
     assert log.route_s[-1] == pytest.approx(route.length, abs=0.5)
     for k in range(0, len(log), 4):
-        fp = town1.footprint(*log.state(k).footprint_center(params), route,
-                             length=params.length, width=params.width)
+        fp = town1.footprint(
+            *log.state(k).footprint_center(params), route, length=params.length, width=params.width
+        )
         assert fp.in_own_lane, (k, log.route_s[k], fp)
     straight = np.abs(path.interp(path.curvature, log.route_s)) < 1e-3
     assert straight.mean() > 0.5

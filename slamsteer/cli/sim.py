@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -16,16 +15,18 @@ def record(
     town: str = typer.Option("town1", help="Town name (see 'slamsteer towns') or a .yaml path."),
     runs: int = typer.Option(5, min=1, help="Number of drives (each with its own driver)."),
     weather: str = typer.Option("CloudyNoon", help="CARLA 0.8 weather name."),
-    seconds: Optional[float] = typer.Option(
-        None, help="Length of each run in seconds (default: one whole lap of the route)."),
+    seconds: float | None = typer.Option(
+        None, help="Length of each run in seconds (default: one whole lap of the route)."
+    ),
     seed: int = typer.Option(0, min=0, help="Picks the drivers, start offsets, rain and noise."),
     fps: float = typer.Option(30.0, help="Frames per second."),
     size: int = typer.Option(512, help="Image width = height in pixels."),
     png_compression: int = typer.Option(1, help="PNG zlib level 0-9 (speed vs disk size)."),
     workers: int = typer.Option(2, help="PNG writer threads."),
     batch: int = typer.Option(4, help="Stereo pairs drawn per render call."),
-    overwrite: bool = typer.Option(False, "--overwrite",
-                                   help="Replace runs in OUT that hold a different recording."),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Replace runs in OUT that hold a different recording."
+    ),
 ) -> None:
     """Drive the town's route with the autopilot and record KITTI-style stereo runs.
 
@@ -33,17 +34,31 @@ def record(
     simulator's ground truth under gt/ (poses.txt of the left camera, vehicle.csv). An
     interrupted recording resumes when run again with the same settings.
     """
-    from slamsteer.sim.record import RecordConfig, record as record_runs
+    from slamsteer.sim.record import RecordConfig
+    from slamsteer.sim.record import record as record_runs
 
     config = RecordConfig.from_dict(
-        dict(town=town, runs=runs, weather=weather, seconds=seconds, seed=seed, fps=fps,
-             size=size, png_compression=png_compression, workers=workers, batch=batch),
-        source="slamsteer record options")
+        dict(
+            town=town,
+            runs=runs,
+            weather=weather,
+            seconds=seconds,
+            seed=seed,
+            fps=fps,
+            size=size,
+            png_compression=png_compression,
+            workers=workers,
+            batch=batch,
+        ),
+        source="slamsteer record options",
+    )
     results = record_runs(config, out, overwrite=overwrite)
     for r in results:
         rate = f", {r.rendered / r.seconds:.1f} frames/s" if r.rendered and r.seconds > 0 else ""
-        typer.echo(f"{r.path}: {r.status}, {r.frames} frames ({r.rendered} rendered now{rate}), "
-                   f"{r.bytes / 1e6:.1f} MB")
+        typer.echo(
+            f"{r.path}: {r.status}, {r.frames} frames ({r.rendered} rendered now{rate}), "
+            f"{r.bytes / 1e6:.1f} MB"
+        )
 
 
 @app.command()
@@ -63,8 +78,10 @@ def towns() -> None:
             xmin, ymin, xmax, ymax = t.bounds
             turns = route.turns()
             left = sum(1 for _, a in turns if a > 0)
-            typer.echo(f"{name}: route {route.length:.0f} m ({'loop' if route.closed else 'open'}, "
-                       f"{left} left / {len(turns) - left} right turns), lane width "
-                       f"{t.lane_width:.2f} m, area {xmax - xmin:.0f} x {ymax - ymin:.0f} m")
+            typer.echo(
+                f"{name}: route {route.length:.0f} m ({'loop' if route.closed else 'open'}, "
+                f"{left} left / {len(turns) - left} right turns), lane width "
+                f"{t.lane_width:.2f} m, area {xmax - xmin:.0f} x {ymax - ymin:.0f} m"
+            )
         except UserError as exc:
             typer.echo(f"{name}: unusable ({exc})")

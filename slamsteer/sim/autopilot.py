@@ -59,12 +59,16 @@ class Driver:
         """Wanted body offset (m, positive left) at arc length(s) ``s`` (m), before lane limits."""
         s = np.asarray(s, dtype=np.float64)
         return self.preference + self.sway_amplitude * np.sin(
-            2.0 * np.pi * s / self.sway_wavelength + self.sway_phase)
+            2.0 * np.pi * s / self.sway_wavelength + self.sway_phase
+        )
 
     @staticmethod
-    def from_seed(seed: int | np.random.SeedSequence, max_preference: float = 0.6,
-                  sway_amplitude: tuple[float, float] = (0.05, 0.15),
-                  sway_wavelength: tuple[float, float] = (40.0, 120.0)) -> "Driver":
+    def from_seed(
+        seed: int | np.random.SeedSequence,
+        max_preference: float = 0.6,
+        sway_amplitude: tuple[float, float] = (0.05, 0.15),
+        sway_wavelength: tuple[float, float] = (40.0, 120.0),
+    ) -> Driver:
         """A driver drawn from a seed: preference uniform in ``±max_preference`` m, sway amplitude
         and wavelength (m) uniform in the given ranges, phase uniform."""
         rng = np.random.default_rng(seed)
@@ -76,11 +80,17 @@ class Driver:
         )
 
     def as_dict(self) -> dict[str, float]:
-        return {"preference_m": self.preference, "sway_amplitude_m": self.sway_amplitude,
-                "sway_wavelength_m": self.sway_wavelength, "sway_phase_rad": self.sway_phase}
+        return {
+            "preference_m": self.preference,
+            "sway_amplitude_m": self.sway_amplitude,
+            "sway_wavelength_m": self.sway_wavelength,
+            "sway_phase_rad": self.sway_phase,
+        }
 
 
-def swept_band(curvature: np.ndarray | float, params: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
+def swept_band(
+    curvature: np.ndarray | float, params: VehicleParams
+) -> tuple[np.ndarray, np.ndarray]:
     """Band swept by the car body when its rear axle drives a circle of signed ``curvature`` (1/m).
 
     Returns ``(shift, width)`` in metres: ``width`` of the band (the car's width on a straight)
@@ -101,11 +111,18 @@ def swept_band(curvature: np.ndarray | float, params: VehicleParams) -> tuple[np
 class AutopilotConfig:
     """Plain holder of the autopilot's tunables (see the module docstring for their meaning)."""
 
-    def __init__(self, cruise_speed: float = 5.0, max_lateral_accel: float = 2.5,
-                 lookahead_min: float = 3.0, lookahead_time: float = 0.6,
-                 preview_s: float = 2.0, lane_margin: float = 0.15,
-                 curvature_smoothing: float = 2.0, speed_gain: float = 0.5,
-                 feed_forward: bool = True) -> None:
+    def __init__(
+        self,
+        cruise_speed: float = 5.0,
+        max_lateral_accel: float = 2.5,
+        lookahead_min: float = 3.0,
+        lookahead_time: float = 0.6,
+        preview_s: float = 2.0,
+        lane_margin: float = 0.15,
+        curvature_smoothing: float = 2.0,
+        speed_gain: float = 0.5,
+        feed_forward: bool = True,
+    ) -> None:
         self.cruise_speed = cruise_speed
         self.max_lateral_accel = max_lateral_accel
         self.lookahead_min = lookahead_min
@@ -154,22 +171,32 @@ class DriverPath:
     _table: tuple | None = field(repr=False, default=None)
 
     @staticmethod
-    def build(route: RouteLike, driver: Driver, lane_width: float,
-              params: VehicleParams, config: AutopilotConfig) -> "DriverPath":
+    def build(
+        route: RouteLike,
+        driver: Driver,
+        lane_width: float,
+        params: VehicleParams,
+        config: AutopilotConfig,
+    ) -> DriverPath:
         s = np.asarray(route.s, dtype=np.float64)
         if route.closed and driver.sway_amplitude:
             # A whole number of sway periods per lap, so the path has no step at the seam.
             laps = max(1, int(round(route.length / driver.sway_wavelength)))
             driver = replace(driver, sway_wavelength=route.length / laps)
-        kappa = _smooth(np.asarray(route.curvature, dtype=np.float64), s,
-                        config.curvature_smoothing, route.closed)
+        kappa = _smooth(
+            np.asarray(route.curvature, dtype=np.float64),
+            s,
+            config.curvature_smoothing,
+            route.closed,
+        )
         shift, band = swept_band(kappa, params)
         room = np.maximum((lane_width - band) / 2.0 - config.lane_margin, 0.0)
         # Narrow the room early and widen it late (moving minimum over +-2 car lengths, then a
         # moving mean over +-1): never wider than the raw room, and the body offset changes
         # gently enough to be tracked.
-        room = _smooth(_moving_min(room, s, 2.0 * params.length, route.closed), s,
-                       params.length, route.closed)
+        room = _smooth(
+            _moving_min(room, s, 2.0 * params.length, route.closed), s, params.length, route.closed
+        )
         body = np.clip(driver.offset(s), -room, room)
         axle = body - shift
         heading = np.asarray(route.heading, dtype=np.float64)
@@ -179,11 +206,15 @@ class DriverPath:
         path_kappa = _smooth(path_kappa, s, config.curvature_smoothing / 2.0, route.closed)
         # Radius of the body path: the lane centre radius minus the offset toward the centre.
         k_abs = np.abs(kappa)
-        radius = np.where(k_abs > 1e-6, 1.0 / np.maximum(k_abs, 1e-9) - np.sign(kappa) * body, np.inf)
-        vmax = np.minimum(config.cruise_speed,
-                          np.sqrt(config.max_lateral_accel * np.maximum(radius, 1e-3)))
-        return DriverPath(route, body, axle, points, vmax, kappa, path_heading, path_kappa,
-                          driver=driver)
+        radius = np.where(
+            k_abs > 1e-6, 1.0 / np.maximum(k_abs, 1e-9) - np.sign(kappa) * body, np.inf
+        )
+        vmax = np.minimum(
+            config.cruise_speed, np.sqrt(config.max_lateral_accel * np.maximum(radius, 1e-3))
+        )
+        return DriverPath(
+            route, body, axle, points, vmax, kappa, path_heading, path_kappa, driver=driver
+        )
 
     def interp(self, values: np.ndarray, s: float | np.ndarray) -> np.ndarray:
         """Linear interpolation of per-sample ``values`` ((N,) or (N, C)) at arc length(s) ``s``
@@ -224,14 +255,16 @@ class DriverPath:
         step = length / n if route.closed else length / (n - 1)
         grid = np.arange(n + 1 if route.closed else n) * step
         rh = np.asarray(route.heading, dtype=np.float64)
-        cols = np.column_stack([
-            self.interp(self.points, grid),
-            self.interp_unit(self.heading, grid),
-            self.interp(self.path_curvature, grid),
-            self.interp(self.max_speed, grid),
-            self.interp(np.asarray(route.points, dtype=np.float64), grid),
-            self.interp_unit(rh, grid),
-        ])
+        cols = np.column_stack(
+            [
+                self.interp(self.points, grid),
+                self.interp_unit(self.heading, grid),
+                self.interp(self.path_curvature, grid),
+                self.interp(self.max_speed, grid),
+                self.interp(np.asarray(route.points, dtype=np.float64), grid),
+                self.interp_unit(rh, grid),
+            ]
+        )
         self._table = (step, len(grid), cols, [tuple(row) for row in cols.tolist()])
 
     def sample(self, s: float) -> tuple[float, ...]:
@@ -317,7 +350,9 @@ def _interp_rows(xp: np.ndarray, fp: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(x, xp, fp[:, k]) for k in range(fp.shape[1])], axis=-1)
 
 
-def project_local(route: RouteLike, xy: np.ndarray, s_guess: float, window: float = 8.0) -> tuple[float, float]:
+def project_local(
+    route: RouteLike, xy: np.ndarray, s_guess: float, window: float = 8.0
+) -> tuple[float, float]:
     """Project a point onto the route near ``s_guess`` (m): returns ``(s, lateral)``, lateral in
     metres positive LEFT of the route direction. Searches ``±window`` m of arc length only, so a
     route that crosses itself (a loop through one intersection twice) is projected unambiguously.
@@ -328,7 +363,7 @@ def project_local(route: RouteLike, xy: np.ndarray, s_guess: float, window: floa
     if route.closed:
         lap, s_mod = divmod(s_guess, route.length)
         c = int(np.searchsorted(rs, s_mod))
-        w = int(np.searchsorted(rs, min(window, route.length / 2)))+ 1
+        w = int(np.searchsorted(rs, min(window, route.length / 2))) + 1
         ext = np.arange(c - w, c + w + 1)
         idx = np.mod(ext, n)
         seg_s = rs[idx] + np.floor_divide(ext, n) * route.length + lap * route.length
@@ -356,8 +391,12 @@ def project_local(route: RouteLike, xy: np.ndarray, s_guess: float, window: floa
 class Autopilot:
     """Steers a :class:`Bicycle` along a :class:`DriverPath`; one verb: :meth:`control`."""
 
-    def __init__(self, path: DriverPath, params: VehicleParams | None = None,
-                 config: AutopilotConfig | None = None) -> None:
+    def __init__(
+        self,
+        path: DriverPath,
+        params: VehicleParams | None = None,
+        config: AutopilotConfig | None = None,
+    ) -> None:
         self.path = path
         self.params = params or VehicleParams()
         self.config = config or AutopilotConfig()
@@ -374,8 +413,9 @@ class Autopilot:
         return float(np.min(self.path.sample_column(5, probe)))
 
     @staticmethod
-    def _pursuit_curvature(x: float, y: float, cos_yaw: float, sin_yaw: float,
-                           gx: float, gy: float) -> float:
+    def _pursuit_curvature(
+        x: float, y: float, cos_yaw: float, sin_yaw: float, gx: float, gy: float
+    ) -> float:
         """Pure-pursuit curvature 2 sin(alpha) / d = 2 left / d^2 (1/m) from pose to goal."""
         dx, dy = gx - x, gy - y
         fwd, left = cos_yaw * dx + sin_yaw * dy, -sin_yaw * dx + cos_yaw * dy
@@ -393,17 +433,20 @@ class Autopilot:
         ld = self.lookahead(state.speed)
         goal = self.path.sample(s + ld)
         gx, gy = goal[0], goal[1]
-        kappa = self._pursuit_curvature(state.x, state.y, math.cos(state.yaw), math.sin(state.yaw),
-                                        gx, gy)
+        kappa = self._pursuit_curvature(
+            state.x, state.y, math.cos(state.yaw), math.sin(state.yaw), gx, gy
+        )
         if self.config.feed_forward:
             here = self.path.sample(s)
             norm = math.hypot(here[2], here[3])
-            kappa += here[4] - self._pursuit_curvature(here[0], here[1], here[2] / norm,
-                                                       here[3] / norm, gx, gy)
+            kappa += here[4] - self._pursuit_curvature(
+                here[0], here[1], here[2] / norm, here[3] / norm, gx, gy
+            )
         steering = self.bicycle.clamp_steering(math.atan(self.params.wheelbase * kappa))
         v_want = self.wanted_speed(s, state.speed)
         throttle = self.params.throttle_for_speed(
-            v_want + self.config.speed_gain * (v_want - state.speed) * self.params.speed_tau)
+            v_want + self.config.speed_gain * (v_want - state.speed) * self.params.speed_tau
+        )
         return steering, throttle
 
 
@@ -431,7 +474,9 @@ class DriveLog:
         return len(self.time)
 
     def state(self, k: int) -> VehicleState:
-        return VehicleState(float(self.x[k]), float(self.y[k]), float(self.yaw[k]), float(self.speed[k]))
+        return VehicleState(
+            float(self.x[k]), float(self.y[k]), float(self.yaw[k]), float(self.speed[k])
+        )
 
     def world_from_vehicle(self) -> np.ndarray:
         """(N, 4, 4) world_from_vehicle poses (rear axle on the ground, z = 0)."""
@@ -449,9 +494,15 @@ def start_state(path: DriverPath, s0: float, speed: float) -> VehicleState:
     return VehicleState(float(r[0]), float(r[1]), math.atan2(r[3], r[2]), speed)
 
 
-def simulate_drive(autopilot: Autopilot, start: VehicleState, s0: float, fps: float,
-                   n_frames: int | None = None, distance: float | None = None,
-                   control_hz: float = 60.0) -> DriveLog:
+def simulate_drive(
+    autopilot: Autopilot,
+    start: VehicleState,
+    s0: float,
+    fps: float,
+    n_frames: int | None = None,
+    distance: float | None = None,
+    control_hz: float = 60.0,
+) -> DriveLog:
     """Drive from ``start`` (projected on the route at about ``s0`` m) and sample every frame.
 
     Runs ``n_frames`` frames at ``fps``, or until the route progress reaches ``s0 + distance``
@@ -467,16 +518,24 @@ def simulate_drive(autopilot: Autopilot, start: VehicleState, s0: float, fps: fl
     end_s = s0 + distance if distance is not None else math.inf
     if not route.closed:
         end_s = min(end_s, route.length - autopilot.lookahead(autopilot.config.cruise_speed) - 0.5)
-    cols: dict[str, list[float]] = {k: [] for k in
-                                    ("time", "x", "y", "yaw", "speed", "steering", "route_s", "lateral")}
+    cols: dict[str, list[float]] = {
+        k: [] for k in ("time", "x", "y", "yaw", "speed", "steering", "route_s", "lateral")
+    }
     state = start
     s, lateral = project_local(route, np.array([state.x, state.y]), s0)
     k = 0
     while (n_frames is None or k < n_frames) and s < end_s:
         steering, throttle = autopilot.control(state, s)
-        for name, value in (("time", k / fps), ("x", state.x), ("y", state.y), ("yaw", state.yaw),
-                            ("speed", state.speed), ("steering", steering), ("route_s", s),
-                            ("lateral", lateral)):
+        for name, value in (
+            ("time", k / fps),
+            ("x", state.x),
+            ("y", state.y),
+            ("yaw", state.yaw),
+            ("speed", state.speed),
+            ("steering", steering),
+            ("route_s", s),
+            ("lateral", lateral),
+        ):
             cols[name].append(value)
         for sub in range(substeps):
             if sub:

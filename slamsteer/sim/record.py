@@ -36,16 +36,16 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import shutil
 import sys
 import time
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from pydantic import Field, field_validator
@@ -55,8 +55,15 @@ from slamsteer.config import StageConfig
 from slamsteer.errors import UserError
 from slamsteer.io.atomic import write_json, write_text
 from slamsteer.io.poses import write_kitti_poses, write_tum_poses
-from slamsteer.sim.autopilot import (Autopilot, AutopilotConfig, DriveLog, Driver, DriverPath,
-                                     simulate_drive, start_state)
+from slamsteer.sim.autopilot import (
+    Autopilot,
+    AutopilotConfig,
+    DriveLog,
+    Driver,
+    DriverPath,
+    simulate_drive,
+    start_state,
+)
 from slamsteer.sim.vehicle import VehicleParams
 
 #: Bytes every complete PNG ends with (the IEND chunk: length 0, type, CRC).
@@ -68,9 +75,11 @@ class RecordConfig(StageConfig):
     """Config of ``slamsteer record`` (saved as ``DIR/config.yaml``).
 
     ``seconds``: length of every run (None: one whole lap of the route, or its end when open).
-    ``size``: square image side in pixels. ``png_compression`` 0-9 (zlib level; 1 is much faster
-    than the default 3 of OpenCV for about 10% more disk), ``workers`` PNG writer threads and
-    ``batch`` stereo pairs per render call change speed only, never pixels.
+    ``size``: square image side in pixels. ``png_compression`` 0-9 (zlib level; 1 is faster
+    than OpenCV's default 3 for about 5% more disk) and ``workers`` (PNG writer threads) change
+    speed only, never pixels. ``batch`` (stereo pairs per render call) is part of a recording's
+    identity: the renderer's pixels differ by a grey level or two in a few pixels with a
+    tile's place in its batch, so a run is resumed only with the batch it was started with.
     """
 
     town: str = "town1"
@@ -97,17 +106,27 @@ class RecordConfig(StageConfig):
         return value
 
     def content_keys(self) -> dict[str, Any]:
-        """The settings that change a run's content (all but ``runs`` and the speed knobs)."""
-        skip = {"runs", "png_compression", "workers", "batch"}
+        """The settings that change a run's content (all but ``runs``, ``png_compression`` and
+        ``workers``)."""
+        skip = {"runs", "png_compression", "workers"}
         return {k: v for k, v in self.model_dump(mode="json").items() if k not in skip}
 
 
 class RendererLike(Protocol):
     """What the recorder needs of :class:`slamsteer.sim.render.Renderer` (batched render)."""
 
-    def render(self, world_from_cam: np.ndarray, weather: Any = ..., seed: Any = ...,
-               frame: Any = ..., *, K: np.ndarray | None = ..., width: int | None = ...,
-               height: int | None = ..., eye: Any = ...) -> Any: ...
+    def render(
+        self,
+        world_from_cam: np.ndarray,
+        weather: Any = ...,
+        seed: Any = ...,
+        frame: Any = ...,
+        *,
+        K: np.ndarray | None = ...,
+        width: int | None = ...,
+        height: int | None = ...,
+        eye: Any = ...,
+    ) -> Any: ...
 
     def close(self) -> None: ...
 
@@ -144,8 +163,9 @@ def make_rig(config: RecordConfig):
     """The :class:`~slamsteer.sim.render.StereoRig` of a config (its default mount at the front)."""
     from slamsteer.sim.render import StereoRig
 
-    return StereoRig(width=config.size, height=config.size, hfov_deg=config.hfov_deg,
-                     baseline=config.baseline)
+    return StereoRig(
+        width=config.size, height=config.size, hfov_deg=config.hfov_deg, baseline=config.baseline
+    )
 
 
 def default_renderer(town, width: int, height: int, K: np.ndarray) -> RendererLike:
@@ -155,8 +175,9 @@ def default_renderer(town, width: int, height: int, K: np.ndarray) -> RendererLi
     return Renderer(town.scene(), width, height, K)
 
 
-def plan_run(config: RecordConfig, index: int, town, route, rig,
-             params: VehicleParams | None = None) -> RunPlan:
+def plan_run(
+    config: RecordConfig, index: int, town, route, rig, params: VehicleParams | None = None
+) -> RunPlan:
     """Draw run ``index``'s driver and start from the seed and simulate its whole drive."""
     params = params or VehicleParams()
     seed = run_seed(config.seed, index)
@@ -168,16 +189,34 @@ def plan_run(config: RecordConfig, index: int, town, route, rig,
     autopilot = Autopilot(path, params, ap_config)
     n_frames = None if config.seconds is None else max(1, int(round(config.seconds * config.fps)))
     distance = route.length if config.seconds is None else None
-    log = simulate_drive(autopilot, start_state(path, start_s, config.cruise_speed), start_s,
-                         config.fps, n_frames=n_frames, distance=distance)
+    log = simulate_drive(
+        autopilot,
+        start_state(path, start_s, config.cruise_speed),
+        start_s,
+        config.fps,
+        n_frames=n_frames,
+        distance=distance,
+    )
     if len(log) == 0:
-        raise UserError(f"town {town.name!r}: the route is too short to drive ({route.length:.1f} m)")
+        raise UserError(
+            f"town {town.name!r}: the route is too short to drive ({route.length:.1f} m)"
+        )
     wfv = log.world_from_vehicle()
-    return RunPlan(index, f"{RUN_PREFIX}{index:03d}", seed, path.driver, start_s, log, wfv,
-                   rig.world_from_left(wfv), rig.world_from_right(wfv))
+    return RunPlan(
+        index,
+        f"{RUN_PREFIX}{index:03d}",
+        seed,
+        path.driver,
+        start_s,
+        log,
+        wfv,
+        rig.world_from_left(wfv),
+        rig.world_from_right(wfv),
+    )
 
 
 # ----------------------------------------------------------------------------- files
+
 
 def png_complete(path: Path) -> bool:
     """Whether ``path`` is a whole PNG file (exists and ends with the IEND chunk)."""
@@ -200,7 +239,9 @@ def complete_prefix(run_dir: Path, frames: int) -> int:
     """Number of leading frames whose left AND right PNGs are complete."""
     for k in range(frames):
         name = frame_name(k)
-        if not (png_complete(run_dir / "image_2" / name) and png_complete(run_dir / "image_3" / name)):
+        if not (
+            png_complete(run_dir / "image_2" / name) and png_complete(run_dir / "image_3" / name)
+        ):
             return k
     return frames
 
@@ -208,8 +249,9 @@ def complete_prefix(run_dir: Path, frames: int) -> int:
 def _write_png(path: Path, rgb: np.ndarray, compression: int) -> None:
     import cv2
 
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]),
-                           [cv2.IMWRITE_PNG_COMPRESSION, compression])
+    ok, buf = cv2.imencode(
+        ".png", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, compression]
+    )
     if not ok:
         raise OSError(f"{path}: could not encode PNG")
     tmp = path.with_name(f".{path.name}.tmp")
@@ -261,8 +303,12 @@ def town_file_sha256(town) -> str | None:
 def identity(config: RecordConfig, index: int, town) -> dict[str, Any]:
     """What must match for a run folder to be resumed or reused: content settings, run index,
     town file hash and the recorder's format version."""
-    return {"config": config.content_keys(), "run_index": index,
-            "town_sha256": town_file_sha256(town), "format": 1}
+    return {
+        "config": config.content_keys(),
+        "run_index": index,
+        "town_sha256": town_file_sha256(town),
+        "format": 1,
+    }
 
 
 def _read_meta(run_dir: Path) -> dict | None:
@@ -283,8 +329,11 @@ def _differences(old: dict, new: dict) -> list[str]:
             out.append(f"{key} {oc.get(key)!r} -> {nc.get(key)!r}")
     for key in ("run_index", "town_sha256", "format"):
         if key != "config" and old.get(key) != new.get(key):
-            out.append("town file changed" if key == "town_sha256" else
-                       f"{key} {old.get(key)!r} -> {new.get(key)!r}")
+            out.append(
+                "town file changed"
+                if key == "town_sha256"
+                else f"{key} {old.get(key)!r} -> {new.get(key)!r}"
+            )
     return out
 
 
@@ -312,45 +361,63 @@ def check_run_dir(run_dir: Path, ident: dict) -> str:
 def _vehicle_csv(log: DriveLog) -> str:
     lines = ["frame,time,x,y,yaw,speed,steering_rad,lateral_offset_m,route_s_m\n"]
     for k in range(len(log)):
-        lines.append(f"{k},{log.time[k]:.6f},{log.x[k]:.6f},{log.y[k]:.6f},{log.yaw[k]:.9f},"
-                     f"{log.speed[k]:.6f},{log.steering[k]:.9f},{log.lateral[k]:.6f},"
-                     f"{log.route_s[k]:.6f}\n")
+        lines.append(
+            f"{k},{log.time[k]:.6f},{log.x[k]:.6f},{log.y[k]:.6f},{log.yaw[k]:.9f},"
+            f"{log.speed[k]:.6f},{log.steering[k]:.9f},{log.lateral[k]:.6f},"
+            f"{log.route_s[k]:.6f}\n"
+        )
     return "".join(lines)
 
 
-def _meta(config: RecordConfig, plan: RunPlan, town, route, rig, ident: dict, complete: bool,
-          extra: dict | None = None) -> dict:
+def _meta(
+    config: RecordConfig,
+    plan: RunPlan,
+    town,
+    route,
+    rig,
+    ident: dict,
+    complete: bool,
+    extra: dict | None = None,
+) -> dict:
     log = plan.log
     meta = {
         "complete": complete,
         "frames": plan.frames,
         "town": town.name,
         "town_seed": getattr(town, "seed", None),
-        "route": {"nodes": list(getattr(route, "nodes", []) or []), "length_m": route.length,
-                  "closed": route.closed, "start_s_m": plan.start_s,
-                  "distance_m": float(log.route_s[-1] - log.route_s[0]) if len(log) else 0.0},
+        "route": {
+            "nodes": list(getattr(route, "nodes", []) or []),
+            "length_m": route.length,
+            "closed": route.closed,
+            "start_s_m": plan.start_s,
+            "distance_m": float(log.route_s[-1] - log.route_s[0]) if len(log) else 0.0,
+        },
         "weather": config.weather,
         "seed": plan.seed,
         "record_seed": config.seed,
         "run_index": plan.index,
         "driver": plan.driver.as_dict(),
-        "camera_rig": {**rig.to_dict(), "K": rig.K.tolist(),
-                       "vehicle_frame": "x forward, y left, z up, origin on the ground under the rear axle"},
+        "camera_rig": {
+            **rig.to_dict(),
+            "K": rig.K.tolist(),
+            "vehicle_frame": "x forward, y left, z up, origin on the ground under the rear axle",
+        },
         "fps": config.fps,
         "image_size": [config.size, config.size],
         "duration_s": plan.frames / config.fps,
         "cruise_speed_mps": config.cruise_speed,
         "slamsteer_version": slamsteer.__version__,
         "gt_vehicle_csv": "x,y,yaw of the rear axle on the ground; lateral_offset_m of the rear "
-                          "axle from the lane centre, positive left; steering_rad positive left",
+        "axle from the lane centre, positive left; steering_rad positive left",
         "identity": ident,
     }
     meta.update(extra or {})
     return meta
 
 
-def _write_run_files(run_dir: Path, config: RecordConfig, plan: RunPlan, town, route, rig,
-                     ident: dict) -> None:
+def _write_run_files(
+    run_dir: Path, config: RecordConfig, plan: RunPlan, town, route, rig, ident: dict
+) -> None:
     """meta.json (complete: false) first, then calibration, times and ground truth."""
     (run_dir / "image_2").mkdir(parents=True, exist_ok=True)
     (run_dir / "image_3").mkdir(parents=True, exist_ok=True)
@@ -389,10 +456,15 @@ def folder_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
-def record(config: RecordConfig, out: str | os.PathLike, overwrite: bool = False,
-           progress: bool | None = None, town=None,
-           renderer_factory: Callable[..., RendererLike] | None = None,
-           stop_after: int | None = None) -> list[RunResult]:
+def record(
+    config: RecordConfig,
+    out: str | os.PathLike,
+    overwrite: bool = False,
+    progress: bool | None = None,
+    town=None,
+    renderer_factory: Callable[..., RendererLike] | None = None,
+    stop_after: int | None = None,
+) -> list[RunResult]:
     """Record ``config.runs`` drives into ``out/run_000`` ...; see the module docstring.
 
     ``town``: a loaded town (default ``load_town(config.town)``); ``renderer_factory(town,
@@ -423,7 +495,7 @@ def record(config: RecordConfig, out: str | os.PathLike, overwrite: bool = False
         index = wanted.get(run_dir.name)
         if index is None:
             try:
-                index = int(run_dir.name[len(RUN_PREFIX):])
+                index = int(run_dir.name[len(RUN_PREFIX) :])
             except ValueError:
                 continue
         state = check_run_dir(run_dir, identity(config, index, town))
@@ -450,21 +522,36 @@ def record(config: RecordConfig, out: str | os.PathLike, overwrite: bool = False
             meta = _read_meta(run_dir) if run_dir.is_dir() else None
             done = complete_prefix(run_dir, plan.frames) if meta else 0
             if meta and meta.get("complete") is True and done == plan.frames:
-                results.append(RunResult(run_dir, "skipped", plan.frames, 0, 0.0, folder_bytes(run_dir)))
+                results.append(
+                    RunResult(run_dir, "skipped", plan.frames, 0, 0.0, folder_bytes(run_dir))
+                )
                 continue
+            # Batches start at multiples of ``batch`` so a resumed run draws every frame in the
+            # same batch as an uninterrupted one (the renderer's pixels depend, by a grey level
+            # or two, on a tile's place in its batch).
+            done -= done % config.batch
             status = "resumed" if meta and done > 0 else "recorded"
             _remove_temp_files(run_dir)
             _write_run_files(run_dir, config, plan, town, route, rig, ident)
             if renderer is None and done < plan.frames:
-                renderer = (renderer_factory or default_renderer)(town, config.size, config.size, rig.K)
+                renderer = (renderer_factory or default_renderer)(
+                    town, config.size, config.size, rig.K
+                )
             t0 = time.perf_counter()
             writer = FrameWriter(config.workers, config.png_compression)
             ok = False
             try:
                 from tqdm import tqdm
 
-                bar = tqdm(total=plan.frames, initial=done, desc=name, unit="frame",
-                           disable=not show, leave=True, dynamic_ncols=True)
+                bar = tqdm(
+                    total=plan.frames,
+                    initial=done,
+                    desc=name,
+                    unit="frame",
+                    disable=not show,
+                    leave=True,
+                    dynamic_ncols=True,
+                )
                 for k0 in range(done, plan.frames, config.batch):
                     ks = list(range(k0, min(k0 + config.batch, plan.frames)))
                     poses = np.empty((2 * len(ks), 4, 4))
@@ -472,8 +559,16 @@ def record(config: RecordConfig, out: str | os.PathLike, overwrite: bool = False
                     poses[1::2] = plan.world_from_right[ks]
                     frames = np.repeat(ks, 2)
                     eyes = np.tile([0, 1], len(ks))
-                    result = renderer.render(poses, weather, seed=plan.seed, frame=frames,
-                                             K=rig.K, width=rig.width, height=rig.height, eye=eyes)
+                    result = renderer.render(
+                        poses,
+                        weather,
+                        seed=plan.seed,
+                        frame=frames,
+                        K=rig.K,
+                        width=rig.width,
+                        height=rig.height,
+                        eye=eyes,
+                    )
                     for i, k in enumerate(ks):
                         writer.submit(run_dir / "image_2" / frame_name(k), result.rgb[2 * i])
                         writer.submit(run_dir / "image_3" / frame_name(k), result.rgb[2 * i + 1])
@@ -487,23 +582,30 @@ def record(config: RecordConfig, out: str | os.PathLike, overwrite: bool = False
             finally:
                 writer.close(failed=not ok)
             seconds = time.perf_counter() - t0
-            write_json(run_dir / "meta.json", _meta(
-                config, plan, town, route, rig, ident, True,
-                {"record_seconds": round(seconds, 3),
-                 "record_fps": round((plan.frames - done) / seconds, 3) if seconds > 0 else None}))
-            results.append(RunResult(run_dir, status, plan.frames, plan.frames - done, seconds,
-                                     folder_bytes(run_dir)))
+            write_json(
+                run_dir / "meta.json",
+                _meta(
+                    config,
+                    plan,
+                    town,
+                    route,
+                    rig,
+                    ident,
+                    True,
+                    {
+                        "record_seconds": round(seconds, 3),
+                        "record_fps": round((plan.frames - done) / seconds, 3)
+                        if seconds > 0
+                        else None,
+                    },
+                ),
+            )
+            results.append(
+                RunResult(
+                    run_dir, status, plan.frames, plan.frames - done, seconds, folder_bytes(run_dir)
+                )
+            )
     finally:
         if renderer is not None:
             renderer.close()
     return results
-
-
-def extrapolate_bytes(result: RunResult, frames_target: int) -> float:
-    """Disk size (bytes) of a run of ``frames_target`` frames, scaled linearly from ``result``."""
-    return result.bytes * frames_target / max(result.frames, 1)
-
-
-def lap_frames(route_length: float, speed: float, fps: float) -> int:
-    """Frames of one lap of ``route_length`` m at ``speed`` m/s and ``fps``."""
-    return int(math.ceil(route_length / speed * fps))

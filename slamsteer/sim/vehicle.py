@@ -108,7 +108,9 @@ class Bicycle:
         """Path curvature (1/m, positive left) of the rear axle for a steering angle (rad)."""
         return math.tan(self.clamp_steering(steering)) / self.params.wheelbase
 
-    def step(self, state: VehicleState, steering: float, throttle: float, dt: float) -> VehicleState:
+    def step(
+        self, state: VehicleState, steering: float, throttle: float, dt: float
+    ) -> VehicleState:
         """Advance ``dt`` seconds with constant ``steering`` (rad, clamped to ±max_steer) and
         ``throttle`` (clamped to [0, 1]); exact closed-form integration."""
         p = self.params
@@ -118,5 +120,11 @@ class Bicycle:
         distance = target * dt + (state.speed - target) * p.speed_tau * (1.0 - decay)
         dx, dy, dyaw = arc_displacement(state.yaw, self.curvature(steering), distance)
         yaw = math.remainder(state.yaw + dyaw, 2.0 * math.pi)
-        return replace(state, x=state.x + dx, y=state.y + dy, yaw=yaw, speed=speed,
-                       distance=state.distance + distance)
+        return replace(
+            state,
+            x=state.x + dx,
+            y=state.y + dy,
+            yaw=yaw,
+            speed=speed,
+            distance=state.distance + distance,
+        )
