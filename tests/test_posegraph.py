@@ -136,6 +136,14 @@ def test_wrong_loop_is_rejected_by_the_robust_kernel():
     assert report.loop_whitened_residuals[1] > 50.0  # the wrong loop is left unsatisfied
     plain, *_ = solve(kfs, edges + [good, wrong], PoseGraphConfig(robust_kernel="none"))
     assert position_errors(plain, truth).max() > 2.0, "without a kernel the wrong loop should pull"
+    plain_config = PoseGraphConfig(robust_kernel="none")
+    graph = build_graph(edges + [good, wrong], NoiseModels.from_config(plain_config), kfs[0])
+    n = graph.size()
+    _, plain_report = optimize(
+        graph, initial_values(kfs), plain_config, loop_factors=[n - 2, n - 1]
+    )
+    assert len(plain_report.loop_whitened_residuals) == 2  # Gaussian loops are reported too
+    assert plain_report.loop_whitened_residuals[1] > 5.0
 
 
 def test_keys_per_run_and_frame_attachment(tmp_path):

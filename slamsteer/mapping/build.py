@@ -144,7 +144,11 @@ def map_run(
     graph = build_graph(
         list(vo.edges) + search.edges, noise, prior_keyframe=vo.keyframes[0], run_index=run_index
     )
-    values, report = optimize(graph, initial_values(vo.keyframes, run_index), config.graph)
+    first_loop = 1 + len(vo.edges)  # after the prior and the odometry factors
+    loop_factors = range(first_loop, first_loop + len(search.edges))
+    values, report = optimize(
+        graph, initial_values(vo.keyframes, run_index), config.graph, loop_factors
+    )
     world_from_kf = keyframe_poses(values, [kf.id for kf in vo.keyframes], run_index)
     timings["graph"] = time.perf_counter() - t0
 

@@ -181,10 +181,14 @@ def lm_params(config: PoseGraphConfig) -> gtsam.LevenbergMarquardtParams:
 
 
 def optimize(
-    graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, config: PoseGraphConfig
+    graph: gtsam.NonlinearFactorGraph,
+    initial: gtsam.Values,
+    config: PoseGraphConfig,
+    loop_factors: Sequence[int] | None = None,
 ) -> tuple[gtsam.Values, OptimizationReport]:
     """Levenberg-Marquardt on ``graph`` from ``initial``; returns the optimised values and the
-    errors before/after plus, per loop factor (robust ones), its whitened residual norm after.
+    errors before/after plus, per loop factor (the factor indices ``loop_factors``; by default
+    the robust between-factors), its whitened residual norm after.
 
     The robust kernels are graduated (:func:`kernel_schedule`): LM runs first with wide kernels,
     which admit a true loop however far the drift put its ends apart, then with narrower ones,
@@ -199,13 +203,14 @@ def optimize(
         optimizer = gtsam.LevenbergMarquardtOptimizer(stage, result, lm_params(config))
         result = optimizer.optimize()
         iterations += int(optimizer.iterations())
-    residuals = []
-    for i in range(graph.size()):
-        factor = graph.at(i)
-        if isinstance(factor, gtsam.BetweenFactorPose3) and isinstance(
-            factor.noiseModel(), gtsam.noiseModel.Robust
-        ):
-            residuals.append(loop_residual(factor, result))
+    if loop_factors is None:
+        loop_factors = [
+            i
+            for i in range(graph.size())
+            if isinstance(graph.at(i), gtsam.BetweenFactorPose3)
+            and isinstance(graph.at(i).noiseModel(), gtsam.noiseModel.Robust)
+        ]
+    residuals = [loop_residual(graph.at(i), result) for i in loop_factors]
     return result, OptimizationReport(
         error_before, float(graph.error(result)), iterations, residuals
     )
