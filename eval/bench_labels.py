@@ -28,9 +28,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from slamsteer.geometry import invert, make_pose, rot_z, vehicle_from_cam  # noqa: E402
-from slamsteer.io.poses import write_kitti_poses  # noqa: E402
-from slamsteer.labels.config import LabelConfig  # noqa: E402
+from slamsteer.geometry import invert, make_pose, rot_z, vehicle_from_cam
+from slamsteer.io.poses import write_kitti_poses
+from slamsteer.labels.config import LabelConfig
 
 WHEELBASE = 2.7
 MOUNT = vehicle_from_cam(1.6, 0.0, 1.5, pitch=np.radians(3.0))
@@ -85,7 +85,7 @@ def write_synthetic(root: Path, runs: int, noise_mm: float, drift_deg: float, se
     yy, xx = np.mgrid[0:512, 0:512]
     base = np.stack([(xx / 2) % 256, (yy / 2) % 256, (xx + yy) / 4 % 256], -1).astype(np.float32)
     base += cv2.GaussianBlur(rng.normal(0, 40, (512, 512, 3)).astype(np.float32), (0, 0), 1.5)
-    ok, frame_png = cv2.imencode(".png", np.clip(base, 0, 255).astype(np.uint8), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    _, frame_png = cv2.imencode(".png", np.clip(base, 0, 255).astype(np.uint8), [cv2.IMWRITE_PNG_COMPRESSION, 3])
     (root / "frame.png").write_bytes(frame_png.tobytes())
     for r, pref in enumerate(prefs):
         name = f"run_{r:03d}"

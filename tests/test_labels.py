@@ -127,7 +127,7 @@ def test_straight_line_gives_zero():
 
 
 def _wiggle(arc: np.ndarray):
-    steer_of_s = lambda s: 0.25 * np.sin(s / 9.0)   # noqa: E731
+    steer_of_s = lambda s: 0.25 * np.sin(s / 9.0)
     fine = np.linspace(0, arc[-1], 40001)
     x, y, yaw = bicycle(steer_of_s(fine[:-1]), np.diff(fine))
     return cam_poses(np.interp(arc, fine, x), np.interp(arc, fine, y), np.interp(arc, fine, yaw))

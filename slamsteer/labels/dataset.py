@@ -34,8 +34,14 @@ from slamsteer.labels.label import RunLabels, label_runs
 from slamsteer.labels.local import estimate_ground_plane, move_to_point, rear_axle_in_camera
 from slamsteer.labels.mapfolder import MapFolder, read_gt_poses, read_gt_steering, read_map
 from slamsteer.labels.reference import choose_reference
-from slamsteer.labels.report import (TARGET_DY_MAE_M, TARGET_SIGN_AGREEMENT, choose_dx,
-                                     command_counts, label_metrics, plot_report)
+from slamsteer.labels.report import (
+    TARGET_DY_MAE_M,
+    TARGET_SIGN_AGREEMENT,
+    choose_dx,
+    command_counts,
+    label_metrics,
+    plot_report,
+)
 
 OUTPUTS = ("labels.parquet", "report.json", "report.png", "config.yaml", "images")
 
@@ -130,16 +136,17 @@ def write_images(run_name: str, run_path: Path, frames: np.ndarray, out_dir: Pat
     try:
         stack = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(len(frames), size, size, 3))
 
-        def work(k: int) -> None:
+        def work(k: int) -> np.ndarray:
             image = read_image(seq.left_paths[int(frames[k])], color=True)
             small = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
-            stack[k] = small
             write_image(out_dir / rel[k], small, png_compression=config.png_compression)
+            return small
 
         with ThreadPoolExecutor(max_workers=config.workers) as pool:
-            for _ in tqdm(pool.map(work, range(len(frames))), total=len(frames), desc=f"images {run_name}",
-                          disable=not progress, leave=False):
-                pass
+            images = pool.map(work, range(len(frames)))
+            for k, small in enumerate(tqdm(images, total=len(frames), desc=f"images {run_name}",
+                                           disable=not progress, leave=False)):
+                stack[k] = small
         stack.flush()
         del stack
         os.replace(tmp, npy_path)
@@ -244,7 +251,7 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
         columns["gt_dy"] += gdy.tolist()
         columns["gt_steering_rad"] += gst.tolist()
         per_run[name] = {
-            "frames": int(len(run.world_from_cam)), "labelled": m, "dropped": lab.dropped, "weather": weather,
+            "frames": len(run.world_from_cam), "labelled": m, "dropped": lab.dropped, "weather": weather,
             "is_reference": name == reference, "label_point": label_point[name], "has_gt_poses": name in gt_poses, "has_gt_steering": name in gt_steer,
             "commands": command_counts([COMMANDS[c] for c in lab.command]),
             "dy_mean_m": float(lab.dy.mean()) if m else None,

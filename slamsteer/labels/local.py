@@ -18,8 +18,8 @@ so a counter-clockwise rotation is positive and "left of a direction d" is ``+90
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Iterable
 
 import numpy as np
 

@@ -30,7 +30,7 @@ class ArcPath:
     _spline: CubicSpline | None = field(default=None, repr=False)
 
     @classmethod
-    def from_xy(cls, xy: np.ndarray) -> "ArcPath":
+    def from_xy(cls, xy: np.ndarray) -> ArcPath:
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
         s = np.concatenate([[0.0], np.cumsum(step)])

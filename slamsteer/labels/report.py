@@ -30,7 +30,7 @@ def label_metrics(dy: np.ndarray, gt_dy: np.ndarray, steering_rad: np.ndarray,
     """Agreement of labels with ground truth; ``gt_*`` (M,) with NaN where unknown."""
     dy, gt_dy = np.asarray(dy, float), np.asarray(gt_dy, float)
     steering_rad, gt_steering_rad = np.asarray(steering_rad, float), np.asarray(gt_steering_rad, float)
-    out: dict = {"frames": int(len(dy))}
+    out: dict = {"frames": len(dy)}
     m = np.isfinite(gt_dy)
     out["frames_with_gt_dy"] = int(m.sum())
     if m.any():
