@@ -692,3 +692,31 @@ def synthetic_scene(size_m: float = 80.0, resolution: float = 0.1, seed: int = 0
                                    (px + 0.4, side * 7.0 + 0.03, 3.0), Material.SIGN,
                                    int(px) % 4))
     return Scene("synthetic", ground, Mesh.concat(meshes), curb_height=0.15, seed=seed)
+
+
+def weather_contact_sheet(renderer: Renderer, world_from_cam: np.ndarray, size: int = 256,
+                          K: np.ndarray | None = None, seed: int = 0, frame: int = 0,
+                          cols: int = 5, weathers: Sequence[str] | None = None) -> np.ndarray:
+    """One pose in every weather, as a labelled grid: (rows*(size+label), cols*size, 3) uint8 RGB.
+
+    ``world_from_cam`` 4x4 (OpenCV camera); ``K`` the intrinsics at ``size`` x ``size`` (default:
+    the renderer's, scaled to the size).
+    """
+    import cv2
+
+    from slamsteer.sim.weather import WEATHER_NAMES
+
+    names = list(weathers or WEATHER_NAMES)
+    label_h = max(14, size // 12)
+    rows = (len(names) + cols - 1) // cols
+    sheet = np.full((rows * (size + label_h), cols * size, 3), 255, np.uint8)
+    scale = label_h / 30.0
+    for i, name in enumerate(names):
+        img = renderer.render(world_from_cam, name, seed=seed, frame=frame, K=K, width=size,
+                              height=size).rgb[0]
+        r, c = divmod(i, cols)
+        y0, x0 = r * (size + label_h), c * size
+        sheet[y0 + label_h:y0 + label_h + size, x0:x0 + size] = img
+        cv2.putText(sheet, name, (x0 + 4, y0 + int(label_h * 0.75)), cv2.FONT_HERSHEY_SIMPLEX,
+                    scale, (0, 0, 0), 1, cv2.LINE_AA)
+    return sheet

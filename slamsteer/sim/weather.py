@@ -63,7 +63,7 @@ def _noon(name: str, **kw) -> Weather:
 
 
 def _sunset(name: str, **kw) -> Weather:
-    base = dict(sun_elevation_deg=9.0, sun_azimuth_deg=200.0, sun_color=(1.0, 0.62, 0.32),
+    base = dict(sun_elevation_deg=14.0, sun_azimuth_deg=200.0, sun_color=(1.0, 0.62, 0.32),
                 sun_intensity=1.9, ambient_intensity=0.5, sky_zenith=(0.22, 0.3, 0.55),
                 sky_horizon=(0.95, 0.62, 0.38), fog_color=(0.8, 0.62, 0.5), exposure=1.05)
     base.update(kw)
