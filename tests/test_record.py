@@ -311,3 +311,15 @@ def test_cli_towns_lists_town1(tmp_path):
     assert any(
         line.startswith("town1: route ") and " m (loop" in line for line in proc.stdout.splitlines()
     )
+
+
+def test_lower_fps_keeps_the_drive_and_spaces_the_frames(tmp_path, town1):
+    record(small(runs=1, fps=10.0, seconds=1.0), tmp_path / "f10", town=town1,
+           renderer_factory=StandInRenderer)
+    record(small(runs=1, fps=30.0, seconds=1.0), tmp_path / "f30", town=town1,
+           renderer_factory=StandInRenderer)
+    s10, s30 = open_sequence(tmp_path / "f10" / "run_000"), open_sequence(tmp_path / "f30" / "run_000")
+    assert len(s10) == 10 and len(s30) == 30
+    assert np.allclose(np.diff(s10.timestamps), 0.1, atol=1e-6)
+    # control runs at 60 Hz for both, so the car is in the same place at the same time
+    assert np.allclose(s10.gt_world_from_cam, s30.gt_world_from_cam[::3], atol=1e-6)
