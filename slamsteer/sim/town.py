@@ -14,6 +14,7 @@ of the direction of travel.
 
 from __future__ import annotations
 
+import itertools
 import os
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -65,7 +66,7 @@ def town_path(name_or_path: str | os.PathLike) -> Path:
                     f"(or give a path to a .yaml town file)")
 
 
-def load_town(name_or_path: str | os.PathLike) -> "Town":
+def load_town(name_or_path: str | os.PathLike) -> Town:
     """Load a shipped town by name or a user's town file by path.
 
     Raises :class:`UserError` naming the valid towns for an unknown name, or the file and key
@@ -144,7 +145,7 @@ class Route:
             ds = np.append(ds, ds[-1] if len(ds) else 1.0)
             dh = np.append(dh, 0.0)
         k = dh / np.maximum(ds, 1e-9)
-        n = max(int(round(window / tg.SAMPLE_STEP)), 1)
+        n = max(round(window / tg.SAMPLE_STEP), 1)
         kern = np.ones(n) / n
         if self.closed:
             kp = np.concatenate([k[-n:], k, k[:n]])
@@ -303,7 +304,7 @@ class Town:
                 raise UserError(f"{self.source}: unknown node {w!r} in route; nodes: "
                                 f"{', '.join(self.net.nodes)}")
         path = [waypoints[0]]
-        for u, v in zip(waypoints[:-1], waypoints[1:]):
+        for u, v in itertools.pairwise(waypoints):
             path += self.net.shortest_path(u, v)[1:]
         pts, flags, closed = tg.route_polyline(self.net, path)
         return Route(pts, closed, flags, nodes=path)

@@ -9,6 +9,7 @@ for travel along the road, so the two lanes of a road run in opposite directions
 from __future__ import annotations
 
 import heapq
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -402,7 +403,7 @@ def route_polyline(net: RoadNetwork, node_path: list[str]) -> tuple[np.ndarray, 
     ``SAMPLE_STEP``, in_intersection (N,) bool, closed)."""
     src = net.source
     trav: list[tuple[int, int]] = []
-    for u, v in zip(node_path[:-1], node_path[1:]):
+    for u, v in itertools.pairwise(node_path):
         hit = net.road_between(u, v)
         if hit is None:
             raise UserError(f"{src}: route: no road between nodes {u!r} and {v!r}")

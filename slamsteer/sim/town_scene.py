@@ -77,7 +77,7 @@ def _noise(rng: np.random.Generator, h: int, w: int, cell_px: float, amp: float)
     return cv2.resize(g, (w, h), interpolation=cv2.INTER_CUBIC)
 
 
-def build_ground(town: "Town", rng: np.random.Generator) -> tuple[GroundRaster, dict]:
+def build_ground(town: Town, rng: np.random.Generator) -> tuple[GroundRaster, dict]:
     """Rasterise the road network into a :class:`GroundRaster`."""
     spec, net = town.spec, town.net
     cv = _Canvas(town.bounds, spec.ground_resolution)
@@ -130,7 +130,7 @@ def build_ground(town: "Town", rng: np.random.Generator) -> tuple[GroundRaster, 
     # colour: constant base colours blended by the anti-aliased masks, then a shared
     # low-frequency variation (amplitude per material) and grain; paving joints on sidewalks,
     # repair patches and tyre tracks on asphalt
-    f32 = lambda m: cv2.multiply(m, 1.0 / 255.0, dtype=cv2.CV_32F)  # noqa: E731
+    f32 = lambda m: cv2.multiply(m, 1.0 / 255.0, dtype=cv2.CV_32F)
     a_side, a_curb, a_road, a_paint = f32(sidewalk), f32(curb), f32(road), f32(paint)
     # weight of each layer after painting sidewalk, curb, road, paint in that order
     rem = 1.0 - a_paint
@@ -176,7 +176,7 @@ def build_ground(town: "Town", rng: np.random.Generator) -> tuple[GroundRaster, 
     return ground, occ
 
 
-def _asphalt_shade(cv: _Canvas, town: "Town", rng: np.random.Generator) -> np.ndarray:
+def _asphalt_shade(cv: _Canvas, town: Town, rng: np.random.Generator) -> np.ndarray:
     """Darkening (h, w) float32 of the asphalt: repair patches and tyre tracks in each lane."""
     net, lw = town.net, town.lane_width
     mask = cv.mask()
@@ -287,7 +287,7 @@ def _simplify(xy: np.ndarray, tol: float = 0.02) -> np.ndarray:
     return out.reshape(-1, 2).astype(np.float64) + o
 
 
-def _curbs(town: "Town", mb: _MeshBuilder) -> None:
+def _curbs(town: Town, mb: _MeshBuilder) -> None:
     """Vertical curb faces along every roadway boundary (facing the road), including the
     intersection patches (not across road openings) and dead-end caps."""
     net, lw, ch = town.net, town.lane_width, town.curb_height
@@ -323,7 +323,7 @@ def _curbs(town: "Town", mb: _MeshBuilder) -> None:
 class _Occupancy:
     """Coarse occupancy grid (0.5 m) to keep props off roads, sidewalks and each other."""
 
-    def __init__(self, town: "Town", res: float = 0.5) -> None:
+    def __init__(self, town: Town, res: float = 0.5) -> None:
         self.cv = _Canvas(town.bounds, res)
         self.grid = self.cv.mask()
         spec, net = town.spec, town.net
@@ -367,7 +367,7 @@ def _rect(ctr: np.ndarray, t: np.ndarray, half_len: float, half_dep: float) -> n
                      ctr + half_len * t + half_dep * n, ctr - half_len * t + half_dep * n])
 
 
-def _buildings(town: "Town", rng: np.random.Generator, occ: _Occupancy, mb: _MeshBuilder) -> int:
+def _buildings(town: Town, rng: np.random.Generator, occ: _Occupancy, mb: _MeshBuilder) -> int:
     """Boxes in slots along both sides of every road, set back behind the sidewalk."""
     spec, net = town.spec, town.net
     bs = spec.buildings
@@ -405,7 +405,7 @@ class _IntersectionGuard:
     """Keeps props off and clear of intersections: :meth:`near` is True within
     ``intersection_size`` of a node or within ``extra`` m of its roadway patch."""
 
-    def __init__(self, town: "Town") -> None:
+    def __init__(self, town: Town) -> None:
         self.town = town
         self._polys: dict[float, list[np.ndarray]] = {}
 
@@ -475,7 +475,7 @@ def _icosahedron() -> tuple[np.ndarray, np.ndarray]:
 _ICOSA = _icosahedron()
 
 
-def _trees(town: "Town", rng: np.random.Generator, occ: _Occupancy, mb: _MeshBuilder,
+def _trees(town: Town, rng: np.random.Generator, occ: _Occupancy, mb: _MeshBuilder,
            guard: _IntersectionGuard) -> int:
     """Street trees on the outer part of the sidewalks, and trees in free grass."""
     spec, net = town.spec, town.net
@@ -512,7 +512,7 @@ def _trees(town: "Town", rng: np.random.Generator, occ: _Occupancy, mb: _MeshBui
     return count + placed
 
 
-def _poles(town: "Town", rng: np.random.Generator, mb: _MeshBuilder,
+def _poles(town: Town, rng: np.random.Generator, mb: _MeshBuilder,
            guard: _IntersectionGuard) -> int:
     """Street lights: square poles on the sidewalk near the curb, alternating sides, with an arm."""
     spec, net = town.spec, town.net
@@ -538,7 +538,7 @@ def _poles(town: "Town", rng: np.random.Generator, mb: _MeshBuilder,
     return count
 
 
-def _signs(town: "Town", rng: np.random.Generator, mb: _MeshBuilder) -> int:
+def _signs(town: Town, rng: np.random.Generator, mb: _MeshBuilder) -> int:
     """A sign on the right-hand sidewalk of every road entering an intersection, facing the
     approaching traffic: pole + plate (front ``style`` from the file, back style 0)."""
     spec, net = town.spec, town.net
@@ -557,9 +557,8 @@ def _signs(town: "Town", rng: np.random.Generator, mb: _MeshBuilder) -> int:
             mb.prism(_rect(xy, t, 0.04, 0.04), 0.0, 2.7, Material.POLE, 0, (0.75, 0.75, 0.78))
             a, b = xy + 0.06 * t - 0.35 * n, xy + 0.06 * t + 0.35 * n
             z0, z1 = 2.0, 2.7
-            quad = lambda u, v: np.array([[u[0], u[1], z0], [v[0], v[1], z0], [v[0], v[1], z1], [u[0], u[1], z0],
-                                          [v[0], v[1], z1], [u[0], u[1], z1]])
-            tri = quad(a, b).reshape(2, 3, 3)
+            tri = np.array([[a[0], a[1], z0], [b[0], b[1], z0], [b[0], b[1], z1], [a[0], a[1], z0],
+                            [b[0], b[1], z1], [a[0], a[1], z1]]).reshape(2, 3, 3)
             uv = np.array([[0, 0], [0.7, 0], [0.7, 0.7], [0, 0], [0.7, 0.7], [0, 0.7]], float).reshape(2, 3, 2)
             out = np.tile(np.append(t, 0.0), (2, 1))
             mb.add(tri, uv, out, Material.SIGN, style)
@@ -569,7 +568,7 @@ def _signs(town: "Town", rng: np.random.Generator, mb: _MeshBuilder) -> int:
     return count
 
 
-def build_scene(town: "Town") -> Scene:
+def build_scene(town: Town) -> Scene:
     """Ground raster and mesh of ``town``, deterministic for its file."""
     rng = np.random.default_rng(town.seed)
     ground, _ = build_ground(town, np.random.default_rng([town.seed, 1]))

@@ -34,7 +34,7 @@ class RoadSpec(_Strict):
     via: tuple[float, float] | None = None
 
     @model_validator(mode="after")
-    def _one_shape(self) -> "RoadSpec":
+    def _one_shape(self) -> RoadSpec:
         if self.bulge != 0.0 and self.via is not None:
             raise ValueError("give either bulge or via, not both")
         return self
