@@ -55,11 +55,11 @@ class VOConfig(StageConfig):
     # --- local bundle adjustment (GTSAM, GenericStereoFactor3D, batch LM over a window)
     ba_enabled: bool = True
     ba_window: int = Field(6, ge=2, description="keyframes in the sliding window")
-    ba_iterations: int = Field(4, ge=1, description="LM iterations (one removes most of the error)")
+    ba_iterations: int = Field(3, ge=1, description="LM iterations (one removes most of the error)")
     ba_sigma_px: float = Field(1.0, gt=0, description="stereo measurement sigma (uL, uR, v)")
     ba_robust: Literal["huber", "cauchy"] = "huber"
     ba_robust_k: float = Field(1.345, gt=0, description="robust kernel width in sigmas")
-    ba_max_landmarks: int = Field(1500, ge=10, description="cap on landmarks in one window")
+    ba_max_landmarks: int = Field(300, ge=10, description="cap on landmarks in one window")
     covariance: Literal["marginals", "model"] = Field(
         "marginals", description="odometry edge covariance: BA marginals or a fixed model"
     )

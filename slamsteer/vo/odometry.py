@@ -265,15 +265,18 @@ class StereoOdometry:
         right_pyr = Pyramid.build(right, cfg.klt_window, cfg.stereo_levels)
         fxb = c.fx * c.baseline
         tr_pts, tr_lm = self._tracks_pts, self._tracks_lm
-        if len(tr_pts):
+        new_pts = detect_features(left, tr_pts, cfg)
+        if len(tr_pts):  # tracked landmarks: disparity predicted from their depth
             cam_from_world = invert(pose)
             z = self._lm_xyz[tr_lm] @ cam_from_world[2, :3] + cam_from_world[2, 3]
-            tr_disp, tr_ok = stereo_match(pyr, right_pyr, tr_pts, fxb / np.maximum(z, 0.5), cfg)
-            prior_disp = float(np.median(tr_disp[tr_ok])) if tr_ok.any() else 0.0
+            tr_guess = fxb / np.maximum(z, 0.5)
+            new_guess = float(np.median(tr_guess))
         else:
-            tr_disp, tr_ok, prior_disp = np.zeros(0), np.zeros(0, bool), 0.0
-        new_pts = detect_features(left, tr_pts, cfg)
-        new_disp, new_ok = stereo_match(pyr, right_pyr, new_pts, prior_disp, cfg)
+            tr_guess, new_guess = np.zeros(0), 0.0
+        guess = np.concatenate([tr_guess, np.full(len(new_pts), new_guess)])
+        disp, ok = stereo_match(pyr, right_pyr, np.vstack([tr_pts, new_pts]), guess, cfg)
+        n_tr = len(tr_pts)
+        tr_disp, tr_ok, new_disp, new_ok = disp[:n_tr], ok[:n_tr], disp[n_tr:], ok[n_tr:]
         self._timing["stereo"] += time.process_time() - t0
         n_stereo = int(tr_ok.sum() + new_ok.sum())
         if new_segment and n_stereo < cfg.min_inliers and not force:
