@@ -328,3 +328,29 @@ def test_shipped_town_scene_budget(town1):
     bx0, by0, bx1, by1 = town1.bounds
     assert x0 <= bx0 + 0.1 and y0 <= by0 + 0.1 and x1 >= bx1 - 0.1 and y1 >= by1 - 0.1
     assert 0.05 <= scene.ground.resolution <= 0.1
+
+
+def test_dead_end_and_via_arc(tmp_path):
+    text = MINI.replace("  f: [0, 70]\n", "  f: [0, 70]\n  g: [60, -50]\n")
+    text = text.replace("  - {id: cross, from: b, to: e}\n",
+                        "  - {id: cross, from: b, to: e, via: [66, 35]}\n  - {id: spur, from: b, to: g}\n")
+    town = load_town(_write(tmp_path, text, "spur.yaml"))
+    assert len(town.net.intersections) == 2                      # b now has four roads
+    # the arc passes through its via point (centreline), 6 m east of the chord
+    cross = next(r for r in town.net.roads if r.id == "cross")
+    assert np.min(np.linalg.norm(cross.raw - [66.0, 35.0], axis=1)) < 0.15
+    # southbound lane of the spur (x = 60 - 1.75 heading -y) and the dead end's cap at y = -50
+    info = town.lane_at(58.25, -30.0, -np.pi / 2)
+    assert info.road_id == "spur" and info.direction == 1 and info.lateral == pytest.approx(0.0, abs=1e-6)
+    assert town.lane_at(58.25, -49.5, -np.pi / 2) is not None
+    assert town.lane_at(58.25, -51.0, -np.pi / 2) is None
+    to_end = town.plan_route(["a", "g"])
+    assert to_end.nodes == ["a", "b", "g"] and not to_end.closed
+    assert to_end.points[-1, 1] == pytest.approx(-50.0, abs=0.3)
+    with pytest.raises(UserError, match="U-turn at node 'g'"):
+        town.plan_route(["a", "g", "c"])
+    scene = town.scene()
+    g = scene.ground
+    r = int((-51.5 - g.origin_xy[1]) / g.resolution)
+    c = int((60.0 - g.origin_xy[0]) / g.resolution)
+    assert g.raised[r, c]                                           # beyond the cap: kerb level

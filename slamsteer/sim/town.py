@@ -108,10 +108,14 @@ class Route:
     ``in_intersection`` (N,) bool, ``length`` m (for a closed loop including the closing step),
     ``closed``, and the ``nodes`` it was planned through."""
 
-    points: np.ndarray
+    points: np.ndarray = field(repr=False)
     closed: bool
     in_intersection: np.ndarray
     nodes: list[str] = field(default_factory=list)
+    s: np.ndarray = field(init=False, repr=False)
+    heading: np.ndarray = field(init=False, repr=False)
+    curvature: np.ndarray = field(init=False, repr=False)
+    length: float = field(init=False)
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.points, np.float64)
