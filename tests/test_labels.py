@@ -417,6 +417,9 @@ def test_cli_labels_dx_longer_than_a_run_exits_1(small_map):
     assert result.exit_code != 0
     assert isinstance(result.exception, UserError) and "shorter than 2*dx" in str(result.exception)
     result = CliRunner().invoke(app, ["labels", str(map_dir), "--out", str(tmp / "ds2"), "--dx", "2",
-                                      "--no-images", "--frame", "camera"])
+                                      "--no-images", "--frame", "camera", "--reference", "run_a"])
     assert result.exit_code == 0, result.output
-    assert "frames labelled" in result.output
+    assert "frames labelled" in result.output and "reference run run_a" in result.output
+    assert json.loads((tmp / "ds2" / "report.json").read_text())["reference_run"] == "run_a"
+    result = CliRunner().invoke(app, ["labels", str(map_dir), "--out", str(tmp / "ds3"), "--reference", "run_q"])
+    assert isinstance(result.exception, UserError) and "run_q" in str(result.exception)

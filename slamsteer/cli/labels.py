@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -14,19 +13,20 @@ from slamsteer.cli.app import app
 def labels_command(
     map_dir: Path = typer.Argument(..., help="map folder from 'slamsteer build-map' (holds map.json)"),
     out: Path = typer.Option(..., "--out", "-o", help="dataset folder to write"),
-    dx: Optional[float] = typer.Option(None, "--dx", help="fixed path distance of the paired poses, metres"),
-    alpha: Optional[float] = typer.Option(
+    dx: float | None = typer.Option(None, "--dx", help="fixed path distance of the paired poses, metres"),
+    alpha: float | None = typer.Option(
         None, "--alpha", help="delta = atan(alpha*dy), 1/m (default: wheelbase/dx^2; 2*wheelbase/dx^2 for --frame camera)"),
-    frame: Optional[str] = typer.Option(
+    frame: str | None = typer.Option(
         None, "--frame", help="local frame: 'motion' (previous relative translation, the paper) or 'camera' (heading)"),
-    wheelbase: Optional[float] = typer.Option(None, "--wheelbase", help="wheelbase L of the bicycle model, metres"),
-    config: Optional[Path] = typer.Option(None, "--config", help="LabelConfig YAML; flags override its keys"),
+    wheelbase: float | None = typer.Option(None, "--wheelbase", help="wheelbase L of the bicycle model, metres"),
+    reference: str | None = typer.Option(
+        None, "--reference", help="reference run name, or 'auto' for the centermost run (default: map.json's)"),
+    config: Path | None = typer.Option(None, "--config", help="LabelConfig YAML; flags override its keys"),
     no_images: bool = typer.Option(False, "--no-images", help="write labels and report only, no 128x128 images"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing dataset in --out"),
 ) -> None:
     """Label every frame of every run of a map: fixed-dx pairs, local frame, dy to the reference
     run, steering atan(alpha*dy), command; writes labels.parquet, images/, report.json/.png, config.yaml."""
-    from slamsteer.errors import UserError
     from slamsteer.labels.config import LabelConfig
     from slamsteer.labels.dataset import build_dataset
 
@@ -34,9 +34,7 @@ def labels_command(
     updates = {k: v for k, v in {"dx_m": dx, "alpha": alpha, "frame": frame, "wheelbase_m": wheelbase}.items()
                if v is not None}
     cfg = LabelConfig.from_dict({**cfg.model_dump(), **updates}, source="command line")
-    if frame is not None and frame not in ("motion", "camera"):
-        raise UserError(f"--frame {frame!r}: use 'motion' or 'camera'")
-    report = build_dataset(map_dir, out, cfg, overwrite=overwrite, images=not no_images)
+    report = build_dataset(map_dir, out, cfg, overwrite=overwrite, images=not no_images, reference=reference)
     o = report["overall"]
     typer.echo(f"{report['frames_labelled']} of {report['frames_total']} frames labelled "
                f"(reference run {report['reference_run']}, dx {cfg.dx_m:g} m, alpha {report['alpha']:.4f} 1/m) -> {out}")

@@ -174,11 +174,14 @@ def _write_parquet(path: Path, columns: dict[str, list | np.ndarray]) -> None:
 
 
 def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config: LabelConfig | None = None,
-                  overwrite: bool = False, images: bool = True, progress: bool | None = None) -> dict:
+                  overwrite: bool = False, images: bool = True, progress: bool | None = None,
+                  reference: str | None = None) -> dict:
     """Label every run of a map and write the dataset (layout in the module docstring).
 
     Returns the report (also written to ``report.json``). ``images=False`` skips the images
     (the ``image`` column is then empty strings) - for benchmarks of the label math.
+    ``reference``: a run name, ``"auto"`` (:func:`choose_reference` on the map's poses) or None
+    (``map.json``'s ``reference_run``, chosen when that is null).
     """
     import sys
 
@@ -199,7 +202,9 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
 
     trajectories = {n: move(n, r.world_from_cam) for n, r in folder.runs.items()}
     reference_table = None
-    reference = folder.reference_run
+    if reference is not None and reference != "auto" and reference not in folder.runs:
+        raise UserError(f"--reference {reference!r}: not a run of {map_dir} ({', '.join(folder.runs)})")
+    reference = folder.reference_run if reference is None else None if reference == "auto" else reference
     if reference is None:
         reference, reference_table = choose_reference({n: t[keep[n]] for n, t in trajectories.items()},
                                                       max_heading_diff_deg=config.max_heading_diff_deg)
