@@ -354,3 +354,17 @@ def test_dead_end_and_via_arc(tmp_path):
     r = int((-51.5 - g.origin_xy[1]) / g.resolution)
     c = int((60.0 - g.origin_xy[0]) / g.resolution)
     assert g.raised[r, c]                                           # beyond the cap: kerb level
+
+
+def test_footprints_batch_matches_single(town1):
+    route = town1.route()
+    x, y, yaw = route.pose_at(np.linspace(0.0, route.length, 60, endpoint=False))
+    rng = np.random.default_rng(0)
+    x = x + rng.normal(0, 1.0, len(x))
+    y = y + rng.normal(0, 1.0, len(y))
+    own, other, off = town1.footprints(x, y, yaw, route)
+    singles = [town1.footprint(a, b, c, route) for a, b, c in zip(x, y, yaw, strict=True)]
+    assert own.tolist() == [f.in_own_lane for f in singles]
+    assert np.allclose(other, [f.other_lane_share for f in singles])
+    assert np.allclose(off, [f.off_road_share for f in singles])
+    assert 0 < own.sum() < len(own)                    # the noise puts some cars out of lane

@@ -195,25 +195,27 @@ class Route:
         s = np.mod(s, self.length) if self.closed else np.clip(s, 0.0, self.length)
         return i, s, lateral
 
-    def _match(self, x: float, y: float, yaw: float, k: int = 24) -> int:
-        """Index of the route sample nearest to (x, y) among those heading within 60 degrees of
-        ``yaw`` (so a self-crossing route is matched to the right pass); the nearest otherwise."""
-        _, idx = self._tree.query([x, y], k=min(k, len(self.points)))
-        idx = np.atleast_1d(idx)
-        ok = np.cos(self.heading[idx] - yaw) > 0.5
-        return int(idx[np.argmax(ok)] if ok.any() else idx[0])
+    def _match(self, xy: np.ndarray, yaw: np.ndarray, k: int = 24) -> np.ndarray:
+        """Indices (M,) of the route samples nearest to points (M, 2) among those heading within
+        60 degrees of ``yaw`` (M,) (so a self-crossing route is matched to the right pass); the
+        nearest sample where none is aligned."""
+        _, idx = self._tree.query(xy, k=min(k, len(self.points)))
+        idx = idx.reshape(len(xy), -1)
+        ok = np.cos(self.heading[idx] - np.asarray(yaw)[:, None]) > 0.5
+        first = np.where(ok.any(axis=1), np.argmax(ok, axis=1), 0)
+        return idx[np.arange(len(xy)), first]
 
-    def _local_lateral(self, q: np.ndarray, j: int, half_window: float, k: int = 8) -> np.ndarray:
+    def _local_lateral(self, q: np.ndarray, j: np.ndarray, half_window: float, k: int = 8) -> np.ndarray:
         """Lateral offsets (M,) of points q (M, 2) from the route stretch within
-        ``half_window`` m of sample ``j`` (the nearest of the ``k`` nearest samples that lies in
-        that stretch; the plain nearest if none does)."""
+        ``half_window`` m of sample ``j`` (M,) (the nearest of the ``k`` nearest samples that
+        lies in that stretch; the plain nearest if none does)."""
         n = len(self.points)
         if len(q) == 0:
             return np.zeros(0)
         w = half_window / max(self.length / n, 1e-6)
         _, idx = self._tree.query(q, k=min(k, n))
         idx = idx.reshape(len(q), -1)
-        di = np.abs(idx - j)
+        di = np.abs(idx - np.asarray(j).reshape(-1, 1))
         if self.closed:
             di = np.minimum(di, n - di)
         ok = di <= w
@@ -383,41 +385,50 @@ class Town:
         on an ``nx`` x ``ny`` grid of points spanning it (corners included).
 
         Own lane: the right-hand lane for the travel direction (the ``route``'s heading at the
-        car's projection when given, else ``yaw``). Inside intersections the own lane is the band
-        of half width ``lane_width / 2`` around the route's lane path (all road counts as own lane
-        there without a route); intersection road outside that band counts as other lane.
+        car's match on the route when given, else ``yaw``). Inside intersections the own lane is
+        the band of half width ``lane_width / 2`` around the route's lane path (all road counts as
+        own lane there without a route); intersection road outside that band counts as other lane.
         """
+        own, other, off = self.footprints(np.array([x]), np.array([y]), np.array([yaw]), route,
+                                          length, width, nx, ny)
+        return Footprint(bool(own[0]), float(other[0]), float(off[0]))
+
+    def footprints(self, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, route: Route | None = None,
+                   length: float = 4.5, width: float = 1.9, nx: int = 9,
+                   ny: int = 5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`footprint` of M poses at once (box centres ``x``, ``y`` (M,) m, headings ``yaw``
+        (M,) rad). Returns (in_own_lane (M,) bool, other_lane_share (M,), off_road_share (M,))."""
+        x, y, yaw = (np.atleast_1d(np.asarray(v, np.float64)) for v in (x, y, yaw))
         key = (length, width, nx, ny)
         grid = self._grid_cache.get(key)
         if grid is None:
             uu, vv = np.meshgrid(np.linspace(-length / 2, length / 2, nx), np.linspace(-width / 2, width / 2, ny))
             grid = self._grid_cache[key] = np.stack([uu.ravel(), vv.ravel()], axis=1)
-        c, s = np.cos(yaw), np.sin(yaw)
-        xy = np.empty((len(grid) + 1, 2))
-        xy[:-1, 0] = x + c * grid[:, 0] - s * grid[:, 1]
-        xy[:-1, 1] = y + s * grid[:, 0] + c * grid[:, 1]
-        xy[-1] = (x, y)
-        i, lat, on_body, in_ix = self._classify(xy[:-1])
+        g = len(grid)
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        xy = np.stack([x[:, None] + c * grid[:, 0] - s * grid[:, 1],
+                       y[:, None] + s * grid[:, 0] + c * grid[:, 1]], axis=2).reshape(-1, 2)
+        i, lat, on_body, in_ix = self._classify(xy)
         if route is not None:
-            j = route._match(x, y, yaw)
-            travel = float(route.heading[j])
+            j = route._match(np.stack([x, y], axis=1), yaw)
+            travel = route.heading[j]
         else:
             travel = yaw
+        travel = np.repeat(travel, g)
         t = self._lane_tan[i]
         d = np.where(t[:, 0] * np.cos(travel) + t[:, 1] * np.sin(travel) >= 0, 1.0, -1.0)
         own = on_body & (d * lat <= 0.0)
         ix_only = np.nonzero(in_ix)[0]  # in_ix is only set off the road bodies
         if len(ix_only):
             if route is not None:
-                lat_route = route._local_lateral(xy[ix_only], j, length + 10.0)
+                lat_route = route._local_lateral(xy[ix_only], j[ix_only // g], length + 10.0)
                 own[ix_only] = np.abs(lat_route) <= self.lane_width / 2.0
             else:
                 own[ix_only] = True
         road = on_body | in_ix
-        n = len(grid)
-        off = float(np.count_nonzero(~road)) / n
-        other = float(np.count_nonzero(road & ~own)) / n
-        return Footprint(bool(off == 0.0 and other == 0.0), other, off)
+        off = np.count_nonzero(~road.reshape(-1, g), axis=1) / g
+        other = np.count_nonzero((road & ~own).reshape(-1, g), axis=1) / g
+        return (off == 0.0) & (other == 0.0), other, off
 
     def lateral_of(self, xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
         """Vectorised :meth:`lane_at` lateral offsets (M,) for positions (M, 2) and headings (M,);
