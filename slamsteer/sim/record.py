@@ -21,11 +21,12 @@ that frame on, ``lateral_offset_m`` the rear axle's offset from the lane centre 
 Resume and refusal. A run's ``meta.json`` is written first with ``complete: false`` and rewritten
 (atomically) with ``complete: true`` only after the last PNG is on disk, so readers
 (:func:`slamsteer.io.sequence.open_sequence`) refuse a half-written run. The whole drive is
-simulated before rendering (no images needed, about a second per 1,000 frames), so the car's
-state at frame k is reproducible: an interrupted run with the same config continues after its
-last complete frame (a frame is complete when both PNGs exist and end with the PNG ``IEND``
-chunk) and re-renders everything after it. A folder holding a different recording (another
-town file, weather, seed or content setting) is refused unless ``overwrite``.
+simulated before rendering (no images needed; a ~6,000-frame lap of town1 takes 1-4 s on the
+shared 2-core machine), so the car's state at frame k is reproducible: an interrupted run with
+the same config continues after its last complete frame (both PNGs exist and end with the PNG
+``IEND`` chunk), rounded down to a batch boundary, and re-renders everything after it; the
+result is byte-identical to an uninterrupted recording. A folder holding a different recording
+(another town file, weather, seed or content setting) is refused unless ``overwrite``.
 
 PNGs are encoded and written by a thread pool (``cv2.imencode`` releases the GIL) while the
 renderer draws the next batch; each file is written to a temp name and renamed (no fsync per
