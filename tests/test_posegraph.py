@@ -26,6 +26,7 @@ from slamsteer.mapping.loops import (
 from slamsteer.mapping.posegraph import (
     NoiseModels,
     build_graph,
+    edges_across_losses,
     frame_poses,
     initial_values,
     key_to_run_keyframe,
@@ -310,6 +311,8 @@ def test_build_map_closes_a_real_loop(kitti_seq1, tmp_path):
     report = build_map([seq], tmp_path / "map", config, progress=False)
     assert report.lost_frames >= 1  # the jump back to the start
     assert report.loops_accepted >= 1 and report.loops_kept == report.loops_accepted
+    # the VO's guess across the loss is robust too, so closing the loops lowers the error
+    assert report.optimization.error_after < 0.5 * report.optimization.error_before
     vo, closed = report.metrics["vo"], report.metrics["loop_closed"]
     assert vo["ate"]["rmse_m"] > 3.0
     assert closed["ate"]["rmse_m"] < 0.3
@@ -358,3 +361,20 @@ def test_consistent_loops_need_neighbouring_support():
     assert not stray.accepted and "0 consistent" in stray.reason
     assert consistent_loops([check(0, 30), check(1, 31)], min_support=2, window=3) == []
     assert len(consistent_loops([stray], min_support=0, window=3)) == 1
+
+
+def test_edges_across_losses_are_robust():
+    truth = square_truth(per_side=3)
+    kfs, edges = noisy_run(truth)
+    status = ["tracked"] * len(kfs)
+    status[kfs[5].frame_index] = "lost"  # VO restarted at keyframe 5
+    lost = edges_across_losses(edges, kfs, status)
+    assert lost == [(4, 5)]
+    config = PoseGraphConfig()
+    graph = build_graph(edges, NoiseModels.from_config(config), kfs[0], robust_edges=lost)
+    robust_factors = [
+        i
+        for i in range(graph.size())
+        if isinstance(graph.at(i).noiseModel(), gtsam.noiseModel.Robust)
+    ]
+    assert robust_factors == [1 + 4]  # after the prior, the fifth VO edge

@@ -26,6 +26,7 @@ from slamsteer.mapping.posegraph import (
     NoiseModels,
     OptimizationReport,
     build_graph,
+    edges_across_losses,
     frame_poses,
     initial_values,
     keyframe_poses,
@@ -141,8 +142,13 @@ def map_run(
     timings["loops"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     noise = NoiseModels.from_config(config.graph)
+    status = [f.status.value for f in vo.frames]
     graph = build_graph(
-        list(vo.edges) + search.edges, noise, prior_keyframe=vo.keyframes[0], run_index=run_index
+        list(vo.edges) + search.edges,
+        noise,
+        prior_keyframe=vo.keyframes[0],
+        run_index=run_index,
+        robust_edges=edges_across_losses(vo.edges, vo.keyframes, status),
     )
     first_loop = 1 + len(vo.edges)  # after the prior and the odometry factors
     loop_factors = range(first_loop, first_loop + len(search.edges))

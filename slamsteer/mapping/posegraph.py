@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from collections.abc import Iterable, Sequence
+from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,7 +23,7 @@ import numpy as np
 from gtsam.symbol_shorthand import X
 
 from slamsteer.mapping.config import PoseGraphConfig
-from slamsteer.vo.types import FrameEstimate, Keyframe, OdometryEdge
+from slamsteer.vo.types import FrameEstimate, Keyframe, OdometryEdge, TrackStatus
 
 #: Keyframe ids of one run live in ``[run_index * KEYS_PER_RUN, (run_index + 1) * KEYS_PER_RUN)``.
 KEYS_PER_RUN = 1_000_000
@@ -50,6 +50,7 @@ class NoiseModels:
     LOOP: gtsam.noiseModel.Base
     LOOP_ROBUST: gtsam.noiseModel.Base
     odometry_floor: float
+    config: PoseGraphConfig
 
     @staticmethod
     def from_config(config: PoseGraphConfig) -> NoiseModels:
@@ -59,13 +60,19 @@ class NoiseModels:
         loop = gtsam.noiseModel.Diagonal.Sigmas(
             np.array([config.loop_sigma_rot_rad] * 3 + [config.loop_sigma_trans_m] * 3)
         )
-        return NoiseModels(prior, loop, robust(loop, config), config.odometry_covariance_floor)
+        return NoiseModels(
+            prior, loop, robust(loop, config), config.odometry_covariance_floor, config
+        )
 
-    def odometry(self, covariance: np.ndarray) -> gtsam.noiseModel.Base:
-        """Gaussian of a VO edge's 6x6 covariance (symmetrised, diagonal floor added)."""
+    def odometry(
+        self, covariance: np.ndarray, robust_kernel: bool = False
+    ) -> gtsam.noiseModel.Base:
+        """Gaussian of a VO edge's 6x6 covariance (symmetrised, diagonal floor added), wrapped
+        in the robust kernel when ``robust_kernel`` (an edge across a tracking loss)."""
         cov = np.asarray(covariance, dtype=np.float64).reshape(6, 6)
         cov = 0.5 * (cov + cov.T) + self.odometry_floor * np.eye(6)
-        return gtsam.noiseModel.Gaussian.Covariance(cov)
+        base = gtsam.noiseModel.Gaussian.Covariance(cov)
+        return robust(base, self.config) if robust_kernel else base
 
 
 def robust(
@@ -110,14 +117,18 @@ def build_graph(
     prior_keyframe: Keyframe | None = None,
     run_index: int = 0,
     loop_run_indices: dict[int, tuple[int, int]] | None = None,
+    robust_edges: Collection[tuple[int, int]] = (),
 ) -> gtsam.NonlinearFactorGraph:
     """Factor graph of one run: a prior on ``prior_keyframe`` (at its pose), an odometry
     between-factor per VO edge (its covariance), a robust between-factor per loop edge
     (``kind == "loop"``, noise ``LOOP_ROBUST``).
 
     ``loop_run_indices`` maps a loop edge's position in ``edges`` to the (run of a, run of b)
-    when a loop joins two runs; by default both ends are in ``run_index``.
+    when a loop joins two runs; by default both ends are in ``run_index``. VO edges whose
+    ``(a, b)`` is in ``robust_edges`` (those across a tracking loss: a motion guess, see
+    :func:`edges_across_losses`) get the robust kernel around their covariance.
     """
+    robust_edges = set(robust_edges)
     graph = gtsam.NonlinearFactorGraph()
     if prior_keyframe is not None:
         graph.add(
@@ -129,13 +140,34 @@ def build_graph(
         )
     for i, edge in enumerate(edges):
         run_a, run_b = (loop_run_indices or {}).get(i, (run_index, run_index))
-        model = noise.LOOP_ROBUST if edge.kind == "loop" else noise.odometry(edge.covariance)
+        if edge.kind == "loop":
+            model = noise.LOOP_ROBUST
+        else:
+            model = noise.odometry(edge.covariance, (edge.a, edge.b) in robust_edges)
         graph.add(
             gtsam.BetweenFactorPose3(
                 pose_key(edge.a, run_a), pose_key(edge.b, run_b), gtsam.Pose3(edge.a_from_b), model
             )
         )
     return graph
+
+
+def edges_across_losses(
+    edges: Iterable[OdometryEdge], keyframes: Iterable[Keyframe], status_by_frame: Sequence[str]
+) -> list[tuple[int, int]]:
+    """``(a, b)`` of the VO edges that end at a keyframe made on a LOST frame: the VO restarted
+    there, and the edge is its motion guess across the gap (inflated covariance), not a
+    measurement."""
+    frame_of = {kf.id: kf.frame_index for kf in keyframes}
+    lost = TrackStatus.LOST.value
+    return [
+        (e.a, e.b)
+        for e in edges
+        if e.kind != "loop"
+        and e.b in frame_of
+        and frame_of[e.b] < len(status_by_frame)
+        and str(status_by_frame[frame_of[e.b]]) == lost
+    ]
 
 
 def initial_values(

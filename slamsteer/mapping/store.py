@@ -392,7 +392,12 @@ def map_graph(m: Map, config=None):
     import gtsam
 
     from slamsteer.mapping.config import PoseGraphConfig
-    from slamsteer.mapping.posegraph import NoiseModels, build_graph, initial_values
+    from slamsteer.mapping.posegraph import (
+        NoiseModels,
+        build_graph,
+        edges_across_losses,
+        initial_values,
+    )
 
     config = config or PoseGraphConfig()
     noise = NoiseModels.from_config(config)
@@ -400,7 +405,8 @@ def map_graph(m: Map, config=None):
     for name, run in m.runs.items():
         index = m.run_index(name)
         prior = run.keyframes[0] if name == m.reference_run and run.keyframes else None
-        graph.push_back(build_graph(run.edges, noise, prior, index))
+        lost = edges_across_losses(run.edges, run.keyframes, list(run.status))
+        graph.push_back(build_graph(run.edges, noise, prior, index, robust_edges=lost))
         initial_values(run.keyframes, index, values)
     ends = {i: (m.run_index(lp.run_a), m.run_index(lp.run_b)) for i, lp in enumerate(m.loops)}
     graph.push_back(build_graph([lp.edge() for lp in m.loops], noise, None, 0, ends))
