@@ -368,3 +368,10 @@ def test_footprints_batch_matches_single(town1):
     assert np.allclose(other, [f.other_lane_share for f in singles])
     assert np.allclose(off, [f.off_road_share for f in singles])
     assert 0 < own.sum() < len(own)                    # the noise puts some cars out of lane
+
+
+def test_roads_crossing_without_a_node_are_an_error(tmp_path):
+    text = MINI.replace("  f: [0, 70]\n", "  f: [0, 70]\n  g: [20, -20]\n  h: [20, 40]\n")
+    text = text.replace("  - {id: cross, from: b, to: e}\n", "  - {id: cross, from: b, to: e}\n  - {from: g, to: h}\n")
+    with pytest.raises(UserError, match=r"key roads\.7: road 'r7' crosses or overlaps road 'r0'"):
+        load_town(_write(tmp_path, text))

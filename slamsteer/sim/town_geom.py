@@ -267,6 +267,8 @@ def build_network(spec: TownSpec, source: str) -> RoadNetwork:
         incident.setdefault(r.from_, []).append(i)
         incident.setdefault(r.to, []).append(i)
 
+    _check_overlaps(spec, source, nodes, roads)
+
     # pieces[k] = (prefix at a, suffix at b) polylines in a->b orientation
     prefix: dict[int, np.ndarray] = {}
     suffix: dict[int, np.ndarray] = {}
@@ -360,6 +362,31 @@ def build_network(spec: TownSpec, source: str) -> RoadNetwork:
             parts.append(suffix[r.index])
         r.centreline = resample(np.concatenate(parts))
     return RoadNetwork(spec, source, nodes, roads, incident, intersections)
+
+
+def _check_overlaps(spec: TownSpec, source: str, nodes: dict[str, np.ndarray],
+                    roads: list[Road]) -> None:
+    """Roadways may only meet at nodes: two roads whose centrelines come closer than a roadway
+    width away from their shared nodes (crossing or overlapping) are an error."""
+    from scipy.spatial import cKDTree
+
+    clear = spec.intersection_size + spec.sidewalk_outer + spec.corner_radius
+    for i, ri in enumerate(roads):
+        for j in range(i + 1, len(roads)):
+            rj = roads[j]
+            shared = {ri.a, ri.b} & {rj.a, rj.b}
+            pi, pj = ri.raw, rj.raw
+            for n in shared:
+                pi = pi[np.linalg.norm(pi - nodes[n], axis=1) > clear]
+                pj = pj[np.linalg.norm(pj - nodes[n], axis=1) > clear]
+            if len(pi) == 0 or len(pj) == 0:
+                continue
+            d, _ = cKDTree(pj).query(pi, distance_upper_bound=2 * spec.lane_width)
+            if np.isfinite(d).any():
+                where = pi[np.argmin(d)]
+                raise UserError(f"{source}: key roads.{j}: road {rj.id!r} crosses or overlaps road "
+                                f"{ri.id!r} near ({where[0]:.0f}, {where[1]:.0f}) away from a node "
+                                f"(roads may only meet at nodes)")
 
 
 def _hull_patch(node: str, pts: np.ndarray, owner: np.ndarray) -> Intersection:
