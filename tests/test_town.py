@@ -375,3 +375,18 @@ def test_roads_crossing_without_a_node_are_an_error(tmp_path):
     text = text.replace("  - {id: cross, from: b, to: e}\n", "  - {id: cross, from: b, to: e}\n  - {from: g, to: h}\n")
     with pytest.raises(UserError, match=r"key roads\.7: road 'r7' crosses or overlaps road 'r0'"):
         load_town(_write(tmp_path, text))
+
+
+def test_top_view_map(mini_path):
+    from slamsteer.sim.town_scene import top_view
+
+    town = load_town(mini_path)
+    img = top_view(town, metres_per_pixel=0.5)
+    x0, y0, x1, y1 = town.scene().ground.extent
+    assert img.shape == (int((y1 - y0) / 0.5), int((x1 - x0) / 0.5), 3) and img.dtype == np.uint8
+    red = (img[..., 0] > 180) & (img[..., 1] < 80) & (img[..., 2] < 80)
+    # the route (~340 m at 0.5 m/px, ~2 px wide) is drawn, north up: route point (30, -1.75)
+    assert red.sum() > 600
+    r = int((y1 - (-1.75)) / 0.5)
+    c = int((30.0 - x0) / 0.5)
+    assert red[r - 2: r + 3, c].any()

@@ -586,3 +586,33 @@ def build_scene(town: Town) -> Scene:
             "signs": n_signs, "triangles": mesh.n_triangles, "roads": len(town.net.roads),
             "intersections": len(town.net.intersections)}
     return Scene(town.name, ground, mesh, curb_height=town.curb_height, seed=town.seed, info=info)
+
+
+_TOP_COLOURS = {Material.FACADE: (150, 70, 60), Material.ROOF: (120, 60, 55), Material.TRUNK: (90, 60, 30),
+                Material.FOLIAGE: (40, 150, 40), Material.POLE: (230, 230, 60), Material.SIGN: (40, 60, 230)}
+
+
+def top_view(town: Town, metres_per_pixel: float = 0.4, route: bool = True) -> np.ndarray:
+    """A north-up map image (H, W, 3) uint8 RGB of the town: the ground raster downscaled to
+    ``metres_per_pixel``, standing things drawn from above (highest last), and the recording
+    route in red. Row 0 is the town's north edge (max y)."""
+    scene = town.scene()
+    g = scene.ground
+    scale = g.resolution / metres_per_pixel
+    h, w = g.material.shape
+    img = cv2.resize(g.albedo, (max(int(w * scale), 1), max(int(h * scale), 1)), interpolation=cv2.INTER_AREA)
+    m = scene.mesh
+    tri = m.positions.reshape(-1, 3, 3)
+    mat = m.material[::3]
+    order = np.argsort(tri[:, :, 2].max(axis=1), kind="stable")
+    px = ((tri[..., :2] - np.array(g.origin_xy, np.float32)) / metres_per_pixel * 16).astype(np.int32)
+    for k in order:
+        col = _TOP_COLOURS.get(Material(int(mat[k])))
+        if col is not None:
+            cv2.fillConvexPoly(img, px[k], col, cv2.LINE_AA, 4)
+    if route:
+        pts = town.route().points
+        p = ((pts - np.array(g.origin_xy)) / metres_per_pixel * 16).astype(np.int32)
+        cv2.polylines(img, [p], town.route().closed, (220, 30, 30), max(int(round(0.8 / metres_per_pixel)), 1),
+                      cv2.LINE_AA, 4)
+    return np.ascontiguousarray(img[::-1])
