@@ -89,8 +89,16 @@ def tree_bytes(root: Path) -> dict[str, bytes]:
 
 
 def test_real_render_run_reads_back_with_calibration_times_and_gt(tmp_path, town1):
+    from slamsteer.sim.record import default_renderer
+
+    kept = {}
+
+    def keep_open(town, w, h, K):  # the real renderer, kept open for the check at the end
+        kept["r"] = default_renderer(town, w, h, K)
+        return SimpleNamespace(render=kept["r"].render, close=lambda: None)
+
     cfg = RecordConfig(town="town1", runs=1, seconds=3 / 30, size=64, batch=2, seed=7)
-    [res] = record(cfg, tmp_path / "rec", town=town1)
+    [res] = record(cfg, tmp_path / "rec", town=town1, renderer_factory=keep_open)
     assert res.status == "recorded" and res.frames == 3
     seq = open_sequence(tmp_path / "rec" / "run_000")
     assert seq.layout == "run" and len(seq) == 3
@@ -121,12 +129,11 @@ def test_real_render_run_reads_back_with_calibration_times_and_gt(tmp_path, town
     # the recorder hands the renderer the rig's poses, the run seed, frame and eye: frame 2 (alone
     # in the second batch of two) is what render_stereo draws for the car's pose at frame 2
     from slamsteer.sim.record import make_rig, plan_run
-    from slamsteer.sim.render import Renderer
 
     rig = make_rig(cfg)
     plan = plan_run(cfg, 0, town1, town1.route(), rig)
     assert np.allclose(plan.world_from_left, seq.gt_world_from_cam, atol=1e-6)
-    with Renderer(town1.scene(), 64, 64, rig.K) as r:
+    with kept["r"] as r:
         left, right = r.render_stereo(
             rig, plan.world_from_vehicle[2], "CloudyNoon", meta["seed"], 2
         )
