@@ -613,6 +613,6 @@ def top_view(town: Town, metres_per_pixel: float = 0.4, route: bool = True) -> n
     if route:
         pts = town.route().points
         p = ((pts - np.array(g.origin_xy)) / metres_per_pixel * 16).astype(np.int32)
-        cv2.polylines(img, [p], town.route().closed, (220, 30, 30), max(int(round(0.8 / metres_per_pixel)), 1),
+        cv2.polylines(img, [p], town.route().closed, (220, 30, 30), max(round(0.8 / metres_per_pixel), 1),
                       cv2.LINE_AA, 4)
     return np.ascontiguousarray(img[::-1])
