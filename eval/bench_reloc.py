@@ -23,6 +23,7 @@ relocalized against its keyframes; a measure of PnP precision and speed on real 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import pickle
 import sys
@@ -47,7 +48,8 @@ def vo_of(path: Path, cache: Path | None) -> VOResult:
     if cache is not None:
         cache.mkdir(parents=True, exist_ok=True)
         stamp = max(p.stat().st_mtime_ns for p in path.iterdir())
-        key = cache / f"vo_{abs(hash((str(path.resolve()), stamp, len(seq))))}.pkl"
+        digest = hashlib.sha1(f"{path.resolve()}|{stamp}|{len(seq)}".encode()).hexdigest()[:16]
+        key = cache / f"vo_{digest}.pkl"
         if key.is_file():
             return pickle.loads(key.read_bytes())
     t0 = time.perf_counter()
@@ -126,7 +128,11 @@ def bench_runs(map_run: Path, query_runs: list[Path], cache: Path | None, rconf:
             if acc.any():
                 raw = np.stack([r.world_from_cam if r is not None else np.full((4, 4), np.nan) for r in out.relocs])
                 rep["pnp_vs_gt"] = summary(gt_errors(raw, gt, world_from_map), acc)
+                near = np.argmin(np.linalg.norm(np.nan_to_num(raw[:, None, :3, 3], nan=1e9) - kf_pos[None], axis=2), axis=1)
+                rel = gt_errors(invert(kf_est[near]) @ raw, invert(kf_gt[near]) @ gt, np.eye(4), up=np.array([0.0, -1.0, 0.0]))
+                rep["pnp_vs_gt_relative_to_map"] = summary(rel, acc)
                 rep["accepted_over_1m"] = int((gt_errors(raw, gt, world_from_map)["position"][acc] > 1.0).sum())
+                rep["accepted_over_1m_relative_to_map"] = int((rel["position"][acc] > 1.0).sum())
             if res.relocalized:
                 err = gt_errors(res.world_from_cam, gt, world_from_map)
                 rep["graph_vs_gt"] = summary(err, np.ones(len(gt), bool))
@@ -151,14 +157,15 @@ def print_report(rep: dict) -> None:
           f"rejected by odometry check {s['rejected_disagree']}, locks {s['locks']}; "
           f"{rep['frames_per_s']:.1f} frames/s relocalization, graph {rep['graph_s']:.2f} s; "
           f"merged: {g['relocalized']} {g.get('reason', '')} (outliers {g['outliers']})")
-    for key in ("pnp_vs_gt", "graph_vs_gt", "graph_vs_gt_relative_to_map", "vo_only_vs_gt_anchored_at_first_frame"):
+    for key in ("pnp_vs_gt", "pnp_vs_gt_relative_to_map", "graph_vs_gt", "graph_vs_gt_relative_to_map", "vo_only_vs_gt_anchored_at_first_frame"):
         if key in rep:
             m = rep[key]
             print(f"  {key:40s} lateral median {m['lateral']['median'] * 100:6.2f} cm (p90 {m['lateral']['p90'] * 100:6.2f}), "
                   f"position median {m['position']['median'] * 100:6.2f} cm (max {m['position']['max'] * 100:7.2f}), "
                   f"heading median {m['heading']['median']:.3f} deg")
     if "accepted_over_1m" in rep:
-        print(f"  accepted relocalizations more than 1 m off GT: {rep['accepted_over_1m']}")
+        print(f"  accepted relocalizations more than 1 m off GT: {rep['accepted_over_1m']} (absolute), "
+              f"{rep['accepted_over_1m_relative_to_map']} (relative to the nearest map keyframe)")
 
 
 def bench_kitti(path: Path, rconf: RelocalizeConfig, cache: Path | None) -> dict:
@@ -218,8 +225,21 @@ def main() -> None:
     ap.add_argument("--kitti", type=Path)
     ap.add_argument("--cache", type=Path, help="folder to cache VO results in")
     ap.add_argument("--json", type=Path, help="write the reports here")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a RelocalizeConfig or MultiSessionConfig field")
     args = ap.parse_args()
-    rconf, mconf = RelocalizeConfig(), MultiSessionConfig()
+    rset, mset = {}, {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        if key in RelocalizeConfig.model_fields:
+            rset[key] = value
+        elif key in MultiSessionConfig.model_fields:
+            mset[key] = value
+        else:
+            ap.error(f"--set {key}: no such config field")
+    rconf, mconf = RelocalizeConfig(**rset), MultiSessionConfig(**mset)
+    if rset or mset:
+        print(f"config overrides: {rset | mset}")
     reports: dict = {}
     if args.kitti:
         reports["kitti"] = bench_kitti(args.kitti, rconf, args.cache)

@@ -74,9 +74,9 @@ class RelocalizeConfig(StageConfig):
     min_inlier_ratio: float = Field(0.2, ge=0, le=1, description="PnP inliers / ratio-test matches")
     lock_count: int = Field(3, ge=1, description="consecutive mutually consistent relocalizations needed to lock on")
     lock_max_gap: int = Field(5, ge=1, description="max frames between two relocalizations of a lock-on")
-    agree_trans_m: float = Field(0.15, gt=0, description="max disagreement with the odometry prediction")
+    agree_trans_m: float = Field(0.4, gt=0, description="max disagreement with the odometry prediction")
     agree_trans_frac: float = Field(0.02, ge=0, description="... plus this fraction of the path since the last accepted one")
-    agree_rot_deg: float = Field(1.5, gt=0)
+    agree_rot_deg: float = Field(2.0, gt=0)
     max_predict_frames: int = Field(60, ge=1, description="frames the odometry prediction may bridge before unlocking")
     max_disagreements: int = Field(8, ge=1, description="consecutive disagreeing relocalizations that unlock")
 
