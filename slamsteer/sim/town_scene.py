@@ -130,39 +130,44 @@ def build_ground(town: Town, rng: np.random.Generator) -> tuple[GroundRaster, di
     # colour: constant base colours blended by the anti-aliased masks, then a shared
     # low-frequency variation (amplitude per material) and grain; paving joints on sidewalks,
     # repair patches and tyre tracks on asphalt
-    f32 = lambda m: cv2.multiply(m, 1.0 / 255.0, dtype=cv2.CV_32F)
-    a_side, a_curb, a_road, a_paint = f32(sidewalk), f32(curb), f32(road), f32(paint)
-    # weight of each layer after painting sidewalk, curb, road, paint in that order
-    rem = 1.0 - a_paint
-    w_paint = a_paint
-    w_road = a_road * rem
-    rem *= 1.0 - a_road
-    w_curb = a_curb * rem
-    rem *= 1.0 - a_curb
-    w_side = a_side * rem
-    rem *= 1.0 - a_side
-    weights = ((rem, _GRASS, 0.09, 6.0), (w_side, _SIDEWALK, 0.05, 5.0), (w_curb, _CURB, 0.04, 4.0),
-               (w_road, _ASPHALT, 0.08, 7.0), (w_paint, _MARKING, 0.03, 6.0))
-    del a_side, a_curb, a_road, a_paint
-    amp = sum(wt * a for wt, _, a, _ in weights)
-    grain = sum(wt * g for wt, _, _, g in weights)
-    yy = (np.arange(h, dtype=np.float32) + 0.5) * res + cv.origin[1]
+    patches, tracks = _asphalt_masks(cv, town, rng)
+    n_mid = _noise(rng, h, w, 6.0 / res, 1.0)
+    n_mid += _noise(rng, h, w, 1.0 / res, 0.6)
+    n_far = _noise(rng, h, w, 15.0 / res, 0.06)
+    gauss = rng.standard_normal((h, w), dtype=np.float32)
     xx = (np.arange(w, dtype=np.float32) + 0.5) * res + cv.origin[0]
     jx = (np.abs(((xx + 0.5) % 1.0) - 0.5) < res * 0.6).astype(np.float32)
-    jy = (np.abs(((yy + 0.5) % 1.0) - 0.5) < res * 0.6).astype(np.float32)
-    shade = 1.0 - 0.18 * np.maximum(jy[:, None], jx[None, :]) * w_side
-    shade -= _asphalt_shade(cv, town, rng) * w_road
-    shade += amp * (_noise(rng, h, w, 6.0 / res, 1.0) + _noise(rng, h, w, 1.0 / res, 0.6))
-    shade += _noise(rng, h, w, 15.0 / res, 0.06) * rem
-    grain *= rng.standard_normal((h, w), dtype=np.float32)
-    channels = []
-    for ch in range(3):
-        col = sum(wt * float(base[ch]) for wt, base, _, _ in weights)
-        col *= shade
-        col += grain
-        channels.append(np.clip(col + 0.5, 0, 255).astype(np.uint8))
-    albedo_u8 = cv2.merge(channels)
-    del channels, shade, grain, amp, weights, rem, w_side, w_curb, w_road, w_paint
+    albedo_u8 = np.empty((h, w, 3), np.uint8)
+    for r0 in range(0, h, 256):  # in strips of rows, to bound the float work memory
+        r1 = min(r0 + 256, h)
+        a_side, a_curb, a_road, a_paint = (m[r0:r1].astype(np.float32) * (1.0 / 255.0)
+                                           for m in (sidewalk, curb, road, paint))
+        # weight of each layer after painting sidewalk, curb, road, paint in that order
+        rem = 1.0 - a_paint
+        w_paint = a_paint
+        w_road = a_road * rem
+        rem *= 1.0 - a_road
+        w_curb = a_curb * rem
+        rem *= 1.0 - a_curb
+        w_side = a_side * rem
+        rem *= 1.0 - a_side
+        weights = ((rem, _GRASS, 0.09, 6.0), (w_side, _SIDEWALK, 0.05, 5.0), (w_curb, _CURB, 0.04, 4.0),
+                   (w_road, _ASPHALT, 0.08, 7.0), (w_paint, _MARKING, 0.03, 6.0))
+        amp = sum(wt * a for wt, _, a, _ in weights)
+        grain = sum(wt * g for wt, _, _, g in weights)
+        yy = (np.arange(r0, r1, dtype=np.float32) + 0.5) * res + cv.origin[1]
+        jy = (np.abs(((yy + 0.5) % 1.0) - 0.5) < res * 0.6).astype(np.float32)
+        shade = 1.0 - 0.18 * np.maximum(jy[:, None], jx[None, :]) * w_side
+        shade -= (patches[r0:r1] * (0.22 / 255.0) + tracks[r0:r1] * (0.07 / 255.0)) * w_road
+        shade += amp * n_mid[r0:r1]
+        shade += n_far[r0:r1] * rem
+        grain *= gauss[r0:r1]
+        for ch in range(3):
+            col = sum(wt * float(base[ch]) for wt, base, _, _ in weights)
+            col *= shade
+            col += grain
+            albedo_u8[r0:r1, :, ch] = np.clip(col + 0.5, 0, 255).astype(np.uint8)
+    del n_mid, n_far, gauss
 
     material = np.full((h, w), Material.GRASS, np.uint8)
     material[sidewalk_n > 0] = Material.SIDEWALK
@@ -176,8 +181,8 @@ def build_ground(town: Town, rng: np.random.Generator) -> tuple[GroundRaster, di
     return ground, occ
 
 
-def _asphalt_shade(cv: _Canvas, town: Town, rng: np.random.Generator) -> np.ndarray:
-    """Darkening (h, w) float32 of the asphalt: repair patches and tyre tracks in each lane."""
+def _asphalt_masks(cv: _Canvas, town: Town, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """uint8 masks (h, w) of asphalt repair patches and of tyre tracks in each lane."""
     net, lw = town.net, town.lane_width
     mask = cv.mask()
     for r in net.roads:
@@ -197,9 +202,7 @@ def _asphalt_shade(cv: _Canvas, town: Town, rng: np.random.Generator) -> np.ndar
             for lat in (lw / 2 - 0.8, lw / 2 + 0.8, -lw / 2 - 0.8, -lw / 2 + 0.8):
                 polys.append(_band(piece, lat - 0.3, lat + 0.3))
     cv.fill(tracks, polys)
-    out = mask.astype(np.float32) * (0.22 / 255.0)
-    out += tracks.astype(np.float32) * (0.07 / 255.0)
-    return out
+    return mask, tracks
 
 
 # ----------------------------------------------------------------------------------------
