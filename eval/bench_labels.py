@@ -134,6 +134,8 @@ def main() -> None:
     ap.add_argument("--drift-deg", type=float, default=0.5, help="random-walk yaw drift over a run (synthetic)")
     ap.add_argument("--dx", type=float, default=None)
     ap.add_argument("--label-point", choices=["rear_axle", "camera"], default="rear_axle")
+    ap.add_argument("--smooth", type=float, default=None, help="smooth_m of the config")
+    ap.add_argument("--no-images", action="store_true", help="skip the timed run with images")
     ap.add_argument("--sweep", type=float, nargs="+", default=[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0])
     args = ap.parse_args()
 
@@ -142,7 +144,10 @@ def main() -> None:
     from slamsteer.labels.mapfolder import read_map
     from slamsteer.labels.reference import choose_reference
 
-    cfg = LabelConfig(report_dx_m=args.sweep, label_point=args.label_point, **({"dx_m": args.dx} if args.dx else {}))
+    extra = {"dx_m": args.dx} if args.dx else {}
+    if args.smooth is not None:
+        extra["smooth_m"] = args.smooth
+    cfg = LabelConfig(report_dx_m=args.sweep, label_point=args.label_point, **extra)
     with tempfile.TemporaryDirectory(prefix="bench_labels_") as tmp:
         tmp = Path(tmp)
         if args.map is None:
@@ -165,7 +170,7 @@ def main() -> None:
             labels, _ = label_runs(trajectories, ref, cfg, keep)
         t_lab = (time.perf_counter() - t0) / reps
         n_lab = sum(len(v) for v in labels.values())
-        print(f"label point: {args.label_point}")
+        print(f"label point: {args.label_point}, smooth_m {cfg.smooth_m}")
         print(f"{n_frames} frames, {n_lab} labelled at dx {cfg.dx_m} m; reference {ref} (chosen in {t_ref * 1e3:.0f} ms)")
         print(f"label math: {t_lab * 1e3:.1f} ms = {n_lab / t_lab:,.0f} labelled frames/s (mean of {reps})")
         t0 = time.perf_counter()
@@ -173,11 +178,12 @@ def main() -> None:
         t_noimg = time.perf_counter() - t0
         print(f"runner without images (incl. GT labels, dx sweep of {len(cfg.report_dx_m)}, parquet, plot): "
               f"{t_noimg:.2f} s = {report['frames_labelled'] / t_noimg:,.0f} labelled frames/s")
-        t0 = time.perf_counter()
-        report = build_dataset(map_dir, tmp / "ds", cfg, images=True, progress=False)
-        t_all = time.perf_counter() - t0
-        print(f"runner with images ({cfg.workers} threads): {t_all:.2f} s = "
-              f"{report['frames_labelled'] / t_all:,.0f} labelled frames/s (images {report['timing_s']['images']:.2f} s)")
+        if not args.no_images:
+            t0 = time.perf_counter()
+            report = build_dataset(map_dir, tmp / "ds", cfg, images=True, progress=False)
+            t_all = time.perf_counter() - t0
+            print(f"runner with images ({cfg.workers} threads): {t_all:.2f} s = {report['frames_labelled'] / t_all:,.0f} "
+                  f"labelled frames/s (images {report['timing_s']['images']:.2f} s)")
         o, ref_m = report["overall"], report["reference_run_metrics"]
         print(f"at dx {cfg.dx_m}: dy MAE vs GT {100 * o['dy_mae_m']:.2f} cm, corr {o['dy_correlation']:.4f}, "
               f"sign agreement {100 * o['sign_agreement_turning']:.1f} % of {o['frames_turning']} turning frames "

@@ -66,6 +66,8 @@ def bicycle(steering: np.ndarray, step: np.ndarray, x0=0.0, y0=0.0, yaw0=0.0) ->
 
 
 def single(poses: np.ndarray, config: LabelConfig, name: str = "a"):
+    if "smooth_m" not in config.model_fields_set:     # exact geometry: no smoothing unless asked
+        config = config.model_copy(update={"smooth_m": 0.0})
     labels, _ = label_runs({name: poses}, name, config)
     return labels[name]
 
@@ -103,6 +105,27 @@ def test_rear_axle_label_point_from_the_rig_gives_the_axle_circle():
     rc = np.hypot(radius, 1.6)     # the camera, 1.6 m ahead of the axle, drives a wider circle
     np.testing.assert_allclose(camera_lab.dy, 2 * rc * np.sin(dx / (2 * rc)) * np.sin(dx / rc), atol=1e-4)
     assert rear_axle_in_camera({"weather": "CloudyNoon"}) is None
+
+
+def test_smoothing_cuts_pose_noise_but_keeps_a_tight_circle():
+    from slamsteer.labels.pairs import smooth_along_path
+
+    radius, dx = 8.0, 3.0
+    poses = circle(radius, np.arange(0, 45, 0.17))
+    raw = single(poses, LabelConfig(dx_m=dx, smooth_m=0.0))
+    smooth = single(poses, LabelConfig(dx_m=dx, smooth_m=0.5))
+    np.testing.assert_array_equal(smooth.frames, raw.frames)
+    arc = np.arange(0, 45, 0.17)[raw.frames]
+    interior = (arc > dx + 1.5) & (arc < 45 - dx - 1.5)             # 3 sigma away from the ends
+    np.testing.assert_allclose(smooth.dy[interior], raw.dy[interior], rtol=0.005)   # shrink ~0.2 %
+    np.testing.assert_allclose(smooth.dy, raw.dy, rtol=0.02)        # ends: the window narrows
+    noisy = line(np.arange(0, 60, 0.17))
+    noisy[:, :3, 3] += np.random.default_rng(3).normal(0, 0.01, (len(noisy), 3))
+    raw = single(noisy, LabelConfig(dx_m=dx, smooth_m=0.0))
+    smooth = single(noisy, LabelConfig(dx_m=dx, smooth_m=0.5))
+    assert np.std(smooth.dy) < 0.4 * np.std(raw.dy)
+    xy = np.random.default_rng(0).normal(size=(50, 2))
+    np.testing.assert_array_equal(smooth_along_path(xy, 0.0), xy)
 
 
 def test_camera_frame_option_matches_bicycle_with_pure_pursuit_alpha():
@@ -209,7 +232,7 @@ def test_offset_run_on_a_curve_exact_value():
     phi = np.arange(0, 50, 0.1) / inner
     x, y = inner * np.sin(phi), radius - inner * np.cos(phi)
     runs = {"ref": circle(radius, arc_ref), "inner": cam_poses(x, y, phi)}
-    labels, _ = label_runs(runs, "ref", LabelConfig(dx_m=dx))
+    labels, _ = label_runs(runs, "ref", LabelConfig(dx_m=dx, smooth_m=0.0))
     lab = labels["inner"]
     p = phi[lab.frames]
     # frame at angle p on radius `inner` (centre (0, R)); heading = chord from dx behind
@@ -349,7 +372,8 @@ def test_build_dataset_end_to_end(small_map):
 
     map_dir, tmp = small_map
     out = tmp / "dataset"
-    report = build_dataset(map_dir, out, LabelConfig(dx_m=2.0, report_dx_m=[1.0, 2.0]), progress=False)
+    report = build_dataset(map_dir, out, LabelConfig(dx_m=2.0, smooth_m=0.0, report_dx_m=[1.0, 2.0]),
+                           progress=False)
     table = pq.read_table(out / "labels.parquet").to_pydict()
     assert report["reference_run"] == "run_b" and report["reference_chosen_here"]
     assert set(table["run"]) == {"run_a", "run_b", "run_c"}

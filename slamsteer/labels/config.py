@@ -44,6 +44,12 @@ class LabelConfig(StageConfig):
         description="delta = atan(alpha * dy) (1/m); default L/dx^2 for frame=motion (the paper) and "
         "2L/dx^2 for frame=camera (pure-pursuit geometry: the chord ahead of the heading has half the lateral offset)",
     )
+    smooth_m: float = Field(
+        0.5, ge=0.0,
+        description="Gaussian smoothing (sigma, metres of path) of every run's ground-plane path before "
+        "labelling, map and GT alike; 0 = off. 0.5 m: dy MAE vs GT 3.5 -> 2.6 cm on a recorded town1 run "
+        "(VO jitter), steering error vs the true steering unchanged on the synthetic benchmark",
+    )
     max_gap_m: float = Field(
         1.0, gt=0.0, description="interpolation tolerance: no pose is interpolated across a path gap longer than this (m)"
     )

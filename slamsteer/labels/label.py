@@ -25,7 +25,7 @@ from slamsteer.errors import UserError
 from slamsteer.labels.command import commands_from_heading, heading_change
 from slamsteer.labels.config import LabelConfig
 from slamsteer.labels.local import GroundPlane, camera_directions, to_local
-from slamsteer.labels.pairs import ArcPath, fixed_dx_pairs
+from slamsteer.labels.pairs import ArcPath, fixed_dx_pairs, smooth_along_path
 from slamsteer.labels.reference import PathIndex, check_trajectory
 
 
@@ -63,9 +63,10 @@ class ReferencePath:
 
 
 def run_path(name: str, world_from_cam: np.ndarray, plane: GroundPlane, keep: np.ndarray | None = None,
-             repeated_poses: str = "error") -> tuple[np.ndarray, ArcPath]:
-    """Frames kept (indices) and their ground-plane path; UserError naming the run on NaN poses
-    or (``repeated_poses="error"``) a kept pose bit-identical to the previous kept one."""
+             repeated_poses: str = "error", smooth_m: float = 0.0) -> tuple[np.ndarray, ArcPath]:
+    """Frames kept (indices) and their ground-plane path (smoothed by ``smooth_m`` metres,
+    :func:`smooth_along_path`); UserError naming the run on NaN poses or
+    (``repeated_poses="error"``) a kept pose bit-identical to the previous kept one."""
     poses = check_trajectory(name, world_from_cam)
     keep = np.ones(len(poses), dtype=bool) if keep is None else np.asarray(keep, dtype=bool)
     if len(keep) != len(poses):
@@ -83,13 +84,13 @@ def run_path(name: str, world_from_cam: np.ndarray, plane: GroundPlane, keep: np
                 "a held pose is not a measurement - mark such frames 'lost' in status.csv, or set "
                 "repeated_poses: keep for a car at rest"
             )
-    return idx, ArcPath.from_xy(plane.to_2d(kept[:, :3, 3]))
+    return idx, ArcPath.from_xy(smooth_along_path(plane.to_2d(kept[:, :3, 3]), smooth_m))
 
 
 def make_reference(name: str, world_from_cam: np.ndarray, plane: GroundPlane, keep: np.ndarray | None = None,
-                   repeated_poses: str = "error") -> ReferencePath:
+                   repeated_poses: str = "error", smooth_m: float = 0.0) -> ReferencePath:
     """The :class:`ReferencePath` of a run (its kept frames)."""
-    _, path = run_path(name, world_from_cam, plane, keep, repeated_poses)
+    _, path = run_path(name, world_from_cam, plane, keep, repeated_poses, smooth_m)
     return ReferencePath(name, path, PathIndex(path))
 
 
@@ -102,7 +103,7 @@ def label_run(name: str, world_from_cam: np.ndarray, plane: GroundPlane, referen
     when its path is shorter than 2 dx (no frame has a pose dx behind and dx ahead).
     """
     dx_m = config.dx_m
-    idx, path = run_path(name, world_from_cam, plane, keep, config.repeated_poses)
+    idx, path = run_path(name, world_from_cam, plane, keep, config.repeated_poses, config.smooth_m)
     if path.length < 2 * dx_m:
         raise UserError(
             f"run {name}: path is {path.length:.2f} m long, shorter than 2*dx = {2 * dx_m:.2f} m "
@@ -169,7 +170,8 @@ def label_runs(trajectories: dict[str, np.ndarray], reference: str, config: Labe
         plane = estimate_ground_plane(
             [p[keep[n]] if n in keep else p for n, p in checked.items()]
         )
-    ref = make_reference(reference, checked[reference], plane, keep.get(reference), config.repeated_poses)
+    ref = make_reference(reference, checked[reference], plane, keep.get(reference), config.repeated_poses,
+                         config.smooth_m)
     if ref.path.length < 2 * config.dx_m:
         raise UserError(
             f"run {reference}: reference path is {ref.path.length:.2f} m long, shorter than 2*dx = "
