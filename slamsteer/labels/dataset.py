@@ -116,11 +116,15 @@ def write_images(run_name: str, run_path: Path, frames: np.ndarray, out_dir: Pat
                  progress: bool = True) -> list[str]:
     """Downscale the left images of ``frames`` to ``image_size``^2 RGB (cv2.INTER_AREA); write
     ``images/<run>/%06d.png`` and the stack ``images/<run>.npy``. Returns the PNG paths relative
-    to ``out_dir``, in the order of ``frames``."""
+    to ``out_dir``, in the order of ``frames``.
+
+    Atomic per run, not per file (an fsync per small PNG cost more than the decoding): the PNGs
+    go to a hidden temp folder that replaces ``images/<run>`` when complete, then the stack
+    replaces ``images/<run>.npy``; an interrupted run leaves no partial folder behind.
+    """
     import cv2
     from tqdm import tqdm
 
-    from slamsteer.io.atomic import write_image
     from slamsteer.io.sequence import open_sequence, read_image
 
     seq = open_sequence(run_path)
@@ -128,18 +132,23 @@ def write_images(run_name: str, run_path: Path, frames: np.ndarray, out_dir: Pat
         raise UserError(f"{run_path}: {len(seq)} images but the map has poses up to frame {int(frames.max())} "
                         f"for run {run_name}")
     size = config.image_size
-    rel = [f"images/{run_name}/{int(f):06d}.png" for f in frames]
-    (out_dir / "images" / run_name).mkdir(parents=True, exist_ok=True)
-    npy_path = out_dir / "images" / f"{run_name}.npy"
-    fd, tmp = tempfile.mkstemp(prefix=f".{npy_path.name}.", suffix=".tmp", dir=npy_path.parent)
-    os.close(fd)
+    names = [f"{int(f):06d}.png" for f in frames]
+    images_dir = out_dir / "images"
+    images_dir.mkdir(parents=True, exist_ok=True)
+    final_dir, npy_path = images_dir / run_name, images_dir / f"{run_name}.npy"
+    tmp_dir = Path(tempfile.mkdtemp(prefix=f".{run_name}.", suffix=".tmp", dir=images_dir))
+    tmp_npy = tmp_dir / "stack.npy"
+    params = [cv2.IMWRITE_PNG_COMPRESSION, config.png_compression]
     try:
-        stack = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(len(frames), size, size, 3))
+        stack = np.lib.format.open_memmap(tmp_npy, mode="w+", dtype=np.uint8, shape=(len(frames), size, size, 3))
 
         def work(k: int) -> np.ndarray:
             image = read_image(seq.left_paths[int(frames[k])], color=True)
             small = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
-            write_image(out_dir / rel[k], small, png_compression=config.png_compression)
+            ok, buf = cv2.imencode(".png", np.ascontiguousarray(small[..., ::-1]), params)
+            if not ok:
+                raise OSError(f"{tmp_dir / names[k]}: could not encode image")
+            (tmp_dir / names[k]).write_bytes(buf.tobytes())
             return small
 
         with ThreadPoolExecutor(max_workers=config.workers) as pool:
@@ -149,12 +158,16 @@ def write_images(run_name: str, run_path: Path, frames: np.ndarray, out_dir: Pat
                 stack[k] = small
         stack.flush()
         del stack
-        os.replace(tmp, npy_path)
+        tmp_stack = images_dir / f".{run_name}.npy.tmp"
+        os.replace(tmp_npy, tmp_stack)
+        if final_dir.exists():
+            shutil.rmtree(final_dir)
+        os.replace(tmp_dir, final_dir)
+        os.replace(tmp_stack, npy_path)
     except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        shutil.rmtree(tmp_dir, ignore_errors=True)
         raise
-    return rel
+    return [f"images/{run_name}/{n}" for n in names]
 
 
 def _write_parquet(path: Path, columns: dict[str, list | np.ndarray]) -> None:
