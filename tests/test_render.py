@@ -110,6 +110,15 @@ def test_a_batch_renders_like_single_cameras(renderer):
         np.testing.assert_allclose(batch.depth[k][finite], single.depth[0][finite], rtol=1e-3)
 
 
+def test_frustum_culling_keeps_the_pixels(scene, renderer):
+    poses = np.stack([street_pose(-30.0), street_pose(25.0, 3.0, 3.1), street_pose(0.0, 0.0, 1.5)])
+    culled = renderer.render(poses, "WetCloudyNoon", seed=1, frame=1, depth=True)
+    with Renderer(scene, SIZE, SIZE, cull=False) as r:
+        full = r.render(poses, "WetCloudyNoon", seed=1, frame=1, depth=True)
+    assert np.array_equal(culled.rgb, full.rgb)
+    assert np.array_equal(culled.depth, full.depth)
+
+
 def test_depth_and_material_buffers(renderer):
     out = renderer.render(street_pose(), CLEAN, depth=True, material=True)
     depth, mat = out.depth[0], out.material[0]

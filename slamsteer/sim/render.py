@@ -226,6 +226,42 @@ def _scene_bounds(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+#: Side (m) of the square cells the mesh is sorted into for per-camera frustum culling.
+CULL_CELL = 24.0
+
+
+def _cull_cells(scene: Scene, cell: float = CULL_CELL) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sort the mesh triangles into square world cells (row-major, so cells adjacent along x are
+    adjacent in the buffer). Returns (triangle order (T,), per-cell [first_vertex, n_vertices]
+    (C, 2) int64, per-cell AABB (C, 2, 3) float64) for the non-empty cells in buffer order."""
+    pos = scene.mesh.positions.reshape(-1, 3, 3).astype(np.float64)
+    if not len(pos):
+        return np.zeros(0, np.int64), np.zeros((0, 2), np.int64), np.zeros((0, 2, 3))
+    centre = pos.mean(axis=1)
+    ij = np.floor((centre[:, :2] - centre[:, :2].min(axis=0)) / cell).astype(np.int64)
+    key = ij[:, 1] * (ij[:, 0].max() + 1) + ij[:, 0]
+    order = np.argsort(key, kind="stable")
+    key_sorted = key[order]
+    starts = np.flatnonzero(np.r_[True, key_sorted[1:] != key_sorted[:-1]])
+    counts = np.diff(np.r_[starts, len(key_sorted)])
+    lo = np.minimum.reduceat(pos[order].min(axis=1), starts, axis=0)
+    hi = np.maximum.reduceat(pos[order].max(axis=1), starts, axis=0)
+    ranges = np.stack([starts * 3, counts * 3], axis=1)
+    return order, ranges, np.stack([lo, hi], axis=1)
+
+
+def _visible_cells(clip_from_world: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(B, C) bool: whether each AABB ``boxes`` (C, 2, 3) may intersect each camera's frustum
+    (``clip_from_world`` (B, 4, 4), planes of Gribb and Hartmann, conservative)."""
+    M = clip_from_world
+    planes = np.stack([M[:, 3] + M[:, 0], M[:, 3] - M[:, 0], M[:, 3] + M[:, 1],
+                       M[:, 3] - M[:, 1], M[:, 3] + M[:, 2], M[:, 3] - M[:, 2]], axis=1)
+    # the AABB corner furthest along each plane normal
+    far = np.where(planes[..., None, :3] >= 0, boxes[None, None, :, 1], boxes[None, None, :, 0])
+    dist = np.einsum("bpcx,bpx->bpc", far, planes[..., :3]) + planes[..., 3:4]
+    return (dist >= 0).all(axis=1)
+
+
 def sun_direction(weather: Weather) -> np.ndarray:
     """Unit vector toward the sun in the world frame (z up; azimuth from +x counter-clockwise)."""
     el, az = np.radians(weather.sun_elevation_deg), np.radians(weather.sun_azimuth_deg)
@@ -263,10 +299,13 @@ class Renderer:
     ``shadows``: sun shadow map (rendered once per sun direction). ``anisotropy``: GL anisotropic
     filtering on top of trilinear mip-mapping; 1 (off) by default because llvmpipe's anisotropic
     path costs several times the whole frame here (``eval/bench_render.py`` measures it).
+    ``cull``: draw for each camera only the mesh cells (``CULL_CELL`` m squares) that meet its
+    frustum; vertex processing is llvmpipe's single-threaded bottleneck. Same pixels either way.
     """
 
     def __init__(self, scene: Scene, width: int = 128, height: int = 128,
-                 K: np.ndarray | None = None, shadows: bool = True, anisotropy: float = 1.0):
+                 K: np.ndarray | None = None, shadows: bool = True, anisotropy: float = 1.0,
+                 cull: bool = True):
         import moderngl
 
         self.scene = scene
@@ -277,6 +316,7 @@ class Renderer:
         self.K = np.asarray(K, np.float64)
         self.shadows = shadows
         self.anisotropy = float(anisotropy)
+        self.cull = cull
         self._lock = threading.Lock()
         self.ctx = moderngl.create_context(standalone=True, backend="egl")
         with self.ctx:
@@ -325,6 +365,10 @@ class Renderer:
             raise UserError(f"scene {scene.name!r}: ground raster {gw}x{gh} exceeds the GL "
                             f"texture limit {limit}; use a coarser resolution")
         verts, self._n_mesh_vertices = _vertex_data(scene)
+        order, self._cell_ranges, self._cell_boxes = _cull_cells(scene)
+        if len(order):  # triangles sorted by culling cell (the ground quads stay at the end)
+            mesh_part = verts[:self._n_mesh_vertices].reshape(-1, 3, verts.shape[1])[order]
+            verts[:self._n_mesh_vertices] = mesh_part.reshape(-1, verts.shape[1])
         self._n_vertices = len(verts)
         self.vbo = ctx.buffer(np.ascontiguousarray(verts).tobytes())
         attribs = [("in_pos", 3), ("in_normal", 3), ("in_uv", 2), ("in_color", 3), ("in_matstyle", 2)]
@@ -547,7 +591,7 @@ class Renderer:
             self._write(sp, "u_cam_pos", cam)
             self._set(sp, "u_tile_offset", c0)
             ctx.depth_func = "<"
-            self.scene_vao.render(vertices=self._n_vertices, instances=m)
+            self._draw_geometry(clip_from_world[c0:c1])
             # sky behind everything (depth test LEQUAL at the far plane)
             rot = np.zeros((MAX_TILES, 3, 3), np.float32)
             rot[:m] = poses[c0:c1, :3, :3]
@@ -574,6 +618,33 @@ class Renderer:
             depth_out[:] = depth_from_window_z(depth_out)
         if mat_out is not None:
             tgt.scene_fbo.read_into(mat_out, components=1, attachment=1)
+
+    def _draw_geometry(self, clip_from_world: np.ndarray) -> None:
+        """Draw the mesh for each camera of the chunk (instance b = camera b), only the cells in
+        its frustum as merged contiguous ranges; then the ground quads for all cameras at once."""
+        sp = self.scene_prog
+        m = len(clip_from_world)
+        if len(self._cell_ranges):
+            visible = _visible_cells(clip_from_world, self._cell_boxes)
+            if not self.cull:
+                visible[:] = True
+            first, count = self._cell_ranges[:, 0], self._cell_ranges[:, 1]
+            for b in range(m):
+                cells = np.flatnonzero(visible[b])
+                if not len(cells):
+                    continue
+                # merge runs of consecutive cells into one draw
+                breaks = np.flatnonzero(np.diff(cells) != 1)
+                run_starts = cells[np.r_[0, breaks + 1]]
+                run_ends = cells[np.r_[breaks, len(cells) - 1]]
+                sp["u_first_instance"].value = b
+                for c0, c1 in zip(run_starts, run_ends):
+                    start = int(first[c0])
+                    self.scene_vao.render(vertices=int(first[c1] + count[c1]) - start,
+                                          first=start, instances=1)
+        sp["u_first_instance"].value = 0
+        self.scene_vao.render(vertices=self._n_vertices - self._n_mesh_vertices,
+                              first=self._n_mesh_vertices, instances=m)
 
     def render_stereo(self, rig: StereoRig, world_from_vehicle: np.ndarray,
                       weather: "str | Weather" = "ClearNoon", seed: int = 0,

@@ -8,6 +8,7 @@ in vec2 in_matstyle;
 uniform mat4 u_clip_from_world[MAX_TILES];
 uniform int u_tile_offset;     // index of instance 0 in the framebuffer's stack of tiles
 uniform int u_tiles_total;     // tiles stacked in the framebuffer
+uniform int u_first_instance;  // camera of instance 0 within this chunk (per-camera culled draws)
 
 out vec3 v_world;
 out vec3 v_normal;
@@ -18,7 +19,7 @@ flat out int v_style;
 flat out int v_tile;
 
 void main() {
-    int b = gl_InstanceID;
+    int b = gl_InstanceID + u_first_instance;
     vec4 c = u_clip_from_world[b] * vec4(in_pos, 1.0);
     // clip to this camera's own tile, then move the tile into its rows of the stack
     gl_ClipDistance[0] = c.w + c.y;
