@@ -339,12 +339,10 @@ def build_network(spec: TownSpec, source: str) -> RoadNetwork:
                     inner = (sp > 1.0) & (sp < sp[-1] - 1.0)
                     band = left_normals(path)[inner] * (spec.lane_width / 2 + 0.25)
                     extra += [path[inner] + band, path[inner] - band]
-            n_end = len(pts)
             if extra:
                 extra_pts = np.concatenate(extra)
                 pts = list(pts) + list(extra_pts)
                 owner = list(owner) + list(-1 - np.arange(len(extra_pts)))
-            del n_end
             intersections[node] = _hull_patch(node, np.asarray(pts), np.asarray(owner))
             intersections[node].ends = ends
             intersections[node].half_width = hw

@@ -299,12 +299,10 @@ def _curbs(town: Town, mb: _MeshBuilder) -> None:
         n = tg.left_normals(c)
         for side in (1.0, -1.0):
             edge = _simplify(c + side * lw * n)
-            mid = (edge[:-1] + edge[1:]) / 2
             # facing the road: toward the centreline, i.e. -side * normal (approx. at midpoints)
             d = edge[1:] - edge[:-1]
             left = np.column_stack([-d[:, 1], d[:, 0]])
             mb.wall_strip(edge, 0.0, ch, -side * left, Material.CURB)
-            del mid
         for node, at_start in ((r.a, True), (r.b, False)):
             if net.degree(node) == 1:
                 i = 0 if at_start else -1
