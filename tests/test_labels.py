@@ -447,3 +447,15 @@ def test_cli_labels_dx_longer_than_a_run_exits_1(small_map):
     assert json.loads((tmp / "ds2" / "report.json").read_text())["reference_run"] == "run_a"
     result = CliRunner().invoke(app, ["labels", str(map_dir), "--out", str(tmp / "ds3"), "--reference", "run_q"])
     assert isinstance(result.exception, UserError) and "run_q" in str(result.exception)
+
+
+def test_labels_stage_keeps_its_walls():
+    import subprocess
+    import sys
+
+    code = ("import sys, slamsteer.labels, slamsteer.labels.dataset, slamsteer.labels.report, "
+            "slamsteer.labels.mapfolder, slamsteer.cli.labels; "
+            "bad = [m for m in sys.modules if m.startswith(('slamsteer.sim', 'torch', 'rerun'))]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr

@@ -231,7 +231,10 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
         gs = read_gt_steering(run.path, len(run.world_from_cam))
         if gs is not None:
             gt_steer[name] = gs
-    gt_cols, gt_notes = gt_label_columns(gt_poses, reference, config)
+    try:
+        gt_cols, gt_notes = gt_label_columns(gt_poses, reference, config)
+    except UserError as exc:          # ground truth is for analysis only: never fails the dataset
+        gt_cols, gt_notes = {}, {"gt_labels": f"no gt_dy: {exc}"}
     t_labels = time.perf_counter() - t0
 
     columns: dict[str, list] = {k: [] for k in (
