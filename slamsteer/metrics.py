@@ -663,3 +663,53 @@ def load_pose_pair(
             "per frame each (give both as TUM files to associate them by timestamp)"
         )
     return PosePair(gt, est, gt_times if gt_times is not None else est_times, len(gt), len(est))
+
+
+def _ground_heading(world_from_cam: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit forward (camera z projected on the ground plane) and left (up x forward), (N, 3) each."""
+    fwd = world_from_cam[:, :3, 2] - np.outer(world_from_cam[:, :3, 2] @ up, up)
+    fwd /= np.linalg.norm(fwd, axis=1, keepdims=True)
+    return fwd, np.cross(up, fwd)
+
+
+def map_frame_errors(gt: np.ndarray, est: np.ndarray, up: np.ndarray) -> dict:
+    """Errors of poses placed in a map, with no alignment fitted (the frames are already shared).
+
+    ``gt``, ``est``: (N, 4, 4) world_from_cam in the same frame; ``up``: (3,) unit up vector of
+    that frame. Per frame: position error (m), lateral error (m, the component along the GT's
+    left direction on the ground plane, positive when the estimate lies LEFT of the truth) and
+    heading error (deg, about ``up``). Returns medians, 95th percentiles and RMS of each.
+    """
+    gt, est = _check_pair(gt, est)
+    up = np.asarray(up, np.float64) / np.linalg.norm(up)
+    diff = est[:, :3, 3] - gt[:, :3, 3]
+    fwd_gt, left_gt = _ground_heading(gt, up)
+    fwd_est, _ = _ground_heading(est, up)
+    heading = np.degrees(np.arctan2(np.cross(fwd_gt, fwd_est) @ up, np.sum(fwd_gt * fwd_est, axis=1)))
+    errors = {"position_m": np.linalg.norm(diff, axis=1),
+              "lateral_m": np.sum(diff * left_gt, axis=1),
+              "heading_deg": heading}
+    out: dict = {name: _stats(np.abs(v)) for name, v in errors.items()}
+    for name, v in errors.items():
+        out[name]["p95"] = float(np.percentile(np.abs(v), 95)) if len(v) else float("nan")
+    out["frames"] = len(gt)
+    return out
+
+
+def relative_map_errors(gt_ref: np.ndarray, est_ref: np.ndarray, gt: np.ndarray, est: np.ndarray,
+                        up: np.ndarray) -> dict:
+    """Errors of a run relative to the reference run beside it: what a label (dy to the
+    reference) sees, free of the map's own drift.
+
+    For each frame i of the run, the reference frame j nearest in GT position; the relative pose
+    ``inv(ref_j) @ run_i`` of the estimate against the GT's; errors as :func:`map_frame_errors`
+    (expressed in the reference's frame). All (N, 4, 4) world_from_cam; ``up`` (3,) of the
+    estimates' frame (the GT's relative poses need none).
+    """
+    from scipy.spatial import cKDTree
+
+    _, j = cKDTree(gt_ref[:, :3, 3]).query(gt[:, :3, 3])
+    rel_gt = invert(gt_ref[j]) @ gt
+    rel_est = invert(est_ref[j]) @ est
+    # Express both in the frame of the estimated reference pose: est_ref_j @ rel.
+    return map_frame_errors(est_ref[j] @ rel_gt, est_ref[j] @ rel_est, up)

@@ -79,6 +79,62 @@ def build_map_command(
             )
     if report.rerun:
         rows.append(("rerun", str(report.rerun)))
+    if len(report.map.runs) > 1 or report.additions:
+        rows.append(("reference run (centermost)", report.map.reference_run))
     for key, value in rows:
         table.add_row(key, value)
-    Console(stderr=False).print(table)
+    console = Console(stderr=False)
+    console.print(table)
+    if report.additions:
+        console.print(relocalization_table(report.additions, report.map.metrics))
+
+
+def relocalization_table(additions, metrics: dict):
+    """A rich table: one row per relocalized (or refused) run, with GT errors when known."""
+    from rich.table import Table
+
+    table = Table(title="runs relocalized into the map")
+    for col in ("run", "relocalized", "share", "fps", "lateral med (cm)", "position med (cm)",
+                "heading med (deg)", "note"):
+        table.add_column(col)
+    errors = metrics.get("relocalized_runs", {})
+    for a in additions:
+        e = errors.get(a.name, {}).get("relative_to_base")
+        err = (
+            (f"{100 * e['lateral_m']['median']:.1f}", f"{100 * e['position_m']['median']:.1f}",
+             f"{e['heading_deg']['median']:.3f}")
+            if e else ("-", "-", "-")
+        )
+        table.add_row(a.name, "yes" if a.relocalized else "NO", f"{100 * a.share:.1f} %",
+                      f"{a.frames / a.seconds:.1f}" if a.seconds else "-", *err, a.reason)
+    return table
+
+
+@app.command("relocalize")
+def relocalize_command(
+    map_dir: Path = typer.Argument(..., metavar="MAP", help="Map folder built by build-map."),
+    runs: list[Path] = typer.Argument(..., metavar="RUN", help="Run folder(s) to add."),
+    config: Path | None = typer.Option(
+        None, "--config", "-c", metavar="FILE.yaml", help="MapConfig YAML (default: the map's)."
+    ),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
+) -> None:
+    """Relocalize other runs into an existing map (PnP-RANSAC + multi-session GTSAM graph).
+
+    The map folder is rewritten atomically with the new runs, the reference re-chosen. Exits
+    with code 1 when a run could not be relocalized (it is then not merged).
+    """
+    from rich.console import Console
+
+    from slamsteer.mapping.build import relocalize_into_map
+    from slamsteer.mapping.config import MapConfig
+    from slamsteer.mapping.store import load_map
+
+    cfg = MapConfig.load(config) if config else None
+    additions = relocalize_into_map(map_dir, runs, cfg, progress=not quiet)
+    m = load_map(map_dir)
+    Console().print(relocalization_table(additions, m.metrics))
+    print(f"reference run: {m.reference_run}")
+    refused = [a for a in additions if not a.relocalized]
+    if refused:
+        raise typer.Exit(1)

@@ -63,6 +63,7 @@ class BuildReport:
     timings_s: dict[str, float] = field(default_factory=dict)
     metrics: dict = field(default_factory=dict)
     rerun: Path | None = None
+    additions: list = field(default_factory=list)
 
     @property
     def fps(self) -> float:
@@ -225,6 +226,176 @@ def run_metrics(gt_world_from_cam: np.ndarray | None, run: RunMap) -> dict:
     }
 
 
+def unique_run_name(path: Path, taken: Sequence[str]) -> str:
+    """The map name of a run: its folder's name, prefixed by the parent folder's name when
+    another run of the map already has that name (``wet/run_000`` -> ``wet-run_000``)."""
+    path = Path(path).resolve()
+    name = path.name
+    if name in taken:
+        name = f"{path.parent.name}-{path.name}"
+    k = 2
+    base = name
+    while name in taken:
+        name, k = f"{base}-{k}", k + 1
+    return name
+
+
+def gt_up(sequence) -> np.ndarray:
+    """Up vector (3,) of a sequence's ground-truth world: +z for our simulator's runs (z-up
+    world), else minus the first GT camera's y axis (KITTI's world is its first camera)."""
+    if getattr(sequence, "layout", "") == "run":
+        return np.array([0.0, 0.0, 1.0])
+    return -np.asarray(sequence.gt_world_from_cam[0][:3, 1], np.float64)
+
+
+def relocalized_run(name: str, path: Path, vo: VOResult, sequence, merged) -> RunMap:
+    """A :class:`RunMap` of a run placed in the map by the multi-session graph (``merged``: a
+    :class:`~slamsteer.mapping.multisession.MultiSessionResult` with ``relocalized`` True).
+    Keyframes and landmarks move with their frames into the map frame; frames the run's VO lost
+    and no relocalization fixed stay marked ``lost``."""
+    poses = np.asarray(merged.world_from_cam, np.float64)
+    by_index = {f.index: i for i, f in enumerate(vo.frames)}
+    world_from_kf = {kf.id: poses[by_index[kf.frame_index]] for kf in vo.keyframes}
+    status = [
+        "lost" if (f.status.value == "lost" and s.value != "relocalized") else s.value
+        for f, s in zip(vo.frames, merged.statuses)
+    ]
+    left_paths = getattr(sequence, "left_paths", None) or []
+    return RunMap(
+        name=name,
+        path=Path(path).resolve(),
+        timestamps=np.array([f.timestamp for f in vo.frames], np.float64),
+        world_from_cam=poses,
+        vo_world_from_cam=np.array([f.world_from_cam for f in vo.frames], np.float64).reshape(-1, 4, 4),
+        status=np.array(status, dtype=str),
+        inliers=np.asarray(merged.inliers, np.int64),
+        frame_keyframe=np.array([f.keyframe_id for f in vo.frames], np.int64),
+        kf_from_cam=np.array([f.kf_from_cam for f in vo.frames], np.float64).reshape(-1, 4, 4),
+        image_names=[
+            str(Path(left_paths[f.index]).relative_to(sequence.path)) if f.index < len(left_paths)
+            else f"{f.index:06d}"
+            for f in vo.frames
+        ],
+        keyframes=[dataclasses.replace(kf, world_from_cam=world_from_kf[kf.id]) for kf in vo.keyframes],
+        edges=list(vo.edges),
+        landmarks_world=correct_landmarks(vo, world_from_kf),
+        landmark_descriptors=np.asarray(vo.landmark_descriptors, np.uint8).reshape(-1, 32),
+        layout=getattr(sequence, "layout", ""),
+    )
+
+
+@dataclass
+class RunAddition:
+    """What relocalizing one run into a map gave: ``relocalized`` False means the run was not
+    merged (``reason`` says why); ``report`` holds the relocalization and graph numbers."""
+
+    name: str
+    path: Path
+    relocalized: bool
+    frames: int
+    relocalized_frames: int
+    reason: str
+    seconds: float
+    report: dict = field(default_factory=dict)
+
+    @property
+    def share(self) -> float:
+        return self.relocalized_frames / self.frames if self.frames else 0.0
+
+
+def add_run(m: Map, path: str | os.PathLike, config: MapConfig, map_index=None,
+            progress: bool = True) -> RunAddition:
+    """Relocalize run ``path`` into map ``m`` (in place): its own VO, PnP-RANSAC against the
+    base run's keyframes, the multi-session GTSAM graph. A run whose camera differs from the
+    map's is refused (UserError); a run that does not relocalize is reported, not merged."""
+    from slamsteer.mapping.multisession import merge_run
+    from slamsteer.mapping.relocalize import map_index_from_map
+    from slamsteer.vo.odometry import run_odometry
+
+    path = Path(path)
+    t0 = time.perf_counter()
+    sequence = open_sequence(path)
+    if not sequence.calib.same_camera(m.calib):
+        raise UserError(
+            f"{path}: camera differs from the map's (fx {sequence.calib.fx:.3f} vs {m.calib.fx:.3f}, "
+            f"baseline {sequence.calib.baseline:.4f} vs {m.calib.baseline:.4f} m, "
+            f"{sequence.calib.width}x{sequence.calib.height} vs {m.calib.width}x{m.calib.height}); "
+            "a map serves one camera rig"
+        )
+    name = unique_run_name(path, list(m.runs))
+    base = m.stats.get("base_run", m.reference_run)
+    if map_index is None:
+        map_index = map_index_from_map(m, config.relocalize, runs=[base])
+    vo = run_odometry(sequence, config.vo, progress=progress)
+    _, merged = merge_run(map_index, vo, sequence.calib, sequence, config.relocalize,
+                          config.multisession, progress=progress)
+    report = dict(merged.report)
+    if merged.relocalized:
+        m.runs[name] = relocalized_run(name, path, vo, sequence, merged)
+    return RunAddition(
+        name=name, path=path.resolve(), relocalized=merged.relocalized, frames=len(vo.frames),
+        relocalized_frames=int(report.get("relocalized_frames", 0)),
+        reason=str(report.get("reason", "")), seconds=time.perf_counter() - t0, report=report,
+    )
+
+
+def choose_map_reference(m: Map) -> None:
+    """Set the map's reference run to the centermost of its runs (DESIGN.md section 3: the
+    smallest summed lateral distance to all others) and record the table as ``reference.json``."""
+    if len(m.runs) < 2:
+        m.reference_choice = {}
+        return
+    from slamsteer.labels.reference import choose_reference
+
+    usable = {}
+    for name, run in m.runs.items():
+        keep = np.array([s != "lost" for s in run.status]) & np.isfinite(run.world_from_cam).all(axis=(1, 2))
+        usable[name] = run.world_from_cam[keep]
+    name, table = choose_reference(usable)
+    m.reference_run = name
+    m.reference_choice = {
+        "reference_run": name,
+        "summed_lateral_distance_m": table.get("sum_m", {}),
+        "method": "centermost run: smallest sum of mean lateral distances to the runs it lies alongside",
+        "base_run": m.stats.get("base_run", name),
+        "table": table,
+    }
+
+
+def relocalized_metrics(m: Map, sequences: dict) -> dict:
+    """Errors against ground truth of every relocalized run, with no alignment fitted: the map
+    frame is the base run's first camera, so GT maps into it by that camera's GT pose. Both the
+    absolute errors in the map and the errors relative to the base run beside each frame (what a
+    lateral label sees) are given; frames marked lost are left out."""
+    from slamsteer.metrics import map_frame_errors, relative_map_errors
+
+    base = m.stats.get("base_run", m.reference_run)
+    base_seq = sequences.get(base)
+    if base_seq is None or base_seq.gt_world_from_cam is None:
+        return {}
+    map_from_world = m.runs[base].world_from_cam[0] @ invert(base_seq.gt_world_from_cam[0])
+    up = map_from_world[:3, :3] @ gt_up(base_seq)
+    base_run = m.runs[base]
+    gt_base = map_from_world @ base_seq.gt_world_from_cam
+    out = {}
+    for name, run in m.runs.items():
+        seq = sequences.get(name)
+        if name == base or seq is None or seq.gt_world_from_cam is None:
+            continue
+        keep = np.array([s != "lost" for s in run.status])
+        gt = map_from_world @ seq.gt_world_from_cam
+        counts = {s: int(np.sum(run.status == s)) for s in ("relocalized", "interpolated", "lost")}
+        out[name] = {
+            "frames": run.frames,
+            "status": counts,
+            "relocalized_share": counts["relocalized"] / max(run.frames, 1),
+            "absolute": map_frame_errors(gt[keep], run.world_from_cam[keep], up),
+            "relative_to_base": relative_map_errors(gt_base, base_run.world_from_cam, gt[keep],
+                                                    run.world_from_cam[keep], up),
+        }
+    return out
+
+
 def build_map(
     runs: Sequence[str | os.PathLike],
     out: str | os.PathLike,
@@ -232,26 +403,29 @@ def build_map(
     rerun: str | os.PathLike | None = None,
     progress: bool = True,
 ) -> BuildReport:
-    """Build a map from one run folder (any layout :func:`open_sequence` reads) into ``out``.
+    """Build a map from run folders (any layout :func:`open_sequence` reads) into ``out``.
 
-    Runs VO, loop detection and the pose graph, then writes the map folder atomically (see
-    :mod:`slamsteer.mapping.store`); with ``rerun`` also a ``.rrd`` recording.
+    The first run is the base: VO, loop detection and its pose graph make the map. Every other
+    run is relocalized into it (:func:`add_run`); the centermost run becomes the reference. The
+    map folder is written atomically (see :mod:`slamsteer.mapping.store`); with ``rerun`` also
+    a ``.rrd`` recording.
     """
     config = config or MapConfig()
     paths = [Path(p) for p in runs]
     if not paths:
         raise UserError("build-map: give a run folder")
-    if len(paths) > 1:
-        raise UserError(
-            f"build-map: {len(paths)} runs given; a map is built from one run here "
-            "(other runs are added by relocalization)"
-        )
+    if len({p.resolve() for p in paths}) != len(paths):
+        raise UserError("build-map: a run folder is given twice")
     path = paths[0]
     check_map_destination(out)
     t_start = time.perf_counter()
     sequence = open_sequence(path)
     if len(sequence) < 2:
         raise UserError(f"{path}: {len(sequence)} frame(s); a map needs at least 2")
+    for other in paths[1:]:  # refuse a bad run before hours of work
+        seq = open_sequence(other)
+        if not seq.calib.same_camera(sequence.calib):
+            raise UserError(f"{other}: camera differs from the first run's ({path}); a map serves one camera rig")
     from slamsteer.vo.odometry import run_odometry
 
     timings: dict[str, float] = {}
@@ -266,7 +440,6 @@ def build_map(
     timings["metrics"] = time.perf_counter() - t0
     lost = frame_status_counts(run)["lost"]
     kept = sum(1 for lp in mapped.map_loops if lp.residual_sigma < LOOP_KEPT_SIGMA)
-    timings["total_before_write"] = time.perf_counter() - t_start
     m = Map(
         calib=sequence.calib,
         runs={run.name: run},
@@ -275,6 +448,7 @@ def build_map(
         vocabulary_words=None if mapped.loops.vocabulary is None else mapped.loops.vocabulary.words,
         metrics=metrics,
         stats={
+            "base_run": run.name,
             "frames": run.frames,
             "keyframes": len(run.keyframes),
             "landmarks": len(run.landmarks_world),
@@ -284,11 +458,30 @@ def build_map(
             "lost_frames": lost,
             "graph": mapped.report.as_dict(),
             "vo": {k: v for k, v in vo.stats.items() if k != "timing_s"},
-            "timings_s": dict(timings),
         },
     )
+    additions = []
+    sequences = {run.name: sequence}
+    if len(paths) > 1:
+        from slamsteer.mapping.relocalize import map_index_from_map
+
+        t0 = time.perf_counter()
+        index = map_index_from_map(m, config.relocalize, runs=[run.name])
+        for other in paths[1:]:
+            added = add_run(m, other, config, index, progress)
+            additions.append(added)
+            if added.relocalized:
+                sequences[added.name] = open_sequence(other)
+        timings["relocalize"] = time.perf_counter() - t0
+        choose_map_reference(m)
+    m.stats["relocalized_runs"] = {a.name: relocalization_summary(a) for a in additions}
+    if additions:
+        m.metrics["relocalized_runs"] = relocalized_metrics(m, sequences)
+    timings["total_before_write"] = time.perf_counter() - t_start
+    m.stats["timings_s"] = dict(timings)
     t0 = time.perf_counter()
-    out = save_map(m, out, config, mapped.graph, mapped.values, config.colmap_format)
+    out = save_map(m, out, config, mapped.graph if not additions else None,
+                   mapped.values if not additions else None, config.colmap_format)
     timings["write"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     rrd = None
@@ -310,6 +503,61 @@ def build_map(
         lost_frames=lost,
         optimization=mapped.report,
         timings_s=timings,
-        metrics=metrics,
+        metrics=m.metrics,
         rerun=rrd,
+        additions=additions,
     )
+
+
+def relocalization_summary(added: RunAddition) -> dict:
+    """The manifest's line about one relocalized (or refused) run."""
+    return {
+        "path": str(added.path),
+        "relocalized": added.relocalized,
+        "frames": added.frames,
+        "relocalized_frames": added.relocalized_frames,
+        "share": added.share,
+        "reason": added.reason,
+        "seconds": added.seconds,
+        "fps": added.frames / added.seconds if added.seconds > 0 else float("nan"),
+    }
+
+
+def relocalize_into_map(
+    map_dir: str | os.PathLike,
+    runs: Sequence[str | os.PathLike],
+    config: MapConfig | None = None,
+    progress: bool = True,
+) -> list[RunAddition]:
+    """Add runs to an existing map folder: relocalize each, re-choose the reference, and write
+    the map back atomically (an interrupted call leaves the old map intact). ``config``
+    defaults to the map's own ``config.yaml``."""
+    from slamsteer.mapping.relocalize import map_index_from_map
+    from slamsteer.mapping.store import load_map
+
+    map_dir = Path(map_dir)
+    m = load_map(map_dir)
+    if config is None:
+        cfg_path = map_dir / "config.yaml"
+        config = MapConfig.load(cfg_path) if cfg_path.is_file() else MapConfig()
+    base = m.stats.get("base_run", m.reference_run)
+    index = map_index_from_map(m, config.relocalize, runs=[base])
+    additions = []
+    for path in runs:
+        resolved = Path(path).resolve()
+        if any(Path(r.path).resolve() == resolved for r in m.runs.values()):
+            raise UserError(f"{path}: this run is already in the map {map_dir}")
+        additions.append(add_run(m, path, config, index, progress))
+    choose_map_reference(m)
+    summary = dict(m.stats.get("relocalized_runs", {}))
+    summary.update({a.name: relocalization_summary(a) for a in additions})
+    m.stats["relocalized_runs"] = summary
+    sequences = {}
+    for name, run in m.runs.items():
+        try:
+            sequences[name] = open_sequence(run.path)
+        except UserError:
+            pass  # a run folder that moved away: its metrics are left out
+    m.metrics["relocalized_runs"] = relocalized_metrics(m, sequences)
+    save_map(m, map_dir, config, colmap_format=config.colmap_format)
+    return additions

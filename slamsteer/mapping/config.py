@@ -7,6 +7,8 @@ from typing import Literal
 from pydantic import Field
 
 from slamsteer.config import StageConfig
+from slamsteer.mapping.multisession import MultiSessionConfig
+from slamsteer.mapping.relocalize import RelocalizeConfig
 from slamsteer.vo.config import VOConfig
 
 
@@ -77,4 +79,6 @@ class MapConfig(StageConfig):
     vo: VOConfig = Field(default_factory=VOConfig)
     loops: LoopConfig = Field(default_factory=LoopConfig)
     graph: PoseGraphConfig = Field(default_factory=PoseGraphConfig)
+    relocalize: RelocalizeConfig = Field(default_factory=RelocalizeConfig)
+    multisession: MultiSessionConfig = Field(default_factory=MultiSessionConfig)
     colmap_format: Literal["text", "binary"] = "text"
