@@ -386,6 +386,8 @@ def _buildings(town: Town, rng: np.random.Generator, occ: _Occupancy, mb: _MeshB
                 style = int(rng.choice(bs.styles))
                 tint = np.clip(1.0 - rng.uniform(0.0, 0.25) + rng.uniform(-0.05, 0.05, 3), 0.5, 1.0)
                 place = rng.random() < bs.probability
+                stepped = rng.random() < 0.3           # a set-back top storey block
+                inset, top = rng.uniform(1.5, 3.0), rng.uniform(3.0, 7.0)
                 sc = s + front / 2
                 if sc > L:
                     break
@@ -397,6 +399,10 @@ def _buildings(town: Town, rng: np.random.Generator, occ: _Occupancy, mb: _MeshB
                     occ.take(_rect(ctr, t, front / 2 + 0.5, depth / 2 + 0.5))
                     mb.prism(ring, 0.0, height, Material.FACADE, style, tint,
                              cap_material=Material.ROOF, cap_style=style % 4)
+                    if stepped and min(front, depth) > 2 * inset + 3.0:
+                        upper = _rect(ctr, t, front / 2 - inset, depth / 2 - inset)
+                        mb.prism(upper, height, height + top, Material.FACADE, style, tint,
+                                 cap_material=Material.ROOF, cap_style=style % 4)
                     count += 1
                 s += front + rng.uniform(*bs.gap)
     return count
