@@ -1,3 +1,204 @@
-"""CLI commands of this stage (filled in by its issue)."""
+"""``slamsteer demo``: the whole pipeline on the embedded default town, down to a report.
 
-from slamsteer.cli.app import app  # noqa: F401
+record (simulator) -> contact sheet of the 15 weathers -> build-map (VO, pose graph, the other
+runs relocalized) -> labels. Each stage writes its usual folder under ``--out``; a stage whose
+output is already complete is skipped, so an interrupted demo resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import typer
+
+from slamsteer.cli.app import app
+
+
+@app.command()
+def demo(
+    out: Path = typer.Option(Path("out/demo"), "--out", help="Folder for every stage's output."),
+    town: str = typer.Option("town1", help="Town name or .yaml path."),
+    runs: int = typer.Option(3, min=2, help="Drives recorded (one builds the map, the others are relocalized)."),
+    seconds: float = typer.Option(25.0, min=1.0, help="Length of each drive in seconds."),
+    weather: str = typer.Option("CloudyNoon", help="Weather of the drives."),
+    size: int = typer.Option(512, help="Image width = height (pixels)."),
+    fps: float = typer.Option(30.0, help="Frames per second of the recording."),
+    seed: int = typer.Option(0, min=0, help="Picks the drivers."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Redo every stage from scratch."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
+) -> None:
+    """Record a few drives, build the shared map, export the labels, and write a report."""
+    import shutil
+
+    from rich.console import Console
+
+    from slamsteer.io.atomic import write_json, write_text
+
+    from slamsteer.config import StageConfig
+
+    class DemoConfig(StageConfig):
+        town: str
+        runs: int
+        seconds: float
+        weather: str
+        size: int
+        fps: float
+        seed: int
+
+    console = Console()
+    config = DemoConfig(town=town, runs=runs, seconds=seconds, weather=weather, size=size, fps=fps,
+                        seed=seed)
+    if overwrite and out.exists():
+        shutil.rmtree(out)
+    previous = out / "config.yaml"
+    if previous.is_file() and previous.read_text() != config.to_yaml():
+        console.print(f"{out}: other demo settings than last time; the map and labels are redone")
+        for stale in (out / "map", out / "dataset"):
+            shutil.rmtree(stale, ignore_errors=True)
+    out.mkdir(parents=True, exist_ok=True)
+    config.save(out / "config.yaml")
+    timings: dict[str, float] = {}
+    progress = not quiet
+
+    console.rule(f"1/4 record {runs} drives of {seconds:.0f} s in {town} ({weather})")
+    from slamsteer.sim.record import RecordConfig, record
+
+    t0 = time.perf_counter()
+    rec_config = RecordConfig(town=town, runs=runs, weather=weather, seconds=seconds, seed=seed,
+                              fps=fps, size=size)
+    recorded = record(rec_config, out / "runs", overwrite=True, progress=progress)
+    timings["record"] = time.perf_counter() - t0
+    run_dirs = [r.path for r in recorded]
+
+    console.rule("2/4 contact sheet of the 15 weathers")
+    t0 = time.perf_counter()
+    sheet = out / "weathers.png"
+    if not sheet.is_file():
+        _contact_sheet(town, sheet)
+    timings["contact_sheet"] = time.perf_counter() - t0
+
+    console.rule("3/4 build the shared map (VO + pose graph, other runs relocalized)")
+    from slamsteer.mapping.build import build_map
+    from slamsteer.mapping.store import load_map
+
+    t0 = time.perf_counter()
+    map_dir = out / "map"
+    if not (map_dir / "map.json").is_file():
+        build_map(run_dirs, map_dir, progress=progress)
+    slam_map = load_map(map_dir)
+    timings["build_map"] = time.perf_counter() - t0
+
+    console.rule("4/4 labels")
+    from slamsteer.labels.dataset import build_dataset
+
+    t0 = time.perf_counter()
+    dataset = out / "dataset"
+    if (dataset / "report.json").is_file():
+        import json
+
+        label_report = json.loads((dataset / "report.json").read_text())
+    else:
+        label_report = build_dataset(map_dir, dataset, overwrite=True, progress=progress)
+    timings["labels"] = time.perf_counter() - t0
+
+    report = _summary(out, recorded, slam_map, label_report, timings)
+    write_json(out / "report.json", report)
+    write_text(out / "report.md", _markdown(report))
+    console.print(_markdown(report), markup=False, highlight=False)
+    console.print(f"report: {out / 'report.md'}")
+
+
+def _contact_sheet(town: str, path: Path) -> None:
+    from slamsteer.geometry import world_from_vehicle
+    from slamsteer.io.atomic import write_image
+    from slamsteer.sim.render import Renderer, StereoRig, weather_contact_sheet
+    from slamsteer.sim.town import load_town
+
+    town_ = load_town(town)
+    x, y, yaw = (float(v) for v in town_.route().pose_at(120.0))
+    rig = StereoRig(width=256, height=256)
+    with Renderer(town_.scene(), 256, 256, rig.K) as renderer:
+        sheet = weather_contact_sheet(renderer, rig.world_from_left(world_from_vehicle(x, y, yaw)),
+                                      256, rig.K)
+    write_image(path, sheet, png_compression=9)
+
+
+def _summary(out: Path, recorded, slam_map, label_report: dict, timings: dict) -> dict:
+    metrics = slam_map.metrics
+    base = metrics.get("loop_closed", {})
+    return {
+        "out": str(out),
+        "runs": [{"name": r.path.name, "frames": r.frames, "status": r.status} for r in recorded],
+        "map": {
+            "base_run": slam_map.stats.get("base_run"),
+            "reference_run": slam_map.reference_run,
+            "keyframes": slam_map.stats.get("keyframes"),
+            "landmarks": slam_map.stats.get("landmarks"),
+            "loops_kept": slam_map.stats.get("loops_kept"),
+            "base_run_ate_m": base.get("ate", {}).get("rmse_m"),
+            "base_run_t_rel_pct": base.get("kitti", {}).get("t_rel_pct"),
+            "base_run_r_rel_deg_per_100m": base.get("kitti", {}).get("r_rel_deg_per_100m"),
+            "relocalized": slam_map.stats.get("relocalized_runs", {}),
+            "relocalized_errors": {
+                name: {
+                    "share": v.get("relocalized_share"),
+                    "lateral_median_m_vs_base": v["relative_to_base"]["lateral_m"]["median"],
+                    "position_median_m_vs_base": v["relative_to_base"]["position_m"]["median"],
+                    "heading_median_deg_vs_base": v["relative_to_base"]["heading_deg"]["median"],
+                    "lateral_median_m_absolute": v["absolute"]["lateral_m"]["median"],
+                }
+                for name, v in metrics.get("relocalized_runs", {}).items()
+            },
+        },
+        "labels": label_report,
+        "timings_s": timings,
+    }
+
+
+def _fmt(value, spec: str = ".3f") -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def _markdown(report: dict) -> str:
+    m = report["map"]
+    lines = [
+        "# slamsteer demo",
+        "",
+        "Runs: " + ", ".join(f"{r['name']} ({r['frames']} frames)" for r in report["runs"]),
+        "",
+        "## Map",
+        f"- base run {m['base_run']}, reference (centermost) {m['reference_run']}; "
+        f"{m['keyframes']} keyframes, {m['landmarks']} landmarks, {m['loops_kept']} loops kept",
+        f"- base run VO + pose graph vs ground truth: ATE {_fmt(m['base_run_ate_m'])} m, "
+        f"t_rel {_fmt(m['base_run_t_rel_pct'], '.2f')} %, "
+        f"r_rel {_fmt(m['base_run_r_rel_deg_per_100m'], '.3f')} deg/100 m",
+    ]
+    for name, r in m["relocalized"].items():
+        e = m["relocalized_errors"].get(name)
+        line = f"- {name}: {'relocalized' if r['relocalized'] else 'NOT relocalized'} " \
+               f"({100 * r['share']:.1f} % of {r['frames']} frames, {r['fps']:.1f} frames/s)"
+        if e:
+            line += (f"; vs the base run beside it: lateral {100 * e['lateral_median_m_vs_base']:.1f} cm, "
+                     f"position {100 * e['position_median_m_vs_base']:.1f} cm, heading "
+                     f"{e['heading_median_deg_vs_base']:.3f} deg (medians); absolute lateral "
+                     f"{100 * e['lateral_median_m_absolute']:.1f} cm")
+        lines.append(line)
+    lab = report["labels"]
+    lines += ["", "## Labels", "```", _compact(lab), "```", "", "## Time (s)"]
+    lines += [f"- {k}: {v:.1f}" for k, v in report["timings_s"].items()]
+    return "\n".join(lines) + "\n"
+
+
+def _compact(obj, depth: int = 0) -> str:
+    """A short, readable dump of the label report's top-level numbers."""
+    if not isinstance(obj, dict):
+        return str(obj)
+    rows = []
+    for k, v in obj.items():
+        if isinstance(v, dict) and depth < 1:
+            rows.append(f"{k}:")
+            rows += ["  " + ln for ln in _compact(v, depth + 1).splitlines()]
+        elif isinstance(v, (int, float, str, bool)) or v is None:
+            rows.append(f"{k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}")
+    return "\n".join(rows)
