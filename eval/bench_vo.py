@@ -14,10 +14,10 @@ Speed is end to end through ``StereoOdometry.track`` (front end + keyframes + lo
 amortised over every frame): wall time per frame, the process CPU time per frame (less
 sensitive to other jobs on a shared machine) and the CPU split by stage. The machine's load
 average is printed with the numbers: other jobs running at the same time slow every number.
-Accuracy: final drift = |t_est_last - t_gt_last| / GT path length (both start at the identity);
-ATE = RMSE of positions after a rigid (SE3, no scale) Umeyama alignment; t_rel (%) and r_rel
-(deg/100 m) as KITTI's devkit computes them over 100..800 m segments where the path is long
-enough, else over segments of a quarter of the path.
+Accuracy from ``slamsteer.metrics.trajectory_metrics``: final drift = end-point error / GT path
+length (both start at the same pose); ATE = RMSE of positions after a rigid (SE3, no scale)
+Umeyama alignment; t_rel (%) and r_rel (deg/100 m) as KITTI's devkit computes them (100..800 m
+segments when the path is long enough, else the module's short lengths).
 """
 
 from __future__ import annotations
@@ -35,60 +35,27 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from slamsteer.geometry import invert  # noqa: E402
 from slamsteer.io.calib import StereoCalib  # noqa: E402
 from slamsteer.io.sequence import StereoFrame, open_sequence  # noqa: E402
 from slamsteer.vo.config import VOConfig  # noqa: E402
-from slamsteer.vo.odometry import StereoOdometry, rotation_angle_deg  # noqa: E402
+from slamsteer.vo.odometry import StereoOdometry  # noqa: E402
 from slamsteer.vo.synthetic import BoxWorld, forward_trajectory  # noqa: E402
 from slamsteer.vo.types import TrackStatus  # noqa: E402
 
 KITTI = Path(os.environ.get("SLAMSTEER_SHARED", REPO.parent / "shared")) / "data" / "kitti_seq1"
 
 
-def umeyama_se3(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation and translation aligning positions ``est`` (N, 3) onto ``gt`` (N, 3)."""
-    me, mg = est.mean(0), gt.mean(0)
-    u, _, vt = np.linalg.svd((est - me).T @ (gt - mg))
-    d = np.eye(3)
-    d[2, 2] = np.sign(np.linalg.det(vt.T @ u.T))
-    rot = vt.T @ d @ u.T
-    return rot, mg - rot @ me
-
-
-def relative_errors(gt: np.ndarray, est: np.ndarray) -> tuple[float, float, list[float]]:
-    """KITTI-devkit style t_rel (%) and r_rel (deg/100 m): mean over all start frames and
-    segment lengths of the relative pose error over that path length."""
-    dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1))])
-    total = dist[-1]
-    lengths = [L for L in (100, 200, 300, 400, 500, 600, 700, 800) if L < total] or [total / 4]
-    t_err, r_err = [], []
-    for length in lengths:
-        for i in range(0, len(gt), 1):
-            j = int(np.searchsorted(dist, dist[i] + length))
-            if j >= len(gt):
-                break
-            err = invert(invert(gt[i]) @ gt[j]) @ (invert(est[i]) @ est[j])
-            t_err.append(np.linalg.norm(err[:3, 3]) / length)
-            r_err.append(rotation_angle_deg(err[:3, :3]) / length)
-    if not t_err:
-        return float("nan"), float("nan"), lengths
-    return 100 * float(np.mean(t_err)), 100 * float(np.mean(r_err)), lengths
-
-
 def accuracy(gt: np.ndarray, est: np.ndarray) -> dict:
-    """Final drift (%), ATE (m, SE3-aligned), t_rel (%), r_rel (deg/100 m), path length (m)."""
-    gt = invert(gt[0]) @ gt  # both trajectories start at the identity
-    est = invert(est[0]) @ est
-    path = float(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum())
-    drift = float(np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3]) / max(path, 1e-9))
-    rot, trans = umeyama_se3(est[:, :3, 3], gt[:, :3, 3])
-    aligned = est[:, :3, 3] @ rot.T + trans
-    ate = float(np.sqrt(np.mean(np.sum((aligned - gt[:, :3, 3]) ** 2, axis=1))))
-    t_rel, r_rel, lengths = relative_errors(gt, est)
-    return {"path_m": path, "drift_pct": 100 * drift, "ate_m": ate, "t_rel_pct": t_rel,
-            "r_rel_deg_per_100m": r_rel, "segments_m": [float(x) for x in lengths],
-            "final_rot_err_deg": rotation_angle_deg(est[-1, :3, :3].T @ gt[-1, :3, :3])}
+    """Final drift (%), ATE (m, SE3-aligned), t_rel (%), r_rel (deg/100 m), path length (m),
+    from :func:`slamsteer.metrics.trajectory_metrics` (KITTI devkit segments: 100..800 m when the
+    path is long enough, else its short lengths)."""
+    from slamsteer.metrics import trajectory_metrics
+
+    m = trajectory_metrics(gt, est, align="se3", segments="auto")
+    return {"path_m": m["path_length_m"], "drift_pct": m["drift"]["trans_pct"],
+            "drift_rot_deg": m["drift"]["rot_deg"], "ate_m": m["ate"]["rmse_m"],
+            "t_rel_pct": m["kitti"]["t_rel_pct"], "r_rel_deg_per_100m": m["kitti"]["r_rel_deg_per_100m"],
+            "segments_m": m["kitti"]["lengths_m"]}
 
 
 def run_case(name: str, frames: list[StereoFrame], calib: StereoCalib, gt: np.ndarray | None,
