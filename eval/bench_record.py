@@ -31,9 +31,10 @@ import numpy as np
 from slamsteer.io.sequence import open_sequence
 from slamsteer.sim.record import (
     RecordConfig,
-    _vehicle_csv,
+    _write_run_files,
     default_renderer,
     folder_bytes,
+    identity,
     make_rig,
     plan_run,
     record,
@@ -143,19 +144,16 @@ def main() -> None:
         )
         run_bytes = folder_bytes(run_dir)
     per_frame = image_bytes / n
-    text_bytes = (
-        len(_vehicle_csv(lap.log))
-        + lap_frames * (12 * 16 + 1)
-        + lap_frames * 9
-        + lap_frames * 90
-        + 8_000
-    )
+    with tempfile.TemporaryDirectory(prefix="bench_record_lap_") as tmp:
+        # the lap's text files (meta, calib, times, gt) exactly as the recorder writes them
+        _write_run_files(Path(tmp), lap_cfg, lap, town, route, rig, identity(lap_cfg, 0, town))
+        text_bytes = folder_bytes(Path(tmp))
     lap_bytes = per_frame * lap_frames + text_bytes
     print(
         f"disk: measured {run_bytes / 1e6:.2f} MB for {n} frames ({per_frame / 1e3:.0f} kB a "
         f"stereo frame); EXTRAPOLATED linearly to the {lap_frames}-frame lap: "
         f"{lap_bytes / 1e9:.2f} GB (images {per_frame * lap_frames / 1e9:.2f} GB + text "
-        f"~{text_bytes / 1e6:.1f} MB)"
+        f"{text_bytes / 1e6:.1f} MB)"
     )
     for level, v in levels.items():
         print(
