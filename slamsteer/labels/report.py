@@ -19,6 +19,8 @@ import numpy as np
 TURN_DEG = 2.0
 TARGET_DY_MAE_M = 0.01
 TARGET_SIGN_AGREEMENT = 0.98
+#: Dots drawn per scatter panel of the report plot (a fixed random subset beyond that).
+MAX_POINTS = 3000
 
 
 def _f(x: float | np.floating | None) -> float | None:
@@ -84,6 +86,9 @@ def plot_report(path, rows: dict, sweep: list[dict]) -> None:
 
     from slamsteer.io.atomic import atomic_open
 
+    n = len(rows["run"])
+    sub = np.zeros(n, dtype=bool)     # at most MAX_POINTS dots per panel (drawing dominates otherwise)
+    sub[np.random.default_rng(0).permutation(n)[:MAX_POINTS]] = True
     fig = Figure(figsize=(11, 9))   # no pyplot: headless, no global state, fast import
     FigureCanvasAgg(fig)
     axes = fig.subplots(2, 2)
@@ -92,9 +97,9 @@ def plot_report(path, rows: dict, sweep: list[dict]) -> None:
     gt_st = np.asarray(rows["gt_steering_rad"], float)
     ax = axes[0, 0]
     for name in sorted(set(runs)):
-        m = (runs == name) & np.isfinite(gt_dy)
+        m = (runs == name) & np.isfinite(gt_dy) & sub
         if m.any():
-            ax.scatter(gt_dy[m], rows["dy"][m], s=3, label=name)
+            ax.plot(gt_dy[m], rows["dy"][m], ".", ms=2, label=name)
     ax.set_xlabel("dy from GT poses (m)")
     ax.set_ylabel("dy from map poses (m)")
     ax.set_title("lateral offset label: map vs GT")
@@ -103,12 +108,15 @@ def plot_report(path, rows: dict, sweep: list[dict]) -> None:
     if len(set(runs)) <= 10:
         ax.legend(fontsize=7, markerscale=3)
     ax = axes[0, 1]
-    m = np.isfinite(gt_st)
-    ax.scatter(np.degrees(gt_st[m]), np.degrees(rows["steering_rad"][m]), s=3,
-               c=np.asarray(rows["is_reference"])[m], cmap="coolwarm")
+    is_ref = np.asarray(rows["is_reference"], dtype=bool)
+    for mask, colour, label in ((~is_ref, "tab:blue", "other runs"), (is_ref, "tab:red", "reference run")):
+        m = np.isfinite(gt_st) & sub & mask
+        if m.any():
+            ax.plot(np.degrees(gt_st[m]), np.degrees(rows["steering_rad"][m]), ".", ms=2, color=colour, label=label)
+    ax.legend(fontsize=7, markerscale=3)
     ax.set_xlabel("simulator steering (deg)")
     ax.set_ylabel("label steering atan(alpha dy) (deg)")
-    ax.set_title("steering label vs true steering (red = reference run)")
+    ax.set_title("steering label vs true steering")
     ax = axes[1, 0]
     counts = command_counts(rows["command"])
     ax.bar(list(counts), list(counts.values()))
