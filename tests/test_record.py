@@ -19,7 +19,9 @@ import pytest
 from slamsteer.errors import UserError
 from slamsteer.geometry import world_from_vehicle
 from slamsteer.io.sequence import open_sequence
+from slamsteer.sim.autopilot import AutopilotConfig, Driver, DriverPath
 from slamsteer.sim.record import RecordConfig, complete_prefix, png_complete, record
+from slamsteer.sim.vehicle import VehicleParams
 
 SLAMSTEER = Path(sys.executable).with_name("slamsteer")
 
@@ -161,12 +163,20 @@ def test_run_layout_and_driver_preferences_differ(tmp_path, town1):
         meta = json.loads((r.path / "meta.json").read_text())
         prefs.append(meta["driver"]["preference_m"])
         starts.append(meta["route"]["start_s_m"])
-        lat = np.loadtxt(r.path / "gt" / "vehicle.csv", delimiter=",", skiprows=1)[:, 7]
-        # the run starts on its driver's line: the offset is the preference plus the sway
-        assert (
-            abs(lat.mean() - meta["driver"]["preference_m"])
-            <= meta["driver"]["sway_amplitude_m"] + 0.35
+        rows = np.loadtxt(r.path / "gt" / "vehicle.csv", delimiter=",", skiprows=1)
+        # the lateral offsets follow the line of the driver in meta.json (preference + sway,
+        # within the lane limits) to a centimetre
+        d = meta["driver"]
+        driver = Driver(
+            d["preference_m"], d["sway_amplitude_m"], d["sway_wavelength_m"], d["sway_phase_rad"]
         )
+        path = DriverPath.build(
+            town1.route(), driver, town1.lane_width, VehicleParams(), AutopilotConfig()
+        )
+        assert path.driver == driver  # the stored wavelength is the one driven
+        want = path.interp(path.axle_offset, rows[:, 8])
+        assert np.abs(rows[:, 7] - want).max() < 0.01
+        assert np.ptp(want) > 0.0
     assert len(set(prefs)) == 3 and len(set(starts)) == 3
     assert max(starts) - min(starts) <= 10.0  # all runs drive the same road section
     assert RecordConfig.load(tmp_path / "config.yaml") == small(runs=3, seconds=1.0)
@@ -321,11 +331,22 @@ def test_cli_towns_lists_town1(tmp_path):
 
 
 def test_lower_fps_keeps_the_drive_and_spaces_the_frames(tmp_path, town1):
-    record(small(runs=1, fps=10.0, seconds=1.0), tmp_path / "f10", town=town1,
-           renderer_factory=StandInRenderer)
-    record(small(runs=1, fps=30.0, seconds=1.0), tmp_path / "f30", town=town1,
-           renderer_factory=StandInRenderer)
-    s10, s30 = open_sequence(tmp_path / "f10" / "run_000"), open_sequence(tmp_path / "f30" / "run_000")
+    record(
+        small(runs=1, fps=10.0, seconds=1.0),
+        tmp_path / "f10",
+        town=town1,
+        renderer_factory=StandInRenderer,
+    )
+    record(
+        small(runs=1, fps=30.0, seconds=1.0),
+        tmp_path / "f30",
+        town=town1,
+        renderer_factory=StandInRenderer,
+    )
+    s10, s30 = (
+        open_sequence(tmp_path / "f10" / "run_000"),
+        open_sequence(tmp_path / "f30" / "run_000"),
+    )
     assert len(s10) == 10 and len(s30) == 30
     assert np.allclose(np.diff(s10.timestamps), 0.1, atol=1e-6)
     # control runs at 60 Hz for both, so the car is in the same place at the same time

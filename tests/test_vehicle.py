@@ -209,3 +209,13 @@ def test_autopilot_stays_in_its_lane_on_town1(town1, preference):
     assert 0.03 < np.std(offset) < 0.2
     assert np.all(np.abs(log.steering) <= params.max_steer)
     assert 4.0 < log.speed.min() and log.speed.max() <= 5.0 + 1e-9
+
+
+def test_an_open_route_ends_before_its_last_lookahead():
+    route = LineRoute(length=60.0)
+    params = VehicleParams()
+    path = DriverPath.build(route, Driver(), 3.5, params, AutopilotConfig())
+    ap = Autopilot(path, params)
+    log = simulate_drive(ap, start_state(path, 0.0, 5.0), 0.0, fps=30, n_frames=100_000)
+    assert 60.0 - ap.lookahead(5.0) - 0.7 < log.route_s[-1] < 60.0 - ap.lookahead(5.0)
+    assert np.abs(log.lateral).max() < 1e-9
