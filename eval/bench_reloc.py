@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import pickle
 import sys
 import time
@@ -113,16 +114,19 @@ def bench_runs(map_run: Path, query_runs: list[Path], cache: Path | None, rconf:
             raise SystemExit(f"{q}: camera differs from the map's")
         vo = vo_of(q, cache)
         feats = sequence_features(seq, rconf)
-        t0 = time.perf_counter()
+        load_before = os.getloadavg()[0]
+        t0, c0 = time.perf_counter(), time.process_time()
         out = relocalize_run(index, vo, seq.calib, rconf, features=feats, progress=sys.stderr.isatty())
-        t_reloc = time.perf_counter() - t0
+        t_reloc, c_reloc = time.perf_counter() - t0, time.process_time() - c0
+        load = (load_before + os.getloadavg()[0]) / 2
         t0 = time.perf_counter()
         res = optimize_multisession(vo, out.relocs, mconf)
         t_graph = time.perf_counter() - t0
         gt = seq.gt_world_from_cam
         rep = dict(run=str(q), weather=seq.meta.get("weather"), frames=len(vo.frames),
                    reloc_stats=out.stats, graph=res.report, reloc_s=t_reloc, graph_s=t_graph,
-                   frames_per_s=len(vo.frames) / t_reloc)
+                   frames_per_s=len(vo.frames) / t_reloc, frames_per_cpu_s=len(vo.frames) / c_reloc,
+                   load_average=load)
         if gt is not None:
             acc = out.accepted
             if acc.any():
@@ -155,7 +159,8 @@ def print_report(rep: dict) -> None:
     print(f"query {Path(rep['run']).name} ({rep['weather']}): {rep['frames']} frames, "
           f"accepted {s['accepted']} ({100 * s['accepted_fraction']:.1f} %), PnP ok {s['pnp_ok']}, "
           f"rejected by odometry check {s['rejected_disagree']}, locks {s['locks']}; "
-          f"{rep['frames_per_s']:.1f} frames/s relocalization, graph {rep['graph_s']:.2f} s; "
+          f"{rep['frames_per_s']:.1f} frames/s relocalization wall ({rep['frames_per_cpu_s']:.1f} per CPU-second of "
+          f"this process; load average {rep['load_average']:.1f} on 2 cores), graph {rep['graph_s']:.2f} s; "
           f"merged: {g['relocalized']} {g.get('reason', '')} (outliers {g['outliers']})")
     for key in ("pnp_vs_gt", "pnp_vs_gt_relative_to_map", "graph_vs_gt", "graph_vs_gt_relative_to_map", "vo_only_vs_gt_anchored_at_first_frame"):
         if key in rep:

@@ -162,13 +162,21 @@ def extract_features(gray: np.ndarray, orb: cv2.ORB) -> Features:
 
 
 def sequence_features(sequence, config: RelocalizeConfig) -> Callable[[int], Features]:
-    """Features of frame ``i`` of a stereo sequence (left image, ORB), computed on demand."""
+    """Features of frame ``i`` of a stereo sequence (its LEFT image only, grey, ORB), computed on
+    demand. Folder sequences read just the left file; other sources go through ``sequence[i]``."""
     from slamsteer.io.sequence import to_gray
 
     orb = make_orb(config)
+    left_paths = getattr(sequence, "left_paths", None)
 
     def features(i: int) -> Features:
-        return extract_features(to_gray(sequence[i].left), orb)
+        if left_paths is not None:
+            gray = cv2.imread(str(left_paths[i]), cv2.IMREAD_GRAYSCALE)
+            if gray is None:
+                raise UserError(f"{left_paths[i]}: unreadable image")
+        else:
+            gray = to_gray(sequence[i].left)
+        return extract_features(gray, orb)
 
     return features
 
