@@ -70,7 +70,15 @@ def town1():
 
 
 def small(**kw) -> RecordConfig:
-    base = dict(town="town1", runs=2, seconds=0.3, size=32, fps=30.0, batch=2, workers=2)
+    base = {
+        "town": "town1",
+        "runs": 2,
+        "seconds": 0.3,
+        "size": 32,
+        "fps": 30.0,
+        "batch": 2,
+        "workers": 2,
+    }
     base.update(kw)
     return RecordConfig(**base)
 
@@ -277,7 +285,13 @@ def test_speed_settings_do_not_change_pixels(tmp_path, town1):
 def run_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     env = dict(os.environ, COLUMNS="200")
     return subprocess.run(
-        [str(SLAMSTEER), *args], capture_output=True, text=True, cwd=cwd, env=env, timeout=120
+        [str(SLAMSTEER), *args],
+        check=False,
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        env=env,
+        timeout=120,
     )
 
 

@@ -47,7 +47,7 @@ class CircleRoute:
 
     def __post_init__(self) -> None:
         self.length = 2 * math.pi * self.radius
-        n = int(round(self.length / self.step))
+        n = round(self.length / self.step)
         self.s = np.arange(n) * self.length / n
         sign = 1 if self.left else -1
         a = self.s / self.radius

@@ -38,18 +38,18 @@ def record(
     from slamsteer.sim.record import record as record_runs
 
     config = RecordConfig.from_dict(
-        dict(
-            town=town,
-            runs=runs,
-            weather=weather,
-            seconds=seconds,
-            seed=seed,
-            fps=fps,
-            size=size,
-            png_compression=png_compression,
-            workers=workers,
-            batch=batch,
-        ),
+        {
+            "town": town,
+            "runs": runs,
+            "weather": weather,
+            "seconds": seconds,
+            "seed": seed,
+            "fps": fps,
+            "size": size,
+            "png_compression": png_compression,
+            "workers": workers,
+            "batch": batch,
+        },
         source="slamsteer record options",
     )
     results = record_runs(config, out, overwrite=overwrite)

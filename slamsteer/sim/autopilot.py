@@ -142,7 +142,7 @@ def _smooth(values: np.ndarray, s: np.ndarray, half_width: float, closed: bool) 
     if half_width <= 0 or len(values) < 3:
         return values.copy()
     step = float(np.median(np.diff(s)))
-    n = max(1, int(round(half_width / max(step, 1e-6))))
+    n = max(1, round(half_width / max(step, 1e-6)))
     kernel = np.ones(2 * n + 1) / (2 * n + 1)
     padded = np.pad(values, n, mode="wrap" if closed else "edge")
     return np.convolve(padded, kernel, mode="valid")
@@ -181,7 +181,7 @@ class DriverPath:
         s = np.asarray(route.s, dtype=np.float64)
         if route.closed and driver.sway_amplitude:
             # A whole number of sway periods per lap, so the path has no step at the seam.
-            laps = max(1, int(round(route.length / driver.sway_wavelength)))
+            laps = max(1, round(route.length / driver.sway_wavelength))
             driver = replace(driver, sway_wavelength=route.length / laps)
         kappa = _smooth(
             np.asarray(route.curvature, dtype=np.float64),
@@ -251,7 +251,7 @@ class DriverPath:
     def _build_table(self) -> None:
         route = self.route
         length = float(route.length) if route.closed else float(route.s[-1])
-        n = max(int(math.ceil(length / self.TABLE_STEP)), 2)
+        n = max(math.ceil(length / self.TABLE_STEP), 2)
         step = length / n if route.closed else length / (n - 1)
         grid = np.arange(n + 1 if route.closed else n) * step
         rh = np.asarray(route.heading, dtype=np.float64)
@@ -326,7 +326,7 @@ def _moving_min(values: np.ndarray, s: np.ndarray, half_width: float, closed: bo
     from scipy.ndimage import minimum_filter1d
 
     step = float(np.median(np.diff(s)))
-    n = max(1, int(round(half_width / max(step, 1e-6))))
+    n = max(1, round(half_width / max(step, 1e-6)))
     return minimum_filter1d(values, 2 * n + 1, mode="wrap" if closed else "nearest")
 
 

@@ -188,7 +188,7 @@ def plan_run(
     ap_config = AutopilotConfig(cruise_speed=config.cruise_speed)
     path = DriverPath.build(route, driver, town.lane_width, params, ap_config)
     autopilot = Autopilot(path, params, ap_config)
-    n_frames = None if config.seconds is None else max(1, int(round(config.seconds * config.fps)))
+    n_frames = None if config.seconds is None else max(1, round(config.seconds * config.fps))
     distance = route.length if config.seconds is None else None
     log = simulate_drive(
         autopilot,
