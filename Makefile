@@ -37,8 +37,10 @@ demo: install
 test: install
 	$(PY) -m pytest tests
 
+# Benchmarks print their figures (and the ratio to a peer measured in the same run where one exists).
+BENCHES := bench_render bench_record bench_vo bench_map bench_reloc bench_labels
 bench: install
-	$(PY) eval/bench_render.py
+	@for b in $(BENCHES); do echo "== eval/$$b.py"; $(PY) eval/$$b.py || exit 1; done
 
 clean:
 	rm -rf $(VENV) out
