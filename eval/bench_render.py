@@ -33,15 +33,26 @@ def _poses(town, rig, n: int, offset: float = 0.0) -> np.ndarray:
                      for a, b, c in zip(x, y, yaw)])
 
 
+#: items per CPU-second of the last :func:`_rate` (all threads of this process: llvmpipe's
+#: rasteriser threads and the main thread); less sensitive to other jobs than wall time.
+LAST_CPU_RATE = [0.0]
+
+
+def _cpu() -> float:
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
+
+
 def _rate(fn, seconds: float, per_call: int) -> float:
-    """Calls ``fn(i)`` for about ``seconds`` (after one warm-up call); items per second."""
+    """Calls ``fn(i)`` for about ``seconds`` (after one warm-up call); items per wall second."""
     fn(0)
-    n, t0 = 0, time.perf_counter()
+    n, t0, c0 = 0, time.perf_counter(), _cpu()
     while True:
         fn(n + 1)
         n += 1
         dt = time.perf_counter() - t0
         if dt >= seconds and n >= 3:
+            LAST_CPU_RATE[0] = n * per_call / max(_cpu() - c0, 1e-9)
             return n * per_call / dt
 
 
@@ -151,12 +162,16 @@ def main() -> None:
         for B in (1, 8, 32):
             fps = bench_mono(r128, poses128, weather, B, args.seconds)
             results[f"fps128_{weather}_B{B}"] = fps
-            print(f"128x128 {weather:12s} B={B:2d}: {fps:7.1f} frames/s", flush=True)
+            print(f"128x128 {weather:12s} B={B:2d}: {fps:7.1f} frames/s "
+                  f"({LAST_CPU_RATE[0]:6.1f} per CPU-second)", flush=True)
+    base = bench_mono(r128, poses128, "CloudyNoon", 8, args.seconds)  # again, just before
+    base_cpu = LAST_CPU_RATE[0]
     r128.tex.anisotropy = 16.0
     r128.ground_albedo.anisotropy = 16.0
     fps = bench_mono(r128, poses128, "CloudyNoon", 8, args.seconds)
-    print(f"128x128 CloudyNoon   B= 8 with 16x anisotropic filtering: {fps:7.1f} frames/s "
-          f"({fps / results['fps128_CloudyNoon_B8']:.2f}x of trilinear only)", flush=True)
+    print(f"128x128 CloudyNoon   B= 8 trilinear {base:.1f} frames/s, with 16x anisotropic "
+          f"filtering {fps:.1f} frames/s (per CPU-second {base_cpu:.1f} vs "
+          f"{LAST_CPU_RATE[0]:.1f}: {base_cpu / LAST_CPU_RATE[0]:.1f}x the cost)", flush=True)
     r128.close()
 
     rig = StereoRig()
@@ -165,18 +180,20 @@ def main() -> None:
         for pairs in (1, 4):
             pps = bench_stereo(r512, rig, town, weather, pairs, args.seconds)
             results[f"pairs512_{weather}_{pairs}"] = pps
-            print(f"512x512 stereo {weather:12s} {pairs} pair(s)/call: {pps:6.1f} pairs/s",
-                  flush=True)
+            print(f"512x512 stereo {weather:12s} {pairs} pair(s)/call: {pps:6.1f} pairs/s "
+                  f"({LAST_CPU_RATE[0]:5.1f} per CPU-second)", flush=True)
     r512.close()
     rss_render = _rss_mb()
 
     poses512 = _poses(town, rig, 16)
     rays = bench_open3d(scene, rig, poses512, args.seconds)
+    rays_cpu = LAST_CPU_RATE[0]
     o3d_pairs = rays / (2 * rig.width * rig.height)
     gl_pairs = results["pairs512_CloudyNoon_1"]
     print(f"Open3D RaycastingScene on the same triangles: {rays / 1e6:.2f} M rays/s "
           f"= {o3d_pairs:.1f} stereo pairs/s at 512x512 before any shading; "
-          f"GL (shaded, CloudyNoon, 1 pair/call) / Open3D = {gl_pairs / o3d_pairs:.1f}x", flush=True)
+          f"GL (shaded, CloudyNoon, 1 pair/call) / Open3D = {gl_pairs / o3d_pairs:.1f}x "
+          f"(per CPU-second: {rays_cpu / 1e6:.2f} M rays)", flush=True)
 
     if not args.no_threads:
         for threads in (1, 2, 4):

@@ -39,7 +39,7 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass, field
 from importlib import resources
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -337,23 +337,33 @@ class Renderer:
 
     def _build_programs(self) -> None:
         defs = {"MAX_TILES": MAX_TILES, "LAYER_COUNT": len(tx.LAYERS), "MAX_STACK": MAX_STACK}
-        self.scene_prog = self._program("scene_vert.glsl", "scene_frag.glsl", defs)
+        self.scene_prog = self._program("scene_vert.glsl", "scene_frag.glsl", {**defs, "PASS": 0})
+        self.ground_depth_prog = self._program("scene_vert.glsl", "scene_frag.glsl",
+                                               {**defs, "PASS": 1})
+        self.ground_prog = self._program("scene_vert.glsl", "scene_frag.glsl", {**defs, "PASS": 2})
+        #: the three programs of the geometry pass share every scene uniform
+        self._scene_progs = (self.scene_prog, self.ground_depth_prog, self.ground_prog)
         self.sky_prog = self._program("sky_vert.glsl", "sky_frag.glsl", defs)
         self.post_prog = self._program("post_vert.glsl", "post_frag.glsl", defs)
         self.shadow_prog = self.ctx.program(
             vertex_shader="#version 410 core\n" + _shader_source("shadow_vert.glsl"),
             fragment_shader="#version 410 core\n" + _shader_source("shadow_frag.glsl"))
 
-    @staticmethod
-    def _set(prog, name: str, value) -> None:
-        """Set a uniform if the shader uses it (the GLSL compiler drops unused ones)."""
-        if name in prog:
-            prog[name].value = value
+    def _progs(self, prog) -> tuple:
+        return self._scene_progs if prog is self.scene_prog else (prog,)
 
-    @staticmethod
-    def _write(prog, name: str, data: np.ndarray) -> None:
-        if name in prog:
-            prog[name].write(np.ascontiguousarray(data).tobytes())
+    def _set(self, prog, name: str, value) -> None:
+        """Set a uniform where the shader uses it (the GLSL compiler drops unused ones); the
+        scene program stands for the three programs of the geometry pass."""
+        for p in self._progs(prog):
+            if name in p:
+                p[name].value = value
+
+    def _write(self, prog, name: str, data: np.ndarray) -> None:
+        raw = np.ascontiguousarray(data).tobytes()
+        for p in self._progs(prog):
+            if name in p:
+                p[name].write(raw)
 
     def _upload_scene(self) -> None:
         ctx, scene = self.ctx, self.scene
@@ -372,11 +382,17 @@ class Renderer:
         self._n_vertices = len(verts)
         self.vbo = ctx.buffer(np.ascontiguousarray(verts).tobytes())
         attribs = [("in_pos", 3), ("in_normal", 3), ("in_uv", 2), ("in_color", 3), ("in_matstyle", 2)]
-        fmt, names = [], []
-        for name, k in attribs:  # attributes the compiler dropped become padding
-            fmt.append(f"{k}f" if name in self.scene_prog else f"{4 * k}x")
-            names += [name] if name in self.scene_prog else []
-        self.scene_vao = ctx.vertex_array(self.scene_prog, [(self.vbo, " ".join(fmt), *names)])
+
+        def vao(prog):
+            fmt, names = [], []
+            for name, k in attribs:  # attributes the compiler dropped become padding
+                fmt.append(f"{k}f" if name in prog else f"{4 * k}x")
+                names += [name] if name in prog else []
+            return ctx.vertex_array(prog, [(self.vbo, " ".join(fmt), *names)])
+
+        self.scene_vao = vao(self.scene_prog)
+        self.ground_depth_vao = vao(self.ground_depth_prog)
+        self.ground_vao = vao(self.ground_prog)
         self.shadow_vao = ctx.vertex_array(self.shadow_prog, [(self.vbo, "3f 40x", "in_pos")])
         self.empty_vao_sky = ctx.vertex_array(self.sky_prog, [])
         self.empty_vao_post = ctx.vertex_array(self.post_prog, [])
@@ -591,7 +607,7 @@ class Renderer:
             self._write(sp, "u_cam_pos", cam)
             self._set(sp, "u_tile_offset", c0)
             ctx.depth_func = "<"
-            self._draw_geometry(clip_from_world[c0:c1])
+            self._draw_geometry(clip_from_world[c0:c1], tgt.scene_fbo)
             # sky behind everything (depth test LEQUAL at the far plane)
             rot = np.zeros((MAX_TILES, 3, 3), np.float32)
             rot[:m] = poses[c0:c1, :3, :3]
@@ -619,7 +635,7 @@ class Renderer:
         if mat_out is not None:
             tgt.scene_fbo.read_into(mat_out, components=1, attachment=1)
 
-    def _draw_geometry(self, clip_from_world: np.ndarray) -> None:
+    def _draw_geometry(self, clip_from_world: np.ndarray, fbo) -> None:
         """Draw the mesh for each camera of the chunk (instance b = camera b), only the cells in
         its frustum as merged contiguous ranges; then the ground quads for all cameras at once."""
         sp = self.scene_prog
@@ -642,9 +658,20 @@ class Renderer:
                     start = int(first[c0])
                     self.scene_vao.render(vertices=int(first[c1] + count[c1]) - start,
                                           first=start, instances=1)
-        sp["u_first_instance"].value = 0
-        self.scene_vao.render(vertices=self._n_vertices - self._n_mesh_vertices,
-                              first=self._n_mesh_vertices, instances=m)
+            sp["u_first_instance"].value = 0
+        ctx = self.ctx
+        n_ground = self._n_vertices - self._n_mesh_vertices
+        # ground: depth prepass picks road or kerb level per pixel (discard), then colour with
+        # depth EQUAL so each visible ground pixel is shaded once, with early depth test
+        off, on = (False,) * 4, (True,) * 4
+        fbo.color_mask = (off, off)
+        self._set(self.ground_depth_prog, "u_first_instance", 0)
+        self.ground_depth_vao.render(vertices=n_ground, first=self._n_mesh_vertices, instances=m)
+        fbo.color_mask = (on, on)
+        ctx.depth_func = "=="
+        self._set(self.ground_prog, "u_first_instance", 0)
+        self.ground_vao.render(vertices=n_ground, first=self._n_mesh_vertices, instances=m)
+        ctx.depth_func = "<"
 
     def render_stereo(self, rig: StereoRig, world_from_vehicle: np.ndarray,
                       weather: "str | Weather" = "ClearNoon", seed: int = 0,
@@ -678,11 +705,9 @@ class Renderer:
 # ----------------------------------------------------------------------------- a small scene
 
 def box_mesh(lo: Sequence[float], hi: Sequence[float], material: int, style: int = 0,
-             color: Sequence[float] = (1.0, 1.0, 1.0)) -> "Mesh":
+             color: Sequence[float] = (1.0, 1.0, 1.0)) -> Mesh:
     """An axis-aligned box (world metres) as 12 triangles, outward normals, uv in metres
     (u along the face, v = height above the box bottom on the side faces)."""
-    from slamsteer.sim.scene import Mesh
-
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
     x0, y0, z0 = lo
     x1, y1, z1 = hi
@@ -717,7 +742,7 @@ def synthetic_scene(size_m: float = 80.0, resolution: float = 0.1, seed: int = 0
     a 10 m wide road along world x through the centre (y = 0), raised sidewalks, grass beyond,
     a row of facade boxes on both sides, a few poles and signs. Ground raster centred on (0, 0).
     """
-    from slamsteer.sim.scene import GroundRaster, Material, Mesh
+    from slamsteer.sim.scene import GroundRaster, Material
 
     rng = np.random.default_rng(seed)
     n = int(round(size_m / resolution))

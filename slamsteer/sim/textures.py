@@ -279,15 +279,13 @@ def _windows(rng: np.random.Generator, u: np.ndarray, v: np.ndarray, style: int,
 
 def _facade(style: int, ground: bool) -> np.ndarray:
     rng = np.random.default_rng(1000 + 17 * style + (7 if ground else 0))
-    u, v = _coords()
-    if ground:
-        pass  # same coordinates, but the tile is 6 m x 3.5 m
+    u, v = _coords()  # the ground-floor tile is 6 m x 3.5 m, the upper one 6 m x 6 m
     base, kind = _WALL_BASE[style]
     wall = np.clip(_wall_pattern(kind, rng, u, v) * base / 0.8, 0, 1)
     rgb = np.repeat(wall[..., None], 3, axis=2)
     tint = np.ones(u.shape)
     _windows(rng, u, v, style, ground, rgb, tint)
-    # rows are v upwards: store so that texture t = v (row 0 at the bottom, as GL expects)
+    # row k holds texture t = (k + 0.5) / size: row 0 is the bottom of the wall, as GL samples it
     return _rgba(np.clip(rgb, 0, 1), tint)
 
 
@@ -303,7 +301,7 @@ def _roof(rng: np.random.Generator) -> np.ndarray:
 
 
 def _bark(rng: np.random.Generator) -> np.ndarray:
-    u, v = _coords()
+    u, _ = _coords()
     n = _periodic_noise(rng, 16)
     ridges = np.sin(2 * np.pi * (u * 10 + 0.6 * n)) * 0.5 + 0.5
     ridges = np.clip(ridges, 0, 1) ** 2
@@ -373,7 +371,7 @@ def build_texture_array() -> np.ndarray:
     Deterministic; cached per process (about a second of numpy on first use).
     """
     out = np.empty((len(LAYERS), TEX_SIZE, TEX_SIZE, 4), np.uint8)
-    rng = lambda k: np.random.default_rng(7919 * (k + 1))  # noqa: E731
+    rng = lambda k: np.random.default_rng(7919 * (k + 1))
     makers = {
         "asphalt": lambda: _asphalt(rng(0)), "paving": lambda: _paving(rng(1)),
         "grass": lambda: _grass(rng(2)), "curb": lambda: _curb(rng(3)),

@@ -42,7 +42,22 @@ float sun_visibility(vec3 p, vec3 n) {
     return texture(u_shadow, vec3(q.xy, q.z - u_shadow_bias));
 }
 
+// PASS 0: standing mesh; PASS 1: ground depth prepass (picks the visible level per pixel, the
+// only shader with discard, so that the others keep llvmpipe's early depth test); PASS 2: ground
+// colour with depth test EQUAL (each visible ground pixel shaded once).
 void main() {
+#if PASS == 1
+    {
+        vec2 st1 = (v_world.xy - u_ground_origin) / u_ground_size;
+        ivec2 texel1 = ivec2(floor(st1 * vec2(u_ground_texels)));
+        if (any(lessThan(texel1, ivec2(0))) || any(greaterThanEqual(texel1, u_ground_texels))) discard;
+        bool raised1 = texelFetch(u_ground_id, texel1, 0).g > 0.5;
+        if (raised1 != (v_mat == 255)) discard;
+        out_color = vec4(0.0);
+        out_material = 0.0;
+        return;
+    }
+#endif
     vec3 cam = u_cam_pos[v_tile];
     vec3 to_cam = cam - v_world;
     float dist = length(to_cam);
@@ -51,15 +66,11 @@ void main() {
     vec3 albedo;
     float sealed = 0.0;
     int mat;
-    bool ground = v_mat >= 254;
+    const bool ground = PASS == 2;
     if (ground) {
         vec2 st = (v_world.xy - u_ground_origin) / u_ground_size;
-        ivec2 texel = ivec2(floor(st * vec2(u_ground_texels)));
-        if (any(lessThan(texel, ivec2(0))) || any(greaterThanEqual(texel, u_ground_texels))) discard;
-        vec2 id = texelFetch(u_ground_id, texel, 0).rg;
-        bool raised = id.g > 0.5;
-        if (raised != (v_mat == 255)) discard;
-        mat = int(id.r * 255.0 + 0.5);
+        ivec2 texel = clamp(ivec2(floor(st * vec2(u_ground_texels))), ivec2(0), u_ground_texels - 1);
+        mat = int(texelFetch(u_ground_id, texel, 0).r * 255.0 + 0.5);
         vec4 g = texture(u_ground_albedo, st);
         int layer = u_layer_base[mat & 15];
         float detail = texture(u_tex, vec3(v_world.xy / u_layer_scale[layer], float(layer))).r;

@@ -10,6 +10,8 @@ uniform int u_tile_offset;     // index of instance 0 in the framebuffer's stack
 uniform int u_tiles_total;     // tiles stacked in the framebuffer
 uniform int u_first_instance;  // camera of instance 0 within this chunk (per-camera culled draws)
 
+invariant gl_Position;  // the ground prepass and colour pass must agree bit for bit (depth EQUAL)
+
 out vec3 v_world;
 out vec3 v_normal;
 out vec2 v_uv;
