@@ -45,10 +45,10 @@ class RelocalizeConfig(StageConfig):
     """Thresholds of frame relocalization (pixels, metres, degrees as named)."""
 
     # ORB extraction for frames that bring their own images (sequence given)
-    n_features: int = Field(2000, ge=100, description="ORB features per frame")
+    n_features: int = Field(1500, ge=100, description="ORB features per frame (at most)")
     orb_scale_factor: float = Field(1.2, gt=1.0)
     orb_levels: int = Field(1, ge=1, description="1: level-0 descriptors, as the VO's keyframes describe their corners")
-    orb_fast_threshold: int = Field(12, ge=1)
+    orb_fast_threshold: int = Field(6, ge=1, description="low: enough corners in wet and low-contrast weathers")
     # candidate keyframes
     n_candidates_appearance: int = Field(3, ge=1, description="best keyframes by appearance tried (each with its neighbours) when not locked")
     n_candidates_odometry: int = Field(3, ge=1, description="keyframes nearest to the predicted pose (or to an appearance candidate)")
@@ -70,7 +70,7 @@ class RelocalizeConfig(StageConfig):
     pixel_sigma: float = Field(1.0, gt=0, description="keypoint noise (px) that scales pycolmap's unit covariance")
     seed: int = 0
     # acceptance
-    min_inliers: int = Field(40, ge=6)
+    min_inliers: int = Field(30, ge=6)
     min_inlier_ratio: float = Field(0.2, ge=0, le=1, description="PnP inliers / ratio-test matches")
     lock_count: int = Field(3, ge=1, description="consecutive mutually consistent relocalizations needed to lock on")
     lock_max_gap: int = Field(5, ge=1, description="max frames between two relocalizations of a lock-on")
