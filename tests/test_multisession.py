@@ -9,8 +9,8 @@ import pytest
 
 from slamsteer.geometry import invert, make_pose, rot_z, rotation_angle
 from slamsteer.mapping.multisession import (
-    _solve,
     MultiSessionConfig,
+    _solve,
     build_graph,
     optimize_multisession,
     reloc_noise,
@@ -30,11 +30,22 @@ def gt_path(n: int = 100, step: float = 0.2) -> np.ndarray:
 def vo_of(gt: np.ndarray, map_from_vo: np.ndarray, yaw_drift: float = 0.0) -> VOResult:
     """The run's VO: gt seen from another origin, optionally drifting in rotation each frame."""
     poses = [invert(map_from_vo) @ gt[0]]
-    drift = make_pose(np.array([[np.cos(yaw_drift), 0, np.sin(yaw_drift)], [0, 1, 0],
-                                [-np.sin(yaw_drift), 0, np.cos(yaw_drift)]]), np.zeros(3))  # about cam y (vertical)
+    drift = make_pose(
+        np.array(
+            [
+                [np.cos(yaw_drift), 0, np.sin(yaw_drift)],
+                [0, 1, 0],
+                [-np.sin(yaw_drift), 0, np.cos(yaw_drift)],
+            ]
+        ),
+        np.zeros(3),
+    )  # about cam y (vertical)
     for i in range(1, len(gt)):
         poses.append(poses[-1] @ invert(gt[i - 1]) @ gt[i] @ drift)
-    frames = [FrameEstimate(i, 0.1 * i, p, TrackStatus.TRACKED, 100, 0, np.eye(4)) for i, p in enumerate(poses)]
+    frames = [
+        FrameEstimate(i, 0.1 * i, p, TrackStatus.TRACKED, 100, 0, np.eye(4))
+        for i, p in enumerate(poses)
+    ]
     return VOResult(frames, [], [], np.zeros((0, 3)), np.zeros((0, 32), np.uint8))
 
 
@@ -44,7 +55,10 @@ def reloc_at(pose: np.ndarray, sigma_t: float = 0.02, sigma_r: float = 0.002) ->
 
 
 def perturb(pose: np.ndarray, rng, sigma_t: float, sigma_r: float) -> np.ndarray:
-    return pose @ gtsam.Pose3.Expmap(np.r_[rng.normal(0, sigma_r, 3), rng.normal(0, sigma_t, 3)]).matrix()
+    return (
+        pose
+        @ gtsam.Pose3.Expmap(np.r_[rng.normal(0, sigma_r, 3), rng.normal(0, sigma_t, 3)]).matrix()
+    )
 
 
 def errors(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -59,8 +73,13 @@ def test_single_prior_marginal_equals_the_covariance_passed():
     cov = a @ a.T * 1e-4 + np.eye(6) * 1e-6  # full, correlated
     pose = gt_path(1)[0]
     config = MultiSessionConfig(reloc_floor_rot_deg=0.0, reloc_floor_trans_m=0.0)
-    graph = build_graph(np.stack([pose]), np.zeros(1, bool), [Relocalization(pose, cov, 50, 60, 0.8)],
-                        config, np.ones(1, bool))
+    graph = build_graph(
+        np.stack([pose]),
+        np.zeros(1, bool),
+        [Relocalization(pose, cov, 50, 60, 0.8)],
+        config,
+        np.ones(1, bool),
+    )
     values = gtsam.Values()
     values.insert(gtsam.symbol(config.key_char, 0), gtsam.Pose3(pose))
     marginal = gtsam.Marginals(graph, values).marginalCovariance(gtsam.symbol(config.key_char, 0))
@@ -78,10 +97,14 @@ def test_relocalized_run_lands_on_gt_and_interpolates_between():
     gt = gt_path()
     map_from_vo = make_pose(rot_z(0.7), (12.0, -3.0, 0.4))
     run = vo_of(gt, map_from_vo, yaw_drift=np.radians(0.02))
-    relocs = [reloc_at(perturb(gt[i], rng, 0.02, 0.002)) if i % 3 == 0 else None for i in range(len(gt))]
+    relocs = [
+        reloc_at(perturb(gt[i], rng, 0.02, 0.002)) if i % 3 == 0 else None for i in range(len(gt))
+    ]
     res = optimize_multisession(run, relocs)
     assert res.relocalized
-    assert res.statuses[0] == TrackStatus.RELOCALIZED and res.statuses[1] == TrackStatus.INTERPOLATED
+    assert (
+        res.statuses[0] == TrackStatus.RELOCALIZED and res.statuses[1] == TrackStatus.INTERPOLATED
+    )
     pos, rot = errors(res.world_from_cam, gt)
     assert np.median(pos) < 0.02 and pos.max() < 0.05 and np.median(rot) < 0.2
     # VO alone, anchored at the first frame, drifts far more
@@ -94,8 +117,12 @@ def test_one_wrong_relocalization_does_not_bend_the_run(kernel):
     rng = np.random.default_rng(2)
     gt = gt_path()
     run = vo_of(gt, np.eye(4))
-    relocs = [reloc_at(perturb(gt[i], rng, 0.02, 0.002)) if i % 5 == 0 else None for i in range(len(gt))]
-    relocs[50] = reloc_at(gt[50] @ make_pose(np.eye(3), (3.0, 0.0, 0.0)))  # 3 m off (camera x: lateral)
+    relocs = [
+        reloc_at(perturb(gt[i], rng, 0.02, 0.002)) if i % 5 == 0 else None for i in range(len(gt))
+    ]
+    relocs[50] = reloc_at(
+        gt[50] @ make_pose(np.eye(3), (3.0, 0.0, 0.0))
+    )  # 3 m off (camera x: lateral)
     config = MultiSessionConfig(robust_kernel=kernel)
     res = optimize_multisession(run, relocs, config)
     assert res.relocalized
@@ -117,8 +144,13 @@ def _plain_graph(run, relocs, config):
         graph.add(full.at(k))
     for i, r in enumerate(relocs):
         if r is not None:
-            graph.add(gtsam.PriorFactorPose3(gtsam.symbol(config.key_char, i), gtsam.Pose3(r.world_from_cam),
-                                             gtsam.noiseModel.Gaussian.Covariance(r.covariance)))
+            graph.add(
+                gtsam.PriorFactorPose3(
+                    gtsam.symbol(config.key_char, i),
+                    gtsam.Pose3(r.world_from_cam),
+                    gtsam.noiseModel.Gaussian.Covariance(r.covariance),
+                )
+            )
     return graph
 
 
@@ -140,7 +172,9 @@ def test_lost_vo_frame_is_bridged_by_relocalizations():
     for f in run.frames[40:]:
         f.world_from_cam = jump @ f.world_from_cam
     run.frames[40].status = TrackStatus.LOST
-    relocs = [reloc_at(perturb(gt[i], rng, 0.01, 0.001)) if i % 4 == 1 else None for i in range(len(gt))]
+    relocs = [
+        reloc_at(perturb(gt[i], rng, 0.01, 0.001)) if i % 4 == 1 else None for i in range(len(gt))
+    ]
     res = optimize_multisession(run, relocs)
     pos, _ = errors(res.world_from_cam, gt)
     assert res.relocalized and pos.max() < 0.05

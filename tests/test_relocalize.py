@@ -11,7 +11,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slamsteer.geometry import invert, make_pose, rot_z, rotation_angle, vehicle_from_cam, world_from_vehicle
+from slamsteer.geometry import (
+    invert,
+    make_pose,
+    rot_z,
+    rotation_angle,
+    vehicle_from_cam,
+    world_from_vehicle,
+)
 from slamsteer.io.calib import StereoCalib
 from slamsteer.mapping.multisession import MultiSessionConfig, merge_run, optimize_multisession
 from slamsteer.mapping.relocalize import (
@@ -24,7 +31,9 @@ from slamsteer.mapping.relocalize import (
 )
 from slamsteer.vo.types import FrameEstimate, Keyframe, TrackStatus, VOResult
 
-CALIB = StereoCalib.from_intrinsics(fx=400.0, cx=320.0, cy=240.0, baseline=0.5, width=640, height=480)
+CALIB = StereoCalib.from_intrinsics(
+    fx=400.0, cx=320.0, cy=240.0, baseline=0.5, width=640, height=480
+)
 VEHICLE_FROM_CAM = vehicle_from_cam(1.5, 0.0, 1.5)
 
 
@@ -32,7 +41,9 @@ def make_world(seed: int, n: int = 3000, wall_y: float = 7.0) -> tuple[np.ndarra
     """Points (n, 3) on two walls and the ground along x in [-10, 120], descriptors (n, 32)."""
     rng = np.random.default_rng(seed)
     side = rng.choice([-1.0, 1.0], n)
-    pts = np.c_[rng.uniform(-10, 120, n), side * wall_y + rng.normal(0, 0.3, n), rng.uniform(0.0, 6.0, n)]
+    pts = np.c_[
+        rng.uniform(-10, 120, n), side * wall_y + rng.normal(0, 0.3, n), rng.uniform(0.0, 6.0, n)
+    ]
     return pts, rng.integers(0, 256, (n, 32), dtype=np.uint8)
 
 
@@ -46,8 +57,14 @@ def visible(points: np.ndarray, world_from_cam: np.ndarray, max_depth: float = 3
     pc = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
     z = np.maximum(pc[:, 2], 1e-9)
     uv = np.c_[CALIB.fx * pc[:, 0] / z + CALIB.cx, CALIB.fy * pc[:, 1] / z + CALIB.cy]
-    ok = (pc[:, 2] > 1.0) & (pc[:, 2] < max_depth) & (uv[:, 0] >= 0) & (uv[:, 0] < CALIB.width) \
-        & (uv[:, 1] >= 0) & (uv[:, 1] < CALIB.height)
+    ok = (
+        (pc[:, 2] > 1.0)
+        & (pc[:, 2] < max_depth)
+        & (uv[:, 0] >= 0)
+        & (uv[:, 0] < CALIB.width)
+        & (uv[:, 1] >= 0)
+        & (uv[:, 1] < CALIB.height)
+    )
     return ok, pc, uv
 
 
@@ -67,14 +84,29 @@ def make_map(points: np.ndarray, descs: np.ndarray, xs: np.ndarray, rng) -> list
         idx = np.flatnonzero(ok)
         # stereo triangulation error of the map: a few mm at 10 m
         noise = rng.normal(0, 1, (len(idx), 3)) * (0.0005 * pc[idx, 2:3] ** 2 / 5.0)
-        kfs.append(Keyframe(id=k, frame_index=k, timestamp=float(k), world_from_cam=wc,
-                            keypoints=uv[idx].astype(np.float32), descriptors=descs[idx],
-                            points_cam=pc[idx] + noise, landmark_ids=idx.astype(np.int64)))
+        kfs.append(
+            Keyframe(
+                id=k,
+                frame_index=k,
+                timestamp=float(k),
+                world_from_cam=wc,
+                keypoints=uv[idx].astype(np.float32),
+                descriptors=descs[idx],
+                points_cam=pc[idx] + noise,
+                landmark_ids=idx.astype(np.int64),
+            )
+        )
     return kfs
 
 
-def make_run(points, descs, gt_world_from_cam: np.ndarray, rng, yaw_drift_per_frame: float = 2e-4,
-             clutter: int = 150):
+def make_run(
+    points,
+    descs,
+    gt_world_from_cam: np.ndarray,
+    rng,
+    yaw_drift_per_frame: float = 2e-4,
+    clutter: int = 150,
+):
     """A run's VOResult (own VO frame, drifting in yaw) and its per-frame features."""
     n = len(gt_world_from_cam)
     vo = [np.eye(4)]
@@ -82,7 +114,9 @@ def make_run(points, descs, gt_world_from_cam: np.ndarray, rng, yaw_drift_per_fr
         rel = invert(gt_world_from_cam[i - 1]) @ gt_world_from_cam[i]
         drift = make_pose(rot_z(yaw_drift_per_frame), (0.0, 0.0, 0.0))
         vo.append(vo[-1] @ rel @ invert(VEHICLE_FROM_CAM) @ drift @ VEHICLE_FROM_CAM)
-    frames = [FrameEstimate(i, i / 10.0, vo[i], TrackStatus.TRACKED, 200, 0, np.eye(4)) for i in range(n)]
+    frames = [
+        FrameEstimate(i, i / 10.0, vo[i], TrackStatus.TRACKED, 200, 0, np.eye(4)) for i in range(n)
+    ]
     feats = []
     for wc in gt_world_from_cam:
         ok, _, uv = visible(points, wc)
@@ -93,8 +127,13 @@ def make_run(points, descs, gt_world_from_cam: np.ndarray, rng, yaw_drift_per_fr
         d = np.r_[d, rng.integers(0, 256, (clutter, 32), dtype=np.uint8)]
         perm = rng.permutation(len(kp))
         feats.append((kp[perm].astype(np.float32), d[perm]))
-    return VOResult(frames=frames, keyframes=[], edges=[], landmarks_world=np.zeros((0, 3)),
-                    landmark_descriptors=np.zeros((0, 32), np.uint8)), feats
+    return VOResult(
+        frames=frames,
+        keyframes=[],
+        edges=[],
+        landmarks_world=np.zeros((0, 3)),
+        landmark_descriptors=np.zeros((0, 32), np.uint8),
+    ), feats
 
 
 def lateral_error(est: np.ndarray, gt: np.ndarray) -> np.ndarray:
@@ -115,8 +154,16 @@ def test_pnp_recovers_pose_and_covariance_matches_reprojection_jacobian():
     ok, _, uv = visible(points, wc)
     idx = np.flatnonzero(ok)
     uv_noisy = uv[idx] + rng.normal(0, 1e-3, (len(idx), 2))
-    kf = Keyframe(0, 0, 0.0, np.eye(4), uv_noisy.astype(np.float32), descs[idx], points[idx],
-                  idx.astype(np.int64))
+    kf = Keyframe(
+        0,
+        0,
+        0.0,
+        np.eye(4),
+        uv_noisy.astype(np.float32),
+        descs[idx],
+        points[idx],
+        idx.astype(np.int64),
+    )
     index = MapIndex.from_keyframes([kf])
     config = RelocalizeConfig(max_pnp_points=100_000)  # the covariance of all points
     reloc = relocalize_frame(uv_noisy, descs[idx], index, CALIB, config, candidates=[0])
@@ -133,8 +180,12 @@ def test_pnp_recovers_pose_and_covariance_matches_reprojection_jacobian():
     def residuals(p):
         cw = invert(p.matrix())
         pc = pw @ cw[:3, :3].T + cw[:3, 3]
-        return (np.c_[CALIB.fx * pc[:, 0] / pc[:, 2] + CALIB.cx, CALIB.fy * pc[:, 1] / pc[:, 2] + CALIB.cy]
-                - uv_noisy).ravel()
+        return (
+            np.c_[
+                CALIB.fx * pc[:, 0] / pc[:, 2] + CALIB.cx, CALIB.fy * pc[:, 1] / pc[:, 2] + CALIB.cy
+            ]
+            - uv_noisy
+        ).ravel()
 
     jac = np.zeros((2 * len(idx), 6))
     h = 1e-6
@@ -145,18 +196,30 @@ def test_pnp_recovers_pose_and_covariance_matches_reprojection_jacobian():
     expected = np.linalg.inv(jac.T @ jac)
     assert np.allclose(reloc.covariance, expected, rtol=1e-3, atol=1e-3 * np.abs(expected).max())
     # and pixel_sigma scales it by sigma^2
-    reloc2 = relocalize_frame(uv_noisy, descs[idx], index, CALIB, RelocalizeConfig(pixel_sigma=2.0, max_pnp_points=100_000),
-                              candidates=[0])
+    reloc2 = relocalize_frame(
+        uv_noisy,
+        descs[idx],
+        index,
+        CALIB,
+        RelocalizeConfig(pixel_sigma=2.0, max_pnp_points=100_000),
+        candidates=[0],
+    )
     assert np.allclose(reloc2.covariance, 4.0 * reloc.covariance, rtol=1e-6)
 
     # the conversion alone, on pycolmap's raw output
-    raw = pycolmap.estimate_and_refine_absolute_pose(uv_noisy, pw, colmap_camera(CALIB), return_covariance=True)
+    raw = pycolmap.estimate_and_refine_absolute_pose(
+        uv_noisy, pw, colmap_camera(CALIB), return_covariance=True
+    )
     cfw = np.eye(4)
     cfw[:3, :] = raw["cam_from_world"].matrix()
     wrong = raw["covariance"]  # taken as is, the rotation block is 4x too small
     assert not np.allclose(wrong[:3, :3], expected[:3, :3], rtol=0.1)
-    assert np.allclose(gtsam_covariance_from_colmap(raw["covariance"], cfw), expected, rtol=1e-3,
-                       atol=1e-3 * np.abs(expected).max())
+    assert np.allclose(
+        gtsam_covariance_from_colmap(raw["covariance"], cfw),
+        expected,
+        rtol=1e-3,
+        atol=1e-3 * np.abs(expected).max(),
+    )
 
 
 def test_relocalize_frame_rejects_unrelated_descriptors():
@@ -165,7 +228,16 @@ def test_relocalize_frame_rejects_unrelated_descriptors():
     wc = cam_pose(30.0, 0.0, 0.0)
     ok, _, uv = visible(points, wc)
     idx = np.flatnonzero(ok)
-    kf = Keyframe(0, 0, 0.0, np.eye(4), uv[idx].astype(np.float32), descs[idx], points[idx], idx.astype(np.int64))
+    kf = Keyframe(
+        0,
+        0,
+        0.0,
+        np.eye(4),
+        uv[idx].astype(np.float32),
+        descs[idx],
+        points[idx],
+        idx.astype(np.int64),
+    )
     index = MapIndex.from_keyframes([kf])
     ok2, _, uv2 = visible(other_points, wc)
     assert relocalize_frame(uv2[ok2], other_descs[ok2], index, CALIB, candidates=[0]) is None
@@ -182,7 +254,9 @@ def world():
     return points, descs, MapIndex.from_keyframes(kfs)
 
 
-def run_gt(n: int = 80, offset_left: float = 0.45, start: float = 2.0, step: float = 0.5, reverse=False):
+def run_gt(
+    n: int = 80, offset_left: float = 0.45, start: float = 2.0, step: float = 0.5, reverse=False
+):
     xs = start + step * np.arange(n)
     if reverse:
         xs = xs[::-1]
@@ -203,12 +277,17 @@ def test_second_run_lands_at_its_offset(world):
     assert res.statuses.count(TrackStatus.RELOCALIZED) == out.accepted.sum()
     lat = lateral_error(res.world_from_cam, gt)
     pos = np.linalg.norm(res.world_from_cam[:, :3, 3] - gt[:, :3, 3], axis=1)
-    heading = np.degrees(rotation_angle(np.einsum("nji,njk->nik", res.world_from_cam[:, :3, :3], gt[:, :3, :3])))
+    heading = np.degrees(
+        rotation_angle(np.einsum("nji,njk->nik", res.world_from_cam[:, :3, :3], gt[:, :3, :3]))
+    )
     assert np.median(lat) < 0.02 and np.median(pos) < 0.03 and np.median(heading) < 0.1
     assert pos.max() < 0.15
     # the 0.45 m lateral offset of the drive is recovered, not the map's own path
-    assert np.allclose(res.world_from_cam[:, 1, 3] - (0.2 * np.sin(gt[:, 0, 3] / 15.0)),
-                       gt[:, 1, 3] - (0.2 * np.sin(gt[:, 0, 3] / 15.0)), atol=0.1)
+    assert np.allclose(
+        res.world_from_cam[:, 1, 3] - (0.2 * np.sin(gt[:, 0, 3] / 15.0)),
+        gt[:, 1, 3] - (0.2 * np.sin(gt[:, 0, 3] / 15.0)),
+        atol=0.1,
+    )
 
 
 def test_keyframes_only_when_no_features(world):
@@ -218,9 +297,19 @@ def test_keyframes_only_when_no_features(world):
     gt = run_gt(n=60)
     run, feats = make_run(points, descs, gt, rng)
     kf_frames = list(range(0, 60, 4))
-    run.keyframes = [Keyframe(k, i, i / 10.0, run.frames[i].world_from_cam, feats[i][0], feats[i][1],
-                              np.zeros((len(feats[i][0]), 3)), np.full(len(feats[i][0]), -1))
-                     for k, i in enumerate(kf_frames)]
+    run.keyframes = [
+        Keyframe(
+            k,
+            i,
+            i / 10.0,
+            run.frames[i].world_from_cam,
+            feats[i][0],
+            feats[i][1],
+            np.zeros((len(feats[i][0]), 3)),
+            np.full(len(feats[i][0]), -1),
+        )
+        for k, i in enumerate(kf_frames)
+    ]
     out, res = merge_run(index, run, CALIB, sequence=None, progress=False)
     assert set(np.flatnonzero(out.accepted)) <= set(kf_frames)
     assert out.accepted.sum() >= 0.9 * len(kf_frames)
@@ -242,7 +331,6 @@ def test_run_of_another_road_is_not_merged(world):
     assert all(s == TrackStatus.LOST for s in res.statuses)
 
 
-
 # ---------------------------------------------------------------------------- real KITTI frames
 
 
@@ -255,12 +343,24 @@ def _kitti_keyframe(seq, i: int, kf_id: int) -> Keyframe:
     cfg, c = VOConfig(max_features=1500), seq.calib
     left, right = seq[i].gray()
     pts = detect_features(left, np.zeros((0, 2), np.float32), cfg)
-    disp, ok = stereo_match(Pyramid.build(left, cfg.stereo_window, cfg.stereo_levels),
-                            Pyramid.build(right, cfg.stereo_window, cfg.stereo_levels), pts, 0.0, cfg)
+    disp, ok = stereo_match(
+        Pyramid.build(left, cfg.stereo_window, cfg.stereo_levels),
+        Pyramid.build(right, cfg.stereo_window, cfg.stereo_levels),
+        pts,
+        0.0,
+        cfg,
+    )
     pts, disp = pts[ok], disp[ok]
-    return Keyframe(kf_id, i, float(seq.timestamps[i]), seq.gt_world_from_cam[i], pts.astype(np.float32),
-                    describe(left, pts), triangulate(pts, disp, c.fx, c.fy, c.cx, c.cy, c.baseline),
-                    np.arange(len(pts), dtype=np.int64) + 100_000 * kf_id)
+    return Keyframe(
+        kf_id,
+        i,
+        float(seq.timestamps[i]),
+        seq.gt_world_from_cam[i],
+        pts.astype(np.float32),
+        describe(left, pts),
+        triangulate(pts, disp, c.fx, c.fy, c.cx, c.cy, c.baseline),
+        np.arange(len(pts), dtype=np.int64) + 100_000 * kf_id,
+    )
 
 
 def test_real_kitti_frames_relocalize_against_keyframes_of_other_frames(kitti_seq1):
@@ -270,7 +370,9 @@ def test_real_kitti_frames_relocalize_against_keyframes_of_other_frames(kitti_se
     from slamsteer.mapping.relocalize import sequence_features
 
     seq = open_sequence(kitti_seq1)
-    index = MapIndex.from_keyframes([_kitti_keyframe(seq, i, k) for k, i in enumerate(range(0, 25, 4))])
+    index = MapIndex.from_keyframes(
+        [_kitti_keyframe(seq, i, k) for k, i in enumerate(range(0, 25, 4))]
+    )
     features = sequence_features(seq, RelocalizeConfig())
     gt = seq.gt_world_from_cam
     errors = []

@@ -19,8 +19,9 @@ removed, and the graph is solved again.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal, Sequence
+from typing import Literal
 
 import numpy as np
 from pydantic import Field
@@ -34,20 +35,34 @@ from slamsteer.vo.types import TrackStatus, VOResult
 class MultiSessionConfig(StageConfig):
     """Noise sigmas and decisions of the multi-session graph."""
 
-    key_char: str = Field("r", min_length=1, max_length=1, description="gtsam.symbol character of the run's frames")
+    key_char: str = Field(
+        "r", min_length=1, max_length=1, description="gtsam.symbol character of the run's frames"
+    )
     vo_sigma_rot_deg: float = Field(0.05, gt=0, description="per-frame VO rotation sigma")
     vo_sigma_trans_m: float = Field(0.005, gt=0, description="per-frame VO translation sigma")
-    vo_sigma_trans_frac: float = Field(0.02, ge=0, description="... plus this fraction of the frame's step")
-    lost_sigma_scale: float = Field(1000.0, ge=1, description="VO sigmas multiplied by this across a LOST frame")
-    reloc_floor_trans_m: float = Field(0.02, ge=0, description="added to the PnP sigma: error of the map itself")
+    vo_sigma_trans_frac: float = Field(
+        0.02, ge=0, description="... plus this fraction of the frame's step"
+    )
+    lost_sigma_scale: float = Field(
+        1000.0, ge=1, description="VO sigmas multiplied by this across a LOST frame"
+    )
+    reloc_floor_trans_m: float = Field(
+        0.02, ge=0, description="added to the PnP sigma: error of the map itself"
+    )
     reloc_floor_rot_deg: float = Field(0.1, ge=0)
     reloc_cov_scale: float = Field(1.0, gt=0, description="PnP covariance multiplied by this")
     robust_kernel: Literal["cauchy", "huber"] = "cauchy"
     robust_k: float = Field(2.0, gt=0, description="kernel width, in whitened units (sigmas)")
-    outlier_trans_m: float = Field(0.3, gt=0, description="relocalization residual after the solve that makes an outlier")
+    outlier_trans_m: float = Field(
+        0.3, gt=0, description="relocalization residual after the solve that makes an outlier"
+    )
     outlier_rot_deg: float = Field(2.0, gt=0)
-    min_relocalized: int = Field(10, ge=1, description="fewer accepted relocalizations: the run is not relocalized")
-    min_relocalized_fraction: float = Field(0.05, ge=0, le=1, description="... or fewer than this fraction of the frames")
+    min_relocalized: int = Field(
+        10, ge=1, description="fewer accepted relocalizations: the run is not relocalized"
+    )
+    min_relocalized_fraction: float = Field(
+        0.05, ge=0, le=1, description="... or fewer than this fraction of the frames"
+    )
     max_iterations: int = Field(100, ge=1)
 
 
@@ -71,8 +86,11 @@ class MultiSessionResult:
 def _robust(config: MultiSessionConfig, base):
     import gtsam
 
-    kernel = (gtsam.noiseModel.mEstimator.Cauchy if config.robust_kernel == "cauchy"
-              else gtsam.noiseModel.mEstimator.Huber)(config.robust_k)
+    kernel = (
+        gtsam.noiseModel.mEstimator.Cauchy
+        if config.robust_kernel == "cauchy"
+        else gtsam.noiseModel.mEstimator.Huber
+    )(config.robust_k)
     return gtsam.noiseModel.Robust.Create(kernel, base)
 
 
@@ -80,39 +98,59 @@ def reloc_noise(reloc: Relocalization, config: MultiSessionConfig):
     """Robust Gaussian noise model of one relocalization prior (GTSAM order, body frame)."""
     import gtsam
 
-    floor = np.r_[np.full(3, np.radians(config.reloc_floor_rot_deg)), np.full(3, config.reloc_floor_trans_m)]
+    floor = np.r_[
+        np.full(3, np.radians(config.reloc_floor_rot_deg)), np.full(3, config.reloc_floor_trans_m)
+    ]
     cov = reloc.covariance * config.reloc_cov_scale + np.diag(floor**2)
     return _robust(config, gtsam.noiseModel.Gaussian.Covariance(cov))
 
 
-def build_graph(vo: np.ndarray, lost: np.ndarray, relocs: Sequence[Relocalization | None],
-                config: MultiSessionConfig, use: np.ndarray):
+def build_graph(
+    vo: np.ndarray,
+    lost: np.ndarray,
+    relocs: Sequence[Relocalization | None],
+    config: MultiSessionConfig,
+    use: np.ndarray,
+):
     """The factor graph: VO between factors on consecutive frames, robust priors on relocalized
     frames where ``use`` (N,) bool. ``vo`` (N, 4, 4) run VO frame. Returns ``gtsam.NonlinearFactorGraph``."""
     import gtsam
 
     graph = gtsam.NonlinearFactorGraph()
-    key = lambda i: gtsam.symbol(config.key_char, i)  # noqa: E731
+    key = lambda i: gtsam.symbol(config.key_char, i)
     rot = np.radians(config.vo_sigma_rot_deg)
     for i in range(len(vo) - 1):
         rel = invert(vo[i]) @ vo[i + 1]
         step = float(np.linalg.norm(rel[:3, 3]))
-        sig = np.r_[np.full(3, rot), np.full(3, config.vo_sigma_trans_m + config.vo_sigma_trans_frac * step)]
+        sig = np.r_[
+            np.full(3, rot), np.full(3, config.vo_sigma_trans_m + config.vo_sigma_trans_frac * step)
+        ]
         if lost[i + 1]:
             sig = sig * config.lost_sigma_scale
-        graph.add(gtsam.BetweenFactorPose3(key(i), key(i + 1), gtsam.Pose3(rel),
-                                           gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        graph.add(
+            gtsam.BetweenFactorPose3(
+                key(i), key(i + 1), gtsam.Pose3(rel), gtsam.noiseModel.Diagonal.Sigmas(sig)
+            )
+        )
     for i, r in enumerate(relocs):
         if r is not None and use[i]:
-            graph.add(gtsam.PriorFactorPose3(key(i), gtsam.Pose3(r.world_from_cam), reloc_noise(r, config)))
+            graph.add(
+                gtsam.PriorFactorPose3(
+                    key(i), gtsam.Pose3(r.world_from_cam), reloc_noise(r, config)
+                )
+            )
     return graph
 
 
-def initial_poses(vo: np.ndarray, relocs: Sequence[Relocalization | None], use: np.ndarray) -> np.ndarray:
+def initial_poses(
+    vo: np.ndarray, relocs: Sequence[Relocalization | None], use: np.ndarray
+) -> np.ndarray:
     """(N, 4, 4) map-frame start: each frame hangs by VO motion from the nearest used relocalization."""
     anchors = np.flatnonzero(use)
     nearest = anchors[np.abs(np.arange(len(vo))[:, None] - anchors[None, :]).argmin(axis=1)]
-    return np.stack([relocs[j].world_from_cam @ invert(vo[j]) @ vo[i] for i, j in enumerate(nearest)])
+    return np.stack(
+        [relocs[j].world_from_cam @ invert(vo[j]) @ vo[i] for i, j in enumerate(nearest)]
+    )
 
 
 def _solve(graph, init: np.ndarray, config: MultiSessionConfig) -> tuple[np.ndarray, dict]:
@@ -126,13 +164,19 @@ def _solve(graph, init: np.ndarray, config: MultiSessionConfig) -> tuple[np.ndar
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     before = float(graph.error(values))
     result = optimizer.optimize()
-    out = np.stack([result.atPose3(gtsam.symbol(config.key_char, i)).matrix() for i in range(len(init))])
-    return out, dict(error_before=before, error_after=float(graph.error(result)),
-                     iterations=int(optimizer.iterations()))
+    out = np.stack(
+        [result.atPose3(gtsam.symbol(config.key_char, i)).matrix() for i in range(len(init))]
+    )
+    return out, {
+        "error_before": before,
+        "error_after": float(graph.error(result)),
+        "iterations": int(optimizer.iterations()),
+    }
 
 
-def optimize_multisession(run: VOResult, relocs: Sequence[Relocalization | None],
-                          config: MultiSessionConfig | None = None) -> MultiSessionResult:
+def optimize_multisession(
+    run: VOResult, relocs: Sequence[Relocalization | None], config: MultiSessionConfig | None = None
+) -> MultiSessionResult:
     """Solve the multi-session graph of one run against the map.
 
     ``relocs`` has one entry per ``run.frames`` (None where no relocalization was accepted), e.g.
@@ -144,25 +188,42 @@ def optimize_multisession(run: VOResult, relocs: Sequence[Relocalization | None]
     n = len(run.frames)
     if len(relocs) != n:
         raise ValueError(f"optimize_multisession: {len(relocs)} relocalizations for {n} frames")
-    vo = np.stack([np.asarray(f.world_from_cam, dtype=np.float64) for f in run.frames]) if n else np.zeros((0, 4, 4))
+    vo = (
+        np.stack([np.asarray(f.world_from_cam, dtype=np.float64) for f in run.frames])
+        if n
+        else np.zeros((0, 4, 4))
+    )
     lost = np.array([f.status == TrackStatus.LOST for f in run.frames], dtype=bool)
     use = np.array([r is not None for r in relocs], dtype=bool)
     inliers = np.array([r.inliers if r is not None else 0 for r in relocs], dtype=np.int64)
-    report: dict = dict(frames=n, relocalizations=int(use.sum()), outliers=0, outlier_frames=[])
+    report: dict = {
+        "frames": n,
+        "relocalizations": int(use.sum()),
+        "outliers": 0,
+        "outlier_frames": [],
+    }
 
     def refuse(reason: str) -> MultiSessionResult:
-        report.update(relocalized=False, reason=reason, relocalized_frames=0, relocalized_fraction=0.0)
-        return MultiSessionResult(np.full((n, 4, 4), np.nan), [TrackStatus.LOST] * n, inliers, False, report)
+        report.update(
+            relocalized=False, reason=reason, relocalized_frames=0, relocalized_fraction=0.0
+        )
+        return MultiSessionResult(
+            np.full((n, 4, 4), np.nan), [TrackStatus.LOST] * n, inliers, False, report
+        )
 
     def enough(count: int) -> str | None:
         if count < config.min_relocalized or count < config.min_relocalized_fraction * n:
-            return (f"{count} of {n} frames relocalized (need {config.min_relocalized} and "
-                    f"{config.min_relocalized_fraction:.0%})")
+            return (
+                f"{count} of {n} frames relocalized (need {config.min_relocalized} and "
+                f"{config.min_relocalized_fraction:.0%})"
+            )
         return None
 
     if (why := enough(int(use.sum()))) is not None:
         return refuse(why)
-    poses, solve1 = _solve(build_graph(vo, lost, relocs, config, use), initial_poses(vo, relocs, use), config)
+    poses, solve1 = _solve(
+        build_graph(vo, lost, relocs, config, use), initial_poses(vo, relocs, use), config
+    )
     report["solve_1"] = solve1
     outliers = []
     for i in np.flatnonzero(use):
@@ -176,9 +237,13 @@ def optimize_multisession(run: VOResult, relocs: Sequence[Relocalization | None]
             return refuse(why + f" after removing {len(outliers)} outliers")
         poses, report["solve_2"] = _solve(build_graph(vo, lost, relocs, config, use), poses, config)
     statuses = [TrackStatus.RELOCALIZED if u else TrackStatus.INTERPOLATED for u in use]
-    residual = np.array([pose_disagreement(poses[i], relocs[i].world_from_cam) for i in np.flatnonzero(use)])
+    residual = np.array(
+        [pose_disagreement(poses[i], relocs[i].world_from_cam) for i in np.flatnonzero(use)]
+    )
     report.update(
-        relocalized=True, reason="", relocalized_frames=int(use.sum()),
+        relocalized=True,
+        reason="",
+        relocalized_frames=int(use.sum()),
         relocalized_fraction=float(use.mean()) if n else 0.0,
         reloc_residual_median_m=float(np.median(residual[:, 0])),
         reloc_residual_median_deg=float(np.median(residual[:, 1])),
@@ -187,8 +252,15 @@ def optimize_multisession(run: VOResult, relocs: Sequence[Relocalization | None]
     return MultiSessionResult(poses, statuses, inliers, True, report)
 
 
-def merge_run(map_index, run: VOResult, calib, sequence=None, reloc_config=None,
-              config: MultiSessionConfig | None = None, progress: bool = True):
+def merge_run(
+    map_index,
+    run: VOResult,
+    calib,
+    sequence=None,
+    reloc_config=None,
+    config: MultiSessionConfig | None = None,
+    progress: bool = True,
+):
     """Relocalize ``run`` into the map and solve its multi-session graph, in one call.
 
     ``map_index``: a :class:`slamsteer.mapping.relocalize.MapIndex` (see ``map_index_from_map``)

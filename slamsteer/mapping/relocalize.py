@@ -24,8 +24,8 @@ No simulator, torch or rerun here: the module reads keyframes, VO results and im
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Sequence
 
 import cv2
 import numpy as np
@@ -47,38 +47,82 @@ class RelocalizeConfig(StageConfig):
     # ORB extraction for frames that bring their own images (sequence given)
     n_features: int = Field(1500, ge=100, description="ORB features per frame (at most)")
     orb_scale_factor: float = Field(1.2, gt=1.0)
-    orb_levels: int = Field(1, ge=1, description="1: level-0 descriptors, as the VO's keyframes describe their corners")
-    orb_fast_threshold: int = Field(6, ge=1, description="low: enough corners in wet and low-contrast weathers")
+    orb_levels: int = Field(
+        1, ge=1, description="1: level-0 descriptors, as the VO's keyframes describe their corners"
+    )
+    orb_fast_threshold: int = Field(
+        6, ge=1, description="low: enough corners in wet and low-contrast weathers"
+    )
     # candidate keyframes
-    n_candidates_appearance: int = Field(3, ge=1, description="best keyframes by appearance tried (each with its neighbours) when not locked")
-    n_candidates_odometry: int = Field(3, ge=1, description="keyframes nearest to the predicted pose (or to an appearance candidate)")
-    candidate_max_angle_deg: float = Field(60.0, gt=0, description="max viewing-direction difference to a candidate")
-    vocabulary_words: int = Field(500, ge=8, description="bag-of-words vocabulary size when the map brings none")
+    n_candidates_appearance: int = Field(
+        3,
+        ge=1,
+        description="best keyframes by appearance tried (each with its neighbours) when not locked",
+    )
+    n_candidates_odometry: int = Field(
+        3,
+        ge=1,
+        description="keyframes nearest to the predicted pose (or to an appearance candidate)",
+    )
+    candidate_max_angle_deg: float = Field(
+        60.0, gt=0, description="max viewing-direction difference to a candidate"
+    )
+    vocabulary_words: int = Field(
+        500, ge=8, description="bag-of-words vocabulary size when the map brings none"
+    )
     # matching
     ratio: float = Field(0.8, gt=0, le=1, description="Lowe ratio on Hamming distances")
     max_hamming: int = Field(64, ge=1, le=256)
-    guided_min_matches: int = Field(80, ge=0, description="fewer guided matches: brute-force matching instead")
-    guided_window_px: float = Field(12.0, ge=0, description="guided search: match only landmarks projected (predicted pose) within this of a keypoint (0: brute force)")
+    guided_min_matches: int = Field(
+        80, ge=0, description="fewer guided matches: brute-force matching instead"
+    )
+    guided_window_px: float = Field(
+        12.0,
+        ge=0,
+        description="guided search: match only landmarks projected (predicted pose) within this of a keypoint (0: brute force)",
+    )
     # PnP
     ransac_max_error_px: float = Field(3.0, gt=0)
     ransac_confidence: float = Field(0.9999, gt=0, lt=1)
-    ransac_min_trials: int = Field(30, ge=1, description="RANSAC trials at least (its dynamic count stops earlier at high inlier ratios)")
+    ransac_min_trials: int = Field(
+        30,
+        ge=1,
+        description="RANSAC trials at least (its dynamic count stops earlier at high inlier ratios)",
+    )
     ransac_max_trials: int = Field(2000, ge=10)
-    max_pnp_points: int = Field(150, ge=6, description="matches handed to PnP (random subset); inliers are counted on all")
+    max_pnp_points: int = Field(
+        150, ge=6, description="matches handed to PnP (random subset); inliers are counted on all"
+    )
     refine_max_iterations: int = Field(20, ge=1)
-    refine_loss_scale_px: float = Field(1.0, gt=0, description="Cauchy scale of the pose refinement")
-    pixel_sigma: float = Field(1.0, gt=0, description="keypoint noise (px) that scales pycolmap's unit covariance")
+    refine_loss_scale_px: float = Field(
+        1.0, gt=0, description="Cauchy scale of the pose refinement"
+    )
+    pixel_sigma: float = Field(
+        1.0, gt=0, description="keypoint noise (px) that scales pycolmap's unit covariance"
+    )
     seed: int = 0
     # acceptance
     min_inliers: int = Field(30, ge=6)
     min_inlier_ratio: float = Field(0.2, ge=0, le=1, description="PnP inliers / ratio-test matches")
-    lock_count: int = Field(3, ge=1, description="consecutive mutually consistent relocalizations needed to lock on")
-    lock_max_gap: int = Field(5, ge=1, description="max frames between two relocalizations of a lock-on")
-    agree_trans_m: float = Field(0.4, gt=0, description="max disagreement with the odometry prediction")
-    agree_trans_frac: float = Field(0.02, ge=0, description="... plus this fraction of the path since the last accepted one")
+    lock_count: int = Field(
+        3, ge=1, description="consecutive mutually consistent relocalizations needed to lock on"
+    )
+    lock_max_gap: int = Field(
+        5, ge=1, description="max frames between two relocalizations of a lock-on"
+    )
+    agree_trans_m: float = Field(
+        0.4, gt=0, description="max disagreement with the odometry prediction"
+    )
+    agree_trans_frac: float = Field(
+        0.02, ge=0, description="... plus this fraction of the path since the last accepted one"
+    )
     agree_rot_deg: float = Field(2.0, gt=0)
-    max_predict_frames: int = Field(60, ge=1, description="frames the odometry prediction may bridge before unlocking")
-    max_disagreements: int = Field(8, ge=1, description="consecutive disagreeing relocalizations that unlock")
+    max_predict_frames: int = Field(
+        60, ge=1, description="frames the odometry prediction may bridge before unlocking"
+    )
+    max_disagreements: int = Field(
+        8, ge=1, description="consecutive disagreeing relocalizations that unlock"
+    )
 
 
 @dataclass
@@ -129,7 +173,9 @@ def skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-def gtsam_covariance_from_colmap(covariance_colmap: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
+def gtsam_covariance_from_colmap(
+    covariance_colmap: np.ndarray, cam_from_world: np.ndarray
+) -> np.ndarray:
     """Convert pycolmap's 6x6 ``cam_from_world`` covariance (ceres quaternion tangent ``d`` then
     additive translation) into the covariance of a right perturbation of ``world_from_cam`` in
     GTSAM order (rx, ry, rz, tx, ty, tz). ``cam_from_world`` (4, 4) is the estimate."""
@@ -148,7 +194,9 @@ def gtsam_covariance_from_colmap(covariance_colmap: np.ndarray, cam_from_world: 
 def make_orb(config: RelocalizeConfig) -> cv2.ORB:
     """The ORB extractor of relocalization (OpenCV)."""
     return cv2.ORB_create(
-        nfeatures=config.n_features, scaleFactor=config.orb_scale_factor, nlevels=config.orb_levels,
+        nfeatures=config.n_features,
+        scaleFactor=config.orb_scale_factor,
+        nlevels=config.orb_levels,
         fastThreshold=config.orb_fast_threshold,
     )
 
@@ -190,15 +238,25 @@ class AppearanceIndex:
     tf-idf database of the keyframes). Callable as ``(descriptors (N, 32), k) -> keyframe
     indices`` (into the map's keyframe list), best first."""
 
-    def __init__(self, keyframe_descriptors: Sequence[np.ndarray], words: int, iterations: int = 6,
-                 max_descriptors: int = 6000, seed: int = 0, vocabulary=None):
+    def __init__(
+        self,
+        keyframe_descriptors: Sequence[np.ndarray],
+        words: int,
+        iterations: int = 6,
+        max_descriptors: int = 6000,
+        seed: int = 0,
+        vocabulary=None,
+    ):
         from slamsteer.mapping.loops import BowDatabase, Vocabulary
 
-        stacked = np.concatenate([d for d in keyframe_descriptors if len(d)] or [np.zeros((0, 32), np.uint8)])
+        stacked = np.concatenate(
+            [d for d in keyframe_descriptors if len(d)] or [np.zeros((0, 32), np.uint8)]
+        )
         if len(stacked) == 0:
             raise UserError("map: keyframes hold no descriptors; nothing to relocalize against")
-        vocabulary = vocabulary or Vocabulary.train(stacked, words=words, iterations=iterations,
-                                                    max_descriptors=max_descriptors, seed=seed)
+        vocabulary = vocabulary or Vocabulary.train(
+            stacked, words=words, iterations=iterations, max_descriptors=max_descriptors, seed=seed
+        )
         self.database = BowDatabase(vocabulary)
         for k, d in enumerate(keyframe_descriptors):
             self.database.add(k, d)
@@ -227,8 +285,9 @@ class MapIndex:
     appearance: Callable[[np.ndarray, int], np.ndarray]
 
     @classmethod
-    def from_keyframes(cls, keyframes: Sequence[Keyframe], config: RelocalizeConfig | None = None,
-                       vocabulary=None) -> "MapIndex":
+    def from_keyframes(
+        cls, keyframes: Sequence[Keyframe], config: RelocalizeConfig | None = None, vocabulary=None
+    ) -> MapIndex:
         """Index map keyframes (their ``world_from_cam`` in the map frame). ``vocabulary``: a
         trained :class:`slamsteer.mapping.loops.Vocabulary` to reuse (else one is trained)."""
         config = config or RelocalizeConfig()
@@ -239,7 +298,9 @@ class MapIndex:
             pc = np.asarray(kf.points_cam, dtype=np.float64).reshape(-1, 3)
             d = np.asarray(kf.descriptors, dtype=np.uint8).reshape(-1, 32)
             if len(pc) != len(d):
-                raise UserError(f"map keyframe {kf.id}: {len(d)} descriptors but {len(pc)} points_cam")
+                raise UserError(
+                    f"map keyframe {kf.id}: {len(d)} descriptors but {len(pc)} points_cam"
+                )
             ok = np.isfinite(pc).all(axis=1) & (pc[:, 2] > 0)
             wc = np.asarray(kf.world_from_cam, dtype=np.float64)
             pts.append(pc[ok] @ wc[:3, :3].T + wc[:3, 3])
@@ -247,10 +308,14 @@ class MapIndex:
             lid = np.asarray(kf.landmark_ids, dtype=np.int64).reshape(-1)
             lids.append(lid[ok] if len(lid) == len(pc) else np.full(int(ok.sum()), -1, np.int64))
             offsets.append(offsets[-1] + int(ok.sum()))
-        bow = AppearanceIndex(descs, config.vocabulary_words, seed=config.seed, vocabulary=vocabulary)
+        bow = AppearanceIndex(
+            descs, config.vocabulary_words, seed=config.seed, vocabulary=vocabulary
+        )
         return cls(
             keyframe_ids=np.array([kf.id for kf in keyframes], dtype=np.int64),
-            world_from_cam=np.stack([np.asarray(kf.world_from_cam, dtype=np.float64) for kf in keyframes]),
+            world_from_cam=np.stack(
+                [np.asarray(kf.world_from_cam, dtype=np.float64) for kf in keyframes]
+            ),
             offsets=np.array(offsets, dtype=np.int64),
             descriptors=np.ascontiguousarray(np.concatenate(descs)),
             points_world=np.concatenate(pts),
@@ -261,7 +326,9 @@ class MapIndex:
     def __len__(self) -> int:
         return len(self.keyframe_ids)
 
-    def nearest(self, world_from_cam: np.ndarray, k: int, max_angle_deg: float = 180.0) -> np.ndarray:
+    def nearest(
+        self, world_from_cam: np.ndarray, k: int, max_angle_deg: float = 180.0
+    ) -> np.ndarray:
         """Indices of the ``k`` keyframes nearest (position) to a map pose whose optical axis is
         within ``max_angle_deg`` of it, nearest first."""
         dist = np.linalg.norm(self.world_from_cam[:, :3, 3] - world_from_cam[:3, 3], axis=1)
@@ -270,7 +337,9 @@ class MapIndex:
         order = np.argsort(dist, kind="stable")[:k]
         return order[np.isfinite(dist[order])]
 
-    def gather(self, kf_indices: Iterable[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]:
+    def gather(
+        self, kf_indices: Iterable[int]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]:
         """Descriptors (P, 32) and map points (P, 3) of the given keyframes, one row per
         landmark id (the first keyframe in the list wins), the position (P,) of each row's
         keyframe in ``kf_indices``, and the keyframe ids used."""
@@ -278,14 +347,20 @@ class MapIndex:
         if not kf_indices:
             return np.zeros((0, 32), np.uint8), np.zeros((0, 3)), np.zeros(0, np.int64), []
         rows = np.concatenate([np.arange(self.offsets[k], self.offsets[k + 1]) for k in kf_indices])
-        group = np.repeat(np.arange(len(kf_indices)), [self.offsets[k + 1] - self.offsets[k] for k in kf_indices])
+        group = np.repeat(
+            np.arange(len(kf_indices)), [self.offsets[k + 1] - self.offsets[k] for k in kf_indices]
+        )
         lid = self.landmark_ids[rows]
         keep = lid < 0
         _, first = np.unique(lid[~keep], return_index=True)
         keep[np.flatnonzero(~keep)[first]] = True
         rows, group = rows[keep], group[keep]
-        return (self.descriptors[rows], self.points_world[rows], group,
-                [int(self.keyframe_ids[k]) for k in kf_indices])
+        return (
+            self.descriptors[rows],
+            self.points_world[rows],
+            group,
+            [int(self.keyframe_ids[k]) for k in kf_indices],
+        )
 
 
 # ---------------------------------------------------------------------------- one frame
@@ -296,14 +371,21 @@ def colmap_camera(calib: StereoCalib):
     import pycolmap
 
     return pycolmap.Camera(
-        model="PINHOLE", width=int(calib.width), height=int(calib.height),
+        model="PINHOLE",
+        width=int(calib.width),
+        height=int(calib.height),
         params=[calib.fx, calib.fy, calib.cx, calib.cy],
     )
 
 
-def match_descriptors(query: np.ndarray, train: np.ndarray, ratio: float, max_hamming: int,
-                      matcher: cv2.DescriptorMatcher | None = None,
-                      group: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def match_descriptors(
+    query: np.ndarray,
+    train: np.ndarray,
+    ratio: float,
+    max_hamming: int,
+    matcher: cv2.DescriptorMatcher | None = None,
+    group: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Brute-force Hamming k=2 matching with Lowe's ratio test, then one match per query and one
     per train descriptor (the smallest distance wins).
 
@@ -316,13 +398,21 @@ def match_descriptors(query: np.ndarray, train: np.ndarray, ratio: float, max_ha
         return empty
     matcher = matcher or cv2.BFMatcher(cv2.NORM_HAMMING)
     query = np.ascontiguousarray(query)
-    groups = [np.arange(len(train))] if group is None else [np.flatnonzero(group == g) for g in np.unique(group)]
+    groups = (
+        [np.arange(len(train))]
+        if group is None
+        else [np.flatnonzero(group == g) for g in np.unique(group)]
+    )
     qi, ti, d = [], [], []
     for rows in groups:
         if len(rows) < 2:
             continue
         for pair in matcher.knnMatch(query, np.ascontiguousarray(train[rows]), k=2):
-            if len(pair) == 2 and pair[0].distance <= max_hamming and pair[0].distance < ratio * pair[1].distance:
+            if (
+                len(pair) == 2
+                and pair[0].distance <= max_hamming
+                and pair[0].distance < ratio * pair[1].distance
+            ):
                 qi.append(pair[0].queryIdx)
                 ti.append(rows[pair[0].trainIdx])
                 d.append(pair[0].distance)
@@ -339,9 +429,16 @@ def match_descriptors(query: np.ndarray, train: np.ndarray, ratio: float, max_ha
     return qi, ti
 
 
-def guided_match(keypoints: np.ndarray, descriptors: np.ndarray, uv_pred: np.ndarray, train_desc: np.ndarray,
-                 window_px: float, ratio: float, max_hamming: int,
-                 duplicate_px: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+def guided_match(
+    keypoints: np.ndarray,
+    descriptors: np.ndarray,
+    uv_pred: np.ndarray,
+    train_desc: np.ndarray,
+    window_px: float,
+    ratio: float,
+    max_hamming: int,
+    duplicate_px: float = 2.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """Match keypoints to map points predicted at ``uv_pred`` (M, 2) pixels: each keypoint is
     compared (Hamming) only with the points projected within ``window_px`` of it, through a grid
     of ``window_px`` cells; Lowe's ratio among those, then one keypoint per map point.
@@ -360,7 +457,10 @@ def guided_match(keypoints: np.ndarray, descriptors: np.ndarray, uv_pred: np.nda
     sorted_keys = kkey[order]
     lc = np.floor(uv_pred / cell).astype(np.int64)
     off = np.array([-1, 0, 1], np.int64)
-    nb = ((lc[:, 0, None, None] + off[None, :, None]) * big + (lc[:, 1, None, None] + off[None, None, :])).reshape(len(lc), 9)
+    nb = (
+        (lc[:, 0, None, None] + off[None, :, None]) * big
+        + (lc[:, 1, None, None] + off[None, None, :])
+    ).reshape(len(lc), 9)
     start = np.searchsorted(sorted_keys, nb, "left").ravel()
     counts = np.searchsorted(sorted_keys, nb, "right").ravel() - start
     total = int(counts.sum())
@@ -398,13 +498,17 @@ def guided_match(keypoints: np.ndarray, descriptors: np.ndarray, uv_pred: np.nda
     return qi[o[keep]], ti[o[keep]]
 
 
-def project(points_world: np.ndarray, world_from_cam: np.ndarray, calib: StereoCalib) -> tuple[np.ndarray, np.ndarray]:
+def project(
+    points_world: np.ndarray, world_from_cam: np.ndarray, calib: StereoCalib
+) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (P, 2) of map points seen from a camera pose, and depth (P,) along its z."""
     cam_from_world = invert(world_from_cam)
     pc = points_world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
     z = pc[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        uv = np.stack([calib.fx * pc[:, 0] / z + calib.cx, calib.fy * pc[:, 1] / z + calib.cy], axis=1)
+        uv = np.stack(
+            [calib.fx * pc[:, 0] / z + calib.cx, calib.fy * pc[:, 1] / z + calib.cy], axis=1
+        )
     return uv, z
 
 
@@ -439,21 +543,35 @@ def relocalize_frame(
         return None
     if candidates is None:
         if prior_world_from_cam is not None:
-            candidates = map_index.nearest(prior_world_from_cam, config.n_candidates_odometry,
-                                           config.candidate_max_angle_deg)
+            candidates = map_index.nearest(
+                prior_world_from_cam, config.n_candidates_odometry, config.candidate_max_angle_deg
+            )
         else:
             # each of the best keyframes by appearance, with its map neighbours; the best PnP wins
             best = None
             seen: set[tuple[int, ...]] = set()
             for seed in map_index.appearance(descriptors, config.n_candidates_appearance):
-                near = tuple(int(k) for k in map_index.nearest(map_index.world_from_cam[seed],
-                                                               config.n_candidates_odometry,
-                                                               config.candidate_max_angle_deg))
+                near = tuple(
+                    int(k)
+                    for k in map_index.nearest(
+                        map_index.world_from_cam[seed],
+                        config.n_candidates_odometry,
+                        config.candidate_max_angle_deg,
+                    )
+                )
                 if near in seen:
                     continue
                 seen.add(near)
-                r = relocalize_frame(keypoints, descriptors, map_index, calib, config,
-                                     candidates=near, camera=camera, matcher=matcher)
+                r = relocalize_frame(
+                    keypoints,
+                    descriptors,
+                    map_index,
+                    calib,
+                    config,
+                    candidates=near,
+                    camera=camera,
+                    matcher=matcher,
+                )
                 if r is not None and (best is None or r.inliers > best.inliers):
                     best = r
             return best
@@ -461,23 +579,38 @@ def relocalize_frame(
     if prior_world_from_cam is not None and len(train_pts):
         uv_pred, z = project(train_pts, prior_world_from_cam, calib)
         margin = config.guided_window_px if config.guided_window_px > 0 else 1e9
-        visible = (z > 0.1) & (uv_pred[:, 0] > -margin) & (uv_pred[:, 0] < calib.width + margin) \
-            & (uv_pred[:, 1] > -margin) & (uv_pred[:, 1] < calib.height + margin)
+        visible = (
+            (z > 0.1)
+            & (uv_pred[:, 0] > -margin)
+            & (uv_pred[:, 0] < calib.width + margin)
+            & (uv_pred[:, 1] > -margin)
+            & (uv_pred[:, 1] < calib.height + margin)
+        )
         train_desc, train_pts, uv_pred = train_desc[visible], train_pts[visible], uv_pred[visible]
         train_group = train_group[visible]
     qi = ti = np.zeros(0, np.int64)
     if prior_world_from_cam is not None and config.guided_window_px > 0:
-        qi, ti = guided_match(keypoints, descriptors, uv_pred, train_desc, config.guided_window_px,
-                              config.ratio, config.max_hamming)
+        qi, ti = guided_match(
+            keypoints,
+            descriptors,
+            uv_pred,
+            train_desc,
+            config.guided_window_px,
+            config.ratio,
+            config.max_hamming,
+        )
     if len(qi) < config.guided_min_matches:  # no prior, or a poor one: brute force
-        qi, ti = match_descriptors(descriptors, train_desc, config.ratio, config.max_hamming, matcher,
-                                   group=train_group)
+        qi, ti = match_descriptors(
+            descriptors, train_desc, config.ratio, config.max_hamming, matcher, group=train_group
+        )
     if len(qi) < config.min_inliers:
         return None
     pts2d_all, pts3d_all = keypoints[qi], train_pts[ti]
     pick = np.arange(len(qi))
     if len(qi) > config.max_pnp_points:
-        pick = np.sort(np.random.default_rng(config.seed).choice(len(qi), config.max_pnp_points, replace=False))
+        pick = np.sort(
+            np.random.default_rng(config.seed).choice(len(qi), config.max_pnp_points, replace=False)
+        )
     est = pycolmap.AbsolutePoseEstimationOptions()
     est.ransac.max_error = config.ransac_max_error_px
     est.ransac.confidence = config.ransac_confidence
@@ -489,7 +622,12 @@ def relocalize_frame(
     ref.loss_function_scale = config.refine_loss_scale_px
     ref.max_num_iterations = config.refine_max_iterations
     result = pycolmap.estimate_and_refine_absolute_pose(
-        pts2d_all[pick], pts3d_all[pick], camera or colmap_camera(calib), est, ref, return_covariance=True
+        pts2d_all[pick],
+        pts3d_all[pick],
+        camera or colmap_camera(calib),
+        est,
+        ref,
+        return_covariance=True,
     )
     if result is None:
         return None
@@ -507,7 +645,7 @@ def relocalize_frame(
     if not np.isfinite(cov).all():
         return None
     rms = float(np.sqrt(np.mean(err2[mask])))
-    return Relocalization(world_from_cam, cov, inliers, int(len(qi)), float(ratio), kf_ids, rms)
+    return Relocalization(world_from_cam, cov, inliers, len(qi), float(ratio), kf_ids, rms)
 
 
 # ---------------------------------------------------------------------------- a whole run
@@ -516,7 +654,9 @@ def relocalize_frame(
 def pose_disagreement(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     """(translation distance in m, rotation angle in deg) between two 4x4 poses."""
     delta = invert(a) @ b
-    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), float(np.degrees(rotation_angle(delta[:3, :3])))
+    return float(np.linalg.norm(a[:3, 3] - b[:3, 3])), float(
+        np.degrees(rotation_angle(delta[:3, :3]))
+    )
 
 
 def relocalize_run(
@@ -541,9 +681,15 @@ def relocalize_run(
     from tqdm.auto import tqdm
 
     config = config or RelocalizeConfig()
-    index = map_index if isinstance(map_index, MapIndex) else MapIndex.from_keyframes(map_index, config)
+    index = (
+        map_index if isinstance(map_index, MapIndex) else MapIndex.from_keyframes(map_index, config)
+    )
     n = len(run.frames)
-    vo = np.stack([np.asarray(f.world_from_cam, dtype=np.float64) for f in run.frames]) if n else np.zeros((0, 4, 4))
+    vo = (
+        np.stack([np.asarray(f.world_from_cam, dtype=np.float64) for f in run.frames])
+        if n
+        else np.zeros((0, 4, 4))
+    )
     lost = np.array([f.status == TrackStatus.LOST for f in run.frames], dtype=bool)
     if features is None:
         by_frame = {kf.frame_index: (kf.keypoints, kf.descriptors) for kf in run.keyframes}
@@ -558,11 +704,23 @@ def relocalize_run(
         get = features.__getitem__
     camera = colmap_camera(calib)
     matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
-    path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(vo[:, :3, 3], axis=0), axis=1))]) if n else np.zeros(0)
+    path = (
+        np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(vo[:, :3, 3], axis=0), axis=1))])
+        if n
+        else np.zeros(0)
+    )
 
     relocs: list[Relocalization | None] = [None] * n
     attempts: list[Relocalization | None] = [None] * n
-    stats = dict(frames=n, tried=0, pnp_ok=0, accepted=0, rejected_disagree=0, locks=0, unlocks=0)
+    stats = {
+        "frames": n,
+        "tried": 0,
+        "pnp_ok": 0,
+        "accepted": 0,
+        "rejected_disagree": 0,
+        "locks": 0,
+        "unlocks": 0,
+    }
     last: int | None = None  # last accepted frame (locked when not None)
     pending: list[int] = []
     disagreements = 0
@@ -571,14 +729,19 @@ def relocalize_run(
         return relocs[j].world_from_cam @ invert(vo[j]) @ vo[i]
 
     def agrees(j: int, pose_j: np.ndarray, i: int, pose_i: np.ndarray) -> bool:
-        if lost[j + 1:i + 1].any():
+        if lost[j + 1 : i + 1].any():
             return False
         pred = pose_j @ invert(vo[j]) @ vo[i]
         dt, dr = pose_disagreement(pred, pose_i)
-        return dt <= config.agree_trans_m + config.agree_trans_frac * (path[i] - path[j]) and dr <= config.agree_rot_deg
+        return (
+            dt <= config.agree_trans_m + config.agree_trans_frac * (path[i] - path[j])
+            and dr <= config.agree_rot_deg
+        )
 
     for i in tqdm(range(n), desc="relocalize", unit="frame", disable=not progress, leave=False):
-        if last is not None and (i - last > config.max_predict_frames or lost[last + 1:i + 1].any()):
+        if last is not None and (
+            i - last > config.max_predict_frames or lost[last + 1 : i + 1].any()
+        ):
             last, disagreements = None, 0
             stats["unlocks"] += 1
         feats = get(i)
@@ -586,14 +749,30 @@ def relocalize_run(
             continue
         stats["tried"] += 1
         prior = predict(last, i) if last is not None else None
-        reloc = relocalize_frame(feats[0], feats[1], index, calib, config, prior_world_from_cam=prior,
-                                 camera=camera, matcher=matcher)
+        reloc = relocalize_frame(
+            feats[0],
+            feats[1],
+            index,
+            calib,
+            config,
+            prior_world_from_cam=prior,
+            camera=camera,
+            matcher=matcher,
+        )
         if reloc is None and prior is None and pending:
             # keep following a tentative lock-on by odometry
             j = pending[-1]
             guess = attempts[j].world_from_cam @ invert(vo[j]) @ vo[i]
-            reloc = relocalize_frame(feats[0], feats[1], index, calib, config, prior_world_from_cam=guess,
-                                     camera=camera, matcher=matcher)
+            reloc = relocalize_frame(
+                feats[0],
+                feats[1],
+                index,
+                calib,
+                config,
+                prior_world_from_cam=guess,
+                camera=camera,
+                matcher=matcher,
+            )
         attempts[i] = reloc
         if reloc is None:
             continue
@@ -610,8 +789,12 @@ def relocalize_run(
                     stats["unlocks"] += 1
                     pending = [i]
             continue
-        if pending and (i - pending[-1] > config.lock_max_gap
-                        or not agrees(pending[-1], attempts[pending[-1]].world_from_cam, i, reloc.world_from_cam)):
+        if pending and (
+            i - pending[-1] > config.lock_max_gap
+            or not agrees(
+                pending[-1], attempts[pending[-1]].world_from_cam, i, reloc.world_from_cam
+            )
+        ):
             pending = []
         pending.append(i)
         if len(pending) >= config.lock_count:
@@ -624,7 +807,9 @@ def relocalize_run(
     return RunRelocalization(relocs, attempts, stats)
 
 
-def map_index_from_map(slam_map, config: RelocalizeConfig | None = None, runs: Sequence[str] | None = None) -> MapIndex:
+def map_index_from_map(
+    slam_map, config: RelocalizeConfig | None = None, runs: Sequence[str] | None = None
+) -> MapIndex:
     """The :class:`MapIndex` of a loaded map (:class:`slamsteer.mapping.store.Map`): the
     keyframes of the reference run (or of ``runs``), reusing the map's vocabulary if it has one."""
     from slamsteer.mapping.loops import Vocabulary
@@ -634,5 +819,7 @@ def map_index_from_map(slam_map, config: RelocalizeConfig | None = None, runs: S
     if missing:
         raise UserError(f"map: no run named {missing[0]!r} (runs: {', '.join(slam_map.runs)})")
     keyframes = [kf for n in names for kf in slam_map.runs[n].keyframes]
-    vocabulary = Vocabulary(slam_map.vocabulary_words) if slam_map.vocabulary_words is not None else None
+    vocabulary = (
+        Vocabulary(slam_map.vocabulary_words) if slam_map.vocabulary_words is not None else None
+    )
     return MapIndex.from_keyframes(keyframes, config, vocabulary=vocabulary)
