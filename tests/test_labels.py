@@ -457,5 +457,5 @@ def test_labels_stage_keeps_its_walls():
             "slamsteer.labels.mapfolder, slamsteer.cli.labels; "
             "bad = [m for m in sys.modules if m.startswith(('slamsteer.sim', 'torch', 'rerun'))]; "
             "print(bad); sys.exit(1 if bad else 0)")
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
     assert result.returncode == 0, result.stdout + result.stderr
