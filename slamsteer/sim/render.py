@@ -15,9 +15,12 @@ Geometry and conventions
 - ``depth`` is metric depth along the camera z axis (float32 metres, ``inf`` on the sky), from
   the depth buffer; ``material`` the :class:`~slamsteer.sim.scene.Material` id per pixel
   (0 = sky), from a second colour attachment sampled nearest.
-- Textures are filtered by distance: trilinear mip-mapping with 16x anisotropic filtering
-  (mip levels chosen from the pixel footprint), so distant texture does not shimmer from frame to
-  frame; the ground raster is mip-mapped the same way. The material/kerb rasters are read
+- Textures are filtered by distance: trilinear mip-mapping (``LINEAR_MIPMAP_LINEAR``, mip levels
+  chosen from the pixel footprint), so distant texture does not shimmer from frame to frame; the
+  ground raster is mip-mapped the same way. Anisotropic filtering is available
+  (``Renderer(anisotropy=16)``) but off by default: llvmpipe's anisotropic path costs tens of
+  times the whole frame on grazing road views (``eval/bench_render.py`` measures it), so
+  far road texture is blurrier than a GPU would draw it. The material/kerb rasters are read
   nearest, so kerb steps and ids stay crisp.
 
 Speed
@@ -25,7 +28,11 @@ Speed
 Cameras are batched: a ``(B, 4, 4)`` stack of poses renders as ONE instanced draw into one tall
 framebuffer (tile ``b`` in rows ``b*H .. (b+1)*H``, each instance clipped to its tile with
 ``gl_ClipDistance``) and comes back with ONE ``glReadPixels`` into a preallocated buffer, so the
-fixed per-frame cost of llvmpipe is shared. A stereo pair is a batch of two.
+fixed per-frame cost of llvmpipe is shared. A stereo pair is a batch of two. The mesh is sorted
+into ``CULL_CELL`` squares and each camera draws only the cells in its frustum (vertex
+processing is llvmpipe's single-threaded part). No shader of the colour passes uses ``discard``
+(the kerb/road choice of the ground is a depth prepass, then the ground is shaded with depth
+test EQUAL), so llvmpipe keeps its early depth test and each visible pixel is shaded once.
 
 Weather (``weather.py``): sun/sky/ambient lighting, a sun shadow map (rendered once per sun
 direction, 2x2 PCF), wet roads (darker albedo, Fresnel sky reflection and a Blinn-Phong sun
@@ -207,6 +214,16 @@ def _vertex_data(scene: Scene) -> tuple[np.ndarray, int]:
     n = len(m.positions)
     mesh = np.empty((n, 13), np.float32)
     if n:
+        # orient every triangle counter-clockwise seen from the side its normals point to
+        # (outward), so back faces can be culled whatever order the builder wrote
+        tri = m.positions.reshape(-1, 3, 3).astype(np.float64)
+        geo = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        flip = np.einsum("ij,ij->i", geo, m.normals.reshape(-1, 3, 3).sum(axis=1)) < 0
+        order = np.tile(np.arange(3), (len(tri), 1))
+        order[flip] = (0, 2, 1)
+        idx = (np.arange(len(tri))[:, None] * 3 + order).reshape(-1)
+        m = Mesh(*(getattr(m, f)[idx] for f in ("positions", "normals", "uv", "material",
+                                                 "style", "color")))
         mesh[:, 0:3] = m.positions
         mesh[:, 3:6] = m.normals
         mesh[:, 6:8] = m.uv
@@ -300,7 +317,9 @@ class Renderer:
     filtering on top of trilinear mip-mapping; 1 (off) by default because llvmpipe's anisotropic
     path costs several times the whole frame here (``eval/bench_render.py`` measures it).
     ``cull``: draw for each camera only the mesh cells (``CULL_CELL`` m squares) that meet its
-    frustum; vertex processing is llvmpipe's single-threaded bottleneck. Same pixels either way.
+    frustum, and cull back faces (triangles are oriented by their outward normals at upload, so a
+    mesh must be closed or two-sided where it can be seen from behind); triangle setup is
+    llvmpipe's main cost at 128x128. Same pixels either way.
     """
 
     def __init__(self, scene: Scene, width: int = 128, height: int = 128,
@@ -645,6 +664,12 @@ class Renderer:
             if not self.cull:
                 visible[:] = True
             first, count = self._cell_ranges[:, 0], self._cell_ranges[:, 1]
+            if self.cull:
+                # outward faces are CCW seen from outside; the OpenCV row order (window y grows
+                # with v) mirrors the image, so front faces are clockwise in window space
+                self.ctx.enable(self.ctx.CULL_FACE)
+                self.ctx.front_face = "cw"
+                self.ctx.cull_face = "back"
             for b in range(m):
                 cells = np.flatnonzero(visible[b])
                 if not len(cells):
@@ -660,6 +685,7 @@ class Renderer:
                                           first=start, instances=1)
             sp["u_first_instance"].value = 0
         ctx = self.ctx
+        ctx.disable(ctx.CULL_FACE)
         n_ground = self._n_vertices - self._n_mesh_vertices
         # ground: depth prepass picks road or kerb level per pixel (discard), then colour with
         # depth EQUAL so each visible ground pixel is shaded once, with early depth test

@@ -54,7 +54,7 @@ LAYERS: tuple[Layer, ...] = (
     Layer("bark", 0.8, 1.6),
     Layer("foliage", 1.5, 1.5),
     Layer("pole", 0.5, 1.0),
-    *(Layer(f"sign{k}", 0.8, 0.8) for k in range(N_SIGN_STYLES)),
+    *(Layer(f"sign{k}", 0.7, 0.7) for k in range(N_SIGN_STYLES)),  # the town's 0.7 m plates
     Layer("puddles", 24.0, 24.0),
     Layer("clouds", 1.0, 1.0),
 )
