@@ -43,7 +43,7 @@ def _cpu() -> float:
     return ru.ru_utime + ru.ru_stime
 
 
-def _rate(fn, seconds: float, per_call: int) -> float:
+def _rate(fn, seconds: float, per_call: int, min_calls: int = 3) -> float:
     """Calls ``fn(i)`` for about ``seconds`` (after one warm-up call); items per wall second."""
     fn(0)
     n, t0, c0 = 0, time.perf_counter(), _cpu()
@@ -51,7 +51,7 @@ def _rate(fn, seconds: float, per_call: int) -> float:
         fn(n + 1)
         n += 1
         dt = time.perf_counter() - t0
-        if dt >= seconds and n >= 3:
+        if dt >= seconds and n >= min_calls:
             LAST_CPU_RATE[0] = n * per_call / max(_cpu() - c0, 1e-9)
             return n * per_call / dt
 
@@ -164,14 +164,6 @@ def main() -> None:
             results[f"fps128_{weather}_B{B}"] = fps
             print(f"128x128 {weather:12s} B={B:2d}: {fps:7.1f} frames/s "
                   f"({LAST_CPU_RATE[0]:6.1f} per CPU-second)", flush=True)
-    base = bench_mono(r128, poses128, "CloudyNoon", 8, args.seconds)  # again, just before
-    base_cpu = LAST_CPU_RATE[0]
-    r128.tex.anisotropy = 16.0
-    r128.ground_albedo.anisotropy = 16.0
-    fps = bench_mono(r128, poses128, "CloudyNoon", 8, args.seconds)
-    print(f"128x128 CloudyNoon   B= 8 trilinear {base:.1f} frames/s, with 16x anisotropic "
-          f"filtering {fps:.1f} frames/s (per CPU-second {base_cpu:.1f} vs "
-          f"{LAST_CPU_RATE[0]:.1f}: {base_cpu / LAST_CPU_RATE[0]:.1f}x the cost)", flush=True)
     r128.close()
 
     rig = StereoRig()
@@ -180,10 +172,21 @@ def main() -> None:
         for pairs in (1, 4):
             pps = bench_stereo(r512, rig, town, weather, pairs, args.seconds)
             results[f"pairs512_{weather}_{pairs}"] = pps
+            results[f"pairs512cpu_{weather}_{pairs}"] = LAST_CPU_RATE[0]
             print(f"512x512 stereo {weather:12s} {pairs} pair(s)/call: {pps:6.1f} pairs/s "
                   f"({LAST_CPU_RATE[0]:5.1f} per CPU-second)", flush=True)
     r512.close()
     rss_render = _rss_mb()
+    # anisotropic filtering, at 128x128 (at 512x512 one pair takes minutes)
+    small = StereoRig(width=128, height=128)
+    rates = {}
+    for aniso in (1.0, 16.0):
+        with Renderer(scene, 128, 128, small.K, anisotropy=aniso) as r_a:
+            rates[aniso] = (bench_stereo(r_a, small, town, "CloudyNoon", 1, 1.0), LAST_CPU_RATE[0])
+    print(f"128x128 stereo CloudyNoon: trilinear {rates[1.0][0]:.1f} pairs/s, with 16x "
+          f"anisotropic filtering {rates[16.0][0]:.2f} pairs/s (per CPU-second "
+          f"{rates[1.0][1]:.1f} vs {rates[16.0][1]:.2f}: {rates[1.0][1] / rates[16.0][1]:.0f}x "
+          f"the cost; off by default)", flush=True)
 
     poses512 = _poses(town, rig, 16)
     rays = bench_open3d(scene, rig, poses512, args.seconds)
@@ -193,7 +196,10 @@ def main() -> None:
     print(f"Open3D RaycastingScene on the same triangles: {rays / 1e6:.2f} M rays/s "
           f"= {o3d_pairs:.1f} stereo pairs/s at 512x512 before any shading; "
           f"GL (shaded, CloudyNoon, 1 pair/call) / Open3D = {gl_pairs / o3d_pairs:.1f}x "
-          f"(per CPU-second: {rays_cpu / 1e6:.2f} M rays)", flush=True)
+          f"(per CPU-second: {rays_cpu / 1e6:.2f} M rays = "
+          f"{rays_cpu / (2 * rig.width * rig.height):.1f} pairs, GL/Open3D "
+          f"{results['pairs512cpu_CloudyNoon_1'] / (rays_cpu / (2 * rig.width * rig.height)):.1f}x)",
+          flush=True)
 
     if not args.no_threads:
         for threads in (1, 2, 4):
