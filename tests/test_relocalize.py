@@ -388,3 +388,26 @@ def test_real_kitti_frames_relocalize_against_keyframes_of_other_frames(kitti_se
     errors = np.array(errors)
     assert np.median(errors[:, 0]) < 0.1 and errors[:, 0].max() < 0.35, errors
     assert np.median(errors[:, 1]) < 0.3 and errors[:, 1].max() < 1.0, errors
+
+
+def test_prefetched_features_give_the_same_result(world):
+    """Features computed ahead in threads (a callable) = the same features given as a list."""
+    points, descs, index = world
+    run, feats = make_run(points, descs, run_gt(n=20), np.random.default_rng(8))
+    calls = []
+
+    def features(i):
+        calls.append(i)
+        return feats[i]
+
+    a = relocalize_run(
+        index, run, CALIB, RelocalizeConfig(feature_workers=2), features=features, progress=False
+    )
+    b = relocalize_run(
+        index, run, CALIB, RelocalizeConfig(feature_workers=0), features=feats, progress=False
+    )
+    assert sorted(calls) == list(range(20))
+    assert np.array_equal(a.accepted, b.accepted) and a.accepted.sum() >= 18
+    for ra, rb in zip(a.relocs, b.relocs):
+        if ra is not None:
+            assert np.allclose(ra.world_from_cam, rb.world_from_cam)

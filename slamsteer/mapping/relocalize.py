@@ -94,6 +94,9 @@ class RelocalizeConfig(StageConfig):
         150, ge=6, description="matches handed to PnP (random subset); inliers are counted on all"
     )
     refine_max_iterations: int = Field(20, ge=1)
+    feature_workers: int = Field(
+        2, ge=0, description="threads extracting frame features ahead (0: inline)"
+    )
     refine_loss_scale_px: float = Field(
         1.0, gt=0, description="Cauchy scale of the pose refinement"
     )
@@ -659,6 +662,45 @@ def pose_disagreement(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     )
 
 
+def _prefetched(
+    features: Callable[[int], Features], n: int, workers: int
+) -> Callable[[int], Features]:
+    """``features`` computed ahead in ``workers`` threads (image decoding and ORB release the
+    GIL), for in-order access ``0, 1, .., n-1``; other access falls back to a direct call."""
+    if workers <= 0:
+        return features
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="reloc-features")
+    ahead = 2 * workers + 2
+    queue: deque = deque()
+    state = {"next": 0}
+
+    def fill() -> None:
+        while len(queue) < ahead and state["next"] < n:
+            queue.append((state["next"], pool.submit(features, state["next"])))
+            state["next"] += 1
+
+    def get(i: int) -> Features:
+        fill()
+        while queue and queue[0][0] < i:
+            queue.popleft()[1].cancel()
+        if queue and queue[0][0] == i:
+            out = queue.popleft()[1].result()
+            fill()
+            return out
+        return features(i)
+
+    def close() -> None:
+        for _, fut in queue:
+            fut.cancel()
+        pool.shutdown(wait=True)
+
+    get.close = close  # type: ignore[attr-defined]
+    return get
+
+
 def relocalize_run(
     map_index: MapIndex | Sequence[Keyframe],
     run: VOResult,
@@ -697,7 +739,7 @@ def relocalize_run(
         table = {position[k]: v for k, v in by_frame.items() if k in position}
         get = table.get
     elif callable(features):
-        get = features
+        get = _prefetched(features, n, config.feature_workers)
     else:
         if len(features) != n:
             raise UserError(f"relocalize_run: {len(features)} feature sets for {n} frames")
@@ -738,71 +780,75 @@ def relocalize_run(
             and dr <= config.agree_rot_deg
         )
 
-    for i in tqdm(range(n), desc="relocalize", unit="frame", disable=not progress, leave=False):
-        if last is not None and (
-            i - last > config.max_predict_frames or lost[last + 1 : i + 1].any()
-        ):
-            last, disagreements = None, 0
-            stats["unlocks"] += 1
-        feats = get(i)
-        if feats is None:
-            continue
-        stats["tried"] += 1
-        prior = predict(last, i) if last is not None else None
-        reloc = relocalize_frame(
-            feats[0],
-            feats[1],
-            index,
-            calib,
-            config,
-            prior_world_from_cam=prior,
-            camera=camera,
-            matcher=matcher,
-        )
-        if reloc is None and prior is None and pending:
-            # keep following a tentative lock-on by odometry
-            j = pending[-1]
-            guess = attempts[j].world_from_cam @ invert(vo[j]) @ vo[i]
+    try:
+        for i in tqdm(range(n), desc="relocalize", unit="frame", disable=not progress, leave=False):
+            if last is not None and (
+                i - last > config.max_predict_frames or lost[last + 1 : i + 1].any()
+            ):
+                last, disagreements = None, 0
+                stats["unlocks"] += 1
+            feats = get(i)
+            if feats is None:
+                continue
+            stats["tried"] += 1
+            prior = predict(last, i) if last is not None else None
             reloc = relocalize_frame(
                 feats[0],
                 feats[1],
                 index,
                 calib,
                 config,
-                prior_world_from_cam=guess,
+                prior_world_from_cam=prior,
                 camera=camera,
                 matcher=matcher,
             )
-        attempts[i] = reloc
-        if reloc is None:
-            continue
-        stats["pnp_ok"] += 1
-        if last is not None:
-            if agrees(last, relocs[last].world_from_cam, i, reloc.world_from_cam):
-                relocs[i], last, disagreements = reloc, i, 0
-                stats["accepted"] += 1
-            else:
-                stats["rejected_disagree"] += 1
-                disagreements += 1
-                if disagreements >= config.max_disagreements:
-                    last, disagreements = None, 0
-                    stats["unlocks"] += 1
-                    pending = [i]
-            continue
-        if pending and (
-            i - pending[-1] > config.lock_max_gap
-            or not agrees(
-                pending[-1], attempts[pending[-1]].world_from_cam, i, reloc.world_from_cam
-            )
-        ):
-            pending = []
-        pending.append(i)
-        if len(pending) >= config.lock_count:
-            for j in pending:
-                relocs[j] = attempts[j]
-            stats["accepted"] += len(pending)
-            stats["locks"] += 1
-            last, pending, disagreements = i, [], 0
+            if reloc is None and prior is None and pending:
+                # keep following a tentative lock-on by odometry
+                j = pending[-1]
+                guess = attempts[j].world_from_cam @ invert(vo[j]) @ vo[i]
+                reloc = relocalize_frame(
+                    feats[0],
+                    feats[1],
+                    index,
+                    calib,
+                    config,
+                    prior_world_from_cam=guess,
+                    camera=camera,
+                    matcher=matcher,
+                )
+            attempts[i] = reloc
+            if reloc is None:
+                continue
+            stats["pnp_ok"] += 1
+            if last is not None:
+                if agrees(last, relocs[last].world_from_cam, i, reloc.world_from_cam):
+                    relocs[i], last, disagreements = reloc, i, 0
+                    stats["accepted"] += 1
+                else:
+                    stats["rejected_disagree"] += 1
+                    disagreements += 1
+                    if disagreements >= config.max_disagreements:
+                        last, disagreements = None, 0
+                        stats["unlocks"] += 1
+                        pending = [i]
+                continue
+            if pending and (
+                i - pending[-1] > config.lock_max_gap
+                or not agrees(
+                    pending[-1], attempts[pending[-1]].world_from_cam, i, reloc.world_from_cam
+                )
+            ):
+                pending = []
+            pending.append(i)
+            if len(pending) >= config.lock_count:
+                for j in pending:
+                    relocs[j] = attempts[j]
+                stats["accepted"] += len(pending)
+                stats["locks"] += 1
+                last, pending, disagreements = i, [], 0
+    finally:
+        if hasattr(get, "close"):
+            get.close()
     stats["accepted_fraction"] = stats["accepted"] / n if n else 0.0
     return RunRelocalization(relocs, attempts, stats)
 
