@@ -1,0 +1,83 @@
+"""Many runs, one map: build-map RUN1 RUN2, relocalize MAP RUN, refusals (rendered runs)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slamsteer.errors import UserError
+from slamsteer.mapping.build import build_map, relocalize_into_map
+from slamsteer.mapping.store import load_map
+from slamsteer.sim.record import RecordConfig, record
+
+
+def _record(out: Path, **kw) -> list[Path]:
+    cfg = RecordConfig(**{**dict(town="town1", runs=2, seconds=5.0, fps=10.0, size=256, seed=3), **kw})
+    return [r.path for r in record(cfg, out, progress=False)]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> list[Path]:
+    return _record(tmp_path_factory.mktemp("runs"))
+
+
+@pytest.fixture(scope="module")
+def shared_map(runs, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("maps") / "map"
+    build_map(runs, out, progress=False)
+    return out
+
+
+def test_second_run_lands_in_the_map_beside_the_first(shared_map):
+    m = load_map(shared_map)
+    assert set(m.runs) == {"run_000", "run_001"}
+    assert m.stats["base_run"] == "run_000"
+    added = m.stats["relocalized_runs"]["run_001"]
+    assert added["relocalized"] and added["share"] >= 0.8
+    errors = m.metrics["relocalized_runs"]["run_001"]["relative_to_base"]
+    assert errors["lateral_m"]["median"] < 0.05
+    assert errors["heading_deg"]["median"] < 0.5
+    status = (shared_map / "runs" / "run_001" / "status.csv").read_text()
+    assert "relocalized" in status
+    assert np.isfinite(m.runs["run_001"].world_from_cam).all()
+    reference = json.loads((shared_map / "reference.json").read_text())
+    assert reference["reference_run"] == m.reference_run and m.reference_run in m.runs
+    assert set(reference["summed_lateral_distance_m"]) == {"run_000", "run_001"}
+
+
+def test_run_of_another_town_is_not_merged(runs, tmp_path):
+    other = _record(tmp_path / "t2", town="town2", runs=1, seed=5)[0]
+    report = build_map([runs[0], other], tmp_path / "map", progress=False)
+    assert len(report.additions) == 1 and not report.additions[0].relocalized
+    m = load_map(tmp_path / "map")
+    assert list(m.runs) == ["run_000"]
+    assert m.stats["relocalized_runs"]["t2-run_000"]["relocalized"] is False
+
+
+def test_run_of_another_camera_is_refused(runs, shared_map, tmp_path):
+    small = _record(tmp_path / "small", runs=1, size=128, seconds=1.0)[0]
+    with pytest.raises(UserError, match="camera differs"):
+        build_map([runs[0], small], tmp_path / "map", progress=False)
+    before = (shared_map / "map.json").read_bytes()
+    with pytest.raises(UserError, match="camera differs"):
+        relocalize_into_map(shared_map, [small], progress=False)
+    assert (shared_map / "map.json").read_bytes() == before
+
+
+def test_relocalize_command_adds_a_run(runs, tmp_path):
+    build_map([runs[0]], tmp_path / "map", progress=False)
+    cli = [sys.executable, "-c", "from slamsteer.cli import main; main()"]
+    done = subprocess.run([*cli, "relocalize", str(tmp_path / "map"), str(runs[1]), "-q"],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    m = load_map(tmp_path / "map")
+    assert set(m.runs) == {"run_000", "run_001"}
+    again = subprocess.run([*cli, "relocalize", str(tmp_path / "map"), str(runs[1]), "-q"],
+                           capture_output=True, text=True)
+    assert again.returncode == 1 and "already in the map" in again.stderr
+    assert len(again.stderr.strip().splitlines()) == 1
