@@ -123,6 +123,10 @@ class RelocalizeConfig(StageConfig):
     max_predict_frames: int = Field(
         60, ge=1, description="frames the odometry prediction may bridge before unlocking"
     )
+    search_backoff_frames: int = Field(
+        10, ge=1, description="unlocked and failing this many frames: try only every k-th frame"
+    )
+    search_max_stride: int = Field(4, ge=1, description="largest k of that back-off")
     max_disagreements: int = Field(
         8, ge=1, description="consecutive disagreeing relocalizations that unlock"
     )
@@ -766,6 +770,7 @@ def relocalize_run(
     last: int | None = None  # last accepted frame (locked when not None)
     pending: list[int] = []
     disagreements = 0
+    misses = 0  # consecutive failed attempts while not locked on
 
     def predict(j: int, i: int) -> np.ndarray:
         return relocs[j].world_from_cam @ invert(vo[j]) @ vo[i]
@@ -787,11 +792,21 @@ def relocalize_run(
             ):
                 last, disagreements = None, 0
                 stats["unlocks"] += 1
+            if last is None and not pending and misses >= config.search_backoff_frames:
+                stride = min(config.search_max_stride, 1 + misses // config.search_backoff_frames)
+                if i % stride:
+                    continue
             feats = get(i)
             if feats is None:
                 continue
             stats["tried"] += 1
-            prior = predict(last, i) if last is not None else None
+            if last is not None:
+                prior = predict(last, i)
+            elif pending:  # follow a tentative lock-on by odometry
+                j = pending[-1]
+                prior = attempts[j].world_from_cam @ invert(vo[j]) @ vo[i]
+            else:
+                prior = None
             reloc = relocalize_frame(
                 feats[0],
                 feats[1],
@@ -802,20 +817,11 @@ def relocalize_run(
                 camera=camera,
                 matcher=matcher,
             )
-            if reloc is None and prior is None and pending:
-                # keep following a tentative lock-on by odometry
-                j = pending[-1]
-                guess = attempts[j].world_from_cam @ invert(vo[j]) @ vo[i]
+            if reloc is None and last is None and prior is not None:
                 reloc = relocalize_frame(
-                    feats[0],
-                    feats[1],
-                    index,
-                    calib,
-                    config,
-                    prior_world_from_cam=guess,
-                    camera=camera,
-                    matcher=matcher,
+                    feats[0], feats[1], index, calib, config, camera=camera, matcher=matcher
                 )
+            misses = misses + 1 if (reloc is None and last is None) else 0
             attempts[i] = reloc
             if reloc is None:
                 continue
