@@ -263,3 +263,22 @@ def test_kitti_excerpt_tracked_with_low_drift(kitti_seq1):
     path = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum()
     drift = np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3]) / path
     assert drift < 0.01, f"final drift {100 * drift:.2f} % of {path:.1f} m"
+
+
+# ---------------------------------------------------------------- config
+def test_config_round_trip_and_bad_key(tmp_path):
+    from slamsteer.errors import UserError
+
+    cfg = VOConfig(prefilter_sigma_px=1.0, ba_robust="cauchy", ba_window=8)
+    assert VOConfig.load(cfg.save(tmp_path)) == cfg
+    (tmp_path / "bad.yaml").write_text("ba_window: 1\n")
+    with pytest.raises(UserError, match="ba_window"):
+        VOConfig.load(tmp_path / "bad.yaml")
+
+
+def test_prefilter_keeps_tracking(corridor):
+    poses, frames = corridor
+    res = run_odometry(ListSequence(frames[:5]), VOConfig(prefilter_sigma_px=1.0), progress=False)
+    assert all(f.status == TrackStatus.TRACKED for f in res.frames)
+    err = invert(poses[4]) @ res.frames[4].world_from_cam
+    assert np.linalg.norm(err[:3, 3]) < 0.03

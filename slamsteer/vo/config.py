@@ -13,6 +13,9 @@ class VOConfig(StageConfig):
     """Every knob of :class:`slamsteer.vo.odometry.StereoOdometry`. Pixels are left-image pixels
     at full resolution, distances metres, angles degrees, times seconds."""
 
+    # --- image conditioning
+    prefilter_sigma_px: float = Field(0.0, ge=0, description="Gaussian pre-blur of both images (noise, rain)")
+
     # --- features (FAST corners, one grid of buckets, oriented ORB descriptors on keyframes)
     max_features: int = Field(800, ge=10, description="target number of tracked features per frame")
     grid_cell_px: int = Field(40, ge=8, description="bucket size of the feature grid")

@@ -95,6 +95,9 @@ class StereoOdometry:
         cfg = self.config
         t_start = time.thread_time()
         left, right = to_gray(frame.left), to_gray(frame.right)
+        if cfg.prefilter_sigma_px > 0:
+            left = cv2.GaussianBlur(left, (0, 0), cfg.prefilter_sigma_px)
+            right = cv2.GaussianBlur(right, (0, 0), cfg.prefilter_sigma_px)
         pyr = Pyramid.build(left, cfg.klt_window, max(cfg.klt_levels, cfg.stereo_levels))
         self._timing["pyramid"] += time.thread_time() - t_start
 
