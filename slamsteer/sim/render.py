@@ -62,6 +62,8 @@ MAX_TILES = 32
 MAX_STACK_PIXELS = 8192
 #: Most tiles stacked in one framebuffer.
 MAX_STACK = 256
+#: Texels per side of the sun's shadow map (it covers the whole scene's bounds).
+SHADOW_MAP_SIZE = 4096
 NEAR = 0.1
 FAR = 3000.0
 GL_CLIP_DISTANCE0 = 0x3000
@@ -337,7 +339,14 @@ class Renderer:
         self.anisotropy = float(anisotropy)
         self.cull = cull
         self._lock = threading.Lock()
-        self.ctx = moderngl.create_context(standalone=True, backend="egl")
+        try:
+            self.ctx = moderngl.create_context(standalone=True, backend="egl")
+        except Exception as exc:  # no EGL / Mesa on this machine
+            from slamsteer.errors import UserError
+
+            raise UserError(f"cannot create a headless OpenGL context through EGL ({exc}); "
+                            "install Mesa's EGL and llvmpipe (Debian: libegl1 libgl1-mesa-dri)"
+                            ) from None
         with self.ctx:
             self.ctx.enable_direct(GL_CLIP_DISTANCE0)
             self.ctx.enable_direct(GL_CLIP_DISTANCE1)
@@ -438,7 +447,7 @@ class Renderer:
         self.ground_id.filter = (0x2600, 0x2600)  # NEAREST
 
         # shadow map
-        self.shadow_size = 4096
+        self.shadow_size = SHADOW_MAP_SIZE
         self.shadow_tex = ctx.depth_texture((self.shadow_size, self.shadow_size))
         self.shadow_tex.compare_func = "<="
         self.shadow_tex.filter = (0x2601, 0x2601)
