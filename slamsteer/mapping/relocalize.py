@@ -19,6 +19,11 @@ increment is, to first order, ``omega = -2 d`` and ``v = -dt - [t]x 2 d`` (``t``
 of ``cam_from_world``); :func:`gtsam_covariance_from_colmap` applies this Jacobian. The test
 ``tests/test_relocalize.py`` checks it against a finite-difference reprojection Jacobian.
 
+Use (the multi-session graph is in :mod:`slamsteer.mapping.multisession`)::
+
+    index = map_index_from_map(load_map(map_dir))    # or MapIndex.from_keyframes(keyframes)
+    out, result = merge_run(index, run_vo, sequence.calib, sequence)   # multisession.merge_run
+
 No simulator, torch or rerun here: the module reads keyframes, VO results and images only.
 """
 
