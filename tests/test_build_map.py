@@ -165,7 +165,7 @@ def test_bad_input_is_one_line_user_error(tmp_path, kitti_seq1):
     assert cli.stderr.strip().count("\n") == 0 and "calibration file not found" in cli.stderr
 
 
-def test_bad_config_and_several_runs_are_user_errors(tmp_path, kitti_seq1):
+def test_bad_config_and_a_repeated_run_are_user_errors(tmp_path, kitti_seq1):
     bad = tmp_path / "map.yaml"
     bad.write_text("loops:\n  min_inliers: 3\n")
     cli = subprocess.run(
@@ -186,7 +186,7 @@ def test_bad_config_and_several_runs_are_user_errors(tmp_path, kitti_seq1):
     )
     assert cli.returncode == 1 and cli.stderr.count("\n") == 1
     assert "map.yaml: key 'loops.min_inliers'" in cli.stderr
-    with pytest.raises(UserError, match="2 runs given"):
+    with pytest.raises(UserError, match="given twice"):
         build_map([kitti_seq1, kitti_seq1], tmp_path / "m", progress=False)
     assert not (tmp_path / "m").exists()
 

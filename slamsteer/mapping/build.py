@@ -178,36 +178,9 @@ def map_run(
             )
         )
 
-    n = len(vo.frames)
-    left_paths = getattr(sequence, "left_paths", None)
-    image_names = (
-        [str(Path(p).relative_to(sequence.path)) for p in left_paths]
-        if left_paths
-        else [f"{i:06d}" for i in range(n)]
-    )
-    run = RunMap(
-        name=name,
-        path=Path(path).resolve(),
-        timestamps=np.array([f.timestamp for f in vo.frames], np.float64),
-        world_from_cam=frame_poses(vo.frames, world_from_kf),
-        vo_world_from_cam=np.array([f.world_from_cam for f in vo.frames], np.float64).reshape(
-            -1, 4, 4
-        ),
-        status=np.array([f.status.value for f in vo.frames], dtype=str),
-        inliers=np.array([f.inliers for f in vo.frames], np.int64),
-        frame_keyframe=np.array([f.keyframe_id for f in vo.frames], np.int64),
-        kf_from_cam=np.array([f.kf_from_cam for f in vo.frames], np.float64).reshape(-1, 4, 4),
-        image_names=[
-            image_names[f.index] if f.index < len(image_names) else f"{f.index:06d}"
-            for f in vo.frames
-        ],
-        keyframes=[
-            dataclasses.replace(kf, world_from_cam=world_from_kf[kf.id]) for kf in vo.keyframes
-        ],
-        edges=list(vo.edges),
-        landmarks_world=correct_landmarks(vo, world_from_kf),
-        landmark_descriptors=np.asarray(vo.landmark_descriptors, np.uint8).reshape(-1, 32),
-        layout=getattr(sequence, "layout", ""),
+    run = run_map_from_vo(
+        name, path, vo, sequence, frame_poses(vo.frames, world_from_kf), world_from_kf,
+        status=[f.status.value for f in vo.frames], inliers=[f.inliers for f in vo.frames],
     )
     return RunMapping(run, search, map_loops, graph, values, report)
 
@@ -260,15 +233,23 @@ def relocalized_run(name: str, path: Path, vo: VOResult, sequence, merged) -> Ru
         "lost" if (f.status.value == "lost" and s.value != "relocalized") else s.value
         for f, s in zip(vo.frames, merged.statuses)
     ]
+    return run_map_from_vo(name, path, vo, sequence, poses, world_from_kf, status, merged.inliers)
+
+
+def run_map_from_vo(name: str, path: Path, vo: VOResult, sequence, world_from_cam: np.ndarray,
+                    world_from_kf: dict[int, np.ndarray], status, inliers) -> RunMap:
+    """The :class:`RunMap` of a run's VO once its frames have map poses ``world_from_cam``
+    (N, 4, 4) and its keyframes ``world_from_kf`` (id -> 4x4): keyframes and landmarks move
+    rigidly with their keyframes; ``status`` (N,) strings and ``inliers`` (N,) per frame."""
     left_paths = getattr(sequence, "left_paths", None) or []
     return RunMap(
         name=name,
         path=Path(path).resolve(),
         timestamps=np.array([f.timestamp for f in vo.frames], np.float64),
-        world_from_cam=poses,
+        world_from_cam=np.asarray(world_from_cam, np.float64),
         vo_world_from_cam=np.array([f.world_from_cam for f in vo.frames], np.float64).reshape(-1, 4, 4),
         status=np.array(status, dtype=str),
-        inliers=np.asarray(merged.inliers, np.int64),
+        inliers=np.asarray(inliers, np.int64),
         frame_keyframe=np.array([f.keyframe_id for f in vo.frames], np.int64),
         kf_from_cam=np.array([f.kf_from_cam for f in vo.frames], np.float64).reshape(-1, 4, 4),
         image_names=[
