@@ -12,7 +12,7 @@ Cases:
 
 Speed is end to end through ``StereoOdometry.track`` (front end + keyframes + local BA,
 amortised over every frame): wall time per frame, the process CPU time per frame (less
-sensitive to other jobs on a shared machine) and the CPU split by stage. The machine's load
+sensitive to other jobs on a shared machine) and the wall time split by stage. The machine's load
 average is printed with the numbers: other jobs running at the same time slow every number.
 Accuracy from ``slamsteer.metrics.trajectory_metrics``: final drift = end-point error / GT path
 length (both start at the same pose); ATE = RMSE of positions after a rigid (SE3, no scale)
@@ -82,7 +82,7 @@ def run_case(name: str, frames: list[StereoFrame], calib: StereoCalib, gt: np.nd
         "lost_frames": sum(f.status == TrackStatus.LOST for f in res.frames),
         "lost_reasons": res.stats["lost_reasons"],
         "mean_inliers": res.stats["mean_inliers"],
-        "cpu_ms_per_frame_by_stage": {k: 1e3 * v / n for k, v in res.stats["cpu_s"].items() if k != "total"},
+        "ms_per_frame_by_stage": {k: 1e3 * v / n for k, v in res.stats["stage_s"].items() if k != "total"},
         "loadavg_1min": load,
     }
     if gt is not None:
@@ -159,8 +159,8 @@ def main() -> None:
         rows.append(folder_case(path, config, args.repeat, args.limit))
         print(fmt(rows[-1]), flush=True)
     for row in rows:
-        stages = ", ".join(f"{k} {v:.1f}" for k, v in row["cpu_ms_per_frame_by_stage"].items())
-        print(f"# {row['case']}: cpu ms/frame by stage: {stages}"
+        stages = ", ".join(f"{k} {v:.1f}" for k, v in row["ms_per_frame_by_stage"].items())
+        print(f"# {row['case']}: wall ms/frame by stage (ba_* are parts of ba): {stages}"
               + (f"; image decode {row['decode_ms_per_frame']:.1f} ms/frame (not in the timing)"
                  if row.get("decode_ms_per_frame") else ""))
     if args.json:

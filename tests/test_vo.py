@@ -282,3 +282,12 @@ def test_prefilter_keeps_tracking(corridor):
     assert all(f.status == TrackStatus.TRACKED for f in res.frames)
     err = invert(poses[4]) @ res.frames[4].world_from_cam
     assert np.linalg.norm(err[:3, 3]) < 0.03
+
+
+def test_wrong_image_size_is_a_user_error(corridor):
+    from slamsteer.errors import UserError
+
+    _, frames = corridor
+    small = np.zeros((100, 100), np.uint8)
+    with pytest.raises(UserError, match="calibration is 320x240"):
+        StereoOdometry(CALIB).track(StereoFrame(0, 0.0, small, small, CALIB))

@@ -53,7 +53,7 @@ class VOConfig(StageConfig):
     kf_max_translation_m: float = Field(5.0, gt=0)
     kf_max_rotation_deg: float = Field(8.0, gt=0)
     kf_min_tracked_ratio: float = Field(0.6, gt=0, le=1, description="inliers / keyframe landmarks")
-    kf_min_inliers: int = Field(120, ge=0)
+    kf_min_inliers: int = Field(50, ge=0, description="fewer inliers: a new keyframe")
 
     # --- local bundle adjustment (GTSAM, GenericStereoFactor3D, batch LM over a window)
     ba_enabled: bool = True

@@ -122,7 +122,7 @@ def local_bundle_adjustment(calib: StereoCalib, kf_poses: dict[int, np.ndarray],
     indexed by landmark id (initial values). Returns None when the window has fewer than two
     keyframes or no shared landmark. With ``covariances``, also the marginal covariances of the
     relative poses of consecutive keyframes (one GTSAM ``Marginals`` elimination)."""
-    t0 = time.thread_time()
+    t0 = time.perf_counter()
     kf_ids = sorted(kf_poses)
     if len(kf_ids) < 2:
         return None
@@ -136,7 +136,7 @@ def local_bundle_adjustment(calib: StereoCalib, kf_poses: dict[int, np.ndarray],
     for j in landmark_ids.tolist():
         values.insert(L(j), gtsam.Point3(*landmarks_world[j]))
     error_before = graph.error(values)
-    t1 = time.thread_time()
+    t1 = time.perf_counter()
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(config.ba_iterations)
     params.setRelativeErrorTol(1e-4)
@@ -144,7 +144,7 @@ def local_bundle_adjustment(calib: StereoCalib, kf_poses: dict[int, np.ndarray],
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     result = optimizer.optimize()
     error_after = graph.error(result)
-    t2 = time.thread_time()
+    t2 = time.perf_counter()
     poses = {k: result.atPose3(X(k)).matrix() for k in kf_ids}
     points = np.array([result.atPoint3(L(j)) for j in landmark_ids.tolist()], dtype=np.float64)
     out = BAResult(poses, landmark_ids, points.reshape(-1, 3), float(error_before), float(error_after),
@@ -160,5 +160,5 @@ def local_bundle_adjustment(calib: StereoCalib, kf_poses: dict[int, np.ndarray],
                     result.atPose3(X(a)), result.atPose3(X(b)), cov[a], cov_ab, cov[b])
         except RuntimeError:
             pass  # indeterminant system: the caller falls back to the model covariance
-    out.timing_s = {"build": t1 - t0, "optimize": t2 - t1, "marginals": time.thread_time() - t2}
+    out.timing_s = {"build": t1 - t0, "optimize": t2 - t1, "marginals": time.perf_counter() - t2}
     return out

@@ -23,6 +23,7 @@ from collections import defaultdict
 import cv2
 import numpy as np
 
+from slamsteer.errors import UserError
 from slamsteer.geometry import invert
 from slamsteer.io.calib import StereoCalib
 from slamsteer.io.sequence import StereoFrame, StereoSequence, to_gray
@@ -93,13 +94,19 @@ class StereoOdometry:
     def track(self, frame: StereoFrame) -> FrameEstimate:
         """Estimate the pose of ``frame`` (the next stereo pair of the run) and return it."""
         cfg = self.config
-        t_start = time.thread_time()
+        t_start = time.perf_counter()
         left, right = to_gray(frame.left), to_gray(frame.right)
+        size = (self.calib.height, self.calib.width)
+        if left.shape != size or right.shape != size:
+            raise UserError(
+                f"frame {frame.index}: images are {left.shape[1]}x{left.shape[0]} (left) and "
+                f"{right.shape[1]}x{right.shape[0]} (right), the calibration is {size[1]}x{size[0]}"
+            )
         if cfg.prefilter_sigma_px > 0:
             left = cv2.GaussianBlur(left, (0, 0), cfg.prefilter_sigma_px)
             right = cv2.GaussianBlur(right, (0, 0), cfg.prefilter_sigma_px)
         pyr = Pyramid.build(left, cfg.klt_window, max(cfg.klt_levels, cfg.stereo_levels))
-        self._timing["pyramid"] += time.thread_time() - t_start
+        self._timing["pyramid"] += time.perf_counter() - t_start
 
         if not self._frames:
             pose = np.eye(4)
@@ -138,7 +145,7 @@ class StereoOdometry:
         )
         self._frames.append(estimate)
         self._prev_pyr, self._prev_pose, self._prev_time = pyr, pose, float(frame.timestamp)
-        self._timing["total"] += time.thread_time() - t_start
+        self._timing["total"] += time.perf_counter() - t_start
         return estimate
 
     def result(self) -> VOResult:
@@ -175,10 +182,10 @@ class StereoOdometry:
             "ba_runs": len(self._ba_errors),
             "ba_error_before_mean": float(np.mean([e[0] for e in self._ba_errors])) if self._ba_errors else 0.0,
             "ba_error_after_mean": float(np.mean([e[1] for e in self._ba_errors])) if self._ba_errors else 0.0,
-            # CPU seconds of the calling thread by stage (OpenCV worker threads not included:
-            # with cv2.setNumThreads(1) the split is exact); cheap to read, robust to other jobs
-            "cpu_s": {k: float(v) for k, v in self._timing.items()},
-            "cpu_ms_per_frame": 1e3 * self._timing["total"] / n_frames if n_frames else 0.0,
+            # wall seconds spent in each stage of track() (perf_counter: reading a CPU clock
+            # costs ~30 us a call on this VM, more than some stages)
+            "stage_s": {k: float(v) for k, v in self._timing.items()},
+            "track_ms_per_frame": 1e3 * self._timing["total"] / n_frames if n_frames else 0.0,
         }
         return VOResult(frames, list(self._keyframes), edges, self._lm_xyz[: self._n_lm].copy(),
                         self._lm_desc[: self._n_lm].copy(), stats)
@@ -190,7 +197,7 @@ class StereoOdometry:
         pts, lm = self._tracks_pts, self._tracks_lm
         if len(pts) < cfg.min_inliers or self._prev_pyr is None:
             return False, predicted, 0, "too few tracks"
-        t0 = time.thread_time()
+        t0 = time.perf_counter()
         world = self._lm_xyz[lm]
         cam_from_world = invert(predicted)
         cam = world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
@@ -199,10 +206,10 @@ class StereoOdometry:
         proj = cam[front] @ self.K.T
         guess[front] = (proj[:, :2] / proj[:, 2:3]).astype(np.float32)
         tracked, valid = track_features(self._prev_pyr, pyr, pts, guess, cfg)
-        self._timing["klt"] += time.thread_time() - t0
+        self._timing["klt"] += time.perf_counter() - t0
         if valid.sum() < cfg.min_inliers:
             return False, predicted, int(valid.sum()), "too few tracks"
-        t0 = time.thread_time()
+        t0 = time.perf_counter()
         obj = world[valid]
         img = tracked[valid].astype(np.float64)
         try:
@@ -214,7 +221,7 @@ class StereoOdometry:
         except cv2.error:
             ok, inl = False, None
         if not ok or inl is None or len(inl) < cfg.min_inliers:
-            self._timing["pnp"] += time.thread_time() - t0
+            self._timing["pnp"] += time.perf_counter() - t0
             return False, predicted, 0 if inl is None else len(inl), "too few inliers"
         inl = inl.reshape(-1)
         rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self.K, None, rvec, tvec)
@@ -223,7 +230,7 @@ class StereoOdometry:
         inliers = err <= cfg.pnp_reprojection_px
         if inliers.sum() >= cfg.min_inliers:
             rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], img[inliers], self.K, None, rvec, tvec)
-        self._timing["pnp"] += time.thread_time() - t0
+        self._timing["pnp"] += time.perf_counter() - t0
         n_in = int(inliers.sum())
         if n_in < cfg.min_inliers:
             return False, predicted, n_in, "too few inliers"
@@ -266,7 +273,7 @@ class StereoOdometry:
         stereo keypoints, or None (nothing changed) when a new segment would start with fewer
         than ``min_inliers`` of them and ``force`` is off."""
         cfg, c = self.config, self.calib
-        t0 = time.thread_time()
+        t0 = time.perf_counter()
         right_pyr = Pyramid.build(right, cfg.klt_window, cfg.stereo_levels)
         fxb = c.fx * c.baseline
         tr_pts, tr_lm = self._tracks_pts, self._tracks_lm
@@ -282,12 +289,12 @@ class StereoOdometry:
         disp, ok = stereo_match(pyr, right_pyr, np.vstack([tr_pts, new_pts]), guess, cfg)
         n_tr = len(tr_pts)
         tr_disp, tr_ok, new_disp, new_ok = disp[:n_tr], ok[:n_tr], disp[n_tr:], ok[n_tr:]
-        self._timing["stereo"] += time.thread_time() - t0
+        self._timing["stereo"] += time.perf_counter() - t0
         n_stereo = int(tr_ok.sum() + new_ok.sum())
         if new_segment and n_stereo < cfg.min_inliers and not force:
             return None
 
-        t0 = time.thread_time()
+        t0 = time.perf_counter()
         new_pts, new_disp = new_pts[new_ok], new_disp[new_ok]
         new_ids = np.arange(self._n_lm, self._n_lm + len(new_pts), dtype=np.int64)
         new_cam = triangulate(new_pts, new_disp, c.fx, c.fy, c.cx, c.cy, c.baseline)
@@ -313,7 +320,7 @@ class StereoOdometry:
         self._tracks_lm = np.concatenate([tr_lm, new_ids])
         self._kf_track_count = len(self._tracks_lm)
         self._frames_since_kf = 0
-        self._timing["describe"] += time.thread_time() - t0
+        self._timing["describe"] += time.perf_counter() - t0
 
         if new_segment:
             if self._segment:
@@ -330,12 +337,12 @@ class StereoOdometry:
         window = self._segment[-cfg.ba_window:]
         if not cfg.ba_enabled or len(window) < 2:
             return
-        t0 = time.thread_time()
+        t0 = time.perf_counter()
         poses = {k: self._keyframes[k].world_from_cam for k in window}
         obs = {k: self._kf_obs[k] for k in window}
         res = local_bundle_adjustment(self.calib, poses, obs, self._lm_xyz, cfg,
                                       covariances=cfg.covariance == "marginals")
-        self._timing["ba"] += time.thread_time() - t0
+        self._timing["ba"] += time.perf_counter() - t0
         if res is None:
             return
         for key, value in res.timing_s.items():
