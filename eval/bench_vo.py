@@ -23,7 +23,6 @@ segments when the path is long enough, else the module's short lengths).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -35,12 +34,12 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from slamsteer.io.calib import StereoCalib  # noqa: E402
-from slamsteer.io.sequence import StereoFrame, open_sequence  # noqa: E402
-from slamsteer.vo.config import VOConfig  # noqa: E402
-from slamsteer.vo.odometry import StereoOdometry  # noqa: E402
-from slamsteer.vo.synthetic import BoxWorld, forward_trajectory  # noqa: E402
-from slamsteer.vo.types import TrackStatus  # noqa: E402
+from slamsteer.io.calib import StereoCalib
+from slamsteer.io.sequence import StereoFrame, open_sequence
+from slamsteer.vo.config import VOConfig
+from slamsteer.vo.odometry import StereoOdometry
+from slamsteer.vo.synthetic import BoxWorld, forward_trajectory
+from slamsteer.vo.types import TrackStatus
 
 KITTI = Path(os.environ.get("SLAMSTEER_SHARED", REPO.parent / "shared")) / "data" / "kitti_seq1"
 
@@ -52,14 +51,26 @@ def accuracy(gt: np.ndarray, est: np.ndarray) -> dict:
     from slamsteer.metrics import trajectory_metrics
 
     m = trajectory_metrics(gt, est, align="se3", segments="auto")
-    return {"path_m": m["path_length_m"], "drift_pct": m["drift"]["trans_pct"],
-            "drift_rot_deg": m["drift"]["rot_deg"], "ate_m": m["ate"]["rmse_m"],
-            "t_rel_pct": m["kitti"]["t_rel_pct"], "r_rel_deg_per_100m": m["kitti"]["r_rel_deg_per_100m"],
-            "segments_m": m["kitti"]["lengths_m"]}
+    return {
+        "path_m": m["path_length_m"],
+        "drift_pct": m["drift"]["trans_pct"],
+        "drift_rot_deg": m["drift"]["rot_deg"],
+        "ate_m": m["ate"]["rmse_m"],
+        "t_rel_pct": m["kitti"]["t_rel_pct"],
+        "r_rel_deg_per_100m": m["kitti"]["r_rel_deg_per_100m"],
+        "segments_m": m["kitti"]["lengths_m"],
+    }
 
 
-def run_case(name: str, frames: list[StereoFrame], calib: StereoCalib, gt: np.ndarray | None,
-             config: VOConfig, repeat: int, decode_ms: float | None = None) -> dict:
+def run_case(
+    name: str,
+    frames: list[StereoFrame],
+    calib: StereoCalib,
+    gt: np.ndarray | None,
+    config: VOConfig,
+    repeat: int,
+    decode_ms: float | None = None,
+) -> dict:
     """Time StereoOdometry over preloaded ``frames`` ``repeat`` times (best wall time kept)."""
     best = None
     for _ in range(repeat):
@@ -74,15 +85,22 @@ def run_case(name: str, frames: list[StereoFrame], calib: StereoCalib, gt: np.nd
     wall, cpu, res, load = best
     n = len(frames)
     out = {
-        "case": name, "frames": n, "size": f"{calib.width}x{calib.height}",
-        "wall_ms_per_frame": 1e3 * wall / n, "fps_wall": n / wall,
-        "cpu_ms_per_frame": 1e3 * cpu / n, "fps_cpu": n / cpu,
+        "case": name,
+        "frames": n,
+        "size": f"{calib.width}x{calib.height}",
+        "wall_ms_per_frame": 1e3 * wall / n,
+        "fps_wall": n / wall,
+        "cpu_ms_per_frame": 1e3 * cpu / n,
+        "fps_cpu": n / cpu,
         "decode_ms_per_frame": decode_ms,
-        "keyframes": len(res.keyframes), "landmarks": len(res.landmarks_world),
+        "keyframes": len(res.keyframes),
+        "landmarks": len(res.landmarks_world),
         "lost_frames": sum(f.status == TrackStatus.LOST for f in res.frames),
         "lost_reasons": res.stats["lost_reasons"],
         "mean_inliers": res.stats["mean_inliers"],
-        "ms_per_frame_by_stage": {k: 1e3 * v / n for k, v in res.stats["stage_s"].items() if k != "total"},
+        "ms_per_frame_by_stage": {
+            k: 1e3 * v / n for k, v in res.stats["stage_s"].items() if k != "total"
+        },
         "loadavg_1min": load,
     }
     if gt is not None:
@@ -99,12 +117,17 @@ def kitti_case(config: VOConfig, repeat: int) -> dict:
 
 
 def synthetic_case(config: VOConfig, repeat: int, frames: int) -> dict:
-    calib = StereoCalib.from_intrinsics(fx=256.0, cx=255.5, cy=255.5, baseline=0.5, width=512, height=512)
+    calib = StereoCalib.from_intrinsics(
+        fx=256.0, cx=255.5, cy=255.5, baseline=0.5, width=512, height=512
+    )
     world = BoxWorld.corridor(seed=7)
     poses = forward_trajectory(frames, 5.0 / 30.0, 0.1)
     t0 = time.perf_counter()
     stereo = [world.frame(i, i / 30.0, p, calib) for i, p in enumerate(poses)]
-    print(f"  (rendered {frames} synthetic frames in {time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    print(
+        f"  (rendered {frames} synthetic frames in {time.perf_counter() - t0:.1f} s)",
+        file=sys.stderr,
+    )
     return run_case("synthetic512", stereo, calib, poses, config, repeat)
 
 
@@ -115,19 +138,25 @@ def folder_case(path: Path, config: VOConfig, repeat: int, limit: int | None) ->
     frames = [seq[i] for i in range(n)]
     decode = 1e3 * (time.perf_counter() - t0) / n
     gt = seq.gt_world_from_cam[:n] if seq.gt_world_from_cam is not None else None
-    name = f"{path.parent.name}/{path.name}" + (f" {seq.meta.get('weather', '')}" if seq.meta else "")
+    name = f"{path.parent.name}/{path.name}" + (
+        f" {seq.meta.get('weather', '')}" if seq.meta else ""
+    )
     return run_case(name, frames, seq.calib, gt, config, repeat, decode)
 
 
 def fmt(row: dict) -> str:
-    parts = [f"{row['case']:<28} {row['size']:>9} {row['frames']:>5} fr",
-             f"wall {row['wall_ms_per_frame']:6.1f} ms ({row['fps_wall']:5.1f} fps)",
-             f"cpu {row['cpu_ms_per_frame']:6.1f} ms ({row['fps_cpu']:5.1f} fps)",
-             f"kf {row['keyframes']:>4} lost {row['lost_frames']:>4}"]
+    parts = [
+        f"{row['case']:<28} {row['size']:>9} {row['frames']:>5} fr",
+        f"wall {row['wall_ms_per_frame']:6.1f} ms ({row['fps_wall']:5.1f} fps)",
+        f"cpu {row['cpu_ms_per_frame']:6.1f} ms ({row['fps_cpu']:5.1f} fps)",
+        f"kf {row['keyframes']:>4} lost {row['lost_frames']:>4}",
+    ]
     if "drift_pct" in row:
-        parts.append(f"drift {row['drift_pct']:.3f} % ATE {row['ate_m']:.3f} m "
-                     f"t_rel {row['t_rel_pct']:.3f} % r_rel {row['r_rel_deg_per_100m']:.3f} deg/100m "
-                     f"path {row['path_m']:.0f} m")
+        parts.append(
+            f"drift {row['drift_pct']:.3f} % ATE {row['ate_m']:.3f} m "
+            f"t_rel {row['t_rel_pct']:.3f} % r_rel {row['r_rel_deg_per_100m']:.3f} deg/100m "
+            f"path {row['path_m']:.0f} m"
+        )
     return " | ".join(parts)
 
 
@@ -139,15 +168,20 @@ def main() -> None:
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--synthetic-frames", type=int, default=90)
     ap.add_argument("--repeat", type=int, default=1, help="best of N timings")
-    ap.add_argument("--threads", type=int, default=None, help="cv2.setNumThreads (default: OpenCV's)")
+    ap.add_argument(
+        "--threads", type=int, default=None, help="cv2.setNumThreads (default: OpenCV's)"
+    )
     ap.add_argument("--config", type=Path, default=None, help="a VOConfig YAML")
     ap.add_argument("--json", type=Path, default=None, help="write the rows here")
     args = ap.parse_args()
     if args.threads is not None:
         cv2.setNumThreads(args.threads)
     config = VOConfig.load(args.config) if args.config else VOConfig()
-    print(f"# cpu cores {os.cpu_count()}, OpenCV threads {cv2.getNumThreads()}, "
-          f"load average {os.getloadavg()[0]:.1f} at start", flush=True)
+    print(
+        f"# cpu cores {os.cpu_count()}, OpenCV threads {cv2.getNumThreads()}, "
+        f"load average {os.getloadavg()[0]:.1f} at start",
+        flush=True,
+    )
     rows = []
     if not args.no_kitti:
         rows.append(kitti_case(config, args.repeat))
@@ -160,9 +194,14 @@ def main() -> None:
         print(fmt(rows[-1]), flush=True)
     for row in rows:
         stages = ", ".join(f"{k} {v:.1f}" for k, v in row["ms_per_frame_by_stage"].items())
-        print(f"# {row['case']}: wall ms/frame by stage (ba_* are parts of ba): {stages}"
-              + (f"; image decode {row['decode_ms_per_frame']:.1f} ms/frame (not in the timing)"
-                 if row.get("decode_ms_per_frame") else ""))
+        print(
+            f"# {row['case']}: wall ms/frame by stage (ba_* are parts of ba): {stages}"
+            + (
+                f"; image decode {row['decode_ms_per_frame']:.1f} ms/frame (not in the timing)"
+                if row.get("decode_ms_per_frame")
+                else ""
+            )
+        )
     if args.json:
         from slamsteer.io.atomic import write_json
 

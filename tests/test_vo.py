@@ -11,13 +11,22 @@ from slamsteer.geometry import invert
 from slamsteer.io.calib import StereoCalib
 from slamsteer.io.sequence import StereoFrame, open_sequence
 from slamsteer.vo.config import VOConfig
-from slamsteer.vo.frontend import Pyramid, describe, detect_features, orb_angles, stereo_match, track_features
+from slamsteer.vo.frontend import (
+    Pyramid,
+    describe,
+    detect_features,
+    orb_angles,
+    stereo_match,
+    track_features,
+)
 from slamsteer.vo.local_ba import StereoObservations, local_bundle_adjustment
 from slamsteer.vo.odometry import StereoOdometry, rotation_angle_deg, run_odometry
 from slamsteer.vo.synthetic import BoxWorld, forward_trajectory, random_texture
 from slamsteer.vo.types import TrackStatus
 
-CALIB = StereoCalib.from_intrinsics(fx=256.0, cx=159.5, cy=119.5, baseline=0.5, width=320, height=240)
+CALIB = StereoCalib.from_intrinsics(
+    fx=256.0, cx=159.5, cy=119.5, baseline=0.5, width=320, height=240
+)
 
 
 class ListSequence:
@@ -100,11 +109,16 @@ def test_features_are_spread_over_the_grid():
     assert (counts > 0).mean() > 0.9
     existing = pts[:50]
     more = detect_features(img, existing, cfg)
-    assert np.min(np.linalg.norm(more[:, None] - existing[None], axis=2)) >= cfg.min_corner_distance_px - 1
+    assert (
+        np.min(np.linalg.norm(more[:, None] - existing[None], axis=2))
+        >= cfg.min_corner_distance_px - 1
+    )
 
 
 def test_features_on_a_flat_image_are_none():
-    assert len(detect_features(np.full((240, 320), 90, np.uint8), np.zeros((0, 2)), VOConfig())) == 0
+    assert (
+        len(detect_features(np.full((240, 320), 90, np.uint8), np.zeros((0, 2)), VOConfig())) == 0
+    )
 
 
 def test_orb_descriptors_match_opencv_orb():
@@ -129,7 +143,9 @@ def _ba_problem(seed: int = 0, noise_px: float = 0.3):
     rng = np.random.default_rng(seed)
     cfg = VOConfig()
     poses = forward_trajectory(4, 0.5, 1.0)
-    points = np.column_stack([rng.uniform(-6, 6, 300), rng.uniform(-2, 1.5, 300), rng.uniform(5, 30, 300)])
+    points = np.column_stack(
+        [rng.uniform(-6, 6, 300), rng.uniform(-2, 1.5, 300), rng.uniform(5, 30, 300)]
+    )
     obs = {}
     c = CALIB
     for k, pose in enumerate(poses):
@@ -147,7 +163,10 @@ def test_local_ba_reduces_error_and_recovers_poses():
     rng = np.random.default_rng(1)
     init = {0: poses[0].copy()}
     for k in (1, 2, 3):
-        init[k] = poses[k] @ gtsam.Pose3.Expmap(np.r_[rng.normal(0, 0.01, 3), rng.normal(0, 0.1, 3)]).matrix()
+        init[k] = (
+            poses[k]
+            @ gtsam.Pose3.Expmap(np.r_[rng.normal(0, 0.01, 3), rng.normal(0, 0.1, 3)]).matrix()
+        )
     pts0 = points + rng.normal(0, 0.2, points.shape)
     res = local_bundle_adjustment(CALIB, init, obs, pts0, cfg, covariances=True)
     assert res is not None and res.error_after < 0.2 * res.error_before
@@ -183,7 +202,9 @@ def test_odometry_recovers_known_motion(corridor):
     assert len(res.keyframes) >= 2 and len(res.edges) == len(res.keyframes) - 1
     kf_world = {k.id: k.world_from_cam for k in res.keyframes}
     for f in res.frames:
-        np.testing.assert_allclose(f.world_from_cam, kf_world[f.keyframe_id] @ f.kf_from_cam, atol=1e-9)
+        np.testing.assert_allclose(
+            f.world_from_cam, kf_world[f.keyframe_id] @ f.kf_from_cam, atol=1e-9
+        )
     for kf in res.keyframes:
         n = len(kf.keypoints)
         assert n > 100 and kf.descriptors.shape == (n, 32) and kf.descriptors.dtype == np.uint8
@@ -194,24 +215,31 @@ def test_odometry_recovers_known_motion(corridor):
         np.testing.assert_allclose(proj[:, :2] / proj[:, 2:], kf.keypoints, atol=1e-3)
         # landmarks in the world sit where the keyframe's stereo saw them (after BA, within the
         # stereo depth noise: a few per cent of the depth)
-        lm_cam = (res.landmarks_world[kf.landmark_ids] - kf.world_from_cam[:3, 3]) @ kf.world_from_cam[:3, :3]
+        lm_cam = (
+            res.landmarks_world[kf.landmark_ids] - kf.world_from_cam[:3, 3]
+        ) @ kf.world_from_cam[:3, :3]
         rel = np.linalg.norm(lm_cam - kf.points_cam, axis=1) / kf.points_cam[:, 2]
         assert np.median(rel) < 0.03
     assert res.landmark_descriptors.shape == (len(res.landmarks_world), 32)
     for e in res.edges:
         np.testing.assert_allclose(e.a_from_b, invert(kf_world[e.a]) @ kf_world[e.b], atol=1e-9)
         assert np.linalg.eigvalsh(e.covariance).min() > 0
-    assert res.stats["ba_runs"] >= 1 and res.stats["ba_error_after_mean"] < res.stats["ba_error_before_mean"]
+    assert (
+        res.stats["ba_runs"] >= 1
+        and res.stats["ba_error_after_mean"] < res.stats["ba_error_before_mean"]
+    )
 
 
 def test_black_and_textureless_frames_are_lost_then_recovered(corridor):
-    poses, frames = corridor
+    _, frames = corridor
     black = np.zeros_like(frames[0].left)
     flat = np.full_like(frames[0].left, 120)
     seq = list(frames[:4])
     seq.append(StereoFrame(4, 0.4, black, black, CALIB))
     seq.append(StereoFrame(5, 0.5, flat, flat, CALIB))
-    seq.extend(StereoFrame(i, f.timestamp, f.left, f.right, CALIB) for i, f in enumerate(frames[6:], 6))
+    seq.extend(
+        StereoFrame(i, f.timestamp, f.left, f.right, CALIB) for i, f in enumerate(frames[6:], 6)
+    )
     res = run_odometry(ListSequence(seq), VOConfig(), progress=False)
     status = [f.status for f in res.frames]
     assert status[4] == status[5] == TrackStatus.LOST
@@ -284,10 +312,9 @@ def test_prefilter_keeps_tracking(corridor):
     assert np.linalg.norm(err[:3, 3]) < 0.03
 
 
-def test_wrong_image_size_is_a_user_error(corridor):
+def test_wrong_image_size_is_a_user_error():
     from slamsteer.errors import UserError
 
-    _, frames = corridor
     small = np.zeros((100, 100), np.uint8)
     with pytest.raises(UserError, match="calibration is 320x240"):
         StereoOdometry(CALIB).track(StereoFrame(0, 0.0, small, small, CALIB))

@@ -14,7 +14,9 @@ class VOConfig(StageConfig):
     at full resolution, distances metres, angles degrees, times seconds."""
 
     # --- image conditioning
-    prefilter_sigma_px: float = Field(0.0, ge=0, description="Gaussian pre-blur of both images (noise, rain)")
+    prefilter_sigma_px: float = Field(
+        0.0, ge=0, description="Gaussian pre-blur of both images (noise, rain)"
+    )
 
     # --- features (FAST corners, one grid of buckets, oriented ORB descriptors on keyframes)
     max_features: int = Field(800, ge=10, description="target number of tracked features per frame")
@@ -22,7 +24,9 @@ class VOConfig(StageConfig):
     fast_threshold: int = Field(12, ge=1, description="FAST intensity threshold")
     fast_threshold_min: int = Field(4, ge=1, description="retry threshold on low-texture images")
     border_px: int = Field(10, ge=0, description="no features this close to the image border")
-    min_corner_distance_px: float = Field(6.0, ge=0, description="new features keep this far from tracked ones")
+    min_corner_distance_px: float = Field(
+        6.0, ge=0, description="new features keep this far from tracked ones"
+    )
 
     # --- KLT tracking (temporal, left(t-1) -> left(t))
     klt_window: int = Field(11, ge=5, description="KLT window side (odd, px)")
@@ -35,7 +39,9 @@ class VOConfig(StageConfig):
     stereo_window: int = Field(11, ge=5, description="KLT window side of the left->right search")
     stereo_levels: int = Field(4, ge=0, description="pyramid levels for the left->right search")
     stereo_max_dy_px: float = Field(1.0, gt=0, description="max row offset of a rectified match")
-    stereo_lr_check: bool = Field(True, description="right->left consistency check of stereo matches")
+    stereo_lr_check: bool = Field(
+        True, description="right->left consistency check of stereo matches"
+    )
     stereo_lr_max_px: float = Field(0.5, gt=0)
     min_disparity_px: float = Field(1.0, gt=0, description="closer than fx*b/this only")
     max_disparity_px: float = Field(250.0, gt=0)
@@ -46,7 +52,9 @@ class VOConfig(StageConfig):
     pnp_confidence: float = Field(0.999, gt=0, lt=1)
     min_inliers: int = Field(20, ge=6, description="fewer PnP inliers: the frame is LOST")
     max_speed_mps: float = Field(40.0, gt=0, description="faster motion is implausible: LOST")
-    max_rotation_rate_dps: float = Field(180.0, gt=0, description="faster turning is implausible: LOST")
+    max_rotation_rate_dps: float = Field(
+        180.0, gt=0, description="faster turning is implausible: LOST"
+    )
 
     # --- keyframes
     kf_max_frames: int = Field(8, ge=1, description="a keyframe at least every this many frames")
@@ -67,5 +75,9 @@ class VOConfig(StageConfig):
         "marginals", description="odometry edge covariance: BA marginals or a fixed model"
     )
     model_sigma_rot_deg: float = Field(0.1, gt=0, description="'model' rotation sigma per metre")
-    model_sigma_trans_m: float = Field(0.02, gt=0, description="'model' translation sigma per metre")
-    lost_sigma_scale: float = Field(100.0, gt=1, description="edge covariance inflation across a loss")
+    model_sigma_trans_m: float = Field(
+        0.02, gt=0, description="'model' translation sigma per metre"
+    )
+    lost_sigma_scale: float = Field(
+        100.0, gt=1, description="edge covariance inflation across a loss"
+    )

@@ -34,18 +34,30 @@ class Pyramid:
     max_level: int
 
     @staticmethod
-    def build(gray: np.ndarray, window: int, max_level: int) -> "Pyramid":
+    def build(gray: np.ndarray, window: int, max_level: int) -> Pyramid:
         """Wrap ``gray`` (H, W) uint8 for windows of ``window`` px and ``max_level`` levels."""
         return Pyramid(np.ascontiguousarray(gray), int(max_level))
 
 
-def _klt(prev: Pyramid, cur: Pyramid, pts: np.ndarray, guess: np.ndarray, window: int,
-         levels: int, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+def _klt(
+    prev: Pyramid,
+    cur: Pyramid,
+    pts: np.ndarray,
+    guess: np.ndarray,
+    window: int,
+    levels: int,
+    iterations: int,
+) -> tuple[np.ndarray, np.ndarray]:
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, iterations, 0.01)
     levels = min(levels, prev.max_level, cur.max_level)
     nxt, status, _ = cv2.calcOpticalFlowPyrLK(
-        prev.image, cur.image, pts.reshape(-1, 1, 2), guess.reshape(-1, 1, 2).copy(),
-        winSize=(window, window), maxLevel=levels, criteria=criteria,
+        prev.image,
+        cur.image,
+        pts.reshape(-1, 1, 2),
+        guess.reshape(-1, 1, 2).copy(),
+        winSize=(window, window),
+        maxLevel=levels,
+        criteria=criteria,
         flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
     )
     return nxt.reshape(-1, 2), status.reshape(-1).astype(bool)
@@ -53,13 +65,16 @@ def _klt(prev: Pyramid, cur: Pyramid, pts: np.ndarray, guess: np.ndarray, window
 
 def _inside(pts: np.ndarray, width: int, height: int, border: float) -> np.ndarray:
     return (
-        (pts[:, 0] >= border) & (pts[:, 1] >= border)
-        & (pts[:, 0] <= width - 1 - border) & (pts[:, 1] <= height - 1 - border)
+        (pts[:, 0] >= border)
+        & (pts[:, 1] >= border)
+        & (pts[:, 0] <= width - 1 - border)
+        & (pts[:, 1] <= height - 1 - border)
     )
 
 
-def track_features(prev: Pyramid, cur: Pyramid, pts: np.ndarray, guess: np.ndarray | None,
-                   config: VOConfig) -> tuple[np.ndarray, np.ndarray]:
+def track_features(
+    prev: Pyramid, cur: Pyramid, pts: np.ndarray, guess: np.ndarray | None, config: VOConfig
+) -> tuple[np.ndarray, np.ndarray]:
     """Track ``pts`` (N, 2) from ``prev`` to ``cur`` with pyramidal KLT.
 
     ``guess`` (N, 2) is the predicted position in ``cur`` (e.g. landmarks projected with a
@@ -71,19 +86,27 @@ def track_features(prev: Pyramid, cur: Pyramid, pts: np.ndarray, guess: np.ndarr
     pts = np.ascontiguousarray(pts, dtype=np.float32)
     guess = pts if guess is None else np.ascontiguousarray(guess, dtype=np.float32)
     h, w = cur.image.shape[:2]
-    nxt, ok = _klt(prev, cur, pts, guess, config.klt_window, config.klt_levels, config.klt_iterations)
+    nxt, ok = _klt(
+        prev, cur, pts, guess, config.klt_window, config.klt_levels, config.klt_iterations
+    )
     ok &= _inside(nxt, w, h, 1.0)
     if config.klt_fb_check and ok.any():
-        back, ok_back = _klt(cur, prev, nxt[ok], pts[ok], config.klt_window, config.klt_levels,
-                             config.klt_iterations)
+        back, ok_back = _klt(
+            cur, prev, nxt[ok], pts[ok], config.klt_window, config.klt_levels, config.klt_iterations
+        )
         err = np.linalg.norm(back - pts[ok], axis=1)
         idx = np.flatnonzero(ok)
         ok[idx[~(ok_back & (err <= config.klt_fb_max_px))]] = False
     return nxt, ok
 
 
-def stereo_match(left: Pyramid, right: Pyramid, pts: np.ndarray, disparity_guess: np.ndarray | float,
-                 config: VOConfig) -> tuple[np.ndarray, np.ndarray]:
+def stereo_match(
+    left: Pyramid,
+    right: Pyramid,
+    pts: np.ndarray,
+    disparity_guess: np.ndarray | float,
+    config: VOConfig,
+) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel stereo correspondences of left-image points ``pts`` (N, 2) in a rectified pair.
 
     KLT from left to right starting at ``x - disparity_guess`` (pixels, scalar or (N,)), then
@@ -98,21 +121,26 @@ def stereo_match(left: Pyramid, right: Pyramid, pts: np.ndarray, disparity_guess
     guess = pts.copy()
     guess[:, 0] -= np.broadcast_to(np.asarray(disparity_guess, dtype=np.float32), (n,))
     h, w = right.image.shape[:2]
-    nxt, ok = _klt(left, right, pts, guess, config.stereo_window, config.stereo_levels, config.klt_iterations)
+    nxt, ok = _klt(
+        left, right, pts, guess, config.stereo_window, config.stereo_levels, config.klt_iterations
+    )
     disparity = (pts[:, 0] - nxt[:, 0]).astype(np.float64)
     ok &= np.abs(nxt[:, 1] - pts[:, 1]) <= config.stereo_max_dy_px
     ok &= (disparity >= config.min_disparity_px) & (disparity <= config.max_disparity_px)
     ok &= _inside(nxt, w, h, 1.0)
     if config.stereo_lr_check and ok.any():
         idx = np.flatnonzero(ok)
-        back, ok_back = _klt(right, left, nxt[idx], pts[idx], config.stereo_window, 1, config.klt_iterations)
+        back, ok_back = _klt(
+            right, left, nxt[idx], pts[idx], config.stereo_window, 1, config.klt_iterations
+        )
         err = np.abs(back[:, 0] - pts[idx, 0]) + np.abs(back[:, 1] - pts[idx, 1])
         ok[idx[~(ok_back & (err <= config.stereo_lr_max_px))]] = False
     return disparity, ok
 
 
-def detect_features(gray: np.ndarray, existing: np.ndarray, config: VOConfig,
-                    budget: int | None = None) -> np.ndarray:
+def detect_features(
+    gray: np.ndarray, existing: np.ndarray, config: VOConfig, budget: int | None = None
+) -> np.ndarray:
     """New FAST corners spread over a grid of ``grid_cell_px`` buckets, away from ``existing``.
 
     ``existing`` (M, 2) are points already tracked; a bucket's quota (``max_features`` over the
@@ -126,11 +154,11 @@ def detect_features(gray: np.ndarray, existing: np.ndarray, config: VOConfig,
         return np.zeros((0, 2), np.float32)
     cell = config.grid_cell_px
     cols, rows = -(-w // cell), -(-h // cell)
-    quota = max(1, int(round(config.max_features / (cols * rows))))
+    quota = max(1, round(config.max_features / (cols * rows)))
     mask = np.zeros((h, w), np.uint8)
     b = config.border_px
-    mask[b:h - b, b:w - b] = 255
-    radius = int(round(config.min_corner_distance_px))
+    mask[b : h - b, b : w - b] = 255
+    radius = round(config.min_corner_distance_px)
     if radius > 0:
         for x, y in np.round(existing).astype(int):
             cv2.circle(mask, (int(x), int(y)), radius, 0, -1)
@@ -150,7 +178,8 @@ def detect_features(gray: np.ndarray, existing: np.ndarray, config: VOConfig,
     if len(existing):
         ex = np.asarray(existing)
         ex_cell = (np.clip(ex[:, 1], 0, h - 1) // cell).astype(np.int64) * cols + (
-            np.clip(ex[:, 0], 0, w - 1) // cell).astype(np.int64)
+            np.clip(ex[:, 0], 0, w - 1) // cell
+        ).astype(np.int64)
         used = np.bincount(ex_cell, minlength=cols * rows)
     order = np.lexsort((-response, cell_id))
     sorted_cells = cell_id[order]
@@ -189,7 +218,9 @@ def describe(gray: np.ndarray, pts: np.ndarray, angles: np.ndarray | None = None
     if n == 0:
         return np.zeros((0, 32), np.uint8)
     angles = orb_angles(gray, pts) if angles is None else angles
-    padded = cv2.copyMakeBorder(gray, _ORB_PAD, _ORB_PAD, _ORB_PAD, _ORB_PAD, cv2.BORDER_REFLECT_101)
+    padded = cv2.copyMakeBorder(
+        gray, _ORB_PAD, _ORB_PAD, _ORB_PAD, _ORB_PAD, cv2.BORDER_REFLECT_101
+    )
     kps = [
         cv2.KeyPoint(float(x) + _ORB_PAD, float(y) + _ORB_PAD, 31.0, float(a), 0.0, 0, i)
         for i, ((x, y), a) in enumerate(zip(pts, angles))
@@ -201,8 +232,15 @@ def describe(gray: np.ndarray, pts: np.ndarray, angles: np.ndarray | None = None
     return out
 
 
-def triangulate(pts: np.ndarray, disparity: np.ndarray, fx: float, fy: float, cx: float, cy: float,
-                baseline: float) -> np.ndarray:
+def triangulate(
+    pts: np.ndarray,
+    disparity: np.ndarray,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    baseline: float,
+) -> np.ndarray:
     """Points (N, 3) float64 in the left camera frame (metres, OpenCV axes) of left pixels
     ``pts`` (N, 2) and disparities (N,) px of a rectified rig with ``baseline`` metres."""
     z = fx * baseline / disparity

@@ -10,6 +10,7 @@ than an incremental smoother and exact.
 
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import dataclass, field
 
@@ -58,34 +59,44 @@ def stereo_calibration(calib: StereoCalib) -> gtsam.Cal3_S2Stereo:
 def measurement_noise(config: VOConfig) -> gtsam.noiseModel.Base:
     """Robust isotropic 3-D stereo measurement noise (pixels) from the config."""
     base = gtsam.noiseModel.Isotropic.Sigma(3, config.ba_sigma_px)
-    kernel = (gtsam.noiseModel.mEstimator.Huber if config.ba_robust == "huber"
-              else gtsam.noiseModel.mEstimator.Cauchy).Create(config.ba_robust_k)
+    kernel = (
+        gtsam.noiseModel.mEstimator.Huber
+        if config.ba_robust == "huber"
+        else gtsam.noiseModel.mEstimator.Cauchy
+    ).Create(config.ba_robust_k)
     return gtsam.noiseModel.Robust.Create(kernel, base)
 
 
-def build_graph(calib: StereoCalib, kf_poses: dict[int, np.ndarray],
-                observations: dict[int, StereoObservations], landmark_ids: np.ndarray,
-                config: VOConfig) -> gtsam.NonlinearFactorGraph:
+def build_graph(
+    calib: StereoCalib,
+    kf_poses: dict[int, np.ndarray],
+    observations: dict[int, StereoObservations],
+    landmark_ids: np.ndarray,
+    config: VOConfig,
+) -> gtsam.NonlinearFactorGraph:
     """Factor graph of the window: stereo factors of the selected landmarks seen by the
     keyframes of ``kf_poses``, plus a tight gauge prior on the oldest keyframe."""
     kf_ids = sorted(kf_poses)
     K = stereo_calibration(calib)
     noise = measurement_noise(config)
     graph = gtsam.NonlinearFactorGraph()
-    selected = set(int(j) for j in landmark_ids)
+    selected = {int(j) for j in landmark_ids}
     for k in kf_ids:
         obs = observations[k]
         xk = X(k)
         for j, (ul, ur, v) in zip(obs.landmark_ids.tolist(), obs.uv.tolist()):
             if j in selected:
-                graph.add(gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(ul, ur, v), noise, xk, L(j), K))
+                graph.add(
+                    gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(ul, ur, v), noise, xk, L(j), K)
+                )
     prior = gtsam.noiseModel.Isotropic.Sigma(6, GAUGE_SIGMA)
     graph.add(gtsam.PriorFactorPose3(X(kf_ids[0]), gtsam.Pose3(kf_poses[kf_ids[0]]), prior))
     return graph
 
 
-def select_landmarks(kf_ids: list[int], observations: dict[int, StereoObservations],
-                     max_landmarks: int) -> np.ndarray:
+def select_landmarks(
+    kf_ids: list[int], observations: dict[int, StereoObservations], max_landmarks: int
+) -> np.ndarray:
     """Landmarks seen by at least two window keyframes (the ones that constrain poses), the most
     observed first, at most ``max_landmarks``. Returns (M,) int64 ids."""
     if not kf_ids:
@@ -100,8 +111,13 @@ def select_landmarks(kf_ids: list[int], observations: dict[int, StereoObservatio
     return uniq.astype(np.int64)
 
 
-def relative_covariance(a_pose: gtsam.Pose3, b_pose: gtsam.Pose3, cov_aa: np.ndarray,
-                        cov_ab: np.ndarray, cov_bb: np.ndarray) -> np.ndarray:
+def relative_covariance(
+    a_pose: gtsam.Pose3,
+    b_pose: gtsam.Pose3,
+    cov_aa: np.ndarray,
+    cov_ab: np.ndarray,
+    cov_bb: np.ndarray,
+) -> np.ndarray:
     """6x6 covariance of ``a_from_b = a^-1 b`` from the joint marginal of (a, b).
 
     With right perturbations ``a Exp(da)``, ``b Exp(db)``: ``d(a_from_b) = db - Ad(b^-1 a) da``.
@@ -114,9 +130,14 @@ def relative_covariance(a_pose: gtsam.Pose3, b_pose: gtsam.Pose3, cov_aa: np.nda
     return 0.5 * (cov + cov.T)
 
 
-def local_bundle_adjustment(calib: StereoCalib, kf_poses: dict[int, np.ndarray],
-                            observations: dict[int, StereoObservations], landmarks_world: np.ndarray,
-                            config: VOConfig, covariances: bool = False) -> BAResult | None:
+def local_bundle_adjustment(
+    calib: StereoCalib,
+    kf_poses: dict[int, np.ndarray],
+    observations: dict[int, StereoObservations],
+    landmarks_world: np.ndarray,
+    config: VOConfig,
+    covariances: bool = False,
+) -> BAResult | None:
     """Bundle-adjust the keyframes of ``kf_poses`` (id -> 4x4 world_from_cam, oldest first held
     fixed) and the landmarks they share; ``landmarks_world`` (M_all, 3) is the landmark table
     indexed by landmark id (initial values). Returns None when the window has fewer than two
@@ -147,17 +168,25 @@ def local_bundle_adjustment(calib: StereoCalib, kf_poses: dict[int, np.ndarray],
     t2 = time.perf_counter()
     poses = {k: result.atPose3(X(k)).matrix() for k in kf_ids}
     points = np.array([result.atPoint3(L(j)) for j in landmark_ids.tolist()], dtype=np.float64)
-    out = BAResult(poses, landmark_ids, points.reshape(-1, 3), float(error_before), float(error_after),
-                   int(optimizer.iterations()), int(graph.size()))
+    out = BAResult(
+        poses,
+        landmark_ids,
+        points.reshape(-1, 3),
+        float(error_before),
+        float(error_after),
+        int(optimizer.iterations()),
+        int(graph.size()),
+    )
     if covariances:
         try:
             marginals = gtsam.Marginals(graph, result)
             cov = {k: marginals.marginalCovariance(X(k)) for k in kf_ids}
-            for a, b in zip(kf_ids[:-1], kf_ids[1:]):
+            for a, b in itertools.pairwise(kf_ids):
                 joint = marginals.jointMarginalCovariance(gtsam.KeyVector([X(a), X(b)]))
                 cov_ab = joint.at(X(a), X(b))
                 out.relative_covariances[(a, b)] = relative_covariance(
-                    result.atPose3(X(a)), result.atPose3(X(b)), cov[a], cov_ab, cov[b])
+                    result.atPose3(X(a)), result.atPose3(X(b)), cov[a], cov_ab, cov[b]
+                )
         except RuntimeError:
             pass  # indeterminant system: the caller falls back to the model covariance
     out.timing_s = {"build": t1 - t0, "optimize": t2 - t1, "marginals": time.perf_counter() - t2}

@@ -120,8 +120,10 @@ class StereoOdometry:
             dt = frame.timestamp - self._prev_time
             dt = dt if dt > 0 else self._velocity_dt
             predicted = self._prev_pose @ (
-                _scale_motion(self._velocity, dt / self._velocity_dt) if self._velocity is not None
-                else np.eye(4))
+                _scale_motion(self._velocity, dt / self._velocity_dt)
+                if self._velocity is not None
+                else np.eye(4)
+            )
             ok, pose, inliers, reason = self._track_motion(pyr, predicted, dt)
             self._frames_since_kf += 1
             if ok:
@@ -139,8 +141,12 @@ class StereoOdometry:
                     pose = self._keyframes[-1].world_from_cam
         kf = self._keyframes[-1]
         estimate = FrameEstimate(
-            index=int(frame.index), timestamp=float(frame.timestamp), world_from_cam=pose.copy(),
-            status=status, inliers=int(inliers), keyframe_id=kf.id,
+            index=int(frame.index),
+            timestamp=float(frame.timestamp),
+            world_from_cam=pose.copy(),
+            status=status,
+            inliers=int(inliers),
+            keyframe_id=kf.id,
             kf_from_cam=invert(kf.world_from_cam) @ pose,
         )
         self._frames.append(estimate)
@@ -154,8 +160,15 @@ class StereoOdometry:
         landmark table."""
         kf_world = {kf.id: kf.world_from_cam for kf in self._keyframes}
         frames = [
-            FrameEstimate(f.index, f.timestamp, kf_world[f.keyframe_id] @ f.kf_from_cam, f.status,
-                          f.inliers, f.keyframe_id, f.kf_from_cam.copy())
+            FrameEstimate(
+                f.index,
+                f.timestamp,
+                kf_world[f.keyframe_id] @ f.kf_from_cam,
+                f.status,
+                f.inliers,
+                f.keyframe_id,
+                f.kf_from_cam.copy(),
+            )
             for f in self._frames
         ]
         edges = []
@@ -180,19 +193,30 @@ class StereoOdometry:
             "lost_reasons": dict(self._lost_reasons),
             "mean_inliers": float(np.mean([f.inliers for f in self._frames])) if n_frames else 0.0,
             "ba_runs": len(self._ba_errors),
-            "ba_error_before_mean": float(np.mean([e[0] for e in self._ba_errors])) if self._ba_errors else 0.0,
-            "ba_error_after_mean": float(np.mean([e[1] for e in self._ba_errors])) if self._ba_errors else 0.0,
+            "ba_error_before_mean": float(np.mean([e[0] for e in self._ba_errors]))
+            if self._ba_errors
+            else 0.0,
+            "ba_error_after_mean": float(np.mean([e[1] for e in self._ba_errors]))
+            if self._ba_errors
+            else 0.0,
             # wall seconds spent in each stage of track() (perf_counter: reading a CPU clock
             # costs ~30 us a call on this VM, more than some stages)
             "stage_s": {k: float(v) for k, v in self._timing.items()},
             "track_ms_per_frame": 1e3 * self._timing["total"] / n_frames if n_frames else 0.0,
         }
-        return VOResult(frames, list(self._keyframes), edges, self._lm_xyz[: self._n_lm].copy(),
-                        self._lm_desc[: self._n_lm].copy(), stats)
+        return VOResult(
+            frames,
+            list(self._keyframes),
+            edges,
+            self._lm_xyz[: self._n_lm].copy(),
+            self._lm_desc[: self._n_lm].copy(),
+            stats,
+        )
 
     # ------------------------------------------------------------------ motion
-    def _track_motion(self, pyr: Pyramid, predicted: np.ndarray,
-                      dt: float) -> tuple[bool, np.ndarray, int, str]:
+    def _track_motion(
+        self, pyr: Pyramid, predicted: np.ndarray, dt: float
+    ) -> tuple[bool, np.ndarray, int, str]:
         cfg = self.config
         pts, lm = self._tracks_pts, self._tracks_lm
         if len(pts) < cfg.min_inliers or self._prev_pyr is None:
@@ -214,8 +238,13 @@ class StereoOdometry:
         img = tracked[valid].astype(np.float64)
         try:
             ok, rvec, tvec, inl = cv2.solvePnPRansac(
-                obj, img, self.K, None, iterationsCount=cfg.pnp_iterations,
-                reprojectionError=cfg.pnp_reprojection_px, confidence=cfg.pnp_confidence,
+                obj,
+                img,
+                self.K,
+                None,
+                iterationsCount=cfg.pnp_iterations,
+                reprojectionError=cfg.pnp_reprojection_px,
+                confidence=cfg.pnp_confidence,
                 flags=cv2.SOLVEPNP_AP3P,
             )
         except cv2.error:
@@ -267,8 +296,16 @@ class StereoOdometry:
         self._lm_xyz = np.resize(self._lm_xyz, (size, 3))
         self._lm_desc = np.resize(self._lm_desc, (size, 32))
 
-    def _make_keyframe(self, frame: StereoFrame, left: np.ndarray, right: np.ndarray, pyr: Pyramid,
-                       pose: np.ndarray, new_segment: bool, force: bool = False) -> int | None:
+    def _make_keyframe(
+        self,
+        frame: StereoFrame,
+        left: np.ndarray,
+        right: np.ndarray,
+        pyr: Pyramid,
+        pose: np.ndarray,
+        new_segment: bool,
+        force: bool = False,
+    ) -> int | None:
         """Make the current frame a keyframe at ``pose`` (world_from_cam). Returns the number of
         stereo keypoints, or None (nothing changed) when a new segment would start with fewer
         than ``min_inliers`` of them and ``force`` is off."""
@@ -306,12 +343,17 @@ class StereoOdometry:
         disp = np.concatenate([tr_disp[tr_ok], new_disp])
         lm_ids = np.concatenate([tr_lm[tr_ok], new_ids])
         desc = describe(left, kp, orb_angles(left, kp))
-        self._lm_desc[new_ids] = desc[int(tr_ok.sum()):]
+        self._lm_desc[new_ids] = desc[int(tr_ok.sum()) :]
         kf_id = len(self._keyframes)
         keyframe = Keyframe(
-            id=kf_id, frame_index=int(frame.index), timestamp=float(frame.timestamp),
-            world_from_cam=pose.copy(), keypoints=kp, descriptors=desc,
-            points_cam=triangulate(kp, disp, c.fx, c.fy, c.cx, c.cy, c.baseline), landmark_ids=lm_ids,
+            id=kf_id,
+            frame_index=int(frame.index),
+            timestamp=float(frame.timestamp),
+            world_from_cam=pose.copy(),
+            keypoints=kp,
+            descriptors=desc,
+            points_cam=triangulate(kp, disp, c.fx, c.fy, c.cx, c.cy, c.baseline),
+            landmark_ids=lm_ids,
         )
         uv = np.stack([kp[:, 0], kp[:, 0] - disp, kp[:, 1]], axis=1).astype(np.float64)
         self._kf_obs[kf_id] = StereoObservations(lm_ids, uv)
@@ -334,14 +376,15 @@ class StereoOdometry:
 
     def _bundle_adjust(self) -> None:
         cfg = self.config
-        window = self._segment[-cfg.ba_window:]
+        window = self._segment[-cfg.ba_window :]
         if not cfg.ba_enabled or len(window) < 2:
             return
         t0 = time.perf_counter()
         poses = {k: self._keyframes[k].world_from_cam for k in window}
         obs = {k: self._kf_obs[k] for k in window}
-        res = local_bundle_adjustment(self.calib, poses, obs, self._lm_xyz, cfg,
-                                      covariances=cfg.covariance == "marginals")
+        res = local_bundle_adjustment(
+            self.calib, poses, obs, self._lm_xyz, cfg, covariances=cfg.covariance == "marginals"
+        )
         self._timing["ba"] += time.perf_counter() - t0
         if res is None:
             return
@@ -363,15 +406,20 @@ class StereoOdometry:
         return np.diag([sr**2] * 3 + [st**2] * 3)
 
 
-def run_odometry(sequence: StereoSequence, config: VOConfig | None = None,
-                 progress: bool = True) -> VOResult:
+def run_odometry(
+    sequence: StereoSequence, config: VOConfig | None = None, progress: bool = True
+) -> VOResult:
     """Run :class:`StereoOdometry` over every frame of ``sequence`` (in order) and return its
     :class:`VOResult`. A tqdm bar is shown when ``progress`` and stderr is a terminal."""
     from tqdm import tqdm
 
     odometry = StereoOdometry(sequence.calib, config)
-    bar = tqdm(total=len(sequence), desc=f"vo {sequence.name}", unit="frame",
-               disable=not (progress and sys.stderr.isatty()))
+    bar = tqdm(
+        total=len(sequence),
+        desc=f"vo {sequence.name}",
+        unit="frame",
+        disable=not (progress and sys.stderr.isatty()),
+    )
     t0 = time.perf_counter()
     for i in range(len(sequence)):
         estimate = odometry.track(sequence[i])

@@ -43,19 +43,25 @@ class BoxWorld:
     texel_m: float
 
     @staticmethod
-    def corridor(seed: int = 0, texture_px: int = 512, texel_m: float = 0.04) -> "BoxWorld":
+    def corridor(seed: int = 0, texture_px: int = 512, texel_m: float = 0.04) -> BoxWorld:
         """A 16 m wide, 5 m high, 80 m long box; the first camera sits 1.5 m above the floor,
         10 m from the near end, looking down the corridor (+z)."""
         rng = np.random.default_rng(seed)
         textures = np.stack([random_texture(rng, texture_px) for _ in range(6)])
-        return BoxWorld(np.array([-8.0, -3.5, -10.0]), np.array([8.0, 1.5, 70.0]), textures, texel_m)
+        return BoxWorld(
+            np.array([-8.0, -3.5, -10.0]), np.array([8.0, 1.5, 70.0]), textures, texel_m
+        )
 
-    def render(self, world_from_cam: np.ndarray, calib: StereoCalib, right: bool = False) -> np.ndarray:
+    def render(
+        self, world_from_cam: np.ndarray, calib: StereoCalib, right: bool = False
+    ) -> np.ndarray:
         """(H, W) uint8 image of the left (or right, ``baseline`` along camera +x) camera at
         ``world_from_cam`` (4x4)."""
         w, h = calib.width, calib.height
         u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-        d_cam = np.stack([(u - calib.cx) / calib.fx, (v - calib.cy) / calib.fy, np.ones_like(u)], -1)
+        d_cam = np.stack(
+            [(u - calib.cx) / calib.fx, (v - calib.cy) / calib.fy, np.ones_like(u)], -1
+        )
         R, t = world_from_cam[:3, :3], world_from_cam[:3, 3]
         origin = t + (R[:, 0] * calib.baseline if right else 0.0)
         d = d_cam.reshape(-1, 3) @ R.T
@@ -75,15 +81,26 @@ class BoxWorld:
         tx = np.mod(a / self.texel_m, size - 1)
         ty = np.mod(b / self.texel_m, size - 1) + wall * size
         atlas = self.textures.reshape(-1, size)
-        img = cv2.remap(atlas, tx.reshape(h, w).astype(np.float32), ty.reshape(h, w).astype(np.float32),
-                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        img = cv2.remap(
+            atlas,
+            tx.reshape(h, w).astype(np.float32),
+            ty.reshape(h, w).astype(np.float32),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REFLECT,
+        )
         return img
 
-    def frame(self, index: int, timestamp: float, world_from_cam: np.ndarray,
-              calib: StereoCalib) -> StereoFrame:
+    def frame(
+        self, index: int, timestamp: float, world_from_cam: np.ndarray, calib: StereoCalib
+    ) -> StereoFrame:
         """A rendered :class:`StereoFrame` at ``world_from_cam``."""
-        return StereoFrame(index, timestamp, self.render(world_from_cam, calib),
-                           self.render(world_from_cam, calib, right=True), calib)
+        return StereoFrame(
+            index,
+            timestamp,
+            self.render(world_from_cam, calib),
+            self.render(world_from_cam, calib, right=True),
+            calib,
+        )
 
 
 def forward_trajectory(n: int, step_m: float, yaw_deg_per_frame: float = 0.0) -> np.ndarray:
