@@ -91,9 +91,8 @@ def track_features(
     )
     ok &= _inside(nxt, w, h, 1.0)
     if config.klt_fb_check and ok.any():
-        back, ok_back = _klt(
-            cur, prev, nxt[ok], pts[ok], config.klt_window, config.klt_levels, config.klt_iterations
-        )
+        # started at the original points, the backward pass needs no coarse levels
+        back, ok_back = _klt(cur, prev, nxt[ok], pts[ok], config.klt_window, 1, config.klt_iterations)
         err = np.linalg.norm(back - pts[ok], axis=1)
         idx = np.flatnonzero(ok)
         ok[idx[~(ok_back & (err <= config.klt_fb_max_px))]] = False
