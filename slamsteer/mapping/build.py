@@ -133,23 +133,25 @@ def map_run(
     if not vo.keyframes:
         raise UserError(f"{path}: visual odometry produced no keyframe (no stereo features?)")
     t0 = time.perf_counter()
+    status = [f.status.value for f in vo.frames]
+    across_losses = edges_across_losses(vo.edges, vo.keyframes, status)
     search = detect_loops(
         vo.keyframes,
         sequence.calib,
         config.loops,
         loop_covariance(config.graph.loop_sigma_rot_rad, config.graph.loop_sigma_trans_m),
         progress=progress,
+        restarts={b for _, b in across_losses},
     )
     timings["loops"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     noise = NoiseModels.from_config(config.graph)
-    status = [f.status.value for f in vo.frames]
     graph = build_graph(
         list(vo.edges) + search.edges,
         noise,
         prior_keyframe=vo.keyframes[0],
         run_index=run_index,
-        robust_edges=edges_across_losses(vo.edges, vo.keyframes, status),
+        robust_edges=across_losses,
     )
     first_loop = 1 + len(vo.edges)  # after the prior and the odometry factors
     loop_factors = range(first_loop, first_loop + len(search.edges))

@@ -44,6 +44,16 @@ class LoopConfig(StageConfig):
         1, ge=0, description="other verified loops (neighbouring keyframes) a loop needs; 0: none"
     )
     consistency_window: int = Field(3, ge=1, description="keyframe ids apart for loops to agree")
+    drift_bound_frac: float | None = Field(
+        0.05,
+        gt=0.0,
+        description="reject a loop whose correction of the VO exceeds this fraction of the path "
+        "driven between its keyframes (plus the floors below); look-alike streets give loops "
+        "PnP accepts that no drift can explain. None: no bound. No bound across a tracking loss",
+    )
+    drift_bound_floor_m: float = Field(2.0, ge=0.0)
+    drift_bound_rot_deg_per_m: float = Field(0.05, ge=0.0)
+    drift_bound_floor_rot_deg: float = Field(3.0, ge=0.0)
 
 
 class PoseGraphConfig(StageConfig):
@@ -55,6 +65,15 @@ class PoseGraphConfig(StageConfig):
         1e-8,
         ge=0.0,
         description="added to the diagonal of each VO covariance (keeps it positive definite)",
+    )
+    odometry_sigma_trans_per_m: float = Field(
+        0.02,
+        ge=0.0,
+        description="translation sigma added per metre of a VO edge (m/m): BA marginals of a "
+        "short window are far tighter than VO's real drift, which a loop must be able to undo",
+    )
+    odometry_sigma_rot_per_m: float = Field(
+        5e-4, ge=0.0, description="rotation sigma added per metre of a VO edge (rad/m)"
     )
     loop_sigma_rot_rad: float = Field(0.01, gt=0.0)
     loop_sigma_trans_m: float = Field(0.05, gt=0.0)

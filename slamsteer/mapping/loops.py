@@ -12,7 +12,7 @@ loop is the relative pose ``old_from_new`` (4x4) between the two keyframe camera
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Hashable, Sequence
+from collections.abc import Callable, Collection, Hashable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -388,12 +388,15 @@ def detect_loops(
     loop_covariance_6x6: np.ndarray,
     progress: bool = True,
     vocabulary: Vocabulary | None = None,
+    restarts: Collection[int] = (),
 ) -> LoopSearch:
     """Find loops in one run: train a vocabulary on its keyframe descriptors (unless given),
     then for each keyframe in order query the keyframes added before it, skip those within
-    ``min_keyframe_gap`` ids or ``min_time_gap_s`` seconds, verify the ``top_k`` best by PnP and
-    keep the best accepted one (most inliers); finally keep the loops that neighbouring loops
-    confirm (:func:`consistent_loops`)."""
+    ``min_keyframe_gap`` ids or ``min_time_gap_s`` seconds, verify the ``top_k`` best by PnP,
+    drop those no VO drift can explain (:func:`drift_check`; ``restarts`` are the ids of
+    keyframes where VO restarted after a loss, across which drift is unbounded) and keep the
+    best accepted one (most inliers); finally keep the loops that neighbouring loops confirm
+    (:func:`consistent_loops`)."""
     search = LoopSearch()
     if not config.enabled or len(keyframes) < 2:
         return search
@@ -411,6 +414,13 @@ def detect_loops(
     search.vocabulary = vocabulary
     database = BowDatabase(vocabulary)
     by_id = {kf.id: kf for kf in keyframes}
+    steps = [0.0] + [
+        float(np.linalg.norm(b.world_from_cam[:3, 3] - a.world_from_cam[:3, 3]))
+        for a, b in zip(keyframes[:-1], keyframes[1:])
+    ]
+    cumulative = np.cumsum(steps)
+    path_m = {kf.id: float(c) for kf, c in zip(keyframes, cumulative)}
+    restart_path = sorted(path_m[k] for k in restarts if k in path_m)
     show = progress and _is_tty()
     all_tf = vocabulary.histograms([kf.descriptors for kf in keyframes])
     best_checks: list[LoopCheck] = []
@@ -435,6 +445,8 @@ def detect_loops(
             best: LoopCheck | None = None
             for key, score in candidates:
                 check = verify_loop(kf, by_id[key], calib, config, score)
+                if check.accepted:
+                    drift_check(check, by_id[key], kf, path_m, restart_path, config)
                 search.checks.append(check)
                 if check.accepted and (best is None or check.inliers > best.inliers):
                     best = check
@@ -448,6 +460,29 @@ def detect_loops(
             )
         )
     return search
+
+
+def drift_check(check: LoopCheck, old: Keyframe, new: Keyframe, path_m: dict[int, float],
+                restart_path: Sequence[float], config: LoopConfig) -> None:
+    """Mark ``check`` not accepted when the correction it asks of the VO (the loop's
+    ``old_from_new`` against the VO's own) exceeds what drift over the path driven between the
+    two keyframes can explain: ``floor + frac * path`` metres and ``floor + rate * path``
+    degrees. Unbounded when VO restarted (``restart_path``, path positions in metres) between."""
+    if config.drift_bound_frac is None or check.old_from_new is None:
+        return
+    a, b = path_m[old.id], path_m[new.id]
+    if any(a < r <= b for r in restart_path):
+        return
+    path = abs(b - a)
+    correction = invert(invert(old.world_from_cam) @ new.world_from_cam) @ check.old_from_new
+    dt = float(np.linalg.norm(correction[:3, 3]))
+    dr = float(np.degrees(np.arccos(np.clip((np.trace(correction[:3, :3]) - 1) / 2, -1, 1))))
+    bound_t = config.drift_bound_floor_m + config.drift_bound_frac * path
+    bound_r = config.drift_bound_floor_rot_deg + config.drift_bound_rot_deg_per_m * path
+    if dt > bound_t or dr > bound_r:
+        check.accepted = False
+        check.reason = (f"correction {dt:.2f} m / {dr:.2f} deg over {path:.1f} m driven exceeds "
+                        f"the drift bound {bound_t:.2f} m / {bound_r:.2f} deg (look-alike place)")
 
 
 def consistent_loops(checks: Sequence[LoopCheck], min_support: int, window: int) -> list[LoopCheck]:

@@ -65,12 +65,15 @@ class NoiseModels:
         )
 
     def odometry(
-        self, covariance: np.ndarray, robust_kernel: bool = False
+        self, covariance: np.ndarray, robust_kernel: bool = False, length_m: float = 0.0
     ) -> gtsam.noiseModel.Base:
-        """Gaussian of a VO edge's 6x6 covariance (symmetrised, diagonal floor added), wrapped
-        in the robust kernel when ``robust_kernel`` (an edge across a tracking loss)."""
+        """Gaussian of a VO edge's 6x6 covariance (symmetrised, diagonal floor added, plus the
+        drift sigmas of config per metre of the edge's ``length_m``), wrapped in the robust
+        kernel when ``robust_kernel`` (an edge across a tracking loss)."""
         cov = np.asarray(covariance, dtype=np.float64).reshape(6, 6)
-        cov = 0.5 * (cov + cov.T) + self.odometry_floor * np.eye(6)
+        drift = np.r_[np.full(3, self.config.odometry_sigma_rot_per_m * length_m),
+                      np.full(3, self.config.odometry_sigma_trans_per_m * length_m)]
+        cov = 0.5 * (cov + cov.T) + self.odometry_floor * np.eye(6) + np.diag(drift**2)
         base = gtsam.noiseModel.Gaussian.Covariance(cov)
         return robust(base, self.config) if robust_kernel else base
 
@@ -143,7 +146,8 @@ def build_graph(
         if edge.kind == "loop":
             model = noise.LOOP_ROBUST
         else:
-            model = noise.odometry(edge.covariance, (edge.a, edge.b) in robust_edges)
+            model = noise.odometry(edge.covariance, (edge.a, edge.b) in robust_edges,
+                                   float(np.linalg.norm(np.asarray(edge.a_from_b)[:3, 3])))
         graph.add(
             gtsam.BetweenFactorPose3(
                 pose_key(edge.a, run_a), pose_key(edge.b, run_b), gtsam.Pose3(edge.a_from_b), model
