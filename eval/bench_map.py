@@ -96,20 +96,7 @@ def synthetic_loop_drive(
                 int(j), int(j + lap), invert(truth[j]) @ truth[j + lap], np.eye(6), kind="loop"
             )
         )
-    empty = np.zeros((0, 2), np.float32)
-    kfs = [
-        Keyframe(
-            i,
-            i,
-            float(i),
-            p,
-            empty,
-            np.zeros((0, 32), np.uint8),
-            np.zeros((0, 3)),
-            np.zeros(0, np.int64),
-        )
-        for i, p in enumerate(poses)
-    ]
+    kfs = [Keyframe.pose_only(i, p) for i, p in enumerate(poses)]
     return kfs, edges
 
 

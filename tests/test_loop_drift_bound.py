@@ -9,9 +9,7 @@ from slamsteer.vo.types import Keyframe
 
 
 def _kf(i: int, x: float) -> Keyframe:
-    empty = np.zeros((0, 2))
-    return Keyframe(i, i, float(i), make_pose(np.eye(3), (x, 0.0, 0.0)), empty,
-                    np.zeros((0, 32), np.uint8), np.zeros((0, 3)), np.zeros(0, np.int64))
+    return Keyframe.pose_only(i, make_pose(np.eye(3), (x, 0.0, 0.0)))
 
 
 def _check(old_from_new: np.ndarray) -> LoopCheck:

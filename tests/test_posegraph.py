@@ -73,20 +73,7 @@ def noisy_run(truth: np.ndarray, seed: int = 0) -> tuple[list[Keyframe], list[Od
         meas = rel @ noise
         edges.append(OdometryEdge(i, i + 1, meas, COV.copy()))
         poses.append(poses[-1] @ meas)
-    empty = np.zeros((0, 2), np.float32)
-    kfs = [
-        Keyframe(
-            i,
-            i,
-            float(i),
-            p,
-            empty,
-            np.zeros((0, 32), np.uint8),
-            np.zeros((0, 3)),
-            np.zeros(0, np.int64),
-        )
-        for i, p in enumerate(poses)
-    ]
+    kfs = [Keyframe.pose_only(i, p) for i, p in enumerate(poses)]
     return kfs, edges
 
 

@@ -54,6 +54,13 @@ class Keyframe:
     landmark_ids: np.ndarray
     global_descriptor: np.ndarray | None = None
 
+    @staticmethod
+    def pose_only(id: int, world_from_cam: np.ndarray, timestamp: float | None = None) -> "Keyframe":
+        """A keyframe with a pose and no features (pose-graph tests and benchmarks)."""
+        return Keyframe(id, id, float(id) if timestamp is None else timestamp,
+                        np.asarray(world_from_cam, np.float64), np.zeros((0, 2), np.float32),
+                        np.zeros((0, 32), np.uint8), np.zeros((0, 3)), np.zeros(0, np.int64))
+
 
 @dataclass
 class OdometryEdge:
