@@ -30,7 +30,9 @@ class LoopConfig(StageConfig):
     min_time_gap_s: float = Field(
         5.0, ge=0.0, description="and whose timestamp is within this many seconds"
     )
-    top_k: int = Field(3, ge=1, description="candidates verified per keyframe")
+    top_k: int = Field(
+        10, ge=1, description="candidates verified per keyframe (look-alike places take the first ones)"
+    )
     min_score: float = Field(
         0.05, ge=0.0, le=1.0, description="tf-idf cosine score to consider a candidate"
     )
