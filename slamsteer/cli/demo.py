@@ -13,6 +13,20 @@ from pathlib import Path
 import typer
 
 from slamsteer.cli.app import app
+from slamsteer.config import StageConfig
+
+
+class DemoConfig(StageConfig):
+    """Settings of ``slamsteer demo`` (saved as ``OUT/config.yaml``; a change redoes the map
+    and the labels)."""
+
+    town: str
+    runs: int
+    seconds: float
+    weather: str
+    size: int
+    fps: float
+    seed: int
 
 
 @app.command()
@@ -34,17 +48,6 @@ def demo(
     from rich.console import Console
 
     from slamsteer.io.atomic import write_json, write_text
-
-    from slamsteer.config import StageConfig
-
-    class DemoConfig(StageConfig):
-        town: str
-        runs: int
-        seconds: float
-        weather: str
-        size: int
-        fps: float
-        seed: int
 
     console = Console()
     config = DemoConfig(town=town, runs=runs, seconds=seconds, weather=weather, size=size, fps=fps,

@@ -287,17 +287,18 @@ class RunAddition:
 
 
 def add_run(m: Map, path: str | os.PathLike, config: MapConfig, map_index=None,
-            progress: bool = True) -> RunAddition:
+            progress: bool = True, sequence=None) -> RunAddition:
     """Relocalize run ``path`` into map ``m`` (in place): its own VO, PnP-RANSAC against the
     base run's keyframes, the multi-session GTSAM graph. A run whose camera differs from the
-    map's is refused (UserError); a run that does not relocalize is reported, not merged."""
+    map's is refused (UserError); a run that does not relocalize is reported, not merged.
+    ``sequence``: the run already opened (``open_sequence(path)`` otherwise)."""
     from slamsteer.mapping.multisession import merge_run
     from slamsteer.mapping.relocalize import map_index_from_map
     from slamsteer.vo.odometry import run_odometry
 
     path = Path(path)
     t0 = time.perf_counter()
-    sequence = open_sequence(path)
+    sequence = sequence if sequence is not None else open_sequence(path)
     if not sequence.calib.same_camera(m.calib):
         raise UserError(
             f"{path}: camera differs from the map's (fx {sequence.calib.fx:.3f} vs {m.calib.fx:.3f}, "
@@ -405,8 +406,8 @@ def build_map(
     sequence = open_sequence(path)
     if len(sequence) < 2:
         raise UserError(f"{path}: {len(sequence)} frame(s); a map needs at least 2")
-    for other in paths[1:]:  # refuse a bad run before hours of work
-        seq = open_sequence(other)
+    others = {other: open_sequence(other) for other in paths[1:]}
+    for other, seq in others.items():  # refuse a bad run before hours of work
         if not seq.calib.same_camera(sequence.calib):
             raise UserError(f"{other}: camera differs from the first run's ({path}); a map serves one camera rig")
     from slamsteer.vo.odometry import run_odometry
@@ -450,11 +451,11 @@ def build_map(
 
         t0 = time.perf_counter()
         index = map_index_from_map(m, config.relocalize, runs=[run.name])
-        for other in paths[1:]:
-            added = add_run(m, other, config, index, progress)
+        for other, seq in others.items():
+            added = add_run(m, other, config, index, progress, sequence=seq)
             additions.append(added)
             if added.relocalized:
-                sequences[added.name] = open_sequence(other)
+                sequences[added.name] = seq
         timings["relocalize"] = time.perf_counter() - t0
         choose_map_reference(m)
     m.stats["relocalized_runs"] = {a.name: relocalization_summary(a) for a in additions}
