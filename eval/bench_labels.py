@@ -135,18 +135,23 @@ def main() -> None:
     ap.add_argument("--dx", type=float, default=None)
     ap.add_argument("--label-point", choices=["rear_axle", "camera"], default="rear_axle")
     ap.add_argument("--smooth", type=float, default=None, help="smooth_m of the config")
+    ap.add_argument("--smoother", choices=["nonholonomic", "gaussian", "none"], default=None)
     ap.add_argument("--no-images", action="store_true", help="skip the timed run with images")
     ap.add_argument("--sweep", type=float, nargs="+", default=[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0])
     args = ap.parse_args()
 
-    from slamsteer.labels.dataset import _keep, build_dataset
-    from slamsteer.labels.label import label_runs
+    from slamsteer.labels import smooth
+    from slamsteer.labels.dataset import _keep, _run_meta, build_dataset, label_points
+    from slamsteer.labels.local import move_to_point
+    from slamsteer.labels.label import label_runs, smoother_used
     from slamsteer.labels.mapfolder import read_map
     from slamsteer.labels.reference import choose_reference
 
     extra = {"dx_m": args.dx} if args.dx else {}
     if args.smooth is not None:
         extra["smooth_m"] = args.smooth
+    if args.smoother is not None:
+        extra["smoother"] = args.smoother
     cfg = LabelConfig(report_dx_m=args.sweep, label_point=args.label_point, **extra)
     with tempfile.TemporaryDirectory(prefix="bench_labels_") as tmp:
         tmp = Path(tmp)
@@ -159,7 +164,10 @@ def main() -> None:
             map_dir = args.map
         folder = read_map(map_dir)
         keep = _keep(folder, cfg)
-        trajectories = {n: r.world_from_cam for n, r in folder.runs.items()}
+        points, forward = label_points({n: _run_meta(r.path, len(r.world_from_cam)) for n, r in folder.runs.items()},
+                                       cfg)
+        trajectories = {n: r.world_from_cam if points[n] is None else move_to_point(r.world_from_cam, points[n])
+                        for n, r in folder.runs.items()}
         n_frames = sum(len(t) for t in trajectories.values())
         t0 = time.perf_counter()
         ref, _ = choose_reference({n: t[keep[n]] for n, t in trajectories.items()})
@@ -167,10 +175,13 @@ def main() -> None:
         reps = 5
         t0 = time.perf_counter()
         for _ in range(reps):
-            labels, _ = label_runs(trajectories, ref, cfg, keep)
+            smooth._CACHE.clear()          # time the path smoothing every time, as one labels run does
+            labels, _ = label_runs(trajectories, ref, cfg, keep, forward=forward)
         t_lab = (time.perf_counter() - t0) / reps
         n_lab = sum(len(v) for v in labels.values())
-        print(f"label point: {args.label_point}, smooth_m {cfg.smooth_m}")
+        print(f"label point: {args.label_point}, smoother {cfg.smoother} (used: "
+              f"{', '.join(sorted({smoother_used(cfg, forward.get(n)) for n in trajectories}))}), "
+              f"smooth_m {cfg.smooth_m}")
         print(f"{n_frames} frames, {n_lab} labelled at dx {cfg.dx_m} m; reference {ref} (chosen in {t_ref * 1e3:.0f} ms)")
         print(f"label math: {t_lab * 1e3:.1f} ms = {n_lab / t_lab:,.0f} labelled frames/s (mean of {reps})")
         t0 = time.perf_counter()
@@ -189,14 +200,15 @@ def main() -> None:
               f"sign agreement {100 * o['sign_agreement_turning']:.1f} % of {o['frames_turning']} turning frames "
               f"(reference run {100 * ref_m['sign_agreement_turning']:.1f} %), commands {report['commands']}")
         print("\ndx sweep (all runs; steering MAE on the reference run vs the true steering):")
-        print(f"{'dx m':>6} {'frames':>7} {'dy MAE cm':>10} {'corr':>7} {'sign %':>7} {'ref sign %':>10} {'ref MAE deg':>11}")
+        print(f"{'dx m':>6} {'frames':>7} {'dy MAE cm':>10} {'corr':>7} {'sign %':>7} {'ref sign %':>10} {'own sign %':>10} "
+              f"{'ref MAE deg':>11}")
         for r in report["dx_sweep"]:
             if "error" in r:
                 print(f"{r['dx_m']:>6g}  {r['error']}")
                 continue
             print(f"{r['dx_m']:>6g} {r['frames']:>7d} {100 * r['dy_mae_m']:>10.3f} {r['dy_correlation']:>7.4f} "
                   f"{100 * (r['sign_agreement_turning'] or 0):>7.1f} {100 * (r['reference_sign_agreement_turning'] or 0):>10.1f} "
-                  f"{r['reference_steering_mae_deg']:>11.3f}")
+                  f"{100 * (r['own_path_sign_agreement_turning'] or 0):>10.1f} {r['reference_steering_mae_deg']:>11.3f}")
         print(f"\nchoice: {report['dx_choice']['reason']}")
         if os.environ.get("BENCH_LABELS_KEEP"):
             import shutil

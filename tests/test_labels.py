@@ -72,6 +72,62 @@ def single(poses: np.ndarray, config: LabelConfig, name: str = "a"):
     return labels[name]
 
 
+def _axle_run(mount: np.ndarray, seed: int = 0, jitter_m: float = 0.0, heading_noise_rad: float = 0.0):
+    """A kinematic car (bicycle model, S-curves at varying speed) seen by a camera at ``mount``:
+    (camera poses moved to the rear axle, the car's forward axis in the camera frame), with optional
+    per-frame position jitter and heading noise of the camera poses (VO-like)."""
+    from slamsteer.labels.local import move_to_point, rear_axle_in_camera, vehicle_forward_in_camera
+
+    n = 700
+    t = np.arange(n)
+    steering = 0.25 * np.sin(t / 90.0) + 0.1 * np.sin(t / 23.0)
+    step = 0.12 + 0.08 * (1 + np.sin(t / 50.0))            # 3.6 .. 8.4 m/s at 30 fps
+    x, y, yaw = bicycle(steering, step)
+    rng = np.random.default_rng(seed)
+    yaw = yaw + rng.normal(0.0, heading_noise_rad, len(yaw))
+    poses = cam_poses(x, y, yaw, mount)
+    poses[:, :3, 3] += rng.normal(0.0, jitter_m, (len(poses), 3))
+    meta = {"camera_rig": {"vehicle_from_cam": mount.tolist()}}
+    truth = cam_poses(*bicycle(steering, step), mount)
+    point = rear_axle_in_camera(meta)
+    return move_to_point(poses, point), move_to_point(truth, point), vehicle_forward_in_camera(meta)
+
+
+def test_nonholonomic_smoother_keeps_a_kinematic_path_and_removes_jitter():
+    dx = 3.0
+    noisy, truth, forward = _axle_run(CAM_FRONT, jitter_m=0.005, heading_noise_rad=2e-4)
+    np.testing.assert_allclose(forward, [0.0, -np.sin(0.06), np.cos(0.06)], atol=1e-12)   # pitched camera
+
+    def lab(poses, **cfg):
+        labels, _ = label_runs({"a": poses}, "a", LabelConfig(dx_m=dx, **cfg), forward={"a": forward})
+        return labels["a"]
+
+    exact = lab(truth, smoother="none")
+    kept = lab(truth, smoother="nonholonomic")      # the truth obeys the constraint: unchanged
+    np.testing.assert_array_equal(kept.frames, exact.frames)
+    np.testing.assert_allclose(kept.dy, exact.dy, atol=2e-5)
+    err = {}
+    for how in ("none", "gaussian", "nonholonomic"):
+        got = lab(noisy, smoother=how)
+        common, a, b = np.intersect1d(got.frames, exact.frames, return_indices=True)
+        assert len(common) > 600
+        err[how] = np.abs(got.dy[a] - exact.dy[b]).mean()
+    assert err["nonholonomic"] < 0.35 * err["gaussian"] and err["gaussian"] < 0.6 * err["none"]
+    assert err["nonholonomic"] < 1e-3
+
+
+def test_nonholonomic_needs_the_rear_axle_else_gaussian():
+    from slamsteer.labels.label import smoother_used
+
+    cfg = LabelConfig()
+    assert cfg.smoother == "nonholonomic"
+    assert smoother_used(cfg, np.array([0.0, 0.0, 1.0])) == "nonholonomic"
+    assert smoother_used(cfg, None) == "gaussian"
+    assert smoother_used(cfg.model_copy(update={"smoother": "none"}), None) == "none"
+    with pytest.raises(UserError, match="nonholonomic.slip_rad"):
+        LabelConfig.from_dict({"nonholonomic": {"slip_rad": -1}})
+
+
 # ---------------------------------------------------------------- geometry of one run
 
 @pytest.mark.parametrize("radius", [8.0, 20.0, 60.0])
@@ -391,6 +447,11 @@ def test_build_dataset_end_to_end(small_map):
     # curve's dx^2/R = 0.27 m, so its labels steer right while its driver steers left
     assert report["per_run"]["run_a"]["sign_agreement_turning"] == 0.0
     assert report["per_run"]["run_a"]["dy_mean_m"] == pytest.approx(0.27 - 0.4, abs=0.03)
+    # ... yet labelled against its own path it steers left like its driver: the geometry is right
+    assert report["own_path"]["per_run"]["run_a"]["sign_agreement_turning"] == 1.0
+    assert "run_c" not in report["own_path"]["per_run"]          # no true steering to compare with
+    assert report["targets"]["sign_agreement_own_path_met"] and report["targets"]["sign_agreement_reference_met"]
+    assert report["per_run"]["run_a"]["smoother"] == "gaussian"   # no camera rig in meta.json: no rear axle
     assert set(table["command"]) <= {"left", "straight", "right"}
     assert set(table["weather"]) == {"CloudyNoon", "unknown"}
     a_rows = [i for i, r in enumerate(table["run"]) if r == "run_a"]

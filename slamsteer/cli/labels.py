@@ -40,7 +40,16 @@ def labels_command(
                f"(reference run {report['reference_run']}, dx {cfg.dx_m:g} m, alpha {report['alpha']:.4f} 1/m) -> {out}")
     if o.get("dy_mae_m") is not None:
         typer.echo(f"dy vs GT: MAE {100 * o['dy_mae_m']:.2f} cm, correlation {o.get('dy_correlation')}")
+    r, own = report["reference_run_metrics"], report["own_path"]["overall"]
     if o.get("sign_agreement_turning") is not None:
-        typer.echo(f"steering sign agreement on {o['frames_turning']} turning frames: "
-                   f"{100 * o['sign_agreement_turning']:.1f} %")
+        parts = [f"reference run {100 * r['sign_agreement_turning']:.1f} % of {r['frames_turning']}"
+                 if r.get("sign_agreement_turning") is not None else None,
+                 f"every run on its own path {100 * own['sign_agreement_turning']:.1f} % of {own['frames_turning']}"
+                 if own.get("sign_agreement_turning") is not None else None,
+                 f"all labels {100 * o['sign_agreement_turning']:.1f} % of {o['frames_turning']} "
+                 "(other runs steer back to the reference)"]
+        typer.echo("steering sign vs the true steering on turning frames: " + "; ".join(p for p in parts if p))
+    choice = report.get("dx_choice") or {}
+    if choice.get("dx_m") is not None and choice["dx_m"] != cfg.dx_m:
+        typer.echo(f"note: the report's dx sweep prefers dx = {choice['dx_m']:g} m (report.json dx_choice)")
     typer.echo(f"commands: {report['commands']}")

@@ -4,12 +4,25 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from slamsteer.config import StageConfig
 
 #: Wheelbase (m) assumed when the config does not name one; CARLA 0.8's default car is ~2.9 m.
 DEFAULT_WHEELBASE_M = 2.7
+
+
+class NonholonomicSigmas(BaseModel):
+    """Sigmas of the non-holonomic path smoother (:mod:`slamsteer.labels.smooth`), per frame step."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    position_m: float = Field(0.05, gt=0.0, description="prior on each frame's VO position (m)")
+    heading_deg: float = Field(2.0, gt=0.0, description="prior on each frame's VO heading (deg; loose)")
+    step_m: float = Field(0.01, gt=0.0, description="chord length of a step (m)")
+    slip_rad: float = Field(0.003, gt=0.0, description="sideways motion of the rear axle per metre of step (rad)")
+    slip_floor_m: float = Field(1e-4, gt=0.0, description="least sideways sigma of a step (m; a car at rest)")
+    turn_deg: float = Field(0.02, gt=0.0, description="heading change of a step (deg)")
 
 
 class LabelConfig(StageConfig):
@@ -20,11 +33,11 @@ class LabelConfig(StageConfig):
     """
 
     dx_m: float = Field(
-        4.0, gt=0.0,
-        description="fixed path distance between the paired poses (m); 4 m from the dx sweep of "
-        "eval/bench_labels.py: the smallest steering error on the reference run among the dx whose "
-        "sign agreement with the true steering is >= 98 % (shorter dx: other runs' pull back to the "
-        "reference outweighs the curve; longer: the small-angle bicycle model fails in tight turns)",
+        3.0, gt=0.0,
+        description="fixed path distance between the paired poses (m); 3 m from the report's dx sweep on a "
+        "recorded 1 km town1 lap pair (report.json dx_choice): the smallest steering error vs the true "
+        "steering on the reference run (0.30 deg) among the dx whose own-path sign agreement is >= 98 % "
+        "and whose implied pure-pursuit lookahead sqrt(2)*dx is >= min_lookahead_m",
     )
     frame: Literal["motion", "camera"] = Field(
         "motion",
@@ -44,11 +57,19 @@ class LabelConfig(StageConfig):
         description="delta = atan(alpha * dy) (1/m); default L/dx^2 for frame=motion (the paper) and "
         "2L/dx^2 for frame=camera (pure-pursuit geometry: the chord ahead of the heading has half the lateral offset)",
     )
+    smoother: Literal["nonholonomic", "gaussian", "none"] = Field(
+        "nonholonomic",
+        description="how every run's ground-plane path is smoothed before labelling (map and GT alike): "
+        "'nonholonomic' = the rear axle moves along its heading (a GTSAM Pose2 graph, "
+        "slamsteer.labels.smooth; needs label_point rear_axle, else 'gaussian' is used and the report says so), "
+        "'gaussian' = smooth_m, 'none'. On a recorded 1 km town1 lap pair at dx 3 m, dy MAE vs the GT "
+        "label (all runs / reference run) and the reference's steering error vs the true steering: none "
+        "2.12 / 2.05 cm, 0.55 deg; gaussian 0.5 m 1.68 / 1.57 cm, 0.48 deg; nonholonomic 0.63 / 0.21 cm, 0.30 deg",
+    )
+    nonholonomic: NonholonomicSigmas = Field(default_factory=NonholonomicSigmas)
     smooth_m: float = Field(
         0.5, ge=0.0,
-        description="Gaussian smoothing (sigma, metres of path) of every run's ground-plane path before "
-        "labelling, map and GT alike; 0 = off. 0.5 m: dy MAE vs GT 3.5 -> 2.6 cm on a recorded town1 run "
-        "(VO jitter), steering error vs the true steering unchanged on the synthetic benchmark",
+        description="sigma (metres of path) of the 'gaussian' smoother; 0 = off",
     )
     max_gap_m: float = Field(
         1.0, gt=0.0, description="interpolation tolerance: no pose is interpolated across a path gap longer than this (m)"
@@ -71,6 +92,11 @@ class LabelConfig(StageConfig):
     image_size: int = Field(128, ge=8, description="stored images are image_size x image_size RGB (cv2.INTER_AREA)")
     png_compression: int = Field(1, ge=0, le=9, description="PNG compression level of the stored images")
     workers: int = Field(2, ge=1, description="threads that read and downscale images")
+    min_lookahead_m: float = Field(
+        3.0, gt=0.0,
+        description="the report's dx choice needs sqrt(2)*dx >= this (m): a label pulls an offset run back "
+        "like pure pursuit with lookahead sqrt(2)*dx; 3 m = 0.6 s at 5 m/s, a common pure-pursuit minimum",
+    )
     report_dx_m: list[float] = Field(
         [1.0, 2.0, 3.0, 4.0, 6.0], description="dx values the report compares (GT columns needed)"
     )

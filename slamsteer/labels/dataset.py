@@ -30,8 +30,8 @@ from slamsteer.errors import UserError
 from slamsteer.io.atomic import atomic_open, write_json
 from slamsteer.labels.command import COMMANDS
 from slamsteer.labels.config import LabelConfig
-from slamsteer.labels.label import RunLabels, label_runs
-from slamsteer.labels.local import estimate_ground_plane, move_to_point, rear_axle_in_camera
+from slamsteer.labels.label import RunLabels, label_run, label_runs, make_reference, smoother_used
+from slamsteer.labels.local import estimate_ground_plane, move_to_point, rear_axle_in_camera, vehicle_forward_in_camera
 from slamsteer.labels.mapfolder import MapFolder, read_gt_poses, read_gt_steering, read_map
 from slamsteer.labels.reference import choose_reference
 from slamsteer.labels.report import (
@@ -50,14 +50,15 @@ def _keep(folder: MapFolder, config: LabelConfig) -> dict[str, np.ndarray]:
     return {n: ~np.isin(r.status, config.drop_statuses) for n, r in folder.runs.items()}
 
 
-def gt_label_columns(gt_poses: dict[str, np.ndarray], reference: str, config: LabelConfig
-                     ) -> tuple[dict[str, np.ndarray], dict]:
+def gt_label_columns(gt_poses: dict[str, np.ndarray], reference: str, config: LabelConfig,
+                     forward: dict[str, np.ndarray] | None = None) -> tuple[dict[str, np.ndarray], dict]:
     """``gt_dy`` per frame (NaN where no GT label) for runs with ground truth, from the GT poses
-    with the same reference run. Returns (run -> (N,) gt_dy, notes)."""
+    with the same reference run and the same path smoother (``forward`` as :func:`label_runs`).
+    Returns (run -> (N,) gt_dy, notes)."""
     if reference not in gt_poses:
         return {}, {"gt_labels": f"reference run {reference} has no gt/poses.txt; no gt_dy"}
     gt_config = config.model_copy(update={"repeated_poses": "keep"})
-    labels, plane = label_runs(gt_poses, reference, gt_config)
+    labels, plane = label_runs(gt_poses, reference, gt_config, forward=forward)
     out = {}
     for name, lab in labels.items():
         col = np.full(len(gt_poses[name]), np.nan)
@@ -67,15 +68,16 @@ def gt_label_columns(gt_poses: dict[str, np.ndarray], reference: str, config: La
 
 
 def _sweep(trajectories: dict[str, np.ndarray], keep: dict[str, np.ndarray], gt_poses: dict[str, np.ndarray],
-           gt_steer: dict[str, np.ndarray], reference: str, config: LabelConfig) -> list[dict]:
+           gt_steer: dict[str, np.ndarray], reference: str, config: LabelConfig,
+           forward: dict[str, np.ndarray]) -> list[dict]:
     """Label quality for each dx of ``config.report_dx_m`` (label math only, no images)."""
     plane = estimate_ground_plane([trajectories[n][keep[n]] for n in trajectories])
     rows = []
     for dx in config.report_dx_m:
         cfg = config.model_copy(update={"dx_m": float(dx)})
         try:
-            labels, _ = label_runs(trajectories, reference, cfg, keep, plane)
-            gt_cols, _ = gt_label_columns(gt_poses, reference, cfg)
+            labels, _ = label_runs(trajectories, reference, cfg, keep, plane, forward)
+            gt_cols, _ = gt_label_columns(gt_poses, reference, cfg, forward)
         except UserError as exc:
             rows.append({"dx_m": float(dx), "error": str(exc)})
             continue
@@ -85,8 +87,43 @@ def _sweep(trajectories: dict[str, np.ndarray], keep: dict[str, np.ndarray], gt_
         ref_metrics = label_metrics(*(c[ref_m] for c in cols[:4]))
         row["reference_steering_mae_deg"] = ref_metrics.get("steering_mae_deg")
         row["reference_sign_agreement_turning"] = ref_metrics.get("sign_agreement_turning")
+        own = own_path_metrics(trajectories, keep, gt_steer, plane, cfg, forward)["overall"]
+        row["own_path_sign_agreement_turning"] = own.get("sign_agreement_turning")
+        row["own_path_steering_mae_deg"] = own.get("steering_mae_deg")
         rows.append(row)
     return rows
+
+
+def own_path_metrics(trajectories: dict[str, np.ndarray], keep: dict[str, np.ndarray],
+                     gt_steer: dict[str, np.ndarray], plane, config: LabelConfig,
+                     forward: dict[str, np.ndarray]) -> dict:
+    """Every run labelled against its own path (as if it were the reference) against the
+    simulator's true steering: the check of the label geometry on runs whose real labels steer
+    back to the reference (and so differ from the steering their driver used).
+
+    Returns {"per_run": run -> metrics, "overall": metrics over all runs} (label_metrics keys).
+    """
+    per_run, dy, st, gst = {}, [], [], []
+    for name in gt_steer:
+        try:
+            ref = make_reference(name, trajectories[name], plane, keep.get(name), config, forward.get(name))
+            lab = label_run(name, trajectories[name], plane, ref, config, keep.get(name), forward.get(name))
+        except UserError as exc:
+            per_run[name] = {"error": str(exc)}
+            continue
+        g = gt_steer[name][lab.frames]
+        m = label_metrics(lab.dy, np.full(len(lab), np.nan), lab.steering_rad, g)
+        per_run[name] = {k: m[k] for k in ("frames_turning", "sign_agreement_turning", "steering_mae_deg") if k in m}
+        dy.append(lab.dy), st.append(lab.steering_rad), gst.append(g)
+    if not dy:
+        return {"per_run": per_run, "overall": {}}
+    m = label_metrics(np.concatenate(dy), np.full(sum(map(len, dy)), np.nan), np.concatenate(st), np.concatenate(gst))
+    overall = {k: m[k] for k in ("frames_turning", "sign_agreement_turning", "steering_mae_deg") if k in m}
+    return {"per_run": per_run, "overall": overall}
+
+
+def _met(value: float | None) -> bool | None:
+    return None if value is None else value >= TARGET_SIGN_AGREEMENT
 
 
 def _join(labels: dict[str, RunLabels], gt_cols: dict[str, np.ndarray], gt_steer: dict[str, np.ndarray],
@@ -186,6 +223,17 @@ def _write_parquet(path: Path, columns: dict[str, list | np.ndarray]) -> None:
         pq.write_table(table, handle)
 
 
+def label_points(metas: dict[str, tuple[dict, np.ndarray | None]], config: LabelConfig
+                 ) -> tuple[dict[str, np.ndarray | None], dict[str, np.ndarray]]:
+    """Per run (``metas``: name -> (meta.json dict, times)): the labelled point in the camera frame
+    (the rear axle when ``config.label_point`` asks for it and the run has a camera rig, else None =
+    the camera), and, for the runs labelled at the rear axle, the car's forward axis in the camera
+    frame (what the non-holonomic smoother needs)."""
+    points = {n: rear_axle_in_camera(m[0]) if config.label_point == "rear_axle" else None for n, m in metas.items()}
+    forward = {n: vehicle_forward_in_camera(metas[n][0]) for n, p in points.items() if p is not None}
+    return points, forward
+
+
 def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config: LabelConfig | None = None,
                   overwrite: bool = False, images: bool = True, progress: bool | None = None,
                   reference: str | None = None) -> dict:
@@ -206,8 +254,7 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
     _prepare_out(out_dir, overwrite)
     keep = _keep(folder, config)
     metas = {n: _run_meta(r.path, len(r.world_from_cam)) for n, r in folder.runs.items()}
-    points = {n: rear_axle_in_camera(m[0]) if config.label_point == "rear_axle" else None
-              for n, m in metas.items()}
+    points, forward = label_points(metas, config)
     label_point = {n: "rear_axle" if p is not None else "camera" for n, p in points.items()}
 
     def move(n: str, poses: np.ndarray) -> np.ndarray:
@@ -221,7 +268,7 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
     if reference is None:
         reference, reference_table = choose_reference({n: t[keep[n]] for n, t in trajectories.items()},
                                                       max_heading_diff_deg=config.max_heading_diff_deg)
-    labels, plane = label_runs(trajectories, reference, config, keep)
+    labels, plane = label_runs(trajectories, reference, config, keep, forward=forward)
     gt_poses = {}
     gt_steer = {}
     for name, run in folder.runs.items():
@@ -232,7 +279,7 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
         if gs is not None:
             gt_steer[name] = gs
     try:
-        gt_cols, gt_notes = gt_label_columns(gt_poses, reference, config)
+        gt_cols, gt_notes = gt_label_columns(gt_poses, reference, config, forward)
     except UserError as exc:          # ground truth is for analysis only: never fails the dataset
         gt_cols, gt_notes = {}, {"gt_labels": f"no gt_dy: {exc}"}
     t_labels = time.perf_counter() - t0
@@ -273,7 +320,9 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
         columns["gt_steering_rad"] += gst.tolist()
         per_run[name] = {
             "frames": len(run.world_from_cam), "labelled": m, "dropped": lab.dropped, "weather": weather,
-            "is_reference": name == reference, "label_point": label_point[name], "has_gt_poses": name in gt_poses, "has_gt_steering": name in gt_steer,
+            "is_reference": name == reference, "label_point": label_point[name],
+            "smoother": smoother_used(config, forward.get(name)),
+            "has_gt_poses": name in gt_poses, "has_gt_steering": name in gt_steer,
             "commands": command_counts([COMMANDS[c] for c in lab.command]),
             "dy_mean_m": float(lab.dy.mean()) if m else None,
             "lateral_to_reference_mean_abs_m": float(np.abs(lab.lateral_to_reference_m).mean()) if m else None,
@@ -286,7 +335,8 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
     ref_m = rows["is_reference"].astype(bool)
     reference_metrics = label_metrics(rows["dy"][ref_m], rows["gt_dy"][ref_m], rows["steering_rad"][ref_m],
                                       rows["gt_steering_rad"][ref_m])
-    sweep = _sweep(trajectories, keep, gt_poses, gt_steer, reference, config) if gt_poses else []
+    sweep = _sweep(trajectories, keep, gt_poses, gt_steer, reference, config, forward) if gt_poses else []
+    own_path = own_path_metrics(trajectories, keep, gt_steer, plane, config, forward)
     total = time.perf_counter() - t0
     n = len(rows["run"])
     report = {
@@ -302,16 +352,20 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
         "commands": command_counts(rows["command"]),
         "overall": overall,
         "reference_run_metrics": reference_metrics,
+        "own_path": own_path,
         "per_run": per_run,
         "targets": {
             "dy_mae_m<=": TARGET_DY_MAE_M,
             "dy_mae_met": None if overall.get("dy_mae_m") is None else overall["dy_mae_m"] <= TARGET_DY_MAE_M,
             "sign_agreement>=": TARGET_SIGN_AGREEMENT,
-            "sign_agreement_met": None if overall.get("sign_agreement_turning") is None
-            else overall["sign_agreement_turning"] >= TARGET_SIGN_AGREEMENT,
+            # the reference run's labels and every run's own-path labels describe the path driven, so
+            # they must agree with the true steering; other runs' real labels steer back to the reference
+            # (overall["sign_agreement_turning"]) and differ from it wherever the pull outweighs the curve
+            "sign_agreement_reference_met": _met(reference_metrics.get("sign_agreement_turning")),
+            "sign_agreement_own_path_met": _met(own_path["overall"].get("sign_agreement_turning")),
         },
         "dx_sweep": sweep,
-        "dx_choice": {**choose_dx(sweep), "dx_used_m": config.dx_m},
+        "dx_choice": {**choose_dx(sweep, config.min_lookahead_m), "dx_used_m": config.dx_m},
         "timing_s": {"labels": t_labels, "images": t_img, "total": total,
                      "labelled_frames_per_s": n / total if total > 0 else None},
         **gt_notes,

@@ -27,6 +27,7 @@ from slamsteer.labels.config import LabelConfig
 from slamsteer.labels.local import GroundPlane, camera_directions, to_local
 from slamsteer.labels.pairs import ArcPath, fixed_dx_pairs, smooth_along_path
 from slamsteer.labels.reference import PathIndex, check_trajectory
+from slamsteer.labels.smooth import nonholonomic_smooth
 
 
 @dataclass
@@ -62,11 +63,22 @@ class ReferencePath:
     index: PathIndex
 
 
+def smoother_used(config: LabelConfig, forward_cam: np.ndarray | None) -> str:
+    """The smoother :func:`run_path` applies: 'nonholonomic' needs the car's forward axis (the
+    trajectory must then be the rear axle's); without it, 'gaussian' (``smooth_m``) is used."""
+    if config.smoother == "nonholonomic" and forward_cam is None:
+        return "gaussian"
+    return config.smoother
+
+
 def run_path(name: str, world_from_cam: np.ndarray, plane: GroundPlane, keep: np.ndarray | None = None,
-             repeated_poses: str = "error", smooth_m: float = 0.0) -> tuple[np.ndarray, ArcPath]:
-    """Frames kept (indices) and their ground-plane path (smoothed by ``smooth_m`` metres,
-    :func:`smooth_along_path`); UserError naming the run on NaN poses or
+             config: LabelConfig | None = None, forward_cam: np.ndarray | None = None
+             ) -> tuple[np.ndarray, ArcPath]:
+    """Frames kept (indices) and their ground-plane path, smoothed as ``config.smoother`` says
+    (:func:`smoother_used`); ``forward_cam`` (3,) is the car's forward axis in the camera frame,
+    for trajectories of the rear axle. UserError naming the run on NaN poses or
     (``repeated_poses="error"``) a kept pose bit-identical to the previous kept one."""
+    config = config or LabelConfig()
     poses = check_trajectory(name, world_from_cam)
     keep = np.ones(len(poses), dtype=bool) if keep is None else np.asarray(keep, dtype=bool)
     if len(keep) != len(poses):
@@ -75,7 +87,7 @@ def run_path(name: str, world_from_cam: np.ndarray, plane: GroundPlane, keep: np
     if len(idx) < 2:
         raise UserError(f"run {name}: {len(idx)} usable frames; at least 2 are needed for a label")
     kept = poses[idx]
-    if repeated_poses == "error":
+    if config.repeated_poses == "error":
         same = np.all(kept[1:] == kept[:-1], axis=(1, 2))
         if same.any():
             first = int(idx[1:][same][0])
@@ -84,26 +96,35 @@ def run_path(name: str, world_from_cam: np.ndarray, plane: GroundPlane, keep: np
                 "a held pose is not a measurement - mark such frames 'lost' in status.csv, or set "
                 "repeated_poses: keep for a car at rest"
             )
-    return idx, ArcPath.from_xy(smooth_along_path(plane.to_2d(kept[:, :3, 3]), smooth_m))
+    xy = plane.to_2d(kept[:, :3, 3])
+    how = smoother_used(config, forward_cam)
+    if how == "nonholonomic":
+        heading = plane.to_2d(kept[:, :3, :3] @ np.asarray(forward_cam, dtype=np.float64).reshape(3))
+        xy = nonholonomic_smooth(xy, heading, config.nonholonomic, config.max_gap_m)
+    elif how == "gaussian":
+        xy = smooth_along_path(xy, config.smooth_m)
+    return idx, ArcPath.from_xy(xy)
 
 
 def make_reference(name: str, world_from_cam: np.ndarray, plane: GroundPlane, keep: np.ndarray | None = None,
-                   repeated_poses: str = "error", smooth_m: float = 0.0) -> ReferencePath:
-    """The :class:`ReferencePath` of a run (its kept frames)."""
-    _, path = run_path(name, world_from_cam, plane, keep, repeated_poses, smooth_m)
+                   config: LabelConfig | None = None, forward_cam: np.ndarray | None = None) -> ReferencePath:
+    """The :class:`ReferencePath` of a run (its kept frames; arguments as :func:`run_path`)."""
+    _, path = run_path(name, world_from_cam, plane, keep, config, forward_cam)
     return ReferencePath(name, path, PathIndex(path))
 
 
 def label_run(name: str, world_from_cam: np.ndarray, plane: GroundPlane, reference: ReferencePath,
-              config: LabelConfig, keep: np.ndarray | None = None) -> RunLabels:
+              config: LabelConfig, keep: np.ndarray | None = None, forward_cam: np.ndarray | None = None
+              ) -> RunLabels:
     """Labels of run ``name`` (poses (N, 4, 4) world_from_cam in the reference's frame).
 
     ``keep`` (N,) bool marks frames with a usable pose (False for lost ones). If ``name`` is the
     reference's name the frames are labelled against their own path. UserError naming the run
     when its path is shorter than 2 dx (no frame has a pose dx behind and dx ahead).
+    ``forward_cam``: as :func:`run_path`.
     """
     dx_m = config.dx_m
-    idx, path = run_path(name, world_from_cam, plane, keep, config.repeated_poses, config.smooth_m)
+    idx, path = run_path(name, world_from_cam, plane, keep, config, forward_cam)
     if path.length < 2 * dx_m:
         raise UserError(
             f"run {name}: path is {path.length:.2f} m long, shorter than 2*dx = {2 * dx_m:.2f} m "
@@ -153,11 +174,13 @@ def label_run(name: str, world_from_cam: np.ndarray, plane: GroundPlane, referen
 
 
 def label_runs(trajectories: dict[str, np.ndarray], reference: str, config: LabelConfig,
-               keep: dict[str, np.ndarray] | None = None, plane: GroundPlane | None = None
-               ) -> tuple[dict[str, RunLabels], GroundPlane]:
+               keep: dict[str, np.ndarray] | None = None, plane: GroundPlane | None = None,
+               forward: dict[str, np.ndarray] | None = None) -> tuple[dict[str, RunLabels], GroundPlane]:
     """Labels of every run against the run named ``reference`` (all in one shared frame).
 
-    ``trajectories``: name -> (N, 4, 4) world_from_cam; ``keep``: name -> (N,) bool usable frames.
+    ``trajectories``: name -> (N, 4, 4) world_from_cam; ``keep``: name -> (N,) bool usable frames;
+    ``forward``: name -> (3,) the car's forward axis in the camera frame, for the runs whose
+    trajectory is the rear axle's (enables ``smoother="nonholonomic"`` for them).
     The ground plane is estimated from all runs together unless given.
     """
     from slamsteer.labels.local import estimate_ground_plane
@@ -165,17 +188,17 @@ def label_runs(trajectories: dict[str, np.ndarray], reference: str, config: Labe
     if reference not in trajectories:
         raise UserError(f"reference run {reference!r} is not among the runs ({', '.join(trajectories)})")
     keep = keep or {}
+    forward = forward or {}
     checked = {n: check_trajectory(n, t) for n, t in trajectories.items()}
     if plane is None:
         plane = estimate_ground_plane(
             [p[keep[n]] if n in keep else p for n, p in checked.items()]
         )
-    ref = make_reference(reference, checked[reference], plane, keep.get(reference), config.repeated_poses,
-                         config.smooth_m)
+    ref = make_reference(reference, checked[reference], plane, keep.get(reference), config, forward.get(reference))
     if ref.path.length < 2 * config.dx_m:
         raise UserError(
             f"run {reference}: reference path is {ref.path.length:.2f} m long, shorter than 2*dx = "
             f"{2 * config.dx_m:.2f} m; use a smaller --dx"
         )
-    out = {n: label_run(n, checked[n], plane, ref, config, keep.get(n)) for n in trajectories}
+    out = {n: label_run(n, checked[n], plane, ref, config, keep.get(n), forward.get(n)) for n in trajectories}
     return out, plane

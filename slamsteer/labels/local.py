@@ -117,14 +117,26 @@ def move_to_point(world_from_cam: np.ndarray, point_cam: np.ndarray) -> np.ndarr
     return out
 
 
-def rear_axle_in_camera(meta: dict) -> np.ndarray | None:
-    """(3,) rear-axle point (vehicle-frame origin) in the camera frame, metres, from a run's
-    ``meta.json`` key ``camera_rig.vehicle_from_cam`` (4x4); None when the run has no rig."""
+def _vehicle_from_cam(meta: dict) -> np.ndarray | None:
+    """The 4x4 ``camera_rig.vehicle_from_cam`` of a run's ``meta.json``; None when it has no rig."""
     rig = meta.get("camera_rig") if isinstance(meta, dict) else None
     if not isinstance(rig, dict) or "vehicle_from_cam" not in rig:
         return None
     vfc = np.asarray(rig["vehicle_from_cam"], dtype=np.float64)
     if vfc.shape != (4, 4) or not np.isfinite(vfc).all():
         raise UserError("meta.json: camera_rig.vehicle_from_cam must be a finite 4x4 matrix")
-    R, t = vfc[:3, :3], vfc[:3, 3]
-    return -R.T @ t
+    return vfc
+
+
+def rear_axle_in_camera(meta: dict) -> np.ndarray | None:
+    """(3,) rear-axle point (vehicle-frame origin) in the camera frame, metres, from a run's
+    ``meta.json`` key ``camera_rig.vehicle_from_cam`` (4x4); None when the run has no rig."""
+    vfc = _vehicle_from_cam(meta)
+    return None if vfc is None else -vfc[:3, :3].T @ vfc[:3, 3]
+
+
+def vehicle_forward_in_camera(meta: dict) -> np.ndarray | None:
+    """(3,) unit forward axis of the car (vehicle x) in the camera frame, from the same rig key;
+    None when the run has no rig."""
+    vfc = _vehicle_from_cam(meta)
+    return None if vfc is None else vfc[0, :3] / np.linalg.norm(vfc[0, :3])

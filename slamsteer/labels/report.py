@@ -7,7 +7,8 @@ Metrics (all measured, none assumed):
 - steering ``atan(alpha dy)`` vs the simulator's true steering (``gt/vehicle.csv``): sign agreement
   on frames turning by more than ``turn_deg`` (2 deg), MAE (deg) on the reference run, where the
   label and the true steering describe the same path (other runs' labels point back to the
-  reference, by design not to their own path);
+  reference, by design not to their own path); and every run labelled against its own path
+  ("own path") vs its true steering, the check of the label geometry on every run;
 - the command distribution.
 """
 
@@ -59,22 +60,32 @@ def command_counts(command: np.ndarray) -> dict[str, int]:
     return {str(n): int(c) for n, c in zip(names, counts)}
 
 
-def choose_dx(sweep: list[dict]) -> dict:
+def choose_dx(sweep: list[dict], min_lookahead_m: float) -> dict:
     """The dx of a sweep with the smallest steering MAE vs the true steering on the reference run
-    among those whose sign agreement (all runs, turning frames) meets the target; the reason in words."""
+    among the dx values that pass two checks; the reason in words.
+
+    - own-path sign agreement: every run labelled against its own path agrees in sign with the
+      steering its driver used on >= TARGET_SIGN_AGREEMENT of turning frames (the label geometry);
+    - lookahead: a label pulls a run that is ``e`` to the side of the reference back with
+      ``delta ~ L e / dx^2``, the command of pure pursuit with lookahead ``sqrt(2) dx``; that must be
+      at least ``min_lookahead_m`` (shorter lookaheads make a follower oscillate).
+    """
     scored = [r for r in sweep if r.get("reference_steering_mae_deg") is not None]
     if not scored:
         return {"dx_m": None, "reason": "no ground-truth steering: the sweep cannot rank dx values"}
-    passing = [r for r in scored if (r.get("sign_agreement_turning") or 0.0) >= TARGET_SIGN_AGREEMENT]
+    passing = [r for r in scored if (r.get("own_path_sign_agreement_turning") or 0.0) >= TARGET_SIGN_AGREEMENT
+               and np.sqrt(2.0) * r["dx_m"] >= min_lookahead_m - 1e-9]
     pool = passing or scored
     best = min(pool, key=lambda r: r["reference_steering_mae_deg"])
     reason = (
         f"dx = {best['dx_m']:g} m has the smallest steering error on the reference run "
         f"({best['reference_steering_mae_deg']:.3f} deg MAE vs the simulator's steering)"
-        + (f" among the dx values whose sign agreement on turning frames is >= {TARGET_SIGN_AGREEMENT:.0%}"
-           if passing else " (no dx reached the sign-agreement target)")
-        + "; a shorter dx amplifies pose noise by alpha = L/dx^2, a longer one breaks the small-angle "
-        "bicycle approximation in tight turns and loses 2 dx of every run"
+        + (f" among the dx values whose own-path sign agreement on turning frames is >= "
+           f"{TARGET_SIGN_AGREEMENT:.0%} and whose implied pure-pursuit lookahead sqrt(2) dx is >= "
+           f"{min_lookahead_m:g} m" if passing else " (no dx passed the sign and lookahead checks)")
+        + "; a shorter dx follows the driven curvature more closely but pulls other runs back to the "
+        "reference harder (alpha = L/dx^2) and amplifies pose noise, a longer one averages the curve "
+        "over 2 dx and loses 2 dx of every run"
     )
     return {"dx_m": best["dx_m"], "reason": reason}
 
