@@ -16,13 +16,18 @@ from slamsteer.vo.config import VOConfig
 #: ORB's patch radius (``HALF_PATCH_SIZE`` in OpenCV's orb.cpp) for the intensity-centroid angle.
 ORB_HALF_PATCH = 15
 _ORB_PAD = 32
-_ORB = cv2.ORB_create(nfeatures=1, edgeThreshold=31, patchSize=31)
+# one pyramid level: descriptors are computed at level 0 only, and ORB would otherwise build
+# (and blur) its 8 levels on every call (same descriptors, about 2.5x faster on KITTI frames)
+_ORB = cv2.ORB_create(nfeatures=1, nlevels=1, edgeThreshold=31, patchSize=31)
 
 _r = np.arange(-ORB_HALF_PATCH, ORB_HALF_PATCH + 1)
 _PATCH_X, _PATCH_Y = np.meshgrid(_r, _r)
 _PATCH_MASK = (_PATCH_X**2 + _PATCH_Y**2) <= ORB_HALF_PATCH**2 + 1
-_WEIGHT_X = (_PATCH_X * _PATCH_MASK).astype(np.float32).ravel()
-_WEIGHT_Y = (_PATCH_Y * _PATCH_MASK).astype(np.float32).ravel()
+# the disc's pixels only: their offsets (dx, dy) and the centroid weights x and y
+_DISC_DX = _PATCH_X[_PATCH_MASK].astype(np.int64)
+_DISC_DY = _PATCH_Y[_PATCH_MASK].astype(np.int64)
+_WEIGHT_X = _DISC_DX.astype(np.float32)
+_WEIGHT_Y = _DISC_DY.astype(np.float32)
 
 
 @dataclass
@@ -170,7 +175,7 @@ def detect_features(
         threshold = max(config.fast_threshold_min, threshold // 2)
     if not kps:
         return np.zeros((0, 2), np.float32)
-    pts = np.array([k.pt for k in kps], np.float32)
+    pts = cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32)
     response = np.array([k.response for k in kps], np.float32)
     cell_id = (pts[:, 1] // cell).astype(np.int64) * cols + (pts[:, 0] // cell).astype(np.int64)
     used = np.zeros(cols * rows, np.int64)
@@ -197,13 +202,17 @@ def orb_angles(gray: np.ndarray, pts: np.ndarray) -> np.ndarray:
         return np.zeros(0, np.float32)
     r = ORB_HALF_PATCH
     padded = cv2.copyMakeBorder(gray, r, r, r, r, cv2.BORDER_REFLECT_101)
-    windows = np.lib.stride_tricks.sliding_window_view(padded, (2 * r + 1, 2 * r + 1))
+    width = padded.shape[1]
     ij = np.round(pts).astype(np.int64)
     x = np.clip(ij[:, 0], 0, gray.shape[1] - 1)
     y = np.clip(ij[:, 1], 0, gray.shape[0] - 1)
-    patches = windows[y, x].reshape(len(pts), -1).astype(np.float32)
-    m10 = patches @ _WEIGHT_X
-    m01 = patches @ _WEIGHT_Y
+    centre = (y + r) * width + (x + r)
+    patches = padded.ravel()[centre[:, None] + (_DISC_DY * width + _DISC_DX)[None, :]]
+    patches = patches.astype(np.float32)
+    # einsum, not BLAS: the sums are exact integers either way, and a threaded sgemv stalls on a
+    # busy machine. (N, disc) x (disc,) -> (N,)
+    m10 = np.einsum("ij,j->i", patches, _WEIGHT_X)
+    m01 = np.einsum("ij,j->i", patches, _WEIGHT_Y)
     return (np.degrees(np.arctan2(m01, m10)) % 360.0).astype(np.float32)
 
 

@@ -23,15 +23,36 @@ from slamsteer.vo.config import VOConfig
 
 #: Sigma of the gauge prior on the oldest window keyframe (rad, m).
 GAUGE_SIGMA = 1e-6
+#: ``L(j) == _L0 + j`` (gtsam.Symbol: the character in the top byte), for keys made in bulk.
+_L0 = np.int64(L(0))
 
 
 @dataclass
 class StereoObservations:
     """The stereo measurements of one keyframe: ``landmark_ids`` (n,) int64 and ``uv`` (n, 3)
-    float64 columns uL, uR, v in pixels."""
+    float64 columns uL, uR, v in pixels. The measurements are fixed once made, so their GTSAM
+    factors are built once (:meth:`factors`) and reused by every window the keyframe is in."""
 
     landmark_ids: np.ndarray
     uv: np.ndarray
+    _factors: tuple | None = field(default=None, init=False, repr=False, compare=False)
+
+    def factors(
+        self, keyframe_id: int, K: gtsam.Cal3_S2Stereo, noise: gtsam.noiseModel.Base
+    ) -> list[gtsam.GenericStereoFactor3D]:
+        """The ``GenericStereoFactor3D`` of every measurement (between ``X(keyframe_id)`` and
+        ``L(landmark_id)``), in the order of ``landmark_ids``; cached for this (id, K, noise)."""
+        key = (keyframe_id, id(K), id(noise))
+        if self._factors is None or self._factors[0] != key:
+            xk = X(keyframe_id)
+            lkeys = (self.landmark_ids + _L0).tolist()
+            made = [
+                gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(ul, ur, v), noise, xk, lk, K)
+                for lk, (ul, ur, v) in zip(lkeys, self.uv.tolist())
+            ]
+            # K and noise are held with the key so that their ids stay theirs
+            self._factors = (key, made, K, noise)
+        return self._factors[1]
 
 
 @dataclass
@@ -56,6 +77,31 @@ def stereo_calibration(calib: StereoCalib) -> gtsam.Cal3_S2Stereo:
     return gtsam.Cal3_S2Stereo(calib.fx, calib.fy, 0.0, calib.cx, calib.cy, calib.baseline)
 
 
+_SHARED: dict[tuple, object] = {}
+
+
+def _shared(key: tuple, make):
+    """One object per ``key`` (calibrations and noise models are reused across windows, which
+    also keeps the factor caches of :class:`StereoObservations` valid)."""
+    if key not in _SHARED:
+        if len(_SHARED) > 64:
+            _SHARED.clear()
+        _SHARED[key] = make()
+    return _SHARED[key]
+
+
+def shared_stereo_calibration(calib: StereoCalib) -> gtsam.Cal3_S2Stereo:
+    """:func:`stereo_calibration`, one object per distinct calibration."""
+    key = ("K", calib.fx, calib.fy, calib.cx, calib.cy, calib.baseline)
+    return _shared(key, lambda: stereo_calibration(calib))
+
+
+def shared_measurement_noise(config: VOConfig) -> gtsam.noiseModel.Base:
+    """:func:`measurement_noise`, one object per distinct (sigma, kernel, width)."""
+    key = ("noise", config.ba_sigma_px, config.ba_robust, config.ba_robust_k)
+    return _shared(key, lambda: measurement_noise(config))
+
+
 def measurement_noise(config: VOConfig) -> gtsam.noiseModel.Base:
     """Robust isotropic 3-D stereo measurement noise (pixels) from the config."""
     base = gtsam.noiseModel.Isotropic.Sigma(3, config.ba_sigma_px)
@@ -77,18 +123,14 @@ def build_graph(
     """Factor graph of the window: stereo factors of the selected landmarks seen by the
     keyframes of ``kf_poses``, plus a tight gauge prior on the oldest keyframe."""
     kf_ids = sorted(kf_poses)
-    K = stereo_calibration(calib)
-    noise = measurement_noise(config)
+    K = shared_stereo_calibration(calib)
+    noise = shared_measurement_noise(config)
     graph = gtsam.NonlinearFactorGraph()
-    selected = {int(j) for j in landmark_ids}
     for k in kf_ids:
         obs = observations[k]
-        xk = X(k)
-        for j, (ul, ur, v) in zip(obs.landmark_ids.tolist(), obs.uv.tolist()):
-            if j in selected:
-                graph.add(
-                    gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(ul, ur, v), noise, xk, L(j), K)
-                )
+        factors = obs.factors(k, K, noise)
+        for i in np.flatnonzero(np.isin(obs.landmark_ids, landmark_ids)).tolist():
+            graph.add(factors[i])
     prior = gtsam.noiseModel.Isotropic.Sigma(6, GAUGE_SIGMA)
     graph.add(gtsam.PriorFactorPose3(X(kf_ids[0]), gtsam.Pose3(kf_poses[kf_ids[0]]), prior))
     return graph
@@ -154,8 +196,8 @@ def local_bundle_adjustment(
     values = gtsam.Values()
     for k in kf_ids:
         values.insert(X(k), gtsam.Pose3(kf_poses[k]))
-    for j in landmark_ids.tolist():
-        values.insert(L(j), gtsam.Point3(*landmarks_world[j]))
+    for lk, p in zip((landmark_ids + _L0).tolist(), landmarks_world[landmark_ids]):
+        values.insertPoint3(lk, p)
     error_before = graph.error(values)
     t1 = time.perf_counter()
     params = gtsam.LevenbergMarquardtParams()
@@ -167,7 +209,8 @@ def local_bundle_adjustment(
     error_after = graph.error(result)
     t2 = time.perf_counter()
     poses = {k: result.atPose3(X(k)).matrix() for k in kf_ids}
-    points = np.array([result.atPoint3(L(j)) for j in landmark_ids.tolist()], dtype=np.float64)
+    # extractPoint3 gives every Point3 value in key order, i.e. by landmark id (sorted)
+    points = np.asarray(gtsam.utilities.extractPoint3(result), dtype=np.float64)
     out = BAResult(
         poses,
         landmark_ids,
@@ -180,12 +223,15 @@ def local_bundle_adjustment(
     if covariances:
         try:
             marginals = gtsam.Marginals(graph, result)
-            cov = {k: marginals.marginalCovariance(X(k)) for k in kf_ids}
+            # one joint marginal over the whole window instead of one per pair
+            joint = marginals.jointMarginalCovariance(gtsam.KeyVector([X(k) for k in kf_ids]))
             for a, b in itertools.pairwise(kf_ids):
-                joint = marginals.jointMarginalCovariance(gtsam.KeyVector([X(a), X(b)]))
-                cov_ab = joint.at(X(a), X(b))
                 out.relative_covariances[(a, b)] = relative_covariance(
-                    result.atPose3(X(a)), result.atPose3(X(b)), cov[a], cov_ab, cov[b]
+                    result.atPose3(X(a)),
+                    result.atPose3(X(b)),
+                    joint.at(X(a), X(a)),
+                    joint.at(X(a), X(b)),
+                    joint.at(X(b), X(b)),
                 )
         except RuntimeError:
             pass  # indeterminant system: the caller falls back to the model covariance
