@@ -210,8 +210,9 @@ def _ground_vertices(scene: Scene) -> np.ndarray:
 
 
 def _vertex_data(scene: Scene) -> tuple[np.ndarray, int]:
-    """Interleaved (N, 13) float32 vertices: pos3 normal3 uv2 colour3 material style; and the
-    number of mesh vertices (the ground quads follow them)."""
+    """Interleaved (N, 13) float32 vertices: pos3 normal3 uv2 colour3 material layer (the texture
+    array layer of the material and style, :func:`textures.material_table`); and the number of
+    mesh vertices (the ground quads follow them)."""
     m = scene.mesh
     n = len(m.positions)
     mesh = np.empty((n, 13), np.float32)
@@ -230,8 +231,10 @@ def _vertex_data(scene: Scene) -> tuple[np.ndarray, int]:
         mesh[:, 3:6] = m.normals
         mesh[:, 6:8] = m.uv
         mesh[:, 8:11] = m.color
+        base, count = tx.material_table()
+        mat = m.material.astype(np.int64) & 15
         mesh[:, 11] = m.material
-        mesh[:, 12] = m.style
+        mesh[:, 12] = base[mat] + m.style.astype(np.int64) % count[mat]
     return np.concatenate([mesh, _ground_vertices(scene)]), n
 
 
@@ -299,12 +302,13 @@ class _Target:
         self.material = ctx.texture(size, 1)
         self.depth = ctx.depth_texture(size)
         self.scene_fbo = ctx.framebuffer([self.color, self.material], self.depth)
+        self.rgb_fbo = ctx.framebuffer([self.color], self.depth)  # when no material is asked
         self.out = ctx.texture(size, 4)
         self.out_fbo = ctx.framebuffer([self.out])
         self.rgb = np.empty((tiles, height, width, 3), np.uint8)
 
     def release(self) -> None:
-        for obj in (self.scene_fbo, self.out_fbo, self.color, self.material, self.depth, self.out):
+        for obj in (self.scene_fbo, self.rgb_fbo, self.out_fbo, self.color, self.material, self.depth, self.out):
             obj.release()
 
 
@@ -360,29 +364,45 @@ class Renderer:
     def _program(self, vert: str, frag: str, defines: dict[str, int]):
         head = "#version 410 core\n" + "".join(f"#define {k} {v}\n" for k, v in defines.items())
         common = _shader_source("common.glsl")
-        return self.ctx.program(vertex_shader=head + _shader_source(vert),
+        return self.ctx.program(vertex_shader=head + common + _shader_source(vert),
                                 fragment_shader=head + common + _shader_source(frag))
 
     def _build_programs(self) -> None:
         defs = {"MAX_TILES": MAX_TILES, "LAYER_COUNT": len(tx.LAYERS), "MAX_STACK": MAX_STACK}
-        self.scene_prog = self._program("scene_vert.glsl", "scene_frag.glsl", {**defs, "PASS": 0})
-        self.ground_depth_prog = self._program("scene_vert.glsl", "scene_frag.glsl",
-                                               {**defs, "PASS": 1})
-        self.ground_prog = self._program("scene_vert.glsl", "scene_frag.glsl", {**defs, "PASS": 2})
-        #: the three programs of the geometry pass share every scene uniform
-        self._scene_progs = (self.scene_prog, self.ground_depth_prog, self.ground_prog)
-        self.sky_prog = self._program("sky_vert.glsl", "sky_frag.glsl", defs)
+
+        def scene(pass_: int, material: int):
+            return self._program("scene_vert.glsl", "scene_frag.glsl",
+                                 {**defs, "PASS": pass_, "MATERIAL": int(material)})
+
+        # programs by "writes the material id" (only when a caller asks for it: one colour
+        # attachment less to write per pixel otherwise)
+        self.mesh_progs = {m: scene(0, m) for m in (False, True)}
+        self.ground_progs = {m: scene(2, m) for m in (False, True)}
+        self.sky_progs = {m: self._program("sky_vert.glsl", "sky_frag.glsl",
+                                           {**defs, "MATERIAL": int(m)}) for m in (False, True)}
+        self.scene_prog = self.mesh_progs[True]
+        self.ground_depth_prog = scene(1, 0)
+        self.sky_prog = self.sky_progs[True]
+        #: the programs of the geometry pass share every scene uniform; the scene program stands
+        #: for all of them in _set/_write, the sky program for both sky programs
+        self._scene_progs = (*self.mesh_progs.values(), self.ground_depth_prog,
+                             *self.ground_progs.values())
         self.post_prog = self._program("post_vert.glsl", "post_frag.glsl", defs)
         self.shadow_prog = self.ctx.program(
             vertex_shader="#version 410 core\n" + _shader_source("shadow_vert.glsl"),
             fragment_shader="#version 410 core\n" + _shader_source("shadow_frag.glsl"))
 
     def _progs(self, prog) -> tuple:
-        return self._scene_progs if prog is self.scene_prog else (prog,)
+        if prog is self.scene_prog:
+            return self._scene_progs
+        if prog is self.sky_prog:
+            return tuple(self.sky_progs.values())
+        return (prog,)
 
     def _set(self, prog, name: str, value) -> None:
         """Set a uniform where the shader uses it (the GLSL compiler drops unused ones); the
-        scene program stands for the three programs of the geometry pass."""
+        scene program stands for the programs of the geometry pass, the sky program for both
+        sky programs."""
         for p in self._progs(prog):
             if name in p:
                 p[name].value = value
@@ -409,7 +429,7 @@ class Renderer:
             verts[:self._n_mesh_vertices] = mesh_part.reshape(-1, verts.shape[1])
         self._n_vertices = len(verts)
         self.vbo = ctx.buffer(np.ascontiguousarray(verts).tobytes())
-        attribs = [("in_pos", 3), ("in_normal", 3), ("in_uv", 2), ("in_color", 3), ("in_matstyle", 2)]
+        attribs = [("in_pos", 3), ("in_normal", 3), ("in_uv", 2), ("in_color", 3), ("in_matlayer", 2)]
 
         def vao(prog):
             fmt, names = [], []
@@ -418,11 +438,11 @@ class Renderer:
                 names += [name] if name in prog else []
             return ctx.vertex_array(prog, [(self.vbo, " ".join(fmt), *names)])
 
-        self.scene_vao = vao(self.scene_prog)
+        self.mesh_vaos = {m: vao(p) for m, p in self.mesh_progs.items()}
+        self.ground_vaos = {m: vao(p) for m, p in self.ground_progs.items()}
         self.ground_depth_vao = vao(self.ground_depth_prog)
-        self.ground_vao = vao(self.ground_prog)
         self.shadow_vao = ctx.vertex_array(self.shadow_prog, [(self.vbo, "3f 40x", "in_pos")])
-        self.empty_vao_sky = ctx.vertex_array(self.sky_prog, [])
+        self.sky_vaos = {m: ctx.vertex_array(p, []) for m, p in self.sky_progs.items()}
         self.empty_vao_post = ctx.vertex_array(self.post_prog, [])
 
         # texture array: trilinear + anisotropic
@@ -453,16 +473,18 @@ class Renderer:
         self.shadow_tex.filter = (0x2601, 0x2601)
         self.shadow_fbo = ctx.framebuffer(depth_attachment=self.shadow_tex)
 
-        base, count = tx.material_table()
+        base, _ = tx.material_table()
         sp = self.scene_prog
-        self._set(sp, "u_layer_base", tuple(int(v) for v in base))
-        self._set(sp, "u_layer_count", tuple(int(v) for v in count))
-        self._write(sp, "u_layer_scale", tx.layer_scales())
+        scales = tx.layer_scales()
+        self._write(sp, "u_layer_scale", scales)
+        detail = np.c_[base.astype(np.float32), 1.0 / scales[base]]
+        self._write(sp, "u_ground_detail", detail.astype(np.float32))
         self._set(sp, "u_puddle_layer", tx.LAYER_INDEX["puddles"])
+        self._set(sp, "u_puddle_inv_scale", float(1.0 / scales[tx.LAYER_INDEX["puddles"], 0]))
         self._set(sp, "u_facade_ground_offset", tx.N_FACADE_STYLES)
         self._set(sp, "u_ground_floor_height", tx.GROUND_FLOOR_HEIGHT)
         self._set(sp, "u_ground_origin", tuple(float(v) for v in g.origin_xy))
-        self._set(sp, "u_ground_size", (gw * g.resolution, gh * g.resolution))
+        self._set(sp, "u_ground_inv_size", (1.0 / (gw * g.resolution), 1.0 / (gh * g.resolution)))
         self._set(sp, "u_ground_texels", (gw, gh))
         for prog in (sp, self.sky_prog):
             self._set(prog, "u_clouds_layer", tx.LAYER_INDEX["clouds"])
@@ -499,8 +521,10 @@ class Renderer:
             self._set(prog, "u_cloudiness", float(w.cloudiness))
             self._set(prog, "u_cloud_color", tuple(w.cloud_color))
             self._set(prog, "u_fog_density", float(w.fog_density))
-            self._set(prog, "u_fog_color", tuple(w.fog_color))
+            fog_rgb = np.asarray(w.fog_color) * (0.35 + 0.5 * w.ambient_intensity)
+            self._set(prog, "u_fog_rgb", tuple(float(v) for v in fog_rgb))
             self._set(prog, "u_exposure", float(w.exposure))
+        self._set(self.sky_prog, "u_sky_haze", float((1.0 - np.exp(-w.fog_density * 600.0)) * 0.85))
         self._set(self.scene_prog, "u_wetness", float(w.wetness))
         self._set(self.scene_prog, "u_puddles", float(w.puddles))
         grey = np.sqrt(np.clip(np.asarray(w.fog_color) * (0.35 + 0.5 * w.ambient_intensity), 0, 1))
@@ -601,7 +625,9 @@ class Renderer:
                       depth_out, mat_out) -> None:
         ctx = self.ctx
         n = len(poses)
+        want_mat = mat_out is not None
         tgt = self._target(W, H, n)
+        fbo = tgt.scene_fbo if want_mat else tgt.rgb_fbo
         proj = gl_projection(K, W, H)
         cam_from_world = np.linalg.inv(poses)
         clip_from_world = proj[None] @ cam_from_world
@@ -612,9 +638,10 @@ class Renderer:
         for prog in (sp, sky, self.post_prog):
             self._write(prog, "u_streams", streams)
             self._set(prog, "u_tile_height", H)
-        tgt.scene_fbo.use()
+        self._set(sky, "u_width", W)
+        fbo.use()
         ctx.viewport = (0, 0, W, H * n)
-        tgt.scene_fbo.clear(0.0, 0.0, 0.0, 1.0, depth=1.0)
+        fbo.clear(0.0, 0.0, 0.0, 1.0, depth=1.0)
         ctx.enable(ctx.DEPTH_TEST)
         ctx.disable(ctx.CULL_FACE)
         self.tex.use(0)
@@ -622,6 +649,7 @@ class Renderer:
         self.ground_id.use(2)
         self.shadow_tex.use(3)
         intr = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float32)
+        self._write(sky, "u_intrinsics", np.tile(intr, (MAX_TILES, 1)))
         self._set(sp, "u_tiles_total", n)
         self._set(sky, "u_tiles_total", n)
         for c0 in range(0, n, MAX_TILES):
@@ -635,15 +663,14 @@ class Renderer:
             self._write(sp, "u_cam_pos", cam)
             self._set(sp, "u_tile_offset", c0)
             ctx.depth_func = "<"
-            self._draw_geometry(clip_from_world[c0:c1], tgt.scene_fbo)
+            self._draw_geometry(clip_from_world[c0:c1], fbo, want_mat)
             # sky behind everything (depth test LEQUAL at the far plane)
             rot = np.zeros((MAX_TILES, 3, 3), np.float32)
             rot[:m] = poses[c0:c1, :3, :3]
             self._write(sky, "u_world_from_cam_rot", np.ascontiguousarray(rot.transpose(0, 2, 1)))
-            self._write(sky, "u_intrinsics", np.tile(intr, (MAX_TILES, 1)))
             self._set(sky, "u_tile_offset", c0)
             ctx.depth_func = "<="
-            self.empty_vao_sky.render(vertices=3, instances=m)
+            self.sky_vaos[want_mat].render(vertices=3, instances=m)
 
         if self._post:  # blur, rain, contrast and noise over the whole stack
             ctx.disable(ctx.DEPTH_TEST)
@@ -656,19 +683,19 @@ class Renderer:
             self.empty_vao_post.render(vertices=3)
             tgt.out_fbo.read_into(rgb_out, components=3)
         else:
-            tgt.scene_fbo.read_into(rgb_out, components=3, attachment=0)
+            fbo.read_into(rgb_out, components=3, attachment=0)
         if depth_out is not None:
-            tgt.scene_fbo.read_into(depth_out, attachment=-1, dtype="f4")
+            fbo.read_into(depth_out, attachment=-1, dtype="f4")
             depth_out[:] = depth_from_window_z(depth_out)
-        if mat_out is not None:
+        if want_mat:
             tgt.scene_fbo.read_into(mat_out, components=1, attachment=1)
 
-    def _draw_geometry(self, clip_from_world: np.ndarray, fbo) -> None:
+    def _draw_geometry(self, clip_from_world: np.ndarray, fbo, want_mat: bool) -> None:
         """Draw the mesh for each camera of the chunk (instance b = camera b), only the cells in
         its frustum as merged contiguous ranges; then the ground quads for all cameras at once."""
-        sp = self.scene_prog
         m = len(clip_from_world)
         if len(self._cell_ranges):
+            mesh_prog, mesh_vao = self.mesh_progs[want_mat], self.mesh_vaos[want_mat]
             visible = _visible_cells(clip_from_world, self._cell_boxes)
             if not self.cull:
                 visible[:] = True
@@ -679,6 +706,7 @@ class Renderer:
                 self.ctx.enable(self.ctx.CULL_FACE)
                 self.ctx.front_face = "cw"
                 self.ctx.cull_face = "back"
+            first_instance = mesh_prog["u_first_instance"]
             for b in range(m):
                 cells = np.flatnonzero(visible[b])
                 if not len(cells):
@@ -687,25 +715,26 @@ class Renderer:
                 breaks = np.flatnonzero(np.diff(cells) != 1)
                 run_starts = cells[np.r_[0, breaks + 1]]
                 run_ends = cells[np.r_[breaks, len(cells) - 1]]
-                sp["u_first_instance"].value = b
-                for c0, c1 in zip(run_starts, run_ends):
+                first_instance.value = b
+                for c0, c1 in zip(run_starts.tolist(), run_ends.tolist()):
                     start = int(first[c0])
-                    self.scene_vao.render(vertices=int(first[c1] + count[c1]) - start,
-                                          first=start, instances=1)
-            sp["u_first_instance"].value = 0
+                    mesh_vao.render(vertices=int(first[c1] + count[c1]) - start, first=start,
+                                    instances=1)
+            first_instance.value = 0
         ctx = self.ctx
         ctx.disable(ctx.CULL_FACE)
         n_ground = self._n_vertices - self._n_mesh_vertices
         # ground: depth prepass picks road or kerb level per pixel (discard), then colour with
         # depth EQUAL so each visible ground pixel is shaded once, with early depth test
         off, on = (False,) * 4, (True,) * 4
-        fbo.color_mask = (off, off)
+        fbo.color_mask = (off, off) if want_mat else off
         self._set(self.ground_depth_prog, "u_first_instance", 0)
         self.ground_depth_vao.render(vertices=n_ground, first=self._n_mesh_vertices, instances=m)
-        fbo.color_mask = (on, on)
+        fbo.color_mask = (on, on) if want_mat else on
         ctx.depth_func = "=="
-        self._set(self.ground_prog, "u_first_instance", 0)
-        self.ground_vao.render(vertices=n_ground, first=self._n_mesh_vertices, instances=m)
+        self._set(self.ground_progs[want_mat], "u_first_instance", 0)
+        self.ground_vaos[want_mat].render(vertices=n_ground, first=self._n_mesh_vertices,
+                                          instances=m)
         ctx.depth_func = "<"
 
     def render_stereo(self, rig: StereoRig, world_from_vehicle: np.ndarray,

@@ -50,13 +50,15 @@ uniform float u_noise;     // sensor noise sigma in [0, 1] units; 0 = off in thi
 uniform uint u_streams[MAX_STACK];   // per tile: hash of (seed, frame, eye)
 uniform int u_tile_height;           // pixels; tile t covers framebuffer rows t*H .. (t+1)*H
 
-// c: display-space colour; pix: framebuffer pixel; tile: index in the stack.
-vec3 camera_effects(vec3 c, ivec2 pix, int tile) {
+// c: display-space colour; pix: framebuffer pixel; tile: index in the stack; stream: the tile's
+// hash of (seed, frame, eye). One hash per pixel; its two 16-bit halves make a triangle variate.
+vec3 camera_effects(vec3 c, ivec2 pix, int tile, uint stream) {
     c = mix(u_grey, c, u_contrast);
     if (u_noise > 0.0) {
-        uint h = hash3(uint(pix.x), uint(pix.y - tile * u_tile_height), u_streams[tile] ^ 0x5bd1e995u);
-        float n = (to_unit(h) + to_unit(hash_u(h)) - 1.0) * 2.449;  // unit-variance triangle
-        c += n * u_noise;
+        uint h = hash_u((uint(pix.x) * 0x9e3779b1u) ^ (uint(pix.y - tile * u_tile_height) * 0x85ebca77u)
+                        ^ (stream * 0xc2b2ae3du) ^ 0x5bd1e995u);
+        float n = (float(h & 0xffffu) + float(h >> 16)) * (1.0 / 65536.0) - 1.0;
+        c += n * (2.449 * u_noise);  // unit-variance triangle on [-1, 1] * sqrt(6)
     }
     return c;
 }

@@ -1,45 +1,46 @@
-// Geometry pass: textured, lit, wet, hazy surfaces. Ground quads carry v_mat 254 (road level)
-// and 255 (kerb level) and sample the top-down ground raster.
-in vec3 v_world;
-in vec3 v_normal;
+// Geometry pass: textured, lit, wet, hazy surfaces. Ground quads carry material 254 (road level)
+// and 255 (kerb level) and sample the top-down ground raster. Lighting terms, shadow-map
+// coordinates and the vector to the camera come from the vertex shader (scene_vert.glsl).
+in vec3 v_to_cam;
+in vec4 v_shadow;
 in vec2 v_uv;
-in vec3 v_color;
-flat in int v_mat;
-flat in int v_style;
+flat in vec3 v_sun;
+flat in vec3 v_ambient;
+flat in vec3 v_tint;
+flat in ivec3 v_mat_layers;
+flat in vec4 v_inv_scale;
 flat in int v_tile;
+flat in uint v_stream;
 
-uniform vec3 u_cam_pos[MAX_TILES];
 uniform sampler2D u_ground_albedo;   // rgb albedo (sRGB), a = sealed (wet-able) mask
 uniform sampler2D u_ground_id;       // r = material / 255, g = raised (kerb level), nearest
 uniform vec2 u_ground_origin;
-uniform vec2 u_ground_size;          // metres covered by the raster (x, y)
+uniform vec2 u_ground_inv_size;      // 1 / metres covered by the raster (x, y)
 uniform ivec2 u_ground_texels;
-uniform int u_layer_base[16];
-uniform int u_layer_count[16];
-uniform vec2 u_layer_scale[LAYER_COUNT];
+uniform vec3 u_ground_detail[16];    // per material: detail layer, 1 / tile size (x, y)
 uniform int u_puddle_layer;
-uniform int u_facade_ground_offset;
+uniform float u_puddle_inv_scale;
 uniform float u_ground_floor_height;
 uniform float u_wetness;
 uniform float u_puddles;
 uniform float u_fog_density;
-uniform vec3 u_fog_color;
+uniform vec3 u_fog_rgb;              // haze colour (linear)
 uniform float u_exposure;
-uniform int u_tile_offset;
 uniform sampler2DShadow u_shadow;
-uniform mat4 u_shadow_from_world;
 uniform float u_shadow_on;
-uniform float u_shadow_bias;   // depth-range units
 
+#if PASS != 1
 layout(location = 0) out vec4 out_color;
+#if MATERIAL
 layout(location = 1) out float out_material;
+#endif
+#endif
 
-float sun_visibility(vec3 p, vec3 n) {
+float sun_visibility() {
     if (u_shadow_on < 0.5) return 1.0;
-    vec4 s = u_shadow_from_world * vec4(p + n * 0.05, 1.0);
-    vec3 q = s.xyz * 0.5 + 0.5;
+    vec3 q = v_shadow.xyz;
     if (any(lessThan(q.xy, vec2(0.0))) || any(greaterThan(q.xy, vec2(1.0)))) return 1.0;
-    return texture(u_shadow, vec3(q.xy, q.z - u_shadow_bias));
+    return texture(u_shadow, q);
 }
 
 // PASS 0: standing mesh; PASS 1: ground depth prepass (picks the visible level per pixel, the
@@ -47,70 +48,57 @@ float sun_visibility(vec3 p, vec3 n) {
 // colour with depth test EQUAL (each visible ground pixel shaded once).
 void main() {
 #if PASS == 1
-    {
-        vec2 st1 = (v_world.xy - u_ground_origin) / u_ground_size;
-        ivec2 texel1 = ivec2(floor(st1 * vec2(u_ground_texels)));
-        if (any(lessThan(texel1, ivec2(0))) || any(greaterThanEqual(texel1, u_ground_texels))) discard;
-        bool raised1 = texelFetch(u_ground_id, texel1, 0).g > 0.5;
-        if (raised1 != (v_mat == 255)) discard;
-        out_color = vec4(0.0);
-        out_material = 0.0;
-        return;
-    }
-#endif
-    vec3 cam = u_cam_pos[v_tile];
-    vec3 to_cam = cam - v_world;
-    float dist = length(to_cam);
-    vec3 V = to_cam / dist;
-    vec3 N;
+    ivec2 texel1 = ivec2(floor((v_uv - u_ground_origin) * u_ground_inv_size * vec2(u_ground_texels)));
+    if (any(lessThan(texel1, ivec2(0))) || any(greaterThanEqual(texel1, u_ground_texels))) discard;
+    bool raised1 = texelFetch(u_ground_id, texel1, 0).g > 0.5;
+    if (raised1 != (v_mat_layers.x == 255)) discard;
+#else
     vec3 albedo;
-    float sealed = 0.0;
     int mat;
-    const bool ground = PASS == 2;
-    if (ground) {
-        vec2 st = (v_world.xy - u_ground_origin) / u_ground_size;
-        ivec2 texel = clamp(ivec2(floor(st * vec2(u_ground_texels))), ivec2(0), u_ground_texels - 1);
-        mat = int(texelFetch(u_ground_id, texel, 0).r * 255.0 + 0.5);
-        vec4 g = texture(u_ground_albedo, st);
-        int layer = u_layer_base[mat & 15];
-        float detail = texture(u_tex, vec3(v_world.xy / u_layer_scale[layer], float(layer))).r;
-        albedo = decode_srgb(g.rgb) * (2.0 * detail);
-        sealed = g.a;
-        N = vec3(0.0, 0.0, 1.0);
-    } else {
-        mat = v_mat;
-        int m = mat & 15;
-        int layer = u_layer_base[m] + v_style % u_layer_count[m];
-        if (m == 6 && v_world.z < u_ground_floor_height) layer += u_facade_ground_offset;
-        vec4 t = texture(u_tex, vec3(v_uv / u_layer_scale[layer], float(layer)));
-        vec3 tint = mix(vec3(1.0), v_color, t.a);
-        albedo = decode_srgb(t.rgb) * tint;
-        N = normalize(v_normal);
-        if (dot(N, V) < 0.0) N = -N;
-    }
-    float ndl = max(dot(N, u_sun_dir), 0.0);
-    float vis = ndl > 0.0 ? sun_visibility(v_world, N) : 0.0;
-    vec3 sky_avg = 0.5 * (u_sky_zenith + u_sky_horizon);
-    vec3 ambient = u_ambient * mix(vec3(0.25, 0.24, 0.22), sky_avg, 0.55 + 0.45 * N.z);
+    float vis = v_sun.r + v_sun.g + v_sun.b > 0.0 ? sun_visibility() : 0.0;
+    vec3 light = v_ambient + v_sun * vis;
+#if PASS == 2
+    vec2 st = (v_uv - u_ground_origin) * u_ground_inv_size;
+    ivec2 texel = clamp(ivec2(floor(st * vec2(u_ground_texels))), ivec2(0), u_ground_texels - 1);
+    mat = int(texelFetch(u_ground_id, texel, 0).r * 255.0 + 0.5);
+    vec4 g = texture(u_ground_albedo, st);
+    vec3 dl = u_ground_detail[mat & 15];
+    float detail = texture(u_tex, vec3(v_uv * dl.yz, dl.x)).r;
+    albedo = decode_srgb(g.rgb) * (2.0 * detail);
     vec3 col;
-    if (ground && sealed > 0.0 && u_wetness > 0.0) {
-        float puddle = texture(u_tex, vec3(v_world.xy / u_layer_scale[u_puddle_layer],
-                                           float(u_puddle_layer))).r;
-        float wet = u_wetness * sealed * mix(0.55, 1.0, clamp(puddle * 2.0 * u_puddles, 0.0, 1.0));
+    if (g.a > 0.0 && u_wetness > 0.0) {
+        float puddle = texture(u_tex, vec3(v_uv * u_puddle_inv_scale, float(u_puddle_layer))).r;
+        float wet = u_wetness * g.a * mix(0.55, 1.0, clamp(puddle * 2.0 * u_puddles, 0.0, 1.0));
         albedo *= 1.0 - 0.5 * wet;
-        col = albedo * (u_sun_color * ndl * vis + ambient);
-        vec3 R = reflect(-V, N);
-        float ndv = max(dot(N, V), 0.0);
-        float fres = 0.02 + 0.98 * pow(1.0 - ndv, 5.0);
+        col = albedo * light;
+        vec3 V = normalize(v_to_cam);
+        vec3 R = vec3(-V.xy, V.z);   // reflect(-V, N) with N = +z
+        float ndv = max(V.z, 0.0);
+        float m5 = 1.0 - ndv;
+        float m2 = m5 * m5;
+        float fres = 0.02 + 0.98 * (m2 * m2 * m5);
         vec3 H = normalize(V + u_sun_dir);
-        float spec = pow(max(dot(N, H), 0.0), 180.0) * 6.0;
+        float sh = max(H.z, 0.0);
+        float spec = pow(sh, 180.0) * 6.0;
         col += wet * (fres * sky_radiance(R, false) * 0.9 + spec * u_sun_color * vis * fres * 4.0);
     } else {
-        col = albedo * (u_sun_color * ndl * vis + ambient);
+        col = albedo * light;
     }
-    float fog = 1.0 - exp(-u_fog_density * dist);
-    col = mix(col, u_fog_color * (0.35 + 0.5 * u_ambient), fog);
-    ivec2 pix = ivec2(gl_FragCoord.xy);
-    out_color = vec4(camera_effects(encode_srgb(col * u_exposure), pix, v_tile + u_tile_offset), 1.0);
+#else
+    mat = v_mat_layers.x;
+    bool low = v_shadow.w < u_ground_floor_height;
+    int layer = low ? v_mat_layers.z : v_mat_layers.y;
+    vec2 uv = v_uv * (low ? v_inv_scale.zw : v_inv_scale.xy);
+    vec4 t = texture(u_tex, vec3(uv, float(layer)));
+    albedo = decode_srgb(t.rgb) * mix(vec3(1.0), v_tint, t.a);
+    vec3 col = albedo * light;
+#endif
+    float fog = 1.0 - exp(-u_fog_density * length(v_to_cam));
+    col = mix(col, u_fog_rgb, fog);
+    out_color = vec4(camera_effects(encode_srgb(col * u_exposure), ivec2(gl_FragCoord.xy),
+                                    v_tile, v_stream), 1.0);
+#if MATERIAL
     out_material = float(mat) / 255.0;
+#endif
+#endif
 }
