@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import cv2
 import gtsam
 import numpy as np
@@ -179,6 +181,133 @@ def test_local_ba_reduces_error_and_recovers_poses():
         assert b == a + 1 and cov.shape == (6, 6)
         assert np.allclose(cov, cov.T) and np.linalg.eigvalsh(cov).min() > 0
         assert np.sqrt(cov[3:, 3:].diagonal()).max() < 0.05  # centimetres, not metres
+
+
+def _perturbed_start(poses, points, seed: int = 1):
+    rng = np.random.default_rng(seed)
+    init = {0: poses[0].copy()}
+    for k in range(1, len(poses)):
+        init[k] = (
+            poses[k]
+            @ gtsam.Pose3.Expmap(np.r_[rng.normal(0, 0.01, 3), rng.normal(0, 0.1, 3)]).matrix()
+        )
+    return init, points + rng.normal(0, 0.2, points.shape)
+
+
+def test_local_ba_landmarks_come_back_in_id_order():
+    """Exact measurements, exact poses, landmarks 20 cm off: BA puts every landmark back, so a
+    mix-up of ids and rows would show as metres of error."""
+    cfg, poses, points, obs = _ba_problem(noise_px=0.0)
+    start = points + np.random.default_rng(2).normal(0, 0.2, points.shape)
+    keep = np.arange(0, len(points), 3)  # a sparse id set, observed in reverse order
+    sub = {
+        k: StereoObservations(o.landmark_ids[keep][::-1].copy(), o.uv[keep][::-1].copy())
+        for k, o in obs.items()
+    }
+    init = {k: p.copy() for k, p in enumerate(poses)}
+    res = local_bundle_adjustment(CALIB, init, sub, start, cfg)
+    assert res is not None
+    np.testing.assert_array_equal(res.landmark_ids, keep)
+    err = np.linalg.norm(res.landmarks_world - points[res.landmark_ids], axis=1)
+    assert err.max() < 1e-3 < np.linalg.norm(start[keep] - points[keep], axis=1).min()
+
+
+def test_local_ba_factor_cache_follows_the_keyframe_id():
+    """The same observations re-used under another keyframe id get factors on that id."""
+    cfg, poses, points, obs = _ba_problem()
+    first = local_bundle_adjustment(CALIB, {0: poses[0], 1: poses[1]}, obs, points, cfg)
+    shifted = {5: obs[0], 6: obs[1]}
+    again = local_bundle_adjustment(CALIB, {5: poses[0], 6: poses[1]}, shifted, points, cfg)
+    assert first is not None and again is not None
+    np.testing.assert_allclose(again.poses[6], first.poses[1], atol=1e-9)
+
+
+@pytest.mark.parametrize("iterations", [1, 2, 3])
+def test_local_ba_gauss_newton_matches_lm(iterations):
+    """Gauss-Newton steps reach LM's optimum from a 10 cm / 0.6 deg start."""
+    cfg, poses, points, obs = _ba_problem()
+    init, pts0 = _perturbed_start(poses, points)
+    lm_cfg = cfg.model_copy(update={"ba_iterations": iterations, "ba_solver": "lm"})
+    gn_cfg = cfg.model_copy(update={"ba_iterations": iterations, "ba_solver": "gauss_newton"})
+    lm = local_bundle_adjustment(CALIB, init, obs, pts0, lm_cfg)
+    gn = local_bundle_adjustment(CALIB, init, obs, pts0, gn_cfg)
+    assert lm is not None and gn is not None
+    assert gn.error_after < 0.2 * gn.error_before
+    assert gn.error_after <= 1.001 * lm.error_after
+    assert 1 <= gn.iterations <= iterations
+    for k in (1, 2, 3):
+        assert np.linalg.norm(gn.poses[k][:3, 3] - lm.poses[k][:3, 3]) < 1e-3
+        assert np.linalg.norm(gn.poses[k][:3, 3] - poses[k][:3, 3]) < 0.02
+    np.testing.assert_allclose(gn.poses[0], poses[0], atol=1e-6)
+
+
+def _marginal_relative_covariances(cfg, kf_poses, obs, points):
+    """GTSAM Marginals of the window graph linearised at the given values, as relative pose
+    covariances of consecutive keyframes (the reference for the Gauss-Newton covariances)."""
+    from gtsam.symbol_shorthand import L, X
+
+    from slamsteer.vo.local_ba import build_graph, relative_covariance, select_landmarks
+
+    ids = sorted(kf_poses)
+    lms = select_landmarks(ids, obs, cfg.ba_max_landmarks)
+    graph = build_graph(CALIB, kf_poses, obs, lms, cfg)
+    values = gtsam.Values()
+    for k in ids:
+        values.insert(X(k), gtsam.Pose3(kf_poses[k]))
+    for j in lms.tolist():
+        values.insert(L(j), np.asarray(points[j], np.float64))
+    m = gtsam.Marginals(graph, values)
+    out = {}
+    for a, b in itertools.pairwise(ids):
+        joint = m.jointMarginalCovariance(gtsam.KeyVector([X(a), X(b)]))
+        out[(a, b)] = relative_covariance(
+            values.atPose3(X(a)),
+            values.atPose3(X(b)),
+            joint.at(X(a), X(a)),
+            joint.at(X(a), X(b)),
+            joint.at(X(b), X(b)),
+        )
+    return out
+
+
+def _worst_sigma_ratio(cov: dict, ref: dict) -> float:
+    assert set(cov) == set(ref) == {(0, 1), (1, 2), (2, 3)}
+    worst = 0.0
+    for key, c in cov.items():
+        assert np.allclose(c, c.T) and np.linalg.eigvalsh(c).min() > 0
+        worst = max(worst, float(np.abs(np.sqrt(c.diagonal() / ref[key].diagonal()) - 1).max()))
+    return worst
+
+
+def test_local_ba_gauss_newton_covariances():
+    """The Gauss-Newton covariances are GTSAM's Marginals at the point of the last
+    linearisation: the start after one step (robust weights of a far start make them 30 %+ off
+    the optimum's), within 5 % of the optimum's after two (a step from a 10 cm start)."""
+    cfg, poses, points, obs = _ba_problem()
+    init, start = _perturbed_start(poses, points)
+    one = cfg.model_copy(update={"ba_iterations": 1, "ba_solver": "gauss_newton"})
+    two = cfg.model_copy(update={"ba_iterations": 2, "ba_solver": "gauss_newton"})
+    gn1 = local_bundle_adjustment(CALIB, init, obs, start, one, covariances=True)
+    gn2 = local_bundle_adjustment(CALIB, init, obs, start, two, covariances=True)
+    at_start = _marginal_relative_covariances(cfg, init, obs, start)
+    full = points.copy()
+    full[gn2.landmark_ids] = gn2.landmarks_world
+    at_optimum = _marginal_relative_covariances(cfg, gn2.poses, obs, full)
+    # relative_covariance uses the returned poses: same linearisation, nearly the same poses
+    assert _worst_sigma_ratio(gn1.relative_covariances, at_start) < 0.02
+    assert _worst_sigma_ratio(gn1.relative_covariances, at_optimum) > 0.3
+    assert _worst_sigma_ratio(gn2.relative_covariances, at_optimum) < 0.05
+
+
+def test_local_ba_gauss_newton_keeps_a_start_it_cannot_improve():
+    cfg, poses, points, obs = _ba_problem(noise_px=0.0)
+    exact = {k: p.copy() for k, p in enumerate(poses)}
+    gn_cfg = cfg.model_copy(update={"ba_solver": "gauss_newton"})
+    res = local_bundle_adjustment(CALIB, exact, obs, points, gn_cfg, covariances=True)
+    assert res is not None and res.error_after <= res.error_before < 1e-12
+    for k in exact:
+        np.testing.assert_allclose(res.poses[k], poses[k], atol=1e-6)
+    assert len(res.relative_covariances) == 3  # from the linearisation at the start
 
 
 def test_local_ba_needs_two_keyframes():

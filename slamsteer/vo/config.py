@@ -34,6 +34,9 @@ class VOConfig(StageConfig):
     klt_iterations: int = Field(10, ge=1)
     klt_fb_check: bool = Field(True, description="forward-backward consistency check of KLT tracks")
     klt_fb_max_px: float = Field(1.0, gt=0)
+    klt_fb_levels: int = Field(
+        1, ge=0, description="pyramid levels of the backward pass (it starts at the true point)"
+    )
 
     # --- stereo (KLT from left to right along the rows, sub-pixel)
     stereo_window: int = Field(11, ge=5, description="KLT window side of the left->right search")
@@ -43,6 +46,13 @@ class VOConfig(StageConfig):
         True, description="right->left consistency check of stereo matches"
     )
     stereo_lr_max_px: float = Field(0.5, gt=0)
+    stereo_lr_levels: int = Field(1, ge=0, description="pyramid levels of the right->left check")
+    stereo_tracked_levels: int | None = Field(
+        None,
+        ge=0,
+        description="pyramid levels for tracked landmarks, whose disparity is predicted from "
+        "their depth (None: stereo_levels)",
+    )
     min_disparity_px: float = Field(1.0, gt=0, description="closer than fx*b/this only")
     max_disparity_px: float = Field(250.0, gt=0)
 
@@ -67,6 +77,11 @@ class VOConfig(StageConfig):
     ba_enabled: bool = True
     ba_window: int = Field(6, ge=2, description="keyframes in the sliding window")
     ba_iterations: int = Field(3, ge=1, description="LM iterations (one removes most of the error)")
+    ba_solver: Literal["lm", "gauss_newton"] = Field(
+        "lm",
+        description="GTSAM Levenberg-Marquardt, or Gauss-Newton steps (kept when they lower the "
+        "error) whose elimination also gives the covariances",
+    )
     ba_sigma_px: float = Field(1.0, gt=0, description="stereo measurement sigma (uL, uR, v)")
     ba_robust: Literal["huber", "cauchy"] = "huber"
     ba_robust_k: float = Field(1.345, gt=0, description="robust kernel width in sigmas")

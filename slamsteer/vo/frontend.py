@@ -97,7 +97,15 @@ def track_features(
     ok &= _inside(nxt, w, h, 1.0)
     if config.klt_fb_check and ok.any():
         # started at the original points, the backward pass needs no coarse levels
-        back, ok_back = _klt(cur, prev, nxt[ok], pts[ok], config.klt_window, 1, config.klt_iterations)
+        back, ok_back = _klt(
+            cur,
+            prev,
+            nxt[ok],
+            pts[ok],
+            config.klt_window,
+            config.klt_fb_levels,
+            config.klt_iterations,
+        )
         err = np.linalg.norm(back - pts[ok], axis=1)
         idx = np.flatnonzero(ok)
         ok[idx[~(ok_back & (err <= config.klt_fb_max_px))]] = False
@@ -110,13 +118,15 @@ def stereo_match(
     pts: np.ndarray,
     disparity_guess: np.ndarray | float,
     config: VOConfig,
+    levels: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel stereo correspondences of left-image points ``pts`` (N, 2) in a rectified pair.
 
     KLT from left to right starting at ``x - disparity_guess`` (pixels, scalar or (N,)), then
     the epipolar constraint (|dy| <= ``stereo_max_dy_px``), the disparity range and an optional
-    right-to-left consistency check. Returns the disparity (N,) float64 (``x_left - x_right``,
-    positive) and a validity mask (N,).
+    right-to-left consistency check. ``levels`` (default ``stereo_levels``) sets the pyramid
+    depth of the search. Returns the disparity (N,) float64 (``x_left - x_right``, positive) and
+    a validity mask (N,).
     """
     n = len(pts)
     if n == 0:
@@ -125,9 +135,8 @@ def stereo_match(
     guess = pts.copy()
     guess[:, 0] -= np.broadcast_to(np.asarray(disparity_guess, dtype=np.float32), (n,))
     h, w = right.image.shape[:2]
-    nxt, ok = _klt(
-        left, right, pts, guess, config.stereo_window, config.stereo_levels, config.klt_iterations
-    )
+    levels = config.stereo_levels if levels is None else levels
+    nxt, ok = _klt(left, right, pts, guess, config.stereo_window, levels, config.klt_iterations)
     disparity = (pts[:, 0] - nxt[:, 0]).astype(np.float64)
     ok &= np.abs(nxt[:, 1] - pts[:, 1]) <= config.stereo_max_dy_px
     ok &= (disparity >= config.min_disparity_px) & (disparity <= config.max_disparity_px)
@@ -135,7 +144,13 @@ def stereo_match(
     if config.stereo_lr_check and ok.any():
         idx = np.flatnonzero(ok)
         back, ok_back = _klt(
-            right, left, nxt[idx], pts[idx], config.stereo_window, 1, config.klt_iterations
+            right,
+            left,
+            nxt[idx],
+            pts[idx],
+            config.stereo_window,
+            config.stereo_lr_levels,
+            config.klt_iterations,
         )
         err = np.abs(back[:, 0] - pts[idx, 0]) + np.abs(back[:, 1] - pts[idx, 1])
         ok[idx[~(ok_back & (err <= config.stereo_lr_max_px))]] = False

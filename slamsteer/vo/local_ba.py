@@ -172,6 +172,43 @@ def relative_covariance(
     return 0.5 * (cov + cov.T)
 
 
+def _gauss_newton(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    landmark_ids: np.ndarray,
+    pose_keys: gtsam.KeyVector,
+    config: VOConfig,
+    error: float,
+) -> tuple[gtsam.Values, float, int, gtsam.GaussianBayesTree | None]:
+    """At most ``ba_iterations`` Gauss-Newton steps, each kept only if it lowers the robust
+    error. Landmarks are eliminated first (the Schur complement), so the poses end up in the
+    root clique of the Bayes tree and their joint marginal is read off the same elimination that
+    solved the step: no second factorisation as with ``gtsam.Marginals``. Returns the values,
+    their error, the steps taken and the Bayes tree of the last linearisation (at the values
+    before the last kept step: the covariance is that of the linearisation point, within a few
+    percent of the one at the optimum)."""
+    ordering = gtsam.Ordering()
+    for lk in (landmark_ids + _L0).tolist():
+        ordering.push_back(lk)
+    for xk in pose_keys:
+        ordering.push_back(xk)
+    bayes_tree = None
+    steps = 0
+    for _ in range(config.ba_iterations):
+        tree = graph.linearize(values).eliminateMultifrontal(ordering)
+        candidate = values.retract(tree.optimize())
+        new_error = graph.error(candidate)
+        bayes_tree = tree  # linearised at ``values``
+        if not new_error < error:
+            break
+        steps += 1
+        relative = (error - new_error) / max(error, 1e-300)
+        values, error = candidate, new_error
+        if relative < 1e-4 or error < 1e-6:
+            break
+    return values, error, steps, bayes_tree
+
+
 def local_bundle_adjustment(
     calib: StereoCalib,
     kf_poses: dict[int, np.ndarray],
@@ -184,7 +221,9 @@ def local_bundle_adjustment(
     fixed) and the landmarks they share; ``landmarks_world`` (M_all, 3) is the landmark table
     indexed by landmark id (initial values). Returns None when the window has fewer than two
     keyframes or no shared landmark. With ``covariances``, also the marginal covariances of the
-    relative poses of consecutive keyframes (one GTSAM ``Marginals`` elimination)."""
+    relative poses of consecutive keyframes. ``config.ba_solver`` picks GTSAM's
+    Levenberg-Marquardt (then one ``Marginals`` elimination for the covariances) or Gauss-Newton
+    steps whose last elimination also gives the covariances (see :func:`_gauss_newton`)."""
     t0 = time.perf_counter()
     kf_ids = sorted(kf_poses)
     if len(kf_ids) < 2:
@@ -200,14 +239,38 @@ def local_bundle_adjustment(
         values.insertPoint3(lk, p)
     error_before = graph.error(values)
     t1 = time.perf_counter()
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(config.ba_iterations)
-    params.setRelativeErrorTol(1e-4)
-    params.setAbsoluteErrorTol(1e-6)
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    result = optimizer.optimize()
-    error_after = graph.error(result)
-    t2 = time.perf_counter()
+    pose_keys = gtsam.KeyVector([X(k) for k in kf_ids])
+    joint = None
+    solved = None
+    if config.ba_solver == "gauss_newton":
+        try:
+            solved = _gauss_newton(graph, values, landmark_ids, pose_keys, config, error_before)
+        except RuntimeError:
+            solved = None  # indeterminant system: LM's damping copes with it
+    if solved is not None:
+        result, error_after, iterations, bayes_tree = solved
+        t2 = time.perf_counter()
+        if covariances and bayes_tree is not None:
+            try:
+                joint = bayes_tree.jointMarginalCovariance(pose_keys)
+            except RuntimeError:
+                joint = None
+    else:
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(config.ba_iterations)
+        params.setRelativeErrorTol(1e-4)
+        params.setAbsoluteErrorTol(1e-6)
+        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        result = optimizer.optimize()
+        error_after = graph.error(result)
+        iterations = int(optimizer.iterations())
+        t2 = time.perf_counter()
+        if covariances:
+            try:
+                # one joint marginal over the whole window instead of one per pair
+                joint = gtsam.Marginals(graph, result).jointMarginalCovariance(pose_keys)
+            except RuntimeError:
+                joint = None  # indeterminant system: the caller falls back to the model
     poses = {k: result.atPose3(X(k)).matrix() for k in kf_ids}
     # extractPoint3 gives every Point3 value in key order, i.e. by landmark id (sorted)
     points = np.asarray(gtsam.utilities.extractPoint3(result), dtype=np.float64)
@@ -217,23 +280,17 @@ def local_bundle_adjustment(
         points.reshape(-1, 3),
         float(error_before),
         float(error_after),
-        int(optimizer.iterations()),
+        iterations,
         int(graph.size()),
     )
-    if covariances:
-        try:
-            marginals = gtsam.Marginals(graph, result)
-            # one joint marginal over the whole window instead of one per pair
-            joint = marginals.jointMarginalCovariance(gtsam.KeyVector([X(k) for k in kf_ids]))
-            for a, b in itertools.pairwise(kf_ids):
-                out.relative_covariances[(a, b)] = relative_covariance(
-                    result.atPose3(X(a)),
-                    result.atPose3(X(b)),
-                    joint.at(X(a), X(a)),
-                    joint.at(X(a), X(b)),
-                    joint.at(X(b), X(b)),
-                )
-        except RuntimeError:
-            pass  # indeterminant system: the caller falls back to the model covariance
+    if joint is not None:
+        for a, b in itertools.pairwise(kf_ids):
+            out.relative_covariances[(a, b)] = relative_covariance(
+                result.atPose3(X(a)),
+                result.atPose3(X(b)),
+                joint.at(X(a), X(a)),
+                joint.at(X(a), X(b)),
+                joint.at(X(b), X(b)),
+            )
     out.timing_s = {"build": t1 - t0, "optimize": t2 - t1, "marginals": time.perf_counter() - t2}
     return out

@@ -322,10 +322,15 @@ class StereoOdometry:
             new_guess = float(np.median(tr_guess))
         else:
             tr_guess, new_guess = np.zeros(0), 0.0
-        guess = np.concatenate([tr_guess, np.full(len(new_pts), new_guess)])
-        disp, ok = stereo_match(pyr, right_pyr, np.vstack([tr_pts, new_pts]), guess, cfg)
         n_tr = len(tr_pts)
-        tr_disp, tr_ok, new_disp, new_ok = disp[:n_tr], ok[:n_tr], disp[n_tr:], ok[n_tr:]
+        tr_levels = cfg.stereo_tracked_levels
+        if tr_levels is None or tr_levels == cfg.stereo_levels:
+            guess = np.concatenate([tr_guess, np.full(len(new_pts), new_guess)])
+            disp, ok = stereo_match(pyr, right_pyr, np.vstack([tr_pts, new_pts]), guess, cfg)
+            tr_disp, tr_ok, new_disp, new_ok = disp[:n_tr], ok[:n_tr], disp[n_tr:], ok[n_tr:]
+        else:  # the predicted disparities of tracked landmarks need a shallower search
+            tr_disp, tr_ok = stereo_match(pyr, right_pyr, tr_pts, tr_guess, cfg, tr_levels)
+            new_disp, new_ok = stereo_match(pyr, right_pyr, new_pts, new_guess, cfg)
         self._timing["stereo"] += time.perf_counter() - t0
         n_stereo = int(tr_ok.sum() + new_ok.sum())
         if new_segment and n_stereo < cfg.min_inliers and not force:
