@@ -365,3 +365,136 @@ def test_edges_across_losses_are_robust():
         if isinstance(graph.at(i).noiseModel(), gtsam.noiseModel.Robust)
     ]
     assert robust_factors == [1 + 4]  # after the prior, the fifth VO edge
+
+
+# ------------------------------------------------------------------------------ road planes
+
+
+def road_points_cam(world_from_cam: np.ndarray, road_z, rng, n_road: int = 120,
+                    n_clutter: int = 80) -> np.ndarray:
+    """Stereo-like points in the camera frame: ``n_road`` on the road surface (world height
+    ``road_z(x, y)``) 3-12 m ahead and up to 4 m aside, 1 cm noise, plus ``n_clutter`` on house
+    fronts and a kerb-high sidewalk (which a fit must not take for the road)."""
+    fwd, left = world_from_cam[:3, 2], -world_from_cam[:3, 0]
+    c = world_from_cam[:3, 3]
+    pts = []
+    for i in range(n_road + n_clutter):
+        ahead, aside = rng.uniform(3.0, 12.0), rng.uniform(-4.0, 4.0)
+        xy = c[:2] + ahead * fwd[:2] + aside * left[:2]
+        if i < n_road:
+            z = road_z(*xy)
+        elif i < n_road + n_clutter // 2:  # sidewalk, 0.15 m above the road, 4.5-6 m aside
+            xy = c[:2] + ahead * fwd[:2] + rng.uniform(4.5, 6.0) * left[:2]
+            z = road_z(*xy) + 0.15
+        else:  # house fronts
+            z = road_z(*xy) + rng.uniform(0.5, 6.0)
+        pts.append((*xy, z))
+    pts = np.array(pts) + rng.normal(0, 0.01, (len(pts), 3))
+    cam_from_world = invert(world_from_cam)
+    return pts @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+
+
+def with_points(kf: Keyframe, points_cam: np.ndarray) -> Keyframe:
+    n = len(points_cam)
+    return Keyframe(kf.id, kf.frame_index, kf.timestamp, kf.world_from_cam,
+                    np.zeros((n, 2), np.float32), np.zeros((n, 32), np.uint8), points_cam,
+                    np.full(n, -1, np.int64))
+
+
+def test_ground_plane_fit_finds_the_road_not_the_sidewalk():
+    from slamsteer.mapping.config import GroundPlaneConfig
+    from slamsteer.mapping.posegraph import fit_ground_plane
+
+    truth = square_truth(side=20.0, per_side=4)
+    pitched = truth[1] @ make_pose(gtsam.Rot3.Rx(np.radians(2.0)).matrix(), (0, 0, 0))
+    pts = road_points_cam(pitched, lambda x, y: 0.0, np.random.default_rng(0))
+    normal, height, inliers, rms = fit_ground_plane(pts, GroundPlaneConfig())
+    true_normal = invert(pitched)[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    assert np.degrees(np.arccos(np.clip(normal @ true_normal, -1, 1))) < 0.5
+    assert abs(height - 1.5) < 0.01  # the camera 1.5 m above the road, not 1.35 (sidewalk)
+    assert inliers >= 100 and rms < 0.02
+    assert fit_ground_plane(pts[:15], GroundPlaneConfig()) is None  # too few points
+
+
+def pitch_drift_run(truth: np.ndarray, road_z, seed: int = 0, pitch_bias: float = 2e-4):
+    """Keyframes at dead-reckoned poses of odometry with a pitch bias (the height drifts) and
+    road points seen from the TRUE poses, with the odometry edges."""
+    rng = np.random.default_rng(seed)
+    edges, poses = [], [truth[0]]
+    for i in range(len(truth) - 1):
+        rel = invert(truth[i]) @ truth[i + 1]
+        noise = make_pose(gtsam.Rot3.Expmap(rng.normal(0, 2e-4, 3) + [pitch_bias, 0, 0]).matrix(),
+                          rng.normal(0, 0.005, 3))
+        meas = rel @ noise
+        edges.append(OdometryEdge(i, i + 1, meas, np.diag([1e-6] * 3 + [1e-4] * 3)))
+        poses.append(poses[-1] @ meas)
+    kfs = [with_points(Keyframe.pose_only(i, p), road_points_cam(t, road_z, rng))
+           for i, (p, t) in enumerate(zip(poses, truth))]
+    return kfs, edges
+
+
+def solve_with_ground(kfs, edges, config: PoseGraphConfig, g2o_path=None):
+    from slamsteer.mapping.posegraph import ground_factors
+
+    noise = NoiseModels.from_config(config)
+    graph = build_graph(edges, noise, prior_keyframe=kfs[0])
+    ground = ground_factors(kfs, config.ground)
+    graph.push_back(ground.graph)
+    values = initial_values(kfs)
+    values.insert(ground.values)
+    result, report = optimize(graph, values, config)
+    if g2o_path is not None:
+        write_g2o(graph, result, g2o_path)
+    return np.array([keyframe_poses(result, [k.id])[k.id] for k in kfs]), ground, report
+
+
+def test_road_planes_remove_the_height_drift_a_loop_cannot(tmp_path):
+    from slamsteer.mapping.config import GroundPlaneConfig
+
+    truth = square_truth(side=100.0, per_side=50)
+    kfs, edges = pitch_drift_run(truth, lambda x, y: 0.0, pitch_bias=2e-4)
+    loop = loop_edge(truth, 0, len(truth) - 1)
+    loop.covariance = np.diag([1e-4] * 3 + [2.5e-3] * 3)
+    off = PoseGraphConfig(ground=GroundPlaneConfig(enabled=False))
+    closed, ground_off, _ = solve_with_ground(kfs, edges + [loop], off)
+    assert ground_off.nodes == 0 and ground_off.graph.size() == 0
+    on = PoseGraphConfig()
+    planar, ground, report = solve_with_ground(kfs, edges + [loop], on, tmp_path / "g.g2o")
+    graph2, values2 = gtsam.readG2o(str(tmp_path / "g.g2o"), True)
+    assert values2.size() == len(kfs) and graph2.size() == len(edges) + 1  # planes left out
+    assert len(ground.observations) == len(kfs) and ground.nodes == 5  # 400 m: a node per 100 m
+    dz_closed = np.abs(closed[:, 2, 3] - truth[:, 2, 3])
+    dz_planar = np.abs(planar[:, 2, 3] - truth[:, 2, 3])
+    assert dz_closed.max() > 0.7, "a loop at the start leaves the height drift of the lap"
+    assert dz_planar.max() < 0.8 * dz_closed.max()
+    assert position_errors(planar, truth).mean() < position_errors(closed, truth).mean()
+    assert report.loop_whitened_residuals[0] < 3.0
+
+
+def test_road_plane_segments_follow_a_climbing_road():
+    """A road that starts to climb (4 % after 60 m, the car pitching with it): short plane
+    segments with a road curvature allowance (a hilly site's settings) bend with it, where one
+    plane for the whole run (a level site) pulls the climb down."""
+    from slamsteer.mapping.config import GroundPlaneConfig
+
+    grade = 0.04
+
+    def road_z(x, y):
+        return grade * max(x - 60.0, 0.0)
+
+    def pose_at(x):
+        pitch = np.arctan(grade) if x > 60.0 else 0.0
+        rotation = gtsam.Rot3.Ry(-pitch).matrix() @ square_truth()[0][:3, :3]
+        return make_pose(rotation, (x, 0.0, road_z(x, 0.0) + 1.5 / np.cos(pitch)))
+
+    truth = np.array([pose_at(x) for x in np.linspace(0.0, 180.0, 120)])
+    kfs, edges = pitch_drift_run(truth, road_z, pitch_bias=0.0)
+    hilly = GroundPlaneConfig(segment_m=30.0, curvature_per_m=1e-3)
+    segmented, ground, _ = solve_with_ground(kfs, edges, PoseGraphConfig(ground=hilly))
+    level, _, _ = solve_with_ground(
+        kfs, edges, PoseGraphConfig(ground=GroundPlaneConfig(segment_m=None)))
+    dz_segmented = np.abs(segmented[:, 2, 3] - truth[:, 2, 3]).max()
+    dz_level = np.abs(level[:, 2, 3] - truth[:, 2, 3]).max()
+    assert ground.nodes >= 7 and len(ground.observations) > 100  # a node per 30 m
+    assert dz_level > 2.0
+    assert dz_segmented < 0.5

@@ -58,6 +58,43 @@ class LoopConfig(StageConfig):
     drift_bound_floor_rot_deg: float = Field(3.0, ge=0.0)
 
 
+class GroundPlaneConfig(StageConfig):
+    """Road-plane factors: each keyframe's stereo points below the camera give the road plane in
+    its frame (RANSAC); keyframes along a stretch of road must see one plane. Visual odometry
+    drifts in pitch and height, which a loop at the start of a lap cannot locate; the road under
+    the car is an absolute reference for both. ``segment_m`` is the road length one plane spans
+    (planes of neighbouring stretches share the keyframes between them, so a road that climbs
+    bends from one plane to the next); None: one plane for the whole run (a level site)."""
+
+    enabled: bool = True
+    max_depth_m: float = Field(12.0, gt=0.0, description="road points nearer than this (z, m)")
+    min_below_m: float = Field(
+        0.5, ge=0.0, description="and at least this far below the camera (its y axis, m)"
+    )
+    max_tilt_deg: float = Field(
+        20.0, gt=0.0, le=90.0, description="plane normals farther than this from the camera's -y"
+    )
+    ransac_iterations: int = Field(100, ge=1)
+    inlier_m: float = Field(0.03, gt=0.0, description="point-to-plane distance of an inlier")
+    min_inliers: int = Field(20, ge=3)
+    gate_height_m: float = Field(
+        0.1, ge=0.0, description="keep planes whose camera height is within this of the run's "
+        "median (a kerb, a sidewalk or a car face is another plane)"
+    )
+    gate_tilt_deg: float = Field(
+        3.0, ge=0.0, description="and whose normal (camera frame) is within this of the median"
+    )
+    segment_m: float | None = Field(
+        100.0, gt=0.0, description="road length (VO path, m) one plane spans; None: one plane"
+    )
+    sigma_tilt_rad: float = Field(0.1, gt=0.0, description="of one keyframe's plane normal")
+    sigma_height_m: float = Field(0.2, gt=0.0, description="of one keyframe's camera height")
+    curvature_per_m: float = Field(
+        1e-4, ge=0.0, description="road grade change per metre (rad/m): a keyframe s metres from "
+        "its plane's node sees it with sigmas grown by curvature*s (tilt), curvature*s^2/2 (height)"
+    )
+
+
 class PoseGraphConfig(StageConfig):
     """Noise models of the pose graph (sigmas: radians and metres) and the optimiser."""
 
@@ -88,6 +125,7 @@ class PoseGraphConfig(StageConfig):
         "from this to robust_k, so a true loop far from the drifted initial guess is not lost",
     )
     graduated_steps: int = Field(4, ge=1, description="LM runs of the schedule (1: robust_k only)")
+    ground: GroundPlaneConfig = Field(default_factory=GroundPlaneConfig)
     max_iterations: int = Field(100, ge=1)
     relative_error_tol: float = Field(1e-5, gt=0.0)
     absolute_error_tol: float = Field(1e-9, gt=0.0)

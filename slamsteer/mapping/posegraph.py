@@ -7,7 +7,9 @@ world_from_b``. Covariances are 6x6 in GTSAM's tangent order (rx, ry, rz, tx, ty
 
 Keys: ``X(run_index * KEYS_PER_RUN + keyframe_id)`` (``gtsam.symbol_shorthand.X``), so the
 graph of several runs (multi-session) has one key range per run and ``graph.g2o`` keeps them
-apart (``writeG2o`` writes the symbol's index).
+apart (``writeG2o`` writes the symbol's index). Road planes (:func:`ground_factors`) are
+``gtsam.OrientedPlane3`` values under ``G(run_index * KEYS_PER_RUN + node)``, in the world
+frame; a plane ``(n, d)`` holds the points ``x`` with ``n . x + d = 0``.
 """
 
 from __future__ import annotations
@@ -20,9 +22,9 @@ from pathlib import Path
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import X
+from gtsam.symbol_shorthand import G, X
 
-from slamsteer.mapping.config import PoseGraphConfig
+from slamsteer.mapping.config import GroundPlaneConfig, PoseGraphConfig
 from slamsteer.vo.types import FrameEstimate, Keyframe, OdometryEdge, TrackStatus
 
 #: Keyframe ids of one run live in ``[run_index * KEYS_PER_RUN, (run_index + 1) * KEYS_PER_RUN)``.
@@ -154,6 +156,153 @@ def build_graph(
             )
         )
     return graph
+
+
+# ------------------------------------------------------------------------------ road planes
+
+
+@dataclass(frozen=True)
+class GroundObservation:
+    """The road plane seen from one keyframe, in its camera frame: ``normal_cam`` (3,) unit,
+    pointing up (towards the camera), ``height_m`` the camera's distance to the plane, so road
+    points ``x`` (camera frame, metres) satisfy ``normal_cam . x + height_m = 0``."""
+
+    keyframe_id: int
+    normal_cam: np.ndarray
+    height_m: float
+    inliers: int
+    rms_m: float
+
+
+def fit_ground_plane(
+    points_cam: np.ndarray, config: GroundPlaneConfig, seed: int = 0
+) -> tuple[np.ndarray, float, int, float] | None:
+    """RANSAC plane through the stereo points (N, 3) of a keyframe (camera frame, metres) that lie
+    below the camera (``y > min_below_m``) and nearer than ``max_depth_m``, refined by least
+    squares on its inliers. Returns ``(normal_cam, height_m, inliers, rms_m)`` (normal pointing
+    up, i.e. towards -y) or None when no plane within ``max_tilt_deg`` of level has
+    ``min_inliers``."""
+    pts = np.asarray(points_cam, np.float64).reshape(-1, 3)
+    ok = np.isfinite(pts).all(1) & (pts[:, 2] > 0) & (pts[:, 2] < config.max_depth_m)
+    pts = pts[ok & (pts[:, 1] > config.min_below_m)]
+    if len(pts) < config.min_inliers:
+        return None
+    rng = np.random.default_rng(seed)
+    samples = pts[rng.integers(0, len(pts), (config.ransac_iterations, 3))]
+    normals = np.cross(samples[:, 1] - samples[:, 0], samples[:, 2] - samples[:, 0])
+    norms = np.linalg.norm(normals, axis=1)
+    keep = norms > 1e-9
+    normals = normals[keep] / norms[keep, None]
+    normals *= -np.sign(normals[:, 1:2] + 1e-300)  # up: negative y
+    level = -normals[:, 1] >= np.cos(np.radians(config.max_tilt_deg))
+    normals, origins = normals[level], samples[keep][level, 0]
+    if not len(normals):
+        return None
+    distances = np.abs(pts @ normals.T - np.sum(normals * origins, axis=1))
+    counts = (distances < config.inlier_m).sum(0)
+    best = int(np.argmax(counts))
+    if counts[best] < config.min_inliers:
+        return None
+    inliers = pts[distances[:, best] < config.inlier_m]
+    centre = inliers.mean(0)
+    normal = np.linalg.svd(inliers - centre)[2][2]
+    if normal[1] > 0:
+        normal = -normal
+    if -normal[1] < np.cos(np.radians(config.max_tilt_deg)):
+        return None
+    height = float(-normal @ centre)
+    rms = float(np.sqrt(np.mean((inliers @ normal + height) ** 2)))
+    return normal, height, len(inliers), rms
+
+
+def ground_observations(
+    keyframes: Sequence[Keyframe], config: GroundPlaneConfig
+) -> list[GroundObservation]:
+    """The road plane of every keyframe where one is found (:func:`fit_ground_plane`), keeping
+    those within ``gate_height_m`` and ``gate_tilt_deg`` of the run's median plane. The camera
+    is fixed to the car, so the road's plane in the camera frame hardly changes, on hills too;
+    a plane far from the median is a kerb, a sidewalk or the side of a car."""
+    fits = []
+    for kf in keyframes:
+        fit = fit_ground_plane(kf.points_cam, config, seed=int(kf.id))
+        if fit is not None:
+            fits.append(GroundObservation(int(kf.id), *fit))
+    if not fits:
+        return []
+    median_normal = np.median([o.normal_cam for o in fits], axis=0)
+    median_normal /= np.linalg.norm(median_normal)
+    median_height = float(np.median([o.height_m for o in fits]))
+    cos_gate = np.cos(np.radians(config.gate_tilt_deg))
+    return [
+        o
+        for o in fits
+        if abs(o.height_m - median_height) <= config.gate_height_m
+        and float(o.normal_cam @ median_normal) >= cos_gate
+    ]
+
+
+def ground_key(node: int, run_index: int = 0) -> int:
+    """GTSAM key of road-plane node ``node`` of a run: ``G(run_index * KEYS_PER_RUN + node)``."""
+    return G(run_index * KEYS_PER_RUN + node)
+
+
+@dataclass
+class GroundFactors:
+    """Road-plane factors of one run (``gtsam.OrientedPlane3Factor``, keyframe pose and plane
+    node), the planes' initial values (world frame) and the observations they use."""
+
+    graph: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    observations: list[GroundObservation]
+    nodes: int
+
+
+def ground_factors(
+    keyframes: Sequence[Keyframe], config: GroundPlaneConfig, run_index: int = 0
+) -> GroundFactors:
+    """Factors that tie each keyframe to the road plane under it. Plane nodes sit every
+    ``segment_m`` metres of the keyframes' path (their ``world_from_cam``, in order); a
+    keyframe sees the two nodes around it, with weights that fall linearly with the distance
+    and sum to one (sigmas over sqrt(weight): one measurement, shared), the sigmas also grown
+    by the road's curvature over the distance to the node.
+    With ``segment_m`` None, one plane for the whole run. Nodes start at the plane of their
+    first keyframe in the world frame of ``keyframes``. Empty when disabled or no plane is
+    found."""
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    if not config.enabled or not keyframes:
+        return GroundFactors(graph, values, [], 0)
+    observations = ground_observations(keyframes, config)
+    positions = np.array([np.asarray(kf.world_from_cam)[:3, 3] for kf in keyframes])
+    path = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))]
+    by_id = {int(kf.id): (kf, s) for kf, s in zip(keyframes, path)}
+    nodes: set[int] = set()
+    for obs in observations:
+        kf, s = by_id[obs.keyframe_id]
+        if config.segment_m is None:
+            seen = [(0, 0.0)]
+        else:
+            a = int(np.floor(s / config.segment_m))
+            seen = [(a, s - a * config.segment_m), (a + 1, (a + 1) * config.segment_m - s)]
+        world_from_cam = gtsam.Pose3(np.asarray(kf.world_from_cam, np.float64))
+        for node, dist in seen:
+            weight = 1.0 if config.segment_m is None else 1.0 - dist / config.segment_m
+            if weight < 1e-3:
+                continue
+            key = ground_key(node, run_index)
+            if node not in nodes:
+                nodes.add(node)
+                normal_w = world_from_cam.rotation().matrix() @ obs.normal_cam
+                values.insert(key, gtsam.OrientedPlane3(
+                    gtsam.Unit3(normal_w), obs.height_m - normal_w @ world_from_cam.translation()))
+            scale = 1.0 / np.sqrt(weight)
+            k = config.curvature_per_m * dist
+            tilt = float(np.hypot(config.sigma_tilt_rad * scale, k))
+            height = float(np.hypot(config.sigma_height_m * scale, 0.5 * k * dist))
+            graph.add(gtsam.OrientedPlane3Factor(
+                np.r_[obs.normal_cam, obs.height_m],
+                gtsam.noiseModel.Diagonal.Sigmas(np.array([tilt, tilt, height])),
+                pose_key(obs.keyframe_id, run_index), key))
+    return GroundFactors(graph, values, observations, len(nodes))
 
 
 def edges_across_losses(
@@ -302,13 +451,14 @@ def gaussian_copy(graph: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGra
 def write_g2o(
     graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, path: str | os.PathLike
 ) -> None:
-    """``gtsam.writeG2o`` of the graph (robust kernels dropped: g2o has none) atomically."""
+    """``gtsam.writeG2o`` of the graph's between and prior factors and its poses (robust
+    kernels dropped: g2o has none; road planes left out) atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
-        gtsam.writeG2o(gaussian_copy(graph), values, tmp)
+        gtsam.writeG2o(gaussian_copy(graph), gtsam.utilities.allPose3s(values), tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
