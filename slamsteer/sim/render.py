@@ -211,8 +211,8 @@ def _ground_vertices(scene: Scene) -> np.ndarray:
 
 def _vertex_data(scene: Scene) -> tuple[np.ndarray, int]:
     """Interleaved (N, 13) float32 vertices: pos3 normal3 uv2 colour3 material layer (the texture
-    array layer of the material and style, :func:`textures.material_table`); and the number of
-    mesh vertices (the ground quads follow them)."""
+    array layer of the material and style, :func:`textures.material_table`; uv in tiles of that
+    layer); and the number of mesh vertices (the ground quads follow them)."""
     m = scene.mesh
     n = len(m.positions)
     mesh = np.empty((n, 13), np.float32)
@@ -229,12 +229,13 @@ def _vertex_data(scene: Scene) -> tuple[np.ndarray, int]:
                                                  "style", "color")))
         mesh[:, 0:3] = m.positions
         mesh[:, 3:6] = m.normals
-        mesh[:, 6:8] = m.uv
-        mesh[:, 8:11] = m.color
         base, count = tx.material_table()
         mat = m.material.astype(np.int64) & 15
+        layer = base[mat] + m.style.astype(np.int64) % count[mat]
+        mesh[:, 6:8] = m.uv / tx.layer_scales()[layer]
+        mesh[:, 8:11] = m.color
         mesh[:, 11] = m.material
-        mesh[:, 12] = base[mat] + m.style.astype(np.int64) % count[mat]
+        mesh[:, 12] = layer
     return np.concatenate([mesh, _ground_vertices(scene)]), n
 
 
@@ -249,7 +250,7 @@ def _scene_bounds(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
 
 
 #: Side (m) of the square cells the mesh is sorted into for per-camera frustum culling.
-CULL_CELL = 24.0
+CULL_CELL = 12.0
 
 
 def _cull_cells(scene: Scene, cell: float = CULL_CELL) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -476,12 +477,14 @@ class Renderer:
         base, _ = tx.material_table()
         sp = self.scene_prog
         scales = tx.layer_scales()
-        self._write(sp, "u_layer_scale", scales)
+        facades = [tx.LAYER_INDEX[f"facade{k}"] for k in range(tx.N_FACADE_STYLES)]
+        ratio = scales[facades] / scales[np.asarray(facades) + tx.N_FACADE_STYLES]
+        assert np.allclose(ratio, ratio[0]), "facade styles share their tile sizes"
+        self._set(sp, "u_floor_layer", (float(tx.N_FACADE_STYLES), *map(float, ratio[0]), 0.0))
         detail = np.c_[base.astype(np.float32), 1.0 / scales[base]]
         self._write(sp, "u_ground_detail", detail.astype(np.float32))
         self._set(sp, "u_puddle_layer", tx.LAYER_INDEX["puddles"])
         self._set(sp, "u_puddle_inv_scale", float(1.0 / scales[tx.LAYER_INDEX["puddles"], 0]))
-        self._set(sp, "u_facade_ground_offset", tx.N_FACADE_STYLES)
         self._set(sp, "u_ground_floor_height", tx.GROUND_FLOOR_HEIGHT)
         self._set(sp, "u_ground_origin", tuple(float(v) for v in g.origin_xy))
         self._set(sp, "u_ground_inv_size", (1.0 / (gw * g.resolution), 1.0 / (gh * g.resolution)))
@@ -649,7 +652,8 @@ class Renderer:
         self.ground_id.use(2)
         self.shadow_tex.use(3)
         intr = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.float32)
-        self._write(sky, "u_intrinsics", np.tile(intr, (MAX_TILES, 1)))
+        for prog in (sp, sky):
+            self._set(prog, "u_intrinsics", tuple(float(v) for v in intr))
         self._set(sp, "u_tiles_total", n)
         self._set(sky, "u_tiles_total", n)
         for c0 in range(0, n, MAX_TILES):

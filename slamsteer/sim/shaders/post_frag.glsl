@@ -42,14 +42,15 @@ void main() {
         float y0 = float(tile * u_tile_height) + 0.5;
         float y1 = float((tile + 1) * u_tile_height) - 0.5;
         vec2 base = gl_FragCoord.xy;
+        // centre 1/4 and four bilinear taps on the diagonals at radius u_blur: the per-axis
+        // variance of a ring of 8 taps (0.375 u_blur^2) at half the texture reads
         c = texelFetch(u_scene, pix, 0).rgb * 0.25;
-        const vec2 offs[8] = vec2[](vec2(1, 0), vec2(-1, 0), vec2(0, 1), vec2(0, -1),
-                                    vec2(0.7071, 0.7071), vec2(-0.7071, 0.7071),
+        const vec2 offs[4] = vec2[](vec2(0.7071, 0.7071), vec2(-0.7071, 0.7071),
                                     vec2(0.7071, -0.7071), vec2(-0.7071, -0.7071));
-        for (int i = 0; i < 8; ++i) {
+        for (int i = 0; i < 4; ++i) {
             vec2 q = base + offs[i] * u_blur;
             q.y = clamp(q.y, y0, y1);
-            c += textureLod(u_scene, q * inv_size, 0.0).rgb * 0.09375;
+            c += textureLod(u_scene, q * inv_size, 0.0).rgb * 0.1875;
         }
     } else {
         c = texelFetch(u_scene, pix, 0).rgb;

@@ -1,17 +1,18 @@
 // Geometry pass: textured, lit, wet, hazy surfaces. Ground quads carry material 254 (road level)
 // and 255 (kerb level) and sample the top-down ground raster. Lighting terms, shadow-map
 // coordinates and the vector to the camera come from the vertex shader (scene_vert.glsl).
-in vec3 v_to_cam;
 in vec4 v_shadow;
 in vec2 v_uv;
-flat in vec3 v_sun;
-flat in vec3 v_ambient;
+flat in vec2 v_light;
 flat in vec3 v_tint;
-flat in ivec3 v_mat_layers;
-flat in vec4 v_inv_scale;
+flat in int v_mat_layer;
 flat in int v_tile;
 flat in uint v_stream;
 
+uniform vec3 u_cam_pos[MAX_TILES];
+uniform vec4 u_intrinsics;           // fx, fy, cx, cy (OpenCV pixels) of every tile
+uniform vec4 u_floor_layer;          // facades below the ground-floor height: layer offset,
+                                     // uv scale (x, y) of the ground-floor tile
 uniform sampler2D u_ground_albedo;   // rgb albedo (sRGB), a = sealed (wet-able) mask
 uniform sampler2D u_ground_id;       // r = material / 255, g = raised (kerb level), nearest
 uniform vec2 u_ground_origin;
@@ -21,6 +22,7 @@ uniform vec3 u_ground_detail[16];    // per material: detail layer, 1 / tile siz
 uniform int u_puddle_layer;
 uniform float u_puddle_inv_scale;
 uniform float u_ground_floor_height;
+uniform int u_tile_offset;
 uniform float u_wetness;
 uniform float u_puddles;
 uniform float u_fog_density;
@@ -51,12 +53,18 @@ void main() {
     ivec2 texel1 = ivec2(floor((v_uv - u_ground_origin) * u_ground_inv_size * vec2(u_ground_texels)));
     if (any(lessThan(texel1, ivec2(0))) || any(greaterThanEqual(texel1, u_ground_texels))) discard;
     bool raised1 = texelFetch(u_ground_id, texel1, 0).g > 0.5;
-    if (raised1 != (v_mat_layers.x == 255)) discard;
+    if (raised1 != ((v_mat_layer & 255) == 255)) discard;
 #else
     vec3 albedo;
     int mat;
-    float vis = v_sun.r + v_sun.g + v_sun.b > 0.0 ? sun_visibility() : 0.0;
-    vec3 light = v_ambient + v_sun * vis;
+    float vis = v_light.x > 0.0 ? sun_visibility() : 0.0;
+    vec3 sky_avg = 0.5 * (u_sky_zenith + u_sky_horizon);
+    vec3 light = u_ambient * mix(vec3(0.25, 0.24, 0.22), sky_avg, 0.55 + 0.45 * v_light.y)
+                 + u_sun_color * (v_light.x * vis);
+    // distance to the camera from the depth (1 / gl_FragCoord.w) and the pixel's ray
+    vec2 ray = (vec2(gl_FragCoord.x, gl_FragCoord.y - float(v_tile * u_tile_height)) - 0.5
+                - u_intrinsics.zw) / u_intrinsics.xy;
+    float dist = length(vec3(ray, 1.0)) / gl_FragCoord.w;
 #if PASS == 2
     vec2 st = (v_uv - u_ground_origin) * u_ground_inv_size;
     ivec2 texel = clamp(ivec2(floor(st * vec2(u_ground_texels))), ivec2(0), u_ground_texels - 1);
@@ -71,7 +79,7 @@ void main() {
         float wet = u_wetness * g.a * mix(0.55, 1.0, clamp(puddle * 2.0 * u_puddles, 0.0, 1.0));
         albedo *= 1.0 - 0.5 * wet;
         col = albedo * light;
-        vec3 V = normalize(v_to_cam);
+        vec3 V = normalize(u_cam_pos[v_tile - u_tile_offset] - vec3(v_uv, v_shadow.w));
         vec3 R = vec3(-V.xy, V.z);   // reflect(-V, N) with N = +z
         float ndv = max(V.z, 0.0);
         float m5 = 1.0 - ndv;
@@ -85,15 +93,18 @@ void main() {
         col = albedo * light;
     }
 #else
-    mat = v_mat_layers.x;
-    bool low = v_shadow.w < u_ground_floor_height;
-    int layer = low ? v_mat_layers.z : v_mat_layers.y;
-    vec2 uv = v_uv * (low ? v_inv_scale.zw : v_inv_scale.xy);
+    mat = v_mat_layer & 255;
+    int layer = v_mat_layer >> 8;
+    vec2 uv = v_uv;
+    if ((mat & 15) == 6 && v_shadow.w < u_ground_floor_height) {
+        layer += int(u_floor_layer.x);
+        uv *= u_floor_layer.yz;
+    }
     vec4 t = texture(u_tex, vec3(uv, float(layer)));
     albedo = decode_srgb(t.rgb) * mix(vec3(1.0), v_tint, t.a);
     vec3 col = albedo * light;
 #endif
-    float fog = 1.0 - exp(-u_fog_density * length(v_to_cam));
+    float fog = 1.0 - exp(-u_fog_density * dist);
     col = mix(col, u_fog_rgb, fog);
     out_color = vec4(camera_effects(encode_srgb(col * u_exposure), ivec2(gl_FragCoord.xy),
                                     v_tile, v_stream), 1.0);

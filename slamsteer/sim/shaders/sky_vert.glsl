@@ -4,14 +4,14 @@ uniform int u_tile_offset;
 uniform int u_tiles_total;
 uniform int u_width;
 uniform mat3 u_world_from_cam_rot[MAX_TILES];
-uniform vec4 u_intrinsics[MAX_TILES];   // fx, fy, cx, cy (OpenCV pixels)
+uniform vec4 u_intrinsics;              // fx, fy, cx, cy (OpenCV pixels) of every tile
 out vec3 v_dir;                         // world direction of the pixel's ray (not unit)
 flat out int v_tile;
 flat out uint v_stream;
 
 void main() {
     vec2 p = vec2(float((gl_VertexID & 1) * 4 - 1), float((gl_VertexID & 2) * 2 - 1));
-    vec4 k = u_intrinsics[gl_InstanceID];
+    vec4 k = u_intrinsics;
     // OpenCV pixel of this corner: window (p + 1) / 2 * size, pixel centres at +0.5
     vec2 uv = (p + 1.0) * 0.5 * vec2(float(u_width), float(u_tile_height)) - 0.5;
     v_dir = u_world_from_cam_rot[gl_InstanceID] * vec3((uv.x - k.z) / k.x, (uv.y - k.w) / k.y, 1.0);
