@@ -7,7 +7,12 @@
    graph building + graduated LM time.
 4. The bag of words alone: vocabulary training and queries.
 
-Usage: ``python eval/bench_map.py [--kitti PATH] [--json OUT.json] [--quick]``.
+With ``--map MAP --gt POSES`` only this instead: the saved pose graph of a map's base run (VO
+keyframe poses, VO edges, the map's loops) re-optimised without and with road-plane factors,
+ATE / t_rel / r_rel of every frame against the ground truth (seconds, not a full build).
+
+Usage: ``python eval/bench_map.py [--kitti PATH] [--json OUT.json] [--quick]``,
+``python eval/bench_map.py --map MAP --gt gt/poses.txt``.
 Timings are wall-clock seconds on a shared machine (other jobs may run): treat them as noisy.
 """
 
@@ -29,9 +34,16 @@ sys.path.insert(0, str(REPO))
 
 from slamsteer.geometry import invert, make_pose, rot_z
 from slamsteer.mapping.build import build_map
-from slamsteer.mapping.config import MapConfig, PoseGraphConfig
+from slamsteer.mapping.config import GroundPlaneConfig, MapConfig, PoseGraphConfig
 from slamsteer.mapping.loops import BowDatabase, Vocabulary
-from slamsteer.mapping.posegraph import NoiseModels, build_graph, initial_values, optimize
+from slamsteer.mapping.posegraph import (
+    NoiseModels,
+    build_graph,
+    ground_factors,
+    initial_values,
+    keyframe_poses,
+    optimize,
+)
 from slamsteer.vo.types import Keyframe, OdometryEdge
 
 DEFAULT_KITTI = (
@@ -122,6 +134,68 @@ def bench_graph(n: int, loops: int) -> dict:
     }
 
 
+def reoptimize_saved_map(map_dir: Path, gt_path: Path, config: PoseGraphConfig) -> dict:
+    """The base run of a saved map re-optimised from its VO poses (keyframes at their VO pose,
+    its VO edges, the map's loops, road planes as ``config.ground`` says); every frame attached
+    to its keyframe; metrics against ``gt_path`` (KITTI poses, one per frame)."""
+    import dataclasses
+
+    from slamsteer.io.poses import read_kitti_poses
+    from slamsteer.mapping.store import load_map
+    from slamsteer.metrics import ate, kitti_errors
+
+    m = load_map(map_dir)
+    run = m.runs[m.stats.get("base_run", m.reference_run)]
+    gt = read_kitti_poses(gt_path)
+    kfs = [dataclasses.replace(k, world_from_cam=run.vo_world_from_cam[k.frame_index])
+           for k in run.keyframes]
+    loops = [lp.edge() for lp in m.loops if lp.run_a == run.name and lp.run_b == run.name]
+    c0, t0 = time.process_time(), time.perf_counter()
+    graph = build_graph(list(run.edges) + loops, NoiseModels.from_config(config), kfs[0])
+    first = 1 + len(run.edges)
+    ground = ground_factors(kfs, config.ground)
+    graph.push_back(ground.graph)
+    values = initial_values(kfs)
+    values.insert(ground.values)
+    result, report = optimize(graph, values, config, range(first, first + len(loops)))
+    cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+    world_from_kf = keyframe_poses(result, [k.id for k in kfs])
+    poses = np.array([world_from_kf[int(k)] @ T for k, T in zip(run.frame_keyframe, run.kf_from_cam)])
+    kitti = kitti_errors(gt, poses)
+    return {
+        "keyframes": len(kfs),
+        "loops": len(loops),
+        "ground_observations": len(ground.observations),
+        "ground_nodes": ground.nodes,
+        "ate_m": ate(gt, poses).rmse_m,
+        "ate_sim3_m": ate(gt, poses, "sim3").rmse_m,
+        "t_rel_pct": kitti.t_rel_pct,
+        "r_rel_deg_per_100m": kitti.r_rel_deg_per_100m,
+        "loop_whitened_residuals": report.loop_whitened_residuals,
+        "cpu_s": cpu,
+        "wall_s": wall,
+    }
+
+
+def bench_saved_map(map_dir: Path, gt_path: Path) -> dict:
+    variants = {
+        "no road planes": GroundPlaneConfig(enabled=False),
+        "road planes (default)": GroundPlaneConfig(),
+        "one road plane (level site)": GroundPlaneConfig(segment_m=None),
+    }
+    out = {}
+    print(f"# {map_dir} re-optimised (load average {os.getloadavg()[0]:.1f})")
+    for name, ground in variants.items():
+        out[name] = row = reoptimize_saved_map(map_dir, gt_path, PoseGraphConfig(ground=ground))
+        print(
+            f"  {name:28s} ATE {row['ate_m']:.3f} m (sim3 {row['ate_sim3_m']:.3f}), t_rel "
+            f"{row['t_rel_pct']:.3f} %, r_rel {row['r_rel_deg_per_100m']:.3f} deg/100m; "
+            f"{row['ground_observations']} planes, {row['ground_nodes']} nodes; "
+            f"CPU {row['cpu_s']:.1f} s"
+        )
+    return out
+
+
 def bench_bow(n_desc: int, words: int, n_kf: int, per_kf: int) -> dict:
     rng = np.random.default_rng(0)
     desc = rng.integers(0, 256, (n_desc, 32), dtype=np.uint8)
@@ -153,8 +227,17 @@ def main() -> None:
     parser.add_argument("--kitti", type=Path, default=DEFAULT_KITTI)
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--quick", action="store_true", help="skip the larger synthetic graphs")
+    parser.add_argument("--map", type=Path, default=None, help="only re-optimise this map's graph")
+    parser.add_argument("--gt", type=Path, default=None, help="ground truth of its base run")
     args = parser.parse_args()
     results: dict = {"cpu_count": os.cpu_count()}
+    if args.map is not None:
+        if args.gt is None:
+            parser.error("--map needs --gt (KITTI poses of the map's base run)")
+        results["saved_map"] = bench_saved_map(args.map, args.gt)
+        if args.json:
+            args.json.write_text(json.dumps(results, indent=2, default=float) + "\n")
+        return
     tmp = Path(tempfile.mkdtemp(prefix="bench_map_"))
     try:
         print(f"# build-map on {args.kitti}")
