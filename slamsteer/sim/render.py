@@ -727,19 +727,21 @@ class Renderer:
             first_instance.value = 0
         ctx = self.ctx
         ctx.disable(ctx.CULL_FACE)
-        n_ground = self._n_vertices - self._n_mesh_vertices
-        # ground: depth prepass picks road or kerb level per pixel (discard), then colour with
-        # depth EQUAL so each visible ground pixel is shaded once, with early depth test
+        road, kerb = self._n_mesh_vertices, self._n_mesh_vertices + 6  # two quads, 6 vertices
+        # ground: a depth prepass of the kerb level keeps it where the raster is raised (discard);
+        # the kerb level is then shaded with depth test EQUAL and the road level with LESS (it
+        # lies below the kerb level, and the curb walls of the mesh hide it under raised
+        # ground), so each visible ground pixel is shaded once, with early depth test
         off, on = (False,) * 4, (True,) * 4
         fbo.color_mask = (off, off) if want_mat else off
         self._set(self.ground_depth_prog, "u_first_instance", 0)
-        self.ground_depth_vao.render(vertices=n_ground, first=self._n_mesh_vertices, instances=m)
+        self.ground_depth_vao.render(vertices=6, first=kerb, instances=m)
         fbo.color_mask = (on, on) if want_mat else on
-        ctx.depth_func = "=="
         self._set(self.ground_progs[want_mat], "u_first_instance", 0)
-        self.ground_vaos[want_mat].render(vertices=n_ground, first=self._n_mesh_vertices,
-                                          instances=m)
+        ctx.depth_func = "=="
+        self.ground_vaos[want_mat].render(vertices=6, first=kerb, instances=m)
         ctx.depth_func = "<"
+        self.ground_vaos[want_mat].render(vertices=6, first=road, instances=m)
 
     def render_stereo(self, rig: StereoRig, world_from_vehicle: np.ndarray,
                       weather: "str | Weather" = "ClearNoon", seed: int = 0,
