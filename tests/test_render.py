@@ -252,3 +252,21 @@ def test_empty_mesh_scene_renders(scene):
         out = r.render(street_pose(), "SoftRainSunset", material=True)
     assert out.rgb.shape == (1, 32, 32, 3)
     assert Material.SKY in out.material and Material.ASPHALT in out.material
+
+
+def test_flushed_camera_groups_keep_the_pixels(scene, renderer):
+    """Cameras drawn in groups flushed to the rasteriser threads one by one (the default at
+    this size: 4 per group) give the pixels of one flush at the end, in every tile."""
+    poses = np.stack([street_pose(-28.0 + 5 * k, -2.0 + 0.4 * k, 0.04 * k) for k in range(9)])
+    assert renderer.flush_pixels // (SIZE * SIZE) == 4
+    grouped = renderer.render(poses, "WetSunset", seed=4, frame=2, depth=True, material=True)
+    renderer.flush_pixels = 0
+    try:
+        single = renderer.render(poses, "WetSunset", seed=4, frame=2, depth=True, material=True)
+    finally:
+        renderer.flush_pixels = 65536
+    assert np.array_equal(grouped.rgb, single.rgb)
+    assert np.array_equal(grouped.depth, single.depth)
+    assert np.array_equal(grouped.material, single.material)
+    # every tile holds its own camera: neighbouring tiles differ
+    assert all(np.abs(grouped.rgb[k].astype(int) - grouped.rgb[k + 1]).mean() > 2 for k in range(8))

@@ -249,6 +249,9 @@ def _scene_bounds(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+#: Pixels of the cameras drawn between two glFlush calls (at least one camera): the rasteriser
+#: threads shade a group while this thread processes the next group's vertices.
+FLUSH_PIXELS = 65536
 #: Side (m) of the square cells the mesh is sorted into for per-camera frustum culling.
 CULL_CELL = 12.0
 
@@ -283,6 +286,27 @@ def _visible_cells(clip_from_world: np.ndarray, boxes: np.ndarray) -> np.ndarray
     far = np.where(planes[..., None, :3] >= 0, boxes[None, None, :, 1], boxes[None, None, :, 0])
     dist = np.einsum("bpcx,bpx->bpc", far, planes[..., :3]) + planes[..., 3:4]
     return (dist >= 0).all(axis=1)
+
+
+_GL_FLUSH: list = []
+
+
+def _gl_flush() -> None:
+    """glFlush of the current context (moderngl has none): llvmpipe starts rasterising what was
+    drawn so far on its threads while this thread goes on."""
+    if not _GL_FLUSH:
+        import ctypes
+
+        fn = None
+        for lib in ("libOpenGL.so.0", "libGL.so.1"):
+            try:
+                fn = ctypes.CDLL(lib).glFlush
+                break
+            except (OSError, AttributeError):
+                continue
+        _GL_FLUSH.append(fn)
+    if _GL_FLUSH[0] is not None:
+        _GL_FLUSH[0]()
 
 
 def sun_direction(weather: Weather) -> np.ndarray:
@@ -343,6 +367,8 @@ class Renderer:
         self.shadows = shadows
         self.anisotropy = float(anisotropy)
         self.cull = cull
+        #: pixels drawn between two flushes to the rasteriser threads (0: one flush at the end)
+        self.flush_pixels = FLUSH_PIXELS
         self._lock = threading.Lock()
         try:
             self.ctx = moderngl.create_context(standalone=True, backend="egl")
@@ -666,15 +692,26 @@ class Renderer:
             cam[:m] = poses[c0:c1, :3, 3]
             self._write(sp, "u_cam_pos", cam)
             self._set(sp, "u_tile_offset", c0)
-            ctx.depth_func = "<"
-            self._draw_geometry(clip_from_world[c0:c1], fbo, want_mat)
-            # sky behind everything (depth test LEQUAL at the far plane)
             rot = np.zeros((MAX_TILES, 3, 3), np.float32)
             rot[:m] = poses[c0:c1, :3, :3]
             self._write(sky, "u_world_from_cam_rot", np.ascontiguousarray(rot.transpose(0, 2, 1)))
             self._set(sky, "u_tile_offset", c0)
-            ctx.depth_func = "<="
-            self.sky_vaos[want_mat].render(vertices=3, instances=m)
+            visible = _visible_cells(clip_from_world[c0:c1], self._cell_boxes)
+            if not self.cull:
+                visible[:] = True
+            # groups of cameras, each flushed to llvmpipe's rasteriser threads as soon as it is
+            # drawn, so the next group's vertex work on this thread overlaps their shading
+            group = max(1, self.flush_pixels // (W * H)) if self.flush_pixels else m
+            for g0 in range(0, m, group):
+                g1 = min(m, g0 + group)
+                ctx.depth_func = "<"
+                self._draw_geometry(visible, g0, g1, fbo, want_mat)
+                # sky behind everything (depth test LEQUAL at the far plane)
+                ctx.depth_func = "<="
+                self._set(sky, "u_first_instance", g0)
+                self.sky_vaos[want_mat].render(vertices=3, instances=g1 - g0)
+                if g1 < m or c1 < n:
+                    _gl_flush()
 
         if self._post:  # blur, rain, contrast and noise over the whole stack
             ctx.disable(ctx.DEPTH_TEST)
@@ -694,15 +731,13 @@ class Renderer:
         if want_mat:
             tgt.scene_fbo.read_into(mat_out, components=1, attachment=1)
 
-    def _draw_geometry(self, clip_from_world: np.ndarray, fbo, want_mat: bool) -> None:
-        """Draw the mesh for each camera of the chunk (instance b = camera b), only the cells in
-        its frustum as merged contiguous ranges; then the ground quads for all cameras at once."""
-        m = len(clip_from_world)
+    def _draw_geometry(self, visible: np.ndarray, g0: int, g1: int, fbo, want_mat: bool) -> None:
+        """Draw the mesh for cameras ``g0 .. g1`` of the chunk (instance b = camera b), only the
+        cells ``visible`` (chunk cameras, cells) in its frustum as merged contiguous ranges; then
+        the ground quads for these cameras at once."""
+        m = g1 - g0
         if len(self._cell_ranges):
             mesh_prog, mesh_vao = self.mesh_progs[want_mat], self.mesh_vaos[want_mat]
-            visible = _visible_cells(clip_from_world, self._cell_boxes)
-            if not self.cull:
-                visible[:] = True
             first, count = self._cell_ranges[:, 0], self._cell_ranges[:, 1]
             if self.cull:
                 # outward faces are CCW seen from outside; the OpenCV row order (window y grows
@@ -711,7 +746,7 @@ class Renderer:
                 self.ctx.front_face = "cw"
                 self.ctx.cull_face = "back"
             first_instance = mesh_prog["u_first_instance"]
-            for b in range(m):
+            for b in range(g0, g1):
                 cells = np.flatnonzero(visible[b])
                 if not len(cells):
                     continue
@@ -734,10 +769,10 @@ class Renderer:
         # ground), so each visible ground pixel is shaded once, with early depth test
         off, on = (False,) * 4, (True,) * 4
         fbo.color_mask = (off, off) if want_mat else off
-        self._set(self.ground_depth_prog, "u_first_instance", 0)
+        self._set(self.ground_depth_prog, "u_first_instance", g0)
         self.ground_depth_vao.render(vertices=6, first=kerb, instances=m)
         fbo.color_mask = (on, on) if want_mat else on
-        self._set(self.ground_progs[want_mat], "u_first_instance", 0)
+        self._set(self.ground_progs[want_mat], "u_first_instance", g0)
         ctx.depth_func = "=="
         self.ground_vaos[want_mat].render(vertices=6, first=kerb, instances=m)
         ctx.depth_func = "<"
