@@ -172,11 +172,28 @@ def main() -> None:
         "--threads", type=int, default=None, help="cv2.setNumThreads (default: OpenCV's)"
     )
     ap.add_argument("--config", type=Path, default=None, help="a VOConfig YAML")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one VOConfig field (YAML value), e.g. --set ba_iterations=2",
+    )
     ap.add_argument("--json", type=Path, default=None, help="write the rows here")
     args = ap.parse_args()
     if args.threads is not None:
         cv2.setNumThreads(args.threads)
     config = VOConfig.load(args.config) if args.config else VOConfig()
+    if args.set:
+        import yaml
+
+        updates = {}
+        for item in args.set:
+            key, sep, value = item.partition("=")
+            if not sep or key not in VOConfig.model_fields:
+                ap.error(f"--set {item}: expected KEY=VALUE with KEY a VOConfig field")
+            updates[key] = yaml.safe_load(value)
+        config = VOConfig(**{**config.model_dump(), **updates})
     print(
         f"# cpu cores {os.cpu_count()}, OpenCV threads {cv2.getNumThreads()}, "
         f"load average {os.getloadavg()[0]:.1f} at start",

@@ -205,6 +205,7 @@ def test_local_ba_landmarks_come_back_in_id_order():
         for k, o in obs.items()
     }
     init = {k: p.copy() for k, p in enumerate(poses)}
+    cfg = cfg.model_copy(update={"ba_iterations": 5})  # converged, not one step
     res = local_bundle_adjustment(CALIB, init, sub, start, cfg)
     assert res is not None
     np.testing.assert_array_equal(res.landmark_ids, keep)

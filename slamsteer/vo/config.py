@@ -76,9 +76,14 @@ class VOConfig(StageConfig):
     # --- local bundle adjustment (GTSAM, GenericStereoFactor3D, batch LM over a window)
     ba_enabled: bool = True
     ba_window: int = Field(6, ge=2, description="keyframes in the sliding window")
-    ba_iterations: int = Field(3, ge=1, description="LM iterations (one removes most of the error)")
+    # one Gauss-Newton step per window: each keyframe is stepped in ba_window windows anyway.
+    # 1 km CloudyNoon lap, VO only: LM 3 iterations t_rel 0.440 % r_rel 0.237 deg/100 m,
+    # LM 1: 0.341 % 0.209, GN 1: 0.329 % 0.201, GN 2: 0.334 % 0.212
+    ba_iterations: int = Field(
+        1, ge=1, description="BA iterations per window (one removes most of the error)"
+    )
     ba_solver: Literal["lm", "gauss_newton"] = Field(
-        "lm",
+        "gauss_newton",
         description="GTSAM Levenberg-Marquardt, or Gauss-Newton steps (kept when they lower the "
         "error) whose elimination also gives the covariances",
     )
