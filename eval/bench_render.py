@@ -1,6 +1,7 @@
 """Benchmark of the renderer on town1 (CPU, Mesa llvmpipe through EGL).
 
-Prints frames/s of 128x128 cameras (batches B = 1, 8, 32), stereo pairs/s at 512x512
+Prints frames/s of 128x128 cameras (batches B = 1, 8, 32; B = 32 with and without a glFlush per
+group of cameras), stereo pairs/s at 512x512
 (CloudyNoon and HardRainNoon, one pair per call and 4 pairs per call), Open3D ray casting on the
 same triangles (rays/s and the pairs/s it implies before any shading, and the GL/Open3D ratio),
 the cost of anisotropic filtering, the effect of LP_NUM_THREADS (child processes), and the peak
@@ -164,6 +165,12 @@ def main() -> None:
             results[f"fps128_{weather}_B{B}"] = fps
             print(f"128x128 {weather:12s} B={B:2d}: {fps:7.1f} frames/s "
                   f"({LAST_CPU_RATE[0]:6.1f} per CPU-second)", flush=True)
+    # glFlush per group of cameras (the default) against one flush at the end of the call
+    for flush in (0, r128.flush_pixels):
+        r128.flush_pixels = flush
+        fps = bench_mono(r128, poses128, "CloudyNoon", 32, args.seconds)
+        print(f"128x128 CloudyNoon   B=32 flush every {flush or 'call'} pixels: {fps:7.1f} frames/s "
+              f"({LAST_CPU_RATE[0]:6.1f} per CPU-second)", flush=True)
     r128.close()
 
     rig = StereoRig()

@@ -25,14 +25,21 @@ Geometry and conventions
 
 Speed
 -----
-Cameras are batched: a ``(B, 4, 4)`` stack of poses renders as ONE instanced draw into one tall
-framebuffer (tile ``b`` in rows ``b*H .. (b+1)*H``, each instance clipped to its tile with
-``gl_ClipDistance``) and comes back with ONE ``glReadPixels`` into a preallocated buffer, so the
-fixed per-frame cost of llvmpipe is shared. A stereo pair is a batch of two. The mesh is sorted
-into ``CULL_CELL`` squares and each camera draws only the cells in its frustum (vertex
-processing is llvmpipe's single-threaded part). No shader of the colour passes uses ``discard``
-(the kerb/road choice of the ground is a depth prepass, then the ground is shaded with depth
-test EQUAL), so llvmpipe keeps its early depth test and each visible pixel is shaded once.
+Cameras are batched: a ``(B, 4, 4)`` stack of poses renders into one tall framebuffer (tile ``b``
+in rows ``b*H .. (b+1)*H``, each instance clipped to its tile with ``gl_ClipDistance``) and
+comes back with ONE ``glReadPixels`` into a preallocated buffer, so the fixed per-frame cost of
+llvmpipe is shared. A stereo pair is a batch of two. The mesh is sorted into ``CULL_CELL``
+squares and each camera draws only the cells in its frustum: vertex processing and triangle
+setup run on the calling thread only, and cost about as much as shading at 128x128. Cameras are
+drawn in groups of ``FLUSH_PIXELS`` pixels with a ``glFlush`` after each, so llvmpipe's
+rasteriser threads shade one group while this thread processes the next. Only the ground
+prepass of the kerb level uses ``discard`` (the raster says where the ground is raised); the
+kerb level is then shaded with depth test EQUAL and the road level with LESS, so llvmpipe keeps
+its early depth test and each visible pixel is shaded once. Faces are flat, so the sun and sky
+terms, the texture layer and the tint are per-face (``flat``) outputs of the vertex shader, and
+shadow-map coordinates are interpolated; the fog distance comes from ``1/w``. The material
+attachment is written only when a caller asks for ``material`` (``depth`` and ``material`` are
+read back only when asked).
 
 Weather (``weather.py``): sun/sky/ambient lighting, a sun shadow map (rendered once per sun
 direction, 2x2 PCF), wet roads (darker albedo, Fresnel sky reflection and a Blinn-Phong sun
