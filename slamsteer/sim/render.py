@@ -259,6 +259,9 @@ def _scene_bounds(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
 #: Pixels of the cameras drawn between two glFlush calls (at least one camera): the rasteriser
 #: threads shade a group while this thread processes the next group's vertices.
 FLUSH_PIXELS = 65536
+#: Mesh vertices drawn between two glFlush calls within a group (so that even one camera's
+#: shading starts while the rest of its mesh is processed).
+FLUSH_VERTICES = 4096
 #: Side (m) of the square cells the mesh is sorted into for per-camera frustum culling.
 CULL_CELL = 12.0
 
@@ -376,6 +379,8 @@ class Renderer:
         self.cull = cull
         #: pixels drawn between two flushes to the rasteriser threads (0: one flush at the end)
         self.flush_pixels = FLUSH_PIXELS
+        #: mesh vertices drawn between two flushes (0: flush per camera group only)
+        self.flush_vertices = FLUSH_VERTICES
         self._lock = threading.Lock()
         try:
             self.ctx = moderngl.create_context(standalone=True, backend="egl")
@@ -753,6 +758,7 @@ class Renderer:
                 self.ctx.front_face = "cw"
                 self.ctx.cull_face = "back"
             first_instance = mesh_prog["u_first_instance"]
+            pending = 0
             for b in range(g0, g1):
                 cells = np.flatnonzero(visible[b])
                 if not len(cells):
@@ -764,8 +770,12 @@ class Renderer:
                 first_instance.value = b
                 for c0, c1 in zip(run_starts.tolist(), run_ends.tolist()):
                     start = int(first[c0])
-                    mesh_vao.render(vertices=int(first[c1] + count[c1]) - start, first=start,
-                                    instances=1)
+                    n_vert = int(first[c1] + count[c1]) - start
+                    mesh_vao.render(vertices=n_vert, first=start, instances=1)
+                    pending += n_vert
+                    if self.flush_vertices and pending >= self.flush_vertices:
+                        _gl_flush()
+                        pending = 0
             first_instance.value = 0
         ctx = self.ctx
         ctx.disable(ctx.CULL_FACE)
