@@ -4,6 +4,7 @@ against ground truth, COLMAP and rerun outputs; bad input is a one-line UserErro
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -133,7 +134,9 @@ def test_colmap_and_rerun_outputs(built):
     ):
         assert entity in summary, entity
     assert "Pinhole:image_from_camera" in summary and "EncodedImage:blob" in summary
-    assert "/world/kitti_seq1/cam rows=51 static=False" in summary  # a camera pose per frame
+    # a camera pose per frame; rerun's batcher may split them over chunks when the machine is busy
+    rows = [int(n) for n in re.findall(r"/world/kitti_seq1/cam rows=(\d+) static=False", summary)]
+    assert sum(rows) == 51, summary
 
 
 def test_bad_input_is_one_line_user_error(tmp_path, kitti_seq1):

@@ -28,6 +28,7 @@ from slamsteer.mapping.posegraph import (
     build_graph,
     edges_across_losses,
     frame_poses,
+    ground_factors,
     initial_values,
     keyframe_poses,
     optimize,
@@ -155,9 +156,11 @@ def map_run(
     )
     first_loop = 1 + len(vo.edges)  # after the prior and the odometry factors
     loop_factors = range(first_loop, first_loop + len(search.edges))
-    values, report = optimize(
-        graph, initial_values(vo.keyframes, run_index), config.graph, loop_factors
-    )
+    ground = ground_factors(vo.keyframes, config.graph.ground, run_index)   # road planes
+    graph.push_back(ground.graph)
+    initial = initial_values(vo.keyframes, run_index)
+    initial.insert(ground.values)
+    values, report = optimize(graph, initial, config.graph, loop_factors)
     world_from_kf = keyframe_poses(values, [kf.id for kf in vo.keyframes], run_index)
     timings["graph"] = time.perf_counter() - t0
 
