@@ -169,7 +169,8 @@ def main() -> None:
     for flush in (0, r128.flush_pixels):
         r128.flush_pixels = flush
         fps = bench_mono(r128, poses128, "CloudyNoon", 32, args.seconds)
-        print(f"128x128 CloudyNoon   B=32 flush every {flush or 'call'} pixels: {fps:7.1f} frames/s "
+        how = f"a glFlush per {flush} pixels" if flush else "one flush per call"
+        print(f"128x128 CloudyNoon   B=32 {how}: {fps:7.1f} frames/s "
               f"({LAST_CPU_RATE[0]:6.1f} per CPU-second)", flush=True)
     r128.close()
 
