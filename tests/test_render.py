@@ -270,3 +270,15 @@ def test_flushed_camera_groups_keep_the_pixels(scene, renderer):
     assert np.array_equal(grouped.material, single.material)
     # every tile holds its own camera: neighbouring tiles differ
     assert all(np.abs(grouped.rgb[k].astype(int) - grouped.rgb[k + 1]).mean() > 2 for k in range(8))
+
+
+def test_colour_does_not_depend_on_the_buffers_asked_for(renderer):
+    """The material attachment is only written when asked for (other programs, another
+    framebuffer): the colour must not change with it, in a rain weather (post pass) and a dry one."""
+    poses = np.stack([street_pose(), street_pose(-12.0, 1.5, -0.08)])
+    for weather in ("WetNoon", "MidRainyNoon"):
+        plain = renderer.render(poses, weather, seed=5, frame=3)
+        full = renderer.render(poses, weather, seed=5, frame=3, depth=True, material=True)
+        assert plain.depth is None and plain.material is None
+        assert np.array_equal(plain.rgb, full.rgb), weather
+        assert (full.material[0] == Material.ASPHALT).mean() > 0.1
