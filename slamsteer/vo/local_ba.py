@@ -3,9 +3,12 @@
 Keyframe poses are ``X(k)`` (gtsam.Pose3, ``world_from_cam`` of the left camera), landmarks
 ``L(j)`` (gtsam.Point3, world metres). Each stereo observation (uL, uR, v) in pixels is a
 ``GenericStereoFactor3D`` with a robust (Huber or Cauchy) isotropic noise model; the oldest
-keyframe of the window is held by a tight prior (the gauge). Optimised by batch
-Levenberg-Marquardt over the window, which on windows of 5-10 keyframes is faster in Python
-than an incremental smoother and exact.
+keyframe of the window is held by a tight prior (the gauge). Optimised in batch over the
+window, which on windows of 5-10 keyframes is faster in Python than an incremental smoother:
+by default with Gauss-Newton steps (``ba_solver="gauss_newton"``, one per window) whose
+elimination, landmarks first, also yields the joint covariance of the window's poses; or with
+GTSAM's Levenberg-Marquardt followed by a ``Marginals`` factorisation. A keyframe's factors are
+built once and reused by every window it is in.
 """
 
 from __future__ import annotations
