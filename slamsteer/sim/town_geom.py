@@ -107,7 +107,8 @@ def arc_points(a: np.ndarray, b: np.ndarray, bulge: float = 0.0,
         if abs(np.linalg.det(m)) < 1e-9:
             return resample(np.stack([a, b]))
         centre = np.linalg.solve(m, rhs)
-        side = np.cross(chord, v - a)  # >0: via left of a->b
+        w = v - a
+        side = chord[0] * w[1] - chord[1] * w[0]  # 2-D cross product; >0: via left of a->b
         bulge_sign = 1.0 if side > 0 else -1.0
     else:
         h = abs(bulge)
