@@ -218,7 +218,7 @@ def extract_features(gray: np.ndarray, orb: cv2.ORB) -> Features:
     kps, desc = orb.detectAndCompute(gray, None)
     if desc is None or not kps:
         return np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
-    return np.array([k.pt for k in kps], dtype=np.float32), desc
+    return cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32, copy=False), desc
 
 
 def sequence_features(sequence, config: RelocalizeConfig) -> Callable[[int], Features]:
