@@ -31,7 +31,13 @@ from slamsteer.io.atomic import atomic_open, write_json
 from slamsteer.labels.command import COMMANDS
 from slamsteer.labels.config import LabelConfig
 from slamsteer.labels.label import RunLabels, label_run, label_runs, make_reference, smoother_used
-from slamsteer.labels.local import estimate_ground_plane, move_to_point, rear_axle_in_camera, vehicle_forward_in_camera
+from slamsteer.labels.local import (
+    GroundPlane,
+    estimate_ground_plane,
+    move_to_point,
+    rear_axle_in_camera,
+    vehicle_forward_in_camera,
+)
 from slamsteer.labels.mapfolder import MapFolder, read_gt_poses, read_gt_steering, read_map
 from slamsteer.labels.reference import choose_reference
 from slamsteer.labels.report import (
@@ -95,7 +101,7 @@ def _sweep(trajectories: dict[str, np.ndarray], keep: dict[str, np.ndarray], gt_
 
 
 def own_path_metrics(trajectories: dict[str, np.ndarray], keep: dict[str, np.ndarray],
-                     gt_steer: dict[str, np.ndarray], plane, config: LabelConfig,
+                     gt_steer: dict[str, np.ndarray], plane: GroundPlane, config: LabelConfig,
                      forward: dict[str, np.ndarray]) -> dict:
     """Every run labelled against its own path (as if it were the reference) against the
     simulator's true steering: the check of the label geometry on runs whose real labels steer
@@ -114,7 +120,9 @@ def own_path_metrics(trajectories: dict[str, np.ndarray], keep: dict[str, np.nda
         g = gt_steer[name][lab.frames]
         m = label_metrics(lab.dy, np.full(len(lab), np.nan), lab.steering_rad, g)
         per_run[name] = {k: m[k] for k in ("frames_turning", "sign_agreement_turning", "steering_mae_deg") if k in m}
-        dy.append(lab.dy), st.append(lab.steering_rad), gst.append(g)
+        dy.append(lab.dy)
+        st.append(lab.steering_rad)
+        gst.append(g)
     if not dy:
         return {"per_run": per_run, "overall": {}}
     m = label_metrics(np.concatenate(dy), np.full(sum(map(len, dy)), np.nan), np.concatenate(st), np.concatenate(gst))
