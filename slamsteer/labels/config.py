@@ -64,7 +64,7 @@ class LabelConfig(StageConfig):
         "slamsteer.labels.smooth; needs label_point rear_axle, else 'gaussian' is used and the report says so), "
         "'gaussian' = smooth_m, 'none'. On a recorded 1 km town1 lap pair at dx 3 m, dy MAE vs the GT "
         "label (all runs / reference run) and the reference's steering error vs the true steering: none "
-        "2.12 / 2.05 cm, 0.55 deg; gaussian 0.5 m 1.68 / 1.57 cm, 0.48 deg; nonholonomic 0.63 / 0.21 cm, 0.30 deg",
+        "2.14 / 2.04 cm, 0.52 deg; gaussian 0.5 m 1.72 / 1.61 cm, 0.47 deg; nonholonomic 0.62 / 0.22 cm, 0.29 deg",
     )
     nonholonomic: NonholonomicSigmas = Field(default_factory=NonholonomicSigmas)
     smooth_m: float = Field(
