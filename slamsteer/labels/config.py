@@ -36,7 +36,7 @@ class LabelConfig(StageConfig):
         3.0, gt=0.0,
         description="fixed path distance between the paired poses (m); 3 m from the report's dx sweep on a "
         "recorded 1 km town1 lap pair (report.json dx_choice): the smallest steering error vs the true "
-        "steering on the reference run (0.30 deg) among the dx whose own-path sign agreement is >= 98 % "
+        "steering on the reference run (0.29 deg) among the dx whose own-path sign agreement is >= 98 % "
         "and whose implied pure-pursuit lookahead sqrt(2)*dx is >= min_lookahead_m",
     )
     frame: Literal["motion", "camera"] = Field(
