@@ -7,17 +7,23 @@ second difference of positions over ``dx`` (the angle between two chords), so th
 what limits a label's precision, not the drift. The graph (one ``Pose2`` per kept frame, in the
 ground plane):
 
-- a prior on every frame at its VO position (``sigma_position_m``) and heading
-  (``sigma_heading_deg``, loose: the headings' shape comes from the steps below, their offset
-  from the positions, so a small yaw between camera and car does not bias the path);
+- a prior on every frame at its VO position (``position_m``) and heading (``heading_deg``,
+  loose: the headings' shape comes from the steps below, their offset from the positions, so a
+  small yaw between camera and car does not bias the path);
 - a ``BetweenFactorPose2`` between consecutive frames at most ``max_gap_m`` apart: the arc
   ``(c cos(t/2), c sin(t/2), t)`` of the measured chord length ``c`` and heading change ``t``, with
-  sigmas ``sigma_step_m`` along it, ``sigma_slip_rad * c`` sideways (the non-holonomic constraint)
-  and ``sigma_turn_deg`` on the turn.
+  sigmas ``step_m`` along it, ``max(slip_rad * c, slip_floor_m)`` sideways (the non-holonomic
+  constraint) and ``turn_deg`` on the turn.
+
+The names are the fields of :class:`~slamsteer.labels.config.NonholonomicSigmas`. ``step_m`` and
+``turn_deg`` are per frame step, so they assume a frame rate near the 30 fps they were chosen at.
 
 A path that already satisfies the constraint (a kinematic car's ground truth) comes back
-unchanged: every factor has zero error there. The sigmas are per frame step; the defaults were
-chosen on recorded town1 runs at 30 fps (eval/bench_labels.py).
+unchanged: every factor has zero error there. The defaults come from a small sweep on a
+recorded pair of 1 km town1 laps at 30 fps, with a prototype that held the headings at VO's
+(dx 4 m). It measured the label dy error against the GT label: position sigmas from 0.02 to 0.2 m
+and sideways sigmas from 0.1 to 2 mm a step all gave 0.61–0.80 cm, against 1.91 cm for the
+gaussian smoother.
 """
 
 from __future__ import annotations
