@@ -175,7 +175,7 @@ def main() -> None:
         reps = 5
         t0 = time.perf_counter()
         for _ in range(reps):
-            smooth._CACHE.clear()          # time the path smoothing every time, as one labels run does
+            smooth.clear_cache()          # time the path smoothing every time, as one labels run does
             labels, _ = label_runs(trajectories, ref, cfg, keep, forward=forward)
         t_lab = (time.perf_counter() - t0) / reps
         n_lab = sum(len(v) for v in labels.values())

@@ -41,6 +41,11 @@ _CACHE: OrderedDict[bytes, np.ndarray] = OrderedDict()
 _CACHE_SIZE = 64
 
 
+def clear_cache() -> None:
+    """Forget the smoothed paths (benchmarks time the smoothing itself)."""
+    _CACHE.clear()
+
+
 def nonholonomic_smooth(xy: np.ndarray, forward: np.ndarray, sigmas: NonholonomicSigmas | None = None,
                         max_gap_m: float = 1.0) -> np.ndarray:
     """Smoothed (N, 2) ground-plane positions (m) of a rear-axle path.
