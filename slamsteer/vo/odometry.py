@@ -382,6 +382,8 @@ class StereoOdometry:
     def _bundle_adjust(self) -> None:
         cfg = self.config
         window = self._segment[-cfg.ba_window :]
+        for k in [k for k in self._kf_obs if k not in window]:   # no later window holds these
+            del self._kf_obs[k]                                  # (nor their cached GTSAM factors)
         if not cfg.ba_enabled or len(window) < 2:
             return
         t0 = time.perf_counter()
