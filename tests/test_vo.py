@@ -21,7 +21,7 @@ from slamsteer.vo.frontend import (
     stereo_match,
     track_features,
 )
-from slamsteer.vo.local_ba import StereoObservations, local_bundle_adjustment
+from slamsteer.vo.local_ba import StereoObservations, local_bundle_adjustment, stereo_residuals
 from slamsteer.vo.odometry import StereoOdometry, rotation_angle_deg, run_odometry
 from slamsteer.vo.synthetic import BoxWorld, forward_trajectory, random_texture
 from slamsteer.vo.types import TrackStatus
@@ -192,6 +192,40 @@ def _perturbed_start(poses, points, seed: int = 1):
             @ gtsam.Pose3.Expmap(np.r_[rng.normal(0, 0.01, 3), rng.normal(0, 0.1, 3)]).matrix()
         )
     return init, points + rng.normal(0, 0.2, points.shape)
+
+
+def test_stereo_residuals_flag_the_corrupted_measurements():
+    _, poses, points, obs = _ba_problem(noise_px=0.0)
+    uv = obs[2].uv.copy()
+    uv[:5, 1] += 3.0  # a wrong disparity
+    uv[5:10, 0] += 2.0  # a left point that slid sideways
+    points = points.copy()
+    points[10, 2] = -5.0 + poses[2][2, 3]  # behind the camera
+    err = stereo_residuals(CALIB, poses[2], points, uv)
+    np.testing.assert_allclose(err[:5], 3.0, atol=1e-6)
+    np.testing.assert_allclose(err[5:10], 2.0, atol=1e-6)
+    assert err[10] == np.inf and err[11:].max() < 1e-6
+
+
+def test_odometry_drops_ba_outliers_from_later_windows(corridor):
+    """A wrong disparity in one keyframe's observations is removed after that keyframe's first
+    window, so the windows after it never see it."""
+    _, frames = corridor
+    vo = StereoOdometry(CALIB, VOConfig(kf_max_frames=3))
+    for f in frames[:7]:
+        vo.track(f)
+    k = max(vo._kf_obs)
+    obs = vo._kf_obs[k]
+    corrupted = obs.landmark_ids[:10].copy()
+    uv = obs.uv.copy()
+    uv[:10, 1] -= 4.0
+    vo._kf_obs[k] = StereoObservations(obs.landmark_ids, uv)
+    before = vo.result().stats["ba_rejected_observations"]
+    for f in frames[7:12]:
+        vo.track(f)
+    assert vo.result().stats["ba_rejected_observations"] >= before + 10
+    assert k in vo._kf_obs  # still in the window
+    assert not np.isin(corrupted, vo._kf_obs[k].landmark_ids).any()
 
 
 def test_local_ba_landmarks_come_back_in_id_order():

@@ -19,7 +19,11 @@ class VOConfig(StageConfig):
     )
 
     # --- features (FAST corners, one grid of buckets, oriented ORB descriptors on keyframes)
-    max_features: int = Field(800, ge=10, description="target number of tracked features per frame")
+    # 1 km CloudyNoon laps (3), with the PnP and BA thresholds below: 800 features t_rel 0.296 %
+    # r_rel 0.196 deg/100 m, 1200: 0.243 % 0.168 (pnp_reprojection_px 1.0, no BA outlier test)
+    max_features: int = Field(
+        1200, ge=10, description="target number of tracked features per frame"
+    )
     grid_cell_px: int = Field(40, ge=8, description="bucket size of the feature grid")
     fast_threshold: int = Field(12, ge=1, description="FAST intensity threshold")
     fast_threshold_min: int = Field(4, ge=1, description="retry threshold on low-texture images")
@@ -57,7 +61,13 @@ class VOConfig(StageConfig):
     max_disparity_px: float = Field(250.0, gt=0)
 
     # --- motion (PnP in RANSAC + Levenberg-Marquardt refinement)
-    pnp_reprojection_px: float = Field(2.0, gt=0, description="RANSAC inlier threshold")
+    # Tracks that slide along edges or across occlusion boundaries (their KLT window mixes near and
+    # far) lag the true flow and shrink the estimated translation: at 2 px the 1 km laps came out
+    # 0.15-0.25 % short (sim3 scale) with t_rel 0.361 % and r_rel 0.229 deg/100 m (mean of 3);
+    # at 1 px the scale is right to 0.05 % (0.296 %, 0.196). 0.75 px is no better (0.320, 0.197).
+    pnp_reprojection_px: float = Field(
+        1.0, gt=0, description="RANSAC and final inlier threshold; outlier tracks are dropped"
+    )
     pnp_iterations: int = Field(100, ge=10)
     pnp_confidence: float = Field(0.999, gt=0, lt=1)
     min_inliers: int = Field(20, ge=6, description="fewer PnP inliers: the frame is LOST")
@@ -90,6 +100,15 @@ class VOConfig(StageConfig):
     ba_sigma_px: float = Field(1.0, gt=0, description="stereo measurement sigma (uL, uR, v)")
     ba_robust: Literal["huber", "cauchy"] = "huber"
     ba_robust_k: float = Field(1.345, gt=0, description="robust kernel width in sigmas")
+    ba_outlier_px: float | None = Field(
+        1.5,
+        gt=0,
+        description="after each window, drop stereo observations whose residual exceeds this "
+        "(None: keep all). 3 laps, 1200 features: none t_rel 0.243 % r_rel 0.168 deg/100 m, "
+        "2.0 px (excerpt only) no gain, 1.5 px 0.217 % 0.162, 1.0 px 0.243 % 0.172",
+    )
+    # more landmarks or keyframes per window made the laps worse (600: 0.373 % 0.222; a window of
+    # 10: 0.440 % 0.258, with 800 features)
     ba_max_landmarks: int = Field(300, ge=10, description="cap on landmarks in one window")
     covariance: Literal["marginals", "model"] = Field(
         "marginals", description="odometry edge covariance: BA marginals or a fixed model"

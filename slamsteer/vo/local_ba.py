@@ -21,6 +21,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 
+from slamsteer.geometry import invert
 from slamsteer.io.calib import StereoCalib
 from slamsteer.vo.config import VOConfig
 
@@ -78,6 +79,23 @@ class BAResult:
 def stereo_calibration(calib: StereoCalib) -> gtsam.Cal3_S2Stereo:
     """GTSAM stereo calibration (fx, fy, skew 0, cx, cy, baseline metres)."""
     return gtsam.Cal3_S2Stereo(calib.fx, calib.fy, 0.0, calib.cx, calib.cy, calib.baseline)
+
+
+def stereo_residuals(
+    calib: StereoCalib, world_from_cam: np.ndarray, points_world: np.ndarray, uv: np.ndarray
+) -> np.ndarray:
+    """Reprojection error (N,) in pixels, the norm over (uL, uR, v), of landmarks
+    ``points_world`` (N, 3) metres against their stereo measurements ``uv`` (N, 3) px in the
+    keyframe at ``world_from_cam`` (4x4, left camera); inf for a landmark behind the camera."""
+    cam_from_world = invert(world_from_cam)
+    p = points_world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    z = np.where(p[:, 2] > 1e-9, p[:, 2], np.nan)
+    u_left = calib.fx * p[:, 0] / z + calib.cx
+    predicted = np.stack(
+        [u_left, u_left - calib.fx * calib.baseline / z, calib.fy * p[:, 1] / z + calib.cy], 1
+    )
+    err = np.linalg.norm(predicted - uv, axis=1)
+    return np.where(np.isfinite(err), err, np.inf)
 
 
 _SHARED: dict[tuple, object] = {}

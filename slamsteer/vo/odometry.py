@@ -37,7 +37,11 @@ from slamsteer.vo.frontend import (
     track_features,
     triangulate,
 )
-from slamsteer.vo.local_ba import StereoObservations, local_bundle_adjustment
+from slamsteer.vo.local_ba import (
+    StereoObservations,
+    local_bundle_adjustment,
+    stereo_residuals,
+)
 from slamsteer.vo.types import FrameEstimate, Keyframe, OdometryEdge, TrackStatus, VOResult
 
 
@@ -89,6 +93,7 @@ class StereoOdometry:
         self._timing: dict[str, float] = defaultdict(float)
         self._ba_errors: list[tuple[float, float]] = []
         self._lost_reasons: dict[str, int] = defaultdict(int)
+        self._n_rejected = 0  # stereo observations dropped as BA outliers
 
     # ------------------------------------------------------------------ public verb
     def track(self, frame: StereoFrame) -> FrameEstimate:
@@ -193,6 +198,7 @@ class StereoOdometry:
             "lost_reasons": dict(self._lost_reasons),
             "mean_inliers": float(np.mean([f.inliers for f in self._frames])) if n_frames else 0.0,
             "ba_runs": len(self._ba_errors),
+            "ba_rejected_observations": self._n_rejected,
             "ba_error_before_mean": float(np.mean([e[0] for e in self._ba_errors]))
             if self._ba_errors
             else 0.0,
@@ -404,6 +410,28 @@ class StereoOdometry:
             self._keyframes[k].world_from_cam = p
         self._lm_xyz[res.landmark_ids] = res.landmarks_world
         self._edge_cov.update(res.relative_covariances)
+        if cfg.ba_outlier_px is not None:
+            self._reject_outliers(window, cfg.ba_outlier_px)
+
+    def _reject_outliers(self, window: list[int], max_px: float) -> None:
+        """Drop the stereo observations of the ``window`` keyframes whose (uL, uR, v) residual
+        after BA exceeds ``max_px`` pixels (or whose landmark is behind the camera), so that no
+        later window uses them; a landmark rejected in the newest keyframe is no longer tracked.
+        These are mostly tracks that slid along an edge or across an occlusion boundary."""
+        rejected_newest = np.zeros(0, np.int64)
+        for k in window:
+            obs = self._kf_obs[k]
+            pose = self._keyframes[k].world_from_cam
+            bad = stereo_residuals(self.calib, pose, self._lm_xyz[obs.landmark_ids], obs.uv) > max_px
+            if not bad.any():
+                continue
+            self._kf_obs[k] = StereoObservations(obs.landmark_ids[~bad], obs.uv[~bad])
+            self._n_rejected += int(bad.sum())
+            if k == window[-1]:
+                rejected_newest = obs.landmark_ids[bad]
+        if len(rejected_newest):
+            keep = ~np.isin(self._tracks_lm, rejected_newest)
+            self._tracks_pts, self._tracks_lm = self._tracks_pts[keep], self._tracks_lm[keep]
 
     def _model_covariance(self, a_from_b: np.ndarray) -> np.ndarray:
         cfg = self.config
