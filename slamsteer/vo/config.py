@@ -80,7 +80,10 @@ class VOConfig(StageConfig):
     kf_max_frames: int = Field(8, ge=1, description="a keyframe at least every this many frames")
     kf_max_translation_m: float = Field(5.0, gt=0)
     kf_max_rotation_deg: float = Field(8.0, gt=0)
-    kf_min_tracked_ratio: float = Field(0.6, gt=0, le=1, description="inliers / keyframe landmarks")
+    # with the 1 px PnP threshold fewer tracks survive, and 0.6 made a keyframe of 41 of the 51
+    # KITTI frames (28.7 ms a frame); 0.5: 31 (21.7 ms, drift 0.894 %, ATE 0.067 m), and on the
+    # 3 laps t_rel 0.221 % r_rel 0.153 deg/100 m (0.6: 0.217 %, 0.162; 0.4: 0.279 %, 0.175)
+    kf_min_tracked_ratio: float = Field(0.5, gt=0, le=1, description="inliers / keyframe landmarks")
     kf_min_inliers: int = Field(50, ge=0, description="fewer inliers: a new keyframe")
 
     # --- local bundle adjustment (GTSAM, GenericStereoFactor3D, batch LM over a window)
