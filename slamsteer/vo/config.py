@@ -68,6 +68,12 @@ class VOConfig(StageConfig):
     pnp_reprojection_px: float = Field(
         1.0, gt=0, description="RANSAC and final inlier threshold; outlier tracks are dropped"
     )
+    pnp_fallback_px: float | None = Field(
+        2.0,
+        gt=0,
+        description="when fewer than kf_min_inliers tracks agree to pnp_reprojection_px (noisy "
+        "images), PnP again at this threshold (None: never)",
+    )
     pnp_iterations: int = Field(100, ge=10)
     pnp_confidence: float = Field(0.999, gt=0, lt=1)
     min_inliers: int = Field(20, ge=6, description="fewer PnP inliers: the frame is LOST")

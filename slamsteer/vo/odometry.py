@@ -94,6 +94,7 @@ class StereoOdometry:
         self._ba_errors: list[tuple[float, float]] = []
         self._lost_reasons: dict[str, int] = defaultdict(int)
         self._n_rejected = 0  # stereo observations dropped as BA outliers
+        self._n_wide_pnp = 0  # frames whose pose took the wider PnP threshold
 
     # ------------------------------------------------------------------ public verb
     def track(self, frame: StereoFrame) -> FrameEstimate:
@@ -199,6 +200,7 @@ class StereoOdometry:
             "mean_inliers": float(np.mean([f.inliers for f in self._frames])) if n_frames else 0.0,
             "ba_runs": len(self._ba_errors),
             "ba_rejected_observations": self._n_rejected,
+            "wide_pnp_frames": self._n_wide_pnp,
             "ba_error_before_mean": float(np.mean([e[0] for e in self._ba_errors]))
             if self._ba_errors
             else 0.0,
@@ -242,30 +244,17 @@ class StereoOdometry:
         t0 = time.perf_counter()
         obj = world[valid]
         img = tracked[valid].astype(np.float64)
-        try:
-            ok, rvec, tvec, inl = cv2.solvePnPRansac(
-                obj,
-                img,
-                self.K,
-                None,
-                iterationsCount=cfg.pnp_iterations,
-                reprojectionError=cfg.pnp_reprojection_px,
-                confidence=cfg.pnp_confidence,
-                flags=cv2.SOLVEPNP_AP3P,
-            )
-        except cv2.error:
-            ok, inl = False, None
-        if not ok or inl is None or len(inl) < cfg.min_inliers:
-            self._timing["pnp"] += time.perf_counter() - t0
-            return False, predicted, 0 if inl is None else len(inl), "too few inliers"
-        inl = inl.reshape(-1)
-        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self.K, None, rvec, tvec)
-        proj, _ = cv2.projectPoints(obj, rvec, tvec, self.K, None)
-        err = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
-        inliers = err <= cfg.pnp_reprojection_px
-        if inliers.sum() >= cfg.min_inliers:
-            rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], img[inliers], self.K, None, rvec, tvec)
+        pnp = self._pnp(obj, img, cfg.pnp_reprojection_px)
+        if (pnp is None or pnp[2].sum() < cfg.kf_min_inliers) and cfg.pnp_fallback_px:
+            # noisy images (rain): too few tracks agree to a pixel; accept a wider band
+            wide = self._pnp(obj, img, cfg.pnp_fallback_px)
+            if wide is not None and (pnp is None or wide[2].sum() > pnp[2].sum()):
+                pnp = wide
+                self._n_wide_pnp += 1
         self._timing["pnp"] += time.perf_counter() - t0
+        if pnp is None:
+            return False, predicted, 0, "too few inliers"
+        rvec, tvec, inliers = pnp
         n_in = int(inliers.sum())
         if n_in < cfg.min_inliers:
             return False, predicted, n_in, "too few inliers"
@@ -282,6 +271,37 @@ class StereoOdometry:
         self._tracks_pts = tracked[keep]
         self._tracks_lm = lm[keep]
         return True, pose, n_in, ""
+
+    def _pnp(
+        self, obj: np.ndarray, img: np.ndarray, max_px: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Camera pose from landmarks ``obj`` (N, 3) world metres seen at pixels ``img`` (N, 2):
+        AP3P in RANSAC, then Levenberg-Marquardt on the inliers, re-selected at ``max_px`` px
+        and refined again. Returns (rvec, tvec) of ``cam_from_world`` and the inlier mask (N,),
+        or None when RANSAC finds fewer than ``min_inliers``."""
+        cfg = self.config
+        try:
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(
+                obj,
+                img,
+                self.K,
+                None,
+                iterationsCount=cfg.pnp_iterations,
+                reprojectionError=max_px,
+                confidence=cfg.pnp_confidence,
+                flags=cv2.SOLVEPNP_AP3P,
+            )
+        except cv2.error:
+            ok, inl = False, None
+        if not ok or inl is None or len(inl) < cfg.min_inliers:
+            return None
+        inl = inl.reshape(-1)
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], self.K, None, rvec, tvec)
+        proj, _ = cv2.projectPoints(obj, rvec, tvec, self.K, None)
+        inliers = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1) <= max_px
+        if inliers.sum() >= cfg.min_inliers:
+            rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], img[inliers], self.K, None, rvec, tvec)
+        return rvec, tvec, inliers
 
     def _need_keyframe(self, pose: np.ndarray, inliers: int) -> bool:
         cfg = self.config
