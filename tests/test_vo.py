@@ -228,6 +228,29 @@ def test_odometry_drops_ba_outliers_from_later_windows(corridor):
     assert not np.isin(corrupted, vo._kf_obs[k].landmark_ids).any()
 
 
+def test_noisy_tracks_take_the_wider_pnp_threshold(corridor, monkeypatch):
+    """Tracks with 1 px of noise: too few agree to the 1 px threshold, so PnP runs again at
+    pnp_fallback_px and keeps more of them; without the fallback it keeps the few."""
+    from slamsteer.vo import odometry
+
+    _, frames = corridor
+    track = odometry.track_features
+    rng = np.random.default_rng(0)
+
+    def noisy(*args, **kwargs):
+        pts, ok = track(*args, **kwargs)
+        return (pts + rng.normal(0.0, 1.0, pts.shape)).astype(np.float32), ok
+
+    monkeypatch.setattr(odometry, "track_features", noisy)
+    inliers, wide = {}, {}
+    for fallback in (2.0, None):
+        vo = StereoOdometry(CALIB, VOConfig(max_features=100, pnp_fallback_px=fallback))
+        inliers[fallback] = np.mean([vo.track(f).inliers for f in frames[1:]])
+        wide[fallback] = vo.result().stats["wide_pnp_frames"]
+    assert wide[None] == 0 and wide[2.0] >= 5
+    assert inliers[2.0] > 1.3 * inliers[None]
+
+
 def test_local_ba_landmarks_come_back_in_id_order():
     """Exact measurements, exact poses, landmarks 20 cm off: BA puts every landmark back, so a
     mix-up of ids and rows would show as metres of error."""
