@@ -109,12 +109,13 @@ class VOConfig(StageConfig):
     ba_sigma_px: float = Field(1.0, gt=0, description="stereo measurement sigma (uL, uR, v)")
     ba_robust: Literal["huber", "cauchy"] = "huber"
     ba_robust_k: float = Field(1.345, gt=0, description="robust kernel width in sigmas")
+    # 3 laps, 1200 features: none t_rel 0.243 % r_rel 0.168 deg/100 m, 1.5 px 0.217 % 0.162,
+    # 1.0 px 0.243 % 0.172 (2.0 px gained nothing on a 1,800-frame excerpt)
     ba_outlier_px: float | None = Field(
         1.5,
         gt=0,
         description="after each window, drop stereo observations whose residual exceeds this "
-        "(None: keep all). 3 laps, 1200 features: none t_rel 0.243 % r_rel 0.168 deg/100 m, "
-        "2.0 px (excerpt only) no gain, 1.5 px 0.217 % 0.162, 1.0 px 0.243 % 0.172",
+        "many pixels (None: keep all)",
     )
     # more landmarks or keyframes per window made the laps worse (600: 0.373 % 0.222; a window of
     # 10: 0.440 % 0.258, with 800 features)

@@ -2,11 +2,13 @@
 
 Per frame: KLT-track the landmarks of the current keyframe segment from the previous left image
 (initialised by a constant-velocity prediction), estimate ``world_from_cam`` by PnP in RANSAC
-(OpenCV AP3P) against their 3-D world positions, refine by Levenberg-Marquardt on the inliers,
+(OpenCV AP3P) against their 3-D world positions, refine by Levenberg-Marquardt on the inliers
+(1 px by default, 2 px when too few tracks agree to 1 px, as in rain), drop the outlier tracks,
 check plausibility (inliers, speed, turn rate). On keyframes: stereo-match the tracked points
 (sub-pixel KLT along the rows), add new gridded FAST corners with stereo depth as landmarks,
-describe all keypoints with oriented ORB, and bundle-adjust the sliding window of keyframes
-with GTSAM (:mod:`slamsteer.vo.local_ba`).
+describe all keypoints with oriented ORB, bundle-adjust the sliding window of keyframes with
+GTSAM (:mod:`slamsteer.vo.local_ba`) and drop the observations BA leaves more than
+``ba_outlier_px`` off.
 
 A failure (too few inliers, implausible motion, black or textureless images) marks the frame
 ``LOST`` with a constant-velocity pose guess, drops the tracks and re-initialises a new keyframe
