@@ -39,7 +39,11 @@ def test_second_run_lands_in_the_map_beside_the_first(shared_map):
     assert m.stats["base_run"] == "run_000"
     added = m.stats["relocalized_runs"]["run_001"]
     assert added["relocalized"] and added["share"] >= 0.8
-    errors = m.metrics["relocalized_runs"]["run_001"]["relative_to_base"]
+    metrics = m.metrics["relocalized_runs"]["run_001"]
+    beside = metrics["frames_within_2_m_of_the_base_run"]
+    assert 0 < beside <= metrics["frames"]
+    assert metrics["relocalized_share_beside_map"] >= metrics["relocalized_share"] * 0.99
+    errors = metrics["relative_to_base"]
     assert errors["lateral_m"]["median"] < 0.05
     assert errors["heading_deg"]["median"] < 0.5
     status = (shared_map / "runs" / "run_001" / "status.csv").read_text()
@@ -48,6 +52,17 @@ def test_second_run_lands_in_the_map_beside_the_first(shared_map):
     reference = json.loads((shared_map / "reference.json").read_text())
     assert reference["reference_run"] == m.reference_run and m.reference_run in m.runs
     assert set(reference["summed_lateral_distance_m"]) == {"run_000", "run_001"}
+
+
+def test_beside_path_counts_frames_near_the_base_path():
+    from slamsteer.mapping.build import beside_path
+
+    path = np.tile(np.eye(4), (50, 1, 1))
+    path[:, 0, 3] = np.arange(50.0)  # 0..49 m along x
+    run = np.tile(np.eye(4), (60, 1, 1))
+    run[:, 0, 3] = np.arange(60.0) - 10.0  # starts 10 m before the path
+    run[:, 1, 3] = 1.0  # one metre to the side
+    np.testing.assert_array_equal(beside_path(path, run), np.arange(60) >= 9)
 
 
 def test_run_of_another_town_is_not_merged(runs, tmp_path):

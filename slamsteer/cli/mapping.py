@@ -90,15 +90,17 @@ def build_map_command(
 
 
 def relocalization_table(additions, metrics: dict):
-    """A rich table: one row per relocalized (or refused) run, with GT errors when known."""
+    """A rich table: one row per relocalized (or refused) run, with GT errors when known ("share
+    beside map": of the frames within 2 m of the base run's GT path, the ones the map covers)."""
     from rich.table import Table
 
     table = Table(title="runs relocalized into the map")
-    for col in ("run", "relocalized", "share", "fps", "lateral med (cm)", "position med (cm)",
-                "heading med (deg)", "note"):
+    for col in ("run", "relocalized", "share", "share beside map", "fps", "lateral med (cm)",
+                "position med (cm)", "heading med (deg)", "note"):
         table.add_column(col)
     errors = metrics.get("relocalized_runs", {})
     for a in additions:
+        beside = errors.get(a.name, {}).get("relocalized_share_beside_map")
         e = errors.get(a.name, {}).get("relative_to_base")
         err = (
             (f"{100 * e['lateral_m']['median']:.1f}", f"{100 * e['position_m']['median']:.1f}",
@@ -106,6 +108,7 @@ def relocalization_table(additions, metrics: dict):
             if e else ("-", "-", "-")
         )
         table.add_row(a.name, "yes" if a.relocalized else "NO", f"{100 * a.share:.1f} %",
+                      "-" if beside is None else f"{100 * beside:.1f} %",
                       f"{a.frames / a.seconds:.1f}" if a.seconds else "-", *err, a.reason)
     return table
 

@@ -349,6 +349,20 @@ def choose_map_reference(m: Map) -> None:
     }
 
 
+#: A run frame counts as beside the map when its GT position is this close to the base run's GT
+#: path (metres): drivers of one road keep within about a metre of each other.
+BESIDE_MAP_M = 2.0
+
+
+def beside_path(gt_path: np.ndarray, gt: np.ndarray, radius_m: float = BESIDE_MAP_M) -> np.ndarray:
+    """(N,) bool: which poses of ``gt`` (N, 4, 4) lie within ``radius_m`` metres of a position of
+    ``gt_path`` (M, 4, 4), both in one frame."""
+    from scipy.spatial import cKDTree
+
+    dist, _ = cKDTree(gt_path[:, :3, 3]).query(gt[:, :3, 3])
+    return dist <= radius_m
+
+
 def relocalized_metrics(m: Map, sequences: dict) -> dict:
     """Errors against ground truth of every relocalized run, with no alignment fitted: the map
     frame is the base run's first camera, so GT maps into it by that camera's GT pose. Both the
@@ -372,10 +386,16 @@ def relocalized_metrics(m: Map, sequences: dict) -> dict:
         keep = np.array([s != "lost" for s in run.status])
         gt = map_from_world @ seq.gt_world_from_cam
         counts = {s: int(np.sum(run.status == s)) for s in ("relocalized", "interpolated", "lost")}
+        beside = beside_path(gt_base, gt)
         out[name] = {
             "frames": run.frames,
             "status": counts,
             "relocalized_share": counts["relocalized"] / max(run.frames, 1),
+            # frames that the map covers at all (a run may start before the base run did)
+            f"frames_within_{BESIDE_MAP_M:g}_m_of_the_base_run": int(beside.sum()),
+            "relocalized_share_beside_map": float(
+                np.sum(beside & (run.status == "relocalized")) / max(int(beside.sum()), 1)
+            ),
             "absolute": map_frame_errors(gt[keep], run.world_from_cam[keep], up),
             "relative_to_base": relative_map_errors(gt_base, base_run.world_from_cam, gt[keep],
                                                     run.world_from_cam[keep], up),
