@@ -63,8 +63,8 @@ class VOConfig(StageConfig):
     # --- motion (PnP in RANSAC + Levenberg-Marquardt refinement)
     # Tracks that slide along edges or across occlusion boundaries (their KLT window mixes near and
     # far) lag the true flow and shrink the estimated translation: at 2 px the 1 km laps came out
-    # 0.15-0.25 % short (sim3 scale) with t_rel 0.361 % and r_rel 0.229 deg/100 m (mean of 3);
-    # at 1 px the scale is right to 0.05 % (0.296 %, 0.196). 0.75 px is no better (0.320, 0.197).
+    # 0.1-0.25 % short (chord lengths) with t_rel 0.361 % and r_rel 0.229 deg/100 m (mean of 3);
+    # at 1 px the scale is right to 0.1 % (0.296 %, 0.196). 0.75 px is no better (0.320, 0.197).
     pnp_reprojection_px: float = Field(
         1.0, gt=0, description="RANSAC and final inlier threshold; outlier tracks are dropped"
     )
