@@ -34,6 +34,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from slamsteer.errors import UserError
 from slamsteer.io.calib import StereoCalib
 from slamsteer.io.sequence import StereoFrame, open_sequence
 from slamsteer.vo.config import VOConfig
@@ -152,10 +153,13 @@ def fmt(row: dict) -> str:
         f"kf {row['keyframes']:>4} lost {row['lost_frames']:>4}",
     ]
     if "drift_pct" in row:
+        def num(key: str, spec: str = ".3f") -> str:  # None: too short for that metric
+            return "-" if row[key] is None else format(row[key], spec)
+
         parts.append(
-            f"drift {row['drift_pct']:.3f} % ATE {row['ate_m']:.3f} m "
-            f"t_rel {row['t_rel_pct']:.3f} % r_rel {row['r_rel_deg_per_100m']:.3f} deg/100m "
-            f"path {row['path_m']:.0f} m"
+            f"drift {num('drift_pct')} % ATE {num('ate_m')} m "
+            f"t_rel {num('t_rel_pct')} % r_rel {num('r_rel_deg_per_100m')} deg/100m "
+            f"path {num('path_m', '.0f')} m"
         )
     return " | ".join(parts)
 
@@ -184,16 +188,10 @@ def main() -> None:
     if args.threads is not None:
         cv2.setNumThreads(args.threads)
     config = VOConfig.load(args.config) if args.config else VOConfig()
-    if args.set:
-        import yaml
-
-        updates = {}
-        for item in args.set:
-            key, sep, value = item.partition("=")
-            if not sep or key not in VOConfig.model_fields:
-                ap.error(f"--set {item}: expected KEY=VALUE with KEY a VOConfig field")
-            updates[key] = yaml.safe_load(value)
-        config = VOConfig(**{**config.model_dump(), **updates})
+    try:
+        config = config.with_overrides(args.set)
+    except UserError as exc:
+        ap.error(str(exc))
     print(
         f"# cpu cores {os.cpu_count()}, OpenCV threads {cv2.getNumThreads()}, "
         f"load average {os.getloadavg()[0]:.1f} at start",

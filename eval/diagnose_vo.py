@@ -32,11 +32,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from slamsteer.errors import UserError
 from slamsteer.io.sequence import StereoFrame, open_sequence
 from slamsteer.metrics import trajectory_metrics
 from slamsteer.vo import odometry
@@ -144,11 +144,10 @@ def main() -> None:
     if seq.gt_world_from_cam is None or not (args.run / "meta.json").exists():
         sys.exit(f"{args.run}: needs gt/poses.txt and meta.json (a run of slamsteer record)")
     n = len(seq) if args.limit <= 0 else min(args.limit, len(seq))
-    over = {}
-    for kv in args.set:
-        key, _, value = kv.partition("=")
-        over[key] = yaml.safe_load(value)
-    config = VOConfig(**over)
+    try:
+        config = VOConfig().with_overrides(args.set)
+    except UserError as exc:
+        ap.error(str(exc))
     t0 = time.perf_counter()
     frames = [seq[i] for i in range(n)]
     gray = [f.gray() for f in frames]

@@ -41,6 +41,21 @@ class StageConfig(BaseModel):
             raise UserError(f"{path}: unreadable config ({exc.__class__.__name__})") from None
         return cls.from_dict(data, source=str(path))
 
+    def with_overrides(self: C, items: list[str], source: str = "--set") -> C:
+        """A copy with ``KEY=VALUE`` items applied (VALUE read as YAML, so ``null``, ``2.0``,
+        ``true`` work); a bad item, key or value is a one-line UserError."""
+        updates = {}
+        for item in items:
+            key, sep, value = item.partition("=")
+            if not sep or key not in type(self).model_fields:
+                raise UserError(f"{source} {item}: expected KEY=VALUE with KEY a "
+                                f"{type(self).__name__} field")
+            try:
+                updates[key] = yaml.safe_load(value)
+            except yaml.YAMLError:
+                raise UserError(f"{source} {item}: the value is not YAML") from None
+        return type(self).from_dict({**self.model_dump(), **updates}, source=source)
+
     @classmethod
     def from_dict(cls: type[C], data: dict, source: str = "config") -> C:
         try:

@@ -491,6 +491,17 @@ def test_config_round_trip_and_bad_key(tmp_path):
         VOConfig.load(tmp_path / "bad.yaml")
 
 
+def test_config_overrides_from_key_value_items():
+    from slamsteer.errors import UserError
+
+    cfg = VOConfig(ba_window=8).with_overrides(["ba_outlier_px=null", "pnp_reprojection_px=0.75"])
+    assert cfg.ba_outlier_px is None and cfg.pnp_reprojection_px == 0.75 and cfg.ba_window == 8
+    for bad, needle in (("no_such_key=1", "no_such_key"), ("ba_window", "KEY=VALUE"),
+                        ("ba_window=1", "ba_window")):
+        with pytest.raises(UserError, match=needle):
+            VOConfig().with_overrides([bad])
+
+
 def test_prefilter_keeps_tracking(corridor):
     poses, frames = corridor
     res = run_odometry(ListSequence(frames[:5]), VOConfig(prefilter_sigma_px=1.0), progress=False)
