@@ -40,7 +40,7 @@ def test_second_run_lands_in_the_map_beside_the_first(shared_map):
     added = m.stats["relocalized_runs"]["run_001"]
     assert added["relocalized"] and added["share"] >= 0.8
     metrics = m.metrics["relocalized_runs"]["run_001"]
-    beside = metrics["frames_within_2_m_of_the_base_run"]
+    beside = metrics["frames_beside_map"]
     assert 0 < beside <= metrics["frames"]
     assert metrics["relocalized_share_beside_map"] >= metrics["relocalized_share"] * 0.99
     errors = metrics["relative_to_base"]
@@ -96,3 +96,24 @@ def test_relocalize_command_adds_a_run(runs, tmp_path):
                            capture_output=True, text=True)
     assert again.returncode == 1 and "already in the map" in again.stderr
     assert len(again.stderr.strip().splitlines()) == 1
+
+
+def test_demo_report_gives_the_share_beside_the_map():
+    from slamsteer.cli.demo import _markdown
+
+    errors = {"share": 0.959, "share_beside_map": 1.0, "beside_map_radius_m": 2.0,
+              "lateral_median_m_vs_base": 0.005, "position_median_m_vs_base": 0.009,
+              "heading_median_deg_vs_base": 0.014, "lateral_median_m_absolute": 0.024}
+    report = {
+        "runs": [{"name": "run_000", "frames": 750}, {"name": "run_002", "frames": 750}],
+        "map": {"base_run": "run_000", "reference_run": "run_000", "keyframes": 100,
+                "landmarks": 1000, "loops_kept": 0, "base_run_ate_m": 0.05,
+                "base_run_t_rel_pct": 0.15, "base_run_r_rel_deg_per_100m": 0.12,
+                "relocalized": {"run_002": {"relocalized": True, "share": 0.959, "frames": 750,
+                                            "fps": 20.0}},
+                "relocalized_errors": {"run_002": errors}},
+        "labels": {}, "timings_s": {"record": 1.0},
+    }
+    text = _markdown(report)
+    assert "95.9 % of 750 frames" in text
+    assert "100.0 % of the frames within 2 m of the base run's path" in text

@@ -147,6 +147,7 @@ def _summary(out: Path, recorded, slam_map, label_report: dict, timings: dict) -
                 name: {
                     "share": v.get("relocalized_share"),
                     "share_beside_map": v.get("relocalized_share_beside_map"),
+                    "beside_map_radius_m": v.get("beside_map_radius_m"),
                     "lateral_median_m_vs_base": v["relative_to_base"]["lateral_m"]["median"],
                     "position_median_m_vs_base": v["relative_to_base"]["position_m"]["median"],
                     "heading_median_deg_vs_base": v["relative_to_base"]["heading_deg"]["median"],
@@ -165,8 +166,6 @@ def _fmt(value, spec: str = ".3f") -> str:
 
 
 def _markdown(report: dict) -> str:
-    from slamsteer.mapping.build import BESIDE_MAP_M
-
     m = report["map"]
     lines = [
         "# slamsteer demo",
@@ -186,7 +185,7 @@ def _markdown(report: dict) -> str:
                f"({100 * r['share']:.1f} % of {r['frames']} frames, {r['fps']:.1f} frames/s)"
         if e and e.get("share_beside_map") is not None:
             line += (f"; {100 * e['share_beside_map']:.1f} % of the frames within "
-                     f"{BESIDE_MAP_M:g} m of the base run's path")
+                     f"{e['beside_map_radius_m']:g} m of the base run's path")
         if e:
             line += (f"; vs the base run beside it: lateral {100 * e['lateral_median_m_vs_base']:.1f} cm, "
                      f"position {100 * e['position_median_m_vs_base']:.1f} cm, heading "

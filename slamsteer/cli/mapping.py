@@ -90,8 +90,9 @@ def build_map_command(
 
 
 def relocalization_table(additions, metrics: dict):
-    """A rich table: one row per relocalized (or refused) run, with GT errors when known ("share
-    beside map": of the frames within 2 m of the base run's GT path, the ones the map covers)."""
+    """A rich table: one row per relocalized (or refused) run, with GT errors when known. "share
+    beside map": the relocalized share of the frames near the base run's GT path
+    (``build.BESIDE_MAP_M``), the ones the map covers."""
     from rich.table import Table
 
     table = Table(title="runs relocalized into the map")

@@ -392,7 +392,8 @@ def relocalized_metrics(m: Map, sequences: dict) -> dict:
             "status": counts,
             "relocalized_share": counts["relocalized"] / max(run.frames, 1),
             # frames that the map covers at all (a run may start before the base run did)
-            f"frames_within_{BESIDE_MAP_M:g}_m_of_the_base_run": int(beside.sum()),
+            "beside_map_radius_m": BESIDE_MAP_M,
+            "frames_beside_map": int(beside.sum()),
             "relocalized_share_beside_map": float(
                 np.sum(beside & (run.status == "relocalized")) / max(int(beside.sum()), 1)
             ),
