@@ -45,17 +45,22 @@ def test_oracle_disparity_and_flow_agree_with_klt(diagnose, run):
         assert len(pts) > 100
 
         oracle.frame = 0
+        klt_disparity, klt_ok = oracle.stereo_match(left[0], right, pts, 8.0, cfg)
         disparity, ok = oracle.true_stereo(left[0], right, pts, 8.0, cfg)
-        z = oracle.depth(0)[np.round(pts[ok, 1]).astype(int), np.round(pts[ok, 0]).astype(int)]
-        assert ok.mean() > 0.5
-        fxb = seq.calib.fx * seq.calib.baseline
-        assert np.median(np.abs(disparity[ok] - fxb / z)) < 0.05 * np.median(disparity[ok])
+        assert ok.mean() > 0.5 and not (ok & ~klt_ok).any()
+        # the truth is not KLT's answer passed through, but KLT agrees with it to sub-pixel
+        assert not np.array_equal(disparity[ok], klt_disparity[ok])
+        rel = np.abs(disparity[ok] - klt_disparity[ok]) / disparity[ok]
+        assert np.median(rel) < 0.03, np.median(rel)  # a baseline 5 % off would show
 
         oracle.frame = 1
+        klt_tracked, _ = oracle.track_features(left[0], left[1], pts, pts, cfg)
         tracked, ok = oracle.true_flow(left[0], left[1], pts, pts, cfg)
         assert ok.mean() > 0.5
         moved = np.linalg.norm(tracked[ok] - pts[ok], axis=1)
-        assert np.median(moved) > 0.05  # the car moved: the truth is not the start point
+        assert np.median(moved) > 0.5  # the car moved: the truth is not the start point
+        off = np.linalg.norm(tracked[ok] - klt_tracked[ok], axis=1)
+        assert np.median(off) < 0.1 * np.median(moved), (np.median(off), np.median(moved))
     finally:
         oracle.renderer.close()
 
