@@ -280,6 +280,26 @@ def test_local_ba_factor_cache_follows_the_keyframe_id():
     np.testing.assert_allclose(again.poses[6], first.poses[1], atol=1e-9)
 
 
+def test_observation_subset_keeps_its_cached_factors():
+    """Dropping outliers keeps the factors already built for the rest, each still the factor of
+    its own measurement and landmark."""
+    from slamsteer.vo.local_ba import shared_measurement_noise, shared_stereo_calibration
+
+    cfg, _, _, obs = _ba_problem()
+    K, noise = shared_stereo_calibration(CALIB), shared_measurement_noise(cfg)
+    built = obs[1].factors(1, K, noise)
+    keep = np.ones(len(obs[1].landmark_ids), bool)
+    keep[::3] = False
+    sub = obs[1].subset(keep)
+    factors = sub.factors(1, K, noise)
+    assert len(factors) == keep.sum()
+    assert all(a is b for a, b in zip(factors, [f for f, k in zip(built, keep) if k]))
+    for f, lm, (ul, ur, v) in zip(factors, sub.landmark_ids, sub.uv):
+        m = f.measured()
+        assert f.keys()[1] == gtsam.symbol("l", int(lm))
+        np.testing.assert_allclose([m.uL(), m.uR(), m.v()], [ul, ur, v])
+
+
 @pytest.mark.parametrize("iterations", [1, 2, 3])
 def test_local_ba_gauss_newton_matches_lm(iterations):
     """Gauss-Newton steps reach LM's optimum from a 10 cm / 0.6 deg start."""

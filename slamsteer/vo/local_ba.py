@@ -59,6 +59,15 @@ class StereoObservations:
         return self._factors[1]
 
 
+    def subset(self, keep: np.ndarray) -> StereoObservations:
+        """The measurements where ``keep`` (n,) bool is set, with their cached factors."""
+        out = StereoObservations(self.landmark_ids[keep], self.uv[keep])
+        if self._factors is not None:
+            key, made, K, noise = self._factors
+            out._factors = (key, [f for f, k in zip(made, keep.tolist()) if k], K, noise)
+        return out
+
+
 @dataclass
 class BAResult:
     """Optimised window. ``poses`` keyframe id -> 4x4 world_from_cam; ``landmarks`` id -> (3,)

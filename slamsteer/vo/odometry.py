@@ -447,7 +447,7 @@ class StereoOdometry:
             bad = stereo_residuals(self.calib, pose, self._lm_xyz[obs.landmark_ids], obs.uv) > max_px
             if not bad.any():
                 continue
-            self._kf_obs[k] = StereoObservations(obs.landmark_ids[~bad], obs.uv[~bad])
+            self._kf_obs[k] = obs.subset(~bad)
             self._n_rejected += int(bad.sum())
             if k == window[-1]:
                 rejected_newest = obs.landmark_ids[bad]
