@@ -110,7 +110,8 @@ class VOConfig(StageConfig):
     ba_robust: Literal["huber", "cauchy"] = "huber"
     ba_robust_k: float = Field(1.345, gt=0, description="robust kernel width in sigmas")
     # 3 laps, 1200 features: none t_rel 0.243 % r_rel 0.168 deg/100 m, 1.5 px 0.217 % 0.162,
-    # 1.0 px 0.243 % 0.172 (2.0 px gained nothing on a 1,800-frame excerpt)
+    # 1.0 px 0.243 % 0.172 (2.0 px, on a 1,800-frame excerpt only: t_rel 0.243 -> 0.212 %, r_rel
+    # 0.305 -> 0.327 deg/100 m over 50-200 m)
     ba_outlier_px: float | None = Field(
         1.5,
         gt=0,
