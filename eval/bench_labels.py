@@ -38,10 +38,22 @@ MOUNT = vehicle_from_cam(1.6, 0.0, 1.5, pitch=np.radians(3.0))
 
 def centreline(step: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(xy (N,2), heading (N,), curvature (N,)) of a route: straights and corners (left/right)."""
-    pieces = [(40, 0), (10, +1 / 10), (30, 0), (9.4, -1 / 6), (25, 0), (14, +1 / 9), (35, 0), (18.8, -1 / 12), (40, 0)]
+    pieces = [
+        (40, 0),
+        (10, +1 / 10),
+        (30, 0),
+        (9.4, -1 / 6),
+        (25, 0),
+        (14, +1 / 9),
+        (35, 0),
+        (18.8, -1 / 12),
+        (40, 0),
+    ]
     kappa = np.concatenate([np.full(int(length / step), k) for length, k in pieces])
     heading = np.concatenate([[0.0], np.cumsum(kappa[:-1] * step)])
-    xy = np.concatenate([[[0.0, 0.0]], np.cumsum(step * np.stack([np.cos(heading), np.sin(heading)], 1)[:-1], 0)])
+    xy = np.concatenate(
+        [[[0.0, 0.0]], np.cumsum(step * np.stack([np.cos(heading), np.sin(heading)], 1)[:-1], 0)]
+    )
     return xy, heading, kappa
 
 
@@ -52,7 +64,9 @@ def driver_path(xy, heading, preference, sway, phase):
     s = np.arange(len(xy)) * 0.05
     off = preference + sway * np.sin(2 * np.pi * s / 70.0 + phase)
     normal = np.stack([-np.sin(heading), np.cos(heading)], 1)
-    p = gaussian_filter1d(xy + off[:, None] * normal, sigma=20, axis=0, mode="nearest")   # 1 m smoothing
+    p = gaussian_filter1d(
+        xy + off[:, None] * normal, sigma=20, axis=0, mode="nearest"
+    )  # 1 m smoothing
     d = np.gradient(p, axis=0)
     dd = np.gradient(d, axis=0)
     yaw = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
@@ -73,7 +87,9 @@ def sample_run(p, yaw, curv, arc, fps=30.0, cruise=5.0, max_lat_acc=2.5):
     return poses, np.arctan(WHEELBASE * k), t
 
 
-def write_synthetic(root: Path, runs: int, noise_mm: float, drift_deg: float, seed: int = 0) -> Path:
+def write_synthetic(
+    root: Path, runs: int, noise_mm: float, drift_deg: float, seed: int = 0
+) -> Path:
     import cv2
 
     rng = np.random.default_rng(seed)
@@ -85,11 +101,15 @@ def write_synthetic(root: Path, runs: int, noise_mm: float, drift_deg: float, se
     yy, xx = np.mgrid[0:512, 0:512]
     base = np.stack([(xx / 2) % 256, (yy / 2) % 256, (xx + yy) / 4 % 256], -1).astype(np.float32)
     base += cv2.GaussianBlur(rng.normal(0, 40, (512, 512, 3)).astype(np.float32), (0, 0), 1.5)
-    _, frame_png = cv2.imencode(".png", np.clip(base, 0, 255).astype(np.uint8), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    _, frame_png = cv2.imencode(
+        ".png", np.clip(base, 0, 255).astype(np.uint8), [cv2.IMWRITE_PNG_COMPRESSION, 3]
+    )
     (root / "frame.png").write_bytes(frame_png.tobytes())
     for r, pref in enumerate(prefs):
         name = f"run_{r:03d}"
-        gt, steering, times = sample_run(*driver_path(xy, heading, pref, 0.15, rng.uniform(0, 6.28)))
+        gt, steering, times = sample_run(
+            *driver_path(xy, heading, pref, 0.15, rng.uniform(0, 6.28))
+        )
         origin = gt[0] if origin is None else origin
         run = root / "rec" / name
         for side in ("image_2", "image_3"):
@@ -97,41 +117,64 @@ def write_synthetic(root: Path, runs: int, noise_mm: float, drift_deg: float, se
         for i in range(len(gt)):
             for side in ("image_2", "image_3"):
                 os.link(root / "frame.png", run / side / f"{i:06d}.png")
-        (run / "calib.txt").write_text("P2: 256 0 256 0 0 256 256 0 0 0 1 0\nP3: 256 0 256 -128 0 256 256 0 0 0 1 0\n")
+        (run / "calib.txt").write_text(
+            "P2: 256 0 256 0 0 256 256 0 0 0 1 0\nP3: 256 0 256 -128 0 256 256 0 0 0 1 0\n"
+        )
         (run / "times.txt").write_text("".join(f"{v:.6f}\n" for v in times))
-        (run / "meta.json").write_text(json.dumps({"weather": "CloudyNoon", "fps": 30.0, "preference": pref,
-                                                    "camera_rig": {"vehicle_from_cam": MOUNT.tolist()}}))
+        (run / "meta.json").write_text(
+            json.dumps(
+                {
+                    "weather": "CloudyNoon",
+                    "fps": 30.0,
+                    "preference": pref,
+                    "camera_rig": {"vehicle_from_cam": MOUNT.tolist()},
+                }
+            )
+        )
         (run / "gt").mkdir()
         write_kitti_poses(run / "gt" / "poses.txt", gt)
         with open(run / "gt" / "vehicle.csv", "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["frame", "time", "x", "y", "yaw", "speed", "steering_rad", "lateral_offset_m"])
+            w.writerow(
+                ["frame", "time", "x", "y", "yaw", "speed", "steering_rad", "lateral_offset_m"]
+            )
             w.writerows([i, times[i], 0, 0, 0, 0, steering[i], pref] for i in range(len(gt)))
         # map poses: GT in the reference's first-camera frame, with pose noise
         mp = invert(origin) @ gt
         walk = np.cumsum(rng.normal(0, np.radians(drift_deg) / np.sqrt(len(gt)), len(gt)))
         for i in range(len(mp)):
             c, s = np.cos(walk[i]), np.sin(walk[i])
-            yaw_noise = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])   # about the camera y (vertical) axis
+            yaw_noise = np.array(
+                [[c, 0, s], [0, 1, 0], [-s, 0, c]]
+            )  # about the camera y (vertical) axis
             mp[i, :3, :3] = yaw_noise @ mp[i, :3, :3]
         mp[:, :3, 3] += rng.normal(0, noise_mm / 1000.0, (len(mp), 3))
         d = root / "map" / "runs" / name
         d.mkdir(parents=True)
         write_kitti_poses(d / "poses_kitti.txt", mp)
-        (d / "status.csv").write_text("frame,status,inliers\n" + "".join(
-            f"{i},{'tracked' if r == 0 else 'relocalized'},200\n" for i in range(len(mp))))
+        (d / "status.csv").write_text(
+            "frame,status,inliers\n"
+            + "".join(f"{i},{'tracked' if r == 0 else 'relocalized'},200\n" for i in range(len(mp)))
+        )
         entries.append({"name": name, "path": str(run), "frames": len(mp)})
-    (root / "map" / "map.json").write_text(json.dumps({"version": 1, "runs": entries, "reference_run": None,
-                                                      "calibration": {}}))
+    (root / "map" / "map.json").write_text(
+        json.dumps({"version": 1, "runs": entries, "reference_run": None, "calibration": {}})
+    )
     return root / "map"
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--map", type=Path, help="a real map folder (default: a synthetic one)")
     ap.add_argument("--runs", type=int, default=4)
-    ap.add_argument("--noise-mm", type=float, default=2.0, help="white position noise of map poses (synthetic)")
-    ap.add_argument("--drift-deg", type=float, default=0.5, help="random-walk yaw drift over a run (synthetic)")
+    ap.add_argument(
+        "--noise-mm", type=float, default=2.0, help="white position noise of map poses (synthetic)"
+    )
+    ap.add_argument(
+        "--drift-deg", type=float, default=0.5, help="random-walk yaw drift over a run (synthetic)"
+    )
     ap.add_argument("--dx", type=float, default=None)
     ap.add_argument("--label-point", choices=["rear_axle", "camera"], default="rear_axle")
     ap.add_argument("--smooth", type=float, default=None, help="smooth_m of the config")
@@ -158,16 +201,21 @@ def main() -> None:
         if args.map is None:
             t0 = time.perf_counter()
             map_dir = write_synthetic(tmp, args.runs, args.noise_mm, args.drift_deg)
-            print(f"frame.png {(tmp / 'frame.png').stat().st_size / 1024:.0f} KiB; synthetic map: {args.runs} runs, pose noise {args.noise_mm} mm white + "
-                  f"{args.drift_deg} deg yaw random walk per run (written in {time.perf_counter() - t0:.1f} s)")
+            print(
+                f"frame.png {(tmp / 'frame.png').stat().st_size / 1024:.0f} KiB; synthetic map: {args.runs} runs, pose noise {args.noise_mm} mm white + "
+                f"{args.drift_deg} deg yaw random walk per run (written in {time.perf_counter() - t0:.1f} s)"
+            )
         else:
             map_dir = args.map
         folder = read_map(map_dir)
         keep = _keep(folder, cfg)
-        points, forward = label_points({n: _run_meta(r.path, len(r.world_from_cam)) for n, r in folder.runs.items()},
-                                       cfg)
-        trajectories = {n: r.world_from_cam if points[n] is None else move_to_point(r.world_from_cam, points[n])
-                        for n, r in folder.runs.items()}
+        points, forward = label_points(
+            {n: _run_meta(r.path, len(r.world_from_cam)) for n, r in folder.runs.items()}, cfg
+        )
+        trajectories = {
+            n: r.world_from_cam if points[n] is None else move_to_point(r.world_from_cam, points[n])
+            for n, r in folder.runs.items()
+        }
         n_frames = sum(len(t) for t in trajectories.values())
         t0 = time.perf_counter()
         ref, _ = choose_reference({n: t[keep[n]] for n, t in trajectories.items()})
@@ -175,40 +223,56 @@ def main() -> None:
         reps = 5
         t0 = time.perf_counter()
         for _ in range(reps):
-            smooth.clear_cache()          # time the path smoothing every time, as one labels run does
+            smooth.clear_cache()  # time the path smoothing every time, as one labels run does
             labels, _ = label_runs(trajectories, ref, cfg, keep, forward=forward)
         t_lab = (time.perf_counter() - t0) / reps
         n_lab = sum(len(v) for v in labels.values())
-        print(f"label point: {args.label_point}, smoother {cfg.smoother} (used: "
-              f"{', '.join(sorted({smoother_used(cfg, forward.get(n)) for n in trajectories}))}), "
-              f"smooth_m {cfg.smooth_m}")
-        print(f"{n_frames} frames, {n_lab} labelled at dx {cfg.dx_m} m; reference {ref} (chosen in {t_ref * 1e3:.0f} ms)")
-        print(f"label math: {t_lab * 1e3:.1f} ms = {n_lab / t_lab:,.0f} labelled frames/s (mean of {reps})")
+        print(
+            f"label point: {args.label_point}, smoother {cfg.smoother} (used: "
+            f"{', '.join(sorted({smoother_used(cfg, forward.get(n)) for n in trajectories}))}), "
+            f"smooth_m {cfg.smooth_m}"
+        )
+        print(
+            f"{n_frames} frames, {n_lab} labelled at dx {cfg.dx_m} m; reference {ref} (chosen in {t_ref * 1e3:.0f} ms)"
+        )
+        print(
+            f"label math: {t_lab * 1e3:.1f} ms = {n_lab / t_lab:,.0f} labelled frames/s (mean of {reps})"
+        )
         t0 = time.perf_counter()
         report = build_dataset(map_dir, tmp / "ds_noimg", cfg, images=False, progress=False)
         t_noimg = time.perf_counter() - t0
-        print(f"runner without images (incl. GT labels, dx sweep of {len(cfg.report_dx_m)}, parquet, plot): "
-              f"{t_noimg:.2f} s = {report['frames_labelled'] / t_noimg:,.0f} labelled frames/s")
+        print(
+            f"runner without images (incl. GT labels, dx sweep of {len(cfg.report_dx_m)}, parquet, plot): "
+            f"{t_noimg:.2f} s = {report['frames_labelled'] / t_noimg:,.0f} labelled frames/s"
+        )
         if not args.no_images:
             t0 = time.perf_counter()
             report = build_dataset(map_dir, tmp / "ds", cfg, images=True, progress=False)
             t_all = time.perf_counter() - t0
-            print(f"runner with images ({cfg.workers} threads): {t_all:.2f} s = {report['frames_labelled'] / t_all:,.0f} "
-                  f"labelled frames/s (images {report['timing_s']['images']:.2f} s)")
+            print(
+                f"runner with images ({cfg.workers} threads): {t_all:.2f} s = {report['frames_labelled'] / t_all:,.0f} "
+                f"labelled frames/s (images {report['timing_s']['images']:.2f} s)"
+            )
         o, ref_m = report["overall"], report["reference_run_metrics"]
-        print(f"at dx {cfg.dx_m}: dy MAE vs GT {100 * o['dy_mae_m']:.2f} cm, corr {o['dy_correlation']:.4f}, "
-              f"sign agreement {100 * o['sign_agreement_turning']:.1f} % of {o['frames_turning']} turning frames "
-              f"(reference run {100 * ref_m['sign_agreement_turning']:.1f} %), commands {report['commands']}")
+        print(
+            f"at dx {cfg.dx_m}: dy MAE vs GT {100 * o['dy_mae_m']:.2f} cm, corr {o['dy_correlation']:.4f}, "
+            f"sign agreement {100 * o['sign_agreement_turning']:.1f} % of {o['frames_turning']} turning frames "
+            f"(reference run {100 * ref_m['sign_agreement_turning']:.1f} %), commands {report['commands']}"
+        )
         print("\ndx sweep (all runs; steering MAE on the reference run vs the true steering):")
-        print(f"{'dx m':>6} {'frames':>7} {'dy MAE cm':>10} {'corr':>7} {'sign %':>7} {'ref sign %':>10} {'own sign %':>10} "
-              f"{'ref MAE deg':>11}")
+        print(
+            f"{'dx m':>6} {'frames':>7} {'dy MAE cm':>10} {'corr':>7} {'sign %':>7} {'ref sign %':>10} {'own sign %':>10} "
+            f"{'ref MAE deg':>11}"
+        )
         for r in report["dx_sweep"]:
             if "error" in r:
                 print(f"{r['dx_m']:>6g}  {r['error']}")
                 continue
-            print(f"{r['dx_m']:>6g} {r['frames']:>7d} {100 * r['dy_mae_m']:>10.3f} {r['dy_correlation']:>7.4f} "
-                  f"{100 * (r['sign_agreement_turning'] or 0):>7.1f} {100 * (r['reference_sign_agreement_turning'] or 0):>10.1f} "
-                  f"{100 * (r['own_path_sign_agreement_turning'] or 0):>10.1f} {r['reference_steering_mae_deg']:>11.3f}")
+            print(
+                f"{r['dx_m']:>6g} {r['frames']:>7d} {100 * r['dy_mae_m']:>10.3f} {r['dy_correlation']:>7.4f} "
+                f"{100 * (r['sign_agreement_turning'] or 0):>7.1f} {100 * (r['reference_sign_agreement_turning'] or 0):>10.1f} "
+                f"{100 * (r['own_path_sign_agreement_turning'] or 0):>10.1f} {r['reference_steering_mae_deg']:>11.3f}"
+            )
         print(f"\nchoice: {report['dx_choice']['reason']}")
         if os.environ.get("BENCH_LABELS_KEEP"):
             import shutil

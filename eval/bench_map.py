@@ -147,8 +147,10 @@ def reoptimize_saved_map(map_dir: Path, gt_path: Path, config: PoseGraphConfig) 
     m = load_map(map_dir)
     run = m.runs[m.stats.get("base_run", m.reference_run)]
     gt = read_kitti_poses(gt_path)
-    kfs = [dataclasses.replace(k, world_from_cam=run.vo_world_from_cam[k.frame_index])
-           for k in run.keyframes]
+    kfs = [
+        dataclasses.replace(k, world_from_cam=run.vo_world_from_cam[k.frame_index])
+        for k in run.keyframes
+    ]
     loops = [lp.edge() for lp in m.loops if lp.run_a == run.name and lp.run_b == run.name]
     c0, t0 = time.process_time(), time.perf_counter()
     graph = build_graph(list(run.edges) + loops, NoiseModels.from_config(config), kfs[0])
@@ -160,7 +162,9 @@ def reoptimize_saved_map(map_dir: Path, gt_path: Path, config: PoseGraphConfig) 
     result, report = optimize(graph, values, config, range(first, first + len(loops)))
     cpu, wall = time.process_time() - c0, time.perf_counter() - t0
     world_from_kf = keyframe_poses(result, [k.id for k in kfs])
-    poses = np.array([world_from_kf[int(k)] @ T for k, T in zip(run.frame_keyframe, run.kf_from_cam)])
+    poses = np.array(
+        [world_from_kf[int(k)] @ T for k, T in zip(run.frame_keyframe, run.kf_from_cam)]
+    )
     kitti = kitti_errors(gt, poses)
     return {
         "keyframes": len(kfs),

@@ -30,8 +30,12 @@ def _poses(town, rig, n: int, offset: float = 0.0) -> np.ndarray:
     route = town.route()
     s = (offset + np.linspace(0.0, route.length, n, endpoint=False)) % route.length
     x, y, yaw = route.pose_at(s)
-    return np.stack([rig.world_from_left(world_from_vehicle(float(a), float(b), float(c)))
-                     for a, b, c in zip(x, y, yaw)])
+    return np.stack(
+        [
+            rig.world_from_left(world_from_vehicle(float(a), float(b), float(c)))
+            for a, b, c in zip(x, y, yaw)
+        ]
+    )
 
 
 #: items per CPU-second of the last :func:`_rate` (all threads of this process: llvmpipe's
@@ -64,7 +68,8 @@ def _rss_mb() -> float:
 def bench_mono(renderer, poses: np.ndarray, weather: str, batch: int, seconds: float) -> float:
     def step(i: int) -> None:
         k = (i * batch) % (len(poses) - batch)
-        renderer.render(poses[k:k + batch], weather, seed=0, frame=i)
+        renderer.render(poses[k : k + batch], weather, seed=0, frame=i)
+
     return _rate(step, seconds, batch)
 
 
@@ -76,15 +81,27 @@ def bench_stereo(renderer, rig, town, weather: str, pairs: int, seconds: float) 
     x, y, yaw = route.pose_at(s)
     wfv = [world_from_vehicle(float(a), float(b), float(c)) for a, b, c in zip(x, y, yaw)]
     if pairs == 1:
+
         def step(i: int) -> None:
             renderer.render_stereo(rig, wfv[i % len(wfv)], weather, seed=0, frame=i)
     else:
+
         def step(i: int) -> None:
             k = (i * pairs) % (len(wfv) - pairs)
-            poses = np.concatenate([[rig.world_from_left(w), rig.world_from_right(w)]
-                                    for w in wfv[k:k + pairs]])
-            renderer.render(poses, weather, seed=0, frame=i, K=rig.K, width=rig.width,
-                            height=rig.height, eye=np.tile([0, 1], pairs))
+            poses = np.concatenate(
+                [[rig.world_from_left(w), rig.world_from_right(w)] for w in wfv[k : k + pairs]]
+            )
+            renderer.render(
+                poses,
+                weather,
+                seed=0,
+                frame=i,
+                K=rig.K,
+                width=rig.width,
+                height=rig.height,
+                eye=np.tile([0, 1], pairs),
+            )
+
     return _rate(step, seconds, pairs)
 
 
@@ -110,6 +127,7 @@ def bench_open3d(scene, rig, poses: np.ndarray, seconds: float) -> float:
         d = d_cam @ pose[:3, :3].T
         rays = np.concatenate([np.broadcast_to(pose[:3, 3], d.shape), d], axis=1)
         rc.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
+
     return _rate(step, seconds, W * H)
 
 
@@ -143,14 +161,18 @@ def main() -> None:
     from slamsteer.sim.render import Renderer, StereoRig
     from slamsteer.sim.town import load_town
 
-    print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
-          f"(shared machine: other jobs run at the same time)")
+    print(
+        f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
+        f"(shared machine: other jobs run at the same time)"
+    )
     t0 = time.perf_counter()
     town = load_town(args.town)
     scene = town.scene()
-    print(f"town {town.name}: {scene.mesh.n_triangles} mesh triangles + 4 ground triangles, "
-          f"ground raster {scene.ground.material.shape[1]}x{scene.ground.material.shape[0]} "
-          f"at {scene.ground.resolution} m ({time.perf_counter() - t0:.1f} s to load)")
+    print(
+        f"town {town.name}: {scene.mesh.n_triangles} mesh triangles + 4 ground triangles, "
+        f"ground raster {scene.ground.material.shape[1]}x{scene.ground.material.shape[0]} "
+        f"at {scene.ground.resolution} m ({time.perf_counter() - t0:.1f} s to load)"
+    )
     rss_scene = _rss_mb()
 
     rig128 = StereoRig(width=128, height=128)
@@ -163,15 +185,21 @@ def main() -> None:
         for B in (1, 8, 32):
             fps = bench_mono(r128, poses128, weather, B, args.seconds)
             results[f"fps128_{weather}_B{B}"] = fps
-            print(f"128x128 {weather:12s} B={B:2d}: {fps:7.1f} frames/s "
-                  f"({LAST_CPU_RATE[0]:6.1f} per CPU-second)", flush=True)
+            print(
+                f"128x128 {weather:12s} B={B:2d}: {fps:7.1f} frames/s "
+                f"({LAST_CPU_RATE[0]:6.1f} per CPU-second)",
+                flush=True,
+            )
     # glFlush per group of cameras (the default) against one flush at the end of the call
     for flush in (0, r128.flush_pixels):
         r128.flush_pixels = flush
         fps = bench_mono(r128, poses128, "CloudyNoon", 32, args.seconds)
         how = f"a glFlush per {flush} pixels" if flush else "one flush per call"
-        print(f"128x128 CloudyNoon   B=32 {how}: {fps:7.1f} frames/s "
-              f"({LAST_CPU_RATE[0]:6.1f} per CPU-second)", flush=True)
+        print(
+            f"128x128 CloudyNoon   B=32 {how}: {fps:7.1f} frames/s "
+            f"({LAST_CPU_RATE[0]:6.1f} per CPU-second)",
+            flush=True,
+        )
     r128.close()
 
     rig = StereoRig()
@@ -181,8 +209,11 @@ def main() -> None:
             pps = bench_stereo(r512, rig, town, weather, pairs, args.seconds)
             results[f"pairs512_{weather}_{pairs}"] = pps
             results[f"pairs512cpu_{weather}_{pairs}"] = LAST_CPU_RATE[0]
-            print(f"512x512 stereo {weather:12s} {pairs} pair(s)/call: {pps:6.1f} pairs/s "
-                  f"({LAST_CPU_RATE[0]:5.1f} per CPU-second)", flush=True)
+            print(
+                f"512x512 stereo {weather:12s} {pairs} pair(s)/call: {pps:6.1f} pairs/s "
+                f"({LAST_CPU_RATE[0]:5.1f} per CPU-second)",
+                flush=True,
+            )
     r512.close()
     rss_render = _rss_mb()
     # anisotropic filtering, at 128x128 (at 512x512 one pair takes minutes)
@@ -191,36 +222,58 @@ def main() -> None:
     for aniso in (1.0, 16.0):
         with Renderer(scene, 128, 128, small.K, anisotropy=aniso) as r_a:
             rates[aniso] = (bench_stereo(r_a, small, town, "CloudyNoon", 1, 1.0), LAST_CPU_RATE[0])
-    print(f"128x128 stereo CloudyNoon: trilinear {rates[1.0][0]:.1f} pairs/s, with 16x "
-          f"anisotropic filtering {rates[16.0][0]:.2f} pairs/s (per CPU-second "
-          f"{rates[1.0][1]:.1f} vs {rates[16.0][1]:.2f}: {rates[1.0][1] / rates[16.0][1]:.0f}x "
-          f"the cost; off by default)", flush=True)
+    print(
+        f"128x128 stereo CloudyNoon: trilinear {rates[1.0][0]:.1f} pairs/s, with 16x "
+        f"anisotropic filtering {rates[16.0][0]:.2f} pairs/s (per CPU-second "
+        f"{rates[1.0][1]:.1f} vs {rates[16.0][1]:.2f}: {rates[1.0][1] / rates[16.0][1]:.0f}x "
+        f"the cost; off by default)",
+        flush=True,
+    )
 
     poses512 = _poses(town, rig, 16)
     rays = bench_open3d(scene, rig, poses512, args.seconds)
     rays_cpu = LAST_CPU_RATE[0]
     o3d_pairs = rays / (2 * rig.width * rig.height)
     gl_pairs = results["pairs512_CloudyNoon_1"]
-    print(f"Open3D RaycastingScene on the same triangles: {rays / 1e6:.2f} M rays/s "
-          f"= {o3d_pairs:.1f} stereo pairs/s at 512x512 before any shading; "
-          f"GL (shaded, CloudyNoon, 1 pair/call) / Open3D = {gl_pairs / o3d_pairs:.1f}x "
-          f"(per CPU-second: {rays_cpu / 1e6:.2f} M rays = "
-          f"{rays_cpu / (2 * rig.width * rig.height):.1f} pairs, GL/Open3D "
-          f"{results['pairs512cpu_CloudyNoon_1'] / (rays_cpu / (2 * rig.width * rig.height)):.1f}x)",
-          flush=True)
+    print(
+        f"Open3D RaycastingScene on the same triangles: {rays / 1e6:.2f} M rays/s "
+        f"= {o3d_pairs:.1f} stereo pairs/s at 512x512 before any shading; "
+        f"GL (shaded, CloudyNoon, 1 pair/call) / Open3D = {gl_pairs / o3d_pairs:.1f}x "
+        f"(per CPU-second: {rays_cpu / 1e6:.2f} M rays = "
+        f"{rays_cpu / (2 * rig.width * rig.height):.1f} pairs, GL/Open3D "
+        f"{results['pairs512cpu_CloudyNoon_1'] / (rays_cpu / (2 * rig.width * rig.height)):.1f}x)",
+        flush=True,
+    )
 
     if not args.no_threads:
         for threads in (1, 2, 4):
             env = dict(os.environ, LP_NUM_THREADS=str(threads))
-            out = subprocess.run([sys.executable, __file__, "--child-threads", "--town", args.town,
-                                  "--seconds", str(args.seconds)], env=env, capture_output=True,
-                                 text=True, check=True)
+            out = subprocess.run(
+                [
+                    sys.executable,
+                    __file__,
+                    "--child-threads",
+                    "--town",
+                    args.town,
+                    "--seconds",
+                    str(args.seconds),
+                ],
+                env=env,
+                capture_output=True,
+                text=True,
+                check=True,
+            )
             res = json.loads(out.stdout.strip().splitlines()[-1])
-            print(f"LP_NUM_THREADS={threads}: 128x128 CloudyNoon B=8 {res['fps128_b8']:.1f} "
-                  f"frames/s, 512x512 CloudyNoon stereo {res['pairs512']:.1f} pairs/s", flush=True)
+            print(
+                f"LP_NUM_THREADS={threads}: 128x128 CloudyNoon B=8 {res['fps128_b8']:.1f} "
+                f"frames/s, 512x512 CloudyNoon stereo {res['pairs512']:.1f} pairs/s",
+                flush=True,
+            )
 
-    print(f"peak RSS: {_rss_mb():.0f} MB (after loading the town {rss_scene:.0f} MB, "
-          f"after GL rendering {rss_render:.0f} MB, Open3D included in the total)")
+    print(
+        f"peak RSS: {_rss_mb():.0f} MB (after loading the town {rss_scene:.0f} MB, "
+        f"after GL rendering {rss_render:.0f} MB, Open3D included in the total)"
+    )
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 

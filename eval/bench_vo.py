@@ -153,6 +153,7 @@ def fmt(row: dict) -> str:
         f"kf {row['keyframes']:>4} lost {row['lost_frames']:>4}",
     ]
     if "drift_pct" in row:
+
         def num(key: str, spec: str = ".3f") -> str:  # None: too short for that metric
             return "-" if row[key] is None else format(row[key], spec)
 

@@ -58,14 +58,17 @@ class Oracle:
         meta = json.loads((run / "meta.json").read_text())
         rig = meta["camera_rig"]
         self.rig = StereoRig(
-            width=rig["width"], height=rig["height"], hfov_deg=rig["hfov_deg"],
+            width=rig["width"],
+            height=rig["height"],
+            hfov_deg=rig["hfov_deg"],
             baseline=rig["baseline"],
         )
         self.weather = meta["weather"]
         self.K = self.rig.K
         self.poses = world_from_cam
-        self.renderer = Renderer(load_town(meta["town"]).scene(), rig["width"], rig["height"],
-                                 self.K)
+        self.renderer = Renderer(
+            load_town(meta["town"]).scene(), rig["width"], rig["height"], self.K
+        )
         self.frame = 0
         self._depth: dict[int, np.ndarray] = {}
         self.stereo_match = odometry.stereo_match
@@ -99,13 +102,16 @@ class Oracle:
             return tracked, ok
         z = self._sample(self.depth(self.frame - 1), pts)
         K = self.K
-        cam = np.stack([(pts[:, 0] - K[0, 2]) / K[0, 0] * z, (pts[:, 1] - K[1, 2]) / K[1, 1] * z,
-                        z], axis=1)
+        cam = np.stack(
+            [(pts[:, 0] - K[0, 2]) / K[0, 0] * z, (pts[:, 1] - K[1, 2]) / K[1, 1] * z, z], axis=1
+        )
         cur_from_prev = np.linalg.inv(self.poses[self.frame]) @ self.poses[self.frame - 1]
         with np.errstate(invalid="ignore", divide="ignore"):
             p = cam @ cur_from_prev[:3, :3].T + cur_from_prev[:3, 3]
-            uv = np.stack([K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2],
-                           K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]], axis=1)
+            uv = np.stack(
+                [K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]],
+                axis=1,
+            )
             good = ok & np.isfinite(uv).all(axis=1) & (p[:, 2] > 0)
             good &= np.linalg.norm(uv - tracked, axis=1) <= TRUTH_MAX_PX
         return np.where(good[:, None], uv, tracked).astype(np.float32), good
@@ -136,8 +142,13 @@ def main() -> None:
     ap.add_argument("--run", required=True, type=Path, help="a recorded run (slamsteer record)")
     ap.add_argument("--limit", type=int, default=1800, help="first N frames (0: all)")
     ap.add_argument("--mode", action="append", choices=MODES, help="only these rows")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                    help="override one VOConfig field (YAML value)")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one VOConfig field (YAML value)",
+    )
     args = ap.parse_args()
 
     seq = open_sequence(args.run)
@@ -154,8 +165,10 @@ def main() -> None:
     print(f"# {args.run}: {n} frames decoded in {time.perf_counter() - t0:.1f} s", flush=True)
     gt = seq.gt_world_from_cam[:n]
     oracle = Oracle(args.run, gt)
-    print(f"{'front end':16s} {'chord ratio':>11s} {'t_rel %':>8s} {'r_rel deg/100m':>15s} "
-          f"{'ATE m':>7s} {'drift %':>8s} {'lost':>5s}")
+    print(
+        f"{'front end':16s} {'chord ratio':>11s} {'t_rel %':>8s} {'r_rel deg/100m':>15s} "
+        f"{'ATE m':>7s} {'drift %':>8s} {'lost':>5s}"
+    )
     try:
         for mode in args.mode or MODES:
             oracle.install(mode)
@@ -166,9 +179,12 @@ def main() -> None:
             res = vo.result()
             est = np.stack([f.world_from_cam for f in res.frames])
             m = trajectory_metrics(gt, est, align="se3", segments="auto")
-            print(f"{mode:16s} {chord_ratio(gt, est):11.5f} {m['kitti']['t_rel_pct']:8.3f} "
-                  f"{m['kitti']['r_rel_deg_per_100m']:15.3f} {m['ate']['rmse_m']:7.3f} "
-                  f"{m['drift']['trans_pct']:8.3f} {res.stats['lost_frames']:5d}", flush=True)
+            print(
+                f"{mode:16s} {chord_ratio(gt, est):11.5f} {m['kitti']['t_rel_pct']:8.3f} "
+                f"{m['kitti']['r_rel_deg_per_100m']:15.3f} {m['ate']['rmse_m']:7.3f} "
+                f"{m['drift']['trans_pct']:8.3f} {res.stats['lost_frames']:5d}",
+                flush=True,
+            )
     finally:
         oracle.install("as is")
         oracle.renderer.close()

@@ -48,8 +48,9 @@ class StageConfig(BaseModel):
         for item in items:
             key, sep, value = item.partition("=")
             if not sep or key not in type(self).model_fields:
-                raise UserError(f"{source} {item}: expected KEY=VALUE with KEY a "
-                                f"{type(self).__name__} field")
+                raise UserError(
+                    f"{source} {item}: expected KEY=VALUE with KEY a {type(self).__name__} field"
+                )
             try:
                 updates[key] = yaml.safe_load(value)
             except yaml.YAMLError:

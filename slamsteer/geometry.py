@@ -47,8 +47,7 @@ def world_from_vehicle(x: float, y: float, yaw: float, z: float = 0.0) -> np.nda
     return make_pose(rot_z(yaw), (x, y, z))
 
 
-def vehicle_from_cam(forward: float, left: float, up: float,
-                     pitch: float = 0.0) -> np.ndarray:
+def vehicle_from_cam(forward: float, left: float, up: float, pitch: float = 0.0) -> np.ndarray:
     """Mounting of a camera on the vehicle: offset in metres, ``pitch`` rad (positive looks down)."""
     pitch_rot = np.array(
         [[np.cos(pitch), 0.0, np.sin(pitch)], [0.0, 1.0, 0.0], [-np.sin(pitch), 0.0, np.cos(pitch)]]
@@ -69,7 +68,9 @@ def quat_wxyz_from_matrix(rotation: np.ndarray) -> np.ndarray:
 
 def matrix_from_quat_wxyz(quat_wxyz: np.ndarray) -> np.ndarray:
     """3x3 rotation of a (w, x, y, z) quaternion, or (N, 3, 3) for (N, 4)."""
-    return Rotation.from_quat(np.roll(np.asarray(quat_wxyz, dtype=np.float64), -1, axis=-1)).as_matrix()
+    return Rotation.from_quat(
+        np.roll(np.asarray(quat_wxyz, dtype=np.float64), -1, axis=-1)
+    ).as_matrix()
 
 
 def interpolate_poses(times: np.ndarray, poses: np.ndarray, query: np.ndarray) -> np.ndarray:

@@ -685,10 +685,14 @@ def map_frame_errors(gt: np.ndarray, est: np.ndarray, up: np.ndarray) -> dict:
     diff = est[:, :3, 3] - gt[:, :3, 3]
     fwd_gt, left_gt = _ground_heading(gt, up)
     fwd_est, _ = _ground_heading(est, up)
-    heading = np.degrees(np.arctan2(np.cross(fwd_gt, fwd_est) @ up, np.sum(fwd_gt * fwd_est, axis=1)))
-    errors = {"position_m": np.linalg.norm(diff, axis=1),
-              "lateral_m": np.sum(diff * left_gt, axis=1),
-              "heading_deg": heading}
+    heading = np.degrees(
+        np.arctan2(np.cross(fwd_gt, fwd_est) @ up, np.sum(fwd_gt * fwd_est, axis=1))
+    )
+    errors = {
+        "position_m": np.linalg.norm(diff, axis=1),
+        "lateral_m": np.sum(diff * left_gt, axis=1),
+        "heading_deg": heading,
+    }
     out: dict = {name: _stats(np.abs(v)) for name, v in errors.items()}
     for name, v in errors.items():
         out[name]["p95"] = float(np.percentile(np.abs(v), 95)) if len(v) else float("nan")
@@ -696,8 +700,9 @@ def map_frame_errors(gt: np.ndarray, est: np.ndarray, up: np.ndarray) -> dict:
     return out
 
 
-def relative_map_errors(gt_ref: np.ndarray, est_ref: np.ndarray, gt: np.ndarray, est: np.ndarray,
-                        up: np.ndarray) -> dict:
+def relative_map_errors(
+    gt_ref: np.ndarray, est_ref: np.ndarray, gt: np.ndarray, est: np.ndarray, up: np.ndarray
+) -> dict:
     """Errors of a run relative to the reference run beside it: what a label (dy to the
     reference) sees, free of the map's own drift.
 

@@ -17,7 +17,9 @@ from slamsteer.sim.record import RecordConfig, record
 
 
 def _record(out: Path, **kw) -> list[Path]:
-    cfg = RecordConfig(**{**dict(town="town1", runs=2, seconds=5.0, fps=10.0, size=256, seed=3), **kw})
+    cfg = RecordConfig(
+        **{**dict(town="town1", runs=2, seconds=5.0, fps=10.0, size=256, seed=3), **kw}
+    )
     return [r.path for r in record(cfg, out, progress=False)]
 
 
@@ -87,13 +89,19 @@ def test_run_of_another_camera_is_refused(runs, shared_map, tmp_path):
 def test_relocalize_command_adds_a_run(runs, tmp_path):
     build_map([runs[0]], tmp_path / "map", progress=False)
     cli = [sys.executable, "-c", "from slamsteer.cli import main; main()"]
-    done = subprocess.run([*cli, "relocalize", str(tmp_path / "map"), str(runs[1]), "-q"],
-                          capture_output=True, text=True)
+    done = subprocess.run(
+        [*cli, "relocalize", str(tmp_path / "map"), str(runs[1]), "-q"],
+        capture_output=True,
+        text=True,
+    )
     assert done.returncode == 0, done.stderr
     m = load_map(tmp_path / "map")
     assert set(m.runs) == {"run_000", "run_001"}
-    again = subprocess.run([*cli, "relocalize", str(tmp_path / "map"), str(runs[1]), "-q"],
-                           capture_output=True, text=True)
+    again = subprocess.run(
+        [*cli, "relocalize", str(tmp_path / "map"), str(runs[1]), "-q"],
+        capture_output=True,
+        text=True,
+    )
     assert again.returncode == 1 and "already in the map" in again.stderr
     assert len(again.stderr.strip().splitlines()) == 1
 
@@ -101,18 +109,33 @@ def test_relocalize_command_adds_a_run(runs, tmp_path):
 def test_demo_report_gives_the_share_beside_the_map():
     from slamsteer.cli.demo import _markdown
 
-    errors = {"share": 0.959, "share_beside_map": 1.0, "beside_map_radius_m": 2.0,
-              "lateral_median_m_vs_base": 0.005, "position_median_m_vs_base": 0.009,
-              "heading_median_deg_vs_base": 0.014, "lateral_median_m_absolute": 0.024}
+    errors = {
+        "share": 0.959,
+        "share_beside_map": 1.0,
+        "beside_map_radius_m": 2.0,
+        "lateral_median_m_vs_base": 0.005,
+        "position_median_m_vs_base": 0.009,
+        "heading_median_deg_vs_base": 0.014,
+        "lateral_median_m_absolute": 0.024,
+    }
     report = {
         "runs": [{"name": "run_000", "frames": 750}, {"name": "run_002", "frames": 750}],
-        "map": {"base_run": "run_000", "reference_run": "run_000", "keyframes": 100,
-                "landmarks": 1000, "loops_kept": 0, "base_run_ate_m": 0.05,
-                "base_run_t_rel_pct": 0.15, "base_run_r_rel_deg_per_100m": 0.12,
-                "relocalized": {"run_002": {"relocalized": True, "share": 0.959, "frames": 750,
-                                            "fps": 20.0}},
-                "relocalized_errors": {"run_002": errors}},
-        "labels": {}, "timings_s": {"record": 1.0},
+        "map": {
+            "base_run": "run_000",
+            "reference_run": "run_000",
+            "keyframes": 100,
+            "landmarks": 1000,
+            "loops_kept": 0,
+            "base_run_ate_m": 0.05,
+            "base_run_t_rel_pct": 0.15,
+            "base_run_r_rel_deg_per_100m": 0.12,
+            "relocalized": {
+                "run_002": {"relocalized": True, "share": 0.959, "frames": 750, "fps": 20.0}
+            },
+            "relocalized_errors": {"run_002": errors},
+        },
+        "labels": {},
+        "timings_s": {"record": 1.0},
     }
     text = _markdown(report)
     assert "95.9 % of 750 frames" in text

@@ -370,8 +370,9 @@ def test_edges_across_losses_are_robust():
 # ------------------------------------------------------------------------------ road planes
 
 
-def road_points_cam(world_from_cam: np.ndarray, road_z, rng, n_road: int = 120,
-                    n_clutter: int = 80) -> np.ndarray:
+def road_points_cam(
+    world_from_cam: np.ndarray, road_z, rng, n_road: int = 120, n_clutter: int = 80
+) -> np.ndarray:
     """Stereo-like points in the camera frame: ``n_road`` on the road surface (world height
     ``road_z(x, y)``) 3-12 m ahead and up to 4 m aside, 1 cm noise, plus ``n_clutter`` on house
     fronts and a kerb-high sidewalk (which a fit must not take for the road)."""
@@ -396,9 +397,16 @@ def road_points_cam(world_from_cam: np.ndarray, road_z, rng, n_road: int = 120,
 
 def with_points(kf: Keyframe, points_cam: np.ndarray) -> Keyframe:
     n = len(points_cam)
-    return Keyframe(kf.id, kf.frame_index, kf.timestamp, kf.world_from_cam,
-                    np.zeros((n, 2), np.float32), np.zeros((n, 32), np.uint8), points_cam,
-                    np.full(n, -1, np.int64))
+    return Keyframe(
+        kf.id,
+        kf.frame_index,
+        kf.timestamp,
+        kf.world_from_cam,
+        np.zeros((n, 2), np.float32),
+        np.zeros((n, 32), np.uint8),
+        points_cam,
+        np.full(n, -1, np.int64),
+    )
 
 
 def test_ground_plane_fit_finds_the_road_not_the_sidewalk():
@@ -423,13 +431,17 @@ def pitch_drift_run(truth: np.ndarray, road_z, seed: int = 0, pitch_bias: float 
     edges, poses = [], [truth[0]]
     for i in range(len(truth) - 1):
         rel = invert(truth[i]) @ truth[i + 1]
-        noise = make_pose(gtsam.Rot3.Expmap(rng.normal(0, 2e-4, 3) + [pitch_bias, 0, 0]).matrix(),
-                          rng.normal(0, 0.005, 3))
+        noise = make_pose(
+            gtsam.Rot3.Expmap(rng.normal(0, 2e-4, 3) + [pitch_bias, 0, 0]).matrix(),
+            rng.normal(0, 0.005, 3),
+        )
         meas = rel @ noise
         edges.append(OdometryEdge(i, i + 1, meas, np.diag([1e-6] * 3 + [1e-4] * 3)))
         poses.append(poses[-1] @ meas)
-    kfs = [with_points(Keyframe.pose_only(i, p), road_points_cam(t, road_z, rng))
-           for i, (p, t) in enumerate(zip(poses, truth))]
+    kfs = [
+        with_points(Keyframe.pose_only(i, p), road_points_cam(t, road_z, rng))
+        for i, (p, t) in enumerate(zip(poses, truth))
+    ]
     return kfs, edges
 
 
@@ -492,7 +504,8 @@ def test_road_plane_segments_follow_a_climbing_road():
     hilly = GroundPlaneConfig(segment_m=30.0, curvature_per_m=1e-3)
     segmented, ground, _ = solve_with_ground(kfs, edges, PoseGraphConfig(ground=hilly))
     level, _, _ = solve_with_ground(
-        kfs, edges, PoseGraphConfig(ground=GroundPlaneConfig(segment_m=None)))
+        kfs, edges, PoseGraphConfig(ground=GroundPlaneConfig(segment_m=None))
+    )
     dz_segmented = np.abs(segmented[:, 2, 3] - truth[:, 2, 3]).max()
     dz_level = np.abs(level[:, 2, 3] - truth[:, 2, 3]).max()
     assert ground.nodes >= 7 and len(ground.observations) > 100  # a node per 30 m

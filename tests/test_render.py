@@ -56,8 +56,9 @@ def test_gl_projection_maps_opencv_pixels_to_gl_pixel_centres():
     assert np.isinf(depth_from_window_z(np.array([1.0]))).all()
 
 
-def _facing_box_scene(u0: float, u1: float, v0: float, v1: float, dist: float,
-                      K: np.ndarray) -> tuple[Scene, np.ndarray]:
+def _facing_box_scene(
+    u0: float, u1: float, v0: float, v1: float, dist: float, K: np.ndarray
+) -> tuple[Scene, np.ndarray]:
     """A wall-like box whose front face projects exactly onto [u0, u1] x [v0, v1] (pixels)."""
     base = synthetic_scene(size_m=20.0, resolution=0.2)
     world_from_cam = world_from_vehicle(0.0, 0.0, 0.0) @ vehicle_from_cam(0.0, 0.0, 5.0)
@@ -82,7 +83,9 @@ def test_known_box_corner_lands_on_the_predicted_pixel():
     # the face is at camera depth 12 m exactly
     np.testing.assert_allclose(out.depth[0][sign], 12.0, rtol=1e-4)
     # world corner -> pixel through our own projection of the pose
-    corner_world = np.array([12.0, -(20.3 - 31.5) * 12.0 / 80.0, 5.0 - (10.3 - 31.5) * 12.0 / 80.0, 1])
+    corner_world = np.array(
+        [12.0, -(20.3 - 31.5) * 12.0 / 80.0, 5.0 - (10.3 - 31.5) * 12.0 / 80.0, 1]
+    )
     cam = invert(pose) @ corner_world
     uv = K @ cam[:3]
     np.testing.assert_allclose(uv[:2] / uv[2], (20.3, 10.3), atol=1e-9)
@@ -160,8 +163,15 @@ def test_stereo_disparity_matches_f_b_over_z():
         warped = cv2.remap(gr, uu - disp + shift, vv, cv2.INTER_LINEAR)
         errors[shift] = float(np.mean(np.abs(warped - gl)[textured]))
     assert errors[0.0] < 0.8 * min(errors[-0.5], errors[0.5]), errors
-    sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=64, blockSize=5, P1=8 * 25,
-                                 P2=32 * 25, uniquenessRatio=10, mode=cv2.STEREO_SGBM_MODE_HH)
+    sgbm = cv2.StereoSGBM_create(
+        minDisparity=0,
+        numDisparities=64,
+        blockSize=5,
+        P1=8 * 25,
+        P2=32 * 25,
+        uniquenessRatio=10,
+        mode=cv2.STEREO_SGBM_MODE_HH,
+    )
     est = sgbm.compute(left[..., ::-1].copy(), right[..., ::-1].copy()).astype(np.float32) / 16.0
     ok = textured & (est > 0)
     assert ok.sum() > 500
@@ -181,7 +191,10 @@ def test_all_15_weathers_render_and_differ(renderer):
     off = pair[~np.eye(15, dtype=bool)]
     assert off.min() > 1.0
     lum = {k: v.mean() for k, v in images.items()}
-    assert lum["WetNoon"] < lum["ClearNoon"] or images["WetNoon"][40:].mean() < images["ClearNoon"][40:].mean()
+    assert (
+        lum["WetNoon"] < lum["ClearNoon"]
+        or images["WetNoon"][40:].mean() < images["ClearNoon"][40:].mean()
+    )
     # hard rain lowers contrast (standard deviation of the image) compared with clear noon
     assert images["HardRainNoon"].std() < 0.8 * images["ClearNoon"].std()
 
@@ -215,8 +228,12 @@ def test_hard_rain_is_hard_for_stereo_matching():
             kl, dl = orb.detectAndCompute(cv2.cvtColor(left, cv2.COLOR_RGB2GRAY), None)
             kr, dr = orb.detectAndCompute(cv2.cvtColor(right, cv2.COLOR_RGB2GRAY), None)
             ms = matcher.match(dl, dr) if dl is not None and dr is not None else []
-            good[name] = sum(1 for m in ms if abs(kl[m.queryIdx].pt[1] - kr[m.trainIdx].pt[1]) < 1.0
-                             and 0 < kl[m.queryIdx].pt[0] - kr[m.trainIdx].pt[0] < 60)
+            good[name] = sum(
+                1
+                for m in ms
+                if abs(kl[m.queryIdx].pt[1] - kr[m.trainIdx].pt[1]) < 1.0
+                and 0 < kl[m.queryIdx].pt[0] - kr[m.trainIdx].pt[0] < 60
+            )
     assert good["CloudyNoon"] > 50
     assert good["HardRainNoon"] < 0.6 * good["CloudyNoon"], good
 

@@ -76,15 +76,21 @@ def test_maps_env_var_adds_towns(tmp_path, monkeypatch, mini_path):
     assert load_town("mini").name == "mini"
 
 
-@pytest.mark.parametrize("mutate, key", [
-    (lambda t: t.replace("roads:", "rodas:"), "rodas"),                       # unknown key
-    (lambda t: t.replace("  - {from: b, to: c}\n", "  - {from: b, to: q}\n"), "roads.1.to"),
-    (lambda t: t.replace("seed: 7", "seed: 7\nlane_width: wide"), "lane_width"),
-    (lambda t: t.replace("route: [a, b, c, d, e, f, a]", "route: [a, z]"), "route.1"),
-    (lambda t: t.replace("  c: [120, 0]\n", "  c: [120]\n"), "nodes.c"),
-    (lambda t: t.replace("corner_radius: 10", "corner_radius: 3"), "corner_radius"),
-    (lambda t: t.replace("{from: a, to: b}", "{from: a, to: b, bulge: 2, via: [30, 3]}"), "roads.0"),
-])
+@pytest.mark.parametrize(
+    "mutate, key",
+    [
+        (lambda t: t.replace("roads:", "rodas:"), "rodas"),  # unknown key
+        (lambda t: t.replace("  - {from: b, to: c}\n", "  - {from: b, to: q}\n"), "roads.1.to"),
+        (lambda t: t.replace("seed: 7", "seed: 7\nlane_width: wide"), "lane_width"),
+        (lambda t: t.replace("route: [a, b, c, d, e, f, a]", "route: [a, z]"), "route.1"),
+        (lambda t: t.replace("  c: [120, 0]\n", "  c: [120]\n"), "nodes.c"),
+        (lambda t: t.replace("corner_radius: 10", "corner_radius: 3"), "corner_radius"),
+        (
+            lambda t: t.replace("{from: a, to: b}", "{from: a, to: b, bulge: 2, via: [30, 3]}"),
+            "roads.0",
+        ),
+    ],
+)
 def test_malformed_file_names_file_and_key(tmp_path, mutate, key):
     path = _write(tmp_path, mutate(MINI))
     with pytest.raises(UserError) as exc:
@@ -95,12 +101,17 @@ def test_malformed_file_names_file_and_key(tmp_path, mutate, key):
 
 
 def test_missing_key_and_unknown_node_messages(tmp_path):
-    no_roads = "\n".join(line for line in MINI.splitlines()
-                         if not line.startswith("  - {") and not line.startswith("roads:"))
+    no_roads = "\n".join(
+        line
+        for line in MINI.splitlines()
+        if not line.startswith("  - {") and not line.startswith("roads:")
+    )
     path = _write(tmp_path, no_roads)
     with pytest.raises(UserError, match=r"bad\.yaml: key roads: Field required"):
         load_town(path)
-    path = _write(tmp_path, MINI.replace("{id: cross, from: b, to: e}", "{id: cross, from: b, to: q}"))
+    path = _write(
+        tmp_path, MINI.replace("{id: cross, from: b, to: e}", "{id: cross, from: b, to: q}")
+    )
     with pytest.raises(UserError, match=r"bad\.yaml: key roads\.6\.to: unknown node 'q'"):
         load_town(path)
     with pytest.raises(UserError, match="not found"):
@@ -147,7 +158,7 @@ def test_route_pose_and_projection(town1):
     s_back, lat = route.project(np.stack([x, y], axis=1))
     assert np.allclose(lat, 0.0, atol=0.02)
     assert np.allclose(s_back[:4], s[:4], atol=0.15)
-    assert abs(s_back[4] - 10.0) < 0.15                     # wraps around the closed loop
+    assert abs(s_back[4] - 10.0) < 0.15  # wraps around the closed loop
     # a point 0.8 m to the left of the direction of travel
     px = x[1] - 0.8 * np.sin(yaw[1])
     py = y[1] + 0.8 * np.cos(yaw[1])
@@ -161,12 +172,12 @@ def test_route_pose_and_projection(town1):
 
 def test_plan_route_follows_roads(town1):
     route = town1.plan_route(["d", "f"])
-    assert route.nodes == ["d", "e", "f"]                  # the only 300 m path
+    assert route.nodes == ["d", "e", "f"]  # the only 300 m path
     assert not route.closed
-    assert 279.0 <= route.length <= 281.0                 # from patch edge to patch edge
+    assert 279.0 <= route.length <= 281.0  # from patch edge to patch edge
     # the whole path runs in the eastbound lane of y = 100: 1.75 m right of the centreline
     assert np.allclose(route.points[:, 1], 100.0 - 1.75, atol=0.02)
-    assert route.points[0, 0] == pytest.approx(0.0 + 10.0, abs=0.3)   # starts at d's patch
+    assert route.points[0, 0] == pytest.approx(0.0 + 10.0, abs=0.3)  # starts at d's patch
     assert route.points[-1, 0] == pytest.approx(300.0 - 10.0, abs=0.3)
     longer = town1.plan_route(["g", "e", "c"])
     assert longer.nodes[0] == "g" and "e" in longer.nodes and longer.nodes[-1] == "c"
@@ -253,13 +264,23 @@ def test_user_town_works_everywhere(mini_path):
     assert r2.nodes[0] == "a" and r2.nodes[-1] == "e"
     scene = town.scene()
     assert scene.mesh.n_triangles > 0
-    assert scene is town.scene()          # cached
+    assert scene is town.scene()  # cached
 
 
 def _scene_arrays(scene):
     g, m = scene.ground, scene.mesh
-    return [g.albedo, g.wet, g.material, g.raised, m.positions, m.normals, m.uv, m.material,
-            m.style, m.color]
+    return [
+        g.albedo,
+        g.wet,
+        g.material,
+        g.raised,
+        m.positions,
+        m.normals,
+        m.uv,
+        m.material,
+        m.style,
+        m.color,
+    ]
 
 
 def test_scene_is_deterministic(mini_path, tmp_path):
@@ -269,8 +290,9 @@ def test_scene_is_deterministic(mini_path, tmp_path):
         assert x.dtype == y.dtype and np.array_equal(x, y)
     other = _write(tmp_path, MINI.replace("seed: 7", "seed: 8"), "mini8.yaml")
     c = load_town(other).scene()
-    assert not np.array_equal(a.mesh.positions, c.mesh.positions) or \
-        not np.array_equal(a.ground.albedo, c.ground.albedo)
+    assert not np.array_equal(a.mesh.positions, c.mesh.positions) or not np.array_equal(
+        a.ground.albedo, c.ground.albedo
+    )
 
 
 def test_scene_contents(mini_path):
@@ -297,16 +319,23 @@ def test_scene_contents(mini_path):
     assert 0.15 < dash.mean() < 0.6
     r, c = texel(np.column_stack([np.linspace(15, 45, 50), np.full(50, -3.175)]))
     assert np.all(g.material[r, c] == Material.MARKING)
-    r, c = texel(np.array([[30.0, -5.5], [30.0, 5.5]]))           # sidewalks
+    r, c = texel(np.array([[30.0, -5.5], [30.0, 5.5]]))  # sidewalks
     assert np.all(g.material[r, c] == Material.SIDEWALK) and g.raised[r, c].all()
-    r, c = texel(np.array([[30.0, -3.65]]))                          # curb strip
+    r, c = texel(np.array([[30.0, -3.65]]))  # curb strip
     assert g.material[r, c][0] == Material.CURB
-    r, c = texel(np.array([[60.0, 0.0]]))                            # T junction b: asphalt, no paint
+    r, c = texel(np.array([[60.0, 0.0]]))  # T junction b: asphalt, no paint
     assert g.material[r, c][0] == Material.ASPHALT
     # standing things: curb faces, buildings, trees, poles, signs; none stands on the roadway
     mats = set(np.unique(mesh.material).tolist())
-    assert {Material.CURB, Material.FACADE, Material.ROOF, Material.TRUNK, Material.FOLIAGE,
-            Material.POLE, Material.SIGN} <= mats
+    assert {
+        Material.CURB,
+        Material.FACADE,
+        Material.ROOF,
+        Material.TRUNK,
+        Material.FOLIAGE,
+        Material.POLE,
+        Material.SIGN,
+    } <= mats
     low = (mesh.positions[:, 2] < 0.5) & (mesh.material != Material.CURB)
     r, c = texel(mesh.positions[low, :2].astype(np.float64))
     assert not np.isin(g.material[r, c], (Material.ASPHALT, Material.MARKING)).any()
@@ -332,16 +361,22 @@ def test_shipped_town_scene_budget(town1):
 
 def test_dead_end_and_via_arc(tmp_path):
     text = MINI.replace("  f: [0, 70]\n", "  f: [0, 70]\n  g: [60, -50]\n")
-    text = text.replace("  - {id: cross, from: b, to: e}\n",
-                        "  - {id: cross, from: b, to: e, via: [66, 35]}\n  - {id: spur, from: b, to: g}\n")
+    text = text.replace(
+        "  - {id: cross, from: b, to: e}\n",
+        "  - {id: cross, from: b, to: e, via: [66, 35]}\n  - {id: spur, from: b, to: g}\n",
+    )
     town = load_town(_write(tmp_path, text, "spur.yaml"))
-    assert len(town.net.intersections) == 2                      # b now has four roads
+    assert len(town.net.intersections) == 2  # b now has four roads
     # the arc passes through its via point (centreline), 6 m east of the chord
     cross = next(r for r in town.net.roads if r.id == "cross")
     assert np.min(np.linalg.norm(cross.raw - [66.0, 35.0], axis=1)) < 0.15
     # southbound lane of the spur (x = 60 - 1.75 heading -y) and the dead end's cap at y = -50
     info = town.lane_at(58.25, -30.0, -np.pi / 2)
-    assert info.road_id == "spur" and info.direction == 1 and info.lateral == pytest.approx(0.0, abs=1e-6)
+    assert (
+        info.road_id == "spur"
+        and info.direction == 1
+        and info.lateral == pytest.approx(0.0, abs=1e-6)
+    )
     assert town.lane_at(58.25, -49.5, -np.pi / 2) is not None
     assert town.lane_at(58.25, -51.0, -np.pi / 2) is None
     to_end = town.plan_route(["a", "g"])
@@ -353,7 +388,7 @@ def test_dead_end_and_via_arc(tmp_path):
     g = scene.ground
     r = int((-51.5 - g.origin_xy[1]) / g.resolution)
     c = int((60.0 - g.origin_xy[0]) / g.resolution)
-    assert g.raised[r, c]                                           # beyond the cap: kerb level
+    assert g.raised[r, c]  # beyond the cap: kerb level
 
 
 def test_footprints_batch_matches_single(town1):
@@ -367,12 +402,15 @@ def test_footprints_batch_matches_single(town1):
     assert own.tolist() == [f.in_own_lane for f in singles]
     assert np.allclose(other, [f.other_lane_share for f in singles])
     assert np.allclose(off, [f.off_road_share for f in singles])
-    assert 0 < own.sum() < len(own)                    # the noise puts some cars out of lane
+    assert 0 < own.sum() < len(own)  # the noise puts some cars out of lane
 
 
 def test_roads_crossing_without_a_node_are_an_error(tmp_path):
     text = MINI.replace("  f: [0, 70]\n", "  f: [0, 70]\n  g: [20, -20]\n  h: [20, 40]\n")
-    text = text.replace("  - {id: cross, from: b, to: e}\n", "  - {id: cross, from: b, to: e}\n  - {from: g, to: h}\n")
+    text = text.replace(
+        "  - {id: cross, from: b, to: e}\n",
+        "  - {id: cross, from: b, to: e}\n  - {from: g, to: h}\n",
+    )
     with pytest.raises(UserError, match=r"key roads\.7: road 'r7' crosses or overlaps road 'r0'"):
         load_town(_write(tmp_path, text))
 
@@ -389,4 +427,4 @@ def test_top_view_map(mini_path):
     assert red.sum() > 600
     r = int((y1 - (-1.75)) / 0.5)
     c = int((30.0 - x0) / 0.5)
-    assert red[r - 2: r + 3, c].any()
+    assert red[r - 2 : r + 3, c].any()

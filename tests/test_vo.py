@@ -516,8 +516,11 @@ def test_config_overrides_from_key_value_items():
 
     cfg = VOConfig(ba_window=8).with_overrides(["ba_outlier_px=null", "pnp_reprojection_px=0.75"])
     assert cfg.ba_outlier_px is None and cfg.pnp_reprojection_px == 0.75 and cfg.ba_window == 8
-    for bad, needle in (("no_such_key=1", "no_such_key"), ("ba_window", "KEY=VALUE"),
-                        ("ba_window=1", "ba_window")):
+    for bad, needle in (
+        ("no_such_key=1", "no_such_key"),
+        ("ba_window", "KEY=VALUE"),
+        ("ba_window=1", "ba_window"),
+    ):
         with pytest.raises(UserError, match=needle):
             VOConfig().with_overrides([bad])
 

@@ -33,7 +33,9 @@ class DemoConfig(StageConfig):
 def demo(
     out: Path = typer.Option(Path("out/demo"), "--out", help="Folder for every stage's output."),
     town: str = typer.Option("town1", help="Town name or .yaml path."),
-    runs: int = typer.Option(3, min=2, help="Drives recorded (one builds the map, the others are relocalized)."),
+    runs: int = typer.Option(
+        3, min=2, help="Drives recorded (one builds the map, the others are relocalized)."
+    ),
     seconds: float = typer.Option(25.0, min=1.0, help="Length of each drive in seconds."),
     weather: str = typer.Option("CloudyNoon", help="Weather of the drives."),
     size: int = typer.Option(512, help="Image width = height (pixels)."),
@@ -50,8 +52,9 @@ def demo(
     from slamsteer.io.atomic import write_json, write_text
 
     console = Console()
-    config = DemoConfig(town=town, runs=runs, seconds=seconds, weather=weather, size=size, fps=fps,
-                        seed=seed)
+    config = DemoConfig(
+        town=town, runs=runs, seconds=seconds, weather=weather, size=size, fps=fps, seed=seed
+    )
     if overwrite and out.exists():
         shutil.rmtree(out)
     previous = out / "config.yaml"
@@ -68,8 +71,9 @@ def demo(
     from slamsteer.sim.record import RecordConfig, record
 
     t0 = time.perf_counter()
-    rec_config = RecordConfig(town=town, runs=runs, weather=weather, seconds=seconds, seed=seed,
-                              fps=fps, size=size)
+    rec_config = RecordConfig(
+        town=town, runs=runs, weather=weather, seconds=seconds, seed=seed, fps=fps, size=size
+    )
     recorded = record(rec_config, out / "runs", overwrite=True, progress=progress)
     timings["record"] = time.perf_counter() - t0
     run_dirs = [r.path for r in recorded]
@@ -122,8 +126,9 @@ def _contact_sheet(town: str, path: Path) -> None:
     x, y, yaw = (float(v) for v in town_.route().pose_at(120.0))
     rig = StereoRig(width=256, height=256)
     with Renderer(town_.scene(), 256, 256, rig.K) as renderer:
-        sheet = weather_contact_sheet(renderer, rig.world_from_left(world_from_vehicle(x, y, yaw)),
-                                      256, rig.K)
+        sheet = weather_contact_sheet(
+            renderer, rig.world_from_left(world_from_vehicle(x, y, yaw)), 256, rig.K
+        )
     write_image(path, sheet, png_compression=9)
 
 
@@ -181,16 +186,22 @@ def _markdown(report: dict) -> str:
     ]
     for name, r in m["relocalized"].items():
         e = m["relocalized_errors"].get(name)
-        line = f"- {name}: {'relocalized' if r['relocalized'] else 'NOT relocalized'} " \
-               f"({100 * r['share']:.1f} % of {r['frames']} frames, {r['fps']:.1f} frames/s)"
+        line = (
+            f"- {name}: {'relocalized' if r['relocalized'] else 'NOT relocalized'} "
+            f"({100 * r['share']:.1f} % of {r['frames']} frames, {r['fps']:.1f} frames/s)"
+        )
         if e and e.get("share_beside_map") is not None:
-            line += (f"; {100 * e['share_beside_map']:.1f} % of the frames within "
-                     f"{e['beside_map_radius_m']:g} m of the base run's path")
+            line += (
+                f"; {100 * e['share_beside_map']:.1f} % of the frames within "
+                f"{e['beside_map_radius_m']:g} m of the base run's path"
+            )
         if e:
-            line += (f"; vs the base run beside it: lateral {100 * e['lateral_median_m_vs_base']:.1f} cm, "
-                     f"position {100 * e['position_median_m_vs_base']:.1f} cm, heading "
-                     f"{e['heading_median_deg_vs_base']:.3f} deg (medians); absolute lateral "
-                     f"{100 * e['lateral_median_m_absolute']:.1f} cm")
+            line += (
+                f"; vs the base run beside it: lateral {100 * e['lateral_median_m_vs_base']:.1f} cm, "
+                f"position {100 * e['position_median_m_vs_base']:.1f} cm, heading "
+                f"{e['heading_median_deg_vs_base']:.3f} deg (medians); absolute lateral "
+                f"{100 * e['lateral_median_m_absolute']:.1f} cm"
+            )
         lines.append(line)
     lab = report["labels"]
     lines += ["", "## Labels", "```", _compact(lab), "```", "", "## Time (s)"]

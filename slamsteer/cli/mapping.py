@@ -96,21 +96,40 @@ def relocalization_table(additions, metrics: dict):
     from rich.table import Table
 
     table = Table(title="runs relocalized into the map")
-    for col in ("run", "relocalized", "share", "share beside map", "fps", "lateral med (cm)",
-                "position med (cm)", "heading med (deg)", "note"):
+    for col in (
+        "run",
+        "relocalized",
+        "share",
+        "share beside map",
+        "fps",
+        "lateral med (cm)",
+        "position med (cm)",
+        "heading med (deg)",
+        "note",
+    ):
         table.add_column(col)
     errors = metrics.get("relocalized_runs", {})
     for a in additions:
         beside = errors.get(a.name, {}).get("relocalized_share_beside_map")
         e = errors.get(a.name, {}).get("relative_to_base")
         err = (
-            (f"{100 * e['lateral_m']['median']:.1f}", f"{100 * e['position_m']['median']:.1f}",
-             f"{e['heading_deg']['median']:.3f}")
-            if e else ("-", "-", "-")
+            (
+                f"{100 * e['lateral_m']['median']:.1f}",
+                f"{100 * e['position_m']['median']:.1f}",
+                f"{e['heading_deg']['median']:.3f}",
+            )
+            if e
+            else ("-", "-", "-")
         )
-        table.add_row(a.name, "yes" if a.relocalized else "NO", f"{100 * a.share:.1f} %",
-                      "-" if beside is None else f"{100 * beside:.1f} %",
-                      f"{a.frames / a.seconds:.1f}" if a.seconds else "-", *err, a.reason)
+        table.add_row(
+            a.name,
+            "yes" if a.relocalized else "NO",
+            f"{100 * a.share:.1f} %",
+            "-" if beside is None else f"{100 * beside:.1f} %",
+            f"{a.frames / a.seconds:.1f}" if a.seconds else "-",
+            *err,
+            a.reason,
+        )
     return table
 
 

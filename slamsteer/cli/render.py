@@ -37,5 +37,7 @@ def contact_sheet(
     with Renderer(town_.scene(), size, size, rig.K) as renderer:
         sheet = weather_contact_sheet(renderer, pose, size, rig.K, seed, frame, cols)
     write_image(out, sheet, png_compression=9)
-    typer.echo(f"{out}: {town_.name} at s={s:.1f} m of {route.length:.0f} m "
-               f"(x={x:.1f}, y={y:.1f}, yaw={yaw:.2f} rad), 15 weathers at {size}x{size}")
+    typer.echo(
+        f"{out}: {town_.name} at s={s:.1f} m of {route.length:.0f} m "
+        f"(x={x:.1f}, y={y:.1f}, yaw={yaw:.2f} rad), 15 weathers at {size}x{size}"
+    )

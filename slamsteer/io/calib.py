@@ -62,8 +62,15 @@ class StereoCalib:
         )
 
     @staticmethod
-    def from_intrinsics(fx: float, cx: float, cy: float, baseline: float, width: int,
-                        height: int, fy: float | None = None) -> "StereoCalib":
+    def from_intrinsics(
+        fx: float,
+        cx: float,
+        cy: float,
+        baseline: float,
+        width: int,
+        height: int,
+        fy: float | None = None,
+    ) -> "StereoCalib":
         """Calibration of an ideal rectified rig (square pixels unless ``fy`` is given)."""
         K = np.array([[fx, 0.0, cx], [0.0, fy or fx, cy], [0.0, 0.0, 1.0]])
         P_left = np.hstack([K, np.zeros((3, 1))])
@@ -73,7 +80,8 @@ class StereoCalib:
     def same_camera(self, other: "StereoCalib", rtol: float = 1e-6) -> bool:
         """Whether two calibrations describe the same rig (intrinsics, baseline, image size)."""
         return (self.width, self.height) == (other.width, other.height) and bool(
-            np.allclose(self.K, other.K, rtol=rtol) and np.isclose(self.baseline, other.baseline, rtol=rtol)
+            np.allclose(self.K, other.K, rtol=rtol)
+            and np.isclose(self.baseline, other.baseline, rtol=rtol)
         )
 
 
@@ -87,7 +95,9 @@ def _parse_matrix(path: Path, key: str, values: list[str]) -> np.ndarray:
     return numbers.reshape(3, 4)
 
 
-def read_projection_pair(path: str | os.PathLike, left: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def read_projection_pair(
+    path: str | os.PathLike, left: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Read the left and right 3x4 projection matrices of a calibration file.
 
     ``left`` picks the camera index of labelled files (0 for grey ``P0/P1``, 2 for colour
@@ -124,12 +134,16 @@ def read_projection_pair(path: str | os.PathLike, left: int | None = None) -> tu
     )
 
 
-def read_calib(path: str | os.PathLike, width: int, height: int, left: int | None = None) -> StereoCalib:
+def read_calib(
+    path: str | os.PathLike, width: int, height: int, left: int | None = None
+) -> StereoCalib:
     """Read a :class:`StereoCalib` and check it is a plausible rectified pair."""
     P_left, P_right = read_projection_pair(path, left)
     calib = StereoCalib(P_left, P_right, int(width), int(height))
     if calib.fx <= 0 or not np.allclose(P_left[:, :3], P_right[:, :3], rtol=1e-4, atol=1e-3):
         raise UserError(f"{path}: left and right intrinsics differ; the pair is not rectified")
     if not calib.baseline > 0:
-        raise UserError(f"{path}: baseline {calib.baseline:.4f} m is not positive (left/right swapped?)")
+        raise UserError(
+            f"{path}: baseline {calib.baseline:.4f} m is not positive (left/right swapped?)"
+        )
     return calib

@@ -21,7 +21,9 @@ def read_kitti_poses(path: str | os.PathLike) -> np.ndarray:
     except (OSError, ValueError) as exc:
         raise UserError(f"{path}: not a readable KITTI pose file ({exc})") from None
     if data.size == 0 or data.shape[1] != 12:
-        raise UserError(f"{path}: expected 12 numbers a line (KITTI poses), got {data.shape[1] if data.size else 0}")
+        raise UserError(
+            f"{path}: expected 12 numbers a line (KITTI poses), got {data.shape[1] if data.size else 0}"
+        )
     if not np.all(np.isfinite(data)):
         raise UserError(f"{path}: pose file holds NaN or infinite values")
     poses = np.tile(np.eye(4), (len(data), 1, 1))
@@ -49,7 +51,9 @@ def read_tum_poses(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     norms = np.linalg.norm(data[:, 4:8], axis=1)
     if np.any(norms < 1e-6):
         line = int(np.argmax(norms < 1e-6)) + 1
-        raise UserError(f"{path}: quaternion of pose {line} is zero (qx qy qz qw must be a rotation)")
+        raise UserError(
+            f"{path}: quaternion of pose {line} is zero (qx qy qz qw must be a rotation)"
+        )
     poses = np.tile(np.eye(4), (len(data), 1, 1))
     poses[:, :3, 3] = data[:, 1:4]
     quat_wxyz = np.concatenate([data[:, 7:8], data[:, 4:7]], axis=1)
@@ -67,7 +71,9 @@ def write_tum_poses(path: str | os.PathLike, times: np.ndarray, world_from_cam: 
     lines = []
     for t, pose, q in zip(times, world_from_cam, quat_wxyz):
         x, y, z = pose[:3, 3]
-        lines.append(f"{t:.9f} {x:.9f} {y:.9f} {z:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f} {q[0]:.9f}\n")
+        lines.append(
+            f"{t:.9f} {x:.9f} {y:.9f} {z:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f} {q[0]:.9f}\n"
+        )
     write_text(path, "".join(lines))
 
 
@@ -81,9 +87,13 @@ def read_poses(path: str | os.PathLike) -> tuple[np.ndarray | None, np.ndarray]:
         raise UserError(f"{path}: no such trajectory file")
     try:
         with open(path) as handle:
-            first = next((ln for ln in handle if ln.strip() and not ln.lstrip().startswith("#")), "")
+            first = next(
+                (ln for ln in handle if ln.strip() and not ln.lstrip().startswith("#")), ""
+            )
     except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"{path}: not a readable text trajectory ({exc.__class__.__name__})") from None
+        raise UserError(
+            f"{path}: not a readable text trajectory ({exc.__class__.__name__})"
+        ) from None
     count = len(first.split())
     if count == 12:
         return None, read_kitti_poses(path)

@@ -162,9 +162,18 @@ def _read_gt(path: Path, count: int) -> np.ndarray | None:
     return poses
 
 
-def _build(path: Path, layout: str, left_dir: Path, right_dir: Path, calib_path: Path,
-           times_path: Path, gt_path: Path | None, fps: float, cam_index: int | None,
-           meta: dict | None = None) -> FolderSequence:
+def _build(
+    path: Path,
+    layout: str,
+    left_dir: Path,
+    right_dir: Path,
+    calib_path: Path,
+    times_path: Path,
+    gt_path: Path | None,
+    fps: float,
+    cam_index: int | None,
+    meta: dict | None = None,
+) -> FolderSequence:
     left_paths, right_paths = _list_images(left_dir), _list_images(right_dir)
     if not left_paths:
         raise UserError(f"{left_dir}: no images")
@@ -173,7 +182,9 @@ def _build(path: Path, layout: str, left_dir: Path, right_dir: Path, calib_path:
             f"{path}: {len(left_paths)} left images ({left_dir.name}) but {len(right_paths)} right ({right_dir.name})"
         )
     if [p.name for p in left_paths] != [p.name for p in right_paths]:
-        raise UserError(f"{path}: left and right image names differ ({left_dir.name} vs {right_dir.name})")
+        raise UserError(
+            f"{path}: left and right image names differ ({left_dir.name} vs {right_dir.name})"
+        )
     probe = cv2.imread(str(left_paths[0]), cv2.IMREAD_UNCHANGED)
     if probe is None:
         raise UserError(f"{left_paths[0]}: unreadable image")
@@ -208,22 +219,52 @@ def _open_run(path: Path) -> FolderSequence:
         except json.JSONDecodeError as exc:
             raise UserError(f"{meta_path}: not valid JSON ({exc.msg})") from None
     if meta.get("complete") is False:
-        raise UserError(f"{path}: the recording is incomplete (interrupted); resume it with 'slamsteer record'")
+        raise UserError(
+            f"{path}: the recording is incomplete (interrupted); resume it with 'slamsteer record'"
+        )
     fps = float(meta.get("fps", 30.0))
-    return _build(path, "run", path / "image_2", path / "image_3", path / "calib.txt",
-                  path / "times.txt", path / "gt" / "poses.txt", fps, 2, meta)
+    return _build(
+        path,
+        "run",
+        path / "image_2",
+        path / "image_3",
+        path / "calib.txt",
+        path / "times.txt",
+        path / "gt" / "poses.txt",
+        fps,
+        2,
+        meta,
+    )
 
 
 def _open_kitti_odometry(path: Path) -> FolderSequence:
     cam = 0 if (path / "image_0").is_dir() else 2
     gt = path / "poses.txt"
-    return _build(path, "kitti_odometry", path / f"image_{cam}", path / f"image_{cam + 1}",
-                  path / "calib.txt", path / "times.txt", gt, KITTI_FPS, cam)
+    return _build(
+        path,
+        "kitti_odometry",
+        path / f"image_{cam}",
+        path / f"image_{cam + 1}",
+        path / "calib.txt",
+        path / "times.txt",
+        gt,
+        KITTI_FPS,
+        cam,
+    )
 
 
 def _open_lr(path: Path) -> FolderSequence:
-    return _build(path, "lr", path / "image_l", path / "image_r", path / "calib.txt",
-                  path / "times.txt", path / "poses.txt", KITTI_FPS, None)
+    return _build(
+        path,
+        "lr",
+        path / "image_l",
+        path / "image_r",
+        path / "calib.txt",
+        path / "times.txt",
+        path / "poses.txt",
+        KITTI_FPS,
+        None,
+    )
 
 
 def _open_kitti_raw(path: Path) -> FolderSequence:
@@ -234,8 +275,17 @@ def _open_kitti_raw(path: Path) -> FolderSequence:
     if not calib.is_file():
         raise UserError(f"{path}: calib_cam_to_cam.txt not found here nor in {path.parent}")
     left = path / f"image_{cam:02d}"
-    seq = _build(path, "kitti_raw", left / "data", path / f"image_{cam + 1:02d}" / "data", calib,
-                 Path("/nonexistent"), None, KITTI_FPS, cam)
+    seq = _build(
+        path,
+        "kitti_raw",
+        left / "data",
+        path / f"image_{cam + 1:02d}" / "data",
+        calib,
+        Path("/nonexistent"),
+        None,
+        KITTI_FPS,
+        cam,
+    )
     stamps = left / "timestamps.txt"
     if stamps.is_file():
         seq.timestamps = _read_raw_timestamps(stamps, len(seq))
@@ -260,9 +310,13 @@ def _read_raw_timestamps(path: Path, count: int) -> np.ndarray:
             whole.append(dt.datetime.fromisoformat(date))
             fractions.append(float("0." + frac) if frac else 0.0)
         except ValueError:
-            raise UserError(f"{path}: line {i + 1} {row!r} is not a 'YYYY-MM-DD hh:mm:ss.fff' time") from None
+            raise UserError(
+                f"{path}: line {i + 1} {row!r} is not a 'YYYY-MM-DD hh:mm:ss.fff' time"
+            ) from None
     # Whole seconds and fractions apart: nanosecond stamps keep their precision in float64.
-    times = np.array([(w - whole[0]).total_seconds() + f - fractions[0] for w, f in zip(whole, fractions)])
+    times = np.array(
+        [(w - whole[0]).total_seconds() + f - fractions[0] for w, f in zip(whole, fractions)]
+    )
     if np.any(np.diff(times) <= 0):
         raise UserError(f"{path}: timestamps are not strictly increasing")
     return times
@@ -271,9 +325,15 @@ def _read_raw_timestamps(path: Path, count: int) -> np.ndarray:
 #: Layout name -> (detector, opener). Detection runs in this order.
 LOADERS: dict[str, tuple[Callable[[Path], bool], Callable[[Path], FolderSequence]]] = {
     "run": (lambda p: (p / "image_2").is_dir() and (p / "meta.json").is_file(), _open_run),
-    "kitti_odometry": (lambda p: (p / "image_0").is_dir() or (p / "image_2").is_dir(), _open_kitti_odometry),
+    "kitti_odometry": (
+        lambda p: (p / "image_0").is_dir() or (p / "image_2").is_dir(),
+        _open_kitti_odometry,
+    ),
     "lr": (lambda p: (p / "image_l").is_dir(), _open_lr),
-    "kitti_raw": (lambda p: (p / "image_00").is_dir() or (p / "image_02").is_dir(), _open_kitti_raw),
+    "kitti_raw": (
+        lambda p: (p / "image_00").is_dir() or (p / "image_02").is_dir(),
+        _open_kitti_raw,
+    ),
 }
 
 

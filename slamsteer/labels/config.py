@@ -18,10 +18,16 @@ class NonholonomicSigmas(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     position_m: float = Field(0.05, gt=0.0, description="prior on each frame's VO position (m)")
-    heading_deg: float = Field(2.0, gt=0.0, description="prior on each frame's VO heading (deg; loose)")
+    heading_deg: float = Field(
+        2.0, gt=0.0, description="prior on each frame's VO heading (deg; loose)"
+    )
     step_m: float = Field(0.01, gt=0.0, description="chord length of a step (m)")
-    slip_rad: float = Field(0.003, gt=0.0, description="sideways motion of the rear axle per metre of step (rad)")
-    slip_floor_m: float = Field(1e-4, gt=0.0, description="least sideways sigma of a step (m; a car at rest)")
+    slip_rad: float = Field(
+        0.003, gt=0.0, description="sideways motion of the rear axle per metre of step (rad)"
+    )
+    slip_floor_m: float = Field(
+        1e-4, gt=0.0, description="least sideways sigma of a step (m; a car at rest)"
+    )
     turn_deg: float = Field(0.02, gt=0.0, description="heading change of a step (deg)")
 
 
@@ -33,7 +39,8 @@ class LabelConfig(StageConfig):
     """
 
     dx_m: float = Field(
-        3.0, gt=0.0,
+        3.0,
+        gt=0.0,
         description="fixed path distance between the paired poses (m); 3 m from the report's dx sweep on a "
         "recorded 1 km town1 lap pair (report.json dx_choice): the smallest steering error vs the true "
         "steering on the reference run (0.29 deg) among the dx whose own-path sign agreement is >= 98 % "
@@ -50,7 +57,9 @@ class LabelConfig(StageConfig):
         "camera_rig.vehicle_from_cam in the run's meta.json, else the camera is used and the report says so) "
         "or 'camera' (the left camera centre)",
     )
-    wheelbase_m: float = Field(DEFAULT_WHEELBASE_M, gt=0.0, description="L of the bicycle model (m)")
+    wheelbase_m: float = Field(
+        DEFAULT_WHEELBASE_M, gt=0.0, description="L of the bicycle model (m)"
+    )
     alpha: float | None = Field(
         None,
         gt=0.0,
@@ -68,32 +77,50 @@ class LabelConfig(StageConfig):
     )
     nonholonomic: NonholonomicSigmas = Field(default_factory=NonholonomicSigmas)
     smooth_m: float = Field(
-        0.5, ge=0.0,
+        0.5,
+        ge=0.0,
         description="sigma (metres of path) of the 'gaussian' smoother; 0 = off",
     )
     max_gap_m: float = Field(
-        1.0, gt=0.0, description="interpolation tolerance: no pose is interpolated across a path gap longer than this (m)"
+        1.0,
+        gt=0.0,
+        description="interpolation tolerance: no pose is interpolated across a path gap longer than this (m)",
     )
     max_lateral_m: float = Field(
-        3.0, gt=0.0, description="frames of other runs farther than this from the reference path get no label (m)"
+        3.0,
+        gt=0.0,
+        description="frames of other runs farther than this from the reference path get no label (m)",
     )
     max_heading_diff_deg: float = Field(
-        60.0, gt=0.0, le=180.0,
+        60.0,
+        gt=0.0,
+        le=180.0,
         description="the closest reference point must have a path direction within this of the frame's motion",
     )
-    command_horizon_m: float = Field(15.0, gt=0.0, description="path distance ahead for the command's heading change (m)")
-    turn_threshold_deg: float = Field(30.0, gt=0.0, description="heading change ahead above which the command is left/right")
-    drop_statuses: list[str] = Field(["lost"], description="status.csv values whose frames get no label")
+    command_horizon_m: float = Field(
+        15.0, gt=0.0, description="path distance ahead for the command's heading change (m)"
+    )
+    turn_threshold_deg: float = Field(
+        30.0, gt=0.0, description="heading change ahead above which the command is left/right"
+    )
+    drop_statuses: list[str] = Field(
+        ["lost"], description="status.csv values whose frames get no label"
+    )
     repeated_poses: Literal["error", "keep"] = Field(
         "error",
         description="a map pose bit-identical to the previous one: 'error' (a VO that held its pose; mark "
         "the frames lost) or 'keep' (a car at rest)",
     )
-    image_size: int = Field(128, ge=8, description="stored images are image_size x image_size RGB (cv2.INTER_AREA)")
-    png_compression: int = Field(1, ge=0, le=9, description="PNG compression level of the stored images")
+    image_size: int = Field(
+        128, ge=8, description="stored images are image_size x image_size RGB (cv2.INTER_AREA)"
+    )
+    png_compression: int = Field(
+        1, ge=0, le=9, description="PNG compression level of the stored images"
+    )
     workers: int = Field(2, ge=1, description="threads that read and downscale images")
     min_lookahead_m: float = Field(
-        3.0, gt=0.0,
+        3.0,
+        gt=0.0,
         description="the report's dx choice needs sqrt(2)*dx >= this (m): a label pulls an offset run back "
         "like pure pursuit with lookahead sqrt(2)*dx; 3 m = 0.6 s at 5 m/s, a common pure-pursuit minimum",
     )

@@ -56,8 +56,12 @@ def _keep(folder: MapFolder, config: LabelConfig) -> dict[str, np.ndarray]:
     return {n: ~np.isin(r.status, config.drop_statuses) for n, r in folder.runs.items()}
 
 
-def gt_label_columns(gt_poses: dict[str, np.ndarray], reference: str, config: LabelConfig,
-                     forward: dict[str, np.ndarray] | None = None) -> tuple[dict[str, np.ndarray], dict]:
+def gt_label_columns(
+    gt_poses: dict[str, np.ndarray],
+    reference: str,
+    config: LabelConfig,
+    forward: dict[str, np.ndarray] | None = None,
+) -> tuple[dict[str, np.ndarray], dict]:
     """``gt_dy`` per frame (NaN where no GT label) for runs with ground truth, from the GT poses
     with the same reference run and the same path smoother (``forward`` as :func:`label_runs`).
     Returns (run -> (N,) gt_dy, notes)."""
@@ -73,9 +77,15 @@ def gt_label_columns(gt_poses: dict[str, np.ndarray], reference: str, config: La
     return out, {"gt_ground_plane": plane.as_dict()}
 
 
-def _sweep(trajectories: dict[str, np.ndarray], keep: dict[str, np.ndarray], gt_poses: dict[str, np.ndarray],
-           gt_steer: dict[str, np.ndarray], reference: str, config: LabelConfig,
-           forward: dict[str, np.ndarray]) -> list[dict]:
+def _sweep(
+    trajectories: dict[str, np.ndarray],
+    keep: dict[str, np.ndarray],
+    gt_poses: dict[str, np.ndarray],
+    gt_steer: dict[str, np.ndarray],
+    reference: str,
+    config: LabelConfig,
+    forward: dict[str, np.ndarray],
+) -> list[dict]:
     """Label quality for each dx of ``config.report_dx_m`` (label math only, no images)."""
     plane = estimate_ground_plane([trajectories[n][keep[n]] for n in trajectories])
     rows = []
@@ -100,9 +110,14 @@ def _sweep(trajectories: dict[str, np.ndarray], keep: dict[str, np.ndarray], gt_
     return rows
 
 
-def own_path_metrics(trajectories: dict[str, np.ndarray], keep: dict[str, np.ndarray],
-                     gt_steer: dict[str, np.ndarray], plane: GroundPlane, config: LabelConfig,
-                     forward: dict[str, np.ndarray]) -> dict:
+def own_path_metrics(
+    trajectories: dict[str, np.ndarray],
+    keep: dict[str, np.ndarray],
+    gt_steer: dict[str, np.ndarray],
+    plane: GroundPlane,
+    config: LabelConfig,
+    forward: dict[str, np.ndarray],
+) -> dict:
     """Every run labelled against its own path (as if it were the reference) against the
     simulator's true steering: the check of the label geometry on runs whose real labels steer
     back to the reference (and so differ from the steering their driver used).
@@ -112,21 +127,36 @@ def own_path_metrics(trajectories: dict[str, np.ndarray], keep: dict[str, np.nda
     per_run, dy, st, gst = {}, [], [], []
     for name in gt_steer:
         try:
-            ref = make_reference(name, trajectories[name], plane, keep.get(name), config, forward.get(name))
-            lab = label_run(name, trajectories[name], plane, ref, config, keep.get(name), forward.get(name))
+            ref = make_reference(
+                name, trajectories[name], plane, keep.get(name), config, forward.get(name)
+            )
+            lab = label_run(
+                name, trajectories[name], plane, ref, config, keep.get(name), forward.get(name)
+            )
         except UserError as exc:
             per_run[name] = {"error": str(exc)}
             continue
         g = gt_steer[name][lab.frames]
         m = label_metrics(lab.dy, np.full(len(lab), np.nan), lab.steering_rad, g)
-        per_run[name] = {k: m[k] for k in ("frames_turning", "sign_agreement_turning", "steering_mae_deg") if k in m}
+        per_run[name] = {
+            k: m[k]
+            for k in ("frames_turning", "sign_agreement_turning", "steering_mae_deg")
+            if k in m
+        }
         dy.append(lab.dy)
         st.append(lab.steering_rad)
         gst.append(g)
     if not dy:
         return {"per_run": per_run, "overall": {}}
-    m = label_metrics(np.concatenate(dy), np.full(sum(map(len, dy)), np.nan), np.concatenate(st), np.concatenate(gst))
-    overall = {k: m[k] for k in ("frames_turning", "sign_agreement_turning", "steering_mae_deg") if k in m}
+    m = label_metrics(
+        np.concatenate(dy),
+        np.full(sum(map(len, dy)), np.nan),
+        np.concatenate(st),
+        np.concatenate(gst),
+    )
+    overall = {
+        k: m[k] for k in ("frames_turning", "sign_agreement_turning", "steering_mae_deg") if k in m
+    }
     return {"per_run": per_run, "overall": overall}
 
 
@@ -134,8 +164,12 @@ def _met(value: float | None) -> bool | None:
     return None if value is None else value >= TARGET_SIGN_AGREEMENT
 
 
-def _join(labels: dict[str, RunLabels], gt_cols: dict[str, np.ndarray], gt_steer: dict[str, np.ndarray],
-          reference: str) -> tuple[np.ndarray, ...]:
+def _join(
+    labels: dict[str, RunLabels],
+    gt_cols: dict[str, np.ndarray],
+    gt_steer: dict[str, np.ndarray],
+    reference: str,
+) -> tuple[np.ndarray, ...]:
     """(dy, gt_dy, steering, gt_steering, is_reference) over all labelled frames; NaN = no GT."""
     dy, gdy, st, gst, is_ref = [], [], [], [], []
     for name, lab in labels.items():
@@ -151,14 +185,22 @@ def _join(labels: dict[str, RunLabels], gt_cols: dict[str, np.ndarray], gt_steer
 def _prepare_out(out_dir: Path, overwrite: bool) -> None:
     existing = [name for name in OUTPUTS if (out_dir / name).exists()]
     if existing and not overwrite:
-        raise UserError(f"{out_dir}: already holds a dataset ({', '.join(existing)}); pass --overwrite to replace it")
+        raise UserError(
+            f"{out_dir}: already holds a dataset ({', '.join(existing)}); pass --overwrite to replace it"
+        )
     out_dir.mkdir(parents=True, exist_ok=True)
     if overwrite and (out_dir / "images").is_dir():
         shutil.rmtree(out_dir / "images")
 
 
-def write_images(run_name: str, run_path: Path, frames: np.ndarray, out_dir: Path, config: LabelConfig,
-                 progress: bool = True) -> list[str]:
+def write_images(
+    run_name: str,
+    run_path: Path,
+    frames: np.ndarray,
+    out_dir: Path,
+    config: LabelConfig,
+    progress: bool = True,
+) -> list[str]:
     """Downscale the left images of ``frames`` to ``image_size``^2 RGB (cv2.INTER_AREA); write
     ``images/<run>/%06d.png`` and the stack ``images/<run>.npy``. Returns the PNG paths relative
     to ``out_dir``, in the order of ``frames``.
@@ -174,8 +216,10 @@ def write_images(run_name: str, run_path: Path, frames: np.ndarray, out_dir: Pat
 
     seq = open_sequence(run_path)
     if len(seq) <= int(frames.max(initial=-1)):
-        raise UserError(f"{run_path}: {len(seq)} images but the map has poses up to frame {int(frames.max())} "
-                        f"for run {run_name}")
+        raise UserError(
+            f"{run_path}: {len(seq)} images but the map has poses up to frame {int(frames.max())} "
+            f"for run {run_name}"
+        )
     size = config.image_size
     names = [f"{int(f):06d}.png" for f in frames]
     images_dir = out_dir / "images"
@@ -185,7 +229,9 @@ def write_images(run_name: str, run_path: Path, frames: np.ndarray, out_dir: Pat
     tmp_npy = tmp_dir / "stack.npy"
     params = [cv2.IMWRITE_PNG_COMPRESSION, config.png_compression]
     try:
-        stack = np.lib.format.open_memmap(tmp_npy, mode="w+", dtype=np.uint8, shape=(len(frames), size, size, 3))
+        stack = np.lib.format.open_memmap(
+            tmp_npy, mode="w+", dtype=np.uint8, shape=(len(frames), size, size, 3)
+        )
 
         def work(k: int) -> np.ndarray:
             image = read_image(seq.left_paths[int(frames[k])], color=True)
@@ -198,8 +244,15 @@ def write_images(run_name: str, run_path: Path, frames: np.ndarray, out_dir: Pat
 
         with ThreadPoolExecutor(max_workers=config.workers) as pool:
             images = pool.map(work, range(len(frames)))
-            for k, small in enumerate(tqdm(images, total=len(frames), desc=f"images {run_name}",
-                                           disable=not progress, leave=False)):
+            for k, small in enumerate(
+                tqdm(
+                    images,
+                    total=len(frames),
+                    desc=f"images {run_name}",
+                    disable=not progress,
+                    leave=False,
+                )
+            ):
                 stack[k] = small
         stack.flush()
         del stack
@@ -231,20 +284,32 @@ def _write_parquet(path: Path, columns: dict[str, list | np.ndarray]) -> None:
         pq.write_table(table, handle)
 
 
-def label_points(metas: dict[str, tuple[dict, np.ndarray | None]], config: LabelConfig
-                 ) -> tuple[dict[str, np.ndarray | None], dict[str, np.ndarray]]:
+def label_points(
+    metas: dict[str, tuple[dict, np.ndarray | None]], config: LabelConfig
+) -> tuple[dict[str, np.ndarray | None], dict[str, np.ndarray]]:
     """Per run (``metas``: name -> (meta.json dict, times)): the labelled point in the camera frame
     (the rear axle when ``config.label_point`` asks for it and the run has a camera rig, else None =
     the camera), and, for the runs labelled at the rear axle, the car's forward axis in the camera
     frame (what the non-holonomic smoother needs)."""
-    points = {n: rear_axle_in_camera(m[0]) if config.label_point == "rear_axle" else None for n, m in metas.items()}
-    forward = {n: vehicle_forward_in_camera(metas[n][0]) for n, p in points.items() if p is not None}
+    points = {
+        n: rear_axle_in_camera(m[0]) if config.label_point == "rear_axle" else None
+        for n, m in metas.items()
+    }
+    forward = {
+        n: vehicle_forward_in_camera(metas[n][0]) for n, p in points.items() if p is not None
+    }
     return points, forward
 
 
-def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config: LabelConfig | None = None,
-                  overwrite: bool = False, images: bool = True, progress: bool | None = None,
-                  reference: str | None = None) -> dict:
+def build_dataset(
+    map_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    config: LabelConfig | None = None,
+    overwrite: bool = False,
+    images: bool = True,
+    progress: bool | None = None,
+    reference: str | None = None,
+) -> dict:
     """Label every run of a map and write the dataset (layout in the module docstring).
 
     Returns the report (also written to ``report.json``). ``images=False`` skips the images
@@ -271,11 +336,17 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
     trajectories = {n: move(n, r.world_from_cam) for n, r in folder.runs.items()}
     reference_table = None
     if reference is not None and reference != "auto" and reference not in folder.runs:
-        raise UserError(f"--reference {reference!r}: not a run of {map_dir} ({', '.join(folder.runs)})")
-    reference = folder.reference_run if reference is None else None if reference == "auto" else reference
+        raise UserError(
+            f"--reference {reference!r}: not a run of {map_dir} ({', '.join(folder.runs)})"
+        )
+    reference = (
+        folder.reference_run if reference is None else None if reference == "auto" else reference
+    )
     if reference is None:
-        reference, reference_table = choose_reference({n: t[keep[n]] for n, t in trajectories.items()},
-                                                      max_heading_diff_deg=config.max_heading_diff_deg)
+        reference, reference_table = choose_reference(
+            {n: t[keep[n]] for n, t in trajectories.items()},
+            max_heading_diff_deg=config.max_heading_diff_deg,
+        )
     labels, plane = label_runs(trajectories, reference, config, keep, forward=forward)
     gt_poses = {}
     gt_steer = {}
@@ -288,14 +359,32 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
             gt_steer[name] = gs
     try:
         gt_cols, gt_notes = gt_label_columns(gt_poses, reference, config, forward)
-    except UserError as exc:          # ground truth is for analysis only: never fails the dataset
+    except UserError as exc:  # ground truth is for analysis only: never fails the dataset
         gt_cols, gt_notes = {}, {"gt_labels": f"no gt_dy: {exc}"}
     t_labels = time.perf_counter() - t0
 
-    columns: dict[str, list] = {k: [] for k in (
-        "run", "frame", "timestamp", "image", "image_index", "dx", "dy", "steering_rad", "command", "command_id",
-        "heading_change_rad", "lateral_to_reference_m", "status", "is_reference", "weather", "gt_dy",
-        "gt_steering_rad")}
+    columns: dict[str, list] = {
+        k: []
+        for k in (
+            "run",
+            "frame",
+            "timestamp",
+            "image",
+            "image_index",
+            "dx",
+            "dy",
+            "steering_rad",
+            "command",
+            "command_id",
+            "heading_change_rad",
+            "lateral_to_reference_m",
+            "status",
+            "is_reference",
+            "weather",
+            "gt_dy",
+            "gt_steering_rad",
+        )
+    }
     per_run = {}
     t_img = 0.0
     for name, lab in labels.items():
@@ -303,15 +392,20 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
         meta, times = metas[name]
         weather = str(meta.get("weather", "unknown"))
         t1 = time.perf_counter()
-        paths = write_images(name, run.path, lab.frames, out_dir, config, progress) if images and len(lab) else \
-            [""] * len(lab)
+        paths = (
+            write_images(name, run.path, lab.frames, out_dir, config, progress)
+            if images and len(lab)
+            else [""] * len(lab)
+        )
         t_img += time.perf_counter() - t1
         m = len(lab)
         gdy = gt_cols[name][lab.frames] if name in gt_cols else np.full(m, np.nan)
         gst = gt_steer[name][lab.frames] if name in gt_steer else np.full(m, np.nan)
         columns["run"] += [name] * m
         columns["frame"] += lab.frames.astype(np.int64).tolist()
-        columns["timestamp"] += (times[lab.frames] if times is not None else np.full(m, np.nan)).tolist()
+        columns["timestamp"] += (
+            times[lab.frames] if times is not None else np.full(m, np.nan)
+        ).tolist()
         columns["image"] += paths
         columns["image_index"] += list(range(m))
         columns["dx"] += lab.dx.tolist()
@@ -327,23 +421,44 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
         columns["gt_dy"] += gdy.tolist()
         columns["gt_steering_rad"] += gst.tolist()
         per_run[name] = {
-            "frames": len(run.world_from_cam), "labelled": m, "dropped": lab.dropped, "weather": weather,
-            "is_reference": name == reference, "label_point": label_point[name],
+            "frames": len(run.world_from_cam),
+            "labelled": m,
+            "dropped": lab.dropped,
+            "weather": weather,
+            "is_reference": name == reference,
+            "label_point": label_point[name],
             "smoother": smoother_used(config, forward.get(name)),
-            "has_gt_poses": name in gt_poses, "has_gt_steering": name in gt_steer,
+            "has_gt_poses": name in gt_poses,
+            "has_gt_steering": name in gt_steer,
             "commands": command_counts([COMMANDS[c] for c in lab.command]),
             "dy_mean_m": float(lab.dy.mean()) if m else None,
-            "lateral_to_reference_mean_abs_m": float(np.abs(lab.lateral_to_reference_m).mean()) if m else None,
-            **{k: v for k, v in label_metrics(lab.dy, gdy, lab.steering_rad, gst).items() if k != "frames"},
+            "lateral_to_reference_mean_abs_m": float(np.abs(lab.lateral_to_reference_m).mean())
+            if m
+            else None,
+            **{
+                k: v
+                for k, v in label_metrics(lab.dy, gdy, lab.steering_rad, gst).items()
+                if k != "frames"
+            },
         }
     _write_parquet(out_dir / "labels.parquet", columns)
 
     rows = {k: np.asarray(v) for k, v in columns.items()}
-    overall = label_metrics(rows["dy"], rows["gt_dy"], rows["steering_rad"], rows["gt_steering_rad"])
+    overall = label_metrics(
+        rows["dy"], rows["gt_dy"], rows["steering_rad"], rows["gt_steering_rad"]
+    )
     ref_m = rows["is_reference"].astype(bool)
-    reference_metrics = label_metrics(rows["dy"][ref_m], rows["gt_dy"][ref_m], rows["steering_rad"][ref_m],
-                                      rows["gt_steering_rad"][ref_m])
-    sweep = _sweep(trajectories, keep, gt_poses, gt_steer, reference, config, forward) if gt_poses else []
+    reference_metrics = label_metrics(
+        rows["dy"][ref_m],
+        rows["gt_dy"][ref_m],
+        rows["steering_rad"][ref_m],
+        rows["gt_steering_rad"][ref_m],
+    )
+    sweep = (
+        _sweep(trajectories, keep, gt_poses, gt_steer, reference, config, forward)
+        if gt_poses
+        else []
+    )
     own_path = own_path_metrics(trajectories, keep, gt_steer, plane, config, forward)
     total = time.perf_counter() - t0
     n = len(rows["run"])
@@ -364,7 +479,9 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
         "per_run": per_run,
         "targets": {
             "dy_mae_m<=": TARGET_DY_MAE_M,
-            "dy_mae_met": None if overall.get("dy_mae_m") is None else overall["dy_mae_m"] <= TARGET_DY_MAE_M,
+            "dy_mae_met": None
+            if overall.get("dy_mae_m") is None
+            else overall["dy_mae_m"] <= TARGET_DY_MAE_M,
             "sign_agreement>=": TARGET_SIGN_AGREEMENT,
             # the reference run's labels and every run's own-path labels describe the path driven, so
             # they must agree with the true steering; other runs' real labels steer back to the reference
@@ -374,8 +491,12 @@ def build_dataset(map_dir: str | os.PathLike, out_dir: str | os.PathLike, config
         },
         "dx_sweep": sweep,
         "dx_choice": {**choose_dx(sweep, config.min_lookahead_m), "dx_used_m": config.dx_m},
-        "timing_s": {"labels": t_labels, "images": t_img, "total": total,
-                     "labelled_frames_per_s": n / total if total > 0 else None},
+        "timing_s": {
+            "labels": t_labels,
+            "images": t_img,
+            "total": total,
+            "labelled_frames_per_s": n / total if total > 0 else None,
+        },
         **gt_notes,
     }
     write_json(out_dir / "report.json", report)

@@ -71,9 +71,14 @@ def smoother_used(config: LabelConfig, forward_cam: np.ndarray | None) -> str:
     return config.smoother
 
 
-def run_path(name: str, world_from_cam: np.ndarray, plane: GroundPlane, keep: np.ndarray | None = None,
-             config: LabelConfig | None = None, forward_cam: np.ndarray | None = None
-             ) -> tuple[np.ndarray, ArcPath]:
+def run_path(
+    name: str,
+    world_from_cam: np.ndarray,
+    plane: GroundPlane,
+    keep: np.ndarray | None = None,
+    config: LabelConfig | None = None,
+    forward_cam: np.ndarray | None = None,
+) -> tuple[np.ndarray, ArcPath]:
     """Frames kept (indices) and their ground-plane path, smoothed as ``config.smoother`` says
     (:func:`smoother_used`); ``forward_cam`` (3,) is the car's forward axis in the camera frame,
     for trajectories of the rear axle. UserError naming the run on NaN poses or
@@ -99,23 +104,37 @@ def run_path(name: str, world_from_cam: np.ndarray, plane: GroundPlane, keep: np
     xy = plane.to_2d(kept[:, :3, 3])
     how = smoother_used(config, forward_cam)
     if how == "nonholonomic":
-        heading = plane.to_2d(kept[:, :3, :3] @ np.asarray(forward_cam, dtype=np.float64).reshape(3))
+        heading = plane.to_2d(
+            kept[:, :3, :3] @ np.asarray(forward_cam, dtype=np.float64).reshape(3)
+        )
         xy = nonholonomic_smooth(xy, heading, config.nonholonomic, config.max_gap_m)
     elif how == "gaussian":
         xy = smooth_along_path(xy, config.smooth_m)
     return idx, ArcPath.from_xy(xy)
 
 
-def make_reference(name: str, world_from_cam: np.ndarray, plane: GroundPlane, keep: np.ndarray | None = None,
-                   config: LabelConfig | None = None, forward_cam: np.ndarray | None = None) -> ReferencePath:
+def make_reference(
+    name: str,
+    world_from_cam: np.ndarray,
+    plane: GroundPlane,
+    keep: np.ndarray | None = None,
+    config: LabelConfig | None = None,
+    forward_cam: np.ndarray | None = None,
+) -> ReferencePath:
     """The :class:`ReferencePath` of a run (its kept frames; arguments as :func:`run_path`)."""
     _, path = run_path(name, world_from_cam, plane, keep, config, forward_cam)
     return ReferencePath(name, path, PathIndex(path))
 
 
-def label_run(name: str, world_from_cam: np.ndarray, plane: GroundPlane, reference: ReferencePath,
-              config: LabelConfig, keep: np.ndarray | None = None, forward_cam: np.ndarray | None = None
-              ) -> RunLabels:
+def label_run(
+    name: str,
+    world_from_cam: np.ndarray,
+    plane: GroundPlane,
+    reference: ReferencePath,
+    config: LabelConfig,
+    keep: np.ndarray | None = None,
+    forward_cam: np.ndarray | None = None,
+) -> RunLabels:
     """Labels of run ``name`` (poses (N, 4, 4) world_from_cam in the reference's frame).
 
     ``keep`` (N,) bool marks frames with a usable pose (False for lost ones). If ``name`` is the
@@ -149,10 +168,15 @@ def label_run(name: str, world_from_cam: np.ndarray, plane: GroundPlane, referen
         target = ahead
         lateral = np.zeros(len(idx))
     else:
-        cp = reference.index.closest(path.xy, np.where(np.isfinite(motion), motion, np.nan),
-                                     config.max_heading_diff_deg)
+        cp = reference.index.closest(
+            path.xy, np.where(np.isfinite(motion), motion, np.nan), config.max_heading_diff_deg
+        )
         s_target = cp.s + dx_m
-        on_ref = cp.alongside & (cp.distance <= config.max_lateral_m) & reference.path.valid(s_target, config.max_gap_m)
+        on_ref = (
+            cp.alongside
+            & (cp.distance <= config.max_lateral_m)
+            & reference.path.valid(s_target, config.max_gap_m)
+        )
         dropped["off_reference"] = int((ok & ~on_ref).sum())
         ok &= on_ref
         target = reference.path.at(s_target)
@@ -173,9 +197,14 @@ def label_run(name: str, world_from_cam: np.ndarray, plane: GroundPlane, referen
     )
 
 
-def label_runs(trajectories: dict[str, np.ndarray], reference: str, config: LabelConfig,
-               keep: dict[str, np.ndarray] | None = None, plane: GroundPlane | None = None,
-               forward: dict[str, np.ndarray] | None = None) -> tuple[dict[str, RunLabels], GroundPlane]:
+def label_runs(
+    trajectories: dict[str, np.ndarray],
+    reference: str,
+    config: LabelConfig,
+    keep: dict[str, np.ndarray] | None = None,
+    plane: GroundPlane | None = None,
+    forward: dict[str, np.ndarray] | None = None,
+) -> tuple[dict[str, RunLabels], GroundPlane]:
     """Labels of every run against the run named ``reference`` (all in one shared frame).
 
     ``trajectories``: name -> (N, 4, 4) world_from_cam; ``keep``: name -> (N,) bool usable frames;
@@ -186,19 +215,24 @@ def label_runs(trajectories: dict[str, np.ndarray], reference: str, config: Labe
     from slamsteer.labels.local import estimate_ground_plane
 
     if reference not in trajectories:
-        raise UserError(f"reference run {reference!r} is not among the runs ({', '.join(trajectories)})")
+        raise UserError(
+            f"reference run {reference!r} is not among the runs ({', '.join(trajectories)})"
+        )
     keep = keep or {}
     forward = forward or {}
     checked = {n: check_trajectory(n, t) for n, t in trajectories.items()}
     if plane is None:
-        plane = estimate_ground_plane(
-            [p[keep[n]] if n in keep else p for n, p in checked.items()]
-        )
-    ref = make_reference(reference, checked[reference], plane, keep.get(reference), config, forward.get(reference))
+        plane = estimate_ground_plane([p[keep[n]] if n in keep else p for n, p in checked.items()])
+    ref = make_reference(
+        reference, checked[reference], plane, keep.get(reference), config, forward.get(reference)
+    )
     if ref.path.length < 2 * config.dx_m:
         raise UserError(
             f"run {reference}: reference path is {ref.path.length:.2f} m long, shorter than 2*dx = "
             f"{2 * config.dx_m:.2f} m; use a smaller --dx"
         )
-    out = {n: label_run(n, checked[n], plane, ref, config, keep.get(n), forward.get(n)) for n in trajectories}
+    out = {
+        n: label_run(n, checked[n], plane, ref, config, keep.get(n), forward.get(n))
+        for n in trajectories
+    }
     return out, plane

@@ -41,20 +41,28 @@ class GroundPlane:
         return np.stack([points @ self.e1, points @ self.e2], axis=-1)
 
     def as_dict(self) -> dict:
-        return {"up": self.up.tolist(), "e1": self.e1.tolist(), "e2": self.e2.tolist(), "method": self.method}
+        return {
+            "up": self.up.tolist(),
+            "e1": self.e1.tolist(),
+            "e2": self.e2.tolist(),
+            "method": self.method,
+        }
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def estimate_ground_plane(trajectories: Iterable[np.ndarray], min_extent_m: float = 2.0,
-                          max_flatness: float = 0.1) -> GroundPlane:
+def estimate_ground_plane(
+    trajectories: Iterable[np.ndarray], min_extent_m: float = 2.0, max_flatness: float = 0.1
+) -> GroundPlane:
     """Ground plane shared by trajectories of ``world_from_cam`` (N, 4, 4) in one frame.
 
     The rule is in the module docstring; ``method`` of the result says which branch was used.
     """
-    poses = np.concatenate([np.asarray(t, dtype=np.float64).reshape(-1, 4, 4) for t in trajectories])
+    poses = np.concatenate(
+        [np.asarray(t, dtype=np.float64).reshape(-1, 4, 4) for t in trajectories]
+    )
     if len(poses) == 0:
         raise UserError("no poses to estimate the ground plane from")
     up0 = -poses[:, :3, 1].mean(axis=0)
@@ -62,10 +70,18 @@ def estimate_ground_plane(trajectories: Iterable[np.ndarray], min_extent_m: floa
         raise UserError("camera y axes cancel out; cannot tell up from the poses")
     up0 = _unit(up0)
     centred = poses[:, :3, 3] - poses[:, :3, 3].mean(axis=0)
-    sv, basis = np.linalg.svd(centred, full_matrices=False)[1:] if len(poses) >= 3 else (np.zeros(3), np.eye(3))
+    sv, basis = (
+        np.linalg.svd(centred, full_matrices=False)[1:]
+        if len(poses) >= 3
+        else (np.zeros(3), np.eye(3))
+    )
     rms = sv / np.sqrt(max(len(poses), 1))
     normal = basis[2] if len(basis) == 3 else up0
-    if rms[1] >= min_extent_m and rms[2] <= max_flatness * rms[1] and abs(normal @ up0) > np.cos(np.radians(45)):
+    if (
+        rms[1] >= min_extent_m
+        and rms[2] <= max_flatness * rms[1]
+        and abs(normal @ up0) > np.cos(np.radians(45))
+    ):
         up, method = _unit(normal if normal @ up0 > 0 else -normal), "plane_fit"
     elif rms[0] > 1e-9:
         direction = basis[0]
@@ -77,7 +93,9 @@ def estimate_ground_plane(trajectories: Iterable[np.ndarray], min_extent_m: floa
         up, method = up0, "camera_y"
     forward = poses[0, :3, 2] - (poses[0, :3, 2] @ up) * up
     if not np.linalg.norm(forward) > 1e-6:
-        forward = np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0])
+        forward = (
+            np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0])
+        )
     e1 = _unit(forward)
     e2 = np.cross(up, e1)
     return GroundPlane(up=up, e1=e1, e2=e2, method=method)
@@ -113,7 +131,9 @@ def move_to_point(world_from_cam: np.ndarray, point_cam: np.ndarray) -> np.ndarr
     """(N, 4, 4) poses with the same orientation whose origin is moved to ``point_cam`` (3,),
     a point fixed in the camera frame (metres), e.g. the rear axle: ``cam_from_vehicle[:3, 3]``."""
     out = np.array(world_from_cam, dtype=np.float64, copy=True)
-    out[:, :3, 3] = out[:, :3, 3] + out[:, :3, :3] @ np.asarray(point_cam, dtype=np.float64).reshape(3)
+    out[:, :3, 3] = out[:, :3, 3] + out[:, :3, :3] @ np.asarray(
+        point_cam, dtype=np.float64
+    ).reshape(3)
     return out
 
 

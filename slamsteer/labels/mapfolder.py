@@ -59,11 +59,15 @@ def read_status(path: Path, count: int, run: str) -> np.ndarray:
             raise UserError(f"{path}: frame {frame} outside the {count} poses of run {run}")
         value = (row["status"] or "").strip()
         if value not in STATUSES:
-            raise UserError(f"{path}: frame {frame}: status {value!r} is not one of {', '.join(STATUSES)}")
+            raise UserError(
+                f"{path}: frame {frame}: status {value!r} is not one of {', '.join(STATUSES)}"
+            )
         status[frame] = value
     missing = np.flatnonzero(status == "")
     if len(missing):
-        raise UserError(f"{path}: no status for frame {int(missing[0])} of run {run} ({len(missing)} missing)")
+        raise UserError(
+            f"{path}: no status for frame {int(missing[0])} of run {run} ({len(missing)} missing)"
+        )
     return status
 
 
@@ -72,7 +76,9 @@ def read_map(map_dir: str | Path) -> MapFolder:
     map_dir = Path(map_dir)
     manifest_path = map_dir / "map.json"
     if not manifest_path.is_file():
-        raise UserError(f"{manifest_path}: not found (is {map_dir} a map folder from 'slamsteer build-map'?)")
+        raise UserError(
+            f"{manifest_path}: not found (is {map_dir} a map folder from 'slamsteer build-map'?)"
+        )
     try:
         manifest = json.loads(manifest_path.read_text())
     except json.JSONDecodeError as exc:
@@ -93,7 +99,9 @@ def read_map(map_dir: str | Path) -> MapFolder:
         poses = read_kitti_poses(poses_path)
         frames = entry.get("frames")
         if frames is not None and int(frames) != len(poses):
-            raise UserError(f"{poses_path}: {len(poses)} poses but map.json says run {name!r} has {frames} frames")
+            raise UserError(
+                f"{poses_path}: {len(poses)} poses but map.json says run {name!r} has {frames} frames"
+            )
         status = read_status(map_dir / "runs" / name / "status.csv", len(poses), name)
         run_path = Path(entry["path"])
         if not run_path.is_absolute():
@@ -101,7 +109,9 @@ def read_map(map_dir: str | Path) -> MapFolder:
         runs[name] = MapRun(name, run_path, poses, status)
     reference = manifest.get("reference_run")
     if reference is not None and reference not in runs:
-        raise UserError(f"{manifest_path}: reference_run {reference!r} is not among its runs ({', '.join(runs)})")
+        raise UserError(
+            f"{manifest_path}: reference_run {reference!r} is not among its runs ({', '.join(runs)})"
+        )
     return MapFolder(map_dir, runs, reference, manifest)
 
 
@@ -114,7 +124,11 @@ def read_gt_steering(run_path: Path, count: int) -> np.ndarray | None:
         return None
     with open(path, newline="") as handle:
         reader = csv.DictReader(handle)
-        if reader.fieldnames is None or "steering_rad" not in reader.fieldnames or "frame" not in reader.fieldnames:
+        if (
+            reader.fieldnames is None
+            or "steering_rad" not in reader.fieldnames
+            or "frame" not in reader.fieldnames
+        ):
             raise UserError(f"{path}: needs columns 'frame' and 'steering_rad'")
         out = np.full(count, np.nan)
         for row in reader:

@@ -53,7 +53,9 @@ class ArcPath:
             return np.repeat(kxy, len(np.atleast_1d(s_query)), axis=0)
         s_query = np.clip(np.asarray(s_query, dtype=np.float64), ks[0], ks[-1])
         if len(ks) < 4:
-            return np.stack([np.interp(s_query, ks, kxy[:, 0]), np.interp(s_query, ks, kxy[:, 1])], axis=-1)
+            return np.stack(
+                [np.interp(s_query, ks, kxy[:, 0]), np.interp(s_query, ks, kxy[:, 1])], axis=-1
+            )
         if self._spline is None:
             self._spline = CubicSpline(ks, kxy, axis=0)
         return self._spline(s_query)
@@ -71,7 +73,9 @@ class ArcPath:
         return inside & (gap <= max_gap_m + eps)
 
 
-def fixed_dx_pairs(path: ArcPath, dx_m: float, max_gap_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def fixed_dx_pairs(
+    path: ArcPath, dx_m: float, max_gap_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For every frame: the positions ``dx_m`` behind and ahead along the path and whether both exist.
 
     Returns (behind (N, 2), ahead (N, 2), ok (N,) bool). Frames within ``dx_m`` of either end

@@ -52,8 +52,9 @@ class PathIndex:
         self.seg_dir = seg / self.seg_len[:, None] if len(seg) else seg
         self.tree = cKDTree(self.points)
 
-    def closest(self, xy: np.ndarray, dirs: np.ndarray | None = None,
-                max_heading_diff_deg: float = 180.0) -> ClosestPoints:
+    def closest(
+        self, xy: np.ndarray, dirs: np.ndarray | None = None, max_heading_diff_deg: float = 180.0
+    ) -> ClosestPoints:
         """Closest points of (M, 2) positions on the path (polyline through the frames).
 
         With ``dirs`` (M, 2) unit motion directions, only path segments whose direction is
@@ -106,16 +107,23 @@ def check_trajectory(name: str, world_from_cam: np.ndarray) -> np.ndarray:
     """(N, 4, 4) float64 of a run's poses, or a UserError naming the run (shape, NaN)."""
     poses = np.asarray(world_from_cam, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
-        raise UserError(f"run {name}: poses must be a non-empty (N, 4, 4) array, got shape {poses.shape}")
+        raise UserError(
+            f"run {name}: poses must be a non-empty (N, 4, 4) array, got shape {poses.shape}"
+        )
     bad = ~np.isfinite(poses).all(axis=(1, 2))
     if bad.any():
-        raise UserError(f"run {name}: pose of frame {int(np.flatnonzero(bad)[0])} is NaN or infinite "
-                        f"({int(bad.sum())} such frames)")
+        raise UserError(
+            f"run {name}: pose of frame {int(np.flatnonzero(bad)[0])} is NaN or infinite "
+            f"({int(bad.sum())} such frames)"
+        )
     return poses
 
 
-def lateral_distance_table(trajectories: dict[str, np.ndarray], plane: GroundPlane | None = None,
-                           max_heading_diff_deg: float = 60.0) -> dict:
+def lateral_distance_table(
+    trajectories: dict[str, np.ndarray],
+    plane: GroundPlane | None = None,
+    max_heading_diff_deg: float = 60.0,
+) -> dict:
     """Mean lateral distance (m) of each run's frames to each other run's path.
 
     Returns ``{"mean_lateral_m": {a: {b: m or None}}, "alongside_fraction": {a: {b: f}}}``;
@@ -140,8 +148,11 @@ def lateral_distance_table(trajectories: dict[str, np.ndarray], plane: GroundPla
     return {"mean_lateral_m": mean, "alongside_fraction": frac, "ground_plane": plane.as_dict()}
 
 
-def choose_reference(trajectories: dict[str, np.ndarray], plane: GroundPlane | None = None,
-                     max_heading_diff_deg: float = 60.0) -> tuple[str, dict]:
+def choose_reference(
+    trajectories: dict[str, np.ndarray],
+    plane: GroundPlane | None = None,
+    max_heading_diff_deg: float = 60.0,
+) -> tuple[str, dict]:
     """The centermost run: smallest sum over the other runs of its mean lateral distance to them.
 
     ``trajectories``: run name -> (N, 4, 4) ``world_from_cam`` in one shared frame (the map).
@@ -157,20 +168,38 @@ def choose_reference(trajectories: dict[str, np.ndarray], plane: GroundPlane | N
     names = sorted(trajectories)
     if len(names) == 1:
         check_trajectory(names[0], trajectories[names[0]])
-        table = {"mean_lateral_m": {names[0]: {}}, "alongside_fraction": {names[0]: {}},
-                 "partners": {names[0]: 0}, "sum_m": {names[0]: 0.0}}
+        table = {
+            "mean_lateral_m": {names[0]: {}},
+            "alongside_fraction": {names[0]: {}},
+            "partners": {names[0]: 0},
+            "sum_m": {names[0]: 0.0},
+        }
         reference = names[0]
     else:
-        table = lateral_distance_table({n: trajectories[n] for n in names}, plane, max_heading_diff_deg)
-        partners = {a: [b for b, v in table["mean_lateral_m"][a].items()
-                        if v is not None and table["alongside_fraction"][a][b] >= MIN_ALONGSIDE] for a in names}
+        table = lateral_distance_table(
+            {n: trajectories[n] for n in names}, plane, max_heading_diff_deg
+        )
+        partners = {
+            a: [
+                b
+                for b, v in table["mean_lateral_m"][a].items()
+                if v is not None and table["alongside_fraction"][a][b] >= MIN_ALONGSIDE
+            ]
+            for a in names
+        }
         table["partners"] = {a: len(p) for a, p in partners.items()}
-        table["sum_m"] = {a: float(sum(table["mean_lateral_m"][a][b] for b in p)) if p else None
-                          for a, p in partners.items()}
+        table["sum_m"] = {
+            a: float(sum(table["mean_lateral_m"][a][b] for b in p)) if p else None
+            for a, p in partners.items()
+        }
         most = max(table["partners"].values())
         if most == 0:
-            raise UserError(f"runs {', '.join(names)}: no run lies alongside another; cannot choose a reference")
+            raise UserError(
+                f"runs {', '.join(names)}: no run lies alongside another; cannot choose a reference"
+            )
         reference = min((table["sum_m"][a], a) for a in names if table["partners"][a] == most)[1]
-    table["rule"] = ("among the runs alongside the most others: sum over those runs of the mean |lateral distance| of this run's frames to "
-                     "the closest point of the other run's path; smallest sum = centermost = reference")
+    table["rule"] = (
+        "among the runs alongside the most others: sum over those runs of the mean |lateral distance| of this run's frames to "
+        "the closest point of the other run's path; smallest sum = centermost = reference"
+    )
     return reference, table

@@ -28,11 +28,19 @@ def _f(x: float | np.floating | None) -> float | None:
     return None if x is None or not np.isfinite(x) else float(x)
 
 
-def label_metrics(dy: np.ndarray, gt_dy: np.ndarray, steering_rad: np.ndarray,
-                  gt_steering_rad: np.ndarray, turn_deg: float = TURN_DEG) -> dict:
+def label_metrics(
+    dy: np.ndarray,
+    gt_dy: np.ndarray,
+    steering_rad: np.ndarray,
+    gt_steering_rad: np.ndarray,
+    turn_deg: float = TURN_DEG,
+) -> dict:
     """Agreement of labels with ground truth; ``gt_*`` (M,) with NaN where unknown."""
     dy, gt_dy = np.asarray(dy, float), np.asarray(gt_dy, float)
-    steering_rad, gt_steering_rad = np.asarray(steering_rad, float), np.asarray(gt_steering_rad, float)
+    steering_rad, gt_steering_rad = (
+        np.asarray(steering_rad, float),
+        np.asarray(gt_steering_rad, float),
+    )
     out: dict = {"frames": len(dy)}
     m = np.isfinite(gt_dy)
     out["frames_with_gt_dy"] = int(m.sum())
@@ -49,9 +57,13 @@ def label_metrics(dy: np.ndarray, gt_dy: np.ndarray, steering_rad: np.ndarray,
         turning = s & (np.abs(np.nan_to_num(gt_steering_rad)) > np.radians(turn_deg))
         out["frames_turning"] = int(turning.sum())
         out["sign_agreement_turning"] = (
-            _f(np.mean(np.sign(steering_rad[turning]) == np.sign(gt_steering_rad[turning]))) if turning.any() else None
+            _f(np.mean(np.sign(steering_rad[turning]) == np.sign(gt_steering_rad[turning])))
+            if turning.any()
+            else None
         )
-        out["steering_mae_deg"] = _f(np.degrees(np.abs(steering_rad[s] - gt_steering_rad[s]).mean()))
+        out["steering_mae_deg"] = _f(
+            np.degrees(np.abs(steering_rad[s] - gt_steering_rad[s]).mean())
+        )
     return out
 
 
@@ -73,16 +85,24 @@ def choose_dx(sweep: list[dict], min_lookahead_m: float) -> dict:
     scored = [r for r in sweep if r.get("reference_steering_mae_deg") is not None]
     if not scored:
         return {"dx_m": None, "reason": "no ground-truth steering: the sweep cannot rank dx values"}
-    passing = [r for r in scored if (r.get("own_path_sign_agreement_turning") or 0.0) >= TARGET_SIGN_AGREEMENT
-               and np.sqrt(2.0) * r["dx_m"] >= min_lookahead_m - 1e-9]
+    passing = [
+        r
+        for r in scored
+        if (r.get("own_path_sign_agreement_turning") or 0.0) >= TARGET_SIGN_AGREEMENT
+        and np.sqrt(2.0) * r["dx_m"] >= min_lookahead_m - 1e-9
+    ]
     pool = passing or scored
     best = min(pool, key=lambda r: r["reference_steering_mae_deg"])
     reason = (
         f"dx = {best['dx_m']:g} m has the smallest steering error on the reference run "
         f"({best['reference_steering_mae_deg']:.3f} deg MAE vs the simulator's steering)"
-        + (f" among the dx values whose own-path sign agreement on turning frames is >= "
-           f"{TARGET_SIGN_AGREEMENT:.0%} and whose implied pure-pursuit lookahead sqrt(2) dx is >= "
-           f"{min_lookahead_m:g} m" if passing else " (no dx passed the sign and lookahead checks)")
+        + (
+            f" among the dx values whose own-path sign agreement on turning frames is >= "
+            f"{TARGET_SIGN_AGREEMENT:.0%} and whose implied pure-pursuit lookahead sqrt(2) dx is >= "
+            f"{min_lookahead_m:g} m"
+            if passing
+            else " (no dx passed the sign and lookahead checks)"
+        )
         + "; a shorter dx follows the driven curvature more closely but pulls other runs back to the "
         "reference harder (alpha = L/dx^2) and amplifies pose noise, a longer one averages the curve "
         "over 2 dx and loses 2 dx of every run"
@@ -98,9 +118,9 @@ def plot_report(path, rows: dict, sweep: list[dict]) -> None:
     from slamsteer.io.atomic import atomic_open
 
     n = len(rows["run"])
-    sub = np.zeros(n, dtype=bool)     # at most MAX_POINTS dots per panel (drawing dominates otherwise)
+    sub = np.zeros(n, dtype=bool)  # at most MAX_POINTS dots per panel (drawing dominates otherwise)
     sub[np.random.default_rng(0).permutation(n)[:MAX_POINTS]] = True
-    fig = Figure(figsize=(11, 9))   # no pyplot: headless, no global state, fast import
+    fig = Figure(figsize=(11, 9))  # no pyplot: headless, no global state, fast import
     FigureCanvasAgg(fig)
     axes = fig.subplots(2, 2)
     runs = np.asarray(rows["run"], dtype=object)
@@ -114,16 +134,28 @@ def plot_report(path, rows: dict, sweep: list[dict]) -> None:
     ax.set_xlabel("dy from GT poses (m)")
     ax.set_ylabel("dy from map poses (m)")
     ax.set_title("lateral offset label: map vs GT")
-    lim = np.nanmax(np.abs(np.concatenate([rows["dy"], np.nan_to_num(gt_dy)]))) if len(runs) else 1.0
+    lim = (
+        np.nanmax(np.abs(np.concatenate([rows["dy"], np.nan_to_num(gt_dy)]))) if len(runs) else 1.0
+    )
     ax.plot([-lim, lim], [-lim, lim], "k--", lw=0.8)
     if len(set(runs)) <= 10:
         ax.legend(fontsize=7, markerscale=3)
     ax = axes[0, 1]
     is_ref = np.asarray(rows["is_reference"], dtype=bool)
-    for mask, colour, label in ((~is_ref, "tab:blue", "other runs"), (is_ref, "tab:red", "reference run")):
+    for mask, colour, label in (
+        (~is_ref, "tab:blue", "other runs"),
+        (is_ref, "tab:red", "reference run"),
+    ):
         m = np.isfinite(gt_st) & sub & mask
         if m.any():
-            ax.plot(np.degrees(gt_st[m]), np.degrees(rows["steering_rad"][m]), ".", ms=2, color=colour, label=label)
+            ax.plot(
+                np.degrees(gt_st[m]),
+                np.degrees(rows["steering_rad"][m]),
+                ".",
+                ms=2,
+                color=colour,
+                label=label,
+            )
     ax.legend(fontsize=7, markerscale=3)
     ax.set_xlabel("simulator steering (deg)")
     ax.set_ylabel("label steering atan(alpha dy) (deg)")
@@ -136,8 +168,15 @@ def plot_report(path, rows: dict, sweep: list[dict]) -> None:
     pts = [(r["dx_m"], r.get("reference_steering_mae_deg"), r.get("dy_mae_m")) for r in sweep]
     pts = [p for p in pts if p[1] is not None]
     if pts:
-        ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label="steering MAE, reference run (deg)")
-        ax.plot([p[0] for p in pts], [100 * (p[2] or 0) for p in pts], "s-", label="dy MAE vs GT (cm)")
+        ax.plot(
+            [p[0] for p in pts],
+            [p[1] for p in pts],
+            "o-",
+            label="steering MAE, reference run (deg)",
+        )
+        ax.plot(
+            [p[0] for p in pts], [100 * (p[2] or 0) for p in pts], "s-", label="dy MAE vs GT (cm)"
+        )
         ax.legend(fontsize=8)
     ax.set_xlabel("dx (m)")
     ax.set_title("dx sweep")

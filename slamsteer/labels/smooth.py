@@ -46,8 +46,12 @@ def clear_cache() -> None:
     _CACHE.clear()
 
 
-def nonholonomic_smooth(xy: np.ndarray, forward: np.ndarray, sigmas: NonholonomicSigmas | None = None,
-                        max_gap_m: float = 1.0) -> np.ndarray:
+def nonholonomic_smooth(
+    xy: np.ndarray,
+    forward: np.ndarray,
+    sigmas: NonholonomicSigmas | None = None,
+    max_gap_m: float = 1.0,
+) -> np.ndarray:
     """Smoothed (N, 2) ground-plane positions (m) of a rear-axle path.
 
     ``xy`` (N, 2) positions; ``forward`` (N, 2) the car's heading direction at each frame (need
@@ -60,11 +64,20 @@ def nonholonomic_smooth(xy: np.ndarray, forward: np.ndarray, sigmas: Nonholonomi
     xy = np.asarray(xy, dtype=np.float64)
     forward = np.asarray(forward, dtype=np.float64)
     n = len(xy)
-    good = np.isfinite(xy).all(axis=1) & np.isfinite(forward).all(axis=1) & (np.linalg.norm(forward, axis=1) > 1e-9)
+    good = (
+        np.isfinite(xy).all(axis=1)
+        & np.isfinite(forward).all(axis=1)
+        & (np.linalg.norm(forward, axis=1) > 1e-9)
+    )
     if n < 2 or good.sum() < 2:
         return xy.copy()
-    key = hashlib.blake2b(xy.tobytes() + forward.tobytes() + sigmas.model_dump_json().encode()
-                          + np.float64(max_gap_m).tobytes(), digest_size=20).digest()
+    key = hashlib.blake2b(
+        xy.tobytes()
+        + forward.tobytes()
+        + sigmas.model_dump_json().encode()
+        + np.float64(max_gap_m).tobytes(),
+        digest_size=20,
+    ).digest()
     if key in _CACHE:
         _CACHE.move_to_end(key)
         return _CACHE[key].copy()
@@ -72,7 +85,8 @@ def nonholonomic_smooth(xy: np.ndarray, forward: np.ndarray, sigmas: Nonholonomi
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     prior = gtsam.noiseModel.Diagonal.Sigmas(
-        np.array([sigmas.position_m, sigmas.position_m, np.radians(sigmas.heading_deg)]))
+        np.array([sigmas.position_m, sigmas.position_m, np.radians(sigmas.heading_deg)])
+    )
     idx = np.flatnonzero(good)
     for i in idx:
         pose = gtsam.Pose2(xy[i, 0], xy[i, 1], theta[i])
@@ -87,8 +101,15 @@ def nonholonomic_smooth(xy: np.ndarray, forward: np.ndarray, sigmas: Nonholonomi
     sign = np.where((d * forward[a]).sum(axis=1) < 0, -1.0, 1.0)
     for i, j, c, t, sg in zip(a[linked], b[linked], chord[linked], turn[linked], sign[linked]):
         rel = gtsam.Pose2(sg * c * np.cos(t / 2), sg * c * np.sin(t / 2), t)
-        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(
-            [sigmas.step_m, max(sigmas.slip_rad * c, sigmas.slip_floor_m), np.radians(sigmas.turn_deg)]))
+        noise = gtsam.noiseModel.Diagonal.Sigmas(
+            np.array(
+                [
+                    sigmas.step_m,
+                    max(sigmas.slip_rad * c, sigmas.slip_floor_m),
+                    np.radians(sigmas.turn_deg),
+                ]
+            )
+        )
         graph.add(gtsam.BetweenFactorPose2(int(i), int(j), rel, noise))
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(20)

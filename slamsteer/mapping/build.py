@@ -156,7 +156,7 @@ def map_run(
     )
     first_loop = 1 + len(vo.edges)  # after the prior and the odometry factors
     loop_factors = range(first_loop, first_loop + len(search.edges))
-    ground = ground_factors(vo.keyframes, config.graph.ground, run_index)   # road planes
+    ground = ground_factors(vo.keyframes, config.graph.ground, run_index)  # road planes
     graph.push_back(ground.graph)
     initial = initial_values(vo.keyframes, run_index)
     initial.insert(ground.values)
@@ -184,8 +184,14 @@ def map_run(
         )
 
     run = run_map_from_vo(
-        name, path, vo, sequence, frame_poses(vo.frames, world_from_kf), world_from_kf,
-        status=[f.status.value for f in vo.frames], inliers=[f.inliers for f in vo.frames],
+        name,
+        path,
+        vo,
+        sequence,
+        frame_poses(vo.frames, world_from_kf),
+        world_from_kf,
+        status=[f.status.value for f in vo.frames],
+        inliers=[f.inliers for f in vo.frames],
     )
     return RunMapping(run, search, map_loops, graph, values, report)
 
@@ -241,8 +247,16 @@ def relocalized_run(name: str, path: Path, vo: VOResult, sequence, merged) -> Ru
     return run_map_from_vo(name, path, vo, sequence, poses, world_from_kf, status, merged.inliers)
 
 
-def run_map_from_vo(name: str, path: Path, vo: VOResult, sequence, world_from_cam: np.ndarray,
-                    world_from_kf: dict[int, np.ndarray], status, inliers) -> RunMap:
+def run_map_from_vo(
+    name: str,
+    path: Path,
+    vo: VOResult,
+    sequence,
+    world_from_cam: np.ndarray,
+    world_from_kf: dict[int, np.ndarray],
+    status,
+    inliers,
+) -> RunMap:
     """The :class:`RunMap` of a run's VO once its frames have map poses ``world_from_cam``
     (N, 4, 4) and its keyframes ``world_from_kf`` (id -> 4x4): keyframes and landmarks move
     rigidly with their keyframes; ``status`` (N,) strings and ``inliers`` (N,) per frame."""
@@ -252,17 +266,22 @@ def run_map_from_vo(name: str, path: Path, vo: VOResult, sequence, world_from_ca
         path=Path(path).resolve(),
         timestamps=np.array([f.timestamp for f in vo.frames], np.float64),
         world_from_cam=np.asarray(world_from_cam, np.float64),
-        vo_world_from_cam=np.array([f.world_from_cam for f in vo.frames], np.float64).reshape(-1, 4, 4),
+        vo_world_from_cam=np.array([f.world_from_cam for f in vo.frames], np.float64).reshape(
+            -1, 4, 4
+        ),
         status=np.array(status, dtype=str),
         inliers=np.asarray(inliers, np.int64),
         frame_keyframe=np.array([f.keyframe_id for f in vo.frames], np.int64),
         kf_from_cam=np.array([f.kf_from_cam for f in vo.frames], np.float64).reshape(-1, 4, 4),
         image_names=[
-            str(Path(left_paths[f.index]).relative_to(sequence.path)) if f.index < len(left_paths)
+            str(Path(left_paths[f.index]).relative_to(sequence.path))
+            if f.index < len(left_paths)
             else f"{f.index:06d}"
             for f in vo.frames
         ],
-        keyframes=[dataclasses.replace(kf, world_from_cam=world_from_kf[kf.id]) for kf in vo.keyframes],
+        keyframes=[
+            dataclasses.replace(kf, world_from_cam=world_from_kf[kf.id]) for kf in vo.keyframes
+        ],
         edges=list(vo.edges),
         landmarks_world=correct_landmarks(vo, world_from_kf),
         landmark_descriptors=np.asarray(vo.landmark_descriptors, np.uint8).reshape(-1, 32),
@@ -289,8 +308,14 @@ class RunAddition:
         return self.relocalized_frames / self.frames if self.frames else 0.0
 
 
-def add_run(m: Map, path: str | os.PathLike, config: MapConfig, map_index=None,
-            progress: bool = True, sequence=None) -> RunAddition:
+def add_run(
+    m: Map,
+    path: str | os.PathLike,
+    config: MapConfig,
+    map_index=None,
+    progress: bool = True,
+    sequence=None,
+) -> RunAddition:
     """Relocalize run ``path`` into map ``m`` (in place): its own VO, PnP-RANSAC against the
     base run's keyframes, the multi-session GTSAM graph. A run whose camera differs from the
     map's is refused (UserError); a run that does not relocalize is reported, not merged.
@@ -314,15 +339,27 @@ def add_run(m: Map, path: str | os.PathLike, config: MapConfig, map_index=None,
     if map_index is None:
         map_index = map_index_from_map(m, config.relocalize, runs=[base])
     vo = run_odometry(sequence, config.vo, progress=progress)
-    _, merged = merge_run(map_index, vo, sequence.calib, sequence, config.relocalize,
-                          config.multisession, progress=progress)
+    _, merged = merge_run(
+        map_index,
+        vo,
+        sequence.calib,
+        sequence,
+        config.relocalize,
+        config.multisession,
+        progress=progress,
+    )
     report = dict(merged.report)
     if merged.relocalized:
         m.runs[name] = relocalized_run(name, path, vo, sequence, merged)
     return RunAddition(
-        name=name, path=path.resolve(), relocalized=merged.relocalized, frames=len(vo.frames),
+        name=name,
+        path=path.resolve(),
+        relocalized=merged.relocalized,
+        frames=len(vo.frames),
         relocalized_frames=int(report.get("relocalized_frames", 0)),
-        reason=str(report.get("reason", "")), seconds=time.perf_counter() - t0, report=report,
+        reason=str(report.get("reason", "")),
+        seconds=time.perf_counter() - t0,
+        report=report,
     )
 
 
@@ -336,7 +373,9 @@ def choose_map_reference(m: Map) -> None:
 
     usable = {}
     for name, run in m.runs.items():
-        keep = np.array([s != "lost" for s in run.status]) & np.isfinite(run.world_from_cam).all(axis=(1, 2))
+        keep = np.array([s != "lost" for s in run.status]) & np.isfinite(run.world_from_cam).all(
+            axis=(1, 2)
+        )
         usable[name] = run.world_from_cam[keep]
     name, table = choose_reference(usable)
     m.reference_run = name
@@ -398,8 +437,9 @@ def relocalized_metrics(m: Map, sequences: dict) -> dict:
                 np.sum(beside & (run.status == "relocalized")) / max(int(beside.sum()), 1)
             ),
             "absolute": map_frame_errors(gt[keep], run.world_from_cam[keep], up),
-            "relative_to_base": relative_map_errors(gt_base, base_run.world_from_cam, gt[keep],
-                                                    run.world_from_cam[keep], up),
+            "relative_to_base": relative_map_errors(
+                gt_base, base_run.world_from_cam, gt[keep], run.world_from_cam[keep], up
+            ),
         }
     return out
 
@@ -433,7 +473,9 @@ def build_map(
     others = {other: open_sequence(other) for other in paths[1:]}
     for other, seq in others.items():  # refuse a bad run before hours of work
         if not seq.calib.same_camera(sequence.calib):
-            raise UserError(f"{other}: camera differs from the first run's ({path}); a map serves one camera rig")
+            raise UserError(
+                f"{other}: camera differs from the first run's ({path}); a map serves one camera rig"
+            )
     from slamsteer.vo.odometry import run_odometry
 
     timings: dict[str, float] = {}
@@ -488,8 +530,14 @@ def build_map(
     timings["total_before_write"] = time.perf_counter() - t_start
     m.stats["timings_s"] = dict(timings)
     t0 = time.perf_counter()
-    out = save_map(m, out, config, mapped.graph if not additions else None,
-                   mapped.values if not additions else None, config.colmap_format)
+    out = save_map(
+        m,
+        out,
+        config,
+        mapped.graph if not additions else None,
+        mapped.values if not additions else None,
+        config.colmap_format,
+    )
     timings["write"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     rrd = None

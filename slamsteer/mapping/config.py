@@ -31,7 +31,9 @@ class LoopConfig(StageConfig):
         5.0, ge=0.0, description="and whose timestamp is within this many seconds"
     )
     top_k: int = Field(
-        10, ge=1, description="candidates verified per keyframe (look-alike places take the first ones)"
+        10,
+        ge=1,
+        description="candidates verified per keyframe (look-alike places take the first ones)",
     )
     min_score: float = Field(
         0.05, ge=0.0, le=1.0, description="tf-idf cosine score to consider a candidate"
@@ -78,8 +80,10 @@ class GroundPlaneConfig(StageConfig):
     inlier_m: float = Field(0.03, gt=0.0, description="point-to-plane distance of an inlier")
     min_inliers: int = Field(20, ge=3)
     gate_height_m: float = Field(
-        0.1, ge=0.0, description="keep planes whose camera height is within this of the run's "
-        "median (a kerb, a sidewalk or a car face is another plane)"
+        0.1,
+        ge=0.0,
+        description="keep planes whose camera height is within this of the run's "
+        "median (a kerb, a sidewalk or a car face is another plane)",
     )
     gate_tilt_deg: float = Field(
         3.0, ge=0.0, description="and whose normal (camera frame) is within this of the median"
@@ -90,8 +94,10 @@ class GroundPlaneConfig(StageConfig):
     sigma_tilt_rad: float = Field(0.1, gt=0.0, description="of one keyframe's plane normal")
     sigma_height_m: float = Field(0.2, gt=0.0, description="of one keyframe's camera height")
     curvature_per_m: float = Field(
-        1e-4, ge=0.0, description="road grade change per metre (rad/m): a keyframe s metres from "
-        "its plane's node sees it with sigmas grown by curvature*s (tilt), curvature*s^2/2 (height)"
+        1e-4,
+        ge=0.0,
+        description="road grade change per metre (rad/m): a keyframe s metres from "
+        "its plane's node sees it with sigmas grown by curvature*s (tilt), curvature*s^2/2 (height)",
     )
 
 

@@ -462,8 +462,14 @@ def detect_loops(
     return search
 
 
-def drift_check(check: LoopCheck, old: Keyframe, new: Keyframe, path_m: dict[int, float],
-                restart_path: Sequence[float], config: LoopConfig) -> None:
+def drift_check(
+    check: LoopCheck,
+    old: Keyframe,
+    new: Keyframe,
+    path_m: dict[int, float],
+    restart_path: Sequence[float],
+    config: LoopConfig,
+) -> None:
     """Mark ``check`` not accepted when the correction it asks of the VO (the loop's
     ``old_from_new`` against the VO's own) exceeds what drift over the path driven between the
     two keyframes can explain: ``floor + frac * path`` metres and ``floor + rate * path``
@@ -481,8 +487,10 @@ def drift_check(check: LoopCheck, old: Keyframe, new: Keyframe, path_m: dict[int
     bound_r = config.drift_bound_floor_rot_deg + config.drift_bound_rot_deg_per_m * path
     if dt > bound_t or dr > bound_r:
         check.accepted = False
-        check.reason = (f"correction {dt:.2f} m / {dr:.2f} deg over {path:.1f} m driven exceeds "
-                        f"the drift bound {bound_t:.2f} m / {bound_r:.2f} deg (look-alike place)")
+        check.reason = (
+            f"correction {dt:.2f} m / {dr:.2f} deg over {path:.1f} m driven exceeds "
+            f"the drift bound {bound_t:.2f} m / {bound_r:.2f} deg (look-alike place)"
+        )
 
 
 def consistent_loops(checks: Sequence[LoopCheck], min_support: int, window: int) -> list[LoopCheck]:

@@ -73,8 +73,10 @@ class NoiseModels:
         drift sigmas of config per metre of the edge's ``length_m``), wrapped in the robust
         kernel when ``robust_kernel`` (an edge across a tracking loss)."""
         cov = np.asarray(covariance, dtype=np.float64).reshape(6, 6)
-        drift = np.r_[np.full(3, self.config.odometry_sigma_rot_per_m * length_m),
-                      np.full(3, self.config.odometry_sigma_trans_per_m * length_m)]
+        drift = np.r_[
+            np.full(3, self.config.odometry_sigma_rot_per_m * length_m),
+            np.full(3, self.config.odometry_sigma_trans_per_m * length_m),
+        ]
         cov = 0.5 * (cov + cov.T) + self.odometry_floor * np.eye(6) + np.diag(drift**2)
         base = gtsam.noiseModel.Gaussian.Covariance(cov)
         return robust(base, self.config) if robust_kernel else base
@@ -148,8 +150,11 @@ def build_graph(
         if edge.kind == "loop":
             model = noise.LOOP_ROBUST
         else:
-            model = noise.odometry(edge.covariance, (edge.a, edge.b) in robust_edges,
-                                   float(np.linalg.norm(np.asarray(edge.a_from_b)[:3, 3])))
+            model = noise.odometry(
+                edge.covariance,
+                (edge.a, edge.b) in robust_edges,
+                float(np.linalg.norm(np.asarray(edge.a_from_b)[:3, 3])),
+            )
         graph.add(
             gtsam.BetweenFactorPose3(
                 pose_key(edge.a, run_a), pose_key(edge.b, run_b), gtsam.Pose3(edge.a_from_b), model
@@ -292,16 +297,25 @@ def ground_factors(
             if node not in nodes:
                 nodes.add(node)
                 normal_w = world_from_cam.rotation().matrix() @ obs.normal_cam
-                values.insert(key, gtsam.OrientedPlane3(
-                    gtsam.Unit3(normal_w), obs.height_m - normal_w @ world_from_cam.translation()))
+                values.insert(
+                    key,
+                    gtsam.OrientedPlane3(
+                        gtsam.Unit3(normal_w),
+                        obs.height_m - normal_w @ world_from_cam.translation(),
+                    ),
+                )
             scale = 1.0 / np.sqrt(weight)
             k = config.curvature_per_m * dist
             tilt = float(np.hypot(config.sigma_tilt_rad * scale, k))
             height = float(np.hypot(config.sigma_height_m * scale, 0.5 * k * dist))
-            graph.add(gtsam.OrientedPlane3Factor(
-                np.r_[obs.normal_cam, obs.height_m],
-                gtsam.noiseModel.Diagonal.Sigmas(np.array([tilt, tilt, height])),
-                pose_key(obs.keyframe_id, run_index), key))
+            graph.add(
+                gtsam.OrientedPlane3Factor(
+                    np.r_[obs.normal_cam, obs.height_m],
+                    gtsam.noiseModel.Diagonal.Sigmas(np.array([tilt, tilt, height])),
+                    pose_key(obs.keyframe_id, run_index),
+                    key,
+                )
+            )
     return GroundFactors(graph, values, observations, len(nodes))
 
 

@@ -81,8 +81,10 @@ _GROUND_KERB = 255.0
 
 # ----------------------------------------------------------------------------- camera model
 
-def gl_projection(K: np.ndarray, width: int, height: int, near: float = NEAR,
-                  far: float = FAR) -> np.ndarray:
+
+def gl_projection(
+    K: np.ndarray, width: int, height: int, near: float = NEAR, far: float = FAR
+) -> np.ndarray:
     """4x4 clip_from_cam of an OpenCV pinhole ``K`` (3x3 pixels) for a ``width`` x ``height`` image.
 
     Maps the OpenCV camera frame (x right, y down, z forward) so that pixel ``(u, v)`` of
@@ -139,7 +141,8 @@ class StereoRig:
     hfov_deg: float = 90.0
     baseline: float = 0.5
     vehicle_from_cam: np.ndarray = field(
-        default_factory=lambda: _vehicle_from_cam(forward=1.6, left=0.25, up=1.5))
+        default_factory=lambda: _vehicle_from_cam(forward=1.6, left=0.25, up=1.5)
+    )
 
     @property
     def fx(self) -> float:
@@ -153,9 +156,14 @@ class StereoRig:
     @property
     def calib(self) -> StereoCalib:
         """KITTI-style rectified calibration (``P_left``, ``P_right`` 3x4)."""
-        return StereoCalib.from_intrinsics(self.fx, (self.width - 1) / 2.0,
-                                           (self.height - 1) / 2.0, self.baseline,
-                                           self.width, self.height)
+        return StereoCalib.from_intrinsics(
+            self.fx,
+            (self.width - 1) / 2.0,
+            (self.height - 1) / 2.0,
+            self.baseline,
+            self.width,
+            self.height,
+        )
 
     @property
     def left_from_right(self) -> np.ndarray:
@@ -171,8 +179,13 @@ class StereoRig:
 
     def to_dict(self) -> dict:
         """JSON-able description (for ``meta.json``)."""
-        return {"width": self.width, "height": self.height, "hfov_deg": self.hfov_deg,
-                "baseline": self.baseline, "vehicle_from_cam": self.vehicle_from_cam.tolist()}
+        return {
+            "width": self.width,
+            "height": self.height,
+            "hfov_deg": self.hfov_deg,
+            "baseline": self.baseline,
+            "vehicle_from_cam": self.vehicle_from_cam.tolist(),
+        }
 
 
 @dataclass
@@ -190,15 +203,18 @@ class RenderOutput:
 
 # ----------------------------------------------------------------------------- helpers
 
+
 def _shader_source(name: str) -> str:
     return resources.files("slamsteer.sim").joinpath("shaders", name).read_text()
 
 
 def _stream_hash(seed: np.ndarray, frame: np.ndarray, eye: np.ndarray) -> np.ndarray:
     """uint32 random stream id per tile from (seed, frame, eye) (splitmix-like, numpy)."""
-    x = (seed.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)
-         ^ frame.astype(np.uint64) * np.uint64(0xBF58476D1CE4E5B9)
-         ^ eye.astype(np.uint64) * np.uint64(0x94D049BB133111EB))
+    x = (
+        seed.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)
+        ^ frame.astype(np.uint64) * np.uint64(0xBF58476D1CE4E5B9)
+        ^ eye.astype(np.uint64) * np.uint64(0x94D049BB133111EB)
+    )
     x ^= x >> np.uint64(31)
     x *= np.uint64(0xD6E8FEB86659FD93)
     x ^= x >> np.uint64(32)
@@ -211,7 +227,7 @@ def _ground_vertices(scene: Scene) -> np.ndarray:
     out = []
     for z, code in ((0.0, _GROUND_ROAD), (scene.curb_height, _GROUND_KERB)):
         corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y0), (x1, y1), (x0, y1)]
-        for (x, y) in corners:
+        for x, y in corners:
             out.append([x, y, z, 0, 0, 1, x, y, 1, 1, 1, code, 0])
     return np.asarray(out, np.float32)
 
@@ -232,8 +248,12 @@ def _vertex_data(scene: Scene) -> tuple[np.ndarray, int]:
         order = np.tile(np.arange(3), (len(tri), 1))
         order[flip] = (0, 2, 1)
         idx = (np.arange(len(tri))[:, None] * 3 + order).reshape(-1)
-        m = Mesh(*(getattr(m, f)[idx] for f in ("positions", "normals", "uv", "material",
-                                                 "style", "color")))
+        m = Mesh(
+            *(
+                getattr(m, f)[idx]
+                for f in ("positions", "normals", "uv", "material", "style", "color")
+            )
+        )
         mesh[:, 0:3] = m.positions
         mesh[:, 3:6] = m.normals
         base, count = tx.material_table()
@@ -290,8 +310,17 @@ def _visible_cells(clip_from_world: np.ndarray, boxes: np.ndarray) -> np.ndarray
     """(B, C) bool: whether each AABB ``boxes`` (C, 2, 3) may intersect each camera's frustum
     (``clip_from_world`` (B, 4, 4), planes of Gribb and Hartmann, conservative)."""
     M = clip_from_world
-    planes = np.stack([M[:, 3] + M[:, 0], M[:, 3] - M[:, 0], M[:, 3] + M[:, 1],
-                       M[:, 3] - M[:, 1], M[:, 3] + M[:, 2], M[:, 3] - M[:, 2]], axis=1)
+    planes = np.stack(
+        [
+            M[:, 3] + M[:, 0],
+            M[:, 3] - M[:, 0],
+            M[:, 3] + M[:, 1],
+            M[:, 3] - M[:, 1],
+            M[:, 3] + M[:, 2],
+            M[:, 3] - M[:, 2],
+        ],
+        axis=1,
+    )
     # the AABB corner furthest along each plane normal
     far = np.where(planes[..., None, :3] >= 0, boxes[None, None, :, 1], boxes[None, None, :, 0])
     dist = np.einsum("bpcx,bpx->bpc", far, planes[..., :3]) + planes[..., 3:4]
@@ -343,7 +372,15 @@ class _Target:
         self.rgb = np.empty((tiles, height, width, 3), np.uint8)
 
     def release(self) -> None:
-        for obj in (self.scene_fbo, self.rgb_fbo, self.out_fbo, self.color, self.material, self.depth, self.out):
+        for obj in (
+            self.scene_fbo,
+            self.rgb_fbo,
+            self.out_fbo,
+            self.color,
+            self.material,
+            self.depth,
+            self.out,
+        ):
             obj.release()
 
 
@@ -363,9 +400,16 @@ class Renderer:
     llvmpipe's main cost at 128x128. Same pixels either way.
     """
 
-    def __init__(self, scene: Scene, width: int = 128, height: int = 128,
-                 K: np.ndarray | None = None, shadows: bool = True, anisotropy: float = 1.0,
-                 cull: bool = True):
+    def __init__(
+        self,
+        scene: Scene,
+        width: int = 128,
+        height: int = 128,
+        K: np.ndarray | None = None,
+        shadows: bool = True,
+        anisotropy: float = 1.0,
+        cull: bool = True,
+    ):
         import moderngl
 
         self.scene = scene
@@ -387,9 +431,10 @@ class Renderer:
         except Exception as exc:  # no EGL / Mesa on this machine
             from slamsteer.errors import UserError
 
-            raise UserError(f"cannot create a headless OpenGL context through EGL ({exc}); "
-                            "install Mesa's EGL and llvmpipe (Debian: libegl1 libgl1-mesa-dri)"
-                            ) from None
+            raise UserError(
+                f"cannot create a headless OpenGL context through EGL ({exc}); "
+                "install Mesa's EGL and llvmpipe (Debian: libegl1 libgl1-mesa-dri)"
+            ) from None
         with self.ctx:
             self.ctx.enable_direct(GL_CLIP_DISTANCE0)
             self.ctx.enable_direct(GL_CLIP_DISTANCE1)
@@ -403,33 +448,44 @@ class Renderer:
     def _program(self, vert: str, frag: str, defines: dict[str, int]):
         head = "#version 410 core\n" + "".join(f"#define {k} {v}\n" for k, v in defines.items())
         common = _shader_source("common.glsl")
-        return self.ctx.program(vertex_shader=head + common + _shader_source(vert),
-                                fragment_shader=head + common + _shader_source(frag))
+        return self.ctx.program(
+            vertex_shader=head + common + _shader_source(vert),
+            fragment_shader=head + common + _shader_source(frag),
+        )
 
     def _build_programs(self) -> None:
         defs = {"MAX_TILES": MAX_TILES, "LAYER_COUNT": len(tx.LAYERS), "MAX_STACK": MAX_STACK}
 
         def scene(pass_: int, material: int):
-            return self._program("scene_vert.glsl", "scene_frag.glsl",
-                                 {**defs, "PASS": pass_, "MATERIAL": int(material)})
+            return self._program(
+                "scene_vert.glsl",
+                "scene_frag.glsl",
+                {**defs, "PASS": pass_, "MATERIAL": int(material)},
+            )
 
         # programs by "writes the material id" (only when a caller asks for it: one colour
         # attachment less to write per pixel otherwise)
         self.mesh_progs = {m: scene(0, m) for m in (False, True)}
         self.ground_progs = {m: scene(2, m) for m in (False, True)}
-        self.sky_progs = {m: self._program("sky_vert.glsl", "sky_frag.glsl",
-                                           {**defs, "MATERIAL": int(m)}) for m in (False, True)}
+        self.sky_progs = {
+            m: self._program("sky_vert.glsl", "sky_frag.glsl", {**defs, "MATERIAL": int(m)})
+            for m in (False, True)
+        }
         self.scene_prog = self.mesh_progs[True]
         self.ground_depth_prog = scene(1, 0)
         self.sky_prog = self.sky_progs[True]
         #: the programs of the geometry pass share every scene uniform; the scene program stands
         #: for all of them in _set/_write, the sky program for both sky programs
-        self._scene_progs = (*self.mesh_progs.values(), self.ground_depth_prog,
-                             *self.ground_progs.values())
+        self._scene_progs = (
+            *self.mesh_progs.values(),
+            self.ground_depth_prog,
+            *self.ground_progs.values(),
+        )
         self.post_prog = self._program("post_vert.glsl", "post_frag.glsl", defs)
         self.shadow_prog = self.ctx.program(
             vertex_shader="#version 410 core\n" + _shader_source("shadow_vert.glsl"),
-            fragment_shader="#version 410 core\n" + _shader_source("shadow_frag.glsl"))
+            fragment_shader="#version 410 core\n" + _shader_source("shadow_frag.glsl"),
+        )
 
     def _progs(self, prog) -> tuple:
         if prog is self.scene_prog:
@@ -459,16 +515,25 @@ class Renderer:
         limit = ctx.info["GL_MAX_TEXTURE_SIZE"]
         if max(gh, gw) > limit:
             from slamsteer.errors import UserError
-            raise UserError(f"scene {scene.name!r}: ground raster {gw}x{gh} exceeds the GL "
-                            f"texture limit {limit}; use a coarser resolution")
+
+            raise UserError(
+                f"scene {scene.name!r}: ground raster {gw}x{gh} exceeds the GL "
+                f"texture limit {limit}; use a coarser resolution"
+            )
         verts, self._n_mesh_vertices = _vertex_data(scene)
         order, self._cell_ranges, self._cell_boxes = _cull_cells(scene)
         if len(order):  # triangles sorted by culling cell (the ground quads stay at the end)
-            mesh_part = verts[:self._n_mesh_vertices].reshape(-1, 3, verts.shape[1])[order]
-            verts[:self._n_mesh_vertices] = mesh_part.reshape(-1, verts.shape[1])
+            mesh_part = verts[: self._n_mesh_vertices].reshape(-1, 3, verts.shape[1])[order]
+            verts[: self._n_mesh_vertices] = mesh_part.reshape(-1, verts.shape[1])
         self._n_vertices = len(verts)
         self.vbo = ctx.buffer(np.ascontiguousarray(verts).tobytes())
-        attribs = [("in_pos", 3), ("in_normal", 3), ("in_uv", 2), ("in_color", 3), ("in_matlayer", 2)]
+        attribs = [
+            ("in_pos", 3),
+            ("in_normal", 3),
+            ("in_uv", 2),
+            ("in_color", 3),
+            ("in_matlayer", 2),
+        ]
 
         def vao(prog):
             fmt, names = [], []
@@ -588,8 +653,9 @@ class Renderer:
         if key == self._shadow_sun:
             return
         lo, hi = _scene_bounds(self.scene)
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                            for z in (lo[2], hi[2])])
+        corners = np.array(
+            [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+        )
         fwd = -sun
         up = np.array([0.0, 0.0, 1.0]) if abs(fwd[2]) < 0.99 else np.array([1.0, 0.0, 0.0])
         e1 = np.cross(fwd, up)
@@ -617,11 +683,19 @@ class Renderer:
         self._shadow_sun = key
 
     # ------------------------------------------------------------------ rendering
-    def render(self, world_from_cam: np.ndarray, weather: "str | Weather" = "ClearNoon",
-               seed: "int | Sequence[int]" = 0, frame: "int | Sequence[int]" = 0,
-               depth: bool = False, material: bool = False, K: np.ndarray | None = None,
-               width: int | None = None, height: int | None = None,
-               eye: "int | Sequence[int]" = 0) -> RenderOutput:
+    def render(
+        self,
+        world_from_cam: np.ndarray,
+        weather: "str | Weather" = "ClearNoon",
+        seed: "int | Sequence[int]" = 0,
+        frame: "int | Sequence[int]" = 0,
+        depth: bool = False,
+        material: bool = False,
+        K: np.ndarray | None = None,
+        width: int | None = None,
+        height: int | None = None,
+        eye: "int | Sequence[int]" = 0,
+    ) -> RenderOutput:
         """Render B cameras in one pass.
 
         ``world_from_cam``: (4, 4) or (B, 4, 4) float64 poses (OpenCV camera frame).
@@ -656,14 +730,24 @@ class Renderer:
             mat = np.empty((B, H, W), np.uint8) if material else None
             for s0 in range(0, B, per_stack):
                 s1 = min(B, s0 + per_stack)
-                self._render_stack(poses[s0:s1], w, K, W, H, seeds[s0:s1], frames[s0:s1],
-                                   eyes[s0:s1], rgb[s0:s1],
-                                   None if dep is None else dep[s0:s1],
-                                   None if mat is None else mat[s0:s1])
+                self._render_stack(
+                    poses[s0:s1],
+                    w,
+                    K,
+                    W,
+                    H,
+                    seeds[s0:s1],
+                    frames[s0:s1],
+                    eyes[s0:s1],
+                    rgb[s0:s1],
+                    None if dep is None else dep[s0:s1],
+                    None if mat is None else mat[s0:s1],
+                )
         return RenderOutput(rgb, dep, mat)
 
-    def _render_stack(self, poses, w: Weather, K, W, H, seeds, frames, eyes, rgb_out,
-                      depth_out, mat_out) -> None:
+    def _render_stack(
+        self, poses, w: Weather, K, W, H, seeds, frames, eyes, rgb_out, depth_out, mat_out
+    ) -> None:
         ctx = self.ctx
         n = len(poses)
         want_mat = mat_out is not None
@@ -795,15 +879,22 @@ class Renderer:
         ctx.depth_func = "<"
         self.ground_vaos[want_mat].render(vertices=6, first=road, instances=m)
 
-    def render_stereo(self, rig: StereoRig, world_from_vehicle: np.ndarray,
-                      weather: "str | Weather" = "ClearNoon", seed: int = 0,
-                      frame: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    def render_stereo(
+        self,
+        rig: StereoRig,
+        world_from_vehicle: np.ndarray,
+        weather: "str | Weather" = "ClearNoon",
+        seed: int = 0,
+        frame: int = 0,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Left and right (H, W, 3) uint8 images of ``rig`` on the car at ``world_from_vehicle``
         (4x4), rendered as one batch of two (one pass, one readback)."""
-        poses = np.stack([rig.world_from_left(world_from_vehicle),
-                          rig.world_from_right(world_from_vehicle)])
-        out = self.render(poses, weather, seed, frame, K=rig.K, width=rig.width,
-                          height=rig.height, eye=(0, 1))
+        poses = np.stack(
+            [rig.world_from_left(world_from_vehicle), rig.world_from_right(world_from_vehicle)]
+        )
+        out = self.render(
+            poses, weather, seed, frame, K=rig.K, width=rig.width, height=rig.height, eye=(0, 1)
+        )
         return out.rgb[0], out.rgb[1]
 
     def close(self) -> None:
@@ -826,8 +917,14 @@ class Renderer:
 
 # ----------------------------------------------------------------------------- a small scene
 
-def box_mesh(lo: Sequence[float], hi: Sequence[float], material: int, style: int = 0,
-             color: Sequence[float] = (1.0, 1.0, 1.0)) -> Mesh:
+
+def box_mesh(
+    lo: Sequence[float],
+    hi: Sequence[float],
+    material: int,
+    style: int = 0,
+    color: Sequence[float] = (1.0, 1.0, 1.0),
+) -> Mesh:
     """An axis-aligned box (world metres) as 12 triangles, outward normals, uv in metres
     (u along the face, v = height above the box bottom on the side faces)."""
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
@@ -854,9 +951,14 @@ def box_mesh(lo: Sequence[float], hi: Sequence[float], material: int, style: int
             nrm.append(n)
             uv.append(quad_uv[i])
     k = len(pos)
-    return Mesh(np.asarray(pos, np.float32), np.asarray(nrm, np.float32),
-                np.asarray(uv, np.float32), np.full(k, material, np.uint8),
-                np.full(k, style, np.uint8), np.tile(np.asarray(color, np.float32), (k, 1)))
+    return Mesh(
+        np.asarray(pos, np.float32),
+        np.asarray(nrm, np.float32),
+        np.asarray(uv, np.float32),
+        np.full(k, material, np.uint8),
+        np.full(k, style, np.uint8),
+        np.tile(np.asarray(color, np.float32), (k, 1)),
+    )
 
 
 def synthetic_scene(size_m: float = 80.0, resolution: float = 0.1, seed: int = 0) -> Scene:
@@ -877,19 +979,25 @@ def synthetic_scene(size_m: float = 80.0, resolution: float = 0.1, seed: int = 0
     material[np.abs(Y) < 5.0] = Material.ASPHALT
     dash = (np.abs(Y) < 0.08) & ((X % 6.0) < 3.0)
     material[dash] = Material.MARKING
-    edge = (np.abs(np.abs(Y) - 4.6) < 0.07)
+    edge = np.abs(np.abs(Y) - 4.6) < 0.07
     material[edge] = Material.MARKING
     raised = np.abs(Y) >= 5.0
     albedo = np.zeros((n, n, 3), np.uint8)
-    palette = {Material.ASPHALT: (70, 70, 72), Material.MARKING: (225, 225, 220),
-               Material.SIDEWALK: (160, 155, 150), Material.GRASS: (70, 110, 45)}
+    palette = {
+        Material.ASPHALT: (70, 70, 72),
+        Material.MARKING: (225, 225, 220),
+        Material.SIDEWALK: (160, 155, 150),
+        Material.GRASS: (70, 110, 45),
+    }
     for mat, col in palette.items():
         albedo[material == mat] = col
     wet = np.where(material == Material.GRASS, 0, 255).astype(np.uint8)
     ground = GroundRaster((-half, -half), resolution, albedo, wet, material, raised)
 
-    meshes = [box_mesh((-half, -5.0, 0.0), (half, -4.9, 0.15), Material.CURB),
-              box_mesh((-half, 4.9, 0.0), (half, 5.0, 0.15), Material.CURB)]
+    meshes = [
+        box_mesh((-half, -5.0, 0.0), (half, -4.9, 0.15), Material.CURB),
+        box_mesh((-half, 4.9, 0.0), (half, 5.0, 0.15), Material.CURB),
+    ]
     for side in (-1, 1):
         xs = -half + 2.0
         style = 0
@@ -899,22 +1007,46 @@ def synthetic_scene(size_m: float = 80.0, resolution: float = 0.1, seed: int = 0
             y0 = side * 10.0
             y1 = side * (10.0 + rng.uniform(8.0, 12.0))
             color = rng.uniform(0.55, 1.0, 3)
-            meshes.append(box_mesh((xs, min(y0, y1), 0.0), (xs + length, max(y0, y1), height),
-                                   Material.FACADE, style % 8, color))
+            meshes.append(
+                box_mesh(
+                    (xs, min(y0, y1), 0.0),
+                    (xs + length, max(y0, y1), height),
+                    Material.FACADE,
+                    style % 8,
+                    color,
+                )
+            )
             xs += length + float(rng.uniform(1.0, 4.0))
             style += 1
         for px in np.arange(-half + 6.0, half - 6.0, 15.0):
-            meshes.append(box_mesh((px - 0.06, side * 7.0 - 0.06, 0.15),
-                                   (px + 0.06, side * 7.0 + 0.06, 3.0), Material.POLE))
-            meshes.append(box_mesh((px - 0.4, side * 7.0 - 0.03, 2.2),
-                                   (px + 0.4, side * 7.0 + 0.03, 3.0), Material.SIGN,
-                                   int(px) % 4))
+            meshes.append(
+                box_mesh(
+                    (px - 0.06, side * 7.0 - 0.06, 0.15),
+                    (px + 0.06, side * 7.0 + 0.06, 3.0),
+                    Material.POLE,
+                )
+            )
+            meshes.append(
+                box_mesh(
+                    (px - 0.4, side * 7.0 - 0.03, 2.2),
+                    (px + 0.4, side * 7.0 + 0.03, 3.0),
+                    Material.SIGN,
+                    int(px) % 4,
+                )
+            )
     return Scene("synthetic", ground, Mesh.concat(meshes), curb_height=0.15, seed=seed)
 
 
-def weather_contact_sheet(renderer: Renderer, world_from_cam: np.ndarray, size: int = 256,
-                          K: np.ndarray | None = None, seed: int = 0, frame: int = 0,
-                          cols: int = 5, weathers: Sequence[str] | None = None) -> np.ndarray:
+def weather_contact_sheet(
+    renderer: Renderer,
+    world_from_cam: np.ndarray,
+    size: int = 256,
+    K: np.ndarray | None = None,
+    seed: int = 0,
+    frame: int = 0,
+    cols: int = 5,
+    weathers: Sequence[str] | None = None,
+) -> np.ndarray:
     """One pose in every weather, as a labelled grid: (rows*(size+label), cols*size, 3) uint8 RGB.
 
     ``world_from_cam`` 4x4 (OpenCV camera); ``K`` the intrinsics at ``size`` x ``size`` (default:
@@ -930,11 +1062,20 @@ def weather_contact_sheet(renderer: Renderer, world_from_cam: np.ndarray, size: 
     sheet = np.full((rows * (size + label_h), cols * size, 3), 255, np.uint8)
     scale = label_h / 30.0
     for i, name in enumerate(names):
-        img = renderer.render(world_from_cam, name, seed=seed, frame=frame, K=K, width=size,
-                              height=size).rgb[0]
+        img = renderer.render(
+            world_from_cam, name, seed=seed, frame=frame, K=K, width=size, height=size
+        ).rgb[0]
         r, c = divmod(i, cols)
         y0, x0 = r * (size + label_h), c * size
-        sheet[y0 + label_h:y0 + label_h + size, x0:x0 + size] = img
-        cv2.putText(sheet, name, (x0 + 4, y0 + int(label_h * 0.75)), cv2.FONT_HERSHEY_SIMPLEX,
-                    scale, (0, 0, 0), 1, cv2.LINE_AA)
+        sheet[y0 + label_h : y0 + label_h + size, x0 : x0 + size] = img
+        cv2.putText(
+            sheet,
+            name,
+            (x0 + 4, y0 + int(label_h * 0.75)),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            scale,
+            (0, 0, 0),
+            1,
+            cv2.LINE_AA,
+        )
     return sheet

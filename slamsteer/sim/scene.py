@@ -19,11 +19,11 @@ class Material(IntEnum):
 
     SKY = 0
     ASPHALT = 1
-    MARKING = 2        # painted lines (white)
+    MARKING = 2  # painted lines (white)
     SIDEWALK = 3
     CURB = 4
     GRASS = 5
-    FACADE = 6         # building walls; the texture style is chosen per building (``style``)
+    FACADE = 6  # building walls; the texture style is chosen per building (``style``)
     ROOF = 7
     TRUNK = 8
     FOLIAGE = 9
@@ -77,17 +77,26 @@ class Mesh:
 
     @staticmethod
     def empty() -> "Mesh":
-        return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32),
-                    np.zeros((0, 2), np.float32), np.zeros(0, np.uint8), np.zeros(0, np.uint8),
-                    np.zeros((0, 3), np.float32))
+        return Mesh(
+            np.zeros((0, 3), np.float32),
+            np.zeros((0, 3), np.float32),
+            np.zeros((0, 2), np.float32),
+            np.zeros(0, np.uint8),
+            np.zeros(0, np.uint8),
+            np.zeros((0, 3), np.float32),
+        )
 
     @staticmethod
     def concat(meshes: list["Mesh"]) -> "Mesh":
         meshes = [m for m in meshes if len(m.positions)]
         if not meshes:
             return Mesh.empty()
-        return Mesh(*(np.concatenate([getattr(m, f) for m in meshes]) for f in
-                      ("positions", "normals", "uv", "material", "style", "color")))
+        return Mesh(
+            *(
+                np.concatenate([getattr(m, f) for m in meshes])
+                for f in ("positions", "normals", "uv", "material", "style", "color")
+            )
+        )
 
     @property
     def n_triangles(self) -> int:

@@ -72,10 +72,17 @@ def material_table() -> tuple[np.ndarray, np.ndarray]:
     base = np.full(16, LAYER_INDEX["curb"], np.int32)
     count = np.ones(16, np.int32)
     pairs = {
-        Material.ASPHALT: "asphalt", Material.MARKING: "asphalt", Material.SIDEWALK: "paving",
-        Material.CURB: "curb", Material.GRASS: "grass", Material.FACADE: "facade0",
-        Material.ROOF: "roof", Material.TRUNK: "bark", Material.FOLIAGE: "foliage",
-        Material.POLE: "pole", Material.SIGN: "sign0",
+        Material.ASPHALT: "asphalt",
+        Material.MARKING: "asphalt",
+        Material.SIDEWALK: "paving",
+        Material.CURB: "curb",
+        Material.GRASS: "grass",
+        Material.FACADE: "facade0",
+        Material.ROOF: "roof",
+        Material.TRUNK: "bark",
+        Material.FOLIAGE: "foliage",
+        Material.POLE: "pole",
+        Material.SIGN: "sign0",
     }
     for mat, name in pairs.items():
         base[int(mat)] = LAYER_INDEX[name]
@@ -86,16 +93,23 @@ def material_table() -> tuple[np.ndarray, np.ndarray]:
 
 # ----------------------------------------------------------------------------- noise helpers
 
-def _periodic_noise(rng: np.random.Generator, cells: int, size: int = TEX_SIZE,
-                    order: int = 3) -> np.ndarray:
+
+def _periodic_noise(
+    rng: np.random.Generator, cells: int, size: int = TEX_SIZE, order: int = 3
+) -> np.ndarray:
     """Seamless value noise in [0, 1]-ish: a random ``cells`` x ``cells`` grid, upsampled with wrap."""
     grid = rng.random((cells, cells))
     out = ndimage.zoom(grid, size / cells, order=order, mode="grid-wrap", grid_mode=True)
     return out[:size, :size]
 
 
-def _fbm(rng: np.random.Generator, base_cells: int = 4, octaves: int = 5,
-         gain: float = 0.5, size: int = TEX_SIZE) -> np.ndarray:
+def _fbm(
+    rng: np.random.Generator,
+    base_cells: int = 4,
+    octaves: int = 5,
+    gain: float = 0.5,
+    size: int = TEX_SIZE,
+) -> np.ndarray:
     """Fractal sum of periodic noises, normalised to [0, 1]."""
     total = np.zeros((size, size))
     amp, norm = 1.0, 0.0
@@ -132,6 +146,7 @@ def _grey(detail: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- ground details
+
 
 def _asphalt(rng: np.random.Generator) -> np.ndarray:
     grain = rng.random((TEX_SIZE, TEX_SIZE))
@@ -181,8 +196,14 @@ def _curb(rng: np.random.Generator) -> np.ndarray:
 # ----------------------------------------------------------------------------- facades
 
 _WALL_BASE = (  # per style: base wall grey (tinted by vertex colour), pattern kind
-    (0.80, "brick"), (0.85, "brick_fine"), (0.78, "panels"), (0.90, "plaster"),
-    (0.55, "glass"), (0.75, "stone"), (0.82, "siding"), (0.70, "strips"),
+    (0.80, "brick"),
+    (0.85, "brick_fine"),
+    (0.78, "panels"),
+    (0.90, "plaster"),
+    (0.55, "glass"),
+    (0.75, "stone"),
+    (0.82, "siding"),
+    (0.70, "strips"),
 )
 
 
@@ -190,7 +211,7 @@ def _wall_pattern(kind: str, rng: np.random.Generator, u: np.ndarray, v: np.ndar
     """Grey wall pattern in [0, 1] for a 6 m x 6 m (or 6 x 3.5 m) tile; u, v in [0, 1)."""
     noise = 0.06 * (rng.random(u.shape) - 0.5) + 0.1 * (_fbm(rng, 6, 4) - 0.5)
     if kind.startswith("brick"):
-        rows = 60 if kind == "brick" else 80          # 10 cm / 7.5 cm courses on 6 m
+        rows = 60 if kind == "brick" else 80  # 10 cm / 7.5 cm courses on 6 m
         cols = 24 if kind == "brick" else 30
         r = np.floor(v * rows)
         uu = u * cols + 0.5 * (r % 2)
@@ -224,8 +245,15 @@ def _wall_pattern(kind: str, rng: np.random.Generator, u: np.ndarray, v: np.ndar
     return np.where(band, 0.55, 0.9) + noise
 
 
-def _windows(rng: np.random.Generator, u: np.ndarray, v: np.ndarray, style: int, ground: bool,
-             rgb: np.ndarray, tint: np.ndarray) -> None:
+def _windows(
+    rng: np.random.Generator,
+    u: np.ndarray,
+    v: np.ndarray,
+    style: int,
+    ground: bool,
+    rgb: np.ndarray,
+    tint: np.ndarray,
+) -> None:
     """Paint windows (and on the ground floor a door or shop window) into ``rgb``/``tint``."""
     if ground:
         spans = [(0.08, 0.30, 0.05, 0.62, "door"), (0.40, 0.92, 0.22, 0.78, "shop")]
@@ -241,7 +269,7 @@ def _windows(rng: np.random.Generator, u: np.ndarray, v: np.ndarray, style: int,
                 v0 = floor * 0.5 + 0.15
                 spans.append((u0, u0 + width, v0, v0 + 0.24, "window"))
     frame = 0.012
-    for (u0, u1, v0, v1, kind) in spans:
+    for u0, u1, v0, v1, kind in spans:
         inside = (u >= u0) & (u < u1) & (v >= v0) & (v < v1)
         if not inside.any():
             continue
@@ -258,7 +286,7 @@ def _windows(rng: np.random.Generator, u: np.ndarray, v: np.ndarray, style: int,
             continue
         sky = np.clip((v[core] - v0) / (v1 - v0), 0, 1)
         glass = np.stack([0.15 + 0.25 * sky, 0.2 + 0.3 * sky, 0.28 + 0.35 * sky], axis=1)
-        glass *= (0.8 + 0.4 * rng.random())
+        glass *= 0.8 + 0.4 * rng.random()
         rgb[core] = glass
         # muntins: a cross in every window, or a shop sign band
         if kind == "window":
@@ -291,6 +319,7 @@ def _facade(style: int, ground: bool) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- props
 
+
 def _roof(rng: np.random.Generator) -> np.ndarray:
     u, v = _coords()
     shingle = (v * 20) % 1.0
@@ -320,7 +349,12 @@ def _foliage(rng: np.random.Generator) -> np.ndarray:
 
 def _pole(rng: np.random.Generator) -> np.ndarray:
     u, v = _coords()
-    g = 0.7 + 0.1 * np.cos(2 * np.pi * u) + 0.08 * (_fbm(rng, 4, 4) - 0.5) - 0.2 * ((v * 4) % 1.0 < 0.03)
+    g = (
+        0.7
+        + 0.1 * np.cos(2 * np.pi * u)
+        + 0.08 * (_fbm(rng, 4, 4) - 0.5)
+        - 0.2 * ((v * 4) % 1.0 < 0.03)
+    )
     return _rgba(np.repeat(np.clip(g, 0, 1)[..., None], 3, axis=2), 1.0)
 
 
@@ -338,7 +372,9 @@ def _sign(style: int) -> np.ndarray:
         rgb[bar & (octa < 0.88)] = (0.95, 0.95, 0.95)
     elif style == 1:
         rgb[r < 0.92] = (0.1, 0.25, 0.75)
-        arrow = ((np.abs(x) < 0.12) & (y > -0.6) & (y < 0.3)) | ((y >= 0.3) & (y < 0.7) & (np.abs(x) < (0.7 - y)))
+        arrow = ((np.abs(x) < 0.12) & (y > -0.6) & (y < 0.3)) | (
+            (y >= 0.3) & (y < 0.7) & (np.abs(x) < (0.7 - y))
+        )
         rgb[arrow & (r < 0.92)] = (0.97, 0.97, 0.97)
     elif style == 2:
         rgb[r < 0.95] = (0.85, 0.1, 0.1)
@@ -373,11 +409,16 @@ def build_texture_array() -> np.ndarray:
     out = np.empty((len(LAYERS), TEX_SIZE, TEX_SIZE, 4), np.uint8)
     rng = lambda k: np.random.default_rng(7919 * (k + 1))
     makers = {
-        "asphalt": lambda: _asphalt(rng(0)), "paving": lambda: _paving(rng(1)),
-        "grass": lambda: _grass(rng(2)), "curb": lambda: _curb(rng(3)),
-        "roof": lambda: _roof(rng(4)), "bark": lambda: _bark(rng(5)),
-        "foliage": lambda: _foliage(rng(6)), "pole": lambda: _pole(rng(7)),
-        "puddles": lambda: _puddles(rng(8)), "clouds": lambda: _clouds(rng(9)),
+        "asphalt": lambda: _asphalt(rng(0)),
+        "paving": lambda: _paving(rng(1)),
+        "grass": lambda: _grass(rng(2)),
+        "curb": lambda: _curb(rng(3)),
+        "roof": lambda: _roof(rng(4)),
+        "bark": lambda: _bark(rng(5)),
+        "foliage": lambda: _foliage(rng(6)),
+        "pole": lambda: _pole(rng(7)),
+        "puddles": lambda: _puddles(rng(8)),
+        "clouds": lambda: _clouds(rng(9)),
     }
     for i, layer in enumerate(LAYERS):
         name = layer.name

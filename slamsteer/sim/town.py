@@ -62,8 +62,10 @@ def town_path(name_or_path: str | os.PathLike) -> Path:
         cand = d / f"{text}.yaml"
         if cand.is_file():
             return cand
-    raise UserError(f"unknown town {text!r}; valid towns: {', '.join(list_towns()) or '(none)'} "
-                    f"(or give a path to a .yaml town file)")
+    raise UserError(
+        f"unknown town {text!r}; valid towns: {', '.join(list_towns()) or '(none)'} "
+        f"(or give a path to a .yaml town file)"
+    )
 
 
 def load_town(name_or_path: str | os.PathLike) -> Town:
@@ -205,7 +207,9 @@ class Route:
         first = np.where(ok.any(axis=1), np.argmax(ok, axis=1), 0)
         return idx[np.arange(len(xy)), first]
 
-    def _local_lateral(self, q: np.ndarray, j: np.ndarray, half_window: float, k: int = 8) -> np.ndarray:
+    def _local_lateral(
+        self, q: np.ndarray, j: np.ndarray, half_window: float, k: int = 8
+    ) -> np.ndarray:
         """Lateral offsets (M,) of points q (M, 2) from the route stretch within
         ``half_window`` m of sample ``j`` (M,) (the nearest of the ``k`` nearest samples that
         lies in that stretch; the plain nearest if none does)."""
@@ -224,8 +228,9 @@ class Route:
         tm = self._tan[m]
         return tm[:, 0] * rel[:, 1] - tm[:, 1] * rel[:, 0]
 
-    def turns(self, min_angle_deg: float = 45.0,
-              min_curvature: float = 1.0 / 40.0) -> list[tuple[float, float]]:
+    def turns(
+        self, min_angle_deg: float = 45.0, min_curvature: float = 1.0 / 40.0
+    ) -> list[tuple[float, float]]:
         """Turns of the route: (arc length of the turn's middle m, signed heading change rad,
         positive = left) for every stretch curving more than ``min_curvature`` whose total
         heading change exceeds ``min_angle_deg``."""
@@ -295,8 +300,10 @@ class Town:
         return [r.id for r in self.net.roads]
 
     def __repr__(self) -> str:
-        return (f"Town({self.name!r}, {len(self.net.nodes)} nodes, {len(self.net.roads)} roads, "
-                f"{len(self.net.intersections)} intersections)")
+        return (
+            f"Town({self.name!r}, {len(self.net.nodes)} nodes, {len(self.net.roads)} roads, "
+            f"{len(self.net.intersections)} intersections)"
+        )
 
     # -- routes --------------------------------------------------------------------------
     def plan_route(self, waypoints: list[str]) -> Route:
@@ -304,11 +311,15 @@ class Town:
         right-hand lane centre. If the first and last waypoint are the same node the route is a
         closed loop."""
         if len(waypoints) < 2:
-            raise UserError(f"{self.source}: a route needs at least two waypoints, got {waypoints!r}")
+            raise UserError(
+                f"{self.source}: a route needs at least two waypoints, got {waypoints!r}"
+            )
         for w in waypoints:
             if w not in self.net.nodes:
-                raise UserError(f"{self.source}: unknown node {w!r} in route; nodes: "
-                                f"{', '.join(self.net.nodes)}")
+                raise UserError(
+                    f"{self.source}: unknown node {w!r} in route; nodes: "
+                    f"{', '.join(self.net.nodes)}"
+                )
         path = [waypoints[0]]
         for u, v in itertools.pairwise(waypoints):
             path += self.net.shortest_path(u, v)[1:]
@@ -376,11 +387,21 @@ class Town:
         d = 1 if t[0] * np.cos(yaw) + t[1] * np.sin(yaw) >= 0 else -1
         lateral = d * lat[0] + self.lane_width / 2.0
         heading = float(np.arctan2(d * t[1], d * t[0]))
-        return LaneInfo(self.net.roads[self._lane_road[i[0]]].id, d, float(lateral), heading,
-                        bool(in_ix[0]))
+        return LaneInfo(
+            self.net.roads[self._lane_road[i[0]]].id, d, float(lateral), heading, bool(in_ix[0])
+        )
 
-    def footprint(self, x: float, y: float, yaw: float, route: Route | None = None,
-                  length: float = 4.5, width: float = 1.9, nx: int = 9, ny: int = 5) -> Footprint:
+    def footprint(
+        self,
+        x: float,
+        y: float,
+        yaw: float,
+        route: Route | None = None,
+        length: float = 4.5,
+        width: float = 1.9,
+        nx: int = 9,
+        ny: int = 5,
+    ) -> Footprint:
         """Classify the car's box (centre ``x, y`` m, heading ``yaw`` rad, ``length`` x ``width`` m)
         on an ``nx`` x ``ny`` grid of points spanning it (corners included).
 
@@ -389,25 +410,41 @@ class Town:
         the band of half width ``lane_width / 2`` around the route's lane path (all road counts as
         own lane there without a route); intersection road outside that band counts as other lane.
         """
-        own, other, off = self.footprints(np.array([x]), np.array([y]), np.array([yaw]), route,
-                                          length, width, nx, ny)
+        own, other, off = self.footprints(
+            np.array([x]), np.array([y]), np.array([yaw]), route, length, width, nx, ny
+        )
         return Footprint(bool(own[0]), float(other[0]), float(off[0]))
 
-    def footprints(self, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, route: Route | None = None,
-                   length: float = 4.5, width: float = 1.9, nx: int = 9,
-                   ny: int = 5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def footprints(
+        self,
+        x: np.ndarray,
+        y: np.ndarray,
+        yaw: np.ndarray,
+        route: Route | None = None,
+        length: float = 4.5,
+        width: float = 1.9,
+        nx: int = 9,
+        ny: int = 5,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`footprint` of M poses at once (box centres ``x``, ``y`` (M,) m, headings ``yaw``
         (M,) rad). Returns (in_own_lane (M,) bool, other_lane_share (M,), off_road_share (M,))."""
         x, y, yaw = (np.atleast_1d(np.asarray(v, np.float64)) for v in (x, y, yaw))
         key = (length, width, nx, ny)
         grid = self._grid_cache.get(key)
         if grid is None:
-            uu, vv = np.meshgrid(np.linspace(-length / 2, length / 2, nx), np.linspace(-width / 2, width / 2, ny))
+            uu, vv = np.meshgrid(
+                np.linspace(-length / 2, length / 2, nx), np.linspace(-width / 2, width / 2, ny)
+            )
             grid = self._grid_cache[key] = np.stack([uu.ravel(), vv.ravel()], axis=1)
         g = len(grid)
         c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-        xy = np.stack([x[:, None] + c * grid[:, 0] - s * grid[:, 1],
-                       y[:, None] + s * grid[:, 0] + c * grid[:, 1]], axis=2).reshape(-1, 2)
+        xy = np.stack(
+            [
+                x[:, None] + c * grid[:, 0] - s * grid[:, 1],
+                y[:, None] + s * grid[:, 0] + c * grid[:, 1],
+            ],
+            axis=2,
+        ).reshape(-1, 2)
         i, lat, on_body, in_ix = self._classify(xy)
         if route is not None:
             j = route._match(np.stack([x, y], axis=1), yaw)

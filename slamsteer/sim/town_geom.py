@@ -87,11 +87,14 @@ def bezier_join(p0: np.ndarray, t0: np.ndarray, p3: np.ndarray, t3: np.ndarray) 
     c1, c2 = p0 + a * t0, p3 - a * t3
     n = max(int(np.ceil(chord * 1.6 / (SAMPLE_STEP / 2))), 8)
     u = np.linspace(0.0, 1.0, n + 1)[:, None]
-    return ((1 - u) ** 3) * p0 + 3 * ((1 - u) ** 2) * u * c1 + 3 * (1 - u) * (u ** 2) * c2 + (u ** 3) * p3
+    return (
+        ((1 - u) ** 3) * p0 + 3 * ((1 - u) ** 2) * u * c1 + 3 * (1 - u) * (u**2) * c2 + (u**3) * p3
+    )
 
 
-def arc_points(a: np.ndarray, b: np.ndarray, bulge: float = 0.0,
-               via: np.ndarray | None = None) -> np.ndarray:
+def arc_points(
+    a: np.ndarray, b: np.ndarray, bulge: float = 0.0, via: np.ndarray | None = None
+) -> np.ndarray:
     """Sampled centreline from ``a`` to ``b``: straight, or a circular arc with sagitta ``bulge``
     (m, positive to the left of a->b) or through ``via``."""
     a, b = np.asarray(a, float), np.asarray(b, float)
@@ -259,8 +262,12 @@ def build_network(spec: TownSpec, source: str) -> RoadNetwork:
     roads: list[Road] = []
     incident: dict[str, list[int]] = {}
     for i, r in enumerate(spec.roads):
-        raw = arc_points(nodes[r.from_], nodes[r.to], r.bulge,
-                         None if r.via is None else np.asarray(r.via, float))
+        raw = arc_points(
+            nodes[r.from_],
+            nodes[r.to],
+            r.bulge,
+            None if r.via is None else np.asarray(r.via, float),
+        )
         length = float(polyline_length(raw)[-1])
         if length < 1.0:
             raise UserError(f"{source}: key roads.{i}: road shorter than 1 m")
@@ -287,15 +294,19 @@ def build_network(spec: TownSpec, source: str) -> RoadNetwork:
                 cuts[(ks[0], node)] = cuts[(ks[1], node)] = 0.0
                 continue
             if turn > np.deg2rad(150.0):
-                raise UserError(f"{source}: key nodes.{node}: roads {ri.id!r} and {rj.id!r} meet at "
-                                f"a hairpin sharper than 150 degrees")
+                raise UserError(
+                    f"{source}: key nodes.{node}: roads {ri.id!r} and {rj.id!r} meet at "
+                    f"a hairpin sharper than 150 degrees"
+                )
             t = spec.corner_radius * np.tan(turn / 2.0)
             t_max = 0.45 * min(ri.length_raw, rj.length_raw)
             if t > t_max:
                 radius = t_max / np.tan(turn / 2.0)
                 if radius <= spec.sidewalk_outer:
-                    raise UserError(f"{source}: key nodes.{node}: roads {ri.id!r} and {rj.id!r} are "
-                                    f"too short for a rounded corner here (need ~{2.3 * t:.0f} m)")
+                    raise UserError(
+                        f"{source}: key nodes.{node}: roads {ri.id!r} and {rj.id!r} are "
+                        f"too short for a rounded corner here (need ~{2.3 * t:.0f} m)"
+                    )
                 t = t_max
             p0, ti = point_at(qi, t)
             p3, tj = point_at(qj, t)
@@ -317,8 +328,10 @@ def build_network(spec: TownSpec, source: str) -> RoadNetwork:
             for k in ks:
                 q = _leaving(roads[k], node)
                 if roads[k].length_raw < 2.0 * spec.intersection_size + 2.0:
-                    raise UserError(f"{source}: key roads.{k}: road {roads[k].id!r} too short "
-                                    f"for its intersections (intersection_size {spec.intersection_size} m)")
+                    raise UserError(
+                        f"{source}: key roads.{k}: road {roads[k].id!r} too short "
+                        f"for its intersections (intersection_size {spec.intersection_size} m)"
+                    )
                 p, t = point_at(q, spec.intersection_size)
                 n = np.array([-t[1], t[0]])
                 pts += [p + hw * n, p - hw * n]
@@ -329,12 +342,12 @@ def build_network(spec: TownSpec, source: str) -> RoadNetwork:
             extra = []
             for ki, pi, ti in ends:
                 ni = np.array([-ti[1], ti[0]])
-                a = pi + ni * (spec.lane_width / 2)       # arriving lane end (travel along -ti)
+                a = pi + ni * (spec.lane_width / 2)  # arriving lane end (travel along -ti)
                 for kj, pj, tj in ends:
                     if kj == ki:
                         continue
                     nj = np.array([-tj[1], tj[0]])
-                    b = pj - nj * (spec.lane_width / 2)   # departing lane start (along +tj)
+                    b = pj - nj * (spec.lane_width / 2)  # departing lane start (along +tj)
                     path = bezier_join(a, -ti, b, tj)
                     sp = polyline_length(path)
                     inner = (sp > 1.0) & (sp < sp[-1] - 1.0)
@@ -353,7 +366,9 @@ def build_network(spec: TownSpec, source: str) -> RoadNetwork:
     for r in roads:
         r.cut_a, r.cut_b = cuts[(r.index, r.a)], cuts[(r.index, r.b)]
         if r.cut_a + r.cut_b > r.length_raw - 1.0:
-            raise UserError(f"{source}: key roads.{r.index}: road {r.id!r} too short for its corners")
+            raise UserError(
+                f"{source}: key roads.{r.index}: road {r.id!r} too short for its corners"
+            )
         body = cut(r.raw, r.cut_a, r.length_raw - r.cut_b)
         parts = [prefix[r.index]] if r.index in prefix else []
         parts.append(body)
@@ -363,8 +378,9 @@ def build_network(spec: TownSpec, source: str) -> RoadNetwork:
     return RoadNetwork(spec, source, nodes, roads, incident, intersections)
 
 
-def _check_overlaps(spec: TownSpec, source: str, nodes: dict[str, np.ndarray],
-                    roads: list[Road]) -> None:
+def _check_overlaps(
+    spec: TownSpec, source: str, nodes: dict[str, np.ndarray], roads: list[Road]
+) -> None:
     """Roadways may only meet at nodes: two roads whose centrelines come closer than a roadway
     width away from their shared nodes (crossing or overlapping) are an error."""
     from scipy.spatial import cKDTree
@@ -383,9 +399,11 @@ def _check_overlaps(spec: TownSpec, source: str, nodes: dict[str, np.ndarray],
             d, _ = cKDTree(pj).query(pi, distance_upper_bound=2 * spec.lane_width)
             if np.isfinite(d).any():
                 where = pi[np.argmin(d)]
-                raise UserError(f"{source}: key roads.{j}: road {rj.id!r} crosses or overlaps road "
-                                f"{ri.id!r} near ({where[0]:.0f}, {where[1]:.0f}) away from a node "
-                                f"(roads may only meet at nodes)")
+                raise UserError(
+                    f"{source}: key roads.{j}: road {rj.id!r} crosses or overlaps road "
+                    f"{ri.id!r} near ({where[0]:.0f}, {where[1]:.0f}) away from a node "
+                    f"(roads may only meet at nodes)"
+                )
 
 
 def _hull_patch(node: str, pts: np.ndarray, owner: np.ndarray) -> Intersection:

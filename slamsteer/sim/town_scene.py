@@ -51,8 +51,9 @@ class _Canvas:
 
     def fill(self, mask: np.ndarray, polys: list[np.ndarray], aa: bool = True) -> None:
         if polys:
-            cv2.fillPoly(mask, [self.px(p) for p in polys], 255,
-                         cv2.LINE_AA if aa else cv2.LINE_8, _SHIFT)
+            cv2.fillPoly(
+                mask, [self.px(p) for p in polys], 255, cv2.LINE_AA if aa else cv2.LINE_8, _SHIFT
+            )
 
 
 def _band(line: np.ndarray, lat0: float, lat1: float) -> np.ndarray:
@@ -65,7 +66,7 @@ def _chunks(line: np.ndarray, max_pts: int = 400) -> list[np.ndarray]:
     """Split a long polyline into overlapping pieces (keeps fillPoly polygons simple on curves)."""
     out, i = [], 0
     while i < len(line) - 1:
-        out.append(line[i: i + max_pts + 1])
+        out.append(line[i : i + max_pts + 1])
         i += max_pts
     return out
 
@@ -90,12 +91,20 @@ def build_ground(town: Town, rng: np.random.Generator) -> tuple[GroundRaster, di
     sidewalk_n, curb_n, road_n, paint_n = cv.mask(), cv.mask(), cv.mask(), cv.mask()
     for r in net.roads:
         for piece in _chunks(r.centreline):
-            for m, mn, hw in ((sidewalk, sidewalk_n, outer), (curb, curb_n, curb_out), (road, road_n, lw)):
+            for m, mn, hw in (
+                (sidewalk, sidewalk_n, outer),
+                (curb, curb_n, curb_out),
+                (road, road_n, lw),
+            ):
                 poly = [_band(piece, -hw, hw)]
                 cv.fill(m, poly)
                 cv.fill(mn, poly, aa=False)
     for ix in net.intersections.values():
-        for m, mn, hw in ((sidewalk, sidewalk_n, outer), (curb, curb_n, curb_out), (road, road_n, lw)):
+        for m, mn, hw in (
+            (sidewalk, sidewalk_n, outer),
+            (curb, curb_n, curb_out),
+            (road, road_n, lw),
+        ):
             poly = [ix.patch(hw)]
             cv.fill(m, poly)
             cv.fill(mn, poly, aa=False)
@@ -117,7 +126,9 @@ def build_ground(town: Town, rng: np.random.Generator) -> tuple[GroundRaster, di
             marks.append(_band(dash, -lwid / 2, lwid / 2))
     for ix in net.intersections.values():
         for _, p, t in ix.ends:
-            n = np.array([-t[1], t[0]])  # traffic entering the patch drives along -t, its lane is +n
+            n = np.array(
+                [-t[1], t[0]]
+            )  # traffic entering the patch drives along -t, its lane is +n
             a = p + t * 0.6 + n * 0.1
             b = p + t * 0.6 + n * (lw - 0.3)
             line = np.stack([a, b])
@@ -140,8 +151,9 @@ def build_ground(town: Town, rng: np.random.Generator) -> tuple[GroundRaster, di
     albedo_u8 = np.empty((h, w, 3), np.uint8)
     for r0 in range(0, h, 256):  # in strips of rows, to bound the float work memory
         r1 = min(r0 + 256, h)
-        a_side, a_curb, a_road, a_paint = (m[r0:r1].astype(np.float32) * (1.0 / 255.0)
-                                           for m in (sidewalk, curb, road, paint))
+        a_side, a_curb, a_road, a_paint = (
+            m[r0:r1].astype(np.float32) * (1.0 / 255.0) for m in (sidewalk, curb, road, paint)
+        )
         # weight of each layer after painting sidewalk, curb, road, paint in that order
         rem = 1.0 - a_paint
         w_paint = a_paint
@@ -151,8 +163,13 @@ def build_ground(town: Town, rng: np.random.Generator) -> tuple[GroundRaster, di
         rem *= 1.0 - a_curb
         w_side = a_side * rem
         rem *= 1.0 - a_side
-        weights = ((rem, _GRASS, 0.09, 6.0), (w_side, _SIDEWALK, 0.05, 5.0), (w_curb, _CURB, 0.04, 4.0),
-                   (w_road, _ASPHALT, 0.08, 7.0), (w_paint, _MARKING, 0.03, 6.0))
+        weights = (
+            (rem, _GRASS, 0.09, 6.0),
+            (w_side, _SIDEWALK, 0.05, 5.0),
+            (w_curb, _CURB, 0.04, 4.0),
+            (w_road, _ASPHALT, 0.08, 7.0),
+            (w_paint, _MARKING, 0.03, 6.0),
+        )
         amp = sum(wt * a for wt, _, a, _ in weights)
         grain = sum(wt * g for wt, _, _, g in weights)
         yy = (np.arange(r0, r1, dtype=np.float32) + 0.5) * res + cv.origin[1]
@@ -181,7 +198,9 @@ def build_ground(town: Town, rng: np.random.Generator) -> tuple[GroundRaster, di
     return ground, occ
 
 
-def _asphalt_masks(cv: _Canvas, town: Town, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def _asphalt_masks(
+    cv: _Canvas, town: Town, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """uint8 masks (h, w) of asphalt repair patches and of tyre tracks in each lane."""
     net, lw = town.net, town.lane_width
     mask = cv.mask()
@@ -193,7 +212,9 @@ def _asphalt_masks(cv: _Canvas, town: Town, rng: np.random.Generator) -> tuple[n
             n = np.array([-t[1], t[0]])
             ctr = p + n * rng.uniform(-lw * 0.8, lw * 0.8)
             a, b = rng.uniform(0.8, 4.0), rng.uniform(0.6, 2.5)
-            quad = np.array([ctr - a * t - b * n, ctr + a * t - b * n, ctr + a * t + b * n, ctr - a * t + b * n])
+            quad = np.array(
+                [ctr - a * t - b * n, ctr + a * t - b * n, ctr + a * t + b * n, ctr - a * t + b * n]
+            )
             cv.fill(mask, [quad])
     tracks = cv.mask()
     polys = []
@@ -214,8 +235,15 @@ class _MeshBuilder:
     def __init__(self) -> None:
         self.parts: list[Mesh] = []
 
-    def add(self, tri: np.ndarray, uv: np.ndarray, outward: np.ndarray, material: int,
-            style: int | np.ndarray = 0, color: np.ndarray | tuple = (1.0, 1.0, 1.0)) -> None:
+    def add(
+        self,
+        tri: np.ndarray,
+        uv: np.ndarray,
+        outward: np.ndarray,
+        material: int,
+        style: int | np.ndarray = 0,
+        color: np.ndarray | tuple = (1.0, 1.0, 1.0),
+    ) -> None:
         """``tri`` (T, 3, 3) world positions, ``uv`` (T, 3, 2) m, ``outward`` (T, 3) a direction the
         face should look to (winding is flipped to match)."""
         tri = np.asarray(tri, np.float64).reshape(-1, 3, 3)
@@ -229,17 +257,28 @@ class _MeshBuilder:
         t = len(tri)
         st = np.broadcast_to(np.asarray(style, np.uint8), (t,))
         col = np.broadcast_to(np.asarray(color, np.float32).reshape(-1, 3), (t, 3))
-        self.parts.append(Mesh(
-            tri.reshape(-1, 3).astype(np.float32),
-            np.repeat(nrm, 3, axis=0).astype(np.float32),
-            uv.reshape(-1, 2).astype(np.float32),
-            np.full(3 * t, int(material), np.uint8),
-            np.repeat(st, 3).astype(np.uint8),
-            np.repeat(col, 3, axis=0).astype(np.float32),
-        ))
+        self.parts.append(
+            Mesh(
+                tri.reshape(-1, 3).astype(np.float32),
+                np.repeat(nrm, 3, axis=0).astype(np.float32),
+                uv.reshape(-1, 2).astype(np.float32),
+                np.full(3 * t, int(material), np.uint8),
+                np.repeat(st, 3).astype(np.uint8),
+                np.repeat(col, 3, axis=0).astype(np.float32),
+            )
+        )
 
-    def wall_strip(self, xy: np.ndarray, z0: float, z1: float, outward_xy: np.ndarray, material: int,
-                   style: int = 0, color=(1.0, 1.0, 1.0), u0: float = 0.0) -> None:
+    def wall_strip(
+        self,
+        xy: np.ndarray,
+        z0: float,
+        z1: float,
+        outward_xy: np.ndarray,
+        material: int,
+        style: int = 0,
+        color=(1.0, 1.0, 1.0),
+        u0: float = 0.0,
+    ) -> None:
         """Vertical quads along a polyline ``xy`` (N, 2) from height ``z0`` to ``z1``;
         ``outward_xy`` (N-1, 2) or (2,) the side each quad faces; uv = (along m, height m)."""
         xy = np.asarray(xy, np.float64)
@@ -250,19 +289,50 @@ class _MeshBuilder:
         sa, sb = s[:-1], s[1:]
         m = len(a)
         za, zb = np.full(m, z0), np.full(m, z1)
-        p00 = np.column_stack([a, za]); p10 = np.column_stack([b, za])
-        p11 = np.column_stack([b, zb]); p01 = np.column_stack([a, zb])
-        tri = np.stack([np.stack([p00, p10, p11], 1), np.stack([p00, p11, p01], 1)], 1).reshape(-1, 3, 3)
-        uv = np.stack([np.stack([np.column_stack([sa, za]), np.column_stack([sb, za]), np.column_stack([sb, zb])], 1),
-                       np.stack([np.column_stack([sa, za]), np.column_stack([sb, zb]), np.column_stack([sa, zb])], 1)],
-                      1).reshape(-1, 3, 2)
+        p00 = np.column_stack([a, za])
+        p10 = np.column_stack([b, za])
+        p11 = np.column_stack([b, zb])
+        p01 = np.column_stack([a, zb])
+        tri = np.stack([np.stack([p00, p10, p11], 1), np.stack([p00, p11, p01], 1)], 1).reshape(
+            -1, 3, 3
+        )
+        uv = np.stack(
+            [
+                np.stack(
+                    [
+                        np.column_stack([sa, za]),
+                        np.column_stack([sb, za]),
+                        np.column_stack([sb, zb]),
+                    ],
+                    1,
+                ),
+                np.stack(
+                    [
+                        np.column_stack([sa, za]),
+                        np.column_stack([sb, zb]),
+                        np.column_stack([sa, zb]),
+                    ],
+                    1,
+                ),
+            ],
+            1,
+        ).reshape(-1, 3, 2)
         out = np.broadcast_to(np.asarray(outward_xy, np.float64).reshape(-1, 2), (m, 2))
         out3 = np.repeat(np.column_stack([out, np.zeros(m)]), 2, axis=0)
         self.add(tri, uv, out3, material, style, color)
 
-    def prism(self, ring: np.ndarray, z0: float, z1: float, material: int, style: int = 0,
-              color=(1.0, 1.0, 1.0), cap: bool = True, cap_material: int | None = None,
-              cap_style: int | None = None) -> None:
+    def prism(
+        self,
+        ring: np.ndarray,
+        z0: float,
+        z1: float,
+        material: int,
+        style: int = 0,
+        color=(1.0, 1.0, 1.0),
+        cap: bool = True,
+        cap_material: int | None = None,
+        cap_style: int | None = None,
+    ) -> None:
         """Vertical prism over a convex counter-clockwise ``ring`` (K, 2) with a flat top."""
         closed = np.concatenate([ring, ring[:1]])
         ctr = ring.mean(axis=0)
@@ -270,12 +340,23 @@ class _MeshBuilder:
         self.wall_strip(closed, z0, z1, mids - ctr, material, style, color)
         if cap:
             k = len(ring)
-            tri = np.stack([np.column_stack([np.repeat(ctr[None], k, 0), np.full(k, z1)]),
-                            np.column_stack([ring, np.full(k, z1)]),
-                            np.column_stack([np.roll(ring, -1, 0), np.full(k, z1)])], 1)
+            tri = np.stack(
+                [
+                    np.column_stack([np.repeat(ctr[None], k, 0), np.full(k, z1)]),
+                    np.column_stack([ring, np.full(k, z1)]),
+                    np.column_stack([np.roll(ring, -1, 0), np.full(k, z1)]),
+                ],
+                1,
+            )
             uv = tri[..., :2]
-            self.add(tri, uv, np.tile([0, 0, 1.0], (k, 1)), cap_material if cap_material is not None else material,
-                     cap_style if cap_style is not None else style, color)
+            self.add(
+                tri,
+                uv,
+                np.tile([0, 0, 1.0], (k, 1)),
+                cap_material if cap_material is not None else material,
+                cap_style if cap_style is not None else style,
+                color,
+            )
 
     def mesh(self) -> Mesh:
         return Mesh.concat(self.parts)
@@ -345,13 +426,18 @@ class _Occupancy:
         win = (slice(int(lo[1]), int(hi[1])), slice(int(lo[0]), int(hi[0])))
         m = np.zeros((max(hi[1] - lo[1], 0), max(hi[0] - lo[0], 0)), np.uint8)
         if m.size:
-            off = (lo.astype(np.int32) << _SHIFT)
+            off = lo.astype(np.int32) << _SHIFT
             cv2.fillConvexPoly(m, p - off, 255, cv2.LINE_8, _SHIFT)
         return m, win
 
     def free(self, poly: np.ndarray) -> bool:
         x0, y0, x1, y1 = self.inner
-        if poly[:, 0].min() < x0 or poly[:, 1].min() < y0 or poly[:, 0].max() > x1 or poly[:, 1].max() > y1:
+        if (
+            poly[:, 0].min() < x0
+            or poly[:, 1].min() < y0
+            or poly[:, 0].max() > x1
+            or poly[:, 1].max() > y1
+        ):
             return False
         m, win = self._poly_mask(poly)
         return m.size > 0 and not np.any(self.grid[win][m > 0])
@@ -364,8 +450,14 @@ class _Occupancy:
 
 def _rect(ctr: np.ndarray, t: np.ndarray, half_len: float, half_dep: float) -> np.ndarray:
     n = np.array([-t[1], t[0]])
-    return np.array([ctr - half_len * t - half_dep * n, ctr + half_len * t - half_dep * n,
-                     ctr + half_len * t + half_dep * n, ctr - half_len * t + half_dep * n])
+    return np.array(
+        [
+            ctr - half_len * t - half_dep * n,
+            ctr + half_len * t - half_dep * n,
+            ctr + half_len * t + half_dep * n,
+            ctr - half_len * t + half_dep * n,
+        ]
+    )
 
 
 def _buildings(town: Town, rng: np.random.Generator, occ: _Occupancy, mb: _MeshBuilder) -> int:
@@ -386,7 +478,7 @@ def _buildings(town: Town, rng: np.random.Generator, occ: _Occupancy, mb: _MeshB
                 style = int(rng.choice(bs.styles))
                 tint = np.clip(1.0 - rng.uniform(0.0, 0.25) + rng.uniform(-0.05, 0.05, 3), 0.5, 1.0)
                 place = rng.random() < bs.probability
-                stepped = rng.random() < 0.3           # a set-back top storey block
+                stepped = rng.random() < 0.3  # a set-back top storey block
                 inset, top = rng.uniform(1.5, 3.0), rng.uniform(3.0, 7.0)
                 sc = s + front / 2
                 if sc > L:
@@ -397,12 +489,28 @@ def _buildings(town: Town, rng: np.random.Generator, occ: _Occupancy, mb: _MeshB
                 ring = _rect(ctr, t, front / 2, depth / 2)
                 if place and occ.free(ring):
                     occ.take(_rect(ctr, t, front / 2 + 0.5, depth / 2 + 0.5))
-                    mb.prism(ring, 0.0, height, Material.FACADE, style, tint,
-                             cap_material=Material.ROOF, cap_style=style % 4)
+                    mb.prism(
+                        ring,
+                        0.0,
+                        height,
+                        Material.FACADE,
+                        style,
+                        tint,
+                        cap_material=Material.ROOF,
+                        cap_style=style % 4,
+                    )
                     if stepped and min(front, depth) > 2 * inset + 3.0:
                         upper = _rect(ctr, t, front / 2 - inset, depth / 2 - inset)
-                        mb.prism(upper, height, height + top, Material.FACADE, style, tint,
-                                 cap_material=Material.ROOF, cap_style=style % 4)
+                        mb.prism(
+                            upper,
+                            height,
+                            height + top,
+                            Material.FACADE,
+                            style,
+                            tint,
+                            cap_material=Material.ROOF,
+                            cap_style=style % 4,
+                        )
                     count += 1
                 s += front + rng.uniform(*bs.gap)
     return count
@@ -419,8 +527,10 @@ class _IntersectionGuard:
     def near(self, xy: np.ndarray, extra: float) -> bool:
         net, spec = self.town.net, self.town.spec
         if extra not in self._polys:
-            self._polys[extra] = [ix.patch(spec.lane_width + spec.curb_width + extra)
-                                  for ix in net.intersections.values()]
+            self._polys[extra] = [
+                ix.patch(spec.lane_width + spec.curb_width + extra)
+                for ix in net.intersections.values()
+            ]
         for node, poly in zip(net.intersections, self._polys[extra]):
             if np.linalg.norm(xy - net.nodes[node]) < spec.intersection_size:
                 return True
@@ -429,8 +539,13 @@ class _IntersectionGuard:
         return False
 
 
-def _tree(mb: _MeshBuilder, rng: np.random.Generator, xy: np.ndarray, conifer: bool,
-          max_radius: float = 3.0) -> None:
+def _tree(
+    mb: _MeshBuilder,
+    rng: np.random.Generator,
+    xy: np.ndarray,
+    conifer: bool,
+    max_radius: float = 3.0,
+) -> None:
     """A tree at ``xy``: hexagonal trunk and an icosahedron crown (above head height, radius
     <= ``max_radius`` + 1 m), or a cone (conifer, base radius <= ``max_radius``)."""
     trunk_r = rng.uniform(0.12, 0.22)
@@ -445,7 +560,9 @@ def _tree(mb: _MeshBuilder, rng: np.random.Generator, xy: np.ndarray, conifer: b
         rad = min(rng.uniform(1.6, 2.6), max_radius)
         k = 8
         a2 = np.linspace(0, 2 * np.pi, k, endpoint=False) + rng.uniform(0, np.pi)
-        base = np.column_stack([xy + rad * np.column_stack([np.cos(a2), np.sin(a2)]), np.full(k, h_trunk * 0.8)])
+        base = np.column_stack(
+            [xy + rad * np.column_stack([np.cos(a2), np.sin(a2)]), np.full(k, h_trunk * 0.8)]
+        )
         apex = np.array([xy[0], xy[1], top])
         tri = np.stack([base, np.roll(base, -1, 0), np.repeat(apex[None], k, 0)], 1)
         out = tri.mean(axis=1) - np.array([xy[0], xy[1], (top + h_trunk) / 2])
@@ -461,7 +578,13 @@ def _tree(mb: _MeshBuilder, rng: np.random.Generator, xy: np.ndarray, conifer: b
     rad = min(rng.uniform(1.6, 3.0), max_radius + 1.0)
     ctr = np.array([xy[0], xy[1], h_trunk + rad * 0.8])
     v, f = _ICOSA
-    verts = v * rad * np.array([1.0, 1.0, rng.uniform(0.75, 1.05)]) * rng.uniform(0.85, 1.15, (len(v), 1)) + ctr
+    verts = (
+        v
+        * rad
+        * np.array([1.0, 1.0, rng.uniform(0.75, 1.05)])
+        * rng.uniform(0.85, 1.15, (len(v), 1))
+        + ctr
+    )
     tri = verts[f]
     out = tri.mean(axis=1) - ctr
     uv = np.stack([tri[..., 0] + tri[..., 1], tri[..., 2]], -1)
@@ -469,21 +592,62 @@ def _tree(mb: _MeshBuilder, rng: np.random.Generator, xy: np.ndarray, conifer: b
 
 
 def _icosahedron() -> tuple[np.ndarray, np.ndarray]:
-    p = (1 + 5 ** 0.5) / 2
-    v = np.array([[-1, p, 0], [1, p, 0], [-1, -p, 0], [1, -p, 0], [0, -1, p], [0, 1, p], [0, -1, -p],
-                  [0, 1, -p], [p, 0, -1], [p, 0, 1], [-p, 0, -1], [-p, 0, 1]], float)
+    p = (1 + 5**0.5) / 2
+    v = np.array(
+        [
+            [-1, p, 0],
+            [1, p, 0],
+            [-1, -p, 0],
+            [1, -p, 0],
+            [0, -1, p],
+            [0, 1, p],
+            [0, -1, -p],
+            [0, 1, -p],
+            [p, 0, -1],
+            [p, 0, 1],
+            [-p, 0, -1],
+            [-p, 0, 1],
+        ],
+        float,
+    )
     v /= np.linalg.norm(v, axis=1, keepdims=True)
-    f = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
-                  [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
-                  [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]])
+    f = np.array(
+        [
+            [0, 11, 5],
+            [0, 5, 1],
+            [0, 1, 7],
+            [0, 7, 10],
+            [0, 10, 11],
+            [1, 5, 9],
+            [5, 11, 4],
+            [11, 10, 2],
+            [10, 7, 6],
+            [7, 1, 8],
+            [3, 9, 4],
+            [3, 4, 2],
+            [3, 2, 6],
+            [3, 6, 8],
+            [3, 8, 9],
+            [4, 9, 5],
+            [2, 4, 11],
+            [6, 2, 10],
+            [8, 6, 7],
+            [9, 8, 1],
+        ]
+    )
     return v, f
 
 
 _ICOSA = _icosahedron()
 
 
-def _trees(town: Town, rng: np.random.Generator, occ: _Occupancy, mb: _MeshBuilder,
-           guard: _IntersectionGuard) -> int:
+def _trees(
+    town: Town,
+    rng: np.random.Generator,
+    occ: _Occupancy,
+    mb: _MeshBuilder,
+    guard: _IntersectionGuard,
+) -> int:
     """Street trees on the outer part of the sidewalks, and trees in free grass."""
     spec, net = town.spec, town.net
     ts = spec.trees
@@ -502,7 +666,9 @@ def _trees(town: Town, rng: np.random.Generator, occ: _Occupancy, mb: _MeshBuild
                 xy = p + side * lat * np.array([-t[1], t[0]])
                 if guard.near(xy, 3.0):
                     continue
-                _tree(mb, rng, xy, conifer, max_radius=lat - spec.lane_width - spec.curb_width - 0.1)
+                _tree(
+                    mb, rng, xy, conifer, max_radius=lat - spec.lane_width - spec.curb_width - 0.1
+                )
                 count += 1
     x0, y0, x1, y1 = occ.inner
     tries = 0
@@ -519,8 +685,9 @@ def _trees(town: Town, rng: np.random.Generator, occ: _Occupancy, mb: _MeshBuild
     return count + placed
 
 
-def _poles(town: Town, rng: np.random.Generator, mb: _MeshBuilder,
-           guard: _IntersectionGuard) -> int:
+def _poles(
+    town: Town, rng: np.random.Generator, mb: _MeshBuilder, guard: _IntersectionGuard
+) -> int:
     """Street lights: square poles on the sidewalk near the curb, alternating sides, with an arm."""
     spec, net = town.spec, town.net
     ps = spec.poles
@@ -564,9 +731,19 @@ def _signs(town: Town, rng: np.random.Generator, mb: _MeshBuilder) -> int:
             mb.prism(_rect(xy, t, 0.04, 0.04), 0.0, 2.7, Material.POLE, 0, (0.75, 0.75, 0.78))
             a, b = xy + 0.06 * t - 0.35 * n, xy + 0.06 * t + 0.35 * n
             z0, z1 = 2.0, 2.7
-            tri = np.array([[a[0], a[1], z0], [b[0], b[1], z0], [b[0], b[1], z1], [a[0], a[1], z0],
-                            [b[0], b[1], z1], [a[0], a[1], z1]]).reshape(2, 3, 3)
-            uv = np.array([[0, 0], [0.7, 0], [0.7, 0.7], [0, 0], [0.7, 0.7], [0, 0.7]], float).reshape(2, 3, 2)
+            tri = np.array(
+                [
+                    [a[0], a[1], z0],
+                    [b[0], b[1], z0],
+                    [b[0], b[1], z1],
+                    [a[0], a[1], z0],
+                    [b[0], b[1], z1],
+                    [a[0], a[1], z1],
+                ]
+            ).reshape(2, 3, 3)
+            uv = np.array(
+                [[0, 0], [0.7, 0], [0.7, 0.7], [0, 0], [0.7, 0.7], [0, 0.7]], float
+            ).reshape(2, 3, 2)
             out = np.tile(np.append(t, 0.0), (2, 1))
             mb.add(tri, uv, out, Material.SIGN, style)
             back = tri - np.append(t * 0.02, 0.0)
@@ -589,14 +766,27 @@ def build_scene(town: Town) -> Scene:
     n_signs = _signs(town, np.random.default_rng([town.seed, 5]), mb)
     del rng
     mesh = mb.mesh()
-    info = {"town": town.name, "buildings": n_build, "trees": n_trees, "poles": n_poles,
-            "signs": n_signs, "triangles": mesh.n_triangles, "roads": len(town.net.roads),
-            "intersections": len(town.net.intersections)}
+    info = {
+        "town": town.name,
+        "buildings": n_build,
+        "trees": n_trees,
+        "poles": n_poles,
+        "signs": n_signs,
+        "triangles": mesh.n_triangles,
+        "roads": len(town.net.roads),
+        "intersections": len(town.net.intersections),
+    }
     return Scene(town.name, ground, mesh, curb_height=town.curb_height, seed=town.seed, info=info)
 
 
-_TOP_COLOURS = {Material.FACADE: (150, 70, 60), Material.ROOF: (120, 60, 55), Material.TRUNK: (90, 60, 30),
-                Material.FOLIAGE: (40, 150, 40), Material.POLE: (230, 230, 60), Material.SIGN: (40, 60, 230)}
+_TOP_COLOURS = {
+    Material.FACADE: (150, 70, 60),
+    Material.ROOF: (120, 60, 55),
+    Material.TRUNK: (90, 60, 30),
+    Material.FOLIAGE: (40, 150, 40),
+    Material.POLE: (230, 230, 60),
+    Material.SIGN: (40, 60, 230),
+}
 
 
 def top_view(town: Town, metres_per_pixel: float = 0.4, route: bool = True) -> np.ndarray:
@@ -607,12 +797,16 @@ def top_view(town: Town, metres_per_pixel: float = 0.4, route: bool = True) -> n
     g = scene.ground
     scale = g.resolution / metres_per_pixel
     h, w = g.material.shape
-    img = cv2.resize(g.albedo, (max(int(w * scale), 1), max(int(h * scale), 1)), interpolation=cv2.INTER_AREA)
+    img = cv2.resize(
+        g.albedo, (max(int(w * scale), 1), max(int(h * scale), 1)), interpolation=cv2.INTER_AREA
+    )
     m = scene.mesh
     tri = m.positions.reshape(-1, 3, 3)
     mat = m.material[::3]
     order = np.argsort(tri[:, :, 2].max(axis=1), kind="stable")
-    px = ((tri[..., :2] - np.array(g.origin_xy, np.float32)) / metres_per_pixel * 16).astype(np.int32)
+    px = ((tri[..., :2] - np.array(g.origin_xy, np.float32)) / metres_per_pixel * 16).astype(
+        np.int32
+    )
     for k in order:
         col = _TOP_COLOURS.get(Material(int(mat[k])))
         if col is not None:
@@ -620,6 +814,13 @@ def top_view(town: Town, metres_per_pixel: float = 0.4, route: bool = True) -> n
     if route:
         pts = town.route().points
         p = ((pts - np.array(g.origin_xy)) / metres_per_pixel * 16).astype(np.int32)
-        cv2.polylines(img, [p], town.route().closed, (220, 30, 30), max(round(0.8 / metres_per_pixel), 1),
-                      cv2.LINE_AA, 4)
+        cv2.polylines(
+            img,
+            [p],
+            town.route().closed,
+            (220, 30, 30),
+            max(round(0.8 / metres_per_pixel), 1),
+            cv2.LINE_AA,
+            4,
+        )
     return np.ascontiguousarray(img[::-1])

@@ -119,14 +119,20 @@ def _key(loc: tuple) -> str:
 def parse_town(data: object, source: str) -> TownSpec:
     """Validate a parsed YAML document; every problem is a UserError ``"<source>: key <k>: ..."``."""
     if not isinstance(data, dict):
-        raise UserError(f"{source}: a town file must be a mapping of keys (name, nodes, roads, route)")
+        raise UserError(
+            f"{source}: a town file must be a mapping of keys (name, nodes, roads, route)"
+        )
     try:
         spec = TownSpec.model_validate(data)
     except ValidationError as exc:
         errors = exc.errors()
         # a misspelt key shows up as "extra" plus "missing": name the misspelt one
         err = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
-        more = f" (and {len(errors) - 1} more problem{'s' if len(errors) > 2 else ''})" if len(errors) > 1 else ""
+        more = (
+            f" (and {len(errors) - 1} more problem{'s' if len(errors) > 2 else ''})"
+            if len(errors) > 1
+            else ""
+        )
         raise UserError(f"{source}: key {_key(err['loc'])}: {err['msg']}{more}") from None
     if len(spec.nodes) < 2:
         raise UserError(f"{source}: key nodes: a town needs at least two nodes")
@@ -141,8 +147,10 @@ def parse_town(data: object, source: str) -> TownSpec:
             raise UserError(f"{source}: key roads.{i}.to: a road must join two different nodes")
         pair = frozenset((road.from_, road.to))
         if pair in pairs:
-            raise UserError(f"{source}: key roads.{i}: a second road between {road.from_!r} and "
-                            f"{road.to!r} (one road per node pair)")
+            raise UserError(
+                f"{source}: key roads.{i}: a second road between {road.from_!r} and "
+                f"{road.to!r} (one road per node pair)"
+            )
         pairs.add(pair)
         rid = road.id if road.id is not None else f"r{i}"
         if rid in seen_ids:
@@ -152,17 +160,25 @@ def parse_town(data: object, source: str) -> TownSpec:
         if node not in spec.nodes:
             raise UserError(f"{source}: key route.{i}: unknown node {node!r}")
     if spec.corner_radius <= spec.sidewalk_outer:
-        raise UserError(f"{source}: key corner_radius: {spec.corner_radius} m must exceed the "
-                        f"road's half width with sidewalk ({spec.sidewalk_outer:.2f} m)")
+        raise UserError(
+            f"{source}: key corner_radius: {spec.corner_radius} m must exceed the "
+            f"road's half width with sidewalk ({spec.sidewalk_outer:.2f} m)"
+        )
     if spec.intersection_size < spec.lane_width:
-        raise UserError(f"{source}: key intersection_size: {spec.intersection_size} m must be at "
-                        f"least lane_width ({spec.lane_width} m)")
+        raise UserError(
+            f"{source}: key intersection_size: {spec.intersection_size} m must be at "
+            f"least lane_width ({spec.lane_width} m)"
+        )
     for name in ("frontage", "depth", "height", "gap", "setback"):
         lo, hi = getattr(spec.buildings, name)
         if not 0.0 <= lo <= hi:
-            raise UserError(f"{source}: key buildings.{name}: need 0 <= min <= max, got [{lo}, {hi}]")
-    for key, styles, lo in (("buildings.styles", spec.buildings.styles, 0),
-                            ("signs.styles", spec.signs.styles, 1)):
+            raise UserError(
+                f"{source}: key buildings.{name}: need 0 <= min <= max, got [{lo}, {hi}]"
+            )
+    for key, styles, lo in (
+        ("buildings.styles", spec.buildings.styles, 0),
+        ("signs.styles", spec.signs.styles, 1),
+    ):
         if not styles or any(not lo <= s <= 7 for s in styles):
             raise UserError(f"{source}: key {key}: need a non-empty list of style ids in {lo}..7")
     return spec
@@ -174,7 +190,9 @@ def read_town_file(path: str | os.PathLike) -> TownSpec:
     try:
         text = path.read_text()
     except OSError as exc:
-        raise UserError(f"{path}: cannot read town file ({exc.strerror or exc.__class__.__name__})") from None
+        raise UserError(
+            f"{path}: cannot read town file ({exc.strerror or exc.__class__.__name__})"
+        ) from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:

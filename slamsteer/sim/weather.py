@@ -63,9 +63,17 @@ def _noon(name: str, **kw) -> Weather:
 
 
 def _sunset(name: str, **kw) -> Weather:
-    base = dict(sun_elevation_deg=14.0, sun_azimuth_deg=200.0, sun_color=(1.0, 0.62, 0.32),
-                sun_intensity=1.9, ambient_intensity=0.5, sky_zenith=(0.22, 0.3, 0.55),
-                sky_horizon=(0.95, 0.62, 0.38), fog_color=(0.8, 0.62, 0.5), exposure=1.05)
+    base = dict(
+        sun_elevation_deg=14.0,
+        sun_azimuth_deg=200.0,
+        sun_color=(1.0, 0.62, 0.32),
+        sun_intensity=1.9,
+        ambient_intensity=0.5,
+        sky_zenith=(0.22, 0.3, 0.55),
+        sky_horizon=(0.95, 0.62, 0.38),
+        fog_color=(0.8, 0.62, 0.5),
+        exposure=1.05,
+    )
     base.update(kw)
     return Weather(name=name, **base)
 
@@ -84,46 +92,100 @@ def _mix(*dicts: dict) -> dict:
 def _rain(level: str) -> dict:
     """Rain presets: streak density, haze, contrast loss and blur grow with the level."""
     return {
-        "soft": dict(rain=0.25, wetness=0.7, puddles=0.5, fog_density=0.008, contrast=0.9,
-                     blur_px=0.6, noise_sigma=2.0),
-        "mid": dict(rain=0.55, wetness=0.9, puddles=0.75, fog_density=0.018, contrast=0.8,
-                    blur_px=1.1, noise_sigma=2.5),
-        "hard": dict(rain=1.0, wetness=1.0, puddles=1.0, fog_density=0.03, contrast=0.65,
-                     blur_px=2.0, noise_sigma=4.0),
+        "soft": dict(
+            rain=0.25,
+            wetness=0.7,
+            puddles=0.5,
+            fog_density=0.008,
+            contrast=0.9,
+            blur_px=0.6,
+            noise_sigma=2.0,
+        ),
+        "mid": dict(
+            rain=0.55,
+            wetness=0.9,
+            puddles=0.75,
+            fog_density=0.018,
+            contrast=0.8,
+            blur_px=1.1,
+            noise_sigma=2.5,
+        ),
+        "hard": dict(
+            rain=1.0,
+            wetness=1.0,
+            puddles=1.0,
+            fog_density=0.03,
+            contrast=0.65,
+            blur_px=2.0,
+            noise_sigma=4.0,
+        ),
     }[level]
 
 
-_RAIN_LIGHT = dict(cloudiness=0.95, sun_intensity=0.12, ambient_intensity=1.15,
-                   fog_color=(0.6, 0.62, 0.65), cloud_color=(0.55, 0.57, 0.6))
-_RAIN_LIGHT_SUNSET = dict(cloudiness=0.9, sun_intensity=0.25, ambient_intensity=0.85,
-                          fog_color=(0.55, 0.5, 0.5), cloud_color=(0.55, 0.48, 0.45))
+_RAIN_LIGHT = dict(
+    cloudiness=0.95,
+    sun_intensity=0.12,
+    ambient_intensity=1.15,
+    fog_color=(0.6, 0.62, 0.65),
+    cloud_color=(0.55, 0.57, 0.6),
+)
+_RAIN_LIGHT_SUNSET = dict(
+    cloudiness=0.9,
+    sun_intensity=0.25,
+    ambient_intensity=0.85,
+    fog_color=(0.55, 0.5, 0.5),
+    cloud_color=(0.55, 0.48, 0.45),
+)
 
 #: The 15 CARLA 0.8 weathers, in CARLA's WeatherId order (0..14).
 WEATHERS: dict[str, Weather] = {
     w.name: w
     for w in (
         # CARLA's Default is the town's own mild weather: a hazy mid-afternoon, some clouds.
-        _noon("Default", sun_elevation_deg=42.0, sun_azimuth_deg=250.0, cloudiness=0.4,
-              sun_intensity=1.7, ambient_intensity=0.85, fog_density=0.004,
-              sky_horizon=(0.72, 0.76, 0.84)),
+        _noon(
+            "Default",
+            sun_elevation_deg=42.0,
+            sun_azimuth_deg=250.0,
+            cloudiness=0.4,
+            sun_intensity=1.7,
+            ambient_intensity=0.85,
+            fog_density=0.004,
+            sky_horizon=(0.72, 0.76, 0.84),
+        ),
         _noon("ClearNoon"),
         _noon("CloudyNoon", **_CLOUDY),
         _noon("WetNoon", **_WET),
         _noon("WetCloudyNoon", **_mix(_CLOUDY, _WET)),
         _noon("MidRainyNoon", **_mix(_RAIN_LIGHT, _rain("mid"))),
-        _noon("HardRainNoon", **_mix(_RAIN_LIGHT, _rain("hard"), dict(ambient_intensity=0.95,
-                                                                       sun_intensity=0.05))),
+        _noon(
+            "HardRainNoon",
+            **_mix(_RAIN_LIGHT, _rain("hard"), dict(ambient_intensity=0.95, sun_intensity=0.05)),
+        ),
         _noon("SoftRainNoon", **_mix(_RAIN_LIGHT, _rain("soft"))),
         _sunset("ClearSunset"),
-        _sunset("CloudySunset", **_mix(_CLOUDY, dict(ambient_intensity=0.9, sun_intensity=0.4,
-                                                     cloud_color=(0.7, 0.6, 0.55)))),
+        _sunset(
+            "CloudySunset",
+            **_mix(
+                _CLOUDY,
+                dict(ambient_intensity=0.9, sun_intensity=0.4, cloud_color=(0.7, 0.6, 0.55)),
+            ),
+        ),
         _sunset("WetSunset", **_WET),
-        _sunset("WetCloudySunset", **_mix(_CLOUDY, _WET, dict(ambient_intensity=0.9,
-                                                              sun_intensity=0.4,
-                                                              cloud_color=(0.7, 0.6, 0.55)))),
+        _sunset(
+            "WetCloudySunset",
+            **_mix(
+                _CLOUDY,
+                _WET,
+                dict(ambient_intensity=0.9, sun_intensity=0.4, cloud_color=(0.7, 0.6, 0.55)),
+            ),
+        ),
         _sunset("MidRainSunset", **_mix(_RAIN_LIGHT_SUNSET, _rain("mid"))),
-        _sunset("HardRainSunset", **_mix(_RAIN_LIGHT_SUNSET, _rain("hard"),
-                                         dict(ambient_intensity=0.75, sun_intensity=0.1))),
+        _sunset(
+            "HardRainSunset",
+            **_mix(
+                _RAIN_LIGHT_SUNSET, _rain("hard"), dict(ambient_intensity=0.75, sun_intensity=0.1)
+            ),
+        ),
         _sunset("SoftRainSunset", **_mix(_RAIN_LIGHT_SUNSET, _rain("soft"))),
     )
 }

@@ -58,7 +58,6 @@ class StereoObservations:
             self._factors = (key, made, K, noise)
         return self._factors[1]
 
-
     def subset(self, keep: np.ndarray) -> StereoObservations:
         """The measurements where ``keep`` (n,) bool is set, with their cached factors."""
         out = StereoObservations(self.landmark_ids[keep], self.uv[keep])

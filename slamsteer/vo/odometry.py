@@ -410,8 +410,8 @@ class StereoOdometry:
     def _bundle_adjust(self) -> None:
         cfg = self.config
         window = self._segment[-cfg.ba_window :]
-        for k in [k for k in self._kf_obs if k not in window]:   # no later window holds these
-            del self._kf_obs[k]                                  # (nor their cached GTSAM factors)
+        for k in [k for k in self._kf_obs if k not in window]:  # no later window holds these
+            del self._kf_obs[k]  # (nor their cached GTSAM factors)
         if not cfg.ba_enabled or len(window) < 2:
             return
         t0 = time.perf_counter()
@@ -444,7 +444,9 @@ class StereoOdometry:
         for k in window:
             obs = self._kf_obs[k]
             pose = self._keyframes[k].world_from_cam
-            bad = stereo_residuals(self.calib, pose, self._lm_xyz[obs.landmark_ids], obs.uv) > max_px
+            bad = (
+                stereo_residuals(self.calib, pose, self._lm_xyz[obs.landmark_ids], obs.uv) > max_px
+            )
             if not bad.any():
                 continue
             self._kf_obs[k] = obs.subset(~bad)

@@ -15,10 +15,10 @@ import numpy as np
 class TrackStatus(str, Enum):
     """How a frame got its pose (written to ``status.csv``)."""
 
-    TRACKED = "tracked"            # by the run's own VO
-    RELOCALIZED = "relocalized"    # by PnP against another run's map
+    TRACKED = "tracked"  # by the run's own VO
+    RELOCALIZED = "relocalized"  # by PnP against another run's map
     INTERPOLATED = "interpolated"  # between neighbours after a failure
-    LOST = "lost"                  # tracking failed; pose is a re-initialised guess
+    LOST = "lost"  # tracking failed; pose is a re-initialised guess
 
 
 @dataclass
@@ -55,11 +55,20 @@ class Keyframe:
     global_descriptor: np.ndarray | None = None
 
     @staticmethod
-    def pose_only(id: int, world_from_cam: np.ndarray, timestamp: float | None = None) -> "Keyframe":
+    def pose_only(
+        id: int, world_from_cam: np.ndarray, timestamp: float | None = None
+    ) -> "Keyframe":
         """A keyframe with a pose and no features (pose-graph tests and benchmarks)."""
-        return Keyframe(id, id, float(id) if timestamp is None else timestamp,
-                        np.asarray(world_from_cam, np.float64), np.zeros((0, 2), np.float32),
-                        np.zeros((0, 32), np.uint8), np.zeros((0, 3)), np.zeros(0, np.int64))
+        return Keyframe(
+            id,
+            id,
+            float(id) if timestamp is None else timestamp,
+            np.asarray(world_from_cam, np.float64),
+            np.zeros((0, 2), np.float32),
+            np.zeros((0, 32), np.uint8),
+            np.zeros((0, 3)),
+            np.zeros(0, np.int64),
+        )
 
 
 @dataclass
