@@ -39,6 +39,7 @@ from slamsteer.labels.local import (
     vehicle_forward_in_camera,
 )
 from slamsteer.labels.mapfolder import MapFolder, read_gt_poses, read_gt_steering, read_map
+from slamsteer.labels.observe import observation
 from slamsteer.labels.reference import choose_reference
 from slamsteer.labels.report import (
     TARGET_DY_MAE_M,
@@ -201,7 +202,7 @@ def write_images(
     config: LabelConfig,
     progress: bool = True,
 ) -> list[str]:
-    """Downscale the left images of ``frames`` to ``image_size``^2 RGB (cv2.INTER_AREA); write
+    """Downscale the left images of ``frames`` to ``image_size``^2 RGB (:func:`observation`); write
     ``images/<run>/%06d.png`` and the stack ``images/<run>.npy``. Returns the PNG paths relative
     to ``out_dir``, in the order of ``frames``.
 
@@ -234,8 +235,7 @@ def write_images(
         )
 
         def work(k: int) -> np.ndarray:
-            image = read_image(seq.left_paths[int(frames[k])], color=True)
-            small = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
+            small = observation(read_image(seq.left_paths[int(frames[k])], color=True), size)
             ok, buf = cv2.imencode(".png", np.ascontiguousarray(small[..., ::-1]), params)
             if not ok:
                 raise OSError(f"{tmp_dir / names[k]}: could not encode image")
