@@ -35,6 +35,8 @@ demo: install
 	$(VENV)/bin/slamsteer demo --out $(DEMO_OUT)
 
 test: install
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest tests
 
 # Benchmarks print their figures (and the ratio to a peer measured in the same run where one exists).

@@ -185,8 +185,8 @@ def main() -> None:
 
     from slamsteer.labels import smooth
     from slamsteer.labels.dataset import _keep, _run_meta, build_dataset, label_points
-    from slamsteer.labels.local import move_to_point
     from slamsteer.labels.label import label_runs, smoother_used
+    from slamsteer.labels.local import move_to_point
     from slamsteer.labels.mapfolder import read_map
     from slamsteer.labels.reference import choose_reference
 
@@ -202,8 +202,9 @@ def main() -> None:
             t0 = time.perf_counter()
             map_dir = write_synthetic(tmp, args.runs, args.noise_mm, args.drift_deg)
             print(
-                f"frame.png {(tmp / 'frame.png').stat().st_size / 1024:.0f} KiB; synthetic map: {args.runs} runs, pose noise {args.noise_mm} mm white + "
-                f"{args.drift_deg} deg yaw random walk per run (written in {time.perf_counter() - t0:.1f} s)"
+                f"frame.png {(tmp / 'frame.png').stat().st_size / 1024:.0f} KiB; synthetic map: "
+                f"{args.runs} runs, pose noise {args.noise_mm} mm white + {args.drift_deg} deg yaw "
+                f"random walk per run (written in {time.perf_counter() - t0:.1f} s)"
             )
         else:
             map_dir = args.map
@@ -233,45 +234,52 @@ def main() -> None:
             f"smooth_m {cfg.smooth_m}"
         )
         print(
-            f"{n_frames} frames, {n_lab} labelled at dx {cfg.dx_m} m; reference {ref} (chosen in {t_ref * 1e3:.0f} ms)"
+            f"{n_frames} frames, {n_lab} labelled at dx {cfg.dx_m} m; reference {ref} (chosen in "
+            f"{t_ref * 1e3:.0f} ms)"
         )
         print(
-            f"label math: {t_lab * 1e3:.1f} ms = {n_lab / t_lab:,.0f} labelled frames/s (mean of {reps})"
+            f"label math: {t_lab * 1e3:.1f} ms = {n_lab / t_lab:,.0f} labelled frames/s (mean of "
+            f"{reps})"
         )
         t0 = time.perf_counter()
         report = build_dataset(map_dir, tmp / "ds_noimg", cfg, images=False, progress=False)
         t_noimg = time.perf_counter() - t0
         print(
-            f"runner without images (incl. GT labels, dx sweep of {len(cfg.report_dx_m)}, parquet, plot): "
-            f"{t_noimg:.2f} s = {report['frames_labelled'] / t_noimg:,.0f} labelled frames/s"
+            f"runner without images (incl. GT labels, dx sweep of {len(cfg.report_dx_m)}, parquet, "
+            f"plot): {t_noimg:.2f} s = {report['frames_labelled'] / t_noimg:,.0f} labelled "
+            "frames/s"
         )
         if not args.no_images:
             t0 = time.perf_counter()
             report = build_dataset(map_dir, tmp / "ds", cfg, images=True, progress=False)
             t_all = time.perf_counter() - t0
             print(
-                f"runner with images ({cfg.workers} threads): {t_all:.2f} s = {report['frames_labelled'] / t_all:,.0f} "
-                f"labelled frames/s (images {report['timing_s']['images']:.2f} s)"
+                f"runner with images ({cfg.workers} threads): {t_all:.2f} s = "
+                f"{report['frames_labelled'] / t_all:,.0f} labelled frames/s (images "
+                f"{report['timing_s']['images']:.2f} s)"
             )
         o, ref_m = report["overall"], report["reference_run_metrics"]
         print(
-            f"at dx {cfg.dx_m}: dy MAE vs GT {100 * o['dy_mae_m']:.2f} cm, corr {o['dy_correlation']:.4f}, "
-            f"sign agreement {100 * o['sign_agreement_turning']:.1f} % of {o['frames_turning']} turning frames "
-            f"(reference run {100 * ref_m['sign_agreement_turning']:.1f} %), commands {report['commands']}"
+            f"at dx {cfg.dx_m}: dy MAE vs GT {100 * o['dy_mae_m']:.2f} cm, corr "
+            f"{o['dy_correlation']:.4f}, sign agreement {100 * o['sign_agreement_turning']:.1f} % "
+            f"of {o['frames_turning']} turning frames (reference run "
+            f"{100 * ref_m['sign_agreement_turning']:.1f} %), commands {report['commands']}"
         )
         print("\ndx sweep (all runs; steering MAE on the reference run vs the true steering):")
         print(
-            f"{'dx m':>6} {'frames':>7} {'dy MAE cm':>10} {'corr':>7} {'sign %':>7} {'ref sign %':>10} {'own sign %':>10} "
-            f"{'ref MAE deg':>11}"
+            f"{'dx m':>6} {'frames':>7} {'dy MAE cm':>10} {'corr':>7} {'sign %':>7} "
+            f"{'ref sign %':>10} {'own sign %':>10} {'ref MAE deg':>11}"
         )
         for r in report["dx_sweep"]:
             if "error" in r:
                 print(f"{r['dx_m']:>6g}  {r['error']}")
                 continue
             print(
-                f"{r['dx_m']:>6g} {r['frames']:>7d} {100 * r['dy_mae_m']:>10.3f} {r['dy_correlation']:>7.4f} "
-                f"{100 * (r['sign_agreement_turning'] or 0):>7.1f} {100 * (r['reference_sign_agreement_turning'] or 0):>10.1f} "
-                f"{100 * (r['own_path_sign_agreement_turning'] or 0):>10.1f} {r['reference_steering_mae_deg']:>11.3f}"
+                f"{r['dx_m']:>6g} {r['frames']:>7d} {100 * r['dy_mae_m']:>10.3f} "
+                f"{r['dy_correlation']:>7.4f} {100 * (r['sign_agreement_turning'] or 0):>7.1f} "
+                f"{100 * (r['reference_sign_agreement_turning'] or 0):>10.1f} "
+                f"{100 * (r['own_path_sign_agreement_turning'] or 0):>10.1f} "
+                f"{r['reference_steering_mae_deg']:>11.3f}"
             )
         print(f"\nchoice: {report['dx_choice']['reason']}")
         if os.environ.get("BENCH_LABELS_KEEP"):

@@ -299,13 +299,15 @@ def main() -> None:
             results["graph"].append(row)
             print(
                 f"  {n:5d} keyframes {loops:4d} loops: build {row['build_s']:.3f} s, graduated LM "
-                f"{row['optimize_s']:.3f} s ({row['iterations']} it), loops kept {row['loops_kept']}/{loops}"
+                f"{row['optimize_s']:.3f} s ({row['iterations']} it), loops kept "
+                f"{row['loops_kept']}/{loops}"
             )
         print("# bag of words alone")
         results["bow"] = row = bench_bow(6000, 1000, 500, 500)
         print(
             f"  train {row['descriptors']} desc -> {row['words']} words: {row['train_s']:.2f} s; "
-            f"add {row['add_ms_per_kf']:.1f} ms/kf; query over {row['keyframes']} kf: {row['query_ms']:.1f} ms"
+            f"add {row['add_ms_per_kf']:.1f} ms/kf; query over {row['keyframes']} kf: "
+            f"{row['query_ms']:.1f} ms"
         )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

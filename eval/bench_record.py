@@ -117,11 +117,12 @@ def main() -> None:
         record_s = res.seconds
         print(f"renderer start-up (scene build + GL context): {init_s[0]:.1f} s")
         print(
-            f"recorded {n} stereo frames at {args.size}x{args.size}, png level {args.png_compression}, "
-            f"batch {args.batch}, {args.workers} writer threads: {record_s:.2f} s -> "
-            f"{n / record_s:.3f} frames/s (stereo pairs); inside Renderer.render {render_s:.2f} s "
-            f"({n / render_s:.3f} pairs/s), everything else (queueing, waiting for writes) "
-            f"{record_s - render_s:.2f} s; whole call incl. planning and start-up {total_s:.1f} s"
+            f"recorded {n} stereo frames at {args.size}x{args.size}, png level "
+            f"{args.png_compression}, batch {args.batch}, {args.workers} writer threads: "
+            f"{record_s:.2f} s -> {n / record_s:.3f} frames/s (stereo pairs); inside "
+            f"Renderer.render {render_s:.2f} s ({n / render_s:.3f} pairs/s), everything else "
+            f"(queueing, waiting for writes) {record_s - render_s:.2f} s; whole call incl. "
+            f"planning and start-up {total_s:.1f} s"
         )
 
         seq = open_sequence(run_dir)
@@ -136,7 +137,8 @@ def main() -> None:
             ms = (time.perf_counter() - t) / len(images) * 1e3
             levels[level] = {"ms_per_image": ms, "bytes_per_image": float(np.mean(sizes))}
             print(
-                f"  png level {level}: {ms:6.1f} ms/image (one thread), {np.mean(sizes) / 1e3:7.1f} kB/image"
+                f"  png level {level}: {ms:6.1f} ms/image (one thread), "
+                f"{np.mean(sizes) / 1e3:7.1f} kB/image"
             )
 
         image_bytes = sum(
@@ -157,7 +159,8 @@ def main() -> None:
     )
     for level, v in levels.items():
         print(
-            f"  at png level {level}: ~{2 * v['bytes_per_image'] * lap_frames / 1e9:.2f} GB of images a lap"
+            f"  at png level {level}: ~{2 * v['bytes_per_image'] * lap_frames / 1e9:.2f} GB of "
+            "images a lap"
         )
     hours = lap_frames / (n / record_s) / 3600
     print(f"a whole lap at the measured rate would take {hours:.1f} h")

@@ -138,8 +138,8 @@ def bench_runs(
     ref_err = gt_errors(kf_est, kf_gt, world_from_map)
     print(
         f"map {map_run.name}: {len(ref_vo.keyframes)} keyframes, {len(index.descriptors)} points; "
-        f"map keyframes vs GT: median position {np.median(ref_err['position']):.3f} m, "
-        f"max {ref_err['position'].max():.3f} m, median lateral {np.median(ref_err['lateral']):.3f} m"
+        f"map keyframes vs GT: median position {np.median(ref_err['position']):.3f} m, max "
+        f"{ref_err['position'].max():.3f} m, median lateral {np.median(ref_err['lateral']):.3f} m"
     )
     reports = []
     for q in query_runs:
@@ -224,12 +224,13 @@ def bench_runs(
 def print_report(rep: dict) -> None:
     s, g = rep["reloc_stats"], rep["graph"]
     print(
-        f"query {Path(rep['run']).name} ({rep['weather']}): {rep['frames']} frames, "
-        f"accepted {s['accepted']} ({100 * s['accepted_fraction']:.1f} %), PnP ok {s['pnp_ok']}, "
-        f"rejected by odometry check {s['rejected_disagree']}, locks {s['locks']}; "
-        f"{rep['frames_per_s']:.1f} frames/s relocalization wall ({rep['frames_per_cpu_s']:.1f} per CPU-second of "
-        f"this process; load average {rep['load_average']:.1f} on 2 cores), graph {rep['graph_s']:.2f} s; "
-        f"merged: {g['relocalized']} {g.get('reason', '')} (outliers {g['outliers']})"
+        f"query {Path(rep['run']).name} ({rep['weather']}): {rep['frames']} frames, accepted "
+        f"{s['accepted']} ({100 * s['accepted_fraction']:.1f} %), PnP ok {s['pnp_ok']}, rejected "
+        f"by odometry check {s['rejected_disagree']}, locks {s['locks']}; "
+        f"{rep['frames_per_s']:.1f} frames/s relocalization wall ({rep['frames_per_cpu_s']:.1f} "
+        f"per CPU-second of this process; load average {rep['load_average']:.1f} on 2 cores), "
+        f"graph {rep['graph_s']:.2f} s; merged: {g['relocalized']} {g.get('reason', '')} (outliers "
+        f"{g['outliers']})"
     )
     for key in (
         "pnp_vs_gt",
@@ -241,14 +242,16 @@ def print_report(rep: dict) -> None:
         if key in rep:
             m = rep[key]
             print(
-                f"  {key:40s} lateral median {m['lateral']['median'] * 100:6.2f} cm (p90 {m['lateral']['p90'] * 100:6.2f}), "
-                f"position median {m['position']['median'] * 100:6.2f} cm (max {m['position']['max'] * 100:7.2f}), "
+                f"  {key:40s} lateral median {m['lateral']['median'] * 100:6.2f} cm (p90 "
+                f"{m['lateral']['p90'] * 100:6.2f}), position median "
+                f"{m['position']['median'] * 100:6.2f} cm (max {m['position']['max'] * 100:7.2f}), "
                 f"heading median {m['heading']['median']:.3f} deg"
             )
     if "accepted_over_1m" in rep:
         print(
-            f"  accepted relocalizations more than 1 m off GT: {rep['accepted_over_1m']} (absolute), "
-            f"{rep['accepted_over_1m_relative_to_map']} (relative to the nearest map keyframe)"
+            f"  accepted relocalizations more than 1 m off GT: {rep['accepted_over_1m']} "
+            f"(absolute), {rep['accepted_over_1m_relative_to_map']} (relative to the nearest map "
+            "keyframe)"
         )
 
 
@@ -308,12 +311,13 @@ def bench_kitti(path: Path, rconf: RelocalizeConfig, cache: Path | None) -> dict
     print(
         f"KITTI {path.name}: {len(ok)}/{len(queries)} non-keyframe frames relocalized against "
         f"{len(vo.keyframes)} VO keyframes; {rep['guided_frames_per_s']:.1f} frames/s guided "
-        f"(features precomputed), {rep['appearance_frames_per_s']:.1f} frames/s by appearance; "
-        f"vs GT: position median {rep['position_vs_gt_median_m'] * 100:.1f} cm (max "
-        f"{rep['position_vs_gt_max_m'] * 100:.1f}), rotation median {rep['rotation_vs_gt_median_deg']:.3f} deg "
-        f"(the map's own VO: {rep['vo_position_vs_gt_median_m'] * 100:.1f} cm); vs the map's VO pose of the "
-        f"same frame: median {rep['position_vs_vo_median_m'] * 100:.1f} cm (max {rep['position_vs_vo_max_m'] * 100:.1f}); "
-        f"median inliers {rep['inliers_median']:.0f}"
+        f"(features precomputed), {rep['appearance_frames_per_s']:.1f} frames/s by appearance; vs "
+        f"GT: position median {rep['position_vs_gt_median_m'] * 100:.1f} cm (max "
+        f"{rep['position_vs_gt_max_m'] * 100:.1f}), rotation median "
+        f"{rep['rotation_vs_gt_median_deg']:.3f} deg (the map's own VO: "
+        f"{rep['vo_position_vs_gt_median_m'] * 100:.1f} cm); vs the map's VO pose of the same "
+        f"frame: median {rep['position_vs_vo_median_m'] * 100:.1f} cm (max "
+        f"{rep['position_vs_vo_max_m'] * 100:.1f}); median inliers {rep['inliers_median']:.0f}"
     )
     return rep
 

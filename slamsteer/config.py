@@ -24,7 +24,8 @@ class StageConfig(BaseModel):
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
 
     def save(self, path: str | os.PathLike) -> Path:
-        """Write the config as YAML (to ``path``, or ``path/config.yaml`` for a folder), atomically."""
+        """Write the config as YAML (to ``path``, or ``path/config.yaml`` for a folder),
+        atomically."""
         path = Path(path)
         if path.is_dir() or not path.suffix:
             path = path / "config.yaml"

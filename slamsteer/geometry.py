@@ -48,7 +48,8 @@ def world_from_vehicle(x: float, y: float, yaw: float, z: float = 0.0) -> np.nda
 
 
 def vehicle_from_cam(forward: float, left: float, up: float, pitch: float = 0.0) -> np.ndarray:
-    """Mounting of a camera on the vehicle: offset in metres, ``pitch`` rad (positive looks down)."""
+    """Mounting of a camera on the vehicle: offset in metres, ``pitch`` rad (positive looks
+    down)."""
     pitch_rot = np.array(
         [[np.cos(pitch), 0.0, np.sin(pitch)], [0.0, 1.0, 0.0], [-np.sin(pitch), 0.0, np.cos(pitch)]]
     )

@@ -30,9 +30,10 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, Sequence
+from typing import Literal
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -121,7 +122,8 @@ def _jsonable(obj: object) -> object:
 
 @dataclass(frozen=True)
 class Alignment:
-    """A similarity ``gt_world_from_est_world``: ``p_gt = scale * rotation @ p_est + translation``."""
+    """A similarity ``gt_world_from_est_world``: ``p_gt = scale * rotation @ p_est +
+    translation``."""
 
     rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
     translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -132,7 +134,8 @@ class Alignment:
     degenerate: bool = False
 
     def apply(self, world_from_cam: np.ndarray) -> np.ndarray:
-        """Move (N, 4, 4) estimated poses into the ground-truth world (rotation stays orthonormal)."""
+        """Move (N, 4, 4) estimated poses into the ground-truth world (rotation stays
+        orthonormal)."""
         poses = np.array(world_from_cam, dtype=np.float64, copy=True)
         poses[:, :3, :3] = self.rotation @ poses[:, :3, :3]
         poses[:, :3, 3] = self.scale * poses[:, :3, 3] @ self.rotation.T + self.translation
@@ -183,7 +186,8 @@ def umeyama_alignment(
 def align_trajectory(
     gt: np.ndarray, est: np.ndarray, mode: AlignMode = "se3"
 ) -> tuple[np.ndarray, Alignment]:
-    """``est`` (N, 4, 4) moved into the frame of ``gt`` by :func:`umeyama_alignment` on positions."""
+    """``est`` (N, 4, 4) moved into the frame of ``gt`` by :func:`umeyama_alignment` on
+    positions."""
     gt, est = _check_pair(gt, est)
     alignment = umeyama_alignment(gt[:, :3, 3], est[:, :3, 3], mode)
     return alignment.apply(est), alignment
@@ -329,7 +333,8 @@ def rpe(
     all_pairs: bool = False,
     rel_tol: float = 0.1,
 ) -> RPEResult:
-    """RPE of ``est`` against ``gt`` ((N, 4, 4) world_from_cam each) for a delta in frames or metres.
+    """RPE of ``est`` against ``gt`` ((N, 4, 4) world_from_cam each) for a delta in frames or
+    metres.
 
     Pairs are chosen on the ground truth (:func:`rpe_pairs`; evo with
     ``pairs_from_reference=True``). No alignment is needed: the error is frame-independent (up to
@@ -455,8 +460,8 @@ def kitti_errors(
                 "num_segments": int(sel.sum()),
             }
     segments = tuple(
-        KittiSegment(int(f), int(l), float(s), float(t), float(r))
-        for f, l, s, t, r in zip(a, b, seg_len, t_err, r_err)
+        KittiSegment(int(first), int(last), float(s), float(t), float(r))
+        for first, last, s, t, r in zip(a, b, seg_len, t_err, r_err)
     )
     return KittiResult(
         float(100.0 * t_err.mean()),
@@ -470,7 +475,8 @@ def kitti_errors(
 
 
 def parse_segments(text: str) -> tuple[float, ...]:
-    """``"kitti"`` -> :data:`KITTI_LENGTHS`, ``"short"`` -> :data:`SHORT_LENGTHS`, ``"5,10,20"`` -> lengths (m)."""
+    """``"kitti"`` -> :data:`KITTI_LENGTHS`, ``"short"`` -> :data:`SHORT_LENGTHS`, ``"5,10,20"`` ->
+    lengths (m)."""
     key = text.strip().lower()
     if key == "kitti":
         return KITTI_LENGTHS
@@ -488,7 +494,8 @@ def parse_segments(text: str) -> tuple[float, ...]:
 
 
 def auto_lengths(gt: np.ndarray) -> tuple[float, ...]:
-    """KITTI lengths when the GT path is longer than the shortest of them (100 m), else short ones."""
+    """KITTI lengths when the GT path is longer than the shortest of them (100 m), else short
+    ones."""
     return KITTI_LENGTHS if path_distances(gt)[-1] > KITTI_LENGTHS[0] else SHORT_LENGTHS
 
 
@@ -501,8 +508,8 @@ class DriftResult:
     """End-point drift: the error of the motion from the first to the last frame.
 
     ``trans_m`` is ``|t(inv(inv(gt_0) gt_N) @ inv(est_0) est_N)|`` (the end-point error once both
-    trajectories start at the same pose), ``trans_pct`` that divided by the GT path length ``path_m``
-    in percent, ``rot_deg`` the angle of that error pose.
+    trajectories start at the same pose), ``trans_pct`` that divided by the GT path length
+    ``path_m`` in percent, ``rot_deg`` the angle of that error pose.
     """
 
     trans_m: float
@@ -627,7 +634,8 @@ def associate_by_time(
 
 @dataclass(frozen=True)
 class PosePair:
-    """Two associated trajectories: ``gt``, ``est`` (N, 4, 4), ``times`` (N,) s of the GT or None."""
+    """Two associated trajectories: ``gt``, ``est`` (N, 4, 4), ``times`` (N,) s of the GT or
+    None."""
 
     gt: np.ndarray
     est: np.ndarray
@@ -641,8 +649,8 @@ def load_pose_pair(
 ) -> PosePair:
     """Read two KITTI or TUM files (auto-detected) and associate them frame by frame.
 
-    Two TUM files are associated by timestamp (nearest within ``max_time_diff`` s); otherwise
-    the files must have the same number of poses. Problems are one-line ``UserError`` naming the files.
+    Two TUM files are associated by timestamp (nearest within ``max_time_diff`` s); otherwise the
+    files must have the same number of poses. Problems are one-line ``UserError`` naming the files.
     """
     from slamsteer.io.poses import read_poses
 
@@ -654,19 +662,21 @@ def load_pose_pair(
         if len(ig) < 2:
             raise UserError(
                 f"{gt_path} and {est_path}: {len(ig)} poses match in time within {max_time_diff} s "
-                f"(GT {gt_times[0]:.3f}..{gt_times[-1]:.3f} s, estimate {est_times[0]:.3f}..{est_times[-1]:.3f} s)"
+                f"(GT {gt_times[0]:.3f}..{gt_times[-1]:.3f} s, estimate "
+                f"{est_times[0]:.3f}..{est_times[-1]:.3f} s)"
             )
         return PosePair(gt[ig], est[ie], gt_times[ig], len(gt), len(est))
     if len(gt) != len(est):
         raise UserError(
-            f"{gt_path} has {len(gt)} poses but {est_path} has {len(est)}; KITTI files must have one pose "
-            "per frame each (give both as TUM files to associate them by timestamp)"
+            f"{gt_path} has {len(gt)} poses but {est_path} has {len(est)}; KITTI files must have "
+            "one pose per frame each (give both as TUM files to associate them by timestamp)"
         )
     return PosePair(gt, est, gt_times if gt_times is not None else est_times, len(gt), len(est))
 
 
 def _ground_heading(world_from_cam: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit forward (camera z projected on the ground plane) and left (up x forward), (N, 3) each."""
+    """Unit forward (camera z projected on the ground plane) and left (up x forward), (N, 3)
+    each."""
     fwd = world_from_cam[:, :3, 2] - np.outer(world_from_cam[:, :3, 2] @ up, up)
     fwd /= np.linalg.norm(fwd, axis=1, keepdims=True)
     return fwd, np.cross(up, fwd)

@@ -151,7 +151,8 @@ def test_circle_gives_bicycle_steering(radius):
     lab = single(poses, LabelConfig(dx_m=dx, wheelbase_m=L))
     assert len(lab) > 200
     exact_dy = 2 * radius * np.sin(dx / (2 * radius)) * np.sin(dx / radius)  # two chords of arc dx
-    # chord-length arc length falls short of the true arc by step^2 / 24R^2 (relative): < 1e-4 m here
+    # chord-length arc length falls short of the true arc by step^2 / 24R^2 (relative): < 1e-4 m
+    # here
     np.testing.assert_allclose(lab.dy, exact_dy, atol=1e-4)
     np.testing.assert_allclose(
         lab.dx, 2 * radius * np.sin(dx / (2 * radius)) * np.cos(dx / radius), atol=1e-4
@@ -228,7 +229,9 @@ def test_straight_line_gives_zero():
 
 
 def _wiggle(arc: np.ndarray):
-    steer_of_s = lambda s: 0.25 * np.sin(s / 9.0)
+    def steer_of_s(s):
+        return 0.25 * np.sin(s / 9.0)
+
     fine = np.linspace(0, arc[-1], 40001)
     x, y, yaw = bicycle(steer_of_s(fine[:-1]), np.diff(fine))
     return cam_poses(np.interp(arc, fine, x), np.interp(arc, fine, y), np.interp(arc, fine, yaw))
@@ -256,7 +259,8 @@ def test_fixed_dx_labels_do_not_depend_on_speed_or_frame_rate():
         np.testing.assert_allclose(
             [out[name][s] for s in common], [out["base"][s] for s in common], atol=2e-3
         )
-    # pairing by frame count instead of by path length would not give this: consecutive chords differ
+    # pairing by frame count instead of by path length would not give this: consecutive chords
+    # differ
     assert (
         abs(
             np.linalg.norm(np.diff(_wiggle(fast)[:2, :3, 3], axis=0))
@@ -422,7 +426,8 @@ def write_run(
             cv2.imwrite(str(folder / side / f"{i:06d}.png"), img)
     fx = 30.0
     (folder / "calib.txt").write_text(
-        f"P2: {fx} 0 {w / 2} 0 0 {fx} {h / 2} 0 0 0 1 0\nP3: {fx} 0 {w / 2} {-fx * 0.5} 0 {fx} {h / 2} 0 0 0 1 0\n"
+        f"P2: {fx} 0 {w / 2} 0 0 {fx} {h / 2} 0 0 0 1 0\nP3: {fx} 0 {w / 2} {-fx * 0.5} 0 {fx} "
+        f"{h / 2} 0 0 0 1 0\n"
     )
     (folder / "times.txt").write_text(
         "".join(f"{i / 30:.6f}\n" for i in range(len(world_from_cam)))
@@ -466,7 +471,8 @@ def write_map(
 
 @pytest.fixture
 def small_map(tmp_path):
-    """Three runs through a left curve (offsets 0.4 m left, 0, 0.3 m right), map frame = camera 0."""
+    """Three runs through a left curve (offsets 0.4 m left, 0, 0.3 m right), map frame = camera
+    0."""
     radius, arc = 15.0, np.arange(0, 24, 0.25)
     runs = {}
     origin = None

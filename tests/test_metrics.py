@@ -465,7 +465,8 @@ def test_cli_user_errors(tmp_path, kitti_gt):
 
 
 def test_slamsteer_entry_point(tmp_path, kitti_gt):
-    """The installed ``slamsteer`` entry: a table on success, one stderr line and exit 1 on a user error."""
+    """The installed ``slamsteer`` entry: a table on success, one stderr line and exit 1 on a user
+    error."""
     write_kitti_poses(tmp_path / "gt.txt", kitti_gt)
     write_kitti_poses(tmp_path / "est.txt", kitti_gt[:-1])
     cmd = [

@@ -365,7 +365,8 @@ def _kitti_keyframe(seq, i: int, kf_id: int) -> Keyframe:
 
 def test_real_kitti_frames_relocalize_against_keyframes_of_other_frames(kitti_seq1):
     """Keyframes of frames 0, 4, .., 24 (GT poses); frames between them relocalized by appearance
-    (2, 10, 22 here) and, guided, from a prior 30 cm and 1 deg off. KITTI's GT (GPS/IMU) is itself good to a few cm."""
+    (2, 10, 22 here) and, guided, from a prior 30 cm and 1 deg off. KITTI's GT (GPS/IMU) is itself
+    good to a few cm."""
     from slamsteer.io.sequence import open_sequence
     from slamsteer.mapping.relocalize import sequence_features
 

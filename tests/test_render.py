@@ -290,8 +290,8 @@ def test_flushed_camera_groups_keep_the_pixels(scene, renderer):
 
 
 def test_colour_does_not_depend_on_the_buffers_asked_for(renderer):
-    """The material attachment is only written when asked for (other programs, another
-    framebuffer): the colour must not change with it, in a rain weather (post pass) and a dry one."""
+    """The material attachment is only written when asked for (other programs, another framebuffer):
+    the colour must not change with it, in a rain weather (post pass) and a dry one."""
     poses = np.stack([street_pose(), street_pose(-12.0, 1.5, -0.08)])
     for weather in ("WetNoon", "MidRainyNoon"):
         plain = renderer.render(poses, weather, seed=5, frame=3)

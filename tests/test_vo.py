@@ -1,4 +1,5 @@
-"""Stereo VO: front end pieces, local BA, synthetic known motion, failures, the real KITTI excerpt."""
+"""Stereo VO: front end pieces, local BA, synthetic known motion, failures, the real KITTI
+excerpt."""
 
 from __future__ import annotations
 

@@ -8,13 +8,15 @@ import sys
 from slamsteer.cli.app import app
 from slamsteer.errors import UserError
 
-# Command modules register their commands on ``app`` when imported.
+# Command modules register their commands on ``app`` when imported, in the order of ``--help``.
+# isort: off
 from slamsteer.cli import sim as _sim  # noqa: F401,E402
 from slamsteer.cli import render as _render  # noqa: F401,E402
 from slamsteer.cli import mapping as _mapping  # noqa: F401,E402
 from slamsteer.cli import metrics as _metrics  # noqa: F401,E402
 from slamsteer.cli import labels as _labels  # noqa: F401,E402
 from slamsteer.cli import demo as _demo  # noqa: F401,E402
+# isort: on
 
 
 def main() -> None:

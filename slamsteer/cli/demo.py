@@ -197,8 +197,8 @@ def _markdown(report: dict) -> str:
             )
         if e:
             line += (
-                f"; vs the base run beside it: lateral {100 * e['lateral_median_m_vs_base']:.1f} cm, "
-                f"position {100 * e['position_median_m_vs_base']:.1f} cm, heading "
+                f"; vs the base run beside it: lateral {100 * e['lateral_median_m_vs_base']:.1f} "
+                f"cm, position {100 * e['position_median_m_vs_base']:.1f} cm, heading "
                 f"{e['heading_median_deg_vs_base']:.3f} deg (medians); absolute lateral "
                 f"{100 * e['lateral_median_m_absolute']:.1f} cm"
             )

@@ -21,12 +21,14 @@ def labels_command(
     alpha: float | None = typer.Option(
         None,
         "--alpha",
-        help="delta = atan(alpha*dy), 1/m (default: wheelbase/dx^2; 2*wheelbase/dx^2 for --frame camera)",
+        help="delta = atan(alpha*dy), 1/m (default: wheelbase/dx^2; 2*wheelbase/dx^2 for --frame "
+        "camera)",
     ),
     frame: str | None = typer.Option(
         None,
         "--frame",
-        help="local frame: 'motion' (previous relative translation, the paper) or 'camera' (heading)",
+        help="local frame: 'motion' (previous relative translation, the paper) or 'camera' "
+        "(heading)",
     ),
     wheelbase: float | None = typer.Option(
         None, "--wheelbase", help="wheelbase L of the bicycle model, metres"
@@ -47,7 +49,8 @@ def labels_command(
     ),
 ) -> None:
     """Label every frame of every run of a map: fixed-dx pairs, local frame, dy to the reference
-    run, steering atan(alpha*dy), command; writes labels.parquet, images/, report.json/.png, config.yaml."""
+    run, steering atan(alpha*dy), command; writes labels.parquet, images/, report.json/.png,
+    config.yaml."""
     from slamsteer.labels.config import LabelConfig
     from slamsteer.labels.dataset import build_dataset
 
@@ -63,8 +66,8 @@ def labels_command(
     )
     o = report["overall"]
     typer.echo(
-        f"{report['frames_labelled']} of {report['frames_total']} frames labelled "
-        f"(reference run {report['reference_run']}, dx {cfg.dx_m:g} m, alpha {report['alpha']:.4f} 1/m) -> {out}"
+        f"{report['frames_labelled']} of {report['frames_total']} frames labelled (reference run "
+        f"{report['reference_run']}, dx {cfg.dx_m:g} m, alpha {report['alpha']:.4f} 1/m) -> {out}"
     )
     if o.get("dy_mae_m") is not None:
         typer.echo(
@@ -76,7 +79,8 @@ def labels_command(
             f"reference run {100 * r['sign_agreement_turning']:.1f} % of {r['frames_turning']}"
             if r.get("sign_agreement_turning") is not None
             else None,
-            f"every run on its own path {100 * own['sign_agreement_turning']:.1f} % of {own['frames_turning']}"
+            f"every run on its own path {100 * own['sign_agreement_turning']:.1f} % of "
+            f"{own['frames_turning']}"
             if own.get("sign_agreement_turning") is not None
             else None,
             f"all labels {100 * o['sign_agreement_turning']:.1f} % of {o['frames_turning']} "

@@ -2,22 +2,21 @@
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
-from typing import Optional
 
 import typer
 
 from slamsteer.cli.app import app
 
 
-class Align(str, Enum):
+class Align(StrEnum):
     se3 = "se3"
     sim3 = "sim3"
     none = "none"
 
 
-class DeltaUnit(str, Enum):
+class DeltaUnit(StrEnum):
     frames = "frames"
     m = "m"
 
@@ -45,7 +44,8 @@ def metrics_command(
     segments: str = typer.Option(
         "auto",
         "--segments",
-        help="KITTI devkit segment lengths in metres: '100,200,...', 'kitti' (100..800), 'short' (5..50), or 'auto' (kitti if the GT path exceeds 100 m, else short).",
+        help="KITTI devkit segment lengths in metres: '100,200,...', 'kitti' (100..800), 'short' "
+        "(5..50), or 'auto' (kitti if the GT path exceeds 100 m, else short).",
     ),
     step: int = typer.Option(
         10, "--step", min=1, help="Devkit: a segment starts every STEP frames (10 in the devkit)."
@@ -59,7 +59,7 @@ def metrics_command(
         "--max-time-diff",
         help="TUM association: largest time difference (s) of a matched pair.",
     ),
-    json_out: Optional[Path] = typer.Option(
+    json_out: Path | None = typer.Option(
         None, "--json", help="Also write all metrics to this JSON file (atomically)."
     ),
 ) -> None:
@@ -78,7 +78,8 @@ def metrics_command(
 
     if rpe_unit is DeltaUnit.frames and (rpe_delta < 1 or rpe_delta != int(rpe_delta)):
         raise UserError(
-            f"--rpe-delta {rpe_delta:g}: must be a positive whole number of frames with --rpe-unit frames"
+            f"--rpe-delta {rpe_delta:g}: must be a positive whole number of frames with --rpe-unit "
+            "frames"
         )
     if rpe_delta <= 0:
         raise UserError(f"--rpe-delta {rpe_delta:g}: must be positive")
@@ -90,7 +91,8 @@ def metrics_command(
     pair = load_pose_pair(gt, est, max_time_diff)
     if align is not Align.none and len(pair.gt) < 3:
         raise UserError(
-            f"{gt} and {est}: {len(pair.gt)} associated poses; --align {align.value} needs at least 3"
+            f"{gt} and {est}: {len(pair.gt)} associated poses; --align {align.value} needs at "
+            "least 3"
         )
     try:
         result = trajectory_metrics(
@@ -114,7 +116,8 @@ def metrics_command(
 
     kitti, ate_res, rpe_res, drift = result["kitti"], result["ate"], result["rpe"], result["drift"]
     table = Table(
-        title=f"{est.name} vs {gt.name}: {len(pair.gt)} poses, GT path {result['path_length_m']:.2f} m"
+        title=f"{est.name} vs {gt.name}: {len(pair.gt)} poses, GT path "
+        f"{result['path_length_m']:.2f} m"
     )
     table.add_column("metric")
     table.add_column("value", justify="right")

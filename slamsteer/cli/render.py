@@ -1,4 +1,5 @@
-"""``slamsteer contact-sheet``: one pose of a town rendered in all 15 weathers, as a labelled grid."""
+"""``slamsteer contact-sheet``: one pose of a town rendered in all 15 weathers, as a labelled
+grid."""
 
 from __future__ import annotations
 

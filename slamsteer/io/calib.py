@@ -70,14 +70,14 @@ class StereoCalib:
         width: int,
         height: int,
         fy: float | None = None,
-    ) -> "StereoCalib":
+    ) -> StereoCalib:
         """Calibration of an ideal rectified rig (square pixels unless ``fy`` is given)."""
         K = np.array([[fx, 0.0, cx], [0.0, fy or fx, cy], [0.0, 0.0, 1.0]])
         P_left = np.hstack([K, np.zeros((3, 1))])
         P_right = np.hstack([K, np.array([[-fx * baseline], [0.0], [0.0]])])
         return StereoCalib(P_left, P_right, int(width), int(height))
 
-    def same_camera(self, other: "StereoCalib", rtol: float = 1e-6) -> bool:
+    def same_camera(self, other: StereoCalib, rtol: float = 1e-6) -> bool:
         """Whether two calibrations describe the same rig (intrinsics, baseline, image size)."""
         return (self.width, self.height) == (other.width, other.height) and bool(
             np.allclose(self.K, other.K, rtol=rtol)
@@ -129,8 +129,8 @@ def read_projection_pair(
     if not labelled and len(unlabelled) >= 2:
         return unlabelled[0], unlabelled[1]
     raise UserError(
-        f"{path}: no stereo pair of projection matrices (need P2:/P3:, P0:/P1:, P_rect_02:/P_rect_03: "
-        "or two unlabelled 3x4 lines)"
+        f"{path}: no stereo pair of projection matrices (need P2:/P3:, P0:/P1:, "
+        "P_rect_02:/P_rect_03: or two unlabelled 3x4 lines)"
     )
 
 

@@ -22,7 +22,8 @@ def read_kitti_poses(path: str | os.PathLike) -> np.ndarray:
         raise UserError(f"{path}: not a readable KITTI pose file ({exc})") from None
     if data.size == 0 or data.shape[1] != 12:
         raise UserError(
-            f"{path}: expected 12 numbers a line (KITTI poses), got {data.shape[1] if data.size else 0}"
+            f"{path}: expected 12 numbers a line (KITTI poses), got "
+            f"{data.shape[1] if data.size else 0}"
         )
     if not np.all(np.isfinite(data)):
         raise UserError(f"{path}: pose file holds NaN or infinite values")

@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator, Protocol
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -179,7 +180,8 @@ def _build(
         raise UserError(f"{left_dir}: no images")
     if len(left_paths) != len(right_paths):
         raise UserError(
-            f"{path}: {len(left_paths)} left images ({left_dir.name}) but {len(right_paths)} right ({right_dir.name})"
+            f"{path}: {len(left_paths)} left images ({left_dir.name}) but {len(right_paths)} right "
+            f"({right_dir.name})"
         )
     if [p.name for p in left_paths] != [p.name for p in right_paths]:
         raise UserError(
@@ -193,7 +195,8 @@ def _build(
         raise UserError(f"{right_paths[0]}: unreadable image")
     if probe.shape[:2] != probe_r.shape[:2]:
         raise UserError(
-            f"{path}: left images are {probe.shape[1]}x{probe.shape[0]}, right {probe_r.shape[1]}x{probe_r.shape[0]}"
+            f"{path}: left images are {probe.shape[1]}x{probe.shape[0]}, right "
+            f"{probe_r.shape[1]}x{probe_r.shape[0]}"
         )
     calib = read_calib(calib_path, probe.shape[1], probe.shape[0], cam_index)
     count = len(left_paths)
@@ -293,7 +296,8 @@ def _open_kitti_raw(path: Path) -> FolderSequence:
 
 
 def _read_raw_timestamps(path: Path, count: int) -> np.ndarray:
-    """KITTI raw ``timestamps.txt`` (``2011-09-26 13:02:25.964389445`` a line) as seconds from the first."""
+    """KITTI raw ``timestamps.txt`` (``2011-09-26 13:02:25.964389445`` a line) as seconds from the
+    first."""
     import datetime as dt
 
     try:
@@ -350,6 +354,6 @@ def open_sequence(path: str | os.PathLike, layout: str | None = None) -> FolderS
         if detect(path):
             return opener(path)
     raise UserError(
-        f"{path}: no stereo layout recognised (expected image_2/image_3 + calib.txt, image_0/image_1, "
-        "image_l/image_r, or KITTI raw image_00/data)"
+        f"{path}: no stereo layout recognised (expected image_2/image_3 + calib.txt, "
+        "image_0/image_1, image_l/image_r, or KITTI raw image_00/data)"
     )

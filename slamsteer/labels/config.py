@@ -13,7 +13,8 @@ DEFAULT_WHEELBASE_M = 2.7
 
 
 class NonholonomicSigmas(BaseModel):
-    """Sigmas of the non-holonomic path smoother (:mod:`slamsteer.labels.smooth`), per frame step."""
+    """Sigmas of the non-holonomic path smoother (:mod:`slamsteer.labels.smooth`), per frame
+    step."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -41,21 +42,23 @@ class LabelConfig(StageConfig):
     dx_m: float = Field(
         3.0,
         gt=0.0,
-        description="fixed path distance between the paired poses (m); 3 m from the report's dx sweep on a "
-        "recorded 1 km town1 lap pair (report.json dx_choice): the smallest steering error vs the true "
-        "steering on the reference run (0.29 deg) among the dx whose own-path sign agreement is >= 98 % "
-        "and whose implied pure-pursuit lookahead sqrt(2)*dx is >= min_lookahead_m",
+        description="fixed path distance between the paired poses (m); 3 m from the report's dx "
+        "sweep on a recorded 1 km town1 lap pair (report.json dx_choice): the smallest steering "
+        "error vs the true steering on the reference run (0.29 deg) among the dx whose own-path "
+        "sign agreement is >= 98 % and whose implied pure-pursuit lookahead sqrt(2)*dx is >= "
+        "min_lookahead_m",
     )
     frame: Literal["motion", "camera"] = Field(
         "motion",
-        description="local frame x' axis: 'motion' = previous relative translation V^t (chord from the "
-        "pose dx behind), 'camera' = the camera's optical axis projected onto the ground plane",
+        description="local frame x' axis: 'motion' = previous relative translation V^t (chord from "
+        "the pose dx behind), 'camera' = the camera's optical axis projected onto the ground "
+        "plane",
     )
     label_point: Literal["rear_axle", "camera"] = Field(
         "rear_axle",
-        description="the point whose path is labelled: 'rear_axle' (the bicycle model's point A; needs "
-        "camera_rig.vehicle_from_cam in the run's meta.json, else the camera is used and the report says so) "
-        "or 'camera' (the left camera centre)",
+        description="the point whose path is labelled: 'rear_axle' (the bicycle model's point A; "
+        "needs camera_rig.vehicle_from_cam in the run's meta.json, else the camera is used and "
+        "the report says so) or 'camera' (the left camera centre)",
     )
     wheelbase_m: float = Field(
         DEFAULT_WHEELBASE_M, gt=0.0, description="L of the bicycle model (m)"
@@ -63,17 +66,19 @@ class LabelConfig(StageConfig):
     alpha: float | None = Field(
         None,
         gt=0.0,
-        description="delta = atan(alpha * dy) (1/m); default L/dx^2 for frame=motion (the paper) and "
-        "2L/dx^2 for frame=camera (pure-pursuit geometry: the chord ahead of the heading has half the lateral offset)",
+        description="delta = atan(alpha * dy) (1/m); default L/dx^2 for frame=motion (the paper) "
+        "and 2L/dx^2 for frame=camera (pure-pursuit geometry: the chord ahead of the heading has "
+        "half the lateral offset)",
     )
     smoother: Literal["nonholonomic", "gaussian", "none"] = Field(
         "nonholonomic",
-        description="how every run's ground-plane path is smoothed before labelling (map and GT alike): "
-        "'nonholonomic' = the rear axle moves along its heading (a GTSAM Pose2 graph, "
-        "slamsteer.labels.smooth; needs label_point rear_axle, else 'gaussian' is used and the report says so), "
-        "'gaussian' = smooth_m, 'none'. On a recorded 1 km town1 lap pair at dx 3 m, dy MAE vs the GT "
-        "label (all runs / reference run) and the reference's steering error vs the true steering: none "
-        "2.14 / 2.04 cm, 0.52 deg; gaussian 0.5 m 1.72 / 1.61 cm, 0.47 deg; nonholonomic 0.62 / 0.22 cm, 0.29 deg",
+        description="how every run's ground-plane path is smoothed before labelling (map and GT "
+        "alike): 'nonholonomic' = the rear axle moves along its heading (a GTSAM Pose2 graph, "
+        "slamsteer.labels.smooth; needs label_point rear_axle, else 'gaussian' is used and the "
+        "report says so), 'gaussian' = smooth_m, 'none'. On a recorded 1 km town1 lap pair at dx "
+        "3 m, dy MAE vs the GT label (all runs / reference run) and the reference's steering "
+        "error vs the true steering: none 2.14 / 2.04 cm, 0.52 deg; gaussian 0.5 m 1.72 / 1.61 "
+        "cm, 0.47 deg; nonholonomic 0.62 / 0.22 cm, 0.29 deg",
     )
     nonholonomic: NonholonomicSigmas = Field(default_factory=NonholonomicSigmas)
     smooth_m: float = Field(
@@ -84,18 +89,21 @@ class LabelConfig(StageConfig):
     max_gap_m: float = Field(
         1.0,
         gt=0.0,
-        description="interpolation tolerance: no pose is interpolated across a path gap longer than this (m)",
+        description="interpolation tolerance: no pose is interpolated across a path gap longer "
+        "than this (m)",
     )
     max_lateral_m: float = Field(
         3.0,
         gt=0.0,
-        description="frames of other runs farther than this from the reference path get no label (m)",
+        description="frames of other runs farther than this from the reference path get no label "
+        "(m)",
     )
     max_heading_diff_deg: float = Field(
         60.0,
         gt=0.0,
         le=180.0,
-        description="the closest reference point must have a path direction within this of the frame's motion",
+        description="the closest reference point must have a path direction within this of the "
+        "frame's motion",
     )
     command_horizon_m: float = Field(
         15.0, gt=0.0, description="path distance ahead for the command's heading change (m)"
@@ -108,8 +116,8 @@ class LabelConfig(StageConfig):
     )
     repeated_poses: Literal["error", "keep"] = Field(
         "error",
-        description="a map pose bit-identical to the previous one: 'error' (a VO that held its pose; mark "
-        "the frames lost) or 'keep' (a car at rest)",
+        description="a map pose bit-identical to the previous one: 'error' (a VO that held its "
+        "pose; mark the frames lost) or 'keep' (a car at rest)",
     )
     image_size: int = Field(
         128, ge=8, description="stored images are image_size x image_size RGB (cv2.INTER_AREA)"
@@ -121,8 +129,9 @@ class LabelConfig(StageConfig):
     min_lookahead_m: float = Field(
         3.0,
         gt=0.0,
-        description="the report's dx choice needs sqrt(2)*dx >= this (m): a label pulls an offset run back "
-        "like pure pursuit with lookahead sqrt(2)*dx; 3 m = 0.6 s at 5 m/s, a common pure-pursuit minimum",
+        description="the report's dx choice needs sqrt(2)*dx >= this (m): a label pulls an offset "
+        "run back like pure pursuit with lookahead sqrt(2)*dx; 3 m = 0.6 s at 5 m/s, a common "
+        "pure-pursuit minimum",
     )
     report_dx_m: list[float] = Field(
         [1.0, 2.0, 3.0, 4.0, 6.0], description="dx values the report compares (GT columns needed)"

@@ -187,7 +187,8 @@ def _prepare_out(out_dir: Path, overwrite: bool) -> None:
     existing = [name for name in OUTPUTS if (out_dir / name).exists()]
     if existing and not overwrite:
         raise UserError(
-            f"{out_dir}: already holds a dataset ({', '.join(existing)}); pass --overwrite to replace it"
+            f"{out_dir}: already holds a dataset ({', '.join(existing)}); pass --overwrite to "
+            "replace it"
         )
     out_dir.mkdir(parents=True, exist_ok=True)
     if overwrite and (out_dir / "images").is_dir():
@@ -483,9 +484,10 @@ def build_dataset(
             if overall.get("dy_mae_m") is None
             else overall["dy_mae_m"] <= TARGET_DY_MAE_M,
             "sign_agreement>=": TARGET_SIGN_AGREEMENT,
-            # the reference run's labels and every run's own-path labels describe the path driven, so
-            # they must agree with the true steering; other runs' real labels steer back to the reference
-            # (overall["sign_agreement_turning"]) and differ from it wherever the pull outweighs the curve
+            # the reference run's labels and every run's own-path labels describe the path driven,
+            # so they must agree with the true steering; other runs' real labels steer back to the
+            # reference (overall["sign_agreement_turning"]) and differ from it wherever the pull
+            # outweighs the curve
             "sign_agreement_reference_met": _met(reference_metrics.get("sign_agreement_turning")),
             "sign_agreement_own_path_met": _met(own_path["overall"].get("sign_agreement_turning")),
         },

@@ -97,9 +97,9 @@ def run_path(
         if same.any():
             first = int(idx[1:][same][0])
             raise UserError(
-                f"run {name}: pose of frame {first} repeats the previous one exactly ({int(same.sum())} frames); "
-                "a held pose is not a measurement - mark such frames 'lost' in status.csv, or set "
-                "repeated_poses: keep for a car at rest"
+                f"run {name}: pose of frame {first} repeats the previous one exactly "
+                f"({int(same.sum())} frames); a held pose is not a measurement - mark such frames "
+                "'lost' in status.csv, or set repeated_poses: keep for a car at rest"
             )
     xy = plane.to_2d(kept[:, :3, 3])
     how = smoother_used(config, forward_cam)

@@ -100,7 +100,8 @@ def read_map(map_dir: str | Path) -> MapFolder:
         frames = entry.get("frames")
         if frames is not None and int(frames) != len(poses):
             raise UserError(
-                f"{poses_path}: {len(poses)} poses but map.json says run {name!r} has {frames} frames"
+                f"{poses_path}: {len(poses)} poses but map.json says run {name!r} has {frames} "
+                "frames"
             )
         status = read_status(map_dir / "runs" / name / "status.csv", len(poses), name)
         run_path = Path(entry["path"])
@@ -110,7 +111,8 @@ def read_map(map_dir: str | Path) -> MapFolder:
     reference = manifest.get("reference_run")
     if reference is not None and reference not in runs:
         raise UserError(
-            f"{manifest_path}: reference_run {reference!r} is not among its runs ({', '.join(runs)})"
+            f"{manifest_path}: reference_run {reference!r} is not among its runs "
+            f"({', '.join(runs)})"
         )
     return MapFolder(map_dir, runs, reference, manifest)
 

@@ -1,10 +1,10 @@
 """Fixed-dx pairing: a trajectory parametrised by its path length in the ground plane.
 
-Frame rate and speed vary, so a frame is not paired with "the next frame" but with the pose a
-fixed path distance ``dx`` ahead (and, for the direction of motion, ``dx`` behind), interpolated
-along the path by arc length (a chord-length cubic spline through the frames). A query whose two surrounding frames
-are more than ``max_gap_m`` apart (frames dropped, a jump) or that falls outside the path gets no
-pose, so every label is either exact to the interpolation or absent.
+Frame rate and speed vary, so a frame is not paired with "the next frame" but with the pose a fixed
+path distance ``dx`` ahead (and, for the direction of motion, ``dx`` behind), interpolated along the
+path by arc length (a chord-length cubic spline through the frames). A query whose two surrounding
+frames are more than ``max_gap_m`` apart (frames dropped, a jump) or that falls outside the path
+gets no pose, so every label is either exact to the interpolation or absent.
 """
 
 from __future__ import annotations
@@ -76,7 +76,8 @@ class ArcPath:
 def fixed_dx_pairs(
     path: ArcPath, dx_m: float, max_gap_m: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For every frame: the positions ``dx_m`` behind and ahead along the path and whether both exist.
+    """For every frame: the positions ``dx_m`` behind and ahead along the path and whether both
+    exist.
 
     Returns (behind (N, 2), ahead (N, 2), ok (N,) bool). Frames within ``dx_m`` of either end
     of the path, or whose pairs would be interpolated across a gap, have ``ok = False``.

@@ -199,7 +199,8 @@ def choose_reference(
             )
         reference = min((table["sum_m"][a], a) for a in names if table["partners"][a] == most)[1]
     table["rule"] = (
-        "among the runs alongside the most others: sum over those runs of the mean |lateral distance| of this run's frames to "
-        "the closest point of the other run's path; smallest sum = centermost = reference"
+        "among the runs alongside the most others: sum over those runs of the mean |lateral "
+        "distance| of this run's frames to the closest point of the other run's path; smallest sum "
+        "= centermost = reference"
     )
     return reference, table

@@ -79,8 +79,8 @@ def choose_dx(sweep: list[dict], min_lookahead_m: float) -> dict:
     - own-path sign agreement: every run labelled against its own path agrees in sign with the
       steering its driver used on >= TARGET_SIGN_AGREEMENT of turning frames (the label geometry);
     - lookahead: a label pulls a run that is ``e`` to the side of the reference back with
-      ``delta ~ L e / dx^2``, the command of pure pursuit with lookahead ``sqrt(2) dx``; that must be
-      at least ``min_lookahead_m`` (shorter lookaheads make a follower oscillate).
+      ``delta ~ L e / dx^2``, the command of pure pursuit with lookahead ``sqrt(2) dx``; that must
+      be at least ``min_lookahead_m`` (shorter lookaheads make a follower oscillate).
     """
     scored = [r for r in sweep if r.get("reference_steering_mae_deg") is not None]
     if not scored:
@@ -97,15 +97,15 @@ def choose_dx(sweep: list[dict], min_lookahead_m: float) -> dict:
         f"dx = {best['dx_m']:g} m has the smallest steering error on the reference run "
         f"({best['reference_steering_mae_deg']:.3f} deg MAE vs the simulator's steering)"
         + (
-            f" among the dx values whose own-path sign agreement on turning frames is >= "
-            f"{TARGET_SIGN_AGREEMENT:.0%} and whose implied pure-pursuit lookahead sqrt(2) dx is >= "
-            f"{min_lookahead_m:g} m"
+            " among the dx values whose own-path sign agreement on turning frames is >= "
+            f"{TARGET_SIGN_AGREEMENT:.0%} and whose implied pure-pursuit lookahead sqrt(2) dx is "
+            f">= {min_lookahead_m:g} m"
             if passing
             else " (no dx passed the sign and lookahead checks)"
         )
-        + "; a shorter dx follows the driven curvature more closely but pulls other runs back to the "
-        "reference harder (alpha = L/dx^2) and amplifies pose noise, a longer one averages the curve "
-        "over 2 dx and loses 2 dx of every run"
+        + "; a shorter dx follows the driven curvature more closely but pulls other runs back to "
+        "the reference harder (alpha = L/dx^2) and amplifies pose noise, a longer one averages the "
+        "curve over 2 dx and loses 2 dx of every run"
     )
     return {"dx_m": best["dx_m"], "reason": reason}
 

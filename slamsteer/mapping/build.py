@@ -329,10 +329,10 @@ def add_run(
     sequence = sequence if sequence is not None else open_sequence(path)
     if not sequence.calib.same_camera(m.calib):
         raise UserError(
-            f"{path}: camera differs from the map's (fx {sequence.calib.fx:.3f} vs {m.calib.fx:.3f}, "
-            f"baseline {sequence.calib.baseline:.4f} vs {m.calib.baseline:.4f} m, "
-            f"{sequence.calib.width}x{sequence.calib.height} vs {m.calib.width}x{m.calib.height}); "
-            "a map serves one camera rig"
+            f"{path}: camera differs from the map's (fx {sequence.calib.fx:.3f} vs "
+            f"{m.calib.fx:.3f}, baseline {sequence.calib.baseline:.4f} vs {m.calib.baseline:.4f} "
+            f"m, {sequence.calib.width}x{sequence.calib.height} vs "
+            f"{m.calib.width}x{m.calib.height}); a map serves one camera rig"
         )
     name = unique_run_name(path, list(m.runs))
     base = m.stats.get("base_run", m.reference_run)
@@ -382,7 +382,8 @@ def choose_map_reference(m: Map) -> None:
     m.reference_choice = {
         "reference_run": name,
         "summed_lateral_distance_m": table.get("sum_m", {}),
-        "method": "centermost run: smallest sum of mean lateral distances to the runs it lies alongside",
+        "method": "centermost run: smallest sum of mean lateral distances to the runs it lies "
+        "alongside",
         "base_run": m.stats.get("base_run", name),
         "table": table,
     }
@@ -474,7 +475,8 @@ def build_map(
     for other, seq in others.items():  # refuse a bad run before hours of work
         if not seq.calib.same_camera(sequence.calib):
             raise UserError(
-                f"{other}: camera differs from the first run's ({path}); a map serves one camera rig"
+                f"{other}: camera differs from the first run's ({path}); a map serves one camera "
+                "rig"
             )
     from slamsteer.vo.odometry import run_odometry
 

@@ -96,8 +96,8 @@ class GroundPlaneConfig(StageConfig):
     curvature_per_m: float = Field(
         1e-4,
         ge=0.0,
-        description="road grade change per metre (rad/m): a keyframe s metres from "
-        "its plane's node sees it with sigmas grown by curvature*s (tilt), curvature*s^2/2 (height)",
+        description="road grade change per metre (rad/m): a keyframe s metres from its plane's "
+        "node sees it with sigmas grown by curvature*s (tilt), curvature*s^2/2 (height)",
     )
 
 
@@ -127,8 +127,9 @@ class PoseGraphConfig(StageConfig):
     robust_k_start: float = Field(
         100.0,
         gt=0.0,
-        description="graduated non-convexity: LM runs with the kernel width shrinking geometrically "
-        "from this to robust_k, so a true loop far from the drifted initial guess is not lost",
+        description="graduated non-convexity: LM runs with the kernel width shrinking "
+        "geometrically from this to robust_k, so a true loop far from the drifted initial guess "
+        "is not lost",
     )
     graduated_steps: int = Field(4, ge=1, description="LM runs of the schedule (1: robust_k only)")
     ground: GroundPlaneConfig = Field(default_factory=GroundPlaneConfig)

@@ -113,11 +113,15 @@ def build_graph(
     use: np.ndarray,
 ):
     """The factor graph: VO between factors on consecutive frames, robust priors on relocalized
-    frames where ``use`` (N,) bool. ``vo`` (N, 4, 4) run VO frame. Returns ``gtsam.NonlinearFactorGraph``."""
+    frames where ``use`` (N,) bool. ``vo`` (N, 4, 4) run VO frame. Returns
+    ``gtsam.NonlinearFactorGraph``."""
     import gtsam
 
     graph = gtsam.NonlinearFactorGraph()
-    key = lambda i: gtsam.symbol(config.key_char, i)
+
+    def key(i: int) -> int:
+        return gtsam.symbol(config.key_char, i)
+
     rot = np.radians(config.vo_sigma_rot_deg)
     for i in range(len(vo) - 1):
         rel = invert(vo[i]) @ vo[i + 1]
@@ -145,7 +149,8 @@ def build_graph(
 def initial_poses(
     vo: np.ndarray, relocs: Sequence[Relocalization | None], use: np.ndarray
 ) -> np.ndarray:
-    """(N, 4, 4) map-frame start: each frame hangs by VO motion from the nearest used relocalization."""
+    """(N, 4, 4) map-frame start: each frame hangs by VO motion from the nearest used
+    relocalization."""
     anchors = np.flatnonzero(use)
     nearest = anchors[np.abs(np.arange(len(vo))[:, None] - anchors[None, :]).argmin(axis=1)]
     return np.stack(

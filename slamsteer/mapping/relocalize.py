@@ -84,7 +84,8 @@ class RelocalizeConfig(StageConfig):
     guided_window_px: float = Field(
         12.0,
         ge=0,
-        description="guided search: match only landmarks projected (predicted pose) within this of a keypoint (0: brute force)",
+        description="guided search: match only landmarks projected (predicted pose) within this of "
+        "a keypoint (0: brute force)",
     )
     # PnP
     ransac_max_error_px: float = Field(3.0, gt=0)
@@ -92,7 +93,8 @@ class RelocalizeConfig(StageConfig):
     ransac_min_trials: int = Field(
         30,
         ge=1,
-        description="RANSAC trials at least (its dynamic count stops earlier at high inlier ratios)",
+        description="RANSAC trials at least (its dynamic count stops earlier at high inlier "
+        "ratios)",
     )
     ransac_max_trials: int = Field(2000, ge=10)
     max_pnp_points: int = Field(

@@ -493,7 +493,8 @@ def load_map(path: str | os.PathLike) -> Map:
         raise UserError(f"{manifest_path}: unreadable manifest ({exc})") from None
     if manifest.get("version") != MAP_VERSION:
         raise UserError(
-            f"{manifest_path}: map version {manifest.get('version')!r}, this slamsteer reads {MAP_VERSION}"
+            f"{manifest_path}: map version {manifest.get('version')!r}, this slamsteer reads "
+            f"{MAP_VERSION}"
         )
     try:
         cal = manifest["calibration"]

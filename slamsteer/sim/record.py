@@ -3,14 +3,14 @@ written in the background.
 
 Output (DESIGN.md section 5), one folder per drive ``DIR/run_000``, ``DIR/run_001``, ...::
 
-    image_2/%06d.png  image_3/%06d.png   left / right RGB
-    calib.txt                            P2:/P3: lines (StereoCalib.to_kitti_text())
-    times.txt                            one timestamp a line, seconds (frame / fps)
-    meta.json                            town, route, weather, seeds, driver, rig, fps, size,
-                                         version, ``complete`` flag, frame count
-    gt/poses.txt                         KITTI, world_from_cam of the LEFT camera, a line a frame
-    gt/poses_tum.txt                     the same as TUM (t x y z qx qy qz qw), for evo
-    gt/vehicle.csv                       frame,time,x,y,yaw,speed,steering_rad,lateral_offset_m,route_s_m
+    image_2/%06d.png  image_3/%06d.png  left / right RGB
+    calib.txt           P2:/P3: lines (StereoCalib.to_kitti_text())
+    times.txt           one timestamp a line, seconds (frame / fps)
+    meta.json           town, route, weather, seeds, driver, rig, fps, size,
+                        version, ``complete`` flag, frame count
+    gt/poses.txt        KITTI, world_from_cam of the LEFT camera, a line a frame
+    gt/poses_tum.txt    the same as TUM (t x y z qx qy qz qw), for evo
+    gt/vehicle.csv      frame,time,x,y,yaw,speed,steering_rad,lateral_offset_m,route_s_m
 
 ``gt/vehicle.csv``: ``x``, ``y`` (m), ``yaw`` (rad) are the REAR AXLE on the ground (the vehicle
 frame origin), ``speed`` m/s, ``steering_rad`` the front-wheel angle (positive left) applied from

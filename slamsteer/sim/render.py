@@ -1,4 +1,5 @@
-"""Headless CPU renderer of a town :class:`~slamsteer.sim.scene.Scene`: moderngl on EGL (Mesa llvmpipe).
+"""Headless CPU renderer of a town :class:`~slamsteer.sim.scene.Scene`: moderngl on EGL (Mesa
+llvmpipe).
 
 Why GL and not ray casting: on this class of machine (2 cores, no GPU) Open3D's Embree
 ``RaycastingScene`` casts about 7.5 M rays/s, i.e. at most ~14 stereo pairs/s at 512x512 before any
@@ -51,13 +52,14 @@ contrast loss, screen-space rain streaks and sensor noise, both deterministic fr
 from __future__ import annotations
 
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from importlib import resources
-from collections.abc import Sequence
 
 import numpy as np
 
-from slamsteer.geometry import make_pose, vehicle_from_cam as _vehicle_from_cam
+from slamsteer.geometry import make_pose
+from slamsteer.geometry import vehicle_from_cam as _vehicle_from_cam
 from slamsteer.io.calib import StereoCalib
 from slamsteer.sim import textures as tx
 from slamsteer.sim.scene import Mesh, Scene
@@ -355,7 +357,8 @@ def sun_direction(weather: Weather) -> np.ndarray:
 
 
 class _Target:
-    """Framebuffers and readback buffers for a stack of ``tiles`` images of ``width`` x ``height``."""
+    """Framebuffers and readback buffers for a stack of ``tiles`` images of ``width`` x
+    ``height``."""
 
     def __init__(self, ctx, width: int, height: int, tiles: int):
         size = (width, height * tiles)
@@ -686,15 +689,15 @@ class Renderer:
     def render(
         self,
         world_from_cam: np.ndarray,
-        weather: "str | Weather" = "ClearNoon",
-        seed: "int | Sequence[int]" = 0,
-        frame: "int | Sequence[int]" = 0,
+        weather: str | Weather = "ClearNoon",
+        seed: int | Sequence[int] = 0,
+        frame: int | Sequence[int] = 0,
         depth: bool = False,
         material: bool = False,
         K: np.ndarray | None = None,
         width: int | None = None,
         height: int | None = None,
-        eye: "int | Sequence[int]" = 0,
+        eye: int | Sequence[int] = 0,
     ) -> RenderOutput:
         """Render B cameras in one pass.
 
@@ -883,7 +886,7 @@ class Renderer:
         self,
         rig: StereoRig,
         world_from_vehicle: np.ndarray,
-        weather: "str | Weather" = "ClearNoon",
+        weather: str | Weather = "ClearNoon",
         seed: int = 0,
         frame: int = 0,
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -908,7 +911,7 @@ class Renderer:
         self.ctx.release()
         self.ctx = None
 
-    def __enter__(self) -> "Renderer":
+    def __enter__(self) -> Renderer:
         return self
 
     def __exit__(self, *exc) -> None:

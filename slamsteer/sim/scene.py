@@ -62,10 +62,10 @@ class GroundRaster:
 class Mesh:
     """Triangles with per-vertex attributes; the triangle list is ``vertices`` taken 3 by 3.
 
-    ``positions`` (N, 3) float32 metres (world), ``normals`` (N, 3) float32 unit,
-    ``uv`` (N, 2) float32 texture coordinates in metres along the surface (so textures keep a
-    physical scale), ``material`` (N,) uint8 :class:`Material`, ``style`` (N,) uint8 texture variant
-    within the material (facade style, sign face...), ``color`` (N, 3) float32 per-vertex tint in [0, 1].
+    ``positions`` (N, 3) float32 metres (world), ``normals`` (N, 3) float32 unit, ``uv`` (N, 2)
+    float32 texture coordinates in metres along the surface (so textures keep a physical scale),
+    ``material`` (N,) uint8 :class:`Material`, ``style`` (N,) uint8 texture variant within the
+    material (facade style, sign face...), ``color`` (N, 3) float32 per-vertex tint in [0, 1].
     """
 
     positions: np.ndarray
@@ -76,7 +76,7 @@ class Mesh:
     color: np.ndarray
 
     @staticmethod
-    def empty() -> "Mesh":
+    def empty() -> Mesh:
         return Mesh(
             np.zeros((0, 3), np.float32),
             np.zeros((0, 3), np.float32),
@@ -87,7 +87,7 @@ class Mesh:
         )
 
     @staticmethod
-    def concat(meshes: list["Mesh"]) -> "Mesh":
+    def concat(meshes: list[Mesh]) -> Mesh:
         meshes = [m for m in meshes if len(m.positions)]
         if not meshes:
             return Mesh.empty()

@@ -97,7 +97,8 @@ def material_table() -> tuple[np.ndarray, np.ndarray]:
 def _periodic_noise(
     rng: np.random.Generator, cells: int, size: int = TEX_SIZE, order: int = 3
 ) -> np.ndarray:
-    """Seamless value noise in [0, 1]-ish: a random ``cells`` x ``cells`` grid, upsampled with wrap."""
+    """Seamless value noise in [0, 1]-ish: a random ``cells`` x ``cells`` grid, upsampled with
+    wrap."""
     grid = rng.random((cells, cells))
     out = ndimage.zoom(grid, size / cells, order=order, mode="grid-wrap", grid_mode=True)
     return out[:size, :size]
@@ -407,7 +408,10 @@ def build_texture_array() -> np.ndarray:
     Deterministic; cached per process (about a second of numpy on first use).
     """
     out = np.empty((len(LAYERS), TEX_SIZE, TEX_SIZE, 4), np.uint8)
-    rng = lambda k: np.random.default_rng(7919 * (k + 1))
+
+    def rng(k: int) -> np.random.Generator:
+        return np.random.default_rng(7919 * (k + 1))
+
     makers = {
         "asphalt": lambda: _asphalt(rng(0)),
         "paving": lambda: _paving(rng(1)),

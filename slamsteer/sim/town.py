@@ -96,7 +96,8 @@ class LaneInfo:
 @dataclass(frozen=True)
 class Footprint:
     """Where the car's box lies: ``in_own_lane`` (every sample point inside the own lane),
-    ``other_lane_share`` and ``off_road_share`` (fractions of the box's sample points, in [0, 1])."""
+    ``other_lane_share`` and ``off_road_share`` (fractions of the box's sample points, in [0,
+    1])."""
 
     in_own_lane: bool
     other_lane_share: float
@@ -159,7 +160,8 @@ class Route:
         return np.convolve(k, kern, mode="same")
 
     def pose_at(self, s: float | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(x, y, yaw) at arc length(s) ``s`` (m); wraps around for a closed route, clamps otherwise."""
+        """(x, y, yaw) at arc length(s) ``s`` (m); wraps around for a closed route, clamps
+        otherwise."""
         s = np.asarray(s, np.float64)
         pts = self.points
         if self.closed:

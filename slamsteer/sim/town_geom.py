@@ -29,7 +29,8 @@ def polyline_length(points: np.ndarray) -> np.ndarray:
 
 
 def resample(points: np.ndarray, step: float = SAMPLE_STEP) -> np.ndarray:
-    """Resample an (N, 2) polyline at (nearly) uniform arc-length spacing <= ``step``; keeps both ends."""
+    """Resample an (N, 2) polyline at (nearly) uniform arc-length spacing <= ``step``; keeps both
+    ends."""
     s = polyline_length(points)
     keep = np.concatenate([[True], np.diff(s) > 1e-9])
     points, s = points[keep], s[keep]
@@ -118,7 +119,8 @@ def arc_points(
         radius = (c * c / 4.0 + h * h) / (2.0 * h)
         normal = np.array([-chord[1], chord[0]]) / c  # left of a->b
         bulge_sign = np.sign(bulge)
-        # centre lies on the opposite side of the bulge, at distance radius - h from the chord midpoint
+        # centre lies on the opposite side of the bulge, at distance radius - h from the chord
+        # midpoint
         centre = (a + b) / 2.0 - bulge_sign * normal * (radius - h)
     radius = float(np.linalg.norm(a - centre))
     ang_a = np.arctan2(*(a - centre)[::-1])
@@ -257,7 +259,8 @@ def _leaving(road: Road, node: str) -> np.ndarray:
 
 def build_network(spec: TownSpec, source: str) -> RoadNetwork:
     """Sample every road, round the corners (degree-2 nodes, radius ``corner_radius``), trim the
-    roads at intersections (``intersection_size`` m from the node) and build intersection patches."""
+    roads at intersections (``intersection_size`` m from the node) and build intersection
+    patches."""
     nodes = {k: np.asarray(v, float) for k, v in spec.nodes.items()}
     roads: list[Road] = []
     incident: dict[str, list[int]] = {}

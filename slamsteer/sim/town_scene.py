@@ -57,7 +57,8 @@ class _Canvas:
 
 
 def _band(line: np.ndarray, lat0: float, lat1: float) -> np.ndarray:
-    """Polygon (2N, 2) between lateral offsets ``lat0`` and ``lat1`` (m, left positive) of a polyline."""
+    """Polygon (2N, 2) between lateral offsets ``lat0`` and ``lat1`` (m, left positive) of a
+    polyline."""
     n = tg.left_normals(line)
     return np.concatenate([line + lat1 * n, (line + lat0 * n)[::-1]])
 
@@ -72,7 +73,8 @@ def _chunks(line: np.ndarray, max_pts: int = 400) -> list[np.ndarray]:
 
 
 def _noise(rng: np.random.Generator, h: int, w: int, cell_px: float, amp: float) -> np.ndarray:
-    """Smooth value noise (h, w) float32 with features about ``cell_px`` pixels wide, std ~``amp``."""
+    """Smooth value noise (h, w) float32 with features about ``cell_px`` pixels wide, std
+    ~``amp``."""
     gh, gw = max(int(h / cell_px) + 2, 2), max(int(w / cell_px) + 2, 2)
     g = rng.standard_normal((gh, gw)).astype(np.float32) * amp
     return cv2.resize(g, (w, h), interpolation=cv2.INTER_CUBIC)

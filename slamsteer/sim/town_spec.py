@@ -70,7 +70,8 @@ class PoleSpec(_Strict):
 
 
 class SignSpec(_Strict):
-    """Signs on the right sidewalk before each intersection entry (plate ``styles`` chosen at random)."""
+    """Signs on the right sidewalk before each intersection entry (plate ``styles`` chosen at
+    random)."""
 
     enabled: bool = True
     styles: list[int] = Field(default_factory=lambda: [1, 2, 3, 4])
@@ -117,7 +118,8 @@ def _key(loc: tuple) -> str:
 
 
 def parse_town(data: object, source: str) -> TownSpec:
-    """Validate a parsed YAML document; every problem is a UserError ``"<source>: key <k>: ..."``."""
+    """Validate a parsed YAML document; every problem is a UserError ``"<source>: key <k>:
+    ..."``."""
     if not isinstance(data, dict):
         raise UserError(
             f"{source}: a town file must be a mapping of keys (name, nodes, roads, route)"

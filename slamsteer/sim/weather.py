@@ -53,8 +53,9 @@ class Weather:
     noise_sigma: float = 1.0
     exposure: float = 1.0
 
-    def with_(self, **changes) -> "Weather":
-        """A copy with some parameters changed (e.g. ``get_weather('ClearNoon').with_(rain=0.3)``)."""
+    def with_(self, **changes) -> Weather:
+        """A copy with some parameters changed (e.g.
+        ``get_weather('ClearNoon').with_(rain=0.3)``)."""
         return replace(self, **changes)
 
 
@@ -193,7 +194,7 @@ WEATHERS: dict[str, Weather] = {
 WEATHER_NAMES: tuple[str, ...] = tuple(WEATHERS)
 
 
-def get_weather(weather: "str | Weather") -> Weather:
+def get_weather(weather: str | Weather) -> Weather:
     """The :class:`Weather` of a CARLA 0.8 name (or the Weather itself).
 
     Raises :class:`UserError` naming the valid names for an unknown one.

@@ -7,12 +7,12 @@ first frame of the run for VO, the map frame after mapping.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
 
-class TrackStatus(str, Enum):
+class TrackStatus(StrEnum):
     """How a frame got its pose (written to ``status.csv``)."""
 
     TRACKED = "tracked"  # by the run's own VO
@@ -55,9 +55,7 @@ class Keyframe:
     global_descriptor: np.ndarray | None = None
 
     @staticmethod
-    def pose_only(
-        id: int, world_from_cam: np.ndarray, timestamp: float | None = None
-    ) -> "Keyframe":
+    def pose_only(id: int, world_from_cam: np.ndarray, timestamp: float | None = None) -> Keyframe:
         """A keyframe with a pose and no features (pose-graph tests and benchmarks)."""
         return Keyframe(
             id,
