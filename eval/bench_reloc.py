@@ -265,7 +265,8 @@ def bench_kitti(path: Path, rconf: RelocalizeConfig, cache: Path | None) -> dict
     # relocalize each non-keyframe frame from its VO pose as the prior (the map is that VO)
     import cv2
 
-    from slamsteer.mapping.relocalize import colmap_camera, relocalize_frame
+    from slamsteer.mapping.colmap_export import colmap_camera
+    from slamsteer.mapping.relocalize import relocalize_frame
 
     cam, matcher = colmap_camera(seq.calib), cv2.BFMatcher(cv2.NORM_HAMMING)
     pre = {i: feats(i) for i in queries}

@@ -91,6 +91,30 @@ def interpolate_poses(times: np.ndarray, poses: np.ndarray, query: np.ndarray) -
 
 
 def rotation_angle(rotation: np.ndarray) -> np.ndarray:
-    """Angle (rad) of a rotation matrix (3, 3) or stack (..., 3, 3)."""
-    trace = np.trace(rotation, axis1=-2, axis2=-1)
-    return np.arccos(np.clip((trace - 1.0) / 2.0, -1.0, 1.0))
+    """Angle (rad, in [0, pi]) of a rotation matrix (3, 3) or stack (..., 3, 3); NaN for NaN.
+
+    ``atan2(|vee(R - R^T)| / 2, (trace(R) - 1) / 2)`` of the nearest rotation (SVD projection,
+    only for matrices that are not orthonormal to 1e-12, e.g. KITTI's 7-digit pose files): accurate
+    near 0, where the arccos of the trace loses half the digits (0.002 deg on those files), and the
+    angle SciPy's (and so evo's) rotation vector has. The KITTI devkit port in
+    :mod:`slamsteer.metrics` keeps the devkit's own arccos formula.
+    """
+    rotation = np.asarray(rotation, dtype=np.float64)
+    flat = rotation.reshape(-1, 3, 3)
+    gram = np.swapaxes(flat, 1, 2) @ flat - np.eye(3)
+    fix = ~(np.abs(gram) <= 1e-12).all(axis=(1, 2)) & np.isfinite(flat).all(axis=(1, 2))
+    if fix.any():
+        u, _, vt = np.linalg.svd(flat[fix])
+        u[:, :, 2] *= np.sign(np.linalg.det(u @ vt))[:, None]
+        flat = flat.copy()
+        flat[fix] = u @ vt
+    skew = np.stack(
+        [
+            flat[:, 2, 1] - flat[:, 1, 2],
+            flat[:, 0, 2] - flat[:, 2, 0],
+            flat[:, 1, 0] - flat[:, 0, 1],
+        ],
+        axis=-1,
+    )
+    cos = 0.5 * (np.trace(flat, axis1=1, axis2=2) - 1.0)
+    return np.arctan2(0.5 * np.linalg.norm(skew, axis=-1), cos).reshape(rotation.shape[:-2])

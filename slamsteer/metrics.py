@@ -36,10 +36,9 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from slamsteer.errors import UserError
-from slamsteer.geometry import invert
+from slamsteer.geometry import invert, rotation_angle
 
 #: Segment lengths of the KITTI odometry benchmark (metres).
 KITTI_LENGTHS: tuple[float, ...] = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
@@ -72,19 +71,6 @@ def _check_pair(gt: np.ndarray, est: np.ndarray) -> tuple[np.ndarray, np.ndarray
     if len(gt) == 0:
         raise ValueError("empty trajectories")
     return gt, est
-
-
-def rotation_angle_rad(rotation: np.ndarray) -> np.ndarray:
-    """Angle (rad) of rotation matrices (..., 3, 3) via the rotation vector (accurate near 0).
-
-    This is the angle evo's ``so3_log_angle`` returns (the matrix is projected to the nearest
-    rotation first, as SciPy does).
-    """
-    rotation = np.asarray(rotation, dtype=np.float64)
-    flat = rotation.reshape(-1, 3, 3)
-    if len(flat) == 0:
-        return np.zeros(rotation.shape[:-2])
-    return Rotation.from_matrix(flat).magnitude().reshape(rotation.shape[:-2])
 
 
 def _stats(values: np.ndarray) -> dict[str, float]:
@@ -233,7 +219,7 @@ def ate(gt: np.ndarray, est: np.ndarray, align: AlignMode = "se3") -> ATEResult:
         raise ValueError(f"{align} alignment needs at least 3 poses, got {len(gt)}")
     aligned, alignment = align_trajectory(gt, est, align)
     errors = np.linalg.norm(aligned[:, :3, 3] - gt[:, :3, 3], axis=1)
-    rot_err = np.degrees(rotation_angle_rad(np.swapaxes(aligned[:, :3, :3], 1, 2) @ gt[:, :3, :3]))
+    rot_err = np.degrees(rotation_angle(np.swapaxes(aligned[:, :3, :3], 1, 2) @ gt[:, :3, :3]))
     return ATEResult(_stats(errors), _stats(rot_err), alignment, errors, len(gt))
 
 
@@ -351,7 +337,7 @@ def rpe(
     est_rel = invert(est[i]) @ est[j]
     err = invert(gt_rel) @ est_rel
     trans = np.linalg.norm(err[:, :3, 3], axis=1)
-    rot = np.degrees(rotation_angle_rad(err[:, :3, :3]))
+    rot = np.degrees(rotation_angle(err[:, :3, :3]))
     return RPEResult(_stats(trans), _stats(rot), float(delta), unit, all_pairs, len(pairs))
 
 
@@ -370,6 +356,8 @@ def last_frame_from_segment_length(dist: np.ndarray, first_frame: int, length: f
 
 
 def _devkit_rotation_error(pose_error: np.ndarray) -> np.ndarray:
+    """The devkit's ``rotationError``: arccos of the trace, as the C++ computes it (kept here, not
+    :func:`~slamsteer.geometry.rotation_angle`, so that the port stays exact)."""
     d = 0.5 * (np.trace(pose_error[..., :3, :3], axis1=-2, axis2=-1) - 1.0)
     return np.arccos(np.clip(d, -1.0, 1.0))
 
@@ -530,7 +518,7 @@ def final_drift(gt: np.ndarray, est: np.ndarray) -> DriftResult:
     trans = float(np.linalg.norm(err[:3, 3]))
     path = float(path_distances(gt)[-1])
     pct = 100.0 * trans / path if path > 0 else float("nan")
-    return DriftResult(trans, pct, float(np.degrees(rotation_angle_rad(err[:3, :3]))), path)
+    return DriftResult(trans, pct, float(np.degrees(rotation_angle(err[:3, :3]))), path)
 
 
 # --------------------------------------------------------------------------------------------

@@ -18,14 +18,16 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from slamsteer.vo.types import TrackStatus
+
 if TYPE_CHECKING:
     from slamsteer.mapping.store import Map
 
 STATUS_COLOURS = {
-    "tracked": (60, 200, 90),
-    "relocalized": (70, 140, 255),
-    "interpolated": (240, 200, 40),
-    "lost": (230, 60, 50),
+    TrackStatus.TRACKED.value: (60, 200, 90),
+    TrackStatus.RELOCALIZED.value: (70, 140, 255),
+    TrackStatus.INTERPOLATED.value: (240, 200, 40),
+    TrackStatus.LOST.value: (230, 60, 50),
 }
 
 

@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from slamsteer import metrics as M
 from slamsteer.errors import UserError
-from slamsteer.geometry import make_pose
+from slamsteer.geometry import make_pose, rotation_angle
 from slamsteer.io.poses import read_kitti_poses, write_kitti_poses, write_tum_poses
 
 evo_metrics = pytest.importorskip("evo.core.metrics")
@@ -86,6 +86,28 @@ def evo_rpe(gt, est, delta, unit, all_pairs):
 def assert_stats_close(ours: dict, theirs: dict) -> None:
     for key in ("rmse", "mean", "median", "std", "min", "max"):
         assert ours[key] == pytest.approx(theirs[key], abs=TOL), key
+
+
+# ------------------------------------------------------------------------- rotation angle
+
+
+def test_rotation_angle_is_accurate_near_zero_and_matches_scipy(kitti_gt):
+    # arccos of the trace returns 0 below ~1e-8 rad; the skew part keeps every digit
+    for angle in (1e-10, 1e-7, 1e-4, 0.5, 3.0):
+        axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+        got = rotation_angle(Rotation.from_rotvec(angle * axis).as_matrix())
+        assert got == pytest.approx(angle, rel=1e-9), angle
+    # KITTI's 7-digit matrices are not exactly orthonormal: the angle of the nearest rotation,
+    # as SciPy (and evo) give it, on relative motions (near 0) and across a rotated world (~90 deg)
+    world = Rotation.random(random_state=3).as_matrix()
+    for other in (kitti_gt[5:, :3, :3], world @ kitti_gt[:, :3, :3]):
+        n = len(other)
+        rel = np.swapaxes(kitti_gt[:n, :3, :3], 1, 2) @ other
+        want = Rotation.from_matrix(rel).magnitude()
+        assert np.abs(rotation_angle(rel) - want).max() < 1e-12
+    assert rotation_angle(np.stack([np.eye(3), np.full((3, 3), np.nan)])) == pytest.approx(
+        [0.0, np.nan], nan_ok=True
+    )
 
 
 # ---------------------------------------------------------------------------------- ATE

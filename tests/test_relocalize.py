@@ -20,11 +20,11 @@ from slamsteer.geometry import (
     world_from_vehicle,
 )
 from slamsteer.io.calib import StereoCalib
+from slamsteer.mapping.colmap_export import colmap_camera
 from slamsteer.mapping.multisession import MultiSessionConfig, merge_run, optimize_multisession
 from slamsteer.mapping.relocalize import (
     MapIndex,
     RelocalizeConfig,
-    colmap_camera,
     gtsam_covariance_from_colmap,
     relocalize_frame,
     relocalize_run,

@@ -10,7 +10,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from slamsteer.geometry import invert
+from slamsteer.geometry import invert, rotation_angle
 from slamsteer.io.calib import StereoCalib
 from slamsteer.io.sequence import StereoFrame, open_sequence
 from slamsteer.vo.config import VOConfig
@@ -23,7 +23,7 @@ from slamsteer.vo.frontend import (
     track_features,
 )
 from slamsteer.vo.local_ba import StereoObservations, local_bundle_adjustment, stereo_residuals
-from slamsteer.vo.odometry import StereoOdometry, rotation_angle_deg, run_odometry
+from slamsteer.vo.odometry import StereoOdometry, run_odometry
 from slamsteer.vo.synthetic import BoxWorld, forward_trajectory, random_texture
 from slamsteer.vo.types import TrackStatus
 
@@ -405,7 +405,7 @@ def test_odometry_recovers_known_motion(corridor):
     for i in range(1, len(poses)):
         err = invert(poses[i]) @ est[i]
         assert np.linalg.norm(err[:3, 3]) < 0.03, i
-        assert rotation_angle_deg(err[:3, :3]) < 0.1, i
+        assert np.degrees(rotation_angle(err[:3, :3])) < 0.1, i
     # the VOResult contract
     assert len(res.keyframes) >= 2 and len(res.edges) == len(res.keyframes) - 1
     kf_world = {k.id: k.world_from_cam for k in res.keyframes}

@@ -16,7 +16,6 @@ simulator; ground truth is read from files only and is meant for metrics.
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -28,7 +27,7 @@ import numpy as np
 
 from slamsteer.errors import UserError
 from slamsteer.io.calib import StereoCalib, read_calib
-from slamsteer.io.poses import read_kitti_poses
+from slamsteer.io.recording import read_gt_poses, read_meta
 
 #: Frame rate assumed for KITTI folders without ``times.txt`` (the KITTI cameras run at 10 Hz).
 KITTI_FPS = 10.0
@@ -154,15 +153,6 @@ def _read_times(path: Path, count: int, fps: float) -> np.ndarray:
     return np.arange(count, dtype=np.float64) / fps
 
 
-def _read_gt(path: Path, count: int) -> np.ndarray | None:
-    if not path.is_file():
-        return None
-    poses = read_kitti_poses(path)
-    if len(poses) != count:
-        raise UserError(f"{path}: {len(poses)} poses for {count} frames")
-    return poses
-
-
 def _build(
     path: Path,
     layout: str,
@@ -207,20 +197,14 @@ def _build(
         right_paths=right_paths,
         calib=calib,
         timestamps=_read_times(times_path, count, fps),
-        gt_world_from_cam=_read_gt(gt_path, count) if gt_path else None,
+        gt_world_from_cam=read_gt_poses(gt_path, count) if gt_path else None,
         meta=meta or {},
         color=probe.ndim == 3,
     )
 
 
 def _open_run(path: Path) -> FolderSequence:
-    meta_path = path / "meta.json"
-    meta: dict = {}
-    if meta_path.is_file():
-        try:
-            meta = json.loads(meta_path.read_text())
-        except json.JSONDecodeError as exc:
-            raise UserError(f"{meta_path}: not valid JSON ({exc.msg})") from None
+    meta = read_meta(path)
     if meta.get("complete") is False:
         raise UserError(
             f"{path}: the recording is incomplete (interrupted); resume it with 'slamsteer record'"

@@ -28,6 +28,7 @@ import numpy as np
 
 from slamsteer.errors import UserError
 from slamsteer.io.atomic import atomic_open, write_json
+from slamsteer.io.recording import read_gt_poses, read_meta
 from slamsteer.labels.command import COMMANDS
 from slamsteer.labels.config import LabelConfig
 from slamsteer.labels.label import RunLabels, label_run, label_runs, make_reference, smoother_used
@@ -38,7 +39,7 @@ from slamsteer.labels.local import (
     rear_axle_in_camera,
     vehicle_forward_in_camera,
 )
-from slamsteer.labels.mapfolder import MapFolder, read_gt_poses, read_gt_steering, read_map
+from slamsteer.labels.mapfolder import MapFolder, read_gt_steering, read_map
 from slamsteer.labels.observe import observation
 from slamsteer.labels.reference import choose_reference
 from slamsteer.labels.report import (
@@ -352,7 +353,7 @@ def build_dataset(
     gt_poses = {}
     gt_steer = {}
     for name, run in folder.runs.items():
-        gp = read_gt_poses(run.path, len(run.world_from_cam))
+        gp = read_gt_poses(run.path / "gt" / "poses.txt", len(run.world_from_cam))
         if gp is not None:
             gt_poses[name] = move(name, gp)
         gs = read_gt_steering(run.path, len(run.world_from_cam))
@@ -509,15 +510,7 @@ def build_dataset(
 
 def _run_meta(run_path: Path, count: int) -> tuple[dict, np.ndarray | None]:
     """``meta.json`` of a run (or {}) and its ``times.txt`` if it has one line per frame."""
-    import json
-
-    meta = {}
-    meta_path = run_path / "meta.json"
-    if meta_path.is_file():
-        try:
-            meta = json.loads(meta_path.read_text())
-        except json.JSONDecodeError as exc:
-            raise UserError(f"{meta_path}: not valid JSON ({exc.msg})") from None
+    meta = read_meta(run_path)
     times = None
     times_path = run_path / "times.txt"
     if times_path.is_file():

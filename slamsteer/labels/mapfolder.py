@@ -18,8 +18,10 @@ import numpy as np
 
 from slamsteer.errors import UserError
 from slamsteer.io.poses import read_kitti_poses
+from slamsteer.vo.types import TrackStatus
 
-STATUSES = ("tracked", "relocalized", "interpolated", "lost")
+#: The values ``status.csv`` may hold (:class:`~slamsteer.vo.types.TrackStatus`).
+STATUSES = tuple(s.value for s in TrackStatus)
 
 
 @dataclass
@@ -44,7 +46,7 @@ class MapFolder:
 def read_status(path: Path, count: int, run: str) -> np.ndarray:
     """(count,) status strings of ``status.csv``; all 'tracked' if the file is absent."""
     if not path.is_file():
-        return np.full(count, "tracked", dtype=object)
+        return np.full(count, TrackStatus.TRACKED.value, dtype=object)
     with open(path, newline="") as handle:
         rows = list(csv.DictReader(handle))
     if rows and ("frame" not in rows[0] or "status" not in rows[0]):
@@ -141,14 +143,3 @@ def read_gt_steering(run_path: Path, count: int) -> np.ndarray | None:
             if 0 <= frame < count:
                 out[frame] = value
     return out
-
-
-def read_gt_poses(run_path: Path, count: int) -> np.ndarray | None:
-    """(count, 4, 4) ground-truth world_from_cam from ``RUN/gt/poses.txt``, or None."""
-    path = run_path / "gt" / "poses.txt"
-    if not path.is_file():
-        return None
-    poses = read_kitti_poses(path)
-    if len(poses) != count:
-        raise UserError(f"{path}: {len(poses)} ground-truth poses for {count} frames of the map")
-    return poses

@@ -41,7 +41,7 @@ from slamsteer.mapping.store import (
     frame_status_counts,
     save_map,
 )
-from slamsteer.vo.types import VOResult
+from slamsteer.vo.types import TrackStatus, VOResult
 
 #: A loop whose whitened residual after optimisation is below this (sigmas) counts as kept.
 LOOP_KEPT_SIGMA = 3.0
@@ -241,7 +241,9 @@ def relocalized_run(name: str, path: Path, vo: VOResult, sequence, merged) -> Ru
     by_index = {f.index: i for i, f in enumerate(vo.frames)}
     world_from_kf = {kf.id: poses[by_index[kf.frame_index]] for kf in vo.keyframes}
     status = [
-        "lost" if (f.status.value == "lost" and s.value != "relocalized") else s.value
+        TrackStatus.LOST.value
+        if (f.status == TrackStatus.LOST and s != TrackStatus.RELOCALIZED)
+        else s.value
         for f, s in zip(vo.frames, merged.statuses)
     ]
     return run_map_from_vo(name, path, vo, sequence, poses, world_from_kf, status, merged.inliers)
@@ -373,9 +375,9 @@ def choose_map_reference(m: Map) -> None:
 
     usable = {}
     for name, run in m.runs.items():
-        keep = np.array([s != "lost" for s in run.status]) & np.isfinite(run.world_from_cam).all(
-            axis=(1, 2)
-        )
+        keep = np.array([s != TrackStatus.LOST.value for s in run.status]) & np.isfinite(
+            run.world_from_cam
+        ).all(axis=(1, 2))
         usable[name] = run.world_from_cam[keep]
     name, table = choose_reference(usable)
     m.reference_run = name
@@ -423,19 +425,23 @@ def relocalized_metrics(m: Map, sequences: dict) -> dict:
         seq = sequences.get(name)
         if name == base or seq is None or seq.gt_world_from_cam is None:
             continue
-        keep = np.array([s != "lost" for s in run.status])
+        keep = np.array([s != TrackStatus.LOST.value for s in run.status])
         gt = map_from_world @ seq.gt_world_from_cam
-        counts = {s: int(np.sum(run.status == s)) for s in ("relocalized", "interpolated", "lost")}
+        counts = {
+            s.value: int(np.sum(run.status == s.value))
+            for s in (TrackStatus.RELOCALIZED, TrackStatus.INTERPOLATED, TrackStatus.LOST)
+        }
         beside = beside_path(gt_base, gt)
         out[name] = {
             "frames": run.frames,
             "status": counts,
-            "relocalized_share": counts["relocalized"] / max(run.frames, 1),
+            "relocalized_share": counts[TrackStatus.RELOCALIZED.value] / max(run.frames, 1),
             # frames that the map covers at all (a run may start before the base run did)
             "beside_map_radius_m": BESIDE_MAP_M,
             "frames_beside_map": int(beside.sum()),
             "relocalized_share_beside_map": float(
-                np.sum(beside & (run.status == "relocalized")) / max(int(beside.sum()), 1)
+                np.sum(beside & (run.status == TrackStatus.RELOCALIZED.value))
+                / max(int(beside.sum()), 1)
             ),
             "absolute": map_frame_errors(gt[keep], run.world_from_cam[keep], up),
             "relative_to_base": relative_map_errors(
@@ -490,7 +496,7 @@ def build_map(
     t0 = time.perf_counter()
     metrics = run_metrics(sequence.gt_world_from_cam, run)
     timings["metrics"] = time.perf_counter() - t0
-    lost = frame_status_counts(run)["lost"]
+    lost = frame_status_counts(run)[TrackStatus.LOST.value]
     kept = sum(1 for lp in mapped.map_loops if lp.residual_sigma < LOOP_KEPT_SIGMA)
     m = Map(
         calib=sequence.calib,

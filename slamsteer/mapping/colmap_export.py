@@ -20,10 +20,27 @@ import numpy as np
 from slamsteer.geometry import invert
 
 if TYPE_CHECKING:
+    from slamsteer.io.calib import StereoCalib
     from slamsteer.mapping.store import Map
 
 COLMAP_PIXEL_OFFSET = 0.5
 CAMERA_ID = 1
+
+
+def colmap_camera(calib: StereoCalib, pixel_offset: float = 0.0):
+    """The rectified left camera as a ``pycolmap.Camera`` (PINHOLE: fx, fy, cx, cy; no
+    distortion), id :data:`CAMERA_ID`. ``pixel_offset`` is added to the principal point: 0 for
+    pixels in the slamsteer/OpenCV convention (PnP on our keypoints), :data:`COLMAP_PIXEL_OFFSET`
+    for a model COLMAP reads (see the module docstring)."""
+    import pycolmap
+
+    return pycolmap.Camera(
+        model="PINHOLE",
+        width=int(calib.width),
+        height=int(calib.height),
+        params=[calib.fx, calib.fy, calib.cx + pixel_offset, calib.cy + pixel_offset],
+        camera_id=CAMERA_ID,
+    )
 
 
 def map_to_reconstruction(m: Map):
@@ -33,16 +50,7 @@ def map_to_reconstruction(m: Map):
     import pycolmap
 
     rec = pycolmap.Reconstruction()
-    c = m.calib
-    rec.add_camera_with_trivial_rig(
-        pycolmap.Camera(
-            model="PINHOLE",
-            width=c.width,
-            height=c.height,
-            camera_id=CAMERA_ID,
-            params=[c.fx, c.fy, c.cx + COLMAP_PIXEL_OFFSET, c.cy + COLMAP_PIXEL_OFFSET],
-        )
-    )
+    rec.add_camera_with_trivial_rig(colmap_camera(m.calib, COLMAP_PIXEL_OFFSET))
     image_id = 0
     landmark_offset = 0
     for run in m.runs.values():

@@ -20,9 +20,10 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from slamsteer.geometry import invert
+from slamsteer.geometry import invert, rotation_angle
 from slamsteer.io.atomic import atomic_open
 from slamsteer.io.calib import StereoCalib
+from slamsteer.mapping.colmap_export import colmap_camera
 from slamsteer.mapping.config import LoopConfig
 from slamsteer.vo.types import Keyframe, OdometryEdge
 
@@ -229,19 +230,6 @@ def match_descriptors(
     if not pairs:
         return np.zeros((0, 2), np.int64)
     return np.array(sorted((q, t) for t, (q, _) in pairs.items()), dtype=np.int64)
-
-
-def colmap_camera(calib: StereoCalib):
-    """The left camera as a ``pycolmap.Camera`` (PINHOLE: fx, fy, cx, cy), id 1."""
-    import pycolmap
-
-    return pycolmap.Camera(
-        model="PINHOLE",
-        width=calib.width,
-        height=calib.height,
-        params=[calib.fx, calib.fy, calib.cx, calib.cy],
-        camera_id=1,
-    )
 
 
 @dataclass
@@ -482,7 +470,7 @@ def drift_check(
     path = abs(b - a)
     correction = invert(invert(old.world_from_cam) @ new.world_from_cam) @ check.old_from_new
     dt = float(np.linalg.norm(correction[:3, 3]))
-    dr = float(np.degrees(np.arccos(np.clip((np.trace(correction[:3, :3]) - 1) / 2, -1, 1))))
+    dr = float(np.degrees(rotation_angle(correction[:3, :3])))
     bound_t = config.drift_bound_floor_m + config.drift_bound_frac * path
     bound_r = config.drift_bound_floor_rot_deg + config.drift_bound_rot_deg_per_m * path
     if dt > bound_t or dr > bound_r:

@@ -40,6 +40,7 @@ from slamsteer.config import StageConfig
 from slamsteer.errors import UserError
 from slamsteer.geometry import invert, rotation_angle
 from slamsteer.io.calib import StereoCalib
+from slamsteer.mapping.colmap_export import colmap_camera
 from slamsteer.vo.types import Keyframe, TrackStatus, VOResult
 
 #: (keypoints (N, 2) float32 pixels, descriptors (N, 32) uint8) of one left image.
@@ -378,18 +379,6 @@ class MapIndex:
 
 
 # ---------------------------------------------------------------------------- one frame
-
-
-def colmap_camera(calib: StereoCalib):
-    """The left camera as a pycolmap PINHOLE camera (rectified, no distortion)."""
-    import pycolmap
-
-    return pycolmap.Camera(
-        model="PINHOLE",
-        width=int(calib.width),
-        height=int(calib.height),
-        params=[calib.fx, calib.fy, calib.cx, calib.cy],
-    )
 
 
 def match_descriptors(

@@ -36,7 +36,6 @@ frame, for speed; a truncated file is caught by the IEND check on resume).
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import shutil
 import sys
@@ -56,6 +55,7 @@ from slamsteer.config import StageConfig
 from slamsteer.errors import UserError
 from slamsteer.io.atomic import write_json, write_text
 from slamsteer.io.poses import write_kitti_poses, write_tum_poses
+from slamsteer.io.recording import read_meta
 from slamsteer.sim.autopilot import (
     Autopilot,
     AutopilotConfig,
@@ -313,12 +313,12 @@ def identity(config: RecordConfig, index: int, town) -> dict[str, Any]:
 
 
 def _read_meta(run_dir: Path) -> dict | None:
-    path = run_dir / "meta.json"
-    if not path.is_file():
+    """The run's ``meta.json``; None without one, {} when it is unreadable."""
+    if not (run_dir / "meta.json").is_file():
         return None
     try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
+        return read_meta(run_dir)
+    except (OSError, UserError):
         return {}
 
 

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from slamsteer.errors import UserError
-from slamsteer.geometry import invert
+from slamsteer.geometry import invert, rotation_angle
 from slamsteer.io.calib import StereoCalib
 from slamsteer.io.sequence import StereoFrame, StereoSequence, to_gray
 from slamsteer.vo.config import VOConfig
@@ -45,11 +45,6 @@ from slamsteer.vo.local_ba import (
     stereo_residuals,
 )
 from slamsteer.vo.types import FrameEstimate, Keyframe, OdometryEdge, TrackStatus, VOResult
-
-
-def rotation_angle_deg(rotation: np.ndarray) -> float:
-    """Angle (degrees) of a 3x3 rotation."""
-    return float(np.degrees(np.arccos(np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0))))
 
 
 def _scale_motion(a_from_b: np.ndarray, factor: float) -> np.ndarray:
@@ -267,7 +262,7 @@ class StereoOdometry:
         step = invert(self._prev_pose) @ pose
         if np.linalg.norm(step[:3, 3]) / dt > cfg.max_speed_mps:
             return False, predicted, n_in, "implausible speed"
-        if rotation_angle_deg(step[:3, :3]) / dt > cfg.max_rotation_rate_dps:
+        if np.degrees(rotation_angle(step[:3, :3])) / dt > cfg.max_rotation_rate_dps:
             return False, predicted, n_in, "implausible rotation"
         keep = np.flatnonzero(valid)[inliers]
         self._tracks_pts = tracked[keep]
@@ -311,7 +306,7 @@ class StereoOdometry:
         return (
             self._frames_since_kf >= cfg.kf_max_frames
             or float(np.linalg.norm(kf_from_cam[:3, 3])) > cfg.kf_max_translation_m
-            or rotation_angle_deg(kf_from_cam[:3, :3]) > cfg.kf_max_rotation_deg
+            or np.degrees(rotation_angle(kf_from_cam[:3, :3])) > cfg.kf_max_rotation_deg
             or inliers < cfg.kf_min_tracked_ratio * self._kf_track_count
             or inliers < cfg.kf_min_inliers
         )
