@@ -495,6 +495,39 @@ def small_map(tmp_path):
     return write_map(tmp_path / "map", runs, None), tmp_path
 
 
+def test_wheelbase_from_meta_json_config_overrides(small_map):
+    from slamsteer.labels.dataset import build_dataset
+
+    map_dir, tmp = small_map
+    cfg = LabelConfig(dx_m=2.0, smooth_m=0.0, report_dx_m=[2.0])
+
+    def build(out, config=cfg):
+        return build_dataset(map_dir, tmp / out, config, images=False, progress=False)
+
+    # no run names its car (like real KITTI): the default, with a note
+    r = build("none")
+    assert r["wheelbase_source"] == "default" and "default 2.7 m" in r["wheelbase_note"]
+    assert r["alpha"] == pytest.approx(2.7 / 2.0**2)
+
+    def set_wheelbase(run, value):
+        path = tmp / "rec" / run / "meta.json"
+        meta = json.loads(path.read_text())
+        meta["vehicle"] = {"wheelbase_m": value, "length_m": 4.5}
+        path.write_text(json.dumps(meta))
+
+    for run in ("run_a", "run_b", "run_c"):
+        set_wheelbase(run, 3.2)
+    r = build("meta")
+    assert r["wheelbase_source"] == "meta.json" and "wheelbase_note" not in r
+    assert r["alpha"] == pytest.approx(3.2 / 2.0**2)
+    assert LabelConfig.load(tmp / "meta" / "config.yaml").wheelbase_m == 3.2
+    r = build("config", cfg.model_copy(update={"wheelbase_m": 2.0}))
+    assert r["wheelbase_source"] == "config" and r["alpha"] == pytest.approx(2.0 / 2.0**2)
+    set_wheelbase("run_c", 2.9)
+    with pytest.raises(UserError, match="different wheelbases.*run_c 2.9 m"):
+        build("disagree")
+
+
 def test_build_dataset_end_to_end(small_map):
     import pyarrow.parquet as pq
 

@@ -123,6 +123,10 @@ def test_real_render_run_reads_back_with_calibration_times_and_gt(tmp_path, town
     # gt poses = rig mount on the vehicle poses of vehicle.csv (rear axle on the ground)
     meta = seq.meta
     assert meta["complete"] is True and meta["frames"] == 3 and meta["weather"] == "CloudyNoon"
+    # the car of the recording, with units in the keys (labels read the wheelbase from here)
+    assert meta["vehicle"]["wheelbase_m"] == 2.7 and meta["vehicle"]["length_m"] == 4.5
+    assert VehicleParams.from_dict(meta["vehicle"]) == VehicleParams()
+    assert VehicleParams.from_dict(VehicleParams(wheelbase=3.1).to_dict()).wheelbase == 3.1
     mount = np.array(meta["camera_rig"]["vehicle_from_cam"])
     rows = np.loadtxt(
         tmp_path / "rec" / "run_000" / "gt" / "vehicle.csv", delimiter=",", skiprows=1

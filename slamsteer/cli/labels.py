@@ -31,7 +31,9 @@ def labels_command(
         "(heading)",
     ),
     wheelbase: float | None = typer.Option(
-        None, "--wheelbase", help="wheelbase L of the bicycle model, metres"
+        None,
+        "--wheelbase",
+        help="wheelbase L of the bicycle model, metres (default: the runs' meta.json, else 2.7)",
     ),
     reference: str | None = typer.Option(
         None,
@@ -65,6 +67,8 @@ def labels_command(
         map_dir, out, cfg, overwrite=overwrite, images=not no_images, reference=reference
     )
     o = report["overall"]
+    if report.get("wheelbase_note"):
+        typer.echo(f"note: {report['wheelbase_note']}")
     typer.echo(
         f"{report['frames_labelled']} of {report['frames_total']} frames labelled (reference run "
         f"{report['reference_run']}, dx {cfg.dx_m:g} m, alpha {report['alpha']:.4f} 1/m) -> {out}"

@@ -8,7 +8,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from slamsteer.config import StageConfig
 
-#: Wheelbase (m) assumed when the config does not name one; CARLA 0.8's default car is ~2.9 m.
+#: Wheelbase (m) for runs whose ``meta.json`` names none (real KITTI drives) when the config
+#: does not either; our recorder's car (``meta.json`` ``vehicle.wheelbase_m``) has 2.7 m too.
 DEFAULT_WHEELBASE_M = 2.7
 
 
@@ -60,8 +61,11 @@ class LabelConfig(StageConfig):
         "needs camera_rig.vehicle_from_cam in the run's meta.json, else the camera is used and "
         "the report says so) or 'camera' (the left camera centre)",
     )
-    wheelbase_m: float = Field(
-        DEFAULT_WHEELBASE_M, gt=0.0, description="L of the bicycle model (m)"
+    wheelbase_m: float | None = Field(
+        None,
+        gt=0.0,
+        description="L of the bicycle model (m); None = the runs' meta.json vehicle.wheelbase_m "
+        "(DEFAULT_WHEELBASE_M for runs without one, noted in report.json); a value overrides it",
     )
     alpha: float | None = Field(
         None,
@@ -138,8 +142,10 @@ class LabelConfig(StageConfig):
     )
 
     def steering_alpha(self) -> float:
-        """alpha (1/m) of delta = atan(alpha * dy) for this config."""
+        """alpha (1/m) of delta = atan(alpha * dy) for this config (``wheelbase_m`` None counts as
+        :data:`DEFAULT_WHEELBASE_M`; the labels stage sets it from the runs' meta.json first)."""
         if self.alpha is not None:
             return float(self.alpha)
         factor = 1.0 if self.frame == "motion" else 2.0
-        return factor * self.wheelbase_m / self.dx_m**2
+        wheelbase = DEFAULT_WHEELBASE_M if self.wheelbase_m is None else self.wheelbase_m
+        return factor * wheelbase / self.dx_m**2

@@ -30,7 +30,7 @@ from slamsteer.errors import UserError
 from slamsteer.io.atomic import atomic_open, write_json
 from slamsteer.io.recording import read_gt_poses, read_meta
 from slamsteer.labels.command import COMMANDS
-from slamsteer.labels.config import LabelConfig
+from slamsteer.labels.config import DEFAULT_WHEELBASE_M, LabelConfig
 from slamsteer.labels.label import RunLabels, label_run, label_runs, make_reference, smoother_used
 from slamsteer.labels.local import (
     GroundPlane,
@@ -303,6 +303,52 @@ def label_points(
     return points, forward
 
 
+def resolve_wheelbase(
+    config: LabelConfig, metas: dict[str, tuple[dict, np.ndarray | None]]
+) -> tuple[LabelConfig, dict]:
+    """``config`` with ``wheelbase_m`` set, and the report's entries saying where it came from.
+
+    The config's own value overrides; else the runs' ``meta.json`` ``vehicle.wheelbase_m`` (m; a
+    UserError when runs disagree: one dataset has one alpha); else :data:`DEFAULT_WHEELBASE_M`
+    with a note (runs without the key, e.g. real KITTI drives). ``metas``: name -> (meta, times).
+    """
+    if config.wheelbase_m is not None:
+        return config, {"wheelbase_m": config.wheelbase_m, "wheelbase_source": "config"}
+    found = {}
+    for name, (meta, _) in metas.items():
+        vehicle = meta.get("vehicle")
+        value = vehicle.get("wheelbase_m") if isinstance(vehicle, dict) else None
+        if value is None:
+            continue
+        if not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
+            raise UserError(f"run {name}: meta.json vehicle.wheelbase_m {value!r} is not > 0")
+        found[name] = float(value)
+    values = sorted(set(found.values()))
+    if len(values) > 1:
+        named = ", ".join(f"{n} {v:g} m" for n, v in found.items())
+        raise UserError(
+            f"the runs' meta.json name different wheelbases ({named}); set wheelbase_m "
+            "(--wheelbase) to label them with one"
+        )
+    missing = [n for n in metas if n not in found]
+    if values:
+        entry = {"wheelbase_m": values[0], "wheelbase_source": "meta.json"}
+        if missing:
+            entry["wheelbase_note"] = (
+                f"runs {', '.join(missing)} name no vehicle.wheelbase_m in meta.json; the "
+                f"{values[0]:g} m of the others is used"
+            )
+    else:
+        entry = {
+            "wheelbase_m": DEFAULT_WHEELBASE_M,
+            "wheelbase_source": "default",
+            "wheelbase_note": f"no run's meta.json names vehicle.wheelbase_m (e.g. real KITTI "
+            f"drives): the default {DEFAULT_WHEELBASE_M:g} m is used; set wheelbase_m "
+            "(--wheelbase) for the real car",
+        }
+    return config.model_copy(update={"wheelbase_m": entry["wheelbase_m"]}), entry
+
+
 def build_dataset(
     map_dir: str | os.PathLike,
     out_dir: str | os.PathLike,
@@ -329,6 +375,7 @@ def build_dataset(
     _prepare_out(out_dir, overwrite)
     keep = _keep(folder, config)
     metas = {n: _run_meta(r.path, len(r.world_from_cam)) for n, r in folder.runs.items()}
+    config, wheelbase = resolve_wheelbase(config, metas)
     points, forward = label_points(metas, config)
     label_point = {n: "rear_axle" if p is not None else "camera" for n, p in points.items()}
 
@@ -471,6 +518,7 @@ def build_dataset(
         "reference_table": reference_table,
         "ground_plane": plane.as_dict(),
         "alpha": config.steering_alpha(),
+        **wheelbase,
         "label_point": label_point,
         "frames_total": int(sum(len(r.world_from_cam) for r in folder.runs.values())),
         "frames_labelled": n,

@@ -6,8 +6,9 @@ Output (DESIGN.md section 5), one folder per drive ``DIR/run_000``, ``DIR/run_00
     image_2/%06d.png  image_3/%06d.png  left / right RGB
     calib.txt           P2:/P3: lines (StereoCalib.to_kitti_text())
     times.txt           one timestamp a line, seconds (frame / fps)
-    meta.json           town, route, weather, seeds, driver, rig, fps, size,
-                        version, ``complete`` flag, frame count
+    meta.json           town, route, weather, seeds, driver, rig, vehicle (VehicleParams:
+                        wheelbase_m, length_m, width_m, ...), fps, size, version,
+                        ``complete`` flag, frame count
     gt/poses.txt        KITTI, world_from_cam of the LEFT camera, a line a frame
     gt/poses_tum.txt    the same as TUM (t x y z qx qy qz qw), for evo
     gt/vehicle.csv      frame,time,x,y,yaw,speed,steering_rad,lateral_offset_m,route_s_m
@@ -43,7 +44,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -149,6 +150,7 @@ class RunPlan:
     world_from_vehicle: np.ndarray
     world_from_left: np.ndarray
     world_from_right: np.ndarray
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
 
     @property
     def frames(self) -> int:
@@ -213,6 +215,7 @@ def plan_run(
         wfv,
         rig.world_from_left(wfv),
         rig.world_from_right(wfv),
+        params,
     )
 
 
@@ -398,6 +401,7 @@ def _meta(
         "record_seed": config.seed,
         "run_index": plan.index,
         "driver": plan.driver.as_dict(),
+        "vehicle": plan.vehicle.to_dict(),
         "camera_rig": {
             **rig.to_dict(),
             "K": rig.K.tolist(),

@@ -26,6 +26,10 @@ from scipy.spatial import cKDTree
 from slamsteer.errors import UserError
 from slamsteer.sim import town_geom as tg
 from slamsteer.sim.town_spec import TownSpec, read_town_file
+from slamsteer.sim.vehicle import VehicleParams
+
+#: The default car, whose box the footprint checks use unless told another size.
+CAR = VehicleParams()
 
 #: Shipped towns live in ``maps/`` at the repository root.
 MAPS_DIR = Path(__file__).resolve().parents[2] / "maps"
@@ -399,13 +403,14 @@ class Town:
         y: float,
         yaw: float,
         route: Route | None = None,
-        length: float = 4.5,
-        width: float = 1.9,
+        length: float = CAR.length,
+        width: float = CAR.width,
         nx: int = 9,
         ny: int = 5,
     ) -> Footprint:
-        """Classify the car's box (centre ``x, y`` m, heading ``yaw`` rad, ``length`` x ``width`` m)
-        on an ``nx`` x ``ny`` grid of points spanning it (corners included).
+        """Classify the car's box (centre ``x, y`` m, heading ``yaw`` rad, ``length`` x ``width`` m,
+        by default :class:`~slamsteer.sim.vehicle.VehicleParams`') on an ``nx`` x ``ny`` grid of
+        points spanning it (corners included).
 
         Own lane: the right-hand lane for the travel direction (the ``route``'s heading at the
         car's match on the route when given, else ``yaw``). Inside intersections the own lane is
@@ -423,8 +428,8 @@ class Town:
         y: np.ndarray,
         yaw: np.ndarray,
         route: Route | None = None,
-        length: float = 4.5,
-        width: float = 1.9,
+        length: float = CAR.length,
+        width: float = CAR.width,
         nx: int = 9,
         ny: int = 5,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

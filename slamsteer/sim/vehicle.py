@@ -29,7 +29,9 @@ from slamsteer.geometry import world_from_vehicle
 
 @dataclass(frozen=True)
 class VehicleParams:
-    """Geometry and limits of the car (metres, radians, seconds).
+    """Geometry and limits of the car (metres, radians, seconds): the one source of the car's
+    size and wheelbase (the town's footprint checks, the recorder's ``meta.json`` key
+    ``vehicle``, which the labels stage reads the wheelbase from).
 
     ``rear_overhang``: body length behind the rear axle, so the footprint box (``length`` x
     ``width``) has its centre ``length / 2 - rear_overhang`` metres ahead of the rear axle.
@@ -43,6 +45,15 @@ class VehicleParams:
     width: float = 1.9
     rear_overhang: float = 0.9
 
+    def to_dict(self) -> dict[str, float]:
+        """JSON-able, with units in the keys (``meta.json`` key ``vehicle``)."""
+        return {f"{name}_{unit}": getattr(self, name) for name, unit in _UNITS.items()}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> VehicleParams:
+        """The inverse of :meth:`to_dict`; keys it lacks keep their defaults."""
+        return cls(**{n: float(data[f"{n}_{u}"]) for n, u in _UNITS.items() if f"{n}_{u}" in data})
+
     @property
     def footprint_offset(self) -> float:
         """Distance (m) from the rear axle forward to the centre of the footprint box."""
@@ -55,6 +66,18 @@ class VehicleParams:
     def throttle_for_speed(self, speed: float) -> float:
         """The throttle in [0, 1] whose steady-state speed is ``speed`` (m/s)."""
         return float(np.clip(speed / self.max_speed, 0.0, 1.0))
+
+
+#: Unit suffix of each :class:`VehicleParams` field in its dict form.
+_UNITS = {
+    "wheelbase": "m",
+    "length": "m",
+    "width": "m",
+    "rear_overhang": "m",
+    "max_steer": "rad",
+    "max_speed": "mps",
+    "speed_tau": "s",
+}
 
 
 @dataclass(frozen=True)
