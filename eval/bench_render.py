@@ -133,7 +133,8 @@ def bench_open3d(scene, rig, poses: np.ndarray, seconds: float) -> float:
 
 def child_threads(town_name: str, seconds: float) -> None:
     """Run in a child with LP_NUM_THREADS set: print 128x128 B=8 frames/s as JSON."""
-    from slamsteer.sim.render import Renderer, StereoRig
+    from slamsteer.camera import StereoRig
+    from slamsteer.sim.render import Renderer
     from slamsteer.sim.town import load_town
 
     town = load_town(town_name)
@@ -158,7 +159,8 @@ def main() -> None:
         child_threads(args.town, args.seconds)
         return
 
-    from slamsteer.sim.render import Renderer, StereoRig
+    from slamsteer.camera import StereoRig
+    from slamsteer.sim.render import Renderer
     from slamsteer.sim.town import load_town
 
     print(

@@ -52,7 +52,8 @@ class Oracle:
     renderer's depth at the ground-truth left-camera poses ``world_from_cam`` (N, 4, 4)."""
 
     def __init__(self, run: Path, world_from_cam: np.ndarray) -> None:
-        from slamsteer.sim.render import Renderer, StereoRig
+        from slamsteer.camera import StereoRig
+        from slamsteer.sim.render import Renderer
         from slamsteer.sim.town import load_town
 
         meta = json.loads((run / "meta.json").read_text())

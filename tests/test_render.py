@@ -6,11 +6,11 @@ import cv2
 import numpy as np
 import pytest
 
+from slamsteer.camera import StereoRig
 from slamsteer.errors import UserError
 from slamsteer.geometry import invert, vehicle_from_cam, world_from_vehicle
 from slamsteer.sim.render import (
     Renderer,
-    StereoRig,
     box_mesh,
     depth_from_window_z,
     gl_projection,
@@ -38,6 +38,21 @@ def renderer(scene) -> Renderer:
 def street_pose(x: float = -20.0, y: float = -2.0, yaw: float = 0.05) -> np.ndarray:
     """world_from_cam of a camera 1.5 m above the road looking along the street."""
     return world_from_vehicle(x, y, yaw) @ vehicle_from_cam(1.6, 0.0, 1.5)
+
+
+def test_the_camera_model_and_the_recorder_plan_need_no_gl():
+    # the drive loop and a replay renderer use the rig without a GL context
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, slamsteer.camera, slamsteer.sim.record\n"
+        "rig = slamsteer.camera.StereoRig(width=64, height=48)\n"
+        "assert rig.calib.width == 64 and rig.K[0, 2] == 31.5\n"
+        "bad = [m for m in ('moderngl', 'slamsteer.sim.render') if m in sys.modules]\n"
+        "assert not bad, bad\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_gl_projection_maps_opencv_pixels_to_gl_pixel_centres():

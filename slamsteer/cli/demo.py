@@ -117,19 +117,9 @@ def demo(
 
 
 def _contact_sheet(town: str, path: Path) -> None:
-    from slamsteer.geometry import world_from_vehicle
-    from slamsteer.io.atomic import write_image
-    from slamsteer.sim.render import Renderer, StereoRig, weather_contact_sheet
-    from slamsteer.sim.town import load_town
+    from slamsteer.sim.render import town_contact_sheet
 
-    town_ = load_town(town)
-    x, y, yaw = (float(v) for v in town_.route().pose_at(120.0))
-    rig = StereoRig(width=256, height=256)
-    with Renderer(town_.scene(), 256, 256, rig.K) as renderer:
-        sheet = weather_contact_sheet(
-            renderer, rig.world_from_left(world_from_vehicle(x, y, yaw)), 256, rig.K
-        )
-    write_image(path, sheet, png_compression=9)
+    town_contact_sheet(path, town, s=120.0, size=256)
 
 
 def _summary(out: Path, recorded, slam_map, label_report: dict, timings: dict) -> dict:

@@ -22,23 +22,10 @@ def contact_sheet(
 ) -> None:
     """Render the left camera of the car's stereo rig at one route position in all 15 CARLA 0.8
     weathers and write a labelled contact sheet."""
-    from slamsteer.errors import UserError
-    from slamsteer.geometry import world_from_vehicle
-    from slamsteer.io.atomic import write_image
-    from slamsteer.sim.render import Renderer, StereoRig, weather_contact_sheet
-    from slamsteer.sim.town import load_town
+    from slamsteer.sim.render import town_contact_sheet
 
-    if out.suffix.lower() not in (".png", ".jpg", ".jpeg"):
-        raise UserError(f"{out}: the contact sheet must be a .png or .jpg file")
-    town_ = load_town(town)
-    route = town_.route()
-    x, y, yaw = (float(v) for v in route.pose_at(s))
-    rig = StereoRig(width=size, height=size)
-    pose = rig.world_from_left(world_from_vehicle(x, y, yaw))
-    with Renderer(town_.scene(), size, size, rig.K) as renderer:
-        sheet = weather_contact_sheet(renderer, pose, size, rig.K, seed, frame, cols)
-    write_image(out, sheet, png_compression=9)
+    town_, (x, y, yaw) = town_contact_sheet(out, town, s, size, seed, frame, cols)
     typer.echo(
-        f"{out}: {town_.name} at s={s:.1f} m of {route.length:.0f} m "
+        f"{out}: {town_.name} at s={s:.1f} m of {town_.route().length:.0f} m "
         f"(x={x:.1f}, y={y:.1f}, yaw={yaw:.2f} rad), 15 weathers at {size}x{size}"
     )

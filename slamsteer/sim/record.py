@@ -52,6 +52,7 @@ import numpy as np
 from pydantic import Field, field_validator
 
 import slamsteer
+from slamsteer.camera import StereoRig
 from slamsteer.config import StageConfig
 from slamsteer.errors import UserError
 from slamsteer.io.atomic import write_json, write_text
@@ -163,9 +164,7 @@ def run_seed(seed: int, index: int) -> int:
 
 
 def make_rig(config: RecordConfig):
-    """The :class:`~slamsteer.sim.render.StereoRig` of a config (its default mount at the front)."""
-    from slamsteer.sim.render import StereoRig
-
+    """The :class:`~slamsteer.camera.StereoRig` of a config (its default mount at the front)."""
     return StereoRig(
         width=config.size, height=config.size, hfov_deg=config.hfov_deg, baseline=config.baseline
     )

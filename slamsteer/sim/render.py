@@ -51,16 +51,17 @@ contrast loss, screen-space rain streaks and sensor noise, both deterministic fr
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib import resources
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from slamsteer.geometry import make_pose
-from slamsteer.geometry import vehicle_from_cam as _vehicle_from_cam
-from slamsteer.io.calib import StereoCalib
+from slamsteer.camera import StereoRig, scale_intrinsics
 from slamsteer.sim import textures as tx
 from slamsteer.sim.scene import Mesh, Scene
 from slamsteer.sim.weather import Weather, get_weather
@@ -106,18 +107,6 @@ def gl_projection(
     return P
 
 
-def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """Intrinsics of the same camera resampled by (sx, sy), pixel-centre convention kept:
-    ``cx' = (cx + 0.5) * sx - 0.5``."""
-    K2 = np.asarray(K, np.float64).copy()
-    K2[0, 0] *= sx
-    K2[0, 1] *= sx
-    K2[1, 1] *= sy
-    K2[0, 2] = (K2[0, 2] + 0.5) * sx - 0.5
-    K2[1, 2] = (K2[1, 2] + 0.5) * sy - 0.5
-    return K2
-
-
 def depth_from_window_z(d: np.ndarray, near: float = NEAR, far: float = FAR) -> np.ndarray:
     """Metric depth along camera z (float32 metres) from window depth in [0, 1]; 1 -> inf."""
     z_ndc = 2.0 * d.astype(np.float64) - 1.0
@@ -126,68 +115,6 @@ def depth_from_window_z(d: np.ndarray, near: float = NEAR, far: float = FAR) -> 
     z = z.astype(np.float32)
     z[d >= 1.0] = np.inf
     return z
-
-
-@dataclass
-class StereoRig:
-    """A rectified stereo pair at the front of the car.
-
-    ``vehicle_from_cam`` is the mount of the LEFT camera (vehicle frame: x forward, y left,
-    z up, origin on the ground under the rear axle; camera frame OpenCV); the right camera sits
-    ``baseline`` metres along the left camera's +x (to the right). Square pixels, principal point
-    at the image centre ``((W-1)/2, (H-1)/2)``, ``fx = W / (2 tan(hfov/2))``.
-    """
-
-    width: int = 512
-    height: int = 512
-    hfov_deg: float = 90.0
-    baseline: float = 0.5
-    vehicle_from_cam: np.ndarray = field(
-        default_factory=lambda: _vehicle_from_cam(forward=1.6, left=0.25, up=1.5)
-    )
-
-    @property
-    def fx(self) -> float:
-        return self.width / (2.0 * np.tan(np.radians(self.hfov_deg) / 2.0))
-
-    @property
-    def K(self) -> np.ndarray:
-        """3x3 intrinsics (pixels) of both cameras."""
-        return self.calib.K
-
-    @property
-    def calib(self) -> StereoCalib:
-        """KITTI-style rectified calibration (``P_left``, ``P_right`` 3x4)."""
-        return StereoCalib.from_intrinsics(
-            self.fx,
-            (self.width - 1) / 2.0,
-            (self.height - 1) / 2.0,
-            self.baseline,
-            self.width,
-            self.height,
-        )
-
-    @property
-    def left_from_right(self) -> np.ndarray:
-        return make_pose(np.eye(3), (self.baseline, 0.0, 0.0))
-
-    def world_from_left(self, world_from_vehicle: np.ndarray) -> np.ndarray:
-        """4x4 world_from_cam of the left camera for a 4x4 world_from_vehicle (or (N,4,4))."""
-        return np.asarray(world_from_vehicle, np.float64) @ self.vehicle_from_cam
-
-    def world_from_right(self, world_from_vehicle: np.ndarray) -> np.ndarray:
-        """4x4 world_from_cam of the right camera."""
-        return self.world_from_left(world_from_vehicle) @ self.left_from_right
-
-    def to_dict(self) -> dict:
-        """JSON-able description (for ``meta.json``)."""
-        return {
-            "width": self.width,
-            "height": self.height,
-            "hfov_deg": self.hfov_deg,
-            "baseline": self.baseline,
-            "vehicle_from_cam": self.vehicle_from_cam.tolist(),
-        }
 
 
 @dataclass
@@ -1038,6 +965,36 @@ def synthetic_scene(size_m: float = 80.0, resolution: float = 0.1, seed: int = 0
                 )
             )
     return Scene("synthetic", ground, Mesh.concat(meshes), curb_height=0.15, seed=seed)
+
+
+def town_contact_sheet(
+    out: str | os.PathLike,
+    town: str = "town1",
+    s: float = 120.0,
+    size: int = 256,
+    seed: int = 0,
+    frame: int = 0,
+    cols: int = 5,
+) -> tuple[Any, tuple[float, float, float]]:
+    """Write the contact sheet of ``town`` (a name or .yaml path) to ``out`` (.png or .jpg): the
+    left camera of the car's default :class:`~slamsteer.camera.StereoRig` at ``size`` x ``size``,
+    on the route at arc length ``s`` (m), in every weather (:func:`weather_contact_sheet`).
+    Returns the town and the rear-axle pose ``(x, y, yaw)`` (m, m, rad) it was drawn at."""
+    from slamsteer.errors import UserError
+    from slamsteer.geometry import world_from_vehicle
+    from slamsteer.io.atomic import write_image
+    from slamsteer.sim.town import load_town
+
+    if Path(out).suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise UserError(f"{out}: the contact sheet must be a .png or .jpg file")
+    town_ = load_town(town)
+    x, y, yaw = (float(v) for v in town_.route().pose_at(s))
+    rig = StereoRig(width=size, height=size)
+    pose = rig.world_from_left(world_from_vehicle(x, y, yaw))
+    with Renderer(town_.scene(), size, size, rig.K) as renderer:
+        sheet = weather_contact_sheet(renderer, pose, size, rig.K, seed, frame, cols)
+    write_image(Path(out), sheet, png_compression=9)
+    return town_, (x, y, yaw)
 
 
 def weather_contact_sheet(
