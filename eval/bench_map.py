@@ -145,7 +145,7 @@ def reoptimize_saved_map(map_dir: Path, gt_path: Path, config: PoseGraphConfig) 
     from slamsteer.metrics import ate, kitti_errors
 
     m = load_map(map_dir)
-    run = m.runs[m.stats.get("base_run", m.reference_run)]
+    run = m.base
     gt = read_kitti_poses(gt_path)
     kfs = [
         dataclasses.replace(k, world_from_cam=run.vo_world_from_cam[k.frame_index])

@@ -3,7 +3,9 @@
 Frames (DESIGN.md section 2):
 - camera: OpenCV, x right, y down, z forward;
 - vehicle: x forward, y left, z up, origin on the ground below the rear axle;
-- world (simulator and map): z up, metres.
+- simulator world: z up, metres;
+- map: the first left camera of the map's base run (OpenCV axes, so y down, not z up), metres;
+  a map's poses are ``map_from_cam``.
 """
 
 from __future__ import annotations

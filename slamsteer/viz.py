@@ -6,8 +6,9 @@ Entity paths: ``world/<run>/cam`` (the left camera's pose per frame, ``Transform
 ``world/<run>/landmarks`` (map frame), ``world/loops`` (segments between loop keyframes),
 ``plots/<run>/inliers``. Time line ``frame`` (``rr.set_time("frame", sequence=i)``).
 
-The map frame is the first camera of the reference run (OpenCV: x right, y down, z forward),
-logged as ``ViewCoordinates.RDF``.
+The map frame is the first left camera of the map's base run (``Map.base_run``, the run whose
+VO built the map; OpenCV axes: x right, y down, z forward; poses ``map_from_cam``), logged as
+``ViewCoordinates.RDF``. The reference run (the centermost, for labels) may be another run.
 """
 
 from __future__ import annotations

@@ -38,7 +38,7 @@ def shared_map(runs, tmp_path_factory) -> Path:
 def test_second_run_lands_in_the_map_beside_the_first(shared_map):
     m = load_map(shared_map)
     assert set(m.runs) == {"run_000", "run_001"}
-    assert m.stats["base_run"] == "run_000"
+    assert m.base_run == "run_000"
     added = m.stats["relocalized_runs"]["run_001"]
     assert added["relocalized"] and added["share"] >= 0.8
     metrics = m.metrics["relocalized_runs"]["run_001"]

@@ -139,7 +139,7 @@ def _summary(out: Path, recorded, slam_map, label_report: dict, timings: dict) -
         "out": str(out),
         "runs": [{"name": r.path.name, "frames": r.frames, "status": r.status} for r in recorded],
         "map": {
-            "base_run": slam_map.stats.get("base_run"),
+            "base_run": slam_map.base_run,
             "reference_run": slam_map.reference_run,
             "keyframes": slam_map.stats.get("keyframes"),
             "landmarks": slam_map.stats.get("landmarks"),

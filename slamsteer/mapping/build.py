@@ -129,7 +129,8 @@ def map_run(
 ) -> RunMapping:
     """Loop-close one run: detect loops among its keyframes, optimise its pose graph (prior on
     its first keyframe, keys of ``run_index``), attach every frame to its optimised keyframe and
-    move the landmarks with their keyframes. Poses end up in the map frame (this run's VO frame)."""
+    move the landmarks with their keyframes. Poses end up in this run's VO frame, its first left
+    camera: the map frame when this run is the map's base run."""
     timings = {} if timings is None else timings
     if not vo.keyframes:
         raise UserError(f"{path}: visual odometry produced no keyframe (no stereo features?)")
@@ -335,7 +336,7 @@ def add_run(
             "a map serves one camera rig"
         )
     name = unique_run_name(path, list(m.runs))
-    base = m.stats.get("base_run", m.reference_run)
+    base = m.base_run
     if map_index is None:
         map_index = map_index_from_map(m, config.relocalize, runs=[base])
     vo = run_odometry(sequence, config.vo, progress=progress)
@@ -383,7 +384,7 @@ def choose_map_reference(m: Map) -> None:
         "reference_run": name,
         "summed_lateral_distance_m": table.get("sum_m", {}),
         "method": "centermost run: smallest sum of mean lateral distances to the runs it lies alongside",
-        "base_run": m.stats.get("base_run", name),
+        "base_run": m.base_run,
         "table": table,
     }
 
@@ -409,7 +410,7 @@ def relocalized_metrics(m: Map, sequences: dict) -> dict:
     lateral label sees) are given; frames marked lost are left out."""
     from slamsteer.metrics import map_frame_errors, relative_map_errors
 
-    base = m.stats.get("base_run", m.reference_run)
+    base = m.base_run
     base_seq = sequences.get(base)
     if base_seq is None or base_seq.gt_world_from_cam is None:
         return {}
@@ -494,11 +495,11 @@ def build_map(
         calib=sequence.calib,
         runs={run.name: run},
         reference_run=run.name,
+        base_run=run.name,
         loops=mapped.map_loops,
         vocabulary_words=None if mapped.loops.vocabulary is None else mapped.loops.vocabulary.words,
         metrics=metrics,
         stats={
-            "base_run": run.name,
             "frames": run.frames,
             "keyframes": len(run.keyframes),
             "landmarks": len(run.landmarks_world),
@@ -596,7 +597,7 @@ def relocalize_into_map(
     if config is None:
         cfg_path = map_dir / "config.yaml"
         config = MapConfig.load(cfg_path) if cfg_path.is_file() else MapConfig()
-    base = m.stats.get("base_run", m.reference_run)
+    base = m.base_run
     index = map_index_from_map(m, config.relocalize, runs=[base])
     additions = []
     for path in runs:

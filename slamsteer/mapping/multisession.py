@@ -11,7 +11,8 @@ Variables: the run's frames, keys ``gtsam.symbol(key_char, i)`` (i = position in
   (GTSAM order and right/body frame, see ``relocalize.py``) plus a floor for the map's own error,
   inside a Cauchy or Huber kernel.
 
-The map's keyframes are fixed (the map is built from the reference run), so a prior on the frame
+The map's keyframes are fixed (the map is built from the base run, whose first left camera is
+the map frame), so a prior on the frame
 in the map frame is the same constraint as a between factor to a fixed keyframe. Optimised with
 Levenberg-Marquardt; relocalizations whose optimised residual is still large are called outliers,
 removed, and the graph is solved again.

@@ -3,21 +3,26 @@
 Layout written by :func:`save_map`::
 
     map.json                  manifest: version, runs [{name, path, frames, keyframes, ...}],
-                              reference_run, calibration (P_left, P_right, width, height),
-                              created, slamsteer version, stats
-    graph.g2o                 gtsam.writeG2o of the keyframe pose graph (Gaussian models)
+                              base_run, reference_run, calibration (P_left, P_right, width,
+                              height), created, slamsteer version, stats
+    graph.g2o                 the joint pose graph that was solved (:func:`write_map_graph`)
     loops.json                accepted loop closures (keyframe ids, relative pose, inliers)
     reference.json            the reference run and the summed lateral distances behind it
     vocabulary.npz            the ORB words of the loop detector (words (K, 32) uint8)
     metrics.json              trajectory metrics against ground truth, when a run has it
     config.yaml               the resolved MapConfig
     colmap/                   pycolmap.Reconstruction: the camera, keyframes, landmarks
-    runs/<run>/poses_kitti.txt, poses_tum.txt   every frame, map frame (optimised)
+    runs/<run>/poses_kitti.txt, poses_tum.txt   every frame, map_from_cam (optimised)
     runs/<run>/poses_vo_kitti.txt               every frame, VO only (same frame)
     runs/<run>/status.csv     frame, status, inliers, keyframe
     runs/<run>/frames.npz     exact per-frame arrays (poses, keyframe links, status, images)
     runs/<run>/keyframes.npz  keyframes (concatenated features with offsets) and VO edges
     runs/<run>/landmarks.npz  landmarks_world (M, 3) map frame, descriptors (M, 32) uint8
+
+The map frame (DESIGN.md section 2) is the first left camera of the base run (the run whose VO
+built the map), OpenCV axes (x right, y down, z forward), metres; every pose of a map is
+``map_from_cam``, kept in arrays named ``world_from_cam`` where the world is the map frame. The
+reference run (the centermost, for labels) is another role and may be another run.
 
 The whole folder is written into a temp folder beside ``out`` and renamed into place, so an
 interrupted build leaves either the old map or the new one, never a mix.
@@ -98,8 +103,8 @@ class MapLoop:
 
 @dataclass
 class RunMap:
-    """One run inside a map. Poses are 4x4 ``world_from_cam`` of the left camera in the MAP
-    frame; per frame (N): ``timestamps`` s, ``world_from_cam`` (optimised), ``vo_world_from_cam``
+    """One run inside a map. Poses are 4x4 ``world_from_cam`` of the left camera with the map
+    frame as the world (``map_from_cam``, see the module docstring); per frame (N): ``timestamps`` s, ``world_from_cam`` (optimised), ``vo_world_from_cam``
     (VO only), ``status`` (TrackStatus values), ``inliers``, ``frame_keyframe`` (keyframe id),
     ``kf_from_cam`` (N, 4, 4), ``image_names`` (left image path relative to ``path``).
     ``landmark_ids`` of the keyframes index ``landmarks_world`` (M, 3) / ``landmark_descriptors``
@@ -129,13 +134,19 @@ class RunMap:
 @dataclass
 class Map:
     """A map: calibration of the (single) rig, runs by name (insertion order = key order of the
-    pose graph), the reference run, loops, the loop detector's vocabulary and summary numbers.
-    ``reference_choice`` (``reference.json``) records why the reference was chosen: the summed
-    lateral distance of each run to the others, metres; with one run it is that run, sum 0."""
+    pose graph), the base run, the reference run, loops, the loop detector's vocabulary and
+    summary numbers. ``base_run``: the run whose VO built the map; its first left camera is the
+    map frame (empty: the first run). ``reference_run``: the centermost run, for labels; it may
+    be another run. ``reference_choice`` (``reference.json``) records why the reference was
+    chosen: the summed lateral distance of each run to the others, metres; with one run it is
+    that run, sum 0. ``graph``: the joint pose graph that was solved, in the pose-only Gaussian
+    form ``graph.g2o`` holds (:func:`slamsteer.mapping.posegraph.MapGraph`); None: rebuilt from
+    the runs' edges and the loops when saved (:func:`map_graph`)."""
 
     calib: StereoCalib
     runs: dict[str, RunMap]
     reference_run: str
+    base_run: str = ""
     loops: list[MapLoop] = field(default_factory=list)
     vocabulary_words: np.ndarray | None = None
     created: str = ""
@@ -143,6 +154,11 @@ class Map:
     stats: dict = field(default_factory=dict)
     metrics: dict = field(default_factory=dict)
     reference_choice: dict = field(default_factory=dict)
+    graph: object = None
+
+    def __post_init__(self) -> None:
+        if not self.base_run and self.runs:
+            self.base_run = next(iter(self.runs))
 
     def run_index(self, name: str) -> int:
         """Position of a run (its key range in the pose graph)."""
@@ -152,6 +168,11 @@ class Map:
     def reference(self) -> RunMap:
         """The reference run's :class:`RunMap`."""
         return self.runs[self.reference_run]
+
+    @property
+    def base(self) -> RunMap:
+        """The base run's :class:`RunMap` (its first left camera is the map frame)."""
+        return self.runs[self.base_run]
 
 
 # ---------------------------------------------------------------------------------- save
@@ -229,6 +250,7 @@ def _manifest(m: Map) -> dict:
         "version": m.version,
         "slamsteer": __version__,
         "created": m.created,
+        "base_run": m.base_run,
         "reference_run": m.reference_run,
         "runs": [
             {
@@ -312,6 +334,8 @@ def save_map(
     out = check_map_destination(out)
     if m.reference_run not in m.runs:
         raise ValueError(f"reference run {m.reference_run!r} is not among the runs {list(m.runs)}")
+    if m.base_run not in m.runs:
+        raise ValueError(f"base run {m.base_run!r} is not among the runs {list(m.runs)}")
     out.parent.mkdir(parents=True, exist_ok=True)
     if not m.created:
         m.created = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
@@ -404,7 +428,7 @@ def map_graph(m: Map, config=None):
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     for name, run in m.runs.items():
         index = m.run_index(name)
-        prior = run.keyframes[0] if name == m.reference_run and run.keyframes else None
+        prior = run.keyframes[0] if name == m.base_run and run.keyframes else None
         lost = edges_across_losses(run.edges, run.keyframes, list(run.status))
         graph.push_back(build_graph(run.edges, noise, prior, index, robust_edges=lost))
         initial_values(run.keyframes, index, values)
@@ -547,6 +571,12 @@ def load_map(path: str | os.PathLike) -> Map:
         )
     if reference not in runs:
         raise UserError(f"{manifest_path}: reference_run {reference!r} is not among the runs")
+    # maps written before base_run was a field kept it in stats, older ones not at all (the
+    # reference run was the base run then)
+    stats = manifest.get("stats", {})
+    base_run = manifest.get("base_run") or stats.get("base_run") or reference
+    if base_run not in runs:
+        raise UserError(f"{manifest_path}: base_run {base_run!r} is not among the runs")
     loops_path = path / "loops.json"
     loops = (
         [MapLoop.from_dict(d) for d in json.loads(loops_path.read_text())]
@@ -563,11 +593,12 @@ def load_map(path: str | os.PathLike) -> Map:
         calib=calib,
         runs=runs,
         reference_run=reference,
+        base_run=base_run,
         loops=loops,
         vocabulary_words=words,
         created=manifest.get("created", ""),
         version=manifest["version"],
-        stats=manifest.get("stats", {}),
+        stats=stats,
         metrics=metrics,
         reference_choice=reference_choice,
     )
