@@ -140,3 +140,65 @@ def test_demo_report_gives_the_share_beside_the_map():
     text = _markdown(report)
     assert "95.9 % of 750 frames" in text
     assert "100.0 % of the frames within 2 m of the base run's path" in text
+
+
+def test_graph_g2o_is_the_joint_graph_and_reoptimises_to_the_saved_poses(shared_map):
+    """graph.g2o read with gtsam.readG2o and solved from perturbed poses gives back the map's
+    keyframe poses of the base run and frame poses of the relocalized run. Measured on this
+    test's runs: base run 1.1e-9 m / 2.5e-11 rad, relocalized run 1.9e-5 m / 3.1e-7 rad (the
+    multi-session solve stops at LM's default relative tolerance, 1e-5)."""
+    import gtsam
+
+    from slamsteer.mapping.posegraph import (
+        FRAME_NODES,
+        KEYS_PER_RUN,
+        MAP_ORIGIN_INDEX,
+        pose_key,
+    )
+
+    m = load_map(shared_map)
+    graph, values = gtsam.readG2o(str(shared_map / "graph.g2o"), True)
+    assert "FIX" in (shared_map / "graph.g2o").read_text()
+    base, other = m.runs["run_000"], m.runs["run_001"]
+    nodes = {gtsam.Symbol(pose_key(kf.id, 0)).index(): kf.world_from_cam for kf in base.keyframes}
+    frames = {KEYS_PER_RUN + FRAME_NODES + i: T for i, T in enumerate(other.world_from_cam)}
+    assert sorted(values.keys()) == sorted([*nodes, *frames, MAP_ORIGIN_INDEX])
+    from_origin = [graph.at(i).keys()[1] for i in range(graph.size())]
+    from_origin = [
+        k for i, k in enumerate(from_origin) if graph.at(i).keys()[0] == MAP_ORIGIN_INDEX
+    ]
+    # the base run's prior on its first keyframe, one per relocalized (inlier) frame of the other
+    assert gtsam.Symbol(pose_key(base.keyframes[0].id, 0)).index() in from_origin
+    tied = [k for k in from_origin if k in frames]
+    assert len(tied) == int(np.sum(other.status == "relocalized")) > 10
+    assert len(tied) == len(set(tied))
+
+    graph.add(
+        gtsam.PriorFactorPose3(MAP_ORIGIN_INDEX, gtsam.Pose3(), gtsam.noiseModel.Constrained.All(6))
+    )
+    rng = np.random.default_rng(0)
+    start = gtsam.Values()
+    for key in values.keys():
+        pose = values.atPose3(key)
+        if key != MAP_ORIGIN_INDEX:
+            pose = pose.retract(np.r_[rng.normal(0, 0.01, 3), rng.normal(0, 0.2, 3)])
+        start.insert(key, pose)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(200)
+    params.setRelativeErrorTol(1e-14)
+    params.setAbsoluteErrorTol(1e-14)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, start, params).optimize()
+
+    def worst(poses: dict) -> tuple[float, float]:
+        logs = np.array(
+            [
+                gtsam.Pose3.Logmap(gtsam.Pose3(T).between(result.atPose3(k)))
+                for k, T in poses.items()
+            ]
+        )
+        return float(np.abs(logs[:, 3:]).max()), float(np.abs(logs[:, :3]).max())
+
+    dt_base, dr_base = worst(nodes)
+    dt_other, dr_other = worst(frames)
+    assert dt_base < 1e-8 and dr_base < 1e-9, (dt_base, dr_base)
+    assert dt_other < 1e-4 and dr_other < 3e-6, (dt_other, dr_other)

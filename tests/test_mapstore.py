@@ -103,7 +103,7 @@ def assert_maps_equal(a: Map, b: Map) -> None:
         b.reference_run,
         b.created,
     )
-    assert list(a.runs) == list(b.runs)
+    assert list(a.runs) == list(b.runs) and a.base_run == b.base_run
     for name in a.runs:
         ra, rb = a.runs[name], b.runs[name]
         for attr in (
@@ -269,10 +269,29 @@ def test_reference_json_and_stale_temps_of_killed_builds(tmp_path):
     assert load_map(out).reference.name == "run_a"
 
 
+def test_base_run_is_saved_and_old_manifests_fall_back(tmp_path):
+    m = synthetic_map(tmp_path)
+    assert m.base_run == "run_a"  # default: the first run
+    out = save_map(m, tmp_path / "map")
+    manifest = json.loads((out / "map.json").read_text())
+    assert manifest["base_run"] == "run_a"
+    del manifest["base_run"]  # written before base_run was a field: it was in stats
+    manifest["stats"]["base_run"] = "run_a"
+    (out / "map.json").write_text(json.dumps(manifest))
+    assert load_map(out).base_run == "run_a"
+    del manifest["stats"]["base_run"]  # older still: the reference run was the base run
+    (out / "map.json").write_text(json.dumps(manifest))
+    assert load_map(out).base_run == "run_a"
+    manifest["base_run"] = "run_z"
+    (out / "map.json").write_text(json.dumps(manifest))
+    with pytest.raises(UserError, match="base_run 'run_z' is not among the runs"):
+        load_map(out)
+
+
 def test_two_runs_keep_their_own_keys_landmarks_and_colmap_ids(tmp_path):
     import gtsam
 
-    from slamsteer.mapping.posegraph import KEYS_PER_RUN, key_to_run_keyframe
+    from slamsteer.mapping.posegraph import KEYS_PER_RUN, MAP_ORIGIN_INDEX, key_to_run_keyframe
 
     a, b = (
         synthetic_run("run_a", tmp_path, n_kf=4, seed=1),
@@ -312,6 +331,7 @@ def test_two_runs_keep_their_own_keys_landmarks_and_colmap_ids(tmp_path):
         KEYS_PER_RUN,
         KEYS_PER_RUN + 1,
         KEYS_PER_RUN + 2,
+        MAP_ORIGIN_INDEX,
     ]
     rec = pycolmap.Reconstruction(str(out / "colmap"))
     observed = [

@@ -153,9 +153,9 @@ def test_keys_per_run_and_frame_attachment(tmp_path):
     path = tmp_path / "graph.g2o"
     write_g2o(graph, values, path)
     graph2, values2 = gtsam.readG2o(str(path), True)
-    assert values2.size() == len(kfs)
-    assert graph2.size() == len(edges) + 1  # between factors (the prior is not a g2o edge)
-    np.testing.assert_allclose(values2.atPose3(3).matrix(), est[3], atol=1e-4)  # g2o text precision
+    assert values2.size() == len(kfs) + 1  # and the map origin
+    assert graph2.size() == len(edges) + 2  # the loop, the prior as an edge from the origin
+    np.testing.assert_allclose(values2.atPose3(3).matrix(), est[3], atol=1e-12)  # full precision
 
 
 def stereo_keyframe(seq, index: int, kf_id: int) -> Keyframe:
@@ -473,7 +473,8 @@ def test_road_planes_remove_the_height_drift_a_loop_cannot(tmp_path):
     on = PoseGraphConfig()
     planar, ground, report = solve_with_ground(kfs, edges + [loop], on, tmp_path / "g.g2o")
     graph2, values2 = gtsam.readG2o(str(tmp_path / "g.g2o"), True)
-    assert values2.size() == len(kfs) and graph2.size() == len(edges) + 1  # planes left out
+    # the loop, the prior and a stand-in edge from the origin per keyframe for its plane factors
+    assert values2.size() == len(kfs) + 1 and graph2.size() == len(edges) + 2 + len(kfs)
     assert len(ground.observations) == len(kfs) and ground.nodes == 5  # 400 m: a node per 100 m
     dz_closed = np.abs(closed[:, 2, 3] - truth[:, 2, 3])
     dz_planar = np.abs(planar[:, 2, 3] - truth[:, 2, 3])

@@ -23,6 +23,7 @@ from slamsteer.io.sequence import open_sequence
 from slamsteer.mapping.config import MapConfig
 from slamsteer.mapping.loops import LoopSearch, detect_loops, loop_covariance
 from slamsteer.mapping.posegraph import (
+    MapGraph,
     NoiseModels,
     OptimizationReport,
     build_graph,
@@ -32,6 +33,7 @@ from slamsteer.mapping.posegraph import (
     initial_values,
     keyframe_poses,
     optimize,
+    read_map_g2o,
 )
 from slamsteer.mapping.store import (
     Map,
@@ -352,6 +354,7 @@ def add_run(
     report = dict(merged.report)
     if merged.relocalized:
         m.runs[name] = relocalized_run(name, path, vo, sequence, merged)
+        add_multisession_graph(m, name, merged, config.multisession.key_char)
     return RunAddition(
         name=name,
         path=path.resolve(),
@@ -362,6 +365,25 @@ def add_run(
         seconds=time.perf_counter() - t0,
         report=report,
     )
+
+
+def add_multisession_graph(m: Map, name: str, merged, key_char: str) -> None:
+    """Append the multi-session graph that placed run ``name`` (``merged``, a relocalized
+    :class:`~slamsteer.mapping.multisession.MultiSessionResult`) to the map's joint graph, its
+    frames keyed :func:`~slamsteer.mapping.posegraph.frame_key` of the run's index."""
+    import gtsam
+
+    from slamsteer.mapping.posegraph import MapGraph, frame_key
+
+    if m.graph is None:
+        m.graph = MapGraph()
+    index = m.run_index(name)
+    values, rekey = gtsam.Values(), {}
+    for i, pose in enumerate(np.asarray(merged.world_from_cam, np.float64)):
+        key = gtsam.symbol(key_char, i)
+        values.insert(key, gtsam.Pose3(pose))
+        rekey[key] = frame_key(i, index)
+    m.graph.add_solved(merged.graph, values, rekey)
 
 
 def choose_map_reference(m: Map) -> None:
@@ -511,6 +533,8 @@ def build_map(
             "vo": {k: v for k, v in vo.stats.items() if k != "timing_s"},
         },
     )
+    m.graph = MapGraph()
+    m.graph.add_solved(mapped.graph, mapped.values)
     additions = []
     sequences = {run.name: sequence}
     if len(paths) > 1:
@@ -531,14 +555,7 @@ def build_map(
     timings["total_before_write"] = time.perf_counter() - t_start
     m.stats["timings_s"] = dict(timings)
     t0 = time.perf_counter()
-    out = save_map(
-        m,
-        out,
-        config,
-        mapped.graph if not additions else None,
-        mapped.values if not additions else None,
-        config.colmap_format,
-    )
+    out = save_map(m, out, config, config.colmap_format)
     timings["write"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
     rrd = None
@@ -594,6 +611,8 @@ def relocalize_into_map(
 
     map_dir = Path(map_dir)
     m = load_map(map_dir)
+    if (map_dir / "graph.g2o").is_file():
+        m.graph = read_map_g2o(map_dir / "graph.g2o")
     if config is None:
         cfg_path = map_dir / "config.yaml"
         config = MapConfig.load(cfg_path) if cfg_path.is_file() else MapConfig()

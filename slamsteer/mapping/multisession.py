@@ -74,7 +74,9 @@ class MultiSessionResult:
     ``world_from_cam`` (N, 4, 4) map frame (NaN when ``relocalized`` is False); ``statuses``
     RELOCALIZED (an accepted, non-outlier relocalization), INTERPOLATED (kept by the run's VO
     between or beyond relocalized frames) or LOST (run not relocalized); ``inliers`` (N,) PnP
-    inliers (0 if none); ``report`` counts, graph errors and the reason of a refusal.
+    inliers (0 if none); ``report`` counts, graph errors and the reason of a refusal;
+    ``graph`` the factor graph of the last solve (outliers removed; keys
+    ``gtsam.symbol(key_char, i)``), whose optimum ``world_from_cam`` is; None when refused.
     """
 
     world_from_cam: np.ndarray
@@ -82,6 +84,7 @@ class MultiSessionResult:
     inliers: np.ndarray
     relocalized: bool
     report: dict = field(default_factory=dict)
+    graph: object = None
 
 
 def _robust(config: MultiSessionConfig, base):
@@ -222,9 +225,8 @@ def optimize_multisession(
 
     if (why := enough(int(use.sum()))) is not None:
         return refuse(why)
-    poses, solve1 = _solve(
-        build_graph(vo, lost, relocs, config, use), initial_poses(vo, relocs, use), config
-    )
+    graph = build_graph(vo, lost, relocs, config, use)
+    poses, solve1 = _solve(graph, initial_poses(vo, relocs, use), config)
     report["solve_1"] = solve1
     outliers = []
     for i in np.flatnonzero(use):
@@ -236,7 +238,8 @@ def optimize_multisession(
         report.update(outliers=len(outliers), outlier_frames=outliers)
         if (why := enough(int(use.sum()))) is not None:
             return refuse(why + f" after removing {len(outliers)} outliers")
-        poses, report["solve_2"] = _solve(build_graph(vo, lost, relocs, config, use), poses, config)
+        graph = build_graph(vo, lost, relocs, config, use)
+        poses, report["solve_2"] = _solve(graph, poses, config)
     statuses = [TrackStatus.RELOCALIZED if u else TrackStatus.INTERPOLATED for u in use]
     residual = np.array(
         [pose_disagreement(poses[i], relocs[i].world_from_cam) for i in np.flatnonzero(use)]
@@ -250,7 +253,7 @@ def optimize_multisession(
         reloc_residual_median_deg=float(np.median(residual[:, 1])),
     )
     inliers[~use] = 0
-    return MultiSessionResult(poses, statuses, inliers, True, report)
+    return MultiSessionResult(poses, statuses, inliers, True, report, graph)
 
 
 def merge_run(

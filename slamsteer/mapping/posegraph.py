@@ -7,15 +7,31 @@ world_from_b``. Covariances are 6x6 in GTSAM's tangent order (rx, ry, rz, tx, ty
 
 Keys: ``X(run_index * KEYS_PER_RUN + keyframe_id)`` (``gtsam.symbol_shorthand.X``), so the
 graph of several runs (multi-session) has one key range per run and ``graph.g2o`` keeps them
-apart (``writeG2o`` writes the symbol's index). Road planes (:func:`ground_factors`) are
-``gtsam.OrientedPlane3`` values under ``G(run_index * KEYS_PER_RUN + node)``, in the world
-frame; a plane ``(n, d)`` holds the points ``x`` with ``n . x + d = 0``.
+apart (g2o holds the symbol's index). A relocalized run's multi-session graph has a node per
+frame: ``X(run_index * KEYS_PER_RUN + FRAME_NODES + frame)`` (:func:`frame_key`). Road planes
+(:func:`ground_factors`) are ``gtsam.OrientedPlane3`` values under
+``G(run_index * KEYS_PER_RUN + node)``, in the world frame; a plane ``(n, d)`` holds the points
+``x`` with ``n . x + d = 0``.
+
+``graph.g2o`` of a map (:class:`MapGraph`, :func:`write_map_g2o`) is the joint graph that was
+solved, in the only form g2o stores (Gaussian ``EDGE_SE3:QUAT`` between two poses):
+
+- a prior (the base run's first keyframe; each accepted relocalization of another run, in the
+  map frame) is an edge from the node ``MAP_ORIGIN_INDEX``, the map frame's origin (identity,
+  marked ``FIX``; add a prior on it when optimising with GTSAM);
+- a factor solved with a robust kernel (loops, VO edges across a tracking loss, relocalizations)
+  is its Gaussian with the information scaled by the kernel's weight at the solution (the last
+  reweighting of iteratively reweighted least squares): the same gradient there, so the saved
+  poses are the optimum of the saved graph. Relocalizations the multi-session solve removed as
+  outliers are not in it;
+- road-plane factors (g2o has no plane vertex) are, per keyframe, one edge from the origin whose
+  information is the Gauss-Newton information of that keyframe's plane factors at the solution
+  (planes held at their solved values) and whose measurement gives the same gradient there.
 """
 
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,13 +45,29 @@ from slamsteer.vo.types import FrameEstimate, Keyframe, OdometryEdge, TrackStatu
 
 #: Keyframe ids of one run live in ``[run_index * KEYS_PER_RUN, (run_index + 1) * KEYS_PER_RUN)``.
 KEYS_PER_RUN = 1_000_000
+#: Frame nodes (multi-session graph) of a run start at this offset in its key range.
+FRAME_NODES = KEYS_PER_RUN // 2
+#: Runs of one graph: fewer than this (the index above the last range is the map origin).
+MAX_RUNS = 999
+#: g2o index of the map frame's origin node (identity), the other end of every saved prior.
+MAP_ORIGIN_INDEX = MAX_RUNS * KEYS_PER_RUN
 
 
 def pose_key(keyframe_id: int, run_index: int = 0) -> int:
     """GTSAM key of a keyframe pose: ``X(run_index * KEYS_PER_RUN + keyframe_id)``."""
-    if not 0 <= keyframe_id < KEYS_PER_RUN:
-        raise ValueError(f"keyframe id {keyframe_id} outside [0, {KEYS_PER_RUN})")
+    if not 0 <= keyframe_id < FRAME_NODES:
+        raise ValueError(f"keyframe id {keyframe_id} outside [0, {FRAME_NODES})")
+    if not 0 <= run_index < MAX_RUNS:
+        raise ValueError(f"run index {run_index} outside [0, {MAX_RUNS})")
     return X(run_index * KEYS_PER_RUN + keyframe_id)
+
+
+def frame_key(frame: int, run_index: int) -> int:
+    """GTSAM key of a frame node of a run's multi-session graph:
+    ``X(run_index * KEYS_PER_RUN + FRAME_NODES + frame)``."""
+    if not 0 <= frame < KEYS_PER_RUN - FRAME_NODES:
+        raise ValueError(f"frame {frame} outside [0, {KEYS_PER_RUN - FRAME_NODES})")
+    return pose_key(0, run_index) + FRAME_NODES + frame
 
 
 def key_to_run_keyframe(key: int) -> tuple[int, int]:
@@ -445,36 +477,173 @@ def frame_poses(
     return out
 
 
-def gaussian_copy(graph: gtsam.NonlinearFactorGraph) -> gtsam.NonlinearFactorGraph:
-    """The same between/prior factors with robust models replaced by their Gaussian base (the
-    g2o format has no kernels)."""
-    out = gtsam.NonlinearFactorGraph()
-    for i in range(graph.size()):
-        factor = graph.at(i)
-        model = factor.noiseModel()
-        if isinstance(model, gtsam.noiseModel.Robust):
-            model = model.noise()
-        keys = factor.keys()
-        if isinstance(factor, gtsam.BetweenFactorPose3):
-            out.add(gtsam.BetweenFactorPose3(keys[0], keys[1], factor.measured(), model))
-        elif isinstance(factor, gtsam.PriorFactorPose3):
-            out.add(gtsam.PriorFactorPose3(keys[0], factor.prior(), model))
-    return out
+# ------------------------------------------------------------------------- graph.g2o
+
+
+def map_origin_key() -> int:
+    """GTSAM key of the map frame's origin node: ``X(MAP_ORIGIN_INDEX)``."""
+    return X(MAP_ORIGIN_INDEX)
+
+
+def _weighted_gaussian(model: gtsam.noiseModel.Base, whitened_norm_of) -> gtsam.noiseModel.Base:
+    """The Gaussian of a factor's model as g2o saves it: a robust model becomes its base with
+    the information scaled by the kernel's weight at the residual ``whitened_norm_of(base)``."""
+    if not isinstance(model, gtsam.noiseModel.Robust):
+        return model
+    base = model.noise()
+    weight = float(model.robust().weight(whitened_norm_of(base)))
+    r = np.asarray(base.R())
+    return gtsam.noiseModel.Gaussian.Information(weight * (r.T @ r))
+
+
+def _plane_stand_in(
+    key: int, factors: list, values: gtsam.Values, origin: gtsam.Values
+) -> gtsam.BetweenFactorPose3:
+    """One origin -> pose edge with the Gauss-Newton information and the gradient at ``values``
+    of the road-plane factors on the pose ``key`` (their planes held at ``values``)."""
+    hessian, gradient = np.zeros((6, 6)), np.zeros(6)
+    for factor in factors:
+        lin = factor.linearize(values)
+        assert list(lin.keys())[0] == key  # OrientedPlane3Factor: (pose, plane)
+        a, b = lin.jacobian()
+        a_pose = a[:, :6]
+        hessian += a_pose.T @ a_pose
+        gradient -= a_pose.T @ b
+    # plane factors fix tilt and height only: 1e-3 of the mean eigenvalue on the diagonal keeps
+    # the information invertible, so that a measurement with the gradient exists near the pose
+    info = hessian + 1e-3 * max(np.trace(hessian) / 6, 1e-12) * np.eye(6)
+    pose = values.atPose3(key)
+    measured = pose
+    model = gtsam.noiseModel.Gaussian.Information(info)
+    both = gtsam.Values(origin)
+    both.insert(key, pose)
+    scale = max(float(np.linalg.norm(gradient)), 1e-300)
+    for _ in range(50):  # measured such that the edge's gradient at pose is ``gradient``
+        lin = gtsam.BetweenFactorPose3(map_origin_key(), key, measured, model).linearize(both)
+        a, b = lin.jacobian()
+        miss = gradient + a[:, 6:].T @ b
+        if np.linalg.norm(miss) <= 1e-12 * scale:
+            break
+        measured = measured.retract(-np.linalg.solve(info, miss))
+    else:
+        if np.linalg.norm(miss) > 1e-8 * scale:
+            raise RuntimeError(f"graph.g2o: no road-plane stand-in for key {key}")
+    return gtsam.BetweenFactorPose3(map_origin_key(), key, measured, model)
+
+
+@dataclass
+class MapGraph:
+    """The joint pose graph of a map as ``graph.g2o`` holds it (module docstring): Gaussian
+    ``BetweenFactorPose3`` factors only, and the solved ``world_from_cam`` (map frame) of every
+    node, the origin (identity) included."""
+
+    factors: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
+    values: gtsam.Values = field(default_factory=gtsam.Values)
+
+    def __post_init__(self) -> None:
+        if not self.values.exists(map_origin_key()):
+            self.values.insert(map_origin_key(), gtsam.Pose3())
+
+    def add_solved(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        rekey: dict[int, int] | None = None,
+    ) -> None:
+        """Append a solved graph (its optimised ``values``), in g2o form: priors become edges
+        from the origin, robust factors their reweighted Gaussian, road-plane factors one
+        stand-in edge per keyframe; ``rekey`` maps the graph's pose keys to the map's keys."""
+        rekey = rekey or {}
+        origin = gtsam.Values()
+        origin.insert(map_origin_key(), gtsam.Pose3())
+        planes: dict[int, list] = {}
+        poses: set[int] = set()
+
+        def key_of(k: int) -> int:
+            return rekey.get(k, k)
+
+        for i in range(graph.size()):
+            factor = graph.at(i)
+            if isinstance(factor, gtsam.OrientedPlane3Factor):
+                planes.setdefault(factor.keys()[0], []).append(factor)
+                continue
+            model = factor.noiseModel()
+            error = np.asarray(factor.unwhitenedError(values))
+            gauss = _weighted_gaussian(model, lambda base: np.linalg.norm(base.whiten(error)))
+            keys = list(factor.keys())
+            poses.update(keys)
+            if isinstance(factor, gtsam.PriorFactorPose3):
+                edge = (map_origin_key(), key_of(keys[0]), factor.prior())
+            elif isinstance(factor, gtsam.BetweenFactorPose3):
+                edge = (key_of(keys[0]), key_of(keys[1]), factor.measured())
+            else:
+                raise TypeError(f"graph.g2o: no g2o form for {type(factor).__name__}")
+            self.factors.add(gtsam.BetweenFactorPose3(*edge, gauss))
+        for key, factors in planes.items():
+            stand_in = _plane_stand_in(key, factors, values, origin)
+            self.factors.add(
+                gtsam.BetweenFactorPose3(
+                    map_origin_key(), key_of(key), stand_in.measured(), stand_in.noiseModel()
+                )
+            )
+            poses.add(key)
+        for key in sorted(poses):
+            if not self.values.exists(key_of(key)):
+                self.values.insert(key_of(key), values.atPose3(key))
+
+
+def _g2o_number(x: float) -> str:
+    return repr(float(x))
+
+
+def write_map_g2o(graph: MapGraph, path: str | os.PathLike) -> None:
+    """Write ``graph`` as g2o text atomically, numbers to full float64 precision (``writeG2o``
+    rounds to 6 digits): ``VERTEX_SE3:QUAT index x y z qx qy qz qw`` per node, ``EDGE_SE3:QUAT a b
+    x y z qx qy qz qw`` + the upper triangle of the 6x6 information in g2o order (translation
+    first) per factor, ``FIX`` on the map origin. ``gtsam.readG2o(path, True)`` reads it."""
+    from slamsteer.io.atomic import write_text
+
+    def pose_text(pose: gtsam.Pose3) -> str:
+        q = pose.rotation().toQuaternion()
+        numbers = [*pose.translation(), q.x(), q.y(), q.z(), q.w()]
+        return " ".join(_g2o_number(v) for v in numbers)
+
+    lines = []
+    for key in sorted(graph.values.keys()):
+        index = gtsam.Symbol(key).index()
+        lines.append(f"VERTEX_SE3:QUAT {index} {pose_text(graph.values.atPose3(key))}")
+    order = [3, 4, 5, 0, 1, 2]  # GTSAM tangent order is (rotation, translation)
+    for i in range(graph.factors.size()):
+        factor = graph.factors.at(i)
+        a, b = (gtsam.Symbol(k).index() for k in factor.keys())
+        r = np.asarray(factor.noiseModel().R())
+        info = (r.T @ r)[np.ix_(order, order)]
+        upper = " ".join(_g2o_number(info[j, k]) for j in range(6) for k in range(j, 6))
+        lines.append(f"EDGE_SE3:QUAT {a} {b} {pose_text(factor.measured())} {upper}")
+    lines.append(f"FIX {MAP_ORIGIN_INDEX}")
+    write_text(Path(path), "\n".join(lines) + "\n")
 
 
 def write_g2o(
     graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, path: str | os.PathLike
 ) -> None:
-    """``gtsam.writeG2o`` of the graph's between and prior factors and its poses (robust
-    kernels dropped: g2o has none; road planes left out) atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        gtsam.writeG2o(gaussian_copy(graph), gtsam.utilities.allPose3s(values), tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """A solved ``graph`` at its optimised ``values`` as ``graph.g2o`` (one :class:`MapGraph`)."""
+    out = MapGraph()
+    out.add_solved(graph, values)
+    write_map_g2o(out, path)
+
+
+def read_map_g2o(path: str | os.PathLike) -> MapGraph:
+    """A map's ``graph.g2o`` back as a :class:`MapGraph` (``gtsam.readG2o``; keys ``X(index)``)."""
+    graph, values = gtsam.readG2o(str(path), True)
+    out = MapGraph(gtsam.NonlinearFactorGraph(), gtsam.Values())
+    for key in values.keys():
+        if X(key) != map_origin_key():
+            out.values.insert(X(key), values.atPose3(key))
+    for i in range(graph.size()):
+        factor = graph.at(i)
+        a, b = factor.keys()
+        out.factors.add(
+            gtsam.BetweenFactorPose3(X(a), X(b), factor.measured(), factor.noiseModel())
+        )
+    return out

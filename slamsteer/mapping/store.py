@@ -5,7 +5,8 @@ Layout written by :func:`save_map`::
     map.json                  manifest: version, runs [{name, path, frames, keyframes, ...}],
                               base_run, reference_run, calibration (P_left, P_right, width,
                               height), created, slamsteer version, stats
-    graph.g2o                 the joint pose graph that was solved (:func:`write_map_graph`)
+    graph.g2o                 the joint pose graph that was solved, Gaussian factors only
+                              (:class:`slamsteer.mapping.posegraph.MapGraph`)
     loops.json                accepted loop closures (keyframe ids, relative pose, inliers)
     reference.json            the reference run and the summed lateral distances behind it
     vocabulary.npz            the ORB words of the loop detector (words (K, 32) uint8)
@@ -140,7 +141,7 @@ class Map:
     be another run. ``reference_choice`` (``reference.json``) records why the reference was
     chosen: the summed lateral distance of each run to the others, metres; with one run it is
     that run, sum 0. ``graph``: the joint pose graph that was solved, in the pose-only Gaussian
-    form ``graph.g2o`` holds (:func:`slamsteer.mapping.posegraph.MapGraph`); None: rebuilt from
+    form ``graph.g2o`` holds (:class:`slamsteer.mapping.posegraph.MapGraph`); None: rebuilt from
     the runs' edges and the loops when saved (:func:`map_graph`)."""
 
     calib: StereoCalib
@@ -318,18 +319,17 @@ def save_map(
     m: Map,
     out: str | os.PathLike,
     config=None,
-    graph=None,
-    values=None,
     colmap_format: str = "text",
 ) -> Path:
     """Write the map folder ``out`` (see the module docstring) via a temp folder and a rename.
 
-    ``config`` (a StageConfig) is saved as ``config.yaml``; ``graph``/``values`` (GTSAM) as
-    ``graph.g2o`` (built from the map's edges and loops when not given). An existing ``out``
-    that is not a map folder is refused rather than replaced.
+    ``config`` (a StageConfig) is saved as ``config.yaml``; ``m.graph`` (the joint graph that was
+    solved) as ``graph.g2o``, or, when None, the graph :func:`map_graph` builds from the runs'
+    edges and the loops. An existing ``out`` that is not a map folder is refused rather than
+    replaced.
     """
     from slamsteer.mapping.colmap_export import export_colmap
-    from slamsteer.mapping.posegraph import write_g2o
+    from slamsteer.mapping.posegraph import MapGraph, write_map_g2o
 
     out = check_map_destination(out)
     if m.reference_run not in m.runs:
@@ -355,9 +355,11 @@ def save_map(
             write_json(tmp / "metrics.json", m.metrics)
         if config is not None:
             config.save(tmp / "config.yaml")
-        if graph is None or values is None:
-            graph, values = map_graph(m)
-        write_g2o(graph, values, tmp / "graph.g2o")
+        graph = m.graph
+        if graph is None:
+            graph = MapGraph()
+            graph.add_solved(*map_graph(m))
+        write_map_g2o(graph, tmp / "graph.g2o")
         export_colmap(m, tmp / "colmap", fmt=colmap_format)
         write_json(tmp / "map.json", _manifest(m))  # last: its presence marks a complete map
         _swap_into_place(tmp, out)
@@ -410,9 +412,11 @@ def _fsync_dir(path: Path) -> None:
 
 
 def map_graph(m: Map, config=None):
-    """The pose graph of a map (GTSAM graph + values at the map's keyframe poses): a prior on the
-    reference run's first keyframe, each run's odometry edges, the loops. ``config`` is a
-    PoseGraphConfig (defaults when None)."""
+    """A pose graph of a map rebuilt from what the map holds (GTSAM graph + values at the map's
+    keyframe poses): a prior on the base run's first keyframe, each run's odometry edges, the
+    loops; no road planes and no relocalizations, so this is the solved graph only for a map of
+    one run built without road planes (a built map carries the solved one, ``Map.graph``).
+    ``config`` is a PoseGraphConfig (defaults when None)."""
     import gtsam
 
     from slamsteer.mapping.config import PoseGraphConfig
