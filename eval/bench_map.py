@@ -32,6 +32,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from slamsteer.analysis import evaluate_map
 from slamsteer.geometry import invert, make_pose, rot_z
 from slamsteer.mapping.build import build_map
 from slamsteer.mapping.config import GroundPlaneConfig, MapConfig, PoseGraphConfig
@@ -67,10 +68,11 @@ def bench_build(run: Path, out: Path) -> dict:
     t0 = time.perf_counter()
     report = build_map([run], out, MapConfig(), progress=False)
     wall = time.perf_counter() - t0
+    metrics = evaluate_map(out).metrics
     row = {"run": run.name, "wall_s": wall, **report.as_dict()}
     for key in ("vo", "loop_closed"):
-        if key in report.metrics:
-            mt = report.metrics[key]
+        if key in metrics:
+            mt = metrics[key]
             row[f"ate_{key}_m"] = mt["ate"]["rmse_m"]
             row[f"t_rel_{key}_pct"] = mt["kitti"]["t_rel_pct"]
             row[f"drift_{key}_m"] = mt["drift"]["trans_m"]

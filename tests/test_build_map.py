@@ -15,6 +15,7 @@ import pytest
 
 from slamsteer.errors import UserError
 from slamsteer.io.poses import read_kitti_poses, read_tum_poses
+from slamsteer.analysis import evaluate_map
 from slamsteer.mapping.build import build_map
 from slamsteer.mapping.config import LoopConfig, MapConfig
 from slamsteer.mapping.store import load_map
@@ -46,6 +47,7 @@ def built(kitti_seq1, tmp_path_factory):
         loops=LoopConfig(vocabulary_words=256)
     )  # a smaller vocabulary keeps it quick
     report = build_map([kitti_seq1], out, config, rerun=out.parent / "kitti.rrd", progress=False)
+    evaluate_map(out)
     return kitti_seq1, out, report, config
 
 
@@ -214,3 +216,31 @@ def test_refuses_to_write_over_a_foreign_folder_before_working(tmp_path, kitti_s
     monkeypatch.setattr(odometry, "run_odometry", no_vo)
     with pytest.raises(UserError, match="is not a map"):
         build_map([kitti_seq1], kitti_seq1, progress=False)
+
+
+def test_build_map_command_on_a_drive_too_short_for_kitti_segments(kitti_seq1, tmp_path):
+    """4 frames (about 4 m, shorter than the 5 m KITTI segment): the map and metrics.json are
+    written, the report prints '-' for t_rel and r_rel instead of crashing (issue 19)."""
+    import shutil
+    import subprocess
+    import sys
+
+    short = tmp_path / "short"
+    for side in ("image_l", "image_r"):
+        (short / side).mkdir(parents=True)
+        for i in range(4):
+            shutil.copy(kitti_seq1 / side / f"{i:06d}.png", short / side)
+    shutil.copy(kitti_seq1 / "calib.txt", short)
+    poses = (kitti_seq1 / "poses.txt").read_text().splitlines()[:4]
+    (short / "poses.txt").write_text("\n".join(poses) + "\n")
+    cli = [sys.executable, "-c", "from slamsteer.cli import main; main()"]
+    done = subprocess.run(
+        [*cli, "build-map", str(short), "--out", str(tmp_path / "map"), "-q"],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr
+    metrics = json.loads((tmp_path / "map" / "metrics.json").read_text())
+    assert metrics["loop_closed"]["kitti"]["t_rel_pct"] is None
+    line = next(ln for ln in done.stdout.splitlines() if "loop closed: ATE" in ln)
+    assert " m / - % / - deg/100m" in line, line

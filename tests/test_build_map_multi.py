@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from slamsteer.analysis import evaluate_map
 from slamsteer.errors import UserError
 from slamsteer.mapping.build import build_map, relocalize_into_map
 from slamsteer.mapping.store import load_map
@@ -32,6 +33,7 @@ def runs(tmp_path_factory) -> list[Path]:
 def shared_map(runs, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("maps") / "map"
     build_map(runs, out, progress=False)
+    evaluate_map(out)
     return out
 
 
@@ -57,7 +59,7 @@ def test_second_run_lands_in_the_map_beside_the_first(shared_map):
 
 
 def test_beside_path_counts_frames_near_the_base_path():
-    from slamsteer.mapping.build import beside_path
+    from slamsteer.analysis import beside_path
 
     path = np.tile(np.eye(4), (50, 1, 1))
     path[:, 0, 3] = np.arange(50.0)  # 0..49 m along x
@@ -97,6 +99,8 @@ def test_relocalize_command_adds_a_run(runs, tmp_path):
     assert done.returncode == 0, done.stderr
     m = load_map(tmp_path / "map")
     assert set(m.runs) == {"run_000", "run_001"}
+    metrics = json.loads((tmp_path / "map" / "metrics.json").read_text())
+    assert set(metrics["relocalized_runs"]) == {"run_001"}  # evaluated anew by the command
     again = subprocess.run(
         [*cli, "relocalize", str(tmp_path / "map"), str(runs[1]), "-q"],
         capture_output=True,

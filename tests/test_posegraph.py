@@ -300,7 +300,10 @@ def test_build_map_closes_a_real_loop(kitti_seq1, tmp_path):
     assert report.loops_accepted >= 1 and report.loops_kept == report.loops_accepted
     # the VO's guess across the loss is robust too, so closing the loops lowers the error
     assert report.optimization.error_after < 0.5 * report.optimization.error_before
-    vo, closed = report.metrics["vo"], report.metrics["loop_closed"]
+    from slamsteer.analysis import evaluate_map
+
+    metrics = evaluate_map(tmp_path / "map").metrics
+    vo, closed = metrics["vo"], metrics["loop_closed"]
     assert vo["ate"]["rmse_m"] > 3.0
     assert closed["ate"]["rmse_m"] < 0.3
     loop = report.map.loops[0]

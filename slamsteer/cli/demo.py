@@ -86,6 +86,7 @@ def demo(
     timings["contact_sheet"] = time.perf_counter() - t0
 
     console.rule("3/4 build the shared map (VO + pose graph, other runs relocalized)")
+    from slamsteer.analysis import evaluate_map
     from slamsteer.mapping.build import build_map
     from slamsteer.mapping.store import load_map
 
@@ -93,6 +94,8 @@ def demo(
     map_dir = out / "map"
     if not (map_dir / "map.json").is_file():
         build_map(run_dirs, map_dir, progress=progress)
+    if not (map_dir / "metrics.json").is_file():
+        evaluate_map(map_dir)
     slam_map = load_map(map_dir)
     timings["build_map"] = time.perf_counter() - t0
 
@@ -133,8 +136,12 @@ def _contact_sheet(town: str, path: Path) -> None:
 
 
 def _summary(out: Path, recorded, slam_map, label_report: dict, timings: dict) -> dict:
-    metrics = slam_map.metrics
-    base = metrics.get("loop_closed", {})
+    import dataclasses
+
+    from slamsteer.analysis import MapEvaluation
+
+    evaluation = MapEvaluation.from_metrics(slam_map.metrics)
+    base = evaluation.loop_closed
     return {
         "out": str(out),
         "runs": [{"name": r.path.name, "frames": r.frames, "status": r.status} for r in recorded],
@@ -144,21 +151,12 @@ def _summary(out: Path, recorded, slam_map, label_report: dict, timings: dict) -
             "keyframes": slam_map.stats.get("keyframes"),
             "landmarks": slam_map.stats.get("landmarks"),
             "loops_kept": slam_map.stats.get("loops_kept"),
-            "base_run_ate_m": base.get("ate", {}).get("rmse_m"),
-            "base_run_t_rel_pct": base.get("kitti", {}).get("t_rel_pct"),
-            "base_run_r_rel_deg_per_100m": base.get("kitti", {}).get("r_rel_deg_per_100m"),
+            "base_run_ate_m": None if base is None else base.ate_rmse_m,
+            "base_run_t_rel_pct": None if base is None else base.t_rel_pct,
+            "base_run_r_rel_deg_per_100m": None if base is None else base.r_rel_deg_per_100m,
             "relocalized": slam_map.stats.get("relocalized_runs", {}),
             "relocalized_errors": {
-                name: {
-                    "share": v.get("relocalized_share"),
-                    "share_beside_map": v.get("relocalized_share_beside_map"),
-                    "beside_map_radius_m": v.get("beside_map_radius_m"),
-                    "lateral_median_m_vs_base": v["relative_to_base"]["lateral_m"]["median"],
-                    "position_median_m_vs_base": v["relative_to_base"]["position_m"]["median"],
-                    "heading_median_deg_vs_base": v["relative_to_base"]["heading_deg"]["median"],
-                    "lateral_median_m_absolute": v["absolute"]["lateral_m"]["median"],
-                }
-                for name, v in metrics.get("relocalized_runs", {}).items()
+                name: dataclasses.asdict(score) for name, score in evaluation.relocalized.items()
             },
         },
         "labels": label_report,

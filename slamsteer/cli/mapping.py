@@ -35,11 +35,13 @@ def build_map_command(
     from rich.console import Console
     from rich.table import Table
 
+    from slamsteer.analysis import evaluate_map
     from slamsteer.mapping.build import build_map
     from slamsteer.mapping.config import MapConfig
 
     cfg = MapConfig.load(config) if config else MapConfig()
     report = build_map(runs, out, cfg, rerun=rerun, progress=not quiet)
+    evaluation = evaluate_map(report.out)
 
     table = Table(title=f"map {report.out}", show_header=False)
     t = report.timings_s
@@ -65,18 +67,9 @@ def build_map_command(
         ),
         ("fps (whole build)", f"{report.fps:.2f}"),
     ]
-    for key, label in (("vo", "VO only"), ("loop_closed", "loop closed")):
-        mt = report.metrics.get(key)
-        if mt:
-            rows.append(
-                (
-                    f"{label}: ATE rmse / t_rel / r_rel",
-                    (
-                        f"{mt['ate']['rmse_m']:.3f} m / {mt['kitti']['t_rel_pct']:.2f} % / "
-                        f"{mt['kitti']['r_rel_deg_per_100m']:.3f} deg/100m"
-                    ),
-                )
-            )
+    for score, label in ((evaluation.vo, "VO only"), (evaluation.loop_closed, "loop closed")):
+        if score is not None:  # '-' for what a short drive cannot give (no KITTI segment)
+            rows.append((f"{label}: ATE rmse / t_rel / r_rel", score.text()))
     if report.rerun:
         rows.append(("rerun", str(report.rerun)))
     if len(report.map.runs) > 1 or report.additions:
@@ -86,13 +79,14 @@ def build_map_command(
     console = Console(stderr=False)
     console.print(table)
     if report.additions:
-        console.print(relocalization_table(report.additions, report.map.metrics))
+        console.print(relocalization_table(report.additions, evaluation))
 
 
-def relocalization_table(additions, metrics: dict):
-    """A rich table: one row per relocalized (or refused) run, with GT errors when known. "share
-    beside map": the relocalized share of the frames near the base run's GT path
-    (``build.BESIDE_MAP_M``), the ones the map covers."""
+def relocalization_table(additions, evaluation):
+    """A rich table: one row per relocalized (or refused) run, with GT errors when known
+    (``evaluation``: a :class:`slamsteer.analysis.MapEvaluation`). "share beside map": the
+    relocalized share of the frames near the base run's GT path (``analysis.BESIDE_MAP_M``), the
+    ones the map covers."""
     from rich.table import Table
 
     table = Table(title="runs relocalized into the map")
@@ -108,15 +102,14 @@ def relocalization_table(additions, metrics: dict):
         "note",
     ):
         table.add_column(col)
-    errors = metrics.get("relocalized_runs", {})
     for a in additions:
-        beside = errors.get(a.name, {}).get("relocalized_share_beside_map")
-        e = errors.get(a.name, {}).get("relative_to_base")
+        e = evaluation.relocalized.get(a.name)
+        beside = None if e is None else e.share_beside_map
         err = (
             (
-                f"{100 * e['lateral_m']['median']:.1f}",
-                f"{100 * e['position_m']['median']:.1f}",
-                f"{e['heading_deg']['median']:.3f}",
+                f"{100 * e.lateral_median_m_vs_base:.1f}",
+                f"{100 * e.position_median_m_vs_base:.1f}",
+                f"{e.heading_median_deg_vs_base:.3f}",
             )
             if e
             else ("-", "-", "-")
@@ -149,14 +142,16 @@ def relocalize_command(
     """
     from rich.console import Console
 
+    from slamsteer.analysis import evaluate_map
     from slamsteer.mapping.build import relocalize_into_map
     from slamsteer.mapping.config import MapConfig
     from slamsteer.mapping.store import load_map
 
     cfg = MapConfig.load(config) if config else None
     additions = relocalize_into_map(map_dir, runs, cfg, progress=not quiet)
+    evaluation = evaluate_map(map_dir)
     m = load_map(map_dir)
-    Console().print(relocalization_table(additions, m.metrics))
+    Console().print(relocalization_table(additions, evaluation))
     print(f"reference run: {m.reference_run}")
     refused = [a for a in additions if not a.relocalized]
     if refused:

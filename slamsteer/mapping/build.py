@@ -64,7 +64,6 @@ class BuildReport:
     lost_frames: int
     optimization: OptimizationReport
     timings_s: dict[str, float] = field(default_factory=dict)
-    metrics: dict = field(default_factory=dict)
     rerun: Path | None = None
     additions: list = field(default_factory=list)
 
@@ -199,20 +198,6 @@ def map_run(
     return RunMapping(run, search, map_loops, graph, values, report)
 
 
-def run_metrics(gt_world_from_cam: np.ndarray | None, run: RunMap) -> dict:
-    """``trajectory_metrics`` of the VO-only and the loop-closed trajectories against ground
-    truth (empty without ground truth)."""
-    if gt_world_from_cam is None:
-        return {}
-    from slamsteer.metrics import trajectory_metrics
-
-    return {
-        "run": run.name,
-        "vo": trajectory_metrics(gt_world_from_cam, run.vo_world_from_cam),
-        "loop_closed": trajectory_metrics(gt_world_from_cam, run.world_from_cam),
-    }
-
-
 def unique_run_name(path: Path, taken: Sequence[str]) -> str:
     """The map name of a run: its folder's name, prefixed by the parent folder's name when
     another run of the map already has that name (``wet/run_000`` -> ``wet-run_000``)."""
@@ -225,14 +210,6 @@ def unique_run_name(path: Path, taken: Sequence[str]) -> str:
     while name in taken:
         name, k = f"{base}-{k}", k + 1
     return name
-
-
-def gt_up(sequence) -> np.ndarray:
-    """Up vector (3,) of a sequence's ground-truth world: +z for our simulator's runs (z-up
-    world), else minus the first GT camera's y axis (KITTI's world is its first camera)."""
-    if getattr(sequence, "layout", "") == "run":
-        return np.array([0.0, 0.0, 1.0])
-    return -np.asarray(sequence.gt_world_from_cam[0][:3, 1], np.float64)
 
 
 def relocalized_run(name: str, path: Path, vo: VOResult, sequence, merged) -> RunMap:
@@ -411,62 +388,6 @@ def choose_map_reference(m: Map) -> None:
     }
 
 
-#: A run frame counts as beside the map when its GT position is this close to the base run's GT
-#: path (metres): drivers of one road keep within about a metre of each other.
-BESIDE_MAP_M = 2.0
-
-
-def beside_path(gt_path: np.ndarray, gt: np.ndarray, radius_m: float = BESIDE_MAP_M) -> np.ndarray:
-    """(N,) bool: which poses of ``gt`` (N, 4, 4) lie within ``radius_m`` metres of a position of
-    ``gt_path`` (M, 4, 4), both in one frame."""
-    from scipy.spatial import cKDTree
-
-    dist, _ = cKDTree(gt_path[:, :3, 3]).query(gt[:, :3, 3])
-    return dist <= radius_m
-
-
-def relocalized_metrics(m: Map, sequences: dict) -> dict:
-    """Errors against ground truth of every relocalized run, with no alignment fitted: the map
-    frame is the base run's first camera, so GT maps into it by that camera's GT pose. Both the
-    absolute errors in the map and the errors relative to the base run beside each frame (what a
-    lateral label sees) are given; frames marked lost are left out."""
-    from slamsteer.metrics import map_frame_errors, relative_map_errors
-
-    base = m.base_run
-    base_seq = sequences.get(base)
-    if base_seq is None or base_seq.gt_world_from_cam is None:
-        return {}
-    map_from_world = m.runs[base].world_from_cam[0] @ invert(base_seq.gt_world_from_cam[0])
-    up = map_from_world[:3, :3] @ gt_up(base_seq)
-    base_run = m.runs[base]
-    gt_base = map_from_world @ base_seq.gt_world_from_cam
-    out = {}
-    for name, run in m.runs.items():
-        seq = sequences.get(name)
-        if name == base or seq is None or seq.gt_world_from_cam is None:
-            continue
-        keep = np.array([s != "lost" for s in run.status])
-        gt = map_from_world @ seq.gt_world_from_cam
-        counts = {s: int(np.sum(run.status == s)) for s in ("relocalized", "interpolated", "lost")}
-        beside = beside_path(gt_base, gt)
-        out[name] = {
-            "frames": run.frames,
-            "status": counts,
-            "relocalized_share": counts["relocalized"] / max(run.frames, 1),
-            # frames that the map covers at all (a run may start before the base run did)
-            "beside_map_radius_m": BESIDE_MAP_M,
-            "frames_beside_map": int(beside.sum()),
-            "relocalized_share_beside_map": float(
-                np.sum(beside & (run.status == "relocalized")) / max(int(beside.sum()), 1)
-            ),
-            "absolute": map_frame_errors(gt[keep], run.world_from_cam[keep], up),
-            "relative_to_base": relative_map_errors(
-                gt_base, base_run.world_from_cam, gt[keep], run.world_from_cam[keep], up
-            ),
-        }
-    return out
-
-
 def build_map(
     runs: Sequence[str | os.PathLike],
     out: str | os.PathLike,
@@ -476,10 +397,11 @@ def build_map(
 ) -> BuildReport:
     """Build a map from run folders (any layout :func:`open_sequence` reads) into ``out``.
 
-    The first run is the base: VO, loop detection and its pose graph make the map. Every other
-    run is relocalized into it (:func:`add_run`); the centermost run becomes the reference. The
-    map folder is written atomically (see :mod:`slamsteer.mapping.store`); with ``rerun`` also
-    a ``.rrd`` recording.
+    The first run is the base: VO, loop detection and its pose graph make the map (its first
+    left camera is the map frame). Every other run is relocalized into it (:func:`add_run`); the
+    centermost run becomes the reference. The map folder is written atomically (see
+    :mod:`slamsteer.mapping.store`); with ``rerun`` also a ``.rrd`` recording. Ground truth is not
+    read here: :func:`slamsteer.analysis.evaluate_map` writes ``metrics.json`` afterwards.
     """
     config = config or MapConfig()
     paths = [Path(p) for p in runs]
@@ -508,9 +430,6 @@ def build_map(
     mapped = map_run(sequence.name, path, vo, sequence, config, 0, progress, timings)
     run = mapped.run
 
-    t0 = time.perf_counter()
-    metrics = run_metrics(sequence.gt_world_from_cam, run)
-    timings["metrics"] = time.perf_counter() - t0
     lost = frame_status_counts(run)["lost"]
     kept = sum(1 for lp in mapped.map_loops if lp.residual_sigma < LOOP_KEPT_SIGMA)
     m = Map(
@@ -520,7 +439,6 @@ def build_map(
         base_run=run.name,
         loops=mapped.map_loops,
         vocabulary_words=None if mapped.loops.vocabulary is None else mapped.loops.vocabulary.words,
-        metrics=metrics,
         stats={
             "frames": run.frames,
             "keyframes": len(run.keyframes),
@@ -536,7 +454,6 @@ def build_map(
     m.graph = MapGraph()
     m.graph.add_solved(mapped.graph, mapped.values)
     additions = []
-    sequences = {run.name: sequence}
     if len(paths) > 1:
         from slamsteer.mapping.relocalize import map_index_from_map
 
@@ -545,13 +462,9 @@ def build_map(
         for other, seq in others.items():
             added = add_run(m, other, config, index, progress, sequence=seq)
             additions.append(added)
-            if added.relocalized:
-                sequences[added.name] = seq
         timings["relocalize"] = time.perf_counter() - t0
         choose_map_reference(m)
     m.stats["relocalized_runs"] = {a.name: relocalization_summary(a) for a in additions}
-    if additions:
-        m.metrics["relocalized_runs"] = relocalized_metrics(m, sequences)
     timings["total_before_write"] = time.perf_counter() - t_start
     m.stats["timings_s"] = dict(timings)
     t0 = time.perf_counter()
@@ -577,7 +490,6 @@ def build_map(
         lost_frames=lost,
         optimization=mapped.report,
         timings_s=timings,
-        metrics=m.metrics,
         rerun=rrd,
         additions=additions,
     )
@@ -604,7 +516,8 @@ def relocalize_into_map(
     progress: bool = True,
 ) -> list[RunAddition]:
     """Add runs to an existing map folder: relocalize each, re-choose the reference, and write
-    the map back atomically (an interrupted call leaves the old map intact). ``config``
+    the map back atomically (an interrupted call leaves the old map intact), without
+    ``metrics.json`` (:func:`slamsteer.analysis.evaluate_map` writes it anew). ``config``
     defaults to the map's own ``config.yaml``."""
     from slamsteer.mapping.relocalize import map_index_from_map
     from slamsteer.mapping.store import load_map
@@ -628,12 +541,6 @@ def relocalize_into_map(
     summary = dict(m.stats.get("relocalized_runs", {}))
     summary.update({a.name: relocalization_summary(a) for a in additions})
     m.stats["relocalized_runs"] = summary
-    sequences = {}
-    for name, run in m.runs.items():
-        try:
-            sequences[name] = open_sequence(run.path)
-        except UserError:
-            pass  # a run folder that moved away: its metrics are left out
-    m.metrics["relocalized_runs"] = relocalized_metrics(m, sequences)
+    m.metrics = {}  # the map changed: slamsteer.analysis.evaluate_map writes metrics.json anew
     save_map(m, map_dir, config, colmap_format=config.colmap_format)
     return additions
