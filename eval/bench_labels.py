@@ -185,10 +185,10 @@ def main() -> None:
 
     from slamsteer.labels import smooth
     from slamsteer.labels.dataset import _keep, _run_meta, build_dataset, label_points
-    from slamsteer.labels.local import move_to_point
     from slamsteer.labels.label import label_runs, smoother_used
+    from slamsteer.labels.local import move_to_point
     from slamsteer.labels.mapfolder import read_map
-    from slamsteer.labels.reference import choose_reference
+    from slamsteer.mapping.reference import choose_reference
 
     extra = {"dx_m": args.dx} if args.dx else {}
     if args.smooth is not None:

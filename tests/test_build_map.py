@@ -13,9 +13,9 @@ import numpy as np
 import pycolmap
 import pytest
 
+from slamsteer.analysis import evaluate_map
 from slamsteer.errors import UserError
 from slamsteer.io.poses import read_kitti_poses, read_tum_poses
-from slamsteer.analysis import evaluate_map
 from slamsteer.mapping.build import build_map
 from slamsteer.mapping.config import LoopConfig, MapConfig
 from slamsteer.mapping.store import load_map

@@ -18,8 +18,9 @@ from slamsteer.geometry import invert, make_pose, rot_z, vehicle_from_cam
 from slamsteer.io.poses import write_kitti_poses
 from slamsteer.labels.config import LabelConfig
 from slamsteer.labels.label import label_runs
-from slamsteer.labels.local import estimate_ground_plane, to_local
-from slamsteer.labels.reference import choose_reference
+from slamsteer.labels.local import to_local
+from slamsteer.mapping.reference import choose_reference
+from slamsteer.paths import estimate_ground_plane
 
 L = 2.7
 CAM_ON_AXLE = vehicle_from_cam(0.0, 0.0, 1.6, pitch=0.04)  # camera above the rear axle

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from slamsteer.labels.local import signed_angle
-from slamsteer.labels.pairs import ArcPath
+from slamsteer.paths import ArcPath
 
 #: Command names by index (the order of the one-hot vector).
 COMMANDS = ("left", "straight", "right")

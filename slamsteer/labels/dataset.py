@@ -31,16 +31,9 @@ from slamsteer.io.atomic import atomic_open, write_json
 from slamsteer.labels.command import COMMANDS
 from slamsteer.labels.config import LabelConfig
 from slamsteer.labels.label import RunLabels, label_run, label_runs, make_reference, smoother_used
-from slamsteer.labels.local import (
-    GroundPlane,
-    estimate_ground_plane,
-    move_to_point,
-    rear_axle_in_camera,
-    vehicle_forward_in_camera,
-)
+from slamsteer.labels.local import move_to_point, rear_axle_in_camera, vehicle_forward_in_camera
 from slamsteer.labels.mapfolder import MapFolder, read_gt_poses, read_gt_steering, read_map
 from slamsteer.labels.observe import observation
-from slamsteer.labels.reference import choose_reference
 from slamsteer.labels.report import (
     TARGET_DY_MAE_M,
     TARGET_SIGN_AGREEMENT,
@@ -49,6 +42,8 @@ from slamsteer.labels.report import (
     label_metrics,
     plot_report,
 )
+from slamsteer.mapping.reference import choose_reference
+from slamsteer.paths import GroundPlane, estimate_ground_plane
 
 OUTPUTS = ("labels.parquet", "report.json", "report.png", "config.yaml", "images")
 

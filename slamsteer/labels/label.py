@@ -24,10 +24,10 @@ import numpy as np
 from slamsteer.errors import UserError
 from slamsteer.labels.command import commands_from_heading, heading_change
 from slamsteer.labels.config import LabelConfig
-from slamsteer.labels.local import GroundPlane, camera_directions, to_local
-from slamsteer.labels.pairs import ArcPath, fixed_dx_pairs, smooth_along_path
-from slamsteer.labels.reference import PathIndex, check_trajectory
+from slamsteer.labels.local import camera_directions, to_local
+from slamsteer.labels.pairs import fixed_dx_pairs, smooth_along_path
 from slamsteer.labels.smooth import nonholonomic_smooth
+from slamsteer.paths import ArcPath, GroundPlane, PathIndex, check_trajectory
 
 
 @dataclass
@@ -212,7 +212,7 @@ def label_runs(
     trajectory is the rear axle's (enables ``smoother="nonholonomic"`` for them).
     The ground plane is estimated from all runs together unless given.
     """
-    from slamsteer.labels.local import estimate_ground_plane
+    from slamsteer.paths import estimate_ground_plane
 
     if reference not in trajectories:
         raise UserError(

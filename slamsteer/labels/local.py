@@ -1,16 +1,8 @@
 """The ground plane of a trajectory and the local frame of a frame (paper supplement,
 "Global to Local Frame Transformations").
 
-The map frame of VO is the first camera's frame (OpenCV: x right, y DOWN, z forward), not z-up,
-and a simulator's ground truth is z-up; neither is assumed. The up direction is estimated from
-the trajectories themselves (:func:`estimate_ground_plane`):
-
-1. ``up0`` = minus the mean camera y axis over all frames (cameras are mounted upright);
-2. if the camera positions span a plane (second singular value of the centred positions at
-   least ``min_extent_m`` and the third below ``max_flatness`` of it), the plane normal, signed
-   to agree with ``up0``, is the up direction (a plane fit is immune to camera pitch);
-3. otherwise (a straight drive) ``up0`` with its component along the principal direction of
-   motion removed (a pitched camera tilts its y axis only along the motion).
+The ground plane itself (:class:`slamsteer.paths.GroundPlane`, estimated from the trajectories
+by :func:`slamsteer.paths.estimate_ground_plane`) lives below the labels and the map.
 
 Ground-plane coordinates are ``(e1, e2)`` with ``e1 x e2 = up`` (right-handed, seen from above),
 so a counter-clockwise rotation is positive and "left of a direction d" is ``+90 deg`` from d.
@@ -18,87 +10,10 @@ so a counter-clockwise rotation is positive and "left of a direction d" is ``+90
 
 from __future__ import annotations
 
-from collections.abc import Iterable
-from dataclasses import dataclass
-
 import numpy as np
 
 from slamsteer.errors import UserError
-
-
-@dataclass(frozen=True)
-class GroundPlane:
-    """Orthonormal ground basis in the map frame: ``up`` (3,), ``e1`` (3,), ``e2`` (3,)."""
-
-    up: np.ndarray
-    e1: np.ndarray
-    e2: np.ndarray
-    method: str
-
-    def to_2d(self, points: np.ndarray) -> np.ndarray:
-        """(N, 3) map-frame points or vectors -> (N, 2) ground-plane coordinates (m)."""
-        points = np.asarray(points, dtype=np.float64)
-        return np.stack([points @ self.e1, points @ self.e2], axis=-1)
-
-    def as_dict(self) -> dict:
-        return {
-            "up": self.up.tolist(),
-            "e1": self.e1.tolist(),
-            "e2": self.e2.tolist(),
-            "method": self.method,
-        }
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v)
-
-
-def estimate_ground_plane(
-    trajectories: Iterable[np.ndarray], min_extent_m: float = 2.0, max_flatness: float = 0.1
-) -> GroundPlane:
-    """Ground plane shared by trajectories of ``world_from_cam`` (N, 4, 4) in one frame.
-
-    The rule is in the module docstring; ``method`` of the result says which branch was used.
-    """
-    poses = np.concatenate(
-        [np.asarray(t, dtype=np.float64).reshape(-1, 4, 4) for t in trajectories]
-    )
-    if len(poses) == 0:
-        raise UserError("no poses to estimate the ground plane from")
-    up0 = -poses[:, :3, 1].mean(axis=0)
-    if not np.linalg.norm(up0) > 1e-6:
-        raise UserError("camera y axes cancel out; cannot tell up from the poses")
-    up0 = _unit(up0)
-    centred = poses[:, :3, 3] - poses[:, :3, 3].mean(axis=0)
-    sv, basis = (
-        np.linalg.svd(centred, full_matrices=False)[1:]
-        if len(poses) >= 3
-        else (np.zeros(3), np.eye(3))
-    )
-    rms = sv / np.sqrt(max(len(poses), 1))
-    normal = basis[2] if len(basis) == 3 else up0
-    if (
-        rms[1] >= min_extent_m
-        and rms[2] <= max_flatness * rms[1]
-        and abs(normal @ up0) > np.cos(np.radians(45))
-    ):
-        up, method = _unit(normal if normal @ up0 > 0 else -normal), "plane_fit"
-    elif rms[0] > 1e-9:
-        direction = basis[0]
-        up = up0 - (up0 @ direction) * direction
-        if not np.linalg.norm(up) > 1e-6:
-            raise UserError("the cameras' y axes lie along the direction of motion; cannot tell up")
-        up, method = _unit(up), "camera_y_minus_motion"
-    else:
-        up, method = up0, "camera_y"
-    forward = poses[0, :3, 2] - (poses[0, :3, 2] @ up) * up
-    if not np.linalg.norm(forward) > 1e-6:
-        forward = (
-            np.cross(up, [1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.cross(up, [0.0, 1.0, 0.0])
-        )
-    e1 = _unit(forward)
-    e2 = np.cross(up, e1)
-    return GroundPlane(up=up, e1=e1, e2=e2, method=method)
+from slamsteer.paths import GroundPlane
 
 
 def camera_directions(world_from_cam: np.ndarray, plane: GroundPlane) -> np.ndarray:

@@ -369,7 +369,7 @@ def choose_map_reference(m: Map) -> None:
     if len(m.runs) < 2:
         m.reference_choice = {}
         return
-    from slamsteer.labels.reference import choose_reference
+    from slamsteer.mapping.reference import choose_reference
 
     usable = {}
     for name, run in m.runs.items():
