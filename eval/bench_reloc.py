@@ -35,13 +35,10 @@ import numpy as np
 
 from slamsteer.geometry import invert, rotation_angle
 from slamsteer.io.sequence import open_sequence
-from slamsteer.mapping.multisession import MultiSessionConfig, optimize_multisession
-from slamsteer.mapping.relocalize import (
-    MapIndex,
-    RelocalizeConfig,
-    relocalize_run,
-    sequence_features,
-)
+from slamsteer.mapping.config import MultiSessionConfig, RelocalizeConfig
+from slamsteer.mapping.map_index import MapIndex
+from slamsteer.mapping.multisession import optimize_multisession
+from slamsteer.mapping.relocalize import relocalize_run, sequence_features
 from slamsteer.vo.types import VOResult
 
 
@@ -163,7 +160,7 @@ def bench_runs(
             "run": str(q),
             "weather": seq.meta.get("weather"),
             "frames": len(vo.frames),
-            "reloc_stats": out.stats,
+            "reloc_stats": out.stats.as_dict(),
             "graph": res.report,
             "reloc_s": t_reloc,
             "graph_s": t_graph,
@@ -262,7 +259,7 @@ def bench_kitti(path: Path, rconf: RelocalizeConfig, cache: Path | None) -> dict
     # relocalize each non-keyframe frame from its VO pose as the prior (the map is that VO)
     import cv2
 
-    from slamsteer.mapping.relocalize import colmap_camera, relocalize_frame
+    from slamsteer.mapping.matching import colmap_camera, relocalize_frame
 
     cam, matcher = colmap_camera(seq.calib), cv2.BFMatcher(cv2.NORM_HAMMING)
     pre = {i: feats(i) for i in queries}

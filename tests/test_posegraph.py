@@ -20,9 +20,9 @@ from slamsteer.mapping.loops import (
     consistent_loops,
     detect_loops,
     loop_covariance,
-    match_descriptors,
     verify_loop,
 )
+from slamsteer.mapping.matching import match_descriptors
 from slamsteer.mapping.posegraph import (
     NoiseModels,
     build_graph,
@@ -233,9 +233,9 @@ def test_match_descriptors_is_one_to_one():
     train = rng.integers(0, 256, (50, 32), dtype=np.uint8)
     query = train[[3, 3, 7, 9]].copy()
     query[1, 0] ^= 1  # a near-duplicate of 3 competes for the same train descriptor
-    pairs = match_descriptors(query, train)
-    assert len(np.unique(pairs[:, 1])) == len(pairs)
-    assert {tuple(p) for p in pairs} == {(0, 3), (2, 7), (3, 9)}
+    qi, ti = match_descriptors(query, train)
+    assert len(np.unique(ti)) == len(ti) and len(np.unique(qi)) == len(qi)
+    assert set(zip(qi.tolist(), ti.tolist())) == {(0, 3), (2, 7), (3, 9)}
 
 
 def test_detect_loops_skips_temporal_neighbours_and_accepts_a_revisit(keyframes):

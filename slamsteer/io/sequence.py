@@ -66,10 +66,18 @@ def to_gray(image: np.ndarray) -> np.ndarray:
 
 
 class StereoSequence(Protocol):
-    """What every stereo source offers: a length, frames by index, calibration, optional GT."""
+    """What every stereo source offers: a length, frames by index, calibration, optional GT.
+
+    ``layout``: the reader that opened it (a :data:`LOADERS` key; ``"run"``, our recordings, has
+    the simulator's z-up world as GT world), ``""`` for a source that is no folder layout.
+    ``left_paths``: the left image file of each frame (``len(self)`` paths under ``path``),
+    empty for a source without image files.
+    """
 
     name: str
     path: Path
+    layout: str
+    left_paths: list[Path]
     calib: StereoCalib
     timestamps: np.ndarray
     gt_world_from_cam: np.ndarray | None
@@ -80,6 +88,10 @@ class StereoSequence(Protocol):
     def __getitem__(self, index: int) -> StereoFrame: ...
 
     def __iter__(self) -> Iterator[StereoFrame]: ...
+
+    def left_gray(self, index: int) -> np.ndarray:
+        """The left image of frame ``index`` alone, (H, W) uint8 grey."""
+        ...
 
 
 def _list_images(folder: Path) -> list[Path]:
@@ -135,6 +147,11 @@ class FolderSequence:
     def __iter__(self) -> Iterator[StereoFrame]:
         for i in range(len(self)):
             yield self[i]
+
+    def left_gray(self, index: int) -> np.ndarray:
+        """The left image of frame ``index`` alone, (H, W) uint8 grey, read as grey from its file
+        (no right image, no size check)."""
+        return read_image(self.left_paths[index], color=False)
 
 
 def _read_times(path: Path, count: int, fps: float) -> np.ndarray:

@@ -227,7 +227,7 @@ def unique_run_name(path: Path, taken: Sequence[str]) -> str:
 def gt_up(sequence) -> np.ndarray:
     """Up vector (3,) of a sequence's ground-truth world: +z for our simulator's runs (z-up
     world), else minus the first GT camera's y axis (KITTI's world is its first camera)."""
-    if getattr(sequence, "layout", "") == "run":
+    if sequence.layout == "run":
         return np.array([0.0, 0.0, 1.0])
     return -np.asarray(sequence.gt_world_from_cam[0][:3, 1], np.float64)
 
@@ -260,7 +260,7 @@ def run_map_from_vo(
     """The :class:`RunMap` of a run's VO once its frames have map poses ``world_from_cam``
     (N, 4, 4) and its keyframes ``world_from_kf`` (id -> 4x4): keyframes and landmarks move
     rigidly with their keyframes; ``status`` (N,) strings and ``inliers`` (N,) per frame."""
-    left_paths = getattr(sequence, "left_paths", None) or []
+    left_paths = sequence.left_paths
     return RunMap(
         name=name,
         path=Path(path).resolve(),
@@ -285,7 +285,7 @@ def run_map_from_vo(
         edges=list(vo.edges),
         landmarks_world=correct_landmarks(vo, world_from_kf),
         landmark_descriptors=np.asarray(vo.landmark_descriptors, np.uint8).reshape(-1, 32),
-        layout=getattr(sequence, "layout", ""),
+        layout=sequence.layout,
     )
 
 
@@ -320,8 +320,8 @@ def add_run(
     base run's keyframes, the multi-session GTSAM graph. A run whose camera differs from the
     map's is refused (UserError); a run that does not relocalize is reported, not merged.
     ``sequence``: the run already opened (``open_sequence(path)`` otherwise)."""
+    from slamsteer.mapping.map_index import map_index_from_map
     from slamsteer.mapping.multisession import merge_run
-    from slamsteer.mapping.relocalize import map_index_from_map
     from slamsteer.vo.odometry import run_odometry
 
     path = Path(path)
@@ -513,7 +513,7 @@ def build_map(
     additions = []
     sequences = {run.name: sequence}
     if len(paths) > 1:
-        from slamsteer.mapping.relocalize import map_index_from_map
+        from slamsteer.mapping.map_index import map_index_from_map
 
         t0 = time.perf_counter()
         index = map_index_from_map(m, config.relocalize, runs=[run.name])
@@ -588,7 +588,7 @@ def relocalize_into_map(
     """Add runs to an existing map folder: relocalize each, re-choose the reference, and write
     the map back atomically (an interrupted call leaves the old map intact). ``config``
     defaults to the map's own ``config.yaml``."""
-    from slamsteer.mapping.relocalize import map_index_from_map
+    from slamsteer.mapping.map_index import map_index_from_map
     from slamsteer.mapping.store import load_map
 
     map_dir = Path(map_dir)

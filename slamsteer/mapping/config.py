@@ -1,4 +1,5 @@
-"""Configuration of ``slamsteer build-map``: pose graph noise, loop detection, verification."""
+"""Configuration of ``slamsteer build-map``: pose graph noise, loop detection, verification,
+relocalization of other runs and their multi-session graph (each a typed stage config)."""
 
 from __future__ import annotations
 
@@ -7,8 +8,6 @@ from typing import Literal
 from pydantic import Field
 
 from slamsteer.config import StageConfig
-from slamsteer.mapping.multisession import MultiSessionConfig
-from slamsteer.mapping.relocalize import RelocalizeConfig
 from slamsteer.vo.config import VOConfig
 
 
@@ -97,7 +96,8 @@ class GroundPlaneConfig(StageConfig):
         1e-4,
         ge=0.0,
         description="road grade change per metre (rad/m): a keyframe s metres from "
-        "its plane's node sees it with sigmas grown by curvature*s (tilt), curvature*s^2/2 (height)",
+        "its plane's node sees it with sigmas grown by curvature*s (tilt), "
+        "curvature*s^2/2 (height)",
     )
 
 
@@ -127,14 +127,142 @@ class PoseGraphConfig(StageConfig):
     robust_k_start: float = Field(
         100.0,
         gt=0.0,
-        description="graduated non-convexity: LM runs with the kernel width shrinking geometrically "
-        "from this to robust_k, so a true loop far from the drifted initial guess is not lost",
+        description="graduated non-convexity: LM runs with the kernel width shrinking "
+        "geometrically from this to robust_k, so a true loop far from the drifted initial guess "
+        "is not lost",
     )
     graduated_steps: int = Field(4, ge=1, description="LM runs of the schedule (1: robust_k only)")
     ground: GroundPlaneConfig = Field(default_factory=GroundPlaneConfig)
     max_iterations: int = Field(100, ge=1)
     relative_error_tol: float = Field(1e-5, gt=0.0)
     absolute_error_tol: float = Field(1e-9, gt=0.0)
+
+
+class RelocalizeConfig(StageConfig):
+    """Thresholds of frame relocalization (pixels, metres, degrees as named)."""
+
+    # ORB extraction for frames that bring their own images (sequence given)
+    n_features: int = Field(1500, ge=100, description="ORB features per frame (at most)")
+    orb_scale_factor: float = Field(1.2, gt=1.0)
+    orb_levels: int = Field(
+        1, ge=1, description="1: level-0 descriptors, as the VO's keyframes describe their corners"
+    )
+    orb_fast_threshold: int = Field(
+        6, ge=1, description="low: enough corners in wet and low-contrast weathers"
+    )
+    # candidate keyframes
+    n_candidates_appearance: int = Field(
+        3,
+        ge=1,
+        description="best keyframes by appearance tried (each with its neighbours) when not locked",
+    )
+    n_candidates_odometry: int = Field(
+        3,
+        ge=1,
+        description="keyframes nearest to the predicted pose (or to an appearance candidate)",
+    )
+    candidate_max_angle_deg: float = Field(
+        60.0, gt=0, description="max viewing-direction difference to a candidate"
+    )
+    vocabulary_words: int = Field(
+        500, ge=8, description="bag-of-words vocabulary size when the map brings none"
+    )
+    # matching
+    ratio: float = Field(0.8, gt=0, le=1, description="Lowe ratio on Hamming distances")
+    max_hamming: int = Field(64, ge=1, le=256)
+    guided_min_matches: int = Field(
+        80, ge=0, description="fewer guided matches: brute-force matching instead"
+    )
+    guided_window_px: float = Field(
+        12.0,
+        ge=0,
+        description="guided search: match only landmarks projected (predicted pose) within "
+        "this of a keypoint (0: brute force)",
+    )
+    # PnP
+    ransac_max_error_px: float = Field(3.0, gt=0)
+    ransac_confidence: float = Field(0.9999, gt=0, lt=1)
+    ransac_min_trials: int = Field(
+        30,
+        ge=1,
+        description="RANSAC trials at least (its dynamic count stops earlier at high inlier "
+        "ratios)",
+    )
+    ransac_max_trials: int = Field(2000, ge=10)
+    max_pnp_points: int = Field(
+        150, ge=6, description="matches handed to PnP (random subset); inliers are counted on all"
+    )
+    refine_max_iterations: int = Field(20, ge=1)
+    feature_workers: int = Field(
+        2, ge=0, description="threads extracting frame features ahead (0: inline)"
+    )
+    refine_loss_scale_px: float = Field(
+        1.0, gt=0, description="Cauchy scale of the pose refinement"
+    )
+    pixel_sigma: float = Field(
+        1.0, gt=0, description="keypoint noise (px) that scales pycolmap's unit covariance"
+    )
+    seed: int = 0
+    # acceptance
+    min_inliers: int = Field(30, ge=6)
+    min_inlier_ratio: float = Field(0.2, ge=0, le=1, description="PnP inliers / ratio-test matches")
+    lock_count: int = Field(
+        3, ge=1, description="consecutive mutually consistent relocalizations needed to lock on"
+    )
+    lock_max_gap: int = Field(
+        5, ge=1, description="max frames between two relocalizations of a lock-on"
+    )
+    agree_trans_m: float = Field(
+        0.4, gt=0, description="max disagreement with the odometry prediction"
+    )
+    agree_trans_frac: float = Field(
+        0.02, ge=0, description="... plus this fraction of the path since the last accepted one"
+    )
+    agree_rot_deg: float = Field(2.0, gt=0)
+    max_predict_frames: int = Field(
+        60, ge=1, description="frames the odometry prediction may bridge before unlocking"
+    )
+    search_backoff_frames: int = Field(
+        10, ge=1, description="unlocked and failing this many frames: try only every k-th frame"
+    )
+    search_max_stride: int = Field(4, ge=1, description="largest k of that back-off")
+    max_disagreements: int = Field(
+        8, ge=1, description="consecutive disagreeing relocalizations that unlock"
+    )
+
+
+class MultiSessionConfig(StageConfig):
+    """Noise sigmas and decisions of the multi-session graph."""
+
+    key_char: str = Field(
+        "r", min_length=1, max_length=1, description="gtsam.symbol character of the run's frames"
+    )
+    vo_sigma_rot_deg: float = Field(0.05, gt=0, description="per-frame VO rotation sigma")
+    vo_sigma_trans_m: float = Field(0.005, gt=0, description="per-frame VO translation sigma")
+    vo_sigma_trans_frac: float = Field(
+        0.02, ge=0, description="... plus this fraction of the frame's step"
+    )
+    lost_sigma_scale: float = Field(
+        1000.0, ge=1, description="VO sigmas multiplied by this across a LOST frame"
+    )
+    reloc_floor_trans_m: float = Field(
+        0.02, ge=0, description="added to the PnP sigma: error of the map itself"
+    )
+    reloc_floor_rot_deg: float = Field(0.1, ge=0)
+    reloc_cov_scale: float = Field(1.0, gt=0, description="PnP covariance multiplied by this")
+    robust_kernel: Literal["cauchy", "huber"] = "cauchy"
+    robust_k: float = Field(2.0, gt=0, description="kernel width, in whitened units (sigmas)")
+    outlier_trans_m: float = Field(
+        0.3, gt=0, description="relocalization residual after the solve that makes an outlier"
+    )
+    outlier_rot_deg: float = Field(2.0, gt=0)
+    min_relocalized: int = Field(
+        10, ge=1, description="fewer accepted relocalizations: the run is not relocalized"
+    )
+    min_relocalized_fraction: float = Field(
+        0.05, ge=0, le=1, description="... or fewer than this fraction of the frames"
+    )
+    max_iterations: int = Field(100, ge=1)
 
 
 class MapConfig(StageConfig):

@@ -2,8 +2,8 @@
 geometric check (descriptor matches to the old keyframe's stereo points, PnP-RANSAC with
 pycolmap) to accept them.
 
-The same pieces serve relocalization: :class:`BowDatabase.query` ranks stored keyframes for a
-set of descriptors, and :func:`estimate_pose_pnp` finds a camera pose from 2D-3D matches.
+The bag of words also proposes keyframes to relocalization (:mod:`slamsteer.mapping.map_index`),
+and the descriptor matching is the one relocalization uses (:mod:`slamsteer.mapping.matching`).
 
 Frames: a keyframe's ``points_cam`` are in its own camera frame (OpenCV, metres); a verified
 loop is the relative pose ``old_from_new`` (4x4) between the two keyframe cameras.
@@ -16,7 +16,6 @@ from collections.abc import Callable, Collection, Hashable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
@@ -24,6 +23,7 @@ from slamsteer.geometry import invert
 from slamsteer.io.atomic import atomic_open
 from slamsteer.io.calib import StereoCalib
 from slamsteer.mapping.config import LoopConfig
+from slamsteer.mapping.matching import colmap_camera, match_descriptors
 from slamsteer.vo.types import Keyframe, OdometryEdge
 
 DESCRIPTOR_BYTES = 32
@@ -208,42 +208,6 @@ class BowDatabase:
         return out
 
 
-def match_descriptors(
-    query: np.ndarray, train: np.ndarray, max_hamming: int = 64, ratio: float = 0.8
-) -> np.ndarray:
-    """Ratio-test matching of binary descriptors. Returns (M, 2) int64 pairs
-    ``(query_index, train_index)``, each train index used at most once (best kept)."""
-    if len(query) < 2 or len(train) < 2:
-        return np.zeros((0, 2), np.int64)
-    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
-    pairs: dict[int, tuple[int, float]] = {}
-    for m in matcher.knnMatch(np.ascontiguousarray(query), np.ascontiguousarray(train), k=2):
-        if len(m) < 2:
-            continue
-        best, second = m
-        if best.distance > max_hamming or best.distance >= ratio * second.distance:
-            continue
-        prev = pairs.get(best.trainIdx)
-        if prev is None or best.distance < prev[1]:
-            pairs[best.trainIdx] = (best.queryIdx, best.distance)
-    if not pairs:
-        return np.zeros((0, 2), np.int64)
-    return np.array(sorted((q, t) for t, (q, _) in pairs.items()), dtype=np.int64)
-
-
-def colmap_camera(calib: StereoCalib):
-    """The left camera as a ``pycolmap.Camera`` (PINHOLE: fx, fy, cx, cy), id 1."""
-    import pycolmap
-
-    return pycolmap.Camera(
-        model="PINHOLE",
-        width=calib.width,
-        height=calib.height,
-        params=[calib.fx, calib.fy, calib.cx, calib.cy],
-        camera_id=1,
-    )
-
-
 @dataclass
 class PnPResult:
     """``cam_from_points`` (4x4): maps the 3D points' frame into the camera; ``inlier_mask``
@@ -331,9 +295,10 @@ def verify_loop(
     relative pose is ``old_from_new = inv(new_cam_from_old_cam)``."""
     mask = valid_points(old, config.max_depth_m)
     idx_old = np.flatnonzero(mask)
-    pairs = match_descriptors(
-        new.descriptors, old.descriptors[idx_old], config.match_max_hamming, config.match_ratio
+    query, train = match_descriptors(
+        new.descriptors, old.descriptors[idx_old], config.match_ratio, config.match_max_hamming
     )
+    pairs = np.stack([query, train], axis=1)[np.argsort(query)]  # PnP takes them by query
     check = LoopCheck(old.id, new.id, score, len(pairs), 0, False)
     if len(pairs) < config.min_inliers:
         check.reason = f"{len(pairs)} matches < {config.min_inliers}"

@@ -21,49 +21,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
-from pydantic import Field
 
-from slamsteer.config import StageConfig
 from slamsteer.geometry import invert
+from slamsteer.mapping.config import MultiSessionConfig
 from slamsteer.mapping.relocalize import Relocalization, pose_disagreement
 from slamsteer.vo.types import TrackStatus, VOResult
-
-
-class MultiSessionConfig(StageConfig):
-    """Noise sigmas and decisions of the multi-session graph."""
-
-    key_char: str = Field(
-        "r", min_length=1, max_length=1, description="gtsam.symbol character of the run's frames"
-    )
-    vo_sigma_rot_deg: float = Field(0.05, gt=0, description="per-frame VO rotation sigma")
-    vo_sigma_trans_m: float = Field(0.005, gt=0, description="per-frame VO translation sigma")
-    vo_sigma_trans_frac: float = Field(
-        0.02, ge=0, description="... plus this fraction of the frame's step"
-    )
-    lost_sigma_scale: float = Field(
-        1000.0, ge=1, description="VO sigmas multiplied by this across a LOST frame"
-    )
-    reloc_floor_trans_m: float = Field(
-        0.02, ge=0, description="added to the PnP sigma: error of the map itself"
-    )
-    reloc_floor_rot_deg: float = Field(0.1, ge=0)
-    reloc_cov_scale: float = Field(1.0, gt=0, description="PnP covariance multiplied by this")
-    robust_kernel: Literal["cauchy", "huber"] = "cauchy"
-    robust_k: float = Field(2.0, gt=0, description="kernel width, in whitened units (sigmas)")
-    outlier_trans_m: float = Field(
-        0.3, gt=0, description="relocalization residual after the solve that makes an outlier"
-    )
-    outlier_rot_deg: float = Field(2.0, gt=0)
-    min_relocalized: int = Field(
-        10, ge=1, description="fewer accepted relocalizations: the run is not relocalized"
-    )
-    min_relocalized_fraction: float = Field(
-        0.05, ge=0, le=1, description="... or fewer than this fraction of the frames"
-    )
-    max_iterations: int = Field(100, ge=1)
 
 
 @dataclass
@@ -274,5 +238,5 @@ def merge_run(
     features = sequence_features(sequence, reloc_config) if sequence is not None else None
     out = relocalize_run(map_index, run, calib, reloc_config, features=features, progress=progress)
     result = optimize_multisession(run, out.relocs, config)
-    result.report["relocalization"] = out.stats
+    result.report["relocalization"] = out.stats.as_dict()
     return out, result

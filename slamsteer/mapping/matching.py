@@ -1,0 +1,377 @@
+"""Matching and PnP of one left image against a map (paper section 2.3): ORB descriptor matching
+(brute force with Lowe's ratio, or guided by a predicted pose), PnP in LO-RANSAC with refinement
+and covariance (pycolmap), and the acceptance of one frame (inliers, inlier ratio).
+:func:`match_descriptors` also serves loop verification (:mod:`slamsteer.mapping.loops`).
+
+Frames and conventions:
+
+- poses are 4x4 float64 ``world_from_cam`` of the LEFT camera (OpenCV: x right, y down,
+  z forward); "world" is the MAP frame for relocalizations and map keyframes (``map_from_cam``);
+- covariances are 6x6 in GTSAM's Pose3 tangent order (rotation rx, ry, rz in rad, then
+  translation tx, ty, tz in metres) for a RIGHT (body-frame) perturbation of ``world_from_cam``:
+  ``world_from_cam_true = world_from_cam @ Expmap(xi)``, ``xi ~ N(0, covariance)``.
+
+pycolmap (4.2) returns the covariance of ``cam_from_world`` in ceres' tangent space: rotation
+first, as the vector part ``d`` of a LEFT quaternion increment ``q = [cos|d|, sin|d| d/|d|]``
+(a rotation by ``2|d|``, so ``dtheta = 2 d``), then an additive translation ``dt``:
+``R' = Exp(2 d) R``, ``t' = t + dt``. For ``world_from_cam = cam_from_world^-1`` the right
+increment is, to first order, ``omega = -2 d`` and ``v = -dt - [t]x 2 d`` (``t`` the translation
+of ``cam_from_world``); :func:`gtsam_covariance_from_colmap` applies this Jacobian. The test
+``tests/test_relocalize.py`` checks it against a finite-difference reprojection Jacobian.
+
+No simulator, torch or rerun here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+from slamsteer.geometry import invert
+from slamsteer.io.calib import StereoCalib
+from slamsteer.mapping.config import RelocalizeConfig
+
+if TYPE_CHECKING:
+    from slamsteer.mapping.map_index import MapIndex
+
+
+@dataclass
+class Relocalization:
+    """One frame placed in the map.
+
+    ``world_from_cam`` (4, 4) in the map frame; ``covariance`` (6, 6) GTSAM order and frame (see
+    module docstring); ``inliers`` PnP inliers among ``matches`` 2D-3D matches;
+    ``keyframe_ids`` the map keyframes matched against; ``reproj_rms_px`` over the inliers.
+    """
+
+    world_from_cam: np.ndarray
+    covariance: np.ndarray
+    inliers: int
+    matches: int
+    inlier_ratio: float
+    keyframe_ids: list[int] = field(default_factory=list)
+    reproj_rms_px: float = float("nan")
+
+    @property
+    def cam_from_world(self) -> np.ndarray:
+        return invert(self.world_from_cam)
+
+
+# ---------------------------------------------------------------------------- covariance
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """3x3 cross-product matrix ``[v]x``."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def gtsam_covariance_from_colmap(
+    covariance_colmap: np.ndarray, cam_from_world: np.ndarray
+) -> np.ndarray:
+    """Convert pycolmap's 6x6 ``cam_from_world`` covariance (ceres quaternion tangent ``d`` then
+    additive translation) into the covariance of a right perturbation of ``world_from_cam`` in
+    GTSAM order (rx, ry, rz, tx, ty, tz). ``cam_from_world`` (4, 4) is the estimate."""
+    t = np.asarray(cam_from_world, dtype=np.float64)[:3, 3]
+    jac = np.zeros((6, 6))
+    jac[:3, :3] = -2.0 * np.eye(3)
+    jac[3:, :3] = -2.0 * skew(t)
+    jac[3:, 3:] = -np.eye(3)
+    cov = jac @ np.asarray(covariance_colmap, dtype=np.float64) @ jac.T
+    return 0.5 * (cov + cov.T)
+
+
+# ---------------------------------------------------------------------------- matching
+
+
+def colmap_camera(calib: StereoCalib):
+    """The left camera as a ``pycolmap.Camera`` (PINHOLE: fx, fy, cx, cy; rectified, no
+    distortion), id 1."""
+    import pycolmap
+
+    return pycolmap.Camera(
+        model="PINHOLE",
+        width=int(calib.width),
+        height=int(calib.height),
+        params=[calib.fx, calib.fy, calib.cx, calib.cy],
+        camera_id=1,
+    )
+
+
+def match_descriptors(
+    query: np.ndarray,
+    train: np.ndarray,
+    ratio: float = 0.8,
+    max_hamming: int = 64,
+    matcher: cv2.DescriptorMatcher | None = None,
+    group: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Brute-force Hamming k=2 matching of binary descriptors (``query`` (N, 32), ``train``
+    (M, 32) uint8) with Lowe's ``ratio`` test and a best distance of at most ``max_hamming``
+    bits, then one match per query and one per train descriptor (the smallest distance wins; on
+    a tie, the lower query index).
+
+    With ``group`` (M,) the ratio test runs inside each group (a keyframe) separately, so that
+    one point seen by two keyframes is not its own second-best. ``matcher``: a
+    ``cv2.BFMatcher(cv2.NORM_HAMMING)`` to reuse. Returns (query indices, train indices), both
+    (K,) int64, ordered by train index.
+    """
+    empty = np.zeros(0, np.int64), np.zeros(0, np.int64)
+    if len(query) == 0 or len(train) < 2:
+        return empty
+    matcher = matcher or cv2.BFMatcher(cv2.NORM_HAMMING)
+    query = np.ascontiguousarray(query)
+    groups = (
+        [np.arange(len(train))]
+        if group is None
+        else [np.flatnonzero(group == g) for g in np.unique(group)]
+    )
+    qi, ti, d = [], [], []
+    for rows in groups:
+        if len(rows) < 2:
+            continue
+        for pair in matcher.knnMatch(query, np.ascontiguousarray(train[rows]), k=2):
+            if (
+                len(pair) == 2
+                and pair[0].distance <= max_hamming
+                and pair[0].distance < ratio * pair[1].distance
+            ):
+                qi.append(pair[0].queryIdx)
+                ti.append(rows[pair[0].trainIdx])
+                d.append(pair[0].distance)
+    if not qi:
+        return empty
+    qi, ti, d = np.array(qi, np.int64), np.array(ti, np.int64), np.array(d)
+    for by_train in (False, True):  # one per query, then one per train
+        key = ti if by_train else qi
+        order = np.lexsort((d, key))
+        first = np.ones(len(order), bool)
+        first[1:] = key[order][1:] != key[order][:-1]
+        keep = order[first]
+        qi, ti, d = qi[keep], ti[keep], d[keep]
+    return qi, ti
+
+
+def guided_match(
+    keypoints: np.ndarray,
+    descriptors: np.ndarray,
+    uv_pred: np.ndarray,
+    train_desc: np.ndarray,
+    window_px: float,
+    ratio: float,
+    max_hamming: int,
+    duplicate_px: float = 2.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Match keypoints to map points predicted at ``uv_pred`` (M, 2) pixels: each keypoint is
+    compared (Hamming) only with the points projected within ``window_px`` of it, through a grid
+    of ``window_px`` cells; Lowe's ratio among those, then one keypoint per map point.
+
+    ``keypoints`` (N, 2), ``descriptors`` (N, 32) uint8, ``train_desc`` (M, 32) uint8. Returns
+    (query indices, train indices), both (K,) int64.
+    """
+    empty = np.zeros(0, np.int64), np.zeros(0, np.int64)
+    if len(keypoints) == 0 or len(uv_pred) == 0:
+        return empty
+    cell = float(window_px)
+    big = np.int64(1 << 20)
+    kc = np.floor(keypoints / cell).astype(np.int64)
+    kkey = kc[:, 0] * big + kc[:, 1]
+    order = np.argsort(kkey, kind="stable")
+    sorted_keys = kkey[order]
+    lc = np.floor(uv_pred / cell).astype(np.int64)
+    off = np.array([-1, 0, 1], np.int64)
+    nb = (
+        (lc[:, 0, None, None] + off[None, :, None]) * big
+        + (lc[:, 1, None, None] + off[None, None, :])
+    ).reshape(len(lc), 9)
+    start = np.searchsorted(sorted_keys, nb, "left").ravel()
+    counts = np.searchsorted(sorted_keys, nb, "right").ravel() - start
+    total = int(counts.sum())
+    if total == 0:
+        return empty
+    ti = np.repeat(np.repeat(np.arange(len(lc)), 9), counts)
+    qi = order[np.repeat(start - (np.cumsum(counts) - counts), counts) + np.arange(total)]
+    kp32, uv32 = keypoints.astype(np.float32), uv_pred.astype(np.float32)
+    dxy = kp32[qi] - uv32[ti]
+    near = np.einsum("ij,ij->i", dxy, dxy) <= np.float32(window_px) ** 2
+    qi, ti = qi[near], ti[near]
+    q64 = np.ascontiguousarray(descriptors).view(np.uint64)
+    t64 = np.ascontiguousarray(train_desc).view(np.uint64)
+    ham = np.bitwise_count(q64[qi] ^ t64[ti]).sum(axis=1, dtype=np.int64)
+    # best and second best map point per keypoint (one sort on keypoint * 512 + distance)
+    o = np.argsort(qi * 512 + ham)
+    qi, ti, ham = qi[o], ti[o], ham[o]
+    first = np.ones(len(qi), bool)
+    first[1:] = qi[1:] != qi[:-1]
+    best = np.flatnonzero(first)
+    # the second best is the best of the others that are not the same point seen by another
+    # keyframe (projected within ``duplicate_px`` of the best)
+    group = np.cumsum(first) - 1
+    dup = np.sum((uv32[ti] - uv32[ti[best[group]]]) ** 2, axis=1) <= np.float32(duplicate_px) ** 2
+    rival = np.flatnonzero(~first & ~dup)
+    second_ham = np.full(len(best), 1 << 30, np.int64)
+    g, at = np.unique(group[rival], return_index=True)
+    second_ham[g] = ham[rival[at]]
+    good = (ham[best] <= max_hamming) & (ham[best] < ratio * second_ham)
+    qi, ti, ham = qi[best[good]], ti[best[good]], ham[best[good]]
+    # one keypoint per map point
+    o = np.argsort(ti * 512 + ham)
+    keep = np.ones(len(o), bool)
+    keep[1:] = ti[o][1:] != ti[o][:-1]
+    return qi[o[keep]], ti[o[keep]]
+
+
+def project(
+    points_world: np.ndarray, world_from_cam: np.ndarray, calib: StereoCalib
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (P, 2) of map points seen from a camera pose, and depth (P,) along its z."""
+    cam_from_world = invert(world_from_cam)
+    pc = points_world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.stack(
+            [calib.fx * pc[:, 0] / z + calib.cx, calib.fy * pc[:, 1] / z + calib.cy], axis=1
+        )
+    return uv, z
+
+
+# ---------------------------------------------------------------------------- one frame
+
+
+def relocalize_frame(
+    keypoints: np.ndarray,
+    descriptors: np.ndarray,
+    map_index: MapIndex,
+    calib: StereoCalib,
+    config: RelocalizeConfig | None = None,
+    prior_world_from_cam: np.ndarray | None = None,
+    candidates: Sequence[int] | None = None,
+    camera=None,
+    matcher: cv2.DescriptorMatcher | None = None,
+) -> Relocalization | None:
+    """Place one left image in the map by PnP-RANSAC on 2D-3D ORB matches.
+
+    ``keypoints`` (N, 2) pixels, ``descriptors`` (N, 32) uint8. Candidate keyframes are
+    ``candidates`` (indices into ``map_index``) if given, else those nearest to
+    ``prior_world_from_cam`` (map frame, 4x4) if given, else, for each of the
+    ``n_candidates_appearance`` best keyframes by appearance, that keyframe and its map neighbours
+    (the attempt with most inliers is returned). With a prior,
+    matches farther than ``guided_window_px`` from their landmark's predicted projection are
+    dropped. Returns None unless inliers >= ``min_inliers`` and inliers / matches >=
+    ``min_inlier_ratio``.
+    """
+    import pycolmap
+
+    config = config or RelocalizeConfig()
+    keypoints = np.asarray(keypoints, dtype=np.float64).reshape(-1, 2)
+    descriptors = np.ascontiguousarray(descriptors, dtype=np.uint8).reshape(-1, 32)
+    if len(keypoints) < config.min_inliers:
+        return None
+    if candidates is None:
+        if prior_world_from_cam is not None:
+            candidates = map_index.nearest(
+                prior_world_from_cam, config.n_candidates_odometry, config.candidate_max_angle_deg
+            )
+        else:
+            # each of the best keyframes by appearance, with its map neighbours; the best PnP wins
+            best = None
+            seen: set[tuple[int, ...]] = set()
+            for seed in map_index.appearance(descriptors, config.n_candidates_appearance):
+                near = tuple(
+                    int(k)
+                    for k in map_index.nearest(
+                        map_index.world_from_cam[seed],
+                        config.n_candidates_odometry,
+                        config.candidate_max_angle_deg,
+                    )
+                )
+                if near in seen:
+                    continue
+                seen.add(near)
+                r = relocalize_frame(
+                    keypoints,
+                    descriptors,
+                    map_index,
+                    calib,
+                    config,
+                    candidates=near,
+                    camera=camera,
+                    matcher=matcher,
+                )
+                if r is not None and (best is None or r.inliers > best.inliers):
+                    best = r
+            return best
+    train_desc, train_pts, train_group, kf_ids = map_index.gather(candidates)
+    if prior_world_from_cam is not None and len(train_pts):
+        uv_pred, z = project(train_pts, prior_world_from_cam, calib)
+        margin = config.guided_window_px if config.guided_window_px > 0 else 1e9
+        visible = (
+            (z > 0.1)
+            & (uv_pred[:, 0] > -margin)
+            & (uv_pred[:, 0] < calib.width + margin)
+            & (uv_pred[:, 1] > -margin)
+            & (uv_pred[:, 1] < calib.height + margin)
+        )
+        train_desc, train_pts, uv_pred = train_desc[visible], train_pts[visible], uv_pred[visible]
+        train_group = train_group[visible]
+    qi = ti = np.zeros(0, np.int64)
+    if prior_world_from_cam is not None and config.guided_window_px > 0:
+        qi, ti = guided_match(
+            keypoints,
+            descriptors,
+            uv_pred,
+            train_desc,
+            config.guided_window_px,
+            config.ratio,
+            config.max_hamming,
+        )
+    if len(qi) < config.guided_min_matches:  # no prior, or a poor one: brute force
+        qi, ti = match_descriptors(
+            descriptors, train_desc, config.ratio, config.max_hamming, matcher, group=train_group
+        )
+    if len(qi) < config.min_inliers:
+        return None
+    pts2d_all, pts3d_all = keypoints[qi], train_pts[ti]
+    pick = np.arange(len(qi))
+    if len(qi) > config.max_pnp_points:
+        pick = np.sort(
+            np.random.default_rng(config.seed).choice(len(qi), config.max_pnp_points, replace=False)
+        )
+    est = pycolmap.AbsolutePoseEstimationOptions()
+    est.ransac.max_error = config.ransac_max_error_px
+    est.ransac.confidence = config.ransac_confidence
+    est.ransac.min_num_trials = config.ransac_min_trials
+    est.ransac.max_num_trials = max(config.ransac_max_trials, config.ransac_min_trials)
+    est.ransac.min_inlier_ratio = max(0.01, min(config.min_inlier_ratio, 0.5) * 0.5)
+    est.ransac.random_seed = config.seed
+    ref = pycolmap.AbsolutePoseRefinementOptions()
+    ref.loss_function_scale = config.refine_loss_scale_px
+    ref.max_num_iterations = config.refine_max_iterations
+    result = pycolmap.estimate_and_refine_absolute_pose(
+        pts2d_all[pick],
+        pts3d_all[pick],
+        camera or colmap_camera(calib),
+        est,
+        ref,
+        return_covariance=True,
+    )
+    if result is None:
+        return None
+    cam_from_world = np.eye(4)
+    cam_from_world[:3, :] = result["cam_from_world"].matrix()
+    world_from_cam = invert(cam_from_world)
+    uv, z = project(pts3d_all, world_from_cam, calib)
+    err2 = np.sum((uv - pts2d_all) ** 2, axis=1)
+    mask = (z > 0) & (err2 <= config.ransac_max_error_px**2)
+    inliers = int(mask.sum())
+    ratio = inliers / len(qi)
+    if inliers < config.min_inliers or ratio < config.min_inlier_ratio:
+        return None
+    cov = gtsam_covariance_from_colmap(result["covariance"], cam_from_world) * config.pixel_sigma**2
+    if not np.isfinite(cov).all():
+        return None
+    rms = float(np.sqrt(np.mean(err2[mask])))
+    return Relocalization(world_from_cam, cov, inliers, len(qi), float(ratio), kf_ids, rms)
