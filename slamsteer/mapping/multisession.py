@@ -8,7 +8,7 @@ Variables: the run's frames, keys ``gtsam.symbol(key_char, i)`` (i = position in
   sigmas (rotation rad, translation ``vo_sigma_trans_m + vo_sigma_trans_frac * step``), very
   loose across a frame the VO marked LOST;
 - ``PriorFactorPose3(x_i, map_from_cam_i)``: each accepted relocalization, its PnP covariance
-  (GTSAM order and right/body frame, see ``relocalize.py``) plus a floor for the map's own error,
+  (GTSAM order and right/body frame, see ``matching.py``) plus a floor for the map's own error,
   inside a Cauchy or Huber kernel.
 
 The map's keyframes are fixed (the map is built from the reference run), so a prior on the frame
@@ -227,7 +227,7 @@ def merge_run(
 ):
     """Relocalize ``run`` into the map and solve its multi-session graph, in one call.
 
-    ``map_index``: a :class:`slamsteer.mapping.relocalize.MapIndex` (see ``map_index_from_map``)
+    ``map_index``: a :class:`slamsteer.mapping.map_index.MapIndex` (see ``map_index_from_map``)
     or the map's keyframes; ``sequence``: the run's stereo sequence, whose left images give ORB
     features to every frame (without it only the run's keyframes are relocalized). Returns
     ``(RunRelocalization, MultiSessionResult)``.

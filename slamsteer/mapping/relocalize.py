@@ -52,7 +52,9 @@ from slamsteer.mapping.matching import (
 )
 from slamsteer.vo.types import FrameEstimate, Keyframe, TrackStatus, VOResult
 
-#: Re-exported, as imported from here before the split into map_index and matching.
+#: The module's names and, re-exported for callers of the former single module, those now in
+#: map_index, matching and config (MapIndex, map_index_from_map, Relocalization, relocalize_frame,
+#: colmap_camera, gtsam_covariance_from_colmap, RelocalizeConfig).
 __all__ = [
     "FeaturePrefetch",
     "Features",
