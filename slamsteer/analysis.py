@@ -157,7 +157,7 @@ def run_metrics(gt_world_from_cam: np.ndarray | None, run) -> dict:
 def gt_up(sequence) -> np.ndarray:
     """Up vector (3,) of a sequence's ground-truth world: +z for our simulator's runs (z-up
     world), else minus the first GT camera's y axis (KITTI's world is its first camera)."""
-    if getattr(sequence, "layout", "") == "run":
+    if sequence.layout == "run":
         return np.array([0.0, 0.0, 1.0])
     return -np.asarray(sequence.gt_world_from_cam[0][:3, 1], np.float64)
 

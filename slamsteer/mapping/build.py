@@ -242,7 +242,7 @@ def run_map_from_vo(
     """The :class:`RunMap` of a run's VO once its frames have map poses ``world_from_cam``
     (N, 4, 4) and its keyframes ``world_from_kf`` (id -> 4x4): keyframes and landmarks move
     rigidly with their keyframes; ``status`` (N,) strings and ``inliers`` (N,) per frame."""
-    left_paths = getattr(sequence, "left_paths", None) or []
+    left_paths = sequence.left_paths
     return RunMap(
         name=name,
         path=Path(path).resolve(),
@@ -267,7 +267,7 @@ def run_map_from_vo(
         edges=list(vo.edges),
         landmarks_world=correct_landmarks(vo, world_from_kf),
         landmark_descriptors=np.asarray(vo.landmark_descriptors, np.uint8).reshape(-1, 32),
-        layout=getattr(sequence, "layout", ""),
+        layout=sequence.layout,
     )
 
 
@@ -302,8 +302,8 @@ def add_run(
     base run's keyframes, the multi-session GTSAM graph. A run whose camera differs from the
     map's is refused (UserError); a run that does not relocalize is reported, not merged.
     ``sequence``: the run already opened (``open_sequence(path)`` otherwise)."""
+    from slamsteer.mapping.map_index import map_index_from_map
     from slamsteer.mapping.multisession import merge_run
-    from slamsteer.mapping.relocalize import map_index_from_map
     from slamsteer.vo.odometry import run_odometry
 
     path = Path(path)
@@ -459,7 +459,7 @@ def build_map(
     m.graph.add_solved(mapped.graph, mapped.values)
     additions = []
     if len(paths) > 1:
-        from slamsteer.mapping.relocalize import map_index_from_map
+        from slamsteer.mapping.map_index import map_index_from_map
 
         t0 = time.perf_counter()
         index = map_index_from_map(m, config.relocalize, runs=[run.name])
@@ -523,7 +523,7 @@ def relocalize_into_map(
     the map back atomically (an interrupted call leaves the old map intact), without
     ``metrics.json`` (:func:`slamsteer.analysis.evaluate_map` writes it anew). ``config``
     defaults to the map's own ``config.yaml``."""
-    from slamsteer.mapping.relocalize import map_index_from_map
+    from slamsteer.mapping.map_index import map_index_from_map
     from slamsteer.mapping.store import load_map
 
     map_dir = Path(map_dir)
