@@ -42,7 +42,7 @@ test: install
 # Benchmarks print their figures (and the ratio to a peer measured in the same run where one exists).
 BENCHES := bench_render bench_record bench_vo bench_map bench_reloc bench_labels
 bench: install
-	@for b in $(BENCHES); do echo "== eval/$$b.py"; $(PY) eval/$$b.py || exit 1; done
+	@for b in $(BENCHES); do echo "== python -m eval.$$b"; $(PY) -m eval.$$b || exit 1; done
 
 clean:
 	rm -rf $(VENV) out

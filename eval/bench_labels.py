@@ -10,7 +10,7 @@ steering of the rear-axle path, atan(L * curvature).
 It then times (1) the label math alone and (2) the whole runner with 512x512 -> 128x128 images,
 and prints the dx sweep of the report (label quality vs ground truth for several dx).
 
-    .venv/bin/python eval/bench_labels.py [--runs 4] [--noise-mm 2] [--map MAP]
+    python -m eval.bench_labels [--runs 4] [--noise-mm 2] [--map MAP]
 """
 
 from __future__ import annotations
@@ -19,14 +19,11 @@ import argparse
 import csv
 import json
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from slamsteer.geometry import invert, make_pose, rot_z, vehicle_from_cam
 from slamsteer.io.poses import write_kitti_poses

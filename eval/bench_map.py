@@ -11,8 +11,8 @@ With ``--map MAP --gt POSES`` only this instead: the saved pose graph of a map's
 keyframe poses, VO edges, the map's loops) re-optimised without and with road-plane factors,
 ATE / t_rel / r_rel of every frame against the ground truth (seconds, not a full build).
 
-Usage: ``python eval/bench_map.py [--kitti PATH] [--json OUT.json] [--quick]``,
-``python eval/bench_map.py --map MAP --gt gt/poses.txt``.
+Usage: ``python -m eval.bench_map [--kitti PATH] [--json OUT.json] [--quick]``,
+``python -m eval.bench_map --map MAP --gt gt/poses.txt``.
 Timings are wall-clock seconds on a shared machine (other jobs may run): treat them as noisy.
 """
 
@@ -22,16 +22,13 @@ import argparse
 import json
 import os
 import shutil
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
+from eval import KITTI_SEQ1
 from slamsteer.geometry import invert, make_pose, rot_z
 from slamsteer.mapping.build import build_map
 from slamsteer.mapping.config import GroundPlaneConfig, MapConfig, PoseGraphConfig
@@ -46,9 +43,7 @@ from slamsteer.mapping.posegraph import (
 )
 from slamsteer.vo.types import Keyframe, OdometryEdge
 
-DEFAULT_KITTI = (
-    Path(os.environ.get("SLAMSTEER_SHARED", REPO.parent / "shared")) / "data" / "kitti_seq1"
-)
+DEFAULT_KITTI = KITTI_SEQ1
 
 
 def make_revisit(kitti: Path, folder: Path, order: list[int]) -> Path:

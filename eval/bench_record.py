@@ -1,6 +1,6 @@
 """Benchmark of ``slamsteer record``: recording frames/s and the disk size of a 1 km lap at 30 fps.
 
-    .venv/bin/python eval/bench_record.py [--size 512] [--frames 12] [--town town1]
+    python -m eval.bench_record [--size 512] [--frames 12] [--town town1]
                                           [--weather CloudyNoon] [--json out.json]
 
 What it measures (wall clock, on whatever else the machine is running; say so when you quote it):

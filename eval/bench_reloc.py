@@ -2,7 +2,7 @@
 
 Simulator runs (``slamsteer record`` output, ground truth in ``gt/poses.txt``)::
 
-    python eval/bench_reloc.py --map-run /tmp/reloc_runs/cloudy/run_000 \
+    python -m eval.bench_reloc --map-run /tmp/reloc_runs/cloudy/run_000 \
         --query-run /tmp/reloc_runs/cloudy/run_001 [--query-run ...] [--cache /tmp/reloc_cache]
 
 The map is the reference run's own VO (keyframes with ORB descriptors and stereo points; map
@@ -17,7 +17,7 @@ GT (what a lateral-offset label sees). Speed: relocalized frames per second of `
 Real KITTI frames (no second drive exists there: the non-keyframe frames of the same drive are
 relocalized against its keyframes; a measure of PnP precision and speed on real images)::
 
-    python eval/bench_reloc.py --kitti ../shared/data/kitti_seq1
+    python -m eval.bench_reloc --kitti ../shared/data/kitti_seq1
 """
 
 from __future__ import annotations

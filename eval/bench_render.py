@@ -7,7 +7,7 @@ same triangles (rays/s and the pairs/s it implies before any shading, and the GL
 the cost of anisotropic filtering, the effect of LP_NUM_THREADS (child processes), and the peak
 resident memory. The machine is shared: the load average is printed with the numbers.
 
-    .venv/bin/python eval/bench_render.py [--town town1] [--seconds 3]
+    python -m eval.bench_render [--town town1] [--seconds 3]
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ import sys
 import time
 
 import numpy as np
+
+from eval import REPO
 
 
 def _poses(town, rig, n: int, offset: float = 0.0) -> np.ndarray:
@@ -253,7 +255,8 @@ def main() -> None:
             out = subprocess.run(
                 [
                     sys.executable,
-                    __file__,
+                    "-m",
+                    "eval.bench_render",
                     "--child-threads",
                     "--town",
                     args.town,
@@ -261,6 +264,7 @@ def main() -> None:
                     str(args.seconds),
                 ],
                 env=env,
+                cwd=REPO,
                 capture_output=True,
                 text=True,
                 check=True,

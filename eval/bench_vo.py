@@ -1,7 +1,7 @@
 """Benchmark of the stereo VO (speed and accuracy), printed as a table and optionally saved as JSON.
 
-    .venv/bin/python eval/bench_vo.py                       # KITTI excerpt + synthetic 512x512
-    .venv/bin/python eval/bench_vo.py --run /tmp/vo_runs/cloudy/run_000 --run ...  # recorded runs
+    python -m eval.bench_vo                       # KITTI excerpt + synthetic 512x512
+    python -m eval.bench_vo --run /tmp/vo_runs/cloudy/run_000 --run ...  # recorded runs
 
 Cases:
 - ``kitti``: the 51 real KITTI frames of ``../shared/data/kitti_seq1`` (1226x370 grey), images
@@ -31,9 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
+from eval import KITTI_SEQ1
 from slamsteer.errors import UserError
 from slamsteer.io.calib import StereoCalib
 from slamsteer.io.sequence import StereoFrame, open_sequence
@@ -42,7 +40,7 @@ from slamsteer.vo.odometry import StereoOdometry
 from slamsteer.vo.synthetic import BoxWorld, forward_trajectory
 from slamsteer.vo.types import TrackStatus
 
-KITTI = Path(os.environ.get("SLAMSTEER_SHARED", REPO.parent / "shared")) / "data" / "kitti_seq1"
+KITTI = KITTI_SEQ1
 
 
 def accuracy(gt: np.ndarray, est: np.ndarray) -> dict:

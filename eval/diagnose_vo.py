@@ -1,6 +1,6 @@
 """Which front-end stage limits the VO? Oracle runs on a recorded simulator run.
 
-    .venv/bin/python eval/diagnose_vo.py --run RUN [--limit 1800] [--set KEY=VALUE ...]
+    python -m eval.diagnose_vo --run RUN [--limit 1800] [--set KEY=VALUE ...]
 
 The run is tracked four times with the same :class:`~slamsteer.vo.odometry.StereoOdometry`:
 
@@ -32,9 +32,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 from slamsteer.errors import UserError
 from slamsteer.io.sequence import StereoFrame, open_sequence

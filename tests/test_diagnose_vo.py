@@ -1,8 +1,7 @@
-"""eval/diagnose_vo.py: its ground-truth stand-ins agree with the images they replace."""
+"""eval.diagnose_vo: its ground-truth stand-ins agree with the images they replace."""
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -13,15 +12,12 @@ from slamsteer.sim.record import RecordConfig, record
 from slamsteer.vo.config import VOConfig
 from slamsteer.vo.frontend import Pyramid, detect_features
 
-SCRIPT = Path(__file__).resolve().parents[1] / "eval" / "diagnose_vo.py"
-
 
 @pytest.fixture(scope="module")
 def diagnose():
-    spec = importlib.util.spec_from_file_location("diagnose_vo", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    from eval import diagnose_vo
+
+    return diagnose_vo
 
 
 @pytest.fixture(scope="module")

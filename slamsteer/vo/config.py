@@ -11,7 +11,14 @@ from slamsteer.config import StageConfig
 
 class VOConfig(StageConfig):
     """Every knob of :class:`slamsteer.vo.odometry.StereoOdometry`. Pixels are left-image pixels
-    at full resolution, distances metres, angles degrees, times seconds."""
+    at full resolution, distances metres, angles degrees, times seconds.
+
+    The defaults as measured on three recorded 1 km town1 CloudyNoon laps: t_rel 0.221 %, r_rel
+    0.153 deg/100 m (``slamsteer record --town town1 --weather CloudyNoon --runs 3 --out LAPS``,
+    ``python -m eval.bench_vo --run LAPS/run_000 --run LAPS/run_001 --run LAPS/run_002``; a knob
+    is compared with ``--set KEY=VALUE``). The sweeps behind each default are in the git log of
+    this file.
+    """
 
     # --- image conditioning
     prefilter_sigma_px: float = Field(
@@ -19,8 +26,7 @@ class VOConfig(StageConfig):
     )
 
     # --- features (FAST corners, one grid of buckets, oriented ORB descriptors on keyframes)
-    # 1 km CloudyNoon laps (3), with the PnP and BA thresholds below: 800 features t_rel 0.296 %
-    # r_rel 0.196 deg/100 m, 1200: 0.243 % 0.168 (pnp_reprojection_px 1.0, no BA outlier test)
+    # more features than 800 keep enough tracks once the 1 px PnP threshold drops the sliding ones
     max_features: int = Field(
         1200, ge=10, description="target number of tracked features per frame"
     )
@@ -62,9 +68,8 @@ class VOConfig(StageConfig):
 
     # --- motion (PnP in RANSAC + Levenberg-Marquardt refinement)
     # Tracks that slide along edges or across occlusion boundaries (their KLT window mixes near and
-    # far) lag the true flow and shrink the estimated translation: at 2 px the 1 km laps came out
-    # 0.1-0.25 % short (chord lengths) with t_rel 0.361 % and r_rel 0.229 deg/100 m (mean of 3);
-    # at 1 px the scale is right to 0.1 % (0.296 %, 0.196). 0.75 px is no better (0.320, 0.197).
+    # far) lag the true flow and shrink the estimated translation; a 1 px threshold drops them, so
+    # the laps' chord lengths are right to 0.1 % (the chord ratio bench_vo prints).
     pnp_reprojection_px: float = Field(
         1.0, gt=0, description="RANSAC and final inlier threshold; outlier tracks are dropped"
     )
@@ -86,18 +91,16 @@ class VOConfig(StageConfig):
     kf_max_frames: int = Field(8, ge=1, description="a keyframe at least every this many frames")
     kf_max_translation_m: float = Field(5.0, gt=0)
     kf_max_rotation_deg: float = Field(8.0, gt=0)
-    # with the 1 px PnP threshold fewer tracks survive, and 0.6 made a keyframe of 41 of the 51
-    # KITTI frames (28.7 ms a frame); 0.5: 31 (21.7 ms, drift 0.894 %, ATE 0.067 m), and on the
-    # 3 laps t_rel 0.221 % r_rel 0.153 deg/100 m (0.6: 0.217 %, 0.162; 0.4: 0.279 %, 0.175)
+    # with the 1 px PnP threshold fewer tracks survive; at 0.5 the 51 KITTI frames make 31
+    # keyframes (python -m eval.bench_vo)
     kf_min_tracked_ratio: float = Field(0.5, gt=0, le=1, description="inliers / keyframe landmarks")
     kf_min_inliers: int = Field(50, ge=0, description="fewer inliers: a new keyframe")
 
     # --- local bundle adjustment (GTSAM, GenericStereoFactor3D, batch LM over a window)
     ba_enabled: bool = True
     ba_window: int = Field(6, ge=2, description="keyframes in the sliding window")
-    # one Gauss-Newton step per window: each keyframe is stepped in ba_window windows anyway.
-    # 1 km CloudyNoon lap, VO only: LM 3 iterations t_rel 0.440 % r_rel 0.237 deg/100 m,
-    # LM 1: 0.341 % 0.209, GN 1: 0.329 % 0.201, GN 2: 0.334 % 0.212
+    # one Gauss-Newton step per window: each keyframe is stepped in ba_window windows anyway, and
+    # more iterations or LM did not make the laps better
     ba_iterations: int = Field(
         1, ge=1, description="BA iterations per window (one removes most of the error)"
     )
@@ -109,17 +112,14 @@ class VOConfig(StageConfig):
     ba_sigma_px: float = Field(1.0, gt=0, description="stereo measurement sigma (uL, uR, v)")
     ba_robust: Literal["huber", "cauchy"] = "huber"
     ba_robust_k: float = Field(1.345, gt=0, description="robust kernel width in sigmas")
-    # 3 laps, 1200 features: none t_rel 0.243 % r_rel 0.168 deg/100 m, 1.5 px 0.217 % 0.162,
-    # 1.0 px 0.243 % 0.172 (2.0 px, on a 1,800-frame excerpt only: t_rel 0.243 -> 0.212 %, r_rel
-    # 0.305 -> 0.327 deg/100 m over 50-200 m)
+    # observations whose track slid keep pulling the window; 1.0 and 2.0 px did worse on the laps
     ba_outlier_px: float | None = Field(
         1.5,
         gt=0,
         description="after each window, drop stereo observations whose residual exceeds this "
         "many pixels (None: keep all)",
     )
-    # more landmarks or keyframes per window made the laps worse (600: 0.373 % 0.222; a window of
-    # 10: 0.440 % 0.258, with 800 features)
+    # more landmarks or keyframes per window made the laps worse
     ba_max_landmarks: int = Field(300, ge=10, description="cap on landmarks in one window")
     covariance: Literal["marginals", "model"] = Field(
         "marginals", description="odometry edge covariance: BA marginals or a fixed model"
