@@ -139,8 +139,10 @@ def _summary(out: Path, recorded, slam_map, label_report: dict, timings: dict) -
     import dataclasses
 
     from slamsteer.analysis import MapEvaluation
+    from slamsteer.mapping.store import MapStats
 
     evaluation = MapEvaluation.from_metrics(slam_map.metrics)
+    stats = MapStats.from_stats(slam_map.stats)
     base = evaluation.loop_closed
     return {
         "out": str(out),
@@ -148,13 +150,15 @@ def _summary(out: Path, recorded, slam_map, label_report: dict, timings: dict) -
         "map": {
             "base_run": slam_map.base_run,
             "reference_run": slam_map.reference_run,
-            "keyframes": slam_map.stats.get("keyframes"),
-            "landmarks": slam_map.stats.get("landmarks"),
-            "loops_kept": slam_map.stats.get("loops_kept"),
+            "keyframes": stats.keyframes,
+            "landmarks": stats.landmarks,
+            "loops_kept": stats.loops_kept,
             "base_run_ate_m": None if base is None else base.ate_rmse_m,
             "base_run_t_rel_pct": None if base is None else base.t_rel_pct,
             "base_run_r_rel_deg_per_100m": None if base is None else base.r_rel_deg_per_100m,
-            "relocalized": slam_map.stats.get("relocalized_runs", {}),
+            "relocalized": {
+                name: dataclasses.asdict(run) for name, run in stats.relocalized_runs.items()
+            },
             "relocalized_errors": {
                 name: dataclasses.asdict(score) for name, score in evaluation.relocalized.items()
             },

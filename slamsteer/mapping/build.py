@@ -38,6 +38,8 @@ from slamsteer.mapping.posegraph import (
 from slamsteer.mapping.store import (
     Map,
     MapLoop,
+    MapStats,
+    RelocalizedRunSummary,
     RunMap,
     check_map_destination,
     frame_status_counts,
@@ -440,13 +442,15 @@ def build_map(
         loops=mapped.map_loops,
         vocabulary_words=None if mapped.loops.vocabulary is None else mapped.loops.vocabulary.words,
         stats={
-            "frames": run.frames,
-            "keyframes": len(run.keyframes),
-            "landmarks": len(run.landmarks_world),
-            "loop_candidates": mapped.loops.candidates,
-            "loops_accepted": mapped.loops.accepted,
-            "loops_kept": kept,
-            "lost_frames": lost,
+            **MapStats(
+                frames=run.frames,
+                keyframes=len(run.keyframes),
+                landmarks=len(run.landmarks_world),
+                loop_candidates=mapped.loops.candidates,
+                loops_accepted=mapped.loops.accepted,
+                loops_kept=kept,
+                lost_frames=lost,
+            ).as_stats(),
             "graph": mapped.report.as_dict(),
             "vo": {k: v for k, v in vo.stats.items() if k != "timing_s"},
         },
@@ -496,17 +500,20 @@ def build_map(
 
 
 def relocalization_summary(added: RunAddition) -> dict:
-    """The manifest's line about one relocalized (or refused) run."""
-    return {
-        "path": str(added.path),
-        "relocalized": added.relocalized,
-        "frames": added.frames,
-        "relocalized_frames": added.relocalized_frames,
-        "share": added.share,
-        "reason": added.reason,
-        "seconds": added.seconds,
-        "fps": added.frames / added.seconds if added.seconds > 0 else float("nan"),
-    }
+    """The manifest's line about one relocalized (or refused) run (:class:`RelocalizedRunSummary`
+    as a dict)."""
+    return dataclasses.asdict(
+        RelocalizedRunSummary(
+            path=str(added.path),
+            relocalized=added.relocalized,
+            frames=added.frames,
+            relocalized_frames=added.relocalized_frames,
+            share=added.share,
+            reason=added.reason,
+            seconds=added.seconds,
+            fps=added.frames / added.seconds if added.seconds > 0 else float("nan"),
+        )
+    )
 
 
 def relocalize_into_map(

@@ -132,6 +132,55 @@ class RunMap:
         return len(self.timestamps)
 
 
+@dataclass(frozen=True)
+class RelocalizedRunSummary:
+    """``map.json``'s line about one run relocalized into the map (or refused): its folder,
+    whether it was merged, its frames and how many were relocalized (``share`` of them), why it
+    was refused (empty when merged), seconds it took and frames per second."""
+
+    path: str
+    relocalized: bool
+    frames: int
+    relocalized_frames: int
+    share: float
+    reason: str
+    seconds: float
+    fps: float
+
+
+@dataclass(frozen=True)
+class MapStats:
+    """The typed view of the summary numbers in ``map.json``'s ``stats`` (written by
+    :func:`slamsteer.mapping.build.build_map`): the base run's frames, keyframes, landmarks,
+    loop candidates verified / accepted / kept, lost frames, and a
+    :class:`RelocalizedRunSummary` per other run; None where a map does not say. ``stats`` also
+    holds the graph errors, VO statistics and timings as the stages give them."""
+
+    frames: int | None = None
+    keyframes: int | None = None
+    landmarks: int | None = None
+    loop_candidates: int | None = None
+    loops_accepted: int | None = None
+    loops_kept: int | None = None
+    lost_frames: int | None = None
+    relocalized_runs: dict[str, RelocalizedRunSummary] = field(default_factory=dict)
+
+    @staticmethod
+    def from_stats(stats: dict) -> MapStats:
+        counts = {k: stats.get(k) for k in MapStats.__dataclass_fields__ if k != "relocalized_runs"}
+        runs = {
+            name: RelocalizedRunSummary(**summary)
+            for name, summary in stats.get("relocalized_runs", {}).items()
+        }
+        return MapStats(**counts, relocalized_runs=runs)
+
+    def as_stats(self) -> dict:
+        """The ``stats`` entries of these numbers (JSON-ready)."""
+        import dataclasses
+
+        return dataclasses.asdict(self)
+
+
 @dataclass
 class Map:
     """A map: calibration of the (single) rig, runs by name (insertion order = key order of the
