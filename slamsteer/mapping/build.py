@@ -311,7 +311,8 @@ def add_run(
     sequence = sequence if sequence is not None else open_sequence(path)
     if not sequence.calib.same_camera(m.calib):
         raise UserError(
-            f"{path}: camera differs from the map's (fx {sequence.calib.fx:.3f} vs {m.calib.fx:.3f}, "
+            f"{path}: camera differs from the map's "
+            f"(fx {sequence.calib.fx:.3f} vs {m.calib.fx:.3f}, "
             f"baseline {sequence.calib.baseline:.4f} vs {m.calib.baseline:.4f} m, "
             f"{sequence.calib.width}x{sequence.calib.height} vs {m.calib.width}x{m.calib.height}); "
             "a map serves one camera rig"
@@ -384,7 +385,8 @@ def choose_map_reference(m: Map) -> None:
     m.reference_choice = {
         "reference_run": name,
         "summed_lateral_distance_m": table.get("sum_m", {}),
-        "method": "centermost run: smallest sum of mean lateral distances to the runs it lies alongside",
+        "method": "centermost run: smallest sum of mean lateral distances to the runs it lies "
+        "alongside",
         "base_run": m.base_run,
         "table": table,
     }
@@ -421,7 +423,8 @@ def build_map(
     for other, seq in others.items():  # refuse a bad run before hours of work
         if not seq.calib.same_camera(sequence.calib):
             raise UserError(
-                f"{other}: camera differs from the first run's ({path}); a map serves one camera rig"
+                f"{other}: camera differs from the first run's ({path}); "
+                "a map serves one camera rig"
             )
     from slamsteer.vo.odometry import run_odometry
 

@@ -105,8 +105,9 @@ class MapLoop:
 @dataclass
 class RunMap:
     """One run inside a map. Poses are 4x4 ``world_from_cam`` of the left camera with the map
-    frame as the world (``map_from_cam``, see the module docstring); per frame (N): ``timestamps`` s, ``world_from_cam`` (optimised), ``vo_world_from_cam``
-    (VO only), ``status`` (TrackStatus values), ``inliers``, ``frame_keyframe`` (keyframe id),
+    frame as the world (``map_from_cam``, see the module docstring); per frame (N):
+    ``timestamps`` s, ``world_from_cam`` (optimised), ``vo_world_from_cam`` (VO only),
+    ``status`` (TrackStatus values), ``inliers``, ``frame_keyframe`` (keyframe id),
     ``kf_from_cam`` (N, 4, 4), ``image_names`` (left image path relative to ``path``).
     ``landmark_ids`` of the keyframes index ``landmarks_world`` (M, 3) / ``landmark_descriptors``
     (M, 32) of this run."""
@@ -570,7 +571,8 @@ def load_map(path: str | os.PathLike) -> Map:
         raise UserError(f"{manifest_path}: unreadable manifest ({exc})") from None
     if manifest.get("version") != MAP_VERSION:
         raise UserError(
-            f"{manifest_path}: map version {manifest.get('version')!r}, this slamsteer reads {MAP_VERSION}"
+            f"{manifest_path}: map version {manifest.get('version')!r}, "
+            f"this slamsteer reads {MAP_VERSION}"
         )
     try:
         cal = manifest["calibration"]
