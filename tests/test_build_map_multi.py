@@ -101,6 +101,10 @@ def test_relocalize_command_adds_a_run(runs, tmp_path):
     assert set(m.runs) == {"run_000", "run_001"}
     metrics = json.loads((tmp_path / "map" / "metrics.json").read_text())
     assert set(metrics["relocalized_runs"]) == {"run_001"}  # evaluated anew by the command
+    # graph.g2o: the base run's graph read back from the file, the new run's appended
+    dt_base, dr_base, dt_other, dr_other = check_graph_g2o(tmp_path / "map")
+    assert dt_base < 1e-8 and dr_base < 1e-9, (dt_base, dr_base)
+    assert dt_other < 1e-4 and dr_other < 3e-6, (dt_other, dr_other)
     again = subprocess.run(
         [*cli, "relocalize", str(tmp_path / "map"), str(runs[1]), "-q"],
         capture_output=True,
@@ -146,11 +150,11 @@ def test_demo_report_gives_the_share_beside_the_map():
     assert "100.0 % of the frames within 2 m of the base run's path" in text
 
 
-def test_graph_g2o_is_the_joint_graph_and_reoptimises_to_the_saved_poses(shared_map):
-    """graph.g2o read with gtsam.readG2o and solved from perturbed poses gives back the map's
-    keyframe poses of the base run and frame poses of the relocalized run. Measured on this
-    test's runs: base run 1.1e-9 m / 2.5e-11 rad, relocalized run 1.9e-5 m / 3.1e-7 rad (the
-    multi-session solve stops at LM's default relative tolerance, 1e-5)."""
+def check_graph_g2o(map_dir: Path) -> tuple[float, float, float, float]:
+    """graph.g2o of a two-run map read with gtsam.readG2o: its nodes and its ties between the
+    runs checked, then solved from perturbed poses. Returns the largest translation (m) and
+    rotation (rad) errors against the map's keyframe poses of the base run and its frame poses
+    of the relocalized run."""
     import gtsam
 
     from slamsteer.mapping.posegraph import (
@@ -160,22 +164,22 @@ def test_graph_g2o_is_the_joint_graph_and_reoptimises_to_the_saved_poses(shared_
         pose_key,
     )
 
-    m = load_map(shared_map)
-    graph, values = gtsam.readG2o(str(shared_map / "graph.g2o"), True)
-    assert "FIX" in (shared_map / "graph.g2o").read_text()
+    m = load_map(map_dir)
+    graph, values = gtsam.readG2o(str(map_dir / "graph.g2o"), True)
+    assert f"FIX {MAP_ORIGIN_INDEX}" in (map_dir / "graph.g2o").read_text()
     base, other = m.runs["run_000"], m.runs["run_001"]
     nodes = {gtsam.Symbol(pose_key(kf.id, 0)).index(): kf.world_from_cam for kf in base.keyframes}
     frames = {KEYS_PER_RUN + FRAME_NODES + i: T for i, T in enumerate(other.world_from_cam)}
     assert sorted(values.keys()) == sorted([*nodes, *frames, MAP_ORIGIN_INDEX])
-    from_origin = [graph.at(i).keys()[1] for i in range(graph.size())]
-    from_origin = [
-        k for i, k in enumerate(from_origin) if graph.at(i).keys()[0] == MAP_ORIGIN_INDEX
-    ]
+    ends = [tuple(graph.at(i).keys()) for i in range(graph.size())]
+    from_origin = [b for a, b in ends if a == MAP_ORIGIN_INDEX]
     # the base run's prior on its first keyframe, one per relocalized (inlier) frame of the other
     assert gtsam.Symbol(pose_key(base.keyframes[0].id, 0)).index() in from_origin
     tied = [k for k in from_origin if k in frames]
-    assert len(tied) == int(np.sum(other.status == "relocalized")) > 10
-    assert len(tied) == len(set(tied))
+    assert len(tied) == len(set(tied)) == int(np.sum(other.status == "relocalized")) > 10
+    # the other run's VO chain: one edge per pair of consecutive frames
+    chain = [(a, b) for a, b in ends if a in frames and b in frames]
+    assert sorted(chain) == [(k, k + 1) for k in sorted(frames)[:-1]]
 
     graph.add(
         gtsam.PriorFactorPose3(MAP_ORIGIN_INDEX, gtsam.Pose3(), gtsam.noiseModel.Constrained.All(6))
@@ -202,7 +206,13 @@ def test_graph_g2o_is_the_joint_graph_and_reoptimises_to_the_saved_poses(shared_
         )
         return float(np.abs(logs[:, 3:]).max()), float(np.abs(logs[:, :3]).max())
 
-    dt_base, dr_base = worst(nodes)
-    dt_other, dr_other = worst(frames)
+    return (*worst(nodes), *worst(frames))
+
+
+def test_graph_g2o_is_the_joint_graph_and_reoptimises_to_the_saved_poses(shared_map):
+    """Measured on this test's runs: base run 1.1e-9 m / 2.5e-11 rad, relocalized run
+    1.9e-5 m / 3.1e-7 rad (the multi-session solve stops at LM's default relative tolerance,
+    1e-5, so its saved poses are that close to the optimum of its own graph)."""
+    dt_base, dr_base, dt_other, dr_other = check_graph_g2o(shared_map)
     assert dt_base < 1e-8 and dr_base < 1e-9, (dt_base, dr_base)
     assert dt_other < 1e-4 and dr_other < 3e-6, (dt_other, dr_other)
