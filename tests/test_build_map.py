@@ -8,6 +8,7 @@ import re
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pycolmap
@@ -205,6 +206,27 @@ def test_mapping_keeps_its_walls():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_mapping_imports_nothing_above_it():
+    """No module of slamsteer/mapping imports the labels or the analysis of ground truth, not
+    even inside a function (the reference choice is the map's; evaluation reads the map)."""
+    import ast
+
+    import slamsteer.mapping
+
+    above = ("slamsteer.labels", "slamsteer.analysis", "slamsteer.cli", "slamsteer.sim")
+    for path in sorted(Path(slamsteer.mapping.__file__).parent.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module or ""]
+                if isinstance(node, ast.ImportFrom)
+                else []
+            )
+            bad = [n for n in names if n.startswith(above)]
+            assert not bad, f"{path.name}:{node.lineno} imports {bad}"
 
 
 def test_refuses_to_write_over_a_foreign_folder_before_working(tmp_path, kitti_seq1, monkeypatch):
