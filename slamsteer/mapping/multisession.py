@@ -15,7 +15,9 @@ The map's keyframes are fixed (the map is built from the base run, whose first l
 the map frame), so a prior on the frame
 in the map frame is the same constraint as a between factor to a fixed keyframe. Optimised with
 Levenberg-Marquardt; relocalizations whose optimised residual is still large are called outliers,
-removed, and the graph is solved again.
+removed, and the graph is solved again. The last graph solved is the run's part of the map's
+``graph.g2o`` (:class:`slamsteer.mapping.posegraph.MapGraph`: the priors as edges from the map
+origin, each robust kernel as its weight at the solution).
 """
 
 from __future__ import annotations

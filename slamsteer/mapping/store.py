@@ -38,6 +38,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -47,6 +48,9 @@ from slamsteer.io.atomic import atomic_open, write_json, write_text
 from slamsteer.io.calib import StereoCalib
 from slamsteer.io.poses import write_kitti_poses, write_tum_poses
 from slamsteer.vo.types import Keyframe, OdometryEdge, TrackStatus
+
+if TYPE_CHECKING:  # posegraph imports gtsam; a map loads without it
+    from slamsteer.mapping.posegraph import MapGraph
 
 MAP_VERSION = 1
 
@@ -205,7 +209,7 @@ class Map:
     stats: dict = field(default_factory=dict)
     metrics: dict = field(default_factory=dict)
     reference_choice: dict = field(default_factory=dict)
-    graph: object = None
+    graph: MapGraph | None = None
 
     def __post_init__(self) -> None:
         if not self.base_run and self.runs:
