@@ -38,6 +38,8 @@ from slamsteer.mapping.posegraph import (
 from slamsteer.mapping.store import (
     Map,
     MapLoop,
+    MapStats,
+    RelocalizedRunSummary,
     RunMap,
     check_map_destination,
     frame_status_counts,
@@ -311,10 +313,11 @@ def add_run(
     sequence = sequence if sequence is not None else open_sequence(path)
     if not sequence.calib.same_camera(m.calib):
         raise UserError(
-            f"{path}: camera differs from the map's (fx {sequence.calib.fx:.3f} vs "
-            f"{m.calib.fx:.3f}, baseline {sequence.calib.baseline:.4f} vs {m.calib.baseline:.4f} "
-            f"m, {sequence.calib.width}x{sequence.calib.height} vs "
-            f"{m.calib.width}x{m.calib.height}); a map serves one camera rig"
+            f"{path}: camera differs from the map's "
+            f"(fx {sequence.calib.fx:.3f} vs {m.calib.fx:.3f}, "
+            f"baseline {sequence.calib.baseline:.4f} vs {m.calib.baseline:.4f} m, "
+            f"{sequence.calib.width}x{sequence.calib.height} vs {m.calib.width}x{m.calib.height}); "
+            "a map serves one camera rig"
         )
     name = unique_run_name(path, list(m.runs))
     base = m.base_run
@@ -422,8 +425,8 @@ def build_map(
     for other, seq in others.items():  # refuse a bad run before hours of work
         if not seq.calib.same_camera(sequence.calib):
             raise UserError(
-                f"{other}: camera differs from the first run's ({path}); a map serves one camera "
-                "rig"
+                f"{other}: camera differs from the first run's ({path}); "
+                "a map serves one camera rig"
             )
     from slamsteer.vo.odometry import run_odometry
 
@@ -444,13 +447,15 @@ def build_map(
         loops=mapped.map_loops,
         vocabulary_words=None if mapped.loops.vocabulary is None else mapped.loops.vocabulary.words,
         stats={
-            "frames": run.frames,
-            "keyframes": len(run.keyframes),
-            "landmarks": len(run.landmarks_world),
-            "loop_candidates": mapped.loops.candidates,
-            "loops_accepted": mapped.loops.accepted,
-            "loops_kept": kept,
-            "lost_frames": lost,
+            **MapStats(
+                frames=run.frames,
+                keyframes=len(run.keyframes),
+                landmarks=len(run.landmarks_world),
+                loop_candidates=mapped.loops.candidates,
+                loops_accepted=mapped.loops.accepted,
+                loops_kept=kept,
+                lost_frames=lost,
+            ).as_stats(),
             "graph": mapped.report.as_dict(),
             "vo": {k: v for k, v in vo.stats.items() if k != "timing_s"},
         },
@@ -500,17 +505,20 @@ def build_map(
 
 
 def relocalization_summary(added: RunAddition) -> dict:
-    """The manifest's line about one relocalized (or refused) run."""
-    return {
-        "path": str(added.path),
-        "relocalized": added.relocalized,
-        "frames": added.frames,
-        "relocalized_frames": added.relocalized_frames,
-        "share": added.share,
-        "reason": added.reason,
-        "seconds": added.seconds,
-        "fps": added.frames / added.seconds if added.seconds > 0 else float("nan"),
-    }
+    """The manifest's line about one relocalized (or refused) run (:class:`RelocalizedRunSummary`
+    as a dict)."""
+    return dataclasses.asdict(
+        RelocalizedRunSummary(
+            path=str(added.path),
+            relocalized=added.relocalized,
+            frames=added.frames,
+            relocalized_frames=added.relocalized_frames,
+            share=added.share,
+            reason=added.reason,
+            seconds=added.seconds,
+            fps=added.frames / added.seconds if added.seconds > 0 else float("nan"),
+        )
+    )
 
 
 def relocalize_into_map(

@@ -160,8 +160,8 @@ def map_index_from_map(
     slam_map, config: RelocalizeConfig | None = None, runs: Sequence[str] | None = None
 ) -> MapIndex:
     """The :class:`MapIndex` of a loaded map (:class:`slamsteer.mapping.store.Map`): the
-    keyframes of the reference run (or of ``runs``), reusing the map's vocabulary if it has one."""
-    names = list(runs) if runs is not None else [slam_map.reference_run]
+    keyframes of the base run (or of ``runs``), reusing the map's vocabulary if it has one."""
+    names = list(runs) if runs is not None else [slam_map.base_run]
     missing = [n for n in names if n not in slam_map.runs]
     if missing:
         raise UserError(f"map: no run named {missing[0]!r} (runs: {', '.join(slam_map.runs)})")

@@ -38,6 +38,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -47,6 +48,9 @@ from slamsteer.io.atomic import atomic_open, write_json, write_text
 from slamsteer.io.calib import StereoCalib
 from slamsteer.io.poses import write_kitti_poses, write_tum_poses
 from slamsteer.vo.types import Keyframe, OdometryEdge, TrackStatus
+
+if TYPE_CHECKING:  # posegraph imports gtsam; a map loads without it
+    from slamsteer.mapping.posegraph import MapGraph
 
 MAP_VERSION = 1
 
@@ -133,6 +137,55 @@ class RunMap:
         return len(self.timestamps)
 
 
+@dataclass(frozen=True)
+class RelocalizedRunSummary:
+    """``map.json``'s line about one run relocalized into the map (or refused): its folder,
+    whether it was merged, its frames and how many were relocalized (``share`` of them), why it
+    was refused (empty when merged), seconds it took and frames per second."""
+
+    path: str
+    relocalized: bool
+    frames: int
+    relocalized_frames: int
+    share: float
+    reason: str
+    seconds: float
+    fps: float
+
+
+@dataclass(frozen=True)
+class MapStats:
+    """The typed view of the summary numbers in ``map.json``'s ``stats`` (written by
+    :func:`slamsteer.mapping.build.build_map`): the base run's frames, keyframes, landmarks,
+    loop candidates verified / accepted / kept, lost frames, and a
+    :class:`RelocalizedRunSummary` per other run; None where a map does not say. ``stats`` also
+    holds the graph errors, VO statistics and timings as the stages give them."""
+
+    frames: int | None = None
+    keyframes: int | None = None
+    landmarks: int | None = None
+    loop_candidates: int | None = None
+    loops_accepted: int | None = None
+    loops_kept: int | None = None
+    lost_frames: int | None = None
+    relocalized_runs: dict[str, RelocalizedRunSummary] = field(default_factory=dict)
+
+    @staticmethod
+    def from_stats(stats: dict) -> MapStats:
+        counts = {k: stats.get(k) for k in MapStats.__dataclass_fields__ if k != "relocalized_runs"}
+        runs = {
+            name: RelocalizedRunSummary(**summary)
+            for name, summary in stats.get("relocalized_runs", {}).items()
+        }
+        return MapStats(**counts, relocalized_runs=runs)
+
+    def as_stats(self) -> dict:
+        """The ``stats`` entries of these numbers (JSON-ready)."""
+        import dataclasses
+
+        return dataclasses.asdict(self)
+
+
 @dataclass
 class Map:
     """A map: calibration of the (single) rig, runs by name (insertion order = key order of the
@@ -156,7 +209,7 @@ class Map:
     stats: dict = field(default_factory=dict)
     metrics: dict = field(default_factory=dict)
     reference_choice: dict = field(default_factory=dict)
-    graph: object = None
+    graph: MapGraph | None = None
 
     def __post_init__(self) -> None:
         if not self.base_run and self.runs:
@@ -522,8 +575,8 @@ def load_map(path: str | os.PathLike) -> Map:
         raise UserError(f"{manifest_path}: unreadable manifest ({exc})") from None
     if manifest.get("version") != MAP_VERSION:
         raise UserError(
-            f"{manifest_path}: map version {manifest.get('version')!r}, this slamsteer reads "
-            f"{MAP_VERSION}"
+            f"{manifest_path}: map version {manifest.get('version')!r}, "
+            f"this slamsteer reads {MAP_VERSION}"
         )
     try:
         cal = manifest["calibration"]
