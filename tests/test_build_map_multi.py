@@ -35,7 +35,15 @@ def shared_map(runs, tmp_path_factory) -> Path:
     return out
 
 
-def test_second_run_lands_in_the_map_beside_the_first(shared_map):
+def _gt_poses(run: Path) -> np.ndarray:
+    """(N, 4, 4) world_from_cam of the left camera from the run's gt/poses.txt (KITTI rows)."""
+    rows = np.loadtxt(run / "gt" / "poses.txt").reshape(-1, 3, 4)
+    out = np.tile(np.eye(4), (len(rows), 1, 1))
+    out[:, :3, :] = rows
+    return out
+
+
+def test_second_run_lands_in_the_map_beside_the_first(shared_map, runs):
     m = load_map(shared_map)
     assert set(m.runs) == {"run_000", "run_001"}
     assert m.stats["base_run"] == "run_000"
@@ -48,6 +56,25 @@ def test_second_run_lands_in_the_map_beside_the_first(shared_map):
     errors = metrics["relative_to_base"]
     assert errors["lateral_m"]["median"] < 0.05
     assert errors["heading_deg"]["median"] < 0.5
+    # the lateral error recomputed here from gt/poses.txt, not from the library's metrics: for
+    # each frame of run_001 the base run's frame nearest in GT position, the run's pose relative
+    # to it in the estimate and in the truth, and their difference along the base camera's left
+    # (-x of its OpenCV axes; the cameras are level, so this is the ground-plane lateral)
+    gt_base = _gt_poses(runs[0])
+    gt_run = _gt_poses(runs[1])
+    est_base = m.runs["run_000"].world_from_cam
+    est_run = m.runs["run_001"].world_from_cam
+    keep = m.runs["run_001"].status != "lost"
+    j = np.argmin(
+        np.linalg.norm(gt_run[keep, None, :3, 3] - gt_base[None, :, :3, 3], axis=2), axis=1
+    )
+    rel_gt = np.linalg.inv(gt_base[j]) @ gt_run[keep]
+    rel_est = np.linalg.inv(est_base[j]) @ est_run[keep]
+    lateral = -(rel_est[:, 0, 3] - rel_gt[:, 0, 3])
+    assert np.median(np.abs(lateral)) == pytest.approx(errors["lateral_m"]["median"], abs=0.005)
+    assert np.median(np.abs(lateral)) < 0.05
+    # ... and the drivers really are apart, so a run pasted onto the base path would fail it
+    assert np.median(np.abs(rel_gt[:, 0, 3])) > 0.1
     status = (shared_map / "runs" / "run_001" / "status.csv").read_text()
     assert "relocalized" in status
     assert np.isfinite(m.runs["run_001"].world_from_cam).all()
