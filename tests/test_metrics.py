@@ -18,9 +18,6 @@ from slamsteer.errors import UserError
 from slamsteer.geometry import make_pose
 from slamsteer.io.poses import read_kitti_poses, write_kitti_poses, write_tum_poses
 
-evo_metrics = pytest.importorskip("evo.core.metrics")
-from evo.core.trajectory import PosePath3D  # noqa: E402
-
 TOL = 1e-6
 
 
@@ -54,7 +51,17 @@ def kitti_gt(kitti_seq1) -> np.ndarray:
     return read_kitti_poses(kitti_seq1 / "poses.txt")
 
 
+def _evo():
+    """evo's metrics module and PosePath3D; only the tests that compare with evo skip without
+    it (evo is in the ``test`` extra, so a CI machine from pyproject.toml has it)."""
+    evo_metrics = pytest.importorskip("evo.core.metrics")
+    from evo.core.trajectory import PosePath3D
+
+    return evo_metrics, PosePath3D
+
+
 def evo_ape(gt, est, mode):
+    evo_metrics, PosePath3D = _evo()
     ref, e = PosePath3D(poses_se3=list(gt)), PosePath3D(poses_se3=list(est))
     if mode != "none":
         e.align(ref, correct_scale=mode == "sim3")
@@ -70,6 +77,7 @@ def evo_ape(gt, est, mode):
 
 
 def evo_rpe(gt, est, delta, unit, all_pairs):
+    evo_metrics, PosePath3D = _evo()
     ref, e = PosePath3D(poses_se3=list(gt)), PosePath3D(poses_se3=list(est))
     evo_unit = evo_metrics.Unit.frames if unit == "frames" else evo_metrics.Unit.meters
     out = {}
@@ -492,6 +500,7 @@ def test_slamsteer_entry_point(tmp_path, kitti_gt):
 
 def test_tum_association_matches_evo(tmp_path):
     """Two TUM files with different rates and a time offset: our association + ATE equals evo's."""
+    evo_metrics, _ = _evo()
     from evo.core import sync
     from evo.tools import file_interface
 
