@@ -277,11 +277,12 @@ def test_flushed_camera_groups_keep_the_pixels(scene, renderer):
     poses = np.stack([street_pose(-28.0 + 5 * k, -2.0 + 0.4 * k, 0.04 * k) for k in range(9)])
     assert renderer.flush_pixels // (SIZE * SIZE) == 4
     grouped = renderer.render(poses, "WetSunset", seed=4, frame=2, depth=True, material=True)
+    saved = renderer.flush_pixels
     renderer.flush_pixels = 0
     try:
         single = renderer.render(poses, "WetSunset", seed=4, frame=2, depth=True, material=True)
     finally:
-        renderer.flush_pixels = 65536
+        renderer.flush_pixels = saved
     assert np.array_equal(grouped.rgb, single.rgb)
     assert np.array_equal(grouped.depth, single.depth)
     assert np.array_equal(grouped.material, single.material)
