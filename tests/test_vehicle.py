@@ -67,10 +67,18 @@ def test_constant_steering_drives_the_closed_form_circle(steering_deg):
     centre = np.array([x0 - radius * math.sin(yaw0), y0 + radius * math.cos(yaw0)])
     state = VehicleState(x0, y0, yaw0, speed=5.0)
     yaws = [yaw0]
-    for _ in range(300):
+    for k in range(1, 301):
         state = car.step(state, delta, throttle=5.0 / params.max_speed, dt=1 / 30)
         dist = math.hypot(state.x - centre[0], state.y - centre[1])
         assert dist == pytest.approx(abs(radius), abs=1e-9)
+        # at 5 m/s the car has travelled 5 k / 30 m, and the closed form puts the rear axle at
+        # the angle yaw0 + s / R about the centre (forwards, in the turning direction)
+        s = 5.0 * k / 30.0
+        assert state.distance == pytest.approx(s, abs=1e-9)
+        phi = yaw0 + s / radius
+        assert state.x == pytest.approx(centre[0] + radius * math.sin(phi), abs=1e-9)
+        assert state.y == pytest.approx(centre[1] - radius * math.cos(phi), abs=1e-9)
+        assert math.remainder(state.yaw - phi, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
         yaws.append(state.yaw)
     # Counter-clockwise (yaw grows) for a left (positive) steering angle, and the heading turned
     # by exactly the travelled distance over the radius.
