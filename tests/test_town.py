@@ -190,6 +190,13 @@ def test_plan_route_follows_roads(town1):
 
 
 # -- lane queries -------------------------------------------------------------------------
+def _sampled_share_bounds(w: float, width: float = 1.9, ny: int = 5) -> tuple[float, float]:
+    """The share of a footprint's ``ny`` sample rows (every ``width / (ny - 1)`` m across the
+    car, both sides included) that a strip ``w`` m wide along one side can hold: low, high."""
+    rows = int(np.floor(w / (width / (ny - 1)) + 1e-9))
+    return rows / ny, min(rows + 1, ny) / ny
+
+
 def test_lane_queries_on_hand_placed_poses(town1):
     # road south_west runs from g (0, 0) to h (150, 0); eastbound right lane centre is y = -1.75
     info = town1.lane_at(75.0, -1.75, 0.0)
@@ -203,7 +210,14 @@ def test_lane_queries_on_hand_placed_poses(town1):
     # shifted 1 m to the left (towards the centre line): lateral +1, still in lane (1.9 m car)
     assert town1.lane_at(75.0, -0.75, 0.0).lateral == pytest.approx(1.0, abs=1e-6)
     fp = town1.footprint(75.0, -0.75, 0.0)
-    assert not fp.in_own_lane and 0.0 < fp.other_lane_share < 0.5 and fp.off_road_share == 0.0
+    # The box (1.9 m wide) spans y -1.7..+0.2: exactly 0.2 / 1.9 = 0.105 of its area lies over
+    # the centre line. The footprint samples 9 x 5 points, corners included, so its 5 rows across
+    # the width sit every 1.9 / 4 = 0.475 m; a strip w wide beyond a line holds floor(w / 0.475)
+    # or one more of them, i.e. a share in [floor(w/0.475) / 5, (floor(w/0.475) + 1) / 5] =
+    # [0, 0.2] here. The row at y = +0.2 is the one over the line: 9 of 45 samples.
+    assert not fp.in_own_lane and fp.off_road_share == 0.0
+    assert fp.other_lane_share == pytest.approx(0.2, abs=1e-12)
+    assert _sampled_share_bounds(0.2) == (0.0, 0.2)
     # westbound: the lane north of the centre line is the own lane
     info = town1.lane_at(75.0, 1.75, np.pi)
     assert info.direction == -1 and info.lateral == pytest.approx(0.0, abs=1e-6)
@@ -216,9 +230,14 @@ def test_lane_queries_on_hand_placed_poses(town1):
     assert town1.lane_at(75.0, -5.5, 0.0) is None
     fp = town1.footprint(75.0, -5.5, 0.0)
     assert fp.off_road_share == 1.0 and not fp.in_own_lane
-    # half over the curb
+    # half over the road edge (y = -3.5): exactly 0.5 of the area; rows at y -4.45, -3.975
+    # beyond it, the row on the edge itself counts as road: 2 of 5 rows (bounds [0.4, 0.6])
     fp = town1.footprint(75.0, -3.5, 0.0)
-    assert 0.3 < fp.off_road_share < 0.7
+    assert fp.off_road_share == pytest.approx(0.4, abs=1e-12) and fp.other_lane_share == 0.0
+    assert _sampled_share_bounds(0.95) == (0.4, 0.6)
+    # 0.3 m further out: 1.25 / 1.9 = 0.658 of the area, 3 rows of 5 (bounds [0.4, 0.6])
+    assert town1.footprint(75.0, -3.8, 0.0).off_road_share == pytest.approx(0.6, abs=1e-12)
+    assert _sampled_share_bounds(1.25) == (0.4, 0.6)
     # inside the crossroads e (150, 100)
     info = town1.lane_at(150.0, 100.0, 0.0)
     assert info is not None and info.in_intersection
