@@ -390,6 +390,56 @@ def test_real_kitti_frames_relocalize_against_keyframes_of_other_frames(kitti_se
     assert np.median(errors[:, 1]) < 0.3 and errors[:, 1].max() < 1.0, errors
 
 
+def _guided_errors(kitti_seq1, config: RelocalizeConfig) -> np.ndarray:
+    """(frame, prior error m, prior error deg, guided error m, guided error deg) of KITTI frames
+    2, 10, 22 relocalized against keyframes of frames 0, 4, .., 24 from a prior 30 cm to the
+    camera's right and 1 deg of yaw off."""
+    from slamsteer.io.sequence import open_sequence
+    from slamsteer.mapping.relocalize import sequence_features
+
+    seq = open_sequence(kitti_seq1)
+    index = MapIndex.from_keyframes(
+        [_kitti_keyframe(seq, i, k) for k, i in enumerate(range(0, 25, 4))]
+    )
+    features = sequence_features(seq, config)
+    gt = seq.gt_world_from_cam
+    rows = []
+    for i in (2, 10, 22):
+        prior = gt[i] @ make_pose(rot_z(np.radians(1.0)), (0.3, 0.0, 0.0))
+        reloc = relocalize_frame(*features(i), index, seq.calib, config, prior_world_from_cam=prior)
+        assert reloc is not None, i
+        err = []
+        for pose in (prior, reloc.world_from_cam):
+            err.append(np.linalg.norm(pose[:3, 3] - gt[i][:3, 3]))
+            err.append(np.degrees(rotation_angle(pose[:3, :3].T @ gt[i][:3, :3])))
+        rows.append((i, *err))
+    return np.array(rows)
+
+
+def test_guided_relocalization_improves_on_its_prior_in_every_frame(kitti_seq1):
+    """A guided relocalization must do clearly better than the prior it was given (at most half
+    its error, per frame), or it could return the prior unchanged and pass. The guided window
+    must hold the prior's error: 0.3 m at the nearest landmarks (about 5 m) is fx 707 px x 0.3 /
+    5 = 42 px on KITTI, so the window here is 45 px."""
+    rows = _guided_errors(kitti_seq1, RelocalizeConfig(guided_window_px=45.0))
+    # (KITTI GT rotations are orthonormal to 1e-4)
+    assert np.allclose(rows[:, 1], 0.3, atol=1e-3) and np.allclose(rows[:, 2], 1.0, atol=1e-3)
+    for i, prior_m, prior_deg, m, deg in rows:
+        assert m < 0.5 * prior_m and deg < 0.5 * prior_deg, (int(i), m, deg)
+    assert np.median(rows[:, 3]) < 0.1 and np.median(rows[:, 4]) < 0.3, rows
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="default guided_window_px (12 px) is narrower than a 30 cm prior's shift on KITTI: "
+    "frame 2 lands 0.30 m off, the prior's own error (mapping/relocalize.py, shape-reloc)",
+)
+def test_guided_relocalization_with_the_default_window_improves_on_a_30_cm_prior(kitti_seq1):
+    rows = _guided_errors(kitti_seq1, RelocalizeConfig())
+    for i, prior_m, prior_deg, m, deg in rows:
+        assert m < 0.5 * prior_m and deg < 0.5 * prior_deg, (int(i), m, deg)
+
+
 def test_prefetched_features_give_the_same_result(world):
     """Features computed ahead in threads (a callable) = the same features given as a list."""
     points, descs, index = world
