@@ -101,8 +101,26 @@ def test_metrics_are_against_ground_truth(built):
     assert metrics["loop_closed"]["ate"]["rmse_m"] == pytest.approx(
         expected["ate"]["rmse_m"], rel=1e-4, abs=1e-6
     )
-    assert metrics["loop_closed"]["ate"]["rmse_m"] < 1.0  # about 60 m of real driving
+    # about 60 m of real driving with no loop: measured 0.067 m for VO alone and for the graph
+    # (on this machine, 2026-12). A graph that made the VO worse, or VO twice as bad, fails.
+    vo, closed = metrics["vo"]["ate"], metrics["loop_closed"]["ate"]
+    assert closed["rmse_m"] < 0.1 and vo["rmse_m"] < 0.1
+    assert closed["rmse_m"] <= 1.05 * vo["rmse_m"]
+    assert closed["rot_deg"]["rmse"] < 2.0  # measured 1.43 deg (VO alone 0.68 deg, see below)
+    assert metrics["loop_closed"]["kitti"]["t_rel_pct"] < 1.5  # measured 0.90 %
     assert report.lost_frames == 0
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="the road-plane factors double the rotation ATE on KITTI (VO 0.68 deg -> graph "
+    "1.43 deg; 0.68 with GroundPlaneConfig(enabled=False)); mapping/posegraph.py",
+)
+def test_the_pose_graph_keeps_the_rotation_of_the_vo_without_loops(built):
+    _kitti, out, _report, _config = built
+    metrics = json.loads((out / "metrics.json").read_text())
+    vo, closed = metrics["vo"]["ate"], metrics["loop_closed"]["ate"]
+    assert closed["rot_deg"]["rmse"] <= 1.1 * vo["rot_deg"]["rmse"], (vo, closed)
 
 
 def test_colmap_and_rerun_outputs(built):
