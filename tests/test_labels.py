@@ -514,6 +514,26 @@ def test_build_dataset_end_to_end(small_map):
     assert np.abs(dy - gdy).max() < 1e-5  # map poses = GT in another frame (9-digit files)
     assert report["overall"]["dy_mae_m"] < 1e-6
     assert report["reference_run_metrics"]["sign_agreement_turning"] == 1.0
+    # The reference run's steering against the simulator's, read here from gt/vehicle.csv: its
+    # rear axle drives a circle of r = 15 m (steering atan(L / r) = 0.1781 rad); with no rig in
+    # meta.json the label point is the camera, 1.6 m ahead of the axle, on a circle of
+    # Rc = sqrt(r^2 + 1.6^2). On a circle the motion-frame label is exact in closed form (two
+    # chords of arc dx): dy = 2 Rc sin(dx / 2Rc) sin(dx / Rc), steering atan(L dy / dx^2) =
+    # 0.1765 rad, so the label differs from the true steering by that much, 1.6e-3 rad; the
+    # pairing on 0.25 m steps adds < 1e-4 m of dy (test_circle_gives_bicycle_steering), i.e.
+    # L / dx^2 * 1e-4 < 1e-4 rad.
+    r, rc, dx = 15.0, np.hypot(15.0, 1.6), 2.0
+    closed_form = np.arctan(L / dx**2 * 2 * rc * np.sin(dx / (2 * rc)) * np.sin(dx / rc))
+    with open(tmp / "rec" / "run_b" / "gt" / "vehicle.csv") as f:
+        true = {int(row["frame"]): float(row["steering_rad"]) for row in csv.DictReader(f)}
+    rows = [i for i, run in enumerate(table["run"]) if run == "run_b"]
+    assert len(rows) > 50
+    label = np.array([table["steering_rad"][i] for i in rows])
+    truth = np.array([true[table["frame"][i]] for i in rows])
+    assert np.allclose(truth, np.arctan(L / r))
+    assert np.abs(label - closed_form).max() < 1e-4
+    bound = abs(closed_form - np.arctan(L / r)) + 1e-4
+    assert np.abs(label - truth).max() <= bound, (np.abs(label - truth).max(), bound)
     # run_a drives 0.4 m left of the reference: at dx = 2 m its pull back (-0.4 m) beats the
     # curve's dx^2/R = 0.27 m, so its labels steer right while its driver steers left
     assert report["per_run"]["run_a"]["sign_agreement_turning"] == 0.0
