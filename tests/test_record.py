@@ -365,3 +365,36 @@ def test_lower_fps_keeps_the_drive_and_spaces_the_frames(tmp_path, town1):
     assert np.allclose(np.diff(s10.timestamps), 0.1, atol=1e-6)
     # control runs at 60 Hz for both, so the car is in the same place at the same time
     assert np.allclose(s10.gt_world_from_cam, s30.gt_world_from_cam[::3], atol=1e-6)
+
+
+def test_real_renderer_is_deterministic_across_processes_and_worker_counts(tmp_path):
+    """The real renderer, in two separate processes with 1 and 3 PNG writer threads: every
+    file of the two recordings is the same, byte for byte (meta.json's timings aside)."""
+    # a rain weather: its streaks and noise come from the seed, frame and eye (the random part)
+    tiny = ["--runs", "2", "--seconds", "0.2", "--size", "48", "--batch", "2", "--seed", "3"]
+    tiny += ["--weather", "MidRainyNoon"]
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    for name, workers in (("a", "1"), ("b", "3")):
+        proc = subprocess.run(
+            [str(SLAMSTEER), "record", "--out", str(tmp_path / name), *tiny, "--workers", workers],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=300,
+        )
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    a, b = tree_bytes(tmp_path / "a"), tree_bytes(tmp_path / "b")
+    pngs = [k for k in a if k.endswith(".png")]
+    assert len(pngs) == 2 * 2 * 6  # 2 runs, 2 eyes, 6 frames
+    assert sorted(a) == sorted(b)
+    different = [k for k in a if a[k] != b[k]]
+    assert different in ([], ["config.yaml"]), different
+    ca, cb = (
+        RecordConfig.load(tmp_path / "a" / "config.yaml"),
+        RecordConfig.load(tmp_path / "b" / "config.yaml"),
+    )
+    assert (ca.workers, cb.workers) == (1, 3)
+    assert ca.model_copy(update={"workers": 3}) == cb  # the workers are all that differ
+    # ... and the frames are real pictures, not blank ones that would be equal anyway
+    frames = [open_sequence(tmp_path / "a" / "run_000")[k].left for k in (0, 5)]
+    assert frames[0].std() > 5 and not np.array_equal(frames[0], frames[1])
