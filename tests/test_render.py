@@ -199,6 +199,85 @@ def test_all_15_weathers_render_and_differ(renderer):
     assert images["HardRainNoon"].std() < 0.8 * images["ClearNoon"].std()
 
 
+@pytest.fixture(scope="module")
+def weather_stats(renderer) -> dict[str, dict[str, float]]:
+    """Per weather, at one street pose (128x128, seed 0): red/blue balance of the non-sky
+    pixels, the spread of the luminance within one material (p90 / p10 on sidewalks and facades:
+    sun against shadow; p90 - p10 on asphalt: reflections) and the RMS contrast (std of the
+    luminance) of the non-sky pixels."""
+    stats = {}
+    for name in WEATHER_NAMES:
+        out = renderer.render(street_pose(), name, seed=0, frame=0, material=True)
+        rgb, mat = out.rgb[0].astype(np.float64), out.material[0]
+        lum = rgb @ np.array([0.299, 0.587, 0.114])
+        scene = mat != Material.SKY
+
+        def pct(material, q):
+            return float(np.percentile(lum[mat == material], q))
+
+        stats[name] = {
+            "red_over_blue": rgb[scene][:, 0].mean() / rgb[scene][:, 2].mean(),
+            "sidewalk_shadow": pct(Material.SIDEWALK, 90) / pct(Material.SIDEWALK, 10),
+            "facade_shadow": pct(Material.FACADE, 90) / pct(Material.FACADE, 10),
+            "asphalt_spread": pct(Material.ASPHALT, 90) - pct(Material.ASPHALT, 10),
+            "contrast": float(lum[scene].std()),
+        }
+    return stats
+
+
+NOON_SUNSET = [
+    ("ClearNoon", "ClearSunset"),
+    ("CloudyNoon", "CloudySunset"),
+    ("WetNoon", "WetSunset"),
+    ("WetCloudyNoon", "WetCloudySunset"),
+    ("MidRainyNoon", "MidRainSunset"),
+    ("HardRainNoon", "HardRainSunset"),
+    ("SoftRainNoon", "SoftRainSunset"),
+]
+
+
+@pytest.mark.parametrize("noon, sunset", NOON_SUNSET)
+def test_sunset_is_warmer_than_noon(weather_stats, noon, sunset):
+    # measured: red/blue 0.81-0.93 at noon, 1.06-1.33 at sunset (smallest ratio 1.15, hard rain)
+    assert weather_stats[sunset]["red_over_blue"] > 1.1 * weather_stats[noon]["red_over_blue"]
+
+
+@pytest.mark.parametrize(
+    "clear, cloudy", [("ClearNoon", "CloudyNoon"), ("ClearSunset", "CloudySunset")]
+)
+def test_cloudy_light_is_diffuse_with_weaker_shadows(weather_stats, clear, cloudy):
+    # measured p90/p10 on sidewalks 2.66 -> 1.41 (noon), 1.63 -> 1.28 (sunset); facades 2.51 ->
+    # 1.66, 2.41 -> 1.70: cloudy keeps at most 0.79 of the clear sky's sun-to-shadow ratio
+    for key in ("sidewalk_shadow", "facade_shadow"):
+        assert weather_stats[cloudy][key] < 0.85 * weather_stats[clear][key], key
+
+
+@pytest.mark.parametrize(
+    "dry, wet",
+    [
+        ("ClearNoon", "WetNoon"),
+        ("CloudyNoon", "WetCloudyNoon"),
+        ("ClearSunset", "WetSunset"),
+        ("CloudySunset", "WetCloudySunset"),
+    ],
+)
+def test_wet_road_is_specular(weather_stats, dry, wet):
+    # the same asphalt texture under the same light: a dry road's p10..p90 spans 9-21 grey
+    # levels, a wet one reflecting sky and facades 40-61 (smallest ratio 2.9, sunset)
+    assert weather_stats[wet]["asphalt_spread"] > 2.5 * weather_stats[dry]["asphalt_spread"]
+
+
+@pytest.mark.parametrize("time_of_day", ["Noon", "Sunset"])
+def test_rain_lowers_contrast_the_harder_the_more(weather_stats, time_of_day):
+    wet = weather_stats[f"Wet{time_of_day}"]["contrast"]
+    mid = "MidRainyNoon" if time_of_day == "Noon" else "MidRainSunset"
+    soft, hard = f"SoftRain{time_of_day}", f"HardRain{time_of_day}"
+    c = {k: weather_stats[k]["contrast"] for k in (soft, mid, hard)}
+    # measured (noon, sunset): wet road without rain 40.8, 40.5; soft 29.6, 27.4; mid 28.4,
+    # 26.0; hard 23.1, 21.3 grey levels of luminance std
+    assert c[hard] < c[mid] < c[soft] < 0.8 * wet, (wet, c)
+
+
 def test_rain_is_deterministic_per_seed_frame_and_eye(renderer):
     pose = street_pose()
     a = renderer.render(pose, "HardRainNoon", seed=1, frame=10).rgb[0]
