@@ -185,7 +185,9 @@ def test_demo_killed_during_the_map_resumes_and_a_rerun_redoes_nothing(demo):
     assert {k: v for k, v in again.items() if k != "timings_s"} == {
         k: v for k, v in report.items() if k != "timings_s"
     }
-    assert again["timings_s"]["record"] < report["timings_s"]["record"] + 5.0
+    # ... and does not redo the map or the labels (it loads them: a fraction of building them)
+    for stage in ("build_map", "labels"):
+        assert again["timings_s"][stage] < 0.5 * report["timings_s"][stage], (stage, again)
     print("demo seconds:", {k: round(v, 1) for k, v in demo["seconds"].items()})
 
 
@@ -403,6 +405,8 @@ def test_labels_killed_midway_leaves_no_partial_dataset_and_overwrite_redoes_it(
     finally:
         proc.kill()
         proc.communicate(timeout=60)
+    # killed, not finished: after its images it still writes the parquet, report and plot
+    assert proc.returncode == -signal.SIGKILL
     reference = read_labels(demo["out"] / "dataset" / "labels.parquet")
     if (out / "labels.parquet").exists():  # the kill came late: then the file is complete
         _same_labels(read_labels(out / "labels.parquet"), reference)
