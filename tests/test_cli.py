@@ -122,7 +122,7 @@ def demo(tmp_path_factory) -> dict:
     try:
         for line in proc.stdout:
             seen.append(line)
-            if "3/4" in line:
+            if "build the shared map" in line:  # the stage rule, whatever its number
                 proc.send_signal(signal.SIGKILL)
                 break
     finally:
@@ -163,7 +163,7 @@ def demo(tmp_path_factory) -> dict:
 def test_demo_killed_during_the_map_resumes_and_a_rerun_redoes_nothing(demo):
     out, killed = demo["out"], demo["killed"]
     assert killed["returncode"] == -signal.SIGKILL, killed
-    assert "1/4 record" in killed["stdout"] and "2/4 contact sheet" in killed["stdout"]
+    assert " record 2 drives" in killed["stdout"] and " contact sheet " in killed["stdout"]
     assert killed["sheet"] and not killed["map_json"] and not killed["dataset"]
 
     report = demo["first"]["report"]
