@@ -289,13 +289,7 @@ def kitti4(tmp_path_factory, kitti_seq1) -> Path:
     return root
 
 
-# The crash of issue 19 (t_rel is None on a path this short and the table formatted it). The fix
-# is on the shape-map branch (cli/mapping.py); strict: once it is merged this XPASSes and fails,
-# so delete this marker then.
-@pytest.mark.xfail(
-    reason="build-map table crashes on t_rel None; fixed on branch shape-map (remove marker)",
-    strict=True,
-)
+# The crash of issue 19: t_rel is None on a path this short, and the table formatted it.
 def test_build_map_on_4_kitti_frames_finishes_without_a_traceback(kitti4, tmp_path):
     proc = run("build-map", kitti4, "-o", tmp_path / "map", "-q")
     assert proc.returncode == 0 and "Traceback" not in proc.stderr, proc.stderr[-1500:]

@@ -227,7 +227,7 @@ def weather_stats(renderer) -> dict[str, dict[str, float]]:
         lum = rgb @ np.array([0.299, 0.587, 0.114])
         scene = mat != Material.SKY
 
-        def pct(material, q):
+        def pct(material, q, lum=lum, mat=mat):
             return float(np.percentile(lum[mat == material], q))
 
         stats[name] = {
