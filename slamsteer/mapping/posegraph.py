@@ -518,13 +518,27 @@ def _plane_stand_in(
     both = gtsam.Values(origin)
     both.insert(key, pose)
     scale = max(float(np.linalg.norm(gradient)), 1e-300)
-    for _ in range(50):  # measured such that the edge's gradient at pose is ``gradient``
-        lin = gtsam.BetweenFactorPose3(map_origin_key(), key, measured, model).linearize(both)
+
+    def miss_at(m: gtsam.Pose3) -> np.ndarray:
+        lin = gtsam.BetweenFactorPose3(map_origin_key(), key, m, model).linearize(both)
         a, b = lin.jacobian()
-        miss = gradient + a[:, 6:].T @ b
+        return gradient + a[:, 6:].T @ b
+
+    # Newton on ``measured`` (tangent steps), with the Jacobian of the miss by central
+    # differences: the information alone is the Jacobian only near ``pose`` and oscillates
+    # when the gradient is large against its smallest eigenvalue
+    h = 1e-6
+    for _ in range(50):  # measured such that the edge's gradient at pose is ``gradient``
+        miss = miss_at(measured)
         if np.linalg.norm(miss) <= 1e-12 * scale:
             break
-        measured = measured.retract(-np.linalg.solve(info, miss))
+        jac = np.column_stack(
+            [
+                (miss_at(measured.retract(h * e)) - miss_at(measured.retract(-h * e))) / (2 * h)
+                for e in np.eye(6)
+            ]
+        )
+        measured = measured.retract(-np.linalg.solve(jac, miss))
     else:
         if np.linalg.norm(miss) > 1e-8 * scale:
             raise RuntimeError(f"graph.g2o: no road-plane stand-in for key {key}")
