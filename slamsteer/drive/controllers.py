@@ -98,8 +98,11 @@ class PurePursuit:
         out = np.empty(len(step.states))
         for b, (ep, st, s) in enumerate(zip(step.episodes, step.states, step.route_s)):
             ld = max(self.lookahead_min, self.lookahead_time * st.speed)
-            gx, gy, _ = ep.route.pose_at(s + ld)
-            kappa = _pursuit_curvature(st, float(gx), float(gy))
+            route = ep.route
+            q = min(s + ld, route.length)
+            gx = float(np.interp(q, route.s, route.points[:, 0]))
+            gy = float(np.interp(q, route.s, route.points[:, 1]))
+            kappa = _pursuit_curvature(st, gx, gy)
             out[b] = math.atan(self.params.wheelbase * kappa)
         return out
 

@@ -93,16 +93,21 @@ class _Run:
         sign = np.where(rng.random(n_win) < 0.5, -1.0, 1.0)
         self.perturb = np.where(on, sign * math.radians(config.perturb_deg), 0.0)
 
-    def observe(self, town, params: VehicleParams, config: DriveConfig) -> None:
-        """Log the state of step k and decide whether the episode ends here."""
+    def record(
+        self,
+        s_body: float,
+        s_rear: float,
+        lateral: float,
+        own: bool,
+        other: float,
+        off: float,
+        config: DriveConfig,
+    ) -> None:
+        """Log the state of step k (its lane queries already made) and decide whether the
+        episode ends here."""
         st = self.state
         route = self.ep.route
-        cx, cy, cyaw = st.footprint_center(params)
-        s_body, lateral = route.project(np.array([cx, cy]))
-        self.s_rear, _ = route.project(np.array([st.x, st.y]))
-        own, other, off = town.footprints(
-            np.array([cx]), np.array([cy]), np.array([cyaw]), route, params.length, params.width
-        )
+        self.s_rear = s_rear
         i = min(int(np.searchsorted(route.s, s_body)), len(route.s) - 1)
         heading_error = math.remainder(st.yaw - float(route.heading[i]), 2 * math.pi)
         self.command = int(self.ep.command_at(s_body))
@@ -116,16 +121,16 @@ class _Run:
             ("speed", st.speed),
             ("steering_rad", math.nan),
             ("dy_m", math.nan),
-            ("lateral_m", float(lateral)),
+            ("lateral_m", lateral),
             ("heading_error_rad", heading_error),
-            ("in_own_lane", bool(own[0])),
-            ("other_lane_share", float(other[0])),
-            ("off_road_share", float(off[0])),
+            ("in_own_lane", own),
+            ("other_lane_share", other),
+            ("off_road_share", off),
             ("command", self.command),
-            ("route_s", float(s_body)),
+            ("route_s", s_body),
         ):
             r[name].append(value)
-        if off[0] >= config.leave_road_share:
+        if off >= config.leave_road_share:
             self.status = "left_road"
         elif s_body >= self.ep.end_s:
             self.status = "completed"
@@ -146,6 +151,43 @@ class _Run:
     def result(self) -> EpisodeResult:
         log = {c: np.asarray(v) for c, v in self.rows.items()}
         return EpisodeResult(self.ep, self.status, self.reason, self.nominal, self.dt, log)
+
+
+def observe_runs(runs: list[_Run], town, params: VehicleParams, config: DriveConfig) -> None:
+    """Lane queries of every run's current state, vectorised over the runs that share a route
+    (the variants of one manoeuvre), then logged (:meth:`_Run.record`)."""
+    groups: dict[int, list[_Run]] = {}
+    for r in runs:
+        groups.setdefault(id(r.ep.route), []).append(r)
+    d = params.footprint_offset
+    for group in groups.values():
+        route = group[0].ep.route
+        x = np.array([r.state.x for r in group])
+        y = np.array([r.state.y for r in group])
+        yaw = np.array([r.state.yaw for r in group])
+        cx, cy = x + d * np.cos(yaw), y + d * np.sin(yaw)
+        s_body, lateral = route.project(np.stack([cx, cy], axis=1))
+        s_rear, _ = route.project(np.stack([x, y], axis=1))
+        own, other, off = town.footprints(cx, cy, yaw, route, params.length, params.width)
+        for j, r in enumerate(group):
+            r.record(
+                float(s_body[j]),
+                float(s_rear[j]),
+                float(lateral[j]),
+                bool(own[j]),
+                float(other[j]),
+                float(off[j]),
+                config,
+            )
+
+
+def _by_route(episodes: list[Episode]) -> list[int]:
+    """Indices of ``episodes`` with the episodes of one route next to each other (first
+    appearance order), so a batch shares lane queries."""
+    keys: dict[int, list[int]] = {}
+    for i, ep in enumerate(episodes):
+        keys.setdefault(id(ep.route), []).append(i)
+    return [i for idx in keys.values() for i in idx]
 
 
 def _call(fn, *args) -> tuple[np.ndarray | None, str]:
@@ -212,6 +254,7 @@ class LoopStats:
     render_calls: int = 0
     render_s: float = 0.0
     controller_s: float = 0.0
+    lane_s: float = 0.0
 
     @property
     def steps_per_s(self) -> float:
@@ -225,6 +268,7 @@ class LoopStats:
             "render_calls": self.render_calls,
             "render_s": self.render_s,
             "controller_s": self.controller_s,
+            "lane_s": self.lane_s,
         }
 
 
@@ -261,7 +305,7 @@ def step_episodes(
         if renderer is None:
             renderer, own_renderer = camera.renderer(town), True
     stats = LoopStats()
-    pending = deque(enumerate(episodes))
+    pending = deque((i, episodes[i]) for i in _by_route(episodes))
     active: list[tuple[int, _Run]] = []
     results: dict[int, EpisodeResult] = {}
     t0 = time.perf_counter()
@@ -270,8 +314,9 @@ def step_episodes(
             while pending and len(active) < config.batch:
                 i, ep = pending.popleft()
                 active.append((i, _Run(ep, config, params, speed)))
-            for _, run in active:
-                run.observe(town, params, config)
+            t1 = time.perf_counter()
+            observe_runs([r for _, r in active], town, params, config)
+            stats.lane_s += time.perf_counter() - t1
             for i, run in [a for a in active if a[1].status]:
                 results[i] = run.result()
                 if progress:
