@@ -1,0 +1,225 @@
+"""The closed loop (slamsteer.drive): lane metric on scripted drives, the bounds, batching,
+seeds, failures and bad input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from slamsteer.drive import DriveConfig, load_controller, make_episodes, run_episodes
+from slamsteer.drive.episodes import Episode, route_commands
+from slamsteer.drive.loop import EpisodeResult, _Run, observe_runs
+from slamsteer.drive.metrics import aggregate, episode_metrics
+from slamsteer.errors import UserError
+from slamsteer.labels.command import LEFT, RIGHT, STRAIGHT
+from slamsteer.sim.town import load_town
+from slamsteer.sim.vehicle import VehicleParams, VehicleState
+
+
+@pytest.fixture(scope="module")
+def town1():
+    return load_town("town1")
+
+
+@pytest.fixture(scope="module")
+def town2():
+    return load_town("town2")
+
+
+def _straight_episode(town) -> Episode:
+    """Episode along the straight south road of town1 (g -> h, heading +x)."""
+    config = DriveConfig(kinds=["straight"], variants=["centre"])
+    (ep,) = [e for e in make_episodes(town, config) if e.nodes == ["g", "h"]]
+    return ep
+
+
+def _scripted(town, ep: Episode, laterals: np.ndarray) -> EpisodeResult:
+    """A drive whose box centre is put at ``laterals`` (m, left of the lane centre) along the
+    road, heading along it, one control step each; logged by the loop's own lane queries."""
+    params = VehicleParams()
+    config = DriveConfig(leave_road_share=1.0)
+    run = _Run(ep, config, params, 5.5)
+    run.max_steps = 10**6
+    s = ep.start_s + np.linspace(0.0, 20.0, len(laterals))
+    for k, (sk, lat) in enumerate(zip(s, laterals)):
+        x, y, yaw = (float(v) for v in ep.route.pose_at(sk))
+        # box centre at (x, y) + lat * left normal; the rear axle behind it
+        cx, cy = x - lat * math.sin(yaw), y + lat * math.cos(yaw)
+        d = params.footprint_offset
+        run.state = VehicleState(cx - d * math.cos(yaw), cy - d * math.sin(yaw), yaw, 5.5)
+        run.k = k
+        observe_runs([run], town, params, config)
+        run.status = ""
+    run.status = "completed"
+    res = run.result()
+    res.nominal_steps = len(laterals)
+    return res
+
+
+def test_lane_centre_scores_one(town1):
+    ep = _straight_episode(town1)
+    res = _scripted(town1, ep, np.zeros(30))
+    m = episode_metrics(res)
+    assert m["in_lane"] == 1.0
+    assert m["other_lane_sum"] == 0.0 and m["off_road_sum"] == 0.0
+    assert np.allclose(res.log["lateral_m"], 0.0, atol=1e-6)
+
+
+def test_crossing_the_centre_line_scores_the_geometry(town1):
+    """Lane width 3.5 m, car width 1.9 m: the box stays in its lane while its centre is at most
+    1.75 - 0.95 = 0.8 m left of the lane centre. Driven from 0 to 3.5 m (the other lane's
+    centre) in 36 equal steps (0.1 m each), steps 0..8 (laterals 0 .. 0.8 m) are in: 9 / 36.
+    With the centre ON the centre line (1.75 m) the box's 5 sample rows sit at -0.95, -0.475,
+    0, 0.475, 0.95 m of it: 2 of 5 rows on the other lane (0 counts as own): share 0.4."""
+    ep = _straight_episode(town1)
+    lat = np.linspace(0.0, 3.5, 36)
+    res = _scripted(town1, ep, lat)
+    m = episode_metrics(res)
+    assert m["in_lane_steps"] == 9
+    assert m["in_lane"] == pytest.approx(9 / 36)
+    res2 = _scripted(town1, ep, np.array([1.75, 3.5]))
+    assert res2.log["other_lane_share"][0] == pytest.approx(2 / 5)
+    assert res2.log["other_lane_share"][1] == pytest.approx(1.0)
+    assert (res2.log["off_road_share"] == 0).all()
+    # to the right: 0.8 m keeps the box on the road; at 1.75 m its 2 right rows are off it
+    res3 = _scripted(town1, ep, np.array([-0.8, -1.75]))
+    assert res3.log["off_road_share"][0] == 0.0 and res3.log["in_own_lane"][0]
+    assert res3.log["off_road_share"][1] == pytest.approx(2 / 5)
+
+
+def test_commands_follow_the_labels_rule(town1):
+    eps = make_episodes(town1, DriveConfig(variants=["centre"]))
+    for ep in eps:
+        if ep.kind == "straight":  # a curved road may turn 30 deg over 40 m, never over 15 m
+            continue
+        inside = (ep.route.s >= ep.start_s) & (ep.route.s <= ep.end_s)
+        seen = set(ep.commands[inside].tolist())
+        if ep.manoeuvre == "left":
+            assert LEFT in seen and RIGHT not in seen
+        elif ep.manoeuvre == "right":
+            assert RIGHT in seen and LEFT not in seen
+        else:
+            assert seen <= {STRAIGHT, LEFT, RIGHT}
+    assert np.array_equal(route_commands(eps[0].route), eps[0].commands)
+    assert {e.manoeuvre for e in eps} == {"left", "right", "straight"}
+
+
+def test_zero_leaves_the_lane_at_a_corner(town1):
+    config = DriveConfig(kinds=["corner"], variants=["centre"])
+    eps = make_episodes(town1, config)
+    res = run_episodes(load_controller("zero"), eps, config, town1)
+    for p in res.metrics["per_episode"]:
+        assert p["in_lane"] < 0.8, p
+        assert p["status"] == "left_road"
+    assert res.metrics["aggregate"]["left_road"]["value"] == 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["town1", "town2"])
+def test_pure_pursuit_stays_in_on_every_episode(name, request):
+    town = request.getfixturevalue(name)
+    config = DriveConfig(town=name, bootstrap=100)
+    eps = make_episodes(town, config)
+    assert len(eps) >= 300
+    res = run_episodes(load_controller("pure-pursuit"), eps, config, town)
+    bad = [p for p in res.metrics["per_episode"] if p["in_lane"] < 1.0]
+    assert not bad, bad[:3]
+    assert res.metrics["aggregate"]["in_lane"]["value"] == 1.0
+
+
+def _logs_equal(a, b) -> None:
+    assert len(a) == len(b)
+    for ra, rb in zip(a, b):
+        assert ra.episode.name == rb.episode.name and ra.status == rb.status
+        for col in ("x", "y", "yaw", "steering_rad"):
+            np.testing.assert_array_equal(ra.log[col], rb.log[col])
+
+
+def test_batched_and_unbatched_stepping_agree(town1):
+    config = DriveConfig(episodes=12, perturb_pct=30.0, bootstrap=100)
+    eps = make_episodes(town1, config)
+    for name in ("pure-pursuit", "route-autopilot"):
+        a = run_episodes(load_controller(name), eps, config.model_copy(update={"batch": 32}), town1)
+        b = run_episodes(load_controller(name), eps, config.model_copy(update={"batch": 1}), town1)
+        _logs_equal(a.results, b.results)
+        assert a.stats.steps == b.stats.steps > 0
+
+
+def test_same_seed_same_episode(town1):
+    config = DriveConfig(episodes=6, perturb_pct=40.0, bootstrap=100)
+    e1, e2 = make_episodes(town1, config), make_episodes(town1, config)
+    assert [e.summary() for e in e1] == [e.summary() for e in e2]
+    r1 = run_episodes(load_controller("pure-pursuit"), e1, config, town1)
+    r2 = run_episodes(load_controller("pure-pursuit"), e2, config, town1)
+    _logs_equal(r1.results, r2.results)
+    other = config.model_copy(update={"seed": 1})
+    e3 = make_episodes(town1, other)
+    assert [e.seed for e in e3] != [e.seed for e in e1]
+    r3 = run_episodes(load_controller("pure-pursuit"), e1, other, town1)
+    # the perturbations are drawn from the episode's seed: the same episodes drive the same
+    np.testing.assert_array_equal(r3.results[0].log["x"], r1.results[0].log["x"])
+
+
+class _Failing:
+    """A state controller that fails on one episode: NaN or an exception."""
+
+    needs_images = False
+    alpha = 0.3
+
+    def __init__(self, victim: str, mode: str) -> None:
+        self.victim, self.mode = victim, mode
+        self.inner = load_controller("pure-pursuit")
+
+    def act(self, step):
+        out = self.inner.act(step)
+        for b, ep in enumerate(step.episodes):
+            if ep.name == self.victim and step.states[b].x is not None:
+                if self.mode == "raise":
+                    raise RuntimeError("boom on " + ep.name)
+                out[b] = math.nan
+        return out
+
+
+@pytest.mark.parametrize("mode", ["nan", "raise"])
+def test_failing_controller_is_a_failed_episode(town1, mode):
+    config = DriveConfig(episodes=4, bootstrap=100)
+    eps = make_episodes(town1, config)
+    victim = eps[1].name
+    res = run_episodes(_Failing(victim, mode), eps, config, town1)
+    per = {p["name"]: p for p in res.metrics["per_episode"]}
+    assert per[victim]["status"] == "failed"
+    want = "boom on" if mode == "raise" else "non-finite"
+    assert want in per[victim]["reason"]
+    # failed on its first step: the one observed step is in lane, the rest of the nominal
+    # steps count as out
+    assert per[victim]["steps"] == 1
+    assert per[victim]["in_lane"] == pytest.approx(1 / per[victim]["nominal_steps"])
+    for name, p in per.items():
+        if name != victim:
+            assert p["status"] == "completed" and p["in_lane"] == 1.0
+
+
+def test_bad_input(town1, tmp_path):
+    with pytest.raises(UserError, match="unknown controller|no such checkpoint"):
+        load_controller("nonesuch")
+    with pytest.raises(UserError, match="no such checkpoint"):
+        load_controller(str(tmp_path / "missing.pt"))
+    with pytest.raises(UserError, match="off the road"):
+        make_episodes(town1, DriveConfig(start_offset_m=1.2, variants=["right"]))
+    with pytest.raises(UserError, match="unknown town"):
+        load_town("town9")
+
+
+def test_aggregate_intervals_bracket_the_value(town1):
+    config = DriveConfig(kinds=["corner"], variants=["centre", "left"], bootstrap=200)
+    eps = make_episodes(town1, config)
+    res = run_episodes(load_controller("zero"), eps, config, town1)
+    agg = res.metrics["aggregate"]
+    for key in ("in_lane", "autonomy", "lateral_abs_mean_m"):
+        assert agg[key]["low"] <= agg[key]["value"] <= agg[key]["high"]
+    assert agg["in_lane"]["high"] < 1.0
+    assert agg["autonomy"]["value"] < 1.0
+    again = aggregate(res.results, bootstrap=200)
+    assert again["aggregate"]["in_lane"] == agg["in_lane"]
