@@ -223,3 +223,47 @@ def test_aggregate_intervals_bracket_the_value(town1):
     assert agg["autonomy"]["value"] < 1.0
     again = aggregate(res.results, bootstrap=200)
     assert again["aggregate"]["in_lane"] == agg["in_lane"]
+
+
+class _ImageStandIn:
+    """A stand-in image controller: dy a fixed linear function of image statistics (the
+    brightness difference of the lower image halves, left minus right, in grey levels)."""
+
+    target = "dy"
+    alpha = 0.3
+
+    def __init__(self) -> None:
+        self.calls = 0
+        self.shapes: list[tuple] = []
+
+    def predict(self, images, commands):
+        self.calls += 1
+        self.shapes.append(images.shape)
+        assert images.dtype == np.uint8 and images.shape[1:] == (128, 128, 3)
+        assert commands.shape == (len(images),)
+        low = images[:, 64:].astype(np.float64).mean(axis=3)
+        return 0.004 * (low[:, :, :64].mean(axis=(1, 2)) - low[:, :, 64:].mean(axis=(1, 2)))
+
+    def steering(self, images, commands):
+        return np.arctan(self.alpha * self.predict(images, commands))
+
+
+def test_image_controller_end_to_end_batched_and_unbatched(town1):
+    """The image path: one render call per step for the whole batch, the controller's dy,
+    atan(alpha dy) steering. The renderer's pixels differ by a grey level or two with a tile's
+    place in its batch (sim.record), so batched and unbatched trajectories agree to 1 mm, not
+    bit for bit."""
+    config = DriveConfig(episodes=3, before_m=6.0, after_m=6.0, straight_m=12.0, bootstrap=100)
+    eps = make_episodes(town1, config)
+    c1, c2 = _ImageStandIn(), _ImageStandIn()
+    a = run_episodes(c1, eps, config.model_copy(update={"batch": 3}), town1)
+    b = run_episodes(c2, eps, config.model_copy(update={"batch": 1}), town1)
+    assert max(s[0] for s in c1.shapes) == 3 and max(s[0] for s in c2.shapes) == 1
+    assert a.stats.render_calls < b.stats.render_calls
+    for ra, rb in zip(a.results, b.results):
+        assert ra.status == rb.status
+        assert len(ra.log["x"]) == len(rb.log["x"]) > 10
+        assert np.max(np.hypot(ra.log["x"] - rb.log["x"], ra.log["y"] - rb.log["y"])) < 1e-3
+        dy = ra.log["dy_m"][:-1]
+        assert np.isfinite(dy).all() and np.abs(dy).max() > 0
+        np.testing.assert_allclose(ra.log["steering_rad"][:-1], np.arctan(0.3 * dy))
