@@ -21,7 +21,6 @@ numbers are noisy at a high load):
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 
@@ -137,7 +136,9 @@ def fidelity(poses: int, weathers: list[str], checkpoint: str | None = None) -> 
     for weather in weathers:
         t0 = time.perf_counter()
         frames, wfv, seed, ref = dataset_images(town, weather, poses)
-        print(f"{weather}: dataset images of {len(frames)} poses in {time.perf_counter() - t0:.0f} s")
+        print(
+            f"{weather}: dataset images of {len(frames)} poses in {time.perf_counter() - t0:.0f} s"
+        )
         entry: dict = {"poses": len(frames), "paths": {}}
         images = {}
         for path in PATHS:

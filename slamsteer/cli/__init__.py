@@ -15,6 +15,7 @@ from slamsteer.cli import mapping as _mapping  # noqa: F401,E402
 from slamsteer.cli import metrics as _metrics  # noqa: F401,E402
 from slamsteer.cli import labels as _labels  # noqa: F401,E402
 from slamsteer.cli import demo as _demo  # noqa: F401,E402
+from slamsteer.cli import drive as _drive  # noqa: F401,E402
 
 
 def main() -> None:

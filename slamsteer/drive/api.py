@@ -3,7 +3,8 @@
 >>> from slamsteer.drive import DriveConfig, make_episodes, run_episodes, load_controller
 >>> config = DriveConfig(town="town1", episodes=20)
 >>> town = load_town(config.town)
->>> result = run_episodes(load_controller("pure-pursuit"), make_episodes(town, config), config, town)
+>>> episodes = make_episodes(town, config)
+>>> result = run_episodes(load_controller("pure-pursuit"), episodes, config, town)
 >>> result.metrics["aggregate"]["in_lane"]      # {"value": ..., "low": ..., "high": ...}
 """
 
@@ -61,7 +62,7 @@ def mark_building_collisions(town, results: list[EpisodeResult]) -> None:
         return
     import numpy as np
 
-    from slamsteer.drive.footprint import building_mask, box_points
+    from slamsteer.drive.footprint import box_points, building_mask
     from slamsteer.sim.vehicle import VehicleParams
 
     params = VehicleParams()

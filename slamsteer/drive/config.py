@@ -46,7 +46,11 @@ class DriveConfig(StageConfig):
     weather: str = "CloudyNoon"
     seed: int = Field(0, ge=0)
     episodes: int | None = Field(None, ge=1)
-    kinds: list[Literal["corner", "intersection", "straight"]] = ["corner", "intersection", "straight"]
+    kinds: list[Literal["corner", "intersection", "straight"]] = [
+        "corner",
+        "intersection",
+        "straight",
+    ]
     before_m: float = Field(20.0, gt=0.0)
     after_m: float = Field(20.0, gt=0.0)
     straight_m: float = Field(40.0, gt=0.0)
@@ -63,7 +67,9 @@ class DriveConfig(StageConfig):
     throttle: float = Field(0.5, ge=0.0, le=1.0)
     speed_mps: float | None = Field(None, gt=0.0, le=11.0)
     max_steer_deg: float = Field(70.0, gt=0.0, le=90.0)
-    alpha: float | None = Field(None, gt=0.0, description="dy -> steering gain; None: the controller's")
+    alpha: float | None = Field(
+        None, gt=0.0, description="dy -> steering gain; None: the controller's"
+    )
     perturb_pct: float = Field(0.0, ge=0.0, le=100.0)
     perturb_deg: float = Field(10.0, ge=0.0, le=70.0)
     perturb_burst_s: float = Field(0.5, gt=0.0)

@@ -210,7 +210,9 @@ def make_episodes(
     params = params or VehicleParams()
     items = manoeuvres(town, config)
     if not items:
-        raise UserError(f"town {town.name!r}: no episodes of kinds {config.kinds} in its road graph")
+        raise UserError(
+            f"town {town.name!r}: no episodes of kinds {config.kinds} in its road graph"
+        )
     rng = np.random.default_rng(np.random.SeedSequence([config.seed, 12]))
     order = _interleave(items, rng)
     variants = list(config.variants)

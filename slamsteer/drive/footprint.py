@@ -65,7 +65,9 @@ def box_points(
 ) -> np.ndarray:
     """(M * nx * ny, 2) sample points of boxes centred at (x, y) (M,) m with headings yaw (M,)
     rad, ``length`` x ``width`` m (the grid of :meth:`slamsteer.sim.town.Town.footprints`)."""
-    uu, vv = np.meshgrid(np.linspace(-length / 2, length / 2, nx), np.linspace(-width / 2, width / 2, ny))
+    uu, vv = np.meshgrid(
+        np.linspace(-length / 2, length / 2, nx), np.linspace(-width / 2, width / 2, ny)
+    )
     g = np.stack([uu.ravel(), vv.ravel()], axis=1)
     c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
     px = x[:, None] + c * g[:, 0] - s * g[:, 1]

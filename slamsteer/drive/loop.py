@@ -28,7 +28,7 @@ import numpy as np
 from slamsteer.drive.config import DriveConfig
 from slamsteer.drive.controllers import StepInput, needs_images
 from slamsteer.drive.episodes import Episode
-from slamsteer.sim.vehicle import Bicycle, VehicleParams, VehicleState
+from slamsteer.sim.vehicle import Bicycle, VehicleParams
 
 #: Columns of the per-step log (:attr:`EpisodeResult.log`).
 LOG_COLUMNS = (
@@ -197,7 +197,9 @@ def _call(fn, *args) -> tuple[np.ndarray | None, str]:
         return None, f"controller raised {type(exc).__name__}: {exc}"
 
 
-def _decide(controller, runs: list[_Run], images: np.ndarray | None) -> list[tuple[float, float, str]]:
+def _decide(
+    controller, runs: list[_Run], images: np.ndarray | None
+) -> list[tuple[float, float, str]]:
     """(dy m, steering rad, failure reason or '') for each run. A batch that raises or returns
     the wrong shape is retried one run at a time."""
     commands = np.array([r.command for r in runs], np.int64)

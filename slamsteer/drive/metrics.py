@@ -43,7 +43,9 @@ POOLED = {
 }
 
 
-def episode_metrics(result: EpisodeResult, intervention_m: float = 1.0, cost_s: float = 6.0) -> dict:
+def episode_metrics(
+    result: EpisodeResult, intervention_m: float = 1.0, cost_s: float = 6.0
+) -> dict:
     """The metrics of one episode (see the module docstring) plus the sums the pooling needs."""
     log = result.log
     n = result.steps
@@ -184,7 +186,7 @@ def aggregate(
     for k, v in point.items():
         d = np.asarray(draws[k], np.float64)
         d = d[np.isfinite(d)]
-        lo, hi = (np.percentile(d, [2.5, 97.5]) if len(d) else (math.nan, math.nan))
+        lo, hi = np.percentile(d, [2.5, 97.5]) if len(d) else (math.nan, math.nan)
         agg[k] = {"value": v, "low": float(lo), "high": float(hi)}
     by_manoeuvre = {}
     for m in ("left", "straight", "right"):
