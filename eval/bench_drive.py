@@ -167,6 +167,106 @@ def fidelity(poses: int, weathers: list[str], checkpoint: str | None = None) -> 
     return result
 
 
+# ----------------------------------------------------------------------------- speed
+
+
+class PaperNet:
+    """A stand-in image controller with the paper's network (FEM: 3 x [conv 5x5 stride 2, 30
+    kernels, max-pool 2, ReLU] on 128x128 RGB; SAP: the one-hot command, FC 100, ReLU, FC 1)
+    and RANDOM weights: it costs what the trained network costs, it does not drive. Outputs
+    are scaled small so the car stays near its lane for the timing."""
+
+    target = "dy"
+    alpha = 0.3
+
+    def __init__(self, seed: int = 0) -> None:
+        import torch
+        from torch import nn
+
+        torch.manual_seed(seed)
+        layers = []
+        c = 3
+        for _ in range(3):
+            layers += [nn.Conv2d(c, 30, 5, stride=2), nn.MaxPool2d(2, 2), nn.ReLU()]
+            c = 30
+        self.fem = nn.Sequential(*layers).eval()
+        with torch.no_grad():
+            n = self.fem(torch.zeros(1, 3, 128, 128)).numel()
+        self.sap = nn.Sequential(nn.Linear(n + 3, 100), nn.ReLU(), nn.Linear(100, 1)).eval()
+        self.torch = torch
+
+    def predict(self, images: np.ndarray, commands: np.ndarray) -> np.ndarray:
+        torch = self.torch
+        with torch.no_grad():
+            x = torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255.0
+            f = self.fem(x).flatten(1)
+            onehot = torch.nn.functional.one_hot(torch.from_numpy(commands).long(), 3).float()
+            return 1e-3 * self.sap(torch.cat([f, onehot], 1))[:, 0].double().numpy()
+
+    def steering(self, images: np.ndarray, commands: np.ndarray) -> np.ndarray:
+        return np.arctan(self.alpha * self.predict(images, commands))
+
+
+def study_a_estimate(steps_per_s: float, steps_per_cell: int) -> str:
+    """Study (a) of issue 13: 5 models (oracle, VO multi, VO single, VO multi robust,
+    gt_labels) x 15 weathers, one cell = one evaluation of the episode set."""
+    cells = 5 * 15
+    hours = cells * steps_per_cell / max(steps_per_s, 1e-9) / 3600.0
+    return (
+        f"study (a): {cells} cells x {steps_per_cell} control steps = "
+        f"{cells * steps_per_cell} steps -> {hours:.1f} h at {steps_per_s:.0f} steps/s"
+    )
+
+
+def speed(episodes: int, batch: int, observation: str, torch_threads: int | None) -> dict:
+    from slamsteer.drive import DriveConfig, load_controller, make_episodes, run_episodes
+    from slamsteer.sim.town import load_town
+
+    if torch_threads:
+        import torch
+
+        torch.set_num_threads(torch_threads)
+    town = load_town("town1")
+    town.scene()
+    net = PaperNet()
+    out: dict = {"observation": observation, "batch": batch}
+    config = DriveConfig(episodes=episodes, batch=batch, observation=observation, bootstrap=200)
+    eps = make_episodes(town, config)
+    run_episodes(net, eps[:2], config.model_copy(update={"before_m": 3.0, "after_m": 3.0}), town)
+    t0 = time.perf_counter()
+    res = run_episodes(net, eps, config, town)
+    wall = time.perf_counter() - t0
+    st = res.stats
+    out["batched"] = {**st.as_dict(), "episodes": len(eps), "wall_with_metrics_s": wall}
+    print(
+        f"batched ({batch} cameras per render call, {observation}): {st.steps} steps of "
+        f"{len(eps)} episodes in {st.seconds:.1f} s = {st.steps_per_s:.0f} control steps/s "
+        f"(render {st.render_s:.1f} s in {st.render_calls} calls, network {st.controller_s:.1f} "
+        f"s, lane queries {st.lane_s:.1f} s, rest {st.seconds - st.render_s - st.controller_s - st.lane_s:.1f} s; "
+        f"with metrics {st.steps / wall:.0f} steps/s) ({_load()})",
+        flush=True,
+    )
+    one = config.model_copy(update={"batch": 1})
+    res1 = run_episodes(net, eps[:1], one, town)
+    s1 = res1.stats
+    out["unbatched"] = s1.as_dict()
+    print(
+        f"one unbatched episode: {s1.steps} steps in {s1.seconds:.1f} s = "
+        f"{s1.steps_per_s:.0f} control steps/s ({_load()})",
+        flush=True,
+    )
+    pp = run_episodes(load_controller("pure-pursuit"), eps, config, town).stats
+    out["pure_pursuit"] = pp.as_dict()
+    print(f"pure-pursuit (no images): {pp.steps_per_s:.0f} control steps/s ({_load()})")
+    full = make_episodes(town, DriveConfig())
+    per_cell = int(sum(np.ceil(e.length_m / 5.5 * DriveConfig().control_hz) for e in full))
+    out["study_a"] = study_a_estimate(st.steps_per_s, per_cell)
+    out["study_a_100"] = study_a_estimate(st.steps_per_s, per_cell * 100 // len(full))
+    print(out["study_a"] + f" (all {len(full)} episodes of town1 per cell)")
+    print(out["study_a_100"] + " (100 episodes per cell)")
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--fidelity", action="store_true", help="measure the observation paths")
@@ -174,11 +274,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--weathers", default="CloudyNoon,HardRainNoon")
     parser.add_argument("--checkpoint", default=None, help="controller for the dy difference")
     parser.add_argument("--json", default=None, help="also write the results here")
+    parser.add_argument("--speed", action="store_true", help="control steps/s (the default)")
+    parser.add_argument("--episodes", type=int, default=64, help="episodes of the speed run")
+    parser.add_argument("--batch", type=int, default=32, help="cameras per render call")
+    parser.add_argument("--observation", default="native128", help="observation path")
+    parser.add_argument("--torch-threads", type=int, default=None)
     args = parser.parse_args(argv)
     print(_load())
     out = {}
     if args.fidelity:
         out["fidelity"] = fidelity(args.poses, args.weathers.split(","), args.checkpoint)
+    if args.speed or not args.fidelity:
+        out["speed"] = speed(args.episodes, args.batch, args.observation, args.torch_threads)
     if args.json:
         from slamsteer.io.atomic import write_json
 

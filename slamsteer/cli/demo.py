@@ -1,8 +1,14 @@
 """``slamsteer demo``: the whole pipeline on the embedded default town, down to a report.
 
 record (simulator) -> contact sheet of the 15 weathers -> build-map (VO, pose graph, the other
-runs relocalized) -> labels. Each stage writes its usual folder under ``--out``; a stage whose
-output is already complete is skipped, so an interrupted demo resumes where it stopped.
+runs relocalized) -> labels -> closed loop (the model, if one is given, against the bounds
+pure pursuit and zero steering). Each stage writes its usual folder under ``--out``; a stage
+whose output is already complete is skipped, so an interrupted demo resumes where it stopped.
+
+The drives: 55 s at 15 fps (825 frames each, about as many as the former 25 s at 30 fps) so
+that each covers town1's first left turn (at about 148 m of its route) and its first right
+turn (about 243 m): a model trained on them has seen turns of both directions
+(:func:`drive_commands` counts them from the ground truth, by the labels' command rule).
 """
 
 from __future__ import annotations
@@ -36,11 +42,21 @@ def demo(
     runs: int = typer.Option(
         3, min=2, help="Drives recorded (one builds the map, the others are relocalized)."
     ),
-    seconds: float = typer.Option(25.0, min=1.0, help="Length of each drive in seconds."),
+    seconds: float = typer.Option(
+        55.0, min=1.0, help="Length of each drive in seconds (55 s: a left and a right turn)."
+    ),
     weather: str = typer.Option("CloudyNoon", help="Weather of the drives."),
     size: int = typer.Option(512, help="Image width = height (pixels)."),
-    fps: float = typer.Option(30.0, help="Frames per second of the recording."),
+    fps: float = typer.Option(15.0, help="Frames per second of the recording."),
     seed: int = typer.Option(0, min=0, help="Picks the drivers."),
+    model: Path | None = typer.Option(
+        None,
+        "--model",
+        help="Checkpoint of the demo's model for the closed-loop step (none: the bounds only).",
+    ),
+    drive_episodes: int = typer.Option(
+        24, min=1, help="Closed-loop episodes per controller (turns of both directions first)."
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="Redo every stage from scratch."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
@@ -109,11 +125,96 @@ def demo(
         label_report = build_dataset(map_dir, dataset, overwrite=True, progress=progress)
     timings["labels"] = time.perf_counter() - t0
 
+    console.rule("5/5 closed loop: the model against pure pursuit and zero steering")
+    t0 = time.perf_counter()
+    closed_loop = closed_loop_step(
+        out / "drive", town, weather, model_checkpoint=model, episodes=drive_episodes, seed=seed
+    )
+    timings["closed_loop"] = time.perf_counter() - t0
+
     report = _summary(out, recorded, slam_map, label_report, timings)
+    report["drive_commands"] = drive_commands(run_dirs)
+    report["closed_loop"] = closed_loop
     write_json(out / "report.json", report)
     write_text(out / "report.md", _markdown(report))
     console.print(_markdown(report), markup=False, highlight=False)
     console.print(f"report: {out / 'report.md'}")
+
+
+def drive_commands(run_dirs: list[Path]) -> dict[str, dict[str, int]]:
+    """Frames per command (left, straight, right) of each recorded drive, from its ground-truth
+    path (``gt/vehicle.csv``) by the labels' command rule (default horizon and threshold)."""
+    import numpy as np
+
+    from slamsteer.labels.command import COMMANDS, commands_from_heading, heading_change
+    from slamsteer.labels.config import LabelConfig
+    from slamsteer.labels.pairs import ArcPath
+
+    cfg = LabelConfig()
+    out = {}
+    for run in run_dirs:
+        v = np.genfromtxt(run / "gt" / "vehicle.csv", delimiter=",", names=True)
+        path = ArcPath.from_xy(np.stack([v["x"], v["y"]], axis=1))
+        change = heading_change(path, path.s, cfg.dx_m, cfg.command_horizon_m)
+        cmd = commands_from_heading(change, cfg.turn_threshold_deg)
+        counts = np.bincount(cmd, minlength=3)
+        out[run.name] = {name: int(c) for name, c in zip(COMMANDS, counts)}
+    return out
+
+
+def closed_loop_step(
+    out: Path,
+    town: str,
+    weather: str,
+    model_checkpoint: Path | None = None,
+    episodes: int = 24,
+    seed: int = 0,
+) -> dict:
+    """Closed-loop in-lane ratio of ``model_checkpoint`` (the demo's trained model; None: only
+    the bounds) against pure pursuit (upper bound) and zero steering (lower bound), on the
+    first ``episodes`` episodes of ``town`` (turns of both directions first). Each controller
+    writes ``out/<name>/`` (summary.json, episodes.parquet, topdown.png); a folder whose
+    summary matches is reused. Returns {name: {in_lane, low, high, left_road, episodes, ...}}."""
+    import json
+
+    from slamsteer.drive import DriveConfig, load_controller, make_episodes, run_episodes
+    from slamsteer.drive.output import identity, write_outputs
+    from slamsteer.sim.town import load_town
+
+    config = DriveConfig(town=town, weather=weather, episodes=episodes, seed=seed)
+    town_ = load_town(town)
+    eps = make_episodes(town_, config)
+    controllers = [("pure-pursuit", "pure-pursuit"), ("zero", "zero")]
+    if model_checkpoint is not None:
+        controllers.insert(0, ("model", str(model_checkpoint)))
+    rows = {}
+    for name, spec in controllers:
+        folder = out / name
+        summary_path = folder / "summary.json"
+        summary = None
+        if summary_path.is_file():
+            summary = json.loads(summary_path.read_text())
+            if summary.get("identity") != identity(spec, config):
+                summary = None
+        if summary is None:
+            t0 = time.perf_counter()
+            result = run_episodes(load_controller(spec, town_.lane_width), eps, config, town_)
+            summary = write_outputs(folder, spec, config, town_, result, time.perf_counter() - t0)
+        m = summary["metrics"]
+        rows[name] = {
+            "controller": spec,
+            "episodes": summary["episodes"],
+            "in_lane": m["in_lane"]["value"],
+            "in_lane_low": m["in_lane"]["low"],
+            "in_lane_high": m["in_lane"]["high"],
+            "left_road": m["left_road"]["value"],
+            "autonomy": m["autonomy"]["value"],
+            "lateral_abs_mean_m": m["lateral_abs_mean_m"]["value"],
+            "by_manoeuvre": {k: v["in_lane"] for k, v in summary["by_manoeuvre"].items()},
+            "steps_per_s": summary["steps_per_s"],
+            "topdown": str((folder / "topdown.png").relative_to(out.parent)),
+        }
+    return rows
 
 
 def _contact_sheet(town: str, path: Path) -> None:
@@ -203,21 +304,69 @@ def _markdown(report: dict) -> str:
                 f"{100 * e['lateral_median_m_absolute']:.1f} cm"
             )
         lines.append(line)
-    lab = report["labels"]
-    lines += ["", "## Labels", "```", _compact(lab), "```", "", "## Time (s)"]
-    lines += [f"- {k}: {v:.1f}" for k, v in report["timings_s"].items()]
+    lines += _labels_markdown(report)
+    lines += _closed_loop_markdown(report)
+    lines += ["", "## Time (s)", "", "| stage | s |", "|---|---:|"]
+    lines += [f"| {k} | {v:.1f} |" for k, v in report["timings_s"].items()]
     return "\n".join(lines) + "\n"
 
 
-def _compact(obj, depth: int = 0) -> str:
-    """A short, readable dump of the label report's top-level numbers."""
-    if not isinstance(obj, dict):
-        return str(obj)
-    rows = []
-    for k, v in obj.items():
-        if isinstance(v, dict) and depth < 1:
-            rows.append(f"{k}:")
-            rows += ["  " + ln for ln in _compact(v, depth + 1).splitlines()]
-        elif isinstance(v, (int, float, str, bool)) or v is None:
-            rows.append(f"{k}: {v:.4g}" if isinstance(v, float) else f"{k}: {v}")
-    return "\n".join(rows)
+def _labels_markdown(report: dict) -> list[str]:
+    """The labels as a short table (frames, commands, agreement with ground truth) and the
+    label report's plot (labels against ground truth)."""
+    lab = report["labels"]
+    ov = lab.get("overall", {})
+    lines = ["", "## Labels", "", "| quantity | value |", "|---|---:|"]
+    lines.append(f"| frames labelled | {lab.get('frames_labelled')} of {lab.get('frames_total')} |")
+    cmds = lab.get("commands", {})
+    lines.append(
+        "| commands (left / straight / right) | "
+        + " / ".join(str(cmds.get(c, 0)) for c in ("left", "straight", "right"))
+        + " |"
+    )
+    for key, label, scale, unit in (
+        ("dy_mae_m", "dy error vs ground truth (MAE)", 100.0, "cm"),
+        ("dy_correlation", "dy correlation with ground truth", 1.0, ""),
+        ("sign_agreement_turning", "steering sign agreement in turns", 100.0, "%"),
+        ("steering_mae_deg", "steering error (MAE)", 1.0, "deg"),
+    ):
+        v = ov.get(key)
+        lines.append(f"| {label} | {_fmt(None if v is None else scale * v, '.2f')} {unit} |")
+    lines.append(f"| alpha (dy -> steering) | {_fmt(lab.get('alpha'), '.3f')} 1/m |")
+    drives = report.get("drive_commands") or {}
+    if drives:
+        lines += [
+            "",
+            "| drive | left | straight | right (frames, ground truth) |",
+            "|---|---:|---:|---:|",
+        ]
+        for run, c in drives.items():
+            lines.append(f"| {run} | {c['left']} | {c['straight']} | {c['right']} |")
+    lines += ["", "![labels against ground truth](dataset/report.png)"]
+    return lines
+
+
+def _closed_loop_markdown(report: dict) -> list[str]:
+    """The closed-loop in-lane ratio of the model against the bounds, and their top-down plots."""
+    rows = report.get("closed_loop") or {}
+    if not rows:
+        return []
+    lines = [
+        "",
+        "## Closed loop (share of control steps in the own lane, 95 % interval over episodes)",
+        "",
+        "| controller | episodes | in lane | left / straight / right | left the road | autonomy |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for name, r in rows.items():
+        bm = r["by_manoeuvre"]
+        per = " / ".join(_fmt(bm.get(k), ".2f") for k in ("left", "straight", "right"))
+        lines.append(
+            f"| {name} | {r['episodes']} | {r['in_lane']:.3f} [{r['in_lane_low']:.3f}, "
+            f"{r['in_lane_high']:.3f}] | {per} | {100 * r['left_road']:.0f} % | "
+            f"{r['autonomy']:.3f} |"
+        )
+    if "model" not in rows:
+        lines += ["", "(no model checkpoint given to the demo: the bounds only)"]
+    lines += [""] + [f"![{name}]({r['topdown']})" for name, r in rows.items()]
+    return lines
