@@ -138,8 +138,13 @@ def _logs_equal(a, b) -> None:
 
 
 def test_batched_and_unbatched_stepping_agree(town1):
-    config = DriveConfig(episodes=12, perturb_pct=30.0, bootstrap=100)
+    # all 5 start variants of the 8 corners: batches hold several episodes of one route (their
+    # lane queries are made together)
+    config = DriveConfig(
+        kinds=["corner"], before_m=16.0, after_m=8.0, perturb_pct=30.0, bootstrap=100
+    )
     eps = make_episodes(town1, config)
+    assert len(eps) == 40 and len({id(e.route) for e in eps}) == 8
     for name in ("pure-pursuit", "route-autopilot"):
         a = run_episodes(load_controller(name), eps, config.model_copy(update={"batch": 32}), town1)
         b = run_episodes(load_controller(name), eps, config.model_copy(update={"batch": 1}), town1)
