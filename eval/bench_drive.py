@@ -237,12 +237,13 @@ def speed(episodes: int, batch: int, observation: str, torch_threads: int | None
     res = run_episodes(net, eps, config, town)
     wall = time.perf_counter() - t0
     st = res.stats
+    rest = st.seconds - st.render_s - st.controller_s - st.lane_s
     out["batched"] = {**st.as_dict(), "episodes": len(eps), "wall_with_metrics_s": wall}
     print(
         f"batched ({batch} cameras per render call, {observation}): {st.steps} steps of "
         f"{len(eps)} episodes in {st.seconds:.1f} s = {st.steps_per_s:.0f} control steps/s "
         f"(render {st.render_s:.1f} s in {st.render_calls} calls, network {st.controller_s:.1f} "
-        f"s, lane queries {st.lane_s:.1f} s, rest {st.seconds - st.render_s - st.controller_s - st.lane_s:.1f} s; "
+        f"s, lane queries {st.lane_s:.1f} s, rest {rest:.1f} s; "
         f"with metrics {st.steps / wall:.0f} steps/s) ({_load()})",
         flush=True,
     )
@@ -278,7 +279,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=64, help="episodes of the speed run")
     parser.add_argument("--batch", type=int, default=32, help="cameras per render call")
     parser.add_argument("--observation", default="native128", help="observation path")
-    parser.add_argument("--torch-threads", type=int, default=None)
+    parser.add_argument(
+        "--torch-threads",
+        type=int,
+        default=1,
+        help="torch threads of the stand-in network (1: llvmpipe's threads keep the cores)",
+    )
     args = parser.parse_args(argv)
     print(_load())
     out = {}
