@@ -167,6 +167,105 @@ def fidelity(poses: int, weathers: list[str], checkpoint: str | None = None) -> 
     return result
 
 
+# ----------------------------------------------------------------------------- proxy model
+
+
+def _offset_poses(town, n: int, seed: int, max_offset: float = 1.0, max_yaw_deg: float = 8.0):
+    """n rear-axle poses along town's route, offset up to ``max_offset`` m and ``max_yaw_deg``
+    from the lane centre, and their ground-truth dy (m, positive left): the lateral component,
+    in the car's frame, of the lane-centre point 3 m (the labels' dx) ahead."""
+    from slamsteer.geometry import world_from_vehicle
+
+    rng = np.random.default_rng(seed)
+    route = town.route()
+    s = rng.uniform(0.0, route.length, n)
+    off = rng.uniform(-max_offset, max_offset, n)
+    dyaw = np.radians(rng.uniform(-max_yaw_deg, max_yaw_deg, n))
+    x, y, yaw = route.pose_at(s)
+    x, y, yaw = x - off * np.sin(yaw), y + off * np.cos(yaw), yaw + dyaw
+    tx, ty, _ = route.pose_at(s + 3.0)
+    dy = -np.sin(yaw) * (tx - x) + np.cos(yaw) * (ty - y)
+    wfv = np.stack([world_from_vehicle(a, b, c) for a, b, c in zip(x, y, yaw)])
+    return wfv, dy
+
+
+def proxy_dy(train: int, test: int, epochs: int, weather: str = "CloudyNoon") -> dict:
+    """A PROXY for the issue's dy criterion while no trained checkpoint exists on this branch:
+    the paper's network (:class:`PaperNet`) trained here for ``epochs`` on ``train`` reference
+    images (render512 + observation(), the dataset's path) with ground-truth dy, then its dy on
+    ``test`` other poses through each observation path against its dy on the reference image.
+    Not the learn helper's model: its sensitivity to the paths' differences may differ."""
+    import torch
+
+    from slamsteer.drive.observe import PATHS
+    from slamsteer.sim.town import load_town
+
+    town = load_town("town1")
+    town.scene()
+    wfv, dy = _offset_poses(town, train + test, seed=5)
+    frames = np.arange(train + test)
+    t0 = time.perf_counter()
+    ref, _ = path_images(town, "render512", weather, wfv, 77, frames)
+    print(f"proxy: {train + test} reference images in {time.perf_counter() - t0:.0f} s ({_load()})")
+    net = PaperNet(seed=1)
+    params = list(net.fem.parameters()) + list(net.sap.parameters())
+    opt = torch.optim.Adam(params, lr=1e-3)
+    x = torch.from_numpy(ref[:train]).permute(0, 3, 1, 2).float() / 255.0
+    yt = torch.from_numpy(dy[:train]).float()
+    onehot = torch.zeros(train, 3)
+    onehot[:, 1] = 1.0
+    net.fem.train()
+    net.sap.train()
+    for ep in range(epochs):
+        perm = torch.randperm(train)
+        total = 0.0
+        for b0 in range(0, train, 32):
+            idx = perm[b0 : b0 + 32]
+            f = net.fem(x[idx]).flatten(1)
+            pred = net.sap(torch.cat([f, onehot[idx]], 1))[:, 0]
+            loss = (pred - yt[idx]).abs().mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss) * len(idx)
+        print(f"  epoch {ep}: train L1 {total / train:.3f} m", flush=True)
+    net.fem.eval()
+    net.sap.eval()
+
+    def predict(imgs):
+        with torch.no_grad():
+            xx = torch.from_numpy(imgs).permute(0, 3, 1, 2).float() / 255.0
+            oh = torch.zeros(len(imgs), 3)
+            oh[:, 1] = 1.0
+            return net.sap(torch.cat([net.fem(xx).flatten(1), oh], 1))[:, 0].double().numpy()
+
+    test_wfv, test_frames = wfv[train:], frames[train:]
+    ref_dy = predict(ref[train:])
+    out = {
+        "train": train,
+        "test": test,
+        "epochs": epochs,
+        "test_mae_vs_gt_m": float(np.abs(ref_dy - dy[train:]).mean()),
+        "paths": {},
+    }
+    print(f"  proxy model test MAE vs ground truth dy: {100 * out['test_mae_vs_gt_m']:.1f} cm")
+    for path in PATHS:
+        imgs = ref[train:] if path == "render512" else None
+        if imgs is None:
+            imgs, _ = path_images(town, path, weather, test_wfv, 77, test_frames)
+        d = np.abs(predict(imgs) - ref_dy)
+        out["paths"][path] = {
+            "median_abs_dy_m": float(np.median(d)),
+            "p95_abs_dy_m": float(np.percentile(d, 95)),
+        }
+        print(
+            f"  {path:17s} proxy dy difference: median {100 * np.median(d):.2f} cm, p95 "
+            f"{100 * np.percentile(d, 95):.2f} cm ({_load()})",
+            flush=True,
+        )
+    return out
+
+
 # ----------------------------------------------------------------------------- speed
 
 
@@ -276,6 +375,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--checkpoint", default=None, help="controller for the dy difference")
     parser.add_argument("--json", default=None, help="also write the results here")
     parser.add_argument("--speed", action="store_true", help="control steps/s (the default)")
+    parser.add_argument(
+        "--proxy", action="store_true", help="train a proxy network and measure its dy difference"
+    )
+    parser.add_argument("--proxy-train", type=int, default=1500)
+    parser.add_argument("--proxy-epochs", type=int, default=12)
     parser.add_argument("--episodes", type=int, default=64, help="episodes of the speed run")
     parser.add_argument("--batch", type=int, default=32, help="cameras per render call")
     parser.add_argument("--observation", default="native128", help="observation path")
@@ -290,7 +394,9 @@ def main(argv: list[str] | None = None) -> None:
     out = {}
     if args.fidelity:
         out["fidelity"] = fidelity(args.poses, args.weathers.split(","), args.checkpoint)
-    if args.speed or not args.fidelity:
+    if args.proxy:
+        out["proxy"] = proxy_dy(args.proxy_train, args.poses, args.proxy_epochs)
+    if args.speed or not (args.fidelity or args.proxy):
         out["speed"] = speed(args.episodes, args.batch, args.observation, args.torch_threads)
     if args.json:
         from slamsteer.io.atomic import write_json
