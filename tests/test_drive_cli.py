@@ -85,3 +85,19 @@ def test_drive_video(tmp_path, capsys):
     frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     steps = json.loads((out / "summary.json").read_text())["per_episode"][0]["steps"]
     assert frames == steps
+
+
+def test_demo_closed_loop_step_and_report(tmp_path):
+    from slamsteer.cli.demo import _closed_loop_markdown, closed_loop_step
+
+    rows = closed_loop_step(tmp_path / "drive", "town1", "CloudyNoon", episodes=3)
+    assert set(rows) == {"pure-pursuit", "zero"}
+    assert rows["pure-pursuit"]["in_lane"] == 1.0
+    assert rows["zero"]["in_lane"] < rows["pure-pursuit"]["in_lane"]
+    assert (tmp_path / rows["zero"]["topdown"]).is_file()
+    text = "\n".join(_closed_loop_markdown({"closed_loop": rows}))
+    assert "| pure-pursuit | 3 | 1.000" in text and "bounds only" in text
+    # a second call reuses the evaluations (same summary files)
+    stamp = (tmp_path / "drive" / "zero" / "summary.json").stat().st_mtime_ns
+    closed_loop_step(tmp_path / "drive", "town1", "CloudyNoon", episodes=3)
+    assert (tmp_path / "drive" / "zero" / "summary.json").stat().st_mtime_ns == stamp
