@@ -64,7 +64,7 @@ class DriveConfig(StageConfig):
         "yaw_right",
     ]
     control_hz: float = Field(15.0, gt=0.0, le=120.0)
-    throttle: float = Field(0.5, ge=0.0, le=1.0)
+    throttle: float = Field(0.5, gt=0.0, le=1.0)
     speed_mps: float | None = Field(None, gt=0.0, le=11.0)
     max_steer_deg: float = Field(70.0, gt=0.0, le=90.0)
     alpha: float | None = Field(
