@@ -272,3 +272,40 @@ def test_image_controller_end_to_end_batched_and_unbatched(town1):
         dy = ra.log["dy_m"][:-1]
         assert np.isfinite(dy).all() and np.abs(dy).max() > 0
         np.testing.assert_allclose(ra.log["steering_rad"][:-1], np.arctan(0.3 * dy))
+
+
+def _shift(a: np.ndarray, b: np.ndarray, axis: int, max_shift: int = 12) -> int:
+    """The shift (pixels) along ``axis`` that best moves grey image ``a`` onto ``b``."""
+    best, arg = -np.inf, 0
+    m = max_shift
+    core = (slice(m, -m), slice(m, -m))
+    for d in range(-m, m + 1):
+        r = np.roll(a, d, axis=axis)[core]
+        c = np.corrcoef(r.ravel(), b[core].ravel())[0, 1]
+        if c > best:
+            best, arg = c, d
+    return arg
+
+
+def test_camera_changes_move_the_image_the_right_way(town1):
+    """Turning the camera 5 deg left moves the content right by about fx tan(5 deg) = 5.6 px
+    (fx = 64 px at 128 px, 90 deg field of view); tilting it 5 deg down moves the content up."""
+    from slamsteer.drive.observe import Camera, camera_mount, observe
+    from slamsteer.geometry import world_from_vehicle
+
+    x, y, yaw = (float(v) for v in town1.route().pose_at(60.0))
+    wfv = world_from_vehicle(x, y, yaw)[None]
+    base = Camera("native128")
+    renderer = base.renderer(town1)
+    try:
+
+        def grey(mount):
+            cam = Camera("native128", mount)
+            return observe(renderer, cam, wfv, "ClearNoon", 0, 0)[0].mean(axis=2)
+
+        g0 = grey(camera_mount())
+        assert np.array_equal(camera_mount(), base.vehicle_from_cam)
+        assert 4 <= _shift(g0, grey(camera_mount(yaw_deg=5.0)), axis=1) <= 7
+        assert -7 <= _shift(g0, grey(camera_mount(pitch_deg=5.0)), axis=0) <= -4
+    finally:
+        renderer.close()
