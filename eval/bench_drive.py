@@ -227,7 +227,7 @@ def proxy_dy(train: int, test: int, epochs: int, weather: str = "CloudyNoon") ->
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += float(loss) * len(idx)
+            total += float(loss.detach()) * len(idx)
         print(f"  epoch {ep}: train L1 {total / train:.3f} m", flush=True)
     net.fem.eval()
     net.sap.eval()
