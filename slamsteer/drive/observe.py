@@ -12,8 +12,18 @@ makes its image with :func:`observe` along one of these paths (``DriveConfig.obs
 - ``native128-noise4``: a 128x128 render with the weather's ``noise_sigma`` divided by 4 (the
   standard deviation of a mean of 16 independent samples), everything else unchanged.
 
-``eval/bench_drive.py`` measures each path against the dataset's image of the same pose
-(the choice and its figures are in that module and the report of issue 12).
+``eval/bench_drive.py`` measures each path against the dataset's image of the same pose.
+Over 500 poses of a town1 lap (``python -m eval.bench_drive --fidelity --poses 500``, load
+7-16, so the speeds are noisy), mean |difference| in grey levels (p99) and observations/s at 32
+per render call: CloudyNoon native128 4.10 (37) 353/s, native128-noise4 3.62 (37), render256
+1.80 (18) 57/s, render512 0.03 (1) 16/s; HardRainNoon native128 4.09 (18), native128-noise4
+2.25 (16), render256 1.96 (7), render512 0.01 (0). The difference is mostly aliasing at edges
+(a 512 render averaged down is supersampled), not the noise: dividing the noise by 4 barely
+helps in CloudyNoon. A proxy of the controller (the paper's network trained on ground-truth dy
+of 1500 reference images, test MAE 9.9 cm; ``--proxy``) moves its dy between a path's image
+and the reference image by a median 7.65 cm (native128), 7.68 cm (native128-noise4),
+2.26 cm (render256): only ``render512`` keeps the issue's median under 1 cm, so it is the
+default. Run ``--fidelity --checkpoint best.pt`` with a trained model to re-decide.
 
 Frames: poses are ``world_from_vehicle`` (rear axle on the ground, x forward, y left, z up);
 the camera is the recorder's left camera, moved on the car by the test-time changes of the
