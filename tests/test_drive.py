@@ -258,7 +258,14 @@ def test_image_controller_end_to_end_batched_and_unbatched(town1):
     atan(alpha dy) steering. The renderer's pixels differ by a grey level or two with a tile's
     place in its batch (sim.record), so batched and unbatched trajectories agree to 1 mm, not
     bit for bit."""
-    config = DriveConfig(episodes=3, before_m=6.0, after_m=6.0, straight_m=12.0, bootstrap=100)
+    config = DriveConfig(
+        episodes=3,
+        before_m=6.0,
+        after_m=6.0,
+        straight_m=12.0,
+        bootstrap=100,
+        observation="native128",
+    )
     eps = make_episodes(town1, config)
     c1, c2 = _ImageStandIn(), _ImageStandIn()
     a = run_episodes(c1, eps, config.model_copy(update={"batch": 3}), town1)
