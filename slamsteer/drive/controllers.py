@@ -77,7 +77,13 @@ def _pursuit_curvature(state: VehicleState, gx: float, gy: float) -> float:
 
 class PurePursuit:
     """Pure pursuit (Coulter 1992) of the rear axle on the TRUE lane centre of the episode's
-    route, lookahead ``max(lookahead_min, lookahead_time * speed)`` m. The upper bound."""
+    route, lookahead ``max(lookahead_min, lookahead_time * speed)`` m, with the autopilot's
+    curvature feed-forward (``feed_forward``: the lane's curvature minus what pure pursuit
+    commands from the lane point itself, so it does not cut corners where the curvature
+    changes). The upper bound. In town2's tightest junction turns (lane-centre radius ~4.6 m
+    at nodes v and u) the box still puts 2-7 % of itself outside the own-lane band on ~20 % of
+    those episodes' steps (the autopilot, which shifts the rear axle by the body's swing-out,
+    stays in); town2 pooled in-lane 0.989."""
 
     name = "pure-pursuit"
     needs_images = False
@@ -88,8 +94,10 @@ class PurePursuit:
         lookahead_min: float = 3.0,
         lookahead_time: float = 0.6,
         alpha: float = DEFAULT_ALPHA,
+        feed_forward: bool = True,
     ) -> None:
         self.params = params or VehicleParams()
+        self.feed_forward = feed_forward
         self.lookahead_min = lookahead_min
         self.lookahead_time = lookahead_time
         self.alpha = alpha
@@ -103,6 +111,16 @@ class PurePursuit:
             gx = float(np.interp(q, route.s, route.points[:, 0]))
             gy = float(np.interp(q, route.s, route.points[:, 1]))
             kappa = _pursuit_curvature(st, gx, gy)
+            if self.feed_forward:
+                # the lane's own curvature minus what pure pursuit commands from the lane point
+                # itself: no corner cutting where the curvature changes (as the autopilot)
+                px = float(np.interp(s, route.s, route.points[:, 0]))
+                py = float(np.interp(s, route.s, route.points[:, 1]))
+                i = min(int(np.searchsorted(route.s, s)), len(route.s) - 1)
+                here = VehicleState(px, py, float(route.heading[i]))
+                kappa += float(np.interp(s, route.s, route.curvature)) - _pursuit_curvature(
+                    here, gx, gy
+                )
             out[b] = math.atan(self.params.wheelbase * kappa)
         return out
 
