@@ -14,6 +14,7 @@ from slamsteer.cli import render as _render  # noqa: F401,E402
 from slamsteer.cli import mapping as _mapping  # noqa: F401,E402
 from slamsteer.cli import metrics as _metrics  # noqa: F401,E402
 from slamsteer.cli import labels as _labels  # noqa: F401,E402
+from slamsteer.cli import learn as _learn  # noqa: F401,E402
 from slamsteer.cli import demo as _demo  # noqa: F401,E402
 
 

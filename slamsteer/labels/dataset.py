@@ -4,7 +4,7 @@
 
 - ``labels.parquet``: a row per labelled frame, columns ``run, frame, timestamp, image,
   image_index, dx, dy, steering_rad, command, command_id, heading_change_rad,
-  lateral_to_reference_m, status, is_reference, weather, gt_dy, gt_steering_rad``. ``image`` is
+  lateral_to_reference_m, route_s, status, is_reference, weather, gt_dy, gt_steering_rad``. ``image`` is
   the PNG path relative to the dataset; ``image_index`` the row of the same image in
   ``images/<run>.npy``. ``gt_*`` are for analysis only and null (never NaN) without ground truth.
   Frames whose status is lost, that lack a pose dx behind/ahead, or (other runs) that are off the
@@ -378,6 +378,7 @@ def build_dataset(
             "command_id",
             "heading_change_rad",
             "lateral_to_reference_m",
+            "route_s",
             "status",
             "is_reference",
             "weather",
@@ -415,6 +416,7 @@ def build_dataset(
         columns["command_id"] += lab.command.astype(np.int64).tolist()
         columns["heading_change_rad"] += lab.heading_change_rad.tolist()
         columns["lateral_to_reference_m"] += lab.lateral_to_reference_m.tolist()
+        columns["route_s"] += lab.route_s.tolist()
         columns["status"] += run.status[lab.frames].astype(str).tolist()
         columns["is_reference"] += [name == reference] * m
         columns["weather"] += [weather] * m

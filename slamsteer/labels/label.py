@@ -37,8 +37,10 @@ class RunLabels:
     ``frames`` frame indices into the run; ``dx``/``dy`` metres in the frame's local frame;
     ``steering_rad``; ``command`` int8 (0 left, 1 straight, 2 right); ``heading_change_rad`` over
     the command horizon; ``lateral_to_reference_m`` signed offset of the frame from the reference
-    path (m, > 0 = LEFT of it; 0 on the reference run). ``dropped``: reason -> count of frames
-    without a label.
+    path (m, > 0 = LEFT of it; 0 on the reference run); ``route_s`` distance (m) along the
+    reference path of the frame's closest reference point (its own path length on the reference
+    run), the same for every run, for splitting by road segment. ``dropped``: reason -> count of
+    frames without a label.
     """
 
     frames: np.ndarray
@@ -48,6 +50,7 @@ class RunLabels:
     command: np.ndarray
     heading_change_rad: np.ndarray
     lateral_to_reference_m: np.ndarray
+    route_s: np.ndarray
     dropped: dict[str, int] = field(default_factory=dict)
 
     def __len__(self) -> int:
@@ -167,6 +170,7 @@ def label_run(
     if name == reference.name:
         target = ahead
         lateral = np.zeros(len(idx))
+        route_s = path.s
     else:
         cp = reference.index.closest(
             path.xy, np.where(np.isfinite(motion), motion, np.nan), config.max_heading_diff_deg
@@ -181,6 +185,7 @@ def label_run(
         ok &= on_ref
         target = reference.path.at(s_target)
         lateral = cp.lateral
+        route_s = cp.s
     local = to_local(target - path.xy, np.nan_to_num(x_dirs))
     change = heading_change(path, path.s, dx_m, config.command_horizon_m)
     sel = np.flatnonzero(ok)
@@ -193,6 +198,7 @@ def label_run(
         command=commands_from_heading(change[sel], config.turn_threshold_deg),
         heading_change_rad=change[sel],
         lateral_to_reference_m=lateral[sel],
+        route_s=np.asarray(route_s, dtype=np.float64)[sel],
         dropped=dropped,
     )
 
