@@ -10,8 +10,9 @@ each run's ``gt/`` files alone:
   motion, rear axle where the run has a camera rig) on the run's ground-truth poses against the
   run's own path (metres, positive LEFT), so ``lateral_to_reference_m`` is 0;
 - ``command`` from the heading change of the run's true path, i.e. of the route it drove;
-- ``route_s`` = the run's start on its route (``meta.json`` ``route.start_s_m``) plus its path
-  length, modulo the route length for closed routes: the same blocks of road for every run;
+- ``route_s`` = the true distance along the route (``gt/vehicle.csv`` ``route_s_m``; without that
+  column, the run's start ``meta.json`` ``route.start_s_m`` plus its path length), modulo the
+  route length for closed routes: the same blocks of road for every run;
 - ``status`` "ground_truth"; ``is_reference`` true for the first run given.
 
 Ground truth never reaches the VO labels this way: this is a separate dataset, and only the
@@ -51,6 +52,26 @@ def _gt_poses(run: Path) -> np.ndarray:
     if not path.is_file() or not (run / "gt" / "vehicle.csv").is_file():
         raise UserError(f"{run}/gt: needs poses.txt and vehicle.csv")
     return read_kitti_poses(path)
+
+
+def _gt_route_s(run: Path, count: int) -> np.ndarray | None:
+    """(count,) ``route_s_m`` of ``gt/vehicle.csv`` (m along the route; NaN for missing frames),
+    or None when the file has no such column."""
+    import csv
+
+    with open(run / "gt" / "vehicle.csv", newline="") as handle:
+        reader = csv.DictReader(handle)
+        if not reader.fieldnames or "route_s_m" not in reader.fieldnames:
+            return None
+        out = np.full(count, np.nan)
+        for row in reader:
+            try:
+                frame, value = int(row["frame"]), float(row["route_s_m"])
+            except (TypeError, ValueError):
+                raise UserError(f"{run}/gt/vehicle.csv: row {row} is not numeric") from None
+            if 0 <= frame < count:
+                out[frame] = value
+    return out
 
 
 def build_gt_dataset(
@@ -121,7 +142,11 @@ def build_gt_dataset(
         frames = lab.frames[good]
         m = len(frames)
         route = meta.get("route", {}) or {}
-        route_s = lab.route_s[good] + float(route.get("start_s_m", 0.0) or 0.0)
+        true_s = _gt_route_s(p, len(poses[n]))
+        if true_s is not None:
+            route_s = true_s[frames]
+        else:
+            route_s = lab.route_s[good] + float(route.get("start_s_m", 0.0) or 0.0)
         if route.get("closed") and route.get("length_m"):
             route_s = np.mod(route_s, float(route["length_m"]))
         dy = lab.dy[good]
