@@ -1,0 +1,182 @@
+"""Benchmark of ``slamsteer train`` and of the controller (issue 11's targets).
+
+1. Training throughput (samples/s, batch 64) of the slamsteer trainer (``learn.trainer.train``,
+   its own per-epoch ``samples_per_s``: memmapped uint8 batches, one fancy index per run, one
+   uint8 -> float conversion a batch, channels_last) beside a plain PyTorch loop of the same
+   network on the same rows in the same run (a ``Dataset`` returning one float CHW tensor per
+   item from the same memmap, ``DataLoader(batch_size=64, shuffle=True)``, NCHW, default
+   threads). The two alternate epoch by epoch, so load from other jobs hits both alike.
+2. Data loading alone: the trainer's batch assembly (memmap gather + :func:`to_tensor`) without
+   the network, in samples/s; it must be far above the training rate for loading not to be the
+   bottleneck.
+3. Controller latency for one image on one thread (torch and onnxruntime), and throughput at
+   batch 32.
+
+Without ``--data`` a synthetic dataset (random images, 3 runs) is written to a temp folder.
+
+    python -m eval.bench_train [--data DATASET] [--epochs 3] [--frames 1500]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from slamsteer.learn.config import TrainConfig
+from slamsteer.learn.controller import Controller
+from slamsteer.learn.data import SteeringData
+from slamsteer.learn.model import SteeringNet, one_hot, to_tensor
+from slamsteer.learn.trainer import train
+
+
+def synthetic_dataset(root: Path, runs: int, frames: int) -> Path:
+    """A labels dataset of random images (enough for timing; see tests/test_learn.py for one
+    that carries its label in the image)."""
+    from slamsteer.labels.dataset import _write_parquet
+
+    rng = np.random.default_rng(0)
+    cols: dict[str, list] = {
+        k: [] for k in ("run", "image_index", "dx", "dy", "command_id", "route_s", "is_reference")
+    }
+    cols["weather"] = []
+    (root / "images").mkdir(parents=True)
+    for r in range(runs):
+        name = f"run_{r:03d}"
+        np.save(
+            root / "images" / f"{name}.npy",
+            rng.integers(0, 256, (frames, 128, 128, 3), dtype=np.uint8),
+        )
+        cols["run"] += [name] * frames
+        cols["image_index"] += list(range(frames))
+        cols["dx"] += [3.0] * frames
+        cols["dy"] += rng.normal(0, 0.2, frames).tolist()
+        cols["command_id"] += rng.integers(0, 3, frames).tolist()
+        cols["route_s"] += np.linspace(0, 200.0, frames).tolist()  # 20 blocks of 10 m
+        cols["is_reference"] += [r == 0] * frames
+        cols["weather"] += ["CloudyNoon"] * frames
+    _write_parquet(root / "labels.parquet", cols)
+    (root / "report.json").write_text('{"alpha": 0.3}\n')
+    return root
+
+
+class PlainDataset(torch.utils.data.Dataset):
+    """The textbook way: one (image, command, target) item at a time."""
+
+    def __init__(self, data: SteeringData, rows: np.ndarray):
+        self.data, self.rows = data, rows
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, i: int):
+        r = self.rows[i]
+        img = self.data.images[self.data.run_id[r]][self.data.image_index[r]]
+        x = torch.from_numpy(np.array(img)).permute(2, 0, 1).float() / 127.5 - 1.0
+        c = torch.nn.functional.one_hot(torch.tensor(int(self.data.command[r])), 3).float()
+        return x, c, torch.tensor(float(self.data.target[r]))
+
+
+def plain_epoch(data: SteeringData, rows: np.ndarray, net, opt, batch: int) -> float:
+    loader = torch.utils.data.DataLoader(PlainDataset(data, rows), batch_size=batch, shuffle=True)
+    n, t0 = 0, time.perf_counter()
+    for x, c, y in loader:
+        loss = (net(x, c) - y).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        n += len(y)
+    return n / (time.perf_counter() - t0)
+
+
+def loading_rate(data: SteeringData, rows: np.ndarray, batch: int) -> float:
+    perm = np.random.default_rng(0).permutation(rows)
+    n, t0 = 0, time.perf_counter()
+    for s in range(0, len(perm), batch):
+        r = perm[s : s + batch]
+        to_tensor(data.images_of(r))
+        one_hot(data.command[r])
+        torch.from_numpy(data.target[r])
+        n += len(r)
+    return n / (time.perf_counter() - t0)
+
+
+def latency(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, help="a labels dataset (default: synthetic)")
+    ap.add_argument("--epochs", type=int, default=3, help="epochs of each loop (alternating)")
+    ap.add_argument("--frames", type=int, default=1500, help="synthetic frames per run (3 runs)")
+    ap.add_argument("--batch", type=int, default=64)
+    ap.add_argument("--json", type=Path, help="also write the figures here")
+    args = ap.parse_args()
+    torch.set_num_threads(os.cpu_count() or 1)
+    tmp = tempfile.TemporaryDirectory(prefix="bench_train.")
+    data_dir = args.data or synthetic_dataset(Path(tmp.name) / "data", 3, args.frames)
+    cfg = TrainConfig(
+        data=str(data_dir), epochs=1, batch_size=args.batch, progress=False, weathers=None
+    )
+    data = SteeringData(data_dir, cfg)
+    rows = data.split(cfg).train
+    print(f"load average {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f}; "
+          f"{os.cpu_count()} cores; {len(rows)} training rows; batch {args.batch}")  # fmt: skip
+
+    torch.manual_seed(0)
+    plain_net = SteeringNet()
+    plain_opt = torch.optim.Adam(plain_net.parameters(), lr=1e-4)
+    ours, plain = [], []
+    for e in range(args.epochs):
+        plain.append(plain_epoch(data, rows, plain_net, plain_opt, args.batch))
+        out = Path(tmp.name) / f"train{e}"
+        ours.append(train(cfg, out)["samples_per_s"])
+        print(f"epoch {e + 1}: slamsteer trainer {ours[-1]:.0f} samples/s, "
+              f"plain loop {plain[-1]:.0f} samples/s")  # fmt: skip
+    load = loading_rate(data, rows, args.batch)
+    print(f"training: slamsteer {statistics.median(ours):.0f} samples/s (median of {len(ours)}), "
+          f"plain PyTorch loop {statistics.median(plain):.0f}, ratio "
+          f"{statistics.median(ours) / statistics.median(plain):.2f}; target >= 1500")  # fmt: skip
+    print(f"data loading alone (memmap gather + to_tensor): {load:.0f} samples/s, "
+          f"{load / statistics.median(ours):.1f}x the training rate")  # fmt: skip
+
+    ctl = Controller.load(Path(tmp.name) / "train0" / "best.pt", backend="torch")
+    fast = Controller.load(Path(tmp.name) / "train0" / "best.pt", backend="onnxruntime")
+    rng = np.random.default_rng(1)
+    one = rng.integers(0, 256, (1, 128, 128, 3), dtype=np.uint8)
+    b32 = rng.integers(0, 256, (32, 128, 128, 3), dtype=np.uint8)
+    c1, c32 = np.array([1]), rng.integers(0, 3, 32)
+    torch.set_num_threads(1)
+    lat = latency(lambda: ctl.steering(one, c1), 300)
+    t32 = latency(lambda: ctl.steering(b32, c32), 30)
+    olat = latency(lambda: fast.steering(one, c1), 300)
+    o32 = latency(lambda: fast.steering(b32, c32), 30)
+    print(f"controller, one thread: one image {1e3 * lat:.3f} ms (torch), {1e3 * olat:.3f} ms "
+          f"(onnxruntime); target < 1 ms. batch 32: {32 / t32:.0f} images/s (torch), "
+          f"{32 / o32:.0f} (onnxruntime)")  # fmt: skip
+    print(f"load average after {os.getloadavg()[0]:.2f} (shared machine: figures are noisy)")
+    if args.json:
+        args.json.write_text(json.dumps({
+            "train_samples_per_s": ours, "plain_samples_per_s": plain,
+            "loading_samples_per_s": load, "latency_ms_torch": 1e3 * lat,
+            "latency_ms_onnx": 1e3 * olat, "batch32_per_s_torch": 32 / t32,
+            "batch32_per_s_onnx": 32 / o32, "loadavg": os.getloadavg(),
+        }, indent=2))  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
