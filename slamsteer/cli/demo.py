@@ -109,11 +109,63 @@ def demo(
         label_report = build_dataset(map_dir, dataset, overwrite=True, progress=progress)
     timings["labels"] = time.perf_counter() - t0
 
+    train_vo_multi(dataset, out / "train", console, progress)
+
     report = _summary(out, recorded, slam_map, label_report, timings)
     write_json(out / "report.json", report)
     write_text(out / "report.md", _markdown(report))
     console.print(_markdown(report), markup=False, highlight=False)
     console.print(f"report: {out / 'report.md'}")
+
+
+#: The demo's short training schedule (training/vo_multi.yaml's values otherwise).
+DEMO_TRAIN_EPOCHS = 8
+
+
+def train_vo_multi(dataset: Path, out: Path, console, progress: bool) -> dict:
+    """Train ``training/vo_multi.yaml`` on the demo's labels for ``DEMO_TRAIN_EPOCHS`` epochs
+    into ``out`` and print the validation MAE of dy beside the spread (std) of dy. A finished run
+    on the same labels table is reused; another one is replaced. Returns the last metrics line."""
+    import shutil
+
+    from slamsteer.errors import UserError
+    from slamsteer.io.atomic import write_json
+    from slamsteer.learn.config import TrainConfig
+    from slamsteer.learn.data import dataset_identity
+    from slamsteer.learn.trainer import train
+
+    console.rule(f"train vo_multi ({DEMO_TRAIN_EPOCHS} epochs)")
+    t0 = time.perf_counter()
+    # training/vo_multi.yaml's values (TrainConfig's defaults), on every run of the demo's weather
+    cfg = TrainConfig(data=str(dataset), epochs=DEMO_TRAIN_EPOCHS, progress=progress)
+    last = None
+    if (out / "last.pt").is_file():
+        import torch
+
+        ckpt = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
+        same = (
+            ckpt.get("dataset", {}).get("labels_sha256")
+            == dataset_identity(dataset)["labels_sha256"]
+            and ckpt.get("config", {}).get("epochs") == DEMO_TRAIN_EPOCHS
+        )
+        if same and ckpt.get("epoch") == DEMO_TRAIN_EPOCHS:
+            last = ckpt["history"][-1]
+        elif same:
+            try:
+                last = train(cfg, out, resume=True)
+            except UserError:  # other settings than the interrupted run's: start again
+                last = None
+    if last is None:
+        shutil.rmtree(out, ignore_errors=True)
+        last = train(cfg, out)
+    console.print(
+        f"vo_multi: validation MAE of dy {last['val_mae_dy_m']:.3f} m beside the std of dy "
+        f"{last['val_std_dy_m']:.3f} m ({last['val_samples']} validation frames; steering MAE "
+        f"{last['val_mae_steering_deg']:.2f} deg) after {last['epoch']} epochs, "
+        f"{time.perf_counter() - t0:.0f} s -> {out}"
+    )
+    write_json(out / "demo_summary.json", last)
+    return last
 
 
 def _contact_sheet(town: str, path: Path) -> None:
