@@ -205,3 +205,23 @@ def test_onnx_matches_torch_and_controller_interface(tmp_path):
     np.testing.assert_allclose(oracle.steering(images, commands), raw)
     np.testing.assert_allclose(oracle.predict(images, commands), np.tan(raw) / 0.5)
     assert oracle.target == "steering_rad" and ctl.target == "dy"
+
+
+def test_labels_route_s_is_the_distance_along_the_reference():
+    """The split's route_s: a run offset beside the reference and starting 5 m later gets the
+    reference's path length at its closest point (so both share the same road blocks)."""
+    from test_labels import line, to_map
+
+    from slamsteer.labels.config import LabelConfig
+    from slamsteer.labels.label import label_runs
+
+    arc = np.arange(0, 40, 0.2)
+    origin = line(arc)[0]
+    runs = {
+        "ref": to_map(line(arc), origin),
+        "late": to_map(line(arc[25:] + 0.05, offset_left=0.5), origin),
+    }
+    labels, _ = label_runs(runs, "ref", LabelConfig(dx_m=3.0))
+    ref, late = labels["ref"], labels["late"]
+    np.testing.assert_allclose(ref.route_s, arc[ref.frames] - arc[0], atol=1e-6)
+    np.testing.assert_allclose(late.route_s, arc[25:][late.frames] + 0.05, atol=1e-6)
