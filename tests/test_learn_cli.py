@@ -156,3 +156,41 @@ def test_labels_gt_refuses_a_run_without_ground_truth(tmp_path, monkeypatch, cap
         monkeypatch, capsys, out, "no gt/ folder", "labels-gt", str(run), "--out", str(out),
         "--overwrite",
     )  # fmt: skip
+
+
+def test_labels_gt_writes_the_labels_schema_from_ground_truth(tmp_path, monkeypatch, capsys):
+    import pyarrow.parquet as pq
+    from test_labels import circle, write_run
+
+    from slamsteer.learn.config import TrainConfig
+    from slamsteer.learn.data import SteeringData
+
+    radius, arc = 15.0, np.arange(0, 20, 0.25)
+    true_steer = np.full(len(arc), np.arctan(2.7 / radius))
+    runs = [
+        write_run(tmp_path / f"run_{i}", circle(radius, arc), true_steer, weather)
+        for i, weather in enumerate(("CloudyNoon", "HardRainNoon"))
+    ]
+    out = tmp_path / "gt"
+    code, stdout, err = cli(
+        monkeypatch, capsys, "labels-gt", *map(str, runs), "--out", str(out), "--dx", "3"
+    )
+    assert code in (0, None), err
+    assert "HardRainNoon" in stdout
+    table = pq.read_table(out / "labels.parquet")
+    labels_columns = (
+        "run frame timestamp image image_index dx dy steering_rad command command_id "
+        "heading_change_rad lateral_to_reference_m route_s status is_reference weather gt_dy "
+        "gt_steering_rad"
+    ).split()
+    assert table.column_names == labels_columns
+    col = {n: np.asarray(table.column(n).to_pylist()) for n in ("dy", "steering_rad", "route_s")}
+    np.testing.assert_allclose(col["steering_rad"], true_steer[0])
+    # a left circle of radius R, local frame of the motion: dy = dx^2 / R (the bicycle's
+    # tan(delta) = L / R = alpha dy with alpha = L / dx^2), to within the chord geometry
+    np.testing.assert_allclose(col["dy"], 3.0**2 / radius, atol=0.015)
+    assert col["route_s"].min() >= 0 and np.all(np.diff(col["route_s"][: len(col["dy"]) // 2]) > 0)
+    images = np.load(out / "images" / "run_1.npy", mmap_mode="r")
+    assert images.shape[1:] == (128, 128, 3)
+    cfg = TrainConfig(model="oracle", target="gt_steering_rad", ground_truth=True, data=str(out))
+    assert len(SteeringData(out, cfg)) == table.num_rows
