@@ -192,9 +192,13 @@ def test_onnx_matches_torch_and_controller_interface(tmp_path):
         np.testing.assert_allclose(out, ctl.output(images[:b], commands[:b]), atol=1e-5, rtol=0)
     fast = Controller(ctl.net, "dy", alpha=0.5).use_onnxruntime(threads=1)
     assert fast.backend == "onnxruntime"
-    np.testing.assert_allclose(
-        fast.predict(images, commands), ctl.predict(images, commands), atol=1e-5, rtol=0
-    )
+    for b in (1, 32):  # one image on onnxruntime, a batch of 32 on torch
+        np.testing.assert_allclose(
+            fast.predict(images[:b], commands[:b]),
+            ctl.predict(images[:b], commands[:b]),
+            atol=1e-5,
+            rtol=0,
+        )
     dy = ctl.predict(images, commands)
     assert dy.dtype == np.float64 and dy.shape == (32,)
     np.testing.assert_allclose(ctl.steering(images, commands), np.arctan(0.5 * dy))

@@ -22,6 +22,12 @@ from slamsteer.labels.observe import OBSERVATION_SIZE
 from slamsteer.learn.model import SteeringNet, one_hot, to_tensor
 
 
+#: Batches up to this size run on onnxruntime when it is in use (one image: 0.92 ms against
+#: 1.55 ms for eager torch, one thread); larger ones on torch (batch 32: 397 images/s against
+#: 286). Both give the same outputs within 1e-5. eval/bench_train.py, load average ~11.
+ONNX_MAX_BATCH = 8
+
+
 class _OnnxGraph(torch.nn.Module):
     """uint8 (B, 128, 128, 3) images and (B, 3) float one-hot commands -> (B,) network output,
     with the normalisation of :func:`to_tensor` inside (the exported graph)."""
@@ -47,8 +53,8 @@ class Controller:
         self._session = None
 
     def use_onnxruntime(self, threads: int = 1) -> Controller:
-        """Run inference with onnxruntime on the exported graph (equal to torch within 1e-5;
-        about 4x faster than eager torch for one image on one thread here). Returns self."""
+        """Run batches of up to ``ONNX_MAX_BATCH`` images with onnxruntime on the exported graph
+        (equal to torch within 1e-5; faster than eager torch for one image). Returns self."""
         import onnxruntime as ort
 
         opts = ort.SessionOptions()
@@ -117,7 +123,7 @@ class Controller:
     def output(self, images: np.ndarray, commands: np.ndarray) -> np.ndarray:
         """(B,) float64 raw network output (dy in m, or steering in rad for the oracle)."""
         images, commands = self._check(images, commands)
-        if self._session is not None:
+        if self._session is not None and len(images) <= ONNX_MAX_BATCH:
             feed = {
                 "images": np.ascontiguousarray(images),
                 "command_one_hot": one_hot(commands).numpy(),
