@@ -21,7 +21,6 @@ from slamsteer.errors import UserError
 from slamsteer.labels.observe import OBSERVATION_SIZE
 from slamsteer.learn.model import SteeringNet, one_hot, to_tensor
 
-
 #: Batches up to this size run on onnxruntime when it is in use (one image: 0.92 ms against
 #: 1.55 ms for eager torch, one thread); larger ones on torch (batch 32: 397 images/s against
 #: 286). Both give the same outputs within 1e-5. eval/bench_train.py, load average ~11.
