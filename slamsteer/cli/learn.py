@@ -42,7 +42,8 @@ def train_command(
         typer.echo(
             f"{cfg.model} ({cfg.target_column}) epoch {last['epoch']}: val MAE dy "
             f"{last['val_mae_dy_m']:.4f} m beside the std of dy {last['val_std_dy_m']:.4f} m, "
-            f"steering {last['val_mae_steering_deg']:.2f} deg; "
+            f"steering {last['val_mae_steering_deg']:.2f} deg beside the std "
+            f"{last.get('val_std_steering_deg', float('nan')):.2f} deg; "
             f"{last['samples_per_s']:.0f} samples/s -> {out}"
         )
 

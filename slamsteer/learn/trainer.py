@@ -2,9 +2,11 @@
 
 ``OUT/`` holds ``config.yaml`` (the values used), ``metrics.jsonl`` (one JSON line per epoch:
 ``train_loss`` (target units), ``val_mae`` (target units), ``val_mae_dy_m``,
-``val_mae_steering_deg``, ``val_std_dy_m`` (spread of the validation labels, the trivial
-baseline), ``samples_per_s`` (training samples a second over the whole job)), ``last.pt`` (every
-epoch) and ``best.pt`` (lowest ``val_mae``), and ``model.onnx`` (the controller's network).
+``val_mae_steering_deg``, ``val_std_dy_m`` and ``val_std_steering_deg`` (spread of the
+validation labels: the MAE of a constant is about 0.8 of it), ``samples_per_s`` (training
+samples a second over the epoch's training steps, all ranks), ``train_samples``,
+``val_samples``, ``epoch_s``), ``last.pt`` (every epoch), ``best.pt`` (lowest ``val_mae``) and
+``model.onnx`` (the controller's network, from ``best.pt``).
 
 Checkpoints hold ``model``, ``optimizer``, ``epoch`` (epochs completed), ``config``,
 ``dataset`` (path and SHA-256 of ``labels.parquet``), ``arch``, ``target``, ``alpha``,
@@ -222,6 +224,9 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False)
             "val_mae_dy_m": v[2] / n_val,
             "val_mae_steering_deg": math.degrees(v[3] / n_val),
             "val_std_dy_m": math.sqrt(max(mean_dy2 - mean_dy**2, 0.0)),
+            "val_std_steering_deg": math.degrees(
+                math.sqrt(max(v[7] / n_val - (v[6] / n_val) ** 2, 0.0))
+            ),
             "train_samples": int(n_seen),
             "val_samples": int(n_val),
             "samples_per_s": n_seen / train_time if train_time > 0 else None,
@@ -265,15 +270,16 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False)
 
 @torch.no_grad()
 def _validate(net, data, batch, rows: np.ndarray, to_dy, to_steer, size: int = 256) -> list[float]:
-    """Sums over ``rows``: [n, |err| target units, |err| dy m, |err| steering rad, dy, dy^2]."""
+    """Sums over ``rows``: [n, |err| target units, |err| dy m, |err| steering rad, dy, dy^2,
+    steering, steering^2] (labels' dy in m and steering in rad)."""
     net.eval()
-    sums = np.zeros(6)
+    sums = np.zeros(8)
     for start in range(0, len(rows), size):
         r = rows[start : start + size]
         x, c, y = batch(r)
         p = net(x, c).double().cpu().numpy()
         t = y.double().cpu().numpy()
-        dy_t = to_dy(t)
+        dy_t, st_t = to_dy(t), to_steer(t)
         sums += [
             len(r),
             np.abs(p - t).sum(),
@@ -281,5 +287,7 @@ def _validate(net, data, batch, rows: np.ndarray, to_dy, to_steer, size: int = 2
             np.abs(to_steer(p) - to_steer(t)).sum(),
             dy_t.sum(),
             (dy_t**2).sum(),
+            st_t.sum(),
+            (st_t**2).sum(),
         ]
     return sums.tolist()
