@@ -15,6 +15,7 @@
 Without ``--data`` a synthetic dataset (random images, 3 runs) is written to a temp folder.
 
     python -m eval.bench_train [--data DATASET] [--epochs 3] [--frames 1500]
+    python -m eval.bench_train --memory 10x6000   # peak RSS of a 60,000-frame dataset
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ def synthetic_dataset(root: Path, runs: int, frames: int) -> Path:
         cols["dx"] += [3.0] * frames
         cols["dy"] += rng.normal(0, 0.2, frames).tolist()
         cols["command_id"] += rng.integers(0, 3, frames).tolist()
-        cols["route_s"] += np.linspace(0, 200.0, frames).tolist()  # 20 blocks of 10 m
+        cols["route_s"] += np.linspace(0, max(200.0, frames / 6), frames).tolist()
         cols["is_reference"] += [r == 0] * frames
         cols["weather"] += ["CloudyNoon"] * frames
     _write_parquet(root / "labels.parquet", cols)
@@ -108,6 +109,24 @@ def loading_rate(data: SteeringData, rows: np.ndarray, batch: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def memory_check(root: Path, runs: int, frames: int, batch: int) -> None:
+    """Peak RSS while one epoch of training batches is gathered from a ``runs`` x ``frames``
+    dataset (memmapped pages that were read count in RSS; the kernel may drop them)."""
+    import resource
+
+    data_dir = synthetic_dataset(root, runs, frames)
+    cfg = TrainConfig(data=str(data_dir), weathers=None)
+    data = SteeringData(data_dir, cfg)
+    perm = np.random.default_rng(0).permutation(data.split(cfg).train)
+    t0 = time.perf_counter()
+    for s in range(0, len(perm), batch):
+        to_tensor(data.images_of(perm[s : s + batch]))
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+    print(f"memory: {len(data)} rows ({runs} runs), one epoch of batches gathered in "
+          f"{time.perf_counter() - t0:.0f} s, peak RSS {peak:.2f} GB (target: training "
+          f"within 6 GB)")  # fmt: skip
+
+
 def latency(fn, repeats: int) -> float:
     fn()
     times = []
@@ -125,9 +144,16 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=1500, help="synthetic frames per run (3 runs)")
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--json", type=Path, help="also write the figures here")
+    ap.add_argument(
+        "--memory", metavar="RUNSxFRAMES", help="only the memory check, e.g. 10x6000 (2.9 GB)"
+    )
     args = ap.parse_args()
     torch.set_num_threads(os.cpu_count() or 1)
     tmp = tempfile.TemporaryDirectory(prefix="bench_train.")
+    if args.memory:
+        runs, frames = (int(v) for v in args.memory.lower().split("x"))
+        memory_check(Path(tmp.name) / "big", runs, frames, args.batch)
+        return
     data_dir = args.data or synthetic_dataset(Path(tmp.name) / "data", 3, args.frames)
     cfg = TrainConfig(
         data=str(data_dir), epochs=1, batch_size=args.batch, progress=False, weathers=None
