@@ -1,8 +1,8 @@
 """``slamsteer demo``: the whole pipeline on the embedded default town, down to a report.
 
 record (simulator) -> contact sheet of the 15 weathers -> build-map (VO, pose graph, the other
-runs relocalized) -> labels -> closed loop (the model, if one is given, against the bounds
-pure pursuit and zero steering). Each stage writes its usual folder under ``--out``; a stage
+runs relocalized) -> labels -> training of vo_multi -> closed loop (that model, or the one
+given with ``--model``, against the bounds pure pursuit and zero steering). Each stage writes its usual folder under ``--out``; a stage
 whose output is already complete is skipped, so an interrupted demo resumes where it stopped.
 
 The drives: 55 s at 15 fps (825 frames each, about as many as the former 25 s at 30 fps) so
@@ -52,7 +52,7 @@ def demo(
     model: Path | None = typer.Option(
         None,
         "--model",
-        help="Checkpoint of the demo's model for the closed-loop step (none: the bounds only).",
+        help="Checkpoint for the closed-loop step (default: the demo's trained OUT/train/best.pt).",
     ),
     drive_episodes: int = typer.Option(
         24, min=1, help="Closed-loop episodes per controller (turns of both directions first)."
@@ -83,7 +83,7 @@ def demo(
     timings: dict[str, float] = {}
     progress = not quiet
 
-    console.rule(f"1/4 record {runs} drives of {seconds:.0f} s in {town} ({weather})")
+    console.rule(f"1/6 record {runs} drives of {seconds:.0f} s in {town} ({weather})")
     from slamsteer.sim.record import RecordConfig, record
 
     t0 = time.perf_counter()
@@ -94,14 +94,14 @@ def demo(
     timings["record"] = time.perf_counter() - t0
     run_dirs = [r.path for r in recorded]
 
-    console.rule("2/4 contact sheet of the 15 weathers")
+    console.rule("2/6 contact sheet of the 15 weathers")
     t0 = time.perf_counter()
     sheet = out / "weathers.png"
     if not sheet.is_file():
         _contact_sheet(town, sheet)
     timings["contact_sheet"] = time.perf_counter() - t0
 
-    console.rule("3/4 build the shared map (VO + pose graph, other runs relocalized)")
+    console.rule("3/6 build the shared map (VO + pose graph, other runs relocalized)")
     from slamsteer.analysis import evaluate_map
     from slamsteer.mapping.build import build_map
     from slamsteer.mapping.store import load_map
@@ -115,7 +115,7 @@ def demo(
     slam_map = load_map(map_dir)
     timings["build_map"] = time.perf_counter() - t0
 
-    console.rule("4/4 labels")
+    console.rule("4/6 labels")
     from slamsteer.labels.dataset import build_dataset
 
     t0 = time.perf_counter()
@@ -128,20 +128,81 @@ def demo(
         label_report = build_dataset(map_dir, dataset, overwrite=True, progress=progress)
     timings["labels"] = time.perf_counter() - t0
 
-    console.rule("5/5 closed loop: the model against pure pursuit and zero steering")
+    console.rule("5/6 train vo_multi on the labels")
+    t0 = time.perf_counter()
+    training = train_vo_multi(dataset, out / "train", console, progress)
+    timings["train"] = time.perf_counter() - t0
+
+    console.rule("6/6 closed loop: the model against pure pursuit and zero steering")
     t0 = time.perf_counter()
     closed_loop = closed_loop_step(
-        out / "drive", town, weather, model_checkpoint=model, episodes=drive_episodes, seed=seed
+        out / "drive",
+        town,
+        weather,
+        model_checkpoint=model if model is not None else out / "train" / "best.pt",
+        episodes=drive_episodes,
+        seed=seed,
     )
     timings["closed_loop"] = time.perf_counter() - t0
 
     report = _summary(out, recorded, slam_map, label_report, timings)
     report["drive_commands"] = drive_commands(run_dirs)
     report["closed_loop"] = closed_loop
+    report["training"] = training
     write_json(out / "report.json", report)
     write_text(out / "report.md", _markdown(report))
     console.print(_markdown(report), markup=False, highlight=False)
     console.print(f"report: {out / 'report.md'}")
+
+
+#: The demo's short training schedule (training/vo_multi.yaml's values otherwise).
+DEMO_TRAIN_EPOCHS = 8
+
+
+def train_vo_multi(dataset: Path, out: Path, console, progress: bool) -> dict:
+    """Train ``training/vo_multi.yaml`` on the demo's labels for ``DEMO_TRAIN_EPOCHS`` epochs
+    into ``out`` and print the validation MAE of dy beside the spread (std) of dy. A finished run
+    on the same labels table is reused; another one is replaced. Returns the last metrics line."""
+    import shutil
+
+    from slamsteer.errors import UserError
+    from slamsteer.io.atomic import write_json
+    from slamsteer.learn.config import TrainConfig
+    from slamsteer.learn.data import dataset_identity
+    from slamsteer.learn.trainer import train
+
+    console.rule(f"train vo_multi ({DEMO_TRAIN_EPOCHS} epochs)")
+    t0 = time.perf_counter()
+    # training/vo_multi.yaml's values (TrainConfig's defaults), on every run of the demo's weather
+    cfg = TrainConfig(data=str(dataset), epochs=DEMO_TRAIN_EPOCHS, progress=progress)
+    last = None
+    if (out / "last.pt").is_file():
+        import torch
+
+        ckpt = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
+        same = (
+            ckpt.get("dataset", {}).get("labels_sha256")
+            == dataset_identity(dataset)["labels_sha256"]
+            and ckpt.get("config", {}).get("epochs") == DEMO_TRAIN_EPOCHS
+        )
+        if same and ckpt.get("epoch") == DEMO_TRAIN_EPOCHS:
+            last = ckpt["history"][-1]
+        elif same:
+            try:
+                last = train(cfg, out, resume=True)
+            except UserError:  # other settings than the interrupted run's: start again
+                last = None
+    if last is None:
+        shutil.rmtree(out, ignore_errors=True)
+        last = train(cfg, out)
+    console.print(
+        f"vo_multi: validation MAE of dy {last['val_mae_dy_m']:.3f} m beside the std of dy "
+        f"{last['val_std_dy_m']:.3f} m ({last['val_samples']} validation frames; steering MAE "
+        f"{last['val_mae_steering_deg']:.2f} deg) after {last['epoch']} epochs, "
+        f"{time.perf_counter() - t0:.0f} s -> {out}"
+    )
+    write_json(out / "demo_summary.json", last)
+    return last
 
 
 def drive_commands(run_dirs: list[Path]) -> dict[str, dict[str, int]]:
@@ -297,6 +358,7 @@ def _markdown(report: dict) -> str:
             )
         lines.append(line)
     lines += _labels_markdown(report)
+    lines += _training_markdown(report)
     lines += _closed_loop_markdown(report)
     lines += ["", "## Time (s)", "", "| stage | s |", "|---|---:|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in report["timings_s"].items()]
@@ -336,6 +398,22 @@ def _labels_markdown(report: dict) -> list[str]:
             lines.append(f"| {run} | {c['left']} | {c['straight']} | {c['right']} |")
     lines += ["", "![labels against ground truth](dataset/report.png)"]
     return lines
+
+
+def _training_markdown(report: dict) -> list[str]:
+    """The demo model's offline validation error beside the spread of its target."""
+    t = report.get("training")
+    if not t:
+        return []
+    return [
+        "",
+        "## Training (vo_multi, offline; the closed loop below is what counts)",
+        "",
+        "| epochs | validation frames | MAE of dy | std of dy | steering MAE |",
+        "|---:|---:|---:|---:|---:|",
+        f"| {t['epoch']} | {t['val_samples']} | {100 * t['val_mae_dy_m']:.1f} cm | "
+        f"{100 * t['val_std_dy_m']:.1f} cm | {t['val_mae_steering_deg']:.2f} deg |",
+    ]
 
 
 def _closed_loop_markdown(report: dict) -> list[str]:
