@@ -2,8 +2,9 @@
 
 record (simulator) -> contact sheet of the 15 weathers -> build-map (VO, pose graph, the other
 runs relocalized) -> labels -> training of vo_multi -> closed loop (that model, or the one
-given with ``--model``, against the bounds pure pursuit and zero steering). Each stage writes its usual folder under ``--out``; a stage
-whose output is already complete is skipped, so an interrupted demo resumes where it stopped.
+given with ``--model``, against the bounds pure pursuit and zero steering). Each stage writes
+its usual folder under ``--out``; a stage whose output is already complete is skipped, so an
+interrupted demo resumes where it stopped.
 
 The drives: 55 s at 15 fps (825 frames each, about as many as the former 25 s at 30 fps) so
 that each covers town1's first left turn (at about 148 m of its route) and its first right
