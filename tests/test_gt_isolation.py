@@ -60,6 +60,7 @@ def _scramble_gt(run: Path, seed: int) -> None:
 
 @pytest.fixture(scope="module")
 def twice(tmp_path_factory) -> dict:
+    from slamsteer.analysis import evaluate_map
     from slamsteer.labels.dataset import build_dataset
     from slamsteer.mapping.build import build_map
     from slamsteer.sim.record import RecordConfig, record
@@ -74,6 +75,7 @@ def twice(tmp_path_factory) -> dict:
     for name in ("true", "moved"):
         runs = sorted((root / name).glob("run_*"))
         build_map(runs, root / name / "map", progress=False)
+        evaluate_map(root / name / "map")  # the metrics against ground truth (analysis)
         report = build_dataset(root / name / "map", root / name / "dataset", progress=False)
         out[name] = {"root": root / name, "report": report, "runs": runs}
     return out

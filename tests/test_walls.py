@@ -204,7 +204,8 @@ def test_the_checker_catches_every_way_to_reach_the_simulator(source):
         ("from torch import nn\n", True),
         ("try:\n    import rerun\nexcept ImportError:\n    rerun = None\n", True),
         ("class M:\n    import torch\n", True),  # a class body runs when the module loads
-        ("from slamsteer.learn import model\n", False),  # learn's own file, checked below
+        # learn.model imports torch at module level: importing it is importing torch
+        ("from slamsteer.learn import model\n", True),
         ("def f():\n    import torch\n", False),
         ("def f():\n    import rerun as rr\n    return rr\n", False),
         ("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import torch\n", False),

@@ -160,6 +160,19 @@ def demo(
 DEMO_TRAIN_EPOCHS = 8
 
 
+def _demo_block_m(dataset: Path, default_m: float = 10.0) -> float:
+    """The split's block length for the demo's drives: the default 10 m where the labelled
+    route is long enough for validation blocks (TrainConfig's val_offset 5 of every 10), else
+    short enough that about two cycles of blocks fit (``--seconds 3`` drives cover ~15 m)."""
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    route_s = pq.read_table(dataset / "labels.parquet", columns=["route_s"])["route_s"]
+    values = np.asarray(route_s.to_numpy(zero_copy_only=False), dtype=np.float64)
+    extent = float(np.nanmax(values) - np.nanmin(values)) if len(values) else 0.0
+    return default_m if extent >= 20 * default_m else max(extent / 20.0, 0.1)
+
+
 def train_vo_multi(dataset: Path, out: Path, console, progress: bool) -> dict:
     """Train ``training/vo_multi.yaml`` on the demo's labels for ``DEMO_TRAIN_EPOCHS`` epochs
     into ``out`` and print the validation MAE of dy beside the spread (std) of dy. A finished run
@@ -175,7 +188,12 @@ def train_vo_multi(dataset: Path, out: Path, console, progress: bool) -> dict:
     console.rule(f"train vo_multi ({DEMO_TRAIN_EPOCHS} epochs)")
     t0 = time.perf_counter()
     # training/vo_multi.yaml's values (TrainConfig's defaults), on every run of the demo's weather
-    cfg = TrainConfig(data=str(dataset), epochs=DEMO_TRAIN_EPOCHS, progress=progress)
+    cfg = TrainConfig(
+        data=str(dataset),
+        epochs=DEMO_TRAIN_EPOCHS,
+        progress=progress,
+        block_m=_demo_block_m(dataset),
+    )
     last = None
     if (out / "last.pt").is_file():
         import torch

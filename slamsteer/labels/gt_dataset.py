@@ -39,7 +39,8 @@ from slamsteer.labels.dataset import (
     write_images,
 )
 from slamsteer.labels.label import label_run, make_reference
-from slamsteer.labels.local import estimate_ground_plane, move_to_point
+from slamsteer.labels.local import move_to_point
+from slamsteer.paths import estimate_ground_plane
 from slamsteer.labels.mapfolder import read_gt_steering
 
 
