@@ -90,3 +90,23 @@ class StereoRig:
             "baseline": self.baseline,
             "vehicle_from_cam": self.vehicle_from_cam.tolist(),
         }
+
+    @classmethod
+    def kitti(cls) -> StereoRig:
+        """A KITTI-odometry-like rig: 1241x376 px, fx 718.856 px (KITTI sequence 00's ``P0``;
+        hfov 81.6 deg), baseline 0.537 m, the left camera 1.65 m above the road and half a
+        baseline left of the car's centre line, 1.6 m ahead of the rear axle. The principal
+        point is the image centre (KITTI's is 13 px left of it and 2 px up)."""
+        width, fx, baseline = 1241, 718.856, 0.537
+        return cls(
+            width=width,
+            height=376,
+            hfov_deg=float(np.degrees(2.0 * np.arctan(width / (2.0 * fx)))),
+            baseline=baseline,
+            vehicle_from_cam=_vehicle_from_cam(forward=1.6, left=baseline / 2.0, up=1.65),
+        )
+
+
+#: The rigs ``slamsteer record --rig`` knows: ``square`` is the paper's 512x512 (sized by
+#: ``--size``), ``kitti`` is :meth:`StereoRig.kitti`.
+RIG_NAMES = ("square", "kitti")

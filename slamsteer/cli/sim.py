@@ -20,7 +20,15 @@ def record(
     ),
     seed: int = typer.Option(0, min=0, help="Picks the drivers, start offsets, rain and noise."),
     fps: float = typer.Option(30.0, help="Frames per second."),
-    size: int = typer.Option(512, help="Image width = height in pixels."),
+    size: int = typer.Option(512, help="Image width = height in pixels (the square rig)."),
+    rig: str = typer.Option(
+        "square",
+        help="Camera rig: 'square' (SIZE x SIZE, 90 deg, 0.5 m baseline) or 'kitti' (1241x376, "
+        "fx 718.9 px, 0.537 m baseline, 1.65 m above the road).",
+    ),
+    start_m: float | None = typer.Option(
+        None, help="Start every run this far along the route (m; default: a random 0-10 m)."
+    ),
     png_compression: int = typer.Option(1, help="PNG zlib level 0-9 (speed vs disk size)."),
     workers: int = typer.Option(2, help="PNG writer threads."),
     batch: int = typer.Option(4, help="Stereo pairs drawn per render call."),
@@ -49,6 +57,8 @@ def record(
             "png_compression": png_compression,
             "workers": workers,
             "batch": batch,
+            "rig": rig,
+            "start_m": start_m,
         },
         source="slamsteer record options",
     )

@@ -46,7 +46,7 @@ from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 from pydantic import Field, field_validator
@@ -83,6 +83,10 @@ class RecordConfig(StageConfig):
     speed only, never pixels. ``batch`` (stereo pairs per render call) is part of a recording's
     identity: the renderer's pixels differ by a grey level or two in a few pixels with a
     tile's place in its batch, so a run is resumed only with the batch it was started with.
+    ``rig``: ``square`` (``size`` x ``size``, ``hfov_deg``, ``baseline``) or ``kitti``
+    (:meth:`slamsteer.camera.StereoRig.kitti`, 1241x376; ``size``, ``hfov_deg`` and
+    ``baseline`` must then keep their defaults). ``start_m``: every run starts this far along
+    the route (metres) instead of a random offset in ``[0, start_spread_m)``.
     """
 
     town: str = "town1"
@@ -100,6 +104,8 @@ class RecordConfig(StageConfig):
     png_compression: int = Field(1, ge=0, le=9)
     workers: int = Field(2, ge=1, le=32)
     batch: int = Field(4, ge=1, le=16)
+    rig: Literal["square", "kitti"] = "square"
+    start_m: float | None = Field(None, ge=0.0)
 
     @field_validator("town", "weather")
     @classmethod
@@ -112,7 +118,12 @@ class RecordConfig(StageConfig):
         """The settings that change a run's content (all but ``runs``, ``png_compression`` and
         ``workers``)."""
         skip = {"runs", "png_compression", "workers"}
-        return {k: v for k, v in self.model_dump(mode="json").items() if k not in skip}
+        keys = {k: v for k, v in self.model_dump(mode="json").items() if k not in skip}
+        # settings added later are left out at their defaults, so older recordings still resume
+        for key, default in (("rig", "square"), ("start_m", None)):
+            if keys[key] == default:
+                del keys[key]
+        return keys
 
 
 class RendererLike(Protocol):
@@ -163,8 +174,19 @@ def run_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
 
 
-def make_rig(config: RecordConfig):
-    """The :class:`~slamsteer.camera.StereoRig` of a config (its default mount at the front)."""
+def make_rig(config: RecordConfig) -> StereoRig:
+    """The :class:`~slamsteer.camera.StereoRig` of a config (its default mount at the front,
+    or the KITTI-like rig)."""
+    if config.rig == "kitti":
+        fields = RecordConfig.model_fields
+        changed = [
+            k for k in ("size", "hfov_deg", "baseline") if getattr(config, k) != fields[k].default
+        ]
+        if changed:
+            raise UserError(
+                f"the kitti rig has its own {', '.join(changed)}; leave them at their defaults"
+            )
+        return StereoRig.kitti()
     return StereoRig(
         width=config.size, height=config.size, hfov_deg=config.hfov_deg, baseline=config.baseline
     )
@@ -186,6 +208,8 @@ def plan_run(
     rng = np.random.default_rng(seed)
     driver = Driver.from_seed(rng.integers(2**32), max_preference=config.max_preference)
     start_s = float(rng.uniform(0.0, config.start_spread_m)) if config.start_spread_m > 0 else 0.0
+    if config.start_m is not None:
+        start_s = float(config.start_m)
     ap_config = AutopilotConfig(cruise_speed=config.cruise_speed)
     path = DriverPath.build(route, driver, town.lane_width, params, ap_config)
     autopilot = Autopilot(path, params, ap_config)
@@ -407,7 +431,7 @@ def _meta(
             "vehicle_frame": "x forward, y left, z up, origin on the ground under the rear axle",
         },
         "fps": config.fps,
-        "image_size": [config.size, config.size],
+        "image_size": [rig.width, rig.height],
         "duration_s": plan.frames / config.fps,
         "cruise_speed_mps": config.cruise_speed,
         "slamsteer_version": slamsteer.__version__,
@@ -539,7 +563,7 @@ def record(
             _write_run_files(run_dir, config, plan, town, route, rig, ident)
             if renderer is None and done < plan.frames:
                 renderer = (renderer_factory or default_renderer)(
-                    town, config.size, config.size, rig.K
+                    town, rig.width, rig.height, rig.K
                 )
             t0 = time.perf_counter()
             writer = FrameWriter(config.workers, config.png_compression)
