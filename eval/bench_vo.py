@@ -18,6 +18,13 @@ Accuracy from ``slamsteer.metrics.trajectory_metrics``: final drift = end-point 
 length (both start at the same pose); ATE = RMSE of positions after a rigid (SE3, no scale)
 Umeyama alignment; t_rel (%) and r_rel (deg/100 m) as KITTI's devkit computes them (100..800 m
 segments when the path is long enough, else the module's short lengths).
+
+Turns apart (``--turn-dps``, default 10 deg/s): a frame step turns when the ground truth's
+rotation over it, divided by its time, exceeds the threshold. For the turning steps and the
+others ("straights") separately: the step-length ratio (estimated / true length of the
+frame-to-frame translation; its mean is the scale bias, its std the "scatter"), and t_rel /
+r_rel over the devkit's short segments (5..50 m, a start every frame) of which more than half
+the steps turn (or none, for straights).
 """
 
 from __future__ import annotations
@@ -41,6 +48,8 @@ from slamsteer.vo.synthetic import BoxWorld, forward_trajectory
 from slamsteer.vo.types import TrackStatus
 
 KITTI = KITTI_SEQ1
+#: A frame step "turns" above this ground-truth yaw rate (deg/s).
+TURN_DPS = 10.0
 
 
 def accuracy(gt: np.ndarray, est: np.ndarray) -> dict:
@@ -61,6 +70,49 @@ def accuracy(gt: np.ndarray, est: np.ndarray) -> dict:
     }
 
 
+def turn_report(gt: np.ndarray, est: np.ndarray, times: np.ndarray, turn_dps: float = 10.0) -> dict:
+    """Accuracy in turns and on straights (see the module docstring). ``gt``, ``est`` (N, 4, 4)
+    world_from_cam, ``times`` (N,) seconds; a step turns when the GT rotates faster than
+    ``turn_dps`` deg/s over it. Returns ``{"turn": {...}, "straight": {...}, "turn_dps": ...}``
+    with per part: ``steps``, ``ratio_mean``, ``ratio_std`` (the scatter), ``t_rel_pct``,
+    ``r_rel_deg_per_100m`` (None without a segment), ``segments``, ``max_rate_dps``."""
+    from slamsteer.geometry import rotation_angle
+    from slamsteer.metrics import SHORT_LENGTHS, kitti_errors
+
+    gt_step = np.linalg.inv(gt[:-1]) @ gt[1:]
+    est_step = np.linalg.inv(est[:-1]) @ est[1:]
+    dt = np.diff(np.asarray(times, np.float64))
+    dt = np.where(dt > 0, dt, np.median(dt[dt > 0]) if (dt > 0).any() else 1.0)
+    rate = np.degrees([rotation_angle(s[:3, :3]) for s in gt_step]) / dt
+    turning = rate > turn_dps
+    true_len = np.linalg.norm(gt_step[:, :3, 3], axis=1)
+    ratio = np.linalg.norm(est_step[:, :3, 3], axis=1) / np.maximum(true_len, 1e-9)
+    moving = true_len > 0.01
+    segs = kitti_errors(gt, est, SHORT_LENGTHS, step_frames=1).segments
+    out: dict = {"turn_dps": turn_dps}
+    for part, sel in (("turn", turning), ("straight", ~turning)):
+        r = ratio[sel & moving]
+        chosen = []
+        for seg in segs:
+            share = turning[seg.first_frame : seg.last_frame].mean()
+            if (share > 0.5) if part == "turn" else (share == 0.0):
+                chosen.append(seg)
+        out[part] = {
+            "steps": int((sel & moving).sum()),
+            "ratio_mean": float(r.mean()) if len(r) else None,
+            "ratio_std": float(r.std()) if len(r) > 1 else None,
+            "t_rel_pct": float(100 * np.mean([c.t_err_per_m for c in chosen])) if chosen else None,
+            "r_rel_deg_per_100m": float(
+                np.degrees(np.mean([c.r_err_rad_per_m for c in chosen])) * 100
+            )
+            if chosen
+            else None,
+            "segments": len(chosen),
+            "max_rate_dps": float(rate[sel].max()) if sel.any() else None,
+        }
+    return out
+
+
 def run_case(
     name: str,
     frames: list[StereoFrame],
@@ -69,6 +121,7 @@ def run_case(
     config: VOConfig,
     repeat: int,
     decode_ms: float | None = None,
+    turn_dps: float = TURN_DPS,
 ) -> dict:
     """Time StereoOdometry over preloaded ``frames`` ``repeat`` times (best wall time kept)."""
     best = None
@@ -103,8 +156,29 @@ def run_case(
         "loadavg_1min": load,
     }
     if gt is not None:
-        out.update(accuracy(gt, np.array([f.world_from_cam for f in res.frames])))
+        est = np.array([f.world_from_cam for f in res.frames])
+        out.update(accuracy(gt, est))
+        out["turns"] = turn_report(gt, est, np.array([f.timestamp for f in frames]), turn_dps)
     return out
+
+
+def fmt_turns(row: dict) -> str:
+    """One line: step-length ratio mean / std and t_rel / r_rel, in turns and on straights."""
+    rep = row["turns"]
+
+    def num(value, spec: str) -> str:
+        return "-" if value is None else format(value, spec)
+
+    parts = []
+    for part in ("turn", "straight"):
+        p = rep[part]
+        parts.append(
+            f"{part}s {p['steps']} steps (max {num(p['max_rate_dps'], '.1f')} deg/s): "
+            f"step ratio {num(p['ratio_mean'], '.4f')} scatter {num(p['ratio_std'], '.4f')}, "
+            f"t_rel {num(p['t_rel_pct'], '.3f')} % r_rel {num(p['r_rel_deg_per_100m'], '.3f')} "
+            f"deg/100m ({p['segments']} segments)"
+        )
+    return f"# {row['case']} (turn > {rep['turn_dps']:g} deg/s): " + "; ".join(parts)
 
 
 def kitti_case(config: VOConfig, repeat: int) -> dict:
@@ -130,7 +204,9 @@ def synthetic_case(config: VOConfig, repeat: int, frames: int) -> dict:
     return run_case("synthetic512", stereo, calib, poses, config, repeat)
 
 
-def folder_case(path: Path, config: VOConfig, repeat: int, limit: int | None) -> dict:
+def folder_case(
+    path: Path, config: VOConfig, repeat: int, limit: int | None, turn_dps: float = TURN_DPS
+) -> dict:
     seq = open_sequence(path)
     n = len(seq) if limit is None else min(limit, len(seq))
     t0 = time.perf_counter()
@@ -140,7 +216,7 @@ def folder_case(path: Path, config: VOConfig, repeat: int, limit: int | None) ->
     name = f"{path.parent.name}/{path.name}" + (
         f" {seq.meta.get('weather', '')}" if seq.meta else ""
     )
-    return run_case(name, frames, seq.calib, gt, config, repeat, decode)
+    return run_case(name, frames, seq.calib, gt, config, repeat, decode, turn_dps)
 
 
 def fmt(row: dict) -> str:
@@ -183,6 +259,12 @@ def main() -> None:
         help="override one VOConfig field (YAML value), e.g. --set ba_iterations=2",
     )
     ap.add_argument("--json", type=Path, default=None, help="write the rows here")
+    ap.add_argument(
+        "--turn-dps",
+        type=float,
+        default=TURN_DPS,
+        help="a frame step turns above this ground-truth yaw rate (deg/s)",
+    )
     args = ap.parse_args()
     if args.threads is not None:
         cv2.setNumThreads(args.threads)
@@ -204,9 +286,11 @@ def main() -> None:
         rows.append(synthetic_case(config, args.repeat, args.synthetic_frames))
         print(fmt(rows[-1]), flush=True)
     for path in args.run:
-        rows.append(folder_case(path, config, args.repeat, args.limit))
+        rows.append(folder_case(path, config, args.repeat, args.limit, args.turn_dps))
         print(fmt(rows[-1]), flush=True)
     for row in rows:
+        if "turns" in row:
+            print(fmt_turns(row))
         stages = ", ".join(f"{k} {v:.1f}" for k, v in row["ms_per_frame_by_stage"].items())
         print(
             f"# {row['case']}: wall ms/frame by stage (ba_* are parts of ba): {stages}"

@@ -15,7 +15,9 @@ The run is tracked four times with the same :class:`~slamsteer.vo.odometry.Stere
 What stays is the estimation (PnP, keyframes, BA). The gap between the rows shows how much of the
 error each measurement causes. Printed per row: the chord ratio (estimated / true distance between
 frames 150 apart, summed: below 1 means the VO is short, i.e. a scale bias), KITTI devkit
-t_rel / r_rel, ATE (SE(3)-aligned), final drift and lost frames.
+t_rel / r_rel, ATE (SE(3)-aligned), final drift and lost frames, then the frame-to-frame
+step-length ratio (estimated / true; mean and std, the "scatter") in turns (ground-truth yaw rate
+above ``--turn-dps``) and on straights, as ``eval.bench_vo`` reports it.
 
 This is a diagnosis tool: it reads the simulator (town, renderer, ground-truth poses), which the
 pipeline itself never does (DESIGN.md section 6). It needs the run's ``meta.json`` (town,
@@ -33,6 +35,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from eval.bench_vo import TURN_DPS, turn_report
 from slamsteer.errors import UserError
 from slamsteer.io.sequence import StereoFrame, open_sequence
 from slamsteer.metrics import trajectory_metrics
@@ -141,6 +144,9 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=1800, help="first N frames (0: all)")
     ap.add_argument("--mode", action="append", choices=MODES, help="only these rows")
     ap.add_argument(
+        "--turn-dps", type=float, default=TURN_DPS, help="a step turns above this GT yaw rate"
+    )
+    ap.add_argument(
         "--set",
         action="append",
         default=[],
@@ -165,8 +171,9 @@ def main() -> None:
     oracle = Oracle(args.run, gt)
     print(
         f"{'front end':16s} {'chord ratio':>11s} {'t_rel %':>8s} {'r_rel deg/100m':>15s} "
-        f"{'ATE m':>7s} {'drift %':>8s} {'lost':>5s}"
+        f"{'ATE m':>7s} {'drift %':>8s} {'lost':>5s} | step ratio mean/std: turns, straights"
     )
+    times = np.array([f.timestamp for f in frames])
     try:
         for mode in args.mode or MODES:
             oracle.install(mode)
@@ -177,10 +184,17 @@ def main() -> None:
             res = vo.result()
             est = np.stack([f.world_from_cam for f in res.frames])
             m = trajectory_metrics(gt, est, align="se3", segments="auto")
+            rep = turn_report(gt, est, times, args.turn_dps)
             print(
                 f"{mode:16s} {chord_ratio(gt, est):11.5f} {m['kitti']['t_rel_pct']:8.3f} "
                 f"{m['kitti']['r_rel_deg_per_100m']:15.3f} {m['ate']['rmse_m']:7.3f} "
-                f"{m['drift']['trans_pct']:8.3f} {res.stats['lost_frames']:5d}",
+                f"{m['drift']['trans_pct']:8.3f} {res.stats['lost_frames']:5d} | "
+                + ", ".join(
+                    f"{rep[p]['ratio_mean']:.4f}/{rep[p]['ratio_std']:.4f}"
+                    if rep[p]["ratio_std"] is not None
+                    else "-"
+                    for p in ("turn", "straight")
+                ),
                 flush=True,
             )
     finally:

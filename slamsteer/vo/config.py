@@ -121,6 +121,18 @@ class VOConfig(StageConfig):
     )
     # more landmarks or keyframes per window made the laps worse
     ba_max_landmarks: int = Field(300, ge=10, description="cap on landmarks in one window")
+    # A keyframe's new landmarks are seen by it alone, so no window holds them when it is made:
+    # they stay where its pre-BA pose put them while BA moves the keyframe by a few cm, and the
+    # frames tracked on them after it jump by as much (KITTI rig, 10 fps, town1: the step into a
+    # keyframe is +8..+21 mm long in turns, the next one as short). Moving them with their
+    # keyframe takes the step-length scatter in turns from 2.3 % to 0.7 % (town1) and 2.2 % to
+    # 0.6 % (town2), but the 51 KITTI frames from 0.894 % to 0.996 % drift (ATE 0.067 -> 0.107 m)
+    # and the synthetic corridor's t_rel from 0.227 % to 0.264 %: off until the laps say more.
+    ba_move_unselected: bool = Field(
+        False,
+        description="landmarks left out of a window (beyond ba_max_landmarks) move with the "
+        "keyframe whose stereo made them",
+    )
     covariance: Literal["marginals", "model"] = Field(
         "marginals", description="odometry edge covariance: BA marginals or a fixed model"
     )

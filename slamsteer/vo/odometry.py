@@ -73,10 +73,12 @@ class StereoOdometry:
         self._keyframes: list[Keyframe] = []
         self._kf_obs: dict[int, StereoObservations] = {}
         self._segment: list[int] = []
+        self._kf_first_lm: dict[int, int] = {}  # keyframe id -> its first new landmark id
         self._edge_cov: dict[tuple[int, int], np.ndarray] = {}
         self._edge_lost: dict[tuple[int, int], np.ndarray] = {}
         self._lm_xyz = np.zeros((4096, 3), np.float64)
         self._lm_desc = np.zeros((4096, 32), np.uint8)
+        self._lm_anchor = np.zeros(4096, np.int64)  # the keyframe whose stereo made it
         self._n_lm = 0
         self._tracks_pts = np.zeros((0, 2), np.float32)
         self._tracks_lm = np.zeros(0, np.int64)
@@ -318,6 +320,7 @@ class StereoOdometry:
         size = max(2 * len(self._lm_xyz), self._n_lm + n)
         self._lm_xyz = np.resize(self._lm_xyz, (size, 3))
         self._lm_desc = np.resize(self._lm_desc, (size, 32))
+        self._lm_anchor = np.resize(self._lm_anchor, size)
 
     def _make_keyframe(
         self,
@@ -365,6 +368,7 @@ class StereoOdometry:
         new_cam = triangulate(new_pts, new_disp, c.fx, c.fy, c.cx, c.cy, c.baseline)
         self._grow_landmarks(len(new_pts))
         self._lm_xyz[new_ids] = new_cam @ pose[:3, :3].T + pose[:3, 3]
+        self._lm_anchor[new_ids] = len(self._keyframes)
         self._n_lm += len(new_pts)
 
         kp = np.vstack([tr_pts[tr_ok], new_pts]).astype(np.float32)
@@ -373,6 +377,7 @@ class StereoOdometry:
         desc = describe(left, kp, orb_angles(left, kp))
         self._lm_desc[new_ids] = desc[int(tr_ok.sum()) :]
         kf_id = len(self._keyframes)
+        self._kf_first_lm[kf_id] = int(new_ids[0]) if len(new_ids) else self._n_lm
         keyframe = Keyframe(
             id=kf_id,
             frame_index=int(frame.index),
@@ -423,6 +428,18 @@ class StereoOdometry:
         if not res.error_after <= res.error_before:
             return
         self._ba_errors.append((res.error_before, res.error_after))
+        if cfg.ba_move_unselected:
+            # a landmark the window left out is still its keyframe's stereo measurement: it
+            # follows that keyframe, so that the frames tracked on it agree with the window
+            lo = min(self._kf_first_lm[k] for k in window)
+            ids = np.arange(lo, self._n_lm)
+            ids = ids[~np.isin(ids, res.landmark_ids)]
+            anchors = self._lm_anchor[ids]
+            for k, p in res.poses.items():
+                sel = ids[anchors == k]
+                if len(sel):
+                    move = p @ invert(self._keyframes[k].world_from_cam)
+                    self._lm_xyz[sel] = self._lm_xyz[sel] @ move[:3, :3].T + move[:3, 3]
         for k, p in res.poses.items():
             self._keyframes[k].world_from_cam = p
         self._lm_xyz[res.landmark_ids] = res.landmarks_world
