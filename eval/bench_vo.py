@@ -3,6 +3,12 @@
     python -m eval.bench_vo                       # KITTI excerpt + synthetic 512x512
     python -m eval.bench_vo --run /tmp/vo_runs/cloudy/run_000 --run ...  # recorded runs
 
+KITTI-like 10 fps drives through turns (town1's first left and right turn, town2's 109 deg left):
+
+    slamsteer record --out K1 --town town1 --runs 1 --rig kitti --fps 10 --start-m 128 --seconds 26
+    slamsteer record --out K2 --town town2 --runs 1 --rig kitti --fps 10 --start-m 242 --seconds 30
+    python -m eval.bench_vo --no-kitti --no-synthetic --run K1/run_000 --run K2/run_000
+
 Cases:
 - ``kitti``: the 51 real KITTI frames of ``../shared/data/kitti_seq1`` (1226x370 grey), images
   decoded before timing (``decode_ms`` is reported apart), final drift, ATE, t_rel/r_rel.

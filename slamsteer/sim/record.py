@@ -184,7 +184,8 @@ def make_rig(config: RecordConfig) -> StereoRig:
         ]
         if changed:
             raise UserError(
-                f"the kitti rig has its own {', '.join(changed)}; leave them at their defaults"
+                "the kitti rig has its own image size, field of view and baseline; "
+                f"leave {', '.join(changed)} at the default"
             )
         return StereoRig.kitti()
     return StereoRig(
