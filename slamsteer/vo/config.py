@@ -127,7 +127,11 @@ class VOConfig(StageConfig):
     # keyframe is +8..+21 mm long in turns, the next one as short). Moving them with their
     # keyframe takes the step-length scatter in turns from 2.3 % to 0.7 % (town1) and 2.2 % to
     # 0.6 % (town2), but the 51 KITTI frames from 0.894 % to 0.996 % drift (ATE 0.067 -> 0.107 m)
-    # and the synthetic corridor's t_rel from 0.227 % to 0.264 %: off until the laps say more.
+    # and the synthetic corridor's t_rel from 0.227 % to 0.264 %. Under three neutral nudges
+    # (ba_robust_k 1.3/1.4, pnp_reprojection_px 0.95, fast_threshold 11) the KITTI drift spans
+    # 0.98-1.11 % with it, 0.89-0.97 % without (it is ~0.2 % longer there, steadily), while a
+    # 130 m 30 fps town1 drive with two turns gives t_rel 0.16-0.24 % with, 0.18-0.24 % without.
+    # Off until the 1 km laps are measured with it.
     ba_move_unselected: bool = Field(
         False,
         description="landmarks left out of a window (beyond ba_max_landmarks) move with the "
