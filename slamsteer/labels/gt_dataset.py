@@ -40,8 +40,8 @@ from slamsteer.labels.dataset import (
 )
 from slamsteer.labels.label import label_run, make_reference
 from slamsteer.labels.local import move_to_point
-from slamsteer.paths import estimate_ground_plane
 from slamsteer.labels.mapfolder import read_gt_steering
+from slamsteer.paths import estimate_ground_plane
 
 
 def _gt_poses(run: Path) -> np.ndarray:
