@@ -143,6 +143,7 @@ def demo(
         model_checkpoint=model if model is not None else out / "train" / "best.pt",
         episodes=drive_episodes,
         seed=seed,
+        recorded=run_dirs,
     )
     timings["closed_loop"] = time.perf_counter() - t0
 
@@ -245,6 +246,27 @@ def drive_commands(run_dirs: list[Path]) -> dict[str, dict[str, int]]:
     return out
 
 
+def on_recorded_road(episodes: list, run_dirs: list[Path], radius_m: float = 3.0) -> list[int]:
+    """Canonical indices of the ``episodes`` whose lane path, from start to end, stays within
+    ``radius_m`` of a rear-axle position of the recorded drives (``gt/vehicle.csv``)."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    xy = []
+    for run in run_dirs:
+        v = np.genfromtxt(run / "gt" / "vehicle.csv", delimiter=",", names=True)
+        xy.append(np.stack([v["x"], v["y"]], axis=1))
+    tree = cKDTree(np.concatenate(xy))
+    keep = []
+    for ep in episodes:
+        s = np.arange(ep.start_s, ep.end_s, 1.0)
+        x, y, _ = ep.route.pose_at(s)
+        dist, _ = tree.query(np.stack([x, y], axis=1))
+        if np.all(dist <= radius_m):
+            keep.append(ep.index)
+    return keep
+
+
 def closed_loop_step(
     out: Path,
     town: str,
@@ -252,10 +274,13 @@ def closed_loop_step(
     model_checkpoint: Path | None = None,
     episodes: int = 24,
     seed: int = 0,
+    recorded: list[Path] | None = None,
 ) -> dict:
     """Closed-loop in-lane ratio of ``model_checkpoint`` (the demo's trained model; None: only
     the bounds) against pure pursuit (upper bound) and zero steering (lower bound), on the
-    first ``episodes`` episodes of ``town`` (turns of both directions first). Each controller
+    first ``episodes`` episodes of ``town`` (turns of both directions first); with
+    ``recorded`` (run folders), only on the episodes of the road those drives covered
+    (:func:`on_recorded_road`): the demo's model has seen no other road. Each controller
     writes ``out/<name>/`` (summary.json, episodes.parquet, topdown.png); a folder whose
     summary matches is reused. Returns {name: {in_lane, low, high, left_road, episodes, ...}}."""
     import json
@@ -264,8 +289,12 @@ def closed_loop_step(
     from slamsteer.drive.output import identity, write_outputs
     from slamsteer.sim.town import load_town
 
-    config = DriveConfig(town=town, weather=weather, episodes=episodes, seed=seed)
     town_ = load_town(town)
+    only = None
+    if recorded is not None:
+        every = make_episodes(town_, DriveConfig(town=town, weather=weather, seed=seed))
+        only = on_recorded_road(every, recorded) or None
+    config = DriveConfig(town=town, weather=weather, episodes=episodes, seed=seed, only=only)
     eps = make_episodes(town_, config)
     controllers = [("pure-pursuit", "pure-pursuit"), ("zero", "zero")]
     if model_checkpoint is not None:

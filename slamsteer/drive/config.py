@@ -46,6 +46,11 @@ class DriveConfig(StageConfig):
     weather: str = "CloudyNoon"
     seed: int = Field(0, ge=0)
     episodes: int | None = Field(None, ge=1)
+    only: list[int] | None = Field(
+        None,
+        description="keep only the episodes of these canonical indices (Episode.index), in the "
+        "usual order, before ``episodes`` truncates; None: all",
+    )
     kinds: list[Literal["corner", "intersection", "straight"]] = [
         "corner",
         "intersection",

@@ -204,7 +204,8 @@ def make_episodes(
 ) -> list[Episode]:
     """The episodes of ``town`` for ``config``: every manoeuvre in every start variant, ordered
     so that the first ``len(manoeuvres)`` episodes hold each manoeuvre once (variants rotating),
-    kinds interleaved; the first ``config.episodes`` kept. Deterministic for (town, config).
+    kinds interleaved; those of ``config.only`` (all when None), then the first
+    ``config.episodes`` of them kept. Deterministic for (town, config).
 
     Raises :class:`UserError` when a start variant puts the car's box off the road."""
     params = params or VehicleParams()
@@ -227,6 +228,7 @@ def make_episodes(
     commands_cache: dict[int, np.ndarray] = {}
     episodes: list[Episode] = []
     want = config.episodes or len(items) * len(variants)
+    only = None if config.only is None else set(config.only)
     for rnd in range(len(variants)):
         for pos, i in enumerate(order):
             if len(episodes) >= want:
@@ -234,6 +236,8 @@ def make_episodes(
             m = items[i]
             variant = variants[(rnd + pos) % len(variants)]
             canonical = i * len(variants) + variants.index(variant)
+            if only is not None and canonical not in only:
+                continue
             off, dyaw = offsets[variant]
             if i not in commands_cache:
                 commands_cache[i] = route_commands(m["route"])
