@@ -19,13 +19,15 @@ def test_two_process_ddp_equals_one_process(tmp_path):
     from slamsteer.learn.trainer import train
 
     data = make_dataset(tmp_path / "d", runs=2, frames=30)
-    cfg = small_config(data, epochs=2, batch_size=10)  # 10 per step: 5 on each rank
+    # fp32: the two runs then differ by the order of float sums only (bf16 rounds each product)
+    cfg = small_config(data, epochs=2, batch_size=10, precision="fp32")  # 5 on each rank
     train(cfg, tmp_path / "one")
     cmd = [
         sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
         "-m", "slamsteer.cli", "train", str(REPO / "training" / "vo_multi.yaml"),
         "--data", str(data), "--out", str(tmp_path / "two"), "--epochs", "2",
         "--set", "batch_size=10", "--set", "threads=1", "--set", "progress=false",
+        "--set", "precision=fp32",
     ]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)

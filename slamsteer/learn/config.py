@@ -60,6 +60,13 @@ class TrainConfig(StageConfig):
         None, gt=0.0, description="delta = atan(alpha*dy) (1/m); null = the dataset's"
     )
     threads: int | None = Field(None, ge=1, description="torch threads; null = all cores")
+    precision: Literal["auto", "fp32", "bf16"] = Field(
+        "auto",
+        description="training arithmetic: bf16 autocast of the convolutions and FCs (weights, "
+        "optimizer and validation stay fp32), fp32, or auto = bf16 where the CPU has native "
+        "bf16 (avx512_bf16 / AMX: about 2.5x the fp32 samples/s here), else fp32; the output's "
+        "config.yaml holds the one used",
+    )
     progress: bool = Field(True, description="progress bar (only on a terminal)")
 
     @model_validator(mode="after")
@@ -81,6 +88,16 @@ class TrainConfig(StageConfig):
         if self.val_offset >= self.val_every:
             raise ValueError("val_offset must be below val_every")
         return self
+
+    def resolved_precision(self, device: str = "cpu") -> str:
+        """``precision`` with ``auto`` decided for ``device`` ("cpu" or "cuda")."""
+        if self.precision != "auto":
+            return self.precision
+        import torch
+
+        if device == "cuda":
+            return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+        return "bf16" if torch.ops.mkldnn._is_mkldnn_bf16_supported() else "fp32"
 
     @property
     def target_column(self) -> str:

@@ -142,6 +142,10 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False)
         torch.set_num_threads(config.threads)
     elif dist_.world > 1 and not dist_.cuda:
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // dist_.world))
+    config = config.model_copy(
+        update={"precision": config.resolved_precision("cuda" if dist_.cuda else "cpu")}
+    )
+    autocast_dtype = torch.bfloat16 if config.precision == "bf16" else None
     data = SteeringData(data_dir, config)
     split = data.split(config)
     identity = dataset_identity(data_dir)
@@ -200,7 +204,11 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False)
                 continue  # too small a tail to give every rank a sample
             mine = np.array_split(rows, dist_.world)[dist_.rank]
             x, c, y = batch(mine)
-            err = (model(x, c) - y).abs()
+            with torch.autocast(
+                dist_.device.type, dtype=autocast_dtype, enabled=autocast_dtype is not None
+            ):
+                pred = model(x, c)
+            err = (pred.float() - y).abs()
             loss = err.sum() * (dist_.world / len(rows))  # DDP averages: the global mean
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
