@@ -110,21 +110,19 @@ def loading_rate(data: SteeringData, rows: np.ndarray, batch: int) -> float:
 
 
 def memory_check(root: Path, runs: int, frames: int, batch: int) -> None:
-    """Peak RSS while one epoch of training batches is gathered from a ``runs`` x ``frames``
-    dataset (memmapped pages that were read count in RSS; the kernel may drop them)."""
+    """Peak RSS of one epoch of ``slamsteer train`` (the trainer itself: memmapped images,
+    model, optimizer, validation) on a ``runs`` x ``frames`` dataset (memmapped pages that were
+    read count in RSS; the kernel may drop them)."""
     import resource
 
     data_dir = synthetic_dataset(root, runs, frames)
-    cfg = TrainConfig(data=str(data_dir), weathers=None)
-    data = SteeringData(data_dir, cfg)
-    perm = np.random.default_rng(0).permutation(data.split(cfg).train)
+    cfg = TrainConfig(data=str(data_dir), weathers=None, epochs=1, batch_size=batch)
     t0 = time.perf_counter()
-    for s in range(0, len(perm), batch):
-        to_tensor(data.images_of(perm[s : s + batch]))
+    last = train(cfg.model_copy(update={"progress": False}), root / "train")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
-    print(f"memory: {len(data)} rows ({runs} runs), one epoch of batches gathered in "
-          f"{time.perf_counter() - t0:.0f} s, peak RSS {peak:.2f} GB (target: training "
-          f"within 6 GB)")  # fmt: skip
+    print(f"memory: {runs * frames} rows ({runs} runs), one training epoch "
+          f"({last['train_samples']} samples, {last['samples_per_s']:.0f} samples/s) in "
+          f"{time.perf_counter() - t0:.0f} s, peak RSS {peak:.2f} GB (target: 6 GB)")  # fmt: skip
 
 
 def latency(fn, repeats: int) -> float:
