@@ -46,6 +46,28 @@ from slamsteer.labels.report import (
 from slamsteer.mapping.reference import choose_reference
 from slamsteer.paths import GroundPlane, estimate_ground_plane
 
+#: The columns of ``labels.parquet``, in order (the module docstring says what each holds).
+LABEL_COLUMNS = (
+    "run",
+    "frame",
+    "timestamp",
+    "image",
+    "image_index",
+    "dx",
+    "dy",
+    "steering_rad",
+    "command",
+    "command_id",
+    "heading_change_rad",
+    "lateral_to_reference_m",
+    "route_s",
+    "status",
+    "is_reference",
+    "weather",
+    "gt_dy",
+    "gt_steering_rad",
+)
+
 OUTPUTS = ("labels.parquet", "report.json", "report.png", "config.yaml", "images")
 
 
@@ -407,29 +429,7 @@ def build_dataset(
         gt_cols, gt_notes = {}, {"gt_labels": f"no gt_dy: {exc}"}
     t_labels = time.perf_counter() - t0
 
-    columns: dict[str, list] = {
-        k: []
-        for k in (
-            "run",
-            "frame",
-            "timestamp",
-            "image",
-            "image_index",
-            "dx",
-            "dy",
-            "steering_rad",
-            "command",
-            "command_id",
-            "heading_change_rad",
-            "lateral_to_reference_m",
-            "route_s",
-            "status",
-            "is_reference",
-            "weather",
-            "gt_dy",
-            "gt_steering_rad",
-        )
-    }
+    columns: dict[str, list] = {k: [] for k in LABEL_COLUMNS}
     per_run = {}
     t_img = 0.0
     for name, lab in labels.items():

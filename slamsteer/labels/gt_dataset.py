@@ -32,6 +32,7 @@ from slamsteer.io.atomic import write_json
 from slamsteer.labels.command import COMMANDS
 from slamsteer.labels.config import LabelConfig
 from slamsteer.labels.dataset import (
+    LABEL_COLUMNS,
     _prepare_out,
     _run_meta,
     _write_parquet,
@@ -112,29 +113,7 @@ def build_gt_dataset(
     _prepare_out(Path(out_dir), overwrite)
     out_dir = Path(out_dir)
 
-    columns: dict[str, list] = {
-        k: []
-        for k in (
-            "run",
-            "frame",
-            "timestamp",
-            "image",
-            "image_index",
-            "dx",
-            "dy",
-            "steering_rad",
-            "command",
-            "command_id",
-            "heading_change_rad",
-            "lateral_to_reference_m",
-            "route_s",
-            "status",
-            "is_reference",
-            "weather",
-            "gt_dy",
-            "gt_steering_rad",
-        )
-    }
+    columns: dict[str, list] = {k: [] for k in LABEL_COLUMNS}
     per_run = {}
     for i, (p, n) in enumerate(zip(paths, names)):
         lab, (meta, times) = labels[n], metas[n]
