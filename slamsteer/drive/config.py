@@ -81,9 +81,11 @@ class DriveConfig(StageConfig):
     camera_yaw_deg: float = Field(0.0, ge=-45.0, le=45.0)
     camera_pitch_deg: float = Field(0.0, ge=-30.0, le=30.0)
     camera_y_m: float = Field(0.0, ge=-2.0, le=2.0)
-    # render512: the only path whose controller dy matches the dataset's image to < 1 cm (the
-    # proxy network of eval/bench_drive.py --proxy: native128 median 7.7 cm, render256 2.3 cm)
-    observation: ObservationPath = "render512"
+    # the fastest path whose controller dy matches the dataset's image to < 1 cm (median over
+    # 500 town1 poses, CloudyNoon, vo_multi trained on the demo's labels: native128 1.48 cm,
+    # render256 0.37 cm, render512 0.01 cm; 341 / 119 / 39 obs/s at 32 a call;
+    # python -m eval.bench_drive --fidelity --poses 500 --checkpoint best.pt)
+    observation: ObservationPath = "render256"
     batch: int = Field(32, ge=1, le=256)
     leave_road_share: float = Field(0.5, gt=0.0, le=1.0)
     max_time_factor: float = Field(2.0, ge=1.0)

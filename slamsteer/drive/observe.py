@@ -13,17 +13,17 @@ makes its image with :func:`observe` along one of these paths (``DriveConfig.obs
   standard deviation of a mean of 16 independent samples), everything else unchanged.
 
 ``eval/bench_drive.py`` measures each path against the dataset's image of the same pose.
-Over 500 poses of a town1 lap (``python -m eval.bench_drive --fidelity --poses 500``, load
-7-16, so the speeds are noisy), mean |difference| in grey levels (p99) and observations/s at 32
-per render call: CloudyNoon native128 4.10 (37) 353/s, native128-noise4 3.62 (37), render256
-1.80 (18) 57/s, render512 0.03 (1) 16/s; HardRainNoon native128 4.09 (18), native128-noise4
-2.25 (16), render256 1.96 (7), render512 0.01 (0). The difference is mostly aliasing at edges
-(a 512 render averaged down is supersampled), not the noise: dividing the noise by 4 barely
-helps in CloudyNoon. A proxy of the controller (the paper's network trained on ground-truth dy
-of 1500 reference images, test MAE 9.9 cm; ``--proxy``) moves its dy between a path's image
-and the reference image by a median 7.65 cm (native128), 7.68 cm (native128-noise4),
-2.26 cm (render256): only ``render512`` keeps the issue's median under 1 cm, so it is the
-default. Run ``--fidelity --checkpoint best.pt`` with a trained model to re-decide.
+Over 500 poses of a town1 lap (``python -m eval.bench_drive --fidelity --poses 500
+--checkpoint best.pt``, load 3-4), mean |difference| in grey levels (p99) and observations/s at
+32 per render call, CloudyNoon: native128 4.10 (37) 341/s, native128-noise4 3.62 (37),
+render256 1.80 (18) 119/s, render512 0.03 (1) 39/s (HardRainNoon, an earlier run: native128
+4.09 (18), native128-noise4 2.25 (16), render256 1.96 (7), render512 0.01 (0)). The
+difference is mostly aliasing at edges (a 512 render averaged down is supersampled), not the
+noise: dividing the noise by 4 barely helps in CloudyNoon. The controller's dy on a path's
+image against its dy on the dataset's image (vo_multi trained 8 epochs on the demo's labels),
+median (p95): native128 1.48 cm (3.61), native128-noise4 1.47 (3.55), render256 0.37 (1.06),
+render512 0.01 (0.05). The fastest path under the issue's 1 cm median is ``render256``, the
+default. A model trained on more data may be more sensitive: re-decide with its checkpoint.
 
 Frames: poses are ``world_from_vehicle`` (rear axle on the ground, x forward, y left, z up);
 the camera is the recorder's left camera, moved on the car by the test-time changes of the
