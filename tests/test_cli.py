@@ -191,11 +191,13 @@ def test_demo_killed_during_the_map_resumes_and_a_rerun_redoes_nothing(demo):
     print("demo seconds:", {k: round(v, 1) for k, v in demo["seconds"].items()})
 
 
-def test_demo_refuses_an_unknown_weather_in_one_line(tmp_path):
+def test_demo_refuses_an_unknown_weather_or_town_in_one_line_writing_nothing(tmp_path):
     user_error(
         run("demo", "--out", tmp_path / "d", "--weather", "Sunny", "-q"),
         "unknown weather 'Sunny'",
     )
+    user_error(run("demo", "--out", tmp_path / "d", "--town", "nowhere", "-q"), "nowhere")
+    assert not (tmp_path / "d").exists()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -67,7 +67,11 @@ def demo(
     from rich.console import Console
 
     from slamsteer.io.atomic import write_json, write_text
+    from slamsteer.sim.town import load_town
+    from slamsteer.sim.weather import get_weather
 
+    get_weather(weather)  # bad names are refused before anything is written
+    load_town(town)
     console = Console()
     config = DemoConfig(
         town=town, runs=runs, seconds=seconds, weather=weather, size=size, fps=fps, seed=seed
