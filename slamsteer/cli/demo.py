@@ -234,6 +234,7 @@ def drive_commands(run_dirs: list[Path]) -> dict[str, dict[str, int]]:
     path (``gt/vehicle.csv``) by the labels' command rule (default horizon and threshold)."""
     import numpy as np
 
+    from slamsteer.io.recording import read_vehicle_column
     from slamsteer.labels.command import COMMANDS, commands_from_heading, heading_change
     from slamsteer.labels.config import LabelConfig
     from slamsteer.labels.pairs import ArcPath
@@ -241,8 +242,8 @@ def drive_commands(run_dirs: list[Path]) -> dict[str, dict[str, int]]:
     cfg = LabelConfig()
     out = {}
     for run in run_dirs:
-        v = np.genfromtxt(run / "gt" / "vehicle.csv", delimiter=",", names=True)
-        path = ArcPath.from_xy(np.stack([v["x"], v["y"]], axis=1))
+        xy = [read_vehicle_column(run, c) for c in ("x", "y")]
+        path = ArcPath.from_xy(np.stack(xy, axis=1))
         change = heading_change(path, path.s, cfg.dx_m, cfg.command_horizon_m)
         cmd = commands_from_heading(change, cfg.turn_threshold_deg)
         counts = np.bincount(cmd, minlength=3)
@@ -256,10 +257,11 @@ def on_recorded_road(episodes: list, run_dirs: list[Path], radius_m: float = 3.0
     import numpy as np
     from scipy.spatial import cKDTree
 
+    from slamsteer.io.recording import read_vehicle_column
+
     xy = []
     for run in run_dirs:
-        v = np.genfromtxt(run / "gt" / "vehicle.csv", delimiter=",", names=True)
-        xy.append(np.stack([v["x"], v["y"]], axis=1))
+        xy.append(np.stack([read_vehicle_column(run, c) for c in ("x", "y")], axis=1))
     tree = cKDTree(np.concatenate(xy))
     keep = []
     for ep in episodes:

@@ -29,6 +29,8 @@ import numpy as np
 
 from slamsteer.errors import UserError
 from slamsteer.io.atomic import write_json
+from slamsteer.io.recording import read_gt_poses, read_vehicle_column
+from slamsteer.io.sequence import open_sequence
 from slamsteer.labels.command import COMMANDS
 from slamsteer.labels.config import LabelConfig
 from slamsteer.labels.dataset import (
@@ -46,34 +48,12 @@ from slamsteer.paths import estimate_ground_plane
 
 
 def _gt_poses(run: Path) -> np.ndarray:
-    from slamsteer.io.poses import read_kitti_poses
-
-    path = run / "gt" / "poses.txt"
+    """(N, 4, 4) ground-truth ``world_from_cam`` of a simulator run (one per left image)."""
     if not (run / "gt").is_dir():
         raise UserError(f"{run}: no gt/ folder (ground truth); labels-gt needs a simulator run")
-    if not path.is_file() or not (run / "gt" / "vehicle.csv").is_file():
+    if not (run / "gt" / "poses.txt").is_file() or not (run / "gt" / "vehicle.csv").is_file():
         raise UserError(f"{run}/gt: needs poses.txt and vehicle.csv")
-    return read_kitti_poses(path)
-
-
-def _gt_route_s(run: Path, count: int) -> np.ndarray | None:
-    """(count,) ``route_s_m`` of ``gt/vehicle.csv`` (m along the route; NaN for missing frames),
-    or None when the file has no such column."""
-    import csv
-
-    with open(run / "gt" / "vehicle.csv", newline="") as handle:
-        reader = csv.DictReader(handle)
-        if not reader.fieldnames or "route_s_m" not in reader.fieldnames:
-            return None
-        out = np.full(count, np.nan)
-        for row in reader:
-            try:
-                frame, value = int(row["frame"]), float(row["route_s_m"])
-            except (TypeError, ValueError):
-                raise UserError(f"{run}/gt/vehicle.csv: row {row} is not numeric") from None
-            if 0 <= frame < count:
-                out[frame] = value
-    return out
+    return read_gt_poses(run / "gt" / "poses.txt", len(open_sequence(run)))
 
 
 def build_gt_dataset(
@@ -122,7 +102,7 @@ def build_gt_dataset(
         frames = lab.frames[good]
         m = len(frames)
         route = meta.get("route", {}) or {}
-        true_s = _gt_route_s(p, len(poses[n]))
+        true_s = read_vehicle_column(p, "route_s_m", len(poses[n]))
         if true_s is not None:
             route_s = true_s[frames]
         else:

@@ -18,6 +18,7 @@ import numpy as np
 
 from slamsteer.errors import UserError
 from slamsteer.io.poses import read_kitti_poses
+from slamsteer.io.recording import read_vehicle_column
 from slamsteer.vo.types import TrackStatus
 
 #: The values ``status.csv`` may hold (:class:`~slamsteer.vo.types.TrackStatus`).
@@ -126,20 +127,7 @@ def read_gt_steering(run_path: Path, count: int) -> np.ndarray | None:
     path = run_path / "gt" / "vehicle.csv"
     if not path.is_file():
         return None
-    with open(path, newline="") as handle:
-        reader = csv.DictReader(handle)
-        if (
-            reader.fieldnames is None
-            or "steering_rad" not in reader.fieldnames
-            or "frame" not in reader.fieldnames
-        ):
-            raise UserError(f"{path}: needs columns 'frame' and 'steering_rad'")
-        out = np.full(count, np.nan)
-        for row in reader:
-            try:
-                frame, value = int(row["frame"]), float(row["steering_rad"])
-            except (TypeError, ValueError):
-                raise UserError(f"{path}: row {row} is not numeric") from None
-            if 0 <= frame < count:
-                out[frame] = value
-    return out
+    steering = read_vehicle_column(run_path, "steering_rad", count)
+    if steering is None:
+        raise UserError(f"{path}: needs columns 'frame' and 'steering_rad'")
+    return steering
