@@ -97,7 +97,11 @@ class TrainConfig(StageConfig):
 
         if device == "cuda":
             return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-        return "bf16" if torch.ops.mkldnn._is_mkldnn_bf16_supported() else "fp32"
+        try:  # oneDNN's own test for native bf16 (avx512_bf16 / AMX); private, so guarded
+            native = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+        except (AttributeError, RuntimeError):
+            native = False
+        return "bf16" if native else "fp32"
 
     @property
     def target_column(self) -> str:
