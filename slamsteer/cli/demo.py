@@ -235,17 +235,14 @@ def drive_commands(run_dirs: list[Path]) -> dict[str, dict[str, int]]:
     import numpy as np
 
     from slamsteer.io.recording import read_vehicle_column
-    from slamsteer.labels.command import COMMANDS, commands_from_heading, heading_change
+    from slamsteer.labels.command import COMMANDS, commands_along
     from slamsteer.labels.config import LabelConfig
-    from slamsteer.labels.pairs import ArcPath
 
     cfg = LabelConfig()
     out = {}
     for run in run_dirs:
-        xy = [read_vehicle_column(run, c) for c in ("x", "y")]
-        path = ArcPath.from_xy(np.stack(xy, axis=1))
-        change = heading_change(path, path.s, cfg.dx_m, cfg.command_horizon_m)
-        cmd = commands_from_heading(change, cfg.turn_threshold_deg)
+        xy = np.stack([read_vehicle_column(run, c) for c in ("x", "y")], axis=1)
+        cmd = commands_along(xy, cfg.dx_m, cfg.command_horizon_m, cfg.turn_threshold_deg)
         counts = np.bincount(cmd, minlength=3)
         out[run.name] = {name: int(c) for name, c in zip(COMMANDS, counts)}
     return out

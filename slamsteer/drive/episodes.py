@@ -32,9 +32,8 @@ import numpy as np
 
 from slamsteer.drive.config import DriveConfig
 from slamsteer.errors import UserError
-from slamsteer.labels.command import COMMANDS, commands_from_heading, heading_change
+from slamsteer.labels.command import COMMANDS, commands_along
 from slamsteer.labels.config import LabelConfig
-from slamsteer.labels.pairs import ArcPath
 from slamsteer.sim import town_geom as tg
 from slamsteer.sim.town import Route, Town
 from slamsteer.sim.vehicle import VehicleParams, VehicleState
@@ -101,9 +100,9 @@ def route_commands(route: Route, labels: LabelConfig | None = None) -> np.ndarra
     """(N,) int8 command of every sample of ``route`` by the labels' rule (heading change of the
     direction of motion over the next ``command_horizon_m``, chords of ``dx_m``)."""
     labels = labels or LabelConfig()
-    path = ArcPath.from_xy(route.points)
-    change = heading_change(path, path.s, labels.dx_m, labels.command_horizon_m)
-    return commands_from_heading(change, labels.turn_threshold_deg)
+    return commands_along(
+        route.points, labels.dx_m, labels.command_horizon_m, labels.turn_threshold_deg
+    )
 
 
 def _lane_route(town: Town, nodes: list[str]) -> Route:

@@ -34,3 +34,12 @@ def commands_from_heading(change_rad: np.ndarray, turn_threshold_deg: float) -> 
     out[change_rad > thr] = LEFT
     out[change_rad < -thr] = RIGHT
     return out
+
+
+def commands_along(
+    xy: np.ndarray, dx_m: float, horizon_m: float, turn_threshold_deg: float
+) -> np.ndarray:
+    """(N,) int8 command of every point of a path ``xy`` (N, 2) metres in a plane (a route's
+    lane centre, a recorded rear-axle path) by the rule above, evaluated at each point."""
+    path = ArcPath.from_xy(np.asarray(xy, dtype=np.float64))
+    return commands_from_heading(heading_change(path, path.s, dx_m, horizon_m), turn_threshold_deg)
