@@ -12,7 +12,8 @@ from slamsteer.cli.app import app
 @app.command()
 def drive(
     controller: str = typer.Argument(
-        ..., help="A checkpoint of 'slamsteer train', or pure-pursuit, zero, route-autopilot."
+        ...,
+        help="A checkpoint of 'slamsteer train', or pure-pursuit, zero, route-autopilot, label-law.",
     ),
     out: Path = typer.Option(..., "--out", help="Output folder (summary.json, episodes.parquet)."),
     town: str = typer.Option("town1", help="Town name or .yaml path."),

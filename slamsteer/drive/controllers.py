@@ -13,7 +13,9 @@ Two kinds of controller step the loop (:mod:`slamsteer.drive.loop`):
 
 References (``REFERENCES``): ``pure-pursuit`` on the true lane centre (the upper bound),
 ``zero`` steering (the lower bound), ``route-autopilot`` (the recording autopilot itself: pure
-pursuit with curvature feed-forward on the driver path of a driver with no lateral preference).
+pursuit with curvature feed-forward on the driver path of a driver with no lateral preference),
+``label-law`` (the labels' definition on the true pose: a network that predicted its labels
+exactly).
 """
 
 from __future__ import annotations
@@ -172,8 +174,83 @@ class RouteAutopilot:
         return out
 
 
+class LabelLaw:
+    """The labels' own definition applied to the car's TRUE pose: what a network that predicted
+    its labels exactly would steer (the upper bound of a learned model, as pure pursuit is the
+    upper bound of steering). The labels' rule (:mod:`slamsteer.labels.label`,
+    ``frame="motion"``): x' = the chord from the rear axle's position ``dx_m`` of driven path
+    behind to its position now (before the episode's start the car is taken to have come along
+    its start heading), target = the reference ``dx_m`` ahead of the reference point closest to
+    the car, ``dy`` = the target's lateral offset in that frame (m, positive left), and
+    ``δ = atan(alpha dy)``. The reference is the lane centre of the episode's route (a centred
+    reference run). ``frame="heading"`` takes x' along the car's heading instead (what the
+    image shows), which drops the chord's curvature term: the law then steers half the
+    curvature on a circle (for diagnosis). ``dy`` of the last call is kept in ``last_dy``."""
+
+    name = "label-law"
+    needs_images = False
+
+    def __init__(
+        self, dx_m: float = 3.0, alpha: float = DEFAULT_ALPHA, frame: str = "motion"
+    ) -> None:
+        if frame not in ("motion", "heading"):
+            raise ValueError(f"frame {frame!r}: 'motion' or 'heading'")
+        self.dx_m = dx_m
+        self.alpha = alpha
+        self.frame = frame
+        # per episode (by id): driven path positions (K, 2) and their path lengths (K,)
+        self._history: dict[int, tuple[list, list]] = {}
+        self._start_yaw: dict[int, float] = {}
+        self.last_dy = np.zeros(0)
+
+    def _behind(self, key: int, st: VehicleState) -> np.ndarray:
+        """The rear axle's position ``dx_m`` of driven path behind the current one (m)."""
+        hist = self._history.get(key)
+        if hist is None:
+            hist = self._history[key] = ([], [])
+        pts, dist = hist
+        here = np.array([st.x, st.y])
+        d = dist[-1] + float(np.linalg.norm(here - pts[-1])) if pts else 0.0
+        pts.append(here)
+        dist.append(d)
+        want = d - self.dx_m
+        if want <= 0.0:  # before the start: straight back along the start heading
+            first = pts[0]
+            yaw0 = self._start_yaw[key]
+            return first + want * np.array([math.cos(yaw0), math.sin(yaw0)])
+        i = int(np.searchsorted(dist, want))
+        t = (want - dist[i - 1]) / max(dist[i] - dist[i - 1], 1e-12)
+        return pts[i - 1] + t * (pts[i] - pts[i - 1])
+
+    def act(self, step: StepInput) -> np.ndarray:
+        out = np.empty(len(step.states))
+        dys = np.empty(len(step.states))
+        for b, (ep, st, s) in enumerate(zip(step.episodes, step.states, step.route_s)):
+            key = id(ep)
+            self._start_yaw.setdefault(key, st.yaw)
+            here = np.array([st.x, st.y])
+            behind = self._behind(key, st)
+            if self.frame == "motion" and np.linalg.norm(here - behind) > 1e-6:
+                xd = (here - behind) / np.linalg.norm(here - behind)
+            else:
+                xd = np.array([math.cos(st.yaw), math.sin(st.yaw)])
+            route = ep.route
+            q = min(float(s) + self.dx_m, route.length)
+            target = np.array(
+                [
+                    np.interp(q, route.s, route.points[:, 0]),
+                    np.interp(q, route.s, route.points[:, 1]),
+                ]
+            )
+            v = target - here
+            dys[b] = -xd[1] * v[0] + xd[0] * v[1]
+            out[b] = math.atan(self.alpha * dys[b])
+        self.last_dy = dys
+        return out
+
+
 #: Names of the reference controllers.
-REFERENCES = ("pure-pursuit", "zero", "route-autopilot")
+REFERENCES = ("pure-pursuit", "zero", "route-autopilot", "label-law")
 
 
 def reference_controller(name: str, lane_width: float, params: VehicleParams | None = None):
@@ -184,6 +261,8 @@ def reference_controller(name: str, lane_width: float, params: VehicleParams | N
         return Zero()
     if name == "route-autopilot":
         return RouteAutopilot(lane_width, params)
+    if name == "label-law":
+        return LabelLaw()
     raise UserError(f"unknown controller {name!r}; one of {', '.join(REFERENCES)} or a checkpoint")
 
 
