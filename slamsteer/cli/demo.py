@@ -248,28 +248,6 @@ def drive_commands(run_dirs: list[Path]) -> dict[str, dict[str, int]]:
     return out
 
 
-def on_recorded_road(episodes: list, run_dirs: list[Path], radius_m: float = 3.0) -> list[int]:
-    """Canonical indices of the ``episodes`` whose lane path, from start to end, stays within
-    ``radius_m`` of a rear-axle position of the recorded drives (``gt/vehicle.csv``)."""
-    import numpy as np
-    from scipy.spatial import cKDTree
-
-    from slamsteer.io.recording import read_vehicle_column
-
-    xy = []
-    for run in run_dirs:
-        xy.append(np.stack([read_vehicle_column(run, c) for c in ("x", "y")], axis=1))
-    tree = cKDTree(np.concatenate(xy))
-    keep = []
-    for ep in episodes:
-        s = np.arange(ep.start_s, ep.end_s, 1.0)
-        x, y, _ = ep.route.pose_at(s)
-        dist, _ = tree.query(np.stack([x, y], axis=1))
-        if np.all(dist <= radius_m):
-            keep.append(ep.index)
-    return keep
-
-
 def closed_loop_step(
     out: Path,
     town: str,
@@ -283,12 +261,14 @@ def closed_loop_step(
     the bounds) against pure pursuit (upper bound) and zero steering (lower bound), on the
     first ``episodes`` episodes of ``town`` (turns of both directions first); with
     ``recorded`` (run folders), only on the episodes of the road those drives covered
-    (:func:`on_recorded_road`): the demo's model has seen no other road. Each controller
-    writes ``out/<name>/`` (summary.json, episodes.parquet, topdown.png); a folder whose
-    summary matches is reused. Returns {name: {in_lane, low, high, left_road, episodes, ...}}."""
+    (:func:`slamsteer.drive.episodes.on_recorded_road`): the demo's model has seen no other
+    road. Each controller writes ``out/<name>/`` (summary.json, episodes.parquet,
+    topdown.png); a folder whose summary matches is reused. Returns {name: {in_lane, low,
+    high, left_road, episodes, ...}}."""
     import json
 
     from slamsteer.drive import DriveConfig, load_controller, make_episodes, run_episodes
+    from slamsteer.drive.episodes import on_recorded_road
     from slamsteer.drive.output import identity, write_outputs
     from slamsteer.sim.town import load_town
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -272,3 +273,34 @@ def check_start(town: Town, episode: Episode, params: VehicleParams) -> None:
             f"{100 * fp.off_road_share:.0f} % of the car off the road; use a smaller "
             f"--start-offset / --start-yaw"
         )
+
+
+def on_recorded_road(
+    episodes: list[Episode], run_dirs: list[Path], radius_m: float = 3.0
+) -> list[int]:
+    """Canonical indices of the ``episodes`` whose lane path, from start to end, stays within
+    ``radius_m`` of a rear-axle position of the recorded drives (``gt/vehicle.csv``): the
+    manoeuvres a model trained on those drives has seen (the opposite lane's centre is a lane
+    width, 3.5 m, away, so a road driven one way keeps only that direction). For
+    ``DriveConfig.only``."""
+    from scipy.spatial import cKDTree
+
+    from slamsteer.io.recording import read_vehicle_column
+
+    xy = []
+    for run in run_dirs:
+        cols = [read_vehicle_column(run, c) for c in ("x", "y")]
+        if any(c is None for c in cols):
+            raise UserError(f"{run}: no gt/vehicle.csv with x and y columns (a simulator run)")
+        xy.append(np.stack(cols, axis=1))
+    if not xy:
+        raise UserError("on_recorded_road: no run folders given")
+    tree = cKDTree(np.concatenate(xy))
+    keep = []
+    for ep in episodes:
+        s = np.arange(ep.start_s, ep.end_s, 1.0)
+        x, y, _ = ep.route.pose_at(s)
+        dist, _ = tree.query(np.stack([x, y], axis=1))
+        if np.all(dist <= radius_m):
+            keep.append(ep.index)
+    return keep
