@@ -1,0 +1,116 @@
+"""(a) The paper's four models (oracle, VO multi, VO single, VO multi robust) and ``gt_labels``,
+trained in town1 CloudyNoon (the oracle on its 15-weather ``labels-gt`` data), driven in every
+weather; pure pursuit and zero steering beside them (they see no image: one drive each).
+
+The robust model (issue 10: the GAN-translated student) is listed and marked not run until a
+student checkpoint exists (``training/student.yaml``); its cells are not faked.
+"""
+
+from __future__ import annotations
+
+from eval.studies import common
+from slamsteer.sim.weather import WEATHER_NAMES
+
+STUDY = "a_weathers"
+QUICK_WEATHERS = ("CloudyNoon", "HardRainNoon")
+REFERENCES = ("pure-pursuit", "zero")
+
+
+def weathers(settings: common.Settings) -> tuple[str, ...]:
+    return QUICK_WEATHERS if settings.quick else WEATHER_NAMES
+
+
+def models(ctx: common.Context) -> tuple[dict[str, dict], dict[str, str]]:
+    """The trained models of (a) ({name: training cell}) and the reasons for those missing."""
+    out, missing = {}, {}
+    for kind in common.KINDS:
+        cell = ctx.model(kind, STUDY)
+        if cell is None:
+            what = "labels-gt (oracle)" if kind == "oracle" else "labels"
+            missing[kind] = f"no town1 {what} dataset in the study data"
+        else:
+            out[kind] = cell
+    missing["vo_multi_robust"] = (
+        "issue 10 (the weather-robust student) has not landed: no student checkpoint to drive"
+    )
+    return out, missing
+
+
+def offline_online(ctx: common.Context) -> list[dict]:
+    """(h)'s pairs of (a): every model's validation MAE and its CloudyNoon in-lane ratio."""
+    trained, _ = models(ctx)
+    rows = []
+    for name, cell in trained.items():
+        drive = ctx.drive(
+            STUDY, name, cell["checkpoint"], common.drive_config(ctx.settings, weather="CloudyNoon")
+        )
+        rows.append({"study": "a", "model": name, **_pair(cell, drive)})
+    return rows
+
+
+def _pair(cell: dict, drive: dict) -> dict:
+    return {
+        "val_mae_dy_m": cell["val_mae_dy_m"],
+        "val_std_dy_m": cell["val_std_dy_m"],
+        "in_lane": drive["in_lane"],
+    }
+
+
+def run(ctx: common.Context) -> dict:
+    settings = ctx.settings
+    trained, missing = models(ctx)
+    if not trained:
+        return common.skipped(STUDY, "; ".join(missing.values()), ctx.results)
+    table: dict[str, dict[str, dict]] = {}
+    for name, cell in trained.items():
+        table[name] = {}
+        for weather in weathers(settings):
+            cfg = common.drive_config(settings, weather=weather)
+            table[name][weather] = ctx.drive(STUDY, name, cell["checkpoint"], cfg)
+    refs = {r: ctx.drive(STUDY, r, r, common.drive_config(settings)) for r in REFERENCES}
+    doc = {
+        "study": STUDY,
+        "quick": settings.quick,
+        "episodes_per_cell": settings.episodes,
+        "trained_in": "town1 CloudyNoon (oracle: its labels-gt weathers)",
+        "models": {
+            name: {
+                "val_mae_dy_m": trained[name]["val_mae_dy_m"],
+                "val_std_dy_m": trained[name]["val_std_dy_m"],
+                "epochs": trained[name]["epochs"],
+                "in_lane": {w: c["in_lane"] for w, c in table[name].items()},
+                "left_road": {w: c["left_road"] for w, c in table[name].items()},
+                "by_manoeuvre": {w: c["by_manoeuvre"] for w, c in table[name].items()},
+                "pooled_all_weathers": common.pooled_in_lane(list(table[name].values())),
+            }
+            for name in table
+        },
+        "references": {
+            r: {"in_lane": c["in_lane"], "episodes": c["episodes"]} for r, c in refs.items()
+        },
+        "not_run": missing,
+    }  # fmt: skip
+    common.write_result(STUDY, doc, ctx.results)
+    plt, save = common.figure(ctx.results, STUDY)
+    ws = list(weathers(settings))
+    fig, ax = plt.subplots(figsize=(max(6, 0.6 * len(ws) + 3), 4))
+    width = 0.8 / max(1, len(table))
+    for j, (name, cells) in enumerate(table.items()):
+        xs = [i + (j - (len(table) - 1) / 2) * width for i in range(len(ws))]
+        v = [cells[w]["in_lane"] for w in ws]
+        ax.bar(xs, [c["value"] for c in v], width, label=name)
+        ax.errorbar(
+            xs, [c["value"] for c in v],
+            yerr=[[c["value"] - c["low"] for c in v], [c["high"] - c["value"] for c in v]],
+            fmt="none", ecolor="k", capsize=2,
+        )  # fmt: skip
+    for r, c in refs.items():
+        ax.axhline(c["in_lane"]["value"], ls="--", lw=1, color="grey")
+        ax.text(len(ws) - 0.5, c["in_lane"]["value"], r, fontsize=7, va="bottom", ha="right")
+    ax.set_xticks(range(len(ws)), ws, rotation=45, ha="right", fontsize=7)
+    ax.set_ylabel("in-lane ratio (95 % interval)")
+    ax.set_ylim(0, 1.05)
+    ax.set_title("(a) models trained in town1 CloudyNoon, driven in each weather")
+    ax.legend(fontsize=7)
+    save(fig)
+    return doc

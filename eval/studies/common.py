@@ -1,0 +1,587 @@
+"""What every study shares: the cell cache, the study data, training and driving cells.
+
+A **cell** is one unit of work of a study: ``(study, params)`` -> a JSON result. Its cache file
+is ``CACHE/<study>/<name>-<key16>.json`` where ``name`` is readable (``k=3,yaw=5``) and the
+key is the SHA-256 of the study, the parameters, the config the code runs with (the full
+``DriveConfig`` / ``TrainConfig`` dump) and the identity of its inputs (the labels table's
+SHA-256, a checkpoint file's SHA-256, a map's pose files). A second run finds the file and does
+no work. Files are written atomically (:mod:`slamsteer.io.atomic`); a cell that needs files
+(a training run's ``best.pt``, a labels dataset) gets the folder ``CACHE/<study>/<name>-<key16>/``,
+and a training cell killed mid-run resumes from its ``last.pt`` (the trainer's ``--resume``).
+Code changes that alter a cell's result without changing its config need ``CELL_FORMAT``
+bumped (or a fresh cache).
+
+Cells run in the order the studies call them (fixed loops over fixed parameter lists); each
+records its wall time, so :meth:`Cache.report` says which cells dominate.
+
+**Study data** (``--data DIR``, :class:`StudyData`): ``DIR/manifest.json`` of the data step
+(``eval/studies/data.py``) with, per town, ``{"towns": {"town1": {"map": PATH, "labels": PATH,
+"oracle": PATH}, ...}}`` (paths relative to DIR or absolute; ``oracle`` a ``labels-gt``
+dataset of the 15 weathers). Without a manifest, a folder holding ``map/map.json`` and
+``ds/labels.parquet`` (the layout of a ``record`` + ``build-map`` + ``labels`` session such as
+``/tmp/lap3``) is read as town1's data.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from slamsteer.errors import UserError
+from slamsteer.io.atomic import write_json
+
+#: Bump when a cell's computation changes in a way its config does not show.
+CELL_FORMAT = 1
+#: The results folder of the studies (``eval/results/<study>.json`` and ``.png``).
+RESULTS = Path(__file__).resolve().parents[1] / "results"
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """SHA-256 (hex) of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def map_identity(map_dir: str | os.PathLike) -> str:
+    """SHA-256 over a map's ``map.json`` and every run's ``poses_kitti.txt`` and
+    ``status.csv`` (what the labels stage reads)."""
+    map_dir = Path(map_dir)
+    digest = hashlib.sha256(file_sha256(map_dir / "map.json").encode())
+    for run in sorted((map_dir / "runs").iterdir()):
+        for name in ("poses_kitti.txt", "status.csv"):
+            if (run / name).is_file():
+                digest.update(f"{run.name}/{name}:{file_sha256(run / name)}".encode())
+    return digest.hexdigest()
+
+
+def labels_identity(data_dir: str | os.PathLike) -> str:
+    """SHA-256 of a labels dataset's ``labels.parquet`` (the trainer's dataset identity)."""
+    return file_sha256(Path(data_dir) / "labels.parquet")
+
+
+def _slug(params: dict) -> str:
+    parts = []
+    for k, v in params.items():
+        if isinstance(v, float):
+            v = f"{v:g}"
+        elif isinstance(v, (list, tuple, dict)):
+            v = hashlib.sha256(json.dumps(v, sort_keys=True).encode()).hexdigest()[:6]
+        parts.append(f"{k}={v}")
+    text = ",".join(parts) or "cell"
+    return "".join(c if c.isalnum() or c in "=,.+-_" else "_" for c in text)[:80]
+
+
+@dataclass
+class CellRecord:
+    """One cell of this session: ``wall_s`` the seconds its work took (when it was computed,
+    perhaps in an earlier session), ``cached`` whether this session found it done."""
+
+    study: str
+    name: str
+    key: str
+    wall_s: float
+    cached: bool
+
+
+@dataclass
+class Cache:
+    """The cell cache under ``root`` (module docstring). ``log``: a line per cell (stderr)."""
+
+    root: Path
+    quiet: bool = False
+    records: list[CellRecord] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.root = Path(self.root)
+
+    def key(self, study: str, params: dict, config: Any = None, inputs: Any = None) -> str:
+        blob = json.dumps(
+            {
+                "format": CELL_FORMAT,
+                "study": study,
+                "params": params,
+                "config": config,
+                "inputs": inputs,
+            },
+            sort_keys=True,
+            default=str,
+        )
+        return hashlib.sha256(blob.encode()).hexdigest()
+
+    def paths(self, study: str, params: dict, key: str) -> tuple[Path, Path]:
+        """(the cell's JSON file, the cell's folder for files)."""
+        stem = f"{_slug(params)}-{key[:16]}"
+        return self.root / study / f"{stem}.json", self.root / study / stem
+
+    def cell(
+        self,
+        study: str,
+        params: dict,
+        work: Callable[[Path], dict],
+        config: Any = None,
+        inputs: Any = None,
+        label: str | None = None,
+    ) -> dict:
+        """The result of ``work(folder)`` for this cell, computed once: a cached cell returns
+        its stored result and does no work. ``config``/``inputs``: JSON-able, part of the key.
+        ``study`` names the cache folder; ``label`` (default ``study``) the study the record's
+        time is counted under (cells shared by studies live under one folder)."""
+        key = self.key(study, params, config, inputs)
+        path, folder = self.paths(study, params, key)
+        name = _slug(params)
+        label = label or study
+        if path.is_file():
+            stored = json.loads(path.read_text())
+            self.records.append(CellRecord(label, name, key, float(stored["wall_s"]), True))
+            return stored["result"]
+        t0 = time.perf_counter()
+        result = work(folder)
+        wall = time.perf_counter() - t0
+        record = {
+            "study": study,
+            "params": params,
+            "key": key,
+            "config": config,
+            "inputs": inputs,
+            "wall_s": wall,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "result": result,
+        }
+        write_json(path, record)
+        self.records.append(CellRecord(label, name, key, wall, False))
+        if not self.quiet:
+            print(f"[{label}] {study}/{name}: {wall:.1f} s", file=sys.stderr, flush=True)
+        # the stored result, not the in-memory one: a second run gives the same JSON
+        return json.loads(path.read_text())["result"]
+
+    def report(self, top: int = 10) -> dict:
+        """Cells of this session: counts, computed and cached seconds, the ``top`` slowest."""
+        done = [r for r in self.records if not r.cached]
+        slow = sorted(self.records, key=lambda r: -r.wall_s)[:top]
+        by_study: dict[str, float] = {}
+        for r in self.records:
+            by_study[r.study] = by_study.get(r.study, 0.0) + r.wall_s
+        return {
+            "cells": len(self.records),
+            "computed": len(done),
+            "cached": len(self.records) - len(done),
+            "computed_s": sum(r.wall_s for r in done),
+            "all_cells_s": sum(r.wall_s for r in self.records),
+            "by_study_s": by_study,
+            "slowest": [
+                {"study": r.study, "cell": r.name, "wall_s": r.wall_s, "cached": r.cached}
+                for r in slow
+            ],
+        }
+
+
+# ------------------------------------------------------------------------------ study data
+
+
+@dataclass
+class StudyData:
+    """The data of the studies (module docstring): per town a map, a labels dataset and
+    optionally an oracle (``labels-gt``) dataset."""
+
+    root: Path
+    towns: dict[str, dict[str, Path]]
+
+    @classmethod
+    def load(cls, root: str | os.PathLike) -> StudyData:
+        root = Path(root)
+        manifest = root / "manifest.json"
+        if manifest.is_file():
+            try:
+                doc = json.loads(manifest.read_text())
+            except json.JSONDecodeError as exc:
+                raise UserError(f"{manifest}: not valid JSON ({exc.msg})") from None
+            towns = {}
+            for town, entry in (doc.get("towns") or {}).items():
+                towns[town] = {
+                    k: (Path(v) if Path(v).is_absolute() else root / v)
+                    for k, v in entry.items()
+                    if k in ("map", "labels", "oracle") and v
+                }
+            if not towns:
+                raise UserError(f"{manifest}: no 'towns' with map / labels / oracle paths")
+            return cls(root, towns)
+        if (root / "map" / "map.json").is_file() and (root / "ds" / "labels.parquet").is_file():
+            return cls(root, {"town1": {"map": root / "map", "labels": root / "ds"}})
+        raise UserError(
+            f"{root}: no manifest.json (python -m eval.studies.data --out DIR) and no "
+            "map/ + ds/ folders"
+        )
+
+    def get(self, town: str, what: str) -> Path | None:
+        """The ``what`` ('map', 'labels' or 'oracle') folder of ``town``, or None."""
+        path = self.towns.get(town, {}).get(what)
+        return path if path is not None and path.exists() else None
+
+    def runs(self, town: str) -> int:
+        """Runs in ``town``'s labels dataset (0 without one)."""
+        labels = self.get(town, "labels")
+        if labels is None:
+            return 0
+        from slamsteer.learn.data import read_labels
+
+        return len(set(read_labels(labels, ("run",))["run"].tolist()))
+
+
+# ------------------------------------------------------------------------------ settings
+
+
+@dataclass
+class Settings:
+    """How much of each study a run does: ``quick`` (fewer episodes and values, short
+    training) or the full suite. ``episodes``: episodes per driving cell (None: every episode
+    of the town, 340 in town1); ``epochs``: training epochs (None: the config file's);
+    ``seeds``: training seeds where a study has them (g); ``drive``: DriveConfig values of every
+    drive (tests: a cheaper observation, shorter episodes)."""
+
+    quick: bool = False
+    episodes: int | None = None
+    epochs: int | None = None
+    seeds: int = 3
+    drive: dict = field(default_factory=dict)
+
+    @classmethod
+    def make(cls, quick: bool) -> Settings:
+        if quick:
+            return cls(quick=True, episodes=12, epochs=3, seeds=1)
+        return cls()
+
+
+# ------------------------------------------------------------------------------ training cells
+
+TRAINING = Path(__file__).resolve().parents[2] / "training"
+#: Config keys that do not change a trained model.
+_NOT_IN_KEY = ("progress", "threads", "data")
+
+
+def train_config(model: str, data: Path, settings: Settings, **overrides):
+    """The ``training/<model>.yaml`` config (``vo_k`` for a k model) on ``data`` with the
+    settings' epochs and ``overrides``."""
+    from slamsteer.learn.config import TrainConfig
+
+    cfg = TrainConfig.load(TRAINING / f"{model}.yaml")
+    update = {"data": str(data), "progress": False, **overrides}
+    if settings.epochs is not None:
+        update["epochs"] = settings.epochs
+    return TrainConfig.model_validate({**cfg.model_dump(), **update})
+
+
+def train_cell(cache: Cache, study: str, params: dict, config, label: str | None = None) -> dict:
+    """Train ``config`` once (cached): {"checkpoint": best.pt path, "checkpoint_sha256",
+    "val_mae_dy_m" (of best.pt), "val_std_dy_m", "epochs", "train_s"}. The key holds the
+    config (less progress/threads/data) and the labels table's hash; a killed run resumes."""
+    from slamsteer.learn.trainer import train
+
+    data = Path(config.data)
+    cfg = {k: v for k, v in config.model_dump(mode="json").items() if k not in _NOT_IN_KEY}
+
+    def work(folder: Path) -> dict:
+        resume = (folder / "last.pt").is_file()
+        if not resume and folder.exists():
+            for name in ("metrics.jsonl", "config.yaml"):
+                (folder / name).unlink(missing_ok=True)
+        t0 = time.perf_counter()
+        train(config, folder, resume=resume)
+        history = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
+        best = min(history, key=lambda h: h["val_mae"])
+        (folder / "last.pt").unlink(missing_ok=True)  # best.pt is what the studies drive
+        return {
+            "checkpoint": str(folder / "best.pt"),
+            "checkpoint_sha256": file_sha256(folder / "best.pt"),
+            "val_mae_dy_m": best["val_mae_dy_m"],
+            "val_mae_steering_deg": best["val_mae_steering_deg"],
+            "val_std_dy_m": best["val_std_dy_m"],
+            "best_epoch": best["epoch"],
+            "epochs": len(history),
+            "train_s": time.perf_counter() - t0,
+        }
+
+    return cache.cell(
+        study, params, work, config=cfg, inputs={"labels": labels_identity(data)}, label=label
+    )
+
+
+# ------------------------------------------------------------------------------ driving cells
+
+_TOWNS: dict[str, Any] = {}
+
+
+def town(name: str):
+    """The loaded town (kept for the session)."""
+    if name not in _TOWNS:
+        from slamsteer.sim.town import load_town
+
+        _TOWNS[name] = load_town(name)
+    return _TOWNS[name]
+
+
+def drive_config(settings: Settings, **kw):
+    """A ``DriveConfig`` with the settings' episode count and ``kw`` (defaults otherwise: the
+    control rate, observation path, throttle and alpha are DriveConfig's and the checkpoint's)."""
+    from slamsteer.drive import DriveConfig
+
+    return DriveConfig(**{"episodes": settings.episodes, **settings.drive, **kw})
+
+
+def controller_identity(spec: str) -> str:
+    """A reference's name, or ``sha256:<hex>`` of a checkpoint file."""
+    from slamsteer.drive import REFERENCES
+
+    return spec if spec in REFERENCES else "sha256:" + file_sha256(spec)
+
+
+def recovered_within(log: dict, dt: float, within_s: float, hold_s: float) -> bool:
+    """True when the car's box is in its own lane from some step at or before ``within_s``
+    seconds on for ``hold_s`` seconds (or to the episode's end), without leaving the road."""
+    own = np.asarray(log["in_own_lane"], bool)
+    hold = max(1, round(hold_s / dt))
+    for k in range(min(len(own), int(within_s / dt) + 1)):
+        window = own[k : k + hold]
+        if len(window) and window.all() and (len(window) == hold or k + hold >= len(own)):
+            return True
+    return False
+
+
+def summarise(result, config) -> dict:
+    """The compact JSON of a drive: the in-lane ratio and a few other aggregates with their
+    intervals, per manoeuvre, per episode (in-lane steps and counted steps, for pooling across
+    cells), the mean speed and steps/s."""
+    m = result.metrics
+    agg = m["aggregate"]
+    keys = ("in_lane", "left_road", "autonomy", "lateral_abs_p95_m", "off_road_share")
+    from slamsteer.drive.metrics import episode_metrics
+
+    speeds = [float(np.mean(r.log["speed"])) for r in result.results if len(r.log["speed"])]
+    per = [
+        episode_metrics(r, config.intervention_m, config.intervention_cost_s)
+        for r in result.results
+    ]
+    return {
+        **{k: agg[k] for k in keys if k in agg},
+        "episodes": m["episodes"],
+        "by_manoeuvre": m.get("by_manoeuvre", {}),
+        "mean_speed_mps": float(np.mean(speeds)) if speeds else math.nan,
+        "per_episode": {
+            "name": [p["name"] for p in per],
+            "in_lane_steps": [p["in_lane_steps"] for p in per],
+            "counted_steps": [p["counted_steps"] for p in per],
+            "status": [p["status"] for p in per],
+            "recovered_3s": [recovered_within(r.log, r.dt, 3.0, 1.0) for r in result.results],
+        },
+        "steps": int(result.stats.steps),
+        "steps_per_s": float(result.stats.steps_per_s),
+    }
+
+
+def drive_cell(
+    cache: Cache,
+    study: str,
+    params: dict,
+    controller: str,
+    config,
+    episodes: Callable[[list], list] | None = None,
+    episodes_key: Any = None,
+    label: str | None = None,
+) -> dict:
+    """Drive ``controller`` (a reference name or a checkpoint path) on the episodes of
+    ``config`` (optionally transformed by ``episodes``, named by ``episodes_key`` in the key),
+    once (cached); returns :func:`summarise`'s dict."""
+    from slamsteer.drive import load_controller, make_episodes, run_episodes
+
+    def work(folder: Path) -> dict:
+        t = town(config.town)
+        eps = make_episodes(t, config)
+        if episodes is not None:
+            eps = episodes(eps)
+        ctl = load_controller(controller, t.lane_width)
+        return summarise(run_episodes(ctl, eps, config, t), config)
+
+    return cache.cell(
+        study,
+        params,
+        work,
+        config={"drive": config.model_dump(mode="json"), "episodes": episodes_key},
+        inputs={"controller": controller_identity(controller)},
+        label=label,
+    )
+
+
+# ------------------------------------------------------------------------------ the context
+
+#: Cache folders of the cells several studies share (a model trained once, a drive run once).
+MODELS, DRIVES = "models", "drives"
+#: The models of the paper's comparison (the robust one joins with the weather issue, 10).
+KINDS = ("oracle", "vo_multi", "vo_single", "gt_labels")
+
+
+@dataclass
+class Context:
+    """What a study runs with: the cache, the data, the settings and the results folder."""
+
+    cache: Cache
+    data: StudyData
+    settings: Settings
+    results: Path = RESULTS
+
+    def model(
+        self, kind: str, study: str, town: str = "town1", k: int | None = None, seed: int = 0
+    ) -> dict | None:
+        """The training cell of ``kind`` (``vo_k`` with ``k``) on ``town``'s labels (the
+        oracle: its ``labels-gt`` data), ``seed``; None when that data is missing. Adds
+        ``"model"`` (a readable name) to the cell's result."""
+        data = self.data.get(town, "oracle" if kind == "oracle" else "labels")
+        if data is None:
+            return None
+        extra = {"seed": seed} if kind != "vo_k" else {"seed": seed, "k": k}
+        cfg = train_config(kind, data, self.settings, **extra)
+        name = kind if kind != "vo_k" else f"vo_k{k}"
+        params = {"model": name, "town": town, "seed": seed}
+        return {"model": name, **train_cell(self.cache, MODELS, params, cfg, label=study)}
+
+    def drive(
+        self, study: str, model: str, controller: str, config, tag: dict | None = None, **kw
+    ) -> dict:
+        """A drive cell (shared across studies: the key, not the study, decides identity); its
+        readable name holds the model and the config's values that differ from the defaults."""
+        from slamsteer.drive import DriveConfig
+
+        default = DriveConfig().model_dump(mode="json")
+        changed = {
+            k: v
+            for k, v in config.model_dump(mode="json").items()
+            if v != default[k] and k not in ("episodes", "town", "weather")
+        }
+        params = {"model": model, "town": config.town, "weather": config.weather, **changed}
+        params.update(tag or {})
+        return drive_cell(self.cache, DRIVES, params, controller, config, label=study, **kw)
+
+    def max_k(self, town: str = "town1") -> int:
+        return min(10, self.data.runs(town))
+
+
+# ------------------------------------------------------------------------------ pooling
+
+
+def pooled_in_lane(cells: list[dict], bootstrap: int = 2000, seed: int = 0) -> dict:
+    """The in-lane ratio pooled over the episodes of several drive cells (the steps of all of
+    them, as :func:`slamsteer.drive.metrics.aggregate` pools one drive) with the same 95 %
+    percentile bootstrap over episodes (``bootstrap`` draws; with one cell and the drive's
+    seed it reproduces that drive's interval)."""
+    num = np.concatenate([np.asarray(c["per_episode"]["in_lane_steps"], float) for c in cells])
+    den = np.concatenate([np.asarray(c["per_episode"]["counted_steps"], float) for c in cells])
+    n = len(num)
+    if n == 0:
+        return {"value": math.nan, "low": math.nan, "high": math.nan, "episodes": 0}
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 95]))
+    draws = np.empty(bootstrap)
+    for b in range(bootstrap):
+        w = np.bincount(rng.integers(0, n, n), minlength=n).astype(np.float64)
+        draws[b] = (w @ num) / (w @ den)
+    lo, hi = np.percentile(draws, [2.5, 97.5])
+    return {
+        "value": float(num.sum() / den.sum()),
+        "low": float(lo),
+        "high": float(hi),
+        "episodes": n,
+    }
+
+
+def episodes_for_halfwidth(cell: dict, target: float = 0.03, seed: int = 0) -> dict:
+    """How many episodes distributed like ``cell``'s give a 95 % bootstrap interval of
+    half-width ``target`` on the pooled in-lane ratio: the half-width at n episodes is
+    estimated by the bootstrap of :func:`pooled_in_lane` on the cell's episodes repeated to n
+    (so it scales as 1/sqrt(n)); returns the half-width measured on the cell's own episodes,
+    the smallest n (a multiple of the cell's count) reaching the target, and its half-width."""
+    base = pooled_in_lane([cell], seed=seed)
+    n0 = base["episodes"]
+    half0 = (base["high"] - base["low"]) / 2.0
+    if half0 <= target:
+        return {"episodes": n0, "halfwidth": half0, "measured_halfwidth": half0, "n_measured": n0}
+    reps = max(1, math.ceil((half0 / target) ** 2))
+    for r in range(max(1, reps - 1), reps + 4):
+        big = pooled_in_lane([cell] * r, seed=seed)
+        half = (big["high"] - big["low"]) / 2.0
+        if half <= target:
+            return {
+                "episodes": n0 * r,
+                "halfwidth": half,
+                "measured_halfwidth": half0,
+                "n_measured": n0,
+            }
+    return {"episodes": n0 * (reps + 3), "halfwidth": half, "measured_halfwidth": half0,
+            "n_measured": n0}  # fmt: skip
+
+
+def spearman(x: list[float], y: list[float]) -> float:
+    """Spearman's rank correlation (average ranks for ties); NaN for fewer than 3 pairs."""
+    from scipy.stats import spearmanr
+
+    if len(x) < 3:
+        return math.nan
+    return float(spearmanr(x, y).statistic)
+
+
+# ------------------------------------------------------------------------------ output
+
+
+def interval(v: dict | None, digits: int = 3) -> str:
+    """``0.912 [0.885, 0.938]`` of a {"value", "low", "high"} dict."""
+    if not v or v.get("value") is None or not math.isfinite(v["value"]):
+        return "n/a"
+    return f"{v['value']:.{digits}f} [{v['low']:.{digits}f}, {v['high']:.{digits}f}]"
+
+
+def write_result(study: str, doc: dict, out: Path = RESULTS) -> Path:
+    """Write ``out/<study>.json`` atomically; returns the path."""
+    path = Path(out) / f"{study}.json"
+    write_json(path, doc)
+    return path
+
+
+def figure(out: Path, study: str):
+    """A (fig, save) pair: ``save()`` writes ``out/<study>.png`` atomically and closes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from slamsteer.io.atomic import atomic_open
+
+    def save(fig) -> Path:
+        path = Path(out) / f"{study}.png"
+        with atomic_open(path, "wb") as handle:
+            fig.savefig(handle, format="png", dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        return path
+
+    return plt, save
+
+
+def errorbar(ax, x, intervals: list[dict], **kw):
+    """Plot {"value", "low", "high"} intervals at ``x`` with their 95 % bars."""
+    v = [c["value"] for c in intervals]
+    err = [[c["value"] - c["low"] for c in intervals], [c["high"] - c["value"] for c in intervals]]
+    return ax.errorbar(x, v, yerr=err, capsize=2, **kw)
+
+
+def skipped(study: str, reason: str, out: Path = RESULTS) -> dict:
+    """The result of a study that cannot run on this data (``reason`` says which is missing)."""
+    doc = {"study": study, "skipped": reason}
+    write_result(study, doc, out)
+    return doc

@@ -1,0 +1,115 @@
+"""Run the studies of issue 13, every cell cached: ``python -m eval.studies.run --data DIR
+--cache DIR [--quick] [--results DIR] [STUDY ...]``.
+
+STUDY: ``a`` .. ``i`` or a module name (``a_weathers``, ...); none = all, in the order a, b, c
+(with d), e, f, g, i, h (h reuses the cells of a and b). ``--quick``: 12 episodes per drive, 3
+training epochs, 1 seed, fewer weathers, k values, camera positions, perturbations, throttles,
+label errors and recovery starts (:class:`eval.studies.common.Settings`). Each computed cell
+prints its wall time; the end prints the slowest cells and writes ``RESULTS/suite.json`` (the
+settings, the per-study seconds, the slowest cells).
+
+Control rate: ``DriveConfig.control_hz`` (15 Hz, one control step every 2 recorded frames of
+the 30 fps recording): the network sees a new image every 0.37 m at 5.5 m/s; halving the rate
+halves the cost of a drive and doubles the delay between an error and its correction.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+import time
+from pathlib import Path
+
+from eval.studies import common
+from slamsteer.errors import UserError
+
+ORDER = (
+    "a_weathers",
+    "b_trajectories_camera",
+    "c_perturbations",
+    "e_speed",
+    "f_town_transfer",
+    "g_label_quality",
+    "i_recovery",
+    "h_offline_online",
+)
+
+
+def resolve(names: list[str]) -> list[str]:
+    if not names:
+        return list(ORDER)
+    out = []
+    for name in names:
+        hits = [m for m in ORDER if m == name or m.split("_")[0] == name]
+        if name == "d":
+            hits = ["c_perturbations"]
+        if not hits:
+            raise UserError(f"unknown study {name!r}; one of a..i or {', '.join(ORDER)}")
+        out += [h for h in hits if h not in out]
+    return out
+
+
+def run(
+    data: str | os.PathLike,
+    cache: str | os.PathLike,
+    studies: list[str] | None = None,
+    quick: bool = False,
+    results: str | os.PathLike = common.RESULTS,
+    settings: common.Settings | None = None,
+) -> dict:
+    """Run ``studies`` (module names, a..i; None: all); returns {study: result, "suite": the
+    cache report}."""
+    settings = settings or common.Settings.make(quick)
+    ctx = common.Context(
+        common.Cache(Path(cache)), common.StudyData.load(data), settings, Path(results)
+    )
+    out = {}
+    t0 = time.perf_counter()
+    for name in resolve(list(studies or [])):
+        t1 = time.perf_counter()
+        module = importlib.import_module(f"eval.studies.{name}")
+        out[name] = module.run(ctx)
+        print(f"{name}: {time.perf_counter() - t1:.1f} s", file=sys.stderr, flush=True)
+    report = ctx.cache.report()
+    report["wall_s"] = time.perf_counter() - t0
+    report["settings"] = {
+        "quick": settings.quick,
+        "episodes": settings.episodes,
+        "epochs": settings.epochs,
+        "seeds": settings.seeds,
+    }
+    report["control_hz"] = common.drive_config(settings).control_hz
+    common.write_result("suite", report, Path(results))
+    out["suite"] = report
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("studies", nargs="*", help="a..i or module names; none = all")
+    parser.add_argument("--data", required=True, help="the data step's folder (manifest.json)")
+    parser.add_argument("--cache", required=True, help="the cell cache folder")
+    parser.add_argument("--results", default=str(common.RESULTS), help="JSON and figures")
+    parser.add_argument("--quick", action="store_true", help="the <= 15 min version")
+    args = parser.parse_args(argv)
+    try:
+        out = run(args.data, args.cache, args.studies, args.quick, args.results)
+    except UserError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    rep = out["suite"]
+    print(
+        f"{rep['cells']} cells ({rep['computed']} computed, {rep['cached']} cached) in "
+        f"{rep['wall_s']:.0f} s; slowest:"
+    )
+    for c in rep["slowest"]:
+        print(
+            f"  {c['wall_s']:8.1f} s  {c['study']}: {c['cell']}{' (cached)' if c['cached'] else ''}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

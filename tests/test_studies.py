@@ -1,0 +1,204 @@
+"""The studies of issue 13 (eval/studies): the cell cache, the quick suite end to end on tiny
+data, the pooled interval, the label-error model of (g) and the perturbation hook.
+
+The camera hook (a +5 deg yaw moves the image content right by fx tan 5 deg) is tested in
+tests/test_drive.py::test_camera_changes_move_the_image_the_right_way; here only that the
+studies' camera settings reach those DriveConfig fields."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eval.studies import common
+from eval.studies.g_label_quality import perturb_poses, perturbed_map, up_axis
+from slamsteer.drive import DriveConfig, load_controller, make_episodes, run_episodes
+from slamsteer.io.poses import read_kitti_poses
+from tests.test_labels import line, to_map, write_map, write_run
+
+
+def _tiny_map(root: Path) -> Path:
+    """Three runs along a 90 m straight road (offsets 0.4 m left, 0, 0.3 m right) as a map of
+    the labels stage (map poses = ground truth in the first camera's frame)."""
+    arc = np.arange(0.0, 90.0, 0.5)
+    runs, origin = {}, None
+    for name, off in (("run_a", 0.4), ("run_b", 0.0), ("run_c", -0.3)):
+        world = line(arc, off)
+        origin = world[0] if origin is None else origin
+        steer = np.zeros(len(arc))
+        path = write_run(root / "rec" / name, world, steer, "CloudyNoon", size=(32, 32))
+        runs[name] = (path, to_map(world, origin), ["tracked"] * len(arc))
+    return write_map(root / "map", runs, "run_b")
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory) -> Path:
+    """A study data folder (no manifest: map/ and ds/, read as town1's) from the tiny map."""
+    from slamsteer.labels.config import LabelConfig
+    from slamsteer.labels.dataset import build_dataset
+
+    root = tmp_path_factory.mktemp("studydata")
+    map_dir = _tiny_map(root)
+    build_dataset(map_dir, root / "ds", LabelConfig(dx_m=2.0, report_dx_m=[2.0]), progress=False)
+    return root
+
+
+def tiny_settings() -> common.Settings:
+    """The quick suite's lists with 2 short episodes per drive and 1 epoch."""
+    return common.Settings(
+        quick=True,
+        episodes=2,
+        epochs=1,
+        seeds=1,
+        drive={"observation": "native128", "after_m": 4.0, "bootstrap": 200},
+    )
+
+
+def test_cache_second_run_does_no_work_and_gives_the_same_json(tmp_path):
+    calls = []
+
+    def work(folder: Path) -> dict:
+        calls.append(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "file.bin").write_bytes(b"x")
+        return {"value": 0.1 + 0.2, "arr": [1, 2]}
+
+    cache = common.Cache(tmp_path, quiet=True)
+    a = cache.cell("s", {"k": 3}, work, config={"c": 1}, inputs={"labels": "abc"})
+    b = common.Cache(tmp_path, quiet=True).cell("s", {"k": 3}, work, {"c": 1}, {"labels": "abc"})
+    assert a == b and len(calls) == 1
+    # another config, another input identity: another cell
+    cache.cell("s", {"k": 3}, work, config={"c": 2}, inputs={"labels": "abc"})
+    cache.cell("s", {"k": 3}, work, config={"c": 1}, inputs={"labels": "abd"})
+    assert len(calls) == 3
+    assert [r.cached for r in cache.records] == [False, False, False]
+    assert cache.report()["computed"] == 3
+
+
+def test_pooled_interval_of_one_drive_is_the_drive_metrics_interval():
+    from slamsteer.sim.town import load_town
+
+    town = load_town("town1")
+    config = DriveConfig(episodes=8, kinds=["corner"], after_m=6, bootstrap=300)
+    eps = make_episodes(town, config)
+    result = run_episodes(load_controller("zero"), eps, config, town)
+    cell = common.summarise(result, config)
+    pooled = common.pooled_in_lane([cell], bootstrap=300, seed=config.seed)
+    agg = result.metrics["aggregate"]["in_lane"]
+    assert pooled["low"] < pooled["high"]  # zero steering leaves the lane on some corners
+    for k in ("value", "low", "high"):
+        assert pooled[k] == pytest.approx(agg[k], abs=1e-12)
+    need = common.episodes_for_halfwidth(cell, target=0.03)
+    assert need["episodes"] > 8 and need["halfwidth"] <= 0.03
+
+
+def test_zero_perturbation_is_bit_identical_to_none():
+    from slamsteer.sim.town import load_town
+
+    town = load_town("town1")
+    base = dict(episodes=3, kinds=["corner"], after_m=6, bootstrap=100)
+    eps = make_episodes(town, DriveConfig(**base))
+    logs = {}
+    for name, extra in (
+        ("none", {}),
+        ("pct0", {"perturb_pct": 0.0, "perturb_deg": 30.0}),
+        ("deg0", {"perturb_pct": 60.0, "perturb_deg": 0.0}),
+        ("on", {"perturb_pct": 60.0}),
+    ):
+        res = run_episodes(load_controller("pure-pursuit"), eps, DriveConfig(**base, **extra), town)
+        logs[name] = [r.log for r in res.results]
+    for name in ("pct0", "deg0"):
+        for a, b in zip(logs["none"], logs[name]):
+            for col in ("x", "y", "yaw", "steering_rad"):
+                assert np.array_equal(a[col], b[col], equal_nan=True), (name, col)
+    assert not all(
+        np.array_equal(a["steering_rad"], b["steering_rad"], equal_nan=True)
+        for a, b in zip(logs["none"], logs["on"])
+    )
+
+
+def test_study_camera_settings_reach_the_drive_config():
+    from eval.studies.b_trajectories_camera import camera_config
+
+    s = common.Settings()
+    assert camera_config(s, "yaw", 5.0).camera_yaw_deg == 5.0
+    assert camera_config(s, "pitch", -5.0).camera_pitch_deg == -5.0
+    assert camera_config(s, "y", 0.5).camera_y_m == 0.5
+    assert camera_config(s, "none", 0.0) == common.drive_config(s)
+
+
+def test_label_error_model(tmp_path):
+    arc = np.arange(0.0, 400.0, 0.5)
+    poses = to_map(line(arc), line(arc)[0])
+    up = up_axis([poses])
+    assert up @ poses[0, :3, 1] < -0.99  # up is the cameras' -y (pitched 0.04 rad)
+    assert np.array_equal(perturb_poses(poses, up), poses)
+    lateral = np.cross(up, poses[1, :3, 3] - poses[0, :3, 3])
+    lateral /= np.linalg.norm(lateral)
+    drifted = perturb_poses(poses, up, drift_pct=2.0, seed=1)
+    e = (drifted[:, :3, 3] - poses[:, :3, 3]) @ lateral
+    rate = np.abs(np.diff(e)) / 0.5
+    assert rate.max() == pytest.approx(0.02, rel=1e-6)  # 2 % of the distance driven
+    assert np.abs(e).max() <= 0.02 * 25.0 + 1e-9  # bounded by the triangle's amplitude
+    assert np.ptp(e) > 0.9  # it does move: 1 m over a half period
+    jittered = perturb_poses(poses, up, jitter_m=0.1, seed=2)
+    d = jittered[:, :3, 3] - poses[:, :3, 3]
+    assert np.std(d @ lateral) == pytest.approx(0.1, rel=0.1)
+    assert np.abs(d @ up).max() < 1e-12  # horizontal only
+
+
+def test_zero_label_error_gives_the_labels_of_the_map(tiny_data, tmp_path):
+    import pyarrow.parquet as pq
+
+    from slamsteer.labels.config import LabelConfig
+    from slamsteer.labels.dataset import build_dataset
+
+    copy = perturbed_map(tiny_data / "map", tmp_path / "copy")
+    for run in ("run_a", "run_b", "run_c"):
+        a = (tiny_data / "map" / "runs" / run / "poses_kitti.txt").read_bytes()
+        assert (copy / "runs" / run / "poses_kitti.txt").read_bytes() == a
+    cfg = LabelConfig.load(tiny_data / "ds" / "config.yaml")
+    build_dataset(copy, tmp_path / "labels", cfg, images=False, progress=False)
+    a = pq.read_table(tiny_data / "ds" / "labels.parquet").to_pydict()
+    b = pq.read_table(tmp_path / "labels" / "labels.parquet").to_pydict()
+    for col in ("run", "frame", "dx", "dy", "steering_rad", "command", "gt_dy"):
+        assert a[col] == b[col], col
+    drifted = perturbed_map(tiny_data / "map", tmp_path / "drift", drift_pct=5.0)
+    p0 = read_kitti_poses(tiny_data / "map" / "runs" / "run_a" / "poses_kitti.txt")
+    p1 = read_kitti_poses(drifted / "runs" / "run_a" / "poses_kitti.txt")
+    assert np.abs(p1[:, :3, 3] - p0[:, :3, 3]).max() > 0.5
+
+
+def test_quick_suite_end_to_end_and_cached(tiny_data, tmp_path):
+    from eval.studies import run as suite
+
+    results, cache = tmp_path / "results", tmp_path / "cache"
+    first = suite.run(tiny_data, cache, None, results=results, settings=tiny_settings())
+    for name in suite.ORDER:
+        assert (results / f"{name}.json").is_file(), name
+        doc = json.loads((results / f"{name}.json").read_text())
+        if name == "f_town_transfer":
+            assert "town2" in doc["skipped"]  # the tiny data has no town2
+            continue
+        assert "skipped" not in doc, (name, doc.get("skipped"))
+        assert (results / f"{name}.png").is_file(), name
+    assert (results / "d_perturbation_spread.json").is_file()
+    a = json.loads((results / "a_weathers.json").read_text())
+    assert set(a["models"]) == {"vo_multi", "vo_single", "gt_labels"}
+    assert "oracle" in a["not_run"] and "vo_multi_robust" in a["not_run"]
+    g = json.loads((results / "g_label_quality.json").read_text())
+    clean, drift = g["rows"]
+    assert drift["label_dy_mae_m"] > clean["label_dy_mae_m"]
+    i = json.loads((results / "i_recovery.json").read_text())
+    assert i["grid"]["pure-pursuit"]["0m,0deg"]["recovered_3s"] == 1.0
+    assert first["suite"]["computed"] > 0
+
+    saved = {p.name: p.read_bytes() for p in results.glob("*.json") if p.name != "suite.json"}
+    second = suite.run(tiny_data, cache, None, results=results, settings=tiny_settings())
+    assert second["suite"]["computed"] == 0
+    assert second["suite"]["cached"] == first["suite"]["cells"]
+    for name, data in saved.items():
+        assert (results / name).read_bytes() == data, name
