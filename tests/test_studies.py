@@ -172,6 +172,7 @@ def test_zero_label_error_gives_the_labels_of_the_map(tiny_data, tmp_path):
     assert np.abs(p1[:, :3, 3] - p0[:, :3, 3]).max() > 0.5
 
 
+@pytest.mark.slow
 def test_quick_suite_end_to_end_and_cached(tiny_data, tmp_path):
     from eval.studies import run as suite
 

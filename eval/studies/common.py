@@ -283,7 +283,8 @@ def train_config(model: str, data: Path, settings: Settings, **overrides):
 
 
 def train_cell(cache: Cache, study: str, params: dict, config, label: str | None = None) -> dict:
-    """Train ``config`` once (cached): {"checkpoint": best.pt path, "checkpoint_sha256",
+    """Train ``config`` once (cached): {"checkpoint": best.pt path (stored relative to the
+    cache), "checkpoint_sha256",
     "val_mae_dy_m" (of best.pt), "val_std_dy_m", "epochs", "train_s"}. The key holds the
     config (less progress/threads/data) and the labels table's hash; a killed run resumes."""
     from slamsteer.learn.trainer import train
@@ -302,7 +303,7 @@ def train_cell(cache: Cache, study: str, params: dict, config, label: str | None
         best = min(history, key=lambda h: h["val_mae"])
         (folder / "last.pt").unlink(missing_ok=True)  # best.pt is what the studies drive
         return {
-            "checkpoint": str(folder / "best.pt"),
+            "checkpoint": str((folder / "best.pt").relative_to(cache.root)),
             "checkpoint_sha256": file_sha256(folder / "best.pt"),
             "val_mae_dy_m": best["val_mae_dy_m"],
             "val_mae_steering_deg": best["val_mae_steering_deg"],
@@ -312,9 +313,11 @@ def train_cell(cache: Cache, study: str, params: dict, config, label: str | None
             "train_s": time.perf_counter() - t0,
         }
 
-    return cache.cell(
+    result = cache.cell(
         study, params, work, config=cfg, inputs={"labels": labels_identity(data)}, label=label
     )
+    # stored relative to the cache (a cache moved or committed still finds its checkpoints)
+    return {**result, "checkpoint": str(cache.root / result["checkpoint"])}
 
 
 # ------------------------------------------------------------------------------ driving cells

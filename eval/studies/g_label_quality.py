@@ -207,7 +207,7 @@ def run(ctx: common.Context) -> dict:
             copy = perturbed_map(map_dir, folder / "map", jitter, drift, seed=0)
             out = labels_from(clean, copy, folder / "labels")
             shutil.rmtree(folder / "map")
-            return {**out, "labels": str(folder / "labels")}
+            return {**out, "labels": str((folder / "labels").relative_to(ctx.cache.root))}
 
         labels = ctx.cache.cell(
             STUDY,
@@ -216,7 +216,7 @@ def run(ctx: common.Context) -> dict:
             config={"clean_config": (clean / "config.yaml").read_text()},
             inputs={"map": map_id, "clean_labels": common.labels_identity(clean)},
         )
-        labels_dir = Path(labels["labels"])
+        labels_dir = ctx.cache.root / labels["labels"]
         seeds = []
         for seed in range(settings.seeds):
             cfg = common.train_config("vo_multi", labels_dir, settings, seed=seed)
