@@ -505,30 +505,35 @@ def pooled_in_lane(cells: list[dict], bootstrap: int = 2000, seed: int = 0) -> d
     }
 
 
-def episodes_for_halfwidth(cell: dict, target: float = 0.03, seed: int = 0) -> dict:
+def episodes_for_halfwidth(cell: dict, target: float = 0.03, seed: int = 0, draws: int = 5) -> dict:
     """How many episodes distributed like ``cell``'s give a 95 % bootstrap interval of
-    half-width ``target`` on the pooled in-lane ratio: the half-width at n episodes is
-    estimated by the bootstrap of :func:`pooled_in_lane` on the cell's episodes repeated to n
-    (so it scales as 1/sqrt(n)); returns the half-width measured on the cell's own episodes,
-    the smallest n (a multiple of the cell's count) reaching the target, and its half-width."""
+    half-width ``target`` on the pooled in-lane ratio. The half-width of :func:`pooled_in_lane`
+    falls as 1/sqrt(n): ``n = n0 (h0 / target)^2`` from the half-width ``h0`` of the cell's own
+    n0 episodes; checked by the same bootstrap on ``draws`` synthetic cells of n episodes drawn
+    (with replacement) from the cell's (``check_halfwidth``, their mean)."""
     base = pooled_in_lane([cell], seed=seed)
     n0 = base["episodes"]
     half0 = (base["high"] - base["low"]) / 2.0
-    if half0 <= target:
-        return {"episodes": n0, "halfwidth": half0, "measured_halfwidth": half0, "n_measured": n0}
-    reps = max(1, math.ceil((half0 / target) ** 2))
-    for r in range(max(1, reps - 1), reps + 4):
-        big = pooled_in_lane([cell] * r, seed=seed)
-        half = (big["high"] - big["low"]) / 2.0
-        if half <= target:
-            return {
-                "episodes": n0 * r,
-                "halfwidth": half,
-                "measured_halfwidth": half0,
-                "n_measured": n0,
+    n = max(1, math.ceil(n0 * (half0 / target) ** 2))
+    rng = np.random.default_rng(seed)
+    per = cell["per_episode"]
+    halves = []
+    for _ in range(draws):
+        pick = rng.integers(0, n0, n)
+        synthetic = {
+            "per_episode": {
+                "in_lane_steps": np.asarray(per["in_lane_steps"])[pick].tolist(),
+                "counted_steps": np.asarray(per["counted_steps"])[pick].tolist(),
             }
-    return {"episodes": n0 * (reps + 3), "halfwidth": half, "measured_halfwidth": half0,
-            "n_measured": n0}  # fmt: skip
+        }
+        iv = pooled_in_lane([synthetic], seed=seed)
+        halves.append((iv["high"] - iv["low"]) / 2.0)
+    return {
+        "episodes": n,
+        "check_halfwidth": float(np.mean(halves)),
+        "measured_halfwidth": half0,
+        "n_measured": n0,
+    }
 
 
 def spearman(x: list[float], y: list[float]) -> float:

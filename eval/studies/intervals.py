@@ -46,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
             print(
                 f"{path} ({n} episodes): in-lane {common.interval(own)} (half-width "
                 f"{(own['high'] - own['low']) / 2:.3f}); ±{args.target:g} needs "
-                f"{need['episodes']} episodes like these (half-width {need['halfwidth']:.3f})"
+                f"{need['episodes']} episodes like these (bootstrap of resampled sets that size: "
+                f"half-width {need['check_halfwidth']:.3f})"
             )
     return 0
 
