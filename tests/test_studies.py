@@ -203,3 +203,26 @@ def test_quick_suite_end_to_end_and_cached(tiny_data, tmp_path):
     assert second["suite"]["cached"] == first["suite"]["cells"]
     for name, data in saved.items():
         assert (results / name).read_bytes() == data, name
+
+
+def test_study_data_reads_the_data_steps_manifest(tiny_data, tmp_path):
+    root = tmp_path / "data"
+    root.mkdir()
+    (root / "manifest.json").write_text(
+        json.dumps(
+            {
+                "config": {"oracle_town": "town1"},
+                "datasets": {"town1": str(tiny_data / "ds"), "town2": "town2/ds", "oracle": "o/ds"},
+                "maps": {"town1": str(tiny_data / "map"), "town2": "town2/map"},
+            }
+        )
+    )
+    data = common.StudyData.load(root)
+    assert data.get("town1", "labels") == tiny_data / "ds"
+    assert data.get("town1", "map") == tiny_data / "map"
+    # listed but not written yet: missing, so their studies skip
+    assert data.towns["town2"]["labels"] == root / "town2" / "ds"
+    assert data.get("town2", "labels") is None and data.get("town1", "oracle") is None
+    assert data.runs("town1") == 3
+    with pytest.raises(common.UserError):
+        common.StudyData.load(tmp_path / "nothing")

@@ -15,11 +15,12 @@ Cells run in the order the studies call them (fixed loops over fixed parameter l
 records its wall time, so :meth:`Cache.report` says which cells dominate.
 
 **Study data** (``--data DIR``, :class:`StudyData`): ``DIR/manifest.json`` of the data step
-(``eval/studies/data.py``) with, per town, ``{"towns": {"town1": {"map": PATH, "labels": PATH,
-"oracle": PATH}, ...}}`` (paths relative to DIR or absolute; ``oracle`` a ``labels-gt``
-dataset of the 15 weathers). Without a manifest, a folder holding ``map/map.json`` and
-``ds/labels.parquet`` (the layout of a ``record`` + ``build-map`` + ``labels`` session such as
-``/tmp/lap3``) is read as town1's data.
+(``eval/studies/data.py``): ``"datasets"`` {town: labels folder, "oracle": the ``labels-gt``
+folder of the 15 weathers}, ``"maps"`` {town: map folder} (relative to DIR or absolute), and
+``config.oracle_town`` (the town the oracle's drives are in). A folder not written yet counts
+as missing (its studies are skipped with the reason). Without a manifest, a folder holding
+``map/map.json`` and ``ds/labels.parquet`` (the layout of a ``record`` + ``build-map`` +
+``labels`` session such as ``/tmp/lap3``) is read as town1's data.
 """
 
 from __future__ import annotations
@@ -207,15 +208,23 @@ class StudyData:
                 doc = json.loads(manifest.read_text())
             except json.JSONDecodeError as exc:
                 raise UserError(f"{manifest}: not valid JSON ({exc.msg})") from None
-            towns = {}
-            for town, entry in (doc.get("towns") or {}).items():
-                towns[town] = {
-                    k: (Path(v) if Path(v).is_absolute() else root / v)
-                    for k, v in entry.items()
-                    if k in ("map", "labels", "oracle") and v
-                }
+
+            def path(v: str) -> Path:
+                return Path(v) if Path(v).is_absolute() else root / v
+
+            datasets, maps = doc.get("datasets") or {}, doc.get("maps") or {}
+            towns: dict[str, dict[str, Path]] = {}
+            for town in sorted(set(maps) | (set(datasets) - {"oracle"})):
+                towns[town] = {}
+                if town in maps:
+                    towns[town]["map"] = path(maps[town])
+                if town in datasets:
+                    towns[town]["labels"] = path(datasets[town])
+            oracle_town = (doc.get("config") or {}).get("oracle_town", "town1")
+            if "oracle" in datasets:
+                towns.setdefault(oracle_town, {})["oracle"] = path(datasets["oracle"])
             if not towns:
-                raise UserError(f"{manifest}: no 'towns' with map / labels / oracle paths")
+                raise UserError(f"{manifest}: no 'datasets' or 'maps'")
             return cls(root, towns)
         if (root / "map" / "map.json").is_file() and (root / "ds" / "labels.parquet").is_file():
             return cls(root, {"town1": {"map": root / "map", "labels": root / "ds"}})
@@ -225,9 +234,14 @@ class StudyData:
         )
 
     def get(self, town: str, what: str) -> Path | None:
-        """The ``what`` ('map', 'labels' or 'oracle') folder of ``town``, or None."""
+        """The ``what`` ('map', 'labels' or 'oracle') folder of ``town``, or None when it is
+        not there yet (a dataset without ``labels.parquet``, a map without ``map.json``)."""
         path = self.towns.get(town, {}).get(what)
-        return path if path is not None and path.exists() else None
+        if path is None:
+            return None
+        return (
+            path if (path / ("map.json" if what == "map" else "labels.parquet")).is_file() else None
+        )
 
     def runs(self, town: str) -> int:
         """Runs in ``town``'s labels dataset (0 without one)."""
