@@ -51,6 +51,7 @@ def tiny_settings() -> common.Settings:
     return common.Settings(
         quick=True,
         episodes=2,
+        grid_episodes=2,
         epochs=1,
         seeds=1,
         drive={"observation": "native128", "after_m": 4.0, "bootstrap": 200},

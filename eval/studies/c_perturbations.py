@@ -14,12 +14,17 @@ from __future__ import annotations
 import numpy as np
 
 from eval.studies import common
-from eval.studies.b_trajectories_camera import camera_config, cameras, ks
+from eval.studies.b_trajectories_camera import camera_config, ks
 
 STUDY = "c_perturbations"
 STUDY_D = "d_perturbation_spread"
 PCTS = (0.0, 10.0, 20.0, 30.0, 40.0, 50.0)
 QUICK_PCTS = (0.0, 30.0)
+#: The camera positions (c) averages over: the training mount and one change per axis of (b)
+#: (all nine of (b) would make (c) alone 450 drives of the full suite).
+CAMERAS = (("none", 0.0), ("yaw", 5.0), ("pitch", 5.0), ("y", 0.5))
+#: k values of (c) in the full suite (those the data has).
+KS = (1, 2, 4, 6, 8, 10)
 
 
 def run(ctx: common.Context) -> dict:
@@ -27,16 +32,17 @@ def run(ctx: common.Context) -> dict:
     if ctx.data.get("town1", "labels") is None:
         return common.skipped(STUDY, "needs town1's labels", ctx.results)
     pcts = QUICK_PCTS if settings.quick else PCTS
-    cams = (("none", 0.0),) if settings.quick else cameras(settings)
+    cams = (("none", 0.0),) if settings.quick else CAMERAS
     rows: dict[int, dict[float, dict]] = {}
-    for k in ks(ctx):
+    k_values = ks(ctx) if settings.quick else [k for k in ks(ctx) if k in KS]
+    for k in k_values:
         cell = ctx.model("vo_k", STUDY, k=k)
         rows[k] = {}
         for pct in pcts:
             per_cam = [
                 ctx.drive(
                     STUDY, f"vo_k{k}", cell["checkpoint"],
-                    camera_config(settings, axis, value, perturb_pct=pct),
+                    camera_config(settings, axis, value, main=False, perturb_pct=pct),
                 )
                 for axis, value in cams
             ]  # fmt: skip

@@ -259,13 +259,16 @@ class StudyData:
 @dataclass
 class Settings:
     """How much of each study a run does: ``quick`` (fewer episodes and values, short
-    training) or the full suite. ``episodes``: episodes per driving cell (None: every episode
-    of the town, 340 in town1); ``epochs``: training epochs (None: the config file's);
-    ``seeds``: training seeds where a study has them (g); ``drive``: DriveConfig values of every
-    drive (tests: a cheaper observation, shorter episodes)."""
+    training) or the full suite. ``episodes``: episodes of a headline drive (None: every
+    episode of the town, 340 in town1: a model at in-lane 0.67 then gets ±0.034);
+    ``grid_episodes``: of the other drives (68: one per town1 manoeuvre; a grid's points are
+    read together, and (c) pools its camera positions); ``epochs``: training epochs (None:
+    the config file's); ``seeds``: training seeds where a study has them (g); ``drive``:
+    DriveConfig values of every drive (tests: a cheaper observation, shorter episodes)."""
 
     quick: bool = False
     episodes: int | None = None
+    grid_episodes: int | None = 68
     epochs: int | None = None
     seeds: int = 3
     drive: dict = field(default_factory=dict)
@@ -273,7 +276,7 @@ class Settings:
     @classmethod
     def make(cls, quick: bool) -> Settings:
         if quick:
-            return cls(quick=True, episodes=12, epochs=3, seeds=1)
+            return cls(quick=True, episodes=12, grid_episodes=12, epochs=3, seeds=1)
         return cls()
 
 
@@ -348,12 +351,23 @@ def town(name: str):
     return _TOWNS[name]
 
 
-def drive_config(settings: Settings, **kw):
-    """A ``DriveConfig`` with the settings' episode count and ``kw`` (defaults otherwise: the
-    control rate, observation path, throttle and alpha are DriveConfig's and the checkpoint's)."""
+def drive_config(settings: Settings, main: bool | None = None, **kw):
+    """A ``DriveConfig`` with the settings' ``drive`` values and ``kw`` (defaults otherwise: the
+    control rate, observation path, throttle and alpha are DriveConfig's and the checkpoint's).
+
+    Episodes: ``settings.episodes`` for a headline cell (``main``; None decides: CloudyNoon,
+    the training camera, no perturbation, the default throttle and starts), else
+    ``settings.grid_episodes`` (the grids around it: weathers, cameras, perturbations,
+    throttles, recovery starts, label errors)."""
     from slamsteer.drive import DriveConfig
 
-    return DriveConfig(**{"episodes": settings.episodes, **settings.drive, **kw})
+    base = DriveConfig(**{**settings.drive, **kw})
+    if main is None:
+        default = DriveConfig(**settings.drive).model_dump()
+        changed = {k for k, v in base.model_dump().items() if v != default[k]} - {"town"}
+        main = base.weather == "CloudyNoon" and not (changed - {"weather"})
+    episodes = settings.episodes if main else settings.grid_episodes
+    return base.model_copy(update={"episodes": episodes})
 
 
 def controller_identity(spec: str) -> str:

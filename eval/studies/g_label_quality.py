@@ -227,7 +227,7 @@ def run(ctx: common.Context) -> dict:
                 STUDY,
                 f"vo_multi[{name}]s{seed}",
                 trained["checkpoint"],
-                common.drive_config(settings),
+                common.drive_config(settings, main=False),
             )
             seeds.append({"seed": seed, "val_mae_dy_m": trained["val_mae_dy_m"], "drive": drive})
         pooled = common.pooled_in_lane([s["drive"] for s in seeds])
