@@ -270,7 +270,7 @@ class Settings:
     episodes: int | None = None
     grid_episodes: int | None = 68
     epochs: int | None = None
-    seeds: int = 3
+    seeds: int = 2
     drive: dict = field(default_factory=dict)
 
     @classmethod

@@ -182,8 +182,7 @@ def labels_from(clean_labels: Path, map_copy: Path, out_dir: Path) -> dict:
 #: The error levels: (name, jitter_m, drift_pct).
 LEVELS = (
     ("clean", 0.0, 0.0),
-    ("jitter 0.05 m", 0.05, 0.0),
-    ("jitter 0.2 m", 0.2, 0.0),
+    ("jitter 0.1 m", 0.1, 0.0),
     ("drift 0.5 %", 0.0, 0.5),
     ("drift 1 %", 0.0, 1.0),
     ("drift 2 %", 0.0, 2.0),
