@@ -227,3 +227,22 @@ def test_study_data_reads_the_data_steps_manifest(tiny_data, tmp_path):
     assert data.runs("town1") == 3
     with pytest.raises(common.UserError):
         common.StudyData.load(tmp_path / "nothing")
+
+
+def test_a_given_checkpoint_replaces_the_training_cell(tiny_data, tmp_path):
+    from slamsteer.learn.trainer import train
+    from tests.test_learn import small_config
+
+    train(small_config(tiny_data / "ds", epochs=1), tmp_path / "t")
+    best = tmp_path / "t" / "best.pt"
+    ctx = common.Context(
+        common.Cache(tmp_path / "cache", quiet=True),
+        common.StudyData.load(tiny_data),
+        tiny_settings(),
+        tmp_path / "results",
+        {"vo_multi": best},
+    )
+    cell = ctx.model("vo_multi", "a_weathers")
+    assert cell["checkpoint"] == str(best.resolve()) and cell["given"]
+    assert cell["checkpoint_sha256"] == common.file_sha256(best)
+    assert not ctx.cache.records  # nothing trained

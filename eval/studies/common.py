@@ -337,6 +337,28 @@ def train_cell(cache: Cache, study: str, params: dict, config, label: str | None
     return {**result, "checkpoint": str(cache.root / result["checkpoint"])}
 
 
+def checkpoint_cell(path: str | os.PathLike) -> dict:
+    """A training cell's result for an existing checkpoint (``--checkpoint NAME=PATH``): its
+    best epoch's validation figures from the history it holds."""
+    import torch
+
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    history = ckpt.get("history") or []
+    if not history:
+        raise UserError(f"{path}: a checkpoint without its training history")
+    best = min(history, key=lambda h: h["val_mae"])
+    return {
+        "checkpoint": str(Path(path).resolve()),
+        "checkpoint_sha256": file_sha256(path),
+        "val_mae_dy_m": best["val_mae_dy_m"],
+        "val_mae_steering_deg": best["val_mae_steering_deg"],
+        "val_std_dy_m": best["val_std_dy_m"],
+        "best_epoch": best["epoch"],
+        "epochs": len(history),
+        "given": True,
+    }
+
+
 # ------------------------------------------------------------------------------ driving cells
 
 _TOWNS: dict[str, Any] = {}
@@ -469,6 +491,8 @@ class Context:
     data: StudyData
     settings: Settings
     results: Path = RESULTS
+    #: model name (``vo_multi``, ``vo_k3``, ...) -> a checkpoint to use instead of training one
+    checkpoints: dict[str, Path] = field(default_factory=dict)
 
     def model(
         self, kind: str, study: str, town: str = "town1", k: int | None = None, seed: int = 0
@@ -476,12 +500,14 @@ class Context:
         """The training cell of ``kind`` (``vo_k`` with ``k``) on ``town``'s labels (the
         oracle: its ``labels-gt`` data), ``seed``; None when that data is missing. Adds
         ``"model"`` (a readable name) to the cell's result."""
+        name = kind if kind != "vo_k" else f"vo_k{k}"
+        if town == "town1" and seed == 0 and name in self.checkpoints:
+            return {"model": name, **checkpoint_cell(self.checkpoints[name])}
         data = self.data.get(town, "oracle" if kind == "oracle" else "labels")
         if data is None:
             return None
         extra = {"seed": seed} if kind != "vo_k" else {"seed": seed, "k": k}
         cfg = train_config(kind, data, self.settings, **extra)
-        name = kind if kind != "vo_k" else f"vo_k{k}"
         params = {"model": name, "town": town, "seed": seed}
         return {"model": name, **train_cell(self.cache, MODELS, params, cfg, label=study)}
 

@@ -69,6 +69,9 @@ def run(ctx: common.Context) -> dict:
     heads = QUICK_HEADINGS if settings.quick else HEADINGS
     cfg = common.drive_config(settings, variants=["centre"])
     t = common.town(cfg.town)
+    from slamsteer.drive import make_episodes
+
+    candidates = len(make_episodes(t, cfg))
     grid: dict[str, dict] = {}
     for name, spec in controllers(ctx).items():
         grid[name] = {}
@@ -85,6 +88,7 @@ def run(ctx: common.Context) -> dict:
                     "lateral_m": lat,
                     "heading_deg": head,
                     "episodes": int(len(rec)),
+                    "dropped_off_road": candidates - int(len(rec)),
                     "recovered_3s": float(rec.mean()) if len(rec) else None,
                     "in_lane": cell["in_lane"],
                 }

@@ -1,12 +1,13 @@
 """Run the studies of issue 13, every cell cached: ``python -m eval.studies.run --data DIR
---cache DIR [--quick] [--results DIR] [STUDY ...]``.
+--cache DIR [--quick] [--results DIR] [--checkpoint NAME=PATH ...] [STUDY ...]``.
 
 STUDY: ``a`` .. ``i`` or a module name (``a_weathers``, ...); none = all, in the order a, b, c
 (with d), e, f, g, i, h (h reuses the cells of a and b). ``--quick``: 12 episodes per drive, 3
 training epochs, 1 seed, fewer weathers, k values, camera positions, perturbations, throttles,
 label errors and recovery starts (:class:`eval.studies.common.Settings`). Each computed cell
 prints its wall time; the end prints the slowest cells and writes ``RESULTS/suite.json`` (the
-settings, the per-study seconds, the slowest cells).
+settings, the per-study seconds, the slowest cells). ``--checkpoint vo_multi=best.pt`` drives
+an existing checkpoint as that town1 model instead of training one (a lead's diagnosis model).
 
 Control rate: ``DriveConfig.control_hz`` (15 Hz, one control step every 2 recorded frames of
 the 30 fps recording): the network sees a new image every 0.37 m at 5.5 m/s; halving the rate
@@ -58,12 +59,17 @@ def run(
     quick: bool = False,
     results: str | os.PathLike = common.RESULTS,
     settings: common.Settings | None = None,
+    checkpoints: dict[str, Path] | None = None,
 ) -> dict:
     """Run ``studies`` (module names, a..i; None: all); returns {study: result, "suite": the
-    cache report}."""
+    cache report}. ``checkpoints``: model name -> a checkpoint used instead of training it."""
     settings = settings or common.Settings.make(quick)
     ctx = common.Context(
-        common.Cache(Path(cache)), common.StudyData.load(data), settings, Path(results)
+        common.Cache(Path(cache)),
+        common.StudyData.load(data),
+        settings,
+        Path(results),
+        dict(checkpoints or {}),
     )
     out = {}
     t0 = time.perf_counter()
@@ -93,9 +99,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache", required=True, help="the cell cache folder")
     parser.add_argument("--results", default=str(common.RESULTS), help="JSON and figures")
     parser.add_argument("--quick", action="store_true", help="the <= 15 min version")
+    parser.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        metavar="NAME=PATH",
+        help="drive this checkpoint as model NAME (vo_multi, gt_labels, vo_k3, ...) of town1, "
+        "seed 0, instead of training it",
+    )
     args = parser.parse_args(argv)
     try:
-        out = run(args.data, args.cache, args.studies, args.quick, args.results)
+        given = {}
+        for item in args.checkpoint:
+            name, sep, path = item.partition("=")
+            if not sep or not Path(path).is_file():
+                raise UserError(f"--checkpoint {item!r}: expected NAME=PATH of a checkpoint file")
+            given[name] = Path(path)
+        out = run(args.data, args.cache, args.studies, args.quick, args.results, checkpoints=given)
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
