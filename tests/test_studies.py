@@ -77,6 +77,10 @@ def test_cache_second_run_does_no_work_and_gives_the_same_json(tmp_path):
     assert len(calls) == 3
     assert [r.cached for r in cache.records] == [False, False, False]
     assert cache.report()["computed"] == 3
+    cache.cell("t", {"k": 3}, work, config={"c": 1}, inputs={"labels": "abc"})  # asked again
+    cache.cell("t", {"k": 3}, work, config={"c": 1}, inputs={"labels": "abc"})
+    rep = cache.report()
+    assert len(calls) == 4 and rep["cells"] == 4 and rep["requests"] == 5
 
 
 def test_pooled_interval_of_one_drive_is_the_drive_metrics_interval():

@@ -168,18 +168,24 @@ class Cache:
         return json.loads(path.read_text())["result"]
 
     def report(self, top: int = 10) -> dict:
-        """Cells of this session: counts, computed and cached seconds, the ``top`` slowest."""
-        done = [r for r in self.records if not r.cached]
-        slow = sorted(self.records, key=lambda r: -r.wall_s)[:top]
-        by_study: dict[str, float] = {}
+        """Cells of this session, each counted once (a cell several studies ask for goes to the
+        first): counts, computed and cached seconds, seconds per study, the ``top`` slowest."""
+        unique: dict[str, CellRecord] = {}
         for r in self.records:
+            unique.setdefault(r.key, r)
+        cells = list(unique.values())
+        done = [r for r in cells if not r.cached]
+        slow = sorted(cells, key=lambda r: -r.wall_s)[:top]
+        by_study: dict[str, float] = {}
+        for r in cells:
             by_study[r.study] = by_study.get(r.study, 0.0) + r.wall_s
         return {
-            "cells": len(self.records),
+            "cells": len(cells),
+            "requests": len(self.records),
             "computed": len(done),
-            "cached": len(self.records) - len(done),
+            "cached": len(cells) - len(done),
             "computed_s": sum(r.wall_s for r in done),
-            "all_cells_s": sum(r.wall_s for r in self.records),
+            "all_cells_s": sum(r.wall_s for r in cells),
             "by_study_s": by_study,
             "slowest": [
                 {"study": r.study, "cell": r.name, "wall_s": r.wall_s, "cached": r.cached}
@@ -522,7 +528,7 @@ class Context:
         changed = {
             k: v
             for k, v in config.model_dump(mode="json").items()
-            if v != default[k] and k not in ("episodes", "town", "weather")
+            if v != default[k] and k not in ("episodes", "town", "weather", *self.settings.drive)
         }
         params = {"model": model, "town": config.town, "weather": config.weather, **changed}
         params.update(tag or {})
