@@ -156,3 +156,28 @@ def relocalize_command(
     refused = [a for a in additions if not a.relocalized]
     if refused:
         raise typer.Exit(1)
+
+
+@app.command("densify")
+def densify_command(
+    map_dir: Path = typer.Argument(..., metavar="MAP", help="Map folder of 'slamsteer build-map'."),
+    config: Path | None = typer.Option(
+        None, "--config", "-c", metavar="FILE.yaml", help="DenseConfig YAML (defaults otherwise)."
+    ),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
+) -> None:
+    """Fuse the stereo depth of every run's keyframes (and the road planes where stereo fails)
+    into a coloured mesh, MAP/dense/mesh.ply, for the replay world. Resumes after the runs an
+    interrupted call finished."""
+    from slamsteer.mapping.dense import DenseConfig, densify
+
+    cfg = DenseConfig.load(config) if config else DenseConfig()
+    report = densify(map_dir, cfg, progress=not quiet)
+    runs = ", ".join(f"{n} {report.seconds[n]:.0f} s" for n in report.runs_done) or "none"
+    typer.echo(
+        f"wrote {report.mesh}: {report.vertices} vertices, {report.triangles} triangles "
+        f"({report.mesh_bytes / 2**20:.0f} MiB), grid {report.blocks} blocks "
+        f"({report.grid_bytes / 2**20:.0f} MiB); runs fused now: {runs}; resumed: "
+        f"{', '.join(report.runs_resumed) or 'none'}; road fill {100 * report.road_fill_share:.0f} "
+        "% of the fused pixels"
+    )

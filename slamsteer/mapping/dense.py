@@ -1,0 +1,497 @@
+"""Dense geometry of a map: stereo depth of every run's keyframes fused into one coloured mesh.
+
+For each keyframe of each run (DESIGN.md section 5 map, the run's images and ``calib.txt``):
+
+1. the left and right images, downscaled by ``DenseConfig.scale`` (``cv2.INTER_AREA``), give a
+   disparity by OpenCV's semi-global matching (:func:`stereo_depth`), hence a depth
+   ``z = fx * baseline / disparity`` (metres along the camera's z axis);
+2. where stereo finds nothing (the textureless road), the pixel's ray is cut with the keyframe's
+   fitted road plane (:func:`slamsteer.mapping.posegraph.ground_observations`, the planes of the
+   pose graph's road factors; the run's median plane where a keyframe has none) up to
+   ``road_max_m`` (:func:`road_depth`);
+3. the depth and the left colours are integrated into Open3D's tensor ``VoxelBlockGrid`` (TSDF,
+   weight, colour) along the keyframe's optimised pose ``map_from_cam``.
+
+The runs of a map fill each other's holes: one grid for all of them. Marching cubes then gives
+a mesh in the MAP frame (the first left camera of the base run, OpenCV axes, metres), written
+as ``<map>/dense/mesh.ply`` (float32 positions, RGB colours in [0, 1]) with ``dense.json``
+(timings, counts, memory) and ``config.yaml``.
+
+Resumable per run: after each run the grid is saved as ``dense/state/grid-<k>.npz`` (``k`` runs
+integrated, map order; written to a temp name and renamed), so an interrupted ``slamsteer
+densify`` starts after the last run it finished, if the config and runs are unchanged
+(``dense/state/identity.json``). Every output is atomic. Mapping never imports the simulator:
+only the map and the runs' images and calibration are read here.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydantic import Field
+
+from slamsteer.camera import scale_intrinsics
+from slamsteer.config import StageConfig
+from slamsteer.errors import UserError
+from slamsteer.io.atomic import atomic_open, write_json
+
+#: Where a map keeps its dense geometry, and the mesh's file name there.
+DENSE_DIR = "dense"
+MESH_FILE = "mesh.ply"
+#: The road planes of the fused keyframes and the backdrop colours (see :func:`densify`).
+ROAD_FILE = "road.npz"
+
+
+class DenseConfig(StageConfig):
+    """Settings of ``slamsteer densify``.
+
+    Stereo (at ``scale`` of the recorded size): ``num_disparities`` (multiple of 16, pixels at
+    that scale) and ``block_size`` of OpenCV's SGBM, its uniqueness and speckle filters;
+    disparities under ``min_disparity_px`` are dropped. Road fill: pixels without stereo whose
+    ray meets the keyframe's road plane nearer than ``road_max_m`` take that depth. Fusion:
+    ``voxel_m`` voxels in blocks of ``block_resolution``^3, truncation ``trunc_voxels`` voxels,
+    depths beyond ``depth_max_m`` ignored, every ``keyframe_stride``-th keyframe; the mesh keeps
+    surfaces seen with a weight of at least ``min_weight``."""
+
+    scale: float = Field(0.5, gt=0.0, le=1.0)
+    num_disparities: int = Field(64, ge=16, multiple_of=16)
+    block_size: int = Field(5, ge=3)
+    uniqueness_ratio: int = Field(10, ge=0)
+    speckle_window: int = Field(50, ge=0)
+    speckle_range: int = Field(2, ge=0)
+    min_disparity_px: float = Field(1.0, gt=0.0)
+    road_fill: bool = True
+    road_max_m: float = Field(15.0, gt=0.0)
+    voxel_m: float = Field(0.2, gt=0.0)
+    block_resolution: int = Field(8, ge=4)
+    trunc_voxels: float = Field(4.0, gt=1.0)
+    depth_max_m: float = Field(15.0, gt=0.0)
+    keyframe_stride: int = Field(1, ge=1)
+    min_weight: float = Field(1.0, ge=0.0)
+    block_count: int = Field(50_000, ge=1000, description="initial hash map capacity (grows)")
+
+
+@dataclass
+class DenseReport:
+    """What :func:`densify` did: the mesh path, runs integrated now and resumed from disk,
+    keyframes fused, seconds per run, the mesh's counts and bytes, the grid's blocks and bytes."""
+
+    mesh: Path
+    runs_done: list[str]
+    runs_resumed: list[str]
+    keyframes: int
+    seconds: dict[str, float] = field(default_factory=dict)
+    vertices: int = 0
+    triangles: int = 0
+    mesh_bytes: int = 0
+    blocks: int = 0
+    grid_bytes: int = 0
+    road_fill_share: float = 0.0
+
+    def as_dict(self) -> dict:
+        return {
+            "mesh": str(self.mesh),
+            "runs_done": self.runs_done,
+            "runs_resumed": self.runs_resumed,
+            "keyframes": self.keyframes,
+            "seconds": self.seconds,
+            "vertices": self.vertices,
+            "triangles": self.triangles,
+            "mesh_bytes": self.mesh_bytes,
+            "blocks": self.blocks,
+            "grid_bytes": self.grid_bytes,
+            "road_fill_share": self.road_fill_share,
+        }
+
+
+# ------------------------------------------------------------------------------- depth
+
+
+def make_matcher(config: DenseConfig):
+    """The OpenCV ``StereoSGBM`` of ``config`` (grey images)."""
+    import cv2
+
+    b = config.block_size
+    return cv2.StereoSGBM_create(
+        minDisparity=0,
+        numDisparities=config.num_disparities,
+        blockSize=b,
+        P1=8 * b * b,
+        P2=32 * b * b,
+        disp12MaxDiff=1,
+        uniquenessRatio=config.uniqueness_ratio,
+        speckleWindowSize=config.speckle_window,
+        speckleRange=config.speckle_range,
+        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    )
+
+
+def stereo_depth(
+    left_gray: np.ndarray, right_gray: np.ndarray, fx: float, baseline: float, matcher, config
+) -> np.ndarray:
+    """(H, W) float32 depth (m, camera z) of a rectified grey pair (H, W) uint8 from the SGBM
+    ``matcher``; 0 where there is no disparity of at least ``config.min_disparity_px``."""
+    disparity = matcher.compute(left_gray, right_gray).astype(np.float32) / 16.0
+    ok = disparity >= config.min_disparity_px
+    depth = np.zeros(disparity.shape, np.float32)
+    depth[ok] = fx * baseline / disparity[ok]
+    return depth
+
+
+def road_depth(
+    normal_cam: np.ndarray, height_m: float, K: np.ndarray, shape: tuple[int, int], max_m: float
+) -> np.ndarray:
+    """(H, W) float32 depth (m, camera z) where each pixel's ray meets the road plane
+    ``normal_cam . x + height_m = 0`` (camera frame, normal up) in front of the camera and
+    nearer than ``max_m`` (depth z); 0 elsewhere (above the horizon, too far)."""
+    h, w = shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rx = (u - K[0, 2]) / K[0, 0]
+    ry = (v - K[1, 2]) / K[1, 1]
+    n = np.asarray(normal_cam, np.float64)
+    denom = n[0] * rx + n[1] * ry + n[2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = -height_m / denom
+    ok = (denom < 0) & (z > 0) & (z < max_m)
+    return np.where(ok, z, 0.0).astype(np.float32)
+
+
+def keyframe_road_planes(keyframes, ground_config) -> tuple[np.ndarray, np.ndarray]:
+    """Per keyframe (K,): the road plane in its camera frame, ``normals`` (K, 3) (up) and
+    ``heights`` (K,) m, from :func:`slamsteer.mapping.posegraph.ground_observations` (the planes
+    the pose graph's road factors use); the run's median plane where a keyframe has none (the
+    camera is fixed to the car). UserError when the run has no road plane at all."""
+    from slamsteer.mapping.posegraph import ground_observations
+
+    config = ground_config.model_copy(update={"enabled": True})
+    observations = {o.keyframe_id: o for o in ground_observations(keyframes, config)}
+    if not observations:
+        raise UserError("no road plane found in any keyframe; densify with road_fill: false")
+    median_n = np.median([o.normal_cam for o in observations.values()], axis=0)
+    median_n /= np.linalg.norm(median_n)
+    median_h = float(np.median([o.height_m for o in observations.values()]))
+    normals = np.empty((len(keyframes), 3))
+    heights = np.empty(len(keyframes))
+    for i, kf in enumerate(keyframes):
+        o = observations.get(int(kf.id))
+        normals[i], heights[i] = (o.normal_cam, o.height_m) if o else (median_n, median_h)
+    return normals, heights
+
+
+# ------------------------------------------------------------------------------ fusion
+
+
+def _identity(m, config: DenseConfig) -> dict:
+    runs = []
+    for name, run in m.runs.items():
+        poses = np.ascontiguousarray(run.world_from_cam, np.float64)
+        runs.append(
+            {"name": name, "path": str(run.path), "poses": hashlib.sha1(poses).hexdigest()[:16]}
+        )
+    return {"config": config.model_dump(mode="json"), "runs": runs}
+
+
+def _new_grid(config: DenseConfig):
+    import open3d as o3d
+    import open3d.core as o3c
+
+    return o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight", "color"),
+        attr_dtypes=(o3c.float32, o3c.uint16, o3c.uint16),
+        attr_channels=((1), (1), (3)),
+        voxel_size=config.voxel_m,
+        block_resolution=config.block_resolution,
+        block_count=config.block_count,
+        device=o3c.Device("CPU:0"),
+    )
+
+
+def _bytes_per_block(config: DenseConfig) -> int:
+    return config.block_resolution**3 * (4 + 2 + 3 * 2)  # tsdf f32, weight u16, colour 3 x u16
+
+
+def _save_grid(grid, path: Path) -> None:
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.npz")
+    try:
+        grid.save(str(tmp))
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _state(dense: Path, identity: dict) -> tuple[int, Path | None]:
+    """(runs already integrated, their grid file) from ``dense/state``; (0, None) when there is
+    no state or it belongs to another config or other runs (the state is then cleared)."""
+    state = dense / "state"
+    ident = state / "identity.json"
+    if ident.is_file():
+        try:
+            same = json.loads(ident.read_text()) == identity
+        except (OSError, json.JSONDecodeError):
+            same = False
+        if same:
+            grids = sorted(state.glob("grid-*.npz"), key=lambda p: int(p.stem.split("-")[1]))
+            grids = [g for g in grids if (state / f"side-{g.stem.split('-')[1]}.npz").is_file()]
+            if grids:
+                return int(grids[-1].stem.split("-")[1]), grids[-1]
+            return 0, None
+    shutil.rmtree(state, ignore_errors=True)
+    state.mkdir(parents=True, exist_ok=True)
+    write_json(ident, identity)
+    return 0, None
+
+
+def integrate_run(grid, run, calib, config: DenseConfig, ground_config, progress=None) -> dict:
+    """Fuse the keyframes of one map run (:class:`slamsteer.mapping.store.RunMap`) into
+    ``grid`` along their optimised poses (map_from_cam). Returns counts (keyframes, pixels of
+    stereo, pixels of road fill), the per-row colour sums ``backdrop_sum`` (H, 3) and counts
+    ``backdrop_count`` (H,) of the pixels left out of the grid (no depth or beyond
+    ``depth_max_m``: the sky and the far scene), and the road plane of every fused keyframe
+    (``frame_index`` (K,), ``normals`` (K, 3), ``heights`` (K,), camera frame)."""
+    import cv2
+    import open3d as o3d
+    import open3d.core as o3c
+
+    from slamsteer.io.sequence import open_sequence
+
+    seq = open_sequence(run.path, run.layout or None)
+    size = (round(calib.width * config.scale), round(calib.height * config.scale))
+    backdrop_sum = np.zeros((size[1], 3))
+    backdrop_count = np.zeros(size[1])
+    K = scale_intrinsics(calib.K, config.scale, config.scale)
+    intrinsic = o3c.Tensor(K, o3c.float64)
+    matcher = make_matcher(config)
+    keyframes = run.keyframes[:: config.keyframe_stride]
+    normals, heights = keyframe_road_planes(keyframes, ground_config)
+    stereo_px = road_px = 0
+    trunc = config.trunc_voxels
+    for i, kf in enumerate(keyframes):
+        frame = seq[int(kf.frame_index)]
+        left, right = frame.left, frame.right
+        if config.scale != 1.0:
+            left = cv2.resize(left, size, interpolation=cv2.INTER_AREA)
+            right = cv2.resize(right, size, interpolation=cv2.INTER_AREA)
+        gray_l = left if left.ndim == 2 else cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
+        gray_r = right if right.ndim == 2 else cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
+        depth = stereo_depth(gray_l, gray_r, K[0, 0], calib.baseline, matcher, config)
+        stereo_px += int(np.count_nonzero(depth))
+        if config.road_fill:
+            road = road_depth(normals[i], heights[i], K, depth.shape, config.road_max_m)
+            fill = (depth == 0) & (road > 0)
+            depth[fill] = road[fill]
+            road_px += int(np.count_nonzero(fill))
+        colour = left if left.ndim == 3 else np.repeat(left[..., None], 3, axis=2)
+        unfused = (depth == 0) | (depth > config.depth_max_m)
+        backdrop_sum += np.einsum("hw,hwc->hc", unfused, colour.astype(np.float64))
+        backdrop_count += unfused.sum(1)
+        depth_im = o3d.t.geometry.Image(o3c.Tensor(depth))
+        colour_im = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(colour, np.float32) / 255))
+        cam_from_map = np.linalg.inv(run.world_from_cam[int(kf.frame_index)])
+        extrinsic = o3c.Tensor(cam_from_map, o3c.float64)
+        blocks = grid.compute_unique_block_coordinates(
+            depth_im, intrinsic, extrinsic, 1.0, config.depth_max_m, trunc
+        )
+        grid.integrate(
+            blocks, depth_im, colour_im, intrinsic, extrinsic, 1.0, config.depth_max_m, trunc
+        )
+        if progress:
+            progress(i + 1, len(keyframes))
+    return {
+        "keyframes": len(keyframes),
+        "stereo_px": stereo_px,
+        "road_px": road_px,
+        "backdrop_sum": backdrop_sum,
+        "backdrop_count": backdrop_count,
+        "frame_index": np.array([kf.frame_index for kf in keyframes], np.int64),
+        "normals": normals,
+        "heights": heights,
+    }
+
+
+def densify(
+    map_path: str | os.PathLike,
+    config: DenseConfig | None = None,
+    progress: bool = False,
+    stop_after: int | None = None,
+) -> DenseReport:
+    """Fuse every run of the map at ``map_path`` into ``<map>/dense/mesh.ply`` (see the module
+    docstring); resumes after the runs a previous call finished. ``stop_after``: integrate at
+    most this many runs now and return without a mesh (an interruption, for tests)."""
+    import open3d as o3d
+
+    from slamsteer.mapping.config import MapConfig
+    from slamsteer.mapping.store import load_map
+
+    config = config or DenseConfig()
+    map_path = Path(map_path)
+    m = load_map(map_path)
+    cfg_path = map_path / "config.yaml"
+    ground = (MapConfig.load(cfg_path) if cfg_path.is_file() else MapConfig()).graph.ground
+    dense = map_path / DENSE_DIR
+    dense.mkdir(exist_ok=True)
+    done, grid_file = _state(dense, _identity(m, config))
+    if grid_file is not None:
+        grid = o3d.t.geometry.VoxelBlockGrid.load(str(grid_file))
+    else:
+        grid = _new_grid(config)
+    names = list(m.runs)
+    report = DenseReport(dense / MESH_FILE, [], names[:done], 0)
+    side: dict[str, np.ndarray] = {}
+    if done:
+        side = dict(np.load(dense / "state" / f"side-{done}.npz"))
+    stereo_px = int(side.get("stereo_px", 0))
+    road_px = int(side.get("road_px", 0))
+    for k, name in enumerate(names[done:], start=done):
+        if stop_after is not None and len(report.runs_done) >= stop_after:
+            return report
+        t0 = time.perf_counter()
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(desc=f"densify {name}", unit="kf", dynamic_ncols=True)
+
+        def tick(i: int, total: int, bar=bar) -> None:
+            bar.total = total
+            bar.n = i
+            bar.refresh()
+
+        counts = integrate_run(grid, m.runs[name], m.calib, config, ground, tick if bar else None)
+        if bar:
+            bar.close()
+        report.runs_done.append(name)
+        report.keyframes += counts["keyframes"]
+        stereo_px += counts["stereo_px"]
+        road_px += counts["road_px"]
+        side["backdrop_sum"] = side.get("backdrop_sum", 0) + counts["backdrop_sum"]
+        side["backdrop_count"] = side.get("backdrop_count", 0) + counts["backdrop_count"]
+        for key in ("frame_index", "normals", "heights"):
+            side[f"{name}/{key}"] = counts[key]
+        side["stereo_px"], side["road_px"] = np.int64(stereo_px), np.int64(road_px)
+        state = dense / "state"
+        with atomic_open(state / f"side-{k + 1}.npz", "wb") as handle:
+            np.savez(handle, **side)
+        _save_grid(grid, state / f"grid-{k + 1}.npz")  # last: it marks the run as done
+        for old in [*state.glob("grid-*.npz"), *state.glob("side-*.npz")]:
+            if old.stem.split("-")[1] != str(k + 1):
+                old.unlink()
+        report.seconds[name] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    mesh = grid.extract_triangle_mesh(weight_threshold=config.min_weight)
+    report.seconds["extract"] = time.perf_counter() - t0
+    positions = mesh.vertex.positions.numpy()
+    report.vertices = len(positions)
+    report.triangles = len(mesh.triangle.indices) if "indices" in mesh.triangle else 0
+    if report.triangles == 0:
+        raise UserError(f"{map_path}: the fused mesh is empty (no stereo depth in any keyframe)")
+    report.mesh_bytes = int(
+        sum(mesh.vertex[k].numpy().nbytes for k in ("positions", "colors", "normals"))
+        + mesh.triangle.indices.numpy().nbytes
+    )
+    report.blocks = int(grid.hashmap().size())
+    report.grid_bytes = report.blocks * _bytes_per_block(config)
+    total_px = stereo_px + road_px
+    report.road_fill_share = road_px / total_px if total_px else 0.0
+    count = np.maximum(side["backdrop_count"], 1)[:, None]
+    road = {k: v for k, v in side.items() if "/" in k}
+    with atomic_open(dense / ROAD_FILE, "wb") as handle:
+        np.savez(
+            handle,
+            backdrop_rgb=(side["backdrop_sum"] / count).astype(np.float32),
+            backdrop_K=scale_intrinsics(m.calib.K, config.scale, config.scale),
+            **road,
+        )
+    config.save(dense / "config.yaml")
+    write_json(dense / "dense.json", report.as_dict())
+    tmp = dense / f".mesh.tmp-{os.getpid()}.ply"  # last: the mesh marks a finished densify
+    try:
+        o3d.t.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False)
+        with open(tmp, "rb") as handle:
+            os.fsync(handle.fileno())
+        os.replace(tmp, report.mesh)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return report
+
+
+# ---------------------------------------------------------------------------------- load
+
+
+@dataclass
+class DenseMesh:
+    """A map's fused mesh in the MAP frame (OpenCV axes of the base run's first left camera,
+    metres): ``positions`` (V, 3) float32, ``colors`` (V, 3) float32 RGB in [0, 1],
+    ``triangles`` (T, 3) int32; ``backdrop_rgb`` (H, 3) float32 0..255, the mean colour per
+    image row of what the grid left out (sky, far scene) in the images of intrinsics
+    ``backdrop_K``; ``camera_height_m`` the median camera height over the fused road planes."""
+
+    positions: np.ndarray
+    colors: np.ndarray
+    triangles: np.ndarray
+    backdrop_rgb: np.ndarray | None = None
+    backdrop_K: np.ndarray | None = None
+    camera_height_m: float | None = None
+
+
+def mesh_path(map_path: str | os.PathLike) -> Path:
+    """``<map>/dense/mesh.ply``, or a UserError saying how to make it."""
+    path = Path(map_path) / DENSE_DIR / MESH_FILE
+    if not path.is_file():
+        raise UserError(
+            f"{map_path}: the map has no dense geometry ({DENSE_DIR}/{MESH_FILE}); "
+            f"make it with: slamsteer densify {map_path}"
+        )
+    return path
+
+
+def load_mesh(map_path: str | os.PathLike) -> DenseMesh:
+    """The :class:`DenseMesh` of a densified map (UserError naming ``slamsteer densify`` when the
+    map has none)."""
+    import open3d as o3d
+
+    path = mesh_path(map_path)
+    mesh = o3d.t.io.read_triangle_mesh(str(path))
+    if "indices" not in mesh.triangle or len(mesh.triangle.indices) == 0:
+        raise UserError(f"{path}: empty or unreadable mesh; run slamsteer densify again")
+    colors = (
+        mesh.vertex.colors.numpy().astype(np.float32)
+        if "colors" in mesh.vertex
+        else np.full((len(mesh.vertex.positions), 3), 0.5, np.float32)
+    )
+    if colors.max(initial=0.0) > 1.0:
+        colors = colors / 255.0
+    out = DenseMesh(
+        mesh.vertex.positions.numpy().astype(np.float32),
+        colors,
+        mesh.triangle.indices.numpy().astype(np.int32),
+    )
+    road = path.parent / ROAD_FILE
+    if road.is_file():
+        with np.load(road) as data:
+            out.backdrop_rgb = data["backdrop_rgb"]
+            out.backdrop_K = data["backdrop_K"]
+            heights = [data[k] for k in data.files if k.endswith("/heights")]
+            if heights:
+                out.camera_height_m = float(np.median(np.concatenate(heights)))
+    return out
+
+
+__all__ = [
+    "DENSE_DIR",
+    "MESH_FILE",
+    "DenseConfig",
+    "DenseMesh",
+    "DenseReport",
+    "densify",
+    "load_mesh",
+    "mesh_path",
+]

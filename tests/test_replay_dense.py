@@ -1,0 +1,103 @@
+"""Dense geometry of a map (issue 15, slamsteer.mapping.dense): the depth helpers against exact
+geometry, the mapping wall, densify on a small rendered map (tests/conftest.py ``dense_map``):
+its mesh and report, resumable after an interruption, atomic."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from slamsteer.mapping.dense import (
+    DenseConfig,
+    densify,
+    load_mesh,
+    make_matcher,
+    road_depth,
+    stereo_depth,
+)
+from tests.conftest import REPLAY_DENSE
+
+K = np.array([[128.0, 0.0, 127.5], [0.0, 128.0, 127.5], [0.0, 0.0, 1.0]])
+DENSE = DenseConfig(**REPLAY_DENSE)
+
+
+def test_road_depth_meets_the_plane_and_nothing_above_the_horizon():
+    normal = np.array([0.0, -1.0, 0.0])  # a level road 1.5 m below the camera
+    depth = road_depth(normal, 1.5, K, (256, 256), max_m=20.0)
+    v = np.arange(256)
+    expected = np.where(v > 127.5, 1.5 * 128.0 / np.maximum(v - 127.5, 1e-9), 0.0)
+    expected[expected >= 20.0] = 0.0
+    np.testing.assert_allclose(depth[:, 100], expected, rtol=1e-5)
+    assert not depth[:128].any()  # above the horizon: no road
+
+
+def test_stereo_depth_of_a_shifted_texture():
+    rng = np.random.default_rng(0)
+    left = cv2.resize(rng.integers(0, 255, (64, 64), dtype=np.uint8), (256, 256))
+    shift = 16
+    right = np.zeros_like(left)
+    right[:, :-shift] = left[:, shift:]  # a fronto-parallel plane at fx * b / 16
+    cfg = DenseConfig()
+    depth = stereo_depth(left, right, 128.0, 0.5, make_matcher(cfg), cfg)
+    inner = depth[20:-20, 80:-20]
+    assert np.median(inner) == pytest.approx(128.0 * 0.5 / shift, rel=0.01)
+    assert np.mean(np.abs(inner - 4.0) < 0.1) > 0.9
+
+
+def test_dense_keeps_the_mapping_wall():
+    code = (
+        "import sys, slamsteer.mapping.dense\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'rerun') "
+        "or m.startswith('slamsteer.sim')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_densify_writes_a_mesh_with_its_report(dense_map):
+    _, path, report = dense_map
+    assert report.runs_done == ["run_000", "run_001"] and report.runs_resumed == []
+    mesh = load_mesh(path)
+    assert len(mesh.triangles) == report.triangles > 1000
+    assert 0.0 <= mesh.colors.min() and mesh.colors.max() <= 1.0
+    info = json.loads((path / "dense" / "dense.json").read_text())
+    assert info["triangles"] == report.triangles and info["grid_bytes"] > 0
+    assert (path / "dense" / "config.yaml").is_file()
+    # the road fill took part: the road is textureless in places
+    assert 0.0 < report.road_fill_share < 1.0
+
+
+def _sorted_rows(a: np.ndarray) -> np.ndarray:
+    return a[np.lexsort(a.T[::-1])]
+
+
+def test_densify_resumes_after_an_interruption_to_the_same_mesh(small_map, dense_map, tmp_path):
+    _, out = small_map
+    _, straight, _ = dense_map
+    path = tmp_path / "map"
+    shutil.copytree(out, path)
+    first = densify(path, DENSE, stop_after=1)
+    assert first.runs_done == ["run_000"]
+    dense = path / "dense"
+    assert not (dense / "mesh.ply").exists()  # interrupted: no mesh, no temp files
+    assert sorted(p.name for p in (dense / "state").iterdir()) == [
+        "grid-1.npz",
+        "identity.json",
+        "side-1.npz",
+    ]
+    assert not list(dense.glob(".*"))
+    second = densify(path, DENSE)
+    assert second.runs_resumed == ["run_000"] and second.runs_done == ["run_001"]
+    a, b = load_mesh(path), load_mesh(straight)  # the same surface (the hash map's order
+    assert len(a.triangles) == len(b.triangles)  # after a reload may differ)
+    np.testing.assert_array_equal(_sorted_rows(a.positions), _sorted_rows(b.positions))
+    np.testing.assert_array_equal(_sorted_rows(a.colors), _sorted_rows(b.colors))
+    # another config starts over
+    third = densify(path, DENSE.model_copy(update={"voxel_m": 0.25}), stop_after=1)
+    assert third.runs_resumed == []
