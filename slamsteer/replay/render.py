@@ -1,0 +1,304 @@
+"""Renderers of a map's fused mesh (:mod:`slamsteer.mapping.dense`) at arbitrary camera poses.
+
+Two back ends draw the same vertex-coloured triangles through the same pinhole model (OpenCV
+camera frame, the centre of pixel (0, 0) at (0, 0); :func:`slamsteer.sim.render.gl_projection`):
+
+- :class:`MeshRenderer`: moderngl on EGL (Mesa llvmpipe on a machine without a GPU), cameras
+  batched into one tall framebuffer (one viewport per camera), triangles sorted into
+  ``cell_m`` squares of the ground plane so each camera draws only the cells within
+  ``range_m`` in front of it, colours interpolated per vertex, no lighting (the colours are the
+  recorded images'); one ``glReadPixels`` per batch;
+- :class:`RaycastRenderer`: Open3D's Embree ``RaycastingScene``, the colour of a hit
+  interpolated from its triangle's vertices by the hit's barycentric coordinates.
+
+``eval/bench_replay.py --renderers`` times both on the same mesh and poses; the replay world
+uses the faster, :class:`MeshRenderer` (figures in that benchmark's docstring).
+
+Both return :class:`ReplayImages`: ``rgb`` (B, H, W, 3) uint8 and ``hole`` (B, H, W) bool, the
+pixels no triangle covers (they show the :class:`Backdrop` when the renderer has one, else
+:data:`BACKGROUND`). Poses are ``world_from_cam`` (B, 4, 4) in
+the mesh's frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Background of the pixels no triangle covers (RGB uint8): a mid grey.
+BACKGROUND = (128, 128, 128)
+
+_VERTEX = """
+#version 330
+uniform mat4 clip_from_world;
+in vec3 in_position;
+in vec3 in_color;
+out vec3 v_color;
+void main() {
+    v_color = in_color;
+    gl_Position = clip_from_world * vec4(in_position, 1.0);
+}
+"""
+
+_FRAGMENT = """
+#version 330
+in vec3 v_color;
+out vec4 f_color;
+void main() {
+    f_color = vec4(v_color, 1.0);
+}
+"""
+
+
+@dataclass
+class ReplayImages:
+    """``rgb`` (B, H, W, 3) uint8 renders and ``hole`` (B, H, W) bool (no mesh there)."""
+
+    rgb: np.ndarray
+    hole: np.ndarray
+
+
+def sort_into_cells(
+    positions: np.ndarray, triangles: np.ndarray, cell_m: float, axes: tuple[int, int] = (0, 1)
+):
+    """Triangles (T, 3) sorted by the ground cell (``cell_m`` squares of coordinates ``axes`` of
+    their first vertex). Returns (sorted triangles, cell keys (C, 2) int, start (C,), count (C,)
+    in triangles)."""
+    xy = positions[triangles[:, 0]][:, list(axes)]
+    cells = np.floor(xy / cell_m).astype(np.int64)
+    order = np.lexsort((cells[:, 1], cells[:, 0]))
+    cells = cells[order]
+    keys, start, count = np.unique(cells, axis=0, return_index=True, return_counts=True)
+    return triangles[order], keys, start, count
+
+
+class Backdrop:
+    """What the holes of a render show: the recorded images' mean colour per image row of what
+    the mesh left out (``rgb`` (H, 3), 0..255, rows of images of intrinsics ``K``; the sky and
+    the far scene), looked up by each pixel's elevation above the camera's horizon (the
+    recording's camera was level on the car, so a row is an elevation angle)."""
+
+    def __init__(self, rgb: np.ndarray, K: np.ndarray) -> None:
+        self.rgb = np.asarray(rgb, np.float32)
+        self.K = np.asarray(K, np.float64)
+
+    def fill(self, rgb: np.ndarray, hole: np.ndarray, poses: np.ndarray, K: np.ndarray) -> None:
+        """Paint the ``hole`` pixels of ``rgb`` (B, H, W, 3) in place for cameras ``poses``
+        (B, 4, 4 world_from_cam, z up) of intrinsics ``K``."""
+        b, h, w = hole.shape
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+        for i in range(b):
+            if not hole[i].any():
+                continue
+            d = ray[hole[i]] @ poses[i, :3, :3].T  # world directions of the hole pixels
+            tan_down = -d[:, 2] / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
+            row = np.clip(np.rint(self.K[1, 2] + self.K[1, 1] * tan_down), 0, len(self.rgb) - 1)
+            rgb[i][hole[i]] = np.rint(self.rgb[row.astype(np.int64)]).astype(np.uint8)
+
+
+class MeshRenderer:
+    """Batched GL renderer of a vertex-coloured mesh (see the module docstring).
+
+    ``positions`` (V, 3) float32 metres and ``colors`` (V, 3) float32 RGB in [0, 1] in a world
+    frame whose ground is the plane of coordinates 0 and 1 (z up), ``triangles`` (T, 3).
+    ``backdrop``: (rgb, K) of a :class:`Backdrop` for the holes; ``height_at``: a function of
+    camera positions (B, 2) giving the road's height (B,) m there, added to the cameras' z (the
+    drive loop's poses are planar; a map's road is not exactly)."""
+
+    def __init__(
+        self,
+        positions: np.ndarray,
+        colors: np.ndarray,
+        triangles: np.ndarray,
+        cell_m: float = 8.0,
+        range_m: float = 40.0,
+        max_stack_pixels: int = 8192,
+        backdrop: tuple[np.ndarray | None, np.ndarray | None] = (None, None),
+        height_at=None,
+    ) -> None:
+        import moderngl
+
+        from slamsteer.errors import UserError
+
+        try:
+            self.ctx = moderngl.create_context(standalone=True, backend="egl")
+        except Exception as exc:  # noqa: BLE001 - any EGL failure is the same fix
+            raise UserError(
+                f"cannot create an EGL GL context ({exc}); install Mesa's EGL and llvmpipe "
+                "(Debian: libegl1 libgl1-mesa-dri)"
+            ) from None
+        positions = np.ascontiguousarray(positions, np.float32)
+        tri, keys, start, count = sort_into_cells(positions, np.asarray(triangles), cell_m)
+        self.cell_m = cell_m
+        self.range_m = range_m
+        self.cell_keys = keys
+        self.cell_centres = (keys + 0.5) * cell_m
+        self.cell_start = start * 3
+        self.cell_count = count * 3
+        self.max_stack_pixels = max_stack_pixels
+        self.prog = self.ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
+        data = np.concatenate([positions, np.asarray(colors, np.float32)], axis=1)
+        self.vbo = self.ctx.buffer(np.ascontiguousarray(data, np.float32).tobytes())
+        self.ibo = self.ctx.buffer(np.ascontiguousarray(tri, np.int32).tobytes())
+        self.vao = self.ctx.vertex_array(
+            self.prog, [(self.vbo, "3f 3f", "in_position", "in_color")], self.ibo, 4
+        )
+        self._targets: dict[tuple[int, int, int], tuple] = {}
+        self.triangles = len(tri)
+        self.backdrop = Backdrop(*backdrop) if backdrop[0] is not None else None
+        self.height_at = height_at
+
+    def _target(self, width: int, height: int, tiles: int):
+        key = (width, height, tiles)
+        if key not in self._targets:
+            color = self.ctx.renderbuffer((width, height * tiles), components=4)
+            depth = self.ctx.depth_renderbuffer((width, height * tiles))
+            self._targets[key] = (self.ctx.framebuffer([color], depth), color, depth)
+        return self._targets[key][0]
+
+    def visible_cells(self, world_from_cam: np.ndarray, K: np.ndarray, width: int) -> np.ndarray:
+        """Indices of the cells a camera (4x4 world_from_cam) may see: centre within
+        ``range_m`` + the cell's half diagonal and inside the horizontal field of view widened
+        by that half diagonal."""
+        pos = world_from_cam[:3, 3]
+        fwd = world_from_cam[:3, 2]
+        rel = self.cell_centres - pos[:2]
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        half = self.cell_m * math.sqrt(0.5)
+        near = dist <= self.range_m + half
+        f2 = fwd[:2] / max(np.hypot(fwd[0], fwd[1]), 1e-9)
+        along = rel @ f2
+        across = np.abs(rel[:, 0] * f2[1] - rel[:, 1] * f2[0])
+        tan_half = (width / 2.0 + 1.0) / K[0, 0]
+        inside = across <= np.maximum(along, 0.0) * tan_half + half
+        return np.nonzero(near & inside & (along >= -half))[0]
+
+    def _ranges(self, cells: np.ndarray) -> list[tuple[int, int]]:
+        """Contiguous (first index, count) ranges of the index buffer covering ``cells``."""
+        out: list[tuple[int, int]] = []
+        for c in cells:
+            s, n = int(self.cell_start[c]), int(self.cell_count[c])
+            if out and out[-1][0] + out[-1][1] == s:
+                out[-1] = (out[-1][0], out[-1][1] + n)
+            else:
+                out.append((s, n))
+        return out
+
+    def render(
+        self,
+        world_from_cam: np.ndarray,
+        weather=None,
+        seed=None,
+        frame=None,
+        K: np.ndarray | None = None,
+        width: int = 256,
+        height: int = 256,
+        eye: int = 0,
+    ) -> ReplayImages:
+        """(B, H, W) images of B poses (B, 4, 4) ``world_from_cam``, intrinsics ``K`` (3x3).
+        ``weather``, ``seed``, ``frame``, ``eye`` are accepted for the drive loop's renderer
+        interface and ignored: the replay shows whatever weather was recorded."""
+        from slamsteer.sim.render import gl_projection
+
+        poses = np.asarray(world_from_cam, np.float64).reshape(-1, 4, 4)
+        if K is None:
+            raise ValueError("MeshRenderer.render: K is required")
+        if self.height_at is not None:
+            poses = poses.copy()
+            poses[:, 2, 3] += self.height_at(poses[:, :2, 3])
+        P = gl_projection(np.asarray(K, np.float64), width, height, near=0.1, far=500.0)
+        n = len(poses)
+        per = max(1, min(n, self.max_stack_pixels // height))
+        rgb = np.empty((n, height, width, 3), np.uint8)
+        hole = np.empty((n, height, width), bool)
+        bg = tuple(c / 255.0 for c in BACKGROUND)
+        for g0 in range(0, n, per):
+            group = poses[g0 : g0 + per]
+            fbo = self._target(width, height, per)
+            fbo.use()
+            self.ctx.enable(self.ctx.DEPTH_TEST)
+            self.ctx.disable(self.ctx.CULL_FACE)
+            fbo.clear(*bg, 0.0, depth=1.0)
+            for b, pose in enumerate(group):
+                fbo.viewport = (0, b * height, width, height)
+                clip = (P @ np.linalg.inv(pose)).astype(np.float32)
+                self.prog["clip_from_world"].write(clip.T.tobytes())
+                for first, count in self._ranges(self.visible_cells(pose, K, width)):
+                    self.vao.render(self.ctx.TRIANGLES, vertices=count, first=first)
+            raw = fbo.read(viewport=(0, 0, width, height * per), components=4)
+            img = np.frombuffer(raw, np.uint8).reshape(per, height, width, 4)[: len(group)]
+            rgb[g0 : g0 + len(group)] = img[..., :3]
+            hole[g0 : g0 + len(group)] = img[..., 3] == 0
+        if self.backdrop is not None:
+            self.backdrop.fill(rgb, hole, poses, K)
+        return ReplayImages(rgb, hole)
+
+    def close(self) -> None:
+        for fbo, color, depth in self._targets.values():
+            fbo.release()
+            color.release()
+            depth.release()
+        self._targets.clear()
+        self.vao.release()
+        self.vbo.release()
+        self.ibo.release()
+        self.prog.release()
+        self.ctx.release()
+
+
+class RaycastRenderer:
+    """Open3D ``RaycastingScene`` renderer of the same mesh (see the module docstring)."""
+
+    def __init__(self, positions: np.ndarray, colors: np.ndarray, triangles: np.ndarray) -> None:
+        import open3d as o3d
+        import open3d.core as o3c
+
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(
+            o3c.Tensor(np.ascontiguousarray(positions, np.float32)),
+            o3c.Tensor(np.ascontiguousarray(triangles, np.uint32)),
+        )
+        self.colors = np.asarray(colors, np.float32)
+        self.triangles = np.asarray(triangles, np.int64)
+
+    def render(
+        self,
+        world_from_cam: np.ndarray,
+        weather=None,
+        seed=None,
+        frame=None,
+        K: np.ndarray | None = None,
+        width: int = 256,
+        height: int = 256,
+        eye: int = 0,
+    ) -> ReplayImages:
+        """As :meth:`MeshRenderer.render`."""
+        import open3d.core as o3c
+
+        poses = np.asarray(world_from_cam, np.float64).reshape(-1, 4, 4)
+        u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+        dirs_cam = np.stack(
+            [(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1
+        )
+        rays = np.empty((len(poses), height, width, 6), np.float32)
+        for b, pose in enumerate(poses):
+            rays[b, ..., :3] = pose[:3, 3]
+            rays[b, ..., 3:] = dirs_cam @ pose[:3, :3].T
+        hits = self.scene.cast_rays(o3c.Tensor(rays))
+        prim = hits["primitive_ids"].numpy().astype(np.int64)
+        uv = hits["primitive_uvs"].numpy()
+        hole = prim == self.scene.INVALID_ID
+        prim[hole] = 0
+        tri = self.triangles[prim]
+        w1, w2 = uv[..., 0:1], uv[..., 1:2]
+        c = (1 - w1 - w2) * self.colors[tri[..., 0]] + w1 * self.colors[tri[..., 1]]
+        c += w2 * self.colors[tri[..., 2]]
+        rgb = np.clip(np.rint(c * 255.0), 0, 255).astype(np.uint8)
+        rgb[hole] = BACKGROUND
+        return ReplayImages(rgb, hole)
+
+    def close(self) -> None:
+        pass
