@@ -16,6 +16,12 @@ def drive(
     ),
     out: Path = typer.Option(..., "--out", help="Output folder (summary.json, episodes.parquet)."),
     town: str = typer.Option("town1", help="Town name or .yaml path."),
+    world: Path | None = typer.Option(
+        None,
+        "--world",
+        metavar="MAP",
+        help="Drive in a map's replayed mesh instead of a town (slamsteer densify MAP first).",
+    ),
     weather: str = typer.Option("CloudyNoon", help="CARLA 0.8 weather name."),
     episodes: int | None = typer.Option(
         None, min=1, help="Keep the first N episodes (turns of both directions come first)."
@@ -50,16 +56,16 @@ def drive(
     from slamsteer.drive.api import run_episodes
     from slamsteer.drive.config import DriveConfig
     from slamsteer.drive.controllers import load_controller
-    from slamsteer.drive.episodes import make_episodes
     from slamsteer.drive.output import check_out_dir, identity, write_outputs, write_video
+    from slamsteer.drive.world import load_world, world_episodes
     from slamsteer.errors import UserError
-    from slamsteer.sim.town import load_town
     from slamsteer.sim.weather import get_weather
 
     if throttle is not None and speed is not None:
         raise UserError("give --throttle or --speed, not both")
     fields = {
         "town": town,
+        "world": None if world is None else str(world),
         "weather": weather,
         "seed": seed,
         "episodes": episodes,
@@ -80,9 +86,9 @@ def drive(
         fields["observation"] = observation
     config = DriveConfig.from_dict(fields, source="slamsteer drive options")
     get_weather(config.weather)
-    town_ = load_town(config.town)
+    town_ = load_world(config.town, config.world)
     ctrl = load_controller(controller, town_.lane_width)
-    eps = make_episodes(town_, config)
+    eps = world_episodes(town_, config)
     video_ep = None
     if video is not None:
         names = [e.name for e in eps]

@@ -41,9 +41,9 @@ def run_episodes(
     ``town``: the loaded town (default ``load_town(config.town)``); ``renderer``: reuse one
     made by :class:`slamsteer.drive.observe.Camera` for ``config.observation``."""
     if town is None:
-        from slamsteer.sim.town import load_town
+        from slamsteer.drive.world import load_world
 
-        town = load_town(config.town)
+        town = load_world(config.town, config.world)
     results, stats = step_episodes(
         controller, episodes, config, town, renderer=renderer, progress=progress
     )
@@ -58,7 +58,9 @@ def mark_building_collisions(town, results: list[EpisodeResult]) -> None:
     """Add a ``building`` column (bool per step) to the logs of episodes whose box went off the
     road: True where a point of the box lies on a building's footprint (the roofs of the
     scene's mesh rasterised at 0.25 m). Built only when some box left the road."""
-    if not any((r.log["off_road_share"] > 0).any() for r in results):
+    if not any((r.log["off_road_share"] > 0).any() for r in results) or not hasattr(
+        town, "scene"
+    ):  # a replayed map has no building list
         return
     import numpy as np
 

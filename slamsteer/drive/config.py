@@ -33,6 +33,9 @@ class DriveConfig(StageConfig):
     steering perturbation of ``perturb_deg`` (random sign, in bursts of ``perturb_burst_s``)
     is added to the controller's command, seeded per episode (0 = off).
 
+    World: the town ``town``, or with ``world`` a map folder whose fused mesh is replayed
+    (:mod:`slamsteer.replay`; the weather is then whatever was recorded).
+
     Camera (test-time only): ``camera_yaw_deg`` (positive left), ``camera_pitch_deg``
     (positive down) and ``camera_y_m`` (positive left) move the left camera on the car.
 
@@ -43,6 +46,11 @@ class DriveConfig(StageConfig):
     """
 
     town: str = "town1"
+    world: str | None = Field(
+        None,
+        description="a densified map folder to drive in instead of the town (the replay "
+        "world, slamsteer.replay); None: the town",
+    )
     weather: str = "CloudyNoon"
     seed: int = Field(0, ge=0)
     episodes: int | None = Field(None, ge=1)

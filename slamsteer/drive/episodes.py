@@ -199,16 +199,18 @@ def _interleave(items: list[dict], rng: np.random.Generator) -> list[int]:
 
 
 def make_episodes(
-    town: Town, config: DriveConfig, params: VehicleParams | None = None
+    town: Town, config: DriveConfig, params: VehicleParams | None = None, items=None
 ) -> list[Episode]:
     """The episodes of ``town`` for ``config``: every manoeuvre in every start variant, ordered
     so that the first ``len(manoeuvres)`` episodes hold each manoeuvre once (variants rotating),
     kinds interleaved; those of ``config.only`` (all when None), then the first
-    ``config.episodes`` of them kept. Deterministic for (town, config).
+    ``config.episodes`` of them kept. Deterministic for (town, config). ``items``: the
+    manoeuvres (dicts as :func:`manoeuvres` makes them) of another world (a replayed map, which
+    has no road graph; ``town`` is then that world); None: the town's.
 
     Raises :class:`UserError` when a start variant puts the car's box off the road."""
     params = params or VehicleParams()
-    items = manoeuvres(town, config)
+    items = manoeuvres(town, config) if items is None else items
     if not items:
         raise UserError(
             f"town {town.name!r}: no episodes of kinds {config.kinds} in its road graph"

@@ -179,6 +179,8 @@ def observe_runs(runs: list[_Run], town, params: VehicleParams, config: DriveCon
                 float(off[j]),
                 config,
             )
+            if r.status == "left_road":  # a replayed map says why: it ends at the map's edge
+                r.reason = getattr(town, "off_road_reason", "")
 
 
 def _by_route(episodes: list[Episode]) -> list[int]:
@@ -288,6 +290,7 @@ def step_episodes(
     of ``episodes``. ``renderer``/``camera``: reuse a renderer (one is made and closed here
     otherwise, only for an image controller). ``progress(done, total)`` is called per episode."""
     from slamsteer.drive.observe import Camera, camera_mount, observe
+    from slamsteer.drive.world import make_renderer
     from slamsteer.sim.weather import get_weather
 
     params = params or VehicleParams()
@@ -305,7 +308,7 @@ def step_episodes(
             mount = camera_mount(config.camera_yaw_deg, config.camera_pitch_deg, config.camera_y_m)
             camera = Camera(config.observation, mount)
         if renderer is None:
-            renderer, own_renderer = camera.renderer(town), True
+            renderer, own_renderer = make_renderer(town, camera), True
     stats = LoopStats()
     pending = deque((i, episodes[i]) for i in _by_route(episodes))
     active: list[tuple[int, _Run]] = []

@@ -118,20 +118,10 @@ def plot_topdown(path: Path, town, results, title: str = "") -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from slamsteer.sim import town_geom as tg
+    from slamsteer.drive.world import draw_lanes
 
     fig, ax = plt.subplots(figsize=(9, 7), dpi=110)
-    w = town.lane_width
-    for road in town.net.roads:
-        c = road.centreline
-        n = tg.left_normals(c)
-        for side in (-1, 1):
-            e = c + side * w * n
-            ax.plot(e[:, 0], e[:, 1], color="0.35", lw=0.8)
-        ax.plot(c[:, 0], c[:, 1], color="0.75", lw=0.6, ls="--")
-    for ix in town.net.intersections.values():
-        p = np.vstack([ix.polygon, ix.polygon[:1]])
-        ax.plot(p[:, 0], p[:, 1], color="0.55", lw=0.6)
+    draw_lanes(town, ax)
     colours = {
         "completed": "tab:green",
         "left_road": "tab:red",
@@ -166,6 +156,7 @@ def write_video(path: Path, town, result, config: DriveConfig, scale: int = 3) -
     import cv2
 
     from slamsteer.drive.observe import Camera, camera_mount, observe
+    from slamsteer.drive.world import make_renderer
     from slamsteer.geometry import world_from_vehicle
 
     camera = Camera(
@@ -182,7 +173,7 @@ def write_video(path: Path, town, result, config: DriveConfig, scale: int = 3) -
     )
     if not writer.isOpened():
         raise UserError(f"{path}: OpenCV cannot write MP4 (mp4v) here")
-    renderer = camera.renderer(town)
+    renderer = make_renderer(town, camera)
     try:
         for b0 in range(0, n, 32):
             ks = np.arange(b0, min(b0 + 32, n))

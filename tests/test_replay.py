@@ -1,0 +1,163 @@
+"""The replay world (issue 15, slamsteer.replay): the replay of a recorded pose against the
+recorded image, the corridor against the true lane, ``--world`` against ``--town``, a map
+without dense geometry (tests/conftest.py ``small_map``, ``dense_map``)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from slamsteer.errors import UserError
+
+K = np.array([[128.0, 0.0, 127.5], [0.0, 128.0, 127.5], [0.0, 0.0, 1.0]])
+
+#: PSNR (dB) of the replay at a recorded pose against the recorded image, 128x128 observations.
+#: Measured on this fixture's map (2 runs of 6 s, 256 px; frames 10..40 of run_000):
+#: python -m pytest tests/test_replay.py -k recorded -s prints the values; floor a few dB below.
+PSNR_FLOOR_DB = 17.0
+
+
+def test_a_map_without_dense_geometry_says_how_to_make_it(small_map):
+    from slamsteer.replay.world import ReplayWorld
+
+    _, out = small_map
+    with pytest.raises(UserError, match=r"slamsteer densify"):
+        ReplayWorld(out)
+
+
+@pytest.fixture(scope="module")
+def world(dense_map):
+    from slamsteer.replay.world import ReplayWorld
+
+    return ReplayWorld(dense_map[1])
+
+
+def _psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
+    return 10 * math.log10(255.0**2 / mse)
+
+
+def test_replay_at_a_recorded_pose_reproduces_the_recorded_image(world, dense_map):
+    from slamsteer.io.sequence import read_image
+    from slamsteer.labels.observe import observation
+    from slamsteer.replay.render import MeshRenderer
+
+    runs, _, _ = dense_map
+    run = world.map.runs["run_000"]
+    frames = np.arange(10, 41, 10)
+    poses = world.frame.ground_from_map @ run.world_from_cam[frames]
+    moved = poses.copy()  # 1.5 m to the left (ground y) and turned 15 degrees
+    c, s = math.cos(math.radians(15)), math.sin(math.radians(15))
+    moved[:, :3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ moved[:, :3, :3]
+    moved[:, 1, 3] += 1.5
+    renderer = MeshRenderer(
+        world.positions,
+        world.colors,
+        world.triangles,
+        backdrop=(world.backdrop_rgb, world.backdrop_K),
+    )
+    try:
+        out = renderer.render(np.concatenate([poses, moved]), K=K, width=256, height=256)
+    finally:
+        renderer.close()
+    replay, replay_moved = np.split(observation(out.rgb), 2)
+    recorded = observation(
+        np.stack([read_image(runs[0] / "image_2" / f"{f:06d}.png", True) for f in frames])
+    )
+    psnr = [_psnr(a, b) for a, b in zip(replay, recorded)]
+    print("replay PSNR (dB) at recorded poses:", [round(p, 2) for p in psnr])
+    assert min(psnr) >= PSNR_FLOOR_DB
+    # ... and a pose moved and turned is another image (the test can fail)
+    assert max(_psnr(a, b) for a, b in zip(replay_moved, recorded)) < min(psnr)
+
+
+def test_the_corridor_contains_the_true_lane_centre(world, dense_map):
+    """The true lane centre (gt/vehicle.csv: the rear axle moved by -lateral_offset_m) brought
+    into the ground frame by a rigid fit of the base run's positions lies inside the band."""
+    from slamsteer.io.recording import read_gt_poses
+
+    runs, _, _ = dense_map
+    run = world.map.runs["run_000"]
+    gt = read_gt_poses(runs[0] / "gt" / "poses.txt", run.frames)
+    veh = np.genfromtxt(runs[0] / "gt" / "vehicle.csv", delimiter=",", names=True)
+    est = (world.frame.ground_from_map @ run.world_from_cam)[:, :3, 3]
+    src, dst = gt[:, :3, 3], est
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((dst - mu_d).T @ (src - mu_s))
+    R = U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    yaw = veh["yaw"]
+    centre_town = np.stack(
+        [
+            veh["x"] + veh["lateral_offset_m"] * np.sin(yaw),
+            veh["y"] - veh["lateral_offset_m"] * np.cos(yaw),
+            np.zeros(len(yaw)),
+        ],
+        axis=1,
+    )
+    centre = (centre_town - mu_s) @ R.T + mu_d
+    s, _ = world.route.project(centre[:, :2])
+    inside = (s > 2.0) & (s < world.route.length - 2.0)
+    band, road, _ = world.corridor.classify(centre[inside, :2])
+    assert band.all() and road.all()
+    # a line 3 m to the left of the reference is outside the band (the test can fail)
+    pts = world.route.points + 3.0 * np.stack(
+        [-np.sin(world.route.heading), np.cos(world.route.heading)], axis=1
+    )
+    assert not world.corridor.classify(pts)[0].any()
+
+
+def test_world_and_town_give_the_same_episode_api(world):
+    from slamsteer.drive.api import run_episodes
+    from slamsteer.drive.config import DriveConfig
+    from slamsteer.drive.controllers import load_controller
+    from slamsteer.drive.world import world_episodes
+    from slamsteer.replay.world import OFF_MAP_REASON
+    from slamsteer.sim.town import load_town
+
+    cfg = DriveConfig(kinds=["straight"], straight_m=12.0, episodes=2, variants=["centre"])
+    town = load_town("town1")
+    results = {}
+    for name, w in (("replay", world), ("town", town)):
+        eps = world_episodes(w, cfg)
+        assert eps and all(e.route is not None for e in eps)
+        results[name] = run_episodes(load_controller("pure-pursuit"), eps[:1], cfg, w)
+    a, b = results["replay"], results["town"]
+    assert set(a.metrics["aggregate"]) == set(b.metrics["aggregate"])
+    assert set(a.results[0].log) == set(b.results[0].log)
+    assert a.results[0].status == "completed"
+    assert a.metrics["aggregate"]["in_lane"]["value"] > 0.9
+    # steering hard left leaves the mapped corridor, with the reason
+    ep = world_episodes(world, cfg)[0]
+
+    class Left:
+        alpha = 1.0
+        needs_images = False
+
+        def act(self, step):
+            return np.full(len(step.episodes), 0.5)
+
+    out = run_episodes(Left(), [ep], cfg.model_copy(update={"max_time_factor": 3.0}), world)
+    r = out.results[0]
+    assert r.status == "left_road" and r.reason == OFF_MAP_REASON
+
+
+def test_drive_cli_on_a_map(dense_map, small_map, tmp_path):
+    _, path, _ = dense_map
+    env_cmd = [sys.executable, "-m", "slamsteer.cli", "drive", "zero"]
+    args = ["--world", str(path), "--episodes", "1", "--out", str(tmp_path / "d"), "-q"]
+    out = subprocess.run(env_cmd + args, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    summary = json.loads((tmp_path / "d" / "summary.json").read_text())
+    assert summary["config"]["world"] == str(path)
+    bare = subprocess.run(
+        env_cmd + ["--world", str(small_map[1]), "--out", str(tmp_path / "e")],
+        capture_output=True,
+        text=True,
+    )
+    assert bare.returncode == 1
+    assert "slamsteer densify" in bare.stderr and "Traceback" not in bare.stderr
