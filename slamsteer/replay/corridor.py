@@ -10,6 +10,10 @@ ground (``world_from_cam @ cam_from_vehicle`` of the recording's mount).
   at each station (the most left / right any run's rear axle went, over a ``window_m`` window)
   widened by half the car's width and ``margin_m``, at least ``min_half_m`` each side: the road
   the recorded cars covered;
+- with ``lane_from_road`` the band is widened to the right-hand lane of the road's extent
+  (right edge: where the road raster ends right of the reference; left edge: the road's
+  middle) wherever the road is ``min_road_m`` .. ``max_road_m`` wide: the runs alone only know
+  where the cars drove, which is narrower than the lane when every driver keeps to one side;
 - ``road``: the road surface's extent, a raster of the mesh (:mod:`slamsteer.mapping.dense`):
   a cell is road when the mesh has points within ``road_tol_m`` of the local road height and
   at most half as many between ``kerb_m`` and 2.5 m above it (a kerb, a wall, a car; a stray
@@ -35,13 +39,20 @@ class CorridorConfig(StageConfig):
 
     step_m: float = Field(0.25, gt=0.0)
     window_m: float = Field(20.0, gt=0.0)
-    margin_m: float = Field(0.2, ge=0.0)
-    min_half_m: float = Field(1.2, gt=0.0)
+    margin_m: float = Field(0.4, ge=0.0)
+    min_half_m: float = Field(1.5, gt=0.0)
     max_lateral_m: float = Field(8.0, gt=0.0)
     road_cell_m: float = Field(0.25, gt=0.0)
     road_tol_m: float = Field(0.07, gt=0.0)
     kerb_m: float = Field(0.08, gt=0.0)
     closed_gap_m: float = Field(5.0, gt=0.0, description="a reference ending this near its start")
+    lane_from_road: bool = Field(
+        True,
+        description="widen the band to the right-hand lane of the road's extent (a two-lane "
+        "road, right-hand traffic) where the road is min_road_m..max_road_m wide",
+    )
+    min_road_m: float = Field(4.0, gt=0.0)
+    max_road_m: float = Field(12.0, gt=0.0)
 
 
 def _running(values: np.ndarray, n: int, closed: bool, fn) -> np.ndarray:
@@ -191,3 +202,40 @@ def band_from_runs(
     left = np.maximum(most_left + half, config.min_half_m)
     right = np.maximum(-most_right + half, config.min_half_m)
     return left, right
+
+
+def road_edges(route, road: RoadRaster, config: CorridorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(to_left, to_right) (N,) m: how far the road raster reaches left / right of each route
+    sample along its normal (0.1 m steps, at most ``max_lateral_m``), a running median over
+    ``window_m``."""
+    from scipy.ndimage import median_filter
+
+    steps = np.arange(0.1, config.max_lateral_m + 1e-9, 0.1)
+    normal = np.stack([-np.sin(route.heading), np.cos(route.heading)], axis=1)
+    out = []
+    for sign in (1.0, -1.0):
+        pts = route.points[:, None, :] + sign * steps[None, :, None] * normal[:, None, :]
+        on = road.contains(pts.reshape(-1, 2)).reshape(len(pts), len(steps))
+        first_off = np.where((~on).any(axis=1), np.argmax(~on, axis=1), len(steps))
+        reach = np.where(first_off > 0, steps[np.maximum(first_off - 1, 0)], 0.0)
+        size = max(1, int(round(config.window_m / config.step_m)) | 1)
+        out.append(median_filter(reach, size=size, mode="wrap" if route.closed else "nearest"))
+    return out[0], out[1]
+
+
+def lane_from_road(
+    to_left: np.ndarray, to_right: np.ndarray, config: CorridorConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The right-hand lane of a two-lane road from its edges around the reference, ``(left_m,
+    right_m, valid)`` (N,): the right edge where the road ends on the right (local), the left
+    edge one lane width further, the lane width half the map's median road width over the
+    samples where the road is ``min_road_m`` .. ``max_road_m`` wide (a far kerb is seen less
+    well than the near one, so it sets only the one width). Valid where the road's width is in
+    that range and the right edge lies within a lane of the reference."""
+    width = to_left + to_right
+    valid = (width >= config.min_road_m) & (width <= config.max_road_m)
+    if not valid.any():
+        return np.zeros_like(width), np.zeros_like(width), valid
+    lane = float(np.median(width[valid])) / 2
+    valid &= to_right <= lane
+    return lane - to_right, to_right, valid

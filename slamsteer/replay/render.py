@@ -5,9 +5,10 @@ camera frame, the centre of pixel (0, 0) at (0, 0); :func:`slamsteer.sim.render.
 
 - :class:`MeshRenderer`: moderngl on EGL (Mesa llvmpipe on a machine without a GPU), cameras
   batched into one tall framebuffer (one viewport per camera), triangles sorted into
-  ``cell_m`` squares of the ground plane so each camera draws only the cells within
-  ``range_m`` in front of it, colours interpolated per vertex, no lighting (the colours are the
-  recorded images'); one ``glReadPixels`` per batch;
+  ``cell_m`` squares of the ground plane so each camera draws only the cells whose boxes meet
+  its frustum cut at ``range_m`` (the town renderer's frustum test), a glFlush after each
+  camera so llvmpipe shades it while the next is set up, colours interpolated per vertex, no
+  lighting (the colours are the recorded images'); one ``glReadPixels`` per batch;
 - :class:`RaycastRenderer`: Open3D's Embree ``RaycastingScene``, the colour of a hit
   interpolated from its triangle's vertices by the hit's barycentric coordinates.
 
@@ -22,7 +23,6 @@ the mesh's frame.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,13 +65,16 @@ def sort_into_cells(
 ):
     """Triangles (T, 3) sorted by the ground cell (``cell_m`` squares of coordinates ``axes`` of
     their first vertex). Returns (sorted triangles, cell keys (C, 2) int, start (C,), count (C,)
-    in triangles)."""
+    in triangles, the cells' bounding boxes (C, 2, 3) of their triangles)."""
     xy = positions[triangles[:, 0]][:, list(axes)]
     cells = np.floor(xy / cell_m).astype(np.int64)
     order = np.lexsort((cells[:, 1], cells[:, 0]))
     cells = cells[order]
     keys, start, count = np.unique(cells, axis=0, return_index=True, return_counts=True)
-    return triangles[order], keys, start, count
+    tri = positions[triangles[order]]  # (T, 3, 3)
+    lo = np.minimum.reduceat(tri.min(axis=1), start, axis=0)
+    hi = np.maximum.reduceat(tri.max(axis=1), start, axis=0)
+    return triangles[order], keys, start, count, np.stack([lo, hi], axis=1).astype(np.float64)
 
 
 class Backdrop:
@@ -83,20 +86,34 @@ class Backdrop:
     def __init__(self, rgb: np.ndarray, K: np.ndarray) -> None:
         self.rgb = np.asarray(rgb, np.float32)
         self.K = np.asarray(K, np.float64)
+        self._cache: dict[tuple, np.ndarray] = {}
+
+    def image(self, K: np.ndarray, width: int, height: int, world_from_cam: np.ndarray):
+        """(H, W, 3) uint8 backdrop of a camera: only its tilt matters (the elevation of a pixel
+        does not change with the camera's yaw or position), so images are cached by the
+        camera's up-row ``world_from_cam[2, :3]`` and the intrinsics."""
+        tilt = np.round(np.asarray(world_from_cam)[2, :3], 4)
+        key = (np.asarray(K, np.float64).round(6).tobytes(), width, height, tilt.tobytes())
+        if key not in self._cache:
+            u, v = np.meshgrid(
+                np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64)
+            )
+            ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+            d = ray @ np.asarray(world_from_cam)[:3, :3].T  # world directions (z up)
+            tan_down = -d[..., 2] / np.maximum(np.hypot(d[..., 0], d[..., 1]), 1e-9)
+            row = np.clip(np.rint(self.K[1, 2] + self.K[1, 1] * tan_down), 0, len(self.rgb) - 1)
+            if len(self._cache) > 64:
+                self._cache.clear()
+            self._cache[key] = np.rint(self.rgb[row.astype(np.int64)]).astype(np.uint8)
+        return self._cache[key]
 
     def fill(self, rgb: np.ndarray, hole: np.ndarray, poses: np.ndarray, K: np.ndarray) -> None:
         """Paint the ``hole`` pixels of ``rgb`` (B, H, W, 3) in place for cameras ``poses``
         (B, 4, 4 world_from_cam, z up) of intrinsics ``K``."""
         b, h, w = hole.shape
-        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-        ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
         for i in range(b):
-            if not hole[i].any():
-                continue
-            d = ray[hole[i]] @ poses[i, :3, :3].T  # world directions of the hole pixels
-            tan_down = -d[:, 2] / np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
-            row = np.clip(np.rint(self.K[1, 2] + self.K[1, 1] * tan_down), 0, len(self.rgb) - 1)
-            rgb[i][hole[i]] = np.rint(self.rgb[row.astype(np.int64)]).astype(np.uint8)
+            if hole[i].any():
+                np.copyto(rgb[i], self.image(K, w, h, poses[i]), where=hole[i][..., None])
 
 
 class MeshRenderer:
@@ -130,12 +147,18 @@ class MeshRenderer:
                 f"cannot create an EGL GL context ({exc}); install Mesa's EGL and llvmpipe "
                 "(Debian: libegl1 libgl1-mesa-dri)"
             ) from None
+        with self.ctx:
+            self._setup(positions, colors, triangles, cell_m, range_m, max_stack_pixels)
+        self.backdrop = Backdrop(*backdrop) if backdrop[0] is not None else None
+        self.height_at = height_at
+
+    def _setup(self, positions, colors, triangles, cell_m, range_m, max_stack_pixels) -> None:
         positions = np.ascontiguousarray(positions, np.float32)
-        tri, keys, start, count = sort_into_cells(positions, np.asarray(triangles), cell_m)
+        tri, keys, start, count, boxes = sort_into_cells(positions, np.asarray(triangles), cell_m)
+        self.cell_boxes = boxes
         self.cell_m = cell_m
         self.range_m = range_m
         self.cell_keys = keys
-        self.cell_centres = (keys + 0.5) * cell_m
         self.cell_start = start * 3
         self.cell_count = count * 3
         self.max_stack_pixels = max_stack_pixels
@@ -148,8 +171,6 @@ class MeshRenderer:
         )
         self._targets: dict[tuple[int, int, int], tuple] = {}
         self.triangles = len(tri)
-        self.backdrop = Backdrop(*backdrop) if backdrop[0] is not None else None
-        self.height_at = height_at
 
     def _target(self, width: int, height: int, tiles: int):
         key = (width, height, tiles)
@@ -158,23 +179,6 @@ class MeshRenderer:
             depth = self.ctx.depth_renderbuffer((width, height * tiles))
             self._targets[key] = (self.ctx.framebuffer([color], depth), color, depth)
         return self._targets[key][0]
-
-    def visible_cells(self, world_from_cam: np.ndarray, K: np.ndarray, width: int) -> np.ndarray:
-        """Indices of the cells a camera (4x4 world_from_cam) may see: centre within
-        ``range_m`` + the cell's half diagonal and inside the horizontal field of view widened
-        by that half diagonal."""
-        pos = world_from_cam[:3, 3]
-        fwd = world_from_cam[:3, 2]
-        rel = self.cell_centres - pos[:2]
-        dist = np.hypot(rel[:, 0], rel[:, 1])
-        half = self.cell_m * math.sqrt(0.5)
-        near = dist <= self.range_m + half
-        f2 = fwd[:2] / max(np.hypot(fwd[0], fwd[1]), 1e-9)
-        along = rel @ f2
-        across = np.abs(rel[:, 0] * f2[1] - rel[:, 1] * f2[0])
-        tan_half = (width / 2.0 + 1.0) / K[0, 0]
-        inside = across <= np.maximum(along, 0.0) * tan_half + half
-        return np.nonzero(near & inside & (along >= -half))[0]
 
     def _ranges(self, cells: np.ndarray) -> list[tuple[int, int]]:
         """Contiguous (first index, count) ranges of the index buffer covering ``cells``."""
@@ -215,6 +219,19 @@ class MeshRenderer:
         rgb = np.empty((n, height, width, 3), np.uint8)
         hole = np.empty((n, height, width), bool)
         bg = tuple(c / 255.0 for c in BACKGROUND)
+        with self.ctx:  # make this renderer's context current (several may exist)
+            self._draw(poses, P, K, width, height, per, bg, rgb, hole)
+        if self.backdrop is not None:
+            self.backdrop.fill(rgb, hole, poses, K)
+        return ReplayImages(rgb, hole)
+
+    def _draw(self, poses, P, K, width, height, per, bg, rgb, hole) -> None:
+        from slamsteer.sim.render import _gl_flush, _visible_cells, gl_projection
+
+        n = len(poses)
+        cull = gl_projection(np.asarray(K, np.float64), width, height, 0.1, self.range_m)
+        cam_from_world = np.linalg.inv(poses)
+        visible = _visible_cells(cull @ cam_from_world, self.cell_boxes)
         for g0 in range(0, n, per):
             group = poses[g0 : g0 + per]
             fbo = self._target(width, height, per)
@@ -222,21 +239,24 @@ class MeshRenderer:
             self.ctx.enable(self.ctx.DEPTH_TEST)
             self.ctx.disable(self.ctx.CULL_FACE)
             fbo.clear(*bg, 0.0, depth=1.0)
-            for b, pose in enumerate(group):
+            for b in range(len(group)):
                 fbo.viewport = (0, b * height, width, height)
-                clip = (P @ np.linalg.inv(pose)).astype(np.float32)
+                clip = (P @ cam_from_world[g0 + b]).astype(np.float32)
                 self.prog["clip_from_world"].write(clip.T.tobytes())
-                for first, count in self._ranges(self.visible_cells(pose, K, width)):
+                for first, count in self._ranges(np.flatnonzero(visible[g0 + b])):
                     self.vao.render(self.ctx.TRIANGLES, vertices=count, first=first)
+                _gl_flush()  # llvmpipe shades this camera while the next one's vertices go
             raw = fbo.read(viewport=(0, 0, width, height * per), components=4)
             img = np.frombuffer(raw, np.uint8).reshape(per, height, width, 4)[: len(group)]
             rgb[g0 : g0 + len(group)] = img[..., :3]
             hole[g0 : g0 + len(group)] = img[..., 3] == 0
-        if self.backdrop is not None:
-            self.backdrop.fill(rgb, hole, poses, K)
-        return ReplayImages(rgb, hole)
 
     def close(self) -> None:
+        with self.ctx:
+            self._release()
+        self.ctx.release()
+
+    def _release(self) -> None:
         for fbo, color, depth in self._targets.values():
             fbo.release()
             color.release()
@@ -246,7 +266,6 @@ class MeshRenderer:
         self.vbo.release()
         self.ibo.release()
         self.prog.release()
-        self.ctx.release()
 
 
 class RaycastRenderer:

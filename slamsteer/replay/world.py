@@ -30,7 +30,14 @@ from pathlib import Path
 import numpy as np
 
 from slamsteer.errors import UserError
-from slamsteer.replay.corridor import Corridor, CorridorConfig, band_from_runs, road_raster
+from slamsteer.replay.corridor import (
+    Corridor,
+    CorridorConfig,
+    band_from_runs,
+    lane_from_road,
+    road_edges,
+    road_raster,
+)
 
 OFF_MAP_REASON = "left the mapped corridor (the map has no road there)"
 
@@ -150,6 +157,10 @@ class ReplayWorld:
             self.route, [v[ok[n]][:, :2, 3] for n, v in vehicles.items()], cfg, self.params.width
         )
         road = road_raster(self.positions, self.route, cfg, ground_z)
+        if cfg.lane_from_road:
+            lane_left, lane_right, valid = lane_from_road(*road_edges(self.route, road, cfg), cfg)
+            left = np.where(valid, np.maximum(left, lane_left), left)
+            right = np.where(valid, np.maximum(right, lane_right), right)
         self.corridor = Corridor(self.route, left, right, road, cfg)
         self.vehicles = vehicles
 

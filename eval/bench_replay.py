@@ -1,0 +1,576 @@
+"""Benchmark and validation of the replay world (issue 15) on a densified town1 map.
+
+The town renderer is the truth: the map's ground frame is brought into the town's locally
+(:class:`LocalWarp`: the rigid motion of the reference run's nearest frame from its map pose to
+its gt/vehicle.csv pose; a global rigid fit is printed for scale), analysis only; the replay
+itself never reads ground truth. Parts (``--parts``, comma-separated; the machine is shared,
+so the load average is printed beside every timing):
+
+- ``renderers``: the two mesh renderers of :mod:`slamsteer.replay.render` on the same poses
+  (B = 32 cameras a call, 256x256): cameras/s and the mesh's size;
+- ``speed``: control steps/s of the drive loop on the replay (``--checkpoint`` network,
+  ``--batch`` episodes side by side, ``render256`` observations);
+- ``corridor``: the corridor's band (centre, left and right edges) against the true lane
+  (town1's lane centre and edges, ``Town.lateral_of``) along the reference: mean / max
+  difference;
+- ``fidelity``: replay against town render at the same pose, for lateral offsets 0..2 m and
+  yaws 0..15 deg from the reference run's poses: PSNR, SSIM and the controller's dy
+  difference (median |dy_replay - dy_town|), on the 128x128 observations;
+- ``closed``: in-lane ratios of pure-pursuit, zero and the ``--controllers`` checkpoints on
+  the replay's corridor episodes and on the same stretches in the town (the route brought into
+  the town frame; the town's true lanes judge), side by side, and their Spearman rank
+  correlation;
+- ``leak``: a controller that sees only the replay's hole mask (ridge regression of the
+  label's dy from the 16x16-pooled mask, fitted on renders at random offsets and yaws along
+  the corridor) driven on the replay: if it keeps its lane, the holes hand it the pose.
+
+    python -m eval.bench_replay --map /tmp/replay/map --parts renderers,corridor,fidelity \\
+        --checkpoint /tmp/lap3/t_vo_multi/best.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+
+import numpy as np
+
+
+def _load() -> str:
+    one, five, fifteen = os.getloadavg()
+    return f"load average {one:.2f} {five:.2f} {fifteen:.2f}"
+
+
+# ------------------------------------------------------------------------------- alignment
+
+
+def town_from_ground(world) -> np.ndarray:
+    """4x4 rigid transform from the replay's ground frame to the town's world frame: a Kabsch
+    fit of every run's camera positions (map poses in the ground frame) to its gt/poses.txt."""
+    from slamsteer.io.recording import read_gt_poses
+
+    src, dst = [], []
+    for run in world.map.runs.values():
+        gt = read_gt_poses(run.path / "gt" / "poses.txt", run.frames)
+        if gt is None:
+            continue
+        ok = np.asarray(run.status) != "lost"
+        src.append((world.frame.ground_from_map @ run.world_from_cam)[ok, :3, 3])
+        dst.append(gt[ok, :3, 3])
+    src, dst = np.concatenate(src), np.concatenate(dst)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((dst - mu_d).T @ (src - mu_s))
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    out = np.eye(4)
+    out[:3, :3] = R
+    out[:3, 3] = mu_d - R @ mu_s
+    rms = float(np.sqrt(np.mean(np.sum((src @ R.T + out[:3, 3] - dst) ** 2, axis=1))))
+    print(f"alignment ground -> town: rms {rms:.3f} m over {len(src)} camera positions")
+    return out
+
+
+def to_town_2d(T: np.ndarray, x, y, yaw):
+    """Planar poses (x, y, yaw) of the ground frame in the town frame."""
+    x, y, yaw = (np.asarray(v, np.float64) for v in (x, y, yaw))
+    p = np.stack([x, y, np.zeros_like(x)], -1) @ T[:3, :3].T + T[:3, 3]
+    return p[..., 0], p[..., 1], yaw + math.atan2(T[1, 0], T[0, 0])
+
+
+class LocalWarp:
+    """Ground-frame planar poses -> town frame, locally: each point takes the rigid 2-D motion
+    that maps the reference run's nearest frame (its map pose in the ground frame) onto the
+    same frame's true pose (gt/vehicle.csv, rear axle), so the map's drift along the lap does
+    not enter the comparison as a pose offset."""
+
+    def __init__(self, world):
+        from scipy.spatial import cKDTree
+
+        run = world.map.reference
+        veh = np.genfromtxt(run.path / "gt" / "vehicle.csv", delimiter=",", names=True)
+        ok = np.asarray(run.status) != "lost"
+        g = world.vehicles[run.name][ok]
+        self.g_xy = g[:, :2, 3]
+        self.g_yaw = np.arctan2(g[:, 1, 0], g[:, 0, 0])
+        self.t_xy = np.stack([veh["x"], veh["y"]], 1)[ok]
+        self.t_yaw = veh["yaw"][ok]
+        self.tree = cKDTree(self.g_xy)
+
+    def __call__(self, x, y, yaw):
+        x, y, yaw = (np.asarray(v, np.float64) for v in np.broadcast_arrays(x, y, yaw))
+        _, k = self.tree.query(np.stack([x.ravel(), y.ravel()], 1))
+        dyaw = self.t_yaw[k] - self.g_yaw[k]
+        rx, ry = x.ravel() - self.g_xy[k, 0], y.ravel() - self.g_xy[k, 1]
+        c, s = np.cos(dyaw), np.sin(dyaw)
+        tx = self.t_xy[k, 0] + c * rx - s * ry
+        ty = self.t_xy[k, 1] + s * rx + c * ry
+        return tx.reshape(x.shape), ty.reshape(x.shape), (yaw.ravel() + dyaw).reshape(x.shape)
+
+
+def _wfv(x, y, yaw) -> np.ndarray:
+    from slamsteer.geometry import world_from_vehicle
+
+    return np.stack([world_from_vehicle(a, b, c) for a, b, c in zip(x, y, yaw)])
+
+
+# ------------------------------------------------------------------------------- image error
+
+
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
+    return 10 * math.log10(255.0**2 / max(mse, 1e-12))
+
+
+def ssim(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean SSIM of two RGB uint8 images (grey, 7x7 Gaussian window sigma 1.5)."""
+    import cv2
+
+    x = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY).astype(np.float64)
+    y = cv2.cvtColor(b, cv2.COLOR_RGB2GRAY).astype(np.float64)
+    c1, c2 = (0.01 * 255) ** 2, (0.03 * 255) ** 2
+
+    def blur(z):
+        return cv2.GaussianBlur(z, (7, 7), 1.5)
+
+    mx, my = blur(x), blur(y)
+    sxx, syy, sxy = blur(x * x) - mx**2, blur(y * y) - my**2, blur(x * y) - mx * my
+    s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx**2 + my**2 + c1) * (sxx + syy + c2))
+    return float(s.mean())
+
+
+def reference_poses(world, count: int):
+    """(x, y, yaw) arrays of ``count`` corridor stations evenly spaced (ground frame), and their
+    arc lengths."""
+    s = np.linspace(5.0, world.route.length - 5.0, count)
+    x, y, yaw = world.route.pose_at(s)
+    return np.asarray(x), np.asarray(y), np.asarray(yaw), s
+
+
+def shifted(x, y, yaw, d: float, psi_deg: float):
+    psi = math.radians(psi_deg)
+    return x - d * np.sin(yaw), y + d * np.cos(yaw), yaw + psi
+
+
+#: The pose (index among the evenly spaced stations) of the fidelity figure.
+FIGURE_POSE = 3
+
+
+def part_fidelity(
+    world, town, T, controller, count: int, weather: str, figure_path: str | None = None
+) -> dict:
+    from slamsteer.drive.episodes import route_commands
+    from slamsteer.drive.observe import Camera, observe
+    from slamsteer.drive.world import make_renderer
+
+    camera = Camera("render256")
+    warp = LocalWarp(world)
+    replay_r = make_renderer(world, camera)
+    town_r = camera.renderer(town)
+    x, y, yaw, s = reference_poses(world, count)
+    commands = route_commands(world.route)[np.searchsorted(world.route.s, s).clip(0, None)]
+    cases = [(d, 0.0) for d in (0.0, 0.5, 1.0, 1.5, 2.0)] + [(0.0, p) for p in (5.0, 10.0, 15.0)]
+    rows = []
+    figure: list[np.ndarray] = []
+    try:
+        for d, psi in cases:
+            out = {"offset_m": d, "yaw_deg": psi}
+            for side in (1.0, -1.0) if (d or psi) else (1.0,):
+                gx, gy, gyaw = shifted(x, y, yaw, side * d, side * psi)
+                tx, ty, tyaw = warp(gx, gy, gyaw)
+                rep = observe(replay_r, camera, _wfv(gx, gy, gyaw), weather, 0, 0)
+                tru = observe(town_r, camera, _wfv(tx, ty, tyaw), weather, 0, np.arange(count))
+                if side > 0:
+                    figure.append(np.concatenate([rep[FIGURE_POSE], tru[FIGURE_POSE]], axis=0))
+                out.setdefault("psnr", []).extend(psnr(a, b) for a, b in zip(rep, tru))
+                out.setdefault("ssim", []).extend(ssim(a, b) for a, b in zip(rep, tru))
+                if controller is not None:
+                    dy_r = controller.predict(rep, commands)
+                    dy_t = controller.predict(tru, commands)
+                    out.setdefault("dy_diff", []).extend(np.abs(dy_r - dy_t).tolist())
+                    out.setdefault("dy_town", []).extend(dy_t.tolist())
+                    out.setdefault("dy_replay", []).extend(dy_r.tolist())
+            row = {
+                "offset_m": d,
+                "yaw_deg": psi,
+                "psnr_db": float(np.mean(out["psnr"])),
+                "ssim": float(np.mean(out["ssim"])),
+            }
+            if controller is not None:
+                row["dy_diff_median_m"] = float(np.median(out["dy_diff"]))
+                row["dy_diff_p90_m"] = float(np.percentile(out["dy_diff"], 90))
+                a, b = np.array(out["dy_town"]), np.array(out["dy_replay"])
+                row["dy_corr"] = float(np.corrcoef(a, b)[0, 1]) if len(a) > 2 else math.nan
+            rows.append(row)
+            print(
+                f"  offset {d:.1f} m yaw {psi:4.1f} deg: PSNR {row['psnr_db']:.2f} dB, SSIM "
+                f"{row['ssim']:.3f}"
+                + (
+                    f", |dy diff| median {100 * row['dy_diff_median_m']:.1f} cm (p90 "
+                    f"{100 * row['dy_diff_p90_m']:.1f}), corr {row['dy_corr']:.2f}"
+                    if controller is not None
+                    else ""
+                )
+            )
+    finally:
+        replay_r.close()
+        town_r.close()
+    if figure_path:
+        import cv2
+
+        from slamsteer.io.atomic import write_bytes
+
+        grid = cv2.cvtColor(np.concatenate(figure, axis=1), cv2.COLOR_RGB2BGR)
+        write_bytes(figure_path, cv2.imencode(".png", grid)[1].tobytes())
+        print(f"  figure (top: replay, bottom: town; left to right the cases above): {figure_path}")
+    return {"poses": count, "rows": rows}
+
+
+# ------------------------------------------------------------------------------- corridor
+
+
+def part_corridor(world) -> dict:
+    """Band vs true lane at every frame of the reference run: the run's gt/vehicle.csv
+    ``lateral_offset_m`` is its rear axle's offset from the true lane centre (positive left),
+    so the true lane's edges lie ``lane_width / 2 -+ offset`` left / right of the reference
+    (the corridor's centre); the frame's corridor station is the nearest to its pose. No
+    alignment enters (frames without an offset, in intersections, are left out)."""
+    from slamsteer.io.recording import read_vehicle_column
+    from slamsteer.sim.town import load_town
+
+    run = world.map.reference
+    lat = np.asarray(read_vehicle_column(run.path, "lateral_offset_m", run.frames), np.float64)
+    meta = json.loads((run.path / "meta.json").read_text())
+    half = load_town(meta["town"]).lane_width / 2
+    xy = world.vehicles[run.name][:, :2, 3]
+    i, _, _ = world.route._nearest(xy)
+    ok = np.isfinite(lat) & (np.asarray(run.status) != "lost")
+    band_left, band_right = world.corridor.left_m[i], world.corridor.right_m[i]
+    centre_diff = (band_left - band_right) / 2 - (-lat)
+
+    def stat(v):
+        v = np.abs(v[ok])
+        return {
+            "mean_m": float(v.mean()),
+            "p95_m": float(np.percentile(v, 95)),
+            "max_m": float(v.max()),
+        }
+
+    out = {
+        "frames": int(ok.sum()),
+        "lane_width_true_m": 2 * half,
+        "band_width_median_m": float(np.median(band_left + band_right)),
+        "reference_offset_from_true_centre": stat(lat),
+        "band_centre_vs_true_centre": stat(centre_diff),
+        "left_edge_vs_true": stat(band_left - (half - lat)),
+        "right_edge_vs_true": stat(band_right - (half + lat)),
+        "true_centre_inside_band": float(
+            np.mean((lat[ok] <= band_right[ok]) & (-lat[ok] <= band_left[ok]))
+        ),
+    }
+    print("  " + json.dumps(out))
+    return out
+
+
+# ------------------------------------------------------------------------------- closed loop
+
+
+def town_episodes(world_eps, warp, town, params):
+    """The replay's episodes on the same stretches of the town (route points mapped into the
+    town frame by ``warp``, a :class:`LocalWarp`); those whose start the town refuses are left
+    out."""
+    import dataclasses
+
+    from slamsteer.drive.episodes import check_start
+    from slamsteer.errors import UserError
+    from slamsteer.sim.town import Route
+
+    routes: dict[int, Route] = {}
+    out = []
+    for ep in world_eps:
+        r = ep.route
+        if id(r) not in routes:
+            tx, ty, _ = warp(r.points[:, 0], r.points[:, 1], 0.0)
+            routes[id(r)] = Route(np.stack([tx, ty], 1), r.closed, r.in_intersection, nodes=[])
+        tep = dataclasses.replace(ep, route=routes[id(r)])
+        try:
+            check_start(town, tep, params)
+        except UserError:
+            continue
+        out.append(tep)
+    return out
+
+
+def part_closed(world, town, T, specs: list[str], episodes: int, batch: int) -> dict:
+    from scipy.stats import spearmanr
+
+    from slamsteer.drive.api import run_episodes
+    from slamsteer.drive.config import DriveConfig
+    from slamsteer.drive.controllers import load_controller
+
+    cfg = DriveConfig(episodes=episodes, batch=batch, bootstrap=200)
+    eps = world.episodes(cfg)
+    teps = town_episodes(eps, LocalWarp(world), town, world.params)
+    names_t = {e.name for e in teps}
+    eps = [e for e in eps if e.name in names_t]
+    rows = []
+    for spec in specs:
+        row = {"controller": spec}
+        for label, w, el in (("replay", world, eps), ("town", town, teps)):
+            t0 = time.perf_counter()
+            ctrl = load_controller(spec, w.lane_width)
+            res = run_episodes(ctrl, el, cfg, w)
+            agg = res.metrics["aggregate"]
+            row[label] = {
+                "in_lane": agg["in_lane"]["value"],
+                "low": agg["in_lane"]["low"],
+                "high": agg["in_lane"]["high"],
+                "left_road": agg["left_road"]["value"],
+                "steps_per_s": res.stats.steps_per_s,
+                "seconds": time.perf_counter() - t0,
+            }
+        rows.append(row)
+        print(
+            f"  {spec}: in lane replay {row['replay']['in_lane']:.3f} town "
+            f"{row['town']['in_lane']:.3f} (|diff| "
+            f"{abs(row['replay']['in_lane'] - row['town']['in_lane']):.3f}); "
+            f"{row['replay']['steps_per_s']:.0f} / {row['town']['steps_per_s']:.0f} steps/s; "
+            f"{_load()}"
+        )
+    a = [r["replay"]["in_lane"] for r in rows]
+    b = [r["town"]["in_lane"] for r in rows]
+    rho = float(spearmanr(a, b).statistic) if len(rows) > 2 else math.nan
+    print(f"  Spearman rank correlation replay vs town: {rho:.3f} over {len(rows)} controllers")
+    return {"episodes": len(eps), "rows": rows, "spearman": rho}
+
+
+# ------------------------------------------------------------------------------- leak
+
+
+class HoleImages:
+    """A renderer wrapper whose images are the replay's hole mask (white = hole)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def render(self, *args, **kwargs):
+        from slamsteer.replay.render import ReplayImages
+
+        out = self.inner.render(*args, **kwargs)
+        rgb = np.repeat((out.hole * 255).astype(np.uint8)[..., None], 3, axis=3)
+        return ReplayImages(rgb, out.hole)
+
+    def close(self):
+        self.inner.close()
+
+
+class MaskController:
+    """dy from the 16x16-pooled hole mask of the observation (ridge regression)."""
+
+    needs_images = True
+
+    def __init__(self, weights: np.ndarray, alpha: float):
+        self.w = weights
+        self.alpha = alpha
+
+    @staticmethod
+    def features(images: np.ndarray) -> np.ndarray:
+        m = (images[..., 0] > 127).astype(np.float64)
+        b = len(m)
+        pooled = m.reshape(b, 16, 8, 16, 8).mean(axis=(2, 4)).reshape(b, -1)
+        return np.concatenate([pooled, np.ones((b, 1))], axis=1)
+
+    def predict(self, images, commands):
+        return self.features(np.asarray(images)) @ self.w
+
+
+def label_dy(world, x, y, yaw, dx: float) -> np.ndarray:
+    """The label's dy of planar poses: the corridor centre ``dx`` ahead of the nearest station,
+    in the car's frame (m, positive left)."""
+    s, _ = world.route.project(np.stack([x, y], 1))
+    px, py, _ = world.route.pose_at(s + dx)
+    return -(px - x) * np.sin(yaw) + (py - y) * np.cos(yaw)
+
+
+def part_leak(world, samples: int, episodes: int, batch: int, seed: int = 0) -> dict:
+    from slamsteer.drive.api import run_episodes
+    from slamsteer.drive.config import DriveConfig
+    from slamsteer.drive.controllers import DEFAULT_ALPHA, load_controller
+    from slamsteer.drive.observe import Camera, observe
+    from slamsteer.drive.world import make_renderer
+    from slamsteer.labels.config import LabelConfig
+
+    rng = np.random.default_rng(seed)
+    camera = Camera("render256")
+    renderer = HoleImages(make_renderer(world, camera))
+    s = rng.uniform(5.0, world.route.length - 5.0, samples)
+    x, y, yaw = (np.asarray(v) for v in world.route.pose_at(s))
+    x, y, yaw = shifted(x, y, yaw, 0.0, 0.0)
+    d = rng.uniform(-1.5, 1.5, samples)
+    psi = np.radians(rng.uniform(-15, 15, samples))
+    x, y, yaw = x - d * np.sin(yaw), y + d * np.cos(yaw), yaw + psi
+    target = label_dy(world, x, y, yaw, LabelConfig().dx_m)
+    feats = []
+    for i in range(0, samples, 32):
+        sl = slice(i, i + 32)
+        img = observe(renderer, camera, _wfv(x[sl], y[sl], yaw[sl]), "CloudyNoon", 0, 0)
+        feats.append(MaskController.features(img))
+    F = np.concatenate(feats)
+    n_fit = int(0.8 * samples)
+    lam = 1e-2 * n_fit
+    A = F[:n_fit].T @ F[:n_fit] + lam * np.eye(F.shape[1])
+    w = np.linalg.solve(A, F[:n_fit].T @ target[:n_fit])
+    pred = F[n_fit:] @ w
+    r2 = 1 - np.mean((pred - target[n_fit:]) ** 2) / np.var(target[n_fit:])
+    cfg = DriveConfig(episodes=episodes, batch=batch, bootstrap=200)
+    eps = world.episodes(cfg)
+    out = {"samples": samples, "held_out_r2": float(r2)}
+    for name, ctrl, rend in (
+        ("hole-mask", MaskController(w, DEFAULT_ALPHA), renderer),
+        ("zero", load_controller("zero"), None),
+        ("pure-pursuit", load_controller("pure-pursuit"), None),
+    ):
+        res = run_episodes(ctrl, eps, cfg, world, renderer=rend)
+        out[name] = res.metrics["aggregate"]["in_lane"]["value"]
+    renderer.close()
+    print(
+        f"  hole-mask regression held-out R^2 {r2:.3f}; in lane: hole-mask {out['hole-mask']:.3f}, "
+        f"zero {out['zero']:.3f}, pure-pursuit {out['pure-pursuit']:.3f} over {len(eps)} episodes"
+    )
+    return out
+
+
+# ------------------------------------------------------------------------------- speed
+
+
+def part_renderers(world, town, T, count: int) -> dict:
+    from slamsteer.replay.render import MeshRenderer, RaycastRenderer
+
+    x, y, yaw, _ = reference_poses(world, count)
+    from slamsteer.drive.observe import Camera
+
+    camera = Camera("render256")
+    poses = camera.world_from_cam(_wfv(x, y, yaw))
+    poses[:, 2, 3] += world.height_at(poses[:, :2, 3])
+    K = camera.rig.K
+    out = {"triangles": int(len(world.triangles)), "cameras": count}
+    tx, ty, tyaw = to_town_2d(T, x, y, yaw)
+    town_poses = camera.world_from_cam(_wfv(tx, ty, tyaw))
+    makers = (
+        ("gl", lambda: MeshRenderer(world.positions, world.colors, world.triangles), poses),
+        ("raycast", lambda: RaycastRenderer(world.positions, world.colors, world.triangles), poses),
+        ("town-gl (yardstick)", lambda: camera.renderer(town), town_poses),
+    )
+    for name, make, p in makers:
+        t0 = time.perf_counter()
+        r = make()
+        setup = time.perf_counter() - t0
+        kw = {"K": K, "width": 256, "height": 256}
+        if name.startswith("town"):
+            kw.update(weather=camera.weather("CloudyNoon"), seed=0, frame=0, eye=0)
+        r.render(p[:4], **kw)
+        t0, c0 = time.perf_counter(), time.process_time()
+        for i in range(0, count, 32):
+            r.render(p[i : i + 32], **kw)
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        r.close()
+        out[name] = {"setup_s": setup, "cameras_per_s": count / dt, "cameras_per_cpu_s": count / dc}
+        print(
+            f"  {name}: {count / dt:.1f} cameras/s at 256x256, {count / dc:.1f} per CPU second "
+            f"(setup {setup:.1f} s); {_load()}"
+        )
+    return out
+
+
+def part_speed(world, checkpoint: str | None, episodes: int, batch: int) -> dict:
+    from slamsteer.drive.api import run_episodes
+    from slamsteer.drive.config import DriveConfig
+    from slamsteer.drive.controllers import load_controller
+
+    cfg = DriveConfig(episodes=episodes, batch=batch, bootstrap=200)
+    eps = world.episodes(cfg)
+    ctrl = load_controller(checkpoint or "zero")
+    if checkpoint is None:
+        ctrl.needs_images = True  # time the renderer with a controller that ignores images
+
+        def predict(images, commands):
+            return np.zeros(len(images))
+
+        ctrl.predict = predict
+    res = run_episodes(ctrl, eps, cfg, world)
+    st = res.stats.as_dict()
+    print(
+        f"  {st['steps_per_s']:.1f} steps/s over {st['steps']} steps (render {st['render_s']:.1f} "
+        f"s, controller {st['controller_s']:.1f} s, lane {st['lane_s']:.1f} s); {_load()}"
+    )
+    return st
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--map", default="/tmp/replay/map")
+    ap.add_argument("--parts", default="renderers,corridor,fidelity")
+    ap.add_argument("--checkpoint", default=None, help="controller for fidelity / speed")
+    ap.add_argument(
+        "--controllers",
+        default="pure-pursuit,zero,/tmp/lap3/t_vo_multi/best.pt,/tmp/lap3/t_gt_labels/best.pt",
+    )
+    ap.add_argument("--poses", type=int, default=64)
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--leak-samples", type=int, default=640)
+    ap.add_argument("--weather", default="CloudyNoon")
+    ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--figure", default=None, help="fidelity: replay vs town images (PNG)")
+    args = ap.parse_args(argv)
+
+    from slamsteer.replay.world import ReplayWorld
+    from slamsteer.sim.town import load_town
+
+    t0 = time.perf_counter()
+    world = ReplayWorld(args.map)
+    print(
+        f"replay world {args.map}: {len(world.triangles)} triangles, route "
+        f"{world.route.length:.0f} m, loaded in {time.perf_counter() - t0:.1f} s; {_load()}"
+    )
+    parts = args.parts.split(",")
+    results: dict = {"map": args.map, "load": _load()}
+    town = T = None
+    if set(parts) & {"fidelity", "closed", "renderers"}:
+        town = load_town(json.loads((world.map.base.path / "meta.json").read_text())["town"])
+        T = town_from_ground(world)
+    controller = None
+    if args.checkpoint and "fidelity" in parts:
+        from slamsteer.drive.controllers import load_controller
+
+        controller = load_controller(args.checkpoint)
+    for part in parts:
+        print(f"[{part}] {_load()}")
+        t0 = time.perf_counter()
+        if part == "renderers":
+            results[part] = part_renderers(world, town, T, args.poses)
+        elif part == "speed":
+            results[part] = part_speed(world, args.checkpoint, args.episodes, args.batch)
+        elif part == "corridor":
+            results[part] = part_corridor(world)
+        elif part == "fidelity":
+            results[part] = part_fidelity(
+                world, town, T, controller, args.poses, args.weather, args.figure
+            )
+        elif part == "closed":
+            specs = args.controllers.split(",")
+            results[part] = part_closed(world, town, T, specs, args.episodes, args.batch)
+        elif part == "leak":
+            results[part] = part_leak(world, args.leak_samples, args.episodes, args.batch)
+        else:
+            raise SystemExit(f"unknown part {part!r}")
+        print(f"[{part}] {time.perf_counter() - t0:.1f} s; {_load()}")
+    if args.json:
+        from slamsteer.io.atomic import write_json
+
+        write_json(args.json, results)
+
+
+if __name__ == "__main__":
+    main()
