@@ -26,6 +26,28 @@ so the load average is printed beside every timing):
 
     python -m eval.bench_replay --map /tmp/replay/map --parts renderers,corridor,fidelity \\
         --checkpoint /tmp/lap3/t_vo_multi/best.pt
+
+Figures on /tmp/replay/map (the 3-lap town1 map of /tmp/lap3 densified with the defaults: 2.23 M
+triangles), load average 19-27 on the 2 shared cores, so per CPU second where it says so:
+
+- renderers (``--poses 32``): GL 47.4 cameras per CPU second at 256x256 (4.2/s wall), ray
+  casting 24.9 (2.0/s wall), the town's own GL renderer 129 (19.6/s wall): GL it is. The GL
+  path is vertex bound (116 k triangles per camera at ``range_m`` 40: 45 per CPU s at 256 and
+  49 at 128; 75 k at 25 m: 69 per CPU s);
+- corridor: band median width 3.75 m (true lane 3.5 m); |band centre - true centre| mean
+  0.23 m, p95 0.55, max 1.34; left edge 0.25 / 0.35 / 2.18 m, right edge 0.32 / 0.60 / 1.70
+  m; the true centre inside the band at 100 % of the reference's 2977 frames;
+- fidelity (``--poses 32``, vo_multi): PSNR 19.2 dB at the reference pose, 18.7 at 2 m, 19.0 at
+  15 deg; SSIM 0.68 / 0.65 / 0.67; median |dy replay - dy town| 7-12 cm at every offset (p90
+  18-28 cm), correlation 0.92-0.97;
+- closed (``--episodes 15``): in lane replay / town: pure-pursuit 0.972 / 1.000, zero 0.378 /
+  0.443, vo_multi 0.717 / 0.743, gt_labels 0.649 / 0.713; Spearman rank correlation 1.0 over
+  the 4 (differences 0.028, 0.064, 0.026, 0.064: two of four within the issue's 0.05);
+- leak (``--episodes 15 --leak-samples 480``): the hole-mask regression predicts the label's
+  dy with held-out R^2 0.29 and drives 0.503 in lane against zero's 0.378 and pure-pursuit's
+  0.972: it does not keep its lane, but it beats zero, so the holes carry some of the pose
+  (the sky line and the edge of the road fill are scene too, not only artefacts); with the
+  narrower runs-only band of an earlier corridor it was 0.279 against zero's 0.232.
 """
 
 from __future__ import annotations

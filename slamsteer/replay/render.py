@@ -12,8 +12,9 @@ camera frame, the centre of pixel (0, 0) at (0, 0); :func:`slamsteer.sim.render.
 - :class:`RaycastRenderer`: Open3D's Embree ``RaycastingScene``, the colour of a hit
   interpolated from its triangle's vertices by the hit's barycentric coordinates.
 
-``eval/bench_replay.py --renderers`` times both on the same mesh and poses; the replay world
-uses the faster, :class:`MeshRenderer` (figures in that benchmark's docstring).
+``python -m eval.bench_replay --parts renderers`` times both on the same mesh and poses: on
+the 3-lap town1 map (2.23 M triangles, 256x256) GL draws 47 cameras per CPU second, ray
+casting 25 (the town's renderer 129); the replay world uses :class:`MeshRenderer`.
 
 Both return :class:`ReplayImages`: ``rgb`` (B, H, W, 3) uint8 and ``hole`` (B, H, W) bool, the
 pixels no triangle covers (they show the :class:`Backdrop` when the renderer has one, else
