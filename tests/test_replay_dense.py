@@ -94,6 +94,7 @@ def test_densify_resumes_after_an_interruption_to_the_same_mesh(small_map, dense
     assert not list(dense.glob(".*"))
     second = densify(path, DENSE)
     assert second.runs_resumed == ["run_000"] and second.runs_done == ["run_001"]
+    assert not (dense / "state").exists()  # finished: the resume state is gone
     a, b = load_mesh(path), load_mesh(straight)  # the same surface (the hash map's order
     assert len(a.triangles) == len(b.triangles)  # after a reload may differ)
     np.testing.assert_array_equal(_sorted_rows(a.positions), _sorted_rows(b.positions))

@@ -20,7 +20,8 @@ as ``<map>/dense/mesh.ply`` (float32 positions, RGB colours in [0, 1]) with ``de
 Resumable per run: after each run the grid is saved as ``dense/state/grid-<k>.npz`` (``k`` runs
 integrated, map order; written to a temp name and renamed), so an interrupted ``slamsteer
 densify`` starts after the last run it finished, if the config and runs are unchanged
-(``dense/state/identity.json``). Every output is atomic. Mapping never imports the simulator:
+(``dense/state/identity.json``); the state is removed once the mesh is written. Every output
+is atomic. Mapping never imports the simulator:
 only the map and the runs' images and calibration are read here.
 """
 
@@ -420,6 +421,7 @@ def densify(
     finally:
         if tmp.exists():
             tmp.unlink()
+    shutil.rmtree(dense / "state", ignore_errors=True)  # the grid is only kept to resume
     return report
 
 
