@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from slamsteer.drive import DriveConfig, load_controller, make_episodes, run_episodes
+from slamsteer.drive.controllers import PurePursuit
 from slamsteer.drive.episodes import Episode, route_commands
 from slamsteer.drive.loop import EpisodeResult, _Run, observe_runs
 from slamsteer.drive.metrics import aggregate, episode_metrics
@@ -116,22 +117,22 @@ def test_zero_leaves_the_lane_at_a_corner(town1):
     assert res.metrics["aggregate"]["left_road"]["value"] == 1.0
 
 
+def test_pure_pursuit_compensates_the_swing_out_in_tight_turns(town2):
+    # town2's tightest junction turns (lane-centre radius 3.8-4.6 m): pursuing the lane centre
+    # with the rear axle puts the outer front corner into the other lane; the axle shifted to
+    # the inside by half the swing-out keeps the box in
+    config = DriveConfig(town="town2", variants=["centre"], bootstrap=100)
+    names = ("intersection:v-u-t:centre", "intersection:t-v-u:centre")
+    eps = [e for e in make_episodes(town2, config) if e.name in names]
+    assert len(eps) == 2
+    plain = run_episodes(PurePursuit(swing_out=False), eps, config, town2)
+    assert all(p["in_lane"] < 0.9 for p in plain.metrics["per_episode"])
+    fixed = run_episodes(PurePursuit(), eps, config, town2)
+    assert all(p["in_lane"] == 1.0 for p in fixed.metrics["per_episode"])
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "name",
-    [
-        "town1",
-        pytest.param(
-            "town2",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="25 of 340 town2 episodes through the sharp turns at nodes v, u, t, s "
-                "(lane-centre radius ~4.6 m) put 2-7 % of the box outside the own-lane band; "
-                "pure pursuit on the lane centre does not compensate the body's swing-out",
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("name", ["town1", "town2"])
 def test_pure_pursuit_stays_in_on_every_episode(name, request):
     town = request.getfixturevalue(name)
     config = DriveConfig(town=name, bootstrap=100)

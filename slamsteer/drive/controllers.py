@@ -78,12 +78,18 @@ def _pursuit_curvature(state: VehicleState, gx: float, gy: float) -> float:
 class PurePursuit:
     """Pure pursuit (Coulter 1992) of the rear axle on the TRUE lane centre of the episode's
     route, lookahead ``max(lookahead_min, lookahead_time * speed)`` m, with the autopilot's
-    curvature feed-forward (``feed_forward``: the lane's curvature minus what pure pursuit
-    commands from the lane point itself, so it does not cut corners where the curvature
-    changes). The upper bound. In town2's tightest junction turns (lane-centre radius ~4.6 m
-    at nodes v and u) the box still puts 2-7 % of itself outside the own-lane band on ~20 % of
-    those episodes' steps (the autopilot, which shifts the rear axle by the body's swing-out,
-    stays in); town2 pooled in-lane 0.989."""
+    curvature feed-forward (``feed_forward``: the path's curvature minus what pure pursuit
+    commands from the path point itself, so it does not cut corners where the curvature
+    changes). The upper bound.
+
+    ``swing_out``: in a turn the box sweeps a band wider than the car, toward the outside (the
+    outer front corner swings out), so the rear axle pursues the lane centre shifted toward the
+    inside of the turn by half the swing-out (:func:`slamsteer.sim.autopilot.swept_band` of the
+    lane curvature smoothed over ``±smoothing_m``; the autopilot's
+    :class:`~slamsteer.sim.autopilot.DriverPath` of a driver with no lateral preference): the
+    swept band stays centred on the lane. Without it, town2's tightest junction turns
+    (lane-centre radius 3.8-4.6 m at nodes s, t, u, v) put a box corner into the other lane on
+    25 of its 340 episodes."""
 
     name = "pure-pursuit"
     needs_images = False
@@ -95,32 +101,55 @@ class PurePursuit:
         lookahead_time: float = 0.6,
         alpha: float = DEFAULT_ALPHA,
         feed_forward: bool = True,
+        swing_out: bool = True,
+        smoothing_m: float = 2.0,
     ) -> None:
         self.params = params or VehicleParams()
         self.feed_forward = feed_forward
         self.lookahead_min = lookahead_min
         self.lookahead_time = lookahead_time
         self.alpha = alpha
+        self.swing_out = swing_out
+        self.smoothing_m = smoothing_m
+        self._paths: dict[int, tuple] = {}
+
+    def _path(self, route) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(s (N,) m, rear-axle path xy (N, 2) m, its heading (N,) rad and curvature (N,) 1/m)
+        of ``route``, cached per route."""
+        hit = self._paths.get(id(route))
+        if hit is not None and hit[0] is route:
+            return hit[1]
+        s = np.asarray(route.s, np.float64)
+        if self.swing_out:
+            from slamsteer.sim.autopilot import AutopilotConfig, Driver, DriverPath
+
+            cfg = AutopilotConfig(curvature_smoothing=self.smoothing_m)
+            # a driver with no preference wants the body on the lane centre: the lane width
+            # only limits a non-zero preference, so any width gives the same path
+            path = DriverPath.build(route, Driver(), 3.5, self.params, cfg)
+            out = (s, path.points, path.heading, path.path_curvature)
+        else:
+            out = (s, np.asarray(route.points), np.asarray(route.heading), route.curvature)
+        self._paths[id(route)] = (route, out)
+        return out
 
     def act(self, step: StepInput) -> np.ndarray:
         out = np.empty(len(step.states))
         for b, (ep, st, s) in enumerate(zip(step.episodes, step.states, step.route_s)):
             ld = max(self.lookahead_min, self.lookahead_time * st.speed)
-            route = ep.route
-            q = min(s + ld, route.length)
-            gx = float(np.interp(q, route.s, route.points[:, 0]))
-            gy = float(np.interp(q, route.s, route.points[:, 1]))
+            rs, points, heading, curvature = self._path(ep.route)
+            q = min(s + ld, ep.route.length)
+            gx = float(np.interp(q, rs, points[:, 0]))
+            gy = float(np.interp(q, rs, points[:, 1]))
             kappa = _pursuit_curvature(st, gx, gy)
             if self.feed_forward:
-                # the lane's own curvature minus what pure pursuit commands from the lane point
+                # the path's own curvature minus what pure pursuit commands from the path point
                 # itself: no corner cutting where the curvature changes (as the autopilot)
-                px = float(np.interp(s, route.s, route.points[:, 0]))
-                py = float(np.interp(s, route.s, route.points[:, 1]))
-                i = min(int(np.searchsorted(route.s, s)), len(route.s) - 1)
-                here = VehicleState(px, py, float(route.heading[i]))
-                kappa += float(np.interp(s, route.s, route.curvature)) - _pursuit_curvature(
-                    here, gx, gy
-                )
+                px = float(np.interp(s, rs, points[:, 0]))
+                py = float(np.interp(s, rs, points[:, 1]))
+                i = min(int(np.searchsorted(rs, s)), len(rs) - 1)
+                here = VehicleState(px, py, float(heading[i]))
+                kappa += float(np.interp(s, rs, curvature)) - _pursuit_curvature(here, gx, gy)
             out[b] = math.atan(self.params.wheelbase * kappa)
         return out
 
