@@ -8,14 +8,19 @@ numbers are noisy at a high load):
   the dataset's image of the same pose (the recorder's 512x512 left render, drawn exactly as
   the recorder draws it, in batches of 4 stereo pairs, then ``observation()``), and the render
   speed of each path;
-- ``--checkpoint PATH`` (with ``--fidelity``): the controller's dy difference between each
-  path's image and the dataset's image (the issue's criterion: median under 1 cm);
-- ``--speed`` (default): control steps/s of the loop with the renderer batched (B cameras per
-  call) and of one unbatched episode, with a stand-in network of the paper's architecture
-  (random weights; the network's cost, not its driving), and how long study (a) of issue 13
-  would take at that speed.
+- ``--checkpoint PATH`` (with ``--fidelity``, repeatable): each controller's dy difference
+  between each path's image and the dataset's image (the issue's criterion: median under
+  1 cm); ``--cache DIR`` keeps the dataset's images between runs;
+- ``--speed`` (default): control steps/s of the loop for each observation path at each batch
+  size (episodes per batch = cameras per render call), all in the same run, and of one
+  unbatched episode, with a stand-in network of the paper's architecture (random weights; the
+  network's cost, not its driving); per step the wall and the CPU time (all threads) of each
+  stage, what 2 free cores would give at those CPU costs, and how long study (a) of issue 13
+  would take at the measured speed.
 
-    python -m eval.bench_drive [--speed] [--fidelity --poses 500 --weathers CloudyNoon,HardRainNoon]
+    python -m eval.bench_drive [--speed --batches 1,8,32,64 --observations render256,native128]
+    python -m eval.bench_drive --fidelity --poses 500 --checkpoint A.pt --checkpoint B.pt \\
+        [--paths render256,native128] [--cache /tmp/speed/cache]
 """
 
 from __future__ import annotations
@@ -126,7 +131,32 @@ def dy_difference(checkpoint: str, images: dict[str, np.ndarray], reference: np.
     return out
 
 
-def fidelity(poses: int, weathers: list[str], checkpoint: str | None = None) -> dict:
+def cached_dataset_images(town, weather: str, poses: int, cache: str | None):
+    """:func:`dataset_images`, kept in ``cache/dataset_<weather>_<poses>.npz`` when a cache
+    folder is given (the dataset's images of a pose do not change between runs)."""
+    if not cache:
+        return dataset_images(town, weather, poses)
+    from pathlib import Path
+
+    path = Path(cache) / f"dataset_{weather}_{poses}.npz"
+    if path.exists():
+        z = np.load(path)
+        return z["frames"], z["wfv"], int(z["seed"]), z["images"]
+    frames, wfv, seed, images = dataset_images(town, weather, poses)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, frames=frames, wfv=wfv, seed=seed, images=images)
+    os.replace(tmp, path)
+    return frames, wfv, seed, images
+
+
+def fidelity(
+    poses: int,
+    weathers: list[str],
+    checkpoints: list[str] | None = None,
+    paths: list[str] | None = None,
+    cache: str | None = None,
+) -> dict:
     from slamsteer.drive.observe import PATHS
     from slamsteer.sim.town import load_town
 
@@ -135,13 +165,13 @@ def fidelity(poses: int, weathers: list[str], checkpoint: str | None = None) -> 
     result: dict = {"poses": poses, "town": "town1", "weathers": {}}
     for weather in weathers:
         t0 = time.perf_counter()
-        frames, wfv, seed, ref = dataset_images(town, weather, poses)
+        frames, wfv, seed, ref = cached_dataset_images(town, weather, poses, cache)
         print(
             f"{weather}: dataset images of {len(frames)} poses in {time.perf_counter() - t0:.0f} s"
         )
         entry: dict = {"poses": len(frames), "paths": {}}
         images = {}
-        for path in PATHS:
+        for path in paths or PATHS:
             imgs, seconds = path_images(town, path, weather, wfv, seed, frames)
             images[path] = imgs
             diff = pixel_difference(imgs, ref)
@@ -156,12 +186,15 @@ def fidelity(poses: int, weathers: list[str], checkpoint: str | None = None) -> 
                 f"{diff['frames_per_s']:.0f} obs/s at 32 per call ({_load()})",
                 flush=True,
             )
-        if checkpoint:
-            entry["dy"] = dy_difference(checkpoint, images, ref)
-            for path, d in entry["dy"].items():
+        entry["dy"] = {}
+        for checkpoint in checkpoints or []:
+            entry["dy"][checkpoint] = dy_difference(checkpoint, images, ref)
+            print(f"  controller {checkpoint}:")
+            for path, d in entry["dy"][checkpoint].items():
                 print(
                     f"  {path:17s} dy difference median {100 * d['median_abs_dy_m']:.2f} cm, "
-                    f"p95 {100 * d['p95_abs_dy_m']:.2f} cm"
+                    f"p95 {100 * d['p95_abs_dy_m']:.2f} cm",
+                    flush=True,
                 )
         result["weathers"][weather] = entry
     return result
@@ -317,7 +350,48 @@ def study_a_estimate(steps_per_s: float, steps_per_cell: int) -> str:
     )
 
 
-def speed(episodes: int, batch: int, observation: str, torch_threads: int | None) -> dict:
+def _split(st, label: str) -> dict:
+    """Print one loop run's figures: steps/s, the per-stage split of wall and CPU time per
+    step, and what 2 cores of its own would give at these CPU costs."""
+    n = max(st.steps, 1)
+    rest = st.seconds - st.render_s - st.controller_s - st.lane_s
+    rest_cpu = st.cpu_s - st.render_cpu_s - st.controller_cpu_s - st.lane_cpu_s
+    ms = 1e3 / n
+    # the loop is serial: the render uses this thread and llvmpipe's rasteriser threads (at
+    # most the 2 cores), the network (1 torch thread), lane queries and the rest one core
+    serial = st.render_cpu_s / 2.0 + st.controller_cpu_s + st.lane_cpu_s + max(rest_cpu, 0.0)
+    ceiling_serial = st.steps / serial if serial > 0 else 0.0
+    ceiling_overlap = 2.0 * st.steps / st.cpu_s if st.cpu_s > 0 else 0.0
+    print(
+        f"{label}: {st.steps} steps in {st.seconds:.1f} s = {st.steps_per_s:.0f} control "
+        f"steps/s ({_load()})\n"
+        f"    per step, wall ms: render {st.render_s * ms:.2f} ({st.render_calls} calls), "
+        f"network {st.controller_s * ms:.2f}, lane queries {st.lane_s * ms:.2f}, rest "
+        f"{rest * ms:.2f}\n"
+        f"    per step, CPU ms (all threads): render {st.render_cpu_s * ms:.2f}, network "
+        f"{st.controller_cpu_s * ms:.2f}, lane queries {st.lane_cpu_s * ms:.2f}, rest "
+        f"{rest_cpu * ms:.2f}, total {st.cpu_s * ms:.2f}\n"
+        f"    on 2 free cores at these CPU costs: <= {ceiling_serial:.0f} steps/s as the loop "
+        f"runs (serial stages), <= {ceiling_overlap:.0f} with every stage overlapped",
+        flush=True,
+    )
+    return {
+        **st.as_dict(),
+        "ceiling_2_cores_serial": ceiling_serial,
+        "ceiling_2_cores_overlap": ceiling_overlap,
+        "load": _load(),
+    }
+
+
+def speed(
+    episodes: int,
+    batches: list[int],
+    observations: list[str],
+    torch_threads: int | None,
+) -> dict:
+    """Control steps/s of the loop for each observation path (the first is the one whose study
+    (a) time is printed) at each number of episodes per batch (= cameras per render call),
+    all in this run, and of one unbatched episode."""
     from slamsteer.drive import DriveConfig, load_controller, make_episodes, run_episodes
     from slamsteer.sim.town import load_town
 
@@ -328,40 +402,33 @@ def speed(episodes: int, batch: int, observation: str, torch_threads: int | None
     town = load_town("town1")
     town.scene()
     net = PaperNet()
-    out: dict = {"observation": observation, "batch": batch}
-    config = DriveConfig(episodes=episodes, batch=batch, observation=observation, bootstrap=200)
-    eps = make_episodes(town, config)
-    run_episodes(net, eps[:2], config.model_copy(update={"before_m": 3.0, "after_m": 3.0}), town)
-    t0 = time.perf_counter()
-    res = run_episodes(net, eps, config, town)
-    wall = time.perf_counter() - t0
-    st = res.stats
-    rest = st.seconds - st.render_s - st.controller_s - st.lane_s
-    out["batched"] = {**st.as_dict(), "episodes": len(eps), "wall_with_metrics_s": wall}
-    print(
-        f"batched ({batch} cameras per render call, {observation}): {st.steps} steps of "
-        f"{len(eps)} episodes in {st.seconds:.1f} s = {st.steps_per_s:.0f} control steps/s "
-        f"(render {st.render_s:.1f} s in {st.render_calls} calls, network {st.controller_s:.1f} "
-        f"s, lane queries {st.lane_s:.1f} s, rest {rest:.1f} s; "
-        f"with metrics {st.steps / wall:.0f} steps/s) ({_load()})",
-        flush=True,
-    )
-    one = config.model_copy(update={"batch": 1})
-    res1 = run_episodes(net, eps[:1], one, town)
-    s1 = res1.stats
-    out["unbatched"] = s1.as_dict()
-    print(
-        f"one unbatched episode: {s1.steps} steps in {s1.seconds:.1f} s = "
-        f"{s1.steps_per_s:.0f} control steps/s ({_load()})",
-        flush=True,
-    )
-    pp = run_episodes(load_controller("pure-pursuit"), eps, config, town).stats
+    out: dict = {"episodes": episodes, "runs": {}}
+    base = DriveConfig(episodes=episodes, bootstrap=200)
+    eps = make_episodes(town, base)
+    best: dict[str, float] = {}
+    for observation in observations:
+        config = base.model_copy(update={"observation": observation})
+        warm = config.model_copy(update={"before_m": 3.0, "after_m": 3.0})
+        run_episodes(net, eps[:2], warm, town)
+        for batch in batches:
+            res = run_episodes(net, eps, config.model_copy(update={"batch": batch}), town)
+            label = f"{observation}, {batch} episodes per batch ({len(eps)} episodes)"
+            out["runs"][f"{observation}/{batch}"] = _split(res.stats, label)
+            best[observation] = max(best.get(observation, 0.0), res.stats.steps_per_s)
+        one = config.model_copy(update={"batch": 1})
+        s1 = run_episodes(net, eps[:1], one, town).stats
+        out["runs"][f"{observation}/unbatched_one_episode"] = _split(
+            s1, f"{observation}, one unbatched episode"
+        )
+    pp = run_episodes(load_controller("pure-pursuit"), eps, base, town).stats
     out["pure_pursuit"] = pp.as_dict()
     print(f"pure-pursuit (no images): {pp.steps_per_s:.0f} control steps/s ({_load()})")
     full = make_episodes(town, DriveConfig())
     per_cell = int(sum(np.ceil(e.length_m / 5.5 * DriveConfig().control_hz) for e in full))
-    out["study_a"] = study_a_estimate(st.steps_per_s, per_cell)
-    out["study_a_100"] = study_a_estimate(st.steps_per_s, per_cell * 100 // len(full))
+    rate = best[observations[0]]
+    out["study_a"] = study_a_estimate(rate, per_cell)
+    out["study_a_100"] = study_a_estimate(rate, per_cell * 100 // len(full))
+    print(f"{observations[0]}, best batch:")
     print(out["study_a"] + f" (all {len(full)} episodes of town1 per cell)")
     print(out["study_a_100"] + " (100 episodes per cell)")
     return out
@@ -372,7 +439,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--fidelity", action="store_true", help="measure the observation paths")
     parser.add_argument("--poses", type=int, default=500)
     parser.add_argument("--weathers", default="CloudyNoon,HardRainNoon")
-    parser.add_argument("--checkpoint", default=None, help="controller for the dy difference")
+    parser.add_argument(
+        "--checkpoint",
+        action="append",
+        default=None,
+        help="controller for the dy difference (repeat for several)",
+    )
+    parser.add_argument("--paths", default=None, help="observation paths to measure (all)")
+    parser.add_argument("--cache", default=None, help="folder keeping the dataset's images")
     parser.add_argument("--json", default=None, help="also write the results here")
     parser.add_argument("--speed", action="store_true", help="control steps/s (the default)")
     parser.add_argument(
@@ -381,8 +455,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--proxy-train", type=int, default=1500)
     parser.add_argument("--proxy-epochs", type=int, default=12)
     parser.add_argument("--episodes", type=int, default=64, help="episodes of the speed run")
-    parser.add_argument("--batch", type=int, default=32, help="cameras per render call")
-    parser.add_argument("--observation", default="native128", help="observation path")
+    parser.add_argument(
+        "--batches", default="1,8,32,64", help="episodes per batch (= cameras per render call)"
+    )
+    parser.add_argument(
+        "--observations",
+        default="render256,native128",
+        help="observation paths timed in the same run (the first: the study (a) estimate)",
+    )
     parser.add_argument(
         "--torch-threads",
         type=int,
@@ -393,11 +473,22 @@ def main(argv: list[str] | None = None) -> None:
     print(_load())
     out = {}
     if args.fidelity:
-        out["fidelity"] = fidelity(args.poses, args.weathers.split(","), args.checkpoint)
+        out["fidelity"] = fidelity(
+            args.poses,
+            args.weathers.split(","),
+            args.checkpoint,
+            args.paths.split(",") if args.paths else None,
+            args.cache,
+        )
     if args.proxy:
         out["proxy"] = proxy_dy(args.proxy_train, args.poses, args.proxy_epochs)
     if args.speed or not (args.fidelity or args.proxy):
-        out["speed"] = speed(args.episodes, args.batch, args.observation, args.torch_threads)
+        out["speed"] = speed(
+            args.episodes,
+            [int(b) for b in args.batches.split(",")],
+            args.observations.split(","),
+            args.torch_threads,
+        )
     if args.json:
         from slamsteer.io.atomic import write_json
 

@@ -287,6 +287,8 @@ def test_image_controller_end_to_end_batched_and_unbatched(town1):
     b = run_episodes(c2, eps, config.model_copy(update={"batch": 1}), town1)
     assert max(s[0] for s in c1.shapes) == 3 and max(s[0] for s in c2.shapes) == 1
     assert a.stats.render_calls < b.stats.render_calls
+    st = a.stats
+    assert 0 < st.render_cpu_s and st.render_cpu_s + st.controller_cpu_s <= st.cpu_s
     for ra, rb in zip(a.results, b.results):
         assert ra.status == rb.status
         assert len(ra.log["x"]) == len(rb.log["x"]) > 10
@@ -331,3 +333,23 @@ def test_camera_changes_move_the_image_the_right_way(town1):
         assert -7 <= _shift(g0, grey(camera_mount(pitch_deg=5.0)), axis=0) <= -4
     finally:
         renderer.close()
+
+
+def test_observation_paths_approach_the_dataset_image(town1):
+    """Against the dataset's path (a 512 render, area-averaged to 128), a 256 render with the
+    noise halved is closer than the plain 256 render, which is closer than a native 128 one
+    (mean |difference| over 500 poses: 1.64, 1.80, 4.10 grey levels, eval/bench_drive.py)."""
+    from slamsteer.drive.observe import Camera, observe
+    from slamsteer.geometry import world_from_vehicle
+
+    x, y, yaw = town1.route().pose_at(np.array([20.0, 90.0, 160.0, 230.0]))
+    wfv = np.stack([world_from_vehicle(a, b, c) for a, b, c in zip(x, y, yaw)])
+    frames = np.arange(4)
+    images = {}
+    for path in ("render512", "render256-noise2", "render256", "native128"):
+        cam = Camera(path)
+        with cam.renderer(town1) as renderer:
+            images[path] = observe(renderer, cam, wfv, "CloudyNoon", 3, frames).astype(np.int16)
+    ref = images.pop("render512")
+    diff = {p: float(np.abs(im - ref).mean()) for p, im in images.items()}
+    assert diff["render256-noise2"] < diff["render256"] < diff["native128"], diff

@@ -14,7 +14,14 @@ from pydantic import Field, field_validator
 from slamsteer.config import StageConfig
 
 #: How the 128x128 observation is made (see :mod:`slamsteer.drive.observe`).
-ObservationPath = Literal["native128", "native128-noise4", "render256", "render512"]
+ObservationPath = Literal[
+    "native128",
+    "native128-noise4",
+    "render192",
+    "render256",
+    "render256-noise2",
+    "render512",
+]
 
 
 class DriveConfig(StageConfig):
@@ -82,10 +89,10 @@ class DriveConfig(StageConfig):
     camera_pitch_deg: float = Field(0.0, ge=-30.0, le=30.0)
     camera_y_m: float = Field(0.0, ge=-2.0, le=2.0)
     # the fastest path whose controller dy matches the dataset's image to < 1 cm (median over
-    # 500 town1 poses, CloudyNoon, vo_multi trained on the demo's labels: native128 1.48 cm,
-    # render256 0.37 cm, render512 0.01 cm; 341 / 119 / 39 obs/s at 32 a call;
+    # 500 town1 poses, CloudyNoon, vo_multi trained on 3 town1 laps: native128 2.32 cm,
+    # render192 1.82, render256 0.95, render256-noise2 0.93; see slamsteer/drive/observe.py;
     # python -m eval.bench_drive --fidelity --poses 500 --checkpoint best.pt)
-    observation: ObservationPath = "render256"
+    observation: ObservationPath = "render256-noise2"
     batch: int = Field(32, ge=1, le=256)
     leave_road_share: float = Field(0.5, gt=0.0, le=1.0)
     max_time_factor: float = Field(2.0, ge=1.0)

@@ -248,8 +248,11 @@ def _decide(
 
 @dataclass
 class LoopStats:
-    """Wall time of a loop run: ``seconds`` total, ``steps`` control steps taken (actions),
-    ``render_calls`` and the seconds in rendering, the controller and the rest."""
+    """Time of a loop run: ``seconds`` wall total, ``steps`` control steps taken (actions),
+    ``render_calls``; the wall seconds in rendering (``render_s``), the controller and the lane
+    queries; and the process's CPU seconds (all threads: the renderer's rasteriser threads
+    work only inside a render call) in total (``cpu_s``) and in each of those stages. On a
+    shared machine the wall figures depend on the load; the CPU figures much less."""
 
     seconds: float = 0.0
     steps: int = 0
@@ -257,6 +260,10 @@ class LoopStats:
     render_s: float = 0.0
     controller_s: float = 0.0
     lane_s: float = 0.0
+    cpu_s: float = 0.0
+    render_cpu_s: float = 0.0
+    controller_cpu_s: float = 0.0
+    lane_cpu_s: float = 0.0
 
     @property
     def steps_per_s(self) -> float:
@@ -271,6 +278,10 @@ class LoopStats:
             "render_s": self.render_s,
             "controller_s": self.controller_s,
             "lane_s": self.lane_s,
+            "cpu_s": self.cpu_s,
+            "render_cpu_s": self.render_cpu_s,
+            "controller_cpu_s": self.controller_cpu_s,
+            "lane_cpu_s": self.lane_cpu_s,
         }
 
 
@@ -310,15 +321,16 @@ def step_episodes(
     pending = deque((i, episodes[i]) for i in _by_route(episodes))
     active: list[tuple[int, _Run]] = []
     results: dict[int, EpisodeResult] = {}
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         while pending or active:
             while pending and len(active) < config.batch:
                 i, ep = pending.popleft()
                 active.append((i, _Run(ep, config, params, speed)))
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.process_time()
             observe_runs([r for _, r in active], town, params, config)
             stats.lane_s += time.perf_counter() - t1
+            stats.lane_cpu_s += time.process_time() - c1
             for i, run in [a for a in active if a[1].status]:
                 results[i] = run.result()
                 if progress:
@@ -329,7 +341,7 @@ def step_episodes(
             runs = [r for _, r in active]
             images = None
             if images_needed:
-                t1 = time.perf_counter()
+                t1, c1 = time.perf_counter(), time.process_time()
                 wfv = np.stack([r.state.world_from_vehicle() for r in runs])
                 images = observe(
                     renderer,
@@ -340,10 +352,12 @@ def step_episodes(
                     np.array([r.k for r in runs], np.int64),
                 )
                 stats.render_s += time.perf_counter() - t1
+                stats.render_cpu_s += time.process_time() - c1
                 stats.render_calls += 1
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.process_time()
             decisions = _decide(controller, runs, images)
             stats.controller_s += time.perf_counter() - t1
+            stats.controller_cpu_s += time.process_time() - c1
             for run, (dy, steering, reason) in zip(runs, decisions):
                 if reason:
                     run.fail(reason)
@@ -359,4 +373,5 @@ def step_episodes(
         if own_renderer:
             renderer.close()
     stats.seconds = time.perf_counter() - t0
+    stats.cpu_s = time.process_time() - c0
     return [results[i] for i in range(len(episodes))], stats

@@ -6,7 +6,10 @@ makes its image with :func:`observe` along one of these paths (``DriveConfig.obs
 
 - ``render512``: the recorder's render at 512x512, then ``observation()`` (the reference; the
   same pixels as the dataset up to the renderer's grey level or two of batch placement);
-- ``render256``: a 256x256 render, then ``observation()``;
+- ``render256``: a 256x256 render, then ``observation()``; ``render256-noise2``: the same with
+  the weather's ``noise_sigma`` halved (a 2x2 area average then divides it by 2 more, as the
+  4x4 average of the reference divides it by 4); ``render192``: a 192x192 render (noise
+  divided by 8/3), then ``observation()``;
 - ``native128``: a 128x128 render (the noise is at full per-pixel strength, where the 16-pixel
   area average of the reference divides it by 4);
 - ``native128-noise4``: a 128x128 render with the weather's ``noise_sigma`` divided by 4 (the
@@ -14,16 +17,19 @@ makes its image with :func:`observe` along one of these paths (``DriveConfig.obs
 
 ``eval/bench_drive.py`` measures each path against the dataset's image of the same pose.
 Over 500 poses of a town1 lap (``python -m eval.bench_drive --fidelity --poses 500
---checkpoint best.pt``, load 3-4), mean |difference| in grey levels (p99) and observations/s at
-32 per render call, CloudyNoon: native128 4.10 (37) 341/s, native128-noise4 3.62 (37),
-render256 1.80 (18) 119/s, render512 0.03 (1) 39/s (HardRainNoon, an earlier run: native128
-4.09 (18), native128-noise4 2.25 (16), render256 1.96 (7), render512 0.01 (0)). The
-difference is mostly aliasing at edges (a 512 render averaged down is supersampled), not the
-noise: dividing the noise by 4 barely helps in CloudyNoon. The controller's dy on a path's
-image against its dy on the dataset's image (vo_multi trained 8 epochs on the demo's labels),
-median (p95): native128 1.48 cm (3.61), native128-noise4 1.47 (3.55), render256 0.37 (1.06),
-render512 0.01 (0.05). The fastest path under the issue's 1 cm median is ``render256``, the
-default. A model trained on more data may be more sensitive: re-decide with its checkpoint.
+--checkpoint /tmp/demo_main/train/best.pt --checkpoint /tmp/lap3/t_vo_multi/best.pt``, load
+25-30), mean |difference| in grey levels, CloudyNoon / HardRainNoon: native128 4.10 / 4.09,
+render192 2.54 / 1.65, render256 1.80 / 1.96, render256-noise2 1.64 / 1.35 (render512 0.03 /
+0.01 in an earlier run). The difference is mostly aliasing at edges (a 512 render averaged
+down is supersampled), not the noise. The controller's median |dy| difference against its dy
+on the dataset's image, CloudyNoon (HardRainNoon), for vo_multi trained on the demo's labels
+and vo_multi trained on 3 whole town1 laps (``/tmp/lap3``): native128 1.48 (0.28) and 2.32
+(0.52) cm, render192 0.58 (0.08) and 1.82 (0.33), render256 0.37 (0.09) and 0.95 (0.19),
+render256-noise2 0.36 (0.05) and 0.93 (0.18). The stronger model is the more sensitive: only
+the 256 renders keep it under the issue's 1 cm, with little margin. The default is
+``render256-noise2`` (the speed of ``render256``, closer in pixels and dy); a still stronger
+model may need ``render512``: re-decide with its checkpoint. (A 128 render with 4x MSAA on
+llvmpipe costs about as much CPU as a 256 render and misses: 1.13 and 2.61 cm.)
 
 Frames: poses are ``world_from_vehicle`` (rear axle on the ground, x forward, y left, z up);
 the camera is the recorder's left camera, moved on the car by the test-time changes of the
@@ -44,7 +50,9 @@ from slamsteer.labels.observe import OBSERVATION_SIZE, observation
 PATHS: dict[str, tuple[int, float]] = {
     "native128": (OBSERVATION_SIZE, 1.0),
     "native128-noise4": (OBSERVATION_SIZE, 4.0),
+    "render192": (192, 8.0 / 3.0),
     "render256": (256, 1.0),
+    "render256-noise2": (256, 2.0),
     "render512": (512, 1.0),
 }
 
