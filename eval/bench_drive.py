@@ -406,6 +406,7 @@ def speed(
     base = DriveConfig(episodes=episodes, bootstrap=200)
     eps = make_episodes(town, base)
     best: dict[str, float] = {}
+    ceiling: dict[str, float] = {}
     for observation in observations:
         config = base.model_copy(update={"observation": observation})
         warm = config.model_copy(update={"before_m": 3.0, "after_m": 3.0})
@@ -413,8 +414,9 @@ def speed(
         for batch in batches:
             res = run_episodes(net, eps, config.model_copy(update={"batch": batch}), town)
             label = f"{observation}, {batch} episodes per batch ({len(eps)} episodes)"
-            out["runs"][f"{observation}/{batch}"] = _split(res.stats, label)
+            run = out["runs"][f"{observation}/{batch}"] = _split(res.stats, label)
             best[observation] = max(best.get(observation, 0.0), res.stats.steps_per_s)
+            ceiling[observation] = max(ceiling.get(observation, 0.0), run["ceiling_2_cores_serial"])
         one = config.model_copy(update={"batch": 1})
         s1 = run_episodes(net, eps[:1], one, town).stats
         out["runs"][f"{observation}/unbatched_one_episode"] = _split(
@@ -431,6 +433,11 @@ def speed(
     print(f"{observations[0]}, best batch:")
     print(out["study_a"] + f" (all {len(full)} episodes of town1 per cell)")
     print(out["study_a_100"] + " (100 episodes per cell)")
+    out["study_a_ceiling"] = study_a_estimate(ceiling[observations[0]], per_cell)
+    print(
+        out["study_a_ceiling"] + " (all episodes per cell, at the loop's 2-free-core ceiling of "
+        "its CPU costs, not measured wall time)"
+    )
     return out
 
 
