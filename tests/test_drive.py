@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from slamsteer.drive import DriveConfig, load_controller, make_episodes, run_episodes
+from slamsteer.drive.controllers import PurePursuit
 from slamsteer.drive.episodes import Episode, route_commands
 from slamsteer.drive.loop import EpisodeResult, _Run, observe_runs
 from slamsteer.drive.metrics import aggregate, episode_metrics
@@ -116,22 +117,22 @@ def test_zero_leaves_the_lane_at_a_corner(town1):
     assert res.metrics["aggregate"]["left_road"]["value"] == 1.0
 
 
+def test_pure_pursuit_compensates_the_swing_out_in_tight_turns(town2):
+    # town2's tightest junction turns (lane-centre radius 3.8-4.6 m): pursuing the lane centre
+    # with the rear axle puts the outer front corner into the other lane; the axle shifted to
+    # the inside by half the swing-out keeps the box in
+    config = DriveConfig(town="town2", variants=["centre"], bootstrap=100)
+    names = ("intersection:v-u-t:centre", "intersection:t-v-u:centre")
+    eps = [e for e in make_episodes(town2, config) if e.name in names]
+    assert len(eps) == 2
+    plain = run_episodes(PurePursuit(swing_out=False), eps, config, town2)
+    assert all(p["in_lane"] < 0.9 for p in plain.metrics["per_episode"])
+    fixed = run_episodes(PurePursuit(), eps, config, town2)
+    assert all(p["in_lane"] == 1.0 for p in fixed.metrics["per_episode"])
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    "name",
-    [
-        "town1",
-        pytest.param(
-            "town2",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="25 of 340 town2 episodes through the sharp turns at nodes v, u, t, s "
-                "(lane-centre radius ~4.6 m) put 2-7 % of the box outside the own-lane band; "
-                "pure pursuit on the lane centre does not compensate the body's swing-out",
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("name", ["town1", "town2"])
 def test_pure_pursuit_stays_in_on_every_episode(name, request):
     town = request.getfixturevalue(name)
     config = DriveConfig(town=name, bootstrap=100)
@@ -286,6 +287,8 @@ def test_image_controller_end_to_end_batched_and_unbatched(town1):
     b = run_episodes(c2, eps, config.model_copy(update={"batch": 1}), town1)
     assert max(s[0] for s in c1.shapes) == 3 and max(s[0] for s in c2.shapes) == 1
     assert a.stats.render_calls < b.stats.render_calls
+    st = a.stats
+    assert 0 < st.render_cpu_s and st.render_cpu_s + st.controller_cpu_s <= st.cpu_s
     for ra, rb in zip(a.results, b.results):
         assert ra.status == rb.status
         assert len(ra.log["x"]) == len(rb.log["x"]) > 10
@@ -330,3 +333,23 @@ def test_camera_changes_move_the_image_the_right_way(town1):
         assert -7 <= _shift(g0, grey(camera_mount(pitch_deg=5.0)), axis=0) <= -4
     finally:
         renderer.close()
+
+
+def test_observation_paths_approach_the_dataset_image(town1):
+    """Against the dataset's path (a 512 render, area-averaged to 128), a 256 render with the
+    noise halved is closer than the plain 256 render, which is closer than a native 128 one
+    (mean |difference| over 500 poses: 1.64, 1.80, 4.10 grey levels, eval/bench_drive.py)."""
+    from slamsteer.drive.observe import Camera, observe
+    from slamsteer.geometry import world_from_vehicle
+
+    x, y, yaw = town1.route().pose_at(np.array([20.0, 90.0, 160.0, 230.0]))
+    wfv = np.stack([world_from_vehicle(a, b, c) for a, b, c in zip(x, y, yaw)])
+    frames = np.arange(4)
+    images = {}
+    for path in ("render512", "render256-noise2", "render256", "native128"):
+        cam = Camera(path)
+        with cam.renderer(town1) as renderer:
+            images[path] = observe(renderer, cam, wfv, "CloudyNoon", 3, frames).astype(np.int16)
+    ref = images.pop("render512")
+    diff = {p: float(np.abs(im - ref).mean()) for p, im in images.items()}
+    assert diff["render256-noise2"] < diff["render256"] < diff["native128"], diff
