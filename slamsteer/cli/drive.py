@@ -13,7 +13,8 @@ from slamsteer.cli.app import app
 def drive(
     controller: str = typer.Argument(
         ...,
-        help="A checkpoint of 'slamsteer train', or pure-pursuit, zero, route-autopilot, label-law.",
+        help="A checkpoint of 'slamsteer train', or pure-pursuit, zero, route-autopilot, "
+        "label-law.",
     ),
     out: Path = typer.Option(..., "--out", help="Output folder (summary.json, episodes.parquet)."),
     town: str = typer.Option("town1", help="Town name or .yaml path."),
@@ -40,7 +41,9 @@ def drive(
         None, help="Episode (index in this evaluation or name) to write as MP4."
     ),
     observation: str | None = typer.Option(
-        None, help="Observation path: native128, native128-noise4, render256, render512."
+        None,
+        help="Observation path (default render256-noise2): native128, native128-noise4, "
+        "render192, render256, render256-noise2, render512 (slamsteer.drive.observe).",
     ),
     batch: int = typer.Option(32, min=1, help="Episodes stepped together (cameras per call)."),
     alpha: float | None = typer.Option(None, help="dy -> steering gain (default: the model's)."),
