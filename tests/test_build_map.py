@@ -21,6 +21,7 @@ from slamsteer.mapping.build import build_map
 from slamsteer.mapping.config import GroundPlaneConfig, LoopConfig, MapConfig, PoseGraphConfig
 from slamsteer.mapping.store import load_map
 from slamsteer.metrics import trajectory_metrics
+from slamsteer.view import open_logger
 
 LAYOUT = (
     "map.json",
@@ -47,7 +48,8 @@ def built(kitti_seq1, tmp_path_factory):
     config = MapConfig(
         loops=LoopConfig(vocabulary_words=256)
     )  # a smaller vocabulary keeps it quick
-    report = build_map([kitti_seq1], out, config, rerun=out.parent / "kitti.rrd", progress=False)
+    with open_logger(save=out.parent / "kitti.rrd") as logger:
+        report = build_map([kitti_seq1], out, config, progress=False, logger=logger)
     evaluate_map(out)
     return kitti_seq1, out, report, config
 
@@ -173,14 +175,18 @@ def test_colmap_and_rerun_outputs(built):
 
     summary = str(rr.chunk.RrdReader(str(rrd)).store().summary())
     for entity in (
-        "/world/kitti_seq1/cam ",
-        "/world/kitti_seq1/landmarks",
-        "/world/kitti_seq1/trajectory",
+        "/world/map/kitti_seq1/cam ",
+        "/world/map/kitti_seq1/landmarks",
+        "/world/map/kitti_seq1/trajectory",
+        "/world/map/kitti_seq1/keyframes",
+        "/plots/map/kitti_seq1/reprojection_px",
     ):
         assert entity in summary, entity
     assert "Pinhole:image_from_camera" in summary and "EncodedImage:blob" in summary
     # a camera pose per frame; rerun's batcher may split them over chunks when the machine is busy
-    rows = [int(n) for n in re.findall(r"/world/kitti_seq1/cam rows=(\d+) static=False", summary)]
+    rows = [
+        int(n) for n in re.findall(r"/world/map/kitti_seq1/cam rows=(\d+) static=False", summary)
+    ]
     assert sum(rows) == 51, summary
 
 
@@ -242,7 +248,8 @@ def test_bad_config_and_a_repeated_run_are_user_errors(tmp_path, kitti_seq1):
 def test_mapping_keeps_its_walls():
     code = (
         "import sys, slamsteer.mapping.build, slamsteer.mapping.store, slamsteer.mapping.loops, "
-        "slamsteer.mapping.colmap_export, slamsteer.viz, slamsteer.cli.mapping\n"
+        "slamsteer.mapping.colmap_export, slamsteer.view, slamsteer.view.config, "
+        "slamsteer.cli.mapping\n"
         "print(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'rerun') "
         "or m.startswith('slamsteer.sim')))"
     )

@@ -18,6 +18,7 @@ from slamsteer.cli import labels as _labels  # noqa: F401,E402
 from slamsteer.cli import learn as _learn  # noqa: F401,E402
 from slamsteer.cli import demo as _demo  # noqa: F401,E402
 from slamsteer.cli import drive as _drive  # noqa: F401,E402
+from slamsteer.cli import view as _view  # noqa: F401,E402
 # isort: on
 
 

@@ -38,9 +38,11 @@ def build_map_command(
     from slamsteer.analysis import evaluate_map
     from slamsteer.mapping.build import build_map
     from slamsteer.mapping.config import MapConfig
+    from slamsteer.view import Logger, open_logger
 
     cfg = MapConfig.load(config) if config else MapConfig()
-    report = build_map(runs, out, cfg, rerun=rerun, progress=not quiet)
+    with open_logger(save=rerun) if rerun else Logger() as logger:
+        report = build_map(runs, out, cfg, progress=not quiet, logger=logger)
     evaluation = evaluate_map(report.out)
 
     table = Table(title=f"map {report.out}", show_header=False)

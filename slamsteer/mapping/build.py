@@ -14,6 +14,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -46,6 +47,9 @@ from slamsteer.mapping.store import (
     save_map,
 )
 from slamsteer.vo.types import TrackStatus, VOResult
+
+if TYPE_CHECKING:  # the logger's module is imported only by whoever makes one
+    from slamsteer.view import Logger
 
 #: A loop whose whitened residual after optimisation is below this (sigmas) counts as kept.
 LOOP_KEPT_SIGMA = 3.0
@@ -398,16 +402,16 @@ def build_map(
     runs: Sequence[str | os.PathLike],
     out: str | os.PathLike,
     config: MapConfig | None = None,
-    rerun: str | os.PathLike | None = None,
     progress: bool = True,
+    logger: Logger | None = None,
 ) -> BuildReport:
     """Build a map from run folders (any layout :func:`open_sequence` reads) into ``out``.
 
     The first run is the base: VO, loop detection and its pose graph make the map (its first
     left camera is the map frame). Every other run is relocalized into it (:func:`add_run`); the
     centermost run becomes the reference. The map folder is written atomically (see
-    :mod:`slamsteer.mapping.store`); with ``rerun`` also a ``.rrd`` recording. Ground truth is not
-    read here: :func:`slamsteer.analysis.evaluate_map` writes ``metrics.json`` afterwards.
+    :mod:`slamsteer.mapping.store`); ``logger`` (a :class:`slamsteer.view.Logger`, the no-op one
+    by default) receives the map once it is written. Ground truth is not read here: :func:`slamsteer.analysis.evaluate_map` writes ``metrics.json`` afterwards.
     """
     config = config or MapConfig()
     paths = [Path(p) for p in runs]
@@ -480,12 +484,9 @@ def build_map(
     out = save_map(m, out, config, config.colmap_format)
     timings["write"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
-    rrd = None
-    if rerun is not None:
-        from slamsteer.viz import log_map
-
+    if logger is not None and logger.enabled:
         t0 = time.perf_counter()
-        rrd = log_map(m, rerun)
+        logger.log_map(out, m)
         timings["rerun"] = time.perf_counter() - t0
     return BuildReport(
         out=Path(out),
@@ -499,7 +500,7 @@ def build_map(
         lost_frames=lost,
         optimization=mapped.report,
         timings_s=timings,
-        rerun=rrd,
+        rerun=getattr(logger, "target", None),
         additions=additions,
     )
 

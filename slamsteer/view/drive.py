@@ -1,0 +1,206 @@
+"""A drive output (:mod:`slamsteer.drive.output`) in rerun, in the simulator world (z up).
+
+``world/town/lanes``: the town's road edges and centre lines, ``world/town/intersections``
+(z = 0). Per episode, under ``world/drive/<ctl>/<episode>`` (``<ctl>`` the output folder's name;
+names made entity-safe): ``path`` the rear axle's path (static, coloured by how the episode
+ended: completed green, left_road red, timeout orange); ``car`` the rear axle per control step
+(Transform3D, timeline ``frame`` = step, ``time`` = s) with ``car/box`` the car's footprint
+coloured by its lane state each step (in lane green, other lane orange, off road red).
+``plots/drive/<ctl>/<episode>/dy_m/predicted`` (the controller's dy) and ``.../dy_m/true``
+(the labels' definition on the episode's true lane centre: the route point ``dx`` ahead of the
+car's route position, its component to the left of the car's heading; ``dx`` the labels'
+default), ``steering_deg``, ``lateral_m``; ``state/drive/<ctl>/<episode>/lane`` and
+``.../command``; ``images/drive/<ctl>/<episode>`` the observation the network saw at
+``drive_images`` evenly spaced steps, re-rendered from the logged poses with the episode's
+noise stream (as the drive's MP4 does).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+
+from slamsteer.view.logger import RerunLogger, every
+
+LANE_COLOURS = {"in_lane": (60, 200, 90), "other_lane": (245, 160, 40), "off_road": (230, 60, 50)}
+STATUS_COLOURS = {"completed": (60, 200, 90), "left_road": (230, 60, 50), "timeout": (245, 160, 40)}
+COMMAND_COLOURS = {"left": (255, 170, 40), "straight": (200, 200, 200), "right": (60, 170, 255)}
+
+
+def entity_part(name: str) -> str:
+    """``name`` as one entity-path part (characters other than letters, digits, ``_-`` as ``_``)."""
+    return re.sub(r"[^A-Za-z0-9_\-]", "_", name)
+
+
+def true_dy(route, route_s: np.ndarray, x, y, yaw, dx_m: float) -> np.ndarray:
+    """(N,) dy (m, positive left) of the route point ``dx_m`` ahead of ``route_s`` seen from the
+    car at (x, y) heading ``yaw`` (rad): the labels' dy on the true lane centre."""
+    s = np.minimum(np.asarray(route_s, np.float64) + dx_m, route.s[-1])
+    gx = np.interp(s, route.s, route.points[:, 0]) - x
+    gy = np.interp(s, route.s, route.points[:, 1]) - y
+    return -np.sin(yaw) * gx + np.cos(yaw) * gy
+
+
+def _lanes(scene: RerunLogger, town) -> None:
+    from slamsteer.sim import town_geom as tg
+
+    rr = scene.rr
+    w = town.lane_width
+    edges, centres = [], []
+    for road in town.net.roads:
+        c = road.centreline
+        if len(c) < 2:
+            continue
+        n = tg.left_normals(c)
+        for side in (-1, 1):
+            edges.append(np.c_[c + side * w * n, np.zeros(len(c))])
+        centres.append(np.c_[c, np.zeros(len(c))])
+    scene.static(
+        "world/town/lanes",
+        rr.LineStrips3D(
+            edges + centres,
+            colors=[(90, 90, 90)] * len(edges) + [(170, 170, 170)] * len(centres),
+            radii=rr.Radius.ui_points(1.0),
+        ),
+    )
+    polys = [
+        np.c_[np.vstack([ix.polygon, ix.polygon[:1]]), np.zeros(len(ix.polygon) + 1)]
+        for ix in town.net.intersections.values()
+    ]
+    if polys:
+        scene.static(
+            "world/town/intersections",
+            rr.LineStrips3D(polys, colors=[(130, 130, 130)], radii=rr.Radius.ui_points(0.75)),
+        )
+
+
+class _Observer:
+    """Re-renders the 128x128 observation of logged poses (the drive MP4's way), one renderer
+    for every episode, made on first use."""
+
+    def __init__(self, town, config) -> None:
+        self.town, self.config, self.renderer, self.camera = town, config, None, None
+
+    def __call__(self, episode, x, y, yaw, steps) -> list[np.ndarray]:
+        from slamsteer.drive.observe import Camera, camera_mount, observe
+        from slamsteer.geometry import world_from_vehicle
+
+        c = self.config
+        if self.renderer is None:
+            mount = camera_mount(c.camera_yaw_deg, c.camera_pitch_deg, c.camera_y_m)
+            self.camera = Camera(c.observation, mount)
+            self.renderer = self.camera.renderer(self.town)
+        out = []
+        for b0 in range(0, len(steps), 32):
+            ks = np.asarray(steps[b0 : b0 + 32])
+            wfv = np.stack([world_from_vehicle(x[k], y[k], yaw[k]) for k in ks])
+            out += list(observe(self.renderer, self.camera, wfv, c.weather, episode.seed, ks))
+        return out
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.close()
+
+
+def log_drive(scene: RerunLogger, out: Path) -> list[str]:
+    import pyarrow.parquet as pq
+    import rerun.blueprint as rrb
+
+    from slamsteer.drive.config import DriveConfig
+    from slamsteer.drive.episodes import make_episodes
+    from slamsteer.labels.config import LabelConfig
+    from slamsteer.sim.town import load_town
+    from slamsteer.sim.vehicle import VehicleParams
+    from slamsteer.view.logger import Z_UP
+
+    rr, cfg = scene.rr, scene.config
+    summary = json.loads((out / "summary.json").read_text())
+    config = DriveConfig.model_validate(summary["config"])
+    town = load_town(config.town)
+    scene.set_world(Z_UP)
+    _lanes(scene, town)
+    episodes = {e.name: e for e in make_episodes(town, config)}
+    status = {e["name"]: e.get("status", "") for e in summary.get("per_episode", [])}
+    table = pq.read_table(out / "episodes.parquet").to_pandas()
+    ctl = entity_part(out.name)
+    params = VehicleParams()
+    dx_m = LabelConfig().dx_m
+    deg = 180.0 / math.pi
+    images, first = 0, None
+    observer = _Observer(town, config)
+    for name, rows in table.groupby("episode_name", sort=False):
+        rows = rows.sort_values("step")
+        ep = entity_part(str(name))
+        base, plots = f"world/drive/{ctl}/{ep}", f"plots/drive/{ctl}/{ep}"
+        steps = rows["step"].to_numpy(np.int64)
+        t = rows["time"].to_numpy(np.float64)
+        x, y, yaw = (rows[c].to_numpy(np.float64) for c in ("x", "y", "yaw"))
+        colour = STATUS_COLOURS.get(status.get(name, ""), (66, 135, 245))
+        scene.static(
+            f"{base}/path",
+            rr.LineStrips3D([np.c_[x, y, np.full(len(x), 0.05)]], colors=[colour]),
+        )
+        c, s = np.cos(yaw), np.sin(yaw)
+        rot = np.zeros((len(yaw), 3, 3))
+        rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = c, -s, s, c, 1
+        scene.columns(
+            f"{base}/car",
+            steps,
+            rr.Transform3D.columns(translation=np.c_[x, y, np.zeros(len(x))], mat3x3=rot),
+            t,
+        )
+        scene.static(
+            f"{base}/car/box",
+            rr.Boxes3D(
+                centers=[[params.length / 2 - params.rear_overhang, 0.0, 0.75]],
+                half_sizes=[[params.length / 2, params.width / 2, 0.75]],
+            ),
+        )
+        lane = rows["lane_state"].astype(str).to_numpy()
+        scene.columns(
+            f"{base}/car/box",
+            steps,
+            rr.Boxes3D.columns(
+                colors=np.array([LANE_COLOURS.get(v, (255, 255, 255)) for v in lane], np.uint8)
+            ),
+            t,
+        )
+        scene.scalars(f"{plots}/dy_m/predicted", steps, rows["dy_m"], t, "predicted dy")
+        episode = episodes.get(name)
+        if episode is not None and "route_s" in rows:
+            truth = true_dy(episode.route, rows["route_s"].to_numpy(np.float64), x, y, yaw, dx_m)
+            scene.scalars(f"{plots}/dy_m/true", steps, truth, t, "true dy", (120, 200, 90))
+        scene.scalars(f"{plots}/steering_deg", steps, rows["steering_rad"] * deg, t, "steering")
+        scene.scalars(f"{plots}/lateral_m", steps, rows["lateral_m"], t, "lateral")
+        scene.states(f"state/drive/{ctl}/{ep}/lane", steps, lane, t, LANE_COLOURS)
+        if "command" in rows:
+            scene.states(
+                f"state/drive/{ctl}/{ep}/command",
+                steps,
+                rows["command"].astype(str),
+                t,
+                COMMAND_COLOURS,
+            )
+        k = every(len(steps), cfg.drive_images)
+        if k and episode is not None:
+            pick = np.arange(0, len(steps), k)
+            rgb = observer(episode, x, y, yaw, pick)
+            blobs = scene.encoded_images(rgb, None)
+            images += scene.image_column(f"images/drive/{ctl}/{ep}", steps[pick], blobs, t[pick])
+            first = first or ep
+    observer.close()
+    if first is not None:
+        scene.add_view(
+            "images", rrb.Spatial2DView(name=f"drive {first}", origin=f"images/drive/{ctl}/{first}")
+        )
+    scene.add_view("plots", rrb.TimeSeriesView(name=f"drive {ctl}", origin=f"plots/drive/{ctl}"))
+    scene.add_view("states", rrb.StateTimelineView(name=f"lane {ctl}", origin=f"state/drive/{ctl}"))
+    n_ep = table["episode_name"].nunique() if len(table) else 0
+    return [
+        f"drive {out.name}: {n_ep} episodes, {len(table)} control steps in {config.town}, "
+        f"{images} observations re-rendered"
+    ]
