@@ -411,7 +411,8 @@ def build_map(
     left camera is the map frame). Every other run is relocalized into it (:func:`add_run`); the
     centermost run becomes the reference. The map folder is written atomically (see
     :mod:`slamsteer.mapping.store`); ``logger`` (a :class:`slamsteer.view.Logger`, the no-op one
-    by default) receives the map once it is written. Ground truth is not read here: :func:`slamsteer.analysis.evaluate_map` writes ``metrics.json`` afterwards.
+    by default) receives the map once it is written. Ground truth is not read here:
+    :func:`slamsteer.analysis.evaluate_map` writes ``metrics.json`` afterwards.
     """
     config = config or MapConfig()
     paths = [Path(p) for p in runs]
