@@ -23,7 +23,7 @@ class ViewConfig(StageConfig):
 
     image_max_side: int = Field(256, ge=16, le=4096)
     jpeg_quality: int = Field(80, ge=10, le=100)
-    max_images: int = Field(150, ge=0)
+    max_images: int = Field(100, ge=0)
     max_landmarks: int = Field(600_000, ge=0)
     relocalization_every: int = Field(10, ge=1)
     label_arrows_every: int = Field(10, ge=1)
