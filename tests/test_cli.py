@@ -178,6 +178,10 @@ def test_demo_killed_during_the_map_resumes_and_a_rerun_redoes_nothing(demo):
     for name in ("map/map.json", "dataset/labels.parquet", "weathers.png", "config.yaml"):
         assert name in demo["first"]["tree"], name
     assert (out / "report.md").read_text().startswith("# slamsteer demo")
+    # one rerun recording of the whole pipeline, and the report says what is in it
+    assert "demo.rrd" in demo["first"]["tree"] and report["recording"]["megabytes"] > 0
+    assert "## Recording: demo.rrd" in (out / "report.md").read_text()
+    assert any(line.startswith("map map: 2 runs") for line in report["recording"]["contents"])
 
     # a third run finds every stage complete: no byte of any stage's output changes
     assert tree_bytes(out, skip=("report.",)) == demo["first"]["tree"]

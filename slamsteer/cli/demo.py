@@ -151,7 +151,29 @@ def demo(
     )
     timings["closed_loop"] = time.perf_counter() - t0
 
+    console.rule("one rerun recording of the whole pipeline (slamsteer view)")
+    import json
+
+    from slamsteer.view import record, signature
+
+    t0 = time.perf_counter()
+    rrd = out / "demo.rrd"
+    drives = sorted(p for p in (out / "drive").iterdir() if (p / "summary.json").is_file())
+    stages = [*run_dirs, map_dir, dataset, out / "train", *drives]
+    last = json.loads((out / "report.json").read_text()) if (out / "report.json").is_file() else {}
+    recording, sha = last.get("recording"), signature(stages)
+    if not (rrd.is_file() and recording and recording.get("sha256") == sha):
+        logged = record(stages, rrd, maps={str(map_dir): slam_map})
+        recording = {
+            "path": rrd.name,
+            "megabytes": rrd.stat().st_size / 1e6,
+            "contents": [line for entry in logged for line in entry["notes"]],
+            "sha256": sha,
+        }
+    timings["recording"] = time.perf_counter() - t0
+
     report = _summary(out, recorded, slam_map, label_report, timings)
+    report["recording"] = recording
     report["drive_commands"] = drive_commands(run_dirs)
     report["closed_loop"] = closed_loop
     report["training"] = training
@@ -391,6 +413,13 @@ def _markdown(report: dict) -> str:
     lines += _labels_markdown(report)
     lines += _training_markdown(report)
     lines += _closed_loop_markdown(report)
+    rec = report.get("recording")
+    if rec:
+        lines += [
+            "",
+            f"## Recording: {rec['path']} ({rec['megabytes']:.1f} MB, `rerun {rec['path']}`)",
+        ]
+        lines += ["", "```", *rec["contents"], "```"]
     lines += ["", "## Time (s)", "", "| stage | s |", "|---|---:|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in report["timings_s"].items()]
     return "\n".join(lines) + "\n"

@@ -137,3 +137,46 @@ def open_logger(
     from slamsteer.view.logger import RerunLogger
 
     return RerunLogger(save=save, spawn=spawn, connect=connect, config=config, name=name)
+
+
+def record(paths, rrd: str | os.PathLike, config=None, maps: dict | None = None) -> list[dict]:
+    """Log output folders (each by its kind, in order) into one ``.rrd`` written atomically;
+    ``maps``: loaded maps by folder, to skip reading them again. Returns what went in: a
+    dict per folder (kind, path, seconds, notes: lines saying what was logged and how it was
+    downsampled)."""
+    kinds = [(Path(p), detect_kind(p)) for p in paths]
+    with open_logger(save=rrd, config=config) as logger:
+        for path, kind in kinds:
+            if kind == "map" and maps and str(path) in maps:
+                logger.log_map(path, maps[str(path)])
+            else:
+                getattr(logger, f"log_{kind}")(path)
+    return logger.logged
+
+
+#: The files whose bytes identify what a folder of each kind holds (see :func:`signature`).
+IDENTITY_FILES = {
+    "run": ("meta.json", "times.txt", "gt/poses.txt"),
+    "map": ("map.json",),
+    "labels": ("report.json", "labels.parquet"),
+    "training": ("metrics.jsonl", "config.yaml"),
+    "drive": ("summary.json",),
+}
+
+
+def signature(paths, config=None) -> str:
+    """SHA-256 of the identity files (:data:`IDENTITY_FILES`) of the output folders ``paths``
+    and of the ViewConfig (defaults when None): equal signatures, equal recordings (the demo
+    reuses its ``demo.rrd`` then)."""
+    import hashlib
+
+    from slamsteer.view.config import ViewConfig
+
+    h = hashlib.sha256((config or ViewConfig()).to_yaml().encode())
+    for p in paths:
+        kind = detect_kind(p)
+        h.update(f"{kind}:{Path(p).name}".encode())
+        for name in IDENTITY_FILES[kind]:
+            f = Path(p) / name
+            h.update(f.read_bytes() if f.is_file() else b"-")
+    return h.hexdigest()

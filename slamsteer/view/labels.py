@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slamsteer.view.logger import RerunLogger, every
+from slamsteer.view.logger import RerunLogger, every, every_text
 
 COMMAND_COLOURS = {"left": (255, 170, 40), "straight": (200, 200, 200), "right": (60, 170, 255)}
 
@@ -175,7 +175,7 @@ def log_labels(scene: RerunLogger, dataset: Path) -> list[str]:
                 )
                 arrows = int(good.sum())
         notes.append(
-            f"  {name}: {len(rows)} labels, {arrows} target arrows, images of every {k}th "
+            f"  {name}: {len(rows)} labels, {arrows} target arrows, images of {every_text(k)} "
             f"label ({sent})"
         )
         scene.add_view(

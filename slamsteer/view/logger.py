@@ -50,6 +50,14 @@ def every(count: int, limit: int) -> int:
     return max(1, math.ceil(count / limit))
 
 
+def every_text(k: int) -> str:
+    """'every frame', 'every 2nd', 'every 3rd', 'every 9th' ... for a stride ``k``."""
+    if k <= 1:
+        return "every"
+    suffix = "th" if 10 <= k % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(k % 10, "th")
+    return f"every {k}{suffix}"
+
+
 def image_scale(width: int, height: int, max_side: int) -> tuple[int, int]:
     """(width, height) of an image downscaled so its longer side is at most ``max_side``."""
     s = min(1.0, max_side / max(width, height))

@@ -36,6 +36,7 @@ from slamsteer.view.logger import (
     RerunLogger,
     encode_jpeg,
     every,
+    every_text,
     image_scale,
     read_rgb,
     scaled_K,
@@ -255,7 +256,7 @@ def log_map(scene: RerunLogger, map_dir: Path, m=None) -> list[str]:
                 clouds[run.name] = (lms, np.tile(np.array(colour, np.uint8), (len(lms), 1)))
             notes.append(
                 f"  {run.name}: {run.frames} frames, {len(kfs)} keyframes (frusta), images of "
-                f"every {k}th keyframe ({sent}) at {w}x{h}, {len(lms)} landmarks"
+                f"{every_text(k)} keyframe ({sent}) at {w}x{h}, {len(lms)} landmarks"
             )
         scene.add_view(
             "images", rrb.Spatial2DView(name=f"map {run.name}", origin=f"{base}/cam/left")
@@ -274,7 +275,7 @@ def log_map(scene: RerunLogger, map_dir: Path, m=None) -> list[str]:
         )
     notes.append(
         f"  landmarks: {kept} logged (seen by the logged keyframes"
-        + (f", then every {k}th" if k > 1 else "")
+        + (f", then {every_text(k)}" if k > 1 else "")
         + ")"
     )
     _log_links(scene, m)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slamsteer.view.logger import RDF, Z_UP, RerunLogger, every, image_scale, scaled_K
+from slamsteer.view.logger import RDF, Z_UP, RerunLogger, every, every_text, image_scale, scaled_K
 
 
 def log_run(scene: RerunLogger, run_dir: Path) -> list[str]:
@@ -73,7 +73,7 @@ def log_run(scene: RerunLogger, run_dir: Path) -> list[str]:
     return [
         f"run {name}: {n} frames, camera on the ground truth"
         + ("" if gt is not None else " (none)"),
-        f"  images: every {k}th frame of both cameras ({sent} images) at {w}x{h} JPEG"
+        f"  images: {every_text(k)} frame of both cameras ({sent} images) at {w}x{h} JPEG"
         if k
         else "  images: none",
     ]
