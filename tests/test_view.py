@@ -360,3 +360,12 @@ def test_the_default_logger_does_nothing_and_needs_no_rerun():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
     assert out.stdout.strip() == "False False", out.stderr
     assert not Logger().enabled
+
+
+def test_exactly_one_sink_is_asked_for(outputs, tmp_path):
+    base = [sys.executable, "-m", "slamsteer.cli", "view", str(outputs["training"])]
+    for extra in ([], ["--save", str(tmp_path / "a.rrd"), "--spawn"]):
+        out = subprocess.run(base + extra, capture_output=True, text=True, cwd=REPO)
+        assert out.returncode == 1 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+        assert "exactly one of --save FILE.rrd, --spawn, --connect ADDR" in out.stderr
+    assert not (tmp_path / "a.rrd").exists()

@@ -27,4 +27,4 @@ class ViewConfig(StageConfig):
     max_landmarks: int = Field(600_000, ge=0)
     relocalization_every: int = Field(10, ge=1)
     label_arrows_every: int = Field(10, ge=1)
-    drive_images: int = Field(20, ge=0)
+    drive_images: int = Field(5, ge=0)
