@@ -80,12 +80,12 @@ def _lanes(scene: RerunLogger, town) -> None:
 
 class _Observer:
     """Re-renders the 128x128 observation of logged poses (the drive MP4's way), one renderer
-    for every episode, made on first use."""
+    for every episode (and every drive of the same town and camera), made on first use."""
 
     def __init__(self, town, config) -> None:
         self.town, self.config, self.renderer, self.camera = town, config, None, None
 
-    def __call__(self, episode, x, y, yaw, steps) -> list[np.ndarray]:
+    def __call__(self, episode, weather, x, y, yaw, steps) -> list[np.ndarray]:
         from slamsteer.drive.observe import Camera, camera_mount, observe
         from slamsteer.geometry import world_from_vehicle
 
@@ -98,7 +98,7 @@ class _Observer:
         for b0 in range(0, len(steps), 32):
             ks = np.asarray(steps[b0 : b0 + 32])
             wfv = np.stack([world_from_vehicle(x[k], y[k], yaw[k]) for k in ks])
-            out += list(observe(self.renderer, self.camera, wfv, c.weather, episode.seed, ks))
+            out += list(observe(self.renderer, self.camera, wfv, weather, episode.seed, ks))
         return out
 
     def close(self) -> None:
@@ -120,7 +120,8 @@ def log_drive(scene: RerunLogger, out: Path) -> list[str]:
     rr, cfg = scene.rr, scene.config
     summary = json.loads((out / "summary.json").read_text())
     config = DriveConfig.model_validate(summary["config"])
-    town = load_town(config.town)
+    town = scene.cache.get(("town", config.town)) or load_town(config.town)
+    scene.cache[("town", config.town)] = town
     scene.set_world(Z_UP)
     _lanes(scene, town)
     episodes = {e.name: e for e in make_episodes(town, config)}
@@ -131,7 +132,10 @@ def log_drive(scene: RerunLogger, out: Path) -> list[str]:
     dx_m = LabelConfig().dx_m
     deg = 180.0 / math.pi
     images, first = 0, None
-    observer = _Observer(town, config)
+    camera = (config.town, config.observation, config.camera_yaw_deg, config.camera_pitch_deg)
+    observer = scene.cache.setdefault(
+        ("observer", *camera, config.camera_y_m), _Observer(town, config)
+    )
     for name, rows in table.groupby("episode_name", sort=False):
         rows = rows.sort_values("step")
         ep = entity_part(str(name))
@@ -188,11 +192,10 @@ def log_drive(scene: RerunLogger, out: Path) -> list[str]:
         k = every(len(steps), cfg.drive_images)
         if k and episode is not None:
             pick = np.arange(0, len(steps), k)
-            rgb = observer(episode, x, y, yaw, pick)
+            rgb = observer(episode, config.weather, x, y, yaw, pick)
             blobs = scene.encoded_images(rgb, None)
             images += scene.image_column(f"images/drive/{ctl}/{ep}", steps[pick], blobs, t[pick])
             first = first or ep
-    observer.close()
     if first is not None:
         scene.add_view(
             "images", rrb.Spatial2DView(name=f"drive {first}", origin=f"images/drive/{ctl}/{first}")

@@ -163,6 +163,8 @@ class RerunLogger(Logger):
         self._pinholes: set[str] = set()
         self.views: dict[str, list] = {"images": [], "plots": [], "states": [], "text": []}
         self.logged: list[dict] = []
+        #: what the kinds share across folders (a loaded town, a renderer); closed on close
+        self.cache: dict = {}
         self._closed = False
         self.static("info/view_config", rr.TextDocument(self.config.to_yaml()))
 
@@ -364,10 +366,17 @@ class RerunLogger(Logger):
             collapse_panels=False,
         )
 
+    def _close_cache(self) -> None:
+        for item in self.cache.values():
+            if hasattr(item, "close"):
+                item.close()
+        self.cache.clear()
+
     def close(self) -> None:
         if self._closed:
             return
         self._closed = True
+        self._close_cache()
         self.rec.send_blueprint(self.blueprint())
         self.rec.flush()
         self.rec.disconnect()
@@ -377,6 +386,7 @@ class RerunLogger(Logger):
     def abort(self) -> None:
         """Stop without moving a partial file into place."""
         self._closed = True
+        self._close_cache()
         self.rec.disconnect()
         if self._tmp is not None and self._tmp.exists():
             self._tmp.unlink()
