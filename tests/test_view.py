@@ -369,3 +369,16 @@ def test_exactly_one_sink_is_asked_for(outputs, tmp_path):
         assert out.returncode == 1 and len(out.stderr.strip().splitlines()) == 1, out.stderr
         assert "exactly one of --save FILE.rrd, --spawn, --connect ADDR" in out.stderr
     assert not (tmp_path / "a.rrd").exists()
+
+
+def test_map_landmarks_are_capped_keeping_the_coloured_ones(outputs, tmp_path):
+    rrd = tmp_path / "capped.rrd"
+    # every 2nd of the 6 keyframes logged: 60 of 120 landmarks a run coloured (120 of the map),
+    # which leaves room for 60 others in the map-wide cap of 180: every 2nd, 30 a run
+    with open_logger(save=rrd, config=ViewConfig(max_images=3, max_landmarks=180)) as logger:
+        logger.log_map(outputs["map"])
+    for run in ("run_a", "run_b"):
+        coloured = column_values(rrd, f"/world/map/{run}/landmarks", "positions")
+        others = column_values(rrd, f"/world/map/{run}/landmarks_uncoloured", "positions")
+        assert (len(coloured[0]), len(others[0])) == (60, 30), run
+    assert any("120 of the 120 the logged keyframes see" in n for n in logger.logged[0]["notes"])

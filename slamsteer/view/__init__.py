@@ -17,7 +17,7 @@ Entity paths (the same in every recording; ``<run>`` is a run folder's name)::
                                        axes); static Transform3D world_from_map when the base run
                                        has ground truth (its GT pose of that camera), else none
     world/map/<run>/cam, cam/left      the run's map pose per frame, keyframe images + features
-    world/map/<run>/trajectory|trajectory_vo|landmarks|keyframes
+    world/map/<run>/trajectory|trajectory_vo|landmarks|landmarks_uncoloured|keyframes
     world/map/loops, world/map/relocalizations, world/map/dense/mesh
     world/map/labels/<run>/target      the dy target of the current frame (Arrows3D per frame)
     world/map/labels/<run>/targets     every k-th frame's target arrow (static overview)

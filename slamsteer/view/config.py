@@ -14,8 +14,9 @@ class ViewConfig(StageConfig):
     labels run), evenly spaced (every k-th, k = ceil(count / max_images)), downscaled so the
     longer side is at most ``image_max_side`` px (cv2.INTER_AREA; the pinhole is scaled with
     them) and JPEG-encoded at ``jpeg_quality``. Landmarks: those seen by a map run's logged
-    keyframes (coloured by the pixel of that keyframe's image at the feature), then at most
-    ``max_landmarks`` over the whole map (evenly spaced). ``relocalization_every``: one link
+    keyframes are coloured by the pixel of that keyframe's image at the feature, the others
+    take their run's colour; at most ``max_landmarks`` over the whole map (every k-th).
+    ``relocalization_every``: one link
     drawn per that many relocalized frames. ``label_arrows_every``: every k-th label's target
     arrow in the static overview (the per-frame arrow is always logged). ``drive_images``:
     observations re-rendered per episode (evenly spaced steps; 0: none).

@@ -7,7 +7,8 @@ static Pinhole at the logged image size, the images of every k-th keyframe and t
 (``cam/left/features``, coloured by tracking status); ``world/map/<run>/keyframes`` every
 keyframe as a frustum (line segments, 0.5 m deep); ``world/map/<run>/landmarks`` the landmarks
 seen by the logged keyframes, coloured by the pixel under their feature in that keyframe's left
-image (at most ``max_landmarks`` over the map, evenly spaced); ``plots/map/<run>/inliers``
+image, and ``landmarks_uncoloured`` the others in the run's colour, dimmed (together at most
+``max_landmarks`` over the map, every k-th); ``plots/map/<run>/inliers``
 (per frame), ``plots/map/<run>/reprojection_px`` (per keyframe: median distance between its
 features and its landmarks projected through its pose); ``state/map/<run>/tracking``
 (tracked / relocalized / interpolated / lost). ``world/map/loops``: segments between loop
@@ -24,6 +25,7 @@ world); otherwise the map frame is the world (RDF).
 from __future__ import annotations
 
 import json
+import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -247,13 +249,19 @@ def log_map(scene: RerunLogger, map_dir: Path, m=None) -> list[str]:
                     times[np.clip(pf, 0, len(times) - 1)],
                 )
             got = [(r[1], r[2]) for r in results if r[1] is not None]
+            seen = np.zeros(0, np.int64)
             if got:
                 ids = np.concatenate([g[0] for g in got])
                 rgb = np.concatenate([g[1] for g in got]).reshape(-1, 3)
-                ids, first = np.unique(ids, return_index=True)
-                clouds[run.name] = (lms[ids], rgb[first])
-            elif len(lms):  # images not readable: every landmark, in the run's colour
-                clouds[run.name] = (lms, np.tile(np.array(colour, np.uint8), (len(lms), 1)))
+                seen, first = np.unique(ids, return_index=True)
+                clouds[f"{run.name}/landmarks"] = (lms[seen], rgb[first])
+            rest = np.setdiff1d(np.arange(len(lms)), seen, assume_unique=True)
+            if len(rest):  # the others (no logged image sees them): the run's colour, dimmed
+                dim = (np.array(colour) * 0.6).astype(np.uint8)
+                clouds[f"{run.name}/landmarks_uncoloured"] = (
+                    lms[rest],
+                    np.tile(dim, (len(rest), 1)),
+                )
             notes.append(
                 f"  {run.name}: {run.frames} frames, {len(kfs)} keyframes (frusta), images of "
                 f"{every_text(k)} keyframe ({sent}) at {w}x{h}, {len(lms)} landmarks"
@@ -261,22 +269,30 @@ def log_map(scene: RerunLogger, map_dir: Path, m=None) -> list[str]:
         scene.add_view(
             "images", rrb.Spatial2DView(name=f"map {run.name}", origin=f"{base}/cam/left")
         )
-    total = sum(len(p) for p, _ in clouds.values())
-    k = every(total, cfg.max_landmarks) if total else 0
-    kept = 0
-    for name, (pts, rgb) in clouds.items():
-        if k == 0:
-            break
+    # the coloured landmarks first, the others fill what max_landmarks leaves (every k-th)
+    counts = {"landmarks": 0, "landmarks_uncoloured": 0}
+    for entity, (pts, _) in clouds.items():
+        counts[entity.split("/")[-1]] += len(pts)
+    stride = {"landmarks": every(counts["landmarks"], cfg.max_landmarks)}
+    room = cfg.max_landmarks - math.ceil(counts["landmarks"] / max(stride["landmarks"], 1))
+    stride["landmarks_uncoloured"] = every(counts["landmarks_uncoloured"], max(room, 0))
+    kept = {"landmarks": 0, "landmarks_uncoloured": 0}
+    for entity, (pts, rgb) in clouds.items():
+        part = entity.split("/")[-1]
+        k = stride[part]
+        if k == 0 or len(pts) == 0:
+            continue
         pts, rgb = pts[::k], rgb[::k]
-        kept += len(pts)
+        kept[part] += len(pts)
         scene.static(
-            f"world/map/{name}/landmarks",
+            f"world/map/{entity}",
             rr.Points3D(pts.astype(np.float32), colors=rgb, radii=rr.Radius.ui_points(1.5)),
         )
     notes.append(
-        f"  landmarks: {kept} logged (seen by the logged keyframes"
-        + (f", then {every_text(k)}" if k > 1 else "")
-        + ")"
+        f"  landmarks: {kept['landmarks']} of the {counts['landmarks']} the logged keyframes "
+        f"see, coloured from their images; {kept['landmarks_uncoloured']} of the other "
+        f"{counts['landmarks_uncoloured']} in the run's colour (max_landmarks "
+        f"{cfg.max_landmarks})"
     )
     _log_links(scene, m)
     mesh = Path(map_dir) / "dense" / "mesh.ply"
