@@ -188,6 +188,9 @@ def outputs(tmp_path_factory) -> dict[str, Path]:
     result = run_episodes(load_controller("zero"), make_episodes(town, dcfg), dcfg, town)
     drive = root / "zero"
     write_outputs(drive, "zero", dcfg, town, result, 1.0)
+    law = root / "label-law"
+    result = run_episodes(load_controller("label-law"), make_episodes(town, dcfg), dcfg, town)
+    write_outputs(law, "label-law", dcfg, town, result, 1.0)
     return {
         "root": root,
         "run": run_a,
@@ -195,6 +198,7 @@ def outputs(tmp_path_factory) -> dict[str, Path]:
         "labels": dataset,
         "training": train,
         "drive": drive,
+        "label_law": law,
         "gt_a0": gt_a[0],
     }
 
@@ -307,6 +311,20 @@ def test_drive(outputs, tmp_path):
         assert rows[f"/plots/drive/zero/{ep}/dy_m/true"]["frame"] == steps
         assert rows[f"/images/drive/zero/{ep}"]["frame"] == 3
         assert rows[f"/state/drive/zero/{ep}/lane"]["frame"] >= 1
+
+
+def test_drive_true_dy_is_the_label_law_on_the_logged_poses(outputs, tmp_path):
+    """Driven by the label-law reference itself, its logged dy is the true dy at every step."""
+    import pyarrow.parquet as pq
+
+    rrd = _record(tmp_path, "drive", outputs["label_law"])
+    table = pq.read_table(outputs["label_law"] / "episodes.parquet").to_pandas()
+    for name, rows in table.groupby("episode_name"):
+        ep = f"/plots/drive/label-law/{name.replace(':', '_')}/dy_m"
+        predicted = np.ravel(column_values(rrd, f"{ep}/predicted", "Scalars"))
+        true = np.ravel(column_values(rrd, f"{ep}/true", "Scalars"))
+        assert len(predicted) == len(rows) - 1 and len(true) == len(rows)
+        assert np.abs(true[:-1] - predicted).max() < 1e-9, name
 
 
 def test_cli_writes_one_recording_with_a_blueprint(outputs, tmp_path):

@@ -7,9 +7,9 @@ ended: completed green, left_road red, timeout orange); ``car`` the rear axle pe
 (Transform3D, timeline ``frame`` = step, ``time`` = s) with ``car/box`` the car's footprint
 coloured by its lane state each step (in lane green, other lane orange, off road red).
 ``plots/drive/<ctl>/<episode>/dy_m/predicted`` (the controller's dy) and ``.../dy_m/true``
-(the labels' definition on the episode's true lane centre: the route point ``dx`` ahead of the
-car's route position, its component to the left of the car's heading; ``dx`` the labels'
-default), ``steering_deg``, ``lateral_m``; ``state/drive/<ctl>/<episode>/lane`` and
+(the labels' definition on the car's true pose and the episode's lane centre: the label-law
+reference replayed along the logged poses, ``dx`` the labels' default), ``steering_deg``,
+``lateral_m``; ``state/drive/<ctl>/<episode>/lane`` and
 ``.../command``; ``images/drive/<ctl>/<episode>`` the observation the network saw at
 ``drive_images`` evenly spaced steps, re-rendered from the logged poses with the episode's
 noise stream (as the drive's MP4 does).
@@ -36,13 +36,22 @@ def entity_part(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_\-]", "_", name)
 
 
-def true_dy(route, route_s: np.ndarray, x, y, yaw, dx_m: float) -> np.ndarray:
-    """(N,) dy (m, positive left) of the route point ``dx_m`` ahead of ``route_s`` seen from the
-    car at (x, y) heading ``yaw`` (rad): the labels' dy on the true lane centre."""
-    s = np.minimum(np.asarray(route_s, np.float64) + dx_m, route.s[-1])
-    gx = np.interp(s, route.s, route.points[:, 0]) - x
-    gy = np.interp(s, route.s, route.points[:, 1]) - y
-    return -np.sin(yaw) * gx + np.cos(yaw) * gy
+def true_dy(episode, x, y, yaw, dx_m: float) -> np.ndarray:
+    """(N,) the labels' dy (m, positive left) at an episode's logged rear-axle poses (x, y m,
+    yaw rad): the label-law reference (:class:`slamsteer.drive.controllers.LabelLaw`, frame
+    'motion') replayed along them, with the rear axle's projection on the route as the loop
+    gives it (``episodes.parquet``'s ``route_s`` is the car body's)."""
+    from slamsteer.drive.controllers import LabelLaw, StepInput
+    from slamsteer.sim.vehicle import VehicleState
+
+    s_rear, _ = episode.route.project(np.stack([x, y], axis=1))
+    law = LabelLaw(dx_m=dx_m)
+    out = np.empty(len(x))
+    for i in range(len(x)):
+        state = VehicleState(float(x[i]), float(y[i]), float(yaw[i]))
+        law.act(StepInput([episode], [state], np.array([s_rear[i]]), np.zeros(1, np.int64)))
+        out[i] = law.last_dy[0]
+    return out
 
 
 def _lanes(scene: RerunLogger, town) -> None:
@@ -175,8 +184,8 @@ def log_drive(scene: RerunLogger, out: Path) -> list[str]:
         )
         scene.scalars(f"{plots}/dy_m/predicted", steps, rows["dy_m"], t, "predicted dy")
         episode = episodes.get(name)
-        if episode is not None and "route_s" in rows:
-            truth = true_dy(episode.route, rows["route_s"].to_numpy(np.float64), x, y, yaw, dx_m)
+        if episode is not None:
+            truth = true_dy(episode, x, y, yaw, dx_m)
             scene.scalars(f"{plots}/dy_m/true", steps, truth, t, "true dy", (120, 200, 90))
         scene.scalars(f"{plots}/steering_deg", steps, rows["steering_rad"] * deg, t, "steering")
         scene.scalars(f"{plots}/lateral_m", steps, rows["lateral_m"], t, "lateral")
