@@ -21,6 +21,7 @@ import os
 import shutil
 import tempfile
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -287,6 +288,17 @@ def write_images(
     return [f"images/{run_name}/{n}" for n in names]
 
 
+def write_run_images(
+    jobs: dict[str, tuple[Path, np.ndarray]], out_dir: Path, config: LabelConfig, progress: bool
+) -> dict[str, list[str]]:
+    """:func:`write_images` of every run of ``jobs`` ({run: (run folder, frames)}), one after
+    the other; {run: image paths relative to ``out_dir``}."""
+    return {
+        name: write_images(name, path, frames, out_dir, config, progress)
+        for name, (path, frames) in jobs.items()
+    }
+
+
 def _write_parquet(path: Path, columns: dict[str, list | np.ndarray]) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -374,13 +386,17 @@ def build_dataset(
     images: bool = True,
     progress: bool | None = None,
     reference: str | None = None,
+    images_writer: Callable[..., dict[str, list[str]]] | None = None,
 ) -> dict:
     """Label every run of a map and write the dataset (layout in the module docstring).
 
     Returns the report (also written to ``report.json``). ``images=False`` skips the images
     (the ``image`` column is then empty strings) - for benchmarks of the label math.
     ``reference``: a run name, ``"auto"`` (:func:`choose_reference` on the map's poses) or None
-    (``map.json``'s ``reference_run``, chosen when that is null).
+    (``map.json``'s ``reference_run``, chosen when that is null). ``images_writer(jobs,
+    out_dir, config, progress)``: writes the images of ``jobs`` ({run: (run folder, frames)})
+    and returns {run: image paths} (default :func:`write_run_images`, one run after the other;
+    :func:`slamsteer.fleet.label_images_fleet` a task per run).
     """
     import sys
 
@@ -431,18 +447,19 @@ def build_dataset(
 
     columns: dict[str, list] = {k: [] for k in LABEL_COLUMNS}
     per_run = {}
-    t_img = 0.0
+    jobs = {
+        name: (folder.runs[name].path, lab.frames)
+        for name, lab in labels.items()
+        if images and len(lab)
+    }
+    t1 = time.perf_counter()
+    written = (images_writer or write_run_images)(jobs, out_dir, config, progress)
+    t_img = time.perf_counter() - t1
     for name, lab in labels.items():
         run = folder.runs[name]
         meta, times = metas[name]
         weather = str(meta.get("weather", "unknown"))
-        t1 = time.perf_counter()
-        paths = (
-            write_images(name, run.path, lab.frames, out_dir, config, progress)
-            if images and len(lab)
-            else [""] * len(lab)
-        )
-        t_img += time.perf_counter() - t1
+        paths = written[name] if name in jobs else [""] * len(lab)
         m = len(lab)
         gdy = gt_cols[name][lab.frames] if name in gt_cols else np.full(m, np.nan)
         gst = gt_steer[name][lab.frames] if name in gt_steer else np.full(m, np.nan)

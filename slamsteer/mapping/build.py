@@ -243,13 +243,16 @@ def run_map_from_vo(
 ) -> RunMap:
     """The :class:`RunMap` of a run's VO once its frames have map poses ``world_from_cam``
     (N, 4, 4) and its keyframes ``world_from_kf`` (id -> 4x4): keyframes and landmarks move
-    rigidly with their keyframes; ``status`` (N,) strings and ``inliers`` (N,) per frame."""
+    rigidly with their keyframes; ``status`` (N,) strings and ``inliers`` (N,) per frame.
+    Pose arrays are kept in C order (GTSAM gives Fortran-ordered matrices), as a map read back
+    from its files has them: what is computed from a map then does not depend on whether it was
+    built in this process or read (``slamsteer.fleet`` merges maps from files)."""
     left_paths = sequence.left_paths
     return RunMap(
         name=name,
         path=Path(path).resolve(),
         timestamps=np.array([f.timestamp for f in vo.frames], np.float64),
-        world_from_cam=np.asarray(world_from_cam, np.float64),
+        world_from_cam=np.ascontiguousarray(world_from_cam, np.float64),
         vo_world_from_cam=np.array([f.world_from_cam for f in vo.frames], np.float64).reshape(
             -1, 4, 4
         ),
@@ -264,7 +267,8 @@ def run_map_from_vo(
             for f in vo.frames
         ],
         keyframes=[
-            dataclasses.replace(kf, world_from_cam=world_from_kf[kf.id]) for kf in vo.keyframes
+            dataclasses.replace(kf, world_from_cam=np.ascontiguousarray(world_from_kf[kf.id]))
+            for kf in vo.keyframes
         ],
         edges=list(vo.edges),
         landmarks_world=correct_landmarks(vo, world_from_kf),
@@ -292,37 +296,48 @@ class RunAddition:
         return self.relocalized_frames / self.frames if self.frames else 0.0
 
 
-def add_run(
-    m: Map,
+@dataclass
+class PlacedRun:
+    """One run relocalized against a map's index but not merged into a map yet: its opened
+    ``sequence``, its ``vo`` (:class:`VOResult`), ``merged`` (a
+    :class:`~slamsteer.mapping.multisession.MultiSessionResult`, poses in the map frame when
+    ``merged.relocalized``)."""
+
+    path: Path
+    sequence: object
+    vo: VOResult
+    merged: object
+
+    def run_map(self, name: str) -> RunMap:
+        """The run's :class:`RunMap` named ``name`` (only when ``merged.relocalized``)."""
+        return relocalized_run(name, self.path, self.vo, self.sequence, self.merged)
+
+
+def place_run(
+    calib,
     path: str | os.PathLike,
     config: MapConfig,
-    map_index=None,
+    map_index,
     progress: bool = True,
     sequence=None,
-) -> RunAddition:
-    """Relocalize run ``path`` into map ``m`` (in place): its own VO, PnP-RANSAC against the
-    base run's keyframes, the multi-session GTSAM graph. A run whose camera differs from the
-    map's is refused (UserError); a run that does not relocalize is reported, not merged.
-    ``sequence``: the run already opened (``open_sequence(path)`` otherwise)."""
-    from slamsteer.mapping.map_index import map_index_from_map
+) -> PlacedRun:
+    """The per-run part of :func:`add_run`, which reads nothing of the map but its camera
+    ``calib`` and ``map_index`` (the base run's keyframes): the run's own VO, PnP-RANSAC against
+    the index, the multi-session GTSAM graph. A run whose camera differs from the map's is
+    refused (UserError)."""
     from slamsteer.mapping.multisession import merge_run
     from slamsteer.vo.odometry import run_odometry
 
     path = Path(path)
-    t0 = time.perf_counter()
     sequence = sequence if sequence is not None else open_sequence(path)
-    if not sequence.calib.same_camera(m.calib):
+    if not sequence.calib.same_camera(calib):
         raise UserError(
             f"{path}: camera differs from the map's "
-            f"(fx {sequence.calib.fx:.3f} vs {m.calib.fx:.3f}, "
-            f"baseline {sequence.calib.baseline:.4f} vs {m.calib.baseline:.4f} m, "
-            f"{sequence.calib.width}x{sequence.calib.height} vs {m.calib.width}x{m.calib.height}); "
+            f"(fx {sequence.calib.fx:.3f} vs {calib.fx:.3f}, "
+            f"baseline {sequence.calib.baseline:.4f} vs {calib.baseline:.4f} m, "
+            f"{sequence.calib.width}x{sequence.calib.height} vs {calib.width}x{calib.height}); "
             "a map serves one camera rig"
         )
-    name = unique_run_name(path, list(m.runs))
-    base = m.base_run
-    if map_index is None:
-        map_index = map_index_from_map(m, config.relocalize, runs=[base])
     vo = run_odometry(sequence, config.vo, progress=progress)
     _, merged = merge_run(
         map_index,
@@ -333,20 +348,48 @@ def add_run(
         config.multisession,
         progress=progress,
     )
+    return PlacedRun(path, sequence, vo, merged)
+
+
+def run_addition(path: Path, name: str, merged, frames: int, seconds: float) -> RunAddition:
+    """The :class:`RunAddition` of run ``path`` named ``name`` from its multi-session result."""
     report = dict(merged.report)
-    if merged.relocalized:
-        m.runs[name] = relocalized_run(name, path, vo, sequence, merged)
-        add_multisession_graph(m, name, merged, config.multisession.key_char)
     return RunAddition(
         name=name,
-        path=path.resolve(),
+        path=Path(path).resolve(),
         relocalized=merged.relocalized,
-        frames=len(vo.frames),
+        frames=frames,
         relocalized_frames=int(report.get("relocalized_frames", 0)),
         reason=str(report.get("reason", "")),
-        seconds=time.perf_counter() - t0,
+        seconds=seconds,
         report=report,
     )
+
+
+def add_run(
+    m: Map,
+    path: str | os.PathLike,
+    config: MapConfig,
+    map_index=None,
+    progress: bool = True,
+    sequence=None,
+) -> RunAddition:
+    """Relocalize run ``path`` into map ``m`` (in place): its own VO, PnP-RANSAC against the
+    base run's keyframes, the multi-session GTSAM graph (:func:`place_run`). A run whose camera
+    differs from the map's is refused (UserError); a run that does not relocalize is reported,
+    not merged. ``sequence``: the run already opened (``open_sequence(path)`` otherwise)."""
+    from slamsteer.mapping.map_index import map_index_from_map
+
+    path = Path(path)
+    t0 = time.perf_counter()
+    if map_index is None:
+        map_index = map_index_from_map(m, config.relocalize, runs=[m.base_run])
+    placed = place_run(m.calib, path, config, map_index, progress, sequence)
+    name = unique_run_name(path, list(m.runs))
+    if placed.merged.relocalized:
+        m.runs[name] = placed.run_map(name)
+        add_multisession_graph(m, name, placed.merged, config.multisession.key_char)
+    return run_addition(path, name, placed.merged, len(placed.vo.frames), time.perf_counter() - t0)
 
 
 def add_multisession_graph(m: Map, name: str, merged, key_char: str) -> None:
@@ -521,17 +564,11 @@ def relocalization_summary(added: RunAddition) -> dict:
     )
 
 
-def relocalize_into_map(
-    map_dir: str | os.PathLike,
-    runs: Sequence[str | os.PathLike],
-    config: MapConfig | None = None,
-    progress: bool = True,
-) -> list[RunAddition]:
-    """Add runs to an existing map folder: relocalize each, re-choose the reference, and write
-    the map back atomically (an interrupted call leaves the old map intact), without
-    ``metrics.json`` (:func:`slamsteer.analysis.evaluate_map` writes it anew). ``config``
-    defaults to the map's own ``config.yaml``."""
-    from slamsteer.mapping.map_index import map_index_from_map
+def open_map_for_update(
+    map_dir: str | os.PathLike, config: MapConfig | None = None
+) -> tuple[Map, MapConfig]:
+    """Load a map folder to add runs to: the map with its solved graph (``graph.g2o``) and the
+    config (``config`` or, when None, the map's own ``config.yaml``)."""
     from slamsteer.mapping.store import load_map
 
     map_dir = Path(map_dir)
@@ -541,18 +578,48 @@ def relocalize_into_map(
     if config is None:
         cfg_path = map_dir / "config.yaml"
         config = MapConfig.load(cfg_path) if cfg_path.is_file() else MapConfig()
-    base = m.base_run
-    index = map_index_from_map(m, config.relocalize, runs=[base])
-    additions = []
+    return m, config
+
+
+def refuse_runs_in_map(m: Map, map_dir: str | os.PathLike, runs: Sequence) -> None:
+    """UserError when one of ``runs`` (folders) is already a run of map ``m``."""
     for path in runs:
         resolved = Path(path).resolve()
         if any(Path(r.path).resolve() == resolved for r in m.runs.values()):
             raise UserError(f"{path}: this run is already in the map {map_dir}")
-        additions.append(add_run(m, path, config, index, progress))
+
+
+def finish_map_update(
+    m: Map, map_dir: str | os.PathLike, config: MapConfig, additions: Sequence[RunAddition]
+) -> None:
+    """After runs were added to ``m``: re-choose the reference, record the additions in the
+    stats, drop the stale metrics and write the map folder back atomically, once."""
     choose_map_reference(m)
     summary = dict(m.stats.get("relocalized_runs", {}))
     summary.update({a.name: relocalization_summary(a) for a in additions})
     m.stats["relocalized_runs"] = summary
     m.metrics = {}  # the map changed: slamsteer.analysis.evaluate_map writes metrics.json anew
     save_map(m, map_dir, config, colmap_format=config.colmap_format)
+
+
+def relocalize_into_map(
+    map_dir: str | os.PathLike,
+    runs: Sequence[str | os.PathLike],
+    config: MapConfig | None = None,
+    progress: bool = True,
+) -> list[RunAddition]:
+    """Add runs to an existing map folder: relocalize each, re-choose the reference, and write
+    the map back atomically (an interrupted call leaves the old map intact), without
+    ``metrics.json`` (:func:`slamsteer.analysis.evaluate_map` writes it anew). ``config``
+    defaults to the map's own ``config.yaml``. :func:`slamsteer.fleet.relocalize_fleet` does
+    the same with one task per run."""
+    from slamsteer.mapping.map_index import map_index_from_map
+
+    m, config = open_map_for_update(map_dir, config)
+    index = map_index_from_map(m, config.relocalize, runs=[m.base_run])
+    additions = []
+    for path in runs:
+        refuse_runs_in_map(m, map_dir, [path])
+        additions.append(add_run(m, path, config, index, progress))
+    finish_map_update(m, map_dir, config, additions)
     return additions

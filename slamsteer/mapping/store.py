@@ -36,6 +36,7 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -561,8 +562,53 @@ def _read_keyframes(path: Path) -> tuple[list[Keyframe], list[OdometryEdge]]:
     return keyframes, edges
 
 
-def load_map(path: str | os.PathLike) -> Map:
-    """Read a map folder written by :func:`save_map`; problems are one-line UserErrors."""
+def read_run(folder: Path, name: str, run_path: str | os.PathLike, layout: str = "") -> RunMap:
+    """Read one run's files (``runs/<run>/`` of a map, written by :func:`write_run`) as the
+    :class:`RunMap` named ``name`` whose run folder is ``run_path``; problems are UserErrors."""
+    folder = Path(folder)
+    fr = _load_npz(folder / "frames.npz")
+    _require(
+        fr,
+        (
+            "timestamps",
+            "world_from_cam",
+            "vo_world_from_cam",
+            "status",
+            "inliers",
+            "frame_keyframe",
+            "kf_from_cam",
+            "image_names",
+        ),
+        folder / "frames.npz",
+    )
+    keyframes, edges = _read_keyframes(folder / "keyframes.npz")
+    lm = _load_npz(folder / "landmarks.npz")
+    _require(lm, ("landmarks_world", "descriptors"), folder / "landmarks.npz")
+    return RunMap(
+        name=name,
+        path=Path(run_path),
+        timestamps=fr["timestamps"],
+        world_from_cam=fr["world_from_cam"],
+        vo_world_from_cam=fr["vo_world_from_cam"],
+        status=fr["status"],
+        inliers=fr["inliers"],
+        frame_keyframe=fr["frame_keyframe"],
+        kf_from_cam=fr["kf_from_cam"],
+        image_names=[str(x) for x in fr["image_names"]],
+        keyframes=keyframes,
+        edges=edges,
+        landmarks_world=lm["landmarks_world"],
+        landmark_descriptors=lm["descriptors"],
+        layout=layout,
+    )
+
+
+def load_map(path: str | os.PathLike, runs: Sequence[str] | None = None) -> Map:
+    """Read a map folder written by :func:`save_map`; problems are one-line UserErrors.
+
+    ``runs``: read only these runs' files (e.g. ``[base_run]`` for a relocalization worker, which
+    needs the base run's keyframes and not the other runs'); the Map then holds only them, while
+    ``base_run`` and ``reference_run`` keep the manifest's names."""
     path = Path(path)
     manifest_path = path / "map.json"
     if not path.is_dir():
@@ -590,51 +636,23 @@ def load_map(path: str | os.PathLike) -> Map:
         reference = manifest["reference_run"]
     except (KeyError, TypeError) as exc:
         raise UserError(f"{manifest_path}: missing key {exc}") from None
-    runs: dict[str, RunMap] = {}
+    wanted = None if runs is None else set(runs)
+    if wanted is not None and (unknown := wanted - {e["name"] for e in run_entries}):
+        raise UserError(f"{manifest_path}: no run named {sorted(unknown)[0]!r}")
+    run_maps: dict[str, RunMap] = {}
     for entry in run_entries:
-        folder = path / "runs" / entry["name"]
-        fr = _load_npz(folder / "frames.npz")
-        _require(
-            fr,
-            (
-                "timestamps",
-                "world_from_cam",
-                "vo_world_from_cam",
-                "status",
-                "inliers",
-                "frame_keyframe",
-                "kf_from_cam",
-                "image_names",
-            ),
-            folder / "frames.npz",
+        if wanted is not None and entry["name"] not in wanted:
+            continue
+        run_maps[entry["name"]] = read_run(
+            path / "runs" / entry["name"], entry["name"], entry["path"], entry.get("layout", "")
         )
-        keyframes, edges = _read_keyframes(folder / "keyframes.npz")
-        lm = _load_npz(folder / "landmarks.npz")
-        _require(lm, ("landmarks_world", "descriptors"), folder / "landmarks.npz")
-        runs[entry["name"]] = RunMap(
-            name=entry["name"],
-            path=Path(entry["path"]),
-            timestamps=fr["timestamps"],
-            world_from_cam=fr["world_from_cam"],
-            vo_world_from_cam=fr["vo_world_from_cam"],
-            status=fr["status"],
-            inliers=fr["inliers"],
-            frame_keyframe=fr["frame_keyframe"],
-            kf_from_cam=fr["kf_from_cam"],
-            image_names=[str(s) for s in fr["image_names"]],
-            keyframes=keyframes,
-            edges=edges,
-            landmarks_world=lm["landmarks_world"],
-            landmark_descriptors=lm["descriptors"],
-            layout=entry.get("layout", ""),
-        )
-    if reference not in runs:
+    if wanted is None and reference not in run_maps:
         raise UserError(f"{manifest_path}: reference_run {reference!r} is not among the runs")
     # maps written before base_run was a field kept it in stats, older ones not at all (the
     # reference run was the base run then)
     stats = manifest.get("stats", {})
     base_run = manifest.get("base_run") or stats.get("base_run") or reference
-    if base_run not in runs:
+    if wanted is None and base_run not in run_maps:
         raise UserError(f"{manifest_path}: base_run {base_run!r} is not among the runs")
     loops_path = path / "loops.json"
     loops = (
@@ -650,7 +668,7 @@ def load_map(path: str | os.PathLike) -> Map:
     reference_choice = json.loads(reference_path.read_text()) if reference_path.is_file() else {}
     return Map(
         calib=calib,
-        runs=runs,
+        runs=run_maps,
         reference_run=reference,
         base_run=base_run,
         loops=loops,

@@ -485,6 +485,49 @@ def folder_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
+def prepare_record(
+    config: RecordConfig, out: str | os.PathLike, overwrite: bool = False, town=None
+) -> Any:
+    """Check every run folder of a recording into ``out`` (also stale ones beyond
+    ``config.runs``) before anything is written: UserError for unknown names, refused folders
+    and folders another task is writing (a lock file, :mod:`slamsteer.io.lock`); with
+    ``overwrite`` remove the refused ones. Then create ``out`` with its ``config.yaml``.
+    Returns the town (``town`` or ``load_town(config.town)``)."""
+    from slamsteer.io.lock import refuse_if_locked
+    from slamsteer.sim.weather import get_weather
+
+    out = Path(out)
+    get_weather(config.weather)
+    if town is None:
+        from slamsteer.sim.town import load_town
+
+        town = load_town(config.town)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: exists and is not a folder")
+    wanted = {f"{RUN_PREFIX}{i:03d}": i for i in range(config.runs)}
+    existing = sorted(p for p in out.glob(f"{RUN_PREFIX}*")) if out.is_dir() else []
+    doomed: list[Path] = []
+    for run_dir in sorted(set(existing) | {out / n for n in wanted}):
+        index = wanted.get(run_dir.name)
+        if index is None:
+            try:
+                index = int(run_dir.name[len(RUN_PREFIX) :])
+            except ValueError:
+                continue
+        refuse_if_locked(run_dir)
+        state = check_run_dir(run_dir, identity(config, index, town))
+        if state in ("new", "same"):
+            continue
+        if not overwrite:
+            raise UserError(f"{run_dir}: {state}; pass --overwrite to replace it")
+        doomed.append(run_dir)
+    for run_dir in doomed:
+        shutil.rmtree(run_dir) if run_dir.is_dir() else run_dir.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    config.save(out / "config.yaml")
+    return town
+
+
 def record(
     config: RecordConfig,
     out: str | os.PathLike,
@@ -501,140 +544,140 @@ def record(
     some frame must be drawn. ``progress``: tqdm bars (None: only on a
     terminal). ``stop_after``: raise KeyboardInterrupt after that many rendered frames (to test
     interruption). Raises :class:`UserError` for unknown names and refused folders; nothing is
-    written before every run folder has been checked.
+    written before every run folder has been checked (:func:`prepare_record`).
     """
+    out = Path(out)
+    town = prepare_record(config, out, overwrite, town)
+    renderers: list[RendererLike] = []
+    rendered = [0]
+
+    def renderer(rig: StereoRig) -> RendererLike:
+        if not renderers:
+            renderers.append(
+                (renderer_factory or default_renderer)(town, rig.width, rig.height, rig.K)
+            )
+        return renderers[0]
+
+    def tick() -> None:
+        rendered[0] += 1
+        if stop_after is not None and rendered[0] >= stop_after:
+            raise KeyboardInterrupt(f"stop_after={stop_after}")
+
+    try:
+        return [
+            record_run(config, out, index, progress, town, renderer, tick)
+            for index in range(config.runs)
+        ]
+    finally:
+        for r in renderers:
+            r.close()
+
+
+def record_run(
+    config: RecordConfig,
+    out: str | os.PathLike,
+    index: int,
+    progress: bool | None = None,
+    town=None,
+    renderer: Callable[[StereoRig], RendererLike] | None = None,
+    tick: Callable[[], None] | None = None,
+) -> RunResult:
+    """Record drive ``index`` of ``config`` into ``out/run_NNN`` (skipped when complete,
+    resumed when interrupted), the folder already checked by :func:`prepare_record`.
+    ``renderer(rig)``: the renderer to draw with (default: one made here and closed after);
+    ``tick()``: called after each rendered stereo pair."""
     from slamsteer.sim.weather import get_weather
 
     out = Path(out)
-    get_weather(config.weather)
     if town is None:
         from slamsteer.sim.town import load_town
 
         town = load_town(config.town)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"{out}: exists and is not a folder")
     route = town.route()
     rig = make_rig(config)
-
-    # Check every run folder (also stale ones beyond config.runs) before writing anything.
-    wanted = {f"{RUN_PREFIX}{i:03d}": i for i in range(config.runs)}
-    existing = sorted(p for p in out.glob(f"{RUN_PREFIX}*")) if out.is_dir() else []
-    doomed: list[Path] = []
-    for run_dir in sorted(set(existing) | {out / n for n in wanted}):
-        index = wanted.get(run_dir.name)
-        if index is None:
-            try:
-                index = int(run_dir.name[len(RUN_PREFIX) :])
-            except ValueError:
-                continue
-        state = check_run_dir(run_dir, identity(config, index, town))
-        if state in ("new", "same"):
-            continue
-        if not overwrite:
-            raise UserError(f"{run_dir}: {state}; pass --overwrite to replace it")
-        doomed.append(run_dir)
-    for run_dir in doomed:
-        shutil.rmtree(run_dir) if run_dir.is_dir() else run_dir.unlink()
-    out.mkdir(parents=True, exist_ok=True)
-    config.save(out / "config.yaml")
-
     show = sys.stderr.isatty() if progress is None else progress
-    renderer: RendererLike | None = None
     weather = get_weather(config.weather)
-    results: list[RunResult] = []
-    rendered_total = 0
+    name = f"{RUN_PREFIX}{index:03d}"
+    run_dir = out / name
+    ident = identity(config, index, town)
+    plan = plan_run(config, index, town, route, rig)
+    meta = _read_meta(run_dir) if run_dir.is_dir() else None
+    done = complete_prefix(run_dir, plan.frames) if meta else 0
+    if meta and meta.get("complete") is True and done == plan.frames:
+        return RunResult(run_dir, "skipped", plan.frames, 0, 0.0, folder_bytes(run_dir))
+    # Batches start at multiples of ``batch`` so a resumed run draws every frame in the
+    # same batch as an uninterrupted one (the renderer's pixels depend, by a grey level
+    # or two, on a tile's place in its batch).
+    done -= done % config.batch
+    status = "resumed" if meta and done > 0 else "recorded"
+    _remove_temp_files(run_dir)
+    _write_run_files(run_dir, config, plan, town, route, rig, ident)
+    own: RendererLike | None = None
+    if renderer is None and done < plan.frames:
+        own = default_renderer(town, rig.width, rig.height, rig.K)
+    t0 = time.perf_counter()
+    writer = FrameWriter(config.workers, config.png_compression)
+    ok = False
     try:
-        for name, index in wanted.items():
-            run_dir = out / name
-            ident = identity(config, index, town)
-            plan = plan_run(config, index, town, route, rig)
-            meta = _read_meta(run_dir) if run_dir.is_dir() else None
-            done = complete_prefix(run_dir, plan.frames) if meta else 0
-            if meta and meta.get("complete") is True and done == plan.frames:
-                results.append(
-                    RunResult(run_dir, "skipped", plan.frames, 0, 0.0, folder_bytes(run_dir))
-                )
-                continue
-            # Batches start at multiples of ``batch`` so a resumed run draws every frame in the
-            # same batch as an uninterrupted one (the renderer's pixels depend, by a grey level
-            # or two, on a tile's place in its batch).
-            done -= done % config.batch
-            status = "resumed" if meta and done > 0 else "recorded"
-            _remove_temp_files(run_dir)
-            _write_run_files(run_dir, config, plan, town, route, rig, ident)
-            if renderer is None and done < plan.frames:
-                renderer = (renderer_factory or default_renderer)(
-                    town, rig.width, rig.height, rig.K
-                )
-            t0 = time.perf_counter()
-            writer = FrameWriter(config.workers, config.png_compression)
-            ok = False
-            try:
-                from tqdm import tqdm
+        from tqdm import tqdm
 
-                bar = tqdm(
-                    total=plan.frames,
-                    initial=done,
-                    desc=name,
-                    unit="frame",
-                    disable=not show,
-                    leave=True,
-                    dynamic_ncols=True,
-                )
-                for k0 in range(done, plan.frames, config.batch):
-                    ks = list(range(k0, min(k0 + config.batch, plan.frames)))
-                    poses = np.empty((2 * len(ks), 4, 4))
-                    poses[0::2] = plan.world_from_left[ks]
-                    poses[1::2] = plan.world_from_right[ks]
-                    frames = np.repeat(ks, 2)
-                    eyes = np.tile([0, 1], len(ks))
-                    result = renderer.render(
-                        poses,
-                        weather,
-                        seed=plan.seed,
-                        frame=frames,
-                        K=rig.K,
-                        width=rig.width,
-                        height=rig.height,
-                        eye=eyes,
-                    )
-                    for i, k in enumerate(ks):
-                        writer.submit(run_dir / "image_2" / frame_name(k), result.rgb[2 * i])
-                        writer.submit(run_dir / "image_3" / frame_name(k), result.rgb[2 * i + 1])
-                        rendered_total += 1
-                        if stop_after is not None and rendered_total >= stop_after:
-                            raise KeyboardInterrupt(f"stop_after={stop_after}")
-                    bar.update(len(ks))
-                bar.close()
-                writer.drain()
-                ok = True
-            finally:
-                writer.close(failed=not ok)
-            seconds = time.perf_counter() - t0
-            write_json(
-                run_dir / "meta.json",
-                _meta(
-                    config,
-                    plan,
-                    town,
-                    route,
-                    rig,
-                    ident,
-                    True,
-                    {
-                        "record_seconds": round(seconds, 3),
-                        "record_fps": round((plan.frames - done) / seconds, 3)
-                        if seconds > 0
-                        else None,
-                    },
-                ),
+        draw = own if own is not None else renderer(rig) if done < plan.frames else None
+        bar = tqdm(
+            total=plan.frames,
+            initial=done,
+            desc=name,
+            unit="frame",
+            disable=not show,
+            leave=True,
+            dynamic_ncols=True,
+        )
+        for k0 in range(done, plan.frames, config.batch):
+            ks = list(range(k0, min(k0 + config.batch, plan.frames)))
+            poses = np.empty((2 * len(ks), 4, 4))
+            poses[0::2] = plan.world_from_left[ks]
+            poses[1::2] = plan.world_from_right[ks]
+            frames = np.repeat(ks, 2)
+            eyes = np.tile([0, 1], len(ks))
+            result = draw.render(
+                poses,
+                weather,
+                seed=plan.seed,
+                frame=frames,
+                K=rig.K,
+                width=rig.width,
+                height=rig.height,
+                eye=eyes,
             )
-            results.append(
-                RunResult(
-                    run_dir, status, plan.frames, plan.frames - done, seconds, folder_bytes(run_dir)
-                )
-            )
+            for i, k in enumerate(ks):
+                writer.submit(run_dir / "image_2" / frame_name(k), result.rgb[2 * i])
+                writer.submit(run_dir / "image_3" / frame_name(k), result.rgb[2 * i + 1])
+                if tick is not None:
+                    tick()
+            bar.update(len(ks))
+        bar.close()
+        writer.drain()
+        ok = True
     finally:
-        if renderer is not None:
-            renderer.close()
-    return results
+        writer.close(failed=not ok)
+        if own is not None:
+            own.close()
+    seconds = time.perf_counter() - t0
+    write_json(
+        run_dir / "meta.json",
+        _meta(
+            config,
+            plan,
+            town,
+            route,
+            rig,
+            ident,
+            True,
+            {
+                "record_seconds": round(seconds, 3),
+                "record_fps": round((plan.frames - done) / seconds, 3) if seconds > 0 else None,
+            },
+        ),
+    )
+    return RunResult(
+        run_dir, status, plan.frames, plan.frames - done, seconds, folder_bytes(run_dir)
+    )

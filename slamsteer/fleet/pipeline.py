@@ -1,0 +1,215 @@
+"""The fleet runners: per-run tasks on an executor, then the all-runs steps once, in the driver,
+from what the tasks wrote (DESIGN.md section 5 formats).
+
+- :func:`relocalize_fleet`: one relocalization task per run into a fixed map (its base run's
+  index), then the multi-session graph of the map, the reference choice and one atomic write of
+  the map folder. Same files as :func:`slamsteer.mapping.build.relocalize_into_map`, except that
+  a run failing for a reason of its own is reported in ``map.json`` (stats.relocalized_runs,
+  ``relocalized: false`` and the reason) instead of stopping the call.
+- :func:`build_map_fleet`: the base run's VO + loop closure as one task, then as above: same
+  files as :func:`slamsteer.mapping.build.build_map`.
+- :func:`label_images_fleet`: the per-run image export of ``slamsteer labels``.
+- :func:`record_fleet`: one recording task per drive of ``slamsteer record``.
+
+The parts the tasks write go to a staging folder ``.<map>.parts-<pid>-*`` beside the map
+(shared storage on a cluster), removed once the map is written.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from types import SimpleNamespace
+
+from slamsteer.errors import UserError
+from slamsteer.fleet import tasks
+from slamsteer.fleet.executor import LocalExecutor, Outcome
+
+
+def _staging(beside: Path) -> Path:
+    beside.parent.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=f".{beside.name}.parts-{os.getpid()}-", dir=beside.parent))
+
+
+def _refused(m, path: Path, reason: str):
+    from slamsteer.mapping.build import RunAddition, unique_run_name
+
+    return RunAddition(
+        unique_run_name(path, list(m.runs)), path.resolve(), False, 0, 0, reason, 0.0
+    )
+
+
+def merge_parts(m, runs: Sequence[Path], outcomes: Sequence[Outcome], parts, key_char: str):
+    """Merge the relocalization parts into map ``m`` (in place) in the order of ``runs``: each
+    relocalized run named as :func:`~slamsteer.mapping.build.add_run` names it, its graph
+    appended to the map's joint graph; a failed task is a refused run whose reason is the task's
+    error. Returns the :class:`~slamsteer.mapping.build.RunAddition` of every run."""
+    from slamsteer.mapping.build import RunAddition, add_multisession_graph, unique_run_name
+    from slamsteer.mapping.store import read_run
+
+    additions = []
+    for path, outcome, part in zip(runs, outcomes, parts):
+        if not outcome.ok:
+            additions.append(_refused(m, Path(path), f"task failed: {outcome.error}"))
+            continue
+        info = tasks.read_part(part)
+        name = unique_run_name(Path(path), list(m.runs))
+        if info["relocalized"]:
+            run = read_run(Path(part) / "run", name, info["path"], info["layout"])
+            m.runs[name] = run
+            merged = SimpleNamespace(
+                graph=tasks.read_part_graph(part), world_from_cam=run.world_from_cam
+            )
+            add_multisession_graph(m, name, merged, key_char)
+        report = info["report"]
+        additions.append(
+            RunAddition(
+                name=name,
+                path=Path(info["path"]),
+                relocalized=info["relocalized"],
+                frames=info["frames"],
+                relocalized_frames=int(report.get("relocalized_frames", 0)),
+                reason=str(report.get("reason", "")),
+                seconds=info["seconds"],
+                report=report,
+            )
+        )
+    return additions
+
+
+def _relocalize_parts(
+    m, map_dir: Path, runs: Sequence[Path], config, executor, staging: Path, task: Callable
+):
+    parts = [staging / f"{i:05d}" for i in range(len(runs))]
+    calls = [
+        (str(map_dir.resolve()), str(Path(r).resolve()), str(p), config)
+        for r, p in zip(runs, parts)
+    ]
+    outcomes = executor.map(task, calls, [str(r) for r in runs])
+    return merge_parts(m, runs, outcomes, parts, config.multisession.key_char)
+
+
+def _check_runs(runs: Sequence[str | os.PathLike], what: str) -> list[Path]:
+    paths = [Path(p) for p in runs]
+    if not paths:
+        raise UserError(f"{what}: give a run folder")
+    if len({p.resolve() for p in paths}) != len(paths):
+        raise UserError(f"{what}: a run folder is given twice")
+    missing = [p for p in paths if not p.is_dir()]
+    if missing:
+        raise UserError(f"{missing[0]}: no such run folder")
+    return paths
+
+
+def relocalize_fleet(
+    map_dir: str | os.PathLike,
+    runs: Sequence[str | os.PathLike],
+    config=None,
+    executor=None,
+    task: Callable = tasks.relocalize_task,
+):
+    """Add runs to a map folder as :func:`~slamsteer.mapping.build.relocalize_into_map` does,
+    with one ``task`` per run on ``executor`` (default :class:`LocalExecutor`); the map is
+    written once, atomically, after all tasks. Returns the RunAdditions, in the order of
+    ``runs``."""
+    from slamsteer.mapping.build import finish_map_update, open_map_for_update, refuse_runs_in_map
+
+    executor = executor or LocalExecutor()
+    map_dir = Path(map_dir)
+    paths = _check_runs(runs, "relocalize")
+    m, config = open_map_for_update(map_dir, config)
+    refuse_runs_in_map(m, map_dir, paths)
+    staging = _staging(map_dir)
+    try:
+        additions = _relocalize_parts(m, map_dir, paths, config, executor, staging, task)
+        finish_map_update(m, map_dir, config, additions)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return additions
+
+
+def build_map_fleet(
+    runs: Sequence[str | os.PathLike],
+    out: str | os.PathLike,
+    config=None,
+    executor=None,
+    task: Callable = tasks.relocalize_task,
+):
+    """:func:`~slamsteer.mapping.build.build_map` with tasks: the first run's map as one task
+    (:func:`~slamsteer.fleet.tasks.map_base_task`), every other run relocalized into it as a
+    task each, then the reference choice and one atomic write of ``out``. Returns
+    ``(map, additions)``."""
+    from slamsteer.io.sequence import open_sequence
+    from slamsteer.mapping.build import finish_map_update, open_map_for_update
+    from slamsteer.mapping.config import MapConfig
+    from slamsteer.mapping.store import check_map_destination
+
+    config = config or MapConfig()
+    executor = executor or LocalExecutor()
+    paths = _check_runs(runs, "build-map")
+    out = check_map_destination(out)
+    t0 = time.perf_counter()
+    sequence = open_sequence(paths[0])
+    if len(sequence) < 2:
+        raise UserError(f"{paths[0]}: {len(sequence)} frame(s); a map needs at least 2")
+    for other in paths[1:]:  # refuse a bad camera before hours of work, as build_map does
+        if not open_sequence(other).calib.same_camera(sequence.calib):
+            raise UserError(
+                f"{other}: camera differs from the first run's ({paths[0]}); "
+                "a map serves one camera rig"
+            )
+    staging = _staging(out)
+    try:
+        base_dir = staging / "base"
+        (base,) = executor.map(
+            tasks.map_base_task, [(str(paths[0].resolve()), str(base_dir), config)], [paths[0]]
+        )
+        if not base.ok:
+            raise UserError(f"{paths[0]}: the base run's map failed ({base.error})")
+        m, _ = open_map_for_update(base_dir, config)
+        m.graph = tasks.read_base_graph(base_dir)
+        additions = []
+        if len(paths) > 1:
+            t1 = time.perf_counter()
+            additions = _relocalize_parts(m, base_dir, paths[1:], config, executor, staging, task)
+            m.stats["timings_s"]["relocalize"] = time.perf_counter() - t1
+        m.stats["timings_s"]["total_before_write"] = time.perf_counter() - t0
+        finish_map_update(m, out, config, additions)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return m, additions
+
+
+def label_images_fleet(executor) -> Callable:
+    """An ``images_writer`` for :func:`slamsteer.labels.dataset.build_dataset` that writes each
+    run's images as one task on ``executor``; a failed run is a UserError (a dataset is
+    written whole or not at all)."""
+
+    def write(jobs: dict, out_dir: Path, config, progress: bool) -> dict[str, list[str]]:
+        names = list(jobs)
+        calls = [(n, str(jobs[n][0]), jobs[n][1], str(out_dir), config) for n in names]
+        outcomes = executor.map(tasks.label_images_task, calls, names)
+        failed = [o for o in outcomes if not o.ok]
+        if failed:
+            raise UserError(f"labels: images of run {failed[0].name} failed ({failed[0].error})")
+        return {o.name: o.value for o in outcomes}
+
+    return write
+
+
+def record_fleet(config, out: str | os.PathLike, executor, overwrite: bool = False):
+    """``slamsteer record`` with one task per drive: the folders are checked (and refused or
+    removed) first, as :func:`slamsteer.sim.record.record` does, then each drive is recorded
+    by a task holding its folder's lock. Returns one result dict per drive, failures with an
+    ``error``."""
+    from slamsteer.sim.record import prepare_record
+
+    prepare_record(config, Path(out), overwrite=overwrite)
+    calls = [(config, str(out), i) for i in range(config.runs)]
+    names = [f"run {i}" for i in range(config.runs)]
+    outcomes = executor.map(tasks.record_task, calls, names)
+    return [o.value if o.ok else {"error": o.error, "name": o.name} for o in outcomes]
