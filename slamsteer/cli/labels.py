@@ -49,10 +49,18 @@ def labels_command(
     overwrite: bool = typer.Option(
         False, "--overwrite", help="replace an existing dataset in --out"
     ),
+    ray: str | None = typer.Option(
+        None,
+        "--ray",
+        metavar="ADDRESS",
+        help="Write each run's images as a Ray task: a cluster's HOST:PORT, 'auto' (this "
+        "machine's cluster) or 'local[:CPUS]' (start one here). Default: this process.",
+    ),
 ) -> None:
     """Label every frame of every run of a map: fixed-dx pairs, local frame, dy to the reference
     run, steering atan(alpha*dy), command; writes labels.parquet, images/, report.json/.png,
     config.yaml."""
+    from slamsteer.fleet import label_images_fleet, make_executor
     from slamsteer.labels.config import LabelConfig
     from slamsteer.labels.dataset import build_dataset
 
@@ -63,9 +71,16 @@ def labels_command(
         if v is not None
     }
     cfg = LabelConfig.from_dict({**cfg.model_dump(), **updates}, source="command line")
-    report = build_dataset(
-        map_dir, out, cfg, overwrite=overwrite, images=not no_images, reference=reference
-    )
+    with make_executor(ray) as executor:
+        report = build_dataset(
+            map_dir,
+            out,
+            cfg,
+            overwrite=overwrite,
+            images=not no_images,
+            reference=reference,
+            images_writer=None if ray is None else label_images_fleet(executor),
+        )
     o = report["overall"]
     if report.get("wheelbase_note"):
         typer.echo(f"note: {report['wheelbase_note']}")

@@ -25,6 +25,13 @@ def build_map_command(
     config: Path | None = typer.Option(
         None, "--config", "-c", metavar="FILE.yaml", help="MapConfig YAML (defaults otherwise)."
     ),
+    ray: str | None = typer.Option(
+        None,
+        "--ray",
+        metavar="ADDRESS",
+        help="Run the per-run work as Ray tasks: a cluster's HOST:PORT, 'auto' (this machine's "
+        "cluster) or 'local[:CPUS]' (start one here). Default: this process.",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
     """Build a map from a stereo run: VO, loop closures, GTSAM pose graph.
@@ -40,7 +47,16 @@ def build_map_command(
     from slamsteer.mapping.config import MapConfig
 
     cfg = MapConfig.load(config) if config else MapConfig()
-    report = build_map(runs, out, cfg, rerun=rerun, progress=not quiet)
+    if ray is None:
+        report = build_map(runs, out, cfg, rerun=rerun, progress=not quiet)
+    else:
+        from slamsteer.errors import UserError
+        from slamsteer.fleet import build_map_fleet, make_executor
+
+        if rerun is not None:
+            raise UserError("--rerun is not written with --ray; build without --ray for it")
+        with make_executor(ray) as executor:
+            report = build_map_fleet(runs, out, cfg, executor)
     evaluation = evaluate_map(report.out)
 
     table = Table(title=f"map {report.out}", show_header=False)
@@ -133,6 +149,13 @@ def relocalize_command(
     config: Path | None = typer.Option(
         None, "--config", "-c", metavar="FILE.yaml", help="MapConfig YAML (default: the map's)."
     ),
+    ray: str | None = typer.Option(
+        None,
+        "--ray",
+        metavar="ADDRESS",
+        help="Run the per-run work as Ray tasks: a cluster's HOST:PORT, 'auto' (this machine's "
+        "cluster) or 'local[:CPUS]' (start one here). Default: this process.",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
     """Relocalize other runs into an existing map (PnP-RANSAC + multi-session GTSAM graph).
@@ -148,7 +171,13 @@ def relocalize_command(
     from slamsteer.mapping.store import load_map
 
     cfg = MapConfig.load(config) if config else None
-    additions = relocalize_into_map(map_dir, runs, cfg, progress=not quiet)
+    if ray is None:
+        additions = relocalize_into_map(map_dir, runs, cfg, progress=not quiet)
+    else:  # a run that fails for its own reason is reported as refused, the others merged
+        from slamsteer.fleet import make_executor, relocalize_fleet
+
+        with make_executor(ray) as executor:
+            additions = relocalize_fleet(map_dir, runs, cfg, executor)
     evaluation = evaluate_map(map_dir)
     m = load_map(map_dir)
     Console().print(relocalization_table(additions, evaluation))

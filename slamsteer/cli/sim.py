@@ -35,6 +35,13 @@ def record(
     overwrite: bool = typer.Option(
         False, "--overwrite", help="Replace runs in OUT that hold a different recording."
     ),
+    ray: str | None = typer.Option(
+        None,
+        "--ray",
+        metavar="ADDRESS",
+        help="Record each drive as a Ray task: a cluster's HOST:PORT, 'auto' (this machine's "
+        "cluster) or 'local[:CPUS]' (start one here). Default: this process.",
+    ),
 ) -> None:
     """Drive the town's route with the autopilot and record KITTI-style stereo runs.
 
@@ -62,6 +69,21 @@ def record(
         },
         source="slamsteer record options",
     )
+    if ray is not None:
+        from slamsteer.fleet import make_executor, record_fleet
+
+        with make_executor(ray) as executor:
+            done = record_fleet(config, out, executor, overwrite=overwrite)
+        for d in done:
+            typer.echo(
+                f"{d['name']}: FAILED ({d['error']})"
+                if "error" in d
+                else f"{d['path']}: {d['status']}, {d['frames']} frames ({d['rendered']} "
+                f"rendered now), {d['bytes'] / 1e6:.1f} MB"
+            )
+        if any("error" in d for d in done):
+            raise typer.Exit(1)
+        return
     results = record_runs(config, out, overwrite=overwrite)
     for r in results:
         rate = f", {r.rendered / r.seconds:.1f} frames/s" if r.rendered and r.seconds > 0 else ""

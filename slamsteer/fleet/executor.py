@@ -11,6 +11,7 @@ run, and the other runs go on. A task whose worker process dies (killed, out of 
 
 from __future__ import annotations
 
+import logging
 import os
 import socket
 import sys
@@ -67,6 +68,12 @@ class LocalExecutor:
     def close(self) -> None:
         pass
 
+    def __enter__(self) -> LocalExecutor:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
 
 def _check_reachable(address: str) -> None:
     """UserError unless ``host:port`` accepts a TCP connection (Ray's own connect retries for
@@ -97,7 +104,11 @@ class RayExecutor:
         self.address = address
         self.max_retries = max_retries
         self._owns = False
-        kwargs: dict[str, Any] = {"log_to_driver": False, "include_dashboard": False}
+        kwargs: dict[str, Any] = {
+            "log_to_driver": False,
+            "include_dashboard": False,
+            "logging_level": logging.WARNING,
+        }
         env = {"PYTHONPATH": os.environ["PYTHONPATH"]} if os.environ.get("PYTHONPATH") else {}
         if env:  # workers import the same slamsteer as the driver
             kwargs["runtime_env"] = {"env_vars": env}
@@ -170,6 +181,12 @@ class RayExecutor:
 
             ray.shutdown()
             self._owns = False
+
+    def __enter__(self) -> RayExecutor:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def make_executor(address: str | None) -> LocalExecutor | RayExecutor:

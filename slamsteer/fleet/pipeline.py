@@ -141,12 +141,13 @@ def build_map_fleet(
 ):
     """:func:`~slamsteer.mapping.build.build_map` with tasks: the first run's map as one task
     (:func:`~slamsteer.fleet.tasks.map_base_task`), every other run relocalized into it as a
-    task each, then the reference choice and one atomic write of ``out``. Returns
-    ``(map, additions)``."""
+    task each, then the reference choice and one atomic write of ``out``. Returns the
+    :class:`~slamsteer.mapping.build.BuildReport` (its timings: the driver's wall-clock)."""
     from slamsteer.io.sequence import open_sequence
-    from slamsteer.mapping.build import finish_map_update, open_map_for_update
+    from slamsteer.mapping.build import BuildReport, finish_map_update, open_map_for_update
     from slamsteer.mapping.config import MapConfig
-    from slamsteer.mapping.store import check_map_destination
+    from slamsteer.mapping.posegraph import OptimizationReport
+    from slamsteer.mapping.store import MapStats, check_map_destination
 
     config = config or MapConfig()
     executor = executor or LocalExecutor()
@@ -177,11 +178,29 @@ def build_map_fleet(
             t1 = time.perf_counter()
             additions = _relocalize_parts(m, base_dir, paths[1:], config, executor, staging, task)
             m.stats["timings_s"]["relocalize"] = time.perf_counter() - t1
-        m.stats["timings_s"]["total_before_write"] = time.perf_counter() - t0
+        timings = m.stats["timings_s"]
+        timings["total_before_write"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
         finish_map_update(m, out, config, additions)
+        timings["write"] = time.perf_counter() - t1
+        timings["total"] = time.perf_counter() - t0
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    return m, additions
+    stats = MapStats.from_stats(m.stats)
+    return BuildReport(
+        out=out,
+        map=m,
+        frames=stats.frames,
+        keyframes=stats.keyframes,
+        landmarks=stats.landmarks,
+        loop_candidates=stats.loop_candidates,
+        loops_accepted=stats.loops_accepted,
+        loops_kept=stats.loops_kept,
+        lost_frames=stats.lost_frames,
+        optimization=OptimizationReport(**m.stats["graph"]),
+        timings_s=timings,
+        additions=additions,
+    )
 
 
 def label_images_fleet(executor) -> Callable:
