@@ -74,6 +74,7 @@ def relocalize_task(map_dir: str, run: str, part: str, config) -> dict:
 
     t0 = time.perf_counter()
     refuse_if_locked(run)
+    loads = INDEX_LOADS
     calib, index = base_index(map_dir, config.relocalize)
     placed = place_run(calib, run, config, index, progress=False)
     part_dir = Path(part)
@@ -92,11 +93,11 @@ def relocalize_task(map_dir: str, run: str, part: str, config) -> dict:
         "report": merged.report,
         "seconds": time.perf_counter() - t0,
         "pid": os.getpid(),
-        "index_loads": INDEX_LOADS,
+        "index_loaded": INDEX_LOADS > loads,  # False: this worker's cached index served it
     }
     write_json(tmp / "part.json", info)
     _publish(tmp, part_dir)
-    return {k: info[k] for k in ("relocalized", "frames", "seconds", "pid", "index_loads")}
+    return {k: info[k] for k in ("relocalized", "frames", "seconds", "pid", "index_loaded")}
 
 
 def read_part(part: str | os.PathLike) -> dict:
