@@ -1,0 +1,284 @@
+"""Benchmark of the fleet path (:mod:`slamsteer.fleet`): relocalization runs per hour into a
+fixed base map with 1 and 2 Ray workers, peak memory per worker and of the driver, the driver's
+memory at 10 and 50 runs, and the extrapolation to 1,000 runs of 1 km.
+
+    python -m eval.bench_fleet --map /tmp/lap3/map \\
+        --src /tmp/lap3/runs/run_001 /tmp/lap3/runs/run_002 --out /tmp/fleet/bench \\
+        [--frames 40] [--runs 4] [--repeats 2] [--workers 1 2] \\
+        [--driver-runs 10 50] [--driver-frames 15] [--json out.json]
+
+Runs: excerpts of the source runs (``--frames`` consecutive frames from spread-out offsets),
+written as new run folders under ``OUT/runs`` whose images are symlinks to the source PNGs (the
+map refuses a folder it already holds, so the copies have new names). Each measurement starts a
+local Ray cluster of W CPUs (``local:W``); one warm-up task per worker loads the base map's index
+(once per worker, timed apart); then ``--runs`` relocalization tasks are timed from submission
+to the last result (the driver's merge and map write are timed in the driver phase). A task is
+one thread here (``feature_workers`` 1, ``cv2.setNumThreads(1)``) so that a worker is a core.
+
+Driver phase: ``relocalize_fleet`` of N runs into a copy of the map in a subprocess, 2 workers;
+its peak RSS (``ru_maxrss`` of the driver process alone: the workers are other processes) and
+its merge + write time. These short runs use ``min_relocalized`` 5 so that each is merged.
+
+Wall clock on a shared machine: every figure comes with the load average before and after it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far, MB (Linux ru_maxrss is in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def load() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def one_thread_task(map_dir: str, run: str, part: str, config) -> dict:
+    """:func:`slamsteer.fleet.tasks.relocalize_task` on one OpenCV thread, plus the worker's
+    peak RSS."""
+    import cv2
+
+    from slamsteer.fleet.tasks import relocalize_task
+
+    cv2.setNumThreads(1)
+    out = relocalize_task(map_dir, run, part, config)
+    return {**out, "peak_rss_mb": peak_rss_mb()}
+
+
+def make_excerpt(src: Path, dst: Path, start: int, frames: int) -> Path:
+    """Run folder ``dst``: frames ``start`` .. ``start + frames - 1`` of run ``src`` renumbered
+    from 0 (images as symlinks; calib, times, meta and gt sliced)."""
+    if (dst / "meta.json").is_file():
+        return dst
+    tmp = dst.with_name(dst.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    for side in ("image_2", "image_3"):
+        (tmp / side).mkdir(parents=True)
+        for k in range(frames):
+            (tmp / side / f"{k:06d}.png").symlink_to(src / side / f"{start + k:06d}.png")
+    shutil.copy(src / "calib.txt", tmp / "calib.txt")
+    times = (src / "times.txt").read_text().splitlines()[start : start + frames]
+    (tmp / "times.txt").write_text("\n".join(times) + "\n")
+    (tmp / "gt").mkdir()
+    poses = (src / "gt" / "poses.txt").read_text().splitlines()[start : start + frames]
+    (tmp / "gt" / "poses.txt").write_text("\n".join(poses) + "\n")
+    meta = json.loads((src / "meta.json").read_text())
+    meta.update(frames=frames, excerpt_of=str(src), excerpt_start=start)
+    (tmp / "meta.json").write_text(json.dumps(meta))
+    os.replace(tmp, dst)
+    return dst
+
+
+def excerpts(srcs: list[Path], out: Path, count: int, frames: int, tag: str) -> list[Path]:
+    """``count`` excerpts of ``frames`` frames, alternating the sources, offsets spread along
+    each run (a different stretch of the lap each)."""
+    n = min(len(list((s / "image_2").glob("*.png"))) for s in srcs)
+    starts = np.linspace(0, n - frames - 1, count).astype(int)
+    return [
+        make_excerpt(srcs[k % len(srcs)], out / f"{tag}_{k:03d}", int(s), frames)
+        for k, s in enumerate(starts)
+    ]
+
+
+def bench_config(map_dir: Path, min_relocalized: int | None = None):
+    from slamsteer.mapping.config import MapConfig
+
+    cfg = MapConfig.load(map_dir / "config.yaml")
+    data = cfg.model_dump()
+    data["relocalize"]["feature_workers"] = 1
+    if min_relocalized is not None:
+        data["multisession"]["min_relocalized"] = min_relocalized
+    return MapConfig.from_dict(data, source="bench_fleet")
+
+
+def throughput(map_dir: Path, runs: list[Path], warm: list[Path], workers: int, staging: Path):
+    """One measurement: warm-up (one task per worker), then ``runs`` timed; dict of figures."""
+    from slamsteer.fleet import RayExecutor
+
+    cfg = bench_config(map_dir)
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
+    before = load()
+    t0 = time.perf_counter()
+    ex = RayExecutor(f"local:{workers}")
+    t_start = time.perf_counter() - t0
+    try:
+
+        def calls(rs, tag):
+            return [
+                (str(map_dir), str(r), str(staging / f"{tag}{i}"), cfg) for i, r in enumerate(rs)
+            ]
+
+        t0 = time.perf_counter()
+        w = ex.map(one_thread_task, calls(warm[:workers], "w"), [str(r) for r in warm])
+        t_warm = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        out = ex.map(one_thread_task, calls(runs, "m"), [str(r) for r in runs])
+        wall = time.perf_counter() - t0
+    finally:
+        ex.close()
+    after = load()
+    bad = [o.error for o in w + out if not o.ok]
+    if bad:
+        raise RuntimeError(f"tasks failed: {bad}")
+    frames = sum(o.value["frames"] for o in out)
+    return {
+        "workers": workers,
+        "runs": len(runs),
+        "frames": frames,
+        "relocalized": sum(o.value["relocalized"] for o in out),
+        "ray_start_s": round(t_start, 2),
+        "warmup_s": round(t_warm, 2),
+        "warmup_index_loads": sum(o.value["index_loaded"] for o in w),
+        "index_loads_in_measured_tasks": sum(o.value["index_loaded"] for o in out),
+        "wall_s": round(wall, 2),
+        "runs_per_hour": round(len(runs) / wall * 3600, 1),
+        "frames_per_s": round(frames / wall, 3),
+        "task_s": [round(o.value["seconds"], 2) for o in out],
+        "worker_pids": sorted({o.value["pid"] for o in w + out}),
+        "worker_peak_rss_mb": round(max(o.value["peak_rss_mb"] for o in w + out), 1),
+        "load_before": before,
+        "load_after": after,
+    }
+
+
+def driver(map_dir: Path, runs: list[str], out: Path) -> dict:
+    """The driver phase in this process (run as a subprocess by :func:`main`)."""
+    from slamsteer.fleet import RayExecutor, relocalize_fleet
+
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.copytree(map_dir, out)
+    cfg = bench_config(out, min_relocalized=5)
+    before = load()
+    with RayExecutor("local:2") as ex:
+        t0 = time.perf_counter()
+        additions = relocalize_fleet(out, runs, cfg, ex)
+        wall = time.perf_counter() - t0
+    tasks_s = sum(a.seconds for a in additions)
+    size = sum(p.stat().st_size for p in (out / "runs").rglob("*") if p.is_file())
+    return {
+        "runs": len(runs),
+        "merged": sum(a.relocalized for a in additions),
+        "driver_peak_rss_mb": round(peak_rss_mb(), 1),
+        "wall_s": round(wall, 2),
+        "sum_task_s": round(tasks_s, 2),
+        "map_runs_bytes": size,
+        "load_before": before,
+        "load_after": load(),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--map", type=Path, default=Path("/tmp/lap3/map"))
+    ap.add_argument("--src", type=Path, nargs="+", default=None)
+    ap.add_argument("--out", type=Path, default=Path("/tmp/fleet/bench"))
+    ap.add_argument("--frames", type=int, default=40)
+    ap.add_argument("--runs", type=int, default=4)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--driver-runs", type=int, nargs="*", default=[10, 50])
+    ap.add_argument("--driver-frames", type=int, default=15)
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--driver-only", nargs="+", default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.driver_only:  # subprocess of the driver phase
+        print(json.dumps(driver(args.map, args.driver_only[1:], Path(args.driver_only[0]))))
+        return
+    srcs = args.src or [Path("/tmp/lap3/runs/run_001"), Path("/tmp/lap3/runs/run_002")]
+    results: dict = {"args": {k: str(v) for k, v in vars(args).items()}, "throughput": []}
+    runs = excerpts(srcs, args.out / "runs", args.runs, args.frames, f"x{args.frames}")
+    warm = excerpts(srcs[::-1], args.out / "runs", 2, args.frames, f"w{args.frames}")
+    for rep in range(args.repeats):
+        for w in args.workers:
+            r = throughput(args.map, runs, warm, w, args.out / "staging")
+            r["repeat"] = rep
+            results["throughput"].append(r)
+            print(json.dumps(r), flush=True)
+    by_w = {
+        w: [r["runs_per_hour"] for r in results["throughput"] if r["workers"] == w]
+        for w in args.workers
+    }
+    if 1 in by_w and 2 in by_w:
+        results["ratio_2_over_1"] = [round(b / a, 3) for a, b in zip(by_w[1], by_w[2])]
+    results["driver"] = []
+    n_max = max(args.driver_runs, default=0)
+    druns = excerpts(srcs, args.out / "runs", n_max, args.driver_frames, f"d{args.driver_frames}")
+    for n in args.driver_runs:
+        done = subprocess.run(
+            [sys.executable, "-m", "eval.bench_fleet", "--map", str(args.map), "--driver-only"]
+            + [str(args.out / f"driver_map_{n}")]
+            + [str(r) for r in druns[:n]],
+            capture_output=True,
+            text=True,
+        )
+        if done.returncode != 0:
+            raise RuntimeError(done.stderr[-2000:])
+        d = json.loads(done.stdout.strip().splitlines()[-1])
+        shutil.rmtree(args.out / f"driver_map_{n}", ignore_errors=True)
+        results["driver"].append(d)
+        print(json.dumps(d), flush=True)
+    results["extrapolation"] = extrapolate(results, srcs[0], args)
+    print(json.dumps(results["extrapolation"], indent=1))
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+
+
+def extrapolate(results: dict, src: Path, args) -> dict:
+    """1,000 runs of 1 km from the measured figures; the assumptions are in the returned dict."""
+    vehicle = (src / "gt" / "vehicle.csv").read_text().splitlines()
+    last = vehicle[-1].split(",")
+    metres = float(last[-1]) - float(vehicle[1].split(",")[-1])
+    frames_per_km = (len(vehicle) - 1) / metres * 1000
+    one = [r for r in results["throughput"] if r["workers"] == 1]
+    fps_worker = max(r["frames_per_s"] for r in one) if one else None
+    out: dict = {
+        "frames_per_km": round(frames_per_km),
+        "assumptions": [
+            f"runs of 1 km at the source run's {len(vehicle) - 1} frames / {metres:.0f} m "
+            f"({frames_per_km:.0f} frames per km, 15 fps)",
+            "relocalization cost per frame of the measured excerpts holds for whole laps",
+            "throughput scales linearly with workers (measured here only at 1 and 2)",
+            "the base map's index load is paid once per worker, not per run",
+            "the driver holds the whole map in memory to write it (save_map): its memory grows "
+            "with the map's runs, by the per-run increment measured at 10 vs 50 runs",
+        ],
+    }
+    if fps_worker:
+        s_run = frames_per_km / fps_worker
+        out["worker_s_per_1km_run"] = round(s_run, 1)
+        out["worker_hours_for_1000_runs"] = round(1000 * s_run / 3600, 1)
+        out["hours_on_100_workers"] = round(1000 * s_run / 3600 / 100, 2)
+    d = results.get("driver", [])
+    if len(d) >= 2:
+        a, b = d[0], d[-1]
+        per_run_mb = (b["driver_peak_rss_mb"] - a["driver_peak_rss_mb"]) / (b["runs"] - a["runs"])
+        per_frame_mb = per_run_mb / args.driver_frames
+        per_frame_bytes = (b["map_runs_bytes"] - a["map_runs_bytes"]) / (
+            (b["runs"] - a["runs"]) * args.driver_frames
+        )
+        out["driver_mb_per_added_frame"] = round(per_frame_mb, 4)
+        out["driver_gb_for_1000_1km_runs"] = round(
+            (a["driver_peak_rss_mb"] + per_frame_mb * frames_per_km * 1000) / 1024, 1
+        )
+        out["map_gb_on_disk_for_1000_1km_runs"] = round(
+            per_frame_bytes * frames_per_km * 1000 / 1e9, 1
+        )
+    return out
+
+
+if __name__ == "__main__":
+    main()
