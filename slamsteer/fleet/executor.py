@@ -12,7 +12,6 @@ run, and the other runs go on. A task whose worker process dies (killed, out of 
 from __future__ import annotations
 
 import logging
-import os
 import socket
 import sys
 import time
@@ -109,9 +108,6 @@ class RayExecutor:
             "include_dashboard": False,
             "logging_level": logging.WARNING,
         }
-        env = {"PYTHONPATH": os.environ["PYTHONPATH"]} if os.environ.get("PYTHONPATH") else {}
-        if env:  # workers import the same slamsteer as the driver
-            kwargs["runtime_env"] = {"env_vars": env}
         if ray.is_initialized():
             pass  # e.g. a test that started a local cluster itself
         elif address == "local" or address.startswith("local:"):

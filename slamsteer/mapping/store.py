@@ -438,12 +438,13 @@ def _swap_into_place(tmp: Path, out: Path) -> None:
 
 
 def _remove_stale_temps(out: Path) -> None:
-    """Remove ``.<name>.tmp-<pid>-*`` / ``.<name>.old-<pid>-*`` left by builds that were killed
-    (their process is gone); those of running builds are left alone."""
+    """Remove ``.<name>.tmp-<pid>-*`` / ``.<name>.old-<pid>-*`` (and ``.<name>.parts-<pid>-*``,
+    the staging folders of :mod:`slamsteer.fleet`) left by builds that were killed (their
+    process is gone); those of running builds are left alone."""
     for leftover in out.parent.glob(f".{out.name}.*-*-*"):
         kind, _, rest = leftover.name[len(out.name) + 2 :].partition("-")
         pid = rest.split("-", 1)[0]
-        if kind not in ("tmp", "old") or not pid.isdigit():
+        if kind not in ("tmp", "old", "parts") or not pid.isdigit():
             continue
         try:
             os.kill(int(pid), 0)

@@ -563,11 +563,15 @@ def record(
         if stop_after is not None and rendered[0] >= stop_after:
             raise KeyboardInterrupt(f"stop_after={stop_after}")
 
+    from slamsteer.io.lock import run_lock
+
+    results = []
     try:
-        return [
-            record_run(config, out, index, progress, town, renderer, tick)
-            for index in range(config.runs)
-        ]
+        for index in range(config.runs):
+            run_dir = out / f"{RUN_PREFIX}{index:03d}"
+            with run_lock(run_dir, f"record {run_dir.name}"):  # readers refuse it meanwhile
+                results.append(record_run(config, out, index, progress, town, renderer, tick))
+        return results
     finally:
         for r in renderers:
             r.close()
