@@ -20,6 +20,10 @@ its peak RSS (``ru_maxrss`` of the driver process alone: the workers are other p
 its merge + write time. These short runs use ``min_relocalized`` 5 so that each is merged.
 
 Wall clock on a shared machine: every figure comes with the load average before and after it.
+Each task also reports its CPU seconds, so that ``cores_obtained`` (CPU seconds of the measured
+tasks / wall) says how much of the machine the workers got, and
+``runs_per_hour_if_each_worker_had_a_core`` (3600 W / CPU seconds per run) is the throughput of
+W workers that each own a core: a projection from CPU time, not a measurement of wall time.
 """
 
 from __future__ import annotations
@@ -47,15 +51,18 @@ def load() -> list[float]:
 
 
 def one_thread_task(map_dir: str, run: str, part: str, config) -> dict:
-    """:func:`slamsteer.fleet.tasks.relocalize_task` on one OpenCV thread, plus the worker's
-    peak RSS."""
+    """:func:`slamsteer.fleet.tasks.relocalize_task` on one OpenCV thread, plus the CPU seconds
+    it took (user + system, all threads of the worker) and the worker's peak RSS."""
     import cv2
 
     from slamsteer.fleet.tasks import relocalize_task
 
     cv2.setNumThreads(1)
+    r0 = resource.getrusage(resource.RUSAGE_SELF)
     out = relocalize_task(map_dir, run, part, config)
-    return {**out, "peak_rss_mb": peak_rss_mb()}
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+    return {**out, "cpu_s": cpu, "peak_rss_mb": peak_rss_mb()}
 
 
 def make_excerpt(src: Path, dst: Path, start: int, frames: int) -> Path:
@@ -148,6 +155,11 @@ def throughput(map_dir: Path, runs: list[Path], warm: list[Path], workers: int, 
         "runs_per_hour": round(len(runs) / wall * 3600, 1),
         "frames_per_s": round(frames / wall, 3),
         "task_s": [round(o.value["seconds"], 2) for o in out],
+        "task_cpu_s": [round(o.value["cpu_s"], 2) for o in out],
+        "cores_obtained": round(sum(o.value["cpu_s"] for o in out) / wall, 2),
+        "runs_per_hour_if_each_worker_had_a_core": round(
+            3600 * workers / np.mean([o.value["cpu_s"] for o in out]), 1
+        ),
         "worker_pids": sorted({o.value["pid"] for o in w + out}),
         "worker_peak_rss_mb": round(max(o.value["peak_rss_mb"] for o in w + out), 1),
         "load_before": before,
