@@ -114,7 +114,8 @@ class RayExecutor:
             cpus = address.partition(":")[2]
             if cpus and not cpus.isdigit():
                 raise UserError(f"--ray {address!r}: local:CPUS needs a whole number")
-            ray.init(num_cpus=int(cpus) if cpus else None, **kwargs)
+            # address "local": a new cluster even when RAY_ADDRESS or another one is around
+            ray.init(address="local", num_cpus=int(cpus) if cpus else None, **kwargs)
             self._owns = True
         else:
             if address != "auto" and not address.startswith("ray://"):
