@@ -205,8 +205,24 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--driver-runs", type=int, nargs="*", default=[10, 50])
     ap.add_argument("--driver-frames", type=int, default=15)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument(
+        "--extrapolate-from",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="only the extrapolation, from the throughput and driver figures of these --json files",
+    )
     ap.add_argument("--driver-only", nargs="+", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.extrapolate_from:
+        merged: dict = {"throughput": [], "driver": []}
+        for f in args.extrapolate_from:
+            data = json.loads(f.read_text())
+            merged["throughput"] += data.get("throughput", [])
+            merged["driver"] += data.get("driver", [])
+        src = (args.src or [Path("/tmp/lap3/runs/run_001")])[0]
+        print(json.dumps(extrapolate(merged, src, args), indent=1))
+        return
     if args.driver_only:  # subprocess of the driver phase
         print(json.dumps(driver(args.map, args.driver_only[1:], Path(args.driver_only[0]))))
         return
@@ -269,6 +285,13 @@ def extrapolate(results: dict, src: Path, args) -> dict:
             "with the map's runs, by the per-run increment measured at 10 vs 50 runs",
         ],
     }
+    cpu = [r for r in results["throughput"] if "task_cpu_s" in r]
+    if cpu:  # CPU seconds per frame: what a worker that owns a core would take
+        per_frame = sum(sum(r["task_cpu_s"]) for r in cpu) / sum(r["frames"] for r in cpu)
+        out["cpu_s_per_frame"] = round(per_frame, 4)
+        out["core_s_per_1km_run"] = round(per_frame * frames_per_km, 1)
+        out["core_hours_for_1000_runs"] = round(per_frame * frames_per_km * 1000 / 3600, 1)
+        out["hours_on_100_cores"] = round(per_frame * frames_per_km * 1000 / 3600 / 100, 2)
     if fps_worker:
         s_run = frames_per_km / fps_worker
         out["worker_s_per_1km_run"] = round(s_run, 1)

@@ -159,8 +159,8 @@ class RayExecutor:
                     out[i] = Outcome(
                         names[i],
                         False,
-                        error=f"task failed after {self.max_retries + 1} tries: "
-                        f"{type(exc).__name__}{': ' + line[0] if line else ''}",
+                        error=f"its worker died on all {self.max_retries + 1} tries "
+                        f"({type(exc).__name__}{': ' + line[0] if line else ''})",
                     )
             if sys.stderr.isatty():
                 n = len(refs) - len(pending)
