@@ -26,19 +26,22 @@ def train_command(
     """Train the FEM + SAP steering network: writes best.pt, last.pt, metrics.jsonl,
     config.yaml (the values used) and model.onnx."""
     from slamsteer.errors import UserError
-    from slamsteer.learn.config import TrainConfig
+    from slamsteer.learn.config import load_train_config
     from slamsteer.learn.trainer import train
 
     if not config.is_file():
         raise UserError(f"{config}: no such training config")
-    cfg = TrainConfig.load(config).with_overrides(list(sets))
+    cfg = load_train_config(config).with_overrides(list(sets))
     updates = {"data": str(data) if data is not None else None, "epochs": epochs}
     updates = {k: v for k, v in updates.items() if v is not None}
     if updates:
-        cfg = TrainConfig.from_dict({**cfg.model_dump(), **updates}, source="command line")
+        cfg = type(cfg).from_dict({**cfg.model_dump(), **updates}, source="command line")
     out = out if out is not None else Path("out/train") / config.stem
     last = train(cfg, out, resume=resume)
-    if last:
+    if last and cfg.model in ("gan", "student"):
+        shown = {k: v for k, v in last.items() if isinstance(v, float | int)}
+        typer.echo(f"{cfg.model} " + ", ".join(f"{k} {v:.4g}" for k, v in shown.items()))
+    elif last:
         typer.echo(
             f"{cfg.model} ({cfg.target_column}) epoch {last['epoch']}: val MAE dy "
             f"{last['val_mae_dy_m']:.4f} m beside the std of dy {last['val_std_dy_m']:.4f} m, "

@@ -110,3 +110,24 @@ class TrainConfig(StageConfig):
     @property
     def target_is_steering(self) -> bool:
         return self.target_column.endswith("steering_rad")
+
+
+def load_train_config(path) -> StageConfig:
+    """The config of ``slamsteer train CONFIG`` by its ``model`` key: a
+    :class:`slamsteer.learn.gan.GANConfig` (``gan``), a
+    :class:`slamsteer.learn.student.StudentConfig` (``student``), else a :class:`TrainConfig`."""
+    import yaml
+
+    try:
+        kind = (yaml.safe_load(open(path)) or {}).get("model")
+    except (OSError, yaml.YAMLError, AttributeError):
+        kind = None  # TrainConfig.load gives the one-line error
+    if kind == "gan":
+        from slamsteer.learn.gan import GANConfig
+
+        return GANConfig.load(path)
+    if kind == "student":
+        from slamsteer.learn.student import StudentConfig
+
+        return StudentConfig.load(path)
+    return TrainConfig.load(path)

@@ -129,9 +129,18 @@ def _load_resume(path: Path, config: TrainConfig, identity: dict) -> dict:
 
 def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False) -> dict:
     """Train ``config`` on ``config.data``, writing ``out_dir`` (module docstring). Returns the
-    last metrics line (rank 0's; the same on every rank)."""
+    last metrics line (rank 0's; the same on every rank). A ``GANConfig`` or ``StudentConfig``
+    (``model`` gan / student) goes to ``learn.gan.train_gan`` / ``learn.student.train_student``."""
     from tqdm import tqdm
 
+    if config.model == "gan":  # the weather translation and its student (learn.gan, .student)
+        from slamsteer.learn.gan import train_gan
+
+        return train_gan(config, out_dir, resume)
+    if config.model == "student":
+        from slamsteer.learn.student import train_student
+
+        return train_student(config, out_dir, resume)
     if config.data is None:
         raise UserError("no dataset: give --data or set data in the config")
     data_dir, out = Path(config.data), Path(out_dir)
