@@ -163,18 +163,22 @@ def render_paired(args) -> Path:
         cfg = cfg.model_copy(update={"source": args.source})
     src = G.DomainImages.open(cfg.source, cfg.source_runs, cfg.tile_m)
     held = np.flatnonzero(src.role == 2)
+    # away from the training tiles too (the route is dense in the source runs)
+    held = held[G.refuse_shared_poses(src.xy[held], src.xy[src.role != 2], cfg.pair_radius_m)]
     rows = held[:: max(1, len(held) // args.poses)][: args.poses]
     run_dir = Path(cfg.source_runs) / src.runs[int(src.run_id[rows[0]])]
     meta = json.loads((run_dir / "meta.json").read_text())
     seq = open_sequence(run_dir)
-    K = np.asarray(seq.calib.K if hasattr(seq, "calib") else seq.K, np.float64)
-    first = seq[0] if hasattr(seq, "__getitem__") else None
-    h, w = (first.left.shape[:2]) if first is not None else (512, 512)
+    K = np.asarray(seq.calib.K, np.float64)
+    h, w = seq.calib.height, seq.calib.width
+    from slamsteer.learn.data import read_labels
+
+    frames = read_labels(src.dir, ("frame",))["frame"]
     poses = []
     for r in rows:
         run = src.runs[int(src.run_id[r])]
         all_poses = read_kitti_poses(Path(cfg.source_runs) / run / "gt" / "poses.txt")
-        poses.append(all_poses[int(_frame_of(src, r, cfg))])
+        poses.append(all_poses[int(frames[r])])
     poses = np.stack(poses)
     town = load_town(meta["town"])
     out = Path(args.out)
@@ -187,13 +191,6 @@ def render_paired(args) -> Path:
             print(f"  {weather}: {len(poses)} poses rendered")
     np.savez(out / "paired.npz", xy=src.xy[rows], **renders)
     return out / "paired.npz"
-
-
-def _frame_of(src: G.DomainImages, row: int, cfg: G.GANConfig) -> int:
-    from slamsteer.learn.data import read_labels
-
-    frames = read_labels(src.dir, ("frame",))["frame"]
-    return int(frames[row])
 
 
 # ----------------------------------------------------------------------------- quality

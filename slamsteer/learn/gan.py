@@ -589,7 +589,7 @@ def gan_step(
     opt_d.zero_grad(set_to_none=True)
     loss_d.backward()
     opt_d.step()
-    return {"g_adv": float(parts["g_adv"]), "cycle": float(parts["cycle"]), "d": float(loss_d)}
+    return {"g_adv": float(parts["g_adv"]), "cycle": float(parts["cycle"]), "d": float(loss_d.detach())}
 
 
 def build(config: GANConfig) -> Translation:
@@ -618,8 +618,14 @@ def _sample(rng, data: GANData, config: GANConfig):
     return src, k + 1, tgt
 
 
-def _tensor(images: np.ndarray, size: int) -> torch.Tensor:
-    return _resize(to_tensor(images), size).contiguous(memory_format=torch.channels_last)
+def device() -> torch.device:
+    """The GPU where one exists, else the CPU (the same config runs on both)."""
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def _tensor(images: np.ndarray, size: int, dev: torch.device | None = None) -> torch.Tensor:
+    x = to_tensor(images).to(dev or "cpu")
+    return _resize(x, size).contiguous(memory_format=torch.channels_last)
 
 
 @torch.no_grad()
@@ -629,10 +635,11 @@ def _validate(net: Translation, data: GANData, config: GANConfig) -> dict[str, f
     net.eval()
     rows = data.source_val[:: max(1, len(data.source_val) // config.val_images)]
     rows = rows[: config.val_images]
-    x = _tensor(data.source.images_of(rows), config.image_size)
+    dev = next(net.parameters()).device
+    x = _tensor(data.source.images_of(rows), config.image_size, dev)
     cyc, change = 0.0, 0.0
     for d in range(1, len(config.domains)):
-        dst = torch.full((len(rows),), d, dtype=torch.int64)
+        dst = torch.full((len(rows),), d, dtype=torch.int64, device=dev)
         src = torch.zeros_like(dst)
         fake = net.translate(x, src, dst)
         cyc += float((net.translate(fake, dst, src) - x).abs().mean())
@@ -678,7 +685,8 @@ def train_gan(config: GANConfig, out_dir: str | os.PathLike, resume: bool = Fals
         torch.set_num_threads(config.threads)
     data = GANData(config)
     torch.manual_seed(config.seed)
-    net = build(config)
+    dev = device()
+    net = build(config).to(dev)
     opt_g, opt_d = _optimizers(net, config)
     history: list[dict] = []
     start = 0
@@ -717,9 +725,10 @@ def train_gan(config: GANConfig, out_dir: str | os.PathLike, resume: bool = Fals
         )
         for _ in bar:
             src, dom, tgt = _sample(rng, data, config)
-            x = _tensor(data.source.images_of(src), config.image_size)
-            y = _tensor(data.target.images_of(tgt), config.image_size)
-            losses = gan_step(net, opt_g, opt_d, x, y, torch.from_numpy(dom), config.lambda_cycle)
+            x = _tensor(data.source.images_of(src), config.image_size, dev)
+            y = _tensor(data.target.images_of(tgt), config.image_size, dev)
+            w = torch.from_numpy(dom).to(dev)
+            losses = gan_step(net, opt_g, opt_d, x, y, w, config.lambda_cycle)
             for k in sums:
                 sums[k] += losses[k]
             bar.set_postfix(cycle=f"{losses['cycle']:.3f}", d=f"{losses['d']:.3f}")
@@ -777,7 +786,7 @@ class Translator:
         except RuntimeError as exc:
             first = str(exc).strip().splitlines()[0]
             raise UserError(f"{path}: weights do not fit the networks ({first})") from None
-        return cls(net, config, str(path))
+        return cls(net.to(device()), config, str(path))
 
     def domain_id(self, weather: str) -> int:
         if weather not in self.domains[1:]:
@@ -807,11 +816,12 @@ class Translator:
         for sel in groups:
             if len(sel) == 0:
                 continue
-            x = _tensor(images[sel], self.config.image_size)
-            dst = torch.from_numpy(ids[sel])
+            dev = next(self.net.parameters()).device
+            x = _tensor(images[sel], self.config.image_size, dev)
+            dst = torch.from_numpy(ids[sel]).to(dev)
             y = _resize(self.net.translate(x, torch.zeros_like(dst), dst), side)
             y = ((y.clamp(-1, 1) + 1.0) * 127.5).round().to(torch.uint8)
-            out[sel] = y.permute(0, 2, 3, 1).numpy()
+            out[sel] = y.permute(0, 2, 3, 1).cpu().numpy()
         return out
 
 

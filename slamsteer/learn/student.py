@@ -41,6 +41,7 @@ from pydantic import Field
 from slamsteer.config import StageConfig
 from slamsteer.errors import UserError
 from slamsteer.io.atomic import write_text
+from slamsteer.learn.gan import device as gan_device
 from slamsteer.learn.model import SteeringNet, one_hot, to_tensor
 
 #: Config keys that may differ between a run and its --resume.
@@ -131,17 +132,20 @@ def train_student(config: StudentConfig, out_dir: str | os.PathLike, resume: boo
     val_rows = val_all[:: max(1, len(val_all) // config.val_images)][: config.val_images]
     choices = [source, *weathers] if config.keep_source else list(weathers)
 
+    dev = gan_device()
+    teacher = teacher.to(dev)
     with torch.no_grad():  # the teacher's features of every source row used, once
         used = np.union1d(train_rows, val_rows)
         t_feat = np.zeros((len(cols["run"]), teacher.fem.features), np.float32)
         for s in range(0, len(used), 256):
             r = used[s : s + 256]
-            t_feat[r] = teacher.fem(to_tensor(images_of(r))).numpy()
-    t_feat = torch.from_numpy(t_feat)
+            t_feat[r] = teacher.fem(to_tensor(images_of(r)).to(dev)).cpu().numpy()
+    t_feat = torch.from_numpy(t_feat).to(dev)
 
     torch.manual_seed(config.seed)
     net = SteeringNet(image_size=teacher.fem.image_size, sap_hidden=teacher.sap.fc1.out_features)
     net.load_state_dict(teacher.state_dict())
+    net = net.to(dev)
     for p in net.sap.parameters():
         p.requires_grad_(False)
     optimizer = torch.optim.Adam(net.fem.parameters(), lr=config.lr)
@@ -189,7 +193,7 @@ def train_student(config: StudentConfig, out_dir: str | os.PathLike, resume: boo
         for _ in bar:
             rows = train_rows[rng.integers(len(train_rows), size=config.batch_size)]
             names = [choices[k] for k in rng.integers(len(choices), size=config.batch_size)]
-            x = to_tensor(view(rows, names))
+            x = to_tensor(view(rows, names)).to(dev)
             loss = ((net.fem(x) - t_feat[rows]) ** 2).mean()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -197,7 +201,7 @@ def train_student(config: StudentConfig, out_dir: str | os.PathLike, resume: boo
             loss_sum += float(loss)
             bar.set_postfix(mse=f"{float(loss):.4f}")
         train_s = time.perf_counter() - t0
-        val = _validate(net, teacher, val_rows, choices, view, t_feat, command)
+        val = _validate(net, teacher, val_rows, choices, view, t_feat, command, dev)
         last = {
             "epoch": epoch + 1,
             "train_feature_mse": loss_sum / config.steps_per_epoch,
@@ -212,7 +216,7 @@ def train_student(config: StudentConfig, out_dir: str | os.PathLike, resume: boo
         best = min(best, last["val_mae"])
         ckpt = {
             "format": CHECKPOINT_FORMAT,
-            "model": net.state_dict(),
+            "model": {k: v.cpu() for k, v in net.state_dict().items()},
             "optimizer": optimizer.state_dict(),
             "epoch": epoch + 1,
             "config": config.model_dump(mode="json"),
@@ -240,15 +244,15 @@ def train_student(config: StudentConfig, out_dir: str | os.PathLike, resume: boo
 
 
 @torch.no_grad()
-def _validate(net, teacher, rows, choices, view, t_feat, command) -> dict[str, dict]:
+def _validate(net, teacher, rows, choices, view, t_feat, command, dev) -> dict[str, dict]:
     """Per weather: ``feature_mse`` (student on the translation vs teacher on the source) and
     ``dy_mae_m`` (student dy on the translation vs teacher dy on the source, metres)."""
     net.eval()
-    c = one_hot(command[rows])
+    c = one_hot(command[rows]).to(dev)
     t_dy = teacher.sap(t_feat[rows], c)
     out = {}
     for name in choices:
-        f = net.fem(to_tensor(view(rows, [name] * len(rows))))
+        f = net.fem(to_tensor(view(rows, [name] * len(rows))).to(dev))
         out[name] = {
             "feature_mse": float(((f - t_feat[rows]) ** 2).mean()),
             "dy_mae_m": float((net.sap(f, c) - t_dy).abs().mean()),
