@@ -9,6 +9,9 @@ must run that schedule once per weather; ComboGAN and the conditional generator 
 weather in one schedule whose steps each serve one (source, weather) pair), and the student's
 training rate (translation + teacher + student FEM) at batch 32.
 
+``images``: an image-only dataset of recorded runs (``learn.gan.write_image_dataset``), the
+target weathers' training images.
+
 ``paired``: renders held-out poses (tiles of role 2, see ``slamsteer.learn.gan``; poses from the
 source dataset's runs) in the source weather and in each target weather, at the recorder's size,
 downscaled with ``labels.observe.observation``; writes ``OUT/paired.npz`` (these pairs are never
@@ -21,6 +24,7 @@ render and source vs true render; a contact sheet per weather (rows: source inpu
 true render); ``OUT/quality.json`` and ``OUT/sheets/<weather>.png``.
 
     python -m eval.bench_gan speed [--steps 6] [--rounds 2]
+    python -m eval.bench_gan images /tmp/gan/runs/* --out /tmp/gan/wx_ds
     python -m eval.bench_gan paired --gan-config training/gan.yaml --out /tmp/gan/paired
     python -m eval.bench_gan quality --gan /tmp/gan/g/last.pt --teacher T.pt \
         --paired /tmp/gan/paired/paired.npz --out /tmp/gan/quality
@@ -280,12 +284,17 @@ def main() -> None:
     q.add_argument("--paired", type=Path, required=True)
     q.add_argument("--sheet-columns", type=int, default=8)
     q.add_argument("--out", type=Path, required=True)
+    d = sub.add_parser("images")
+    d.add_argument("runs", nargs="+", type=Path)
+    d.add_argument("--out", type=Path, required=True)
     args = p.parse_args()
     if args.mode == "speed":
         result = bench_speed(args)
         print_speed(result)
         if args.json:
             args.json.write_text(json.dumps(result, indent=1) + "\n")
+    elif args.mode == "images":
+        print(G.write_image_dataset(args.runs, args.out))
     elif args.mode == "paired":
         print(render_paired(args))
     else:

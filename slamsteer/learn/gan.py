@@ -396,6 +396,45 @@ def check_unpaired(a_xy: np.ndarray, b_xy: np.ndarray, radius_m: float, what: st
         )
 
 
+def write_image_dataset(runs: list[str | os.PathLike], out_dir: str | os.PathLike) -> dict:
+    """A dataset of images only, for the translation: ``OUT/images/<run>.npy`` (every left
+    image through :func:`slamsteer.labels.observe.observation`, by
+    :func:`slamsteer.labels.dataset.write_images`) and ``OUT/labels.parquet`` with ``run``,
+    ``frame``, ``image_index``, ``weather`` (from ``meta.json``). Unlike ``slamsteer labels-gt``
+    it needs no fixed-dx pairs, so sparse recordings (1-2 fps) keep every frame. Returns
+    {weather: images}."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from slamsteer.io.sequence import open_sequence
+    from slamsteer.labels.config import LabelConfig
+    from slamsteer.labels.dataset import write_images
+
+    paths = [Path(r) for r in runs]
+    names = [p.name for p in paths]
+    if len(set(names)) != len(names):
+        raise UserError("image dataset: two runs with the same folder name")
+    out = Path(out_dir)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    cols: dict[str, list] = {"run": [], "frame": [], "image_index": [], "weather": []}
+    counts: dict[str, int] = {}
+    for path, name in zip(paths, names, strict=True):
+        meta = path / "meta.json"
+        if not meta.is_file():
+            raise UserError(f"{path}: not a recorded run (no meta.json)")
+        weather = json.loads(meta.read_text()).get("weather", "unknown")
+        n = len(open_sequence(path))
+        write_images(name, path, np.arange(n), out, LabelConfig(), progress=False)
+        cols["run"] += [name] * n
+        cols["frame"] += list(range(n))
+        cols["image_index"] += list(range(n))
+        cols["weather"] += [weather] * n
+        counts[weather] = counts.get(weather, 0) + n
+    with atomic_open(out / "labels.parquet", "wb") as handle:
+        pq.write_table(pa.table(cols), handle)
+    return counts
+
+
 def _dataset_sha(data_dir: Path) -> str:
     digest = hashlib.sha256()
     with open(data_dir / "labels.parquet", "rb") as handle:
@@ -589,7 +628,11 @@ def gan_step(
     opt_d.zero_grad(set_to_none=True)
     loss_d.backward()
     opt_d.step()
-    return {"g_adv": float(parts["g_adv"]), "cycle": float(parts["cycle"]), "d": float(loss_d.detach())}
+    return {
+        "g_adv": float(parts["g_adv"]),
+        "cycle": float(parts["cycle"]),
+        "d": float(loss_d.detach()),
+    }
 
 
 def build(config: GANConfig) -> Translation:
