@@ -77,7 +77,7 @@ def world(tmp_path_factory):
         val_images=4,
         **TINY,
     )
-    torch.manual_seed(0)
+    torch.manual_seed(1234)  # not the student's seed: a copied SAP is not a re-drawn one
     teacher = SteeringNet()
     ckpt = {
         "format": CHECKPOINT_FORMAT,
