@@ -198,8 +198,9 @@ def train_student(config: StudentConfig, out_dir: str | os.PathLike, resume: boo
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            loss_sum += float(loss)
-            bar.set_postfix(mse=f"{float(loss):.4f}")
+            step = float(loss.detach())
+            loss_sum += step
+            bar.set_postfix(mse=f"{step:.4f}")
         train_s = time.perf_counter() - t0
         val = _validate(net, teacher, val_rows, choices, view, t_feat, command, dev)
         last = {
