@@ -133,7 +133,8 @@ def bench_student_rate(net, args) -> dict:
 
 def print_speed(result: dict) -> None:
     print(
-        f"128x128 batch {result['batch']}, ngf {result['ngf']}, {result['n_blocks']} blocks "
+        f"{result['size']}x{result['size']} batch {result['batch']}, ngf {result['ngf']}, "
+        f"{result['n_blocks']} blocks "
         f"({result['generator_gmac']:.2f} GMAC a generator pass), {result['target_weathers']} "
         f"target weathers, {result['threads']} threads, load average {result['load_average']}"
     )
