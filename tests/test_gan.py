@@ -96,7 +96,10 @@ def world(tmp_path_factory):
 def test_generators_keep_shape_and_range(arch):
     torch.manual_seed(0)
     net = G.Translation(arch, 3, ngf=4, n_blocks=2, ndf=4)
-    x = torch.rand(2, 3, 32, 32) * 8 - 4  # far outside [-1, 1]: the output must still be inside
+    for m in net.modules():  # push the raw RGB output out of [-1, 1]: the range must still hold
+        if isinstance(m, torch.nn.Conv2d) and m.out_channels == 3:
+            m.bias.data.fill_(3.0)
+    x = torch.rand(2, 3, 32, 32) * 8 - 4
     w = torch.tensor([2, 2])
     for src, dst in ((torch.zeros_like(w), w), (w, torch.zeros_like(w))):
         with torch.no_grad():
