@@ -158,6 +158,19 @@ def test_labels_gt_refuses_a_run_without_ground_truth(tmp_path, monkeypatch, cap
     )  # fmt: skip
 
 
+def test_labels_gt_refuses_runs_with_no_labelable_frame(tmp_path, monkeypatch, capsys):
+    from test_labels import circle, write_run
+
+    arc = np.arange(0, 40, 5.0)  # frames 5 m apart: no pose dx ahead within max_gap_m
+    run = write_run(tmp_path / "run_0", circle(15.0, arc), np.zeros(len(arc)), "CloudyNoon")
+    out = tmp_path / "gt"
+    assert_refused(
+        monkeypatch, capsys, out, "no frame of run_0 could be labelled", "labels-gt", str(run),
+        "--out", str(out), "--dx", "3",
+    )  # fmt: skip
+    assert not out.exists()
+
+
 def test_labels_gt_writes_the_labels_schema_from_ground_truth(tmp_path, monkeypatch, capsys):
     import pyarrow.parquet as pq
     from test_labels import circle, write_run

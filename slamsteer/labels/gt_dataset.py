@@ -90,6 +90,17 @@ def build_gt_dataset(
         plane = estimate_ground_plane([traj[n]])
         ref = make_reference(n, traj[n], plane, None, config, forward.get(n))
         labels[n] = label_run(n, traj[n], plane, ref, config, None, forward.get(n))
+    if not any(len(lab) for lab in labels.values()):
+        dropped: dict[str, int] = {}
+        for lab in labels.values():
+            for reason, count in lab.dropped.items():
+                dropped[reason] = dropped.get(reason, 0) + count
+        reasons = ", ".join(f"{k} {v}" for k, v in dropped.items() if v)
+        raise UserError(
+            f"labels-gt: no frame of {', '.join(names)} could be labelled ({reasons}); a pose "
+            f"dx = {config.dx_m:g} m behind and ahead within max_gap_m = {config.max_gap_m:g} m "
+            "is needed: record at a higher frame rate or raise --dx"
+        )
     _prepare_out(Path(out_dir), overwrite)
     out_dir = Path(out_dir)
 
