@@ -10,6 +10,8 @@ Frames (DESIGN.md section 2):
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -120,3 +122,28 @@ def rotation_angle(rotation: np.ndarray) -> np.ndarray:
     )
     cos = 0.5 * (np.trace(flat, axis1=1, axis2=2) - 1.0)
     return np.arctan2(0.5 * np.linalg.norm(skew, axis=-1), cos).reshape(rotation.shape[:-2])
+
+
+@lru_cache(maxsize=16)
+def _box_grid(length: float, width: float, nx: int, ny: int) -> np.ndarray:
+    uu, vv = np.meshgrid(
+        np.linspace(-length / 2, length / 2, nx), np.linspace(-width / 2, width / 2, ny)
+    )
+    grid = np.stack([uu.ravel(), vv.ravel()], axis=1)
+    grid.flags.writeable = False
+    return grid
+
+
+def box_points(
+    x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: float, width: float, nx=9, ny=5
+) -> np.ndarray:
+    """(M * nx * ny, 2) sample points (a regular nx x ny grid, edges included) of boxes centred
+    at ``x``, ``y`` (M,) m with headings ``yaw`` (M,) rad, ``length`` x ``width`` m; the points
+    of box m are rows ``m * nx * ny`` to ``(m + 1) * nx * ny``. The lane queries of the towns and
+    the replay's corridor sample a car's footprint with it."""
+    x, y, yaw = (np.atleast_1d(np.asarray(v, np.float64)) for v in (x, y, yaw))
+    g = _box_grid(float(length), float(width), int(nx), int(ny))
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    px = x[:, None] + c * g[:, 0] - s * g[:, 1]
+    py = y[:, None] + s * g[:, 0] + c * g[:, 1]
+    return np.stack([px, py], axis=2).reshape(-1, 2)

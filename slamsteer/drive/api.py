@@ -64,7 +64,8 @@ def mark_building_collisions(town, results: list[EpisodeResult]) -> None:
         return
     import numpy as np
 
-    from slamsteer.drive.footprint import box_points, building_mask
+    from slamsteer.drive.footprint import building_mask
+    from slamsteer.geometry import box_points
     from slamsteer.sim.vehicle import VehicleParams
 
     params = VehicleParams()

@@ -58,18 +58,3 @@ def building_mask(town, resolution: float = 0.25) -> BuildingMask:
     out = BuildingMask(mask.astype(bool), (xmin, ymin), resolution)
     _CACHE[id(town)] = out
     return out
-
-
-def box_points(
-    x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: float, width: float, nx=9, ny=5
-) -> np.ndarray:
-    """(M * nx * ny, 2) sample points of boxes centred at (x, y) (M,) m with headings yaw (M,)
-    rad, ``length`` x ``width`` m (the grid of :meth:`slamsteer.sim.town.Town.footprints`)."""
-    uu, vv = np.meshgrid(
-        np.linspace(-length / 2, length / 2, nx), np.linspace(-width / 2, width / 2, ny)
-    )
-    g = np.stack([uu.ravel(), vv.ravel()], axis=1)
-    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-    px = x[:, None] + c * g[:, 0] - s * g[:, 1]
-    py = y[:, None] + s * g[:, 0] + c * g[:, 1]
-    return np.stack([px, py], axis=2).reshape(-1, 2)

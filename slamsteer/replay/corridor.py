@@ -32,6 +32,7 @@ import numpy as np
 from pydantic import Field
 
 from slamsteer.config import StageConfig
+from slamsteer.geometry import box_points
 
 
 class CorridorConfig(StageConfig):
@@ -97,7 +98,6 @@ class Corridor:
         self.right_m = np.asarray(right_m, np.float64)
         self.road = road
         self.config = config
-        self._grid_cache: dict[tuple, np.ndarray] = {}
 
     @property
     def lane_width(self) -> float:
@@ -125,22 +125,8 @@ class Corridor:
         headings ``yaw`` (M,). ``route`` is accepted for the interface; the corridor's own
         centre defines the lane."""
         x, y, yaw = (np.atleast_1d(np.asarray(v, np.float64)) for v in (x, y, yaw))
-        key = (length, width, nx, ny)
-        grid = self._grid_cache.get(key)
-        if grid is None:
-            uu, vv = np.meshgrid(
-                np.linspace(-length / 2, length / 2, nx), np.linspace(-width / 2, width / 2, ny)
-            )
-            grid = self._grid_cache[key] = np.stack([uu.ravel(), vv.ravel()], axis=1)
-        g = len(grid)
-        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-        xy = np.stack(
-            [
-                x[:, None] + c * grid[:, 0] - s * grid[:, 1],
-                y[:, None] + s * grid[:, 0] + c * grid[:, 1],
-            ],
-            axis=2,
-        ).reshape(-1, 2)
+        g = nx * ny
+        xy = box_points(x, y, yaw, length, width, nx, ny)
         band, road, _ = self.classify(xy, np.repeat(yaw, g))
         off = np.count_nonzero(~road.reshape(-1, g), axis=1) / g
         other = np.count_nonzero((road & ~band).reshape(-1, g), axis=1) / g

@@ -24,6 +24,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from slamsteer.errors import UserError
+from slamsteer.geometry import box_points
 from slamsteer.sim import town_geom as tg
 from slamsteer.sim.town_spec import TownSpec, read_town_file
 from slamsteer.sim.vehicle import VehicleParams
@@ -355,7 +356,6 @@ class Town:
             poly = tg.simplify_convex(ix.polygon)
             ctr = poly.mean(axis=0)
             self._polys.append((poly, ctr, float(np.max(np.linalg.norm(poly - ctr, axis=1)))))
-        self._grid_cache: dict[tuple, np.ndarray] = {}
 
     def _in_intersection(self, xy: np.ndarray) -> np.ndarray:
         inside = np.zeros(len(xy), bool)
@@ -436,22 +436,8 @@ class Town:
         """:meth:`footprint` of M poses at once (box centres ``x``, ``y`` (M,) m, headings ``yaw``
         (M,) rad). Returns (in_own_lane (M,) bool, other_lane_share (M,), off_road_share (M,))."""
         x, y, yaw = (np.atleast_1d(np.asarray(v, np.float64)) for v in (x, y, yaw))
-        key = (length, width, nx, ny)
-        grid = self._grid_cache.get(key)
-        if grid is None:
-            uu, vv = np.meshgrid(
-                np.linspace(-length / 2, length / 2, nx), np.linspace(-width / 2, width / 2, ny)
-            )
-            grid = self._grid_cache[key] = np.stack([uu.ravel(), vv.ravel()], axis=1)
-        g = len(grid)
-        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-        xy = np.stack(
-            [
-                x[:, None] + c * grid[:, 0] - s * grid[:, 1],
-                y[:, None] + s * grid[:, 0] + c * grid[:, 1],
-            ],
-            axis=2,
-        ).reshape(-1, 2)
+        g = nx * ny
+        xy = box_points(x, y, yaw, length, width, nx, ny)
         i, lat, on_body, in_ix = self._classify(xy)
         if route is not None:
             j = route._match(np.stack([x, y], axis=1), yaw)
