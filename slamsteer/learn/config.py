@@ -7,6 +7,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from slamsteer.config import StageConfig
+from slamsteer.errors import UserError
 from slamsteer.learn.model import DEFAULT_SAP_HIDDEN
 
 ModelKind = Literal["vo_multi", "vo_single", "vo_k", "gt_labels", "oracle"]
@@ -131,3 +132,18 @@ def load_train_config(path) -> StageConfig:
 
         return StudentConfig.load(path)
     return TrainConfig.load(path)
+
+
+#: Config keys a ``--resume`` may change (every other key must equal the checkpoint's).
+RESUMABLE_CHANGES = ("epochs", "progress", "threads")
+
+
+def check_resume_settings(path, saved: dict, config: StageConfig) -> None:
+    """UserError (naming ``path``, the checkpoint) when ``config`` differs from the ``saved``
+    config dump in any key but :data:`RESUMABLE_CHANGES`: the trainer, the GAN and the student
+    resume only the run they started."""
+    old = {k: v for k, v in saved.items() if k not in RESUMABLE_CHANGES}
+    new = {k: v for k, v in config.model_dump(mode="json").items() if k not in RESUMABLE_CHANGES}
+    changed = sorted(k for k in new if old.get(k) != new[k])
+    if changed:
+        raise UserError(f"{path}: --resume with other settings ({', '.join(changed)})")

@@ -55,6 +55,7 @@ from slamsteer.config import StageConfig
 from slamsteer.errors import UserError
 from slamsteer.io.atomic import atomic_open, write_text
 from slamsteer.labels.observe import OBSERVATION_SIZE
+from slamsteer.learn.config import check_resume_settings
 from slamsteer.learn.model import to_tensor
 
 GAN_FORMAT = "slamsteer-gan-1"
@@ -72,7 +73,6 @@ PAPER_WEATHERS = (
     "WetNoon",
 )
 #: Config keys that may differ between a run and its --resume.
-RESUMABLE_CHANGES = ("epochs", "progress", "threads")
 
 Arch = Literal["conditional", "combogan", "cyclegan"]
 
@@ -735,15 +735,7 @@ def train_gan(config: GANConfig, out_dir: str | os.PathLike, resume: bool = Fals
     start = 0
     if resume:
         ckpt = _load_checkpoint(out / "last.pt")
-        old = {k: v for k, v in ckpt["config"].items() if k not in RESUMABLE_CHANGES}
-        new = {
-            k: v for k, v in config.model_dump(mode="json").items() if k not in RESUMABLE_CHANGES
-        }
-        changed = sorted(k for k in new if old.get(k) != new[k])
-        if changed:
-            raise UserError(
-                f"{out / 'last.pt'}: --resume with other settings ({', '.join(changed)})"
-            )
+        check_resume_settings(out / "last.pt", ckpt["config"], config)
         if ckpt["data"] != data.identity:
             raise UserError(f"{out / 'last.pt'}: --resume on other datasets")
         net.load_state_dict(ckpt["model"])

@@ -41,11 +41,11 @@ from pydantic import Field
 from slamsteer.config import StageConfig
 from slamsteer.errors import UserError
 from slamsteer.io.atomic import write_text
+from slamsteer.learn.config import check_resume_settings
 from slamsteer.learn.gan import device as gan_device
 from slamsteer.learn.model import SteeringNet, one_hot, to_tensor
 
 #: Config keys that may differ between a run and its --resume.
-RESUMABLE_CHANGES = ("epochs", "progress", "threads")
 
 
 class StudentConfig(StageConfig):
@@ -153,15 +153,7 @@ def train_student(config: StudentConfig, out_dir: str | os.PathLike, resume: boo
     best, start = math.inf, 0
     if resume:
         ckpt = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
-        old = {k: v for k, v in ckpt["config"].items() if k not in RESUMABLE_CHANGES}
-        new = {
-            k: v for k, v in config.model_dump(mode="json").items() if k not in RESUMABLE_CHANGES
-        }
-        changed = sorted(k for k in new if old.get(k) != new[k])
-        if changed:
-            raise UserError(
-                f"{out / 'last.pt'}: --resume with other settings ({', '.join(changed)})"
-            )
+        check_resume_settings(out / "last.pt", ckpt["config"], config)
         net.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         start, history, best = ckpt["epoch"], ckpt["history"], ckpt["best_val_mae"]

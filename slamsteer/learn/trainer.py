@@ -35,13 +35,11 @@ import torch
 
 from slamsteer.errors import UserError
 from slamsteer.io.atomic import atomic_open, write_text
-from slamsteer.learn.config import TrainConfig
+from slamsteer.learn.config import TrainConfig, check_resume_settings
 from slamsteer.learn.data import SteeringData, dataset_identity
 from slamsteer.learn.model import SteeringNet, one_hot, to_tensor
 
 CHECKPOINT_FORMAT = "slamsteer-steering-1"
-#: Config keys that may differ between a run and its --resume.
-RESUMABLE_CHANGES = ("epochs", "progress", "threads")
 
 
 def dataset_alpha(data_dir: Path) -> float | None:
@@ -117,11 +115,7 @@ def _load_resume(path: Path, config: TrainConfig, identity: dict) -> dict:
         raise UserError(f"{path}: unreadable checkpoint ({exc.__class__.__name__})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise UserError(f"{path}: not a slamsteer training checkpoint")
-    old = {k: v for k, v in ckpt["config"].items() if k not in RESUMABLE_CHANGES}
-    new = {k: v for k, v in config.model_dump(mode="json").items() if k not in RESUMABLE_CHANGES}
-    changed = sorted(k for k in new if old.get(k) != new[k])
-    if changed:
-        raise UserError(f"{path}: --resume with other settings ({', '.join(changed)})")
+    check_resume_settings(path, ckpt["config"], config)
     if ckpt["dataset"]["labels_sha256"] != identity["labels_sha256"]:
         raise UserError(f"{path}: --resume on another labels table than {identity['path']}")
     return ckpt
