@@ -238,3 +238,15 @@ def test_labels_route_s_is_the_distance_along_the_reference():
     ref, late = labels["ref"], labels["late"]
     np.testing.assert_allclose(ref.route_s, arc[ref.frames] - arc[0], atol=1e-6)
     np.testing.assert_allclose(late.route_s, arc[25:][late.frames] + 0.05, atol=1e-6)
+
+
+def test_resume_refuses_other_settings_but_not_more_epochs(tmp_path):
+    from slamsteer.errors import UserError
+    from slamsteer.learn.config import TrainConfig, check_resume_settings
+
+    saved = TrainConfig(model="vo_multi", data="d", epochs=5).model_dump(mode="json")
+    check_resume_settings(tmp_path / "last.pt", saved, TrainConfig(model="vo_multi", data="d"))
+    with pytest.raises(UserError, match=r"last\.pt: --resume with other settings \(lr\)"):
+        check_resume_settings(
+            tmp_path / "last.pt", saved, TrainConfig(model="vo_multi", data="d", lr=1e-3)
+        )
