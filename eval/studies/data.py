@@ -1,0 +1,612 @@
+"""The studies' data, one resumable command (issue 13, "The data")::
+
+    python -m eval.studies.data --out DIR [--quick] [--keep-images] [--set KEY=VALUE ...]
+                                [--status]
+
+Records and prepares everything the studies read, in this order (the oracle's data and town1
+first): the oracle's drives (one whole lap of ``oracle_town`` in each of the 15 CARLA 0.8
+weathers, one driver each) and their ground-truth labels (``slamsteer labels-gt``); then for
+each of ``towns``: ``town_runs`` drives of the whole route in ``town_weather`` (every driver
+with its own lateral preference, up to +-0.6 m, and sway: ``meta.json`` ``driver``), the
+shared map (``slamsteer build-map`` of the base run ``run_000``, then every other run
+relocalized into it one at a time, as ``slamsteer relocalize`` does), its ``metrics.json``
+against the ground truth, and the labels (``slamsteer labels``).
+
+Layout of ``DIR`` (paths relative to it; ``manifest.json`` lists every step's outputs)::
+
+    manifest.json                  the steps in order: name, status (done / pending), config
+                                   hash, outputs, seconds (wall), cpu_s, bytes (now on disk),
+                                   finished_utc, info (counts, label accuracy); the config;
+                                   ``datasets`` / ``maps`` / ``runs``: where each thing lies
+    config.yaml                    the DataConfig of the last invocation
+    steps/<step>.json              one record per finished step (the cache)
+    oracle/rec/<NN>_<Weather>/run_000/   a recording (slamsteer record --runs 1), NN the
+                                   weather's index in slamsteer.sim.weather.WEATHERS
+    oracle/runs/<NN>_<Weather>     symlink to ../rec/<NN>_<Weather>/run_000 (unique run names)
+    oracle/ds/                     labels-gt dataset of all of them (labels.parquet, images/
+                                   <NN>_<Weather>.npy 128x128, report.json, config.yaml): the
+                                   oracle's data (training/oracle.yaml)
+    <town>/runs/run_000 ...        the town's drives (slamsteer record --runs town_runs)
+    <town>/map/                    the shared map (build-map layout, map.json, metrics.json)
+    <town>/ds/                     labels dataset (slamsteer labels layout, report.json holds
+                                   dy vs gt_dy)
+
+Disk: a 1 km lap of 512x512 PNG stereo is ~2.1 GB at 15 fps, so 35 laps would not fit 25 GB.
+The choice here (``discard_images``): once a run's map and labels (or labels-gt) are written,
+its 512x512 ``image_2/`` and ``image_3/`` are deleted; ``meta.json``, ``calib.txt``,
+``times.txt`` and ``gt/`` stay, and the labels' 128x128 images are what training reads. The
+labels are computed before the discard, so it costs no VO or label accuracy; it costs a
+re-recording (deterministic, byte-identical: ``slamsteer record`` resumes) when a map or labels
+step must run again, which this command does by itself. The town drives keep the 15 fps of
+the reference laps (/tmp/lap3); the oracle's drives are recorded at ``oracle_fps`` (7.5), half
+the frames (its target, the true steering, needs no VO), so that the 15 laps (~1 GB each) fit
+beside one town's 10 laps (~21 GB) at peak.
+
+Cache and resume: every step has a config hash (its settings and the hashes of the steps it
+reads); a step whose record in ``steps/`` has the same hash and whose outputs are there is
+skipped. A killed run resumes at the step it was in: a recording at its last complete frame
+(the recorder's own resume), a map at the run being relocalized (one step per run), labels
+from the start of the labels step. Outputs are atomic (maps by the map store, datasets built
+in a temp folder and renamed, records and the manifest by slamsteer.io.atomic). One process
+at a time holds ``DIR/.lock``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import fcntl
+import hashlib
+import json
+import os
+import resource
+import shutil
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from pydantic import Field
+
+from slamsteer.config import StageConfig
+from slamsteer.errors import UserError
+from slamsteer.io.atomic import write_json
+from slamsteer.sim.record import RecordConfig, folder_bytes
+
+MANIFEST_FORMAT = 1
+IMAGE_DIRS = ("image_2", "image_3")
+
+
+class DataConfig(StageConfig):
+    """Settings of the studies' data (``DIR/config.yaml``). ``None`` seconds: one whole lap."""
+
+    towns: list[str] = Field(default_factory=lambda: ["town1", "town2"])
+    town_runs: int = Field(10, ge=1, description="drives per town (each its own driver)")
+    town_weather: str = "CloudyNoon"
+    town_fps: float = Field(15.0, gt=0.0)
+    town_seconds: float | None = Field(None, gt=0.0)
+    town_seed: int = Field(0, ge=0)
+    oracle_town: str = "town1"
+    oracle_weathers: list[str] | None = Field(None, description="null = all 15 weathers")
+    oracle_fps: float = Field(7.5, gt=0.0)
+    oracle_seconds: float | None = Field(None, gt=0.0)
+    oracle_seed: int = Field(1000, ge=0, description="weather NN drives with seed oracle_seed+NN")
+    size: int = Field(512, ge=16, description="recorded image side (pixels)")
+    discard_images: bool = Field(
+        True, description="delete the 512x512 PNGs once map and labels are written"
+    )
+
+    @classmethod
+    def quick(cls) -> DataConfig:
+        """A tiny config for tests: short drives at a small image size, two weathers."""
+        return cls(
+            towns=["town1"],
+            town_runs=2,
+            town_fps=10.0,
+            town_seconds=4.0,
+            oracle_weathers=["CloudyNoon", "HardRainNoon"],
+            oracle_fps=5.0,
+            oracle_seconds=3.0,
+            size=192,
+        )
+
+
+@dataclass
+class Step:
+    """One cached unit of work. ``outputs`` are relative to DIR; ``valid()`` says whether they
+    are all there (default: they exist); ``work()`` does the work and returns its ``info``."""
+
+    name: str
+    config: dict
+    outputs: list[str]
+    work: Callable[[], dict]
+    after: tuple[str, ...] = ()
+    valid: Callable[[], bool] | None = None
+
+
+def _hash(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def _replace_dir(tmp: Path, final: Path) -> None:
+    """Move the finished folder ``tmp`` to ``final``, replacing an older one (two renames)."""
+    old = final.with_name(f".{final.name}.old")
+    if old.exists():
+        shutil.rmtree(old)
+    if final.exists():
+        final.rename(old)
+    tmp.rename(final)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def _fresh_tmp(final: Path) -> Path:
+    tmp = final.with_name(f".{final.name}.tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.parent.mkdir(parents=True, exist_ok=True)
+    return tmp
+
+
+def _meta(run: Path) -> dict | None:
+    try:
+        return json.loads((run / "meta.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _complete(run: Path) -> bool:
+    m = _meta(run)
+    return bool(m and m.get("complete") is True)
+
+
+def _has_images(run: Path) -> bool:
+    m = _meta(run)
+    if not m or m.get("complete") is not True:
+        return False
+    n = int(m["frames"])
+    return all((run / d / f"{n - 1:06d}.png").is_file() for d in IMAGE_DIRS)
+
+
+class Recording:
+    """One ``slamsteer record`` folder: its config and run folders."""
+
+    def __init__(self, folder: Path, config: RecordConfig) -> None:
+        self.folder, self.config = folder, config
+        self.runs = [folder / f"run_{i:03d}" for i in range(config.runs)]
+
+    def record(self) -> dict:
+        from slamsteer.sim.record import record
+
+        results = record(self.config, self.folder, overwrite=True, progress=False)
+        runs = {}
+        for r in results:  # record_seconds: the run's own recording time (also from before a
+            meta = _meta(r.path) or {}  # resume or from an earlier process), meta.json
+            runs[r.path.name] = {
+                "frames": r.frames,
+                "rendered_now": r.rendered,
+                "status": r.status,
+                "record_seconds": meta.get("record_seconds"),
+                "driver": meta.get("driver"),
+            }
+        return {"runs": runs}
+
+    def complete(self) -> bool:
+        return all(_complete(r) for r in self.runs)
+
+    def ensure_images(self, runs: list[Path] | None = None) -> None:
+        """Re-record (the recorder resumes, byte-identical) if a run's images were discarded."""
+        if not all(_has_images(r) for r in (runs or self.runs)):
+            print(f"  re-recording the discarded images of {self.folder}", flush=True)
+            self.record()
+
+
+def _discard(runs: list[Path]) -> dict:
+    freed = 0
+    for run in runs:
+        for d in IMAGE_DIRS:
+            if (run / d).is_dir():
+                trash = run / f".{d}.discard"
+                if trash.exists():
+                    shutil.rmtree(trash)
+                (run / d).rename(trash)
+                freed += folder_bytes(trash)
+                shutil.rmtree(trash)
+    return {"freed_bytes": freed}
+
+
+def _discarded(runs: list[Path]) -> bool:
+    return all(not (r / d).exists() for r in runs for d in IMAGE_DIRS)
+
+
+def _dataset_info(report: dict) -> dict:
+    o = report.get("overall") or {}
+    keep = ("frames_total", "frames_labelled", "reference_run", "alpha", "weathers", "commands")
+    info = {k: report[k] for k in keep if k in report}
+    for k in ("dy_mae_m", "dy_correlation", "sign_agreement_turning"):
+        if k in o:
+            info[k] = o[k]
+    return info
+
+
+def oracle_steps(cfg: DataConfig, out: Path) -> list[Step]:
+    """The oracle's drives (one step per weather), their labels-gt dataset, the discard."""
+    from slamsteer.sim.weather import WEATHERS
+
+    names = list(WEATHERS)
+    wanted = cfg.oracle_weathers or names
+    unknown = [w for w in wanted if w not in WEATHERS]
+    if unknown:
+        raise UserError(f"oracle_weathers: unknown weather {', '.join(unknown)}")
+    steps, recs, links = [], [], []
+    for w in wanted:
+        i = names.index(w)
+        tag = f"{i:02d}_{w}"
+        rc = RecordConfig(
+            town=cfg.oracle_town,
+            runs=1,
+            weather=w,
+            seed=cfg.oracle_seed + i,
+            fps=cfg.oracle_fps,
+            size=cfg.size,
+            seconds=cfg.oracle_seconds,
+        )
+        rec = Recording(out / "oracle" / "rec" / tag, rc)
+        recs.append(rec)
+        links.append(out / "oracle" / "runs" / tag)
+        steps.append(
+            Step(
+                f"oracle/record/{tag}",
+                rc.model_dump(mode="json"),
+                [f"oracle/rec/{tag}/run_000"],
+                rec.record,
+                valid=rec.complete,
+            )
+        )
+    record_names = tuple(s.name for s in steps)
+    ds = out / "oracle" / "ds"
+
+    def labels() -> dict:
+        from slamsteer.labels.config import LabelConfig
+        from slamsteer.labels.gt_dataset import build_gt_dataset
+
+        for rec, link in zip(recs, links):
+            rec.ensure_images()
+            link.parent.mkdir(parents=True, exist_ok=True)
+            target = Path("..") / "rec" / rec.folder.name / "run_000"
+            if link.is_symlink() or link.exists():
+                link.unlink()
+            link.symlink_to(target)
+        tmp = _fresh_tmp(ds)
+        report = build_gt_dataset(links, tmp, LabelConfig(), progress=False)
+        _replace_dir(tmp, ds)
+        return _dataset_info(report)
+
+    steps.append(
+        Step(
+            "oracle/labels-gt",
+            {"labels": "LabelConfig defaults", "runs": [p.name for p in links]},
+            ["oracle/ds"] + [f"oracle/runs/{p.name}" for p in links],
+            labels,
+            after=record_names,
+            valid=lambda: (ds / "labels.parquet").is_file(),
+        )
+    )
+    if cfg.discard_images:
+        runs = [r for rec in recs for r in rec.runs]
+        steps.append(
+            Step(
+                "oracle/discard-images",
+                {"dirs": list(IMAGE_DIRS)},
+                [f"oracle/rec/{rec.folder.name}/run_000" for rec in recs],
+                lambda: _discard(runs),
+                after=("oracle/labels-gt",),
+                valid=lambda: _discarded(runs),
+            )
+        )
+    return steps
+
+
+def town_steps(cfg: DataConfig, out: Path, town: str) -> list[Step]:
+    """A town's drives, its shared map (base, then a step per relocalized run), metrics,
+    labels, the discard."""
+    rc = RecordConfig(
+        town=town,
+        runs=cfg.town_runs,
+        weather=cfg.town_weather,
+        seed=cfg.town_seed,
+        fps=cfg.town_fps,
+        size=cfg.size,
+        seconds=cfg.town_seconds,
+    )
+    rec = Recording(out / town / "runs", rc)
+    map_dir, ds = out / town / "map", out / town / "ds"
+    rel = [f"{town}/runs/{r.name}" for r in rec.runs]
+    steps = [
+        Step(f"{town}/record", rc.model_dump(mode="json"), rel, rec.record, valid=rec.complete)
+    ]
+
+    def map_runs() -> set[str]:
+        try:
+            return {r["name"] for r in json.loads((map_dir / "map.json").read_text())["runs"]}
+        except (OSError, ValueError, KeyError):
+            return set()
+
+    def base() -> dict:
+        from slamsteer.mapping.build import build_map
+
+        rec.ensure_images(rec.runs[:1])
+        report = build_map([rec.runs[0]], map_dir, progress=False)
+        return {
+            "frames": report.frames,
+            "keyframes": report.keyframes,
+            "landmarks": report.landmarks,
+            "loops_kept": report.loops_kept,
+            "lost_frames": report.lost_frames,
+        }
+
+    steps.append(
+        Step(
+            f"{town}/map/base",
+            {"map": "MapConfig defaults", "base_run": rec.runs[0].name},
+            [f"{town}/map"],
+            base,
+            after=(f"{town}/record",),
+            valid=lambda: rec.runs[0].name in map_runs(),
+        )
+    )
+    for run in rec.runs[1:]:
+
+        def add(run: Path = run) -> dict:
+            from slamsteer.mapping.build import relocalize_into_map
+
+            if run.name in map_runs():  # killed after the map was written, before the record
+                return {"note": "already in the map"}
+            rec.ensure_images([run])
+            added = relocalize_into_map(map_dir, [run], progress=False)[0]
+            return {"relocalized": added.relocalized, "share": added.share, "reason": added.reason}
+
+        steps.append(
+            Step(
+                f"{town}/map/add-{run.name}",
+                {"relocalize": "the map's config", "run": run.name},
+                [f"{town}/map"],
+                add,
+                after=(steps[-1].name,),
+                valid=lambda run=run: run.name in map_runs(),
+            )
+        )
+
+    def metrics() -> dict:
+        from slamsteer.analysis import evaluate_map
+
+        evaluate_map(map_dir)
+        return {"metrics": f"{town}/map/metrics.json"}
+
+    steps.append(
+        Step(
+            f"{town}/map/metrics",
+            {"evaluate_map": 1},
+            [f"{town}/map/metrics.json"],
+            metrics,
+            after=(steps[-1].name,),
+        )
+    )
+
+    def labels() -> dict:
+        from slamsteer.labels.config import LabelConfig
+        from slamsteer.labels.dataset import build_dataset
+
+        rec.ensure_images()
+        tmp = _fresh_tmp(ds)
+        report = build_dataset(map_dir, tmp, LabelConfig(), progress=False)
+        _replace_dir(tmp, ds)
+        return _dataset_info(report)
+
+    steps.append(
+        Step(
+            f"{town}/labels",
+            {"labels": "LabelConfig defaults"},
+            [f"{town}/ds"],
+            labels,
+            after=(f"{town}/map/metrics",),
+            valid=lambda: (ds / "labels.parquet").is_file(),
+        )
+    )
+    if cfg.discard_images:
+        steps.append(
+            Step(
+                f"{town}/discard-images",
+                {"dirs": list(IMAGE_DIRS)},
+                rel,
+                lambda: _discard(rec.runs),
+                after=(f"{town}/labels",),
+                valid=lambda: _discarded(rec.runs),
+            )
+        )
+    return steps
+
+
+def plan(cfg: DataConfig, out: Path) -> list[Step]:
+    """Every step, in the order they run."""
+    steps = oracle_steps(cfg, out)
+    for town in cfg.towns:
+        steps += town_steps(cfg, out, town)
+    return steps
+
+
+def _record_path(out: Path, step: Step) -> Path:
+    return out / "steps" / (step.name.replace("/", "__") + ".json")
+
+
+def _read_record(out: Path, step: Step) -> dict | None:
+    try:
+        return json.loads(_record_path(out, step).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def hashes(steps: list[Step]) -> dict[str, str]:
+    """Each step's config hash: its name, config and the hashes of the steps it reads."""
+    h: dict[str, str] = {}
+    for s in steps:
+        h[s.name] = _hash({"name": s.name, "config": s.config, "after": [h[a] for a in s.after]})
+    return h
+
+
+def _is_done(out: Path, step: Step, h: str) -> bool:
+    rec = _read_record(out, step)
+    if rec is None or rec.get("hash") != h:
+        return False
+    if step.valid is not None:
+        return bool(step.valid())
+    return all((out / o).exists() for o in step.outputs)
+
+
+def _bytes(out: Path, rel: str) -> int:
+    p = out / rel
+    if p.is_symlink():
+        return 0
+    if p.is_file():
+        return p.stat().st_size
+    return folder_bytes(p) if p.is_dir() else 0
+
+
+def manifest(cfg: DataConfig, out: Path, steps: list[Step]) -> dict:
+    """The manifest (layout in the module docstring); the same for the same state on disk."""
+    h = hashes(steps)
+    rows = []
+    for s in steps:
+        done = _is_done(out, s, h[s.name])
+        rec = _read_record(out, s) if done else None
+        rows.append(
+            {
+                "name": s.name,
+                "status": "done" if done else "pending",
+                "hash": h[s.name],
+                "outputs": s.outputs,
+                "bytes": sum(_bytes(out, o) for o in dict.fromkeys(s.outputs)),
+                "seconds": rec["seconds"] if rec else None,
+                "cpu_s": rec["cpu_s"] if rec else None,
+                "finished_utc": rec["finished_utc"] if rec else None,
+                "info": rec["info"] if rec else None,
+            }
+        )
+    total = sum(
+        _bytes(out, p.name)
+        for p in out.iterdir()
+        if p.name not in ("manifest.json", ".lock") and not p.name.startswith(".manifest")
+    )
+    return {
+        "format": MANIFEST_FORMAT,
+        "config": cfg.model_dump(mode="json"),
+        "complete": all(r["status"] == "done" for r in rows),
+        "total_bytes": total,
+        "datasets": {
+            "oracle": "oracle/ds",
+            **{t: f"{t}/ds" for t in cfg.towns},
+        },
+        "maps": {t: f"{t}/map" for t in cfg.towns},
+        "runs": {t: f"{t}/runs" for t in cfg.towns} | {"oracle": "oracle/runs"},
+        "steps": rows,
+    }
+
+
+def _cpu_s() -> float:
+    a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
+
+
+def run(cfg: DataConfig, out: str | os.PathLike, log: Callable[[str], None] | None = None) -> dict:
+    """Run every step not yet done (module docstring); returns the manifest."""
+    log = log or (lambda s: print(s, flush=True))
+    out = Path(out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    lock = open(out / ".lock", "w")  # noqa: SIM115 (held for the whole run)
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise UserError(f"{out}: another eval.studies.data run holds {out / '.lock'}") from None
+    try:
+        cfg.save(out / "config.yaml")
+        steps = plan(cfg, out)
+        h = hashes(steps)
+        write_json(out / "manifest.json", manifest(cfg, out, steps))
+        for k, s in enumerate(steps, 1):
+            if _is_done(out, s, h[s.name]):
+                log(f"[{k}/{len(steps)}] {s.name}: cached")
+                continue
+            log(f"[{k}/{len(steps)}] {s.name}: running ({_now()})")
+            t0, c0 = time.perf_counter(), _cpu_s()
+            info = s.work()
+            seconds, cpu = time.perf_counter() - t0, _cpu_s() - c0
+            nbytes = sum(_bytes(out, o) for o in dict.fromkeys(s.outputs))
+            write_json(
+                _record_path(out, s),
+                {
+                    "name": s.name,
+                    "hash": h[s.name],
+                    "config": s.config,
+                    "seconds": round(seconds, 1),
+                    "cpu_s": round(cpu, 1),
+                    "bytes_at_finish": nbytes,
+                    "finished_utc": _now(),
+                    "info": info,
+                },
+            )
+            write_json(out / "manifest.json", manifest(cfg, out, steps))
+            log(
+                f"[{k}/{len(steps)}] {s.name}: done in {seconds:.0f} s (cpu {cpu:.0f} s), "
+                f"outputs {nbytes / 1e9:.2f} GB, load {os.getloadavg()[0]:.1f}"
+            )
+        m = manifest(cfg, out, steps)
+        write_json(out / "manifest.json", m)
+        log(f"all {len(steps)} steps done; {out} holds {m['total_bytes'] / 1e9:.2f} GB")
+        return m
+    finally:
+        fcntl.flock(lock, fcntl.LOCK_UN)
+        lock.close()
+
+
+def status(cfg: DataConfig, out: Path) -> dict:
+    """The manifest of ``out`` as it stands (nothing runs)."""
+    out = Path(out).resolve()
+    m = manifest(cfg, out, plan(cfg, out)) if out.is_dir() else {"steps": []}
+    for r in m["steps"]:
+        t = "" if r["seconds"] is None else f" {r['seconds']:.0f} s"
+        print(f"{r['status']:8s} {r['name']}{t} {r['bytes'] / 1e9:.2f} GB")
+    return m
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m eval.studies.data", description=__doc__.split("\n\n")[0]
+    )
+    ap.add_argument("--out", required=True, type=Path, help="data folder (DIR)")
+    ap.add_argument("--quick", action="store_true", help="tiny config (tests)")
+    ap.add_argument("--keep-images", action="store_true", help="keep the 512x512 PNGs")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--status", action="store_true", help="print the steps' state, run nothing")
+    args = ap.parse_args(argv)
+    try:
+        cfg = DataConfig.quick() if args.quick else DataConfig()
+        if args.keep_images:
+            cfg = cfg.model_copy(update={"discard_images": False})
+        cfg = cfg.with_overrides(args.set)
+        if args.status:
+            status(cfg, args.out)
+        else:
+            run(cfg, args.out)
+    except UserError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
