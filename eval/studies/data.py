@@ -39,8 +39,10 @@ labels are computed before the discard, so it costs no VO or label accuracy; it 
 re-recording (deterministic, byte-identical: ``slamsteer record`` resumes) when a map or labels
 step must run again, which this command does by itself. The town drives keep the 15 fps of
 the reference laps (/tmp/lap3); the oracle's drives are recorded at ``oracle_fps`` (7.5), half
-the frames (its target, the true steering, needs no VO), so that the 15 laps (~1 GB each) fit
-beside one town's 10 laps (~21 GB) at peak.
+the frames (its target, the true steering, needs no VO; the 15 laps are ~1.1 GB each before
+their discard). Peak use is while a town's 10 laps exist (town1 ~21 GB, town2 ~22 GB) beside
+what the earlier steps kept (oracle/ds ~1.7 GB, each finished town's map + ds ~3 GB); what
+stays at the end is ~8 GB.
 
 Cache and resume: every step has a config hash (its settings and the hashes of the steps it
 reads); a step whose record in ``steps/`` has the same hash and whose outputs are there is
