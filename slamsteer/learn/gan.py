@@ -57,6 +57,7 @@ from slamsteer.io.atomic import atomic_open, write_text
 from slamsteer.labels.observe import OBSERVATION_SIZE
 from slamsteer.learn.config import check_resume_settings
 from slamsteer.learn.model import to_tensor
+from slamsteer.learn.trainer import save_checkpoint
 
 GAN_FORMAT = "slamsteer-gan-1"
 #: The weathers of the paper's study (issue 14) besides CloudyNoon; ``all`` adds the rest.
@@ -692,11 +693,6 @@ def _validate(net: Translation, data: GANData, config: GANConfig) -> dict[str, f
     return {"val_cycle_l1": cyc / n, "val_change_l1": change / n}
 
 
-def _save(path: Path, obj: dict) -> None:
-    with atomic_open(path, "wb") as handle:
-        torch.save(obj, handle)
-
-
 def _load_checkpoint(path: Path) -> dict:
     if not path.is_file():
         raise UserError(f"{path}: no such GAN checkpoint")
@@ -787,7 +783,7 @@ def train_gan(config: GANConfig, out_dir: str | os.PathLike, resume: bool = Fals
             "data": data.identity,
             "history": history,
         }
-        _save(out / "last.pt", ckpt)
+        save_checkpoint(out / "last.pt", ckpt)
         write_text(out / "metrics.jsonl", "".join(json.dumps(h) + "\n" for h in history))
         if show:
             tqdm.write(

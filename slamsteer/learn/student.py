@@ -104,7 +104,7 @@ def train_student(config: StudentConfig, out_dir: str | os.PathLike, resume: boo
     from slamsteer.learn.config import TrainConfig
     from slamsteer.learn.controller import Controller
     from slamsteer.learn.data import dataset_identity, read_labels, split_masks
-    from slamsteer.learn.trainer import CHECKPOINT_FORMAT, _check_out, _save
+    from slamsteer.learn.trainer import CHECKPOINT_FORMAT, _check_out, save_checkpoint
 
     out = Path(out_dir)
     _check_out(out, resume)
@@ -221,9 +221,9 @@ def train_student(config: StudentConfig, out_dir: str | os.PathLike, resume: boo
             "best_val_mae": best,
             "student": {"teacher": config.teacher, "gan": config.gan, "weathers": weathers},
         }
-        _save(out / "last.pt", ckpt)
+        save_checkpoint(out / "last.pt", ckpt)
         if improved:
-            _save(out / "best.pt", ckpt)
+            save_checkpoint(out / "best.pt", ckpt)
         write_text(out / "metrics.jsonl", "".join(json.dumps(h) + "\n" for h in history))
         if show:
             tqdm.write(

@@ -95,7 +95,8 @@ class _Dist:
             dist.barrier()
 
 
-def _save(path: Path, obj: dict) -> None:
+def save_checkpoint(path: Path, obj: dict) -> None:
+    """``torch.save`` of ``obj`` to ``path``, atomically (a crash never leaves half a file)."""
     with atomic_open(path, "wb") as handle:
         torch.save(obj, handle)
 
@@ -260,9 +261,9 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False)
                 "history": history,
                 "best_val_mae": best,
             }
-            _save(out / "last.pt", ckpt)
+            save_checkpoint(out / "last.pt", ckpt)
             if improved:
-                _save(out / "best.pt", ckpt)
+                save_checkpoint(out / "best.pt", ckpt)
             write_text(out / "metrics.jsonl", "".join(json.dumps(h) + "\n" for h in history))
             if show:
                 tqdm.write(
