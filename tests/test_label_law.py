@@ -66,3 +66,12 @@ def test_label_law_by_name_and_bad_frame():
     assert load_controller("label-law").name == "label-law"
     with pytest.raises(ValueError, match="frame"):
         LabelLaw(frame="camera")
+
+
+def test_one_label_law_driving_the_same_episodes_twice_forgets_the_first_drive(town1):
+    eps, config = _turns(town1, 2)
+    law = LabelLaw()
+    first = run_episodes(law, eps, config, town1).results
+    again = run_episodes(law, eps, config, town1).results  # the same Episode objects
+    for a, b in zip(first, again):
+        np.testing.assert_array_equal(a.log["dy_m"], b.log["dy_m"])

@@ -51,12 +51,15 @@ class Controller(Protocol):
 class StepInput:
     """What a state controller sees at one control step of B episodes: ``episodes`` (B,),
     ``states`` (B,) :class:`VehicleState` (rear axle), ``route_s`` (B,) arc length (m) of the
-    rear axle's projection on each episode's route, ``commands`` (B,) int."""
+    rear axle's projection on each episode's route, ``commands`` (B,) int, ``steps`` (B,) int
+    the control step of each episode (0 = its first; None when the caller does not know, e.g. a
+    replay of a log: a controller with per-episode memory then keys on the episode object)."""
 
     episodes: list
     states: list[VehicleState]
     route_s: np.ndarray
     commands: np.ndarray
+    steps: np.ndarray | None = None
 
 
 class StateController(Protocol):
@@ -227,17 +230,18 @@ class LabelLaw:
         self.dx_m = dx_m
         self.alpha = alpha
         self.frame = frame
-        # per episode (by id): driven path positions (K, 2) and their path lengths (K,)
-        self._history: dict[int, tuple[list, list]] = {}
-        self._start_yaw: dict[int, float] = {}
+        # per episode, by id: (the episode, its start yaw, driven positions (2,), path lengths)
+        self._tracks: dict[int, tuple[object, float, list, list]] = {}
         self.last_dy = np.zeros(0)
 
-    def _behind(self, key: int, st: VehicleState) -> np.ndarray:
-        """The rear axle's position ``dx_m`` of driven path behind the current one (m)."""
-        hist = self._history.get(key)
-        if hist is None:
-            hist = self._history[key] = ([], [])
-        pts, dist = hist
+    def _behind(self, episode, st: VehicleState, first: bool) -> np.ndarray:
+        """The rear axle's position ``dx_m`` of driven path behind the current one (m). The
+        ``first`` step of an episode, a new episode or a new object that reuses a freed one's id
+        starts a new track."""
+        track = self._tracks.get(id(episode))
+        if first or track is None or track[0] is not episode:
+            track = self._tracks[id(episode)] = (episode, st.yaw, [], [])
+        _, yaw0, pts, dist = track
         here = np.array([st.x, st.y])
         d = dist[-1] + float(np.linalg.norm(here - pts[-1])) if pts else 0.0
         pts.append(here)
@@ -245,7 +249,6 @@ class LabelLaw:
         want = d - self.dx_m
         if want <= 0.0:  # before the start: straight back along the start heading
             first = pts[0]
-            yaw0 = self._start_yaw[key]
             return first + want * np.array([math.cos(yaw0), math.sin(yaw0)])
         i = int(np.searchsorted(dist, want))
         t = (want - dist[i - 1]) / max(dist[i] - dist[i - 1], 1e-12)
@@ -255,10 +258,8 @@ class LabelLaw:
         out = np.empty(len(step.states))
         dys = np.empty(len(step.states))
         for b, (ep, st, s) in enumerate(zip(step.episodes, step.states, step.route_s)):
-            key = id(ep)
-            self._start_yaw.setdefault(key, st.yaw)
             here = np.array([st.x, st.y])
-            behind = self._behind(key, st)
+            behind = self._behind(ep, st, step.steps is not None and step.steps[b] == 0)
             if self.frame == "motion" and np.linalg.norm(here - behind) > 1e-6:
                 xd = (here - behind) / np.linalg.norm(here - behind)
             else:

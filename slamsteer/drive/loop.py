@@ -213,6 +213,7 @@ def _decide(
                 [runs[i].state for i in idx],
                 np.array([runs[i].s_rear for i in idx]),
                 commands[idx],
+                np.array([runs[i].k for i in idx]),
             )
             return _call(controller.act, step)
     else:
