@@ -186,17 +186,18 @@ class RouteAutopilot:
         self.params = params or VehicleParams()
         self.lane_width = lane_width
         self.alpha = alpha
-        self._autopilots: dict[int, object] = {}
-        self._s: dict[int, float] = {}
+        self._autopilots: dict[int, tuple] = {}  # id(route) -> (route, its Autopilot)
 
     def _autopilot(self, episode):
         from slamsteer.sim.autopilot import Autopilot, AutopilotConfig, Driver, DriverPath
 
-        ap = self._autopilots.get(id(episode.route))
-        if ap is None:
-            cfg = AutopilotConfig()
-            path = DriverPath.build(episode.route, Driver(), self.lane_width, self.params, cfg)
-            ap = self._autopilots[id(episode.route)] = Autopilot(path, self.params, cfg)
+        hit = self._autopilots.get(id(episode.route))
+        if hit is not None and hit[0] is episode.route:
+            return hit[1]
+        cfg = AutopilotConfig()
+        path = DriverPath.build(episode.route, Driver(), self.lane_width, self.params, cfg)
+        ap = Autopilot(path, self.params, cfg)
+        self._autopilots[id(episode.route)] = (episode.route, ap)
         return ap
 
     def act(self, step: StepInput) -> np.ndarray:
