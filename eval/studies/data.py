@@ -31,18 +31,20 @@ Layout of ``DIR`` (paths relative to it; ``manifest.json`` lists every step's ou
     <town>/ds/                     labels dataset (slamsteer labels layout, report.json holds
                                    dy vs gt_dy)
 
-Disk: a 1 km lap of 512x512 PNG stereo is ~2.1 GB at 15 fps, so 35 laps would not fit 25 GB.
-The choice here (``discard_images``): once a run's map and labels (or labels-gt) are written,
-its 512x512 ``image_2/`` and ``image_3/`` are deleted; ``meta.json``, ``calib.txt``,
-``times.txt`` and ``gt/`` stay, and the labels' 128x128 images are what training reads. The
-labels are computed before the discard, so it costs no VO or label accuracy; it costs a
-re-recording (deterministic, byte-identical: ``slamsteer record`` resumes) when a map or labels
-step must run again, which this command does by itself. The town drives keep the 15 fps of
-the reference laps (/tmp/lap3); the oracle's drives are recorded at ``oracle_fps`` (7.5), half
-the frames (its target, the true steering, needs no VO; the 15 laps are ~1.1 GB each before
-their discard). Peak use is while a town's 10 laps exist (town1 ~21 GB, town2 ~22 GB) beside
-what the earlier steps kept (oracle/ds ~1.7 GB, each finished town's map + ds ~3 GB); what
-stays at the end is ~8 GB.
+Disk: a 1 km lap of 512x512 PNG stereo is ~2.1 GB at 15 fps, so 35 laps would not fit 25 GB. The
+choice here (``discard_images``): once a run's map and labels (or labels-gt) are written, its
+512x512 ``image_2/`` and ``image_3/`` are deleted; ``meta.json``, ``calib.txt``, ``times.txt``
+and ``gt/`` stay, and the labels' 128x128 images are what training reads. The labels are
+computed before the discard, so it costs no VO or label accuracy; it costs a re-recording
+(deterministic, byte-identical: ``slamsteer record`` resumes) when a map or labels step must run
+again, which this command does by itself. The town1 drives keep the 15 fps of the reference laps
+(/tmp/lap3), town2's are recorded at 12 fps (``town_fps_by_town``; at 15 fps its 10 laps, ~22
+GB, beside town1's map and labels and the oracle's data would peak near 27 GB; at 12 fps ~18 GB,
+peak ~23 GB; VO steps 1.25x longer, labels are per distance); the oracle's drives are recorded
+at ``oracle_fps`` (7.5), half the frames (its target, the true steering, needs no VO; the 15
+laps are ~1.1 GB each before their discard). Peak use is while a town's 10 laps exist (town1 ~21
+GB, town2 ~18 GB) beside what the earlier steps kept (oracle/ds ~1.7 GB, each finished town's
+map + ds ~3 GB); what stays at the end is ~8 GB.
 
 Cache and resume: every step has a config hash (its settings and the hashes of the steps it
 reads); a step whose record in ``steps/`` has the same hash and whose outputs are there is
@@ -87,6 +89,11 @@ class DataConfig(StageConfig):
     town_runs: int = Field(10, ge=1, description="drives per town (each its own driver)")
     town_weather: str = "CloudyNoon"
     town_fps: float = Field(15.0, gt=0.0)
+    town_fps_by_town: dict[str, float] = Field(
+        default_factory=lambda: {"town2": 12.0},
+        description="per-town frame rate overriding town_fps (town2's longer laps at 15 fps "
+        "would take the peak disk over 25 GB)",
+    )
     town_seconds: float | None = Field(None, gt=0.0)
     town_seed: int = Field(0, ge=0)
     oracle_town: str = "town1"
@@ -322,7 +329,7 @@ def town_steps(cfg: DataConfig, out: Path, town: str) -> list[Step]:
         runs=cfg.town_runs,
         weather=cfg.town_weather,
         seed=cfg.town_seed,
-        fps=cfg.town_fps,
+        fps=cfg.town_fps_by_town.get(town, cfg.town_fps),
         size=cfg.size,
         seconds=cfg.town_seconds,
     )
