@@ -95,6 +95,7 @@ def probe(checkpoint: str, town_name: str, step_m: float, offsets, yaws_deg, obs
     turns = np.abs(label[(0.0, 0.0)]) > 0.3
     out = {
         "checkpoint": checkpoint,
+        "observation": observation,
         "positions": int(len(s)),
         "turn_positions": int(turns.sum()),
         "lateral_gain": {
@@ -124,13 +125,19 @@ def main(argv=None) -> None:
     ap.add_argument("--step", type=float, default=4.0, help="metres of lane between positions")
     ap.add_argument("--offsets", default="-1,-0.5,0,0.5,1", help="lateral offsets, m (left +)")
     ap.add_argument("--yaws", default="-5,0,5", help="heading changes, deg (left +)")
-    ap.add_argument("--observation", default="render256")
+    ap.add_argument(
+        "--observation", default=None, help="observation path; default: the drive loop's"
+    )
     ap.add_argument("--json", help="write the results here too")
     args = ap.parse_args(argv)
     offsets = [float(v) for v in args.offsets.split(",")]
     yaws = [float(v) for v in args.yaws.split(",")]
     if 0.0 not in offsets or 0.0 not in yaws:
         raise SystemExit("--offsets and --yaws must include 0")
+    if args.observation is None:
+        from slamsteer.drive import DriveConfig
+
+        args.observation = DriveConfig().observation
     results = []
     for ck in args.checkpoints:
         t0 = time.perf_counter()
