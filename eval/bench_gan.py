@@ -2,12 +2,21 @@
 
 ``speed``: image pairs/s of one CycleGAN-objective step (``slamsteer.learn.gan.gan_step``: both
 directions, cycle and LSGAN losses, generator and discriminator updates) for each generator
-family at 128x128, batch 4, all cores, on a fixed random batch; the three families alternate
-round by round so other jobs' load hits them alike. It prints what a schedule of
-``--pairs-per-weather`` pairs for every target weather would cost each (the per-pair CycleGAN
-must run that schedule once per weather; ComboGAN and the conditional generator train every
-weather in one schedule whose steps each serve one (source, weather) pair), and the student's
+family at 128x128, batch 4, on a fixed random batch, beside a plain reference CycleGAN step
+(:class:`ReferenceCycleGAN`, the issue's measurement: the peer ratio = family / reference in
+the same variant and round). Each ``--variant`` (OpenMP wait policy, torch threads, memory
+layout) runs as its own worker process; variants alternate round by round so other jobs' load
+hits them alike. Wall pairs/s depend on the load (printed per round); process CPU seconds per
+pair much less. It prints what ``--schedule-pairs`` (training/gan.yaml's 40,000 pairs over all
+weathers; the per-pair CycleGAN gives each pair its share) costs at this load and on an idle
+2-core machine (the issue's 6.7 reference pairs/s times the peer ratio), and the student's
 training rate (translation + teacher + student FEM) at batch 32.
+
+Why the variants: with libgomp's default wait policy, torch's threads spin at every op's
+barrier; on this shared machine (load 8-15 on 2 cores) a spinning thread holds a core while its
+partner waits for one, and a 2-thread step costs ~8x the CPU of a 1-thread step (measured:
+``before`` vs ``after``). ``OMP_WAIT_POLICY=PASSIVE`` (set before torch loads) or one thread
+removes it; neither changes what is computed.
 
 ``images``: an image-only dataset of recorded runs (``learn.gan.write_image_dataset``), the
 target weathers' training images.
@@ -23,7 +32,7 @@ baseline), the teacher's feature distance (L2 of the 30 FEM features) translatio
 render and source vs true render; a contact sheet per weather (rows: source input, translation,
 true render); ``OUT/quality.json`` and ``OUT/sheets/<weather>.png``.
 
-    python -m eval.bench_gan speed [--steps 6] [--rounds 2]
+    python -m eval.bench_gan speed [--steps 2] [--rounds 2] [--variant t1:default:1:contiguous]
     python -m eval.bench_gan images /tmp/gan/runs/* --out /tmp/gan/wx_ds
     python -m eval.bench_gan paired --gan-config training/gan.yaml --out /tmp/gan/paired
     python -m eval.bench_gan quality --gan /tmp/gan/g/last.pt --teacher T.pt \
@@ -38,63 +47,237 @@ import os
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
+# libgomp reads this once, when torch loads it: spin-waiting threads stall on a loaded machine
+# (``speed`` measures it); the speed workers get their variant's policy explicitly.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from slamsteer.learn import gan as G
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from torch import nn  # noqa: E402
+
+from slamsteer.learn import gan as G  # noqa: E402
 
 ARCHS = ("conditional", "combogan", "cyclegan")
+#: The issue's measurement of the plain reference step on an otherwise idle 2-core machine
+#: (ngf 16, 6 blocks, batch 4, 128x128): pairs/s, used to project idle-machine hours.
+ISSUE_REFERENCE_PAIRS_S = 6.7
 
 
 def load_average() -> str:
     return " ".join(f"{v:.2f}" for v in os.getloadavg())
 
 
-def bench_speed(args) -> dict:
-    n_domains = 1 + args.weathers
-    nets, opts = {}, {}
+# ----------------------------------------------------------------------------- speed
+
+
+def _reference_generator(ngf: int, n_blocks: int) -> nn.Module:
+    """Plain CycleGAN ResNet generator (reflection pads, InstanceNorm2d, NCHW)."""
+
+    class Res(nn.Module):
+        def __init__(self, c):
+            super().__init__()
+            self.body = nn.Sequential(
+                nn.ReflectionPad2d(1),
+                nn.Conv2d(c, c, 3),
+                nn.InstanceNorm2d(c),
+                nn.ReLU(True),
+                nn.ReflectionPad2d(1),
+                nn.Conv2d(c, c, 3),
+                nn.InstanceNorm2d(c),
+            )
+
+        def forward(self, x):
+            return x + self.body(x)
+
+    layers = [nn.ReflectionPad2d(3), nn.Conv2d(3, ngf, 7), nn.InstanceNorm2d(ngf), nn.ReLU(True)]
+    c = ngf
+    for _ in range(2):
+        layers += [nn.Conv2d(c, 2 * c, 3, 2, 1), nn.InstanceNorm2d(2 * c), nn.ReLU(True)]
+        c *= 2
+    layers += [Res(c) for _ in range(n_blocks)]
+    for _ in range(2):
+        up = nn.ConvTranspose2d(c, c // 2, 3, 2, 1, output_padding=1)
+        layers += [up, nn.InstanceNorm2d(c // 2), nn.ReLU(True)]
+        c //= 2
+    layers += [nn.ReflectionPad2d(3), nn.Conv2d(c, 3, 7), nn.Tanh()]
+    return nn.Sequential(*layers)
+
+
+def _reference_discriminator(ndf: int) -> nn.Module:
+    layers = [nn.Conv2d(3, ndf, 4, 2, 1), nn.LeakyReLU(0.2, True)]
+    c = ndf
+    for stride in (2, 2, 1):
+        layers += [nn.Conv2d(c, 2 * c, 4, stride, 1), nn.InstanceNorm2d(2 * c)]
+        layers.append(nn.LeakyReLU(0.2, True))
+        c *= 2
+    return nn.Sequential(*layers, nn.Conv2d(c, 1, 4, 1, 1))
+
+
+class ReferenceCycleGAN:
+    """The issue's measurement, written plainly and independently of ``slamsteer.learn.gan``:
+    two generators, two PatchGANs, one step = LSGAN + 10 x cycle L1 for the generators, then
+    LSGAN on real and detached fake images for the discriminators; Adam 2e-4, beta1 0.5."""
+
+    def __init__(self, ngf: int, n_blocks: int, ndf: int):
+        self.ga, self.gb = _reference_generator(ngf, n_blocks), _reference_generator(ngf, n_blocks)
+        self.da, self.db = _reference_discriminator(ndf), _reference_discriminator(ndf)
+        g = [*self.ga.parameters(), *self.gb.parameters()]
+        self.d_params = [*self.da.parameters(), *self.db.parameters()]
+        self.opt_g = torch.optim.Adam(g, lr=2e-4, betas=(0.5, 0.999))
+        self.opt_d = torch.optim.Adam(self.d_params, lr=2e-4, betas=(0.5, 0.999))
+
+    def step(self, x: torch.Tensor, y: torch.Tensor) -> None:
+        fake_y, fake_x = self.ga(x), self.gb(y)
+        rec_x, rec_y = self.gb(fake_y), self.ga(fake_x)
+        for p in self.d_params:
+            p.requires_grad_(False)
+        adv = ((self.db(fake_y) - 1) ** 2).mean() + ((self.da(fake_x) - 1) ** 2).mean()
+        cycle = (rec_x - x).abs().mean() + (rec_y - y).abs().mean()
+        self.opt_g.zero_grad(set_to_none=True)
+        (adv + 10.0 * cycle).backward()
+        self.opt_g.step()
+        for p in self.d_params:
+            p.requires_grad_(True)
+        fy, fx = fake_y.detach(), fake_x.detach()
+        loss_d = ((self.db(y) - 1) ** 2).mean() + (self.db(fy) ** 2).mean()
+        loss_d = 0.5 * (loss_d + ((self.da(x) - 1) ** 2).mean() + (self.da(fx) ** 2).mean())
+        self.opt_d.zero_grad(set_to_none=True)
+        loss_d.backward()
+        self.opt_d.step()
+
+
+def speed_worker(args) -> dict:
+    """One round in this process (its OpenMP settings fixed at start): per family, one
+    untimed warm-up step, then ``steps`` timed steps on a fixed random batch; per-step wall
+    and process CPU seconds."""
+    if args.threads:
+        torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    for arch in ARCHS:
-        net = G.Translation(arch, n_domains, args.ngf, args.n_blocks, args.ndf)
-        nets[arch] = net.to(memory_format=torch.channels_last)
-        opts[arch] = G._optimizers(nets[arch], G.GANConfig(arch=arch))
-    s, b = args.size, args.batch
-    x = (torch.rand(b, 3, s, s) * 2 - 1).contiguous(memory_format=torch.channels_last)
-    y = (torch.rand(b, 3, s, s) * 2 - 1).contiguous(memory_format=torch.channels_last)
-    times = {a: [] for a in ARCHS}
-    for r in range(args.rounds + 1):  # round 0 warms up
-        for arch in ARCHS:
-            w = torch.full((b,), 1 + r % args.weathers, dtype=torch.int64)
-            if arch == "conditional":
-                w = torch.from_numpy(1 + (np.arange(b) + r) % args.weathers)
-            t0 = time.perf_counter()
-            for _ in range(args.steps):
-                G.gan_step(nets[arch], *opts[arch], x, y, w, 10.0)
-            if r:
-                times[arch].append((time.perf_counter() - t0) / (args.steps * b))
+    s, b, n_domains = args.size, args.batch, 1 + args.weathers
+    fmt = torch.channels_last if args.layout == "channels_last" else torch.contiguous_format
+    x = (torch.rand(b, 3, s, s) * 2 - 1).contiguous(memory_format=fmt)
+    y = (torch.rand(b, 3, s, s) * 2 - 1).contiguous(memory_format=fmt)
+    out = {"threads": torch.get_num_threads(), "families": {}}
+    for arch in args.archs:
+        if arch == "reference":
+            ref = ReferenceCycleGAN(args.ngf, args.n_blocks, args.ndf)
+
+            def step(r, ref=ref):  # always NCHW, as the issue's
+                ref.step(x, y)
+        else:
+            net = G.Translation(arch, n_domains, args.ngf, args.n_blocks, args.ndf)
+            net = net.to(memory_format=fmt)
+            opts = G._optimizers(net, G.GANConfig(arch=arch))
+
+            def step(r, net=net, opts=opts, arch=arch):
+                if arch == "conditional":
+                    w = torch.from_numpy(1 + (np.arange(b) + r) % args.weathers)
+                else:
+                    w = torch.full((b,), 1 + r % args.weathers, dtype=torch.int64)
+                G.gan_step(net, *opts, x, y, w, 10.0)
+
+        step(0)
+        wall, cpu = [], []
+        for r in range(args.steps):
+            t0, c0 = time.perf_counter(), time.process_time()
+            step(r + 1)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+        out["families"][arch] = {"wall_s": wall, "cpu_s": cpu}
+    return out
+
+
+def _parse_variant(text: str) -> dict:
+    """``NAME:POLICY:THREADS:LAYOUT``, e.g. ``before:default:0:channels_last`` (POLICY
+    default, passive or active = OMP_WAIT_POLICY unset or set; THREADS 0 = all cores)."""
+    try:
+        name, policy, threads, layout = text.split(":")
+        threads = int(threads)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"variant {text!r}: NAME:POLICY:THREADS:LAYOUT") from None
+    if policy not in ("default", "passive", "active"):
+        raise argparse.ArgumentTypeError(f"variant {text!r}: POLICY default, passive or active")
+    if layout not in ("channels_last", "contiguous"):
+        raise argparse.ArgumentTypeError(f"variant {text!r}: LAYOUT channels_last or contiguous")
+    return {"name": name, "policy": policy, "threads": threads, "layout": layout}
+
+
+def _schedule_pairs() -> int:
+    """Image pairs of training/gan.yaml's schedule (epochs x steps_per_epoch x batch_size)."""
+    path = Path(__file__).resolve().parents[1] / "training" / "gan.yaml"
+    cfg = G.GANConfig.load(path) if path.is_file() else G.GANConfig()
+    return cfg.epochs * cfg.steps_per_epoch * cfg.batch_size
+
+
+DEFAULT_VARIANTS = ("before:default:0:channels_last", "after:passive:0:channels_last")
+
+
+def bench_speed(args) -> dict:
+    """Every variant (OpenMP wait policy, threads, layout: each a fresh worker process, since
+    libgomp reads OMP_WAIT_POLICY once) and family, variants alternating round by round so
+    other jobs' load hits them alike. Medians over rounds x steps."""
+    import subprocess
+    import sys
+
+    variants = args.variant or [_parse_variant(v) for v in DEFAULT_VARIANTS]
+    archs = args.archs or ["reference", *ARCHS]
+    samples = {v["name"]: {a: {"wall_s": [], "cpu_s": []} for a in archs} for v in variants}
+    threads = {}
+    load = [load_average()]
+    for r in range(args.rounds):
+        for v in variants:
+            env = dict(os.environ)
+            env.pop("OMP_WAIT_POLICY", None)
+            if v["policy"] != "default":
+                env["OMP_WAIT_POLICY"] = v["policy"].upper()
+            cmd = [sys.executable, "-m", "eval.bench_gan", "speed-worker", "--archs", *archs]
+            cmd += ["--threads", str(v["threads"]), "--layout", v["layout"]]
+            for k in ("size", "batch", "ngf", "n_blocks", "ndf", "weathers", "steps"):
+                cmd += [f"--{k.replace('_', '-')}", str(getattr(args, k))]
+            done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+            if done.returncode:
+                raise SystemExit(f"speed worker failed: {done.stderr.strip().splitlines()[-1]}")
+            res = json.loads(done.stdout.strip().splitlines()[-1])
+            threads[v["name"]] = res["threads"]
+            for a in archs:
+                for k in ("wall_s", "cpu_s"):
+                    samples[v["name"]][a][k] += res["families"][a][k]
+            print(f"  round {r + 1} {v['name']} done, load average {load_average()}", flush=True)
+        load.append(load_average())
+    b = args.batch
     result = {
-        "size": s,
+        "size": args.size,
         "batch": b,
         "ngf": args.ngf,
         "n_blocks": args.n_blocks,
         "target_weathers": args.weathers,
-        "threads": torch.get_num_threads(),
-        "generator_gmac": G.generator_macs(args.ngf, args.n_blocks, s) / 1e9,
-        "load_average": load_average(),
-        "archs": {},
+        "generator_gmac": G.generator_macs(args.ngf, args.n_blocks, args.size) / 1e9,
+        "schedule_pairs": args.schedule_pairs,
+        "load_average_each_round": load,
+        "rounds": args.rounds,
+        "steps": args.steps,
+        "variants": {},
     }
-    for arch in ARCHS:
-        per_pair = float(np.median(times[arch]))
-        net = nets[arch]
-        params = sum(p.numel() for p in net.generator_parameters())
-        total_pairs = args.pairs_per_weather * args.weathers
-        result["archs"][arch] = {
-            "pairs_per_s": 1.0 / per_pair,
-            "generator_params_all_weathers_M": params / 1e6,
-            "hours_for_schedule": total_pairs * per_pair / 3600.0,
-        }
-    result["pairs_per_weather"] = args.pairs_per_weather
-    result["student"] = bench_student_rate(nets["conditional"], args)
+    for v in variants:
+        fams = {}
+        for a in archs:
+            wall = float(np.median(samples[v["name"]][a]["wall_s"])) / b
+            cpu = float(np.median(samples[v["name"]][a]["cpu_s"])) / b
+            fams[a] = {"pairs_per_s": 1.0 / wall, "cpu_s_per_pair": cpu}
+        if "reference" in fams:
+            ref = fams["reference"]["pairs_per_s"]
+            for f in fams.values():
+                f["peer_ratio"] = f["pairs_per_s"] / ref
+                # idle 2 cores: the issue's reference figure times this family's peer ratio
+                f["idle_hours"] = args.schedule_pairs / (args.reference_pairs_s * f["peer_ratio"])
+                f["idle_hours"] /= 3600.0
+        for f in fams.values():
+            f["hours_at_this_load"] = args.schedule_pairs / f["pairs_per_s"] / 3600.0
+        result["variants"][v["name"]] = {**v, "threads": threads[v["name"]], "families": fams}
+    result["reference_pairs_s"] = args.reference_pairs_s
+    if args.student:
+        net = G.Translation("conditional", 1 + args.weathers, args.ngf, args.n_blocks, args.ndf)
+        result["student"] = bench_student_rate(net.to(memory_format=torch.channels_last), args)
     return result
 
 
@@ -134,20 +317,29 @@ def bench_student_rate(net, args) -> dict:
 def print_speed(result: dict) -> None:
     print(
         f"{result['size']}x{result['size']} batch {result['batch']}, ngf {result['ngf']}, "
-        f"{result['n_blocks']} blocks "
-        f"({result['generator_gmac']:.2f} GMAC a generator pass), {result['target_weathers']} "
-        f"target weathers, {result['threads']} threads, load average {result['load_average']}"
+        f"{result['n_blocks']} blocks ({result['generator_gmac']:.2f} GMAC a generator pass), "
+        f"{result['target_weathers']} target weathers, {result['rounds']} rounds x "
+        f"{result['steps']} steps; load average by round: "
+        + " | ".join(result["load_average_each_round"])
     )
-    n = result["pairs_per_weather"]
-    for arch, r in result["archs"].items():
-        print(
-            f"  {arch:12s} {r['pairs_per_s']:5.2f} pairs/s, generators "
-            f"{r['generator_params_all_weathers_M']:6.2f} M "
-            f"params for all weathers; {n} pairs per weather x {result['target_weathers']} = "
-            f"{r['hours_for_schedule']:.2f} h"
-        )
-    s = result["student"]
-    print(f"  student (translate + FEM step, batch 32): {s['samples_per_s']:.1f} samples/s")
+    n = result["schedule_pairs"]
+    print(
+        f"schedule {n} pairs over all weathers; idle h = {n} / ({result['reference_pairs_s']} "
+        "pairs/s (the issue's idle reference) x peer ratio) / 3600"
+    )
+    for name, v in result["variants"].items():
+        print(f"{name}: OMP_WAIT_POLICY {v['policy']}, {v['threads']} threads, {v['layout']}")
+        for arch, f in v["families"].items():
+            line = (
+                f"  {arch:12s} {f['pairs_per_s']:6.3f} pairs/s, {f['cpu_s_per_pair']:6.3f} "
+                f"CPU s/pair, {f['hours_at_this_load']:7.1f} h at this load"
+            )
+            if "peer_ratio" in f:
+                line += f"; peer ratio {f['peer_ratio']:.2f}, idle 2 cores {f['idle_hours']:.2f} h"
+            print(line)
+    if "student" in result:
+        s = result["student"]
+        print(f"student (translate + FEM step, batch 32): {s['samples_per_s']:.1f} samples/s")
 
 
 # ----------------------------------------------------------------------------- paired renders
@@ -263,16 +455,34 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="mode", required=True)
     s = sub.add_parser("speed")
-    s.add_argument("--size", type=int, default=128)
-    s.add_argument("--batch", type=int, default=4)
-    s.add_argument("--ngf", type=int, default=16)
-    s.add_argument("--n-blocks", type=int, default=6)
-    s.add_argument("--ndf", type=int, default=16)
-    s.add_argument("--weathers", type=int, default=14)
-    s.add_argument("--steps", type=int, default=6)
+    w = sub.add_parser("speed-worker", help="one round of `speed` (run by it)")
+    for q in (s, w):
+        q.add_argument("--size", type=int, default=128)
+        q.add_argument("--batch", type=int, default=4)
+        q.add_argument("--ngf", type=int, default=16)
+        q.add_argument("--n-blocks", type=int, default=6)
+        q.add_argument("--ndf", type=int, default=16)
+        q.add_argument("--weathers", type=int, default=14)
+        q.add_argument("--steps", type=int, default=2, help="timed steps a round and family")
+        q.add_argument("--archs", nargs="+", choices=["reference", *ARCHS])
     s.add_argument("--rounds", type=int, default=2)
-    s.add_argument("--pairs-per-weather", type=int, default=4000)
+    s.add_argument(
+        "--variant",
+        action="append",
+        type=_parse_variant,
+        help="NAME:POLICY:THREADS:LAYOUT, repeatable; default " + " and ".join(DEFAULT_VARIANTS),
+    )
+    s.add_argument(
+        "--schedule-pairs",
+        type=int,
+        default=_schedule_pairs(),
+        help="image pairs of the whole schedule, all weathers (training/gan.yaml's)",
+    )
+    s.add_argument("--reference-pairs-s", type=float, default=ISSUE_REFERENCE_PAIRS_S)
+    s.add_argument("--student", action=argparse.BooleanOptionalAction, default=True)
     s.add_argument("--json", type=Path)
+    w.add_argument("--threads", type=int, default=0, help="0 = all cores")
+    w.add_argument("--layout", choices=["channels_last", "contiguous"], default="channels_last")
     r = sub.add_parser("paired")
     r.add_argument("--gan-config", type=Path, required=True)
     r.add_argument("--source")
@@ -289,7 +499,10 @@ def main() -> None:
     d.add_argument("runs", nargs="+", type=Path)
     d.add_argument("--out", type=Path, required=True)
     args = p.parse_args()
-    if args.mode == "speed":
+    if args.mode == "speed-worker":
+        args.archs = args.archs or ["reference", *ARCHS]
+        print(json.dumps(speed_worker(args)))
+    elif args.mode == "speed":
         result = bench_speed(args)
         print_speed(result)
         if args.json:

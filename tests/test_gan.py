@@ -271,3 +271,40 @@ def test_train_cli_dispatches_gan_and_student(world, tmp_path, monkeypatch, caps
     )
     assert code in (0, None), out.err
     assert "student epoch 1" in out.out and (tmp_path / "s" / "best.pt").is_file()
+
+
+def test_spin_warning_only_for_spinning_threads_on_a_loaded_machine(monkeypatch):
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    monkeypatch.setattr(G.os, "cpu_count", lambda: 2)
+    assert "OMP_WAIT_POLICY=PASSIVE" in G.spin_warning(threads=2, load=9.0)
+    assert G.spin_warning(threads=1, load=9.0) is None
+    assert G.spin_warning(threads=2, load=1.5) is None
+    monkeypatch.setenv("OMP_WAIT_POLICY", "passive")
+    assert G.spin_warning(threads=2, load=9.0) is None
+
+
+def test_bench_speed_worker_times_every_family():
+    from types import SimpleNamespace
+
+    from eval import bench_gan as B
+
+    args = SimpleNamespace(
+        threads=1,
+        size=32,
+        batch=2,
+        ngf=4,
+        n_blocks=2,
+        ndf=4,
+        weathers=3,
+        steps=1,
+        layout="contiguous",
+    )
+    args.archs = ["reference", *B.ARCHS]
+    out = B.speed_worker(args)
+    assert out["threads"] == torch.get_num_threads()
+    for arch in args.archs:
+        assert len(out["families"][arch]["wall_s"]) == 1
+        assert out["families"][arch]["wall_s"][0] > 0
+    assert B._parse_variant("a:passive:0:contiguous")["policy"] == "passive"
+    with pytest.raises(Exception, match="POLICY"):
+        B._parse_variant("a:spin:0:contiguous")

@@ -693,6 +693,24 @@ def _validate(net: Translation, data: GANData, config: GANConfig) -> dict[str, f
     return {"val_cycle_l1": cyc / n, "val_change_l1": change / n}
 
 
+def spin_warning(threads: int | None = None, load: float | None = None) -> str | None:
+    """A one-line warning when ``threads`` (default: torch's) > 1 OpenMP threads would
+    spin-wait at every op on a machine whose 1-minute ``load`` (default: now) is at least its
+    core count, unless ``OMP_WAIT_POLICY=PASSIVE`` was set before torch started (libgomp reads
+    it once). Measured here (``eval/bench_gan.py speed``): a 2-thread step then costs several
+    times the CPU of a 1-thread one. Neither remedy changes what is computed."""
+    threads = torch.get_num_threads() if threads is None else threads
+    load = os.getloadavg()[0] if load is None else load
+    cores = os.cpu_count() or 1
+    if threads <= 1 or load < cores or os.environ.get("OMP_WAIT_POLICY", "").upper() == "PASSIVE":
+        return None
+    return (
+        f"warning: load average {load:.1f} on {cores} cores and {threads} torch threads that "
+        "spin-wait: start with OMP_WAIT_POLICY=PASSIVE (or --set threads=1), several times "
+        "faster here"
+    )
+
+
 def _load_checkpoint(path: Path) -> dict:
     if not path.is_file():
         raise UserError(f"{path}: no such GAN checkpoint")
@@ -722,6 +740,9 @@ def train_gan(config: GANConfig, out_dir: str | os.PathLike, resume: bool = Fals
     _check_out(out, resume)
     if config.threads is not None:
         torch.set_num_threads(config.threads)
+    warning = spin_warning()
+    if warning:
+        print(warning, file=sys.stderr)
     data = GANData(config)
     torch.manual_seed(config.seed)
     dev = device()

@@ -110,6 +110,11 @@ def train_student(config: StudentConfig, out_dir: str | os.PathLike, resume: boo
     _check_out(out, resume)
     if config.threads is not None:
         torch.set_num_threads(config.threads)
+    from slamsteer.learn.gan import spin_warning
+
+    warning = spin_warning()
+    if warning:
+        print(warning, file=sys.stderr)
     teacher, tckpt, tr, weathers = _resolve(config)
     data_dir = Path(config.data)
     cols = read_labels(data_dir, ("run", "image_index", "weather", "command_id", "route_s"))
