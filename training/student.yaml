@@ -1,5 +1,6 @@
 # The weather-robust student (issue 14; slamsteer.learn.student): the teacher's SAP frozen, its
 # FEM trained so that FEM(G(I_A, w)) matches the teacher's FEM(I_A) for every target weather w.
+# On a shared machine: OMP_WAIT_POLICY=PASSIVE in the environment, as for training/gan.yaml.
 model: student
 data: null              # --data: the teacher's CloudyNoon labels dataset (e.g. /tmp/lap3/ds)
 teacher: null           # the teacher's best.pt (vo_multi trained in CloudyNoon)
