@@ -47,15 +47,11 @@ import os
 import time
 from pathlib import Path
 
-# libgomp reads this once, when torch loads it: spin-waiting threads stall on a loaded machine
-# (``speed`` measures it); the speed workers get their variant's policy explicitly.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import numpy as np
+import torch
+from torch import nn
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from torch import nn  # noqa: E402
-
-from slamsteer.learn import gan as G  # noqa: E402
+from slamsteer.learn import gan as G
 
 ARCHS = ("conditional", "combogan", "cyclegan")
 #: The issue's measurement of the plain reference step on an otherwise idle 2-core machine
@@ -157,7 +153,8 @@ def speed_worker(args) -> dict:
     fmt = torch.channels_last if args.layout == "channels_last" else torch.contiguous_format
     x = (torch.rand(b, 3, s, s) * 2 - 1).contiguous(memory_format=fmt)
     y = (torch.rand(b, 3, s, s) * 2 - 1).contiguous(memory_format=fmt)
-    out = {"threads": torch.get_num_threads(), "families": {}}
+    policy = os.environ.get("OMP_WAIT_POLICY", "default").lower()
+    out = {"threads": torch.get_num_threads(), "omp_wait_policy": policy, "families": {}}
     for arch in args.archs:
         if arch == "reference":
             ref = ReferenceCycleGAN(args.ngf, args.n_blocks, args.ndf)
@@ -238,6 +235,8 @@ def bench_speed(args) -> dict:
             if done.returncode:
                 raise SystemExit(f"speed worker failed: {done.stderr.strip().splitlines()[-1]}")
             res = json.loads(done.stdout.strip().splitlines()[-1])
+            if res["omp_wait_policy"] != v["policy"]:
+                raise SystemExit(f"speed worker ran {res['omp_wait_policy']}, not {v['policy']}")
             threads[v["name"]] = res["threads"]
             for a in archs:
                 for k in ("wall_s", "cpu_s"):
@@ -311,7 +310,13 @@ def bench_student_rate(net, args) -> dict:
             times.append(time.perf_counter() - t0)
     net.train()
     per = float(np.median(times)) / b
-    return {"samples_per_s": 1.0 / per, "batch": b, "load_average": load_average()}
+    return {
+        "samples_per_s": 1.0 / per,
+        "batch": b,
+        "threads": torch.get_num_threads(),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default").lower(),
+        "load_average": load_average(),
+    }
 
 
 def print_speed(result: dict) -> None:
@@ -339,7 +344,10 @@ def print_speed(result: dict) -> None:
             print(line)
     if "student" in result:
         s = result["student"]
-        print(f"student (translate + FEM step, batch 32): {s['samples_per_s']:.1f} samples/s")
+        print(
+            f"student (translate + FEM step, batch 32): {s['samples_per_s']:.1f} samples/s "
+            f"(this process: OMP_WAIT_POLICY {s['omp_wait_policy']}, {s['threads']} threads)"
+        )
 
 
 # ----------------------------------------------------------------------------- paired renders

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import os
 from pathlib import Path
 
 import numpy as np
@@ -302,6 +303,7 @@ def test_bench_speed_worker_times_every_family():
     args.archs = ["reference", *B.ARCHS]
     out = B.speed_worker(args)
     assert out["threads"] == torch.get_num_threads()
+    assert out["omp_wait_policy"] == os.environ.get("OMP_WAIT_POLICY", "default").lower()
     for arch in args.archs:
         assert len(out["families"][arch]["wall_s"]) == 1
         assert out["families"][arch]["wall_s"][0] > 0
