@@ -13,10 +13,10 @@ weathers; the per-pair CycleGAN gives each pair its share) costs at this load an
 training rate (translation + teacher + student FEM) at batch 32.
 
 Why the variants: with libgomp's default wait policy, torch's threads spin at every op's
-barrier; on this shared machine (load 8-15 on 2 cores) a spinning thread holds a core while its
-partner waits for one, and a 2-thread step costs ~8x the CPU of a 1-thread step (measured:
-``before`` vs ``after``). ``OMP_WAIT_POLICY=PASSIVE`` (set before torch loads) or one thread
-removes it; neither changes what is computed.
+barrier; on this shared machine (load 13-21 on 2 cores) a spinning thread holds a core while its
+partner waits for one, and a 2-thread step cost 6-8x the CPU of a 1-thread step and ran 8-11x
+slower than with ``OMP_WAIT_POLICY=PASSIVE`` (``before`` vs ``after``, one run). That policy (set
+before torch loads) or one thread removes it; neither changes what is computed.
 
 ``images``: an image-only dataset of recorded runs (``learn.gan.write_image_dataset``), the
 target weathers' training images.

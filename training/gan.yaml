@@ -2,7 +2,7 @@
 # One generator conditioned on the target weather (eval/bench_gan.py speed: the families cost
 # about the same per image pair here; this one shares every layer across all weathers).
 # On a shared machine start it with OMP_WAIT_POLICY=PASSIVE in the environment: torch's threads
-# otherwise spin at every op and a loaded machine ran it ~9x slower (same weights bit for bit;
+# otherwise spin at every op and a loaded machine ran it 8-11x slower (same weights bit for bit;
 # eval/bench_gan.py speed and slamsteer.learn.gan.spin_warning).
 model: gan
 arch: conditional       # conditional | combogan | cyclegan (one CycleGAN per weather)

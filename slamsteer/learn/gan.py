@@ -36,7 +36,7 @@ For ``combogan`` and ``cyclegan`` a batch holds one weather (their modules are p
 **Speed on a shared CPU.** A step costs about what a plain CycleGAN step does (``eval/bench_gan.py
 speed`` runs one beside it); what made it 10-20x slower on the loaded 2-core machine was
 libgomp's default wait policy: torch's threads spin at the barrier of every op, and with the
-partner thread waiting for a core a 2-thread step burnt ~8x the CPU of a 1-thread one. Start
+partner thread waiting for a core a 2-thread step burnt 6-8x the CPU of a 1-thread one. Start
 training with ``OMP_WAIT_POLICY=PASSIVE`` (read once, when torch loads; the weights are the same
 bit for bit); :func:`train_gan` warns (:func:`spin_warning`) when it sees the bad combination.
 """
