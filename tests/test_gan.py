@@ -275,13 +275,33 @@ def test_train_cli_dispatches_gan_and_student(world, tmp_path, monkeypatch, caps
 
 
 def test_spin_warning_only_for_spinning_threads_on_a_loaded_machine(monkeypatch):
+    from slamsteer.learn import runtime as R
+
     monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
-    monkeypatch.setattr(G.os, "cpu_count", lambda: 2)
-    assert "OMP_WAIT_POLICY=PASSIVE" in G.spin_warning(threads=2, load=9.0)
-    assert G.spin_warning(threads=1, load=9.0) is None
-    assert G.spin_warning(threads=2, load=1.5) is None
+    monkeypatch.setattr(R.os, "cpu_count", lambda: 2)
+    assert "OMP_WAIT_POLICY=PASSIVE" in R.spin_warning(threads=2, load=9.0)
+    assert R.spin_warning(threads=1, load=9.0) is None
+    assert R.spin_warning(threads=2, load=1.5) is None
     monkeypatch.setenv("OMP_WAIT_POLICY", "passive")
-    assert G.spin_warning(threads=2, load=9.0) is None
+    assert R.spin_warning(threads=2, load=9.0) is None
+
+
+def test_import_slamsteer_makes_openmp_wait_passive_unless_told_or_too_late():
+    import subprocess
+    import sys
+
+    def policy(code: str, env_policy: str | None = None) -> str:
+        env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+        if env_policy is not None:
+            env["OMP_WAIT_POLICY"] = env_policy
+        show = "import os; print(os.environ.get('OMP_WAIT_POLICY', 'unset'))"
+        run = subprocess.run([sys.executable, "-c", f"{code}; {show}"], env=env, text=True,
+                             capture_output=True, check=True)  # fmt: skip
+        return run.stdout.strip()
+
+    assert policy("import slamsteer") == "PASSIVE"
+    assert policy("import slamsteer", "ACTIVE") == "ACTIVE"  # an explicit setting wins
+    assert policy("import torch, slamsteer") == "unset"  # libgomp already read it
 
 
 def test_bench_speed_worker_times_every_family():

@@ -36,9 +36,9 @@ For ``combogan`` and ``cyclegan`` a batch holds one weather (their modules are p
 **Speed on a shared CPU.** A step costs about what a plain CycleGAN step does (``eval/bench_gan.py
 speed`` runs one beside it); what made it 10-20x slower on the loaded 2-core machine was
 libgomp's default wait policy: torch's threads spin at the barrier of every op, and with the
-partner thread waiting for a core a 2-thread step burnt 6-8x the CPU of a 1-thread one. Start
-training with ``OMP_WAIT_POLICY=PASSIVE`` (read once, when torch loads; the weights are the same
-bit for bit); :func:`train_gan` warns (:func:`spin_warning`) when it sees the bad combination.
+partner thread waiting for a core a 2-thread step burnt 6-8x the CPU of a 1-thread one.
+``import slamsteer`` sets ``OMP_WAIT_POLICY=PASSIVE`` (:mod:`slamsteer.learn.runtime`; the
+weights are the same bit for bit); :func:`train_gan` warns when it sees the bad combination.
 """
 
 from __future__ import annotations
@@ -64,6 +64,7 @@ from slamsteer.io.atomic import atomic_open, write_text
 from slamsteer.labels.observe import OBSERVATION_SIZE
 from slamsteer.learn.config import check_resume_settings
 from slamsteer.learn.model import to_tensor
+from slamsteer.learn.runtime import set_threads
 from slamsteer.learn.trainer import save_checkpoint
 
 GAN_FORMAT = "slamsteer-gan-1"
@@ -700,24 +701,6 @@ def _validate(net: Translation, data: GANData, config: GANConfig) -> dict[str, f
     return {"val_cycle_l1": cyc / n, "val_change_l1": change / n}
 
 
-def spin_warning(threads: int | None = None, load: float | None = None) -> str | None:
-    """A one-line warning when ``threads`` (default: torch's) > 1 OpenMP threads would
-    spin-wait at every op on a machine whose 1-minute ``load`` (default: now) is at least its
-    core count, unless ``OMP_WAIT_POLICY=PASSIVE`` was set before torch started (libgomp reads
-    it once). Measured here (``eval/bench_gan.py speed``): a 2-thread step then costs several
-    times the CPU of a 1-thread one. Neither remedy changes what is computed."""
-    threads = torch.get_num_threads() if threads is None else threads
-    load = os.getloadavg()[0] if load is None else load
-    cores = os.cpu_count() or 1
-    if threads <= 1 or load < cores or os.environ.get("OMP_WAIT_POLICY", "").upper() == "PASSIVE":
-        return None
-    return (
-        f"warning: load average {load:.1f} on {cores} cores and {threads} torch threads that "
-        "spin-wait: start with OMP_WAIT_POLICY=PASSIVE (or --set threads=1), several times "
-        "faster here"
-    )
-
-
 def _load_checkpoint(path: Path) -> dict:
     if not path.is_file():
         raise UserError(f"{path}: no such GAN checkpoint")
@@ -745,11 +728,7 @@ def train_gan(config: GANConfig, out_dir: str | os.PathLike, resume: bool = Fals
 
     out = Path(out_dir)
     _check_out(out, resume)
-    if config.threads is not None:
-        torch.set_num_threads(config.threads)
-    warning = spin_warning()
-    if warning:
-        print(warning, file=sys.stderr)
+    set_threads(config.threads)
     data = GANData(config)
     torch.manual_seed(config.seed)
     dev = device()

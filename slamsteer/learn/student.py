@@ -44,6 +44,7 @@ from slamsteer.io.atomic import write_text
 from slamsteer.learn.config import check_resume_settings
 from slamsteer.learn.gan import device as gan_device
 from slamsteer.learn.model import SteeringNet, one_hot, to_tensor
+from slamsteer.learn.runtime import set_threads
 
 #: Config keys that may differ between a run and its --resume.
 
@@ -108,13 +109,7 @@ def train_student(config: StudentConfig, out_dir: str | os.PathLike, resume: boo
 
     out = Path(out_dir)
     _check_out(out, resume)
-    if config.threads is not None:
-        torch.set_num_threads(config.threads)
-    from slamsteer.learn.gan import spin_warning
-
-    warning = spin_warning()
-    if warning:
-        print(warning, file=sys.stderr)
+    set_threads(config.threads)
     teacher, tckpt, tr, weathers = _resolve(config)
     data_dir = Path(config.data)
     cols = read_labels(data_dir, ("run", "image_index", "weather", "command_id", "route_s"))

@@ -38,6 +38,7 @@ from slamsteer.io.atomic import atomic_open, write_text
 from slamsteer.learn.config import TrainConfig, check_resume_settings
 from slamsteer.learn.data import SteeringData, dataset_identity
 from slamsteer.learn.model import SteeringNet, one_hot, to_tensor
+from slamsteer.learn.runtime import set_threads
 
 CHECKPOINT_FORMAT = "slamsteer-steering-1"
 
@@ -142,10 +143,10 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False)
     dist_ = _Dist()
     if dist_.rank == 0:
         _check_out(out, resume)
-    if config.threads is not None:
-        torch.set_num_threads(config.threads)
-    elif dist_.world > 1 and not dist_.cuda:
-        torch.set_num_threads(max(1, (os.cpu_count() or 1) // dist_.world))
+    if config.threads is None and dist_.world > 1 and not dist_.cuda:
+        set_threads(max(1, (os.cpu_count() or 1) // dist_.world))
+    else:
+        set_threads(config.threads)
     config = config.model_copy(
         update={"precision": config.resolved_precision("cuda" if dist_.cuda else "cpu")}
     )
