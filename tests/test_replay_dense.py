@@ -102,3 +102,34 @@ def test_densify_resumes_after_an_interruption_to_the_same_mesh(small_map, dense
     # another config starts over
     third = densify(path, DENSE.model_copy(update={"voxel_m": 0.25}), stop_after=1)
     assert third.runs_resumed == []
+
+
+def test_build_map_dense_writes_what_build_map_then_densify_writes(small_map, dense_map, tmp_path):
+    """``slamsteer build-map --dense`` = ``build-map`` then ``densify``: the same poses, the same
+    mesh (sorted rows) and road planes as the ``dense_map`` fixture; ``--dense-config`` alone is
+    refused in one line."""
+    runs, out = small_map
+    _, densified, _ = dense_map
+    cfg = tmp_path / "dense.yaml"
+    DENSE.save(cfg)
+    path = tmp_path / "map"
+    cmd = [sys.executable, "-m", "slamsteer.cli", "build-map", *map(str, runs), "--out", str(path)]
+    done = subprocess.run([*cmd, "--dense", "--dense-config", str(cfg), "-q"], capture_output=True)
+    assert done.returncode == 0, done.stderr.decode()
+    assert b"wrote " in done.stdout and b"mesh.ply" in done.stdout
+    for run in ("run_000", "run_001"):
+        name = f"runs/{run}/poses_kitti.txt"
+        assert (path / name).read_text() == (out / name).read_text()
+    a, b = load_mesh(path), load_mesh(densified)
+    assert len(a.triangles) == len(b.triangles)
+    np.testing.assert_array_equal(_sorted_rows(a.positions), _sorted_rows(b.positions))
+    np.testing.assert_array_equal(_sorted_rows(a.colors), _sorted_rows(b.colors))
+    with np.load(path / "dense" / "road.npz") as x, np.load(densified / "dense" / "road.npz") as y:
+        assert sorted(x.files) == sorted(y.files)
+        for key in x.files:
+            np.testing.assert_array_equal(x[key], y[key])
+    assert (path / "dense" / "config.yaml").read_text() == cfg.read_text()
+    bad = subprocess.run(
+        [*cmd[:-1], str(tmp_path / "other"), "--dense-config", str(cfg)], capture_output=True
+    )
+    assert bad.returncode == 1 and b"--dense" in bad.stderr and b"Traceback" not in bad.stderr

@@ -32,12 +32,24 @@ def build_map_command(
         help="Run the per-run work as Ray tasks: a cluster's HOST:PORT, 'auto' (this machine's "
         "cluster) or 'local[:CPUS]' (start one here). Default: this process.",
     ),
+    dense: bool = typer.Option(
+        False,
+        "--dense",
+        help="Then densify the map (as 'slamsteer densify MAP'): MAP/dense/mesh.ply for replay.",
+    ),
+    dense_config: Path | None = typer.Option(
+        None,
+        "--dense-config",
+        metavar="FILE.yaml",
+        help="DenseConfig YAML for --dense (defaults otherwise).",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
     """Build a map from a stereo run: VO, loop closures, GTSAM pose graph.
 
     Writes poses (KITTI, TUM), status, keyframes and landmarks, graph.g2o, a COLMAP model and,
-    when the run has ground truth, metrics.json.
+    when the run has ground truth, metrics.json; with --dense also the fused mesh of
+    'slamsteer densify' (MAP/dense/).
     """
     from rich.console import Console
     from rich.table import Table
@@ -48,6 +60,11 @@ def build_map_command(
     from slamsteer.view import Logger, open_logger
 
     cfg = MapConfig.load(config) if config else MapConfig()
+    if dense_config is not None and not dense:
+        from slamsteer.errors import UserError
+
+        raise UserError("--dense-config is only read with --dense")
+    dense_cfg = _dense_config(dense_config) if dense else None  # a bad YAML fails before work
     if ray is None:
         with open_logger(save=rerun) if rerun else Logger() as logger:
             report = build_map(runs, out, cfg, progress=not quiet, logger=logger)
@@ -98,6 +115,29 @@ def build_map_command(
     console.print(table)
     if report.additions:
         console.print(relocalization_table(report.additions, evaluation))
+    if dense_cfg is not None:
+        from slamsteer.mapping.dense import densify
+
+        typer.echo(_dense_line(densify(report.out, dense_cfg, progress=not quiet)))
+
+
+def _dense_config(path: Path | None):
+    """The :class:`slamsteer.mapping.dense.DenseConfig` of a YAML file, or the defaults."""
+    from slamsteer.mapping.dense import DenseConfig
+
+    return DenseConfig.load(path) if path else DenseConfig()
+
+
+def _dense_line(report) -> str:
+    """One line on what a :class:`slamsteer.mapping.dense.DenseReport` wrote."""
+    runs = ", ".join(f"{n} {report.seconds[n]:.0f} s" for n in report.runs_done) or "none"
+    return (
+        f"wrote {report.mesh}: {report.vertices} vertices, {report.triangles} triangles "
+        f"({report.mesh_bytes / 2**20:.0f} MiB), grid {report.blocks} blocks "
+        f"({report.grid_bytes / 2**20:.0f} MiB); runs fused now: {runs}; resumed: "
+        f"{', '.join(report.runs_resumed) or 'none'}; road fill {100 * report.road_fill_share:.0f} "
+        "% of the fused pixels"
+    )
 
 
 def relocalization_table(additions, evaluation):
@@ -200,15 +240,6 @@ def densify_command(
     """Fuse the stereo depth of every run's keyframes (and the road planes where stereo fails)
     into a coloured mesh, MAP/dense/mesh.ply, for the replay world. Resumes after the runs an
     interrupted call finished."""
-    from slamsteer.mapping.dense import DenseConfig, densify
+    from slamsteer.mapping.dense import densify
 
-    cfg = DenseConfig.load(config) if config else DenseConfig()
-    report = densify(map_dir, cfg, progress=not quiet)
-    runs = ", ".join(f"{n} {report.seconds[n]:.0f} s" for n in report.runs_done) or "none"
-    typer.echo(
-        f"wrote {report.mesh}: {report.vertices} vertices, {report.triangles} triangles "
-        f"({report.mesh_bytes / 2**20:.0f} MiB), grid {report.blocks} blocks "
-        f"({report.grid_bytes / 2**20:.0f} MiB); runs fused now: {runs}; resumed: "
-        f"{', '.join(report.runs_resumed) or 'none'}; road fill {100 * report.road_fill_share:.0f} "
-        "% of the fused pixels"
-    )
+    typer.echo(_dense_line(densify(map_dir, _dense_config(config), progress=not quiet)))
