@@ -249,6 +249,111 @@ def part_fidelity(
     return {"poses": count, "rows": rows}
 
 
+# ------------------------------------------------------------------------------- real data
+
+
+def build_real_map(run: str, path: str) -> None:
+    """``slamsteer build-map RUN --out PATH --dense`` with the real-street densify settings
+    (:data:`slamsteer.mapping.dense.REAL_STREET`), unless PATH already holds a densified map."""
+    from pathlib import Path
+
+    from slamsteer.mapping.dense import MESH_FILE, REAL_STREET, DenseConfig
+
+    if (Path(path) / "dense" / MESH_FILE).is_file():
+        return
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = DenseConfig(**REAL_STREET).save(Path(tmp) / "dense.yaml")
+        cmd = ["build-map", run, "--out", path, "--dense", "--dense-config", str(cfg), "-q"]
+        print("  slamsteer " + " ".join(cmd))
+        subprocess.run([sys.executable, "-m", "slamsteer.cli", *cmd], check=True)
+
+
+def recorded_observations(world, frames: np.ndarray) -> np.ndarray:
+    """(F, 128, 128, 3) training observations of the reference run's left images ``frames``
+    (:func:`slamsteer.labels.observe.observation` of the recorded image, grey made RGB)."""
+    from slamsteer.io.sequence import open_sequence, read_image
+    from slamsteer.labels.observe import observation
+
+    run = world.map.reference
+    seq = open_sequence(run.path, run.layout or None)
+    return np.stack([observation(read_image(seq.left_paths[int(f)], color=True)) for f in frames])
+
+
+def part_real(world, count: int, figure_path: str | None = None) -> dict:
+    """A real map (no renderer of truth): the replay through the drive loop's camera
+    (:func:`slamsteer.drive.world.world_camera`: the map's intrinsics and mount) at the
+    reference run's recorded planar poses (x, y, yaw of the rear axle, as the drive loop poses
+    the car), shifted 0..2 m left and turned 0..15 deg, against the recorded frame of the
+    unshifted pose: PSNR, SSIM, hole share. At offset 0 it is the replay's fidelity; beyond, the
+    error a shift adds (the scene moved in the image) bounds what a policy can read from it. Also
+    offset 0 through the town's camera (the drive loop's camera before it took the map's own)."""
+    from slamsteer.drive.config import DriveConfig
+    from slamsteer.drive.observe import Camera, observe
+    from slamsteer.drive.world import make_renderer, world_camera
+    from slamsteer.labels.observe import observation
+
+    run = world.map.reference
+    ok = np.flatnonzero(np.asarray(run.status) != "lost")
+    frames = ok[np.linspace(0, len(ok) - 1, min(count, len(ok))).round().astype(int)]
+    veh = world.vehicles[run.name][frames]
+    x, y = veh[:, 0, 3], veh[:, 1, 3]
+    yaw = np.arctan2(veh[:, 1, 0], veh[:, 0, 0])
+    real = recorded_observations(world, frames)
+    cfg = DriveConfig(observation="render256")
+    camera = world_camera(world, cfg)
+    renderer = make_renderer(world, camera)
+    cases = [(d, 0.0) for d in (0.0, 0.5, 1.0, 1.5, 2.0)] + [(0.0, p) for p in (5.0, 10.0, 15.0)]
+    rows, figure = [], [real[len(frames) // 2]]
+    try:
+        for d, psi in cases:
+            gx, gy, gyaw = shifted(x, y, yaw, d, psi)
+            out = renderer.render(
+                camera.world_from_cam(_wfv(gx, gy, gyaw)), K=camera.K, width=256, height=256
+            )
+            rep = observation(out.rgb)
+            figure.append(rep[len(frames) // 2])
+            row = {
+                "offset_m": d,
+                "yaw_deg": psi,
+                "psnr_db": float(np.mean([psnr(a, b) for a, b in zip(rep, real)])),
+                "ssim": float(np.mean([ssim(a, b) for a, b in zip(rep, real)])),
+                "hole_share": float(out.hole.mean()),
+            }
+            rows.append(row)
+            print(
+                f"  offset {d:.1f} m yaw {psi:4.1f} deg: PSNR {row['psnr_db']:.2f} dB, SSIM "
+                f"{row['ssim']:.3f}, holes {100 * row['hole_share']:.0f} % (vs the recorded frame "
+                "at the unshifted pose)"
+            )
+        town_cam = Camera("render256", camera.vehicle_from_cam)
+        town_view = observe(renderer, town_cam, _wfv(x, y, yaw), "CloudyNoon", 0, 0)
+        town_psnr = float(np.mean([psnr(a, b) for a, b in zip(town_view, real)]))
+        print(f"  offset 0 through the town's camera instead of the map's: PSNR {town_psnr:.2f} dB")
+    finally:
+        renderer.close()
+    if figure_path:
+        import cv2
+
+        from slamsteer.io.atomic import write_bytes
+
+        grid = cv2.cvtColor(np.concatenate(figure, axis=1), cv2.COLOR_RGB2BGR)
+        write_bytes(figure_path, cv2.imencode(".png", grid)[1].tobytes())
+        print(
+            f"  figure (frame {frames[len(frames) // 2]}: the recorded image, then the replay at "
+            f"the cases above): {figure_path}"
+        )
+    return {
+        "frames": [int(f) for f in frames],
+        "camera_K": camera.K.tolist(),
+        "rows": rows,
+        "town_camera_psnr_db": town_psnr,
+    }
+
+
 # ------------------------------------------------------------------------------- corridor
 
 
@@ -544,12 +649,20 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--leak-samples", type=int, default=640)
     ap.add_argument("--weather", default="CloudyNoon")
     ap.add_argument("--json", default=None, help="write the results here")
-    ap.add_argument("--figure", default=None, help="fidelity: replay vs town images (PNG)")
+    ap.add_argument("--figure", default=None, help="fidelity / real: the replay's images (PNG)")
+    ap.add_argument(
+        "--real-run",
+        default=None,
+        help="real: a run folder (e.g. the shared KITTI excerpt) to map into --map with "
+        "build-map --dense first, when --map holds no densified map",
+    )
     args = ap.parse_args(argv)
 
     from slamsteer.replay.world import ReplayWorld
     from slamsteer.sim.town import load_town
 
+    if args.real_run:
+        build_real_map(args.real_run, args.map)
     t0 = time.perf_counter()
     world = ReplayWorld(args.map)
     print(
@@ -576,6 +689,8 @@ def main(argv: list[str] | None = None) -> None:
             results[part] = part_speed(world, args.checkpoint, args.episodes, args.batch)
         elif part == "corridor":
             results[part] = part_corridor(world)
+        elif part == "real":
+            results[part] = part_real(world, args.poses, args.figure)
         elif part == "fidelity":
             results[part] = part_fidelity(
                 world, town, T, controller, args.poses, args.weather, args.figure

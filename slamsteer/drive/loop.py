@@ -301,8 +301,8 @@ def step_episodes(
     """Run ``episodes`` with ``controller`` in batches of ``config.batch``; results in the order
     of ``episodes``. ``renderer``/``camera``: reuse a renderer (one is made and closed here
     otherwise, only for an image controller). ``progress(done, total)`` is called per episode."""
-    from slamsteer.drive.observe import Camera, camera_mount, observe
-    from slamsteer.drive.world import make_renderer
+    from slamsteer.drive.observe import observe
+    from slamsteer.drive.world import make_renderer, world_camera
     from slamsteer.sim.weather import get_weather
 
     params = params or VehicleParams()
@@ -317,8 +317,7 @@ def step_episodes(
     own_renderer = False
     if images_needed:
         if camera is None:
-            mount = camera_mount(config.camera_yaw_deg, config.camera_pitch_deg, config.camera_y_m)
-            camera = Camera(config.observation, mount)
+            camera = world_camera(town, config)
         if renderer is None:
             renderer, own_renderer = make_renderer(town, camera), True
     stats = LoopStats()

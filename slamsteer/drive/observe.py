@@ -57,13 +57,16 @@ PATHS: dict[str, tuple[int, float]] = {
 }
 
 
-def camera_mount(yaw_deg: float = 0.0, pitch_deg: float = 0.0, y_m: float = 0.0) -> np.ndarray:
-    """4x4 ``vehicle_from_cam`` of the left camera: the recorder's mount, turned by ``yaw_deg``
-    (about the vehicle z axis, positive left), tilted by ``pitch_deg`` (positive down) and moved
-    ``y_m`` to the left."""
+def camera_mount(
+    yaw_deg: float = 0.0, pitch_deg: float = 0.0, y_m: float = 0.0, base: np.ndarray | None = None
+) -> np.ndarray:
+    """4x4 ``vehicle_from_cam`` of the left camera: the recorder's mount (``base``, another
+    recording's mount such as a replayed map's, when given), turned by ``yaw_deg`` (about the
+    vehicle z axis, positive left), tilted by ``pitch_deg`` (positive down) and moved ``y_m`` to
+    the left."""
     from slamsteer.sim.render import StereoRig
 
-    base = StereoRig().vehicle_from_cam
+    base = StereoRig().vehicle_from_cam if base is None else np.asarray(base, np.float64)
     pitch = math.radians(pitch_deg)
     # Pitch about the camera's own x axis (OpenCV: y down, z forward; positive looks down).
     c, s = math.cos(pitch), math.sin(pitch)
@@ -78,10 +81,16 @@ def camera_mount(yaw_deg: float = 0.0, pitch_deg: float = 0.0, y_m: float = 0.0)
 
 @dataclass
 class Camera:
-    """The left camera of the recorder's rig at the render size of an observation ``path``."""
+    """The left camera of the recorder's rig at the render size of an observation ``path``, or,
+    with ``image_K`` (3x3 pixels) and ``image_size`` (W, H), another recording's camera (a
+    replayed map's, e.g. KITTI's 1226x370): its images are rendered at ``size`` x ``size`` with
+    the intrinsics scaled per axis (:attr:`K`), as :func:`slamsteer.labels.observe.observation`
+    squeezes that recording's images into the 128x128 training images."""
 
     path: str = "native128"
     vehicle_from_cam: np.ndarray | None = None
+    image_K: np.ndarray | None = None
+    image_size: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         from slamsteer.sim.render import StereoRig
@@ -93,6 +102,18 @@ class Camera:
         if self.vehicle_from_cam is None:
             self.vehicle_from_cam = self.rig.vehicle_from_cam.copy()
         self.size = size
+        if (self.image_K is None) != (self.image_size is None):
+            raise ValueError("Camera: give image_K and image_size together")
+
+    @property
+    def K(self) -> np.ndarray:
+        """3x3 intrinsics (pixels) of the ``size`` x ``size`` render."""
+        if self.image_K is None:
+            return self.rig.K
+        from slamsteer.camera import scale_intrinsics
+
+        w, h = self.image_size
+        return scale_intrinsics(self.image_K, self.size / w, self.size / h)
 
     def world_from_cam(self, world_from_vehicle: np.ndarray) -> np.ndarray:
         """(B, 4, 4) camera poses of (B, 4, 4) vehicle poses."""
@@ -102,7 +123,7 @@ class Camera:
         """A :class:`~slamsteer.sim.render.Renderer` of ``town`` at this camera's size."""
         from slamsteer.sim.render import Renderer
 
-        return Renderer(town.scene(), self.size, self.size, self.rig.K)
+        return Renderer(town.scene(), self.size, self.size, self.K)
 
     def weather(self, weather):
         """The weather as this path renders it (noise divided for ``native128-noise4``)."""
@@ -132,7 +153,7 @@ def observe(
         camera.weather(weather),
         seed=seed,
         frame=frame,
-        K=camera.rig.K,
+        K=camera.K,
         width=camera.size,
         height=camera.size,
         eye=0,

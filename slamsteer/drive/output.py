@@ -155,14 +155,11 @@ def write_video(path: Path, town, result, config: DriveConfig, scale: int = 3) -
     command, predicted dy, steering and lane state drawn on it."""
     import cv2
 
-    from slamsteer.drive.observe import Camera, camera_mount, observe
-    from slamsteer.drive.world import make_renderer
+    from slamsteer.drive.observe import observe
+    from slamsteer.drive.world import make_renderer, world_camera
     from slamsteer.geometry import world_from_vehicle
 
-    camera = Camera(
-        config.observation,
-        camera_mount(config.camera_yaw_deg, config.camera_pitch_deg, config.camera_y_m),
-    )
+    camera = world_camera(town, config)
     log = result.log
     n = result.steps
     size = 128 * scale

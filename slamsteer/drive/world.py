@@ -3,8 +3,8 @@
 Both offer what the loop, the episodes and the outputs use (:class:`World`); a
 :class:`slamsteer.sim.town.Town` does so as it is, a :class:`slamsteer.replay.world.ReplayWorld`
 (``slamsteer drive --world MAP``) on its corridor and mesh. The few places where they differ go
-through the functions here: :func:`make_renderer`, :func:`draw_lanes`, :func:`world_episodes`,
-:func:`load_world`.
+through the functions here: :func:`world_camera`, :func:`make_renderer`, :func:`draw_lanes`,
+:func:`world_episodes`, :func:`load_world`.
 """
 
 from __future__ import annotations
@@ -44,12 +44,31 @@ def is_replay(world) -> bool:
     return getattr(world, "kind", "") == "replay"
 
 
+def world_camera(world, config):
+    """The :class:`slamsteer.drive.observe.Camera` of ``config`` (observation path, test-time
+    camera changes) in ``world``: a town's is the recorder's rig; a replayed map's is the map's
+    own recording, its mount (``world.frame.vehicle_from_cam``) and intrinsics (the map's
+    calibration, e.g. KITTI's), so that the replay renders what that car's camera saw."""
+    from slamsteer.drive.observe import Camera, camera_mount
+
+    yaw, pitch, y = config.camera_yaw_deg, config.camera_pitch_deg, config.camera_y_m
+    if not is_replay(world):
+        return Camera(config.observation, camera_mount(yaw, pitch, y))
+    calib = world.map.calib
+    return Camera(
+        config.observation,
+        camera_mount(yaw, pitch, y, base=world.frame.vehicle_from_cam),
+        image_K=calib.K,
+        image_size=(calib.width, calib.height),
+    )
+
+
 def make_renderer(world, camera):
     """A renderer of ``world`` for a :class:`slamsteer.drive.observe.Camera` (its
     ``render(world_from_cam, weather, seed=, frame=, K=, width=, height=, eye=)`` returns an
     object with ``rgb`` (B, H, W, 3) uint8; ``close()`` frees it)."""
     if is_replay(world):
-        return world.make_renderer(camera.size, camera.rig.K)
+        return world.make_renderer(camera.size, camera.K)
     return camera.renderer(world)
 
 

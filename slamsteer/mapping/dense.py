@@ -59,7 +59,9 @@ class DenseConfig(StageConfig):
     ray meets the keyframe's road plane nearer than ``road_max_m`` take that depth. Fusion:
     ``voxel_m`` voxels in blocks of ``block_resolution``^3, truncation ``trunc_voxels`` voxels,
     depths beyond ``depth_max_m`` ignored, every ``keyframe_stride``-th keyframe; the mesh keeps
-    surfaces seen with a weight of at least ``min_weight``."""
+    surfaces of a weight MORE than ``min_weight`` (Open3D's test is strict: the default 1.0
+    drops what a single keyframe saw; 0.5 keeps it). A real street (KITTI) wants more range
+    than the town: :data:`REAL_STREET` (``eval/bench_replay.py --parts real``)."""
 
     scale: float = Field(0.5, gt=0.0, le=1.0)
     num_disparities: int = Field(64, ge=16, multiple_of=16)
@@ -77,6 +79,14 @@ class DenseConfig(StageConfig):
     keyframe_stride: int = Field(1, ge=1)
     min_weight: float = Field(1.0, ge=0.0)
     block_count: int = Field(50_000, ge=1000, description="initial hash map capacity (grows)")
+
+
+#: DenseConfig overrides for a real street like the KITTI excerpt (buildings and trees 15-30 m
+#: away, a single pass): 30 m of depth, 25 m of road fill, surfaces seen once kept. On the
+#: excerpt's map the replay at the recorded poses has 36 % holes instead of 64 % and a PSNR of
+#: 16.3 dB instead of 14.4 against the recorded frames (128x128 observations, all 51 frames;
+#: ``python -m eval.bench_replay --parts real``, the defaults' map densified apart).
+REAL_STREET = {"depth_max_m": 30.0, "road_max_m": 25.0, "min_weight": 0.5}
 
 
 @dataclass
@@ -490,6 +500,7 @@ def load_mesh(map_path: str | os.PathLike) -> DenseMesh:
 __all__ = [
     "DENSE_DIR",
     "MESH_FILE",
+    "REAL_STREET",
     "DenseConfig",
     "DenseMesh",
     "DenseReport",

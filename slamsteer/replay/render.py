@@ -85,7 +85,12 @@ class Backdrop:
     recording's camera was level on the car, so a row is an elevation angle)."""
 
     def __init__(self, rgb: np.ndarray, K: np.ndarray) -> None:
-        self.rgb = np.asarray(rgb, np.float32)
+        self.rgb = np.asarray(rgb, np.float32).copy()
+        empty = ~self.rgb.any(axis=1)  # rows where every recorded pixel was fused: no mean
+        if empty.any() and not empty.all():  # take the nearest row that has one
+            rows = np.flatnonzero(~empty)
+            near = rows[np.abs(np.arange(len(self.rgb))[:, None] - rows[None, :]).argmin(axis=1)]
+            self.rgb = self.rgb[near]
         self.K = np.asarray(K, np.float64)
         self._cache: dict[tuple, np.ndarray] = {}
 
@@ -124,7 +129,9 @@ class MeshRenderer:
     frame whose ground is the plane of coordinates 0 and 1 (z up), ``triangles`` (T, 3).
     ``backdrop``: (rgb, K) of a :class:`Backdrop` for the holes; ``height_at``: a function of
     camera positions (B, 2) giving the road's height (B,) m there, added to the cameras' z (the
-    drive loop's poses are planar; a map's road is not exactly)."""
+    drive loop's poses are planar; a map's road is not exactly); ``tilt_at``: a function of
+    camera positions (B, 2) giving (B, 3, 3) rotations (world frame, no yaw) applied to the
+    cameras' orientations, the road's slope and the recorded car's roll and pitch there."""
 
     def __init__(
         self,
@@ -136,6 +143,7 @@ class MeshRenderer:
         max_stack_pixels: int = 8192,
         backdrop: tuple[np.ndarray | None, np.ndarray | None] = (None, None),
         height_at=None,
+        tilt_at=None,
     ) -> None:
         import moderngl
 
@@ -152,6 +160,7 @@ class MeshRenderer:
             self._setup(positions, colors, triangles, cell_m, range_m, max_stack_pixels)
         self.backdrop = Backdrop(*backdrop) if backdrop[0] is not None else None
         self.height_at = height_at
+        self.tilt_at = tilt_at
 
     def _setup(self, positions, colors, triangles, cell_m, range_m, max_stack_pixels) -> None:
         positions = np.ascontiguousarray(positions, np.float32)
@@ -211,9 +220,12 @@ class MeshRenderer:
         poses = np.asarray(world_from_cam, np.float64).reshape(-1, 4, 4)
         if K is None:
             raise ValueError("MeshRenderer.render: K is required")
-        if self.height_at is not None:
+        if self.height_at is not None or self.tilt_at is not None:
             poses = poses.copy()
+        if self.height_at is not None:
             poses[:, 2, 3] += self.height_at(poses[:, :2, 3])
+        if self.tilt_at is not None:
+            poses[:, :3, :3] = self.tilt_at(poses[:, :2, 3]) @ poses[:, :3, :3]
         P = gl_projection(np.asarray(K, np.float64), width, height, near=0.1, far=500.0)
         n = len(poses)
         per = max(1, min(n, self.max_stack_pixels // height))

@@ -106,6 +106,17 @@ def ground_frame(m, height: float | None = None) -> GroundFrame:
     return frame
 
 
+def _tilts(ground_from_vehicle_R: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) yaw-free parts ``R @ Rz(yaw)^T`` of vehicle orientations (N, 3, 3) (yaw from the
+    heading of the vehicle's x axis)."""
+    R = np.asarray(ground_from_vehicle_R, np.float64)
+    yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    Rz = np.zeros_like(R)
+    Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
+    return R @ np.transpose(Rz, (0, 2, 1))
+
+
 class ReplayWorld:
     """A densified map as a drive world (see the module docstring). ``corridor_config`` builds
     the :class:`Corridor`; ``range_m`` the renderer's view distance."""
@@ -152,6 +163,7 @@ class ReplayWorld:
         pts = path.at(s)
         self.route = Route(pts, closed, np.zeros(len(pts), bool), nodes=[])
         self.ground_z = ground_z = np.interp(s, path.s, ref[:, 2, 3])
+        self.tilt = _tilts(ref[:, :3, :3])[np.searchsorted(path.s, s).clip(0, len(ref) - 1)]
         self.params = VehicleParams()
         left, right = band_from_runs(
             self.route, [v[ok[n]][:, :2, 3] for n, v in vehicles.items()], cfg, self.params.width
@@ -206,6 +218,7 @@ class ReplayWorld:
             range_m=self.range_m,
             backdrop=(self.backdrop_rgb, self.backdrop_K),
             height_at=self.height_at,
+            tilt_at=self.tilt_at,
         )
 
     def height_at(self, xy: np.ndarray) -> np.ndarray:
@@ -213,6 +226,13 @@ class ReplayWorld:
         height at the nearest corridor sample."""
         i, _, _ = self.route._nearest(np.asarray(xy, np.float64).reshape(-1, 2))
         return self.ground_z[i]
+
+    def tilt_at(self, xy: np.ndarray) -> np.ndarray:
+        """(M, 3, 3) rotations (ground frame) taking a level car to the reference run's attitude
+        at the nearest corridor sample to positions (M, 2): its roll and pitch (the road's slope,
+        the recorded car's lean), yaw left out."""
+        i, _, _ = self.route._nearest(np.asarray(xy, np.float64).reshape(-1, 2))
+        return self.tilt[i]
 
     def episodes(self, config):
         """The episodes of a :class:`slamsteer.drive.config.DriveConfig` on the corridor."""
