@@ -20,6 +20,11 @@ so the load average is printed beside every timing):
   the replay's corridor episodes and on the same stretches in the town (the route brought into
   the town frame; the town's true lanes judge), side by side, and their Spearman rank
   correlation;
+- ``real``: a map of real data (no truth renderer; ``--real-run RUN`` builds it first with
+  ``build-map --dense`` and the real-street settings): the replay through the drive loop's
+  camera (the map's intrinsics and mount) at the reference's recorded planar poses, shifted
+  0..2 m and turned 0..15 deg, against the recorded frame of the unshifted pose; with
+  ``--checkpoint`` the controller's mean dy on both;
 - ``leak``: a controller that sees only the replay's hole mask (ridge regression of the
   label's dy from the 16x16-pooled mask, fitted on renders at random offsets and yaws along
   the corridor) driven on the replay: if it keeps its lane, the holes hand it the pose.
@@ -48,6 +53,26 @@ triangles), load average 19-27 on the 2 shared cores, so per CPU second where it
   0.972: it does not keep its lane, but it beats zero, so the holes carry some of the pose
   (the sky line and the edge of the road fill are scene too, not only artefacts); with the
   narrower runs-only band of an earlier corridor it was 0.279 against zero's 0.232.
+
+Real data, the shared KITTI excerpt (51 frames, 60 m nearly straight, one pass), load 15-18:
+
+    python -m eval.bench_replay --map /tmp/replay2/kitti_real --parts real --poses 51 \
+        --real-run /work/shared/data/kitti_seq1 --checkpoint /tmp/replay2/kitti_train/best.pt
+
+- the map: 184 k triangles (6 MiB), densified in 6 s; the replay at the 51 recorded poses:
+  PSNR 16.3 dB, SSIM 0.41, 36 % holes (the defaults' 15 m of depth: 14.4 dB, 64 % holes; the
+  town's camera instead of the map's: 13.0 dB; without the reference's roll and pitch: 14.9);
+  shifted 0.5 / 1 / 2 m: 14.9 / 14.2 / 13.5 dB, turned 5 / 10 / 15 deg: 13.7 / 13.0 / 12.7;
+- a model trained on the excerpt (``slamsteer labels MAP --config`` with ``max_gap_m: 1.5``,
+  the frames being 1.2 m apart, 45 labels, |dy| under 2.5 cm; ``slamsteer train
+  training/vo_single.yaml --set weathers=null``, 38 training samples): dy +0.1 cm on the recorded
+  frames, +1.6 to +2.0 cm on the replay at every shift and turn: a bias from the replay's
+  image and no answer to the shift. In closed loop (``slamsteer drive CKPT --world MAP``, 5
+  start variants of one straight stretch): in lane 26.2 % [5.4, 51.2], zero 42.7 [5.1, 81.6],
+  pure-pursuit 99.8 [99.4, 100]. It shows the chain running on a real recording (map, labels,
+  training, replayed closed loop, the map's camera); it cannot rank steering: one straight pass
+  gives no lateral labels to learn recovery from, five episodes give intervals of 45 points,
+  and the corridor of one run is its path widened by the car, not a surveyed lane.
 """
 
 from __future__ import annotations
@@ -283,14 +308,16 @@ def recorded_observations(world, frames: np.ndarray) -> np.ndarray:
     return np.stack([observation(read_image(seq.left_paths[int(f)], color=True)) for f in frames])
 
 
-def part_real(world, count: int, figure_path: str | None = None) -> dict:
+def part_real(world, count: int, figure_path: str | None = None, controller=None) -> dict:
     """A real map (no renderer of truth): the replay through the drive loop's camera
     (:func:`slamsteer.drive.world.world_camera`: the map's intrinsics and mount) at the
     reference run's recorded planar poses (x, y, yaw of the rear axle, as the drive loop poses
     the car), shifted 0..2 m left and turned 0..15 deg, against the recorded frame of the
     unshifted pose: PSNR, SSIM, hole share. At offset 0 it is the replay's fidelity; beyond, the
     error a shift adds (the scene moved in the image) bounds what a policy can read from it. Also
-    offset 0 through the town's camera (the drive loop's camera before it took the map's own)."""
+    offset 0 through the town's camera (the drive loop's camera before it took the map's own).
+    With a ``controller``: its mean dy on the recorded frames and on the replay at each case
+    (does it answer a shift, is the replay's image biased for it)."""
     from slamsteer.drive.config import DriveConfig
     from slamsteer.drive.observe import Camera, observe
     from slamsteer.drive.world import make_renderer, world_camera
@@ -303,6 +330,14 @@ def part_real(world, count: int, figure_path: str | None = None) -> dict:
     x, y = veh[:, 0, 3], veh[:, 1, 3]
     yaw = np.arctan2(veh[:, 1, 0], veh[:, 0, 0])
     real = recorded_observations(world, frames)
+    commands = None
+    if controller is not None:
+        from slamsteer.drive.episodes import route_commands
+
+        arc, _ = world.route.project(np.stack([x, y], 1))
+        commands = route_commands(world.route)[np.searchsorted(world.route.s, arc).clip(0, None)]
+        dy = controller.predict(real, commands)
+        print(f"  controller dy on the recorded frames: mean {dy.mean():+.4f} m, sd {dy.std():.4f}")
     cfg = DriveConfig(observation="render256")
     camera = world_camera(world, cfg)
     renderer = make_renderer(world, camera)
@@ -323,11 +358,15 @@ def part_real(world, count: int, figure_path: str | None = None) -> dict:
                 "ssim": float(np.mean([ssim(a, b) for a, b in zip(rep, real)])),
                 "hole_share": float(out.hole.mean()),
             }
+            if controller is not None:
+                dy = controller.predict(rep, commands)
+                row["dy_mean_m"], row["dy_sd_m"] = float(dy.mean()), float(dy.std())
             rows.append(row)
             print(
                 f"  offset {d:.1f} m yaw {psi:4.1f} deg: PSNR {row['psnr_db']:.2f} dB, SSIM "
                 f"{row['ssim']:.3f}, holes {100 * row['hole_share']:.0f} % (vs the recorded frame "
                 "at the unshifted pose)"
+                + (f"; dy mean {row['dy_mean_m']:+.4f} m" if controller is not None else "")
             )
         town_cam = Camera("render256", camera.vehicle_from_cam)
         town_view = observe(renderer, town_cam, _wfv(x, y, yaw), "CloudyNoon", 0, 0)
@@ -676,7 +715,7 @@ def main(argv: list[str] | None = None) -> None:
         town = load_town(json.loads((world.map.base.path / "meta.json").read_text())["town"])
         T = town_from_ground(world)
     controller = None
-    if args.checkpoint and "fidelity" in parts:
+    if args.checkpoint and {"fidelity", "real"} & set(parts):
         from slamsteer.drive.controllers import load_controller
 
         controller = load_controller(args.checkpoint)
@@ -690,7 +729,7 @@ def main(argv: list[str] | None = None) -> None:
         elif part == "corridor":
             results[part] = part_corridor(world)
         elif part == "real":
-            results[part] = part_real(world, args.poses, args.figure)
+            results[part] = part_real(world, args.poses, args.figure, controller)
         elif part == "fidelity":
             results[part] = part_fidelity(
                 world, town, T, controller, args.poses, args.weather, args.figure
