@@ -468,12 +468,27 @@ def town_episodes(world_eps, warp, town, params):
     return out
 
 
+def paired_difference(
+    a: np.ndarray, b: np.ndarray, draws: int = 2000, seed: int = 0
+) -> tuple[float, float, float]:
+    """Difference of two pooled ratios over the same episodes, ``a`` and ``b`` (E, 2) rows of
+    (in-lane steps, counted steps) per episode, with its 95 % percentile interval from
+    resampling whole episodes (the same draw for both: the episodes are paired)."""
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(a), (draws, len(a)))
+    sa, sb = a[idx].sum(axis=1), b[idx].sum(axis=1)
+    d = sa[:, 0] / sa[:, 1] - sb[:, 0] / sb[:, 1]
+    value = a[:, 0].sum() / a[:, 1].sum() - b[:, 0].sum() / b[:, 1].sum()
+    return float(value), float(np.percentile(d, 2.5)), float(np.percentile(d, 97.5))
+
+
 def part_closed(world, town, T, specs: list[str], episodes: int, batch: int) -> dict:
     from scipy.stats import spearmanr
 
     from slamsteer.drive.api import run_episodes
     from slamsteer.drive.config import DriveConfig
     from slamsteer.drive.controllers import load_controller
+    from slamsteer.drive.metrics import episode_metrics
 
     cfg = DriveConfig(episodes=episodes, batch=batch, bootstrap=200)
     eps = world.episodes(cfg)
@@ -483,10 +498,13 @@ def part_closed(world, town, T, specs: list[str], episodes: int, batch: int) -> 
     rows = []
     for spec in specs:
         row = {"controller": spec}
+        pooled = {}
         for label, w, el in (("replay", world, eps), ("town", town, teps)):
             t0 = time.perf_counter()
             ctrl = load_controller(spec, w.lane_width)
             res = run_episodes(ctrl, el, cfg, w)
+            per = [episode_metrics(r) for r in res.results]
+            pooled[label] = np.array([[p["in_lane_steps"], p["counted_steps"]] for p in per], float)
             agg = res.metrics["aggregate"]
             row[label] = {
                 "in_lane": agg["in_lane"]["value"],
@@ -496,11 +514,14 @@ def part_closed(world, town, T, specs: list[str], episodes: int, batch: int) -> 
                 "steps_per_s": res.stats.steps_per_s,
                 "seconds": time.perf_counter() - t0,
             }
+        diff, lo, hi = paired_difference(pooled["replay"], pooled["town"])
+        row["difference"] = {"value": diff, "low": lo, "high": hi}
         rows.append(row)
         print(
-            f"  {spec}: in lane replay {row['replay']['in_lane']:.3f} town "
-            f"{row['town']['in_lane']:.3f} (|diff| "
-            f"{abs(row['replay']['in_lane'] - row['town']['in_lane']):.3f}); "
+            f"  {spec}: in lane replay {row['replay']['in_lane']:.3f} "
+            f"[{row['replay']['low']:.3f}, {row['replay']['high']:.3f}] town "
+            f"{row['town']['in_lane']:.3f} [{row['town']['low']:.3f}, {row['town']['high']:.3f}]"
+            f"; replay - town {diff:+.3f} [{lo:+.3f}, {hi:+.3f}] (paired episodes); "
             f"{row['replay']['steps_per_s']:.0f} / {row['town']['steps_per_s']:.0f} steps/s; "
             f"{_load()}"
         )

@@ -46,6 +46,8 @@ class CorridorConfig(StageConfig):
     road_cell_m: float = Field(0.25, gt=0.0)
     road_tol_m: float = Field(0.07, gt=0.0)
     kerb_m: float = Field(0.08, gt=0.0)
+    probe_half_m: float = Field(1.5, gt=0.0, description="road_offset: points this near the centre")
+    probe_dz_m: float = Field(0.3, gt=0.0, description="road_offset: and this near its height")
     closed_gap_m: float = Field(5.0, gt=0.0, description="a reference ending this near its start")
     lane_from_road: bool = Field(
         True,
@@ -53,7 +55,12 @@ class CorridorConfig(StageConfig):
         "road, right-hand traffic) where the road is min_road_m..max_road_m wide",
     )
     min_road_m: float = Field(4.0, gt=0.0)
-    max_road_m: float = Field(12.0, gt=0.0)
+    max_road_m: float = Field(
+        8.0,
+        gt=0.0,
+        description="the widest road that sets the lane width (two lanes of 4 m); wider "
+        "samples are the far side's raster running over the far sidewalk",
+    )
 
 
 def _running(values: np.ndarray, n: int, closed: bool, fn) -> np.ndarray:
@@ -133,20 +140,47 @@ class Corridor:
         return (off == 0.0) & (other == 0.0), other, off
 
 
+def road_offset(
+    i: np.ndarray, lateral: np.ndarray, dz: np.ndarray, route, config: CorridorConfig
+) -> np.ndarray:
+    """(N,) height (m) of the mesh's road above the reference's road height per route sample:
+    the median ``dz`` (P,) of the points (their route samples ``i`` (P,), ``lateral`` (P,) m)
+    within ``probe_half_m`` of the centre and ``probe_dz_m`` of the reference height, over a
+    ``window_m`` window (the map's median where a window has none). The reference's height comes
+    from its camera poses and the mount, the road from the fused mesh; on the 3-lap town1 map
+    the road lies 5 to 10 cm below it, at the edge of ``road_tol_m``, and the raster lost the
+    road where it did."""
+    near = (np.abs(lateral) <= config.probe_half_m) & (np.abs(dz) <= config.probe_dz_m)
+    n = len(route.points)
+    if not near.any():
+        return np.zeros(n)
+    k = max(1, int(round(config.window_m / 2 / config.step_m)))
+    bins = np.minimum(i[near] // k, (n - 1) // k)
+    order = np.argsort(bins, kind="stable")
+    b, v = bins[order], dz[near][order]
+    keys, start = np.unique(b, return_index=True)
+    medians = np.array([np.median(part) for part in np.split(v, start[1:])])
+    per_bin = np.full((n - 1) // k + 1, float(np.median(dz[near])))
+    per_bin[keys] = medians
+    return per_bin[np.arange(n) // k]
+
+
 def road_raster(
     points: np.ndarray, route, config: CorridorConfig, ground_z: np.ndarray
 ) -> RoadRaster:
     """The road's extent from mesh points (P, 3) (ground frame): cells with a point within
     ``road_tol_m`` of the local road height (``ground_z`` (N,) per route sample, the nearest
-    sample's) and at most half as many from ``kerb_m`` to 2.5 m above it; points farther
-    than ``max_lateral_m`` from the route are ignored. A 3x3 closing fills single-cell holes."""
+    sample's, raised by :func:`road_offset` to the mesh's own road there) and at most half as
+    many from ``kerb_m`` to 2.5 m above it; points farther than ``max_lateral_m`` from the route
+    are ignored. A 3x3 closing fills single-cell holes."""
     import cv2
 
     pts = np.asarray(points, np.float64)
     i, _, lateral = route._nearest(pts[:, :2])
     keep = np.abs(lateral) <= config.max_lateral_m + 1.0
-    pts, i = pts[keep], i[keep]
+    pts, i, lateral = pts[keep], i[keep], lateral[keep]
     dz = pts[:, 2] - ground_z[i]
+    dz -= road_offset(i, lateral, dz, route, config)[i]
     cell = config.road_cell_m
     lo = route.points.min(0) - config.max_lateral_m - 2.0
     hi = route.points.max(0) + config.max_lateral_m + 2.0
@@ -215,13 +249,15 @@ def lane_from_road(
     """The right-hand lane of a two-lane road from its edges around the reference, ``(left_m,
     right_m, valid)`` (N,): the right edge where the road ends on the right (local), the left
     edge one lane width further, the lane width half the map's median road width over the
-    samples where the road is ``min_road_m`` .. ``max_road_m`` wide (a far kerb is seen less
-    well than the near one, so it sets only the one width). Valid where the road's width is in
-    that range and the right edge lies within a lane of the reference."""
+    samples where the road is ``min_road_m`` .. ``max_road_m`` wide. The far kerb is seen less
+    well than the near one (from across the road the fused mesh smooths its step, and the
+    raster runs on over the far sidewalk to ``max_lateral_m``), so it sets only the one width
+    and never the band. Valid where the right edge lies within a lane of the reference, whatever
+    the far side's reach."""
     width = to_left + to_right
-    valid = (width >= config.min_road_m) & (width <= config.max_road_m)
-    if not valid.any():
-        return np.zeros_like(width), np.zeros_like(width), valid
-    lane = float(np.median(width[valid])) / 2
-    valid &= to_right <= lane
+    sized = (width >= config.min_road_m) & (width <= config.max_road_m)
+    if not sized.any():
+        return np.zeros_like(width), np.zeros_like(width), sized
+    lane = float(np.median(width[sized])) / 2
+    valid = (to_right > 0) & (to_right <= lane)
     return lane - to_right, to_right, valid
