@@ -161,3 +161,43 @@ def test_drive_cli_on_a_map(dense_map, small_map, tmp_path):
     )
     assert bare.returncode == 1
     assert "slamsteer densify" in bare.stderr and "Traceback" not in bare.stderr
+
+
+def test_the_road_raster_finds_a_road_below_the_reference_height():
+    """The fused road lies a few cm under the height the reference's poses give (5-10 cm on the
+    3-lap town1 map): the raster takes the road's height from the mesh near the centre, so a
+    road 9 cm low is found and the kerb (15 cm above it) still ends it. The old raster, with the
+    reference's height, found no road here (the test fails on it)."""
+    from slamsteer.replay.corridor import CorridorConfig, lane_from_road, road_edges, road_raster
+    from slamsteer.sim.town import Route
+
+    x = np.arange(0.0, 60.0, 0.25)
+    route = Route(np.stack([x, np.zeros_like(x)], 1), False, np.zeros(len(x), bool), nodes=[])
+    gx, gy = np.meshgrid(np.arange(-5.0, 65.0, 0.1), np.arange(-6.0, 6.0, 0.1))
+    road = np.abs(gy - 1.25) <= 3.5  # a 7 m road, the reference 1.25 m right of its middle
+    z = np.where(road, -0.09, 0.06)  # the kerb level 15 cm above the road
+    points = np.stack([gx.ravel(), gy.ravel(), z.ravel()], 1)
+    cfg = CorridorConfig()
+    raster = road_raster(points, route, cfg, np.zeros(len(x)))
+    probe = np.array([[30.0, 0.0], [30.0, 4.5], [30.0, -2.0], [30.0, -2.5], [30.0, 5.0]])
+    assert raster.contains(probe).tolist() == [True, True, True, False, False]
+    to_left, to_right = road_edges(route, raster, cfg)
+    left, right, valid = lane_from_road(to_left, to_right, cfg)
+    inner = slice(40, -40)
+    assert valid[inner].all()
+    np.testing.assert_allclose(right[inner], 2.25, atol=0.15)  # the lane's right edge
+    np.testing.assert_allclose(left[inner], 1.25, atol=0.2)  # the road's middle
+
+
+def test_a_far_side_running_over_its_kerb_neither_widens_the_lane_nor_drops_the_band():
+    """Where the far side's raster runs on to max_lateral_m (the far kerb smoothed away), the
+    lane width comes from the samples of a plausible road width and the right edge still holds."""
+    from slamsteer.replay.corridor import CorridorConfig, lane_from_road
+
+    cfg = CorridorConfig()
+    to_right = np.full(100, 2.0)
+    to_left = np.where(np.arange(100) < 30, 5.0, cfg.max_lateral_m)  # 7 m here, "10 m" there
+    left, right, valid = lane_from_road(to_left, to_right, cfg)
+    assert valid.all()
+    np.testing.assert_allclose(left, 1.5)
+    np.testing.assert_allclose(right, 2.0)
