@@ -39,9 +39,11 @@ triangles), load average 19-27 on the 2 shared cores, so per CPU second where it
   casting 24.9 (2.0/s wall), the town's own GL renderer 129 (19.6/s wall): GL it is. The GL
   path is vertex bound (116 k triangles per camera at ``range_m`` 40: 45 per CPU s at 256 and
   49 at 128; 75 k at 25 m: 69 per CPU s);
-- corridor: band median width 3.75 m (true lane 3.5 m); |band centre - true centre| mean
-  0.23 m, p95 0.55, max 1.34; left edge 0.25 / 0.35 / 2.18 m, right edge 0.32 / 0.60 / 1.70
-  m; the true centre inside the band at 100 % of the reference's 2977 frames;
+- corridor: band median width 3.61 m (true lane 3.5 m); |band centre - true centre| mean
+  0.15 m, p95 0.38, max 0.91; left edge 0.20 / 0.34 / 1.47 m, right edge 0.14 / 0.58 / 1.56
+  m; the true centre inside the band at 100 % of the reference's 2977 frames (before the road
+  raster took its height from the mesh and the lane width from roads of at most 8 m: width
+  3.75, centre 0.23 / 0.55 / 1.34, left 0.25 / 0.35 / 2.18, right 0.32 / 0.60 / 1.70);
 - fidelity (``--poses 32``, vo_multi): PSNR 19.2 dB at the reference pose, 18.7 at 2 m, 19.0 at
   15 deg; SSIM 0.68 / 0.65 / 0.67; median |dy replay - dy town| 7-12 cm at every offset (p90
   18-28 cm), correlation 0.92-0.97;
@@ -61,7 +63,8 @@ Real data, the shared KITTI excerpt (51 frames, 60 m nearly straight, one pass),
 
 - the map: 184 k triangles (6 MiB), densified in 6 s; the replay at the 51 recorded poses:
   PSNR 16.3 dB, SSIM 0.41, 36 % holes (the defaults' 15 m of depth: 14.4 dB, 64 % holes; the
-  town's camera instead of the map's: 13.0 dB; without the reference's roll and pitch: 14.9);
+  town's camera instead of the map's: 13.0 dB; before the reference's roll and pitch were
+  applied and the backdrop's empty rows filled: 14.9);
   shifted 0.5 / 1 / 2 m: 14.9 / 14.2 / 13.5 dB, turned 5 / 10 / 15 deg: 13.7 / 13.0 / 12.7;
 - a model trained on the excerpt (``slamsteer labels MAP --config`` with ``max_gap_m: 1.5``,
   the frames being 1.2 m apart, 45 labels, |dy| under 2.5 cm; ``slamsteer train

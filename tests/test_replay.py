@@ -166,8 +166,9 @@ def test_drive_cli_on_a_map(dense_map, small_map, tmp_path):
 def test_the_road_raster_finds_a_road_below_the_reference_height():
     """The fused road lies a few cm under the height the reference's poses give (5-10 cm on the
     3-lap town1 map): the raster takes the road's height from the mesh near the centre, so a
-    road 9 cm low is found and the kerb (15 cm above it) still ends it. The old raster, with the
-    reference's height, found no road here (the test fails on it)."""
+    road 9 cm low is found and the kerb (15 cm above it) still ends it; on the far side, whose
+    kerb the mesh smooths, the road's colour ends it. The old raster, with the reference's
+    height, found no road here (the test fails on it)."""
     from slamsteer.replay.corridor import CorridorConfig, lane_from_road, road_edges, road_raster
     from slamsteer.sim.town import Route
 
@@ -176,11 +177,16 @@ def test_the_road_raster_finds_a_road_below_the_reference_height():
     gx, gy = np.meshgrid(np.arange(-5.0, 65.0, 0.1), np.arange(-6.0, 6.0, 0.1))
     road = np.abs(gy - 1.25) <= 3.5  # a 7 m road, the reference 1.25 m right of its middle
     z = np.where(road, -0.09, 0.06)  # the kerb level 15 cm above the road
+    z[gy > 4.75] = -0.09  # ... but the far kerb smoothed away: the far sidewalk at road height
+    grey = np.where(road, 0.27, 0.55).ravel()  # asphalt against pavement
     points = np.stack([gx.ravel(), gy.ravel(), z.ravel()], 1)
+    colors = np.repeat(grey[:, None], 3, axis=1)
     cfg = CorridorConfig()
-    raster = road_raster(points, route, cfg, np.zeros(len(x)))
+    raster = road_raster(points, route, cfg, np.zeros(len(x)), colors)
     probe = np.array([[30.0, 0.0], [30.0, 4.5], [30.0, -2.0], [30.0, -2.5], [30.0, 5.0]])
     assert raster.contains(probe).tolist() == [True, True, True, False, False]
+    blind = road_raster(points, route, cfg, np.zeros(len(x)))  # without colour the far side
+    assert blind.contains(probe[4:]).all()  # runs on (the test can fail)
     to_left, to_right = road_edges(route, raster, cfg)
     left, right, valid = lane_from_road(to_left, to_right, cfg)
     inner = slice(40, -40)

@@ -46,8 +46,13 @@ class CorridorConfig(StageConfig):
     road_cell_m: float = Field(0.25, gt=0.0)
     road_tol_m: float = Field(0.07, gt=0.0)
     kerb_m: float = Field(0.08, gt=0.0)
-    probe_half_m: float = Field(1.5, gt=0.0, description="road_offset: points this near the centre")
-    probe_dz_m: float = Field(0.3, gt=0.0, description="road_offset: and this near its height")
+    probe_half_m: float = Field(
+        1.5, gt=0.0, description="road_reference: points this near the centre"
+    )
+    probe_dz_m: float = Field(0.3, gt=0.0, description="road_reference: and this near its height")
+    road_colour_tol: float = Field(
+        0.25, ge=0.0, description="RGB distance (0..1) from the road's colour; 0: colour unused"
+    )
     closed_gap_m: float = Field(5.0, gt=0.0, description="a reference ending this near its start")
     lane_from_road: bool = Field(
         True,
@@ -140,47 +145,79 @@ class Corridor:
         return (off == 0.0) & (other == 0.0), other, off
 
 
-def road_offset(
-    i: np.ndarray, lateral: np.ndarray, dz: np.ndarray, route, config: CorridorConfig
+def _window_medians(
+    i: np.ndarray, values: np.ndarray, near: np.ndarray, n: int, config: CorridorConfig
 ) -> np.ndarray:
-    """(N,) height (m) of the mesh's road above the reference's road height per route sample:
-    the median ``dz`` (P,) of the points (their route samples ``i`` (P,), ``lateral`` (P,) m)
-    within ``probe_half_m`` of the centre and ``probe_dz_m`` of the reference height, over a
-    ``window_m`` window (the map's median where a window has none). The reference's height comes
-    from its camera poses and the mount, the road from the fused mesh; on the 3-lap town1 map
-    the road lies 5 to 10 cm below it, at the edge of ``road_tol_m``, and the raster lost the
-    road where it did."""
-    near = (np.abs(lateral) <= config.probe_half_m) & (np.abs(dz) <= config.probe_dz_m)
-    n = len(route.points)
-    if not near.any():
-        return np.zeros(n)
+    """(N, C) per route sample: the median of ``values`` (P, C) over the ``near`` points (P,)
+    whose route samples ``i`` (P,) fall in its ``window_m`` window (the median of all ``near``
+    points where a window has none)."""
     k = max(1, int(round(config.window_m / 2 / config.step_m)))
     bins = np.minimum(i[near] // k, (n - 1) // k)
     order = np.argsort(bins, kind="stable")
-    b, v = bins[order], dz[near][order]
+    b, v = bins[order], values[near][order]
     keys, start = np.unique(b, return_index=True)
-    medians = np.array([np.median(part) for part in np.split(v, start[1:])])
-    per_bin = np.full((n - 1) // k + 1, float(np.median(dz[near])))
-    per_bin[keys] = medians
+    per_bin = np.tile(np.median(values[near], axis=0), ((n - 1) // k + 1, 1))
+    per_bin[keys] = [np.median(part, axis=0) for part in np.split(v, start[1:])]
     return per_bin[np.arange(n) // k]
 
 
+def road_reference(
+    i: np.ndarray,
+    lateral: np.ndarray,
+    dz: np.ndarray,
+    colors: np.ndarray | None,
+    route,
+    config: CorridorConfig,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The mesh's own road per route sample, from the points (route samples ``i`` (P,),
+    ``lateral`` (P,) m, height ``dz`` (P,) m above the reference's road height, ``colors`` (P, 3)
+    RGB in [0, 1] or None) within ``probe_half_m`` of the centre and ``probe_dz_m`` of that
+    height, medians over a ``window_m`` window: ``(offset (N,) m, colour (N, 3) or None)``.
+
+    The reference's height comes from its camera poses and the mount, the road from the fused
+    mesh: on the 3-lap town1 map the road lies 5 to 10 cm below it, at the edge of
+    ``road_tol_m``, and the raster lost the road where it did. The colour tells the road from
+    the far sidewalk, whose 15 cm kerb the mesh smooths away when seen across the road (asphalt
+    grey 70 against the pavement's 140 there)."""
+    near = (np.abs(lateral) <= config.probe_half_m) & (np.abs(dz) <= config.probe_dz_m)
+    n = len(route.points)
+    if not near.any():
+        return np.zeros(n), None
+    offset = _window_medians(i, dz[:, None], near, n, config)[:, 0]
+    colour = None if colors is None else _window_medians(i, colors, near, n, config)
+    return offset, colour
+
+
 def road_raster(
-    points: np.ndarray, route, config: CorridorConfig, ground_z: np.ndarray
+    points: np.ndarray,
+    route,
+    config: CorridorConfig,
+    ground_z: np.ndarray,
+    colors: np.ndarray | None = None,
 ) -> RoadRaster:
     """The road's extent from mesh points (P, 3) (ground frame): cells with a point within
     ``road_tol_m`` of the local road height (``ground_z`` (N,) per route sample, the nearest
-    sample's, raised by :func:`road_offset` to the mesh's own road there) and at most half as
-    many from ``kerb_m`` to 2.5 m above it; points farther than ``max_lateral_m`` from the route
-    are ignored. A 3x3 closing fills single-cell holes."""
+    sample's, raised to the mesh's own road there, :func:`road_reference`) and, with ``colors``
+    (P, 3, RGB in [0, 1]), left of the centre beyond ``probe_half_m`` (the far side of a road
+    driven on the right, whose kerb the mesh smooths), within ``road_colour_tol`` of the road's
+    colour there (the near kerb is sharp, and colours blend over its last cells), and at most
+    half as many from ``kerb_m`` to 2.5 m above it; points farther than ``max_lateral_m`` from
+    the route are ignored. A 3x3 closing fills single-cell holes (a lane marking)."""
     import cv2
 
     pts = np.asarray(points, np.float64)
     i, _, lateral = route._nearest(pts[:, :2])
     keep = np.abs(lateral) <= config.max_lateral_m + 1.0
     pts, i, lateral = pts[keep], i[keep], lateral[keep]
+    if colors is not None:
+        colors = np.asarray(colors, np.float64)[keep]
     dz = pts[:, 2] - ground_z[i]
-    dz -= road_offset(i, lateral, dz, route, config)[i]
+    offset, colour = road_reference(i, lateral, dz, colors, route, config)
+    dz -= offset[i]
+    on = np.abs(dz) <= config.road_tol_m
+    if colour is not None and config.road_colour_tol > 0:  # the far (left) side only
+        far = lateral > config.probe_half_m
+        on &= ~far | (np.linalg.norm(colors - colour[i], axis=1) <= config.road_colour_tol)
     cell = config.road_cell_m
     lo = route.points.min(0) - config.max_lateral_m - 2.0
     hi = route.points.max(0) + config.max_lateral_m + 2.0
@@ -188,10 +225,9 @@ def road_raster(
     c = np.floor((pts[:, 0] - lo[0]) / cell).astype(np.int64)
     r = np.floor((pts[:, 1] - lo[1]) / cell).astype(np.int64)
     inside = (c >= 0) & (c < w) & (r >= 0) & (r < h)
-    c, r, dz = c[inside], r[inside], dz[inside]
+    c, r, dz, on = c[inside], r[inside], dz[inside], on[inside]
     flat = np.zeros((h, w), np.int32)
     raised = np.zeros((h, w), np.int32)
-    on = np.abs(dz) <= config.road_tol_m
     up = (dz >= config.kerb_m) & (dz <= 2.5)
     np.add.at(flat, (r[on], c[on]), 1)
     np.add.at(raised, (r[up], c[up]), 1)

@@ -168,7 +168,7 @@ class ReplayWorld:
         left, right = band_from_runs(
             self.route, [v[ok[n]][:, :2, 3] for n, v in vehicles.items()], cfg, self.params.width
         )
-        road = road_raster(self.positions, self.route, cfg, ground_z)
+        road = road_raster(self.positions, self.route, cfg, ground_z, self.colors)
         if cfg.lane_from_road:
             lane_left, lane_right, valid = lane_from_road(*road_edges(self.route, road, cfg), cfg)
             left = np.where(valid, np.maximum(left, lane_left), left)
