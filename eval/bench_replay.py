@@ -40,21 +40,35 @@ triangles), load average 19-27 on the 2 shared cores, so per CPU second where it
   path is vertex bound (116 k triangles per camera at ``range_m`` 40: 45 per CPU s at 256 and
   49 at 128; 75 k at 25 m: 69 per CPU s);
 - corridor: band median width 3.61 m (true lane 3.5 m); |band centre - true centre| mean
-  0.15 m, p95 0.38, max 0.91; left edge 0.20 / 0.34 / 1.47 m, right edge 0.14 / 0.58 / 1.56
+  0.14 m, p95 0.40, max 0.91; left edge 0.18 / 0.34 / 1.22 m, right edge 0.14 / 0.58 / 1.56
   m; the true centre inside the band at 100 % of the reference's 2977 frames (before the road
-  raster took its height from the mesh and the lane width from roads of at most 8 m: width
-  3.75, centre 0.23 / 0.55 / 1.34, left 0.25 / 0.35 / 2.18, right 0.32 / 0.60 / 1.70);
+  raster took its height from the mesh, the far side's colour, and the lane width from roads of
+  at most 8 m: width 3.75, centre 0.23 / 0.55 / 1.34, left 0.25 / 0.35 / 2.18, right 0.32 /
+  0.60 / 1.70);
 - fidelity (``--poses 32``, vo_multi): PSNR 19.2 dB at the reference pose, 18.7 at 2 m, 19.0 at
   15 deg; SSIM 0.68 / 0.65 / 0.67; median |dy replay - dy town| 7-12 cm at every offset (p90
-  18-28 cm), correlation 0.92-0.97;
-- closed (``--episodes 15``): in lane replay / town: pure-pursuit 0.972 / 1.000, zero 0.378 /
-  0.443, vo_multi 0.717 / 0.743, gt_labels 0.649 / 0.713; Spearman rank correlation 1.0 over
-  the 4 (differences 0.028, 0.064, 0.026, 0.064: two of four within the issue's 0.05);
-- leak (``--episodes 15 --leak-samples 480``): the hole-mask regression predicts the label's
-  dy with held-out R^2 0.29 and drives 0.503 in lane against zero's 0.378 and pure-pursuit's
-  0.972: it does not keep its lane, but it beats zero, so the holes carry some of the pose
-  (the sky line and the edge of the road fill are scene too, not only artefacts); with the
-  narrower runs-only band of an earlier corridor it was 0.279 against zero's 0.232.
+  18-28 cm), correlation 0.92-0.97 (measured level; the reference's roll and pitch, now
+  applied, are 0.26 deg median here: 19.54 against 19.50 dB level at 16 poses);
+- closed (``--episodes 15``, load 19-25), in lane replay / town [95 % intervals], and the
+  paired difference replay - town [its interval, resampling the same episodes for both]:
+  pure-pursuit 1.000 / 1.000 (+0.000); zero 0.416 [0.28, 0.58] / 0.443 [0.26, 0.68] (-0.026
+  [-0.121, +0.042]); vo_multi 0.716 [0.58, 0.89] / 0.743 [0.63, 0.88] (-0.027 [-0.065,
+  +0.013]); gt_labels 0.662 [0.50, 0.85] / 0.713 [0.57, 0.87] (-0.052 [-0.102, -0.005]);
+  Spearman 1.0. Before the corridor's fixes: 0.972 / 1.000, 0.378 / 0.443, 0.717 / 0.743,
+  0.649 / 0.713. Where the differences came from (the replay's trajectories judged by the
+  town's lanes, warped by :class:`LocalWarp`): for zero 0.455 against the replay's own 0.378
+  (the town 0.443): the in-lane test, not the driving: the band was 0.3-0.5 m too narrow on the
+  right wherever the road raster had lost the road (its height 5-10 cm off), and the road ran
+  on over the far sidewalk, so cars that left the road in the town drove on in the replay;
+  for vo_multi after the height fix the replay's own and the town-judged figures agree (0.669
+  both) and the rest is driving: corners only (every straight 1.000 on both), where the
+  replayed images turn the car differently;
+- leak (``--episodes 15 --leak-samples 480``, on the corridor before its fixes): the hole-mask
+  regression predicts the label's dy with held-out R^2 0.29 and drives 0.503 in lane against
+  zero's 0.378 and pure-pursuit's 0.972: it does not keep its lane, but it beats zero, so the
+  holes carry some of the pose (the sky line and the edge of the road fill are scene too, not
+  only artefacts); with the narrower runs-only band of an earlier corridor it was 0.279 against
+  zero's 0.232.
 
 Real data, the shared KITTI excerpt (51 frames, 60 m nearly straight, one pass), load 15-18:
 
@@ -71,7 +85,7 @@ Real data, the shared KITTI excerpt (51 frames, 60 m nearly straight, one pass),
   training/vo_single.yaml --set weathers=null``, 38 training samples): dy +0.1 cm on the recorded
   frames, +1.6 to +2.0 cm on the replay at every shift and turn: a bias from the replay's
   image and no answer to the shift. In closed loop (``slamsteer drive CKPT --world MAP``, 5
-  start variants of one straight stretch): in lane 26.2 % [5.4, 51.2], zero 42.7 [5.1, 81.6],
+  start variants of one straight stretch): in lane 27.8 % [7.1, 50.6], zero 44.5 [7.1, 83.5],
   pure-pursuit 99.8 [99.4, 100]. It shows the chain running on a real recording (map, labels,
   training, replayed closed loop, the map's camera); it cannot rank steering: one straight pass
   gives no lateral labels to learn recovery from, five episodes give intervals of 45 points,
@@ -495,7 +509,8 @@ def part_closed(world, town, T, specs: list[str], episodes: int, batch: int) -> 
 
     cfg = DriveConfig(episodes=episodes, batch=batch, bootstrap=200)
     eps = world.episodes(cfg)
-    teps = town_episodes(eps, LocalWarp(world), town, world.params)
+    warp = LocalWarp(world)
+    teps = town_episodes(eps, warp, town, world.params)
     names_t = {e.name for e in teps}
     eps = [e for e in eps if e.name in names_t]
     rows = []
@@ -508,6 +523,15 @@ def part_closed(world, town, T, specs: list[str], episodes: int, batch: int) -> 
             res = run_episodes(ctrl, el, cfg, w)
             per = [episode_metrics(r) for r in res.results]
             pooled[label] = np.array([[p["in_lane_steps"], p["counted_steps"]] for p in per], float)
+            if label == "replay":  # the replay's trajectories judged by the town's true lanes
+                judged = []
+                for r, p, te in zip(res.results, per, teps):
+                    tx, ty, tyaw = warp(*(np.asarray(r.log[k]) for k in ("x", "y", "yaw")))
+                    own = town.footprints(tx, ty, tyaw, te.route)[0]
+                    judged.append([np.count_nonzero(own), p["counted_steps"]])
+                row["replay_judged_by_town_lanes"] = float(
+                    np.sum(judged, axis=0)[0] / np.sum(judged, axis=0)[1]
+                )
             agg = res.metrics["aggregate"]
             row[label] = {
                 "in_lane": agg["in_lane"]["value"],
@@ -524,7 +548,8 @@ def part_closed(world, town, T, specs: list[str], episodes: int, batch: int) -> 
             f"  {spec}: in lane replay {row['replay']['in_lane']:.3f} "
             f"[{row['replay']['low']:.3f}, {row['replay']['high']:.3f}] town "
             f"{row['town']['in_lane']:.3f} [{row['town']['low']:.3f}, {row['town']['high']:.3f}]"
-            f"; replay - town {diff:+.3f} [{lo:+.3f}, {hi:+.3f}] (paired episodes); "
+            f"; replay - town {diff:+.3f} [{lo:+.3f}, {hi:+.3f}] (paired episodes); the replay's "
+            f"paths in the town's lanes {row['replay_judged_by_town_lanes']:.3f}; "
             f"{row['replay']['steps_per_s']:.0f} / {row['town']['steps_per_s']:.0f} steps/s; "
             f"{_load()}"
         )
