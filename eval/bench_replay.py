@@ -62,7 +62,8 @@ triangles), load average 19-27 on the 2 shared cores, so per CPU second where it
   on over the far sidewalk, so cars that left the road in the town drove on in the replay;
   for vo_multi after the height fix the replay's own and the town-judged figures agree (0.669
   both) and the rest is driving: corners only (every straight 1.000 on both), where the
-  replayed images turn the car differently;
+  replayed images turn the car differently; so for gt_labels after all fixes (its paths in the
+  town's lanes 0.672, its own 0.662, the town 0.713): its corners' driving, not the test;
 - leak (``--episodes 15 --leak-samples 480``, on the corridor before its fixes): the hole-mask
   regression predicts the label's dy with held-out R^2 0.29 and drives 0.503 in lane against
   zero's 0.378 and pure-pursuit's 0.972: it does not keep its lane, but it beats zero, so the
