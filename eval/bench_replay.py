@@ -660,7 +660,7 @@ def part_leak(world, samples: int, episodes: int, batch: int, seed: int = 0) -> 
 # ------------------------------------------------------------------------------- speed
 
 
-def part_renderers(world, town, T, count: int) -> dict:
+def part_renderers(world, town, T, count: int, lod_m: float = 15.0) -> dict:
     from slamsteer.replay.render import MeshRenderer, RaycastRenderer
 
     x, y, yaw, _ = reference_poses(world, count)
@@ -673,8 +673,10 @@ def part_renderers(world, town, T, count: int) -> dict:
     out = {"triangles": int(len(world.triangles)), "cameras": count}
     tx, ty, tyaw = to_town_2d(T, x, y, yaw)
     town_poses = camera.world_from_cam(_wfv(tx, ty, tyaw))
+    mesh = (world.positions, world.colors, world.triangles)
     makers = (
-        ("gl", lambda: MeshRenderer(world.positions, world.colors, world.triangles), poses),
+        ("gl", lambda: MeshRenderer(*mesh), poses),
+        (f"gl-lod{lod_m:g}", lambda: MeshRenderer(*mesh, lod_m=lod_m), poses),
         ("raycast", lambda: RaycastRenderer(world.positions, world.colors, world.triangles), poses),
         ("town-gl (yardstick)", lambda: camera.renderer(town), town_poses),
     )
@@ -687,11 +689,20 @@ def part_renderers(world, town, T, count: int) -> dict:
             kw.update(weather=camera.weather("CloudyNoon"), seed=0, frame=0, eye=0)
         r.render(p[:4], **kw)
         t0, c0 = time.perf_counter(), time.process_time()
-        for i in range(0, count, 32):
-            r.render(p[i : i + 32], **kw)
+        images = [r.render(p[i : i + 32], **kw).rgb for i in range(0, count, 32)]
         dt, dc = time.perf_counter() - t0, time.process_time() - c0
         r.close()
         out[name] = {"setup_s": setup, "cameras_per_s": count / dt, "cameras_per_cpu_s": count / dc}
+        if name == "gl":
+            full = np.concatenate(images)
+        elif name.startswith("gl-lod"):
+            lod = np.concatenate(images)
+            out[name]["psnr_vs_gl_db"] = float(np.mean([psnr(a, b) for a, b in zip(lod, full)]))
+            out[name]["triangles_lod"] = int(getattr(r, "lod_triangles", 0))
+            print(
+                f"  {name}: far cells (beyond {lod_m:g} m) from a {out[name]['triangles_lod']} "
+                f"triangle copy; PSNR {out[name]['psnr_vs_gl_db']:.2f} dB against gl's images"
+            )
         print(
             f"  {name}: {count / dt:.1f} cameras/s at 256x256, {count / dc:.1f} per CPU second "
             f"(setup {setup:.1f} s); {_load()}"

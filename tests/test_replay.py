@@ -207,3 +207,29 @@ def test_a_far_side_running_over_its_kerb_neither_widens_the_lane_nor_drops_the_
     assert valid.all()
     np.testing.assert_allclose(left, 1.5)
     np.testing.assert_allclose(right, 2.0)
+
+
+def test_far_cells_from_the_simplified_copy_look_like_the_full_mesh(world):
+    """``lod_m``: cells beyond it come from a simplified copy (fewer triangles), and the images
+    stay close to the full mesh's; with a copy of 5 m clusters they do not (the test can fail)."""
+    from slamsteer.replay.render import MeshRenderer
+
+    run = world.map.runs["run_000"]
+    poses = world.frame.ground_from_map @ run.world_from_cam[np.arange(10, 41, 10)]
+    mesh = (world.positions, world.colors, world.triangles)
+    images = {}
+    for name, kw in (("full", {}), ("lod", {"lod_m": 8.0}), ("coarse", {"lod_m": 8.0})):
+        if name == "coarse":
+            kw["lod_voxel_m"] = 5.0
+        r = MeshRenderer(*mesh, cell_m=4.0, **kw)
+        try:
+            images[name] = r.render(poses, K=K, width=256, height=256).rgb
+            if name != "full":
+                assert 0 < r.lod_triangles < len(world.triangles) / 2
+        finally:
+            r.close()
+    lod = [_psnr(a, b) for a, b in zip(images["lod"], images["full"])]
+    coarse = [_psnr(a, b) for a, b in zip(images["coarse"], images["full"])]
+    print("LOD PSNR (dB) against the full mesh:", [round(p, 1) for p in lod], "coarse", coarse)
+    assert min(lod) >= 24.0 and max(lod) < 99.0  # measured 25.4 .. 31.9 dB; not the same pixels
+    assert np.mean(coarse) < np.mean(lod) - 2.0  # measured 23.9 against 28.3

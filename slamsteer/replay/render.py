@@ -78,6 +78,26 @@ def sort_into_cells(
     return triangles[order], keys, start, count, np.stack([lo, hi], axis=1).astype(np.float64)
 
 
+def simplify(
+    positions: np.ndarray, colors: np.ndarray, triangles: np.ndarray, voxel_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The mesh merged into ``voxel_m`` cubes (Open3D's vertex clustering, colours averaged):
+    (positions (V', 3) float32, colours (V', 3) float32, triangles (T', 3) int32)."""
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(positions, np.float64)),
+        o3d.utility.Vector3iVector(np.asarray(triangles, np.int32)),
+    )
+    mesh.vertex_colors = o3d.utility.Vector3dVector(np.asarray(colors, np.float64))
+    out = mesh.simplify_vertex_clustering(voxel_m, o3d.geometry.SimplificationContraction.Average)
+    return (
+        np.asarray(out.vertices, np.float32),
+        np.asarray(out.vertex_colors, np.float32),
+        np.asarray(out.triangles, np.int32),
+    )
+
+
 class Backdrop:
     """What the holes of a render show: the recorded images' mean colour per image row of what
     the mesh left out (``rgb`` (H, 3), 0..255, rows of images of intrinsics ``K``; the sky and
@@ -131,7 +151,9 @@ class MeshRenderer:
     camera positions (B, 2) giving the road's height (B,) m there, added to the cameras' z (the
     drive loop's poses are planar; a map's road is not exactly); ``tilt_at``: a function of
     camera positions (B, 2) giving (B, 3, 3) rotations (world frame, no yaw) applied to the
-    cameras' orientations, the road's slope and the recorded car's roll and pitch there."""
+    cameras' orientations, the road's slope and the recorded car's roll and pitch there;
+    ``lod_m``: a cell whose box is farther than this from the camera is drawn from a copy of the
+    mesh merged into ``lod_voxel_m`` cubes (:func:`simplify`; None: never)."""
 
     def __init__(
         self,
@@ -144,6 +166,8 @@ class MeshRenderer:
         backdrop: tuple[np.ndarray | None, np.ndarray | None] = (None, None),
         height_at=None,
         tilt_at=None,
+        lod_m: float | None = None,
+        lod_voxel_m: float = 0.6,
     ) -> None:
         import moderngl
 
@@ -156,13 +180,15 @@ class MeshRenderer:
                 f"cannot create an EGL GL context ({exc}); install Mesa's EGL and llvmpipe "
                 "(Debian: libegl1 libgl1-mesa-dri)"
             ) from None
+        self.lod_m = lod_m
+        lod = None if lod_m is None else simplify(positions, colors, triangles, lod_voxel_m)
         with self.ctx:
-            self._setup(positions, colors, triangles, cell_m, range_m, max_stack_pixels)
+            self._setup(positions, colors, triangles, cell_m, range_m, max_stack_pixels, lod)
         self.backdrop = Backdrop(*backdrop) if backdrop[0] is not None else None
         self.height_at = height_at
         self.tilt_at = tilt_at
 
-    def _setup(self, positions, colors, triangles, cell_m, range_m, max_stack_pixels) -> None:
+    def _setup(self, positions, colors, triangles, cell_m, range_m, max_stack_pixels, lod) -> None:
         positions = np.ascontiguousarray(positions, np.float32)
         tri, keys, start, count, boxes = sort_into_cells(positions, np.asarray(triangles), cell_m)
         self.cell_boxes = boxes
@@ -174,6 +200,20 @@ class MeshRenderer:
         self.max_stack_pixels = max_stack_pixels
         self.prog = self.ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
         data = np.concatenate([positions, np.asarray(colors, np.float32)], axis=1)
+        if lod is not None:  # the simplified copy after the full mesh, in the same cells
+            lp, lc, lt = lod
+            ltri, lkeys, lstart, lcount, _ = sort_into_cells(lp, lt, cell_m)
+            where = {tuple(k): j for j, k in enumerate(keys)}
+            self.lod_start = np.zeros(len(keys), np.int64)
+            self.lod_count = np.zeros(len(keys), np.int64)
+            for k, s0, n in zip(lkeys, lstart, lcount):
+                j = where.get(tuple(k))
+                if j is not None:  # a simplified cell the full mesh has (else it is dropped)
+                    self.lod_start[j] = (len(tri) + s0) * 3
+                    self.lod_count[j] = n * 3
+            data = np.concatenate([data, np.concatenate([lp, lc], axis=1)])
+            tri = np.concatenate([tri, ltri + len(positions)])
+            self.lod_triangles = len(ltri)
         self.vbo = self.ctx.buffer(np.ascontiguousarray(data, np.float32).tobytes())
         self.ibo = self.ctx.buffer(np.ascontiguousarray(tri, np.int32).tobytes())
         self.vao = self.ctx.vertex_array(
@@ -190,11 +230,17 @@ class MeshRenderer:
             self._targets[key] = (self.ctx.framebuffer([color], depth), color, depth)
         return self._targets[key][0]
 
-    def _ranges(self, cells: np.ndarray) -> list[tuple[int, int]]:
-        """Contiguous (first index, count) ranges of the index buffer covering ``cells``."""
+    def _ranges(self, cells: np.ndarray, far: np.ndarray | None = None) -> list[tuple[int, int]]:
+        """Contiguous (first index, count) ranges of the index buffer covering ``cells``; the
+        simplified copy's for the cells where ``far`` (bool, per cell of ``cells``) is set."""
         out: list[tuple[int, int]] = []
-        for c in cells:
-            s, n = int(self.cell_start[c]), int(self.cell_count[c])
+        for j, c in enumerate(cells):
+            if far is not None and far[j]:
+                s, n = int(self.lod_start[c]), int(self.lod_count[c])
+            else:
+                s, n = int(self.cell_start[c]), int(self.cell_count[c])
+            if n == 0:
+                continue
             if out and out[-1][0] + out[-1][1] == s:
                 out[-1] = (out[-1][0], out[-1][1] + n)
             else:
@@ -256,7 +302,14 @@ class MeshRenderer:
                 fbo.viewport = (0, b * height, width, height)
                 clip = (P @ cam_from_world[g0 + b]).astype(np.float32)
                 self.prog["clip_from_world"].write(clip.T.tobytes())
-                for first, count in self._ranges(np.flatnonzero(visible[g0 + b])):
+                cells = np.flatnonzero(visible[g0 + b])
+                far = None
+                if self.lod_m is not None:  # the box's nearest point beyond lod_m
+                    eye = poses[g0 + b, :3, 3]
+                    box = self.cell_boxes[cells]
+                    gap = np.maximum(box[:, 0] - eye, 0) + np.maximum(eye - box[:, 1], 0)
+                    far = np.linalg.norm(gap, axis=1) > self.lod_m
+                for first, count in self._ranges(cells, far):
                     self.vao.render(self.ctx.TRIANGLES, vertices=count, first=first)
                 _gl_flush()  # llvmpipe shades this camera while the next one's vertices go
             raw = fbo.read(viewport=(0, 0, width, height * per), components=4)

@@ -119,7 +119,10 @@ def _tilts(ground_from_vehicle_R: np.ndarray) -> np.ndarray:
 
 class ReplayWorld:
     """A densified map as a drive world (see the module docstring). ``corridor_config`` builds
-    the :class:`Corridor`; ``range_m`` the renderer's view distance."""
+    the :class:`Corridor`; ``range_m`` the renderer's view distance; ``lod_m``: cells farther
+    than this are drawn from the renderer's simplified copy (None: the full mesh everywhere;
+    on the 3-lap town1 map 15 m draws 95 cameras per CPU second instead of 39, its images
+    33 dB from the full mesh's: ``python -m eval.bench_replay --parts renderers``)."""
 
     kind = "replay"
     off_road_reason = OFF_MAP_REASON
@@ -129,6 +132,7 @@ class ReplayWorld:
         map_path: str | os.PathLike,
         corridor_config: CorridorConfig | None = None,
         range_m: float = 40.0,
+        lod_m: float | None = 15.0,
     ) -> None:
         from slamsteer.mapping.dense import load_mesh, mesh_path
         from slamsteer.mapping.store import load_map
@@ -145,6 +149,7 @@ class ReplayWorld:
         self.colors = mesh.colors
         self.triangles = mesh.triangles
         self.range_m = range_m
+        self.lod_m = lod_m
         self.config = corridor_config or CorridorConfig()
         cfg = self.config
         vehicles = {n: self.frame.vehicle_poses(r.world_from_cam) for n, r in self.map.runs.items()}
@@ -219,6 +224,7 @@ class ReplayWorld:
             backdrop=(self.backdrop_rgb, self.backdrop_K),
             height_at=self.height_at,
             tilt_at=self.tilt_at,
+            lod_m=self.lod_m,
         )
 
     def height_at(self, xy: np.ndarray) -> np.ndarray:
