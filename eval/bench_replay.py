@@ -76,15 +76,16 @@ Real data, the shared KITTI excerpt (51 frames, 60 m nearly straight, one pass),
     python -m eval.bench_replay --map /tmp/replay2/kitti_real --parts real --poses 51 \
         --real-run /work/shared/data/kitti_seq1 --checkpoint /tmp/replay2/kitti_train/best.pt
 
-- the map: 184 k triangles (6 MiB), densified in 6 s; the replay at the 51 recorded poses:
-  PSNR 16.3 dB, SSIM 0.41, 36 % holes (the defaults' 15 m of depth: 14.4 dB, 64 % holes; the
-  town's camera instead of the map's: 13.0 dB; before the reference's roll and pitch were
-  applied and the backdrop's empty rows filled: 14.9);
-  shifted 0.5 / 1 / 2 m: 14.9 / 14.2 / 13.5 dB, turned 5 / 10 / 15 deg: 13.7 / 13.0 / 12.7;
+- the map: 184 k triangles (6 MiB), densified in 6 s; the replay at the 51 recorded poses
+  (far cells simplified, the default): PSNR 16.1 dB, SSIM 0.38, 38 % holes (the full mesh
+  everywhere: 16.3 dB; the defaults' 15 m of depth: 14.4 dB, 64 % holes; the town's camera
+  instead of the map's: 13.0 dB; before the reference's roll and pitch were applied and the
+  backdrop's empty rows filled: 14.9); shifted 0.5 / 1 / 2 m: 14.9 / 14.2 / 13.6 dB, turned
+  5 / 10 / 15 deg: 13.8 / 13.1 / 12.8;
 - a model trained on the excerpt (``slamsteer labels MAP --config`` with ``max_gap_m: 1.5``,
   the frames being 1.2 m apart, 45 labels, |dy| under 2.5 cm; ``slamsteer train
   training/vo_single.yaml --set weathers=null``, 38 training samples): dy +0.1 cm on the recorded
-  frames, +1.6 to +2.0 cm on the replay at every shift and turn: a bias from the replay's
+  frames, +1.9 to +2.2 cm on the replay at every shift and turn: a bias from the replay's
   image and no answer to the shift. In closed loop (``slamsteer drive CKPT --world MAP``, 5
   start variants of one straight stretch): in lane 27.8 % [7.1, 50.6], zero 44.5 [7.1, 83.5],
   pure-pursuit 99.8 [99.4, 100]. It shows the chain running on a real recording (map, labels,

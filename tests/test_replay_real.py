@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 #: PSNR (dB) floor of the replay at the recorded poses against the recorded frames, 128x128
-#: observations, every 5th frame of the excerpt. Measured: mean 16.3 dB over all 51 frames
+#: observations, every 5th frame of the excerpt. Measured: mean 16.1 dB over all 51 frames
 #: (``python -m eval.bench_replay --map /tmp/replay2/kitti_real --real-run
 #: /work/shared/data/kitti_seq1 --parts real --poses 51``); the per-frame minimum the test prints
-#: with -s was 15.5 dB; the floor sits a dB under it.
-KITTI_PSNR_FLOOR_DB = 14.5
+#: with -s was 15.3 dB; the floor sits a dB under it.
+KITTI_PSNR_FLOOR_DB = 14.3
 
 
 @pytest.fixture(scope="module")
