@@ -35,7 +35,13 @@ so the load average is printed beside every timing):
 Figures on /tmp/replay/map (the 3-lap town1 map of /tmp/lap3 densified with the defaults: 2.23 M
 triangles), load average 19-27 on the 2 shared cores, so per CPU second where it says so:
 
-- renderers (``--poses 32``): GL 47.4 cameras per CPU second at 256x256 (4.2/s wall), ray
+- speed (``--parts speed --checkpoint vo_multi --episodes 15``, batch 32, far cells
+  simplified): 13.5 control steps/s over 1457 steps (render 78.5 s, network 27.2 s), load
+  12.7: the 200 steps/s target is not met on these shared cores;
+- renderers (``--poses 32``, load 9-10 this time): GL 39.3 cameras per CPU second (17.3/s
+  wall), with the far cells (beyond 15 m) from the 0.6 m copy (216 k triangles) 95.3 (45.7/s
+  wall), its images 33.3 dB from the full mesh's; ray casting 23.9, the town's GL 137.6.
+  Earlier, load 19-27: GL 47.4 cameras per CPU second at 256x256 (4.2/s wall), ray
   casting 24.9 (2.0/s wall), the town's own GL renderer 129 (19.6/s wall): GL it is. The GL
   path is vertex bound (116 k triangles per camera at ``range_m`` 40: 45 per CPU s at 256 and
   49 at 128; 75 k at 25 m: 69 per CPU s);
@@ -49,11 +55,12 @@ triangles), load average 19-27 on the 2 shared cores, so per CPU second where it
   15 deg; SSIM 0.68 / 0.65 / 0.67; median |dy replay - dy town| 7-12 cm at every offset (p90
   18-28 cm), correlation 0.92-0.97 (measured level; the reference's roll and pitch, now
   applied, are 0.26 deg median here: 19.54 against 19.50 dB level at 16 poses);
-- closed (``--episodes 15``, load 19-25), in lane replay / town [95 % intervals], and the
-  paired difference replay - town [its interval, resampling the same episodes for both]:
-  pure-pursuit 1.000 / 1.000 (+0.000); zero 0.416 [0.28, 0.58] / 0.443 [0.26, 0.68] (-0.026
-  [-0.121, +0.042]); vo_multi 0.716 [0.58, 0.89] / 0.743 [0.63, 0.88] (-0.027 [-0.065,
-  +0.013]); gt_labels 0.662 [0.50, 0.85] / 0.713 [0.57, 0.87] (-0.052 [-0.102, -0.005]);
+- closed (``--episodes 15``, load 12-15, far cells simplified), in lane replay / town [95 %
+  intervals], and the paired difference replay - town [its interval, resampling the same
+  episodes for both]: pure-pursuit 1.000 / 1.000 (+0.000); zero 0.416 [0.28, 0.58] / 0.443
+  [0.26, 0.68] (-0.026 [-0.121, +0.042]); vo_multi 0.713 [0.58, 0.88] / 0.743 [0.63, 0.88]
+  (-0.030 [-0.069, +0.012]); gt_labels 0.660 [0.50, 0.85] / 0.713 [0.57, 0.87] (-0.053
+  [-0.106, -0.006]); the full mesh everywhere gave -0.027 and -0.052 for the two networks.
   Spearman 1.0. Before the corridor's fixes: 0.972 / 1.000, 0.378 / 0.443, 0.717 / 0.743,
   0.649 / 0.713. Where the differences came from (the replay's trajectories judged by the
   town's lanes, warped by :class:`LocalWarp`): for zero 0.455 against the replay's own 0.378

@@ -14,7 +14,9 @@ camera frame, the centre of pixel (0, 0) at (0, 0); :func:`slamsteer.sim.render.
 
 ``python -m eval.bench_replay --parts renderers`` times both on the same mesh and poses: on
 the 3-lap town1 map (2.23 M triangles, 256x256) GL draws 47 cameras per CPU second, ray
-casting 25 (the town's renderer 129); the replay world uses :class:`MeshRenderer`.
+casting 25 (the town's renderer 129); the replay world uses :class:`MeshRenderer`, with the
+cells beyond 15 m drawn from a copy merged into 0.6 m cubes (``lod_m``): 95 cameras per CPU
+second against 39 for the full mesh in the same run, its images 33 dB from the full mesh's.
 
 Both return :class:`ReplayImages`: ``rgb`` (B, H, W, 3) uint8 and ``hole`` (B, H, W) bool, the
 pixels no triangle covers (they show the :class:`Backdrop` when the renderer has one, else
