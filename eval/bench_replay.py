@@ -20,6 +20,11 @@ so the load average is printed beside every timing):
   the replay's corridor episodes and on the same stretches in the town (the route brought into
   the town frame; the town's true lanes judge), side by side, and their Spearman rank
   correlation;
+- ``real``: a map of real data (no truth renderer; ``--real-run RUN`` builds it first with
+  ``build-map --dense`` and the real-street settings): the replay through the drive loop's
+  camera (the map's intrinsics and mount) at the reference's recorded planar poses, shifted
+  0..2 m and turned 0..15 deg, against the recorded frame of the unshifted pose; with
+  ``--checkpoint`` the controller's mean dy on both;
 - ``leak``: a controller that sees only the replay's hole mask (ridge regression of the
   label's dy from the 16x16-pooled mask, fitted on renders at random offsets and yaws along
   the corridor) driven on the replay: if it keeps its lane, the holes hand it the pose.
@@ -30,24 +35,70 @@ so the load average is printed beside every timing):
 Figures on /tmp/replay/map (the 3-lap town1 map of /tmp/lap3 densified with the defaults: 2.23 M
 triangles), load average 19-27 on the 2 shared cores, so per CPU second where it says so:
 
-- renderers (``--poses 32``): GL 47.4 cameras per CPU second at 256x256 (4.2/s wall), ray
+- speed (``--parts speed --checkpoint vo_multi --episodes 15``, batch 32, far cells
+  simplified): 13.5 control steps/s over 1457 steps (render 78.5 s, network 27.2 s), load
+  12.7: the 200 steps/s target is not met on these shared cores;
+- renderers (``--poses 32``, load 9-10 this time): GL 39.3 cameras per CPU second (17.3/s
+  wall), with the far cells (beyond 15 m) from the 0.6 m copy (216 k triangles) 95.3 (45.7/s
+  wall), its images 33.3 dB from the full mesh's; ray casting 23.9, the town's GL 137.6.
+  Earlier, load 19-27: GL 47.4 cameras per CPU second at 256x256 (4.2/s wall), ray
   casting 24.9 (2.0/s wall), the town's own GL renderer 129 (19.6/s wall): GL it is. The GL
   path is vertex bound (116 k triangles per camera at ``range_m`` 40: 45 per CPU s at 256 and
   49 at 128; 75 k at 25 m: 69 per CPU s);
-- corridor: band median width 3.75 m (true lane 3.5 m); |band centre - true centre| mean
-  0.23 m, p95 0.55, max 1.34; left edge 0.25 / 0.35 / 2.18 m, right edge 0.32 / 0.60 / 1.70
-  m; the true centre inside the band at 100 % of the reference's 2977 frames;
+- corridor: band median width 3.61 m (true lane 3.5 m); |band centre - true centre| mean
+  0.14 m, p95 0.40, max 0.91; left edge 0.18 / 0.34 / 1.22 m, right edge 0.14 / 0.58 / 1.56
+  m; the true centre inside the band at 100 % of the reference's 2977 frames (before the road
+  raster took its height from the mesh, the far side's colour, and the lane width from roads of
+  at most 8 m: width 3.75, centre 0.23 / 0.55 / 1.34, left 0.25 / 0.35 / 2.18, right 0.32 /
+  0.60 / 1.70);
 - fidelity (``--poses 32``, vo_multi): PSNR 19.2 dB at the reference pose, 18.7 at 2 m, 19.0 at
   15 deg; SSIM 0.68 / 0.65 / 0.67; median |dy replay - dy town| 7-12 cm at every offset (p90
-  18-28 cm), correlation 0.92-0.97;
-- closed (``--episodes 15``): in lane replay / town: pure-pursuit 0.972 / 1.000, zero 0.378 /
-  0.443, vo_multi 0.717 / 0.743, gt_labels 0.649 / 0.713; Spearman rank correlation 1.0 over
-  the 4 (differences 0.028, 0.064, 0.026, 0.064: two of four within the issue's 0.05);
-- leak (``--episodes 15 --leak-samples 480``): the hole-mask regression predicts the label's
-  dy with held-out R^2 0.29 and drives 0.503 in lane against zero's 0.378 and pure-pursuit's
-  0.972: it does not keep its lane, but it beats zero, so the holes carry some of the pose
-  (the sky line and the edge of the road fill are scene too, not only artefacts); with the
-  narrower runs-only band of an earlier corridor it was 0.279 against zero's 0.232.
+  18-28 cm), correlation 0.92-0.97 (measured level; the reference's roll and pitch, now
+  applied, are 0.26 deg median here: 19.54 against 19.50 dB level at 16 poses);
+- closed (``--episodes 15``, load 12-15, far cells simplified), in lane replay / town [95 %
+  intervals], and the paired difference replay - town [its interval, resampling the same
+  episodes for both]: pure-pursuit 1.000 / 1.000 (+0.000); zero 0.416 [0.28, 0.58] / 0.443
+  [0.26, 0.68] (-0.026 [-0.121, +0.042]); vo_multi 0.713 [0.58, 0.88] / 0.743 [0.63, 0.88]
+  (-0.030 [-0.069, +0.012]); gt_labels 0.660 [0.50, 0.85] / 0.713 [0.57, 0.87] (-0.053
+  [-0.106, -0.006]); the full mesh everywhere gave -0.027 and -0.052 for the two networks.
+  Spearman 1.0. Before the corridor's fixes: 0.972 / 1.000, 0.378 / 0.443, 0.717 / 0.743,
+  0.649 / 0.713. Where the differences came from (the replay's trajectories judged by the
+  town's lanes, warped by :class:`LocalWarp`): for zero 0.455 against the replay's own 0.378
+  (the town 0.443): the in-lane test, not the driving: the band was 0.3-0.5 m too narrow on the
+  right wherever the road raster had lost the road (its height 5-10 cm off), and the road ran
+  on over the far sidewalk, so cars that left the road in the town drove on in the replay;
+  for vo_multi after the height fix the replay's own and the town-judged figures agree (0.669
+  both) and the rest is driving: corners only (every straight 1.000 on both), where the
+  replayed images turn the car differently; so for gt_labels after all fixes (its paths in the
+  town's lanes 0.672, its own 0.662, the town 0.713): its corners' driving, not the test;
+- leak (``--episodes 15 --leak-samples 480``, on the corridor before its fixes): the hole-mask
+  regression predicts the label's dy with held-out R^2 0.29 and drives 0.503 in lane against
+  zero's 0.378 and pure-pursuit's 0.972: it does not keep its lane, but it beats zero, so the
+  holes carry some of the pose (the sky line and the edge of the road fill are scene too, not
+  only artefacts); with the narrower runs-only band of an earlier corridor it was 0.279 against
+  zero's 0.232.
+
+Real data, the shared KITTI excerpt (51 frames, 60 m nearly straight, one pass), load 15-18:
+
+    python -m eval.bench_replay --map /tmp/replay2/kitti_real --parts real --poses 51 \
+        --real-run /work/shared/data/kitti_seq1 --checkpoint /tmp/replay2/kitti_train/best.pt
+
+- the map: 184 k triangles (6 MiB), densified in 6 s; the replay at the 51 recorded poses
+  (far cells simplified, the default): PSNR 16.1 dB, SSIM 0.38, 38 % holes (the full mesh
+  everywhere: 16.3 dB; the defaults' 15 m of depth: 14.4 dB, 64 % holes; the town's camera
+  instead of the map's: 13.0 dB; before the reference's roll and pitch were applied and the
+  backdrop's empty rows filled: 14.9); shifted 0.5 / 1 / 2 m: 14.9 / 14.2 / 13.6 dB, turned
+  5 / 10 / 15 deg: 13.8 / 13.1 / 12.8;
+- a model trained on the excerpt (``slamsteer labels MAP --config`` with ``max_gap_m: 1.5``,
+  the frames being 1.2 m apart, 45 labels, |dy| under 2.5 cm; ``slamsteer train
+  training/vo_single.yaml --set weathers=null``, 38 training samples): dy +0.1 cm on the recorded
+  frames, +1.9 to +2.2 cm on the replay at every shift and turn: a bias from the replay's
+  image and no answer to the shift. In closed loop (``slamsteer drive CKPT --world MAP``, 5
+  start variants of one straight stretch): in lane 27.8 % [7.1, 50.6], zero 44.5 [7.1, 83.5],
+  pure-pursuit 99.8 [99.4, 100]. It shows the chain running on a real recording (map, labels,
+  training, replayed closed loop, the map's camera); it cannot rank steering: one straight pass
+  gives no lateral labels to learn recovery from, five episodes give intervals of 45 points,
+  and the corridor of one run is its path widened by the car, not a surveyed lane.
 """
 
 from __future__ import annotations
@@ -249,6 +300,125 @@ def part_fidelity(
     return {"poses": count, "rows": rows}
 
 
+# ------------------------------------------------------------------------------- real data
+
+
+def build_real_map(run: str, path: str) -> None:
+    """``slamsteer build-map RUN --out PATH --dense`` with the real-street densify settings
+    (:data:`slamsteer.mapping.dense.REAL_STREET`), unless PATH already holds a densified map."""
+    from pathlib import Path
+
+    from slamsteer.mapping.dense import MESH_FILE, REAL_STREET, DenseConfig
+
+    if (Path(path) / "dense" / MESH_FILE).is_file():
+        return
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = DenseConfig(**REAL_STREET).save(Path(tmp) / "dense.yaml")
+        cmd = ["build-map", run, "--out", path, "--dense", "--dense-config", str(cfg), "-q"]
+        print("  slamsteer " + " ".join(cmd))
+        subprocess.run([sys.executable, "-m", "slamsteer.cli", *cmd], check=True)
+
+
+def recorded_observations(world, frames: np.ndarray) -> np.ndarray:
+    """(F, 128, 128, 3) training observations of the reference run's left images ``frames``
+    (:func:`slamsteer.labels.observe.observation` of the recorded image, grey made RGB)."""
+    from slamsteer.io.sequence import open_sequence, read_image
+    from slamsteer.labels.observe import observation
+
+    run = world.map.reference
+    seq = open_sequence(run.path, run.layout or None)
+    return np.stack([observation(read_image(seq.left_paths[int(f)], color=True)) for f in frames])
+
+
+def part_real(world, count: int, figure_path: str | None = None, controller=None) -> dict:
+    """A real map (no renderer of truth): the replay through the drive loop's camera
+    (:func:`slamsteer.drive.world.world_camera`: the map's intrinsics and mount) at the
+    reference run's recorded planar poses (x, y, yaw of the rear axle, as the drive loop poses
+    the car), shifted 0..2 m left and turned 0..15 deg, against the recorded frame of the
+    unshifted pose: PSNR, SSIM, hole share. At offset 0 it is the replay's fidelity; beyond, the
+    error a shift adds (the scene moved in the image) bounds what a policy can read from it. Also
+    offset 0 through the town's camera (the drive loop's camera before it took the map's own).
+    With a ``controller``: its mean dy on the recorded frames and on the replay at each case
+    (does it answer a shift, is the replay's image biased for it)."""
+    from slamsteer.drive.config import DriveConfig
+    from slamsteer.drive.observe import Camera, observe
+    from slamsteer.drive.world import make_renderer, world_camera
+    from slamsteer.labels.observe import observation
+
+    run = world.map.reference
+    ok = np.flatnonzero(np.asarray(run.status) != "lost")
+    frames = ok[np.linspace(0, len(ok) - 1, min(count, len(ok))).round().astype(int)]
+    veh = world.vehicles[run.name][frames]
+    x, y = veh[:, 0, 3], veh[:, 1, 3]
+    yaw = np.arctan2(veh[:, 1, 0], veh[:, 0, 0])
+    real = recorded_observations(world, frames)
+    commands = None
+    if controller is not None:
+        from slamsteer.drive.episodes import route_commands
+
+        arc, _ = world.route.project(np.stack([x, y], 1))
+        commands = route_commands(world.route)[np.searchsorted(world.route.s, arc).clip(0, None)]
+        dy = controller.predict(real, commands)
+        print(f"  controller dy on the recorded frames: mean {dy.mean():+.4f} m, sd {dy.std():.4f}")
+    cfg = DriveConfig(observation="render256")
+    camera = world_camera(world, cfg)
+    renderer = make_renderer(world, camera)
+    cases = [(d, 0.0) for d in (0.0, 0.5, 1.0, 1.5, 2.0)] + [(0.0, p) for p in (5.0, 10.0, 15.0)]
+    rows, figure = [], [real[len(frames) // 2]]
+    try:
+        for d, psi in cases:
+            gx, gy, gyaw = shifted(x, y, yaw, d, psi)
+            out = renderer.render(
+                camera.world_from_cam(_wfv(gx, gy, gyaw)), K=camera.K, width=256, height=256
+            )
+            rep = observation(out.rgb)
+            figure.append(rep[len(frames) // 2])
+            row = {
+                "offset_m": d,
+                "yaw_deg": psi,
+                "psnr_db": float(np.mean([psnr(a, b) for a, b in zip(rep, real)])),
+                "ssim": float(np.mean([ssim(a, b) for a, b in zip(rep, real)])),
+                "hole_share": float(out.hole.mean()),
+            }
+            if controller is not None:
+                dy = controller.predict(rep, commands)
+                row["dy_mean_m"], row["dy_sd_m"] = float(dy.mean()), float(dy.std())
+            rows.append(row)
+            print(
+                f"  offset {d:.1f} m yaw {psi:4.1f} deg: PSNR {row['psnr_db']:.2f} dB, SSIM "
+                f"{row['ssim']:.3f}, holes {100 * row['hole_share']:.0f} % (vs the recorded frame "
+                "at the unshifted pose)"
+                + (f"; dy mean {row['dy_mean_m']:+.4f} m" if controller is not None else "")
+            )
+        town_cam = Camera("render256", camera.vehicle_from_cam)
+        town_view = observe(renderer, town_cam, _wfv(x, y, yaw), "CloudyNoon", 0, 0)
+        town_psnr = float(np.mean([psnr(a, b) for a, b in zip(town_view, real)]))
+        print(f"  offset 0 through the town's camera instead of the map's: PSNR {town_psnr:.2f} dB")
+    finally:
+        renderer.close()
+    if figure_path:
+        import cv2
+
+        from slamsteer.io.atomic import write_bytes
+
+        grid = cv2.cvtColor(np.concatenate(figure, axis=1), cv2.COLOR_RGB2BGR)
+        write_bytes(figure_path, cv2.imencode(".png", grid)[1].tobytes())
+        print(
+            f"  figure (frame {frames[len(frames) // 2]}: the recorded image, then the replay at "
+            f"the cases above): {figure_path}"
+        )
+    return {
+        "frames": [int(f) for f in frames],
+        "camera_K": camera.K.tolist(),
+        "rows": rows,
+        "town_camera_psnr_db": town_psnr,
+    }
+
+
 # ------------------------------------------------------------------------------- corridor
 
 
@@ -324,25 +494,53 @@ def town_episodes(world_eps, warp, town, params):
     return out
 
 
+def paired_difference(
+    a: np.ndarray, b: np.ndarray, draws: int = 2000, seed: int = 0
+) -> tuple[float, float, float]:
+    """Difference of two pooled ratios over the same episodes, ``a`` and ``b`` (E, 2) rows of
+    (in-lane steps, counted steps) per episode, with its 95 % percentile interval from
+    resampling whole episodes (the same draw for both: the episodes are paired)."""
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(a), (draws, len(a)))
+    sa, sb = a[idx].sum(axis=1), b[idx].sum(axis=1)
+    d = sa[:, 0] / sa[:, 1] - sb[:, 0] / sb[:, 1]
+    value = a[:, 0].sum() / a[:, 1].sum() - b[:, 0].sum() / b[:, 1].sum()
+    return float(value), float(np.percentile(d, 2.5)), float(np.percentile(d, 97.5))
+
+
 def part_closed(world, town, T, specs: list[str], episodes: int, batch: int) -> dict:
     from scipy.stats import spearmanr
 
     from slamsteer.drive.api import run_episodes
     from slamsteer.drive.config import DriveConfig
     from slamsteer.drive.controllers import load_controller
+    from slamsteer.drive.metrics import episode_metrics
 
     cfg = DriveConfig(episodes=episodes, batch=batch, bootstrap=200)
     eps = world.episodes(cfg)
-    teps = town_episodes(eps, LocalWarp(world), town, world.params)
+    warp = LocalWarp(world)
+    teps = town_episodes(eps, warp, town, world.params)
     names_t = {e.name for e in teps}
     eps = [e for e in eps if e.name in names_t]
     rows = []
     for spec in specs:
         row = {"controller": spec}
+        pooled = {}
         for label, w, el in (("replay", world, eps), ("town", town, teps)):
             t0 = time.perf_counter()
             ctrl = load_controller(spec, w.lane_width)
             res = run_episodes(ctrl, el, cfg, w)
+            per = [episode_metrics(r) for r in res.results]
+            pooled[label] = np.array([[p["in_lane_steps"], p["counted_steps"]] for p in per], float)
+            if label == "replay":  # the replay's trajectories judged by the town's true lanes
+                judged = []
+                for r, p, te in zip(res.results, per, teps):
+                    tx, ty, tyaw = warp(*(np.asarray(r.log[k]) for k in ("x", "y", "yaw")))
+                    own = town.footprints(tx, ty, tyaw, te.route)[0]
+                    judged.append([np.count_nonzero(own), p["counted_steps"]])
+                row["replay_judged_by_town_lanes"] = float(
+                    np.sum(judged, axis=0)[0] / np.sum(judged, axis=0)[1]
+                )
             agg = res.metrics["aggregate"]
             row[label] = {
                 "in_lane": agg["in_lane"]["value"],
@@ -352,11 +550,15 @@ def part_closed(world, town, T, specs: list[str], episodes: int, batch: int) -> 
                 "steps_per_s": res.stats.steps_per_s,
                 "seconds": time.perf_counter() - t0,
             }
+        diff, lo, hi = paired_difference(pooled["replay"], pooled["town"])
+        row["difference"] = {"value": diff, "low": lo, "high": hi}
         rows.append(row)
         print(
-            f"  {spec}: in lane replay {row['replay']['in_lane']:.3f} town "
-            f"{row['town']['in_lane']:.3f} (|diff| "
-            f"{abs(row['replay']['in_lane'] - row['town']['in_lane']):.3f}); "
+            f"  {spec}: in lane replay {row['replay']['in_lane']:.3f} "
+            f"[{row['replay']['low']:.3f}, {row['replay']['high']:.3f}] town "
+            f"{row['town']['in_lane']:.3f} [{row['town']['low']:.3f}, {row['town']['high']:.3f}]"
+            f"; replay - town {diff:+.3f} [{lo:+.3f}, {hi:+.3f}] (paired episodes); the replay's "
+            f"paths in the town's lanes {row['replay_judged_by_town_lanes']:.3f}; "
             f"{row['replay']['steps_per_s']:.0f} / {row['town']['steps_per_s']:.0f} steps/s; "
             f"{_load()}"
         )
@@ -466,7 +668,7 @@ def part_leak(world, samples: int, episodes: int, batch: int, seed: int = 0) -> 
 # ------------------------------------------------------------------------------- speed
 
 
-def part_renderers(world, town, T, count: int) -> dict:
+def part_renderers(world, town, T, count: int, lod_m: float = 15.0) -> dict:
     from slamsteer.replay.render import MeshRenderer, RaycastRenderer
 
     x, y, yaw, _ = reference_poses(world, count)
@@ -479,8 +681,10 @@ def part_renderers(world, town, T, count: int) -> dict:
     out = {"triangles": int(len(world.triangles)), "cameras": count}
     tx, ty, tyaw = to_town_2d(T, x, y, yaw)
     town_poses = camera.world_from_cam(_wfv(tx, ty, tyaw))
+    mesh = (world.positions, world.colors, world.triangles)
     makers = (
-        ("gl", lambda: MeshRenderer(world.positions, world.colors, world.triangles), poses),
+        ("gl", lambda: MeshRenderer(*mesh), poses),
+        (f"gl-lod{lod_m:g}", lambda: MeshRenderer(*mesh, lod_m=lod_m), poses),
         ("raycast", lambda: RaycastRenderer(world.positions, world.colors, world.triangles), poses),
         ("town-gl (yardstick)", lambda: camera.renderer(town), town_poses),
     )
@@ -493,11 +697,20 @@ def part_renderers(world, town, T, count: int) -> dict:
             kw.update(weather=camera.weather("CloudyNoon"), seed=0, frame=0, eye=0)
         r.render(p[:4], **kw)
         t0, c0 = time.perf_counter(), time.process_time()
-        for i in range(0, count, 32):
-            r.render(p[i : i + 32], **kw)
+        images = [r.render(p[i : i + 32], **kw).rgb for i in range(0, count, 32)]
         dt, dc = time.perf_counter() - t0, time.process_time() - c0
         r.close()
         out[name] = {"setup_s": setup, "cameras_per_s": count / dt, "cameras_per_cpu_s": count / dc}
+        if name == "gl":
+            full = np.concatenate(images)
+        elif name.startswith("gl-lod"):
+            lod = np.concatenate(images)
+            out[name]["psnr_vs_gl_db"] = float(np.mean([psnr(a, b) for a, b in zip(lod, full)]))
+            out[name]["triangles_lod"] = int(getattr(r, "lod_triangles", 0))
+            print(
+                f"  {name}: far cells (beyond {lod_m:g} m) from a {out[name]['triangles_lod']} "
+                f"triangle copy; PSNR {out[name]['psnr_vs_gl_db']:.2f} dB against gl's images"
+            )
         print(
             f"  {name}: {count / dt:.1f} cameras/s at 256x256, {count / dc:.1f} per CPU second "
             f"(setup {setup:.1f} s); {_load()}"
@@ -544,12 +757,20 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--leak-samples", type=int, default=640)
     ap.add_argument("--weather", default="CloudyNoon")
     ap.add_argument("--json", default=None, help="write the results here")
-    ap.add_argument("--figure", default=None, help="fidelity: replay vs town images (PNG)")
+    ap.add_argument("--figure", default=None, help="fidelity / real: the replay's images (PNG)")
+    ap.add_argument(
+        "--real-run",
+        default=None,
+        help="real: a run folder (e.g. the shared KITTI excerpt) to map into --map with "
+        "build-map --dense first, when --map holds no densified map",
+    )
     args = ap.parse_args(argv)
 
     from slamsteer.replay.world import ReplayWorld
     from slamsteer.sim.town import load_town
 
+    if args.real_run:
+        build_real_map(args.real_run, args.map)
     t0 = time.perf_counter()
     world = ReplayWorld(args.map)
     print(
@@ -563,7 +784,7 @@ def main(argv: list[str] | None = None) -> None:
         town = load_town(json.loads((world.map.base.path / "meta.json").read_text())["town"])
         T = town_from_ground(world)
     controller = None
-    if args.checkpoint and "fidelity" in parts:
+    if args.checkpoint and {"fidelity", "real"} & set(parts):
         from slamsteer.drive.controllers import load_controller
 
         controller = load_controller(args.checkpoint)
@@ -576,6 +797,8 @@ def main(argv: list[str] | None = None) -> None:
             results[part] = part_speed(world, args.checkpoint, args.episodes, args.batch)
         elif part == "corridor":
             results[part] = part_corridor(world)
+        elif part == "real":
+            results[part] = part_real(world, args.poses, args.figure, controller)
         elif part == "fidelity":
             results[part] = part_fidelity(
                 world, town, T, controller, args.poses, args.weather, args.figure

@@ -106,9 +106,23 @@ def ground_frame(m, height: float | None = None) -> GroundFrame:
     return frame
 
 
+def _tilts(ground_from_vehicle_R: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) yaw-free parts ``R @ Rz(yaw)^T`` of vehicle orientations (N, 3, 3) (yaw from the
+    heading of the vehicle's x axis)."""
+    R = np.asarray(ground_from_vehicle_R, np.float64)
+    yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    Rz = np.zeros_like(R)
+    Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
+    return R @ np.transpose(Rz, (0, 2, 1))
+
+
 class ReplayWorld:
     """A densified map as a drive world (see the module docstring). ``corridor_config`` builds
-    the :class:`Corridor`; ``range_m`` the renderer's view distance."""
+    the :class:`Corridor`; ``range_m`` the renderer's view distance; ``lod_m``: cells farther
+    than this are drawn from the renderer's simplified copy (None: the full mesh everywhere;
+    on the 3-lap town1 map 15 m draws 95 cameras per CPU second instead of 39, its images
+    33 dB from the full mesh's: ``python -m eval.bench_replay --parts renderers``)."""
 
     kind = "replay"
     off_road_reason = OFF_MAP_REASON
@@ -118,6 +132,7 @@ class ReplayWorld:
         map_path: str | os.PathLike,
         corridor_config: CorridorConfig | None = None,
         range_m: float = 40.0,
+        lod_m: float | None = 15.0,
     ) -> None:
         from slamsteer.mapping.dense import load_mesh, mesh_path
         from slamsteer.mapping.store import load_map
@@ -134,6 +149,7 @@ class ReplayWorld:
         self.colors = mesh.colors
         self.triangles = mesh.triangles
         self.range_m = range_m
+        self.lod_m = lod_m
         self.config = corridor_config or CorridorConfig()
         cfg = self.config
         vehicles = {n: self.frame.vehicle_poses(r.world_from_cam) for n, r in self.map.runs.items()}
@@ -152,11 +168,12 @@ class ReplayWorld:
         pts = path.at(s)
         self.route = Route(pts, closed, np.zeros(len(pts), bool), nodes=[])
         self.ground_z = ground_z = np.interp(s, path.s, ref[:, 2, 3])
+        self.tilt = _tilts(ref[:, :3, :3])[np.searchsorted(path.s, s).clip(0, len(ref) - 1)]
         self.params = VehicleParams()
         left, right = band_from_runs(
             self.route, [v[ok[n]][:, :2, 3] for n, v in vehicles.items()], cfg, self.params.width
         )
-        road = road_raster(self.positions, self.route, cfg, ground_z)
+        road = road_raster(self.positions, self.route, cfg, ground_z, self.colors)
         if cfg.lane_from_road:
             lane_left, lane_right, valid = lane_from_road(*road_edges(self.route, road, cfg), cfg)
             left = np.where(valid, np.maximum(left, lane_left), left)
@@ -206,6 +223,8 @@ class ReplayWorld:
             range_m=self.range_m,
             backdrop=(self.backdrop_rgb, self.backdrop_K),
             height_at=self.height_at,
+            tilt_at=self.tilt_at,
+            lod_m=self.lod_m,
         )
 
     def height_at(self, xy: np.ndarray) -> np.ndarray:
@@ -213,6 +232,13 @@ class ReplayWorld:
         height at the nearest corridor sample."""
         i, _, _ = self.route._nearest(np.asarray(xy, np.float64).reshape(-1, 2))
         return self.ground_z[i]
+
+    def tilt_at(self, xy: np.ndarray) -> np.ndarray:
+        """(M, 3, 3) rotations (ground frame) taking a level car to the reference run's attitude
+        at the nearest corridor sample to positions (M, 2): its roll and pitch (the road's slope,
+        the recorded car's lean), yaw left out."""
+        i, _, _ = self.route._nearest(np.asarray(xy, np.float64).reshape(-1, 2))
+        return self.tilt[i]
 
     def episodes(self, config):
         """The episodes of a :class:`slamsteer.drive.config.DriveConfig` on the corridor."""
