@@ -430,15 +430,46 @@ def test_guided_relocalization_improves_on_its_prior_in_every_frame(kitti_seq1):
     assert np.median(rows[:, 3]) < 0.1 and np.median(rows[:, 4]) < 0.3, rows
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="default guided_window_px (12 px) is narrower than a 30 cm prior's shift on KITTI: "
-    "frame 2 lands 0.30 m off, the prior's own error (mapping/relocalize.py, shape-reloc)",
-)
 def test_guided_relocalization_with_the_default_window_improves_on_a_30_cm_prior(kitti_seq1):
+    """A prior given without its uncertainty is searched in windows that hold the agreement
+    gates' error (0.4 m, 2 deg), then again from the PnP pose in windows of its covariance.
+    With the fixed 12 px window alone (the prior declared exact and no second search), frame 2
+    lands 0.30 m off: the matches near the prior's projections are those that agree with it."""
     rows = _guided_errors(kitti_seq1, RelocalizeConfig())
     for i, prior_m, prior_deg, m, deg in rows:
         assert m < 0.5 * prior_m and deg < 0.5 * prior_deg, (int(i), m, deg)
+    exact = RelocalizeConfig(guided_prior_trans_m=0.0, guided_prior_rot_deg=0.0, guided_sigmas=0)
+    stuck = _guided_errors(kitti_seq1, exact)
+    assert stuck[0, 3] > 0.8 * stuck[0, 1], stuck  # the defect this guards against
+
+
+def test_guided_windows_hold_every_shift_of_the_bounded_pose_error():
+    """The window of each point in view is at least the pixel shift of every pose error within
+    the bound (sampled; to first order, so 5 % is left for the second), and not much more than
+    the worst of them."""
+    import cv2
+
+    from slamsteer.mapping.matching import guided_windows, project
+
+    rng = np.random.default_rng(3)
+    z = rng.uniform(3.0, 40.0, 200)  # points in view, 3-40 m deep
+    u, v = rng.uniform(0, CALIB.width, 200), rng.uniform(0, CALIB.height, 200)
+    points_cam = np.c_[(u - CALIB.cx) / CALIB.fx * z, (v - CALIB.cy) / CALIB.fy * z, z]
+    trans, rot = 0.3, np.radians(1.5)
+    windows = guided_windows(points_cam, CALIB, trans, rot, floor_px=0.0)
+    uv0, _ = project(points_cam, np.eye(4), CALIB)
+    worst = np.zeros(len(points_cam))
+    for _ in range(400):
+        w, v = rng.normal(size=3), rng.normal(size=3)
+        w *= rot / np.linalg.norm(w)
+        v *= trans / np.linalg.norm(v)
+        perturbed = np.eye(4)
+        perturbed[:3, :3] = cv2.Rodrigues(w)[0]
+        perturbed[:3, 3] = v
+        uv, _ = project(points_cam, perturbed, CALIB)
+        worst = np.maximum(worst, np.linalg.norm(uv - uv0, axis=1))
+    assert np.all(worst <= 1.05 * windows + 0.05), np.max(worst / windows)
+    assert np.median(worst / windows) > 0.6
 
 
 def test_prefetched_features_give_the_same_result(world):

@@ -177,7 +177,39 @@ class RelocalizeConfig(StageConfig):
         12.0,
         ge=0,
         description="guided search: match only landmarks projected (predicted pose) within "
-        "this of a keypoint (0: brute force)",
+        "this of a keypoint, plus the shift of each landmark's projection that the prior's "
+        "error (guided_prior_*) can cause (0: brute force)",
+    )
+    guided_prior_trans_m: float | None = Field(
+        None,
+        ge=0,
+        description="position error (m) of a prior given without its uncertainty that the "
+        "guided search must absorb; None: agree_trans_m, the largest correction of a "
+        "prediction a relocalization may make and still be accepted",
+    )
+    guided_prior_rot_deg: float | None = Field(
+        None, ge=0, description="rotation error (deg) of such a prior; None: agree_rot_deg"
+    )
+    guided_sigmas: float = Field(
+        3.0,
+        ge=0,
+        description="a prediction from a relocalization is searched within this many sigmas "
+        "of that relocalization's covariance (plus the VO drift since); a guided placement is "
+        "then matched again from its own pose within this many sigmas of its covariance and "
+        "solved again (the wide first windows admit rivals that the ratio test drops, a narrow "
+        "one only the matches that agree with the prior); 0: one pass",
+    )
+    guided_drift_trans_frac: float = Field(
+        0.02, ge=0, description="VO drift of a prediction (m per m of path), for its window"
+    )
+    guided_drift_rot_deg_per_m: float = Field(
+        0.05, ge=0, description="VO rotation drift of a prediction (deg per m of path)"
+    )
+    guided_max_window_px: float = Field(
+        120.0,
+        gt=0,
+        description="largest guided window (px): a landmark nearer than the prior's error "
+        "allows is searched only this far",
     )
     # PnP
     ransac_max_error_px: float = Field(3.0, gt=0)

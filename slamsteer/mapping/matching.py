@@ -142,19 +142,102 @@ def match_descriptors(
     return qi, ti
 
 
+def guided_windows(
+    points_cam: np.ndarray,
+    calib: StereoCalib,
+    trans_m: float,
+    rot_rad: float,
+    floor_px: float,
+    max_px: float = np.inf,
+) -> np.ndarray:
+    """Guided-search radius (P,) in pixels of each map point at ``points_cam`` (P, 3), its
+    position in the PRIOR's camera frame (metres, z > 0): ``floor_px`` (keypoint and landmark
+    noise) plus the largest shift of its projection that a prior pose error of at most
+    ``trans_m`` metres and ``rot_rad`` radians can cause, capped at ``max_px``.
+
+    For a right perturbation ``(omega, v)`` of ``world_from_cam`` the point moves in the camera
+    frame by ``[p]x omega - v``, its pixel by ``J ([p]x omega - v)`` with ``J`` (2, 3) the
+    projection's Jacobian; the shift is at most ``|J [p]x| rot_rad + |J| trans_m`` (spectral
+    norms, exact to first order for the worst direction of each)."""
+    p = np.asarray(points_cam, np.float64).reshape(-1, 3)
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    jac = np.zeros((len(p), 2, 3))
+    jac[:, 0, 0] = calib.fx / z
+    jac[:, 0, 2] = -calib.fx * x / z**2
+    jac[:, 1, 1] = calib.fy / z
+    jac[:, 1, 2] = -calib.fy * y / z**2
+    skew_p = np.zeros((len(p), 3, 3))
+    skew_p[:, 0, 1], skew_p[:, 0, 2], skew_p[:, 1, 2] = -z, y, -x
+    skew_p -= np.swapaxes(skew_p, 1, 2)
+
+    def spectral(m: np.ndarray) -> np.ndarray:  # largest singular value of each (2, 3)
+        g = m @ np.swapaxes(m, 1, 2)
+        a, b, c = g[:, 0, 0], g[:, 0, 1], g[:, 1, 1]
+        return np.sqrt(0.5 * (a + c) + np.sqrt(0.25 * (a - c) ** 2 + b**2))
+
+    shift = spectral(jac @ skew_p) * rot_rad + spectral(jac) * trans_m
+    return np.minimum(floor_px + shift, max_px)
+
+
+def _pairs_within(
+    keypoints: np.ndarray, uv: np.ndarray, radius: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(keypoint indices, point indices), both (K,) int64: every keypoint (N, 2) within
+    ``radius`` (M,) px of a predicted point (M, 2). The points are banded by radius (powers of
+    sqrt(2) from the smallest), each band searched through a grid of cells of its largest radius
+    (the 3x3 cells around a point), so that a few wide windows do not widen every search."""
+    radius = np.asarray(radius, np.float32)
+    ok = radius > 0
+    if not ok.any() or len(keypoints) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    band = np.zeros(len(radius), np.int64)
+    band[ok] = np.floor(2.0 * np.log2(radius[ok] / radius[ok].min())).astype(np.int64)
+    kp32, uv32 = keypoints.astype(np.float32), uv.astype(np.float32)
+    big = np.int64(1 << 20)
+    off = np.array([-1, 0, 1], np.int64)
+    out_q, out_t = [], []
+    for b in np.unique(band[ok]):
+        rows = np.flatnonzero(ok & (band == b))
+        cell = float(radius[rows].max())
+        kc = np.floor(keypoints / cell).astype(np.int64)
+        kkey = kc[:, 0] * big + kc[:, 1]
+        order = np.argsort(kkey, kind="stable")
+        sorted_keys = kkey[order]
+        lc = np.floor(uv[rows] / cell).astype(np.int64)
+        nb = (
+            (lc[:, 0, None, None] + off[None, :, None]) * big
+            + (lc[:, 1, None, None] + off[None, None, :])
+        ).reshape(len(lc), 9)
+        start = np.searchsorted(sorted_keys, nb, "left").ravel()
+        counts = np.searchsorted(sorted_keys, nb, "right").ravel() - start
+        total = int(counts.sum())
+        if total == 0:
+            continue
+        ti = np.repeat(np.repeat(rows, 9), counts)
+        qi = order[np.repeat(start - (np.cumsum(counts) - counts), counts) + np.arange(total)]
+        dxy = kp32[qi] - uv32[ti]
+        near = np.einsum("ij,ij->i", dxy, dxy) <= radius[ti] ** 2
+        out_q.append(qi[near])
+        out_t.append(ti[near])
+    if not out_q:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(out_q).astype(np.int64), np.concatenate(out_t).astype(np.int64)
+
+
 def guided_match(
     keypoints: np.ndarray,
     descriptors: np.ndarray,
     uv_pred: np.ndarray,
     train_desc: np.ndarray,
-    window_px: float,
+    window_px: float | np.ndarray,
     ratio: float,
     max_hamming: int,
     duplicate_px: float = 2.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Match keypoints to map points predicted at ``uv_pred`` (M, 2) pixels: each keypoint is
-    compared (Hamming) only with the points projected within ``window_px`` of it, through a grid
-    of ``window_px`` cells; Lowe's ratio among those, then one keypoint per map point.
+    compared (Hamming) only with the points projected within ``window_px`` of it (one radius, or
+    (M,) one per map point, :func:`guided_windows`; grids of cells of the radius,
+    :func:`_pairs_within`); Lowe's ratio among those, then one keypoint per map point.
 
     ``keypoints`` (N, 2), ``descriptors`` (N, 32) uint8, ``train_desc`` (M, 32) uint8. Returns
     (query indices, train indices), both (K,) int64.
@@ -162,29 +245,11 @@ def guided_match(
     empty = np.zeros(0, np.int64), np.zeros(0, np.int64)
     if len(keypoints) == 0 or len(uv_pred) == 0:
         return empty
-    cell = float(window_px)
-    big = np.int64(1 << 20)
-    kc = np.floor(keypoints / cell).astype(np.int64)
-    kkey = kc[:, 0] * big + kc[:, 1]
-    order = np.argsort(kkey, kind="stable")
-    sorted_keys = kkey[order]
-    lc = np.floor(uv_pred / cell).astype(np.int64)
-    off = np.array([-1, 0, 1], np.int64)
-    nb = (
-        (lc[:, 0, None, None] + off[None, :, None]) * big
-        + (lc[:, 1, None, None] + off[None, None, :])
-    ).reshape(len(lc), 9)
-    start = np.searchsorted(sorted_keys, nb, "left").ravel()
-    counts = np.searchsorted(sorted_keys, nb, "right").ravel() - start
-    total = int(counts.sum())
-    if total == 0:
+    radius = np.broadcast_to(np.asarray(window_px, np.float32), (len(uv_pred),))
+    qi, ti = _pairs_within(keypoints, uv_pred, radius)
+    if len(qi) == 0:
         return empty
-    ti = np.repeat(np.repeat(np.arange(len(lc)), 9), counts)
-    qi = order[np.repeat(start - (np.cumsum(counts) - counts), counts) + np.arange(total)]
-    kp32, uv32 = keypoints.astype(np.float32), uv_pred.astype(np.float32)
-    dxy = kp32[qi] - uv32[ti]
-    near = np.einsum("ij,ij->i", dxy, dxy) <= np.float32(window_px) ** 2
-    qi, ti = qi[near], ti[near]
+    uv32 = uv_pred.astype(np.float32)
     q64 = np.ascontiguousarray(descriptors).view(np.uint64)
     t64 = np.ascontiguousarray(train_desc).view(np.uint64)
     ham = np.bitwise_count(q64[qi] ^ t64[ti]).sum(axis=1, dtype=np.int64)
@@ -228,6 +293,35 @@ def project(
 # ---------------------------------------------------------------------------- one frame
 
 
+def prior_error_bound(config: RelocalizeConfig) -> tuple[float, float]:
+    """(metres, radians): the error that guided matching must absorb for a prior given without
+    its uncertainty: ``guided_prior_trans_m`` / ``guided_prior_rot_deg``, by default the
+    agreement gates (``agree_trans_m``, ``agree_rot_deg``). A prior farther off than the gates
+    let through would be rejected anyway; a window narrower than the prior's error finds only
+    the matches that agree with the prior, so that PnP returns the prior."""
+    trans = (
+        config.agree_trans_m if config.guided_prior_trans_m is None else config.guided_prior_trans_m
+    )
+    rot = (
+        config.agree_rot_deg if config.guided_prior_rot_deg is None else config.guided_prior_rot_deg
+    )
+    return float(trans), float(np.radians(rot))
+
+
+def predicted_error_bound(
+    covariance: np.ndarray, path_m: float, config: RelocalizeConfig
+) -> tuple[float, float]:
+    """(metres, radians): the error of a pose predicted from a relocalization (its 6x6
+    ``covariance``, GTSAM order) through ``path_m`` metres of VO: ``guided_sigmas`` of the
+    covariance (norm of the translation and of the rotation sigmas) plus the VO drift
+    (``guided_drift_*`` times the path)."""
+    sd = np.sqrt(np.clip(np.diag(np.asarray(covariance, np.float64)), 0.0, None))
+    k = config.guided_sigmas
+    trans = k * float(np.linalg.norm(sd[3:])) + config.guided_drift_trans_frac * path_m
+    rot = k * float(np.linalg.norm(sd[:3])) + np.radians(config.guided_drift_rot_deg_per_m * path_m)
+    return trans, float(rot)
+
+
 def relocalize_frame(
     keypoints: np.ndarray,
     descriptors: np.ndarray,
@@ -238,6 +332,7 @@ def relocalize_frame(
     candidates: Sequence[int] | None = None,
     camera=None,
     matcher: cv2.DescriptorMatcher | None = None,
+    prior_error: tuple[float, float] | None = None,
 ) -> Relocalization | None:
     """Place one left image in the map by PnP-RANSAC on 2D-3D ORB matches.
 
@@ -245,13 +340,17 @@ def relocalize_frame(
     ``candidates`` (indices into ``map_index``) if given, else those nearest to
     ``prior_world_from_cam`` (map frame, 4x4) if given, else, for each of the
     ``n_candidates_appearance`` best keyframes by appearance, that keyframe and its map neighbours
-    (the attempt with most inliers is returned). With a prior,
-    matches farther than ``guided_window_px`` from their landmark's predicted projection are
-    dropped. Returns None unless inliers >= ``min_inliers`` and inliers / matches >=
-    ``min_inlier_ratio``.
+    (the attempt with most inliers is returned). With a prior, matching is guided: a keypoint is
+    compared only with the landmarks whose projection from the prior lies within the landmark's
+    window (:func:`guided_windows`: ``guided_window_px`` plus the shift that a prior error of
+    ``prior_error`` = (metres, radians) can cause, e.g. :func:`predicted_error_bound`; by
+    default :func:`prior_error_bound`); fewer
+    than ``guided_min_matches`` guided matches: brute force. Returns None unless inliers >=
+    ``min_inliers`` and inliers / matches >= ``min_inlier_ratio``. A guided placement whose
+    windows were more than twice as wide as its own uncertainty (``guided_sigmas`` of its
+    covariance) is searched again from its own pose in windows of that uncertainty and solved
+    again (kept when it has at least as many inliers).
     """
-    import pycolmap
-
     config = config or RelocalizeConfig()
     keypoints = np.asarray(keypoints, dtype=np.float64).reshape(-1, 2)
     descriptors = np.ascontiguousarray(descriptors, dtype=np.uint8).reshape(-1, 32)
@@ -291,10 +390,42 @@ def relocalize_frame(
                 if r is not None and (best is None or r.inliers > best.inliers):
                     best = r
             return best
-    train_desc, train_pts, train_group, kf_ids = map_index.gather(candidates)
+    gathered = map_index.gather(candidates)
+    args = keypoints, descriptors, gathered, calib, config, camera, matcher
+    guided = prior_world_from_cam is not None and config.guided_window_px > 0
+    if guided and prior_error is None:
+        prior_error = prior_error_bound(config)
+    reloc = _match_and_solve(*args, prior_world_from_cam, prior_error)
+    if reloc is None or not guided or config.guided_sigmas <= 0:
+        return reloc
+    # the windows were wider than the placement's own uncertainty (twice, in position or in
+    # rotation): search again by projection from the PnP pose, in windows of its covariance
+    error = predicted_error_bound(reloc.covariance, 0.0, config)
+    if prior_error[0] <= 2.0 * error[0] and prior_error[1] <= 2.0 * error[1]:
+        return reloc
+    again = _match_and_solve(*args, reloc.world_from_cam, error)
+    return again if again is not None and again.inliers >= reloc.inliers else reloc
+
+
+def _match_and_solve(
+    keypoints: np.ndarray,
+    descriptors: np.ndarray,
+    gathered: tuple[np.ndarray, np.ndarray, np.ndarray, list[int]],
+    calib: StereoCalib,
+    config: RelocalizeConfig,
+    camera,
+    matcher: cv2.DescriptorMatcher | None,
+    prior_world_from_cam: np.ndarray | None,
+    prior_error: tuple[float, float] | None,
+) -> Relocalization | None:
+    """One matching (guided by ``prior_world_from_cam`` when given, else brute force) and PnP
+    of :func:`relocalize_frame` against the ``gathered`` landmarks (:meth:`MapIndex.gather`)."""
+    import pycolmap
+
+    train_desc, train_pts, train_group, kf_ids = gathered
     if prior_world_from_cam is not None and len(train_pts):
         uv_pred, z = project(train_pts, prior_world_from_cam, calib)
-        margin = config.guided_window_px if config.guided_window_px > 0 else 1e9
+        margin = config.guided_max_window_px if config.guided_window_px > 0 else 1e9
         visible = (
             (z > 0.1)
             & (uv_pred[:, 0] > -margin)
@@ -306,14 +437,20 @@ def relocalize_frame(
         train_group = train_group[visible]
     qi = ti = np.zeros(0, np.int64)
     if prior_world_from_cam is not None and config.guided_window_px > 0:
-        qi, ti = guided_match(
-            keypoints,
-            descriptors,
-            uv_pred,
-            train_desc,
+        trans_m, rot_rad = prior_error_bound(config) if prior_error is None else prior_error
+        points_cam = train_pts @ prior_world_from_cam[:3, :3] - (
+            prior_world_from_cam[:3, 3] @ prior_world_from_cam[:3, :3]
+        )
+        windows = guided_windows(
+            points_cam,
+            calib,
+            trans_m,
+            rot_rad,
             config.guided_window_px,
-            config.ratio,
-            config.max_hamming,
+            config.guided_max_window_px,
+        )
+        qi, ti = guided_match(
+            keypoints, descriptors, uv_pred, train_desc, windows, config.ratio, config.max_hamming
         )
     if len(qi) < config.guided_min_matches:  # no prior, or a poor one: brute force
         qi, ti = match_descriptors(

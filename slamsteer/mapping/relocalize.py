@@ -48,6 +48,7 @@ from slamsteer.mapping.matching import (
     Relocalization,
     colmap_camera,
     gtsam_covariance_from_colmap,
+    predicted_error_bound,
     relocalize_frame,
 )
 from slamsteer.vo.types import FrameEstimate, Keyframe, TrackStatus, VOResult
@@ -239,13 +240,13 @@ class RunRelocalizer:
         if self._backs_off(i) or features is None:
             return self._step(i, RelocStatus.SKIPPED)
         self.stats.tried += 1
-        if self._last is not None:
-            prior = self._predict(self._relocs[self._last], self._last, i)
-        elif self._pending:  # follow a tentative lock-on by odometry
-            prior = self._predict(self._attempts[self._pending[-1]], self._pending[-1], i)
-        else:
-            prior = None
-        reloc = self._relocalize(features, prior)
+        prior = error = None
+        if self._last is not None or self._pending:  # locked, or following a tentative lock-on
+            j = self._last if self._last is not None else self._pending[-1]
+            start = self._relocs[j] if self._last is not None else self._attempts[j]
+            prior = self._predict(start, j, i)
+            error = predicted_error_bound(start.covariance, self._path[i] - self._path[j], cfg)
+        reloc = self._relocalize(features, prior, error)
         if reloc is None and self._last is None and prior is not None:
             reloc = self._relocalize(features, None)
         self._misses = self._misses + 1 if (reloc is None and self._last is None) else 0
@@ -324,7 +325,14 @@ class RunRelocalizer:
             and dr <= cfg.agree_rot_deg
         )
 
-    def _relocalize(self, features: Features, prior: np.ndarray | None) -> Relocalization | None:
+    def _relocalize(
+        self,
+        features: Features,
+        prior: np.ndarray | None,
+        error: tuple[float, float] | None = None,
+    ) -> Relocalization | None:
+        """PnP of one frame, guided by ``prior`` (a predicted map pose) when given, in windows
+        that hold its ``error`` (metres, radians; :func:`predicted_error_bound`)."""
         return relocalize_frame(
             features[0],
             features[1],
@@ -334,6 +342,7 @@ class RunRelocalizer:
             prior_world_from_cam=prior,
             camera=self._camera,
             matcher=self._matcher,
+            prior_error=error,
         )
 
 
