@@ -18,7 +18,7 @@ from slamsteer.analysis import evaluate_map
 from slamsteer.errors import UserError
 from slamsteer.io.poses import read_kitti_poses, read_tum_poses
 from slamsteer.mapping.build import build_map
-from slamsteer.mapping.config import LoopConfig, MapConfig
+from slamsteer.mapping.config import GroundPlaneConfig, LoopConfig, MapConfig, PoseGraphConfig
 from slamsteer.mapping.store import load_map
 from slamsteer.metrics import trajectory_metrics
 
@@ -109,21 +109,44 @@ def test_metrics_are_against_ground_truth(built):
     vo, closed = metrics["vo"]["ate"], metrics["loop_closed"]["ate"]
     assert closed["rmse_m"] < 0.1 and vo["rmse_m"] < 0.1
     assert closed["rmse_m"] <= 1.05 * vo["rmse_m"]
-    assert closed["rot_deg"]["rmse"] < 2.0  # measured 1.43 deg (VO alone 0.68 deg, see below)
+    assert closed["rot_deg"]["rmse"] < 2.0  # 1.43 deg (VO 0.68), ill-posed on this drive: below
     assert metrics["loop_closed"]["kitti"]["t_rel_pct"] < 1.5  # measured 0.90 %
     assert report.lost_frames == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the road-plane factors double the rotation ATE on KITTI (VO 0.68 deg -> graph "
-    "1.43 deg; 0.68 with GroundPlaneConfig(enabled=False)); mapping/posegraph.py",
-)
 def test_the_pose_graph_keeps_the_rotation_of_the_vo_without_loops(built):
-    _kitti, out, _report, _config = built
-    metrics = json.loads((out / "metrics.json").read_text())
-    vo, closed = metrics["vo"]["ate"], metrics["loop_closed"]["ate"]
-    assert closed["rot_deg"]["rmse"] <= 1.1 * vo["rot_deg"]["rmse"], (vo, closed)
+    """Rotation errors in the map frame (the first left camera, which is KITTI's GT world: no
+    alignment fitted). The SE(3)-aligned rotation ATE of metrics.json cannot judge this drive:
+    60 m nearly straight (GT positions' singular values 126, 0.32, 0.16 m), so the alignment's
+    roll about the road is fixed by centimetres of height and lateral error, and the graph's
+    2.6 cm of height change turn it by 1.9 deg (VO 0.68 deg -> graph 1.43 deg aligned, where
+    the unaligned errors are 0.814 and 0.809 deg)."""
+    kitti, out, _report, _config = built
+    from slamsteer.metrics import ate
+
+    gt = read_kitti_poses(kitti / "poses.txt")
+    np.testing.assert_allclose(gt[0], np.eye(4), atol=1e-9)
+    run = load_map(out).runs["kitti_seq1"]
+    vo, closed = ate(gt, run.vo_world_from_cam, "none"), ate(gt, run.world_from_cam, "none")
+    assert closed.rot_deg["rmse"] <= 1.05 * vo.rot_deg["rmse"], (vo.rot_deg, closed.rot_deg)
+    assert closed.trans_m["rmse"] <= 1.1 * vo.trans_m["rmse"], (vo.trans_m, closed.trans_m)
+
+
+def test_road_planes_as_tight_as_the_fits_improve_the_rotation(kitti_seq1, tmp_path):
+    """With a tilt sigma the road fits support (their normals scatter by about 0.7 deg in the
+    GT world on this drive), the plane factors must correct the VO's rotation, not only keep
+    it: a plane factor with a wrong geometry (e.g. its tilt mirrored) makes it worse."""
+    from slamsteer.metrics import ate
+
+    graph = PoseGraphConfig(ground=GroundPlaneConfig(sigma_tilt_rad=0.01))
+    config = MapConfig(loops=LoopConfig(vocabulary_words=256), graph=graph)
+    build_map([kitti_seq1], tmp_path / "map", config, progress=False)
+    gt = read_kitti_poses(kitti_seq1 / "poses.txt")
+    run = load_map(tmp_path / "map").runs["kitti_seq1"]
+    vo, closed = ate(gt, run.vo_world_from_cam, "none"), ate(gt, run.world_from_cam, "none")
+    # measured 0.814 -> 0.678 deg, 0.330 -> 0.346 m (the graph alone, this machine, 2026-12)
+    assert closed.rot_deg["rmse"] < 0.9 * vo.rot_deg["rmse"], (vo.rot_deg, closed.rot_deg)
+    assert closed.trans_m["rmse"] <= 1.1 * vo.trans_m["rmse"], (vo.trans_m, closed.trans_m)
 
 
 def test_colmap_and_rerun_outputs(built):
