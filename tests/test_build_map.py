@@ -144,7 +144,8 @@ def test_road_planes_as_tight_as_the_fits_improve_the_rotation(kitti_seq1, tmp_p
     gt = read_kitti_poses(kitti_seq1 / "poses.txt")
     run = load_map(tmp_path / "map").runs["kitti_seq1"]
     vo, closed = ate(gt, run.vo_world_from_cam, "none"), ate(gt, run.world_from_cam, "none")
-    # measured 0.814 -> 0.678 deg, 0.330 -> 0.346 m (the graph alone, this machine, 2026-12)
+    # measured 0.814 -> 0.678 deg, 0.330 -> 0.346 m (2026-12); the SE(3)-aligned rotation ATE
+    # of the same poses reads 6.96 deg (VO 0.68): the alignment, not the graph
     assert closed.rot_deg["rmse"] < 0.9 * vo.rot_deg["rmse"], (vo.rot_deg, closed.rot_deg)
     assert closed.trans_m["rmse"] <= 1.1 * vo.trans_m["rmse"], (vo.trans_m, closed.trans_m)
 
