@@ -482,6 +482,12 @@ def test_road_planes_remove_the_height_drift_a_loop_cannot(tmp_path):
     dz_closed = np.abs(closed[:, 2, 3] - truth[:, 2, 3])
     dz_planar = np.abs(planar[:, 2, 3] - truth[:, 2, 3])
     assert dz_closed.max() > 0.7, "a loop at the start leaves the height drift of the lap"
+    # 0.8 is not derived, and no tighter bound follows from the defaults: the graph's own height
+    # sigma (gtsam.Marginals) halfway round the lap is 1.07 m without planes and 0.99 m with them
+    # (the default tilt sigma, 0.1 rad, lets a plane tilt with the VO's pitch drift; the planes
+    # add ~17 % to the height information there). Measured 0.908 -> 0.633 m. With
+    # sigma_tilt_rad=0.01 (what these 1 cm fits support): 0.197 m, sigma 0.57 m; on a recorded
+    # town1 run that tilt sigma makes the ATE worse (0.294 -> 0.316 m), so the default stays.
     assert dz_planar.max() < 0.8 * dz_closed.max()
     assert position_errors(planar, truth).mean() < position_errors(closed, truth).mean()
     assert report.loop_whitened_residuals[0] < 3.0
