@@ -1,0 +1,130 @@
+"""Relocalization across weathers (issue 17): rendered drives of the small synthetic street
+(:func:`slamsteer.sim.render.synthetic_scene`, 256 px) in CloudyNoon make the map (its own VO's
+keyframes); drives 0.4 m to the left in rain are relocalized into it (their own VO, ORB of their
+left images). The truth of a frame is its renderer pose relative to the map drive's frame nearest
+to it, placed at that frame's VO pose in the map (what a lateral label sees).
+
+What stops hard rain is its haze: HardRainNoon without its fog (its streaks, blur, noise, contrast
+loss and wet road kept) relocalizes every frame; with its fog (0.03 / m) ORB descriptors at the
+true pixel are about 83 of 256 bits from the clear ones (eval/bench_weather_reloc.py's notes), and
+the run must then be refused rather than merged wrongly.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from slamsteer.camera import StereoRig
+from slamsteer.geometry import invert
+from slamsteer.io.sequence import StereoFrame
+from slamsteer.mapping.config import RelocalizeConfig
+from slamsteer.mapping.map_index import MapIndex
+from slamsteer.mapping.multisession import optimize_multisession
+from slamsteer.mapping.relocalize import extract_features, make_orb, relocalize_run
+from slamsteer.sim.weather import get_weather
+from slamsteer.vo.odometry import run_odometry
+
+SIZE, FRAMES, STEP_M = 256, 24, 0.5
+RIG = StereoRig(width=SIZE, height=SIZE)
+
+
+class RenderedDrive:
+    """An in-memory stereo sequence (``len``, ``[i]``, ``calib``, ``name``) of rendered frames."""
+
+    def __init__(self, frames: list[StereoFrame]) -> None:
+        self.frames, self.calib, self.name = frames, RIG.calib, "synthetic"
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> StereoFrame:
+        return self.frames[i]
+
+
+def drive(renderer, weather, left_m: float, seed: int):
+    """A straight drive along the street (world +x) ``left_m`` metres left of the road's centre
+    line in ``weather``: (sequence, (N, 4, 4) world_from_cam of the left camera, its VO)."""
+    frames, poses = [], []
+    for i in range(FRAMES):
+        world_from_vehicle = np.eye(4)
+        world_from_vehicle[:2, 3] = -20.0 + STEP_M * i, left_m
+        left, right = renderer.render_stereo(RIG, world_from_vehicle, weather, seed, i)
+        frames.append(StereoFrame(i, 0.1 * i, left, right, RIG.calib))
+        poses.append(RIG.world_from_left(world_from_vehicle))
+    seq = RenderedDrive(frames)
+    return seq, np.stack(poses), run_odometry(seq, progress=False)
+
+
+@pytest.fixture(scope="module")
+def street():
+    """The renderer and the CloudyNoon map: (renderer, MapIndex, the map drive's truth (N, 4, 4)
+    world_from_cam and its VO poses (N, 4, 4) map_from_cam)."""
+    from slamsteer.sim.render import Renderer, synthetic_scene
+
+    with Renderer(synthetic_scene(), SIZE, SIZE, RIG.K) as renderer:
+        _, poses, vo = drive(renderer, "CloudyNoon", -2.0, seed=1)
+        map_vo = np.stack([f.world_from_cam for f in vo.frames])
+        yield renderer, MapIndex.from_keyframes(vo.keyframes), poses, map_vo
+
+
+def relocalize(street, weather, config: RelocalizeConfig | None = None):
+    """The run in ``weather`` relocalized into the map: (RunRelocalization, its
+    MultiSessionResult, (N,) position error of each accepted placement against the truth, m)."""
+    renderer, index, map_gt, map_vo = street
+    seq, poses, vo = drive(renderer, weather, -2.4, seed=2)
+    config = config or RelocalizeConfig()
+    orb = make_orb(config)
+    feats = [extract_features(cv2.cvtColor(f.left, cv2.COLOR_RGB2GRAY), orb) for f in seq.frames]
+    out = relocalize_run(index, vo, RIG.calib, config, features=feats, progress=False)
+    # the truth relative to the map drive beside each frame (as a label sees it, free of the map
+    # VO's own drift): map_from_cam_j @ cam_j_from_world @ world_from_cam_i, j nearest in truth
+    near = np.argmin(np.linalg.norm(poses[:, None, :3, 3] - map_gt[None, :, :3, 3], axis=2), 1)
+    truth = map_vo[near] @ invert(map_gt[near]) @ poses
+    err = np.array(
+        [
+            np.linalg.norm(r.world_from_cam[:3, 3] - truth[i][:3, 3])
+            for i, r in enumerate(out.relocs)
+            if r is not None
+        ]
+    )
+    merged = optimize_multisession(vo, out.relocs)
+    if merged.relocalized:
+        graph_err = np.linalg.norm(merged.world_from_cam[:, :3, 3] - truth[:, :3, 3], axis=1)
+        assert graph_err.max() < 1.0, graph_err.max()  # merged: never more than 1 m off
+    return out, merged, err
+
+
+def test_hard_rain_without_its_fog_relocalizes_into_a_noon_map(street):
+    """Streaks, blur, sensor noise, contrast loss and the wet road of HardRainNoon: every frame
+    placed within 0.4 m of the truth (median 0.14 m at 256 px)."""
+    hard = get_weather("HardRainNoon")
+    out, merged, err = relocalize(
+        street, hard.with_(fog_density=get_weather("CloudyNoon").fog_density)
+    )
+    assert out.accepted.mean() >= 0.9, out.stats.as_dict()
+    assert merged.relocalized
+    assert np.median(err) < 0.2 and err.max() < 0.4, err
+
+
+@pytest.fixture(scope="module")
+def hard_rain(street):
+    return relocalize(street, "HardRainNoon")
+
+
+def test_hard_rain_run_is_refused_or_placed_within_1_m(hard_rain):
+    """With its fog the run relocalizes little or not at all (today 0 of 24 frames), but no
+    placement it accepts, and no pose of a merge, is more than 1 m off."""
+    out, _, err = hard_rain
+    assert len(err) == out.accepted.sum() and np.all(err < 1.0), err
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 17: HardRainNoon's haze (0.03 / m, then contrast 0.65 and noise 4 levels) "
+    "leaves ORB descriptors at the true pixel ~83 bits from the noon map's; 0 of 24 frames",
+)
+def test_hard_rain_run_relocalizes_into_a_noon_map(hard_rain):
+    out, merged, _ = hard_rain
+    assert out.accepted.mean() >= 0.8 and merged.relocalized
