@@ -23,7 +23,8 @@ the run was merged, errors relative to the map's base run beside each frame (the
 :func:`slamsteer.metrics.relative_map_errors`; GT put in the map frame by the base run's first
 GT pose, no fitting), false merges (accepted placements and graph poses more than 1 m off,
 relative to the map), and relocalization speed (frames per wall second of ``relocalize_run``,
-features included; the machine's load average beside it).
+features included; the machine's load average beside it; and per CPU second of the process, all
+its threads, which a loaded machine distorts less).
 """
 
 from __future__ import annotations
@@ -114,9 +115,9 @@ def weather_report(
     up = map_from_world[:3, :3] @ np.array([0.0, 0.0, 1.0])
     feats = sequence_features(seq, rconf)
     load0 = os.getloadavg()[0]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     out = relocalize_run(index, vo, seq.calib, rconf, features=feats, progress=sys.stderr.isatty())
-    t_reloc = time.perf_counter() - t0
+    t_reloc, c_reloc = time.perf_counter() - t0, time.process_time() - c0
     load = (load0 + os.getloadavg()[0]) / 2
     res = optimize_multisession(vo, out.relocs, mconf)
     n = len(vo.frames)
@@ -132,6 +133,7 @@ def weather_report(
         "merged": bool(res.relocalized),
         "merge_reason": str(res.report.get("reason", "")),
         "reloc_frames_per_s": n / t_reloc,
+        "reloc_frames_per_cpu_s": n / c_reloc,
         "load_average": load,
     }
     if acc.any():
@@ -183,6 +185,32 @@ def print_row(rep: dict) -> None:
     )
 
 
+def markdown_table(reports: dict) -> str:
+    """One Markdown row per weather (in the order of ``WEATHER_NAMES``) of the reports."""
+    from slamsteer.sim.weather import WEATHER_NAMES
+
+    rows = [
+        "| weather | frames | VO t_rel % | VO r_rel deg/100 m | VO drift % | VO lost | "
+        "accepted % | relocalized % | merged | lateral med mm (graph / PnP) | > 1 m | frames/s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for w in [w for w in WEATHER_NAMES if w in reports]:
+        r, v = reports[w], reports[w]["vo"]
+        lat = [
+            r.get(k, {}).get("lateral_m", {}).get("median")
+            for k in ("graph_relative_to_map", "pnp_relative_to_map")
+        ]
+        lat_s = " / ".join("-" if x is None else f"{1e3 * x:.1f}" for x in lat)
+        false = r.get("pnp_false_over_1m", 0) + r.get("graph_false_over_1m", 0)
+        rows.append(
+            f"| {w} | {r['frames']} | {v['t_rel_pct']:.2f} | {v['r_rel_deg_per_100m']:.3f} | "
+            f"{v['drift_pct']:.2f} | {v['lost_frames']} | {r['accepted_pct']:.1f} | "
+            f"{r['relocalized_pct']:.1f} | {'yes' if r['merged'] else 'no'} | {lat_s} | {false} | "
+            f"{r['reloc_frames_per_s']:.1f} (load {r['load_average']:.0f}) |"
+        )
+    return "\n".join(rows)
+
+
 def main() -> None:
     from slamsteer.io.atomic import write_text
     from slamsteer.sim.weather import WEATHER_NAMES
@@ -197,6 +225,9 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="reports, one per weather (resumable)")
     ap.add_argument("--force", action="store_true", help="rerun weathers already in --json")
     ap.add_argument(
+        "--table", action="store_true", help="print the Markdown table of --json and exit"
+    )
+    ap.add_argument(
         "--set",
         action="append",
         default=[],
@@ -204,6 +235,11 @@ def main() -> None:
         help="override a RelocalizeConfig or MultiSessionConfig field",
     )
     args = ap.parse_args()
+    if args.table:
+        if not (args.json and args.json.is_file()):
+            ap.error("--table reads --json FILE")
+        print(markdown_table(json.loads(args.json.read_text())["weathers"]))
+        return
     rset, mset = {}, {}
     for item in args.set:
         key, _, value = item.partition("=")
