@@ -238,6 +238,16 @@ class RelocalizeConfig(StageConfig):
     # acceptance
     min_inliers: int = Field(30, ge=6)
     min_inlier_ratio: float = Field(0.2, ge=0, le=1, description="PnP inliers / ratio-test matches")
+    locked_min_inliers: int = Field(
+        20,
+        ge=6,
+        description="min_inliers while locked on (the placement must also agree with the "
+        "odometry prediction): rain lowers the inliers of true placements; MidRainSunset "
+        "86.5 % of frames at 30 / 0.2, 97.8 % at 20 / 0.12, none > 1 m off",
+    )
+    locked_min_inlier_ratio: float = Field(
+        0.12, ge=0, le=1, description="min_inlier_ratio while locked on"
+    )
     lock_count: int = Field(
         3, ge=1, description="consecutive mutually consistent relocalizations needed to lock on"
     )

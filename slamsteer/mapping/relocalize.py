@@ -183,7 +183,8 @@ class RunRelocalizer:
     ``lock_count`` consecutive ones (at most ``lock_max_gap`` frames apart) agree with each other
     through the run's VO motion. Locked, the frame's map pose is predicted from the last accepted
     one and the VO motion (``map_from_cam_j @ vo_cam_j_from_cam_i``), candidates are the keyframes
-    near it, matching is guided, and a relocalization is accepted only if it agrees with the
+    near it, matching is guided, PnP's gates are ``locked_min_inliers`` and
+    ``locked_min_inlier_ratio``, and a relocalization is accepted only if it agrees with the
     prediction (``agree_*``). A LOST VO frame, ``max_predict_frames`` frames without an accepted
     one, or ``max_disagreements`` disagreeing ones in a row unlock. Unlocked and failing for
     ``search_backoff_frames`` frames, only every k-th frame is tried (k grows to
@@ -196,6 +197,13 @@ class RunRelocalizer:
         self.map_index, self.calib = map_index, calib
         self.config = config or RelocalizeConfig()
         self.stats = RelocalizationStats()
+        # locked on, a placement must also agree with the odometry prediction: looser PnP gates
+        self._locked_config = self.config.model_copy(
+            update={
+                "min_inliers": self.config.locked_min_inliers,
+                "min_inlier_ratio": self.config.locked_min_inlier_ratio,
+            }
+        )
         self._camera = colmap_camera(calib)
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
         self._vo: list[np.ndarray] = []  # (4, 4) VO world_from_cam of each frame so far
@@ -338,7 +346,7 @@ class RunRelocalizer:
             features[1],
             self.map_index,
             self.calib,
-            self.config,
+            self._locked_config if self._last is not None else self.config,
             prior_world_from_cam=prior,
             camera=self._camera,
             matcher=self._matcher,
