@@ -493,3 +493,38 @@ def test_prefetched_features_give_the_same_result(world):
     for ra, rb in zip(a.relocs, b.relocs):
         if ra is not None:
             assert np.allclose(ra.world_from_cam, rb.world_from_cam)
+
+
+def _thinned(points, descs, gt_world_from_cam, rng, first: int, keep: int = 25, clutter=150):
+    """Features of a drive whose frames from ``first`` on see only ``keep`` of their visible map
+    points (as rain leaves them), among ``clutter`` random keypoints."""
+    run, feats = make_run(points, descs, gt_world_from_cam, rng, clutter=clutter)
+    for i in range(first, len(gt_world_from_cam)):
+        ok, _, uv = visible(points, gt_world_from_cam[i])
+        idx = rng.choice(np.flatnonzero(ok), keep, replace=False)
+        kp = np.r_[uv[idx] + rng.normal(0, 0.5, (keep, 2)), rng.uniform(0, 480, (clutter, 2))]
+        d = np.r_[flip_bits(descs[idx], rng), rng.integers(0, 256, (clutter, 32), np.uint8)]
+        feats[i] = (kp.astype(np.float32), d)
+    return run, feats
+
+
+def test_locked_on_frames_take_the_looser_gates_and_a_lock_on_does_not(world):
+    """25 true matches a frame: accepted while locked on (locked_min_inliers 20), not with the
+    lock-on's gates (min_inliers 30), and no lock-on happens on such frames alone."""
+    points, descs, index = world
+    gt = run_gt(n=40)
+    run, feats = _thinned(points, descs, gt, np.random.default_rng(11), first=10)
+    out = relocalize_run(index, run, CALIB, RelocalizeConfig(), features=feats, progress=False)
+    assert out.accepted[:10].all() and out.accepted[10:].mean() >= 0.9, out.stats
+    pos = [
+        np.linalg.norm(r.world_from_cam[:3, 3] - gt[i][:3, 3])
+        for i, r in enumerate(out.relocs)
+        if r
+    ]
+    assert max(pos) < 0.3
+    strict = RelocalizeConfig(locked_min_inliers=30, locked_min_inlier_ratio=0.2)
+    out = relocalize_run(index, run, CALIB, strict, features=feats, progress=False)
+    assert out.accepted[:10].all() and out.accepted[10:].mean() < 0.1, out.stats
+    run, feats = _thinned(points, descs, gt, np.random.default_rng(12), first=0)
+    out = relocalize_run(index, run, CALIB, RelocalizeConfig(), features=feats, progress=False)
+    assert not out.accepted.any(), out.stats
