@@ -114,7 +114,7 @@ def hard_rain(street):
 
 
 def test_hard_rain_run_is_refused_or_placed_within_1_m(hard_rain):
-    """With its fog the run relocalizes little or not at all (today 0 of 24 frames), but no
+    """With its fog the run relocalizes little or not at all (none in a 30-frame probe), but no
     placement it accepts, and no pose of a merge, is more than 1 m off."""
     out, _, err = hard_rain
     assert len(err) == out.accepted.sum() and np.all(err < 1.0), err
@@ -123,7 +123,7 @@ def test_hard_rain_run_is_refused_or_placed_within_1_m(hard_rain):
 @pytest.mark.xfail(
     strict=True,
     reason="issue 17: HardRainNoon's haze (0.03 / m, then contrast 0.65 and noise 4 levels) "
-    "leaves ORB descriptors at the true pixel ~83 bits from the noon map's; 0 of 24 frames",
+    "leaves ORB descriptors at the true pixel ~83 bits from the noon map's",
 )
 def test_hard_rain_run_relocalizes_into_a_noon_map(hard_rain):
     out, merged, _ = hard_rain
