@@ -48,6 +48,7 @@ from slamsteer.mapping.matching import (
     Relocalization,
     colmap_camera,
     gtsam_covariance_from_colmap,
+    predicted_error_bound,
     relocalize_frame,
 )
 from slamsteer.vo.types import FrameEstimate, Keyframe, TrackStatus, VOResult
@@ -182,7 +183,8 @@ class RunRelocalizer:
     ``lock_count`` consecutive ones (at most ``lock_max_gap`` frames apart) agree with each other
     through the run's VO motion. Locked, the frame's map pose is predicted from the last accepted
     one and the VO motion (``map_from_cam_j @ vo_cam_j_from_cam_i``), candidates are the keyframes
-    near it, matching is guided, and a relocalization is accepted only if it agrees with the
+    near it, matching is guided, PnP's gates are ``locked_min_inliers`` and
+    ``locked_min_inlier_ratio``, and a relocalization is accepted only if it agrees with the
     prediction (``agree_*``). A LOST VO frame, ``max_predict_frames`` frames without an accepted
     one, or ``max_disagreements`` disagreeing ones in a row unlock. Unlocked and failing for
     ``search_backoff_frames`` frames, only every k-th frame is tried (k grows to
@@ -195,6 +197,13 @@ class RunRelocalizer:
         self.map_index, self.calib = map_index, calib
         self.config = config or RelocalizeConfig()
         self.stats = RelocalizationStats()
+        # locked on, a placement must also agree with the odometry prediction: looser PnP gates
+        self._locked_config = self.config.model_copy(
+            update={
+                "min_inliers": self.config.locked_min_inliers,
+                "min_inlier_ratio": self.config.locked_min_inlier_ratio,
+            }
+        )
         self._camera = colmap_camera(calib)
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
         self._vo: list[np.ndarray] = []  # (4, 4) VO world_from_cam of each frame so far
@@ -239,13 +248,13 @@ class RunRelocalizer:
         if self._backs_off(i) or features is None:
             return self._step(i, RelocStatus.SKIPPED)
         self.stats.tried += 1
-        if self._last is not None:
-            prior = self._predict(self._relocs[self._last], self._last, i)
-        elif self._pending:  # follow a tentative lock-on by odometry
-            prior = self._predict(self._attempts[self._pending[-1]], self._pending[-1], i)
-        else:
-            prior = None
-        reloc = self._relocalize(features, prior)
+        prior = error = None
+        if self._last is not None or self._pending:  # locked, or following a tentative lock-on
+            j = self._last if self._last is not None else self._pending[-1]
+            start = self._relocs[j] if self._last is not None else self._attempts[j]
+            prior = self._predict(start, j, i)
+            error = predicted_error_bound(start.covariance, self._path[i] - self._path[j], cfg)
+        reloc = self._relocalize(features, prior, error)
         if reloc is None and self._last is None and prior is not None:
             reloc = self._relocalize(features, None)
         self._misses = self._misses + 1 if (reloc is None and self._last is None) else 0
@@ -324,16 +333,24 @@ class RunRelocalizer:
             and dr <= cfg.agree_rot_deg
         )
 
-    def _relocalize(self, features: Features, prior: np.ndarray | None) -> Relocalization | None:
+    def _relocalize(
+        self,
+        features: Features,
+        prior: np.ndarray | None,
+        error: tuple[float, float] | None = None,
+    ) -> Relocalization | None:
+        """PnP of one frame, guided by ``prior`` (a predicted map pose) when given, in windows
+        that hold its ``error`` (metres, radians; :func:`predicted_error_bound`)."""
         return relocalize_frame(
             features[0],
             features[1],
             self.map_index,
             self.calib,
-            self.config,
+            self._locked_config if self._last is not None else self.config,
             prior_world_from_cam=prior,
             camera=self._camera,
             matcher=self._matcher,
+            prior_error=error,
         )
 
 
