@@ -17,17 +17,18 @@ The parts the tasks write go to a staging folder ``.<map>.parts-<pid>-*`` beside
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from types import SimpleNamespace
 
 from slamsteer.errors import UserError
 from slamsteer.fleet import tasks
 from slamsteer.fleet.executor import LocalExecutor, Outcome
+from slamsteer.fleet.merge import RunSource, write_merged_map
 
 
 def _staging(beside: Path) -> Path:
@@ -35,36 +36,30 @@ def _staging(beside: Path) -> Path:
     return Path(tempfile.mkdtemp(prefix=f".{beside.name}.parts-{os.getpid()}-", dir=beside.parent))
 
 
-def _refused(m, path: Path, reason: str):
+def plan_parts(
+    taken: Sequence[str], runs: Sequence[Path], outcomes: Sequence[Outcome], parts: Sequence[Path]
+):
+    """The relocalization parts in the order of ``runs``, named as
+    :func:`~slamsteer.mapping.build.add_run` names them after the map's runs ``taken``: the
+    :class:`~slamsteer.mapping.build.RunAddition` of every run (a failed task is a refused run
+    whose reason is the task's error) and the :class:`~slamsteer.fleet.merge.RunSource` of each
+    relocalized one. Reads only the parts' ``part.json``."""
     from slamsteer.mapping.build import RunAddition, unique_run_name
 
-    return RunAddition(
-        unique_run_name(path, list(m.runs)), path.resolve(), False, 0, 0, reason, 0.0
-    )
-
-
-def merge_parts(m, runs: Sequence[Path], outcomes: Sequence[Outcome], parts, key_char: str):
-    """Merge the relocalization parts into map ``m`` (in place) in the order of ``runs``: each
-    relocalized run named as :func:`~slamsteer.mapping.build.add_run` names it, its graph
-    appended to the map's joint graph; a failed task is a refused run whose reason is the task's
-    error. Returns the :class:`~slamsteer.mapping.build.RunAddition` of every run."""
-    from slamsteer.mapping.build import RunAddition, add_multisession_graph, unique_run_name
-    from slamsteer.mapping.store import read_run
-
-    additions = []
+    taken = list(taken)
+    additions, sources = [], []
     for path, outcome, part in zip(runs, outcomes, parts):
+        name = unique_run_name(Path(path), taken)
         if not outcome.ok:
-            additions.append(_refused(m, Path(path), f"task failed: {outcome.error}"))
+            reason = f"task failed: {outcome.error}"
+            additions.append(RunAddition(name, Path(path).resolve(), False, 0, 0, reason, 0.0))
             continue
         info = tasks.read_part(part)
-        name = unique_run_name(Path(path), list(m.runs))
         if info["relocalized"]:
-            run = read_run(Path(part) / "run", name, info["path"], info["layout"])
-            m.runs[name] = run
-            merged = SimpleNamespace(
-                graph=tasks.read_part_graph(part), world_from_cam=run.world_from_cam
+            taken.append(name)
+            sources.append(
+                RunSource(name, Path(part) / "run", info["path"], info["layout"], Path(part))
             )
-            add_multisession_graph(m, name, merged, key_char)
         report = info["report"]
         additions.append(
             RunAddition(
@@ -78,11 +73,11 @@ def merge_parts(m, runs: Sequence[Path], outcomes: Sequence[Outcome], parts, key
                 report=report,
             )
         )
-    return additions
+    return additions, sources
 
 
 def _relocalize_parts(
-    m, map_dir: Path, runs: Sequence[Path], config, executor, staging: Path, task: Callable
+    map_dir: Path, taken: Sequence[str], runs: Sequence[Path], config, executor, staging: Path, task
 ):
     parts = [staging / f"{i:05d}" for i in range(len(runs))]
     calls = [
@@ -90,7 +85,22 @@ def _relocalize_parts(
         for r, p in zip(runs, parts)
     ]
     outcomes = executor.map(task, calls, [str(r) for r in runs])
-    return merge_parts(m, runs, outcomes, parts, config.multisession.key_char)
+    return plan_parts(taken, runs, outcomes, parts)
+
+
+def _open_manifest(map_dir: Path, config):
+    """``(map, its manifest's runs, config)`` of a map folder, the map without its runs' arrays
+    (:func:`~slamsteer.mapping.store.load_map` with ``runs=[]``); ``config``: the map's own
+    ``config.yaml`` when None."""
+    from slamsteer.mapping.config import MapConfig
+    from slamsteer.mapping.store import load_map
+
+    m = load_map(map_dir, runs=[])
+    entries = json.loads((map_dir / "map.json").read_text())["runs"]
+    if config is None:
+        cfg_path = map_dir / "config.yaml"
+        config = MapConfig.load(cfg_path) if cfg_path.is_file() else MapConfig()
+    return m, entries, config
 
 
 def _check_runs(runs: Sequence[str | os.PathLike], what: str) -> list[Path]:
@@ -114,19 +124,22 @@ def relocalize_fleet(
 ):
     """Add runs to a map folder as :func:`~slamsteer.mapping.build.relocalize_into_map` does,
     with one ``task`` per run on ``executor`` (default :class:`LocalExecutor`); the map is
-    written once, atomically, after all tasks. Returns the RunAdditions, in the order of
-    ``runs``."""
-    from slamsteer.mapping.build import finish_map_update, open_map_for_update, refuse_runs_in_map
-
+    written once, atomically, after all tasks, streamed run by run
+    (:func:`~slamsteer.fleet.merge.write_merged_map`: the driver never holds every run).
+    Returns the RunAdditions, in the order of ``runs``."""
     executor = executor or LocalExecutor()
     map_dir = Path(map_dir)
     paths = _check_runs(runs, "relocalize")
-    m, config = open_map_for_update(map_dir, config)
-    refuse_runs_in_map(m, map_dir, paths)
+    m, entries, config = _open_manifest(map_dir, config)
+    held = {Path(e["path"]).resolve() for e in entries}
+    for path in paths:
+        if path.resolve() in held:
+            raise UserError(f"{path}: this run is already in the map {map_dir}")
     staging = _staging(map_dir)
     try:
-        additions = _relocalize_parts(m, map_dir, paths, config, executor, staging, task)
-        finish_map_update(m, map_dir, config, additions)
+        taken = [e["name"] for e in entries]
+        additions, added = _relocalize_parts(map_dir, taken, paths, config, executor, staging, task)
+        write_merged_map(m, map_dir, map_dir, entries, added, additions, config, reread_graph=True)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return additions
@@ -144,7 +157,7 @@ def build_map_fleet(
     task each, then the reference choice and one atomic write of ``out``. Returns the
     :class:`~slamsteer.mapping.build.BuildReport` (its timings: the driver's wall-clock)."""
     from slamsteer.io.sequence import open_sequence
-    from slamsteer.mapping.build import BuildReport, finish_map_update, open_map_for_update
+    from slamsteer.mapping.build import BuildReport
     from slamsteer.mapping.config import MapConfig
     from slamsteer.mapping.posegraph import OptimizationReport
     from slamsteer.mapping.store import MapStats, check_map_destination
@@ -171,17 +184,20 @@ def build_map_fleet(
         )
         if not base.ok:
             raise UserError(f"{paths[0]}: the base run's map failed ({base.error})")
-        m, _ = open_map_for_update(base_dir, config)
-        m.graph = tasks.read_base_graph(base_dir)
-        additions = []
+        m, entries, _ = _open_manifest(base_dir, config)
+        additions, added = [], []
         if len(paths) > 1:
             t1 = time.perf_counter()
-            additions = _relocalize_parts(m, base_dir, paths[1:], config, executor, staging, task)
+            taken = [e["name"] for e in entries]
+            additions, added = _relocalize_parts(
+                base_dir, taken, paths[1:], config, executor, staging, task
+            )
             m.stats["timings_s"]["relocalize"] = time.perf_counter() - t1
         timings = m.stats["timings_s"]
         timings["total_before_write"] = time.perf_counter() - t0
         t1 = time.perf_counter()
-        finish_map_update(m, out, config, additions)
+        # the base map's graph.g2o was written from its solved graph: its lines are copied
+        write_merged_map(m, out, base_dir, entries, added, additions, config, reread_graph=False)
         timings["write"] = time.perf_counter() - t1
         timings["total"] = time.perf_counter() - t0
     finally:

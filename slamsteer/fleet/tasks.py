@@ -116,28 +116,13 @@ def read_part_graph(part: str | os.PathLike):
 
 def map_base_task(run: str, out: str, config) -> dict:
     """VO, loop closure and pose graph of the base run ``run`` into a one-run map folder
-    ``out`` (:func:`slamsteer.mapping.build.build_map`), plus ``out``'s solved graph exactly
-    (``<out>.graph.txt`` and ``<out>.values.txt``, gtsam text archives) for the driver."""
+    ``out`` (:func:`slamsteer.mapping.build.build_map`); its ``graph.g2o`` is written from the
+    solved graph, so the driver copies its lines."""
     from slamsteer.mapping.build import build_map
 
     refuse_if_locked(run)
     report = build_map([run], out, config, progress=False)
-    graph = report.map.graph
-    write_text(f"{out}.graph.txt", graph.factors.serialize())
-    write_text(f"{out}.values.txt", graph.values.serialize())
     return {"frames": report.frames, "keyframes": report.keyframes, "pid": os.getpid()}
-
-
-def read_base_graph(out: str | os.PathLike):
-    """The :class:`~slamsteer.mapping.posegraph.MapGraph` :func:`map_base_task` wrote."""
-    import gtsam
-
-    from slamsteer.mapping.posegraph import MapGraph
-
-    factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    factors.deserialize(Path(f"{out}.graph.txt").read_text())
-    values.deserialize(Path(f"{out}.values.txt").read_text())
-    return MapGraph(factors, values)
 
 
 def label_images_task(name: str, run: str, frames: np.ndarray, out_dir: str, config) -> list[str]:

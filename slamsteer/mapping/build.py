@@ -400,19 +400,51 @@ def add_multisession_graph(m: Map, name: str, merged, key_char: str) -> None:
     """Append the multi-session graph that placed run ``name`` (``merged``, a relocalized
     :class:`~slamsteer.mapping.multisession.MultiSessionResult`) to the map's joint graph, its
     frames keyed :func:`~slamsteer.mapping.posegraph.frame_key` of the run's index."""
-    import gtsam
-
-    from slamsteer.mapping.posegraph import MapGraph, frame_key
-
     if m.graph is None:
         m.graph = MapGraph()
-    index = m.run_index(name)
+    add_run_graph(m.graph, m.run_index(name), merged.graph, merged.world_from_cam, key_char)
+
+
+def add_run_graph(
+    graph: MapGraph, index: int, run_graph, world_from_cam: np.ndarray, key_char: str
+) -> None:
+    """Append a run's multi-session graph ``run_graph`` (keys ``gtsam.symbol(key_char, frame)``,
+    solved at the frames' ``world_from_cam`` (N, 4, 4), map frame) to ``graph`` as run ``index``
+    of the map (keys :func:`~slamsteer.mapping.posegraph.frame_key`)."""
+    import gtsam
+
+    from slamsteer.mapping.posegraph import frame_key
+
     values, rekey = gtsam.Values(), {}
-    for i, pose in enumerate(np.asarray(merged.world_from_cam, np.float64)):
+    for i, pose in enumerate(np.asarray(world_from_cam, np.float64)):
         key = gtsam.symbol(key_char, i)
         values.insert(key, gtsam.Pose3(pose))
         rekey[key] = frame_key(i, index)
-    m.graph.add_solved(merged.graph, values, rekey)
+    graph.add_solved(run_graph, values, rekey)
+
+
+def usable_poses(run: RunMap) -> np.ndarray:
+    """The poses ``world_from_cam`` (K, 4, 4) of a run's frames that the reference choice uses:
+    not lost, finite (a copy)."""
+    keep = np.array([s != TrackStatus.LOST.value for s in run.status], bool).reshape(-1)
+    keep &= np.isfinite(run.world_from_cam).all(axis=(1, 2))
+    return run.world_from_cam[keep]
+
+
+def reference_choice(usable: dict[str, np.ndarray], base_run: str) -> tuple[str, dict]:
+    """The centermost of two or more runs (their :func:`usable_poses`, map order) and
+    ``reference.json``'s table behind the choice."""
+    from slamsteer.mapping.reference import choose_reference
+
+    name, table = choose_reference(usable)
+    return name, {
+        "reference_run": name,
+        "summed_lateral_distance_m": table.get("sum_m", {}),
+        "method": "centermost run: smallest sum of mean lateral distances to the runs it lies "
+        "alongside",
+        "base_run": base_run,
+        "table": table,
+    }
 
 
 def choose_map_reference(m: Map) -> None:
@@ -421,24 +453,8 @@ def choose_map_reference(m: Map) -> None:
     if len(m.runs) < 2:
         m.reference_choice = {}
         return
-    from slamsteer.mapping.reference import choose_reference
-
-    usable = {}
-    for name, run in m.runs.items():
-        keep = np.array([s != TrackStatus.LOST.value for s in run.status]) & np.isfinite(
-            run.world_from_cam
-        ).all(axis=(1, 2))
-        usable[name] = run.world_from_cam[keep]
-    name, table = choose_reference(usable)
-    m.reference_run = name
-    m.reference_choice = {
-        "reference_run": name,
-        "summed_lateral_distance_m": table.get("sum_m", {}),
-        "method": "centermost run: smallest sum of mean lateral distances to the runs it lies "
-        "alongside",
-        "base_run": m.base_run,
-        "table": table,
-    }
+    usable = {name: usable_poses(run) for name, run in m.runs.items()}
+    m.reference_run, m.reference_choice = reference_choice(usable, m.base_run)
 
 
 def build_map(

@@ -610,31 +610,41 @@ def _g2o_number(x: float) -> str:
     return repr(float(x))
 
 
+def _g2o_pose_text(pose: gtsam.Pose3) -> str:
+    q = pose.rotation().toQuaternion()
+    numbers = [*pose.translation(), q.x(), q.y(), q.z(), q.w()]
+    return " ".join(_g2o_number(v) for v in numbers)
+
+
+def g2o_vertex_line(key: int, pose: gtsam.Pose3) -> str:
+    """``VERTEX_SE3:QUAT index x y z qx qy qz qw`` of node ``key`` (no newline)."""
+    return f"VERTEX_SE3:QUAT {gtsam.Symbol(key).index()} {_g2o_pose_text(pose)}"
+
+
+def g2o_edge_line(factor: gtsam.BetweenFactorPose3) -> str:
+    """``EDGE_SE3:QUAT a b x y z qx qy qz qw`` + the upper triangle of the 6x6 information in g2o
+    order (translation first) of a Gaussian ``factor`` (no newline)."""
+    a, b = (gtsam.Symbol(k).index() for k in factor.keys())
+    r = np.asarray(factor.noiseModel().R())
+    order = [3, 4, 5, 0, 1, 2]  # GTSAM tangent order is (rotation, translation)
+    info = (r.T @ r)[np.ix_(order, order)]
+    upper = " ".join(_g2o_number(info[j, k]) for j in range(6) for k in range(j, 6))
+    return f"EDGE_SE3:QUAT {a} {b} {_g2o_pose_text(factor.measured())} {upper}"
+
+
+#: The last line of a map's ``graph.g2o``: the map origin is fixed.
+G2O_FIX_LINE = f"FIX {MAP_ORIGIN_INDEX}"
+
+
 def write_map_g2o(graph: MapGraph, path: str | os.PathLike) -> None:
     """Write ``graph`` as g2o text atomically, numbers to full float64 precision (``writeG2o``
-    rounds to 6 digits): ``VERTEX_SE3:QUAT index x y z qx qy qz qw`` per node, ``EDGE_SE3:QUAT a b
-    x y z qx qy qz qw`` + the upper triangle of the 6x6 information in g2o order (translation
-    first) per factor, ``FIX`` on the map origin. ``gtsam.readG2o(path, True)`` reads it."""
+    rounds to 6 digits): :func:`g2o_vertex_line` per node in key order, :func:`g2o_edge_line` per
+    factor, :data:`G2O_FIX_LINE` on the map origin. ``gtsam.readG2o(path, True)`` reads it."""
     from slamsteer.io.atomic import write_text
 
-    def pose_text(pose: gtsam.Pose3) -> str:
-        q = pose.rotation().toQuaternion()
-        numbers = [*pose.translation(), q.x(), q.y(), q.z(), q.w()]
-        return " ".join(_g2o_number(v) for v in numbers)
-
-    lines = []
-    for key in sorted(graph.values.keys()):
-        index = gtsam.Symbol(key).index()
-        lines.append(f"VERTEX_SE3:QUAT {index} {pose_text(graph.values.atPose3(key))}")
-    order = [3, 4, 5, 0, 1, 2]  # GTSAM tangent order is (rotation, translation)
-    for i in range(graph.factors.size()):
-        factor = graph.factors.at(i)
-        a, b = (gtsam.Symbol(k).index() for k in factor.keys())
-        r = np.asarray(factor.noiseModel().R())
-        info = (r.T @ r)[np.ix_(order, order)]
-        upper = " ".join(_g2o_number(info[j, k]) for j in range(6) for k in range(j, 6))
-        lines.append(f"EDGE_SE3:QUAT {a} {b} {pose_text(factor.measured())} {upper}")
-    lines.append(f"FIX {MAP_ORIGIN_INDEX}")
+    lines = [g2o_vertex_line(key, graph.values.atPose3(key)) for key in sorted(graph.values.keys())]
+    lines += [g2o_edge_line(graph.factors.at(i)) for i in range(graph.factors.size())]
+    lines.append(G2O_FIX_LINE)
     write_text(Path(path), "\n".join(lines) + "\n")
 
 

@@ -31,12 +31,13 @@ interrupted build leaves either the old map or the new one, never a mix.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import json
 import os
 import shutil
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -278,15 +279,20 @@ def single_run_reference(m: Map) -> dict:
     """``reference.json`` of a map whose reference was not chosen by lateral distances: with one
     run it is that run (sum 0); with several the distances are unknown (null) and the choice is
     the one given."""
-    if len(m.runs) == 1:
+    return given_reference(m.reference_run, list(m.runs))
+
+
+def given_reference(reference_run: str, names: Sequence[str]) -> dict:
+    """:func:`single_run_reference` of a map whose runs are ``names``."""
+    if len(names) == 1:
         return {
-            "reference_run": m.reference_run,
-            "summed_lateral_distance_m": {m.reference_run: 0.0},
+            "reference_run": reference_run,
+            "summed_lateral_distance_m": {reference_run: 0.0},
             "method": "single run: it is the reference",
         }
     return {
-        "reference_run": m.reference_run,
-        "summed_lateral_distance_m": {name: None for name in m.runs},
+        "reference_run": reference_run,
+        "summed_lateral_distance_m": {name: None for name in names},
         "method": "given (not chosen by lateral distance)",
     }
 
@@ -301,24 +307,28 @@ def write_status_csv(path: Path, run: RunMap) -> None:
     write_text(path, "".join(lines))
 
 
-def _manifest(m: Map) -> dict:
+def run_entry(run: RunMap) -> dict:
+    """``map.json``'s line about one run of the map."""
+    return {
+        "name": run.name,
+        "path": str(Path(run.path).resolve()),
+        "layout": run.layout,
+        "frames": run.frames,
+        "keyframes": len(run.keyframes),
+        "landmarks": len(run.landmarks_world),
+    }
+
+
+def manifest(m: Map, runs: Sequence[dict] | None = None) -> dict:
+    """``map.json`` of map ``m``; ``runs``: the lines about its runs (:func:`run_entry`; those
+    of ``m.runs`` when None)."""
     return {
         "version": m.version,
         "slamsteer": __version__,
         "created": m.created,
         "base_run": m.base_run,
         "reference_run": m.reference_run,
-        "runs": [
-            {
-                "name": r.name,
-                "path": str(Path(r.path).resolve()),
-                "layout": r.layout,
-                "frames": r.frames,
-                "keyframes": len(r.keyframes),
-                "landmarks": len(r.landmarks_world),
-            }
-            for r in m.runs.values()
-        ],
+        "runs": [run_entry(r) for r in m.runs.values()] if runs is None else list(runs),
         "calibration": {
             "P_left": m.calib.P_left.tolist(),
             "P_right": m.calib.P_right.tolist(),
@@ -329,6 +339,18 @@ def _manifest(m: Map) -> dict:
         "loops": len(m.loops),
         "stats": m.stats,
     }
+
+
+#: The files :func:`write_run` writes into a run's folder of a map.
+RUN_FILES = (
+    "poses_kitti.txt",
+    "poses_tum.txt",
+    "poses_vo_kitti.txt",
+    "status.csv",
+    "frames.npz",
+    "keyframes.npz",
+    "landmarks.npz",
+)
 
 
 def write_run(folder: Path, run: RunMap) -> None:
@@ -391,37 +413,55 @@ def save_map(
         raise ValueError(f"reference run {m.reference_run!r} is not among the runs {list(m.runs)}")
     if m.base_run not in m.runs:
         raise ValueError(f"base run {m.base_run!r} is not among the runs {list(m.runs)}")
-    out.parent.mkdir(parents=True, exist_ok=True)
     if not m.created:
         m.created = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
-    _remove_stale_temps(out)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-{os.getpid()}-", dir=out.parent))
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; the map is an ordinary folder
-    try:
+    with map_folder(out) as tmp:
         for run in m.runs.values():
             write_run(tmp / "runs" / run.name, run)
-        write_json(tmp / "loops.json", [loop.as_dict() for loop in m.loops])
-        write_json(tmp / "reference.json", m.reference_choice or single_run_reference(m))
-        if m.vocabulary_words is not None:
-            _savez(tmp / "vocabulary.npz", words=np.asarray(m.vocabulary_words, np.uint8))
-        if m.metrics:
-            write_json(tmp / "metrics.json", m.metrics)
-        if config is not None:
-            config.save(tmp / "config.yaml")
+        write_map_extras(tmp, m, config, list(m.runs))
         graph = m.graph
         if graph is None:
             graph = MapGraph()
             graph.add_solved(*map_graph(m))
         write_map_g2o(graph, tmp / "graph.g2o")
         export_colmap(m, tmp / "colmap", fmt=colmap_format)
-        write_json(tmp / "map.json", _manifest(m))  # last: its presence marks a complete map
+        write_json(tmp / "map.json", manifest(m))  # last: its presence marks a complete map
+    return out
+
+
+def write_map_extras(folder: Path, m: Map, config, names: Sequence[str]) -> None:
+    """``loops.json``, ``reference.json`` (:func:`given_reference` of the run ``names`` when the
+    map holds no choice), ``vocabulary.npz``, ``metrics.json`` and ``config.yaml`` (``config``,
+    a StageConfig or None) of map ``m`` into ``folder``."""
+    write_json(folder / "loops.json", [loop.as_dict() for loop in m.loops])
+    write_json(
+        folder / "reference.json", m.reference_choice or given_reference(m.reference_run, names)
+    )
+    if m.vocabulary_words is not None:
+        _savez(folder / "vocabulary.npz", words=np.asarray(m.vocabulary_words, np.uint8))
+    if m.metrics:
+        write_json(folder / "metrics.json", m.metrics)
+    if config is not None:
+        config.save(folder / "config.yaml")
+
+
+@contextlib.contextmanager
+def map_folder(out: Path) -> Iterator[Path]:
+    """A temp folder beside ``out`` to write a map folder into, renamed to ``out`` (an old
+    ``out`` moved aside and removed) when the block ends without an exception, removed
+    otherwise. Leftovers of killed writers are removed first."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_temps(out)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-{os.getpid()}-", dir=out.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; the map is an ordinary folder
+    try:
+        yield tmp
         _swap_into_place(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return out
 
 
 def _swap_into_place(tmp: Path, out: Path) -> None:
