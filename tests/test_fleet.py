@@ -115,8 +115,69 @@ def test_ray_relocalize_writes_the_local_paths_files(runs, base, local_reloc, tm
 def test_ray_build_map_writes_the_local_paths_files(runs, tmp_path, executor):
     build_map(runs, tmp_path / "local", progress=False)
     report = build_map_fleet(runs, tmp_path / "ray", executor=executor)
-    assert len(report.map.runs) == 3 and report.frames == 50
+    manifest = json.loads((tmp_path / "ray" / "map.json").read_text())
+    assert len(manifest["runs"]) == 3 and report.frames == 50
+    assert report.map.runs == {}  # the driver's map: the manifest, no run's arrays
+    assert report.map.reference_run == manifest["reference_run"]
     assert_same_files(tmp_path / "local", tmp_path / "ray")
+
+
+def _runs_alive_at_once(monkeypatch) -> list[int]:
+    """Patch :func:`slamsteer.mapping.store.read_run` to count the RunMaps it made that are
+    still alive; the returned list gets the count after every call."""
+    import weakref
+
+    import slamsteer.mapping.store as store
+
+    read_run, alive, counts = store.read_run, [0], []
+
+    def counted(*args, **kwargs):
+        run = read_run(*args, **kwargs)
+        alive[0] += 1
+        weakref.finalize(run, lambda: alive.__setitem__(0, alive[0] - 1))
+        counts.append(alive[0])
+        return run
+
+    monkeypatch.setattr(store, "read_run", counted)
+    return counts
+
+
+def test_the_driver_holds_one_run_at_a_time_and_reads_a_graph_back_as_the_local_path(
+    runs, local_reloc, tmp_path, monkeypatch
+):
+    """Into a map of 3 runs: one more run (a copy of run_000, so it is named
+    ``<parent>-run_000``), by the local path and by the fleet path with the old graph.g2o read
+    back in chunks of 5 lines; same files, and the driver's merge never held two runs."""
+    from slamsteer.fleet import merge
+
+    again = tmp_path / "again" / "run_000"
+    shutil.copytree(runs[0], again)
+    local, fleet = tmp_path / "local", tmp_path / "fleet"
+    shutil.copytree(local_reloc, local)
+    shutil.copytree(local_reloc, fleet)
+    relocalize_into_map(local, [again], progress=False)
+    tasks.base_index(fleet, _config(fleet).relocalize)  # the in-process task's index, cached
+    counts = _runs_alive_at_once(monkeypatch)
+    monkeypatch.setattr(merge, "G2O_CHUNK_LINES", 5)
+    (addition,) = relocalize_fleet(fleet, [again])
+    assert addition.relocalized and addition.name == "again-run_000"
+    assert len(counts) == 4 and max(counts) == 1, counts  # 4 runs read, one at a time
+    assert assert_same_files(local, fleet) == 4 * 7 + 11  # 7 files a run
+
+
+def test_a_binary_colmap_model_is_the_local_one(runs, base, tmp_path):
+    from slamsteer.mapping.config import MapConfig
+
+    data = _config(base).model_dump()
+    data["colmap_format"] = "binary"
+    cfg = MapConfig.from_dict(data, source="test")
+    local, fleet = tmp_path / "local", tmp_path / "fleet"
+    shutil.copytree(base, local)
+    shutil.copytree(base, fleet)
+    relocalize_into_map(local, runs[1:2], cfg, progress=False)
+    relocalize_fleet(fleet, runs[1:2], cfg)
+    assert sorted(p.name for p in (fleet / "colmap").iterdir())[0] == "cameras.bin"
+    assert_same_files(local, fleet)
 
 
 def test_base_index_is_loaded_once_per_worker(runs, base, tmp_path, executor):
