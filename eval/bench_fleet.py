@@ -161,10 +161,21 @@ def throughput(map_dir: Path, runs: list[Path], warm: list[Path], workers: int, 
             3600 * workers / np.mean([o.value["cpu_s"] for o in out]), 1
         ),
         "worker_pids": sorted({o.value["pid"] for o in w + out}),
+        "worker_cpu_s": per_worker_cpu(out),
+        "worker_cpu_share": {pid: round(cpu / wall, 3) for pid, cpu in per_worker_cpu(out).items()},
         "worker_peak_rss_mb": round(max(o.value["peak_rss_mb"] for o in w + out), 1),
         "load_before": before,
         "load_after": after,
     }
+
+
+def per_worker_cpu(outcomes) -> dict[str, float]:
+    """CPU seconds of the measured tasks by worker process (pid as a string)."""
+    cpu: dict[str, float] = {}
+    for o in outcomes:
+        pid = str(o.value["pid"])
+        cpu[pid] = round(cpu.get(pid, 0.0) + o.value["cpu_s"], 2)
+    return cpu
 
 
 def driver(map_dir: Path, runs: list[str], out: Path) -> dict:
@@ -174,6 +185,7 @@ def driver(map_dir: Path, runs: list[str], out: Path) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     shutil.copytree(map_dir, out)
     cfg = bench_config(out, min_relocalized=5)
+    rss_start = peak_rss_mb()
     before = load()
     with RayExecutor("local:2") as ex:
         t0 = time.perf_counter()
@@ -185,6 +197,9 @@ def driver(map_dir: Path, runs: list[str], out: Path) -> dict:
         "runs": len(runs),
         "merged": sum(a.relocalized for a in additions),
         "driver_peak_rss_mb": round(peak_rss_mb(), 1),
+        "driver_rss_before_merge_mb": round(rss_start, 1),
+        "code": str(Path(__import__("slamsteer").__file__).parent.parent),
+        "map": str(map_dir),
         "wall_s": round(wall, 2),
         "sum_task_s": round(tasks_s, 2),
         "map_runs_bytes": size,
@@ -212,7 +227,24 @@ def main(argv: list[str] | None = None) -> None:
         default=None,
         help="only the extrapolation, from the throughput and driver figures of these --json files",
     )
+    ap.add_argument("--driver-map", type=Path, default=None, help="base map of the driver phase")
+    ap.add_argument("--driver-src", type=Path, nargs="+", default=None, help="its run sources")
+    ap.add_argument(
+        "--driver-code",
+        type=Path,
+        default=None,
+        help="a checkout whose slamsteer the driver phase imports (before/after comparisons)",
+    )
+    ap.add_argument(
+        "--reference-runs",
+        type=int,
+        nargs="*",
+        default=[],
+        help="also measure the reference choice (the one step that needs every run) on this "
+        "many lap-long trajectories",
+    )
     ap.add_argument("--driver-only", nargs="+", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--reference-only", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.extrapolate_from:
         merged: dict = {"throughput": [], "driver": []}
@@ -222,6 +254,9 @@ def main(argv: list[str] | None = None) -> None:
             merged["driver"] += data.get("driver", [])
         src = (args.src or [Path("/tmp/lap3/runs/run_001")])[0]
         print(json.dumps(extrapolate(merged, src, args), indent=1))
+        return
+    if args.reference_only:  # subprocess of the reference phase
+        print(json.dumps(reference_cost(args.map, args.reference_only)))
         return
     if args.driver_only:  # subprocess of the driver phase
         print(json.dumps(driver(args.map, args.driver_only[1:], Path(args.driver_only[0]))))
@@ -244,14 +279,21 @@ def main(argv: list[str] | None = None) -> None:
         results["ratio_2_over_1"] = [round(b / a, 3) for a, b in zip(by_w[1], by_w[2])]
     results["driver"] = []
     n_max = max(args.driver_runs, default=0)
-    druns = excerpts(srcs, args.out / "runs", n_max, args.driver_frames, f"d{args.driver_frames}")
+    dsrcs = args.driver_src or srcs
+    dmap = args.driver_map or args.map
+    tag = f"d{args.driver_frames}" + ("" if dsrcs == srcs else f"_{dsrcs[0].name}")
+    druns = excerpts(dsrcs, args.out / "runs", n_max, args.driver_frames, tag)
+    env = dict(os.environ)
+    if args.driver_code:
+        env["PYTHONPATH"] = str(args.driver_code)
     for n in args.driver_runs:
-        done = subprocess.run(
-            [sys.executable, "-m", "eval.bench_fleet", "--map", str(args.map), "--driver-only"]
+        done = subprocess.run(  # the script by path: its slamsteer is PYTHONPATH's
+            [sys.executable, str(Path(__file__).resolve()), "--map", str(dmap), "--driver-only"]
             + [str(args.out / f"driver_map_{n}")]
             + [str(r) for r in druns[:n]],
             capture_output=True,
             text=True,
+            env=env,
         )
         if done.returncode != 0:
             raise RuntimeError(done.stderr[-2000:])
@@ -259,10 +301,56 @@ def main(argv: list[str] | None = None) -> None:
         shutil.rmtree(args.out / f"driver_map_{n}", ignore_errors=True)
         results["driver"].append(d)
         print(json.dumps(d), flush=True)
+    results["reference"] = []
+    for n in args.reference_runs:
+        done = subprocess.run(
+            [sys.executable, str(Path(__file__).resolve()), "--map", str(args.map)]
+            + ["--reference-only", str(n)],
+            capture_output=True,
+            text=True,
+        )
+        if done.returncode != 0:
+            raise RuntimeError(done.stderr[-2000:])
+        r = json.loads(done.stdout.strip().splitlines()[-1])
+        results["reference"].append(r)
+        print(json.dumps(r), flush=True)
     results["extrapolation"] = extrapolate(results, srcs[0], args)
     print(json.dumps(results["extrapolation"], indent=1))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
+
+
+def reference_cost(map_dir: Path, n: int) -> dict:
+    """Peak memory and time of the reference choice (:func:`slamsteer.mapping.build.
+    reference_choice`) over ``n`` lap-long trajectories: the map's runs' poses, shifted 5 cm
+    sideways per copy (map x axis), so every run lies alongside the others."""
+    from slamsteer.io.poses import read_kitti_poses
+    from slamsteer.mapping.build import reference_choice
+
+    names = [e["name"] for e in json.loads((map_dir / "map.json").read_text())["runs"]]
+    laps = [read_kitti_poses(map_dir / "runs" / name / "poses_kitti.txt") for name in names]
+    usable = {}
+    for k in range(n):
+        poses = laps[k % len(laps)].copy()
+        poses[:, 0, 3] += 0.05 * (k - n / 2)
+        usable[f"run_{k:04d}"] = poses
+    frames = sum(len(p) for p in usable.values())
+    before = peak_rss_mb()
+    load0 = load()
+    t0 = time.perf_counter()
+    name, _ = reference_choice(usable, "run_0000")
+    wall = time.perf_counter() - t0
+    return {
+        "runs": n,
+        "frames": frames,
+        "poses_mb": round(frames * 128 / 2**20, 1),
+        "rss_before_mb": round(before, 1),
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+        "wall_s": round(wall, 2),
+        "reference": name,
+        "load_before": load0,
+        "load_after": load(),
+    }
 
 
 def extrapolate(results: dict, src: Path, args) -> dict:
@@ -281,8 +369,11 @@ def extrapolate(results: dict, src: Path, args) -> dict:
             "relocalization cost per frame of the measured excerpts holds for whole laps",
             "throughput scales linearly with workers (measured here only at 1 and 2)",
             "the base map's index load is paid once per worker, not per run",
-            "the driver holds the whole map in memory to write it (save_map): its memory grows "
-            "with the map's runs, by the per-run increment measured at 10 vs 50 runs",
+            "the driver streams the merge (slamsteer.fleet.merge): its peak is one run's merge "
+            "(the base map's 1-km laps are the largest runs it merges) plus what it keeps of "
+            "every run: the usable poses (128 B a frame) and a manifest line, until the "
+            "reference choice, whose working memory grows linearly with the runs (measured on "
+            "lap-long trajectories at --reference-runs) and its time with their square",
         ],
     }
     cpu = [r for r in results["throughput"] if "task_cpu_s" in r]
@@ -306,12 +397,29 @@ def extrapolate(results: dict, src: Path, args) -> dict:
             (b["runs"] - a["runs"]) * args.driver_frames
         )
         out["driver_mb_per_added_frame"] = round(per_frame_mb, 4)
-        out["driver_gb_for_1000_1km_runs"] = round(
-            (a["driver_peak_rss_mb"] + per_frame_mb * frames_per_km * 1000) / 1024, 1
-        )
+        out["driver_peak_mb_measured"] = {x["runs"]: x["driver_peak_rss_mb"] for x in d}
         out["map_gb_on_disk_for_1000_1km_runs"] = round(
             per_frame_bytes * frames_per_km * 1000 / 1e9, 1
         )
+        retained_mb = 1000 * frames_per_km * 128 / 2**20
+        out["driver_retained_poses_mb_for_1000_1km_runs"] = round(retained_mb, 1)
+        ref = results.get("reference", [])
+        if len(ref) >= 2:
+            r0, r1 = ref[0], ref[-1]
+            grow = [r["peak_rss_mb"] - r["rss_before_mb"] for r in (r0, r1)]
+            per_run = (grow[1] - grow[0]) / (r1["runs"] - r0["runs"])
+            at_1000 = grow[1] + per_run * (1000 - r1["runs"])
+            out["reference_mb_per_1km_run"] = round(per_run, 2)
+            out["reference_mb_for_1000_1km_runs"] = round(at_1000, 1)
+            # wall = a + b * (ordered pairs of runs), fitted through the two measurements
+            pairs = [r["runs"] * (r["runs"] - 1) for r in (r0, r1)]
+            b_pair = max(0.0, (r1["wall_s"] - r0["wall_s"]) / (pairs[1] - pairs[0]))
+            a_const = r1["wall_s"] - b_pair * pairs[1]
+            out["reference_s_per_pair"] = round(b_pair, 4)
+            out["reference_hours_for_1000_runs"] = round((a_const + b_pair * 1000 * 999) / 3600, 2)
+            out["driver_gb_for_1000_1km_runs"] = round(
+                max(b["driver_peak_rss_mb"], b["driver_rss_before_merge_mb"] + at_1000) / 1024, 2
+            )
     return out
 
 

@@ -12,7 +12,9 @@ from what the tasks wrote (DESIGN.md section 5 formats).
 - :func:`record_fleet`: one recording task per drive of ``slamsteer record``.
 
 The parts the tasks write go to a staging folder ``.<map>.parts-<pid>-*`` beside the map
-(shared storage on a cluster), removed once the map is written.
+(shared storage on a cluster), removed once the map is written. The driver reads them one run
+at a time (:mod:`slamsteer.fleet.merge`): its memory does not hold every run's keyframes,
+landmarks and graph, only each run's usable poses for the reference choice and a manifest line.
 """
 
 from __future__ import annotations
