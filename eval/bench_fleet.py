@@ -5,7 +5,8 @@ memory at 10 and 50 runs, and the extrapolation to 1,000 runs of 1 km.
     python -m eval.bench_fleet --map /tmp/lap3/map \\
         --src /tmp/lap3/runs/run_001 /tmp/lap3/runs/run_002 --out /tmp/fleet/bench \\
         [--frames 40] [--runs 4] [--repeats 2] [--workers 1 2] \\
-        [--driver-runs 10 50] [--driver-frames 15] [--json out.json]
+        [--driver-runs 10 50] [--driver-frames 15] [--driver-map MAP] [--driver-src RUN ...]
+        [--driver-code CHECKOUT] [--reference-runs 10 50] [--json out.json]
 
 Runs: excerpts of the source runs (``--frames`` consecutive frames from spread-out offsets),
 written as new run folders under ``OUT/runs`` whose images are symlinks to the source PNGs (the
@@ -15,9 +16,14 @@ local Ray cluster of W CPUs (``local:W``); one warm-up task per worker loads the
 to the last result (the driver's merge and map write are timed in the driver phase). A task is
 one thread here (``feature_workers`` 1, ``cv2.setNumThreads(1)``) so that a worker is a core.
 
-Driver phase: ``relocalize_fleet`` of N runs into a copy of the map in a subprocess, 2 workers;
-its peak RSS (``ru_maxrss`` of the driver process alone: the workers are other processes) and
-its merge + write time. These short runs use ``min_relocalized`` 5 so that each is merged.
+Driver phase: ``relocalize_fleet`` of N runs into a copy of the map (``--driver-map``, default
+``--map``; runs cut from ``--driver-src``) in a subprocess, 2 workers; its peak RSS
+(``ru_maxrss`` of the driver process alone: the workers are other processes) and its merge +
+write time. These short runs use ``min_relocalized`` 5 so that each is merged.
+``--driver-code``: the checkout whose ``slamsteer`` that subprocess imports (before/after).
+Reference phase (``--reference-runs``): the reference choice, the one driver step that needs
+every run, on N lap-long trajectories (the map's runs' poses shifted sideways): its memory and
+time, extrapolated to 1,000 runs (linear in memory, quadratic in time).
 
 Wall clock on a shared machine: every figure comes with the load average before and after it.
 Each task also reports its CPU seconds, so that ``cores_obtained`` (CPU seconds of the measured
