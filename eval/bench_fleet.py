@@ -253,11 +253,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--reference-only", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.extrapolate_from:
-        merged: dict = {"throughput": [], "driver": []}
+        merged: dict = {"throughput": [], "driver": [], "reference": []}
         for f in args.extrapolate_from:
             data = json.loads(f.read_text())
-            merged["throughput"] += data.get("throughput", [])
-            merged["driver"] += data.get("driver", [])
+            for key in merged:
+                merged[key] += data.get(key, [])
         src = (args.src or [Path("/tmp/lap3/runs/run_001")])[0]
         print(json.dumps(extrapolate(merged, src, args), indent=1))
         return
@@ -423,8 +423,11 @@ def extrapolate(results: dict, src: Path, args) -> dict:
             a_const = r1["wall_s"] - b_pair * pairs[1]
             out["reference_s_per_pair"] = round(b_pair, 4)
             out["reference_hours_for_1000_runs"] = round((a_const + b_pair * 1000 * 999) / 3600, 2)
+            # at the reference choice the driver holds its start, every run's poses and the
+            # choice's working memory; before it, one run's merge at a time
+            at_reference = b["driver_rss_before_merge_mb"] + retained_mb + at_1000
             out["driver_gb_for_1000_1km_runs"] = round(
-                max(b["driver_peak_rss_mb"], b["driver_rss_before_merge_mb"] + at_1000) / 1024, 2
+                max(b["driver_peak_rss_mb"], at_reference) / 1024, 2
             )
     return out
 
