@@ -6,7 +6,7 @@ memory at 10 and 50 runs, and the extrapolation to 1,000 runs of 1 km.
         --src /tmp/lap3/runs/run_001 /tmp/lap3/runs/run_002 --out /tmp/fleet/bench \\
         [--frames 40] [--runs 4] [--repeats 2] [--workers 1 2] \\
         [--driver-runs 10 50] [--driver-frames 15] [--driver-map MAP] [--driver-src RUN ...]
-        [--driver-code CHECKOUT] [--reference-runs 10 50] [--json out.json]
+        [--driver-code CHECKOUT] [--merge-laps 1 4] [--reference-runs 10 50] [--json out.json]
 
 Runs: excerpts of the source runs (``--frames`` consecutive frames from spread-out offsets),
 written as new run folders under ``OUT/runs`` whose images are symlinks to the source PNGs (the
@@ -21,6 +21,8 @@ Driver phase: ``relocalize_fleet`` of N runs into a copy of the map (``--driver-
 (``ru_maxrss`` of the driver process alone: the workers are other processes) and its merge +
 write time. These short runs use ``min_relocalized`` 5 so that each is merged.
 ``--driver-code``: the checkout whose ``slamsteer`` that subprocess imports (before/after).
+Merge phase (``--merge-laps``): the driver's merge alone with N whole 1-km laps added (copies
+of a lap of ``--map`` as relocalized parts, :func:`merge_laps`), peak RSS and CPU seconds.
 Reference phase (``--reference-runs``): the reference choice, the one driver step that needs
 every run, on N lap-long trajectories (the map's runs' poses shifted sideways): its memory and
 time, extrapolated to 1,000 runs (linear in memory, quadratic in time).
@@ -249,17 +251,29 @@ def main(argv: list[str] | None = None) -> None:
         help="also measure the reference choice (the one step that needs every run) on this "
         "many lap-long trajectories",
     )
+    ap.add_argument(
+        "--merge-laps",
+        type=int,
+        nargs="*",
+        default=[],
+        help="also measure the driver's merge alone with this many whole laps added (copies of "
+        "a lap of --map under new names; --driver-code picks the code)",
+    )
     ap.add_argument("--driver-only", nargs="+", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--merge-only", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--reference-only", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.extrapolate_from:
-        merged: dict = {"throughput": [], "driver": [], "reference": []}
+        merged: dict = {"throughput": [], "driver": [], "merge": [], "reference": []}
         for f in args.extrapolate_from:
             data = json.loads(f.read_text())
             for key in merged:
                 merged[key] += data.get(key, [])
         src = (args.src or [Path("/tmp/lap3/runs/run_001")])[0]
         print(json.dumps(extrapolate(merged, src, args), indent=1))
+        return
+    if args.merge_only:  # subprocess of the merge phase
+        print(json.dumps(merge_laps(args.map, args.merge_only, args.out / "merge")))
         return
     if args.reference_only:  # subprocess of the reference phase
         print(json.dumps(reference_cost(args.map, args.reference_only)))
@@ -307,6 +321,21 @@ def main(argv: list[str] | None = None) -> None:
         shutil.rmtree(args.out / f"driver_map_{n}", ignore_errors=True)
         results["driver"].append(d)
         print(json.dumps(d), flush=True)
+    results["merge"] = []
+    for n in args.merge_laps:
+        done = subprocess.run(
+            [sys.executable, str(Path(__file__).resolve()), "--map", str(args.map)]
+            + ["--out", str(args.out), "--merge-only", str(n)],
+            capture_output=True,
+            text=True,
+            env=env,
+        )
+        if done.returncode != 0:
+            raise RuntimeError(done.stderr[-2000:])
+        r = json.loads(done.stdout.strip().splitlines()[-1])
+        shutil.rmtree(args.out / "merge" / f"merged_{n}", ignore_errors=True)
+        results["merge"].append(r)
+        print(json.dumps(r), flush=True)
     results["reference"] = []
     for n in args.reference_runs:
         done = subprocess.run(
@@ -324,6 +353,102 @@ def main(argv: list[str] | None = None) -> None:
     print(json.dumps(results["extrapolation"], indent=1))
     if args.json:
         args.json.write_text(json.dumps(results, indent=1))
+
+
+def lap_part_source(map_dir: Path, folder: Path) -> Path:
+    """``folder``: a relocalization part (``run/``, ``graph.txt``) of a whole lap: the files of
+    the map's second run (a 1-km lap in /tmp/lap3) and a multi-session graph of its size (a
+    chain of its frames, a prior every 10 frames), for :func:`merge_laps`."""
+    import gtsam
+
+    from slamsteer.io.poses import read_kitti_poses
+    from slamsteer.mapping.config import MapConfig
+
+    if (folder / "graph.txt").is_file():
+        return folder
+    entries = json.loads((map_dir / "map.json").read_text())["runs"]
+    tmp = folder.with_name(folder.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(map_dir / "runs" / entries[min(1, len(entries) - 1)]["name"], tmp / "run")
+    poses = read_kitti_poses(tmp / "run" / "poses_kitti.txt")
+    key = MapConfig.load(map_dir / "config.yaml").multisession.key_char
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.full(6, 0.05))
+    graph = gtsam.NonlinearFactorGraph()
+    for i in range(len(poses) - 1):
+        rel = gtsam.Pose3(np.linalg.inv(poses[i]) @ poses[i + 1])
+        graph.add(
+            gtsam.BetweenFactorPose3(gtsam.symbol(key, i), gtsam.symbol(key, i + 1), rel, noise)
+        )
+    for i in range(0, len(poses), 10):
+        graph.add(gtsam.PriorFactorPose3(gtsam.symbol(key, i), gtsam.Pose3(poses[i]), noise))
+    (tmp / "graph.txt").write_text(graph.serialize())
+    os.replace(tmp, folder)
+    return folder
+
+
+def merge_laps(map_dir: Path, n: int, work: Path) -> dict:
+    """The driver's merge alone, at 1-km scale: ``n`` copies of a whole lap (hard links to
+    :func:`lap_part_source`) as relocalized parts merged into ``map_dir`` (written to
+    ``work/merged_<n>``) by the fleet driver of this process's slamsteer: the streamed
+    merge when it has one (:mod:`slamsteer.fleet.merge`), the in-memory one (``merge_parts`` +
+    ``finish_map_update``) otherwise. Peak RSS, CPU seconds and wall of the merge."""
+    from slamsteer.fleet import pipeline
+    from slamsteer.fleet.executor import Outcome
+    from slamsteer.mapping.config import MapConfig
+
+    src = lap_part_source(map_dir, work / "lap_part")
+    staging = work / f"staging_{n}"
+    shutil.rmtree(staging, ignore_errors=True)
+    runs, parts = [], []
+    for k in range(n):
+        run, part = work / "runs" / f"lap_{k:03d}", staging / f"{k:05d}"
+        run.mkdir(parents=True, exist_ok=True)
+        (part / "run").mkdir(parents=True)
+        for f in (src / "run").iterdir():
+            os.link(f, part / "run" / f.name)
+        os.link(src / "graph.txt", part / "graph.txt")
+        frames = len(np.load(part / "run" / "frames.npz")["timestamps"])
+        info = {"path": str(run.resolve()), "layout": "", "frames": frames, "seconds": 1.0}
+        info.update(relocalized=True, report={"relocalized_frames": frames})
+        (part / "part.json").write_text(json.dumps(info))
+        runs.append(run)
+        parts.append(part)
+    outcomes = [Outcome(str(r), True, {}) for r in runs]
+    out = work / f"merged_{n}"
+    shutil.rmtree(out, ignore_errors=True)
+    config = MapConfig.load(map_dir / "config.yaml")
+    streamed = hasattr(pipeline, "plan_parts")
+    before, load0 = peak_rss_mb(), load()
+    r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+    if streamed:
+        from slamsteer.fleet.merge import write_merged_map
+
+        m, entries, _ = pipeline._open_manifest(map_dir, config)
+        taken = [e["name"] for e in entries]
+        additions, added = pipeline.plan_parts(taken, runs, outcomes, parts)
+        write_merged_map(m, out, map_dir, entries, added, additions, config, reread_graph=True)
+    else:
+        from slamsteer.mapping.build import finish_map_update, open_map_for_update
+
+        m, _ = open_map_for_update(map_dir, config)
+        key = config.multisession.key_char
+        finish_map_update(m, out, config, pipeline.merge_parts(m, runs, outcomes, parts, key))
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_SELF)
+    shutil.rmtree(staging, ignore_errors=True)
+    return {
+        "laps_added": n,
+        "map_runs": len(json.loads((out / "map.json").read_text())["runs"]),
+        "streamed": streamed,
+        "code": str(Path(__import__("slamsteer").__file__).parent.parent),
+        "rss_before_mb": round(before, 1),
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+        "cpu_s": round(r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime, 1),
+        "wall_s": round(wall, 1),
+        "map_bytes": sum(p.stat().st_size for p in out.rglob("*") if p.is_file()),
+        "load_before": load0,
+        "load_after": load(),
+    }
 
 
 def reference_cost(map_dir: Path, n: int) -> dict:
@@ -394,6 +519,14 @@ def extrapolate(results: dict, src: Path, args) -> dict:
         out["worker_s_per_1km_run"] = round(s_run, 1)
         out["worker_hours_for_1000_runs"] = round(1000 * s_run / 3600, 1)
         out["hours_on_100_workers"] = round(1000 * s_run / 3600 / 100, 2)
+    merges = results.get("merge", [])
+    if len(merges) >= 2:
+        a, b = merges[0], merges[-1]
+        per_lap = (b["peak_rss_mb"] - a["peak_rss_mb"]) / (b["laps_added"] - a["laps_added"])
+        out["merge_mb_per_added_1km_run"] = round(per_lap, 1)
+        out["merge_gb_for_1000_1km_runs"] = round(
+            (a["peak_rss_mb"] + per_lap * (1000 - a["laps_added"])) / 1024, 2
+        )
     d = results.get("driver", [])
     if len(d) >= 2:
         a, b = d[0], d[-1]
