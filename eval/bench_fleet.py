@@ -22,7 +22,8 @@ Driver phase: ``relocalize_fleet`` of N runs into a copy of the map (``--driver-
 write time. These short runs use ``min_relocalized`` 5 so that each is merged.
 ``--driver-code``: the checkout whose ``slamsteer`` that subprocess imports (before/after).
 Merge phase (``--merge-laps``): the driver's merge alone with N whole 1-km laps added (copies
-of a lap of ``--map`` as relocalized parts, :func:`merge_laps`), peak RSS and CPU seconds.
+of a lap of ``--map`` as relocalized parts, :func:`merge_laps`), peak RSS and CPU seconds; the
+merged map hard-links ``--map``'s run files, so give it a copy of a map that must stay untouched.
 Reference phase (``--reference-runs``): the reference choice, the one driver step that needs
 every run, on N lap-long trajectories (the map's runs' poses shifted sideways): its memory and
 time, extrapolated to 1,000 runs (linear in memory, quadratic in time).
