@@ -30,7 +30,8 @@ rotation over it, divided by its time, exceeds the threshold. For the turning st
 others ("straights") separately: the step-length ratio (estimated / true length of the
 frame-to-frame translation; its mean is the scale bias, its std the "scatter"), and t_rel /
 r_rel over the devkit's short segments (5..50 m, a start every frame) of which more than half
-the steps turn (or none, for straights).
+the steps turn (or none, for straights), the ATE of the frames that end those steps (the whole
+run aligned once) and their wall time per frame.
 """
 
 from __future__ import annotations
@@ -76,14 +77,23 @@ def accuracy(gt: np.ndarray, est: np.ndarray) -> dict:
     }
 
 
-def turn_report(gt: np.ndarray, est: np.ndarray, times: np.ndarray, turn_dps: float = 10.0) -> dict:
+def turn_report(
+    gt: np.ndarray,
+    est: np.ndarray,
+    times: np.ndarray,
+    turn_dps: float = 10.0,
+    frame_ms: np.ndarray | None = None,
+) -> dict:
     """Accuracy in turns and on straights (see the module docstring). ``gt``, ``est`` (N, 4, 4)
     world_from_cam, ``times`` (N,) seconds; a step turns when the GT rotates faster than
-    ``turn_dps`` deg/s over it. Returns ``{"turn": {...}, "straight": {...}, "turn_dps": ...}``
-    with per part: ``steps``, ``ratio_mean``, ``ratio_std`` (the scatter), ``t_rel_pct``,
-    ``r_rel_deg_per_100m`` (None without a segment), ``segments``, ``max_rate_dps``."""
+    ``turn_dps`` deg/s over it; ``frame_ms`` (N,) the wall milliseconds each frame took to track
+    (optional). Returns ``{"turn": {...}, "straight": {...}, "turn_dps": ...}`` with per part:
+    ``steps``, ``ratio_mean``, ``ratio_std`` (the scatter), ``t_rel_pct``,
+    ``r_rel_deg_per_100m`` (None without a segment), ``segments``, ``max_rate_dps``, ``ate_m``
+    (RMSE of the position error of the frames that end the part's steps, the whole run SE3-aligned
+    once) and ``ms_per_frame`` (mean of those frames' ``frame_ms``; None without it)."""
     from slamsteer.geometry import rotation_angle
-    from slamsteer.metrics import SHORT_LENGTHS, kitti_errors
+    from slamsteer.metrics import SHORT_LENGTHS, ate, kitti_errors
 
     gt_step = np.linalg.inv(gt[:-1]) @ gt[1:]
     est_step = np.linalg.inv(est[:-1]) @ est[1:]
@@ -95,6 +105,8 @@ def turn_report(gt: np.ndarray, est: np.ndarray, times: np.ndarray, turn_dps: fl
     ratio = np.linalg.norm(est_step[:, :3, 3], axis=1) / np.maximum(true_len, 1e-9)
     moving = true_len > 0.01
     segs = kitti_errors(gt, est, SHORT_LENGTHS, step_frames=1).segments
+    pos_err = ate(gt, est, "se3").errors_m[1:] if len(gt) >= 3 else np.full(len(gt) - 1, np.nan)
+    step_ms = None if frame_ms is None else np.asarray(frame_ms, np.float64)[1:]
     out: dict = {"turn_dps": turn_dps}
     for part, sel in (("turn", turning), ("straight", ~turning)):
         r = ratio[sel & moving]
@@ -115,6 +127,10 @@ def turn_report(gt: np.ndarray, est: np.ndarray, times: np.ndarray, turn_dps: fl
             else None,
             "segments": len(chosen),
             "max_rate_dps": float(rate[sel].max()) if sel.any() else None,
+            "ate_m": float(np.sqrt(np.mean(pos_err[sel] ** 2))) if sel.any() else None,
+            "ms_per_frame": float(step_ms[sel].mean())
+            if step_ms is not None and sel.any()
+            else None,
         }
     return out
 
@@ -134,13 +150,16 @@ def run_case(
     for _ in range(repeat):
         odo = StereoOdometry(calib, config)
         load0 = os.getloadavg()[0]
+        frame_ms = np.zeros(len(frames))
         w0, c0 = time.perf_counter(), time.process_time()
-        for frame in frames:
+        for i, frame in enumerate(frames):
+            t0 = time.perf_counter()
             odo.track(frame)
+            frame_ms[i] = 1e3 * (time.perf_counter() - t0)
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
         if best is None or wall < best[0]:
-            best = (wall, cpu, odo.result(), load0)
-    wall, cpu, res, load = best
+            best = (wall, cpu, odo.result(), load0, frame_ms)
+    wall, cpu, res, load, frame_ms = best
     n = len(frames)
     out = {
         "case": name,
@@ -164,7 +183,8 @@ def run_case(
     if gt is not None:
         est = np.array([f.world_from_cam for f in res.frames])
         out.update(accuracy(gt, est))
-        out["turns"] = turn_report(gt, est, np.array([f.timestamp for f in frames]), turn_dps)
+        times = np.array([f.timestamp for f in frames])
+        out["turns"] = turn_report(gt, est, times, turn_dps, frame_ms)
     return out
 
 
@@ -182,7 +202,8 @@ def fmt_turns(row: dict) -> str:
             f"{part}s {p['steps']} steps (max {num(p['max_rate_dps'], '.1f')} deg/s): "
             f"step ratio {num(p['ratio_mean'], '.4f')} scatter {num(p['ratio_std'], '.4f')}, "
             f"t_rel {num(p['t_rel_pct'], '.3f')} % r_rel {num(p['r_rel_deg_per_100m'], '.3f')} "
-            f"deg/100m ({p['segments']} segments)"
+            f"deg/100m ({p['segments']} segments), ATE {num(p.get('ate_m'), '.3f')} m, "
+            f"{num(p.get('ms_per_frame'), '.1f')} ms/frame"
         )
     return f"# {row['case']} (turn > {rep['turn_dps']:g} deg/s): " + "; ".join(parts)
 

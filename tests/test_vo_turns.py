@@ -125,3 +125,28 @@ def test_landmarks_seen_by_one_keyframe_follow_its_adjusted_pose(corner):
     assert worst_offset_m(moved) < 1e-6
     kept, _ = _track(corner)
     assert worst_offset_m(kept) > 1e-4
+
+
+def test_turn_report_splits_turns_from_straights():
+    """Steps 5 % long in the turn only: the turn part shows it, the straights do not; each part's
+    time per frame is the mean of its frames' times, its ATE grows only where the error is."""
+    gt = corner_trajectory(3, 20, 3)
+    steps = np.linalg.inv(gt[:-1]) @ gt[1:]
+    est = [gt[0]]
+    for i, step in enumerate(steps):
+        step = step.copy()
+        if 3 <= i < 23:  # the turning steps
+            step[:3, 3] *= 1.05
+        est.append(est[-1] @ step)
+    times = np.arange(len(gt)) / FPS
+    frame_ms = np.where((np.arange(len(gt)) >= 4) & (np.arange(len(gt)) <= 23), 30.0, 10.0)
+    rep = turn_report(gt, np.array(est), times, frame_ms=frame_ms)
+    turn, straight = rep["turn"], rep["straight"]
+    assert (turn["steps"], straight["steps"]) == (20, 5)
+    assert turn["ratio_mean"] == pytest.approx(1.05) and turn["ratio_std"] == pytest.approx(0.0)
+    assert straight["ratio_mean"] == pytest.approx(1.0)
+    assert (turn["ms_per_frame"], straight["ms_per_frame"]) == (30.0, 10.0)
+    exact = turn_report(gt, gt, times)
+    assert exact["turn"]["ate_m"] == pytest.approx(0.0, abs=1e-9)
+    assert exact["turn"]["ms_per_frame"] is None
+    assert turn["ate_m"] > 0.05
