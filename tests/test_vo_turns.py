@@ -150,3 +150,25 @@ def test_turn_report_splits_turns_from_straights():
     assert exact["turn"]["ate_m"] == pytest.approx(0.0, abs=1e-9)
     assert exact["turn"]["ms_per_frame"] is None
     assert turn["ate_m"] > 0.05
+
+
+def test_frames_refined_against_the_adjusted_landmarks_keep_the_corner_steps_even(corner):
+    """``refine_frames`` re-solves the frames between keyframes against the landmarks as bundle
+    adjustment left them: the turn's step-length scatter falls (measured 0.97 % without, 0.40 %
+    with), and nothing the tracking made changes (keyframes, their poses, the frame count)."""
+    poses = corner[1]
+    times = np.arange(len(poses)) / FPS
+    plain, _ = _track(corner, refine_frames=False)
+    refined, _ = _track(corner, refine_frames=True)
+    assert len(refined.keyframes) == len(plain.keyframes) < len(poses)
+    for a, b in zip(plain.keyframes, refined.keyframes):
+        np.testing.assert_array_equal(a.world_from_cam, b.world_from_cam)
+    est = np.array([f.world_from_cam for f in refined.frames])
+    turn = turn_report(poses, est, times)["turn"]
+    assert turn["ratio_std"] <= 0.006
+    assert abs(turn["ratio_mean"] - 1.0) <= 0.01
+    moved = [
+        np.linalg.norm(a.world_from_cam[:3, 3] - b.world_from_cam[:3, 3])
+        for a, b in zip(plain.frames, refined.frames)
+    ]
+    assert max(moved) > 1e-4  # the frames between keyframes did move

@@ -137,6 +137,11 @@ class VOConfig(StageConfig):
         description="landmarks left out of a window (beyond ba_max_landmarks) move with the "
         "keyframe whose stereo made them",
     )
+    refine_frames: bool = Field(
+        False,
+        description="re-estimate the frames between keyframes against the landmarks as bundle "
+        "adjustment left them, once their keyframe has left the window (result() only)",
+    )
     covariance: Literal["marginals", "model"] = Field(
         "marginals", description="odometry edge covariance: BA marginals or a fixed model"
     )

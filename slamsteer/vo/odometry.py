@@ -46,6 +46,10 @@ from slamsteer.vo.local_ba import (
 )
 from slamsteer.vo.types import FrameEstimate, Keyframe, OdometryEdge, TrackStatus, VOResult
 
+#: Levenberg-Marquardt of :meth:`StereoOdometry._refine_frames`: it starts within millimetres
+#: (3, 5 and 20 iterations gave the same poses on the KITTI excerpt and a town1 drive).
+REFINE_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 5, 1e-10)
+
 
 def _scale_motion(a_from_b: np.ndarray, factor: float) -> np.ndarray:
     """The relative motion ``a_from_b`` scaled by ``factor`` (rotation vector and translation)."""
@@ -79,6 +83,11 @@ class StereoOdometry:
         self._lm_xyz = np.zeros((4096, 3), np.float64)
         self._lm_desc = np.zeros((4096, 32), np.uint8)
         self._lm_anchor = np.zeros(4096, np.int64)  # the keyframe whose stereo made it
+        self._lm_refined = np.zeros(4096, bool)  # selected by a BA window once
+        # frames between keyframes awaiting refine_frames: (frame list index, keyframe id,
+        # inlier pixels (n, 2), their landmark ids (n,)); refined kf_from_cam by list index
+        self._pending: list[tuple[int, int, np.ndarray, np.ndarray]] = []
+        self._refined: dict[int, np.ndarray] = {}
         self._n_lm = 0
         self._tracks_pts = np.zeros((0, 2), np.float32)
         self._tracks_lm = np.zeros(0, np.int64)
@@ -145,6 +154,10 @@ class StereoOdometry:
                 if self._make_keyframe(frame, left, right, pyr, pose, new_segment=True) is not None:
                     pose = self._keyframes[-1].world_from_cam
         kf = self._keyframes[-1]
+        if cfg.refine_frames and status == TrackStatus.TRACKED and kf.frame_index != frame.index:
+            self._pending.append(
+                (len(self._frames), kf.id, self._tracks_pts.copy(), self._tracks_lm.copy())
+            )
         estimate = FrameEstimate(
             index=int(frame.index),
             timestamp=float(frame.timestamp),
@@ -164,18 +177,24 @@ class StereoOdometry:
         bundle-adjusted pose), keyframes, odometry edges between consecutive keyframes and the
         landmark table."""
         kf_world = {kf.id: kf.world_from_cam for kf in self._keyframes}
-        frames = [
-            FrameEstimate(
-                f.index,
-                f.timestamp,
-                kf_world[f.keyframe_id] @ f.kf_from_cam,
-                f.status,
-                f.inliers,
-                f.keyframe_id,
-                f.kf_from_cam.copy(),
+        refined = dict(self._refined)
+        t0 = time.perf_counter()
+        refined.update(self._refine_frames(self._pending))  # the frames of the last window
+        self._timing["refine"] += time.perf_counter() - t0
+        frames = []
+        for i, f in enumerate(self._frames):
+            kf_from_cam = refined.get(i, f.kf_from_cam)
+            frames.append(
+                FrameEstimate(
+                    f.index,
+                    f.timestamp,
+                    kf_world[f.keyframe_id] @ kf_from_cam,
+                    f.status,
+                    f.inliers,
+                    f.keyframe_id,
+                    kf_from_cam.copy(),
+                )
             )
-            for f in self._frames
-        ]
         edges = []
         for a, b in zip(self._keyframes[:-1], self._keyframes[1:]):
             key = (a.id, b.id)
@@ -321,6 +340,7 @@ class StereoOdometry:
         self._lm_xyz = np.resize(self._lm_xyz, (size, 3))
         self._lm_desc = np.resize(self._lm_desc, (size, 32))
         self._lm_anchor = np.resize(self._lm_anchor, size)
+        self._lm_refined = np.resize(self._lm_refined, size)
 
     def _make_keyframe(
         self,
@@ -369,6 +389,7 @@ class StereoOdometry:
         self._grow_landmarks(len(new_pts))
         self._lm_xyz[new_ids] = new_cam @ pose[:3, :3].T + pose[:3, 3]
         self._lm_anchor[new_ids] = len(self._keyframes)
+        self._lm_refined[new_ids] = False
         self._n_lm += len(new_pts)
 
         kp = np.vstack([tr_pts[tr_ok], new_pts]).astype(np.float32)
@@ -398,6 +419,9 @@ class StereoOdometry:
         self._timing["describe"] += time.perf_counter() - t0
 
         if new_segment:
+            if self._pending:  # the old segment's keyframes are final
+                self._refined.update(self._refine_frames(self._pending))
+                self._pending = []
             if self._segment:
                 prev = self._keyframes[self._segment[-1]]
                 self._edge_lost[(prev.id, kf_id)] = invert(prev.world_from_cam) @ pose
@@ -412,6 +436,12 @@ class StereoOdometry:
         window = self._segment[-cfg.ba_window :]
         for k in [k for k in self._kf_obs if k not in window]:  # no later window holds these
             del self._kf_obs[k]  # (nor their cached GTSAM factors)
+        if self._pending and self._pending[0][1] < window[0]:  # their keyframes are final now
+            t0 = time.perf_counter()
+            done = [p for p in self._pending if p[1] < window[0]]
+            self._pending = [p for p in self._pending if p[1] >= window[0]]
+            self._refined.update(self._refine_frames(done))
+            self._timing["refine"] += time.perf_counter() - t0
         if not cfg.ba_enabled or len(window) < 2:
             return
         t0 = time.perf_counter()
@@ -443,9 +473,39 @@ class StereoOdometry:
         for k, p in res.poses.items():
             self._keyframes[k].world_from_cam = p
         self._lm_xyz[res.landmark_ids] = res.landmarks_world
+        self._lm_refined[res.landmark_ids] = True
         self._edge_cov.update(res.relative_covariances)
         if cfg.ba_outlier_px is not None:
             self._reject_outliers(window, cfg.ba_outlier_px)
+
+    def _refine_frames(
+        self, pending: list[tuple[int, int, np.ndarray, np.ndarray]]
+    ) -> dict[int, np.ndarray]:
+        """Re-estimate the pose of frames tracked between keyframes against the landmarks as
+        bundle adjustment left them (Levenberg-Marquardt on the frame's own PnP inliers, from
+        its pose through its keyframe's current pose; they agreed to ``pnp_reprojection_px``
+        when tracked). Tracking used landmarks in two frames at once: the ones a window adjusted,
+        and the newest keyframe's own, still where its pose before adjustment put them; in turns
+        the latter carry most tracks and the frames after a keyframe were off by that keyframe's
+        adjustment (steps into it long, out of it short). Only landmarks some window adjusted
+        are used. Returns ``kf_from_cam`` by index into the frame list."""
+        cfg = self.config
+        out: dict[int, np.ndarray] = {}
+        for i, kf_id, pts, lm in pending:
+            use = self._lm_refined[lm]
+            if use.sum() < cfg.min_inliers:
+                continue
+            kf_world = self._keyframes[kf_id].world_from_cam
+            cam_from_world = invert(kf_world @ self._frames[i].kf_from_cam)
+            rvec = cv2.Rodrigues(cam_from_world[:3, :3])[0]
+            tvec = cam_from_world[:3, 3].reshape(3, 1).copy()
+            obj, img = self._lm_xyz[lm[use]], pts[use].astype(np.float64)
+            rvec, tvec = cv2.solvePnPRefineLM(obj, img, self.K, None, rvec, tvec, REFINE_CRITERIA)
+            refined = np.eye(4)
+            refined[:3, :3] = cv2.Rodrigues(rvec)[0]
+            refined[:3, 3] = tvec.reshape(3)
+            out[i] = invert(kf_world) @ invert(refined)
+        return out
 
     def _reject_outliers(self, window: list[int], max_px: float) -> None:
         """Drop the stereo observations of the ``window`` keyframes whose (uL, uR, v) residual
