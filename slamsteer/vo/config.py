@@ -137,8 +137,14 @@ class VOConfig(StageConfig):
         description="landmarks left out of a window (beyond ba_max_landmarks) move with the "
         "keyframe whose stereo made them",
     )
+    # The frames between keyframes were tracked on landmarks in two frames at once (the window's,
+    # and the newest keyframe's own, placed by its pose before BA): at 10 fps on the KITTI rig
+    # the turns' step-length scatter was 2.3 % (town1) and 2.2 % (town2). Re-solved against the
+    # adjusted landmarks: 0.5 % and 0.6 %; the 15 fps town1 lap's turns 3.7 -> 1.2 %, t_rel
+    # 0.224 -> 0.220 %; the 51 KITTI frames' scatter 1.65 -> 0.45 %, drift 0.8943 -> 0.8946 %,
+    # ATE 0.067 -> 0.066 m (python -m eval.bench_vo --run RUN ..., see its docstring).
     refine_frames: bool = Field(
-        False,
+        True,
         description="re-estimate the frames between keyframes against the landmarks as bundle "
         "adjustment left them, once their keyframe has left the window (result() only)",
     )

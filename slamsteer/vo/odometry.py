@@ -46,9 +46,9 @@ from slamsteer.vo.local_ba import (
 )
 from slamsteer.vo.types import FrameEstimate, Keyframe, OdometryEdge, TrackStatus, VOResult
 
-#: Levenberg-Marquardt of :meth:`StereoOdometry._refine_frames`: it starts within millimetres
-#: (3, 5 and 20 iterations gave the same poses on the KITTI excerpt and a town1 drive).
-REFINE_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 5, 1e-10)
+#: Gauss-Newton steps of :meth:`StereoOdometry._refine_frames`: it starts within millimetres,
+#: and 1, 2, 3 steps or OpenCV's LM gave the same figures on the KITTI excerpt and a town1 drive.
+REFINE_STEPS = 1
 
 
 def _scale_motion(a_from_b: np.ndarray, factor: float) -> np.ndarray:
@@ -482,7 +482,7 @@ class StereoOdometry:
         self, pending: list[tuple[int, int, np.ndarray, np.ndarray]]
     ) -> dict[int, np.ndarray]:
         """Re-estimate the pose of frames tracked between keyframes against the landmarks as
-        bundle adjustment left them (Levenberg-Marquardt on the frame's own PnP inliers, from
+        bundle adjustment left them (Gauss-Newton on the frame's own PnP inliers, from
         its pose through its keyframe's current pose; they agreed to ``pnp_reprojection_px``
         when tracked). Tracking used landmarks in two frames at once: the ones a window adjusted,
         and the newest keyframe's own, still where its pose before adjustment put them; in turns
@@ -497,15 +497,34 @@ class StereoOdometry:
                 continue
             kf_world = self._keyframes[kf_id].world_from_cam
             cam_from_world = invert(kf_world @ self._frames[i].kf_from_cam)
-            rvec = cv2.Rodrigues(cam_from_world[:3, :3])[0]
-            tvec = cam_from_world[:3, 3].reshape(3, 1).copy()
             obj, img = self._lm_xyz[lm[use]], pts[use].astype(np.float64)
-            rvec, tvec = cv2.solvePnPRefineLM(obj, img, self.K, None, rvec, tvec, REFINE_CRITERIA)
-            refined = np.eye(4)
-            refined[:3, :3] = cv2.Rodrigues(rvec)[0]
-            refined[:3, 3] = tvec.reshape(3)
-            out[i] = invert(kf_world) @ invert(refined)
+            for _ in range(REFINE_STEPS):
+                cam_from_world = self._gauss_newton_pose(cam_from_world, obj, img)
+            out[i] = invert(kf_world) @ invert(cam_from_world)
         return out
+
+    def _gauss_newton_pose(
+        self, cam_from_world: np.ndarray, obj: np.ndarray, img: np.ndarray
+    ) -> np.ndarray:
+        """One Gauss-Newton step of ``cam_from_world`` (4x4) on the reprojection error of
+        landmarks ``obj`` (N, 3) world metres seen at ``img`` (N, 2) pixels (left perturbation
+        ``exp([w, v]) @ cam_from_world``)."""
+        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+        p = obj @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+        x, y, iz = p[:, 0], p[:, 1], 1.0 / p[:, 2]
+        xz, yz = x * iz, y * iz
+        res = np.concatenate([fx * xz + cx - img[:, 0], fy * yz + cy - img[:, 1]])
+        zero = np.zeros_like(x)
+        ju = np.stack(
+            [-fx * xz * yz, fx * (1 + xz * xz), -fx * yz, fx * iz, zero, -fx * xz * iz], 1
+        )
+        jv = np.stack([-fy * (1 + yz * yz), fy * xz * yz, fy * xz, zero, fy * iz, -fy * yz * iz], 1)
+        J = np.concatenate([ju, jv])
+        delta = np.linalg.solve(J.T @ J, -J.T @ res)
+        step = np.eye(4)
+        step[:3, :3] = cv2.Rodrigues(delta[:3])[0]
+        step[:3, 3] = delta[3:]
+        return step @ cam_from_world
 
     def _reject_outliers(self, window: list[int], max_px: float) -> None:
         """Drop the stereo observations of the ``window`` keyframes whose (uL, uR, v) residual
