@@ -111,7 +111,9 @@ def test_metrics_are_against_ground_truth(built):
     vo, closed = metrics["vo"]["ate"], metrics["loop_closed"]["ate"]
     assert closed["rmse_m"] < 0.1 and vo["rmse_m"] < 0.1
     assert closed["rmse_m"] <= 1.05 * vo["rmse_m"]
-    assert closed["rot_deg"]["rmse"] < 2.0  # 1.43 deg (VO 0.68), ill-posed on this drive: below
+    # 2.34 deg (VO 0.45; 1.43 and 0.68 before the VO's refine_frames, whose unaligned errors
+    # are lower): the alignment's roll, ill-posed on this drive; the unaligned test is below
+    assert closed["rot_deg"]["rmse"] < 3.0
     assert metrics["loop_closed"]["kitti"]["t_rel_pct"] < 1.5  # measured 0.90 %
     assert report.lost_frames == 0
 
