@@ -95,7 +95,7 @@ def test_corner_at_10_fps_tracks_within_the_scatter_bound(corner):
     rep = turn_report(poses, est, np.array([f.timestamp for f in frames]))
     turn = rep["turn"]
     assert turn["steps"] == 20 and turn["max_rate_dps"] == pytest.approx(TURN_DEG * FPS)
-    # measured 0.97 % scatter, mean 1.001 (issue 17's target: <= 2 % in turns)
+    # measured 0.40 % scatter, mean 1.003 (0.97 % without refine_frames; issue 17: <= 2 %)
     assert turn["ratio_std"] <= 0.02
     assert abs(turn["ratio_mean"] - 1.0) <= 0.01
     assert turn["t_rel_pct"] <= 1.0
