@@ -437,7 +437,9 @@ def test_metrics_of_the_map_poses_against_the_ground_truth(demo, tmp_path):
     proc = ok(run("metrics", run_dir / "gt" / "poses.txt", est, "--json", tmp_path / "m.json"))
     metrics = json.loads((tmp_path / "m.json").read_text())
     stored = json.loads((demo["out"] / "map" / "metrics.json").read_text())["loop_closed"]
-    assert metrics["ate"]["rmse_m"] == pytest.approx(stored["ate"]["rmse_m"], rel=1e-9)
+    # the file holds 10 significant digits (%.9e): positions of ~100 m to ~1e-7 m, so the ATE
+    # read back agrees to about 1e-7 relative, not to the last digit (2.3e-9 off measured)
+    assert metrics["ate"]["rmse_m"] == pytest.approx(stored["ate"]["rmse_m"], rel=1e-6)
     assert "ATE" in proc.stdout
     same = ok(run("metrics", run_dir / "gt" / "poses.txt", run_dir / "gt" / "poses.txt",
                   "--json", tmp_path / "z.json"))  # fmt: skip
