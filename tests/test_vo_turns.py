@@ -95,7 +95,7 @@ def test_corner_at_10_fps_tracks_within_the_scatter_bound(corner):
     rep = turn_report(poses, est, np.array([f.timestamp for f in frames]))
     turn = rep["turn"]
     assert turn["steps"] == 20 and turn["max_rate_dps"] == pytest.approx(TURN_DEG * FPS)
-    # measured 0.97 % scatter, mean 1.001 (issue 17's target: <= 2 % in turns)
+    # measured 0.40 % scatter, mean 1.003 (0.97 % without refine_frames; issue 17: <= 2 %)
     assert turn["ratio_std"] <= 0.02
     assert abs(turn["ratio_mean"] - 1.0) <= 0.01
     assert turn["t_rel_pct"] <= 1.0
@@ -125,3 +125,50 @@ def test_landmarks_seen_by_one_keyframe_follow_its_adjusted_pose(corner):
     assert worst_offset_m(moved) < 1e-6
     kept, _ = _track(corner)
     assert worst_offset_m(kept) > 1e-4
+
+
+def test_turn_report_splits_turns_from_straights():
+    """Steps 5 % long in the turn only: the turn part shows it, the straights do not; each part's
+    time per frame is the mean of its frames' times, its ATE grows only where the error is."""
+    gt = corner_trajectory(3, 20, 3)
+    steps = np.linalg.inv(gt[:-1]) @ gt[1:]
+    est = [gt[0]]
+    for i, step in enumerate(steps):
+        step = step.copy()
+        if 3 <= i < 23:  # the turning steps
+            step[:3, 3] *= 1.05
+        est.append(est[-1] @ step)
+    times = np.arange(len(gt)) / FPS
+    frame_ms = np.where((np.arange(len(gt)) >= 4) & (np.arange(len(gt)) <= 23), 30.0, 10.0)
+    rep = turn_report(gt, np.array(est), times, frame_ms=frame_ms)
+    turn, straight = rep["turn"], rep["straight"]
+    assert (turn["steps"], straight["steps"]) == (20, 5)
+    assert turn["ratio_mean"] == pytest.approx(1.05) and turn["ratio_std"] == pytest.approx(0.0)
+    assert straight["ratio_mean"] == pytest.approx(1.0)
+    assert (turn["ms_per_frame"], straight["ms_per_frame"]) == (30.0, 10.0)
+    exact = turn_report(gt, gt, times)
+    assert exact["turn"]["ate_m"] == pytest.approx(0.0, abs=1e-9)
+    assert exact["turn"]["ms_per_frame"] is None
+    assert turn["ate_m"] > 0.05
+
+
+def test_frames_refined_against_the_adjusted_landmarks_keep_the_corner_steps_even(corner):
+    """``refine_frames`` re-solves the frames between keyframes against the landmarks as bundle
+    adjustment left them: the turn's step-length scatter falls (measured 0.97 % without, 0.40 %
+    with), and nothing the tracking made changes (keyframes, their poses, the frame count)."""
+    poses = corner[1]
+    times = np.arange(len(poses)) / FPS
+    plain, _ = _track(corner, refine_frames=False)
+    refined, _ = _track(corner, refine_frames=True)
+    assert len(refined.keyframes) == len(plain.keyframes) < len(poses)
+    for a, b in zip(plain.keyframes, refined.keyframes):
+        np.testing.assert_array_equal(a.world_from_cam, b.world_from_cam)
+    est = np.array([f.world_from_cam for f in refined.frames])
+    turn = turn_report(poses, est, times)["turn"]
+    assert turn["ratio_std"] <= 0.006
+    assert abs(turn["ratio_mean"] - 1.0) <= 0.01
+    moved = [
+        np.linalg.norm(a.world_from_cam[:3, 3] - b.world_from_cam[:3, 3])
+        for a, b in zip(plain.frames, refined.frames)
+    ]
+    assert max(moved) > 1e-4  # the frames between keyframes did move
