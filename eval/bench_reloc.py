@@ -320,6 +320,21 @@ def bench_kitti(path: Path, rconf: RelocalizeConfig, cache: Path | None) -> dict
     return rep
 
 
+def split_overrides(items: list[str], ap: argparse.ArgumentParser) -> tuple[dict, dict]:
+    """``--set KEY=VALUE`` items split into RelocalizeConfig and MultiSessionConfig fields
+    (``ap.error`` on a key of neither)."""
+    rset, mset = {}, {}
+    for item in items:
+        key, _, value = item.partition("=")
+        if key in RelocalizeConfig.model_fields:
+            rset[key] = value
+        elif key in MultiSessionConfig.model_fields:
+            mset[key] = value
+        else:
+            ap.error(f"--set {key}: no such config field")
+    return rset, mset
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -337,15 +352,7 @@ def main() -> None:
         help="override a RelocalizeConfig or MultiSessionConfig field",
     )
     args = ap.parse_args()
-    rset, mset = {}, {}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        if key in RelocalizeConfig.model_fields:
-            rset[key] = value
-        elif key in MultiSessionConfig.model_fields:
-            mset[key] = value
-        else:
-            ap.error(f"--set {key}: no such config field")
+    rset, mset = split_overrides(args.set, ap)
     rconf, mconf = RelocalizeConfig(**rset), MultiSessionConfig(**mset)
     if rset or mset:
         print(f"config overrides: {rset | mset}")

@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from eval.bench_reloc import split_overrides
 from slamsteer.geometry import invert
 from slamsteer.io.sequence import open_sequence
 from slamsteer.mapping.config import MultiSessionConfig, RelocalizeConfig
@@ -240,15 +241,7 @@ def main() -> None:
             ap.error("--table reads --json FILE")
         print(markdown_table(json.loads(args.json.read_text())["weathers"]))
         return
-    rset, mset = {}, {}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        if key in RelocalizeConfig.model_fields:
-            rset[key] = value
-        elif key in MultiSessionConfig.model_fields:
-            mset[key] = value
-        else:
-            ap.error(f"--set {key}: no such config field")
+    rset, mset = split_overrides(args.set, ap)
     rconf, mconf = RelocalizeConfig(**rset), MultiSessionConfig(**mset)
     settings = {
         "map": str(args.map.resolve()),
