@@ -65,7 +65,7 @@ from slamsteer.labels.observe import OBSERVATION_SIZE
 from slamsteer.learn.config import check_resume_settings
 from slamsteer.learn.model import to_tensor
 from slamsteer.learn.runtime import set_threads
-from slamsteer.learn.trainer import save_checkpoint
+from slamsteer.learn.trainer import save_epoch
 
 GAN_FORMAT = "slamsteer-gan-1"
 #: The weathers of the paper's study (issue 14) besides CloudyNoon; ``all`` adds the rest.
@@ -790,8 +790,7 @@ def train_gan(config: GANConfig, out_dir: str | os.PathLike, resume: bool = Fals
             "data": data.identity,
             "history": history,
         }
-        save_checkpoint(out / "last.pt", ckpt)
-        write_text(out / "metrics.jsonl", "".join(json.dumps(h) + "\n" for h in history))
+        save_epoch(out, ckpt, history)
         if show:
             tqdm.write(
                 f"epoch {epoch + 1}: g_adv {last['g_adv']:.3f} cycle {last['cycle']:.4f} "

@@ -26,7 +26,6 @@ run it unchanged; checkpoints add ``student`` (teacher and GAN paths, weathers).
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import sys
@@ -40,7 +39,6 @@ from pydantic import Field
 
 from slamsteer.config import StageConfig
 from slamsteer.errors import UserError
-from slamsteer.io.atomic import write_text
 from slamsteer.learn.config import check_resume_settings
 from slamsteer.learn.gan import device as gan_device
 from slamsteer.learn.model import SteeringNet, one_hot, to_tensor
@@ -105,7 +103,7 @@ def train_student(config: StudentConfig, out_dir: str | os.PathLike, resume: boo
     from slamsteer.learn.config import TrainConfig
     from slamsteer.learn.controller import Controller
     from slamsteer.learn.data import dataset_identity, read_labels, split_masks
-    from slamsteer.learn.trainer import CHECKPOINT_FORMAT, _check_out, save_checkpoint
+    from slamsteer.learn.trainer import CHECKPOINT_FORMAT, _check_out, save_epoch
 
     out = Path(out_dir)
     _check_out(out, resume)
@@ -221,10 +219,7 @@ def train_student(config: StudentConfig, out_dir: str | os.PathLike, resume: boo
             "best_val_mae": best,
             "student": {"teacher": config.teacher, "gan": config.gan, "weathers": weathers},
         }
-        save_checkpoint(out / "last.pt", ckpt)
-        if improved:
-            save_checkpoint(out / "best.pt", ckpt)
-        write_text(out / "metrics.jsonl", "".join(json.dumps(h) + "\n" for h in history))
+        save_epoch(out, ckpt, history, improved)
         if show:
             tqdm.write(
                 f"epoch {epoch + 1}: train feature MSE {last['train_feature_mse']:.4f}, val "

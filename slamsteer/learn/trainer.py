@@ -102,6 +102,15 @@ def save_checkpoint(path: Path, obj: dict) -> None:
         torch.save(obj, handle)
 
 
+def save_epoch(out: Path, ckpt: dict, history: list[dict], improved: bool = False) -> None:
+    """One epoch's outputs in ``out``, each atomic: ``last.pt``, ``best.pt`` when ``improved``,
+    ``metrics.jsonl`` (one JSON line per epoch of ``history``)."""
+    save_checkpoint(out / "last.pt", ckpt)
+    if improved:
+        save_checkpoint(out / "best.pt", ckpt)
+    write_text(out / "metrics.jsonl", "".join(json.dumps(h) + "\n" for h in history))
+
+
 def _check_out(out: Path, resume: bool) -> None:
     has_run = (out / "last.pt").exists()
     if resume and not has_run:
@@ -262,10 +271,7 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False)
                 "history": history,
                 "best_val_mae": best,
             }
-            save_checkpoint(out / "last.pt", ckpt)
-            if improved:
-                save_checkpoint(out / "best.pt", ckpt)
-            write_text(out / "metrics.jsonl", "".join(json.dumps(h) + "\n" for h in history))
+            save_epoch(out, ckpt, history, improved)
             if show:
                 tqdm.write(
                     f"epoch {epoch + 1}: train L1 {last['train_loss']:.4f}, val MAE dy "
