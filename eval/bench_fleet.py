@@ -8,6 +8,9 @@ memory at 10 and 50 runs, and the extrapolation to 1,000 runs of 1 km.
         [--driver-runs 10 50] [--driver-frames 15] [--driver-map MAP] [--driver-src RUN ...]
         [--driver-code CHECKOUT] [--merge-laps 1 4] [--reference-runs 10 50] [--json out.json]
 
+`--pin on` binds every thread of each worker to cores 0 .. W-1 after the warm-up (a free worker
+also runs Ray's threads on a second core: 1.2 cores for "one" worker on an idle machine).
+
 Runs: excerpts of the source runs (``--frames`` consecutive frames from spread-out offsets),
 written as new run folders under ``OUT/runs`` whose images are symlinks to the source PNGs (the
 map refuses a folder it already holds, so the copies have new names). Each measurement starts a
@@ -120,8 +123,33 @@ def bench_config(map_dir: Path, min_relocalized: int | None = None):
     return MapConfig.from_dict(data, source="bench_fleet")
 
 
-def throughput(map_dir: Path, runs: list[Path], warm: list[Path], workers: int, staging: Path):
-    """One measurement: warm-up (one task per worker), then ``runs`` timed; dict of figures."""
+def pin_workers(pids: list[int], cores: set[int]) -> int:
+    """Bind every thread of each worker process ``pids`` to the CPU set ``cores`` (Linux
+    ``sched_setaffinity`` per thread id under ``/proc/PID/task``); the number of threads bound.
+    A task's CPU seconds count all of its worker's threads (Ray's own among them), so without
+    this one worker on an idle 2-core machine obtains about 1.2 cores, not one."""
+    bound = 0
+    for pid in pids:
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            try:
+                os.sched_setaffinity(int(task.name), cores)
+                bound += 1
+            except (ProcessLookupError, PermissionError):
+                pass  # a thread that ended meanwhile
+    return bound
+
+
+def throughput(
+    map_dir: Path,
+    runs: list[Path],
+    warm: list[Path],
+    workers: int,
+    staging: Path,
+    pin: bool = False,
+):
+    """One measurement: warm-up (one task per worker), then ``runs`` timed; dict of figures.
+    ``pin``: after the warm-up, bind the workers' threads to cores ``0 .. workers-1`` so that W
+    workers get W cores at most (:func:`pin_workers`)."""
     from slamsteer.fleet import RayExecutor
 
     cfg = bench_config(map_dir)
@@ -141,6 +169,10 @@ def throughput(map_dir: Path, runs: list[Path], warm: list[Path], workers: int, 
         t0 = time.perf_counter()
         w = ex.map(one_thread_task, calls(warm[:workers], "w"), [str(r) for r in warm])
         t_warm = time.perf_counter() - t0
+        pinned = 0
+        if pin:
+            pids = sorted({o.value["pid"] for o in w if o.ok})
+            pinned = pin_workers(pids, set(range(workers)))
         t0 = time.perf_counter()
         out = ex.map(one_thread_task, calls(runs, "m"), [str(r) for r in runs])
         wall = time.perf_counter() - t0
@@ -173,6 +205,7 @@ def throughput(map_dir: Path, runs: list[Path], warm: list[Path], workers: int, 
         "worker_cpu_s": per_worker_cpu(out),
         "worker_cpu_share": {pid: round(cpu / wall, 3) for pid, cpu in per_worker_cpu(out).items()},
         "worker_peak_rss_mb": round(max(o.value["peak_rss_mb"] for o in w + out), 1),
+        "pinned_threads": pinned,
         "load_before": before,
         "load_after": after,
     }
@@ -226,6 +259,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--runs", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument(
+        "--pin",
+        nargs="+",
+        choices=["off", "on"],
+        default=["off", "on"],
+        help="measure with the workers free (off) and/or bound to W cores (on)",
+    )
     ap.add_argument("--driver-runs", type=int, nargs="*", default=[10, 50])
     ap.add_argument("--driver-frames", type=int, default=15)
     ap.add_argument("--json", type=Path, default=None)
@@ -287,17 +327,25 @@ def main(argv: list[str] | None = None) -> None:
     runs = excerpts(srcs, args.out / "runs", args.runs, args.frames, f"x{args.frames}")
     warm = excerpts(srcs[::-1], args.out / "runs", 2, args.frames, f"w{args.frames}")
     for rep in range(args.repeats):
-        for w in args.workers:
-            r = throughput(args.map, runs, warm, w, args.out / "staging")
-            r["repeat"] = rep
-            results["throughput"].append(r)
-            print(json.dumps(r), flush=True)
-    by_w = {
-        w: [r["runs_per_hour"] for r in results["throughput"] if r["workers"] == w]
-        for w in args.workers
-    }
-    if 1 in by_w and 2 in by_w:
-        results["ratio_2_over_1"] = [round(b / a, 3) for a, b in zip(by_w[1], by_w[2])]
+        for pin in args.pin:
+            for w in args.workers:
+                r = throughput(args.map, runs, warm, w, args.out / "staging", pin == "on")
+                r.update(repeat=rep, pin=pin)
+                results["throughput"].append(r)
+                print(json.dumps(r), flush=True)
+    for pin in args.pin:
+        by_w = {
+            w: [
+                r["runs_per_hour"]
+                for r in results["throughput"]
+                if r["workers"] == w and r["pin"] == pin
+            ]
+            for w in args.workers
+        }
+        if 1 in by_w and 2 in by_w:
+            ratios = [round(b / a, 3) for a, b in zip(by_w[1], by_w[2])]
+            results[f"ratio_2_over_1_pin_{pin}"] = ratios
+            print(f"2 workers / 1 worker, pin {pin}: {ratios} (each pair measured back to back)")
     results["driver"] = []
     n_max = max(args.driver_runs, default=0)
     dsrcs = args.driver_src or srcs
