@@ -250,3 +250,32 @@ def test_a_given_checkpoint_replaces_the_training_cell(tiny_data, tmp_path):
     assert cell["checkpoint"] == str(best.resolve()) and cell["given"]
     assert cell["checkpoint_sha256"] == common.file_sha256(best)
     assert not ctx.cache.records  # nothing trained
+
+
+def test_split_by_road_pools_each_side_and_recorded_road_reads_the_runs(tmp_path):
+    from tests.test_episodes_on_road import _run_with_path
+
+    cell = {
+        "per_episode": {
+            "name": ["a", "b", "c"],
+            "in_lane_steps": [10, 0, 5],
+            "counted_steps": [10, 10, 10],
+        }
+    }
+    split = common.split_by_road(cell, {"a", "c"})
+    assert split["on"]["value"] == pytest.approx(15 / 20) and split["on"]["episodes"] == 2
+    assert split["off"]["value"] == 0.0 and split["off"]["episodes"] == 1
+
+    # a recorded drive along one town1 corner: that episode is on the recorded road, most not
+    from slamsteer.sim.town import load_town
+
+    every = make_episodes(load_town("town1"), DriveConfig(town="town1"))
+    turn = next(e for e in every if e.kind == "corner")
+    s = np.arange(turn.start_s - 5.0, turn.end_s + 5.0, 0.5)
+    x, y, _ = turn.route.pose_at(s)
+    _run_with_path(tmp_path / "runs" / "run_000", np.stack([x, y], axis=1))
+    data = common.StudyData(tmp_path, {"town1": {}}, {"town1": tmp_path / "runs"})
+    ctx = common.Context(common.Cache(tmp_path / "cache", quiet=True), data, tiny_settings())
+    road = ctx.recorded_road("town1")
+    assert turn.name in road and len(road) < len(every) // 4
+    assert ctx.recorded_road("oracle") == frozenset()  # no such runs: nothing is on its road

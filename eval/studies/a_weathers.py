@@ -68,6 +68,11 @@ def run(ctx: common.Context) -> dict:
             cfg = common.drive_config(settings, weather=weather)
             table[name][weather] = ctx.drive(STUDY, name, cell["checkpoint"], cfg)
     refs = {r: ctx.drive(STUDY, r, r, common.drive_config(settings)) for r in REFERENCES}
+
+    def road(name: str) -> frozenset[str]:
+        """The episodes on the road ``name``'s training drives covered (the oracle: its own)."""
+        return ctx.recorded_road("oracle" if name == "oracle" else "town1")
+
     doc = {
         "study": STUDY,
         "quick": settings.quick,
@@ -82,11 +87,18 @@ def run(ctx: common.Context) -> dict:
                 "left_road": {w: c["left_road"] for w, c in table[name].items()},
                 "by_manoeuvre": {w: c["by_manoeuvre"] for w, c in table[name].items()},
                 "pooled_all_weathers": common.pooled_in_lane(list(table[name].values())),
+                "by_road": {w: common.split_by_road(c, road(name)) for w, c in table[name].items()},
             }
             for name in table
         },
+        "on_road_episodes": {name: len(road(name)) for name in table},
         "references": {
-            r: {"in_lane": c["in_lane"], "episodes": c["episodes"]} for r, c in refs.items()
+            r: {
+                "in_lane": c["in_lane"],
+                "episodes": c["episodes"],
+                "by_road": common.split_by_road(c, road("town1")),
+            }
+            for r, c in refs.items()
         },
         "not_run": missing,
     }  # fmt: skip

@@ -77,6 +77,7 @@ def run(ctx: common.Context) -> dict:
                 STUDY, f"vo_k{k}", cell["checkpoint"], camera_config(settings, axis, value)
             )
             grid[k][f"{axis}={value:g}"] = drive
+    road = ctx.recorded_road("town1")  # the episodes on the road the training drives covered
     doc = {
         "study": STUDY,
         "quick": settings.quick,
@@ -87,9 +88,11 @@ def run(ctx: common.Context) -> dict:
                 "val_mae_dy_m": models[k]["val_mae_dy_m"],
                 "in_lane": {cam: c["in_lane"] for cam, c in grid[k].items()},
                 "pooled_over_cameras": common.pooled_in_lane(list(grid[k].values())),
+                "by_road": common.split_by_road(grid[k]["none=0"], road),
             }
             for k in grid
         },
+        "on_road_episodes": len(road),
     }
     common.write_result(STUDY, doc, ctx.results)
     plt, save = common.figure(ctx.results, STUDY)

@@ -205,6 +205,9 @@ class StudyData:
 
     root: Path
     towns: dict[str, dict[str, Path]]
+    #: the recorded run folders (``town1``, ``town2``, ``oracle``): their ``gt/vehicle.csv``
+    #: says which test episodes lie on the road the training drives covered
+    run_dirs: dict[str, Path] = field(default_factory=dict)
 
     @classmethod
     def load(cls, root: str | os.PathLike) -> StudyData:
@@ -232,9 +235,14 @@ class StudyData:
                 towns.setdefault(oracle_town, {})["oracle"] = path(datasets["oracle"])
             if not towns:
                 raise UserError(f"{manifest}: no 'datasets' or 'maps'")
-            return cls(root, towns)
+            runs = {k: path(v) for k, v in (doc.get("runs") or {}).items()}
+            return cls(root, towns, runs)
         if (root / "map" / "map.json").is_file() and (root / "ds" / "labels.parquet").is_file():
-            return cls(root, {"town1": {"map": root / "map", "labels": root / "ds"}})
+            return cls(
+                root,
+                {"town1": {"map": root / "map", "labels": root / "ds"}},
+                {"town1": root / "runs"},
+            )
         raise UserError(
             f"{root}: no manifest.json (python -m eval.studies.data --out DIR) and no "
             "map/ + ds/ folders"
@@ -249,6 +257,15 @@ class StudyData:
         return (
             path if (path / ("map.json" if what == "map" else "labels.parquet")).is_file() else None
         )
+
+    def recorded_runs(self, source: str) -> list[Path]:
+        """The run folders of ``source`` (a town, or ``oracle``) that hold ``gt/vehicle.csv``
+        (the simulator's record of where the car drove); [] when there are none."""
+        folder = self.run_dirs.get(source)
+        if folder is None or not folder.is_dir():
+            return []
+        runs = [p.parent.parent for p in folder.glob("**/gt/vehicle.csv")]
+        return sorted(set(runs))
 
     def runs(self, town: str) -> int:
         """Runs in ``town``'s labels dataset (0 without one)."""
@@ -500,6 +517,7 @@ class Context:
     results: Path = RESULTS
     #: model name (``vo_multi``, ``vo_k3``, ...) -> a checkpoint to use instead of training one
     checkpoints: dict[str, Path] = field(default_factory=dict)
+    _recorded: dict[tuple[str, str], frozenset[str]] = field(default_factory=dict, repr=False)
 
     def model(
         self, kind: str, study: str, town: str = "town1", k: int | None = None, seed: int = 0
@@ -535,6 +553,26 @@ class Context:
         params.update(tag or {})
         return drive_cell(self.cache, DRIVES, params, controller, config, label=study, **kw)
 
+    def recorded_road(self, source: str, town: str = "town1") -> frozenset[str]:
+        """Names of ``town``'s test episodes (the default :class:`DriveConfig`'s) whose lane
+        stays within 3 m of where ``source``'s recorded drives went
+        (:func:`slamsteer.drive.episodes.on_recorded_road`): the road a model trained on them
+        has seen. Empty when ``source`` has no recorded runs with ground truth."""
+        key = (source, town)
+        if key not in self._recorded:
+            from slamsteer.drive import DriveConfig, make_episodes
+            from slamsteer.drive.episodes import on_recorded_road
+            from slamsteer.sim.town import load_town
+
+            runs = self.data.recorded_runs(source)
+            names: frozenset[str] = frozenset()
+            if runs:
+                every = make_episodes(load_town(town), DriveConfig(town=town))
+                keep = set(on_recorded_road(every, runs))
+                names = frozenset(e.name for e in every if e.index in keep)
+            self._recorded[key] = names
+        return self._recorded[key]
+
     def max_k(self, town: str = "town1") -> int:
         return min(10, self.data.runs(town))
 
@@ -564,6 +602,22 @@ def pooled_in_lane(cells: list[dict], bootstrap: int = 2000, seed: int = 0) -> d
         "high": float(hi),
         "episodes": n,
     }
+
+
+def split_by_road(cell: dict, on_road: set[str] | frozenset[str]) -> dict:
+    """The pooled in-lane ratio (:func:`pooled_in_lane`) of a drive cell's episodes whose
+    lane stays on the road the training drives covered (``on_road``: episode names, from
+    :meth:`Context.recorded_road`) and of the others: {"on": ..., "off": ...}, each with its
+    interval and episode count."""
+    per = cell["per_episode"]
+    names = per["name"]
+
+    def part(keep: bool) -> dict:
+        ix = [i for i, n in enumerate(names) if (n in on_road) == keep]
+        sub = {k: [per[k][i] for i in ix] for k in ("in_lane_steps", "counted_steps")}
+        return pooled_in_lane([{"per_episode": sub}])
+
+    return {"on": part(True), "off": part(False)}
 
 
 def episodes_for_halfwidth(cell: dict, target: float = 0.03, seed: int = 0, draws: int = 5) -> dict:
