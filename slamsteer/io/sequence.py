@@ -3,7 +3,11 @@
 ``open_sequence(path)`` recognises:
 
 - ``run``: our recordings (``image_2``/``image_3``, ``calib.txt`` with ``P2:``/``P3:``,
-  ``times.txt``, ``meta.json``; ground truth under ``gt/poses.txt``);
+  ``times.txt``, ``meta.json``; ground truth under ``gt/poses.txt``). A run whose ``image_3/``
+  folder is gone (the studies' data command drops the right images once the run is in its map)
+  opens *left-only*: ``stereo`` is False, ``right_paths`` is empty, ``left_paths``,
+  ``left_gray``, calibration, timestamps and ground truth work, and reading a stereo pair
+  (``seq[i]``: VO, mapping, relocalization, dense fusion) is a one-line UserError naming the run;
 - ``kitti_odometry``: ``image_0``/``image_1`` (grey) or ``image_2``/``image_3`` with
   ``calib.txt`` (labelled P0..P3), ``times.txt``, optional ``poses.txt`` beside them;
 - ``lr``: ``image_l``/``image_r`` with a two-line unlabelled ``calib.txt`` and optional
@@ -71,7 +75,8 @@ class StereoSequence(Protocol):
     ``layout``: the reader that opened it (a :data:`LOADERS` key; ``"run"``, our recordings, has
     the simulator's z-up world as GT world), ``""`` for a source that is no folder layout.
     ``left_paths``: the left image file of each frame (``len(self)`` paths under ``path``),
-    empty for a source without image files.
+    empty for a source without image files. ``stereo``: False for a left-only run (module
+    docstring), whose stereo pairs cannot be read.
     """
 
     name: str
@@ -82,6 +87,7 @@ class StereoSequence(Protocol):
     timestamps: np.ndarray
     gt_world_from_cam: np.ndarray | None
     meta: dict
+    stereo: bool
 
     def __len__(self) -> int: ...
 
@@ -110,7 +116,8 @@ def read_image(path: Path, color: bool) -> np.ndarray:
 
 @dataclass
 class FolderSequence:
-    """A stereo sequence of two image folders with one calibration (any accepted layout)."""
+    """A stereo sequence of two image folders with one calibration (any accepted layout).
+    ``right_paths`` empty: a left-only run (module docstring); ``__getitem__`` refuses it."""
 
     path: Path
     layout: str
@@ -126,12 +133,27 @@ class FolderSequence:
     def name(self) -> str:
         return self.path.name
 
+    @property
+    def stereo(self) -> bool:
+        """Whether the right images are there (False: a left-only run)."""
+        return bool(self.right_paths)
+
     def __len__(self) -> int:
         return len(self.left_paths)
+
+    def require_stereo(self, what: str = "this stage") -> None:
+        """UserError (one line, naming the run) when the right images are not there."""
+        if not self.stereo:
+            raise UserError(
+                f"{self.path}: left images only (its right images, image_3/, were discarded); "
+                f"{what} needs the stereo pairs: re-record the run (slamsteer record resumes "
+                "it byte-identical) or rerun the data command without discarding images"
+            )
 
     def __getitem__(self, index: int) -> StereoFrame:
         if not -len(self) <= index < len(self):
             raise IndexError(index)
+        self.require_stereo("reading a stereo pair (VO, mapping, relocalization, dense fusion)")
         index %= len(self)
         left = read_image(self.left_paths[index], self.color)
         right = read_image(self.right_paths[index], self.color)
@@ -170,6 +192,34 @@ def _read_times(path: Path, count: int, fps: float) -> np.ndarray:
     return np.arange(count, dtype=np.float64) / fps
 
 
+def _check_right(
+    path: Path,
+    left_dir: Path,
+    right_dir: Path,
+    left_paths: list[Path],
+    right_paths: list[Path],
+    probe: np.ndarray,
+) -> None:
+    """UserError unless the right images pair with the left ones (count, names, size)."""
+    if len(left_paths) != len(right_paths):
+        raise UserError(
+            f"{path}: {len(left_paths)} left images ({left_dir.name}) but {len(right_paths)} right "
+            f"({right_dir.name})"
+        )
+    if [p.name for p in left_paths] != [p.name for p in right_paths]:
+        raise UserError(
+            f"{path}: left and right image names differ ({left_dir.name} vs {right_dir.name})"
+        )
+    probe_r = cv2.imread(str(right_paths[0]), cv2.IMREAD_UNCHANGED)
+    if probe_r is None:
+        raise UserError(f"{right_paths[0]}: unreadable image")
+    if probe.shape[:2] != probe_r.shape[:2]:
+        raise UserError(
+            f"{path}: left images are {probe.shape[1]}x{probe.shape[0]}, right "
+            f"{probe_r.shape[1]}x{probe_r.shape[0]}"
+        )
+
+
 def _build(
     path: Path,
     layout: str,
@@ -181,30 +231,18 @@ def _build(
     fps: float,
     cam_index: int | None,
     meta: dict | None = None,
+    left_only: bool = False,
 ) -> FolderSequence:
-    left_paths, right_paths = _list_images(left_dir), _list_images(right_dir)
+    """``left_only``: ``right_dir`` is absent and the sequence opens without right images."""
+    left_paths = _list_images(left_dir)
+    right_paths = [] if left_only else _list_images(right_dir)
     if not left_paths:
         raise UserError(f"{left_dir}: no images")
-    if len(left_paths) != len(right_paths):
-        raise UserError(
-            f"{path}: {len(left_paths)} left images ({left_dir.name}) but {len(right_paths)} right "
-            f"({right_dir.name})"
-        )
-    if [p.name for p in left_paths] != [p.name for p in right_paths]:
-        raise UserError(
-            f"{path}: left and right image names differ ({left_dir.name} vs {right_dir.name})"
-        )
     probe = cv2.imread(str(left_paths[0]), cv2.IMREAD_UNCHANGED)
     if probe is None:
         raise UserError(f"{left_paths[0]}: unreadable image")
-    probe_r = cv2.imread(str(right_paths[0]), cv2.IMREAD_UNCHANGED)
-    if probe_r is None:
-        raise UserError(f"{right_paths[0]}: unreadable image")
-    if probe.shape[:2] != probe_r.shape[:2]:
-        raise UserError(
-            f"{path}: left images are {probe.shape[1]}x{probe.shape[0]}, right "
-            f"{probe_r.shape[1]}x{probe_r.shape[0]}"
-        )
+    if not left_only:
+        _check_right(path, left_dir, right_dir, left_paths, right_paths, probe)
     calib = read_calib(calib_path, probe.shape[1], probe.shape[0], cam_index)
     count = len(left_paths)
     return FolderSequence(
@@ -227,17 +265,19 @@ def _open_run(path: Path) -> FolderSequence:
             f"{path}: the recording is incomplete (interrupted); resume it with 'slamsteer record'"
         )
     fps = float(meta.get("fps", 30.0))
+    right = path / "image_3"
     return _build(
         path,
         "run",
         path / "image_2",
-        path / "image_3",
+        right,
         path / "calib.txt",
         path / "times.txt",
         path / "gt" / "poses.txt",
         fps,
         2,
         meta,
+        left_only=not right.exists(),
     )
 
 

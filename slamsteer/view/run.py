@@ -4,7 +4,8 @@
 simulator world, z up), a Transform3D per frame; ``cam/left`` and ``cam/right`` (the right one
 ``baseline`` m along the left camera's +x): static Pinholes at the logged image size and the
 images of every k-th frame (:class:`~slamsteer.view.config.ViewConfig`); ``world/runs/<run>/path``
-the ground-truth camera path; ``plots/runs/<run>/speed_mps``, ``steering_deg``,
+the ground-truth camera path (a left-only run, whose right images were discarded, logs the
+left ones); ``plots/runs/<run>/speed_mps``, ``steering_deg``,
 ``lateral_offset_m`` from ``gt/vehicle.csv``; ``info/runs/<run>/meta`` the meta.json. A run
 without ground truth (real KITTI) keeps its cameras at the world origin. The simulator writes
 no depth, so none is logged.
@@ -53,7 +54,8 @@ def log_run(scene: RerunLogger, run_dir: Path) -> list[str]:
     k = every(n, cfg.max_images)
     picked = frames[::k] if k else frames[:0]
     sent = 0
-    for side, paths in (("left", seq.left_paths), ("right", seq.right_paths)):
+    sides = (("left", seq.left_paths), ("right", seq.right_paths))
+    for side, paths in sides if seq.stereo else sides[:1]:  # left-only run: its left images
         blobs = scene.encoded_images([paths[i] for i in picked], (w, h))
         sent += scene.image_column(f"{base}/cam/{side}", picked, blobs, times[picked])
     for column, entity, scale in (
@@ -70,10 +72,11 @@ def log_run(scene: RerunLogger, run_dir: Path) -> list[str]:
 
     scene.add_view("images", rrb.Spatial2DView(name=f"{name} left", origin=f"{base}/cam/left"))
     scene.add_view("plots", rrb.TimeSeriesView(name=f"{name} drive", origin=f"plots/runs/{name}"))
+    cams = "both cameras" if seq.stereo else "the left camera (a left-only run)"
     return [
         f"run {name}: {n} frames, camera on the ground truth"
         + ("" if gt is not None else " (none)"),
-        f"  images: {every_text(k)} frame of both cameras ({sent} images) at {w}x{h} JPEG"
+        f"  images: {every_text(k)} frame of {cams} ({sent} images) at {w}x{h} JPEG"
         if k
         else "  images: none",
     ]
