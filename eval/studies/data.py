@@ -174,63 +174,93 @@ def _complete(run: Path) -> bool:
     return bool(m and m.get("complete") is True)
 
 
-def _has_images(run: Path) -> bool:
+def _has_images(run: Path, dirs: tuple[str, ...] = IMAGE_DIRS) -> bool:
+    """Whether ``run`` is complete with the last PNG of each of ``dirs`` on disk."""
     m = _meta(run)
     if not m or m.get("complete") is not True:
         return False
     n = int(m["frames"])
-    return all((run / d / f"{n - 1:06d}.png").is_file() for d in IMAGE_DIRS)
+    return all((run / d / f"{n - 1:06d}.png").is_file() for d in dirs)
+
+
+def _run_info(r) -> dict:
+    """A recorded run's entry in a record step's ``info`` (from its RunResult and meta.json;
+    ``record_seconds``: the run's own recording time, also from before a resume)."""
+    meta = _meta(r.path) or {}
+    return {
+        "frames": r.frames,
+        "rendered_now": r.rendered,
+        "status": r.status,
+        "record_seconds": meta.get("record_seconds"),
+        "driver": meta.get("driver"),
+    }
 
 
 class Recording:
-    """One ``slamsteer record`` folder: its config and run folders."""
+    """One ``slamsteer record`` folder: its config and run folders. ``drop_right``: delete a
+    run's right images as soon as a re-recording made only for its left ones is done."""
 
-    def __init__(self, folder: Path, config: RecordConfig) -> None:
-        self.folder, self.config = folder, config
+    def __init__(self, folder: Path, config: RecordConfig, drop_right: bool = False) -> None:
+        self.folder, self.config, self.drop_right = folder, config, drop_right
         self.runs = [folder / f"run_{i:03d}" for i in range(config.runs)]
 
     def record(self) -> dict:
+        """Every run (the recorder skips the complete ones, resumes an interrupted one)."""
         from slamsteer.sim.record import record
 
         results = record(self.config, self.folder, overwrite=True, progress=False)
-        runs = {}
-        for r in results:  # record_seconds: the run's own recording time (also from before a
-            meta = _meta(r.path) or {}  # resume or from an earlier process), meta.json
-            runs[r.path.name] = {
-                "frames": r.frames,
-                "rendered_now": r.rendered,
-                "status": r.status,
-                "record_seconds": meta.get("record_seconds"),
-                "driver": meta.get("driver"),
-            }
-        return {"runs": runs}
+        return {"runs": {r.path.name: _run_info(r) for r in results}}
 
-    def complete(self) -> bool:
-        return all(_complete(r) for r in self.runs)
+    def record_one(self, index: int) -> dict:
+        """Run ``index`` alone (skipped when complete with both cameras' images, resumed when
+        interrupted, re-recorded byte-identical when its images were discarded)."""
+        from slamsteer.io.lock import run_lock
+        from slamsteer.sim.record import prepare_record, record_run
 
-    def ensure_images(self, runs: list[Path] | None = None) -> None:
-        """Re-record (the recorder resumes, byte-identical) if a run's images were discarded."""
-        if not all(_has_images(r) for r in (runs or self.runs)):
-            print(f"  re-recording the discarded images of {self.folder}", flush=True)
-            self.record()
+        town = prepare_record(self.config, self.folder, overwrite=True)
+        run_dir = self.runs[index]
+        with run_lock(run_dir, f"record {run_dir.name}"):
+            r = record_run(self.config, self.folder, index, progress=False, town=town)
+        return {"runs": {run_dir.name: _run_info(r)}}
+
+    def complete(self, runs: list[Path] | None = None) -> bool:
+        return all(_complete(r) for r in (self.runs if runs is None else runs))
+
+    def ensure_images(self, runs: list[Path] | None = None, stereo: bool = True) -> None:
+        """Re-record (the recorder resumes, byte-identical) each of ``runs`` (default all) whose
+        images a stage needs were discarded: both cameras' when ``stereo`` (VO, mapping), the
+        left ones otherwise (labels), their right ones then dropped again at once when
+        ``drop_right`` (the disk holds one run's right images at a time)."""
+        need = IMAGE_DIRS if stereo else IMAGE_DIRS[:1]
+        for run in self.runs if runs is None else runs:
+            if _has_images(run, need):
+                continue
+            print(f"  re-recording the discarded images of {run}", flush=True)
+            self.record_one(self.runs.index(run))
+            if not stereo and self.drop_right:
+                _discard([run], IMAGE_DIRS[1:])
 
 
-def _discard(runs: list[Path]) -> dict:
+def _discard(runs: list[Path], dirs: tuple[str, ...] = IMAGE_DIRS) -> dict:
+    """Delete ``dirs`` of each run: renamed to ``.<dir>.discard`` first, so that a delete killed
+    halfway leaves no partial image folder a reader could take for images, and the next call
+    removes what is left of it."""
     freed = 0
     for run in runs:
-        for d in IMAGE_DIRS:
+        for d in dirs:
+            trash = run / f".{d}.discard"
+            if trash.exists():
+                freed += folder_bytes(trash)
+                shutil.rmtree(trash)
             if (run / d).is_dir():
-                trash = run / f".{d}.discard"
-                if trash.exists():
-                    shutil.rmtree(trash)
                 (run / d).rename(trash)
                 freed += folder_bytes(trash)
                 shutil.rmtree(trash)
     return {"freed_bytes": freed}
 
 
-def _discarded(runs: list[Path]) -> bool:
-    return all(not (r / d).exists() for r in runs for d in IMAGE_DIRS)
+def _discarded(runs: list[Path], dirs: tuple[str, ...] = IMAGE_DIRS) -> bool:
+    return all(not (r / x).exists() for r in runs for d in dirs for x in (d, f".{d}.discard"))
 
 
 def _dataset_info(report: dict) -> dict:
@@ -265,7 +295,7 @@ def oracle_steps(cfg: DataConfig, out: Path) -> list[Step]:
             size=cfg.size,
             seconds=cfg.oracle_seconds,
         )
-        rec = Recording(out / "oracle" / "rec" / tag, rc)
+        rec = Recording(out / "oracle" / "rec" / tag, rc, drop_right=cfg.discard_images)
         recs.append(rec)
         links.append(out / "oracle" / "runs" / tag)
         steps.append(
@@ -285,7 +315,7 @@ def oracle_steps(cfg: DataConfig, out: Path) -> list[Step]:
         from slamsteer.labels.gt_dataset import build_gt_dataset
 
         for rec, link in zip(recs, links):
-            rec.ensure_images()
+            rec.ensure_images(stereo=False)  # labels-gt reads the left images only
             link.parent.mkdir(parents=True, exist_ok=True)
             target = Path("..") / "rec" / rec.folder.name / "run_000"
             if link.is_symlink() or link.exists():
@@ -321,10 +351,9 @@ def oracle_steps(cfg: DataConfig, out: Path) -> list[Step]:
     return steps
 
 
-def town_steps(cfg: DataConfig, out: Path, town: str) -> list[Step]:
-    """A town's drives, its shared map (base, then a step per relocalized run), metrics,
-    labels, the discard."""
-    rc = RecordConfig(
+def town_record_config(cfg: DataConfig, town: str) -> RecordConfig:
+    """The RecordConfig of a town's drives."""
+    return RecordConfig(
         town=town,
         runs=cfg.town_runs,
         weather=cfg.town_weather,
@@ -333,12 +362,32 @@ def town_steps(cfg: DataConfig, out: Path, town: str) -> list[Step]:
         size=cfg.size,
         seconds=cfg.town_seconds,
     )
-    rec = Recording(out / town / "runs", rc)
+
+
+def legacy_town(out: Path, town: str, rc: RecordConfig) -> bool:
+    """Whether ``out`` holds this town's drives recorded in the first step order (format 1
+    before the per-run order): one ``<town>/record`` step of all runs, finished with the same
+    config. Such a town keeps that order and its step names and hashes, so nothing finished is
+    redone (module docstring, "Step order")."""
+    name = f"{town}/record"
+    rec = _read_record(out, name)
+    return rec is not None and rec.get("hash") == _step_hash(name, rc.model_dump(mode="json"), [])
+
+
+def town_steps(cfg: DataConfig, out: Path, town: str) -> list[Step]:
+    """A town's drives, its shared map (base, then a step per relocalized run), metrics,
+    labels, the discard; per run (record run k, map it, drop its right images) unless the town
+    was recorded in the legacy order (:func:`legacy_town`)."""
+    rc = town_record_config(cfg, town)
+    rec = Recording(out / town / "runs", rc, drop_right=cfg.discard_images)
     map_dir, ds = out / town / "map", out / town / "ds"
     rel = [f"{town}/runs/{r.name}" for r in rec.runs]
-    steps = [
-        Step(f"{town}/record", rc.model_dump(mode="json"), rel, rec.record, valid=rec.complete)
-    ]
+    legacy = legacy_town(out, town, rc)
+    steps: list[Step] = []
+    if legacy:
+        steps.append(
+            Step(f"{town}/record", rc.model_dump(mode="json"), rel, rec.record, valid=rec.complete)
+        )
 
     def map_runs() -> set[str]:
         try:
@@ -359,42 +408,65 @@ def town_steps(cfg: DataConfig, out: Path, town: str) -> list[Step]:
             "lost_frames": report.lost_frames,
         }
 
-    steps.append(
-        Step(
-            f"{town}/map/base",
-            {"map": "MapConfig defaults", "base_run": rec.runs[0].name},
-            [f"{town}/map"],
-            base,
-            after=(f"{town}/record",),
-            valid=lambda: rec.runs[0].name in map_runs(),
-        )
-    )
-    for run in rec.runs[1:]:
+    def add(run: Path) -> dict:
+        from slamsteer.mapping.build import relocalize_into_map
 
-        def add(run: Path = run) -> dict:
-            from slamsteer.mapping.build import relocalize_into_map
+        if run.name in map_runs():  # killed after the map was written, before the record
+            return {"note": "already in the map"}
+        rec.ensure_images([run])
+        added = relocalize_into_map(map_dir, [run], progress=False)[0]
+        return {"relocalized": added.relocalized, "share": added.share, "reason": added.reason}
 
-            if run.name in map_runs():  # killed after the map was written, before the record
-                return {"note": "already in the map"}
-            rec.ensure_images([run])
-            added = relocalize_into_map(map_dir, [run], progress=False)[0]
-            return {"relocalized": added.relocalized, "share": added.share, "reason": added.reason}
-
+    prev_map: str | None = None
+    for k, run in enumerate(rec.runs):
+        record_name = f"{town}/record/{run.name}"
+        if not legacy:
+            steps.append(
+                Step(
+                    record_name,
+                    rc.model_dump(mode="json"),
+                    [f"{town}/runs/{run.name}"],
+                    lambda k=k: rec.record_one(k),
+                    valid=lambda run=run: rec.complete([run]),
+                )
+            )
+        reads = (f"{town}/record",) if legacy else (record_name,)
+        if k == 0:
+            map_name = f"{town}/map/base"
+            config = {"map": "MapConfig defaults", "base_run": run.name}
+            work, after = base, reads
+        else:  # the legacy order's add steps read only the map step before them
+            map_name = f"{town}/map/add-{run.name}"
+            config = {"relocalize": "the map's config", "run": run.name}
+            work = lambda run=run: add(run)  # noqa: E731
+            after = (prev_map,) if legacy else (prev_map, record_name)
         steps.append(
             Step(
-                f"{town}/map/add-{run.name}",
-                {"relocalize": "the map's config", "run": run.name},
+                map_name,
+                config,
                 [f"{town}/map"],
-                add,
-                after=(steps[-1].name,),
+                work,
+                after=after,
                 valid=lambda run=run: run.name in map_runs(),
             )
         )
+        prev_map = map_name
+        if cfg.discard_images:  # nothing after the run's map step reads its right images
+            steps.append(
+                Step(
+                    f"{town}/discard-right/{run.name}",
+                    {"dirs": list(IMAGE_DIRS[1:])},
+                    [f"{town}/runs/{run.name}"],
+                    lambda run=run: _discard([run], IMAGE_DIRS[1:]),
+                    after=(map_name,),
+                    valid=lambda run=run: _discarded([run], IMAGE_DIRS[1:]),
+                )
+            )
 
     def metrics() -> dict:
         from slamsteer.analysis import evaluate_map
 
-        evaluate_map(map_dir)
+        evaluate_map(map_dir)  # reads the runs' ground truth: a left-only run opens
         return {"metrics": f"{town}/map/metrics.json"}
 
     steps.append(
@@ -403,7 +475,7 @@ def town_steps(cfg: DataConfig, out: Path, town: str) -> list[Step]:
             {"evaluate_map": 1},
             [f"{town}/map/metrics.json"],
             metrics,
-            after=(steps[-1].name,),
+            after=(prev_map,),
         )
     )
 
@@ -411,7 +483,7 @@ def town_steps(cfg: DataConfig, out: Path, town: str) -> list[Step]:
         from slamsteer.labels.config import LabelConfig
         from slamsteer.labels.dataset import build_dataset
 
-        rec.ensure_images()
+        rec.ensure_images(stereo=False)  # the labels read the left images only
         tmp = _fresh_tmp(ds)
         report = build_dataset(map_dir, tmp, LabelConfig(), progress=False)
         _replace_dir(tmp, ds)
@@ -449,22 +521,28 @@ def plan(cfg: DataConfig, out: Path) -> list[Step]:
     return steps
 
 
-def _record_path(out: Path, step: Step) -> Path:
-    return out / "steps" / (step.name.replace("/", "__") + ".json")
+def _record_path(out: Path, step: Step | str) -> Path:
+    name = step if isinstance(step, str) else step.name
+    return out / "steps" / (name.replace("/", "__") + ".json")
 
 
-def _read_record(out: Path, step: Step) -> dict | None:
+def _read_record(out: Path, step: Step | str) -> dict | None:
+    """The record of ``step`` (a Step or a step name) in ``steps/``; None when absent."""
     try:
         return json.loads(_record_path(out, step).read_text())
     except (OSError, ValueError):
         return None
 
 
+def _step_hash(name: str, config: dict, after: list[str]) -> str:
+    return _hash({"name": name, "config": config, "after": after})
+
+
 def hashes(steps: list[Step]) -> dict[str, str]:
     """Each step's config hash: its name, config and the hashes of the steps it reads."""
     h: dict[str, str] = {}
     for s in steps:
-        h[s.name] = _hash({"name": s.name, "config": s.config, "after": [h[a] for a in s.after]})
+        h[s.name] = _step_hash(s.name, s.config, [h[a] for a in s.after])
     return h
 
 
