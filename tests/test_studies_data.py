@@ -52,6 +52,8 @@ def built(tmp_path_factory) -> dict:
         raise Killed
 
     mp.setattr(build, "relocalize_into_map", killed)
+    seen: dict[str, dict[str, tuple[bool, bool]]] = {}
+    _spy_images(mp, build, "build_map", out / "town1" / "runs", seen, "base")
     with pytest.raises(Killed):
         studies_data.run(cfg, out)
     mp.undo()
@@ -64,7 +66,6 @@ def built(tmp_path_factory) -> dict:
         "slamsteer.sim.record.record_run",
         "slamsteer.mapping.build.build_map",
     )
-    seen: dict[str, dict[str, tuple[bool, bool]]] = {}
     _spy_images(mp, build, "relocalize_into_map", out / "town1" / "runs", seen, "relocalize")
     import slamsteer.labels.dataset as dataset
 
@@ -132,9 +133,11 @@ def test_town_steps_go_run_by_run():
 
 
 def test_right_images_go_once_the_run_is_mapped_and_labels_read_left_only(built):
-    """While run_001 is relocalized only its own right images are on disk (run_000's went after
-    the base map); the labels ran on left-only runs."""
+    """The base map is built before run_001 is recorded; while run_001 is relocalized only its
+    own right images are on disk (run_000's went after the base map); the labels ran on
+    left-only runs."""
     seen = built["seen"]
+    assert seen["base"] == {"run_000": (True, True)}
     assert seen["relocalize"] == {"run_000": (True, False), "run_001": (True, True)}
     assert seen["labels"] == {"run_000": (True, False), "run_001": (True, False)}
     labels = next(s for s in built["first"]["steps"] if s["name"] == "town1/labels")
@@ -216,7 +219,10 @@ def test_oracle_labels_resume_and_discarded_images_come_back(tmp_path, monkeypat
     rec = tmp_path / "steps" / "oracle__labels-gt.json"
     rec.write_text(json.dumps({**json.loads(rec.read_text()), "hash": "stale"}))
     log = []
+    seen: dict = {}  # labels-gt reads the left images only: the re-recorded right ones go at once
+    _spy_images(monkeypatch, gtd, "build_gt_dataset", run.parent, seen, "labels")
     m = studies_data.run(cfg, tmp_path, log=log.append)
+    assert seen["labels"] == {"run_000": (True, False)}
     assert [line.split(": ")[1].split(" ")[0] for line in log[:-1]] == [
         "cached",
         "running",
