@@ -6,11 +6,12 @@
 Records and prepares everything the studies read, in this order (the oracle's data and town1
 first): the oracle's drives (one whole lap of ``oracle_town`` in each of the 15 CARLA 0.8
 weathers, one driver each) and their ground-truth labels (``slamsteer labels-gt``); then for
-each of ``towns``: ``town_runs`` drives of the whole route in ``town_weather`` (every driver
-with its own lateral preference, up to +-0.6 m, and sway: ``meta.json`` ``driver``), the
-shared map (``slamsteer build-map`` of the base run ``run_000``, then every other run
-relocalized into it one at a time, as ``slamsteer relocalize`` does), its ``metrics.json``
-against the ground truth, and the labels (``slamsteer labels``).
+each of ``towns``, run by run: drive k of the whole route in ``town_weather`` (every driver
+with its own lateral preference, up to +-0.6 m, and sway: ``meta.json`` ``driver``), at once
+placed in the town's shared map (``slamsteer build-map`` of the base run ``run_000``, every
+other run relocalized into it, as ``slamsteer relocalize`` does) and its right images dropped;
+then the map's ``metrics.json`` against the ground truth, and the labels (``slamsteer
+labels``).
 
 Layout of ``DIR`` (paths relative to it; ``manifest.json`` lists every step's outputs)::
 
@@ -31,20 +32,48 @@ Layout of ``DIR`` (paths relative to it; ``manifest.json`` lists every step's ou
     <town>/ds/                     labels dataset (slamsteer labels layout, report.json holds
                                    dy vs gt_dy)
 
-Disk: a 1 km lap of 512x512 PNG stereo is ~2.1 GB at 15 fps, so 35 laps would not fit 25 GB. The
-choice here (``discard_images``): once a run's map and labels (or labels-gt) are written, its
-512x512 ``image_2/`` and ``image_3/`` are deleted; ``meta.json``, ``calib.txt``, ``times.txt``
-and ``gt/`` stay, and the labels' 128x128 images are what training reads. The labels are
-computed before the discard, so it costs no VO or label accuracy; it costs a re-recording
-(deterministic, byte-identical: ``slamsteer record`` resumes) when a map or labels step must run
-again, which this command does by itself. The town1 drives keep the 15 fps of the reference laps
-(/tmp/lap3), town2's are recorded at 12 fps (``town_fps_by_town``; at 15 fps its 10 laps, ~22
-GB, beside town1's map and labels and the oracle's data would peak near 27 GB; at 12 fps ~18 GB,
-peak ~23 GB; VO steps 1.25x longer, labels are per distance); the oracle's drives are recorded
+Step order of a town (``discard_images``; ``--keep-images`` keeps every PNG and drops nothing)::
+
+    <town>/record/run_000  <town>/map/base           <town>/discard-right/run_000
+    <town>/record/run_001  <town>/map/add-run_001    <town>/discard-right/run_001  ...
+    <town>/map/metrics  <town>/labels  <town>/discard-images
+
+A run's right images (``image_3/``) serve only stereo VO and relocalization, that is its own
+map step: the map keeps its keyframes' features, against which the later runs relocalize, and
+the labels and the training read the left images only (``image_2/``, downscaled to the
+dataset's 128x128), so they are dropped as soon as the run is in the map. A run without
+``image_3/`` opens *left-only* (:func:`slamsteer.io.sequence.open_sequence`: left images,
+calibration, timestamps, ground truth for ``metrics.json``, the labels and labels-gt); a stage
+that needs its stereo pairs (VO, ``build-map``, ``relocalize``, dense fusion for a replay world,
+``slamsteer.mapping.dense``) refuses it in one line naming the run. Once the labels are
+written the left images go too (``discard-images``); ``meta.json``, ``calib.txt``,
+``times.txt`` and ``gt/`` stay.
+
+Legacy order. A folder whose town was recorded by the first order (one ``<town>/record`` step
+of all its runs, both cameras kept until the labels; :func:`legacy_town`: that step's record is
+there with the same config hash) keeps that order with its step names and hashes, so nothing
+finished is redone; only its ``discard-right`` steps are added after each map step (empty
+where the images are gone already). A town killed inside the old record step has no record of
+it and goes run by run: the recorder skips its complete runs and resumes the interrupted one.
+
+Disk (the 25 GB of issue 13). A town1 lap of 512x512 PNG stereo is ~2.2 GB at 15 fps, half
+of it the right images. Measured in the first order (town1, 10 laps at 15 fps: 22.44 GB of
+images, map 0.92 GB, labels 2.22 GB, beside the oracle's 1.64 GB) the peak was 27.2 GB at the
+end of town1's labels (the 10 laps' both cameras, map and labels). Run by run, from the same
+measured step sizes (a computation, not a run): 16.0 GB for town1 (its 10 left halves, map and
+labels; 15.7 GB while run_009 is relocalized with its own right images); town2 at 12 fps
+(``town_fps_by_town``) about 17 GB, at 15 fps about 21 GB (its runs, map and labels scaled
+from town2's measured 12 fps runs and town1's map; old order 27 and 33 GB). What it costs:
+nothing in VO or label accuracy (the labels read the left images only; the labels parquet and
+the map poses of the quick config are identical to the byte in both orders,
+tests/test_studies_data.py); a step that must run again re-records what it needs (the recorder
+is deterministic, byte-identical, and resumes), a run at a time: a map step both cameras of its
+run, the labels the left images (each run's right ones dropped again at once); and a dense
+fusion or replay world of these runs (``slamsteer densify``, the replay of issue 15) needs the
+right images, so it needs ``--keep-images`` or a re-recording. The oracle's drives are recorded
 at ``oracle_fps`` (7.5), half the frames (its target, the true steering, needs no VO; the 15
-laps are ~1.1 GB each before their discard). Peak use is while a town's 10 laps exist (town1 ~21
-GB, town2 ~18 GB) beside what the earlier steps kept (oracle/ds ~1.7 GB, each finished town's
-map + ds ~3 GB); what stays at the end is ~8 GB.
+laps are ~1.1 GB each before their discard: peak ~18 GB). The town1 drives keep the 15 fps of
+the reference laps (/tmp/lap3). What stays at the end is ~8 GB.
 
 Cache and resume: every step has a config hash (its settings and the hashes of the steps it
 reads); a step whose record in ``steps/`` has the same hash and whose outputs are there is
@@ -92,7 +121,8 @@ class DataConfig(StageConfig):
     town_fps_by_town: dict[str, float] = Field(
         default_factory=lambda: {"town2": 12.0},
         description="per-town frame rate overriding town_fps (town2's longer laps at 15 fps "
-        "would take the peak disk over 25 GB)",
+        "took the first step order's peak over 25 GB; run by run they would fit, ~21 GB, but a "
+        "change re-records town2)",
     )
     town_seconds: float | None = Field(None, gt=0.0)
     town_seed: int = Field(0, ge=0)
@@ -103,7 +133,9 @@ class DataConfig(StageConfig):
     oracle_seed: int = Field(1000, ge=0, description="weather NN drives with seed oracle_seed+NN")
     size: int = Field(512, ge=16, description="recorded image side (pixels)")
     discard_images: bool = Field(
-        True, description="delete the 512x512 PNGs once map and labels are written"
+        True,
+        description="delete a run's right PNGs once it is in the map, its left ones once the "
+        "labels are written",
     )
 
     @classmethod
@@ -676,7 +708,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--out", required=True, type=Path, help="data folder (DIR)")
     ap.add_argument("--quick", action="store_true", help="tiny config (tests)")
-    ap.add_argument("--keep-images", action="store_true", help="keep the 512x512 PNGs")
+    ap.add_argument(
+        "--keep-images",
+        action="store_true",
+        help="keep the 512x512 PNGs of both cameras (a dense fusion or replay world of the runs "
+        "needs the right images; the peak disk is then the first order's)",
+    )
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--status", action="store_true", help="print the steps' state, run nothing")
     args = ap.parse_args(argv)
