@@ -360,18 +360,28 @@ def test_a_town_killed_mid_record_by_the_old_order_resumes_run_by_run(built, tmp
     assert (tmp_path / same).read_bytes() == (built["out"] / same).read_bytes()
 
 
-def test_a_stereo_stage_on_a_left_only_run_is_one_line(tmp_path, capsys, monkeypatch):
-    """A run without image_3/ opens (left images, calibration, ground truth); VO, build-map and
-    relocalize refuse it with one line naming the run."""
-    from slamsteer.cli import main as cli_main
+@pytest.fixture(scope="module")
+def left_only(tmp_path_factory) -> tuple[Path, object]:
+    """A short recorded run, its right images then dropped: (run, its stereo sequence before)."""
     from slamsteer.io.sequence import open_sequence
     from slamsteer.sim.record import RecordConfig, record
 
     rc = RecordConfig(town="town1", runs=1, seconds=1.0, fps=5.0, size=64)
-    run = record(rc, tmp_path / "runs", progress=False)[0].path
+    run = record(rc, tmp_path_factory.mktemp("left_only") / "runs", progress=False)[0].path
     stereo = open_sequence(run)
     assert stereo.stereo and len(stereo[0].right)
     studies_data._discard([run], ("image_3",))
+    return run, stereo
+
+
+def test_a_stereo_stage_on_a_left_only_run_is_one_line(left_only, tmp_path, capsys, monkeypatch):
+    """A run without image_3/ opens (left images, calibration, ground truth); reading a stereo
+    pair (VO) is a one-line UserError naming the run, and ``slamsteer build-map`` exits 1 with
+    that line."""
+    from slamsteer.cli import main as cli_main
+    from slamsteer.io.sequence import open_sequence
+
+    run, stereo = left_only
     seq = open_sequence(run)
     assert not seq.stereo and len(seq) == len(stereo) and seq.right_paths == []
     assert seq.left_paths == stereo.left_paths
@@ -389,3 +399,20 @@ def test_a_stereo_stage_on_a_left_only_run_is_one_line(tmp_path, capsys, monkeyp
     assert code.value.code == 1
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and str(run) in lines[0] and "left images only" in lines[0], lines
+
+
+def test_the_viewer_logs_a_left_only_run(left_only, tmp_path):
+    from slamsteer.view import open_logger
+
+    run, stereo = left_only
+    rrd = tmp_path / "run.rrd"
+    with open_logger(save=rrd) as logger:
+        assert logger.log_path(run) == "run"
+    import rerun as rr
+
+    rows: dict[str, int] = {}
+    for chunk in rr.chunk.RrdReader(rrd).stream():
+        if not chunk.is_static and "frame" in chunk.timeline_names:
+            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    base = f"/world/runs/{run.name}/cam"
+    assert rows[f"{base}/left"] >= 1 and f"{base}/right" not in rows
