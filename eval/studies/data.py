@@ -6,11 +6,12 @@
 Records and prepares everything the studies read, in this order (the oracle's data and town1
 first): the oracle's drives (one whole lap of ``oracle_town`` in each of the 15 CARLA 0.8
 weathers, one driver each) and their ground-truth labels (``slamsteer labels-gt``); then for
-each of ``towns``: ``town_runs`` drives of the whole route in ``town_weather`` (every driver
-with its own lateral preference, up to +-0.6 m, and sway: ``meta.json`` ``driver``), the
-shared map (``slamsteer build-map`` of the base run ``run_000``, then every other run
-relocalized into it one at a time, as ``slamsteer relocalize`` does), its ``metrics.json``
-against the ground truth, and the labels (``slamsteer labels``).
+each of ``towns``, run by run: drive k of the whole route in ``town_weather`` (every driver
+with its own lateral preference, up to +-0.6 m, and sway: ``meta.json`` ``driver``), at once
+placed in the town's shared map (``slamsteer build-map`` of the base run ``run_000``, every
+other run relocalized into it, as ``slamsteer relocalize`` does) and its right images dropped;
+then the map's ``metrics.json`` against the ground truth, and the labels (``slamsteer
+labels``).
 
 Layout of ``DIR`` (paths relative to it; ``manifest.json`` lists every step's outputs)::
 
@@ -31,20 +32,48 @@ Layout of ``DIR`` (paths relative to it; ``manifest.json`` lists every step's ou
     <town>/ds/                     labels dataset (slamsteer labels layout, report.json holds
                                    dy vs gt_dy)
 
-Disk: a 1 km lap of 512x512 PNG stereo is ~2.1 GB at 15 fps, so 35 laps would not fit 25 GB. The
-choice here (``discard_images``): once a run's map and labels (or labels-gt) are written, its
-512x512 ``image_2/`` and ``image_3/`` are deleted; ``meta.json``, ``calib.txt``, ``times.txt``
-and ``gt/`` stay, and the labels' 128x128 images are what training reads. The labels are
-computed before the discard, so it costs no VO or label accuracy; it costs a re-recording
-(deterministic, byte-identical: ``slamsteer record`` resumes) when a map or labels step must run
-again, which this command does by itself. The town1 drives keep the 15 fps of the reference laps
-(/tmp/lap3), town2's are recorded at 12 fps (``town_fps_by_town``; at 15 fps its 10 laps, ~22
-GB, beside town1's map and labels and the oracle's data would peak near 27 GB; at 12 fps ~18 GB,
-peak ~23 GB; VO steps 1.25x longer, labels are per distance); the oracle's drives are recorded
+Step order of a town (``discard_images``; ``--keep-images`` keeps every PNG and drops nothing)::
+
+    <town>/record/run_000  <town>/map/base           <town>/discard-right/run_000
+    <town>/record/run_001  <town>/map/add-run_001    <town>/discard-right/run_001  ...
+    <town>/map/metrics  <town>/labels  <town>/discard-images
+
+A run's right images (``image_3/``) serve only stereo VO and relocalization, that is its own
+map step: the map keeps its keyframes' features, against which the later runs relocalize, and
+the labels and the training read the left images only (``image_2/``, downscaled to the
+dataset's 128x128), so they are dropped as soon as the run is in the map. A run without
+``image_3/`` opens *left-only* (:func:`slamsteer.io.sequence.open_sequence`: left images,
+calibration, timestamps, ground truth for ``metrics.json``, the labels and labels-gt); a stage
+that needs its stereo pairs (VO, ``build-map``, ``relocalize``, dense fusion for a replay world,
+``slamsteer.mapping.dense``) refuses it in one line naming the run. Once the labels are
+written the left images go too (``discard-images``); ``meta.json``, ``calib.txt``,
+``times.txt`` and ``gt/`` stay.
+
+Legacy order. A folder whose town was recorded by the first order (one ``<town>/record`` step
+of all its runs, both cameras kept until the labels; :func:`legacy_town`: that step's record is
+there with the same config hash) keeps that order with its step names and hashes, so nothing
+finished is redone; only its ``discard-right`` steps are added after each map step (empty
+where the images are gone already). A town killed inside the old record step has no record of
+it and goes run by run: the recorder skips its complete runs and resumes the interrupted one.
+
+Disk (the 25 GB of issue 13). A town1 lap of 512x512 PNG stereo is ~2.2 GB at 15 fps, half
+of it the right images. Measured in the first order (town1, 10 laps at 15 fps: 22.44 GB of
+images, map 0.92 GB, labels 2.22 GB, beside the oracle's 1.64 GB) the peak was 27.2 GB at the
+end of town1's labels (the 10 laps' both cameras, map and labels). Run by run, from the same
+measured step sizes (a computation, not a run): 16.0 GB for town1 (its 10 left halves, map and
+labels; 15.7 GB while run_009 is relocalized with its own right images); town2 at 12 fps
+(``town_fps_by_town``) about 17 GB, at 15 fps about 21 GB (its runs, map and labels scaled
+from town2's measured 12 fps runs and town1's map; old order 27 and 33 GB). What it costs:
+nothing in VO or label accuracy (the labels read the left images only; the labels parquet and
+the map poses of the quick config are identical to the byte in both orders,
+tests/test_studies_data.py); a step that must run again re-records what it needs (the recorder
+is deterministic, byte-identical, and resumes), a run at a time: a map step both cameras of its
+run, the labels the left images (each run's right ones dropped again at once); and a dense
+fusion or replay world of these runs (``slamsteer densify``, the replay of issue 15) needs the
+right images, so it needs ``--keep-images`` or a re-recording. The oracle's drives are recorded
 at ``oracle_fps`` (7.5), half the frames (its target, the true steering, needs no VO; the 15
-laps are ~1.1 GB each before their discard). Peak use is while a town's 10 laps exist (town1 ~21
-GB, town2 ~18 GB) beside what the earlier steps kept (oracle/ds ~1.7 GB, each finished town's
-map + ds ~3 GB); what stays at the end is ~8 GB.
+laps are ~1.1 GB each before their discard: peak ~18 GB). The town1 drives keep the 15 fps of
+the reference laps (/tmp/lap3). What stays at the end is ~8 GB.
 
 Cache and resume: every step has a config hash (its settings and the hashes of the steps it
 reads); a step whose record in ``steps/`` has the same hash and whose outputs are there is
@@ -92,7 +121,8 @@ class DataConfig(StageConfig):
     town_fps_by_town: dict[str, float] = Field(
         default_factory=lambda: {"town2": 12.0},
         description="per-town frame rate overriding town_fps (town2's longer laps at 15 fps "
-        "would take the peak disk over 25 GB)",
+        "took the first step order's peak over 25 GB; run by run they would fit, ~21 GB, but a "
+        "change re-records town2)",
     )
     town_seconds: float | None = Field(None, gt=0.0)
     town_seed: int = Field(0, ge=0)
@@ -103,7 +133,9 @@ class DataConfig(StageConfig):
     oracle_seed: int = Field(1000, ge=0, description="weather NN drives with seed oracle_seed+NN")
     size: int = Field(512, ge=16, description="recorded image side (pixels)")
     discard_images: bool = Field(
-        True, description="delete the 512x512 PNGs once map and labels are written"
+        True,
+        description="delete a run's right PNGs once it is in the map, its left ones once the "
+        "labels are written",
     )
 
     @classmethod
@@ -174,63 +206,93 @@ def _complete(run: Path) -> bool:
     return bool(m and m.get("complete") is True)
 
 
-def _has_images(run: Path) -> bool:
+def _has_images(run: Path, dirs: tuple[str, ...] = IMAGE_DIRS) -> bool:
+    """Whether ``run`` is complete with the last PNG of each of ``dirs`` on disk."""
     m = _meta(run)
     if not m or m.get("complete") is not True:
         return False
     n = int(m["frames"])
-    return all((run / d / f"{n - 1:06d}.png").is_file() for d in IMAGE_DIRS)
+    return all((run / d / f"{n - 1:06d}.png").is_file() for d in dirs)
+
+
+def _run_info(r) -> dict:
+    """A recorded run's entry in a record step's ``info`` (from its RunResult and meta.json;
+    ``record_seconds``: the run's own recording time, also from before a resume)."""
+    meta = _meta(r.path) or {}
+    return {
+        "frames": r.frames,
+        "rendered_now": r.rendered,
+        "status": r.status,
+        "record_seconds": meta.get("record_seconds"),
+        "driver": meta.get("driver"),
+    }
 
 
 class Recording:
-    """One ``slamsteer record`` folder: its config and run folders."""
+    """One ``slamsteer record`` folder: its config and run folders. ``drop_right``: delete a
+    run's right images as soon as a re-recording made only for its left ones is done."""
 
-    def __init__(self, folder: Path, config: RecordConfig) -> None:
-        self.folder, self.config = folder, config
+    def __init__(self, folder: Path, config: RecordConfig, drop_right: bool = False) -> None:
+        self.folder, self.config, self.drop_right = folder, config, drop_right
         self.runs = [folder / f"run_{i:03d}" for i in range(config.runs)]
 
     def record(self) -> dict:
+        """Every run (the recorder skips the complete ones, resumes an interrupted one)."""
         from slamsteer.sim.record import record
 
         results = record(self.config, self.folder, overwrite=True, progress=False)
-        runs = {}
-        for r in results:  # record_seconds: the run's own recording time (also from before a
-            meta = _meta(r.path) or {}  # resume or from an earlier process), meta.json
-            runs[r.path.name] = {
-                "frames": r.frames,
-                "rendered_now": r.rendered,
-                "status": r.status,
-                "record_seconds": meta.get("record_seconds"),
-                "driver": meta.get("driver"),
-            }
-        return {"runs": runs}
+        return {"runs": {r.path.name: _run_info(r) for r in results}}
 
-    def complete(self) -> bool:
-        return all(_complete(r) for r in self.runs)
+    def record_one(self, index: int) -> dict:
+        """Run ``index`` alone (skipped when complete with both cameras' images, resumed when
+        interrupted, re-recorded byte-identical when its images were discarded)."""
+        from slamsteer.io.lock import run_lock
+        from slamsteer.sim.record import prepare_record, record_run
 
-    def ensure_images(self, runs: list[Path] | None = None) -> None:
-        """Re-record (the recorder resumes, byte-identical) if a run's images were discarded."""
-        if not all(_has_images(r) for r in (runs or self.runs)):
-            print(f"  re-recording the discarded images of {self.folder}", flush=True)
-            self.record()
+        town = prepare_record(self.config, self.folder, overwrite=True)
+        run_dir = self.runs[index]
+        with run_lock(run_dir, f"record {run_dir.name}"):
+            r = record_run(self.config, self.folder, index, progress=False, town=town)
+        return {"runs": {run_dir.name: _run_info(r)}}
+
+    def complete(self, runs: list[Path] | None = None) -> bool:
+        return all(_complete(r) for r in (self.runs if runs is None else runs))
+
+    def ensure_images(self, runs: list[Path] | None = None, stereo: bool = True) -> None:
+        """Re-record (the recorder resumes, byte-identical) each of ``runs`` (default all) whose
+        images a stage needs were discarded: both cameras' when ``stereo`` (VO, mapping), the
+        left ones otherwise (labels), their right ones then dropped again at once when
+        ``drop_right`` (the disk holds one run's right images at a time)."""
+        need = IMAGE_DIRS if stereo else IMAGE_DIRS[:1]
+        for run in self.runs if runs is None else runs:
+            if _has_images(run, need):
+                continue
+            print(f"  re-recording the discarded images of {run}", flush=True)
+            self.record_one(self.runs.index(run))
+            if not stereo and self.drop_right:
+                _discard([run], IMAGE_DIRS[1:])
 
 
-def _discard(runs: list[Path]) -> dict:
+def _discard(runs: list[Path], dirs: tuple[str, ...] = IMAGE_DIRS) -> dict:
+    """Delete ``dirs`` of each run: renamed to ``.<dir>.discard`` first, so that a delete killed
+    halfway leaves no partial image folder a reader could take for images, and the next call
+    removes what is left of it."""
     freed = 0
     for run in runs:
-        for d in IMAGE_DIRS:
+        for d in dirs:
+            trash = run / f".{d}.discard"
+            if trash.exists():
+                freed += folder_bytes(trash)
+                shutil.rmtree(trash)
             if (run / d).is_dir():
-                trash = run / f".{d}.discard"
-                if trash.exists():
-                    shutil.rmtree(trash)
                 (run / d).rename(trash)
                 freed += folder_bytes(trash)
                 shutil.rmtree(trash)
     return {"freed_bytes": freed}
 
 
-def _discarded(runs: list[Path]) -> bool:
-    return all(not (r / d).exists() for r in runs for d in IMAGE_DIRS)
+def _discarded(runs: list[Path], dirs: tuple[str, ...] = IMAGE_DIRS) -> bool:
+    return all(not (r / x).exists() for r in runs for d in dirs for x in (d, f".{d}.discard"))
 
 
 def _dataset_info(report: dict) -> dict:
@@ -265,7 +327,7 @@ def oracle_steps(cfg: DataConfig, out: Path) -> list[Step]:
             size=cfg.size,
             seconds=cfg.oracle_seconds,
         )
-        rec = Recording(out / "oracle" / "rec" / tag, rc)
+        rec = Recording(out / "oracle" / "rec" / tag, rc, drop_right=cfg.discard_images)
         recs.append(rec)
         links.append(out / "oracle" / "runs" / tag)
         steps.append(
@@ -285,7 +347,7 @@ def oracle_steps(cfg: DataConfig, out: Path) -> list[Step]:
         from slamsteer.labels.gt_dataset import build_gt_dataset
 
         for rec, link in zip(recs, links):
-            rec.ensure_images()
+            rec.ensure_images(stereo=False)  # labels-gt reads the left images only
             link.parent.mkdir(parents=True, exist_ok=True)
             target = Path("..") / "rec" / rec.folder.name / "run_000"
             if link.is_symlink() or link.exists():
@@ -321,10 +383,9 @@ def oracle_steps(cfg: DataConfig, out: Path) -> list[Step]:
     return steps
 
 
-def town_steps(cfg: DataConfig, out: Path, town: str) -> list[Step]:
-    """A town's drives, its shared map (base, then a step per relocalized run), metrics,
-    labels, the discard."""
-    rc = RecordConfig(
+def town_record_config(cfg: DataConfig, town: str) -> RecordConfig:
+    """The RecordConfig of a town's drives."""
+    return RecordConfig(
         town=town,
         runs=cfg.town_runs,
         weather=cfg.town_weather,
@@ -333,12 +394,32 @@ def town_steps(cfg: DataConfig, out: Path, town: str) -> list[Step]:
         size=cfg.size,
         seconds=cfg.town_seconds,
     )
-    rec = Recording(out / town / "runs", rc)
+
+
+def legacy_town(out: Path, town: str, rc: RecordConfig) -> bool:
+    """Whether ``out`` holds this town's drives recorded in the first step order (format 1
+    before the per-run order): one ``<town>/record`` step of all runs, finished with the same
+    config. Such a town keeps that order and its step names and hashes, so nothing finished is
+    redone (module docstring, "Step order")."""
+    name = f"{town}/record"
+    rec = _read_record(out, name)
+    return rec is not None and rec.get("hash") == _step_hash(name, rc.model_dump(mode="json"), [])
+
+
+def town_steps(cfg: DataConfig, out: Path, town: str) -> list[Step]:
+    """A town's drives, its shared map (base, then a step per relocalized run), metrics,
+    labels, the discard; per run (record run k, map it, drop its right images) unless the town
+    was recorded in the legacy order (:func:`legacy_town`)."""
+    rc = town_record_config(cfg, town)
+    rec = Recording(out / town / "runs", rc, drop_right=cfg.discard_images)
     map_dir, ds = out / town / "map", out / town / "ds"
     rel = [f"{town}/runs/{r.name}" for r in rec.runs]
-    steps = [
-        Step(f"{town}/record", rc.model_dump(mode="json"), rel, rec.record, valid=rec.complete)
-    ]
+    legacy = legacy_town(out, town, rc)
+    steps: list[Step] = []
+    if legacy:
+        steps.append(
+            Step(f"{town}/record", rc.model_dump(mode="json"), rel, rec.record, valid=rec.complete)
+        )
 
     def map_runs() -> set[str]:
         try:
@@ -359,42 +440,65 @@ def town_steps(cfg: DataConfig, out: Path, town: str) -> list[Step]:
             "lost_frames": report.lost_frames,
         }
 
-    steps.append(
-        Step(
-            f"{town}/map/base",
-            {"map": "MapConfig defaults", "base_run": rec.runs[0].name},
-            [f"{town}/map"],
-            base,
-            after=(f"{town}/record",),
-            valid=lambda: rec.runs[0].name in map_runs(),
-        )
-    )
-    for run in rec.runs[1:]:
+    def add(run: Path) -> dict:
+        from slamsteer.mapping.build import relocalize_into_map
 
-        def add(run: Path = run) -> dict:
-            from slamsteer.mapping.build import relocalize_into_map
+        if run.name in map_runs():  # killed after the map was written, before the record
+            return {"note": "already in the map"}
+        rec.ensure_images([run])
+        added = relocalize_into_map(map_dir, [run], progress=False)[0]
+        return {"relocalized": added.relocalized, "share": added.share, "reason": added.reason}
 
-            if run.name in map_runs():  # killed after the map was written, before the record
-                return {"note": "already in the map"}
-            rec.ensure_images([run])
-            added = relocalize_into_map(map_dir, [run], progress=False)[0]
-            return {"relocalized": added.relocalized, "share": added.share, "reason": added.reason}
-
+    prev_map: str | None = None
+    for k, run in enumerate(rec.runs):
+        record_name = f"{town}/record/{run.name}"
+        if not legacy:
+            steps.append(
+                Step(
+                    record_name,
+                    rc.model_dump(mode="json"),
+                    [f"{town}/runs/{run.name}"],
+                    lambda k=k: rec.record_one(k),
+                    valid=lambda run=run: rec.complete([run]),
+                )
+            )
+        reads = (f"{town}/record",) if legacy else (record_name,)
+        if k == 0:
+            map_name = f"{town}/map/base"
+            config = {"map": "MapConfig defaults", "base_run": run.name}
+            work, after = base, reads
+        else:  # the legacy order's add steps read only the map step before them
+            map_name = f"{town}/map/add-{run.name}"
+            config = {"relocalize": "the map's config", "run": run.name}
+            work = lambda run=run: add(run)  # noqa: E731
+            after = (prev_map,) if legacy else (prev_map, record_name)
         steps.append(
             Step(
-                f"{town}/map/add-{run.name}",
-                {"relocalize": "the map's config", "run": run.name},
+                map_name,
+                config,
                 [f"{town}/map"],
-                add,
-                after=(steps[-1].name,),
+                work,
+                after=after,
                 valid=lambda run=run: run.name in map_runs(),
             )
         )
+        prev_map = map_name
+        if cfg.discard_images:  # nothing after the run's map step reads its right images
+            steps.append(
+                Step(
+                    f"{town}/discard-right/{run.name}",
+                    {"dirs": list(IMAGE_DIRS[1:])},
+                    [f"{town}/runs/{run.name}"],
+                    lambda run=run: _discard([run], IMAGE_DIRS[1:]),
+                    after=(map_name,),
+                    valid=lambda run=run: _discarded([run], IMAGE_DIRS[1:]),
+                )
+            )
 
     def metrics() -> dict:
         from slamsteer.analysis import evaluate_map
 
-        evaluate_map(map_dir)
+        evaluate_map(map_dir)  # reads the runs' ground truth: a left-only run opens
         return {"metrics": f"{town}/map/metrics.json"}
 
     steps.append(
@@ -403,7 +507,7 @@ def town_steps(cfg: DataConfig, out: Path, town: str) -> list[Step]:
             {"evaluate_map": 1},
             [f"{town}/map/metrics.json"],
             metrics,
-            after=(steps[-1].name,),
+            after=(prev_map,),
         )
     )
 
@@ -411,7 +515,7 @@ def town_steps(cfg: DataConfig, out: Path, town: str) -> list[Step]:
         from slamsteer.labels.config import LabelConfig
         from slamsteer.labels.dataset import build_dataset
 
-        rec.ensure_images()
+        rec.ensure_images(stereo=False)  # the labels read the left images only
         tmp = _fresh_tmp(ds)
         report = build_dataset(map_dir, tmp, LabelConfig(), progress=False)
         _replace_dir(tmp, ds)
@@ -449,22 +553,28 @@ def plan(cfg: DataConfig, out: Path) -> list[Step]:
     return steps
 
 
-def _record_path(out: Path, step: Step) -> Path:
-    return out / "steps" / (step.name.replace("/", "__") + ".json")
+def _record_path(out: Path, step: Step | str) -> Path:
+    name = step if isinstance(step, str) else step.name
+    return out / "steps" / (name.replace("/", "__") + ".json")
 
 
-def _read_record(out: Path, step: Step) -> dict | None:
+def _read_record(out: Path, step: Step | str) -> dict | None:
+    """The record of ``step`` (a Step or a step name) in ``steps/``; None when absent."""
     try:
         return json.loads(_record_path(out, step).read_text())
     except (OSError, ValueError):
         return None
 
 
+def _step_hash(name: str, config: dict, after: list[str]) -> str:
+    return _hash({"name": name, "config": config, "after": after})
+
+
 def hashes(steps: list[Step]) -> dict[str, str]:
     """Each step's config hash: its name, config and the hashes of the steps it reads."""
     h: dict[str, str] = {}
     for s in steps:
-        h[s.name] = _hash({"name": s.name, "config": s.config, "after": [h[a] for a in s.after]})
+        h[s.name] = _step_hash(s.name, s.config, [h[a] for a in s.after])
     return h
 
 
@@ -598,7 +708,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--out", required=True, type=Path, help="data folder (DIR)")
     ap.add_argument("--quick", action="store_true", help="tiny config (tests)")
-    ap.add_argument("--keep-images", action="store_true", help="keep the 512x512 PNGs")
+    ap.add_argument(
+        "--keep-images",
+        action="store_true",
+        help="keep the 512x512 PNGs of both cameras (a dense fusion or replay world of the runs "
+        "needs the right images; the peak disk is then the first order's)",
+    )
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--status", action="store_true", help="print the steps' state, run nothing")
     args = ap.parse_args(argv)
