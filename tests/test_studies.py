@@ -279,3 +279,37 @@ def test_split_by_road_pools_each_side_and_recorded_road_reads_the_runs(tmp_path
     road = ctx.recorded_road("town1")
     assert turn.name in road and len(road) < len(every) // 4
     assert ctx.recorded_road("oracle") == frozenset()  # no such runs: nothing is on its road
+
+
+def test_vo_multi_and_vo_single_are_the_vo_k_models_of_all_runs_and_of_one(tiny_data, tmp_path):
+    """(a)'s vo_multi / vo_single reuse (b)'s vo_k cells of k = all runs / k = 1: the same
+    runs in the same order train the same weights, bit for bit."""
+    import torch
+
+    from slamsteer.learn.trainer import train
+    from tests.test_learn import small_config
+
+    weights = {}
+    for name, kw in {
+        "multi": {"model": "vo_multi"},
+        "k3": {"model": "vo_k", "k": 3},
+        "single": {"model": "vo_single"},
+        "k1": {"model": "vo_k", "k": 1},
+        "k2": {"model": "vo_k", "k": 2},
+    }.items():
+        train(small_config(tiny_data / "ds", epochs=1, **kw), tmp_path / name)
+        ckpt = torch.load(tmp_path / name / "last.pt", map_location="cpu", weights_only=False)
+        weights[name] = ckpt["model"]
+
+    def same(a, b):
+        return all(torch.equal(weights[a][k], weights[b][k]) for k in weights[a])
+
+    assert same("multi", "k3") and same("single", "k1")
+    assert not same("k2", "k3")  # other runs: other weights (the comparison can fail)
+    ctx = common.Context(
+        common.Cache(tmp_path / "cache", quiet=True),
+        common.StudyData.load(tiny_data),
+        tiny_settings(),
+    )
+    assert ctx.same_as_vo_k("vo_multi") == 3 and ctx.same_as_vo_k("vo_single") == 1
+    assert ctx.same_as_vo_k("gt_labels") is None and ctx.same_as_vo_k("oracle") is None

@@ -531,6 +531,10 @@ class Context:
         data = self.data.get(town, "oracle" if kind == "oracle" else "labels")
         if data is None:
             return None
+        same = self.same_as_vo_k(kind, town)
+        if same is not None:  # the same runs in the same order: one training, not two
+            cell = self.model("vo_k", study, town, k=same, seed=seed)
+            return {**cell, "model": name, "same_as": cell["model"]}
         extra = {"seed": seed} if kind != "vo_k" else {"seed": seed, "k": k}
         cfg = train_config(kind, data, self.settings, **extra)
         params = {"model": name, "town": town, "seed": seed}
@@ -552,6 +556,17 @@ class Context:
         params = {"model": model, "town": config.town, "weather": config.weather, **changed}
         params.update(tag or {})
         return drive_cell(self.cache, DRIVES, params, controller, config, label=study, **kw)
+
+    def same_as_vo_k(self, kind: str, town: str = "town1") -> int | None:
+        """The k whose ``vo_k`` model trains on exactly ``kind``'s runs in the same order
+        (:func:`slamsteer.learn.data.select_runs`: vo_single = the reference = k 1, vo_multi =
+        every run = k = all of them, when they are at most 10), else None. The two configs
+        differ in nothing else that training reads, so the weights are the same (test)."""
+        if kind == "vo_single":
+            return 1
+        if kind == "vo_multi" and 1 <= self.data.runs(town) <= 10:
+            return self.data.runs(town)
+        return None
 
     def recorded_road(self, source: str, town: str = "town1") -> frozenset[str]:
         """Names of ``town``'s test episodes (the default :class:`DriveConfig`'s) whose lane
