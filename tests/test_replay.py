@@ -233,3 +233,45 @@ def test_far_cells_from_the_simplified_copy_look_like_the_full_mesh(world):
     print("LOD PSNR (dB) against the full mesh:", [round(p, 1) for p in lod], "coarse", coarse)
     assert min(lod) >= 24.0 and max(lod) < 99.0  # measured 25.4 .. 31.9 dB; not the same pixels
     assert np.mean(coarse) < np.mean(lod) - 2.0  # measured 23.9 against 28.3
+
+
+def _backdrop_as_whole_images(bd, K, width, height, poses):
+    """The backdrop of each camera computed for every pixel (the first version's way)."""
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    out = []
+    for pose in poses:
+        d = ray @ pose[:3, :3].T
+        tan_down = -d[..., 2] / np.maximum(np.hypot(d[..., 0], d[..., 1]), 1e-9)
+        row = np.clip(np.rint(bd.K[1, 2] + bd.K[1, 1] * tan_down), 0, len(bd.rgb) - 1)
+        out.append(np.rint(bd.rgb[row.astype(np.int64)]).astype(np.uint8))
+    return np.stack(out)
+
+
+def test_the_backdrop_paints_the_holes_as_whole_images_would_and_nothing_else():
+    """``Backdrop.fill`` computes the holes' pixels only: they must be those of the whole
+    backdrop image of each camera (its tilt and pitch; here each camera's own), and the pixels
+    that are not holes must keep their colour."""
+    from slamsteer.geometry import make_pose, rot_z
+    from slamsteer.replay.render import Backdrop
+
+    rng = np.random.default_rng(3)
+    bd = Backdrop(rng.uniform(0, 255, (96, 3)), np.array([[90.0, 0, 64], [0, 90.0, 48], [0, 0, 1]]))
+    level = np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # OpenCV camera looking along +x
+    poses = []
+    for b in range(6):
+        pitch = math.radians(rng.uniform(-8, 8))
+        c, s = math.cos(pitch), math.sin(pitch)
+        tilt = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+        poses.append(make_pose(rot_z(rng.uniform(-3, 3)) @ tilt @ level, rng.normal(size=3)))
+    poses = np.stack(poses)
+    h, w = 64, 80
+    rgb = rng.integers(0, 256, (6, h, w, 3), dtype=np.uint8)
+    hole = rng.random((6, h, w)) < 0.4
+    before = rgb.copy()
+    bd.fill(rgb, hole, poses, K)
+    whole = _backdrop_as_whole_images(bd, K, w, h, poses)
+    assert len(np.unique(whole.reshape(-1, 3), axis=0)) > 20  # the rows differ: a real test
+    np.testing.assert_array_equal(rgb[hole], whole[hole])
+    np.testing.assert_array_equal(rgb[~hole], before[~hole])
+    np.testing.assert_array_equal(bd.image(K, w, h, poses[2]), whole[2])

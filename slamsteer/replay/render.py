@@ -113,35 +113,60 @@ class Backdrop:
             rows = np.flatnonzero(~empty)
             near = rows[np.abs(np.arange(len(self.rgb))[:, None] - rows[None, :]).argmin(axis=1)]
             self.rgb = self.rgb[near]
+        self._rgb8 = np.rint(self.rgb).astype(np.uint8)  # (H, 3) the colours as drawn
         self.K = np.asarray(K, np.float64)
         self._cache: dict[tuple, np.ndarray] = {}
+        self._rays: dict[tuple, np.ndarray] = {}
 
-    def image(self, K: np.ndarray, width: int, height: int, world_from_cam: np.ndarray):
-        """(H, W, 3) uint8 backdrop of a camera: only its tilt matters (the elevation of a pixel
-        does not change with the camera's yaw or position), so images are cached by the
-        camera's up-row ``world_from_cam[2, :3]`` and the intrinsics."""
-        tilt = np.round(np.asarray(world_from_cam)[2, :3], 4)
+    def _key(self, K: np.ndarray, width: int, height: int, world_from_cam: np.ndarray):
+        """The cache key of a camera (its intrinsics, size and up-row rounded to 1e-4) and
+        the camera rotation (3, 3) that stands for every camera of that key: the first one
+        seen (the elevation of a pixel does not change with the camera's yaw or position)."""
+        R = np.asarray(world_from_cam)[:3, :3]
+        tilt = np.round(R[2], 4)
         key = (np.asarray(K, np.float64).round(6).tobytes(), width, height, tilt.tobytes())
         if key not in self._cache:
+            if len(self._cache) > 64:
+                self._cache.clear()
+            self._cache[key] = np.array(R, np.float64)
+        return key, self._cache[key]
+
+    def _grid(self, K: np.ndarray, width: int, height: int) -> np.ndarray:
+        """(H, W, 3) float64 rays (x/z, y/z, 1) of the pixels of a camera of intrinsics ``K``."""
+        key = (np.asarray(K, np.float64).round(6).tobytes(), width, height)
+        if key not in self._rays:
             u, v = np.meshgrid(
                 np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64)
             )
             ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
-            d = ray @ np.asarray(world_from_cam)[:3, :3].T  # world directions (z up)
-            tan_down = -d[..., 2] / np.maximum(np.hypot(d[..., 0], d[..., 1]), 1e-9)
-            row = np.clip(np.rint(self.K[1, 2] + self.K[1, 1] * tan_down), 0, len(self.rgb) - 1)
-            if len(self._cache) > 64:
-                self._cache.clear()
-            self._cache[key] = np.rint(self.rgb[row.astype(np.int64)]).astype(np.uint8)
-        return self._cache[key]
+            self._rays = {key: ray}
+        return self._rays[key]
+
+    def _colours(self, ray: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """(..., 3) uint8 backdrop colours of camera rays ``ray`` (..., 3) of a camera of
+        rotation ``R`` (world_from_cam, z up)."""
+        d = ray @ R.T  # world directions (z up)
+        tan_down = -d[..., 2] / np.maximum(np.hypot(d[..., 0], d[..., 1]), 1e-9)
+        row = np.clip(np.rint(self.K[1, 2] + self.K[1, 1] * tan_down), 0, len(self.rgb) - 1)
+        return self._rgb8[row.astype(np.int64)]
+
+    def image(self, K: np.ndarray, width: int, height: int, world_from_cam: np.ndarray):
+        """(H, W, 3) uint8 backdrop of a camera: only its tilt matters, so cameras whose
+        up-rows ``world_from_cam[2, :3]`` agree to 1e-4 share one (:meth:`_key`)."""
+        _, R = self._key(K, width, height, world_from_cam)
+        return self._colours(self._grid(K, width, height), R)
 
     def fill(self, rgb: np.ndarray, hole: np.ndarray, poses: np.ndarray, K: np.ndarray) -> None:
         """Paint the ``hole`` pixels of ``rgb`` (B, H, W, 3) in place for cameras ``poses``
-        (B, 4, 4 world_from_cam, z up) of intrinsics ``K``."""
+        (B, 4, 4 world_from_cam, z up) of intrinsics ``K``: the pixels of :meth:`image`,
+        computed for the holes only."""
         b, h, w = hole.shape
+        ray = self._grid(K, w, h).reshape(-1, 3)
         for i in range(b):
-            if hole[i].any():
-                np.copyto(rgb[i], self.image(K, w, h, poses[i]), where=hole[i][..., None])
+            where = np.flatnonzero(hole[i])
+            if len(where):
+                _, R = self._key(K, w, h, poses[i])
+                rgb[i].reshape(-1, 3)[where] = self._colours(ray[where], R)
 
 
 class MeshRenderer:
