@@ -735,9 +735,13 @@ def part_speed(world, checkpoint: str | None, episodes: int, batch: int) -> dict
         ctrl.predict = predict
     res = run_episodes(ctrl, eps, cfg, world)
     st = res.stats.as_dict()
+    per = {k: 1000.0 * st[k] / max(st["steps"], 1) for k in st if k.endswith("cpu_s")}
     print(
         f"  {st['steps_per_s']:.1f} steps/s over {st['steps']} steps (render {st['render_s']:.1f} "
-        f"s, controller {st['controller_s']:.1f} s, lane {st['lane_s']:.1f} s); {_load()}"
+        f"s, controller {st['controller_s']:.1f} s, lane {st['lane_s']:.1f} s); CPU per step "
+        f"{per['cpu_s']:.2f} ms (render {per['render_cpu_s']:.2f}, controller "
+        f"{per['controller_cpu_s']:.2f}, lane {per['lane_cpu_s']:.2f}): "
+        f"{st['steps'] / max(st['cpu_s'], 1e-9):.1f} steps per CPU second; {_load()}"
     )
     return st
 

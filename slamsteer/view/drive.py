@@ -1,18 +1,21 @@
 """A drive output (:mod:`slamsteer.drive.output`) in rerun, in the simulator world (z up).
 
 ``world/town/lanes``: the town's road edges and centre lines, ``world/town/intersections``
-(z = 0). Per episode, under ``world/drive/<ctl>/<episode>`` (``<ctl>`` the output folder's name;
-names made entity-safe): ``path`` the rear axle's path (static, coloured by how the episode
-ended: completed green, left_road red, timeout orange); ``car`` the rear axle per control step
-(Transform3D, timeline ``frame`` = step, ``time`` = s) with ``car/box`` the car's footprint
-coloured by its lane state each step (in lane green, other lane orange, off road red).
+(z = 0); for a drive on a replayed map (``DriveConfig.world``, :mod:`slamsteer.replay`)
+``world/map/lanes``: its corridor's band edges and centre line instead. Per episode, under
+``world/drive/<ctl>/<episode>`` (``<ctl>`` the output folder's name; names made entity-safe):
+``path`` the rear axle's path (static, coloured by how the episode ended: completed green,
+left_road red, timeout orange); ``car`` the rear axle per control step (Transform3D, timeline
+``frame`` = step, ``time`` = s) with ``car/box`` the car's footprint coloured by its lane state
+each step (in lane green, other lane orange, off road red).
 ``plots/drive/<ctl>/<episode>/dy_m/predicted`` (the controller's dy) and ``.../dy_m/true``
 (the labels' definition on the car's true pose and the episode's lane centre: the label-law
 reference replayed along the logged poses, ``dx`` the labels' default), ``steering_deg``,
 ``lateral_m``; ``state/drive/<ctl>/<episode>/lane`` and
 ``.../command``; ``images/drive/<ctl>/<episode>`` the observation the network saw at
 ``drive_images`` evenly spaced steps, re-rendered from the logged poses with the episode's
-noise stream (as the drive's MP4 does).
+noise stream (as the drive's MP4 does) by the drive's own world: the town's renderer and camera,
+or the map's mesh through the map's own camera (:func:`slamsteer.drive.world.world_camera`).
 """
 
 from __future__ import annotations
@@ -87,22 +90,43 @@ def _lanes(scene: RerunLogger, town) -> None:
         )
 
 
-class _Observer:
-    """Re-renders the 128x128 observation of logged poses (the drive MP4's way), one renderer
-    for every episode (and every drive of the same town and camera), made on first use."""
+def _corridor(scene: RerunLogger, world) -> None:
+    """A replayed map's corridor (:class:`slamsteer.replay.corridor.Corridor`): its band's left
+    and right edges and the reference's centre line (z = 0), as ``world/map/lanes``."""
+    rr = scene.rr
+    r = world.route
+    n = np.stack([-np.sin(r.heading), np.cos(r.heading)], axis=1)
+    left = r.points + world.corridor.left_m[:, None] * n
+    right = r.points - world.corridor.right_m[:, None] * n
+    strips = [np.c_[e, np.zeros(len(e))] for e in (left, right, r.points)]
+    scene.static(
+        "world/map/lanes",
+        rr.LineStrips3D(
+            strips,
+            colors=[(90, 90, 90), (90, 90, 90), (170, 170, 170)],
+            radii=rr.Radius.ui_points(1.0),
+        ),
+    )
 
-    def __init__(self, town, config) -> None:
-        self.town, self.config, self.renderer, self.camera = town, config, None, None
+
+class _Observer:
+    """Re-renders the 128x128 observation of logged poses (the drive MP4's way) in the drive's
+    world, through that world's camera (:func:`slamsteer.drive.world.world_camera`: a replayed
+    map's own intrinsics and mount) and renderer (:func:`slamsteer.drive.world.make_renderer`:
+    the map's mesh), one renderer for every episode (and every drive of the same world and
+    camera), made on first use."""
+
+    def __init__(self, world, config) -> None:
+        self.world, self.config, self.renderer, self.camera = world, config, None, None
 
     def __call__(self, episode, weather, x, y, yaw, steps) -> list[np.ndarray]:
-        from slamsteer.drive.observe import Camera, camera_mount, observe
+        from slamsteer.drive.observe import observe
+        from slamsteer.drive.world import make_renderer, world_camera
         from slamsteer.geometry import world_from_vehicle
 
-        c = self.config
         if self.renderer is None:
-            mount = camera_mount(c.camera_yaw_deg, c.camera_pitch_deg, c.camera_y_m)
-            self.camera = Camera(c.observation, mount)
-            self.renderer = self.camera.renderer(self.town)
+            self.camera = world_camera(self.world, self.config)
+            self.renderer = make_renderer(self.world, self.camera)
         out = []
         for b0 in range(0, len(steps), 32):
             ks = np.asarray(steps[b0 : b0 + 32])
@@ -120,20 +144,23 @@ def log_drive(scene: RerunLogger, out: Path) -> list[str]:
     import rerun.blueprint as rrb
 
     from slamsteer.drive.config import DriveConfig
-    from slamsteer.drive.episodes import make_episodes
+    from slamsteer.drive.world import is_replay, load_world, world_episodes
     from slamsteer.labels.config import LabelConfig
-    from slamsteer.sim.town import load_town
     from slamsteer.sim.vehicle import VehicleParams
     from slamsteer.view.logger import Z_UP
 
     rr, cfg = scene.rr, scene.config
     summary = json.loads((out / "summary.json").read_text())
     config = DriveConfig.model_validate(summary["config"])
-    town = scene.cache.get(("town", config.town)) or load_town(config.town)
-    scene.cache[("town", config.town)] = town
+    key = ("world", config.town, config.world)
+    world = scene.cache.get(key) or load_world(config.town, config.world)
+    scene.cache[key] = world
     scene.set_world(Z_UP)
-    _lanes(scene, town)
-    episodes = {e.name: e for e in make_episodes(town, config)}
+    if is_replay(world):
+        _corridor(scene, world)
+    else:
+        _lanes(scene, world)
+    episodes = {e.name: e for e in world_episodes(world, config)}
     status = {e["name"]: e.get("status", "") for e in summary.get("per_episode", [])}
     table = pq.read_table(out / "episodes.parquet").to_pandas()
     ctl = entity_part(out.name)
@@ -141,9 +168,9 @@ def log_drive(scene: RerunLogger, out: Path) -> list[str]:
     dx_m = LabelConfig().dx_m
     deg = 180.0 / math.pi
     images, first = 0, None
-    camera = (config.town, config.observation, config.camera_yaw_deg, config.camera_pitch_deg)
+    camera = (config.observation, config.camera_yaw_deg, config.camera_pitch_deg)
     observer = scene.cache.setdefault(
-        ("observer", *camera, config.camera_y_m), _Observer(town, config)
+        ("observer", *key, *camera, config.camera_y_m), _Observer(world, config)
     )
     for name, rows in table.groupby("episode_name", sort=False):
         rows = rows.sort_values("step")
@@ -213,6 +240,7 @@ def log_drive(scene: RerunLogger, out: Path) -> list[str]:
     scene.add_view("states", rrb.StateTimelineView(name=f"lane {ctl}", origin=f"state/drive/{ctl}"))
     n_ep = table["episode_name"].nunique() if len(table) else 0
     return [
-        f"drive {out.name}: {n_ep} episodes, {len(table)} control steps in {config.town}, "
+        f"drive {out.name}: {n_ep} episodes, {len(table)} control steps in "
+        f"{getattr(world, 'name', config.town)}, "
         f"{images} observations re-rendered"
     ]
