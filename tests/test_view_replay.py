@@ -25,7 +25,7 @@ def replay_drive(dense_map, tmp_path_factory):
 
     path = dense_map[1]
     world = ReplayWorld(path)
-    config = DriveConfig(world=str(path), episodes=2, bootstrap=50)
+    config = DriveConfig(world=str(path), episodes=2, bootstrap=100)
     result = run_episodes(load_controller("zero"), world_episodes(world, config), config, world)
     out = tmp_path_factory.mktemp("view_replay") / "zero"
     write_outputs(out, "zero", config, world, result, 1.0)
