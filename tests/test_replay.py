@@ -259,7 +259,7 @@ def test_the_backdrop_paints_the_holes_as_whole_images_would_and_nothing_else():
     bd = Backdrop(rng.uniform(0, 255, (96, 3)), np.array([[90.0, 0, 64], [0, 90.0, 48], [0, 0, 1]]))
     level = np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # OpenCV camera looking along +x
     poses = []
-    for b in range(6):
+    for _ in range(6):
         pitch = math.radians(rng.uniform(-8, 8))
         c, s = math.cos(pitch), math.sin(pitch)
         tilt = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
