@@ -37,7 +37,19 @@ triangles), load average 19-27 on the 2 shared cores, so per CPU second where it
 
 - speed (``--parts speed --checkpoint vo_multi --episodes 15``, batch 32, far cells
   simplified): 13.5 control steps/s over 1457 steps (render 78.5 s, network 27.2 s), load
-  12.7: the 200 steps/s target is not met on these shared cores;
+  12.7: the 200 steps/s target is not met on these shared cores. Since the backdrop computes
+  its rows for the hole pixels only (the same pixels: 64 renders bit-exact, an 8-episode
+  drive's episodes.parquet identical), the same command run alternately on the code before and
+  after, load 11.8-12.7: before 28.6 / 29.0 steps/s, 15.7 / 16.1 ms of CPU per step; after
+  32.5 / 35.7 steps/s, 14.2 / 12.7 ms (render 13.2 / 11.7, network 0.85 / 0.82, lane queries
+  0.18 / 0.17). The bound is llvmpipe's geometry work on the calling thread: about 10 ms of
+  CPU per 256x256 camera for the ~54 k triangles it draws (a camera that draws nothing costs
+  1.9 ms; the backdrop 1.9 ms, before 3.3). Measured and left out (64 poses, images against
+  the default's): far cells from 10 m instead of 15 m, 1.2x less CPU per camera, observations
+  38.2 dB from the default's, the network's dy 0.28 cm median (max 2.2) apart; 8 m 1.3x, 35.1
+  dB, 0.61 cm; culling front faces 1.07x, 45.9 dB; culling each run of 256 triangles against
+  the frustum (exact) drew 13 % fewer triangles and saved nothing; LP_NUM_THREADS 0, 1 or 2
+  the same. So 200 steps/s on 2 cores needs about 3x fewer triangles per camera (or a GPU);
 - renderers (``--poses 32``, load 9-10 this time): GL 39.3 cameras per CPU second (17.3/s
   wall), with the far cells (beyond 15 m) from the 0.6 m copy (216 k triangles) 95.3 (45.7/s
   wall), its images 33.3 dB from the full mesh's; ray casting 23.9, the town's GL 137.6.
@@ -61,7 +73,12 @@ triangles), load average 19-27 on the 2 shared cores, so per CPU second where it
   [0.26, 0.68] (-0.026 [-0.121, +0.042]); vo_multi 0.713 [0.58, 0.88] / 0.743 [0.63, 0.88]
   (-0.030 [-0.069, +0.012]); gt_labels 0.660 [0.50, 0.85] / 0.713 [0.57, 0.87] (-0.053
   [-0.106, -0.006]); the full mesh everywhere gave -0.027 and -0.052 for the two networks.
-  Spearman 1.0. Before the corridor's fixes: 0.972 / 1.000, 0.378 / 0.443, 0.717 / 0.743,
+  Spearman 1.0. With 40 episodes (``--parts closed --episodes 40 --controllers
+  pure-pursuit,zero,/tmp/lap3/t_gt_labels/best.pt``, load 12-21): gt_labels 0.636 [0.515,
+  0.762] / 0.725 [0.631, 0.833], replay - town -0.089 [-0.133, -0.048] (its paths judged by the
+  town's lanes 0.645: the driving, not the in-lane test); zero 0.397 / 0.355 (+0.041 [-0.012,
+  +0.105]); pure-pursuit 1.000 / 1.000; Spearman 1.0 over 3: the 0.05 target is missed for
+  gt_labels. Before the corridor's fixes: 0.972 / 1.000, 0.378 / 0.443, 0.717 / 0.743,
   0.649 / 0.713. Where the differences came from (the replay's trajectories judged by the
   town's lanes, warped by :class:`LocalWarp`): for zero 0.455 against the replay's own 0.378
   (the town 0.443): the in-lane test, not the driving: the band was 0.3-0.5 m too narrow on the

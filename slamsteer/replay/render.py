@@ -17,6 +17,9 @@ the 3-lap town1 map (2.23 M triangles, 256x256) GL draws 47 cameras per CPU seco
 casting 25 (the town's renderer 129); the replay world uses :class:`MeshRenderer`, with the
 cells beyond 15 m drawn from a copy merged into 0.6 m cubes (``lod_m``): 95 cameras per CPU
 second against 39 for the full mesh in the same run, its images 33 dB from the full mesh's.
+In the drive loop a camera costs about 10 ms of CPU in the GL draw (llvmpipe's geometry work
+for the ~54 k triangles it draws: the bound) and 1.9 ms in the backdrop of its holes
+(``eval/bench_replay.py``, the speed part).
 
 Both return :class:`ReplayImages`: ``rgb`` (B, H, W, 3) uint8 and ``hole`` (B, H, W) bool, the
 pixels no triangle covers (they show the :class:`Backdrop` when the renderer has one, else
