@@ -275,3 +275,20 @@ def test_the_backdrop_paints_the_holes_as_whole_images_would_and_nothing_else():
     np.testing.assert_array_equal(rgb[hole], whole[hole])
     np.testing.assert_array_equal(rgb[~hole], before[~hole])
     np.testing.assert_array_equal(bd.image(K, w, h, poses[2]), whole[2])
+
+
+def test_vertices_renumbered_in_first_use_order_keep_the_same_triangles():
+    """``first_use_order``: the renumbered triangles are the same triangles (their corners'
+    positions, in the same order), their vertices numbered as first used; unused ones last."""
+    from slamsteer.replay.render import first_use_order
+
+    rng = np.random.default_rng(5)
+    positions = rng.normal(size=(50, 3))
+    tri = rng.integers(0, 45, (80, 3))  # vertices 45..49 unused
+    new, order = first_use_order(tri, len(positions))
+    np.testing.assert_array_equal(positions[order][new], positions[tri])
+    assert sorted(order.tolist()) == list(range(50))
+    flat = new.ravel()
+    _, first = np.unique(flat, return_index=True)
+    np.testing.assert_array_equal(flat[np.sort(first)], np.arange(len(first)))
+    assert set(order[len(first) :].tolist()) == set(range(50)) - set(tri.ravel().tolist())
