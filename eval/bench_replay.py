@@ -37,14 +37,18 @@ triangles), load average 19-27 on the 2 shared cores, so per CPU second where it
 
 - speed (``--parts speed --checkpoint vo_multi --episodes 15``, batch 32, far cells
   simplified): 13.5 control steps/s over 1457 steps (render 78.5 s, network 27.2 s), load
-  12.7: the 200 steps/s target is not met on these shared cores. Since the backdrop computes
-  its rows for the hole pixels only (the same pixels: 64 renders bit-exact, an 8-episode
-  drive's episodes.parquet identical), the same command run alternately on the code before and
-  after, load 11.8-12.7: before 28.6 / 29.0 steps/s, 15.7 / 16.1 ms of CPU per step; after
-  32.5 / 35.7 steps/s, 14.2 / 12.7 ms (render 13.2 / 11.7, network 0.85 / 0.82, lane queries
-  0.18 / 0.17). The bound is llvmpipe's geometry work on the calling thread: about 10 ms of
-  CPU per 256x256 camera for the ~54 k triangles it draws (a camera that draws nothing costs
-  1.9 ms; the backdrop 1.9 ms, before 3.3). Measured and left out (64 poses, images against
+  12.7: the 200 steps/s target is not met on these shared cores. Two changes that keep every
+  pixel (64 renders bit-exact, an 8-episode drive's episodes.parquet identical to the code
+  before): the backdrop computes its rows for the hole pixels only, and the mesh's vertices
+  are numbered in the order the sorted triangles first use them. The same command run
+  alternately on the code before and after (two rounds each): backdrop only, load 11.8-12.7,
+  before 28.6 / 29.0 steps/s, 15.7 / 16.1 ms of CPU per step, after 32.5 / 35.7 steps/s,
+  14.2 / 12.7 ms; both, load 8.8-12.7, before 36.9 / 40.0 steps/s, 15.7 / 15.0 ms, after
+  42.6 / 41.4 steps/s, 11.8 / 13.0 ms (render 10.9 / 11.9, network 0.77 / 0.86, lane queries
+  0.16 / 0.19): 84.5 / 77.1 steps per CPU second against 63.7 / 66.8. The bound is llvmpipe's
+  geometry work on the calling thread: about 10 ms of CPU per 256x256 camera for the ~54 k
+  triangles it draws (a camera that draws nothing costs 1.9 ms; the backdrop 1.9 ms, before
+  3.3). Measured and left out (64 poses, images against
   the default's): far cells from 10 m instead of 15 m, 1.2x less CPU per camera, observations
   38.2 dB from the default's, the network's dy 0.28 cm median (max 2.2) apart; 8 m 1.3x, 35.1
   dB, 0.61 cm; culling front faces 1.07x, 45.9 dB; culling each run of 256 triangles against

@@ -18,8 +18,8 @@ casting 25 (the town's renderer 129); the replay world uses :class:`MeshRenderer
 cells beyond 15 m drawn from a copy merged into 0.6 m cubes (``lod_m``): 95 cameras per CPU
 second against 39 for the full mesh in the same run, its images 33 dB from the full mesh's.
 In the drive loop a camera costs about 10 ms of CPU in the GL draw (llvmpipe's geometry work
-for the ~54 k triangles it draws: the bound) and 1.9 ms in the backdrop of its holes
-(``eval/bench_replay.py``, the speed part).
+for the ~54 k triangles it draws: the bound; the vertices numbered in first-use order save 10-12 %
+of it) and 1.9 ms in the backdrop of its holes (``eval/bench_replay.py``, the speed part).
 
 Both return :class:`ReplayImages`: ``rgb`` (B, H, W, 3) uint8 and ``hole`` (B, H, W) bool, the
 pixels no triangle covers (they show the :class:`Backdrop` when the renderer has one, else
@@ -87,7 +87,7 @@ def first_use_order(triangles: np.ndarray, vertices: int) -> tuple[np.ndarray, n
     """Vertices renumbered in the order the triangles (T, 3) first use them (the vertices no
     triangle uses last): (the triangles renumbered (T, 3), ``order`` (V,): new vertex ``i`` is
     old vertex ``order[i]``). The same triangles in the same order, the vertices of nearby
-    triangles near each other in memory (llvmpipe's vertex fetch and cache: 12 % less CPU per
+    triangles near each other in memory (llvmpipe's vertex fetch and cache: 10-12 % less CPU per
     camera on the 3-lap town1 map, the same pixels)."""
     flat = np.asarray(triangles, np.int64).ravel()
     seen, first = np.unique(flat, return_index=True)
