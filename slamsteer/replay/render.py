@@ -17,6 +17,9 @@ the 3-lap town1 map (2.23 M triangles, 256x256) GL draws 47 cameras per CPU seco
 casting 25 (the town's renderer 129); the replay world uses :class:`MeshRenderer`, with the
 cells beyond 15 m drawn from a copy merged into 0.6 m cubes (``lod_m``): 95 cameras per CPU
 second against 39 for the full mesh in the same run, its images 33 dB from the full mesh's.
+In the drive loop a camera costs about 10 ms of CPU in the GL draw (llvmpipe's geometry work
+for the ~54 k triangles it draws: the bound; the vertices numbered in first-use order save 10-12 %
+of it) and 1.9 ms in the backdrop of its holes (``eval/bench_replay.py``, the speed part).
 
 Both return :class:`ReplayImages`: ``rgb`` (B, H, W, 3) uint8 and ``hole`` (B, H, W) bool, the
 pixels no triangle covers (they show the :class:`Backdrop` when the renderer has one, else
@@ -80,6 +83,22 @@ def sort_into_cells(
     return triangles[order], keys, start, count, np.stack([lo, hi], axis=1).astype(np.float64)
 
 
+def first_use_order(triangles: np.ndarray, vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices renumbered in the order the triangles (T, 3) first use them (the vertices no
+    triangle uses last): (the triangles renumbered (T, 3), ``order`` (V,): new vertex ``i`` is
+    old vertex ``order[i]``). The same triangles in the same order, the vertices of nearby
+    triangles near each other in memory (llvmpipe's vertex fetch and cache: 10-12 % less CPU per
+    camera on the 3-lap town1 map, the same pixels)."""
+    flat = np.asarray(triangles, np.int64).ravel()
+    seen, first = np.unique(flat, return_index=True)
+    used = seen[np.argsort(first, kind="stable")]
+    unused = np.setdiff1d(np.arange(vertices), used, assume_unique=True)
+    order = np.concatenate([used, unused])
+    new = np.empty(vertices, np.int64)
+    new[order] = np.arange(vertices)
+    return new[flat].reshape(-1, 3), order
+
+
 def simplify(
     positions: np.ndarray, colors: np.ndarray, triangles: np.ndarray, voxel_m: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -113,35 +132,60 @@ class Backdrop:
             rows = np.flatnonzero(~empty)
             near = rows[np.abs(np.arange(len(self.rgb))[:, None] - rows[None, :]).argmin(axis=1)]
             self.rgb = self.rgb[near]
+        self._rgb8 = np.rint(self.rgb).astype(np.uint8)  # (H, 3) the colours as drawn
         self.K = np.asarray(K, np.float64)
         self._cache: dict[tuple, np.ndarray] = {}
+        self._rays: dict[tuple, np.ndarray] = {}
 
-    def image(self, K: np.ndarray, width: int, height: int, world_from_cam: np.ndarray):
-        """(H, W, 3) uint8 backdrop of a camera: only its tilt matters (the elevation of a pixel
-        does not change with the camera's yaw or position), so images are cached by the
-        camera's up-row ``world_from_cam[2, :3]`` and the intrinsics."""
-        tilt = np.round(np.asarray(world_from_cam)[2, :3], 4)
+    def _key(self, K: np.ndarray, width: int, height: int, world_from_cam: np.ndarray):
+        """The cache key of a camera (its intrinsics, size and up-row rounded to 1e-4) and
+        the camera rotation (3, 3) that stands for every camera of that key: the first one
+        seen (the elevation of a pixel does not change with the camera's yaw or position)."""
+        R = np.asarray(world_from_cam)[:3, :3]
+        tilt = np.round(R[2], 4)
         key = (np.asarray(K, np.float64).round(6).tobytes(), width, height, tilt.tobytes())
         if key not in self._cache:
+            if len(self._cache) > 64:
+                self._cache.clear()
+            self._cache[key] = np.array(R, np.float64)
+        return key, self._cache[key]
+
+    def _grid(self, K: np.ndarray, width: int, height: int) -> np.ndarray:
+        """(H, W, 3) float64 rays (x/z, y/z, 1) of the pixels of a camera of intrinsics ``K``."""
+        key = (np.asarray(K, np.float64).round(6).tobytes(), width, height)
+        if key not in self._rays:
             u, v = np.meshgrid(
                 np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64)
             )
             ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
-            d = ray @ np.asarray(world_from_cam)[:3, :3].T  # world directions (z up)
-            tan_down = -d[..., 2] / np.maximum(np.hypot(d[..., 0], d[..., 1]), 1e-9)
-            row = np.clip(np.rint(self.K[1, 2] + self.K[1, 1] * tan_down), 0, len(self.rgb) - 1)
-            if len(self._cache) > 64:
-                self._cache.clear()
-            self._cache[key] = np.rint(self.rgb[row.astype(np.int64)]).astype(np.uint8)
-        return self._cache[key]
+            self._rays = {key: ray}
+        return self._rays[key]
+
+    def _colours(self, ray: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """(..., 3) uint8 backdrop colours of camera rays ``ray`` (..., 3) of a camera of
+        rotation ``R`` (world_from_cam, z up)."""
+        d = ray @ R.T  # world directions (z up)
+        tan_down = -d[..., 2] / np.maximum(np.hypot(d[..., 0], d[..., 1]), 1e-9)
+        row = np.clip(np.rint(self.K[1, 2] + self.K[1, 1] * tan_down), 0, len(self.rgb) - 1)
+        return self._rgb8[row.astype(np.int64)]
+
+    def image(self, K: np.ndarray, width: int, height: int, world_from_cam: np.ndarray):
+        """(H, W, 3) uint8 backdrop of a camera: only its tilt matters, so cameras whose
+        up-rows ``world_from_cam[2, :3]`` agree to 1e-4 share one (:meth:`_key`)."""
+        _, R = self._key(K, width, height, world_from_cam)
+        return self._colours(self._grid(K, width, height), R)
 
     def fill(self, rgb: np.ndarray, hole: np.ndarray, poses: np.ndarray, K: np.ndarray) -> None:
         """Paint the ``hole`` pixels of ``rgb`` (B, H, W, 3) in place for cameras ``poses``
-        (B, 4, 4 world_from_cam, z up) of intrinsics ``K``."""
+        (B, 4, 4 world_from_cam, z up) of intrinsics ``K``: the pixels of :meth:`image`,
+        computed for the holes only."""
         b, h, w = hole.shape
+        ray = self._grid(K, w, h).reshape(-1, 3)
         for i in range(b):
-            if hole[i].any():
-                np.copyto(rgb[i], self.image(K, w, h, poses[i]), where=hole[i][..., None])
+            where = np.flatnonzero(hole[i])
+            if len(where):
+                _, R = self._key(K, w, h, poses[i])
+                rgb[i].reshape(-1, 3)[where] = self._colours(ray[where], R)
 
 
 class MeshRenderer:
@@ -193,6 +237,8 @@ class MeshRenderer:
     def _setup(self, positions, colors, triangles, cell_m, range_m, max_stack_pixels, lod) -> None:
         positions = np.ascontiguousarray(positions, np.float32)
         tri, keys, start, count, boxes = sort_into_cells(positions, np.asarray(triangles), cell_m)
+        tri, order = first_use_order(tri, len(positions))
+        positions, colors = positions[order], np.asarray(colors)[order]
         self.cell_boxes = boxes
         self.cell_m = cell_m
         self.range_m = range_m
@@ -205,6 +251,8 @@ class MeshRenderer:
         if lod is not None:  # the simplified copy after the full mesh, in the same cells
             lp, lc, lt = lod
             ltri, lkeys, lstart, lcount, _ = sort_into_cells(lp, lt, cell_m)
+            ltri, lorder = first_use_order(ltri, len(lp))
+            lp, lc = lp[lorder], lc[lorder]
             where = {tuple(k): j for j, k in enumerate(keys)}
             self.lod_start = np.zeros(len(keys), np.int64)
             self.lod_count = np.zeros(len(keys), np.int64)
