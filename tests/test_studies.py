@@ -177,12 +177,25 @@ def test_zero_label_error_gives_the_labels_of_the_map(tiny_data, tmp_path):
     assert np.abs(p1[:, :3, 3] - p0[:, :3, 3]).max() > 0.5
 
 
-@pytest.mark.slow
-def test_quick_suite_end_to_end_and_cached(tiny_data, tmp_path):
+@pytest.fixture(scope="module")
+def quick_suite(tiny_data, tmp_path_factory):
+    """The quick suite run once on the tiny data: (results folder, cache folder, its report)."""
     from eval.studies import run as suite
 
-    results, cache = tmp_path / "results", tmp_path / "cache"
-    first = suite.run(tiny_data, cache, None, results=results, settings=tiny_settings())
+    root = tmp_path_factory.mktemp("quick")
+    results, cache = root / "results", root / "cache"
+    return (
+        results,
+        cache,
+        suite.run(tiny_data, cache, None, results=results, settings=tiny_settings()),
+    )
+
+
+@pytest.mark.slow
+def test_quick_suite_end_to_end_and_cached(tiny_data, quick_suite):
+    from eval.studies import run as suite
+
+    results, cache, first = quick_suite
     for name in suite.ORDER:
         assert (results / f"{name}.json").is_file(), name
         doc = json.loads((results / f"{name}.json").read_text())
@@ -313,3 +326,45 @@ def test_vo_multi_and_vo_single_are_the_vo_k_models_of_all_runs_and_of_one(tiny_
     )
     assert ctx.same_as_vo_k("vo_multi") == 3 and ctx.same_as_vo_k("vo_single") == 1
     assert ctx.same_as_vo_k("gt_labels") is None and ctx.same_as_vo_k("oracle") is None
+
+
+@pytest.mark.slow
+def test_b_headline_cells_probe_and_road_split_are_cached(
+    tiny_data, quick_suite, tmp_path, monkeypatch
+):
+    """On the quick suite's cache: (b)'s k cells and the references are found there (nothing
+    trained or driven again), the probes are new cells, and a second run computes nothing."""
+    from eval.studies import b_headline
+
+    cache = quick_suite[1]
+
+    monkeypatch.setattr(
+        b_headline, "PROBE", {"step_m": 150.0, "offsets": [-0.5, 0.0, 0.5], "yaws_deg": [0.0, 5.0]}
+    )
+
+    def context():
+        return common.Context(
+            common.Cache(cache, quiet=True),
+            common.StudyData.load(tiny_data),
+            tiny_settings(),
+            tmp_path / "results",
+        )
+
+    ctx = context()
+    doc = b_headline.run(ctx, [3, 1])
+    computed = {r.study for r in ctx.cache.records if not r.cached}
+    assert computed == {"b_headline"}  # only the two probes: (b)'s cells were there
+    assert sum(not r.cached for r in ctx.cache.records) == 2
+    assert sorted(doc["k"]) == ["1", "3"]
+    for r in doc["k"].values():
+        on, off = r["by_road"]["on"], r["by_road"]["off"]
+        assert on["episodes"] + off["episodes"] == r["episodes"] == 2
+        assert r["lateral_gain"]["label_median"] == pytest.approx(-1.0, abs=0.05)
+        assert r["probe_positions"] > 0
+    assert set(doc["references"]) == {"zero", "pure-pursuit"}
+    saved = (tmp_path / "results" / "b_headline.json").read_bytes()
+    assert (tmp_path / "results" / "b_headline.png").is_file()
+    again = context()
+    b_headline.run(again, [3, 1])
+    assert again.cache.records and all(r.cached for r in again.cache.records)
+    assert (tmp_path / "results" / "b_headline.json").read_bytes() == saved
