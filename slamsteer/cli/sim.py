@@ -29,6 +29,18 @@ def record(
     start_m: float | None = typer.Option(
         None, help="Start every run this far along the route (m; default: a random 0-10 m)."
     ),
+    noise_share: float = typer.Option(
+        0.0,
+        help="Noise injection: share of the time (0-0.8) the car executes the autopilot's "
+        "steering plus a triangular perturbation; gt/vehicle.csv then also holds the clean "
+        "command (autopilot_steering_rad). 0: off.",
+    ),
+    noise_duration: tuple[float, float] = typer.Option(
+        (0.3, 1.5), metavar="MIN MAX", help="Length of a perturbation, seconds."
+    ),
+    noise_amplitude: tuple[float, float] = typer.Option(
+        (0.05, 0.2), metavar="MIN MAX", help="Peak of a perturbation, rad (random sign)."
+    ),
     png_compression: int = typer.Option(1, help="PNG zlib level 0-9 (speed vs disk size)."),
     workers: int = typer.Option(2, help="PNG writer threads."),
     batch: int = typer.Option(4, help="Stereo pairs drawn per render call."),
@@ -66,6 +78,9 @@ def record(
             "batch": batch,
             "rig": rig,
             "start_m": start_m,
+            "noise_share": noise_share,
+            "noise_duration_s": noise_duration,
+            "noise_amplitude_rad": noise_amplitude,
         },
         source="slamsteer record options",
     )

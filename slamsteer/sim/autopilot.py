@@ -26,11 +26,21 @@ allows 3.9 m/s); the curvature is previewed ``preview_s`` seconds ahead so the c
 by the time it enters the turn. Throttle is the feed-forward throttle of the wanted speed plus
 a proportional term.
 
+Noise injection (:class:`SteeringNoise`, off unless given to :func:`simulate_drive`), as in the
+data collection of Codevilla et al. 2018 (conditional imitation learning): for short stretches
+a triangular perturbation (rises linearly from 0 to a signed peak at mid-stretch and back to 0)
+is ADDED to the autopilot's steering, and the car executes ``clamp(autopilot + perturbation)``.
+The autopilot keeps steering from the state the perturbation put the car in, so its own
+(clean) command during and after a stretch is a correction toward its path: the label a
+recovery policy needs. The log keeps both (:class:`DriveLog` ``steering`` executed,
+``autopilot_steering`` clean, ``perturbation``).
+
 Frames and units: world xy metres, yaw rad counter-clockwise, steering rad positive LEFT.
 """
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field, replace
 from typing import Protocol
@@ -141,6 +151,74 @@ class AutopilotConfig:
 
     def as_dict(self) -> dict[str, float]:
         return dict(vars(self))
+
+
+class SteeringNoise:
+    """A seeded schedule of triangular steering perturbations (rad, positive LEFT) in time.
+
+    Stretches alternate with quiet gaps, starting with a gap: each stretch lasts a duration
+    uniform in ``duration_s`` (s) and peaks at ``sign * amplitude`` with ``amplitude`` uniform in
+    ``amplitude_rad`` (rad) and the sign + or - with probability 1/2; each gap is exponential with
+    mean ``mean_duration * (1 - share) / share``, so the long-run share of time perturbed is
+    ``share``. ``noise(t)`` is the perturbation at time ``t`` (s since the drive's start),
+    ``peak * (1 - |2 (t - t0) / d - 1|)`` inside a stretch ``[t0, t0 + d)``, else 0. The schedule
+    is drawn lazily in time order from ``seed`` alone, so it is the same however it is queried.
+    """
+
+    def __init__(
+        self,
+        share: float,
+        duration_s: tuple[float, float],
+        amplitude_rad: tuple[float, float],
+        seed: int | np.random.SeedSequence,
+    ) -> None:
+        if not 0.0 < share < 1.0:
+            raise ValueError("share must be in (0, 1)")
+        if not 0.0 < duration_s[0] <= duration_s[1]:
+            raise ValueError("duration_s must be 0 < min <= max")
+        if not 0.0 <= amplitude_rad[0] <= amplitude_rad[1]:
+            raise ValueError("amplitude_rad must be 0 <= min <= max")
+        self.share = float(share)
+        self.duration_s = (float(duration_s[0]), float(duration_s[1]))
+        self.amplitude_rad = (float(amplitude_rad[0]), float(amplitude_rad[1]))
+        self.mean_gap_s = 0.5 * sum(self.duration_s) * (1.0 - self.share) / self.share
+        self._rng = np.random.default_rng(seed)
+        self._starts: list[float] = []
+        self._events: list[tuple[float, float, float]] = []  # (start s, duration s, peak rad)
+        self._end = 0.0  # the schedule is drawn up to here (end of the last stretch)
+
+    def _extend(self, t: float) -> None:
+        while self._end <= t:
+            start = self._end + float(self._rng.exponential(self.mean_gap_s))
+            duration = float(self._rng.uniform(*self.duration_s))
+            peak = float(self._rng.uniform(*self.amplitude_rad))
+            peak = peak if self._rng.random() < 0.5 else -peak
+            self._starts.append(start)
+            self._events.append((start, duration, peak))
+            self._end = start + duration
+
+    def __call__(self, t: float) -> float:
+        """The perturbation (rad, positive left) at time ``t`` (s)."""
+        self._extend(t)
+        i = bisect.bisect_right(self._starts, t) - 1
+        if i < 0:
+            return 0.0
+        start, duration, peak = self._events[i]
+        u = (t - start) / duration
+        return peak * (1.0 - abs(2.0 * u - 1.0)) if u < 1.0 else 0.0
+
+    def events(self, until: float) -> np.ndarray:
+        """(M, 3) stretches starting before ``until`` (s): start s, duration s, peak rad."""
+        self._extend(until)
+        return np.asarray([e for e in self._events if e[0] < until], np.float64).reshape(-1, 3)
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "share": self.share,
+            "duration_s": list(self.duration_s),
+            "amplitude_rad": list(self.amplitude_rad),
+            "shape": "triangular, added to the autopilot's steering",
+        }
 
 
 def _smooth(values: np.ndarray, s: np.ndarray, half_width: float, closed: bool) -> np.ndarray:
@@ -448,7 +526,9 @@ class DriveLog:
     rad (the angle applied over the interval that follows the frame; positive left);
     ``route_s`` arc length of the rear axle's projection on the route m (unwrapped: it grows past
     ``route.length`` on a closed loop); ``lateral`` rear-axle offset from the lane centre m
-    (positive left).
+    (positive left). With noise injection (else None): ``autopilot_steering`` the autopilot's
+    clean command rad (positive left) and ``perturbation`` the perturbation rad added to it;
+    ``steering`` is then the executed ``clamp(autopilot_steering + perturbation)``.
     """
 
     time: np.ndarray
@@ -459,6 +539,8 @@ class DriveLog:
     steering: np.ndarray
     route_s: np.ndarray
     lateral: np.ndarray
+    autopilot_steering: np.ndarray | None = None
+    perturbation: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.time)
@@ -492,6 +574,7 @@ def simulate_drive(
     n_frames: int | None = None,
     distance: float | None = None,
     control_hz: float = 60.0,
+    noise: SteeringNoise | None = None,
 ) -> DriveLog:
     """Drive from ``start`` (projected on the route at about ``s0`` m) and sample every frame.
 
@@ -499,6 +582,11 @@ def simulate_drive(
     metres (whichever is given; with both, the first reached; an open route also ends
     ``lookahead`` metres before its end). Control runs at ``ceil(control_hz / fps) * fps`` Hz so
     that frames fall on control steps. Deterministic.
+
+    ``noise``: a :class:`SteeringNoise`; at every control step the car executes
+    ``clamp(autopilot + noise(t))`` (``t`` the step's time, s) and the log records the clean
+    command and the perturbation at each frame beside the executed steering. Without it the
+    drive is exactly the noise-free one.
     """
     if n_frames is None and distance is None:
         raise ValueError("give n_frames or distance")
@@ -511,11 +599,17 @@ def simulate_drive(
     cols: dict[str, list[float]] = {
         k: [] for k in ("time", "x", "y", "yaw", "speed", "steering", "route_s", "lateral")
     }
+    clean: list[float] = []
+    added: list[float] = []
     state = start
     s, lateral = project_local(route, np.array([state.x, state.y]), s0)
     k = 0
     while (n_frames is None or k < n_frames) and s < end_s:
         steering, throttle = autopilot.control(state, s)
+        if noise is not None:
+            clean.append(steering)
+            added.append(noise(k / fps))
+            steering = autopilot.bicycle.clamp_steering(steering + added[-1])
         for name, value in (
             ("time", k / fps),
             ("x", state.x),
@@ -530,7 +624,15 @@ def simulate_drive(
         for sub in range(substeps):
             if sub:
                 steering, throttle = autopilot.control(state, s)
+                if noise is not None:
+                    steering = autopilot.bicycle.clamp_steering(
+                        steering + noise(k / fps + sub * dt)
+                    )
             state = autopilot.bicycle.step(state, steering, throttle, dt)
             s, lateral = autopilot.path.track(state.x, state.y, s)
         k += 1
-    return DriveLog(**{name: np.asarray(v, dtype=np.float64) for name, v in cols.items()})
+    log = DriveLog(**{name: np.asarray(v, dtype=np.float64) for name, v in cols.items()})
+    if noise is not None:
+        log.autopilot_steering = np.asarray(clean, dtype=np.float64)
+        log.perturbation = np.asarray(added, dtype=np.float64)
+    return log

@@ -12,12 +12,23 @@ Output (DESIGN.md section 5), one folder per drive ``DIR/run_000``, ``DIR/run_00
     gt/poses.txt        KITTI, world_from_cam of the LEFT camera, a line a frame
     gt/poses_tum.txt    the same as TUM (t x y z qx qy qz qw), for evo
     gt/vehicle.csv      frame,time,x,y,yaw,speed,steering_rad,lateral_offset_m,route_s_m
+                        (+ autopilot_steering_rad,perturbation_rad with noise injection)
 
 ``gt/vehicle.csv``: ``x``, ``y`` (m), ``yaw`` (rad) are the REAR AXLE on the ground (the vehicle
 frame origin), ``speed`` m/s, ``steering_rad`` the front-wheel angle (positive left) applied from
 that frame on, ``lateral_offset_m`` the rear axle's offset from the lane centre (positive left),
 ``route_s_m`` its arc length along the route (unwrapped). ``DIR/config.yaml`` holds the
 :class:`RecordConfig`.
+
+Noise injection (``noise_share`` > 0; off by default, and then every file is byte-identical to a
+recording made before the option existed): the car executes the autopilot's steering plus a
+seeded triangular perturbation (:class:`slamsteer.sim.autopilot.SteeringNoise`) over about
+``noise_share`` of the time; ``steering_rad`` is then the EXECUTED angle,
+``autopilot_steering_rad`` the autopilot's clean command from the (perturbed) state (the label a
+recovery policy needs), ``perturbation_rad`` what was added (0 outside a stretch); all rad,
+positive LEFT, ``steering_rad = clamp(autopilot_steering_rad + perturbation_rad, ±max_steer)``.
+``meta.json`` ``steering_noise`` holds the settings and the stretches (start s, duration s,
+peak rad).
 
 Resume and refusal. A run's ``meta.json`` is written first with ``complete: false`` and rewritten
 (atomically) with ``complete: true`` only after the last PNG is on disk, so readers
@@ -64,6 +75,7 @@ from slamsteer.sim.autopilot import (
     DriveLog,
     Driver,
     DriverPath,
+    SteeringNoise,
     simulate_drive,
     start_state,
 )
@@ -87,6 +99,9 @@ class RecordConfig(StageConfig):
     (:meth:`slamsteer.camera.StereoRig.kitti`, 1241x376; ``size``, ``hfov_deg`` and
     ``baseline`` must then keep their defaults). ``start_m``: every run starts this far along
     the route (metres) instead of a random offset in ``[0, start_spread_m)``.
+    ``noise_share``: share of the time with a steering perturbation (0: none, the default);
+    ``noise_duration_s`` (min, max) length of a perturbation in seconds, ``noise_amplitude_rad``
+    (min, max) its peak in rad of steering (sign random); see the module docstring.
     """
 
     town: str = "town1"
@@ -106,6 +121,37 @@ class RecordConfig(StageConfig):
     batch: int = Field(4, ge=1, le=16)
     rig: Literal["square", "kitti"] = "square"
     start_m: float | None = Field(None, ge=0.0)
+    noise_share: float = Field(0.0, ge=0.0, le=0.8)
+    noise_duration_s: tuple[float, float] = (0.3, 1.5)
+    noise_amplitude_rad: tuple[float, float] = (0.05, 0.2)
+
+    @field_validator("noise_duration_s")
+    @classmethod
+    def _duration_range(cls, value: tuple[float, float]) -> tuple[float, float]:
+        if not 0.0 < value[0] <= value[1]:
+            raise ValueError("must be (min, max) seconds with 0 < min <= max")
+        return value
+
+    @field_validator("noise_amplitude_rad")
+    @classmethod
+    def _amplitude_range(cls, value: tuple[float, float]) -> tuple[float, float]:
+        if not 0.0 <= value[0] <= value[1] <= 0.5:
+            raise ValueError("must be (min, max) rad with 0 <= min <= max <= 0.5")
+        return value
+
+    def _without_default_noise(self, keys: dict[str, Any]) -> dict[str, Any]:
+        """``keys`` without the noise settings when noise is off (they change nothing then, and
+        recordings made before the option existed keep their identity and config.yaml)."""
+        if self.noise_share == 0.0:
+            for key in ("noise_share", "noise_duration_s", "noise_amplitude_rad"):
+                keys.pop(key, None)
+        return keys
+
+    def to_yaml(self) -> str:
+        import yaml
+
+        keys = self._without_default_noise(self.model_dump(mode="json"))
+        return yaml.safe_dump(keys, sort_keys=False)
 
     @field_validator("town", "weather")
     @classmethod
@@ -123,7 +169,7 @@ class RecordConfig(StageConfig):
         for key, default in (("rig", "square"), ("start_m", None)):
             if keys[key] == default:
                 del keys[key]
-        return keys
+        return self._without_default_noise(keys)
 
 
 class RendererLike(Protocol):
@@ -163,10 +209,15 @@ class RunPlan:
     world_from_left: np.ndarray
     world_from_right: np.ndarray
     vehicle: VehicleParams = field(default_factory=VehicleParams)
+    noise: dict | None = None  # settings and stretches of the steering noise, None without
 
     @property
     def frames(self) -> int:
         return len(self.log)
+
+
+#: Mixed into a run's seed for its steering-noise schedule (the other draws stay as they were).
+NOISE_STREAM = 0x6E6F6973
 
 
 def run_seed(seed: int, index: int) -> int:
@@ -216,6 +267,14 @@ def plan_run(
     autopilot = Autopilot(path, params, ap_config)
     n_frames = None if config.seconds is None else max(1, round(config.seconds * config.fps))
     distance = route.length if config.seconds is None else None
+    noise = None
+    if config.noise_share > 0.0:
+        noise = SteeringNoise(
+            config.noise_share,
+            config.noise_duration_s,
+            config.noise_amplitude_rad,
+            np.random.SeedSequence([seed, NOISE_STREAM]),
+        )
     log = simulate_drive(
         autopilot,
         start_state(path, start_s, config.cruise_speed),
@@ -223,12 +282,22 @@ def plan_run(
         config.fps,
         n_frames=n_frames,
         distance=distance,
+        noise=noise,
     )
     if len(log) == 0:
         raise UserError(
             f"town {town.name!r}: the route is too short to drive ({route.length:.1f} m)"
         )
     wfv = log.world_from_vehicle()
+    noise_meta = None
+    if noise is not None:
+        end = len(log) / config.fps
+        noise_meta = {
+            **noise.as_dict(),
+            "perturbed_frames": int(np.count_nonzero(log.perturbation)),
+            "stretches": noise.events(end).tolist(),
+            "stretch_columns": ["start_s", "duration_s", "peak_rad"],
+        }
     return RunPlan(
         index,
         f"{RUN_PREFIX}{index:03d}",
@@ -240,6 +309,7 @@ def plan_run(
         rig.world_from_left(wfv),
         rig.world_from_right(wfv),
         params,
+        noise_meta,
     )
 
 
@@ -387,12 +457,15 @@ def check_run_dir(run_dir: Path, ident: dict) -> str:
 
 
 def _vehicle_csv(log: DriveLog) -> str:
-    lines = ["frame,time,x,y,yaw,speed,steering_rad,lateral_offset_m,route_s_m\n"]
+    noisy = log.autopilot_steering is not None
+    extra = ",autopilot_steering_rad,perturbation_rad" if noisy else ""
+    lines = [f"frame,time,x,y,yaw,speed,steering_rad,lateral_offset_m,route_s_m{extra}\n"]
     for k in range(len(log)):
+        tail = f",{log.autopilot_steering[k]:.9f},{log.perturbation[k]:.9f}" if noisy else ""
         lines.append(
             f"{k},{log.time[k]:.6f},{log.x[k]:.6f},{log.y[k]:.6f},{log.yaw[k]:.9f},"
             f"{log.speed[k]:.6f},{log.steering[k]:.9f},{log.lateral[k]:.6f},"
-            f"{log.route_s[k]:.6f}\n"
+            f"{log.route_s[k]:.6f}{tail}\n"
         )
     return "".join(lines)
 
@@ -440,6 +513,12 @@ def _meta(
         "axle from the lane centre, positive left; steering_rad positive left",
         "identity": ident,
     }
+    if plan.noise is not None:
+        meta["steering_noise"] = plan.noise
+        meta["gt_vehicle_csv"] += (
+            "; steering_rad is the EXECUTED angle = clamp(autopilot_steering_rad + "
+            "perturbation_rad), autopilot_steering_rad the autopilot's clean command"
+        )
     meta.update(extra or {})
     return meta
 
