@@ -15,6 +15,21 @@ each run's ``gt/`` files alone:
   route length for closed routes: the same blocks of road for every run;
 - ``status`` "ground_truth"; ``is_reference`` true for the first run given.
 
+Runs recorded with noise injection (``slamsteer record --noise-share``; ``gt/vehicle.csv`` then
+has ``autopilot_steering_rad`` and ``perturbation_rad`` beside the executed ``steering_rad``):
+
+- ``steering_rad`` = ``gt_steering_rad`` = the autopilot's CLEAN command
+  (``autopilot_steering_rad``), the correction an expert makes from the perturbed state; the
+  executed angle (clean + perturbation) would teach the noise. The executed angle and the
+  perturbation are kept as the extra columns ``executed_steering_rad`` and
+  ``perturbation_rad`` (rad, positive LEFT; written only when some run has noise);
+- ``dy`` = ``gt_dy`` is NaN (null) on every frame whose label window (the path from ``dx_m``
+  behind to ``dx_m`` ahead, plus ``max_gap_m``, measured along the true path) touches a
+  perturbed frame: the own path there bends with the perturbation, so it is the geometry of
+  the noise, not of a recovery. Trainers drop non-finite targets, so a ``dy`` model simply
+  skips them; ``report.json`` counts them per run (``dy_masked_by_noise``). The oracle
+  (``training/oracle.yaml``) trains on ``gt_steering_rad`` and keeps every frame.
+
 Ground truth never reaches the VO labels this way: this is a separate dataset, and only the
 oracle's and gt_labels' configs read ground-truth columns.
 """
@@ -56,6 +71,27 @@ def _gt_poses(run: Path) -> np.ndarray:
     return read_gt_poses(run / "gt" / "poses.txt", len(open_sequence(run)))
 
 
+#: Extra columns of a dataset with noise-injected runs (rad, positive left; module docstring).
+NOISE_COLUMNS = ("executed_steering_rad", "perturbation_rad")
+
+
+def noise_window(
+    world_from_cam: np.ndarray, perturbation: np.ndarray, reach_m: float
+) -> np.ndarray:
+    """(N,) bool: frames within ``reach_m`` metres, along the path of the poses (N, 4, 4) camera
+    positions, of a frame whose ``perturbation`` (N,) rad is non-zero (NaN counts as zero)."""
+    xyz = np.asarray(world_from_cam, dtype=np.float64)[:, :3, 3]
+    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))])
+    hit = np.nan_to_num(np.asarray(perturbation, dtype=np.float64)) != 0.0
+    if not hit.any():
+        return np.zeros(len(along), dtype=bool)
+    s_hit = along[hit]
+    i = np.searchsorted(s_hit, along)
+    lo = np.abs(along - s_hit[np.clip(i - 1, 0, len(s_hit) - 1)])
+    hi = np.abs(s_hit[np.clip(i, 0, len(s_hit) - 1)] - along)
+    return np.minimum(lo, hi) <= reach_m
+
+
 def build_gt_dataset(
     runs: list[str | os.PathLike],
     out_dir: str | os.PathLike,
@@ -83,6 +119,16 @@ def build_gt_dataset(
     poses = {p.name: _gt_poses(p) for p in paths}
     steer = {p.name: read_gt_steering(p, len(poses[p.name])) for p in paths}
     metas = {p.name: _run_meta(p, len(poses[p.name])) for p in paths}
+    clean = {
+        p.name: read_vehicle_column(p, "autopilot_steering_rad", len(poses[p.name])) for p in paths
+    }
+    added = {p.name: read_vehicle_column(p, "perturbation_rad", len(poses[p.name])) for p in paths}
+    noisy = any(c is not None for c in clean.values())
+    for p in paths:
+        if (clean[p.name] is None) != (added[p.name] is None):
+            raise UserError(
+                f"{p}/gt/vehicle.csv: has only one of autopilot_steering_rad and perturbation_rad"
+            )
     points, forward = label_points(metas, config)
     traj = {n: poses[n] if points[n] is None else move_to_point(poses[n], points[n]) for n in names}
     labels = {}
@@ -104,11 +150,13 @@ def build_gt_dataset(
     _prepare_out(Path(out_dir), overwrite)
     out_dir = Path(out_dir)
 
-    columns: dict[str, list] = {k: [] for k in LABEL_COLUMNS}
+    names_out = LABEL_COLUMNS + (NOISE_COLUMNS if noisy else ())
+    columns: dict[str, list] = {k: [] for k in names_out}
     per_run = {}
     for i, (p, n) in enumerate(zip(paths, names)):
         lab, (meta, times) = labels[n], metas[n]
-        st = steer[n][lab.frames]
+        executed = steer[n][lab.frames]
+        st = executed if clean[n] is None else clean[n][lab.frames]
         good = np.isfinite(st)
         frames = lab.frames[good]
         m = len(frames)
@@ -121,6 +169,16 @@ def build_gt_dataset(
         if route.get("closed") and route.get("length_m"):
             route_s = np.mod(route_s, float(route["length_m"]))
         dy = lab.dy[good]
+        masked = 0
+        if clean[n] is not None:
+            near = noise_window(poses[n], added[n], config.dx_m + config.max_gap_m)[frames]
+            dy = np.where(near, np.nan, dy)
+            masked = int(near.sum())
+            columns["executed_steering_rad"] += executed[good].tolist()
+            columns["perturbation_rad"] += added[n][frames].tolist()
+        elif noisy:
+            columns["executed_steering_rad"] += executed[good].tolist()
+            columns["perturbation_rad"] += [0.0] * m
         weather = str(meta.get("weather", "unknown"))
         image_paths = write_images(n, p, frames, out_dir, config, progress) if m else []
         columns["run"] += [n] * m
@@ -150,6 +208,9 @@ def build_gt_dataset(
             "dropped": {**lab.dropped, "no_true_steering": int((~good).sum())},
             "weather": weather,
         }
+        if clean[n] is not None:
+            per_run[n]["steering_label"] = "autopilot_steering_rad (clean command; noise injected)"
+            per_run[n]["dy_masked_by_noise"] = masked
     _write_parquet(out_dir / "labels.parquet", columns)
     report = {
         "source": "ground truth (labels-gt)",
