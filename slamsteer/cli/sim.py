@@ -36,10 +36,10 @@ def record(
         "command (autopilot_steering_rad). 0: off.",
     ),
     noise_duration: tuple[float, float] = typer.Option(
-        (0.3, 1.5), metavar="MIN MAX", help="Length of a perturbation, seconds."
+        (0.5, 2.0), metavar="MIN MAX", help="Length of a perturbation, seconds."
     ),
     noise_amplitude: tuple[float, float] = typer.Option(
-        (0.05, 0.2), metavar="MIN MAX", help="Peak of a perturbation, rad (random sign)."
+        (0.1, 0.4), metavar="MIN MAX", help="Peak of a perturbation, rad (random sign)."
     ),
     png_compression: int = typer.Option(1, help="PNG zlib level 0-9 (speed vs disk size)."),
     workers: int = typer.Option(2, help="PNG writer threads."),

@@ -204,8 +204,10 @@ class SteeringNoise:
         if i < 0:
             return 0.0
         start, duration, peak = self._events[i]
+        if t >= start + duration:
+            return 0.0
         u = (t - start) / duration
-        return peak * (1.0 - abs(2.0 * u - 1.0)) if u < 1.0 else 0.0
+        return peak * max(1.0 - abs(2.0 * u - 1.0), 0.0)
 
     def events(self, until: float) -> np.ndarray:
         """(M, 3) stretches starting before ``until`` (s): start s, duration s, peak rad."""

@@ -122,8 +122,8 @@ class RecordConfig(StageConfig):
     rig: Literal["square", "kitti"] = "square"
     start_m: float | None = Field(None, ge=0.0)
     noise_share: float = Field(0.0, ge=0.0, le=0.8)
-    noise_duration_s: tuple[float, float] = (0.3, 1.5)
-    noise_amplitude_rad: tuple[float, float] = (0.05, 0.2)
+    noise_duration_s: tuple[float, float] = (0.5, 2.0)
+    noise_amplitude_rad: tuple[float, float] = (0.1, 0.4)
 
     @field_validator("noise_duration_s")
     @classmethod
