@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from test_record import StandInRenderer, small
+from test_record import StandInRenderer, run_cli, small
 
 from slamsteer.labels.config import LabelConfig
 from slamsteer.labels.gt_dataset import build_gt_dataset, noise_window
@@ -185,3 +185,39 @@ def test_noise_window_reaches_along_the_path():
     pert[5] = 0.1
     assert noise_window(poses, pert, 2.0).tolist() == [abs(i - 5) <= 2 for i in range(11)]
     assert not noise_window(poses, np.zeros(11), 2.0).any()
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--noise-share", "0.9"], "noise_share"),
+        (["--noise-share", "0.2", "--noise-duration", "2", "1"], "noise_duration_s"),
+        (["--noise-share", "0.2", "--noise-amplitude", "0.1", "0.9"], "noise_amplitude_rad"),
+    ],
+)
+def test_cli_noise_errors_are_one_line(tmp_path, args, needle):
+    proc = run_cli("record", "--out", str(tmp_path / "o"), *args, cwd=tmp_path)
+    assert proc.returncode == 1, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], proc.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_noise_options_reach_the_recording(tmp_path):
+    out = tmp_path / "o"
+    args = ["--seconds", "1", "--fps", "7.5", "--size", "32", "--runs", "1"]
+    noise = ["--noise-share", "0.5", "--noise-duration", "0.2", "0.3"]
+    proc = run_cli(
+        "record", "--out", str(out), *args, *noise, "--noise-amplitude", "0.3", "0.3", cwd=tmp_path
+    )
+    assert proc.returncode == 0, proc.stderr
+    cfg = RecordConfig.load(out / "config.yaml")
+    assert (cfg.noise_share, cfg.noise_duration_s, cfg.noise_amplitude_rad) == (
+        0.5,
+        (0.2, 0.3),
+        (0.3, 0.3),
+    )
+    ev = np.asarray(
+        json.loads((out / "run_000" / "meta.json").read_text())["steering_noise"]["stretches"]
+    )
+    assert len(ev) and np.all(np.abs(ev[:, 2]) == 0.3)
