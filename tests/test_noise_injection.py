@@ -118,6 +118,13 @@ def test_default_recording_keeps_the_old_files_and_identity(tmp_path, town1):
     assert "steering_noise" not in meta
     assert not any(k.startswith("noise") for k in meta["identity"]["config"])
     assert RecordConfig.load(tmp_path / "config.yaml") == cfg
+    # every dump is the old one (eval/studies/data.py hashes model_dump for its step cache)
+    old_keys = (
+        "town runs weather seconds seed fps size hfov_deg baseline cruise_speed max_preference "
+        "start_spread_m png_compression workers batch rig start_m"
+    ).split()
+    assert list(cfg.model_dump()) == old_keys
+    assert list(json.loads(cfg.model_dump_json())) == old_keys
 
 
 @pytest.fixture(scope="module")

@@ -60,7 +60,7 @@ from pathlib import Path
 from typing import Any, Literal, Protocol
 
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_serializer
 
 import slamsteer
 from slamsteer.camera import StereoRig
@@ -139,19 +139,17 @@ class RecordConfig(StageConfig):
             raise ValueError("must be (min, max) rad with 0 <= min <= max <= 0.5")
         return value
 
-    def _without_default_noise(self, keys: dict[str, Any]) -> dict[str, Any]:
-        """``keys`` without the noise settings when noise is off (they change nothing then, and
-        recordings made before the option existed keep their identity and config.yaml)."""
+    @model_serializer(mode="wrap")
+    def _without_default_noise(self, handler) -> dict[str, Any]:
+        """Every dump (``model_dump``, JSON, ``config.yaml``, :meth:`content_keys`) leaves out the
+        noise settings while noise is off: they change nothing then, and recordings, configs and
+        step hashes (``eval/studies/data.py`` hashes ``model_dump``) made before the option
+        existed stay what they were, to the byte."""
+        keys = handler(self)
         if self.noise_share == 0.0:
             for key in ("noise_share", "noise_duration_s", "noise_amplitude_rad"):
                 keys.pop(key, None)
         return keys
-
-    def to_yaml(self) -> str:
-        import yaml
-
-        keys = self._without_default_noise(self.model_dump(mode="json"))
-        return yaml.safe_dump(keys, sort_keys=False)
 
     @field_validator("town", "weather")
     @classmethod
@@ -169,7 +167,7 @@ class RecordConfig(StageConfig):
         for key, default in (("rig", "square"), ("start_m", None)):
             if keys[key] == default:
                 del keys[key]
-        return self._without_default_noise(keys)
+        return keys
 
 
 class RendererLike(Protocol):
