@@ -416,3 +416,19 @@ def test_the_viewer_logs_a_left_only_run(left_only, tmp_path):
             rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
     base = f"/world/runs/{run.name}/cam"
     assert rows[f"{base}/left"] >= 1 and f"{base}/right" not in rows
+
+
+def test_oracle_noise_injection_reaches_its_recordings_and_off_changes_nothing():
+    """``oracle_noise_share`` goes into the oracle's RecordConfig (so into its steps' hashes:
+    a changed share records again); 0 leaves the step configs as they were (no noise keys)."""
+    out = Path("/nonexistent")
+    off = studies_data.oracle_steps(tiny(), out)
+    on = studies_data.oracle_steps(tiny(oracle_noise_share=0.2), out)
+    rec_off = [s for s in off if "/record/" in s.name]
+    rec_on = [s for s in on if "/record/" in s.name]
+    assert rec_off and all(not any("noise" in k for k in s.config) for s in rec_off)
+    assert all(s.config["noise_share"] == 0.2 for s in rec_on)
+    assert [s.config for s in rec_off] != [s.config for s in rec_on]
+    towns_off = studies_data.town_steps(tiny(), out, "town1")
+    towns_on = studies_data.town_steps(tiny(oracle_noise_share=0.2), out, "town1")
+    assert [s.config for s in towns_off] == [s.config for s in towns_on]  # the towns: no noise

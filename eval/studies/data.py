@@ -131,6 +131,14 @@ class DataConfig(StageConfig):
     oracle_fps: float = Field(7.5, gt=0.0)
     oracle_seconds: float | None = Field(None, gt=0.0)
     oracle_seed: int = Field(1000, ge=0, description="weather NN drives with seed oracle_seed+NN")
+    oracle_noise_share: float = Field(
+        0.0,
+        ge=0.0,
+        le=0.8,
+        description="share of the oracle's drive time with a steering perturbation (the "
+        "recorder's noise injection: the car executes it, labels-gt labels the autopilot's clean "
+        "correction; the supervised baselines' way to put recovery into the data); 0 = none",
+    )
     size: int = Field(512, ge=16, description="recorded image side (pixels)")
     discard_images: bool = Field(
         True,
@@ -326,6 +334,7 @@ def oracle_steps(cfg: DataConfig, out: Path) -> list[Step]:
             fps=cfg.oracle_fps,
             size=cfg.size,
             seconds=cfg.oracle_seconds,
+            noise_share=cfg.oracle_noise_share,
         )
         rec = Recording(out / "oracle" / "rec" / tag, rc, drop_right=cfg.discard_images)
         recs.append(rec)
