@@ -5,6 +5,25 @@ For every run A and every other run B, the lateral distance of each frame of A t
 point of B's path is averaged over the frames of A that lie alongside B; a run's score is the sum
 of its averages over all other runs, and the run with the smallest sum is the reference. The map
 owns this choice (``Map.reference_run``, ``reference.json``); the labels read it.
+
+Scale: comparing every pair of whole laps costs 14 ms a pair on this machine, hours at 1,000 runs.
+:func:`choose_reference` therefore compares every pair exactly only up to
+:data:`EXHAUSTIVE_MAX_RUNS` runs (:func:`choose_reference_exhaustive`, the rule as written above).
+With more runs it screens and refines: every pair is first compared on a few sample frames of the
+run (one per :data:`SCREEN_STEP_M` of path, weighted by the frames it stands for), which
+estimates each run's sum; then every run that could still be the smallest, given a bound on the
+screen's error, is compared exactly with every other run, the same computation frame by frame as
+the exhaustive rule, and the smallest exact sum wins. The answer is the exhaustive rule's whenever
+the screen's error on a pair is below the bound; the bound is :data:`SCREEN_PAIR_ERROR_M` or
+twice the largest error seen on the runs compared exactly, whichever is larger, so a screen that
+errs more than assumed widens the search instead of returning a different run. When no run is
+left within the bound, the :data:`SCREEN_AUDIT_RUNS` runs nearest to it are compared exactly too
+(an audit of the bound on the runs that matter: the next contenders), and the search goes on if
+their errors widen it. No bound is proven: the rule has no distance cap, and the heading test and
+the nearest-vertex candidates let one frame's distance jump between neighbouring frames, so no
+sample of frames bounds the others; the answer differs from the exhaustive rule's only if a run
+that was never compared exactly has a screening error above both the bound and twice the errors
+of the audited runs next to it.
 """
 
 from __future__ import annotations
@@ -23,6 +42,21 @@ from slamsteer.paths import (
 
 #: A run lies alongside another when at least this fraction of its frames do.
 MIN_ALONGSIDE = 0.2
+#: Up to this many runs every pair is compared exactly (56 pairs: about a second of whole laps).
+EXHAUSTIVE_MAX_RUNS = 8
+#: Screening: one sample frame per this much path length (m) of the run being compared.
+SCREEN_STEP_M = 10.0
+#: Assumed bound (m) on the screen's error of one pair's mean lateral distance; widened by twice
+#: the largest error seen on the runs compared exactly.
+SCREEN_PAIR_ERROR_M = 0.01
+#: A pair whose screened alongside fraction is within this of :data:`MIN_ALONGSIDE` is compared
+#: exactly before the partner counts are taken.
+SCREEN_FRACTION_MARGIN = 0.1
+#: When no run is left within the bound, this many more (the nearest to it) are compared exactly
+#: as an audit of the bound: their screening errors widen it if larger; then the search stops.
+SCREEN_AUDIT_RUNS = 2
+#: Query rows per closest-point call (bounds the working memory: about 2 KB a row).
+CHUNK_ROWS = 5000
 
 
 def lateral_distance_table(
@@ -54,12 +88,13 @@ def lateral_distance_table(
     return {"mean_lateral_m": mean, "alongside_fraction": frac, "ground_plane": plane.as_dict()}
 
 
-def choose_reference(
+def choose_reference_exhaustive(
     trajectories: dict[str, np.ndarray],
     plane: GroundPlane | None = None,
     max_heading_diff_deg: float = 60.0,
 ) -> tuple[str, dict]:
-    """The centermost run: smallest sum over the other runs of its mean lateral distance to them.
+    """The centermost run, every pair compared (the rule as written; quadratic in the runs):
+    smallest sum over the other runs of its mean lateral distance to them.
 
     ``trajectories``: run name -> (N, 4, 4) ``world_from_cam`` in one shared frame (the map).
     Returns ``(name, table)``; ``table`` holds ``mean_lateral_m`` (run -> other run -> metres),
@@ -109,4 +144,211 @@ def choose_reference(
         "|lateral distance| of this run's frames to "
         "the closest point of the other run's path; smallest sum = centermost = reference"
     )
+    return reference, table
+
+
+def choose_reference(
+    trajectories: dict[str, np.ndarray],
+    plane: GroundPlane | None = None,
+    max_heading_diff_deg: float = 60.0,
+    exhaustive_max_runs: int = EXHAUSTIVE_MAX_RUNS,
+    screen_step_m: float = SCREEN_STEP_M,
+    pair_error_m: float = SCREEN_PAIR_ERROR_M,
+) -> tuple[str, dict]:
+    """The centermost run: smallest sum over the other runs of its mean lateral distance to them.
+
+    ``trajectories``: run name -> (N, 4, 4) ``world_from_cam`` in one shared frame (the map).
+    Up to ``exhaustive_max_runs`` runs: :func:`choose_reference_exhaustive` (its table). More:
+    screen and refine (module docstring), the same rule and answer; its table holds
+    ``mean_lateral_m`` and ``alongside_fraction`` only for the runs compared exactly (the keys
+    of those rows), ``partners`` and ``sum_m`` for every run (exact for those runs, the screen's
+    estimate for the others) and ``screen`` (step, bounds, which runs were compared exactly,
+    the largest screening error seen). UserError if no run lies alongside another.
+    """
+    if not trajectories:
+        raise UserError("choose_reference: no runs given")
+    if len(trajectories) <= max(exhaustive_max_runs, 1):
+        return choose_reference_exhaustive(trajectories, plane, max_heading_diff_deg)
+    return _choose_screened(trajectories, plane, max_heading_diff_deg, screen_step_m, pair_error_m)
+
+
+def _closest_rows(
+    index: PathIndex, xy: np.ndarray, dirs: np.ndarray, max_heading_diff_deg: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(|lateral| (M,), alongside (M,)) of M query rows on one path, in chunks of
+    :data:`CHUNK_ROWS` (each row's result is independent of the others)."""
+    lat = np.empty(len(xy))
+    ok = np.empty(len(xy), dtype=bool)
+    for i in range(0, len(xy), CHUNK_ROWS):
+        cp = index.closest(xy[i : i + CHUNK_ROWS], dirs[i : i + CHUNK_ROWS], max_heading_diff_deg)
+        lat[i : i + CHUNK_ROWS] = cp.lateral
+        ok[i : i + CHUNK_ROWS] = cp.alongside
+    return lat, ok
+
+
+def _screen_samples(path: ArcPath, step_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(frame indices (K,), weights (K,)): the path cut into stretches of ``step_m`` of path
+    length, one frame in the middle of each stretch (by frame count), weighted by its frames."""
+    stretch = np.floor(path.s / step_m).astype(np.int64)
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(stretch)) + 1])
+    counts = np.diff(np.concatenate([starts, [len(stretch)]]))
+    return starts + counts // 2, counts.astype(np.float64)
+
+
+def _choose_screened(
+    trajectories: dict[str, np.ndarray],
+    plane: GroundPlane | None,
+    max_heading_diff_deg: float,
+    step_m: float,
+    pair_error_m: float,
+) -> tuple[str, dict]:
+    """Screen and refine (module docstring); same answer and row values as the exhaustive rule."""
+    names = sorted(trajectories)
+    n = len(names)
+    poses = {a: check_trajectory(a, trajectories[a]) for a in names}
+    plane = plane or estimate_ground_plane(poses.values())
+    paths = [ArcPath.from_xy(plane.to_2d(poses[a][:, :3, 3])) for a in names]
+    del poses
+    index = [PathIndex(p) for p in paths]
+    dirs = [path_directions(p) for p in paths]
+    frames = np.array([len(p.xy) for p in paths], dtype=np.float64)
+
+    # screen: every run's sample frames against every path, one query per path
+    samples = [_screen_samples(p, step_m) for p in paths]
+    owner = np.concatenate([np.full(len(k), i) for i, (k, _) in enumerate(samples)])
+    s_xy = np.concatenate([p.xy[k] for p, (k, _) in zip(paths, samples)])
+    s_dir = np.concatenate([d[k] for d, (k, _) in zip(dirs, samples)])
+    s_w = np.concatenate([w for _, w in samples])
+    frac = np.zeros((n, n))  # [a, b]: alongside fraction of a's frames on b's path
+    mean = np.full((n, n), np.nan)  # [a, b]: mean |lateral| (m) of those frames, NaN if none
+    for b in range(n):
+        lat, ok = _closest_rows(index[b], s_xy, s_dir, max_heading_diff_deg)
+        w_ok = np.bincount(owner, weights=s_w * ok, minlength=n)
+        w_lat = np.bincount(owner, weights=s_w * ok * np.abs(lat), minlength=n)
+        frac[:, b] = w_ok / frames
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean[:, b] = np.where(w_ok > 0, w_lat / w_ok, np.nan)
+    np.fill_diagonal(frac, 0.0)
+    np.fill_diagonal(mean, np.nan)
+    screened_frac = frac.copy()
+    exact = np.zeros((n, n), dtype=bool)  # pairs whose frac and mean are exact
+
+    def exact_rows(rows: list[int]) -> None:
+        """Exact mean and fraction of every pair (a, b), a in ``rows``: a's frames on b."""
+        xy = np.concatenate([paths[a].xy for a in rows])
+        dr = np.concatenate([dirs[a] for a in rows])
+        edges = np.concatenate([[0], np.cumsum([len(paths[a].xy) for a in rows])])
+        for b in range(n):
+            lat, ok = _closest_rows(index[b], xy, dr, max_heading_diff_deg)
+            for a, lo, hi in zip(rows, edges[:-1], edges[1:]):
+                if a != b:
+                    set_exact(a, b, lat[lo:hi], ok[lo:hi])
+
+    def set_exact(a: int, b: int, lat: np.ndarray, ok: np.ndarray) -> None:
+        mean[a, b] = float(np.abs(lat[ok]).mean()) if ok.any() else np.nan
+        frac[a, b] = float(ok.mean())
+        exact[a, b] = True
+
+    # pairs near the partner threshold: exact before the partner counts
+    off = ~np.eye(n, dtype=bool)
+    unsure = np.argwhere(off & (np.abs(frac - MIN_ALONGSIDE) < SCREEN_FRACTION_MARGIN))
+    for a, b in unsure:
+        lat, ok = _closest_rows(index[b], paths[a].xy, dirs[a], max_heading_diff_deg)
+        set_exact(int(a), int(b), lat, ok)
+
+    def partner_matrix() -> np.ndarray:
+        return off & ~np.isnan(mean) & (frac >= MIN_ALONGSIDE)
+
+    screened_partner = partner_matrix()
+    partners = screened_partner.sum(axis=1)
+    most = int(partners.max())
+    if most == 0:
+        raise UserError(
+            f"runs {', '.join(names)}: no run lies alongside another; cannot choose a reference"
+        )
+    screened_sum = np.where(screened_partner, np.nan_to_num(mean), 0.0).sum(axis=1)
+
+    refined: dict[int, float] = {}  # run -> exact sum, summed as the exhaustive rule sums
+    fallback = False
+    observed = 0.0  # largest |exact - screened| sum per partner seen on refined runs
+    bound = pair_error_m
+    todo = [
+        a
+        for a in range(n)
+        if partners[a] == most
+        and screened_sum[a] <= screened_sum[partners == most].min() + 2 * bound * most
+    ]
+    audit = False  # the round being refined is an audit (module docstring)
+    while todo:
+        exact_rows(todo)
+        for a in todo:
+            row = partner_matrix()[a]
+            if not np.array_equal(row, screened_partner[a]):
+                fallback = True  # a screened fraction erred past the margin: compare all
+            refined[a] = float(sum(float(mean[a, b]) for b in np.flatnonzero(row)))
+            observed = max(observed, abs(refined[a] - screened_sum[a]) / max(most, 1))
+        if fallback:
+            todo = [a for a in range(n) if a not in refined]
+            continue
+        bound = max(pair_error_m, 2 * observed)
+        best = min(s for a, s in refined.items() if partners[a] == most)
+        rest = sorted(
+            (screened_sum[a], a) for a in range(n) if a not in refined and partners[a] == most
+        )
+        contenders = [a for s, a in rest if s - bound * most <= best]
+        if contenders:
+            todo, audit = contenders, False
+        elif not audit:  # audit the runs nearest to contending; stop if they widen nothing
+            todo, audit = [a for _, a in rest[:SCREEN_AUDIT_RUNS]], True
+        else:
+            todo = []
+    if fallback:  # exact everywhere: the exhaustive rule's partner counts and sums
+        partners = partner_matrix().sum(axis=1)
+        most = int(partners.max())
+    if most == 0:
+        raise UserError(
+            f"runs {', '.join(names)}: no run lies alongside another; cannot choose a reference"
+        )
+    reference = names[min((s, a) for a, s in refined.items() if partners[a] == most)[1]]
+
+    def value(x: float) -> float | None:
+        return None if np.isnan(x) else float(x)
+
+    rows = sorted(refined)
+    sums = {
+        names[a]: refined[a] if a in refined else (float(screened_sum[a]) if partners[a] else None)
+        for a in range(n)
+    }
+    table = {
+        "mean_lateral_m": {
+            names[a]: {names[b]: value(mean[a, b]) for b in range(n) if b != a} for a in rows
+        },
+        "alongside_fraction": {
+            names[a]: {names[b]: float(frac[a, b]) for b in range(n) if b != a} for a in rows
+        },
+        "ground_plane": plane.as_dict(),
+        "partners": {names[a]: int(partners[a]) for a in range(n)},
+        "sum_m": sums,
+        "screen": {
+            "step_m": step_m,
+            "sample_frames": int(len(owner)),
+            "pair_error_bound_m": bound,
+            "largest_pair_error_seen_m": observed,
+            "fraction_margin": SCREEN_FRACTION_MARGIN,
+            "largest_fraction_error_seen": float(
+                np.abs(frac - screened_frac)[exact].max() if exact.any() else 0.0
+            ),
+            "exact_runs": [names[a] for a in rows],
+            "audit_runs": SCREEN_AUDIT_RUNS,
+            "screened_sum_m": {names[a]: float(screened_sum[a]) for a in rows},
+            "exact_pairs": int(exact.sum()),
+            "fallback_to_every_pair": fallback,
+        },
+        "rule": (
+            "among the runs alongside the most others: sum over those runs of the mean "
+            "|lateral distance| of this run's frames to "
+            "the closest point of the other run's path; smallest sum = centermost = reference "
+            "(screened, then exact for every run that could be smallest)"
+        ),
+    }
     return reference, table
