@@ -29,7 +29,10 @@ of a lap of ``--map`` as relocalized parts, :func:`merge_laps`), peak RSS and CP
 merged map hard-links ``--map``'s run files, so give it a copy of a map that must stay untouched.
 Reference phase (``--reference-runs``): the reference choice, the one driver step that needs
 every run, on N lap-long trajectories (the map's runs' poses shifted sideways): its memory and
-time, extrapolated to 1,000 runs (linear in memory, quadratic in time).
+time, and in the same process the rule as written (every pair) on the same trajectories: its
+time, the ratio, and whether both chose the same run (``--reference-exhaustive-max N`` skips the
+every-pair rule above N runs). Extrapolated to 1,000 runs: memory linearly, time by the power
+law through the last two measured points (exponent stated) and quadratically from the largest.
 
 Wall clock on a shared machine: every figure comes with the load average before and after it.
 Each task also reports its CPU seconds, so that ``cores_obtained`` (CPU seconds of the measured
@@ -302,6 +305,12 @@ def main(argv: list[str] | None = None) -> None:
     )
     ap.add_argument("--driver-only", nargs="+", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--merge-only", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--reference-exhaustive-max",
+        type=int,
+        default=10**6,
+        help="compare with every pair (the rule as written, same process) up to this many runs",
+    )
     ap.add_argument("--reference-only", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.extrapolate_from:
@@ -317,7 +326,8 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps(merge_laps(args.map, args.merge_only, args.out / "merge")))
         return
     if args.reference_only:  # subprocess of the reference phase
-        print(json.dumps(reference_cost(args.map, args.reference_only)))
+        exhaustive = args.reference_only <= args.reference_exhaustive_max
+        print(json.dumps(reference_cost(args.map, args.reference_only, exhaustive)))
         return
     if args.driver_only:  # subprocess of the driver phase
         print(json.dumps(driver(args.map, args.driver_only[1:], Path(args.driver_only[0]))))
@@ -389,7 +399,8 @@ def main(argv: list[str] | None = None) -> None:
     for n in args.reference_runs:
         done = subprocess.run(
             [sys.executable, str(Path(__file__).resolve()), "--map", str(args.map)]
-            + ["--reference-only", str(n)],
+            + ["--reference-only", str(n)]
+            + ["--reference-exhaustive-max", str(args.reference_exhaustive_max)],
             capture_output=True,
             text=True,
         )
@@ -398,6 +409,15 @@ def main(argv: list[str] | None = None) -> None:
         r = json.loads(done.stdout.strip().splitlines()[-1])
         results["reference"].append(r)
         print(json.dumps(r), flush=True)
+        if "exhaustive" in r:
+            e = r["exhaustive"]
+            print(
+                f"reference, {n} runs: {r['wall_s']} s screened (load {r['load_before']}), "
+                f"{e['wall_s']} s every pair (load {e['load_before']}): {e['speedup']}x; "
+                f"same reference: {e['same_reference']} ({r['reference']}); exact rows bitwise "
+                f"equal: {e['exact_rows_bitwise_equal']}",
+                flush=True,
+            )
     results["extrapolation"] = extrapolate(results, srcs[0], args)
     print(json.dumps(results["extrapolation"], indent=1))
     if args.json:
@@ -500,12 +520,17 @@ def merge_laps(map_dir: Path, n: int, work: Path) -> dict:
     }
 
 
-def reference_cost(map_dir: Path, n: int) -> dict:
+def reference_cost(map_dir: Path, n: int, exhaustive: bool = True) -> dict:
     """Peak memory and time of the reference choice (:func:`slamsteer.mapping.build.
-    reference_choice`) over ``n`` lap-long trajectories: the map's runs' poses, shifted 5 cm
-    sideways per copy (map x axis), so every run lies alongside the others."""
+    reference_choice`, screened above 8 runs) over ``n`` lap-long trajectories: the map's runs'
+    poses, shifted 5 cm sideways per copy (map x axis), so every run lies alongside the others;
+    then, in the same process on the same trajectories, the rule as written (every pair:
+    :func:`slamsteer.mapping.reference.choose_reference_exhaustive`), its time, its choice and
+    whether the rows the screen computed exactly equal its rows to the last bit. The peak RSS
+    is taken before the exhaustive rule runs (``ru_maxrss`` only grows)."""
     from slamsteer.io.poses import read_kitti_poses
     from slamsteer.mapping.build import reference_choice
+    from slamsteer.mapping.reference import choose_reference_exhaustive
 
     names = [e["name"] for e in json.loads((map_dir / "map.json").read_text())["runs"]]
     laps = [read_kitti_poses(map_dir / "runs" / name / "poses_kitti.txt") for name in names]
@@ -518,9 +543,9 @@ def reference_cost(map_dir: Path, n: int) -> dict:
     before = peak_rss_mb()
     load0 = load()
     t0 = time.perf_counter()
-    name, _ = reference_choice(usable, "run_0000")
+    name, choice = reference_choice(usable, "run_0000")
     wall = time.perf_counter() - t0
-    return {
+    out = {
         "runs": n,
         "frames": frames,
         "poses_mb": round(frames * 128 / 2**20, 1),
@@ -530,6 +555,51 @@ def reference_cost(map_dir: Path, n: int) -> dict:
         "reference": name,
         "load_before": load0,
         "load_after": load(),
+    }
+    table = choice["table"]
+    if "screen" in table:
+        sc = table["screen"]
+        out["screen"] = {
+            "exact_runs": len(sc["exact_runs"]),
+            "exact_pairs": sc["exact_pairs"],
+            "pairs": n * (n - 1),
+            "sample_frames": sc["sample_frames"],
+            "pair_error_bound_m": sc["pair_error_bound_m"],
+            "largest_pair_error_seen_m": sc["largest_pair_error_seen_m"],
+            "fallback_to_every_pair": sc["fallback_to_every_pair"],
+        }
+    if exhaustive:
+        load1 = load()
+        t0 = time.perf_counter()
+        old, old_table = choose_reference_exhaustive(usable)
+        old_wall = time.perf_counter() - t0
+        rows = table["mean_lateral_m"]
+        out["exhaustive"] = {
+            "wall_s": round(old_wall, 2),
+            "reference": old,
+            "same_reference": old == name,
+            "exact_rows_bitwise_equal": all(
+                rows[a] == old_table["mean_lateral_m"][a]
+                and table["sum_m"][a] == old_table["sum_m"][a]
+                for a in rows
+            ),
+            "speedup": round(old_wall / wall, 2),
+            "load_before": load1,
+            "load_after": load(),
+        }
+    return out
+
+
+def power_fit(points: list[tuple[int, float]], at: int) -> dict:
+    """``wall = c * runs ** k`` through the last two measured (runs, seconds) points, and its
+    value at ``at`` runs; the exponent is stated, not assumed."""
+    (n0, t0), (n1, t1) = points[-2], points[-1]
+    k = float(np.log(t1 / t0) / np.log(n1 / n0))
+    return {
+        "fitted_from": {n0: t0, n1: t1},
+        "exponent": round(k, 3),
+        f"seconds_at_{at}": round(t1 * (at / n1) ** k, 1),
+        f"seconds_at_{at}_if_quadratic_from_{n1}": round(t1 * (at / n1) ** 2, 1),
     }
 
 
@@ -553,7 +623,11 @@ def extrapolate(results: dict, src: Path, args) -> dict:
             "(the base map's 1-km laps are the largest runs it merges) plus what it keeps of "
             "every run: the usable poses (128 B a frame) and a manifest line, until the "
             "reference choice, whose working memory grows linearly with the runs (measured on "
-            "lap-long trajectories at --reference-runs) and its time with their square",
+            "lap-long trajectories at --reference-runs)",
+            "the reference choice's time at 1,000 runs: the power law through its last two "
+            "measured points (reference_time_fit, exponent stated); the screen costs runs^2 x "
+            "sample frames and the exact rows runs x frames each, so the quadratic figure from "
+            "the largest measurement is a ceiling while the runs compared exactly stay few",
         ],
     }
     cpu = [r for r in results["throughput"] if "task_cpu_s" in r]
@@ -576,6 +650,21 @@ def extrapolate(results: dict, src: Path, args) -> dict:
         out["merge_gb_for_1000_1km_runs"] = round(
             (a["peak_rss_mb"] + per_lap * (1000 - a["laps_added"])) / 1024, 2
         )
+    ref = results.get("reference", [])
+    ref_mb = None
+    if len(ref) >= 2:
+        r0, r1 = ref[0], ref[-1]
+        grow = [r["peak_rss_mb"] - r["rss_before_mb"] for r in (r0, r1)]
+        per_run = (grow[1] - grow[0]) / (r1["runs"] - r0["runs"])
+        ref_mb = grow[1] + per_run * (1000 - r1["runs"])
+        out["reference_mb_per_1km_run"] = round(per_run, 2)
+        out["reference_mb_for_1000_1km_runs"] = round(ref_mb, 1)
+        timed = [(r["runs"], r["wall_s"]) for r in ref if r["wall_s"] > 0]
+        if len(timed) >= 2:
+            out["reference_time_fit"] = power_fit(timed, 1000)
+        old = [(r["runs"], r["exhaustive"]["wall_s"]) for r in ref if "exhaustive" in r]
+        if len(old) >= 2:
+            out["exhaustive_reference_time_fit"] = power_fit(old, 1000)
     d = results.get("driver", [])
     if len(d) >= 2:
         a, b = d[0], d[-1]
@@ -591,23 +680,10 @@ def extrapolate(results: dict, src: Path, args) -> dict:
         )
         retained_mb = 1000 * frames_per_km * 128 / 2**20
         out["driver_retained_poses_mb_for_1000_1km_runs"] = round(retained_mb, 1)
-        ref = results.get("reference", [])
-        if len(ref) >= 2:
-            r0, r1 = ref[0], ref[-1]
-            grow = [r["peak_rss_mb"] - r["rss_before_mb"] for r in (r0, r1)]
-            per_run = (grow[1] - grow[0]) / (r1["runs"] - r0["runs"])
-            at_1000 = grow[1] + per_run * (1000 - r1["runs"])
-            out["reference_mb_per_1km_run"] = round(per_run, 2)
-            out["reference_mb_for_1000_1km_runs"] = round(at_1000, 1)
-            # wall = a + b * (ordered pairs of runs), fitted through the two measurements
-            pairs = [r["runs"] * (r["runs"] - 1) for r in (r0, r1)]
-            b_pair = max(0.0, (r1["wall_s"] - r0["wall_s"]) / (pairs[1] - pairs[0]))
-            a_const = r1["wall_s"] - b_pair * pairs[1]
-            out["reference_s_per_pair"] = round(b_pair, 4)
-            out["reference_hours_for_1000_runs"] = round((a_const + b_pair * 1000 * 999) / 3600, 2)
+        if ref_mb is not None:
             # at the reference choice the driver holds its start, every run's poses and the
             # choice's working memory; before it, one run's merge at a time
-            at_reference = b["driver_rss_before_merge_mb"] + retained_mb + at_1000
+            at_reference = b["driver_rss_before_merge_mb"] + retained_mb + ref_mb
             out["driver_gb_for_1000_1km_runs"] = round(
                 max(b["driver_peak_rss_mb"], at_reference) / 1024, 2
             )
