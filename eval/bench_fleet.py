@@ -566,6 +566,7 @@ def reference_cost(map_dir: Path, n: int, exhaustive: bool = True) -> dict:
             "sample_frames": sc["sample_frames"],
             "pair_error_bound_m": sc["pair_error_bound_m"],
             "largest_pair_error_seen_m": sc["largest_pair_error_seen_m"],
+            "largest_pair_error_beyond_indicator_m": sc["largest_pair_error_beyond_indicator_m"],
             "fallback_to_every_pair": sc["fallback_to_every_pair"],
         }
     if exhaustive:

@@ -10,7 +10,12 @@ import pytest
 
 from slamsteer.errors import UserError
 from slamsteer.geometry import make_pose, rot_z, vehicle_from_cam
-from slamsteer.mapping.reference import choose_reference, choose_reference_exhaustive
+from slamsteer.mapping.reference import (
+    _screen_samples,
+    choose_reference,
+    choose_reference_exhaustive,
+)
+from slamsteer.paths import ArcPath, estimate_ground_plane
 
 CAM = vehicle_from_cam(0.0, 0.0, 1.6, pitch=0.04)
 
@@ -117,3 +122,26 @@ def test_no_run_alongside_another_is_a_user_error_both_ways():
         choose_reference_exhaustive(runs)
     with pytest.raises(UserError, match="no run lies alongside another"):
         choose_reference(runs, exhaustive_max_runs=0)
+
+
+@pytest.mark.parametrize(("seed", "jump"), [(1, 2.0), (4, 1.0)])
+def test_a_one_frame_jump_at_a_sampled_frame_does_not_hide_the_centermost_run(seed, jump):
+    # the centermost run jumps sideways for one frame, the very frame the screen samples for a
+    # 10 m stretch: the screen overestimates its sum by the stretch's weight times the jump;
+    # the error indicator (its neighbours disagree with it) keeps it a contender
+    runs = drivers(12, seed)
+    name = choose_reference_exhaustive(runs)[0]
+    plane = estimate_ground_plane([runs[k] for k in sorted(runs)])
+    poses = runs[name]
+    for _ in range(3):  # the jump lengthens the path and moves the stretches: settle the sample
+        samples, _ = _screen_samples(ArcPath.from_xy(plane.to_2d(poses[:, :3, 3])), 10.0)
+        poses = runs[name].copy()
+        poses[samples[len(samples) // 2], 1, 3] += jump
+    assert (
+        samples[len(samples) // 2]
+        == _screen_samples(ArcPath.from_xy(plane.to_2d(poses[:, :3, 3])), 10.0)[0][
+            len(samples) // 2
+        ]
+    )
+    new, _, _ = same_choice({**runs, name: poses})
+    assert new == name  # still the centermost: one frame in ~200

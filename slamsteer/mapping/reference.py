@@ -11,19 +11,22 @@ Scale: comparing every pair of whole laps costs 14 ms a pair on this machine, ho
 :data:`EXHAUSTIVE_MAX_RUNS` runs (:func:`choose_reference_exhaustive`, the rule as written above).
 With more runs it screens and refines: every pair is first compared on a few sample frames of the
 run (one per :data:`SCREEN_STEP_M` of path, weighted by the frames it stands for), which
-estimates each run's sum; then every run that could still be the smallest, given a bound on the
-screen's error, is compared exactly with every other run, the same computation frame by frame as
-the exhaustive rule, and the smallest exact sum wins. The answer is the exhaustive rule's whenever
-the screen's error on a pair is below the bound; the bound is :data:`SCREEN_PAIR_ERROR_M` or
-twice the largest error seen on the runs compared exactly, whichever is larger, so a screen that
-errs more than assumed widens the search instead of returning a different run. When no run is
-left within the bound, the :data:`SCREEN_AUDIT_RUNS` runs nearest to it are compared exactly too
-(an audit of the bound on the runs that matter: the next contenders), and the search goes on if
-their errors widen it. No bound is proven: the rule has no distance cap, and the heading test and
-the nearest-vertex candidates let one frame's distance jump between neighbouring frames, so no
-sample of frames bounds the others; the answer differs from the exhaustive rule's only if a run
-that was never compared exactly has a screening error above both the bound and twice the errors
-of the audited runs next to it.
+estimates each run's sum, and an error indicator per pair (how far each sample lies from its
+neighbours along the run: a curve, a one-frame jump, the end of the other path inside a stretch).
+Then every run that could still be the smallest is compared exactly with every other run (the
+same computation frame by frame as the exhaustive rule, so its rows and sum equal the exhaustive
+table's to the last bit), and the smallest exact sum wins. "Could be": its screened sum less its
+error bound is at most the smallest exact sum; the bound is :data:`SCREEN_SPREAD_SHARE` of its
+indicator plus :data:`SCREEN_PAIR_ERROR_M` a partner, the latter widened to twice the largest
+error beyond the indicator seen on the runs compared exactly. When no run is left within the
+bound, the :data:`SCREEN_AUDIT_RUNS` runs nearest to it are compared exactly too (an audit of the
+bound on the next contenders) and the search goes on if their errors widen it.
+
+No bound is proven: the rule has no distance cap, and the heading test and the nearest-vertex
+candidates let one frame's distance jump between neighbouring frames, so no sample of frames
+bounds the others. The answer differs from the exhaustive rule's only if a run never compared
+exactly has a screening error above its bound and above twice the errors seen on the audited
+runs beside it; ``reference.json``'s ``screen`` entry records the bound and the errors seen.
 """
 
 from __future__ import annotations
@@ -46,9 +49,13 @@ MIN_ALONGSIDE = 0.2
 EXHAUSTIVE_MAX_RUNS = 8
 #: Screening: one sample frame per this much path length (m) of the run being compared.
 SCREEN_STEP_M = 10.0
-#: Assumed bound (m) on the screen's error of one pair's mean lateral distance; widened by twice
-#: the largest error seen on the runs compared exactly.
-SCREEN_PAIR_ERROR_M = 0.01
+#: Assumed bound (m) on the screen's error of one pair's mean lateral distance beyond its share
+#: of the indicator; widened to twice the largest such error seen on the runs compared exactly.
+SCREEN_PAIR_ERROR_M = 0.002
+#: Share of the screen's error indicator (:func:`_sample_spread`) taken as the bound of a run's
+#: screening error on top of :data:`SCREEN_PAIR_ERROR_M`: the largest error measured on lap3 and
+#: the tests' drivers was 0.074 of the indicator (10 m stretches).
+SCREEN_SPREAD_SHARE = 0.15
 #: A pair whose screened alongside fraction is within this of :data:`MIN_ALONGSIDE` is compared
 #: exactly before the partner counts are taken.
 SCREEN_FRACTION_MARGIN = 0.1
@@ -195,6 +202,31 @@ def _screen_samples(path: ArcPath, step_m: float) -> tuple[np.ndarray, np.ndarra
     return starts + counts // 2, counts.astype(np.float64)
 
 
+def _sample_spread(
+    v: np.ndarray, ok: np.ndarray, prev: np.ndarray, nxt: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Error indicator of the screen, per sample row: how far the frames its stretch stands for
+    may be from it (m), judged by its neighbours along the same run (``prev``/``nxt``: row j-1 /
+    j+1 belongs to the same run). Alongside with both neighbours alongside: the sample's
+    distance from their average (catches a curve and a one-frame jump at the sample); next to a
+    neighbour that is not alongside (the run ends beside the other path inside this stretch):
+    its whole value; not alongside next to one that is: the neighbour's value; at a run's end:
+    the difference to its one neighbour. ``v`` (M,) |lateral| (m), ``ok`` (M,) alongside.
+    Returns ``(spread (M,) m, border (M,) bool)``: border rows are where alongside changes."""
+    vp = np.concatenate([[0.0], v[:-1]])
+    vn = np.concatenate([v[1:], [0.0]])
+    okp = np.concatenate([[False], ok[:-1]]) & prev
+    okn = np.concatenate([ok[1:], [False]]) & nxt
+    border = (prev & (okp != ok)) | (nxt & (okn != ok))
+    inner = np.where(
+        okp & okn,
+        np.abs(v - (vp + vn) / 2),
+        np.where(okp, np.abs(v - vp), np.where(okn, np.abs(v - vn), 0.0)),
+    )
+    d = np.where(ok, np.where(border, v, inner), np.maximum(vp * okp, vn * okn))
+    return d, border
+
+
 def _choose_screened(
     trajectories: dict[str, np.ndarray],
     plane: GroundPlane | None,
@@ -221,13 +253,22 @@ def _choose_screened(
     s_w = np.concatenate([w for _, w in samples])
     frac = np.zeros((n, n))  # [a, b]: alongside fraction of a's frames on b's path
     mean = np.full((n, n), np.nan)  # [a, b]: mean |lateral| (m) of those frames, NaN if none
+    spread = np.zeros((n, n))  # [a, b]: the screen's error indicator of mean (m)
+    edge = np.zeros((n, n))  # [a, b]: share of a's frames in stretches where alongside changes
+    prev = np.concatenate([[False], owner[1:] == owner[:-1]])  # row j-1 is the same run's
+    nxt = np.concatenate([owner[:-1] == owner[1:], [False]])
     for b in range(n):
         lat, ok = _closest_rows(index[b], s_xy, s_dir, max_heading_diff_deg)
+        v = np.abs(lat)
         w_ok = np.bincount(owner, weights=s_w * ok, minlength=n)
-        w_lat = np.bincount(owner, weights=s_w * ok * np.abs(lat), minlength=n)
+        w_lat = np.bincount(owner, weights=s_w * ok * v, minlength=n)
+        d, border = _sample_spread(v, ok, prev, nxt)
+        w_d = np.bincount(owner, weights=s_w * d, minlength=n)
+        edge[:, b] = np.bincount(owner, weights=s_w * border, minlength=n) / frames
         frac[:, b] = w_ok / frames
         with np.errstate(invalid="ignore", divide="ignore"):
             mean[:, b] = np.where(w_ok > 0, w_lat / w_ok, np.nan)
+            spread[:, b] = np.where(w_ok > 0, w_d / w_ok, 0.0)
     np.fill_diagonal(frac, 0.0)
     np.fill_diagonal(mean, np.nan)
     screened_frac = frac.copy()
@@ -247,11 +288,13 @@ def _choose_screened(
     def set_exact(a: int, b: int, lat: np.ndarray, ok: np.ndarray) -> None:
         mean[a, b] = float(np.abs(lat[ok]).mean()) if ok.any() else np.nan
         frac[a, b] = float(ok.mean())
+        spread[a, b] = 0.0
         exact[a, b] = True
 
     # pairs near the partner threshold: exact before the partner counts
     off = ~np.eye(n, dtype=bool)
-    unsure = np.argwhere(off & (np.abs(frac - MIN_ALONGSIDE) < SCREEN_FRACTION_MARGIN))
+    near = np.abs(frac - MIN_ALONGSIDE) < np.maximum(SCREEN_FRACTION_MARGIN, 2 * edge)
+    unsure = np.argwhere(off & near)
     for a, b in unsure:
         lat, ok = _closest_rows(index[b], paths[a].xy, dirs[a], max_heading_diff_deg)
         set_exact(int(a), int(b), lat, ok)
@@ -267,17 +310,17 @@ def _choose_screened(
             f"runs {', '.join(names)}: no run lies alongside another; cannot choose a reference"
         )
     screened_sum = np.where(screened_partner, np.nan_to_num(mean), 0.0).sum(axis=1)
+    # the screen's error bound of each run's sum beyond the per-pair one: a share of its indicator
+    screened_spread = np.where(screened_partner, spread, 0.0).sum(axis=1) * SCREEN_SPREAD_SHARE
 
     refined: dict[int, float] = {}  # run -> exact sum, summed as the exhaustive rule sums
     fallback = False
     observed = 0.0  # largest |exact - screened| sum per partner seen on refined runs
+    unexplained = 0.0  # the same beyond the run's share of its error indicator
     bound = pair_error_m
-    todo = [
-        a
-        for a in range(n)
-        if partners[a] == most
-        and screened_sum[a] <= screened_sum[partners == most].min() + 2 * bound * most
-    ]
+    low = screened_sum - screened_spread  # the least each run's exact sum may be
+    high = (screened_sum + screened_spread)[partners == most].min() + bound * most
+    todo = [a for a in range(n) if partners[a] == most and low[a] - bound * most <= high]
     audit = False  # the round being refined is an audit (module docstring)
     while todo:
         exact_rows(todo)
@@ -286,15 +329,15 @@ def _choose_screened(
             if not np.array_equal(row, screened_partner[a]):
                 fallback = True  # a screened fraction erred past the margin: compare all
             refined[a] = float(sum(float(mean[a, b]) for b in np.flatnonzero(row)))
-            observed = max(observed, abs(refined[a] - screened_sum[a]) / max(most, 1))
+            error = abs(refined[a] - screened_sum[a])
+            observed = max(observed, error / max(most, 1))
+            unexplained = max(unexplained, (error - screened_spread[a]) / max(most, 1))
         if fallback:
             todo = [a for a in range(n) if a not in refined]
             continue
-        bound = max(pair_error_m, 2 * observed)
+        bound = max(pair_error_m, 2 * unexplained)
         best = min(s for a, s in refined.items() if partners[a] == most)
-        rest = sorted(
-            (screened_sum[a], a) for a in range(n) if a not in refined and partners[a] == most
-        )
+        rest = sorted((low[a], a) for a in range(n) if a not in refined and partners[a] == most)
         contenders = [a for s, a in rest if s - bound * most <= best]
         if contenders:
             todo, audit = contenders, False
@@ -334,6 +377,7 @@ def _choose_screened(
             "sample_frames": int(len(owner)),
             "pair_error_bound_m": bound,
             "largest_pair_error_seen_m": observed,
+            "largest_pair_error_beyond_indicator_m": max(unexplained, 0.0),
             "fraction_margin": SCREEN_FRACTION_MARGIN,
             "largest_fraction_error_seen": float(
                 np.abs(frac - screened_frac)[exact].max() if exact.any() else 0.0
@@ -341,6 +385,8 @@ def _choose_screened(
             "exact_runs": [names[a] for a in rows],
             "audit_runs": SCREEN_AUDIT_RUNS,
             "screened_sum_m": {names[a]: float(screened_sum[a]) for a in rows},
+            "screened_spread_m": {names[a]: float(screened_spread[a]) for a in rows},
+            "spread_share": SCREEN_SPREAD_SHARE,
             "exact_pairs": int(exact.sum()),
             "fallback_to_every_pair": fallback,
         },
