@@ -10,6 +10,7 @@ import pytest
 
 from slamsteer.errors import UserError
 from slamsteer.geometry import make_pose, rot_z, vehicle_from_cam
+from slamsteer.mapping import reference
 from slamsteer.mapping.reference import (
     _screen_samples,
     choose_reference,
@@ -145,3 +146,27 @@ def test_a_one_frame_jump_at_a_sampled_frame_does_not_hide_the_centermost_run(se
     )
     new, _, _ = same_choice({**runs, name: poses})
     assert new == name  # still the centermost: one frame in ~200
+
+
+@pytest.mark.parametrize("seed", [0, 1, 3])
+def test_the_search_stops_only_when_no_run_left_out_could_be_smaller(seed, monkeypatch):
+    # indicator off and no assumed error: only the widening by the errors seen and the audit
+    # keep runs in the search; the table must show both were applied
+    monkeypatch.setattr(reference, "SCREEN_SPREAD_SHARE", 0.0)
+    runs = drivers(16, seed)
+    _, table, _ = same_choice(runs, screen_step_m=40.0, pair_error_m=0.0)
+    sc = table["screen"]
+    assert sc["largest_pair_error_beyond_indicator_m"] > 0.0
+    assert sc["pair_error_bound_m"] == 2 * sc["largest_pair_error_beyond_indicator_m"]
+    most = max(table["partners"].values())
+    exact = set(sc["exact_runs"])
+    best = min(table["sum_m"][a] for a in exact if table["partners"][a] == most)
+    competing = sorted((sc["screened_sum_m"][a], a) for a in runs if table["partners"][a] == most)
+    left_out = [(s, a) for s, a in competing if a not in exact]
+    # every run left out could not be smaller, by the bound
+    assert all(s - sc["pair_error_bound_m"] * most > best for s, _ in left_out)
+    # and the audit compared the runs nearest to contending: the exact runs are the smallest
+    # screened sums, SCREEN_AUDIT_RUNS more than those within the bound
+    within = sum(s - sc["pair_error_bound_m"] * most <= best for s, _ in competing)
+    assert {a for _, a in competing[: len(exact)]} == exact
+    assert len(exact) >= min(within + reference.SCREEN_AUDIT_RUNS, len(competing))
