@@ -1,7 +1,8 @@
 """Fleet scale (slamsteer.fleet): the per-run stages as Ray tasks on a local 2-CPU cluster give
 the same files as the local path; a task whose worker dies once is retried; a bad run is
 reported and the others merged; an unreachable cluster and a run folder being written are
-refused. Three rendered town1 runs of 5 s at 10 fps, 256 px."""
+refused; dense fusion with the depth step as tasks is the serial mesh, byte for byte. Three
+rendered town1 runs of 5 s at 10 fps, 256 px."""
 
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ from slamsteer.fleet import (
     LocalExecutor,
     RayExecutor,
     build_map_fleet,
+    densify_fleet,
     label_images_fleet,
     record_fleet,
     relocalize_fleet,
@@ -30,6 +32,7 @@ from slamsteer.io.lock import LOCK_NAME, run_lock
 from slamsteer.labels.config import LabelConfig
 from slamsteer.labels.dataset import build_dataset
 from slamsteer.mapping.build import build_map, relocalize_into_map
+from slamsteer.mapping.dense import DenseConfig, densify
 from slamsteer.mapping.store import load_map
 from slamsteer.sim.record import RecordConfig, record
 
@@ -315,3 +318,50 @@ def test_ray_recording_is_the_local_one(tmp_path, executor):
     again = record_fleet(cfg, tmp_path / "ray", executor)  # complete runs are skipped
     assert [d["status"] for d in again] == ["skipped", "skipped"]
     assert np.all([d["frames"] == 4 for d in again])
+
+
+#: Dense fusion of the 256 px test runs at full size (as the replay tests densify).
+DENSE = DenseConfig(scale=1.0)
+
+
+def dense_files(map_dir: Path) -> dict:
+    """The files of ``map_dir/dense`` (bytes), ``dense.json`` without its timings and path."""
+    out = {}
+    for p in sorted((map_dir / "dense").rglob("*")):
+        if p.name == "dense.json":
+            d = _strip(json.loads(p.read_text()))
+            d.pop("mesh")
+            out[p.name] = d
+        elif p.is_file():
+            out[str(p.relative_to(map_dir))] = p.read_bytes()
+    return out
+
+
+def test_dense_depth_as_ray_tasks_gives_the_serial_mesh_byte_for_byte(
+    local_reloc, tmp_path, executor
+):
+    serial, fleet = tmp_path / "serial", tmp_path / "fleet"
+    shutil.copytree(local_reloc, serial)
+    shutil.copytree(local_reloc, fleet)
+    a = densify(serial, DENSE)
+    b = densify_fleet(fleet, DENSE, executor)
+    assert a.triangles > 1000 and (a.vertices, a.triangles) == (b.vertices, b.triangles)
+    files = dense_files(serial)
+    assert set(files) == {"dense/config.yaml", "dense/mesh.ply", "dense/road.npz", "dense.json"}
+    assert files == dense_files(fleet)
+    assert not list(tmp_path.glob(".fleet.parts-*"))  # the depth parts are removed
+
+
+def fails_for_run_001(map_dir: str, name: str, part: str, config) -> dict:
+    if name == "run_001":
+        raise ValueError("bad images")
+    return tasks.dense_depth_task(map_dir, name, part, config)
+
+
+def test_a_failed_depth_task_names_the_run_and_writes_nothing(local_reloc, tmp_path):
+    out = tmp_path / "map"
+    shutil.copytree(local_reloc, out)
+    with pytest.raises(UserError, match="run_001: ValueError: bad images"):
+        densify_fleet(out, DENSE, LocalExecutor(), task=fails_for_run_001)
+    assert not (out / "dense").exists()
+    assert not list(tmp_path.glob(".map.parts-*"))

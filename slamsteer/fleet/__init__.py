@@ -8,6 +8,7 @@ See :mod:`slamsteer.fleet.pipeline`."""
 from slamsteer.fleet.executor import LocalExecutor, Outcome, RayExecutor, make_executor
 from slamsteer.fleet.pipeline import (
     build_map_fleet,
+    densify_fleet,
     label_images_fleet,
     record_fleet,
     relocalize_fleet,
@@ -18,6 +19,7 @@ __all__ = [
     "Outcome",
     "RayExecutor",
     "build_map_fleet",
+    "densify_fleet",
     "label_images_fleet",
     "make_executor",
     "record_fleet",

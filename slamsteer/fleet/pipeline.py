@@ -10,6 +10,8 @@ from what the tasks wrote (DESIGN.md section 5 formats).
   files as :func:`slamsteer.mapping.build.build_map`.
 - :func:`label_images_fleet`: the per-run image export of ``slamsteer labels``.
 - :func:`record_fleet`: one recording task per drive of ``slamsteer record``.
+- :func:`densify_fleet`: one depth task per run of ``slamsteer densify`` (stereo, road fill), then
+  the TSDF integration of the parts in map order in the driver: the same mesh, byte for byte.
 
 The parts the tasks write go to a staging folder ``.<map>.parts-<pid>-*`` beside the map
 (shared storage on a cluster), removed once the map is written. The driver reads them one run
@@ -250,3 +252,41 @@ def record_fleet(config, out: str | os.PathLike, executor, overwrite: bool = Fal
     names = [f"run {i}" for i in range(config.runs)]
     outcomes = executor.map(tasks.record_task, calls, names)
     return [o.value if o.ok else {"error": o.error, "name": o.name} for o in outcomes]
+
+
+def densify_fleet(
+    map_dir: str | os.PathLike,
+    config=None,
+    executor=None,
+    progress: bool = False,
+    task: Callable = tasks.dense_depth_task,
+):
+    """:func:`slamsteer.mapping.dense.densify` with the per-run depth step (stereo matching, road
+    fill, backdrop sums: no grid) as one ``task`` (:func:`tasks.dense_depth_task`) per run on
+    ``executor`` (default :class:`LocalExecutor`), each writing its run's depths to a staging
+    folder beside the map; the driver then integrates them into one grid in map order, holding
+    the grid and one keyframe at a time: the same files as ``densify``. A run whose task fails
+    is a UserError naming it (the mesh needs every run), with nothing written. Returns the
+    DenseReport."""
+    from slamsteer.mapping.dense import DenseConfig, densify
+
+    executor = executor or LocalExecutor()
+    config = config or DenseConfig()
+    map_dir = Path(map_dir)
+    if not (map_dir / "map.json").is_file():
+        raise UserError(f"{map_dir}: not a map folder (no map.json)")
+    names = [e["name"] for e in json.loads((map_dir / "map.json").read_text())["runs"]]
+    staging = _staging(map_dir)
+    try:
+        parts = {name: staging / name for name in names}
+        calls = [(str(map_dir), name, str(parts[name]), config) for name in names]
+        outcomes = executor.map(task, calls, names)
+        failed = [o for o in outcomes if not o.ok]
+        if failed:
+            raise UserError(
+                f"densify {map_dir}: the depth task failed for "
+                + "; ".join(f"{o.name}: {o.error}" for o in failed)
+            )
+        return densify(map_dir, config, progress=progress, parts=parts)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)

@@ -1,6 +1,9 @@
 """The per-run tasks: files in, that run's part of the output written by the task itself, a
 small dict back (see :mod:`slamsteer.fleet.executor`).
 
+A dense *depth part* (:func:`dense_depth_task`): ``depth.npy``, ``colour.npy`` and ``side.npz``
+of one run's keyframes (:func:`slamsteer.mapping.dense.write_depth_part`).
+
 A relocalization *part* (one folder per run, written into a staging folder beside the map and
 renamed into place when complete, so a retried task starts clean)::
 
@@ -150,3 +153,22 @@ def record_task(config, out: str, index: int) -> dict:
         "seconds": r.seconds,
         "bytes": r.bytes,
     }
+
+
+def dense_depth_task(map_dir: str, name: str, part: str, config) -> dict:
+    """The grid-free half of dense fusion (stereo depth, road fill, backdrop sums) of the map
+    run ``name`` of ``map_dir`` (read only) into the part folder ``part``
+    (:func:`slamsteer.mapping.dense.write_depth_part`); ``config``: the DenseConfig. The
+    driver integrates the parts in map order (:func:`slamsteer.fleet.pipeline.densify_fleet`)."""
+    from slamsteer.mapping.dense import map_ground_config, write_depth_part
+    from slamsteer.mapping.store import load_map
+
+    t0 = time.perf_counter()
+    m = load_map(map_dir, runs=[name])
+    run = m.runs[name]
+    refuse_if_locked(run.path)
+    part_dir = Path(part)
+    tmp = _fresh(part_dir)
+    counts = write_depth_part(run, m.calib, config, map_ground_config(Path(map_dir)), tmp)
+    _publish(tmp, part_dir)
+    return {**counts, "seconds": time.perf_counter() - t0, "pid": os.getpid()}

@@ -13,7 +13,8 @@ For each keyframe of each run (DESIGN.md section 5 map, the run's images and ``c
    weight, colour) along the keyframe's optimised pose ``map_from_cam``.
 
 The runs of a map fill each other's holes: one grid for all of them. Marching cubes then gives
-a mesh in the MAP frame (the first left camera of the base run, OpenCV axes, metres), written
+a mesh in the MAP frame (the first left camera of the base run, OpenCV axes, metres), its
+vertices and triangles sorted (:func:`canonical_order`: the same mesh is the same file), written
 as ``<map>/dense/mesh.ply`` (float32 positions, RGB colours in [0, 1]) with ``dense.json``
 (timings, counts, memory) and ``config.yaml``.
 
@@ -260,31 +261,50 @@ def _state(dense: Path, identity: dict) -> tuple[int, Path | None]:
     return 0, None
 
 
-def integrate_run(grid, run, calib, config: DenseConfig, ground_config, progress=None) -> dict:
-    """Fuse the keyframes of one map run (:class:`slamsteer.mapping.store.RunMap`) into
-    ``grid`` along their optimised poses (map_from_cam). Returns counts (keyframes, pixels of
-    stereo, pixels of road fill), the per-row colour sums ``backdrop_sum`` (H, 3) and counts
-    ``backdrop_count`` (H,) of the pixels left out of the grid (no depth or beyond
-    ``depth_max_m``: the sky and the far scene), and the road plane of every fused keyframe
-    (``frame_index`` (K,), ``normals`` (K, 3), ``heights`` (K,), camera frame)."""
+def map_ground_config(map_path: Path):
+    """The road-plane settings (``MapConfig.graph.ground``) the map at ``map_path`` was built
+    with (its ``config.yaml``; the defaults without one)."""
+    from slamsteer.mapping.config import MapConfig
+
+    cfg_path = Path(map_path) / "config.yaml"
+    return (MapConfig.load(cfg_path) if cfg_path.is_file() else MapConfig()).graph.ground
+
+
+def run_keyframes(run, config: DenseConfig, ground_config) -> dict:
+    """The keyframes of one map run that densify fuses (every ``keyframe_stride``-th) and their
+    road planes: ``keyframes`` (list), ``frame_index`` (K,) int64, ``normals`` (K, 3) and
+    ``heights`` (K,) m (camera frame, :func:`keyframe_road_planes`)."""
+    keyframes = run.keyframes[:: config.keyframe_stride]
+    normals, heights = keyframe_road_planes(keyframes, ground_config)
+    return {
+        "keyframes": keyframes,
+        "frame_index": np.array([kf.frame_index for kf in keyframes], np.int64),
+        "normals": normals,
+        "heights": heights,
+    }
+
+
+def keyframe_depths(run, calib, config: DenseConfig, planes: dict, sums: dict, progress=None):
+    """The per-keyframe work of fusion that needs no grid (a fleet task can run it): yields,
+    for each keyframe of ``planes`` (:func:`run_keyframes`) in order, ``(depth (H, W) float32 m
+    camera z, stereo then road fill, colour (H, W, 3) uint8 left image, cam_from_map (4, 4))``
+    at ``config.scale``. Adds to ``sums``: ``stereo_px``, ``road_px`` and the per-row colour
+    sums ``backdrop_sum`` (H, 3) and counts ``backdrop_count`` (H,) of the pixels left out of
+    the grid (no depth or beyond ``depth_max_m``: the sky and the far scene)."""
     import cv2
-    import open3d as o3d
-    import open3d.core as o3c
 
     from slamsteer.io.sequence import open_sequence
 
     seq = open_sequence(run.path, run.layout or None)
     size = (round(calib.width * config.scale), round(calib.height * config.scale))
-    backdrop_sum = np.zeros((size[1], 3))
-    backdrop_count = np.zeros(size[1])
+    sums.setdefault("backdrop_sum", np.zeros((size[1], 3)))
+    sums.setdefault("backdrop_count", np.zeros(size[1]))
+    sums.setdefault("stereo_px", 0)
+    sums.setdefault("road_px", 0)
     K = scale_intrinsics(calib.K, config.scale, config.scale)
-    intrinsic = o3c.Tensor(K, o3c.float64)
     matcher = make_matcher(config)
-    keyframes = run.keyframes[:: config.keyframe_stride]
-    normals, heights = keyframe_road_planes(keyframes, ground_config)
-    stereo_px = road_px = 0
-    trunc = config.trunc_voxels
-    for i, kf in enumerate(keyframes):
+    normals, heights = planes["normals"], planes["heights"]
+    for i, kf in enumerate(planes["keyframes"]):
         frame = seq[int(kf.frame_index)]
         left, right = frame.left, frame.right
         if config.scale != 1.0:
@@ -293,38 +313,142 @@ def integrate_run(grid, run, calib, config: DenseConfig, ground_config, progress
         gray_l = left if left.ndim == 2 else cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
         gray_r = right if right.ndim == 2 else cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
         depth = stereo_depth(gray_l, gray_r, K[0, 0], calib.baseline, matcher, config)
-        stereo_px += int(np.count_nonzero(depth))
+        sums["stereo_px"] += int(np.count_nonzero(depth))
         if config.road_fill:
             road = road_depth(normals[i], heights[i], K, depth.shape, config.road_max_m)
             fill = (depth == 0) & (road > 0)
             depth[fill] = road[fill]
-            road_px += int(np.count_nonzero(fill))
+            sums["road_px"] += int(np.count_nonzero(fill))
         colour = left if left.ndim == 3 else np.repeat(left[..., None], 3, axis=2)
         unfused = (depth == 0) | (depth > config.depth_max_m)
-        backdrop_sum += np.einsum("hw,hwc->hc", unfused, colour.astype(np.float64))
-        backdrop_count += unfused.sum(1)
-        depth_im = o3d.t.geometry.Image(o3c.Tensor(depth))
-        colour_im = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(colour, np.float32) / 255))
+        sums["backdrop_sum"] += np.einsum("hw,hwc->hc", unfused, colour.astype(np.float64))
+        sums["backdrop_count"] += unfused.sum(1)
         cam_from_map = np.linalg.inv(run.world_from_cam[int(kf.frame_index)])
-        extrinsic = o3c.Tensor(cam_from_map, o3c.float64)
-        blocks = grid.compute_unique_block_coordinates(
-            depth_im, intrinsic, extrinsic, 1.0, config.depth_max_m, trunc
-        )
-        grid.integrate(
-            blocks, depth_im, colour_im, intrinsic, extrinsic, 1.0, config.depth_max_m, trunc
-        )
+        yield depth, colour, cam_from_map
         if progress:
-            progress(i + 1, len(keyframes))
+            progress(i + 1, len(planes["keyframes"]))
+
+
+def integrate_keyframe(grid, depth, colour, cam_from_map, K, config: DenseConfig) -> None:
+    """Integrate one keyframe (:func:`keyframe_depths`' depth, colour and pose; ``K`` (3, 3)
+    at ``config.scale``) into the TSDF ``grid`` (Open3D tensor VoxelBlockGrid)."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    intrinsic = o3c.Tensor(K, o3c.float64)
+    trunc = config.trunc_voxels
+    depth_im = o3d.t.geometry.Image(o3c.Tensor(depth))
+    colour_im = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(colour, np.float32) / 255))
+    extrinsic = o3c.Tensor(cam_from_map, o3c.float64)
+    blocks = grid.compute_unique_block_coordinates(
+        depth_im, intrinsic, extrinsic, 1.0, config.depth_max_m, trunc
+    )
+    grid.integrate(
+        blocks, depth_im, colour_im, intrinsic, extrinsic, 1.0, config.depth_max_m, trunc
+    )
+
+
+def _counts(planes: dict, sums: dict) -> dict:
     return {
-        "keyframes": len(keyframes),
-        "stereo_px": stereo_px,
-        "road_px": road_px,
-        "backdrop_sum": backdrop_sum,
-        "backdrop_count": backdrop_count,
-        "frame_index": np.array([kf.frame_index for kf in keyframes], np.int64),
-        "normals": normals,
-        "heights": heights,
+        "keyframes": len(planes["frame_index"]),
+        "stereo_px": sums.get("stereo_px", 0),
+        "road_px": sums.get("road_px", 0),
+        "backdrop_sum": sums["backdrop_sum"],
+        "backdrop_count": sums["backdrop_count"],
+        "frame_index": planes["frame_index"],
+        "normals": planes["normals"],
+        "heights": planes["heights"],
     }
+
+
+def integrate_run(grid, run, calib, config: DenseConfig, ground_config, progress=None) -> dict:
+    """Fuse the keyframes of one map run (:class:`slamsteer.mapping.store.RunMap`) into
+    ``grid`` along their optimised poses (map_from_cam): :func:`keyframe_depths` then
+    :func:`integrate_keyframe`, one keyframe at a time. Returns counts (keyframes, pixels of
+    stereo, pixels of road fill), the per-row colour sums ``backdrop_sum`` (H, 3) and counts
+    ``backdrop_count`` (H,) of the pixels left out of the grid, and the road plane of every
+    fused keyframe (``frame_index`` (K,), ``normals`` (K, 3), ``heights`` (K,), camera frame)."""
+    K = scale_intrinsics(calib.K, config.scale, config.scale)
+    planes = run_keyframes(run, config, ground_config)
+    sums: dict = {}
+    for depth, colour, cam_from_map in keyframe_depths(run, calib, config, planes, sums, progress):
+        integrate_keyframe(grid, depth, colour, cam_from_map, K, config)
+    return _counts(planes, sums)
+
+
+#: A run's depth part (:func:`write_depth_part`): the keyframes' depths, colours and poses.
+PART_DEPTH, PART_COLOUR, PART_SIDE = "depth.npy", "colour.npy", "side.npz"
+
+
+def write_depth_part(run, calib, config: DenseConfig, ground_config, part: Path) -> dict:
+    """The grid-free half of :func:`integrate_run` for one run, written into the folder
+    ``part``: ``depth.npy`` (K, H, W) float32, ``colour.npy`` (K, H, W, 3) (the images' dtype,
+    uint8; written one
+    keyframe at a time, memory-mapped) and ``side.npz`` (``cam_from_map`` (K, 4, 4), the
+    counts, backdrop sums and road planes). Returns the small counts."""
+    planes = run_keyframes(run, config, ground_config)
+    h, w = round(calib.height * config.scale), round(calib.width * config.scale)
+    k = len(planes["keyframes"])
+    part.mkdir(parents=True, exist_ok=True)
+    depth = np.lib.format.open_memmap(part / PART_DEPTH, "w+", np.float32, (k, h, w))
+    colour = None  # its dtype is the images' (uint8)
+    poses = np.zeros((k, 4, 4))
+    sums: dict = {}
+    for i, (d, c, pose) in enumerate(keyframe_depths(run, calib, config, planes, sums)):
+        if colour is None:
+            colour = np.lib.format.open_memmap(part / PART_COLOUR, "w+", c.dtype, (k, *c.shape))
+        depth[i], colour[i], poses[i] = d, c, pose
+    depth.flush()
+    colour.flush()
+    del depth, colour
+    counts = _counts(planes, sums)
+    with atomic_open(part / PART_SIDE, "wb") as handle:
+        np.savez(handle, cam_from_map=poses, **{a: np.asarray(b) for a, b in counts.items()})
+    return {"keyframes": k, "stereo_px": counts["stereo_px"], "road_px": counts["road_px"]}
+
+
+def integrate_part(grid, part: Path, calib, config: DenseConfig, progress=None) -> dict:
+    """The in-order half: integrate a run's depth part (:func:`write_depth_part`) into
+    ``grid``, one keyframe at a time (memory-mapped); returns :func:`integrate_run`'s dict."""
+    side = dict(np.load(part / PART_SIDE))
+    depth = np.load(part / PART_DEPTH, mmap_mode="r")
+    colour = np.load(part / PART_COLOUR, mmap_mode="r")
+    K = scale_intrinsics(calib.K, config.scale, config.scale)
+    for i, pose in enumerate(side["cam_from_map"]):
+        integrate_keyframe(grid, np.array(depth[i]), np.array(colour[i]), pose, K, config)
+        if progress:
+            progress(i + 1, len(side["cam_from_map"]))
+    counts = {key: side[key] for key in side if key != "cam_from_map"}
+    for key in ("keyframes", "stereo_px", "road_px"):
+        counts[key] = int(counts[key])
+    return counts
+
+
+def canonical_order(mesh):
+    """``mesh`` (Open3D tensor TriangleMesh: vertex positions, colors, normals; triangle
+    indices) with its vertices sorted by position, colour, normal and its triangles sorted
+    (each rotated to start at its smallest vertex, orientation kept): the same mesh in an order
+    that does not depend on Open3D's parallel hash map, which differs from one integration to
+    the next, so that equal meshes are equal files."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    keys = [k for k in ("positions", "colors", "normals") if k in mesh.vertex]
+    attrs = {k: mesh.vertex[k].numpy() for k in keys}
+    if not len(attrs["positions"]) or "indices" not in mesh.triangle:
+        return mesh
+    order = np.lexsort(np.concatenate([attrs[k] for k in keys], axis=1).T[::-1])
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    tri = rank[mesh.triangle.indices.numpy()]
+    first = np.argmin(tri, axis=1)
+    tri = tri[np.arange(len(tri))[:, None], (first[:, None] + np.arange(3)) % 3]
+    tri = tri[np.lexsort(tri.T[::-1])]
+    out = o3d.t.geometry.TriangleMesh()
+    for k in keys:
+        out.vertex[k] = o3c.Tensor(np.ascontiguousarray(attrs[k][order]))
+    out.triangle.indices = o3c.Tensor(np.ascontiguousarray(tri))
+    return out
 
 
 def densify(
@@ -332,20 +456,22 @@ def densify(
     config: DenseConfig | None = None,
     progress: bool = False,
     stop_after: int | None = None,
+    parts: dict[str, Path] | None = None,
 ) -> DenseReport:
     """Fuse every run of the map at ``map_path`` into ``<map>/dense/mesh.ply`` (see the module
     docstring); resumes after the runs a previous call finished. ``stop_after``: integrate at
-    most this many runs now and return without a mesh (an interruption, for tests)."""
+    most this many runs now and return without a mesh (an interruption, for tests).
+    ``parts``: run name -> its depth part (:func:`write_depth_part`, made by a fleet task with
+    the same config): those runs are integrated from it (:func:`integrate_part`), in map order,
+    the same mesh as without."""
     import open3d as o3d
 
-    from slamsteer.mapping.config import MapConfig
     from slamsteer.mapping.store import load_map
 
     config = config or DenseConfig()
     map_path = Path(map_path)
     m = load_map(map_path)
-    cfg_path = map_path / "config.yaml"
-    ground = (MapConfig.load(cfg_path) if cfg_path.is_file() else MapConfig()).graph.ground
+    ground = map_ground_config(map_path)
     dense = map_path / DENSE_DIR
     dense.mkdir(exist_ok=True)
     done, grid_file = _state(dense, _identity(m, config))
@@ -375,7 +501,12 @@ def densify(
             bar.n = i
             bar.refresh()
 
-        counts = integrate_run(grid, m.runs[name], m.calib, config, ground, tick if bar else None)
+        if parts and name in parts:
+            counts = integrate_part(grid, Path(parts[name]), m.calib, config, tick if bar else None)
+        else:
+            counts = integrate_run(
+                grid, m.runs[name], m.calib, config, ground, tick if bar else None
+            )
         if bar:
             bar.close()
         report.runs_done.append(name)
@@ -396,7 +527,7 @@ def densify(
                 old.unlink()
         report.seconds[name] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    mesh = grid.extract_triangle_mesh(weight_threshold=config.min_weight)
+    mesh = canonical_order(grid.extract_triangle_mesh(weight_threshold=config.min_weight))
     report.seconds["extract"] = time.perf_counter() - t0
     positions = mesh.vertex.positions.numpy()
     report.vertices = len(positions)
