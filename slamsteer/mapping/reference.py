@@ -49,6 +49,9 @@ MIN_ALONGSIDE = 0.2
 EXHAUSTIVE_MAX_RUNS = 8
 #: Screening: one sample frame per this much path length (m) of the run being compared.
 SCREEN_STEP_M = 10.0
+#: The runs still contending are screened again at this step (m) before any is compared
+#: exactly (the midpoint rule's error falls with the step squared: 16 times less at a quarter).
+SCREEN_FINE_STEP_M = 2.5
 #: Assumed bound (m) on the screen's error of one pair's mean lateral distance beyond its share
 #: of the indicator; widened to twice the largest such error seen on the runs compared exactly.
 SCREEN_PAIR_ERROR_M = 0.002
@@ -233,6 +236,7 @@ def _choose_screened(
     max_heading_diff_deg: float,
     step_m: float,
     pair_error_m: float,
+    fine_step_m: float = SCREEN_FINE_STEP_M,
 ) -> tuple[str, dict]:
     """Screen and refine (module docstring); same answer and row values as the exhaustive rule."""
     names = sorted(trajectories)
@@ -245,30 +249,41 @@ def _choose_screened(
     dirs = [path_directions(p) for p in paths]
     frames = np.array([len(p.xy) for p in paths], dtype=np.float64)
 
-    # screen: every run's sample frames against every path, one query per path
-    samples = [_screen_samples(p, step_m) for p in paths]
-    owner = np.concatenate([np.full(len(k), i) for i, (k, _) in enumerate(samples)])
-    s_xy = np.concatenate([p.xy[k] for p, (k, _) in zip(paths, samples)])
-    s_dir = np.concatenate([d[k] for d, (k, _) in zip(dirs, samples)])
-    s_w = np.concatenate([w for _, w in samples])
-    frac = np.zeros((n, n))  # [a, b]: alongside fraction of a's frames on b's path
-    mean = np.full((n, n), np.nan)  # [a, b]: mean |lateral| (m) of those frames, NaN if none
-    spread = np.zeros((n, n))  # [a, b]: the screen's error indicator of mean (m)
-    edge = np.zeros((n, n))  # [a, b]: share of a's frames in stretches where alongside changes
-    prev = np.concatenate([[False], owner[1:] == owner[:-1]])  # row j-1 is the same run's
-    nxt = np.concatenate([owner[:-1] == owner[1:], [False]])
-    for b in range(n):
-        lat, ok = _closest_rows(index[b], s_xy, s_dir, max_heading_diff_deg)
-        v = np.abs(lat)
-        w_ok = np.bincount(owner, weights=s_w * ok, minlength=n)
-        w_lat = np.bincount(owner, weights=s_w * ok * v, minlength=n)
-        d, border = _sample_spread(v, ok, prev, nxt)
-        w_d = np.bincount(owner, weights=s_w * d, minlength=n)
-        edge[:, b] = np.bincount(owner, weights=s_w * border, minlength=n) / frames
-        frac[:, b] = w_ok / frames
-        with np.errstate(invalid="ignore", divide="ignore"):
-            mean[:, b] = np.where(w_ok > 0, w_lat / w_ok, np.nan)
-            spread[:, b] = np.where(w_ok > 0, w_d / w_ok, 0.0)
+    def screen(rows: list[int], step: float) -> tuple[np.ndarray, ...]:
+        """The sample frames (one per ``step`` m) of the runs ``rows`` against every path, one
+        query per path: ``(frac, mean, spread, edge)`` (len(rows), n): alongside fraction,
+        mean |lateral| (m, NaN if none), its error indicator (m, :func:`_sample_spread`) and
+        the share of frames in stretches where alongside changes; also the sample count."""
+        k = len(rows)
+        picks = [_screen_samples(paths[a], step) for a in rows]
+        owner = np.concatenate([np.full(len(i), r) for r, (i, _) in enumerate(picks)])
+        s_xy = np.concatenate([paths[a].xy[i] for a, (i, _) in zip(rows, picks)])
+        s_dir = np.concatenate([dirs[a][i] for a, (i, _) in zip(rows, picks)])
+        s_w = np.concatenate([w for _, w in picks])
+        f = np.zeros((k, n))
+        m = np.full((k, n), np.nan)
+        sp = np.zeros((k, n))
+        e = np.zeros((k, n))
+        prev = np.concatenate([[False], owner[1:] == owner[:-1]])  # row j-1 is the same run's
+        nxt = np.concatenate([owner[:-1] == owner[1:], [False]])
+        count = frames[rows]
+        for b in range(n):
+            lat, ok = _closest_rows(index[b], s_xy, s_dir, max_heading_diff_deg)
+            v = np.abs(lat)
+            w_ok = np.bincount(owner, weights=s_w * ok, minlength=k)
+            w_lat = np.bincount(owner, weights=s_w * ok * v, minlength=k)
+            d, border = _sample_spread(v, ok, prev, nxt)
+            w_d = np.bincount(owner, weights=s_w * d, minlength=k)
+            e[:, b] = np.bincount(owner, weights=s_w * border, minlength=k) / count
+            f[:, b] = w_ok / count
+            with np.errstate(invalid="ignore", divide="ignore"):
+                m[:, b] = np.where(w_ok > 0, w_lat / w_ok, np.nan)
+                sp[:, b] = np.where(w_ok > 0, w_d / w_ok, 0.0)
+        return f, m, sp, e, len(owner)
+
+    # [a, b]: alongside fraction of a's frames on b's path, their mean |lateral| (m, NaN if
+    # none), its error indicator (m), the share of a's frames where alongside changes
+    frac, mean, spread, edge, sample_frames = screen(list(range(n)), step_m)
     np.fill_diagonal(frac, 0.0)
     np.fill_diagonal(mean, np.nan)
     screened_frac = frac.copy()
@@ -318,33 +333,59 @@ def _choose_screened(
     observed = 0.0  # largest |exact - screened| sum per partner seen on refined runs
     unexplained = 0.0  # the same beyond the run's share of its error indicator
     bound = pair_error_m
-    low = screened_sum - screened_spread  # the least each run's exact sum may be
-    high = (screened_sum + screened_spread)[partners == most].min() + bound * most
-    todo = [a for a in range(n) if partners[a] == most and low[a] - bound * most <= high]
-    audit = False  # the round being refined is an audit (module docstring)
-    while todo:
+    est, spr = screened_sum.copy(), screened_spread.copy()  # at the finest screen of each run
+    fine: list[int] = []  # runs screened again at fine_step_m
+
+    def screen_fine(rows: list[int]) -> None:
+        """Screen ``rows`` again at ``fine_step_m``: their sums over the same partners, finer."""
+        _, m, sp, _, _ = screen(rows, fine_step_m)
+        for r, a in enumerate(rows):
+            row = screened_partner[a]
+            m_a = np.where(exact[a], mean[a], m[r])
+            est[a] = np.where(row, np.nan_to_num(m_a), 0.0).sum()
+            spr[a] = np.where(row & ~exact[a], sp[r], 0.0).sum() * SCREEN_SPREAD_SHARE
+            fine.append(a)
+
+    competing = partners == most
+    audit = False  # the last exact round was an audit (module docstring)
+    while True:
+        low = est - spr  # the least each run's exact sum may be
+        if any(partners[a] == most for a in refined):
+            best = min(s for a, s in refined.items() if partners[a] == most)
+        else:  # the most the smallest exact sum may be
+            best = (est + spr)[competing].min() + bound * most
+        rest = sorted((low[a], a) for a in np.flatnonzero(competing) if a not in refined)
+        contenders = [int(a) for s, a in rest if s - bound * most <= best]
+        coarse = [a for a in contenders if a not in fine]
+        if coarse:  # the cheaper look first
+            screen_fine(coarse)
+            continue
+        if contenders:
+            todo, audit = contenders, False
+        elif not audit:  # audit the runs nearest to contending; stop if they widen nothing
+            todo, audit = [int(a) for _, a in rest[:SCREEN_AUDIT_RUNS]], True
+        else:
+            break
+        if not todo:
+            break
         exact_rows(todo)
         for a in todo:
             row = partner_matrix()[a]
             if not np.array_equal(row, screened_partner[a]):
                 fallback = True  # a screened fraction erred past the margin: compare all
             refined[a] = float(sum(float(mean[a, b]) for b in np.flatnonzero(row)))
-            error = abs(refined[a] - screened_sum[a])
+            error = abs(refined[a] - est[a])
             observed = max(observed, error / max(most, 1))
-            unexplained = max(unexplained, (error - screened_spread[a]) / max(most, 1))
+            unexplained = max(unexplained, (error - spr[a]) / max(most, 1))
         if fallback:
             todo = [a for a in range(n) if a not in refined]
-            continue
+            exact_rows(todo)
+            for a in todo:
+                refined[a] = float(
+                    sum(float(mean[a, b]) for b in np.flatnonzero(partner_matrix()[a]))
+                )
+            break
         bound = max(pair_error_m, 2 * unexplained)
-        best = min(s for a, s in refined.items() if partners[a] == most)
-        rest = sorted((low[a], a) for a in range(n) if a not in refined and partners[a] == most)
-        contenders = [a for s, a in rest if s - bound * most <= best]
-        if contenders:
-            todo, audit = contenders, False
-        elif not audit:  # audit the runs nearest to contending; stop if they widen nothing
-            todo, audit = [a for _, a in rest[:SCREEN_AUDIT_RUNS]], True
-        else:
-            todo = []
     if fallback:  # exact everywhere: the exhaustive rule's partner counts and sums
         partners = partner_matrix().sum(axis=1)
         most = int(partners.max())
@@ -359,7 +400,7 @@ def _choose_screened(
 
     rows = sorted(refined)
     sums = {
-        names[a]: refined[a] if a in refined else (float(screened_sum[a]) if partners[a] else None)
+        names[a]: refined[a] if a in refined else (float(est[a]) if partners[a] else None)
         for a in range(n)
     }
     table = {
@@ -374,7 +415,9 @@ def _choose_screened(
         "sum_m": sums,
         "screen": {
             "step_m": step_m,
-            "sample_frames": int(len(owner)),
+            "sample_frames": int(sample_frames),
+            "fine_step_m": fine_step_m,
+            "fine_runs": [names[a] for a in sorted(fine)],
             "pair_error_bound_m": bound,
             "largest_pair_error_seen_m": observed,
             "largest_pair_error_beyond_indicator_m": max(unexplained, 0.0),
@@ -384,8 +427,8 @@ def _choose_screened(
             ),
             "exact_runs": [names[a] for a in rows],
             "audit_runs": SCREEN_AUDIT_RUNS,
-            "screened_sum_m": {names[a]: float(screened_sum[a]) for a in range(n)},
-            "screened_spread_m": {names[a]: float(screened_spread[a]) for a in range(n)},
+            "screened_sum_m": {names[a]: float(est[a]) for a in range(n)},
+            "screened_spread_m": {names[a]: float(spr[a]) for a in range(n)},
             "spread_share": SCREEN_SPREAD_SHARE,
             "exact_pairs": int(exact.sum()),
             "fallback_to_every_pair": fallback,
