@@ -409,6 +409,15 @@ def main(argv: list[str] | None = None) -> None:
         r = json.loads(done.stdout.strip().splitlines()[-1])
         results["reference"].append(r)
         print(json.dumps(r), flush=True)
+        sc = r.get("screen")
+        if sc:
+            print(
+                f"reference, {n} runs: closest-point queries {sc['query_rows']:,} "
+                f"({sc['query_rows'] / sc['query_rows_every_pair']:.3f} of every pair's "
+                f"{sc['query_rows_every_pair']:,}); {sc['exact_runs']} runs compared exactly, "
+                f"{sc['fine_runs']} screened finely",
+                flush=True,
+            )
         if "exhaustive" in r:
             e = r["exhaustive"]
             print(
@@ -564,6 +573,9 @@ def reference_cost(map_dir: Path, n: int, exhaustive: bool = True) -> dict:
             "exact_pairs": sc["exact_pairs"],
             "pairs": n * (n - 1),
             "sample_frames": sc["sample_frames"],
+            "fine_runs": len(sc["fine_runs"]),
+            "query_rows": sc["query_rows"],
+            "query_rows_every_pair": sc["query_rows_every_pair"],
             "pair_error_bound_m": sc["pair_error_bound_m"],
             "largest_pair_error_seen_m": sc["largest_pair_error_seen_m"],
             "largest_pair_error_beyond_indicator_m": sc["largest_pair_error_beyond_indicator_m"],

@@ -248,6 +248,7 @@ def _choose_screened(
     index = [PathIndex(p) for p in paths]
     dirs = [path_directions(p) for p in paths]
     frames = np.array([len(p.xy) for p in paths], dtype=np.float64)
+    work = {"query_rows": 0}  # closest-point queries made (the every-pair rule: frames x (n - 1))
 
     def screen(rows: list[int], step: float) -> tuple[np.ndarray, ...]:
         """The sample frames (one per ``step`` m) of the runs ``rows`` against every path, one
@@ -267,6 +268,7 @@ def _choose_screened(
         prev = np.concatenate([[False], owner[1:] == owner[:-1]])  # row j-1 is the same run's
         nxt = np.concatenate([owner[:-1] == owner[1:], [False]])
         count = frames[rows]
+        work["query_rows"] += len(owner) * n
         for b in range(n):
             lat, ok = _closest_rows(index[b], s_xy, s_dir, max_heading_diff_deg)
             v = np.abs(lat)
@@ -294,6 +296,7 @@ def _choose_screened(
         xy = np.concatenate([paths[a].xy for a in rows])
         dr = np.concatenate([dirs[a] for a in rows])
         edges = np.concatenate([[0], np.cumsum([len(paths[a].xy) for a in rows])])
+        work["query_rows"] += len(xy) * n
         for b in range(n):
             lat, ok = _closest_rows(index[b], xy, dr, max_heading_diff_deg)
             for a, lo, hi in zip(rows, edges[:-1], edges[1:]):
@@ -313,6 +316,7 @@ def _choose_screened(
     for a, b in unsure:
         lat, ok = _closest_rows(index[b], paths[a].xy, dirs[a], max_heading_diff_deg)
         set_exact(int(a), int(b), lat, ok)
+        work["query_rows"] += len(lat)
 
     def partner_matrix() -> np.ndarray:
         return off & ~np.isnan(mean) & (frac >= MIN_ALONGSIDE)
@@ -431,6 +435,8 @@ def _choose_screened(
             "screened_spread_m": {names[a]: float(spr[a]) for a in range(n)},
             "spread_share": SCREEN_SPREAD_SHARE,
             "exact_pairs": int(exact.sum()),
+            "query_rows": work["query_rows"],
+            "query_rows_every_pair": int(frames.sum() * (n - 1)),
             "fallback_to_every_pair": fallback,
         },
         "rule": (
