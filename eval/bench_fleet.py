@@ -531,7 +531,7 @@ def merge_laps(map_dir: Path, n: int, work: Path) -> dict:
 
 def reference_cost(map_dir: Path, n: int, exhaustive: bool = True) -> dict:
     """Peak memory and time of the reference choice (:func:`slamsteer.mapping.build.
-    reference_choice`, screened above 8 runs) over ``n`` lap-long trajectories: the map's runs'
+    reference_choice`, screened here above 8 runs) over ``n`` lap-long trajectories: the map's runs'
     poses, shifted 5 cm sideways per copy (map x axis), so every run lies alongside the others;
     then, in the same process on the same trajectories, the rule as written (every pair:
     :func:`slamsteer.mapping.reference.choose_reference_exhaustive`), its time, its choice and
@@ -552,7 +552,8 @@ def reference_cost(map_dir: Path, n: int, exhaustive: bool = True) -> dict:
     before = peak_rss_mb()
     load0 = load()
     t0 = time.perf_counter()
-    name, choice = reference_choice(usable, "run_0000")
+    # the screen from 9 runs up (the library screens only above EXHAUSTIVE_MAX_RUNS, 64)
+    name, choice = reference_choice(usable, "run_0000", exhaustive_max_runs=8)
     wall = time.perf_counter() - t0
     out = {
         "runs": n,

@@ -431,12 +431,13 @@ def usable_poses(run: RunMap) -> np.ndarray:
     return run.world_from_cam[keep]
 
 
-def reference_choice(usable: dict[str, np.ndarray], base_run: str) -> tuple[str, dict]:
+def reference_choice(usable: dict[str, np.ndarray], base_run: str, **screen) -> tuple[str, dict]:
     """The centermost of two or more runs (their :func:`usable_poses`, map order) and
-    ``reference.json``'s table behind the choice."""
+    ``reference.json``'s table behind the choice. ``screen``: keywords of
+    :func:`slamsteer.mapping.reference.choose_reference` (a benchmark's ``exhaustive_max_runs``)."""
     from slamsteer.mapping.reference import choose_reference
 
-    name, table = choose_reference(usable)
+    name, table = choose_reference(usable, **screen)
     return name, {
         "reference_run": name,
         "summed_lateral_distance_m": table.get("sum_m", {}),

@@ -45,8 +45,10 @@ from slamsteer.paths import (
 
 #: A run lies alongside another when at least this fraction of its frames do.
 MIN_ALONGSIDE = 0.2
-#: Up to this many runs every pair is compared exactly (56 pairs: about a second of whole laps).
-EXHAUSTIVE_MAX_RUNS = 8
+#: Up to this many runs every pair is compared exactly (4,032 pairs: about a minute of whole
+#: laps at 14 ms a pair): every map short of fleet scale gets the rule as written, bit for bit;
+#: the screen (whose exactness is not proven, above) only where the exact rule costs hours.
+EXHAUSTIVE_MAX_RUNS = 64
 #: Screening: one sample frame per this much path length (m) of the run being compared.
 SCREEN_STEP_M = 10.0
 #: The runs still contending are screened again at this step (m) before any is compared
