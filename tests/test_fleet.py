@@ -269,7 +269,7 @@ def test_a_run_folder_being_written_is_refused(runs, base, tmp_path):
     assert not (run / LOCK_NAME).exists()
 
 
-@pytest.mark.parametrize("command", ["relocalize", "labels"])
+@pytest.mark.parametrize("command", ["relocalize", "labels", "densify"])
 def test_an_unreachable_cluster_is_one_line_exit_1_and_nothing_written(
     base, runs, tmp_path, command
 ):
@@ -279,11 +279,11 @@ def test_an_unreachable_cluster_is_one_line_exit_1_and_nothing_written(
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    args = (
-        [str(out), str(runs[1])]
-        if command == "relocalize"
-        else [str(out), "-o", str(tmp_path / "ds")]
-    )
+    args = {
+        "relocalize": [str(out), str(runs[1])],
+        "labels": [str(out), "-o", str(tmp_path / "ds")],
+        "densify": [str(out)],
+    }[command]
     cli = [sys.executable, "-c", "from slamsteer.cli import main; main()"]
     done = subprocess.run(
         [*cli, command, *args, "--ray", f"127.0.0.1:{port}"], capture_output=True, text=True
@@ -350,6 +350,18 @@ def test_dense_depth_as_ray_tasks_gives_the_serial_mesh_byte_for_byte(
     assert set(files) == {"dense/config.yaml", "dense/mesh.ply", "dense/road.npz", "dense.json"}
     assert files == dense_files(fleet)
     assert not list(tmp_path.glob(".fleet.parts-*"))  # the depth parts are removed
+    # the CLI's --ray: the same files again (a local cluster of one CPU)
+    cli = tmp_path / "cli"
+    shutil.copytree(local_reloc, cli)
+    (cli / "dense.yaml").write_text("scale: 1.0\n")
+    done = subprocess.run(
+        [sys.executable, "-c", "from slamsteer.cli import main; main()", "densify", str(cli)]
+        + ["--config", str(cli / "dense.yaml"), "--ray", "local:1", "--quiet"],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr
+    assert dense_files(cli) == files
 
 
 def fails_for_run_001(map_dir: str, name: str, part: str, config) -> dict:

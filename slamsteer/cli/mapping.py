@@ -116,9 +116,20 @@ def build_map_command(
     if report.additions:
         console.print(relocalization_table(report.additions, evaluation))
     if dense_cfg is not None:
+        typer.echo(_dense_line(_densify(report.out, dense_cfg, ray, quiet)))
+
+
+def _densify(map_dir: Path, config, ray: str | None, quiet: bool):
+    """``densify`` in this process, or with each run's depth step as a Ray task on ``ray``
+    (:func:`slamsteer.fleet.densify_fleet`: the same files)."""
+    if ray is None:
         from slamsteer.mapping.dense import densify
 
-        typer.echo(_dense_line(densify(report.out, dense_cfg, progress=not quiet)))
+        return densify(map_dir, config, progress=not quiet)
+    from slamsteer.fleet import densify_fleet, make_executor
+
+    with make_executor(ray) as executor:
+        return densify_fleet(map_dir, config, executor)
 
 
 def _dense_config(path: Path | None):
@@ -235,11 +246,16 @@ def densify_command(
     config: Path | None = typer.Option(
         None, "--config", "-c", metavar="FILE.yaml", help="DenseConfig YAML (defaults otherwise)."
     ),
+    ray: str | None = typer.Option(
+        None,
+        "--ray",
+        metavar="ADDRESS",
+        help="Run each run's depth step as a Ray task: a cluster's HOST:PORT, 'auto' or "
+        "'local[:CPUS]'; the grid is integrated here in map order (the same files).",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
     """Fuse the stereo depth of every run's keyframes (and the road planes where stereo fails)
-    into a coloured mesh, MAP/dense/mesh.ply, for the replay world. Resumes after the runs an
-    interrupted call finished."""
-    from slamsteer.mapping.dense import densify
-
-    typer.echo(_dense_line(densify(map_dir, _dense_config(config), progress=not quiet)))
+    into a coloured mesh, MAP/dense/mesh.ply, for the replay world. Without --ray it resumes
+    after the runs an interrupted call finished."""
+    typer.echo(_dense_line(_densify(map_dir, _dense_config(config), ray, quiet)))
