@@ -14,3 +14,15 @@ app = typer.Typer(
 @app.callback()
 def _root() -> None:
     """Self-supervised steering from stereo visual odometry: record, map, label, train, drive."""
+
+
+def ray_option(work: str):
+    """The ``--ray ADDRESS`` option of the commands whose per-run work can run as Ray tasks
+    (:func:`slamsteer.fleet.make_executor`); ``work`` says what each task does."""
+    return typer.Option(
+        None,
+        "--ray",
+        metavar="ADDRESS",
+        help=f"{work} as a Ray task: a cluster's HOST:PORT, 'auto' (this machine's cluster) or "
+        "'local[:CPUS]' (start one here). Default: this process.",
+    )

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from slamsteer.cli.app import app
+from slamsteer.cli.app import app, ray_option
 
 
 @app.command("labels")
@@ -49,13 +49,7 @@ def labels_command(
     overwrite: bool = typer.Option(
         False, "--overwrite", help="replace an existing dataset in --out"
     ),
-    ray: str | None = typer.Option(
-        None,
-        "--ray",
-        metavar="ADDRESS",
-        help="Write each run's images as a Ray task: a cluster's HOST:PORT, 'auto' (this "
-        "machine's cluster) or 'local[:CPUS]' (start one here). Default: this process.",
-    ),
+    ray: str | None = ray_option("Write each run's images"),
 ) -> None:
     """Label every frame of every run of a map: fixed-dx pairs, local frame, dy to the reference
     run, steering atan(alpha*dy), command; writes labels.parquet, images/, report.json/.png,

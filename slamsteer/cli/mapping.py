@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from slamsteer.cli.app import app
+from slamsteer.cli.app import app, ray_option
 
 
 @app.command("build-map")
@@ -25,13 +25,7 @@ def build_map_command(
     config: Path | None = typer.Option(
         None, "--config", "-c", metavar="FILE.yaml", help="MapConfig YAML (defaults otherwise)."
     ),
-    ray: str | None = typer.Option(
-        None,
-        "--ray",
-        metavar="ADDRESS",
-        help="Run the per-run work as Ray tasks: a cluster's HOST:PORT, 'auto' (this machine's "
-        "cluster) or 'local[:CPUS]' (start one here). Default: this process.",
-    ),
+    ray: str | None = ray_option("Run each run's work"),
     dense: bool = typer.Option(
         False,
         "--dense",
@@ -202,13 +196,7 @@ def relocalize_command(
     config: Path | None = typer.Option(
         None, "--config", "-c", metavar="FILE.yaml", help="MapConfig YAML (default: the map's)."
     ),
-    ray: str | None = typer.Option(
-        None,
-        "--ray",
-        metavar="ADDRESS",
-        help="Run the per-run work as Ray tasks: a cluster's HOST:PORT, 'auto' (this machine's "
-        "cluster) or 'local[:CPUS]' (start one here). Default: this process.",
-    ),
+    ray: str | None = ray_option("Run each run's work"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:
     """Relocalize other runs into an existing map (PnP-RANSAC + multi-session GTSAM graph).
@@ -246,12 +234,8 @@ def densify_command(
     config: Path | None = typer.Option(
         None, "--config", "-c", metavar="FILE.yaml", help="DenseConfig YAML (defaults otherwise)."
     ),
-    ray: str | None = typer.Option(
-        None,
-        "--ray",
-        metavar="ADDRESS",
-        help="Run each run's depth step as a Ray task: a cluster's HOST:PORT, 'auto' or "
-        "'local[:CPUS]'; the grid is integrated here in map order (the same files).",
+    ray: str | None = ray_option(
+        "Run each run's depth step (the grid is integrated here, in map order)"
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
 ) -> None:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from slamsteer.cli.app import app
+from slamsteer.cli.app import app, ray_option
 
 
 @app.command()
@@ -47,13 +47,7 @@ def record(
     overwrite: bool = typer.Option(
         False, "--overwrite", help="Replace runs in OUT that hold a different recording."
     ),
-    ray: str | None = typer.Option(
-        None,
-        "--ray",
-        metavar="ADDRESS",
-        help="Record each drive as a Ray task: a cluster's HOST:PORT, 'auto' (this machine's "
-        "cluster) or 'local[:CPUS]' (start one here). Default: this process.",
-    ),
+    ray: str | None = ray_option("Record each drive"),
 ) -> None:
     """Drive the town's route with the autopilot and record KITTI-style stereo runs.
 
