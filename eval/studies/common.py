@@ -564,9 +564,8 @@ class Context:
         differ in nothing else that training reads, so the weights are the same (test)."""
         if kind == "vo_single":
             return 1
-        if kind == "vo_multi" and 1 <= self.data.runs(town) <= 10:
-            return self.data.runs(town)
-        return None
+        runs = self.data.runs(town) if kind == "vo_multi" else 0
+        return runs if 1 <= runs <= 10 else None
 
     def recorded_road(self, source: str, town: str = "town1") -> frozenset[str]:
         """Names of ``town``'s test episodes (the default :class:`DriveConfig`'s) whose lane
