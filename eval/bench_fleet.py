@@ -253,6 +253,20 @@ def driver(map_dir: Path, runs: list[str], out: Path) -> dict:
     }
 
 
+def phase(argv: list[str], env: dict | None = None) -> dict:
+    """Run this script by path in a subprocess (its ``slamsteer`` is ``env``'s PYTHONPATH's,
+    its peak RSS its own) and return the JSON of its last stdout line."""
+    done = subprocess.run(
+        [sys.executable, str(Path(__file__).resolve()), *argv],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
+    if done.returncode != 0:
+        raise RuntimeError(done.stderr[-2000:])
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--map", type=Path, default=Path("/tmp/lap3/map"))
@@ -366,47 +380,26 @@ def main(argv: list[str] | None = None) -> None:
     if args.driver_code:
         env["PYTHONPATH"] = str(args.driver_code)
     for n in args.driver_runs:
-        done = subprocess.run(  # the script by path: its slamsteer is PYTHONPATH's
-            [sys.executable, str(Path(__file__).resolve()), "--map", str(dmap), "--driver-only"]
-            + [str(args.out / f"driver_map_{n}")]
+        d = phase(
+            ["--map", str(dmap), "--driver-only", str(args.out / f"driver_map_{n}")]
             + [str(r) for r in druns[:n]],
-            capture_output=True,
-            text=True,
-            env=env,
+            env,
         )
-        if done.returncode != 0:
-            raise RuntimeError(done.stderr[-2000:])
-        d = json.loads(done.stdout.strip().splitlines()[-1])
         shutil.rmtree(args.out / f"driver_map_{n}", ignore_errors=True)
         results["driver"].append(d)
         print(json.dumps(d), flush=True)
     results["merge"] = []
     for n in args.merge_laps:
-        done = subprocess.run(
-            [sys.executable, str(Path(__file__).resolve()), "--map", str(args.map)]
-            + ["--out", str(args.out), "--merge-only", str(n)],
-            capture_output=True,
-            text=True,
-            env=env,
-        )
-        if done.returncode != 0:
-            raise RuntimeError(done.stderr[-2000:])
-        r = json.loads(done.stdout.strip().splitlines()[-1])
+        r = phase(["--map", str(args.map), "--out", str(args.out), "--merge-only", str(n)], env)
         shutil.rmtree(args.out / "merge" / f"merged_{n}", ignore_errors=True)
         results["merge"].append(r)
         print(json.dumps(r), flush=True)
     results["reference"] = []
     for n in args.reference_runs:
-        done = subprocess.run(
-            [sys.executable, str(Path(__file__).resolve()), "--map", str(args.map)]
-            + ["--reference-only", str(n)]
-            + ["--reference-exhaustive-max", str(args.reference_exhaustive_max)],
-            capture_output=True,
-            text=True,
+        r = phase(
+            ["--map", str(args.map), "--reference-only", str(n)]
+            + ["--reference-exhaustive-max", str(args.reference_exhaustive_max)]
         )
-        if done.returncode != 0:
-            raise RuntimeError(done.stderr[-2000:])
-        r = json.loads(done.stdout.strip().splitlines()[-1])
         results["reference"].append(r)
         print(json.dumps(r), flush=True)
         sc = r.get("screen")
