@@ -135,6 +135,24 @@ def test_study_camera_settings_reach_the_drive_config():
     assert camera_config(s, "none", 0.0) == common.drive_config(s)
 
 
+def test_the_k_filter_leaves_out_the_other_k_values_and_run_refuses_bad_ones(capsys):
+    from types import SimpleNamespace
+
+    from eval.studies import run as suite
+    from eval.studies.b_trajectories_camera import ks
+
+    def ctx(settings):
+        return SimpleNamespace(settings=settings, max_k=lambda: 10)
+
+    assert ks(ctx(common.Settings())) == list(range(1, 11))
+    assert ks(ctx(common.Settings(ks=(10, 1, 5)))) == [1, 5, 10]  # the study's order
+    assert ks(ctx(common.Settings.make(True, (10,)))) == [10]  # quick: 1 and the largest
+    assert common.Settings(ks=(2, 12)).only_ks((2, 4, 6)) == [2]
+    for bad in ("0", "1,x"):
+        rc = suite.main(["--data", "nowhere", "--cache", "nowhere", "--k", bad, "b"])
+        assert rc == 1 and "expected k values" in capsys.readouterr().err
+
+
 def test_label_error_model(tmp_path):
     arc = np.arange(0.0, 400.0, 0.5)
     poses = to_map(line(arc), line(arc)[0])

@@ -29,9 +29,11 @@ FIELDS = {"yaw": "camera_yaw_deg", "pitch": "camera_pitch_deg", "y": "camera_y_m
 
 
 def ks(ctx: common.Context) -> list[int]:
-    """k = 1 .. min(10, runs); quick: 1 and the largest."""
+    """k = 1 .. min(10, runs); quick: 1 and the largest; less those the settings' ``ks``
+    leave out."""
     top = ctx.max_k()
-    return sorted({1, top}) if ctx.settings.quick else list(range(1, top + 1))
+    every = sorted({1, top}) if ctx.settings.quick else list(range(1, top + 1))
+    return ctx.settings.only_ks(every)
 
 
 def cameras(settings: common.Settings):
@@ -83,6 +85,7 @@ def run(ctx: common.Context) -> dict:
         "quick": settings.quick,
         "episodes_per_cell": settings.episodes,
         "runs_available": ctx.max_k(),
+        "only_ks": None if settings.ks is None else list(settings.ks),
         "k": {
             str(k): {
                 "val_mae_dy_m": models[k]["val_mae_dy_m"],

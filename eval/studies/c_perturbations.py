@@ -56,6 +56,7 @@ def run(ctx: common.Context) -> dict:
         "study": STUDY,
         "quick": settings.quick,
         "episodes_per_cell": settings.episodes,
+        "only_ks": None if settings.ks is None else list(settings.ks),
         "cameras": [f"{a}={v:g}" for a, v in cams],
         "perturb": {
             "pct": list(pcts),

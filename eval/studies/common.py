@@ -288,7 +288,9 @@ class Settings:
     ``grid_episodes``: of the other drives (68: one per town1 manoeuvre; a grid's points are
     read together, and (c) pools its camera positions); ``epochs``: training epochs (None:
     the config file's); ``seeds``: training seeds where a study has them (g); ``drive``:
-    DriveConfig values of every drive (tests: a cheaper observation, shorter episodes)."""
+    DriveConfig values of every drive (tests: a cheaper observation, shorter episodes);
+    ``ks``: only these k values in the studies that run over k (b, c, e; None: each study's
+    own list), so that a long suite can be computed k by k."""
 
     quick: bool = False
     episodes: int | None = None
@@ -296,12 +298,17 @@ class Settings:
     epochs: int | None = None
     seeds: int = 2
     drive: dict = field(default_factory=dict)
+    ks: tuple[int, ...] | None = None
+
+    def only_ks(self, ks) -> list[int]:
+        """``ks`` (a study's k values, in its order) less those ``self.ks`` leaves out."""
+        return [k for k in ks if self.ks is None or k in self.ks]
 
     @classmethod
-    def make(cls, quick: bool) -> Settings:
+    def make(cls, quick: bool, ks: tuple[int, ...] | None = None) -> Settings:
         if quick:
-            return cls(quick=True, episodes=12, grid_episodes=12, epochs=3, seeds=1)
-        return cls()
+            return cls(quick=True, episodes=12, grid_episodes=12, epochs=3, seeds=1, ks=ks)
+        return cls(ks=ks)
 
 
 # ------------------------------------------------------------------------------ training cells

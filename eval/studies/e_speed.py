@@ -21,6 +21,7 @@ def run(ctx: common.Context) -> dict:
     ks = [k for k in KS if k <= top] or [top]
     if settings.quick:
         ks = [ks[-1]]
+    ks = settings.only_ks(ks)
     throttles = QUICK_THROTTLES if settings.quick else THROTTLES
     rows = {}
     for k in ks:
@@ -35,6 +36,7 @@ def run(ctx: common.Context) -> dict:
         "study": STUDY,
         "quick": settings.quick,
         "episodes_per_cell": settings.episodes,
+        "only_ks": None if settings.ks is None else list(settings.ks),
         "k": {
             str(k): {
                 f"{t:g}": {"mean_speed_mps": c["mean_speed_mps"], "in_lane": c["in_lane"]}

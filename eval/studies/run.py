@@ -1,13 +1,15 @@
 """Run the studies of issue 13, every cell cached: ``python -m eval.studies.run --data DIR
---cache DIR [--quick] [--results DIR] [--checkpoint NAME=PATH ...] [STUDY ...]``.
+--cache DIR [--quick] [--results DIR] [--k K,K,...] [--checkpoint NAME=PATH ...] [STUDY ...]``.
 
 STUDY: ``a`` .. ``i`` or a module name (``a_weathers``, ...); none = all, in the order a, b, c
 (with d), e, f, g, i, h (h reuses the cells of a and b). ``--quick``: 12 episodes per drive, 3
 training epochs, 1 seed, fewer weathers, k values, camera positions, perturbations, throttles,
 label errors and recovery starts (:class:`eval.studies.common.Settings`). Each computed cell
 prints its wall time; the end prints the slowest cells and writes ``RESULTS/suite.json`` (the
-settings, the per-study seconds, the slowest cells). ``--checkpoint vo_multi=best.pt`` drives
-an existing checkpoint as that town1 model instead of training one (a lead's diagnosis model).
+settings, the per-study seconds, the slowest cells). ``--k 1,5,10``: only those k values in
+(b), (c) and (e), so that the suite can be computed k by k (each study's JSON says which it
+holds). ``--checkpoint vo_multi=best.pt`` drives an existing checkpoint as that town1 model
+instead of training one (a lead's diagnosis model).
 
 Control rate: ``DriveConfig.control_hz`` (15 Hz, one control step every 2 recorded frames of
 the 30 fps recording): the network sees a new image every 0.37 m at 5.5 m/s; halving the rate
@@ -60,10 +62,12 @@ def run(
     results: str | os.PathLike = common.RESULTS,
     settings: common.Settings | None = None,
     checkpoints: dict[str, Path] | None = None,
+    ks: list[int] | None = None,
 ) -> dict:
     """Run ``studies`` (module names, a..i; None: all); returns {study: result, "suite": the
-    cache report}. ``checkpoints``: model name -> a checkpoint used instead of training it."""
-    settings = settings or common.Settings.make(quick)
+    cache report}. ``checkpoints``: model name -> a checkpoint used instead of training it;
+    ``ks``: only these k values in (b), (c), (e) (None: all of each study's)."""
+    settings = settings or common.Settings.make(quick, tuple(ks) if ks else None)
     ctx = common.Context(
         common.Cache(Path(cache)),
         common.StudyData.load(data),
@@ -85,6 +89,7 @@ def run(
         "episodes": settings.episodes,
         "epochs": settings.epochs,
         "seeds": settings.seeds,
+        "only_ks": None if settings.ks is None else list(settings.ks),
     }
     report["control_hz"] = common.drive_config(settings).control_hz
     common.write_result("suite", report, Path(results))
@@ -107,6 +112,13 @@ def main(argv: list[str] | None = None) -> int:
         help="drive this checkpoint as model NAME (vo_multi, gt_labels, vo_k3, ...) of town1, "
         "seed 0, instead of training it",
     )
+    parser.add_argument(
+        "--k",
+        default=None,
+        metavar="K,K,...",
+        help="only these k values in (b), (c), (e), comma-separated (the rest of each is left "
+        "for a later run)",
+    )
     args = parser.parse_args(argv)
     try:
         given = {}
@@ -115,7 +127,23 @@ def main(argv: list[str] | None = None) -> int:
             if not sep or not Path(path).is_file():
                 raise UserError(f"--checkpoint {item!r}: expected NAME=PATH of a checkpoint file")
             given[name] = Path(path)
-        out = run(args.data, args.cache, args.studies, args.quick, args.results, checkpoints=given)
+        ks = None
+        if args.k is not None:
+            try:
+                ks = [int(k) for k in args.k.split(",")]
+            except ValueError:
+                ks = [0]
+            if any(k < 1 for k in ks):
+                raise UserError(f"--k {args.k!r}: expected k values 1, 2, ... separated by commas")
+        out = run(
+            args.data,
+            args.cache,
+            args.studies,
+            args.quick,
+            args.results,
+            checkpoints=given,
+            ks=ks,
+        )
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
