@@ -29,11 +29,23 @@ a proportional term.
 Noise injection (:class:`SteeringNoise`, off unless given to :func:`simulate_drive`), as in the
 data collection of Codevilla et al. 2018 (conditional imitation learning): for short stretches
 a triangular perturbation (rises linearly from 0 to a signed peak at mid-stretch and back to 0)
-is ADDED to the autopilot's steering, and the car executes ``clamp(autopilot + perturbation)``.
-The autopilot keeps steering from the state the perturbation put the car in, so its own
-(clean) command during and after a stretch is a correction toward its path: the label a
-recovery policy needs. The log keeps both (:class:`DriveLog` ``steering`` executed,
-``autopilot_steering`` clean, ``perturbation``).
+changes what the car executes, in one of two modes:
+
+- ``add``: the perturbation is ADDED to the autopilot's steering, the car executes
+  ``clamp(autopilot + perturbation)``. The 60 Hz autopilot fights it at once: on town1 at
+  5 m/s the car leaves its path by 0.45 m at most.
+- ``drift``: during a stretch the autopilot's feedback is switched off, as if the driver let go
+  of the wheel: the car executes ``clamp(feed-forward + perturbation)``, the feed-forward being
+  the steering of the path's own curvature at the car's projection (``atan(L * kappa_path)``,
+  what the autopilot steers when exactly on its path). Nothing pulls the car back until the
+  stretch ends, so the heading error grows to about ``(v / L) * peak * duration / 2`` rad and
+  the lateral error with it; then the autopilot recovers.
+
+In both modes the autopilot's own (clean) command from the state the car is in is computed at
+every step: during and after a stretch it is a correction toward its path, the label a recovery
+policy needs. The log keeps both (:class:`DriveLog` ``steering`` executed, ``autopilot_steering``
+clean, ``perturbation``: in mode ``add`` the perturbation added, in mode ``drift`` executed -
+clean; non-zero inside a stretch only).
 
 Frames and units: world xy metres, yaw rad counter-clockwise, steering rad positive LEFT.
 """
@@ -165,13 +177,23 @@ class SteeringNoise:
     is drawn lazily in time order from ``seed`` alone, so it is the same however it is queried.
     """
 
+    #: How a perturbation reaches the wheels (module docstring): ``add`` to the autopilot's
+    #: command, or ``drift``: replace the autopilot by its feed-forward during a stretch.
+    MODES = ("add", "drift")
+
     def __init__(
         self,
         share: float,
         duration_s: tuple[float, float],
         amplitude_rad: tuple[float, float],
         seed: int | np.random.SeedSequence,
+        mode: str = "add",
+        band_m: tuple[float, float] | None = None,
     ) -> None:
+        if mode not in self.MODES:
+            raise ValueError(f"mode must be one of {', '.join(self.MODES)}")
+        if band_m is not None and not band_m[0] < band_m[1]:
+            raise ValueError("band_m must be (right, left) with right < left")
         if not 0.0 < share < 1.0:
             raise ValueError("share must be in (0, 1)")
         if not 0.0 < duration_s[0] <= duration_s[1]:
@@ -181,6 +203,9 @@ class SteeringNoise:
         self.share = float(share)
         self.duration_s = (float(duration_s[0]), float(duration_s[1]))
         self.amplitude_rad = (float(amplitude_rad[0]), float(amplitude_rad[1]))
+        self.mode = mode
+        self.band_m = None if band_m is None else (float(band_m[0]), float(band_m[1]))
+        self.releases: list[tuple[float, float]] = []  # (stretch start s, release time s)
         self.mean_gap_s = 0.5 * sum(self.duration_s) * (1.0 - self.share) / self.share
         self._rng = np.random.default_rng(seed)
         self._starts: list[float] = []
@@ -197,17 +222,47 @@ class SteeringNoise:
             self._events.append((start, duration, peak))
             self._end = start + duration
 
-    def __call__(self, t: float) -> float:
-        """The perturbation (rad, positive left) at time ``t`` (s)."""
+    def _event(self, t: float) -> tuple[float, float, float] | None:
+        """The stretch (start s, duration s, peak rad) that holds time ``t`` (s), else None."""
         self._extend(t)
         i = bisect.bisect_right(self._starts, t) - 1
         if i < 0:
+            return None
+        event = self._events[i]
+        return event if t < event[0] + event[1] else None
+
+    def __call__(self, t: float) -> float:
+        """The perturbation (rad, positive left) at time ``t`` (s)."""
+        event = self._event(t)
+        if event is None:
             return 0.0
-        start, duration, peak = self._events[i]
-        if t >= start + duration:
-            return 0.0
+        start, duration, peak = event
         u = (t - start) / duration
         return peak * max(1.0 - abs(2.0 * u - 1.0), 0.0)
+
+    def active(self, t: float) -> bool:
+        """Whether time ``t`` (s) lies strictly inside a stretch (where the ``drift`` mode
+        switches the autopilot's feedback off) that the road guard has not released."""
+        event = self._event(t)
+        if event is None or t <= event[0]:
+            return False
+        return not (self.releases and self.releases[-1][0] == event[0])
+
+    def guard(self, t: float, box_right: float, box_left: float) -> None:
+        """The road guard of mode ``drift``: when the car box's lateral extremes ``box_right``,
+        ``box_left`` (m from the lane centre, positive left) leave ``band_m`` during a stretch,
+        the stretch is released at ``t`` (s): the autopilot steers for the rest of it."""
+        if self.band_m is None or not self.active(t):
+            return
+        if box_right < self.band_m[0] or box_left > self.band_m[1]:
+            self.releases.append((self._event(t)[0], float(t)))
+
+    def executed(self, clean: float, feed_forward: float, t: float) -> float:
+        """The steering (rad, before the clamp) the car executes at time ``t`` (s) when the
+        autopilot commands ``clean`` and its path's feed-forward is ``feed_forward`` (rad)."""
+        if self.mode == "add":
+            return clean + self(t)
+        return feed_forward + self(t) if self.active(t) else clean
 
     def events(self, until: float) -> np.ndarray:
         """(M, 3) stretches starting before ``until`` (s): start s, duration s, peak rad."""
@@ -219,7 +274,12 @@ class SteeringNoise:
             "share": self.share,
             "duration_s": list(self.duration_s),
             "amplitude_rad": list(self.amplitude_rad),
-            "shape": "triangular, added to the autopilot's steering",
+            "shape": "triangular, added to the autopilot's steering"
+            if self.mode == "add"
+            else "triangular, added to the path's feed-forward steering; the autopilot's "
+            "feedback is off during a stretch (mode drift)",
+            **({"mode": self.mode} if self.mode != "add" else {}),
+            **({"band_m": list(self.band_m)} if self.band_m is not None else {}),
         }
 
 
@@ -491,6 +551,12 @@ class Autopilot:
         fwd, left = cos_yaw * dx + sin_yaw * dy, -sin_yaw * dx + cos_yaw * dy
         return 2.0 * left / max(fwd * fwd + left * left, 1e-6)
 
+    def feed_forward(self, s: float) -> float:
+        """Steering (rad, positive left, clamped) of the path's own curvature at route arc length
+        ``s`` (m): what the autopilot commands when the car is exactly on its path."""
+        kappa = self.path.sample(s)[4]
+        return self.bicycle.clamp_steering(math.atan(self.params.wheelbase * kappa))
+
     def control(self, state: VehicleState, s: float) -> tuple[float, float]:
         """(steering rad, throttle [0, 1]) for the car at ``state`` whose projection on the
         route is at arc length ``s`` (m).
@@ -586,9 +652,11 @@ def simulate_drive(
     that frames fall on control steps. Deterministic.
 
     ``noise``: a :class:`SteeringNoise`; at every control step the car executes
-    ``clamp(autopilot + noise(t))`` (``t`` the step's time, s) and the log records the clean
-    command and the perturbation at each frame beside the executed steering. Without it the
-    drive is exactly the noise-free one.
+    ``clamp(noise.executed(autopilot, feed-forward, t))`` (``t`` the step's time, s: the
+    autopilot plus the perturbation in mode ``add``; in mode ``drift`` the path's feed-forward
+    plus the perturbation inside a stretch) and the log records the clean command and the
+    perturbation (mode add: the one added; drift: executed - clean) at each frame beside the
+    executed steering. Without it the drive is exactly the noise-free one.
     """
     if n_frames is None and distance is None:
         raise ValueError("give n_frames or distance")
@@ -610,8 +678,11 @@ def simulate_drive(
         steering, throttle = autopilot.control(state, s)
         if noise is not None:
             clean.append(steering)
-            added.append(noise(k / fps))
-            steering = autopilot.bicycle.clamp_steering(steering + added[-1])
+            steering = _perturbed(autopilot, noise, steering, state, s, lateral, k / fps)
+            if noise.mode == "add":  # as logged before the drift mode existed
+                added.append(noise(k / fps))
+            else:
+                added.append(steering - clean[-1] if noise.active(k / fps) else 0.0)
         for name, value in (
             ("time", k / fps),
             ("x", state.x),
@@ -627,8 +698,8 @@ def simulate_drive(
             if sub:
                 steering, throttle = autopilot.control(state, s)
                 if noise is not None:
-                    steering = autopilot.bicycle.clamp_steering(
-                        steering + noise(k / fps + sub * dt)
+                    steering = _perturbed(
+                        autopilot, noise, steering, state, s, lateral, k / fps + sub * dt
                     )
             state = autopilot.bicycle.step(state, steering, throttle, dt)
             s, lateral = autopilot.path.track(state.x, state.y, s)
@@ -638,3 +709,38 @@ def simulate_drive(
         log.autopilot_steering = np.asarray(clean, dtype=np.float64)
         log.perturbation = np.asarray(added, dtype=np.float64)
     return log
+
+
+def box_lateral(
+    params: VehicleParams, lateral: float, cos_rel: float, sin_rel: float
+) -> tuple[float, float]:
+    """Lateral extremes (right, left) in m from the lane centre (positive left) of the car box
+    whose rear axle sits ``lateral`` m left of the lane centre with heading ``(cos_rel, sin_rel)``
+    relative to the lane (unit vector)."""
+    ahead, behind = params.length - params.rear_overhang, -params.rear_overhang
+    half = params.width / 2.0
+    ys = [lateral + a * sin_rel + b * half * cos_rel for a in (ahead, behind) for b in (-1, 1)]
+    return min(ys), max(ys)
+
+
+def _perturbed(
+    autopilot: Autopilot,
+    noise: SteeringNoise,
+    clean: float,
+    state: VehicleState,
+    s: float,
+    lateral: float,
+    t: float,
+) -> float:
+    """The clamped steering (rad) the car executes at time ``t`` (s) in ``state``, route arc
+    length ``s`` (m), ``lateral`` m left of the lane centre, when the autopilot commands
+    ``clean`` (rad) under ``noise`` (the road guard of mode ``drift`` is checked first)."""
+    if noise.mode == "add":  # the feed-forward is not needed (and not computed) then
+        return autopilot.bicycle.clamp_steering(clean + noise(t))
+    if noise.band_m is not None and noise.active(t):
+        lane = autopilot.path.sample(s)
+        norm = math.hypot(lane[8], lane[9])
+        c, d = math.cos(state.yaw), math.sin(state.yaw)
+        tx, ty = lane[8] / norm, lane[9] / norm
+        noise.guard(t, *box_lateral(autopilot.params, lateral, c * tx + d * ty, d * tx - c * ty))
+    return autopilot.bicycle.clamp_steering(noise.executed(clean, autopilot.feed_forward(s), t))

@@ -21,12 +21,14 @@ that frame on, ``lateral_offset_m`` the rear axle's offset from the lane centre 
 :class:`RecordConfig`.
 
 Noise injection (``noise_share`` > 0; off by default, and then every file is byte-identical to a
-recording made before the option existed): the car executes the autopilot's steering plus a
-seeded triangular perturbation (:class:`slamsteer.sim.autopilot.SteeringNoise`) over about
-``noise_share`` of the time; ``steering_rad`` is then the EXECUTED angle,
-``autopilot_steering_rad`` the autopilot's clean command from the (perturbed) state (the label a
-recovery policy needs), ``perturbation_rad`` what was added (0 outside a stretch); all rad,
-positive LEFT, ``steering_rad = clamp(autopilot_steering_rad + perturbation_rad, ±max_steer)``.
+recording made before the option existed): over about ``noise_share`` of the time the car
+executes a seeded triangular perturbation (:class:`slamsteer.sim.autopilot.SteeringNoise`), added
+to the autopilot's steering (``noise_mode`` ``add``) or to the path's feed-forward steering with
+the autopilot's feedback off (``drift``: the error builds up, then the autopilot recovers);
+``steering_rad`` is then the EXECUTED angle, ``autopilot_steering_rad`` the autopilot's clean
+command from the (perturbed) state (the label a recovery policy needs), ``perturbation_rad`` the
+difference (0 outside a stretch); all rad, positive LEFT,
+``steering_rad = clamp(autopilot_steering_rad + perturbation_rad, ±max_steer)``.
 ``meta.json`` ``steering_noise`` holds the settings and the stretches (start s, duration s,
 peak rad).
 
@@ -101,7 +103,9 @@ class RecordConfig(StageConfig):
     the route (metres) instead of a random offset in ``[0, start_spread_m)``.
     ``noise_share``: share of the time with a steering perturbation (0: none, the default);
     ``noise_duration_s`` (min, max) length of a perturbation in seconds, ``noise_amplitude_rad``
-    (min, max) its peak in rad of steering (sign random); see the module docstring.
+    (min, max) its peak in rad of steering (sign random), ``noise_mode`` ``add`` (added to the
+    autopilot's command) or ``drift`` (the autopilot's feedback off during a stretch, the car
+    executes the path's feed-forward plus the perturbation); see the module docstring.
     """
 
     town: str = "town1"
@@ -124,6 +128,7 @@ class RecordConfig(StageConfig):
     noise_share: float = Field(0.0, ge=0.0, le=0.8)
     noise_duration_s: tuple[float, float] = (0.5, 2.0)
     noise_amplitude_rad: tuple[float, float] = (0.1, 0.4)
+    noise_mode: Literal["add", "drift"] = "add"
 
     @field_validator("noise_duration_s")
     @classmethod
@@ -147,8 +152,10 @@ class RecordConfig(StageConfig):
         existed stay what they were, to the byte."""
         keys = handler(self)
         if self.noise_share == 0.0:
-            for key in ("noise_share", "noise_duration_s", "noise_amplitude_rad"):
+            for key in ("noise_share", "noise_duration_s", "noise_amplitude_rad", "noise_mode"):
                 keys.pop(key, None)
+        elif self.noise_mode == "add":  # the mode added later: recordings made before keep theirs
+            keys.pop("noise_mode", None)
         return keys
 
     @field_validator("town", "weather")
@@ -217,6 +224,17 @@ class RunPlan:
 #: Mixed into a run's seed for its steering-noise schedule (the other draws stay as they were).
 NOISE_STREAM = 0x6E6F6973
 
+#: Road guard of the ``drift`` noise mode (m): a stretch is released to the autopilot once the
+#: car box comes this close to the road's edge (the right kerb of the right-hand lane, or the
+#: far side of the other lane), so that the recovery overshoot stays on the road.
+NOISE_ROAD_MARGIN_M = 0.25
+
+
+def noise_band(lane_width: float) -> tuple[float, float]:
+    """The (right, left) band (m from the lane centre, positive left) the car box may fill
+    during a ``drift`` stretch on a two-lane road of ``lane_width`` m lanes."""
+    return (-lane_width / 2.0 + NOISE_ROAD_MARGIN_M, 1.5 * lane_width - NOISE_ROAD_MARGIN_M)
+
 
 def run_seed(seed: int, index: int) -> int:
     """The seed of run ``index`` of a recording with ``seed`` (drivers, start, rain and noise)."""
@@ -272,6 +290,8 @@ def plan_run(
             config.noise_duration_s,
             config.noise_amplitude_rad,
             np.random.SeedSequence([seed, NOISE_STREAM]),
+            mode=config.noise_mode,
+            band_m=noise_band(town.lane_width) if config.noise_mode == "drift" else None,
         )
     log = simulate_drive(
         autopilot,
@@ -296,6 +316,8 @@ def plan_run(
             "stretches": noise.events(end).tolist(),
             "stretch_columns": ["start_s", "duration_s", "peak_rad"],
         }
+        if noise.mode == "drift":  # stretches the road guard handed back early: (start, at) s
+            noise_meta["released"] = [list(r) for r in noise.releases]
     return RunPlan(
         index,
         f"{RUN_PREFIX}{index:03d}",
