@@ -41,6 +41,12 @@ def record(
     noise_amplitude: tuple[float, float] = typer.Option(
         (0.1, 0.4), metavar="MIN MAX", help="Peak of a perturbation, rad (random sign)."
     ),
+    noise_mode: str = typer.Option(
+        "add",
+        help="'add': the perturbation is added to the autopilot's steering; 'drift': during a "
+        "perturbation the autopilot's feedback is off (the car executes the path's feed-forward "
+        "plus the perturbation, the error builds up, then the autopilot recovers).",
+    ),
     png_compression: int = typer.Option(1, help="PNG zlib level 0-9 (speed vs disk size)."),
     workers: int = typer.Option(2, help="PNG writer threads."),
     batch: int = typer.Option(4, help="Stereo pairs drawn per render call."),
@@ -75,6 +81,7 @@ def record(
             "noise_share": noise_share,
             "noise_duration_s": noise_duration,
             "noise_amplitude_rad": noise_amplitude,
+            "noise_mode": noise_mode,
         },
         source="slamsteer record options",
     )
