@@ -99,6 +99,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 
@@ -138,6 +139,19 @@ class DataConfig(StageConfig):
         description="share of the oracle's drive time with a steering perturbation (the "
         "recorder's noise injection: the car executes it, labels-gt labels the autopilot's clean "
         "correction; the supervised baselines' way to put recovery into the data); 0 = none",
+    )
+    oracle_noise_mode: Literal["add", "drift"] = Field(
+        "add",
+        description="how a perturbation reaches the wheels (RecordConfig.noise_mode): 'add' to "
+        "the autopilot's command (it fights it at once: <= 0.5 m off its path), 'drift' with the "
+        "autopilot's feedback off during it (the error builds up, then it recovers; "
+        "python -m eval.noise_coverage)",
+    )
+    oracle_noise_duration_s: tuple[float, float] = Field(
+        (0.5, 2.0), description="(min, max) length of a perturbation, s"
+    )
+    oracle_noise_amplitude_rad: tuple[float, float] = Field(
+        (0.1, 0.4), description="(min, max) peak of a perturbation, rad of steering"
     )
     size: int = Field(512, ge=16, description="recorded image side (pixels)")
     discard_images: bool = Field(
@@ -335,6 +349,9 @@ def oracle_steps(cfg: DataConfig, out: Path) -> list[Step]:
             size=cfg.size,
             seconds=cfg.oracle_seconds,
             noise_share=cfg.oracle_noise_share,
+            noise_mode=cfg.oracle_noise_mode,
+            noise_duration_s=cfg.oracle_noise_duration_s,
+            noise_amplitude_rad=cfg.oracle_noise_amplitude_rad,
         )
         rec = Recording(out / "oracle" / "rec" / tag, rc, drop_right=cfg.discard_images)
         recs.append(rec)
