@@ -191,6 +191,9 @@ def test_noise_window_reaches_along_the_path():
     pert = np.zeros(11)
     pert[5] = 0.1
     assert noise_window(poses, pert, 2.0).tolist() == [abs(i - 5) <= 2 for i in range(11)]
+    # ahead only (the label's reach): frames up to 2 m before the perturbed one, and itself
+    assert noise_window(poses, pert, 2.0, 0.0).tolist() == [3 <= i <= 5 for i in range(11)]
+    assert noise_window(poses, pert, 1.0, 3.0).tolist() == [4 <= i <= 8 for i in range(11)]
     assert not noise_window(poses, np.zeros(11), 2.0).any()
 
 

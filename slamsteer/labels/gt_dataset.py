@@ -23,12 +23,15 @@ has ``autopilot_steering_rad`` and ``perturbation_rad`` beside the executed ``st
   executed angle (clean + perturbation) would teach the noise. The executed angle and the
   perturbation are kept as the extra columns ``executed_steering_rad`` and
   ``perturbation_rad`` (rad, positive LEFT; written only when some run has noise);
-- ``dy`` = ``gt_dy`` is NaN (null) on every frame whose label window (the path from ``dx_m``
-  behind to ``dx_m`` ahead, plus ``max_gap_m``, measured along the true path) touches a
-  perturbed frame: the own path there bends with the perturbation, so it is the geometry of
-  the noise, not of a recovery. Trainers drop non-finite targets, so a ``dy`` model simply
-  skips them; ``report.json`` counts them per run (``dy_masked_by_noise``). The oracle
-  (``training/oracle.yaml``) trains on ``gt_steering_rad`` and keeps every frame.
+- ``dy`` = ``gt_dy`` is NaN (null) on every perturbed frame and every frame whose path AHEAD
+  (``dx_m`` plus ``max_gap_m``, measured along the true path: where the label's target point
+  lies) touches a perturbed frame: the own path there bends with the perturbation, so it is the
+  geometry of the noise, not of a recovery. The frames after a stretch keep their dy: their
+  path ahead is the autopilot's recovery, the label a recovery policy needs (the path behind
+  only sets the frame of motion, the car's true motion there as at drive time). Trainers drop
+  non-finite targets, so a ``dy`` model simply skips them; ``report.json`` counts them per run
+  (``dy_masked_by_noise``). The oracle (``training/oracle.yaml``) trains on
+  ``gt_steering_rad`` and keeps every frame.
 
 Ground truth never reaches the VO labels this way: this is a separate dataset, and only the
 oracle's and gt_labels' configs read ground-truth columns.
@@ -76,20 +79,29 @@ NOISE_COLUMNS = ("executed_steering_rad", "perturbation_rad")
 
 
 def noise_window(
-    world_from_cam: np.ndarray, perturbation: np.ndarray, reach_m: float
+    world_from_cam: np.ndarray,
+    perturbation: np.ndarray,
+    reach_m: float,
+    behind_m: float | None = None,
 ) -> np.ndarray:
-    """(N,) bool: frames within ``reach_m`` metres, along the path of the poses (N, 4, 4) camera
-    positions, of a frame whose ``perturbation`` (N,) rad is non-zero (NaN counts as zero)."""
+    """(N,) bool: frames that have a frame whose ``perturbation`` (N,) rad is non-zero (NaN
+    counts as zero) within ``reach_m`` metres AHEAD of them, or within ``behind_m`` metres
+    behind them (None: ``reach_m``, a symmetric window), along the path of the poses (N, 4, 4)
+    camera positions. A perturbed frame itself is always in."""
     xyz = np.asarray(world_from_cam, dtype=np.float64)[:, :3, 3]
     along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))])
     hit = np.nan_to_num(np.asarray(perturbation, dtype=np.float64)) != 0.0
     if not hit.any():
         return np.zeros(len(along), dtype=bool)
+    behind_m = reach_m if behind_m is None else behind_m
     s_hit = along[hit]
     i = np.searchsorted(s_hit, along)
-    lo = np.abs(along - s_hit[np.clip(i - 1, 0, len(s_hit) - 1)])
-    hi = np.abs(s_hit[np.clip(i, 0, len(s_hit) - 1)] - along)
-    return np.minimum(lo, hi) <= reach_m
+    # the nearest perturbed frame at or ahead (s_hit >= along) and the nearest one behind
+    ahead = s_hit[np.clip(i, 0, len(s_hit) - 1)] - along
+    ahead = np.where(i < len(s_hit), ahead, np.inf)
+    back = along - s_hit[np.clip(i - 1, 0, len(s_hit) - 1)]
+    back = np.where(i > 0, back, np.inf)
+    return hit | (ahead <= reach_m) | (back <= behind_m)
 
 
 def build_gt_dataset(
@@ -171,7 +183,7 @@ def build_gt_dataset(
         dy = lab.dy[good]
         masked = 0
         if clean[n] is not None:
-            near = noise_window(poses[n], added[n], config.dx_m + config.max_gap_m)[frames]
+            near = noise_window(poses[n], added[n], config.dx_m + config.max_gap_m, 0.0)[frames]
             dy = np.where(near, np.nan, dy)
             masked = int(near.sum())
             columns["executed_steering_rad"] += executed[good].tolist()

@@ -206,6 +206,7 @@ class SteeringNoise:
         self.mode = mode
         self.band_m = None if band_m is None else (float(band_m[0]), float(band_m[1]))
         self.releases: list[tuple[float, float]] = []  # (stretch start s, release time s)
+        self._released: dict[float, float] = {}  # stretch start s -> release time s
         self.mean_gap_s = 0.5 * sum(self.duration_s) * (1.0 - self.share) / self.share
         self._rng = np.random.default_rng(seed)
         self._starts: list[float] = []
@@ -246,7 +247,7 @@ class SteeringNoise:
         event = self._event(t)
         if event is None or t <= event[0]:
             return False
-        return not (self.releases and self.releases[-1][0] == event[0])
+        return t < self._released.get(event[0], math.inf)
 
     def guard(self, t: float, box_right: float, box_left: float) -> None:
         """The road guard of mode ``drift``: when the car box's lateral extremes ``box_right``,
@@ -255,7 +256,9 @@ class SteeringNoise:
         if self.band_m is None or not self.active(t):
             return
         if box_right < self.band_m[0] or box_left > self.band_m[1]:
-            self.releases.append((self._event(t)[0], float(t)))
+            start = self._event(t)[0]
+            self._released[start] = float(t)
+            self.releases.append((start, float(t)))
 
     def executed(self, clean: float, feed_forward: float, t: float) -> float:
         """The steering (rad, before the clamp) the car executes at time ``t`` (s) when the
