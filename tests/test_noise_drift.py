@@ -205,3 +205,31 @@ def test_cli_noise_mode_reaches_the_recording_and_refuses_a_typo(tmp_path):
     lines = bad.stderr.strip().splitlines()
     assert bad.returncode == 1 and len(lines) == 1 and "noise_mode" in lines[0], bad.stderr
     assert not (tmp_path / "b").exists()
+
+
+def test_studies_oracle_noise_settings_re_record_only_the_oracle(tmp_path):
+    from eval.studies.data import DataConfig, hashes, plan
+
+    base = DataConfig.quick()
+    noisy = base.model_copy(
+        update={
+            "oracle_noise_share": 0.2,
+            "oracle_noise_mode": "drift",
+            "oracle_noise_duration_s": (1.5, 3.0),
+            "oracle_noise_amplitude_rad": (0.03, 0.08),
+        }
+    )
+    steps = {s.name: s for s in plan(noisy, tmp_path / "n")}
+    h0, h1 = hashes(plan(base, tmp_path / "b")), hashes(list(steps.values()))
+    assert h0.keys() == h1.keys()
+    changed = {k for k in h0 if h0[k] != h1[k]}
+    assert changed == {k for k in h0 if k.startswith("oracle/")}
+    rc = steps["oracle/record/02_CloudyNoon"].config
+    assert (rc["noise_mode"], rc["noise_duration_s"], rc["noise_amplitude_rad"]) == (
+        "drift",
+        [1.5, 3.0],
+        [0.03, 0.08],
+    )
+    # the mode alone (noise off) changes nothing
+    off = base.model_copy(update={"oracle_noise_mode": "drift"})
+    assert hashes(plan(off, tmp_path / "o")) == h0
