@@ -231,5 +231,6 @@ def test_studies_oracle_noise_settings_re_record_only_the_oracle(tmp_path):
         [0.03, 0.08],
     )
     # the mode alone (noise off) changes nothing
-    off = base.model_copy(update={"oracle_noise_mode": "drift"})
+    assert base.oracle_noise_share == 0.0
+    off = base.model_copy(update={"oracle_noise_mode": "add", "oracle_noise_duration_s": (1, 2)})
     assert hashes(plan(off, tmp_path / "o")) == h0

@@ -141,17 +141,21 @@ class DataConfig(StageConfig):
         "correction; the supervised baselines' way to put recovery into the data); 0 = none",
     )
     oracle_noise_mode: Literal["add", "drift"] = Field(
-        "add",
+        "drift",
         description="how a perturbation reaches the wheels (RecordConfig.noise_mode): 'add' to "
-        "the autopilot's command (it fights it at once: <= 0.5 m off its path), 'drift' with the "
-        "autopilot's feedback off during it (the error builds up, then it recovers; "
-        "python -m eval.noise_coverage)",
+        "the autopilot's command (it fights it at once: on the 15 oracle laps at share 0.2 and "
+        "0.5-2 s, 0.1-0.4 rad at most 0.51 m off its path, 197 frames off the road), 'drift' "
+        "with the autopilot's feedback off during it (the error builds up, then it recovers; "
+        "with the defaults here per stretch median 0.41 m / 5.7 deg, 90th percentile 0.86 m / "
+        "10.4 deg, max 1.69 m; 9 of 22,375 frames with 2 % of the box off the road: "
+        "python -m eval.noise_coverage --studies --runs 15). Only used when "
+        "oracle_noise_share > 0",
     )
     oracle_noise_duration_s: tuple[float, float] = Field(
-        (0.5, 2.0), description="(min, max) length of a perturbation, s"
+        (1.5, 3.0), description="(min, max) length of a perturbation, s"
     )
     oracle_noise_amplitude_rad: tuple[float, float] = Field(
-        (0.1, 0.4), description="(min, max) peak of a perturbation, rad of steering"
+        (0.03, 0.08), description="(min, max) peak of a perturbation, rad of steering"
     )
     size: int = Field(512, ge=16, description="recorded image side (pixels)")
     discard_images: bool = Field(
