@@ -37,8 +37,9 @@ Measured on the studies' 15 oracle laps of town1 at share 0.2 (``python -m eval.
 --studies --runs 15``): ``add`` with 0.5-2 s, 0.1-0.4 rad moves the car at most 0.51 m off its
 path (per stretch median 0.24 m) and puts some of the box off the road on 197 of 22,369
 frames; ``drift`` with 1.5-3 s, 0.03-0.08 rad per stretch median 0.41 m / 5.7 deg, 90th
-percentile 0.86 m / 10.4 deg, max 1.69 m, 9 of 22,375 frames with 2 % of the box over a kerb
-(inner corners of right turns, where the lane-centre band is wider than the road).
+percentile 0.86 m / 10.4 deg, max 1.69 m, 9 of 22,375 frames with 2 % of the box over the
+outer kerb of a left turn (the guard takes the box corners straight ahead of the rear axle's
+lane frame, so in a turn it misses the lane's curving away under the front corner).
 
 Resume and refusal. A run's ``meta.json`` is written first with ``complete: false`` and rewritten
 (atomically) with ``complete: true`` only after the last PNG is on disk, so readers
