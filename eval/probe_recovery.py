@@ -16,7 +16,14 @@ a model that learned only to follow its training paths has gains near 0. Prints,
 median gains over the route (all, and in turns: |label dy| at the centre > 0.3 m), the MAE of
 dy against the label at each offset and yaw, and the load average.
 
+``--autopilot``: the same gains of the recorder's autopilot (no rendering; pure pursuit toward
+the lane centre from the same poses, its steering as dy = tan(delta) / alpha), the teacher the
+oracle imitates: on town1 at ``--step 20`` lateral -1.83, heading -5.99 m/rad (its 3 m
+lookahead corrects twice as hard as the label's geometry), so an oracle that learned its
+teacher's recovery shows gains near those, not -1 and -dx.
+
     python -m eval.probe_recovery CHECKPOINT [CHECKPOINT ...] [--town town1] [--step 4]
+    python -m eval.probe_recovery --autopilot [--town town1] [--step 20]
 """
 
 from __future__ import annotations
@@ -118,9 +125,45 @@ def probe(checkpoint: str, town_name: str, step_m: float, offsets, yaws_deg, obs
     return out
 
 
+def autopilot_gains(town_name: str, step_m: float, offsets, yaws_deg) -> dict:
+    """The probe's gains of the recorder's autopilot (module docstring), cruising at its cruise
+    speed, steering toward the lane centre (a driver with no preference, no sway)."""
+    from slamsteer.labels.config import LabelConfig
+    from slamsteer.sim.autopilot import Autopilot, AutopilotConfig, Driver, DriverPath
+    from slamsteer.sim.town import load_town
+    from slamsteer.sim.vehicle import VehicleParams, VehicleState
+
+    town = load_town(town_name)
+    route = town.route()
+    params, config = VehicleParams(), AutopilotConfig()
+    path = DriverPath.build(route, Driver(), town.lane_width, params, config)
+    ap = Autopilot(path, params, config)
+    dx = LabelConfig().dx_m
+    alpha = params.wheelbase / dx**2
+    s = np.arange(dx + 1.0, route.length - dx - 1.0, step_m)
+
+    def dy(e: float, yd: float) -> np.ndarray:
+        poses, _ = lane_labels(route, s, e, math.radians(yd), dx)
+        out = []
+        for (x, y, yaw), si in zip(poses, s):
+            steer, _ = ap.control(VehicleState(x, y, yaw, config.cruise_speed), float(si))
+            out.append(math.tan(steer) / alpha)
+        return np.asarray(out)
+
+    lat = _slope(np.asarray(offsets, float), np.stack([dy(e, 0.0) for e in offsets]))
+    head = _slope(np.radians(np.asarray(yaws_deg, float)), np.stack([dy(0.0, y) for y in yaws_deg]))
+    return {
+        "controller": "autopilot (slamsteer.sim.autopilot, lane centre)",
+        "positions": int(len(s)),
+        "lateral_gain_median": float(np.median(lat)),
+        "heading_gain_m_per_rad_median": float(np.median(head)),
+    }
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("checkpoints", nargs="+")
+    ap.add_argument("checkpoints", nargs="*")
+    ap.add_argument("--autopilot", action="store_true", help="the autopilot's gains (no model)")
     ap.add_argument("--town", default="town1")
     ap.add_argument("--step", type=float, default=4.0, help="metres of lane between positions")
     ap.add_argument("--offsets", default="-1,-0.5,0,0.5,1", help="lateral offsets, m (left +)")
@@ -134,6 +177,13 @@ def main(argv=None) -> None:
     yaws = [float(v) for v in args.yaws.split(",")]
     if 0.0 not in offsets or 0.0 not in yaws:
         raise SystemExit("--offsets and --yaws must include 0")
+    if args.autopilot:
+        r = autopilot_gains(args.town, args.step, offsets, yaws)
+        r["load_average"] = os.getloadavg()
+        print(json.dumps(r, indent=1))
+        return
+    if not args.checkpoints:
+        raise SystemExit("give a checkpoint (or --autopilot)")
     if args.observation is None:
         from slamsteer.drive import DriveConfig
 

@@ -33,3 +33,14 @@ def test_lane_labels_gains_on_a_straight_and_the_curvature_term_in_a_turn():
     x, y, yaw = (float(v[0]) for v in route.pose_at(np.array([mid])))
     assert np.allclose(moved[0], [x - 0.5 * math.sin(yaw), y + 0.5 * math.cos(yaw), yaw])
     assert np.allclose(poses[0], [x, y, yaw])
+
+
+def test_the_autopilots_gains_are_steeper_than_the_labels():
+    """The oracle's teacher (pure pursuit, 3 m lookahead): lateral ~ -2 (2 e / lookahead^2 of
+    curvature, times dx^2 / L * L), heading ~ -6 m/rad, against the label's -1 and -dx."""
+    from eval.probe_recovery import autopilot_gains
+
+    g = autopilot_gains("town1", 50.0, [-1.0, -0.5, 0.0, 0.5, 1.0], [-5.0, 0.0, 5.0])
+    assert g["positions"] >= 15
+    assert -2.0 < g["lateral_gain_median"] < -1.6
+    assert -6.5 < g["heading_gain_m_per_rad_median"] < -5.5
