@@ -99,6 +99,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 
@@ -138,6 +139,23 @@ class DataConfig(StageConfig):
         description="share of the oracle's drive time with a steering perturbation (the "
         "recorder's noise injection: the car executes it, labels-gt labels the autopilot's clean "
         "correction; the supervised baselines' way to put recovery into the data); 0 = none",
+    )
+    oracle_noise_mode: Literal["add", "drift"] = Field(
+        "drift",
+        description="how a perturbation reaches the wheels (RecordConfig.noise_mode): 'add' to "
+        "the autopilot's command (it fights it at once: on the 15 oracle laps at share 0.2 and "
+        "0.5-2 s, 0.1-0.4 rad at most 0.51 m off its path, 197 frames off the road), 'drift' "
+        "with the autopilot's feedback off during it (the error builds up, then it recovers; "
+        "with the defaults here per stretch median 0.41 m / 5.7 deg, 90th percentile 0.86 m / "
+        "10.4 deg, max 1.69 m; 9 of 22,375 frames with 2 % of the box off the road: "
+        "python -m eval.noise_coverage --studies --runs 15). Only used when "
+        "oracle_noise_share > 0",
+    )
+    oracle_noise_duration_s: tuple[float, float] = Field(
+        (1.5, 3.0), description="(min, max) length of a perturbation, s"
+    )
+    oracle_noise_amplitude_rad: tuple[float, float] = Field(
+        (0.03, 0.08), description="(min, max) peak of a perturbation, rad of steering"
     )
     size: int = Field(512, ge=16, description="recorded image side (pixels)")
     discard_images: bool = Field(
@@ -335,6 +353,9 @@ def oracle_steps(cfg: DataConfig, out: Path) -> list[Step]:
             size=cfg.size,
             seconds=cfg.oracle_seconds,
             noise_share=cfg.oracle_noise_share,
+            noise_mode=cfg.oracle_noise_mode,
+            noise_duration_s=cfg.oracle_noise_duration_s,
+            noise_amplitude_rad=cfg.oracle_noise_amplitude_rad,
         )
         rec = Recording(out / "oracle" / "rec" / tag, rc, drop_right=cfg.discard_images)
         recs.append(rec)
