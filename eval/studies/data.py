@@ -133,12 +133,13 @@ class DataConfig(StageConfig):
     oracle_seconds: float | None = Field(None, gt=0.0)
     oracle_seed: int = Field(1000, ge=0, description="weather NN drives with seed oracle_seed+NN")
     oracle_noise_share: float = Field(
-        0.0,
+        0.2,
         ge=0.0,
         le=0.8,
         description="share of the oracle's drive time with a steering perturbation (the "
         "recorder's noise injection: the car executes it, labels-gt labels the autopilot's clean "
-        "correction; the supervised baselines' way to put recovery into the data); 0 = none",
+        "correction; the supervised baselines' way to put recovery into the data, Codevilla et "
+        "al. 2018); 0 = none (the clean oracle learned no recovery: probe lateral gain -0.02)",
     )
     oracle_noise_mode: Literal["add", "drift"] = Field(
         "drift",
@@ -175,6 +176,7 @@ class DataConfig(StageConfig):
             oracle_weathers=["CloudyNoon", "HardRainNoon"],
             oracle_fps=5.0,
             oracle_seconds=3.0,
+            oracle_noise_share=0.0,  # 3 s drives: shorter than one 1.5-3 s stretch
             size=192,
         )
 
