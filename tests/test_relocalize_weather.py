@@ -64,9 +64,16 @@ def street():
     from slamsteer.sim.render import Renderer, synthetic_scene
 
     with Renderer(synthetic_scene(), SIZE, SIZE, RIG.K) as renderer:
-        _, poses, vo = drive(renderer, "CloudyNoon", -2.0, seed=1)
+        seq, poses, vo = drive(renderer, "CloudyNoon", -2.0, seed=1)
         map_vo = np.stack([f.world_from_cam for f in vo.frames])
-        yield renderer, MapIndex.from_keyframes(vo.keyframes), poses, map_vo
+        index = MapIndex.from_keyframes(
+            vo.keyframes, image_of=lambda kf: gray(seq.frames[kf.frame_index])
+        )
+        yield renderer, index, poses, map_vo
+
+
+def gray(frame: StereoFrame) -> np.ndarray:
+    return cv2.cvtColor(frame.left, cv2.COLOR_RGB2GRAY)
 
 
 def relocalize(street, weather, config: RelocalizeConfig | None = None):
@@ -76,7 +83,7 @@ def relocalize(street, weather, config: RelocalizeConfig | None = None):
     seq, poses, vo = drive(renderer, weather, -2.4, seed=2)
     config = config or RelocalizeConfig()
     orb = make_orb(config)
-    feats = [extract_features(cv2.cvtColor(f.left, cv2.COLOR_RGB2GRAY), orb) for f in seq.frames]
+    feats = [extract_features(gray(f), orb, config) for f in seq.frames]
     out = relocalize_run(index, vo, RIG.calib, config, features=feats, progress=False)
     # the truth relative to the map drive beside each frame (as a label sees it, free of the map
     # VO's own drift): map_from_cam_j @ cam_j_from_world @ world_from_cam_i, j nearest in truth

@@ -271,6 +271,31 @@ class RelocalizeConfig(StageConfig):
     max_disagreements: int = Field(
         8, ge=1, description="consecutive disagreeing relocalizations that unlock"
     )
+    # KLT fallback (slamsteer.mapping.flow): when ORB places no frame, track the landmarks of
+    # the map keyframes' images into the frame's, both contrast normalised, and solve PnP
+    flow_fallback: bool = Field(
+        True,
+        description="KLT from the map's keyframe images where ORB fails (hard rain's haze); "
+        "needs the map's images and each frame's image (sequence_features gives it)",
+    )
+    flow_lcn_sigma_px: float = Field(
+        4.0, gt=0, description="window (Gaussian sigma, px) of the local contrast normalisation"
+    )
+    flow_window_px: int = Field(21, ge=5, description="KLT window (px, odd)")
+    flow_levels: int = Field(3, ge=0, description="KLT pyramid levels above the image")
+    flow_fb_max_px: float = Field(
+        1.0, gt=0, description="a track whose way back ends farther from its start is dropped"
+    )
+    flow_keyframes: int = Field(
+        2, ge=1, description="keyframes nearest to a predicted pose tracked together"
+    )
+    place_candidates: int = Field(
+        3, ge=1, description="no prediction: keyframes by thumbnail correlation, each tried alone"
+    )
+    place_thumb_px: int = Field(32, ge=8, description="place-recognition thumbnail side (px)")
+    place_thumb_sigma_px: float = Field(
+        2.0, gt=0, description="its contrast normalisation window (thumbnail px)"
+    )
 
 
 class MultiSessionConfig(StageConfig):

@@ -15,10 +15,12 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from slamsteer.errors import UserError
+from slamsteer.io.sequence import read_image
 from slamsteer.mapping.config import RelocalizeConfig
 from slamsteer.mapping.loops import BowDatabase, Vocabulary
 from slamsteer.vo.types import Keyframe
@@ -62,8 +64,11 @@ class MapIndex:
 
     ``world_from_cam`` (K, 4, 4) map frame; per keyframe k, its points are rows
     ``offsets[k]:offsets[k+1]`` of ``descriptors`` (P, 32) uint8, ``points_world`` (P, 3) metres
-    (keyframe ``points_cam`` moved by the keyframe's map pose) and ``landmark_ids`` (P,) int64.
+    (keyframe ``points_cam`` moved by the keyframe's map pose), ``landmark_ids`` (P,) int64 and
+    ``keypoints`` (P, 2) float32, the pixels of the keyframe's left image they were seen at.
     ``appearance(descriptors, k) -> keyframe indices`` proposes candidates when not locked on.
+    ``images(k) -> (H, W) uint8``: keyframe k's left image, grey (None: the map's images are
+    not at hand, and relocalization has no KLT fallback, :mod:`slamsteer.mapping.flow`).
     """
 
     keyframe_ids: np.ndarray
@@ -73,6 +78,8 @@ class MapIndex:
     points_world: np.ndarray
     landmark_ids: np.ndarray
     appearance: Callable[[np.ndarray, int], np.ndarray]
+    keypoints: np.ndarray | None = None
+    images: Callable[[int], np.ndarray] | None = None
 
     @classmethod
     def from_keyframes(
@@ -80,13 +87,15 @@ class MapIndex:
         keyframes: Sequence[Keyframe],
         config: RelocalizeConfig | None = None,
         vocabulary: Vocabulary | None = None,
+        image_of: Callable[[Keyframe], np.ndarray] | None = None,
     ) -> MapIndex:
         """Index map keyframes (their ``world_from_cam`` in the map frame). ``vocabulary``: a
-        trained :class:`slamsteer.mapping.loops.Vocabulary` to reuse (else one is trained)."""
+        trained :class:`slamsteer.mapping.loops.Vocabulary` to reuse (else one is trained).
+        ``image_of(keyframe) -> (H, W) uint8``: its left image, grey (for the KLT fallback)."""
         config = config or RelocalizeConfig()
         if not keyframes:
             raise UserError("map: no keyframes to relocalize against")
-        descs, pts, lids, offsets = [], [], [], [0]
+        descs, pts, lids, kps, offsets = [], [], [], [], [0]
         for kf in keyframes:
             pc = np.asarray(kf.points_cam, dtype=np.float64).reshape(-1, 3)
             d = np.asarray(kf.descriptors, dtype=np.uint8).reshape(-1, 32)
@@ -98,6 +107,8 @@ class MapIndex:
             wc = np.asarray(kf.world_from_cam, dtype=np.float64)
             pts.append(pc[ok] @ wc[:3, :3].T + wc[:3, 3])
             descs.append(d[ok])
+            kp = np.asarray(kf.keypoints, dtype=np.float32).reshape(-1, 2)
+            kps.append(kp[ok] if len(kp) == len(pc) else np.full((int(ok.sum()), 2), np.nan))
             lid = np.asarray(kf.landmark_ids, dtype=np.int64).reshape(-1)
             lids.append(lid[ok] if len(lid) == len(pc) else np.full(int(ok.sum()), -1, np.int64))
             offsets.append(offsets[-1] + int(ok.sum()))
@@ -114,6 +125,8 @@ class MapIndex:
             points_world=np.concatenate(pts),
             landmark_ids=np.concatenate(lids),
             appearance=bow,
+            keypoints=np.concatenate(kps).astype(np.float32),
+            images=None if image_of is None else (lambda k: image_of(keyframes[int(k)])),
         )
 
     def __len__(self) -> int:
@@ -169,4 +182,17 @@ def map_index_from_map(
     vocabulary = (
         Vocabulary(slam_map.vocabulary_words) if slam_map.vocabulary_words is not None else None
     )
-    return MapIndex.from_keyframes(keyframes, config, vocabulary=vocabulary)
+    # the keyframes' left images, where the map's runs still are on disk (for the KLT fallback)
+    files = {
+        id(kf): Path(slam_map.runs[n].path) / slam_map.runs[n].image_names[kf.frame_index]
+        for n in names
+        for kf in slam_map.runs[n].keyframes
+        if 0 <= kf.frame_index < len(slam_map.runs[n].image_names)
+    }
+    image_of = None
+    if len(files) == len(keyframes) and all(f.is_file() for f in files.values()):
+
+        def image_of(kf: Keyframe) -> np.ndarray:
+            return read_image(files[id(kf)], color=False)
+
+    return MapIndex.from_keyframes(keyframes, config, vocabulary=vocabulary, image_of=image_of)

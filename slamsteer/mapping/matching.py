@@ -420,8 +420,6 @@ def _match_and_solve(
 ) -> Relocalization | None:
     """One matching (guided by ``prior_world_from_cam`` when given, else brute force) and PnP
     of :func:`relocalize_frame` against the ``gathered`` landmarks (:meth:`MapIndex.gather`)."""
-    import pycolmap
-
     train_desc, train_pts, train_group, kf_ids = gathered
     if prior_world_from_cam is not None and len(train_pts):
         uv_pred, z = project(train_pts, prior_world_from_cam, calib)
@@ -458,11 +456,31 @@ def _match_and_solve(
         )
     if len(qi) < config.min_inliers:
         return None
-    pts2d_all, pts3d_all = keypoints[qi], train_pts[ti]
-    pick = np.arange(len(qi))
-    if len(qi) > config.max_pnp_points:
+    return solve_pnp(keypoints[qi], train_pts[ti], kf_ids, calib, config, camera)
+
+
+def solve_pnp(
+    pts2d_all: np.ndarray,
+    pts3d_all: np.ndarray,
+    kf_ids: list[int],
+    calib: StereoCalib,
+    config: RelocalizeConfig,
+    camera=None,
+) -> Relocalization | None:
+    """PnP (LO-RANSAC, refinement, covariance; pycolmap) of 2D-3D matches: ``pts2d_all`` (M, 2)
+    pixels of the left image, ``pts3d_all`` (M, 3) map points (map frame, m), on a random subset
+    of ``max_pnp_points``, inliers counted on all M. Returns None unless inliers >=
+    ``min_inliers`` and inliers / M >= ``min_inlier_ratio``; ``kf_ids``: the map keyframes the
+    matches came from."""
+    import pycolmap
+
+    n = len(pts2d_all)
+    if n < config.min_inliers:
+        return None
+    pick = np.arange(n)
+    if n > config.max_pnp_points:
         pick = np.sort(
-            np.random.default_rng(config.seed).choice(len(qi), config.max_pnp_points, replace=False)
+            np.random.default_rng(config.seed).choice(n, config.max_pnp_points, replace=False)
         )
     est = pycolmap.AbsolutePoseEstimationOptions()
     est.ransac.max_error = config.ransac_max_error_px
@@ -491,11 +509,11 @@ def _match_and_solve(
     err2 = np.sum((uv - pts2d_all) ** 2, axis=1)
     mask = (z > 0) & (err2 <= config.ransac_max_error_px**2)
     inliers = int(mask.sum())
-    ratio = inliers / len(qi)
+    ratio = inliers / n
     if inliers < config.min_inliers or ratio < config.min_inlier_ratio:
         return None
     cov = gtsam_covariance_from_colmap(result["covariance"], cam_from_world) * config.pixel_sigma**2
     if not np.isfinite(cov).all():
         return None
     rms = float(np.sqrt(np.mean(err2[mask])))
-    return Relocalization(world_from_cam, cov, inliers, len(qi), float(ratio), kf_ids, rms)
+    return Relocalization(world_from_cam, cov, inliers, n, float(ratio), kf_ids, rms)

@@ -43,6 +43,7 @@ from slamsteer.geometry import invert, rotation_angle
 from slamsteer.io.calib import StereoCalib
 from slamsteer.io.sequence import StereoSequence
 from slamsteer.mapping.config import RelocalizeConfig
+from slamsteer.mapping.flow import FlowFrame, flow_relocalize, keyframe_images
 from slamsteer.mapping.map_index import MapIndex, map_index_from_map
 from slamsteer.mapping.matching import (
     Relocalization,
@@ -78,8 +79,9 @@ __all__ = [
     "sequence_features",
 ]
 
-#: (keypoints (N, 2) float32 pixels, descriptors (N, 32) uint8) of one left image.
-Features = tuple[np.ndarray, np.ndarray]
+#: (keypoints (N, 2) float32 pixels, descriptors (N, 32) uint8) of one left image, optionally
+#: followed by its :class:`slamsteer.mapping.flow.FlowFrame` (for the KLT fallback).
+Features = tuple
 
 
 class RelocStatus(StrEnum):
@@ -124,13 +126,15 @@ class FrameRelocalization:
 @dataclass
 class RelocalizationStats:
     """Counts of one run's relocalization: ``frames`` given to ``track``, ``tried`` (matched),
-    ``pnp_ok`` (a PnP pose passed the inlier checks), ``accepted`` relocalizations,
+    ``pnp_ok`` (a PnP pose passed the inlier checks; ``flow_ok`` of them by the KLT fallback of
+    :mod:`slamsteer.mapping.flow`), ``accepted`` relocalizations,
     ``rejected_disagree`` (locked on, the pose disagreed with the odometry prediction), ``locks``
     (lock-ons completed) and ``unlocks``."""
 
     frames: int = 0
     tried: int = 0
     pnp_ok: int = 0
+    flow_ok: int = 0
     accepted: int = 0
     rejected_disagree: int = 0
     locks: int = 0
@@ -205,6 +209,9 @@ class RunRelocalizer:
             }
         )
         self._camera = colmap_camera(calib)
+        self._images = (
+            keyframe_images(map_index, self.config) if self.config.flow_fallback else None
+        )
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
         self._vo: list[np.ndarray] = []  # (4, 4) VO world_from_cam of each frame so far
         self._path: list[float] = []  # VO path length (m) from the first frame
@@ -257,6 +264,9 @@ class RunRelocalizer:
         reloc = self._relocalize(features, prior, error)
         if reloc is None and self._last is None and prior is not None:
             reloc = self._relocalize(features, None)
+        if reloc is None:
+            reloc = self._flow(features, prior)
+            self.stats.flow_ok += reloc is not None
         self._misses = self._misses + 1 if (reloc is None and self._last is None) else 0
         self._attempts[i] = reloc
         if reloc is None:
@@ -332,6 +342,28 @@ class RunRelocalizer:
             dt <= cfg.agree_trans_m + cfg.agree_trans_frac * (self._path[i] - self._path[j])
             and dr <= cfg.agree_rot_deg
         )
+
+    def _flow(self, features: Features, prior: np.ndarray | None) -> Relocalization | None:
+        """The KLT fallback (:func:`slamsteer.mapping.flow.flow_relocalize`) when the map has
+        images and the frame its :class:`~slamsteer.mapping.flow.FlowFrame`: from the keyframes
+        nearest to ``prior`` (a predicted map pose) when given; else, or unlocked when that
+        fails, from the best keyframes by thumbnail, each alone."""
+        if self._images is None or len(features) < 3 or features[2] is None:
+            return None
+        frame = features[2]
+        cfg = self._locked_config if self._last is not None else self.config
+        reloc = None
+        if prior is not None:
+            near = self.map_index.nearest(prior, cfg.flow_keyframes, cfg.candidate_max_angle_deg)
+            reloc = flow_relocalize(
+                frame.image, self._images, self.calib, cfg, near, prior, self._camera
+            )
+        if reloc is None and self._last is None:
+            places = self._images.places(frame.thumb, cfg.place_candidates)
+            reloc = flow_relocalize(
+                frame.image, self._images, self.calib, cfg, places, None, self._camera
+            )
+        return reloc
 
     def _relocalize(
         self,
@@ -459,22 +491,31 @@ def make_orb(config: RelocalizeConfig) -> cv2.ORB:
     )
 
 
-def extract_features(gray: np.ndarray, orb: cv2.ORB) -> Features:
-    """ORB keypoints (N, 2) float32 pixels and descriptors (N, 32) uint8 of a grey (H, W) image."""
+def extract_features(
+    gray: np.ndarray, orb: cv2.ORB, config: RelocalizeConfig | None = None
+) -> Features:
+    """ORB keypoints (N, 2) float32 pixels and descriptors (N, 32) uint8 of a grey (H, W) image;
+    with a ``config`` whose ``flow_fallback`` is on, followed by the image's
+    :class:`~slamsteer.mapping.flow.FlowFrame`."""
     kps, desc = orb.detectAndCompute(gray, None)
     if desc is None or not kps:
-        return np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
-    return cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32, copy=False), desc
+        out = np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
+    else:
+        out = cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32, copy=False), desc
+    if config is not None and config.flow_fallback:
+        return (*out, FlowFrame.from_gray(gray, config))
+    return out
 
 
 def sequence_features(
     sequence: StereoSequence, config: RelocalizeConfig
 ) -> Callable[[int], Features]:
-    """Features of frame ``i`` of a stereo sequence (its LEFT image only, grey, ORB), computed on
-    demand from :meth:`~slamsteer.io.sequence.StereoSequence.left_gray`."""
+    """Features of frame ``i`` of a stereo sequence (its LEFT image only, grey, ORB, and the
+    KLT fallback's :class:`~slamsteer.mapping.flow.FlowFrame` when ``flow_fallback`` is on),
+    computed on demand from :meth:`~slamsteer.io.sequence.StereoSequence.left_gray`."""
     orb = make_orb(config)
 
     def features(i: int) -> Features:
-        return extract_features(sequence.left_gray(i), orb)
+        return extract_features(sequence.left_gray(i), orb, config)
 
     return features
