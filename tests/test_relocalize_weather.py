@@ -120,18 +120,44 @@ def hard_rain(street):
     return relocalize(street, "HardRainNoon")
 
 
-def test_hard_rain_run_is_refused_or_placed_within_1_m(hard_rain):
-    """With its fog the run relocalizes little or not at all (none in a 30-frame probe), but no
-    placement it accepts, and no pose of a merge, is more than 1 m off."""
+def test_hard_rain_run_is_placed_within_1_m(hard_rain):
+    """No placement the hard-rain run accepts, and no pose of its merge, is more than 1 m off
+    (the merge's poses are checked in ``relocalize``)."""
     out, _, err = hard_rain
     assert len(err) == out.accepted.sum() and np.all(err < 1.0), err
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 17: HardRainNoon's haze (0.03 / m, then contrast 0.65 and noise 4 levels) "
-    "leaves ORB descriptors at the true pixel ~83 bits from the noon map's",
-)
 def test_hard_rain_run_relocalizes_into_a_noon_map(hard_rain):
-    out, merged, _ = hard_rain
-    assert out.accepted.mean() >= 0.8 and merged.relocalized
+    """With its fog, by the KLT fallback (contrast-normalised images of the map's keyframes):
+    at least 80 % of the frames placed, median within 0.2 m of the truth at 256 px."""
+    out, merged, err = hard_rain
+    print("hard rain:", out.stats.as_dict(), "median error m", np.median(err), "max", err.max())
+    assert out.accepted.mean() >= 0.8 and merged.relocalized, out.stats.as_dict()
+    assert out.stats.flow_ok > 0
+    assert np.median(err) < 0.2, err
+
+
+def test_hard_rain_without_the_klt_fallback_is_refused(street):
+    """ORB alone places no hard-rain frame (the haze: descriptors ~83 bits off): what places
+    them above is the KLT fallback."""
+    out, merged, err = relocalize(street, "HardRainNoon", RelocalizeConfig(flow_fallback=False))
+    print("hard rain, ORB only:", out.stats.as_dict())
+    assert out.accepted.mean() < 0.2 and not merged.relocalized, out.stats.as_dict()
+
+
+def test_hard_rain_drive_in_another_street_is_not_merged(street):
+    """A hard-rain drive through a different street (another seed of the scene: the same kinds
+    of facades, poles and road, elsewhere) is not merged into the map, nor any frame of it
+    accepted, with the KLT fallback and its thumbnail place recognition on."""
+    from slamsteer.sim.render import Renderer, synthetic_scene
+
+    _, index, _, _ = street
+    with Renderer(synthetic_scene(seed=5), SIZE, SIZE, RIG.K) as other:
+        seq, _, vo = drive(other, "HardRainNoon", -2.4, seed=2)
+    config = RelocalizeConfig()
+    orb = make_orb(config)
+    feats = [extract_features(gray(f), orb, config) for f in seq.frames]
+    out = relocalize_run(index, vo, RIG.calib, config, features=feats, progress=False)
+    print("other street:", out.stats.as_dict())
+    assert out.stats.tried > 0 and out.accepted.sum() == 0, out.stats.as_dict()
+    assert not optimize_multisession(vo, out.relocs).relocalized

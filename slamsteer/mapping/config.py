@@ -286,6 +286,14 @@ class RelocalizeConfig(StageConfig):
     flow_fb_max_px: float = Field(
         1.0, gt=0, description="a track whose way back ends farther from its start is dropped"
     )
+    flow_min_ncc: float = Field(
+        -1.0,
+        ge=-1.0,
+        le=1.0,
+        description="a track whose patches (contrast normalised) correlate less is dropped "
+        "(-1: no check)",
+    )
+    flow_ncc_half_px: int = Field(5, ge=1, description="half side of those patches (px)")
     flow_keyframes: int = Field(
         2, ge=1, description="keyframes nearest to a predicted pose tracked together"
     )

@@ -139,8 +139,9 @@ def track_keyframe(
 ) -> np.ndarray:
     """Pyramidal KLT of pixels ``start_px`` (M, 2) of a contrast-normalised keyframe image into a
     contrast-normalised frame ``image`` (from ``guess_px`` (M, 2), else from the same pixels),
-    checked by tracking back. Returns (M, 2) float64 pixels in the frame, NaN where lost or where
-    the way back ends more than ``flow_fb_max_px`` from the start."""
+    checked by tracking back and by the patches' correlation. Returns (M, 2) float64 pixels in
+    the frame, NaN where lost, where the way back ends more than ``flow_fb_max_px`` from the
+    start, or where the two patches (:func:`patch_ncc`) correlate below ``flow_min_ncc``."""
     out = np.full((len(start_px), 2), np.nan)
     if len(start_px) == 0:
         return out
@@ -169,8 +170,32 @@ def track_keyframe(
         & (p1[:, 1] >= 0)
         & (p1[:, 1] < h)
     )
+    if config.flow_min_ncc > -1.0 and ok.any():
+        idx = np.flatnonzero(ok)
+        ncc = patch_ncc(kf_image, image, p0.reshape(-1, 2)[idx], p1[idx], config.flow_ncc_half_px)
+        ok[idx[ncc < config.flow_min_ncc]] = False
     out[ok] = p1[ok]
     return out
+
+
+def patch_ncc(
+    a: np.ndarray, b: np.ndarray, pa: np.ndarray, pb: np.ndarray, half: int
+) -> np.ndarray:
+    """Normalised cross-correlation (M,) of the (2 half + 1)^2 patches of images ``a`` at pixels
+    ``pa`` (M, 2) and ``b`` at ``pb`` (M, 2), bilinear at sub-pixel positions; -1 .. 1."""
+    d = np.arange(-half, half + 1, dtype=np.float32)
+    dx, dy = np.meshgrid(d, d)
+
+    def patches(img: np.ndarray, p: np.ndarray) -> np.ndarray:
+        mx = (p[:, 0, None, None] + dx[None]).astype(np.float32).reshape(-1, dx.shape[1])
+        my = (p[:, 1, None, None] + dy[None]).astype(np.float32).reshape(-1, dx.shape[1])
+        v = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        v = v.reshape(len(p), -1).astype(np.float32)
+        return v - v.mean(axis=1, keepdims=True)
+
+    va, vb = patches(a, pa), patches(b, pb)
+    den = np.linalg.norm(va, axis=1) * np.linalg.norm(vb, axis=1) + 1e-6
+    return np.sum(va * vb, axis=1) / den
 
 
 def flow_relocalize(
