@@ -294,6 +294,9 @@ class RelocalizeConfig(StageConfig):
         "(-1: no check)",
     )
     flow_ncc_half_px: int = Field(5, ge=1, description="half side of those patches (px)")
+    flow_max_points: int = Field(
+        400, ge=6, description="landmarks of one keyframe tracked at most (evenly thinned)"
+    )
     flow_keyframes: int = Field(
         2, ge=1, description="keyframes nearest to a predicted pose tracked together"
     )

@@ -17,6 +17,7 @@ No simulator, torch or rerun here.
 
 from __future__ import annotations
 
+import dataclasses
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -223,6 +224,9 @@ def flow_relocalize(
             start = index.keypoints[rows]
             keep = np.isfinite(start).all(axis=1)
             rows, start = rows[keep], start[keep]
+            if len(rows) > config.flow_max_points:  # evenly thinned, deterministic
+                pick = np.linspace(0, len(rows) - 1, config.flow_max_points).round().astype(int)
+                rows, start = rows[pick], start[pick]
             guess = None
             if prior_world_from_cam is not None:
                 guess, z = project(index.points_world[rows], prior_world_from_cam, calib)
@@ -250,4 +254,4 @@ def flow_relocalize(
         r = solve_pnp(px[keep], pw[keep], used, calib, config, camera)
         if r is not None and (best is None or r.inliers > best.inliers):
             best = r
-    return best
+    return None if best is None else dataclasses.replace(best, method="klt")

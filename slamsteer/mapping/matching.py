@@ -46,7 +46,8 @@ class Relocalization:
 
     ``world_from_cam`` (4, 4) in the map frame; ``covariance`` (6, 6) GTSAM order and frame (see
     module docstring); ``inliers`` PnP inliers among ``matches`` 2D-3D matches;
-    ``keyframe_ids`` the map keyframes matched against; ``reproj_rms_px`` over the inliers.
+    ``keyframe_ids`` the map keyframes matched against; ``reproj_rms_px`` over the inliers;
+    ``method``: "orb" (descriptor matches) or "klt" (:mod:`slamsteer.mapping.flow`).
     """
 
     world_from_cam: np.ndarray
@@ -56,6 +57,7 @@ class Relocalization:
     inlier_ratio: float
     keyframe_ids: list[int] = field(default_factory=list)
     reproj_rms_px: float = float("nan")
+    method: str = "orb"
 
     @property
     def cam_from_world(self) -> np.ndarray:

@@ -255,18 +255,23 @@ class RunRelocalizer:
         if self._backs_off(i) or features is None:
             return self._step(i, RelocStatus.SKIPPED)
         self.stats.tried += 1
-        prior = error = None
+        prior = error = start = None
         if self._last is not None or self._pending:  # locked, or following a tentative lock-on
             j = self._last if self._last is not None else self._pending[-1]
             start = self._relocs[j] if self._last is not None else self._attempts[j]
             prior = self._predict(start, j, i)
             error = predicted_error_bound(start.covariance, self._path[i] - self._path[j], cfg)
-        reloc = self._relocalize(features, prior, error)
-        if reloc is None and self._last is None and prior is not None:
-            reloc = self._relocalize(features, None)
+        # a prediction from a KLT placement: the haze that stopped ORB there likely still does,
+        # so KLT first (and ORB only if it fails)
+        flow_first = prior is not None and start.method == "klt"
+        reloc = self._flow(features, prior) if flow_first else None
         if reloc is None:
+            reloc = self._relocalize(features, prior, error)
+            if reloc is None and self._last is None and prior is not None:
+                reloc = self._relocalize(features, None)
+        if reloc is None and not flow_first:
             reloc = self._flow(features, prior)
-            self.stats.flow_ok += reloc is not None
+        self.stats.flow_ok += reloc is not None and reloc.method == "klt"
         self._misses = self._misses + 1 if (reloc is None and self._last is None) else 0
         self._attempts[i] = reloc
         if reloc is None:
