@@ -4,10 +4,12 @@ keyframes); drives 0.4 m to the left in rain are relocalized into it (their own 
 left images). The truth of a frame is its renderer pose relative to the map drive's frame nearest
 to it, placed at that frame's VO pose in the map (what a lateral label sees).
 
-What stops hard rain is its haze: HardRainNoon without its fog (its streaks, blur, noise, contrast
-loss and wet road kept) relocalizes every frame; with its fog (0.03 / m) ORB descriptors at the
-true pixel are about 83 of 256 bits from the clear ones (eval/bench_weather_reloc.py's notes), and
-the run must then be refused rather than merged wrongly.
+What stops ORB in hard rain is its haze: HardRainNoon without its fog (its streaks, blur, noise,
+contrast loss and wet road kept) relocalizes every frame by ORB; with its fog (0.03 / m) ORB
+descriptors at the true pixel are about 83 of 256 bits from the clear ones and ORB places none.
+The KLT fallback (:mod:`slamsteer.mapping.flow`: the map keyframes' images and the frame's, both
+contrast normalised, tracked by pyramidal Lucas-Kanade, checked by tracking back and by patch
+correlation) places them; a drive where the map has no keyframe must still place none.
 """
 
 from __future__ import annotations
@@ -129,12 +131,13 @@ def test_hard_rain_run_is_placed_within_1_m(hard_rain):
 
 def test_hard_rain_run_relocalizes_into_a_noon_map(hard_rain):
     """With its fog, by the KLT fallback (contrast-normalised images of the map's keyframes):
-    at least 80 % of the frames placed, median within 0.2 m of the truth at 256 px."""
+    at least 80 % of the frames placed, median within 0.1 m of the truth at 256 px (24 of 24,
+    median 0.04 m, max 0.09 m here)."""
     out, merged, err = hard_rain
     print("hard rain:", out.stats.as_dict(), "median error m", np.median(err), "max", err.max())
     assert out.accepted.mean() >= 0.8 and merged.relocalized, out.stats.as_dict()
     assert out.stats.flow_ok > 0
-    assert np.median(err) < 0.2, err
+    assert np.median(err) < 0.1 and err.max() < 0.4, err
 
 
 def test_hard_rain_without_the_klt_fallback_is_refused(street):
@@ -145,19 +148,24 @@ def test_hard_rain_without_the_klt_fallback_is_refused(street):
     assert out.accepted.mean() < 0.2 and not merged.relocalized, out.stats.as_dict()
 
 
-def test_hard_rain_drive_in_another_street_is_not_merged(street):
-    """A hard-rain drive through a different street (another seed of the scene: the same kinds
-    of facades, poles and road, elsewhere) is not merged into the map, nor any frame of it
-    accepted, with the KLT fallback and its thumbnail place recognition on."""
-    from slamsteer.sim.render import Renderer, synthetic_scene
-
-    _, index, _, _ = street
-    with Renderer(synthetic_scene(seed=5), SIZE, SIZE, RIG.K) as other:
-        seq, _, vo = drive(other, "HardRainNoon", -2.4, seed=2)
+def test_hard_rain_drive_beyond_the_map_places_no_frame(street):
+    """A hard-rain drive 18 m beyond the end of the map's (x from +10 m, never a keyframe near
+    it): the thumbnails propose the map's last keyframes, whose KLT tracks land somewhere in
+    every frame; the patch-correlation gate (``flow_min_ncc``) drops them, so that no frame
+    passes PnP (without it 6 of 24 did, 28-40 m off, refused only by the lock-on rule)."""
+    renderer, index, _, _ = street
+    frames = []
+    for i in range(FRAMES):
+        world_from_vehicle = np.eye(4)
+        world_from_vehicle[:2, 3] = 10.0 + STEP_M * i, -2.4
+        left, right = renderer.render_stereo(RIG, world_from_vehicle, "HardRainNoon", 2, i)
+        frames.append(StereoFrame(i, 0.1 * i, left, right, RIG.calib))
+    seq = RenderedDrive(frames)
+    vo = run_odometry(seq, progress=False)
     config = RelocalizeConfig()
     orb = make_orb(config)
     feats = [extract_features(gray(f), orb, config) for f in seq.frames]
     out = relocalize_run(index, vo, RIG.calib, config, features=feats, progress=False)
-    print("other street:", out.stats.as_dict())
-    assert out.stats.tried > 0 and out.accepted.sum() == 0, out.stats.as_dict()
+    print("beyond the map:", out.stats.as_dict())
+    assert out.stats.tried > 0 and out.stats.pnp_ok == 0, out.stats.as_dict()
     assert not optimize_multisession(vo, out.relocs).relocalized

@@ -281,17 +281,19 @@ class RelocalizeConfig(StageConfig):
     flow_lcn_sigma_px: float = Field(
         4.0, gt=0, description="window (Gaussian sigma, px) of the local contrast normalisation"
     )
-    flow_window_px: int = Field(21, ge=5, description="KLT window (px, odd)")
+    flow_window_px: int = Field(
+        15, ge=5, description="KLT window (px, odd); 21: ~2x the time, no more frames placed"
+    )
     flow_levels: int = Field(3, ge=0, description="KLT pyramid levels above the image")
     flow_fb_max_px: float = Field(
         1.0, gt=0, description="a track whose way back ends farther from its start is dropped"
     )
     flow_min_ncc: float = Field(
-        -1.0,
+        0.5,
         ge=-1.0,
         le=1.0,
         description="a track whose patches (contrast normalised) correlate less is dropped "
-        "(-1: no check)",
+        "(-1: no check); without it KLT from an unrelated keyframe passes PnP, 28-39 m off",
     )
     flow_ncc_half_px: int = Field(5, ge=1, description="half side of those patches (px)")
     flow_max_points: int = Field(
