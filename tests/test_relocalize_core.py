@@ -93,8 +93,10 @@ def test_frames_one_by_one_equal_the_runner_and_the_stats_count_them(world):
         "rejected_disagree",
         "locks",
         "unlocks",
+        "flow_ok",
         "accepted_fraction",
     ]
+    assert st.flow_ok == 0  # the map index brings no images: no KLT fallback
 
 
 def test_disagreeing_relocalizations_are_rejected_then_unlock(world):

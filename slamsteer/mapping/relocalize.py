@@ -79,9 +79,20 @@ __all__ = [
     "sequence_features",
 ]
 
-#: (keypoints (N, 2) float32 pixels, descriptors (N, 32) uint8) of one left image, optionally
-#: followed by its :class:`slamsteer.mapping.flow.FlowFrame` (for the KLT fallback).
-Features = tuple
+
+class Features(tuple):
+    """(keypoints (N, 2) float32 pixels, descriptors (N, 32) uint8) of one left image, a 2-tuple
+    (any such tuple serves), with ``flow``: the image's :class:`slamsteer.mapping.flow.FlowFrame`
+    for the KLT fallback, or None."""
+
+    flow: FlowFrame | None
+
+    def __new__(
+        cls, keypoints: np.ndarray, descriptors: np.ndarray, flow: FlowFrame | None = None
+    ) -> Features:
+        self = super().__new__(cls, (keypoints, descriptors))
+        self.flow = flow
+        return self
 
 
 class RelocStatus(StrEnum):
@@ -134,11 +145,11 @@ class RelocalizationStats:
     frames: int = 0
     tried: int = 0
     pnp_ok: int = 0
-    flow_ok: int = 0
     accepted: int = 0
     rejected_disagree: int = 0
     locks: int = 0
     unlocks: int = 0
+    flow_ok: int = 0
 
     @property
     def accepted_fraction(self) -> float:
@@ -353,9 +364,9 @@ class RunRelocalizer:
         images and the frame its :class:`~slamsteer.mapping.flow.FlowFrame`: from the keyframes
         nearest to ``prior`` (a predicted map pose) when given; else, or unlocked when that
         fails, from the best keyframes by thumbnail, each alone."""
-        if self._images is None or len(features) < 3 or features[2] is None:
+        frame = getattr(features, "flow", None)
+        if self._images is None or frame is None:
             return None
-        frame = features[2]
         cfg = self._locked_config if self._last is not None else self.config
         reloc = None
         if prior is not None:
@@ -499,17 +510,18 @@ def make_orb(config: RelocalizeConfig) -> cv2.ORB:
 def extract_features(
     gray: np.ndarray, orb: cv2.ORB, config: RelocalizeConfig | None = None
 ) -> Features:
-    """ORB keypoints (N, 2) float32 pixels and descriptors (N, 32) uint8 of a grey (H, W) image;
-    with a ``config`` whose ``flow_fallback`` is on, followed by the image's
-    :class:`~slamsteer.mapping.flow.FlowFrame`."""
+    """ORB keypoints (N, 2) float32 pixels and descriptors (N, 32) uint8 of a grey (H, W) image
+    (:class:`Features`); with a ``config`` whose ``flow_fallback`` is on, ``flow`` holds the
+    image's :class:`~slamsteer.mapping.flow.FlowFrame`."""
     kps, desc = orb.detectAndCompute(gray, None)
+    flow = (
+        FlowFrame.from_gray(gray, config) if config is not None and config.flow_fallback else None
+    )
     if desc is None or not kps:
-        out = np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
-    else:
-        out = cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32, copy=False), desc
-    if config is not None and config.flow_fallback:
-        return (*out, FlowFrame.from_gray(gray, config))
-    return out
+        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8), flow)
+    return Features(
+        cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32, copy=False), desc, flow
+    )
 
 
 def sequence_features(
