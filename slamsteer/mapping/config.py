@@ -278,6 +278,11 @@ class RelocalizeConfig(StageConfig):
         description="KLT from the map's keyframe images where ORB fails (hard rain's haze); "
         "needs the map's images and each frame's image (sequence_features gives it)",
     )
+    flow_preferred: bool = Field(
+        False,
+        description="with a predicted pose, KLT before ORB in every weather (by default only "
+        "after a KLT placement)",
+    )
     flow_lcn_sigma_px: float = Field(
         4.0, gt=0, description="window (Gaussian sigma, px) of the local contrast normalisation"
     )

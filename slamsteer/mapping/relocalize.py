@@ -273,8 +273,8 @@ class RunRelocalizer:
             prior = self._predict(start, j, i)
             error = predicted_error_bound(start.covariance, self._path[i] - self._path[j], cfg)
         # a prediction from a KLT placement: the haze that stopped ORB there likely still does,
-        # so KLT first (and ORB only if it fails)
-        flow_first = prior is not None and start.method == "klt"
+        # so KLT first (and ORB only if it fails); with flow_preferred after any placement
+        flow_first = prior is not None and (start.method == "klt" or cfg.flow_preferred)
         reloc = self._flow(features, prior) if flow_first else None
         if reloc is None:
             reloc = self._relocalize(features, prior, error)
