@@ -83,16 +83,30 @@ __all__ = [
 class Features(tuple):
     """(keypoints (N, 2) float32 pixels, descriptors (N, 32) uint8) of one left image, a 2-tuple
     (any such tuple serves), with ``flow``: the image's :class:`slamsteer.mapping.flow.FlowFrame`
-    for the KLT fallback, or None."""
-
-    flow: FlowFrame | None
+    for the KLT fallback, or None. Given the grey (H, W) image and a config instead, ``flow`` is
+    computed on first use (most frames of a clear weather never need it)."""
 
     def __new__(
-        cls, keypoints: np.ndarray, descriptors: np.ndarray, flow: FlowFrame | None = None
+        cls,
+        keypoints: np.ndarray,
+        descriptors: np.ndarray,
+        flow: FlowFrame | None = None,
+        gray: np.ndarray | None = None,
+        config: RelocalizeConfig | None = None,
     ) -> Features:
         self = super().__new__(cls, (keypoints, descriptors))
-        self.flow = flow
+        self._flow, self._gray, self._config = flow, gray, config
         return self
+
+    def __getnewargs__(self) -> tuple:  # pickling: the tuple's items and the lazy parts
+        return (self[0], self[1], self._flow, self._gray, self._config)
+
+    @property
+    def flow(self) -> FlowFrame | None:
+        if self._flow is None and self._gray is not None and self._config is not None:
+            self._flow = FlowFrame.from_gray(self._gray, self._config)
+            self._gray = None
+        return self._flow
 
 
 class RelocStatus(StrEnum):
@@ -511,16 +525,14 @@ def extract_features(
     gray: np.ndarray, orb: cv2.ORB, config: RelocalizeConfig | None = None
 ) -> Features:
     """ORB keypoints (N, 2) float32 pixels and descriptors (N, 32) uint8 of a grey (H, W) image
-    (:class:`Features`); with a ``config`` whose ``flow_fallback`` is on, ``flow`` holds the
-    image's :class:`~slamsteer.mapping.flow.FlowFrame`."""
+    (:class:`Features`); with a ``config`` whose ``flow_fallback`` is on, ``flow`` gives the
+    image's :class:`~slamsteer.mapping.flow.FlowFrame` (computed when first asked for)."""
     kps, desc = orb.detectAndCompute(gray, None)
-    flow = (
-        FlowFrame.from_gray(gray, config) if config is not None and config.flow_fallback else None
-    )
+    lazy = {"gray": gray, "config": config} if config is not None and config.flow_fallback else {}
     if desc is None or not kps:
-        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8), flow)
+        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8), **lazy)
     return Features(
-        cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32, copy=False), desc, flow
+        cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32, copy=False), desc, **lazy
     )
 
 
