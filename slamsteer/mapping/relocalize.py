@@ -6,8 +6,9 @@ computed ahead in threads).
 Below it: :mod:`slamsteer.mapping.map_index` (the map's landmarks and its bag of words),
 :mod:`slamsteer.mapping.matching` (matching, PnP and covariance of one frame; the frame and
 covariance conventions are written there), :mod:`slamsteer.mapping.flow` (the KLT fallback from
-the map's keyframe images where ORB places no frame: hard rain's haze); above it :mod:`slamsteer.mapping.multisession` (the
-run's VO graph anchored in the map by the accepted relocalizations). Thresholds:
+the map's keyframe images where ORB places no frame: hard rain's haze); above it
+:mod:`slamsteer.mapping.multisession` (the run's VO graph anchored in the map by the accepted
+relocalizations). Thresholds:
 :class:`slamsteer.mapping.config.RelocalizeConfig`.
 
 Frames: a run frame's VO pose ``world_from_cam`` is in the run's own VO frame; a relocalization's
