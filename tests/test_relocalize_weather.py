@@ -4,10 +4,12 @@ keyframes); drives 0.4 m to the left in rain are relocalized into it (their own 
 left images). The truth of a frame is its renderer pose relative to the map drive's frame nearest
 to it, placed at that frame's VO pose in the map (what a lateral label sees).
 
-What stops hard rain is its haze: HardRainNoon without its fog (its streaks, blur, noise, contrast
-loss and wet road kept) relocalizes every frame; with its fog (0.03 / m) ORB descriptors at the
-true pixel are about 83 of 256 bits from the clear ones (eval/bench_weather_reloc.py's notes), and
-the run must then be refused rather than merged wrongly.
+What stops ORB in hard rain is its haze: HardRainNoon without its fog (its streaks, blur, noise,
+contrast loss and wet road kept) relocalizes every frame by ORB; with its fog (0.03 / m) ORB
+descriptors at the true pixel are about 83 of 256 bits from the clear ones and ORB places none.
+The KLT fallback (:mod:`slamsteer.mapping.flow`: the map keyframes' images and the frame's, both
+contrast normalised, tracked by pyramidal Lucas-Kanade, checked by tracking back and by patch
+correlation) places them; a drive where the map has no keyframe must still place none.
 """
 
 from __future__ import annotations
@@ -64,9 +66,16 @@ def street():
     from slamsteer.sim.render import Renderer, synthetic_scene
 
     with Renderer(synthetic_scene(), SIZE, SIZE, RIG.K) as renderer:
-        _, poses, vo = drive(renderer, "CloudyNoon", -2.0, seed=1)
+        seq, poses, vo = drive(renderer, "CloudyNoon", -2.0, seed=1)
         map_vo = np.stack([f.world_from_cam for f in vo.frames])
-        yield renderer, MapIndex.from_keyframes(vo.keyframes), poses, map_vo
+        index = MapIndex.from_keyframes(
+            vo.keyframes, image_of=lambda kf: gray(seq.frames[kf.frame_index])
+        )
+        yield renderer, index, poses, map_vo
+
+
+def gray(frame: StereoFrame) -> np.ndarray:
+    return cv2.cvtColor(frame.left, cv2.COLOR_RGB2GRAY)
 
 
 def relocalize(street, weather, config: RelocalizeConfig | None = None):
@@ -76,7 +85,7 @@ def relocalize(street, weather, config: RelocalizeConfig | None = None):
     seq, poses, vo = drive(renderer, weather, -2.4, seed=2)
     config = config or RelocalizeConfig()
     orb = make_orb(config)
-    feats = [extract_features(cv2.cvtColor(f.left, cv2.COLOR_RGB2GRAY), orb) for f in seq.frames]
+    feats = [extract_features(gray(f), orb, config) for f in seq.frames]
     out = relocalize_run(index, vo, RIG.calib, config, features=feats, progress=False)
     # the truth relative to the map drive beside each frame (as a label sees it, free of the map
     # VO's own drift): map_from_cam_j @ cam_j_from_world @ world_from_cam_i, j nearest in truth
@@ -113,18 +122,50 @@ def hard_rain(street):
     return relocalize(street, "HardRainNoon")
 
 
-def test_hard_rain_run_is_refused_or_placed_within_1_m(hard_rain):
-    """With its fog the run relocalizes little or not at all (none in a 30-frame probe), but no
-    placement it accepts, and no pose of a merge, is more than 1 m off."""
+def test_hard_rain_run_is_placed_within_1_m(hard_rain):
+    """No placement the hard-rain run accepts, and no pose of its merge, is more than 1 m off
+    (the merge's poses are checked in ``relocalize``)."""
     out, _, err = hard_rain
     assert len(err) == out.accepted.sum() and np.all(err < 1.0), err
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 17: HardRainNoon's haze (0.03 / m, then contrast 0.65 and noise 4 levels) "
-    "leaves ORB descriptors at the true pixel ~83 bits from the noon map's",
-)
 def test_hard_rain_run_relocalizes_into_a_noon_map(hard_rain):
-    out, merged, _ = hard_rain
-    assert out.accepted.mean() >= 0.8 and merged.relocalized
+    """With its fog, by the KLT fallback (contrast-normalised images of the map's keyframes):
+    at least 80 % of the frames placed, median within 0.1 m of the truth at 256 px (24 of 24,
+    median 0.04 m, max 0.09 m here)."""
+    out, merged, err = hard_rain
+    print("hard rain:", out.stats.as_dict(), "median error m", np.median(err), "max", err.max())
+    assert out.accepted.mean() >= 0.8 and merged.relocalized, out.stats.as_dict()
+    assert out.stats.flow_ok > 0
+    assert np.median(err) < 0.1 and err.max() < 0.4, err
+
+
+def test_hard_rain_without_the_klt_fallback_is_refused(street):
+    """ORB alone places no hard-rain frame (the haze: descriptors ~83 bits off): what places
+    them above is the KLT fallback."""
+    out, merged, err = relocalize(street, "HardRainNoon", RelocalizeConfig(flow_fallback=False))
+    print("hard rain, ORB only:", out.stats.as_dict())
+    assert out.accepted.mean() < 0.2 and not merged.relocalized, out.stats.as_dict()
+
+
+def test_hard_rain_drive_beyond_the_map_places_no_frame(street):
+    """A hard-rain drive 18 m beyond the end of the map's (x from +10 m, never a keyframe near
+    it): the thumbnails propose the map's last keyframes, whose KLT tracks land somewhere in
+    every frame; the patch-correlation gate (``flow_min_ncc``) drops them, so that no frame
+    passes PnP (without it 6 of 24 did, 28-40 m off, refused only by the lock-on rule)."""
+    renderer, index, _, _ = street
+    frames = []
+    for i in range(FRAMES):
+        world_from_vehicle = np.eye(4)
+        world_from_vehicle[:2, 3] = 10.0 + STEP_M * i, -2.4
+        left, right = renderer.render_stereo(RIG, world_from_vehicle, "HardRainNoon", 2, i)
+        frames.append(StereoFrame(i, 0.1 * i, left, right, RIG.calib))
+    seq = RenderedDrive(frames)
+    vo = run_odometry(seq, progress=False)
+    config = RelocalizeConfig()
+    orb = make_orb(config)
+    feats = [extract_features(gray(f), orb, config) for f in seq.frames]
+    out = relocalize_run(index, vo, RIG.calib, config, features=feats, progress=False)
+    print("beyond the map:", out.stats.as_dict())
+    assert out.stats.tried > 0 and out.stats.pnp_ok == 0, out.stats.as_dict()
+    assert not optimize_multisession(vo, out.relocs).relocalized

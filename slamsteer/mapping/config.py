@@ -271,6 +271,49 @@ class RelocalizeConfig(StageConfig):
     max_disagreements: int = Field(
         8, ge=1, description="consecutive disagreeing relocalizations that unlock"
     )
+    # KLT fallback (slamsteer.mapping.flow): when ORB places no frame, track the landmarks of
+    # the map keyframes' images into the frame's, both contrast normalised, and solve PnP
+    flow_fallback: bool = Field(
+        True,
+        description="KLT from the map's keyframe images where ORB fails (hard rain's haze); "
+        "needs the map's images and each frame's image (sequence_features gives it)",
+    )
+    flow_preferred: bool = Field(
+        False,
+        description="with a predicted pose, KLT before ORB in every weather (by default only "
+        "after a KLT placement)",
+    )
+    flow_lcn_sigma_px: float = Field(
+        4.0, gt=0, description="window (Gaussian sigma, px) of the local contrast normalisation"
+    )
+    flow_window_px: int = Field(
+        15, ge=5, description="KLT window (px, odd); 21: ~2x the time, no more frames placed"
+    )
+    flow_levels: int = Field(3, ge=0, description="KLT pyramid levels above the image")
+    flow_fb_max_px: float = Field(
+        1.0, gt=0, description="a track whose way back ends farther from its start is dropped"
+    )
+    flow_min_ncc: float = Field(
+        0.5,
+        ge=-1.0,
+        le=1.0,
+        description="a track whose patches (contrast normalised) correlate less is dropped "
+        "(-1: no check); without it KLT from an unrelated keyframe passes PnP, 28-39 m off",
+    )
+    flow_ncc_half_px: int = Field(5, ge=1, description="half side of those patches (px)")
+    flow_max_points: int = Field(
+        400, ge=6, description="landmarks of one keyframe tracked at most (evenly thinned)"
+    )
+    flow_keyframes: int = Field(
+        2, ge=1, description="keyframes nearest to a predicted pose tracked together"
+    )
+    place_candidates: int = Field(
+        3, ge=1, description="no prediction: keyframes by thumbnail correlation, each tried alone"
+    )
+    place_thumb_px: int = Field(32, ge=8, description="place-recognition thumbnail side (px)")
+    place_thumb_sigma_px: float = Field(
+        2.0, gt=0, description="its contrast normalisation window (thumbnail px)"
+    )
 
 
 class MultiSessionConfig(StageConfig):

@@ -5,8 +5,10 @@ computed ahead in threads).
 
 Below it: :mod:`slamsteer.mapping.map_index` (the map's landmarks and its bag of words),
 :mod:`slamsteer.mapping.matching` (matching, PnP and covariance of one frame; the frame and
-covariance conventions are written there); above it :mod:`slamsteer.mapping.multisession` (the
-run's VO graph anchored in the map by the accepted relocalizations). Thresholds:
+covariance conventions are written there), :mod:`slamsteer.mapping.flow` (the KLT fallback from
+the map's keyframe images where ORB places no frame: hard rain's haze); above it
+:mod:`slamsteer.mapping.multisession` (the run's VO graph anchored in the map by the accepted
+relocalizations). Thresholds:
 :class:`slamsteer.mapping.config.RelocalizeConfig`.
 
 Frames: a run frame's VO pose ``world_from_cam`` is in the run's own VO frame; a relocalization's
@@ -43,6 +45,7 @@ from slamsteer.geometry import invert, rotation_angle
 from slamsteer.io.calib import StereoCalib
 from slamsteer.io.sequence import StereoSequence
 from slamsteer.mapping.config import RelocalizeConfig
+from slamsteer.mapping.flow import FlowFrame, flow_relocalize, keyframe_images
 from slamsteer.mapping.map_index import MapIndex, map_index_from_map
 from slamsteer.mapping.matching import (
     Relocalization,
@@ -78,8 +81,34 @@ __all__ = [
     "sequence_features",
 ]
 
-#: (keypoints (N, 2) float32 pixels, descriptors (N, 32) uint8) of one left image.
-Features = tuple[np.ndarray, np.ndarray]
+
+class Features(tuple):
+    """(keypoints (N, 2) float32 pixels, descriptors (N, 32) uint8) of one left image, a 2-tuple
+    (any such tuple serves), with ``flow``: the image's :class:`slamsteer.mapping.flow.FlowFrame`
+    for the KLT fallback, or None. Given the grey (H, W) image and a config instead, ``flow`` is
+    computed on first use (most frames of a clear weather never need it)."""
+
+    def __new__(
+        cls,
+        keypoints: np.ndarray,
+        descriptors: np.ndarray,
+        flow: FlowFrame | None = None,
+        gray: np.ndarray | None = None,
+        config: RelocalizeConfig | None = None,
+    ) -> Features:
+        self = super().__new__(cls, (keypoints, descriptors))
+        self._flow, self._gray, self._config = flow, gray, config
+        return self
+
+    def __getnewargs__(self) -> tuple:  # pickling: the tuple's items and the lazy parts
+        return (self[0], self[1], self._flow, self._gray, self._config)
+
+    @property
+    def flow(self) -> FlowFrame | None:
+        if self._flow is None and self._gray is not None and self._config is not None:
+            self._flow = FlowFrame.from_gray(self._gray, self._config)
+            self._gray = None
+        return self._flow
 
 
 class RelocStatus(StrEnum):
@@ -124,7 +153,8 @@ class FrameRelocalization:
 @dataclass
 class RelocalizationStats:
     """Counts of one run's relocalization: ``frames`` given to ``track``, ``tried`` (matched),
-    ``pnp_ok`` (a PnP pose passed the inlier checks), ``accepted`` relocalizations,
+    ``pnp_ok`` (a PnP pose passed the inlier checks; ``flow_ok`` of them by the KLT fallback of
+    :mod:`slamsteer.mapping.flow`), ``accepted`` relocalizations,
     ``rejected_disagree`` (locked on, the pose disagreed with the odometry prediction), ``locks``
     (lock-ons completed) and ``unlocks``."""
 
@@ -135,6 +165,7 @@ class RelocalizationStats:
     rejected_disagree: int = 0
     locks: int = 0
     unlocks: int = 0
+    flow_ok: int = 0
 
     @property
     def accepted_fraction(self) -> float:
@@ -205,6 +236,9 @@ class RunRelocalizer:
             }
         )
         self._camera = colmap_camera(calib)
+        self._images = (
+            keyframe_images(map_index, self.config) if self.config.flow_fallback else None
+        )
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
         self._vo: list[np.ndarray] = []  # (4, 4) VO world_from_cam of each frame so far
         self._path: list[float] = []  # VO path length (m) from the first frame
@@ -248,15 +282,23 @@ class RunRelocalizer:
         if self._backs_off(i) or features is None:
             return self._step(i, RelocStatus.SKIPPED)
         self.stats.tried += 1
-        prior = error = None
+        prior = error = start = None
         if self._last is not None or self._pending:  # locked, or following a tentative lock-on
             j = self._last if self._last is not None else self._pending[-1]
             start = self._relocs[j] if self._last is not None else self._attempts[j]
             prior = self._predict(start, j, i)
             error = predicted_error_bound(start.covariance, self._path[i] - self._path[j], cfg)
-        reloc = self._relocalize(features, prior, error)
-        if reloc is None and self._last is None and prior is not None:
-            reloc = self._relocalize(features, None)
+        # a prediction from a KLT placement: the haze that stopped ORB there likely still does,
+        # so KLT first (and ORB only if it fails); with flow_preferred after any placement
+        flow_first = prior is not None and (start.method == "klt" or cfg.flow_preferred)
+        reloc = self._flow(features, prior) if flow_first else None
+        if reloc is None:
+            reloc = self._relocalize(features, prior, error)
+            if reloc is None and self._last is None and prior is not None:
+                reloc = self._relocalize(features, None)
+        if reloc is None and not flow_first:
+            reloc = self._flow(features, prior)
+        self.stats.flow_ok += reloc is not None and reloc.method == "klt"
         self._misses = self._misses + 1 if (reloc is None and self._last is None) else 0
         self._attempts[i] = reloc
         if reloc is None:
@@ -332,6 +374,28 @@ class RunRelocalizer:
             dt <= cfg.agree_trans_m + cfg.agree_trans_frac * (self._path[i] - self._path[j])
             and dr <= cfg.agree_rot_deg
         )
+
+    def _flow(self, features: Features, prior: np.ndarray | None) -> Relocalization | None:
+        """The KLT fallback (:func:`slamsteer.mapping.flow.flow_relocalize`) when the map has
+        images and the frame its :class:`~slamsteer.mapping.flow.FlowFrame`: from the keyframes
+        nearest to ``prior`` (a predicted map pose) when given; else, or unlocked when that
+        fails, from the best keyframes by thumbnail, each alone."""
+        frame = getattr(features, "flow", None)
+        if self._images is None or frame is None:
+            return None
+        cfg = self._locked_config if self._last is not None else self.config
+        reloc = None
+        if prior is not None:
+            near = self.map_index.nearest(prior, cfg.flow_keyframes, cfg.candidate_max_angle_deg)
+            reloc = flow_relocalize(
+                frame.image, self._images, self.calib, cfg, near, prior, self._camera
+            )
+        if reloc is None and self._last is None:
+            places = self._images.places(frame.thumb, cfg.place_candidates)
+            reloc = flow_relocalize(
+                frame.image, self._images, self.calib, cfg, places, None, self._camera
+            )
+        return reloc
 
     def _relocalize(
         self,
@@ -459,22 +523,30 @@ def make_orb(config: RelocalizeConfig) -> cv2.ORB:
     )
 
 
-def extract_features(gray: np.ndarray, orb: cv2.ORB) -> Features:
-    """ORB keypoints (N, 2) float32 pixels and descriptors (N, 32) uint8 of a grey (H, W) image."""
+def extract_features(
+    gray: np.ndarray, orb: cv2.ORB, config: RelocalizeConfig | None = None
+) -> Features:
+    """ORB keypoints (N, 2) float32 pixels and descriptors (N, 32) uint8 of a grey (H, W) image
+    (:class:`Features`); with a ``config`` whose ``flow_fallback`` is on, ``flow`` gives the
+    image's :class:`~slamsteer.mapping.flow.FlowFrame` (computed when first asked for)."""
     kps, desc = orb.detectAndCompute(gray, None)
+    lazy = {"gray": gray, "config": config} if config is not None and config.flow_fallback else {}
     if desc is None or not kps:
-        return np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8)
-    return cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32, copy=False), desc
+        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 32), np.uint8), **lazy)
+    return Features(
+        cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32, copy=False), desc, **lazy
+    )
 
 
 def sequence_features(
     sequence: StereoSequence, config: RelocalizeConfig
 ) -> Callable[[int], Features]:
-    """Features of frame ``i`` of a stereo sequence (its LEFT image only, grey, ORB), computed on
-    demand from :meth:`~slamsteer.io.sequence.StereoSequence.left_gray`."""
+    """Features of frame ``i`` of a stereo sequence (its LEFT image only, grey, ORB, and the
+    KLT fallback's :class:`~slamsteer.mapping.flow.FlowFrame` when ``flow_fallback`` is on),
+    computed on demand from :meth:`~slamsteer.io.sequence.StereoSequence.left_gray`."""
     orb = make_orb(config)
 
     def features(i: int) -> Features:
-        return extract_features(sequence.left_gray(i), orb)
+        return extract_features(sequence.left_gray(i), orb, config)
 
     return features
