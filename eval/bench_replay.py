@@ -247,69 +247,224 @@ def shifted(x, y, yaw, d: float, psi_deg: float):
     return x - d * np.sin(yaw), y + d * np.cos(yaw), yaw + psi
 
 
-#: The pose (index among the evenly spaced stations) of the fidelity figure.
+#: The pose (index among the stations) of the fidelity figure's images.
 FIGURE_POSE = 3
+
+#: The fidelity part's cases: (lateral offset m, positive left; yaw deg, positive left).
+FIDELITY_CASES = [(d, 0.0) for d in (-2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0)] + [
+    (0.0, p) for p in (-15.0, -10.0, -5.0, 5.0, 10.0, 15.0)
+]
+
+#: Regions of an observation for the fidelity part's swaps, in the order they claim a pixel
+#: (128x128: a pixel is a region's when any of its 2x2 render pixels is): the replay's holes
+#: (the backdrop), then the town render's materials.
+REGIONS = (
+    ("holes", None),
+    ("markings", ("MARKING",)),
+    ("asphalt", ("ASPHALT",)),
+    ("sidewalk+curb", ("SIDEWALK", "CURB")),
+    ("grass", ("GRASS",)),
+    ("sky", ("SKY",)),
+    ("buildings", ("FACADE", "ROOF")),
+    ("trees+poles", ("TRUNK", "FOLIAGE", "POLE", "SIGN")),
+)
+
+
+def episode_stations(world, episodes: int, per_episode: int):
+    """Stations on the corridor where the closed part's episodes drive (``per_episode`` evenly
+    spaced over each of the first ``episodes`` episodes, 3 m clear of its ends): (x, y, yaw,
+    arc length, command, kind) arrays."""
+    from slamsteer.drive.config import DriveConfig
+
+    s, cmd, kind = [], [], []
+    for e in world.episodes(DriveConfig(episodes=episodes))[:episodes]:
+        for v in np.linspace(e.start_s + 3.0, e.end_s - 3.0, per_episode):
+            s.append(v)
+            cmd.append(e.commands[np.searchsorted(e.route.s, v).clip(0, len(e.commands) - 1)])
+            kind.append(e.kind)
+    s = np.asarray(s)
+    x, y, yaw = (np.asarray(v) for v in world.route.pose_at(s))
+    return x, y, yaw, s, np.asarray(cmd), np.asarray(kind)
+
+
+def region_masks(hole: np.ndarray, material: np.ndarray) -> dict[str, np.ndarray]:
+    """(B, 128, 128) bool masks of :data:`REGIONS` (disjoint) from the replay's hole mask and
+    the town's material ids (B, 256, 256), and ``far`` (the town's depth beyond 15 m, not a
+    hole; overlaps the others) when given."""
+    from slamsteer.sim.scene import Material
+
+    b, h, w = hole.shape
+
+    def pool(m):
+        return m.reshape(b, h // 2, 2, w // 2, 2).any(axis=(2, 4))
+
+    taken = np.zeros((b, h // 2, w // 2), bool)
+    out = {}
+    for name, mats in REGIONS:
+        m = pool(hole) if mats is None else pool(np.isin(material, [Material[k] for k in mats]))
+        m &= ~taken
+        taken |= m
+        out[name] = m
+    return out
+
+
+def slope(x: np.ndarray, y: np.ndarray) -> float:
+    """Least-squares slope of y on x (pooled over every station)."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    xc = x - x.mean()
+    return float(np.sum(xc * (y - y.mean())) / max(np.sum(xc * xc), 1e-12))
 
 
 def part_fidelity(
-    world, town, T, controller, count: int, weather: str, figure_path: str | None = None
+    world,
+    town,
+    T,
+    controller,
+    episodes: int,
+    per_episode: int,
+    weather: str,
+    figure_path: str | None = None,
 ) -> dict:
-    from slamsteer.drive.episodes import route_commands
-    from slamsteer.drive.observe import Camera, observe
+    """Replay against town render at the stations of the closed part's episodes
+    (:func:`episode_stations`), shifted and turned by :data:`FIDELITY_CASES`: PSNR, SSIM and,
+    with a ``controller``, its dy on both images (the bias dy_replay - dy_town, its scatter,
+    median |difference|, correlation; the slope of dy against the offset (|d| <= 1 m) and the
+    yaw (|psi| <= 10 deg) on each: the controller's recovery gain) and the swaps: for each
+    region (:func:`region_masks`) the change of dy when the town image takes the replay's pixels
+    there (``in``) and when the replay's image takes the town's (``fix``), mean and mean |.|.
+    ``figure_path``: the images of station :data:`FIGURE_POSE` (top replay, bottom town) and,
+    beside it (``*-dy.png``), dy against offset and yaw on both."""
+    from slamsteer.drive.config import DriveConfig
+    from slamsteer.drive.observe import Camera
     from slamsteer.drive.world import make_renderer
+    from slamsteer.labels.observe import observation
 
-    camera = Camera("render256")
+    camera = Camera(DriveConfig().observation)
     warp = LocalWarp(world)
     replay_r = make_renderer(world, camera)
     town_r = camera.renderer(town)
-    x, y, yaw, s = reference_poses(world, count)
-    commands = route_commands(world.route)[np.searchsorted(world.route.s, s).clip(0, None)]
-    cases = [(d, 0.0) for d in (0.0, 0.5, 1.0, 1.5, 2.0)] + [(0.0, p) for p in (5.0, 10.0, 15.0)]
-    rows = []
-    figure: list[np.ndarray] = []
+    x, y, yaw, s, commands, kinds = episode_stations(world, episodes, per_episode)
+    n = len(s)
+    print(
+        f"  {n} stations over {episodes} episodes ({np.count_nonzero(kinds == 'corner')} on "
+        f"corners), observation {camera.path}; {_load()}"
+    )
+    size = camera.size
+    rows, figure, per_case = [], [], {}
     try:
-        for d, psi in cases:
-            out = {"offset_m": d, "yaw_deg": psi}
-            for side in (1.0, -1.0) if (d or psi) else (1.0,):
-                gx, gy, gyaw = shifted(x, y, yaw, side * d, side * psi)
-                tx, ty, tyaw = warp(gx, gy, gyaw)
-                rep = observe(replay_r, camera, _wfv(gx, gy, gyaw), weather, 0, 0)
-                tru = observe(town_r, camera, _wfv(tx, ty, tyaw), weather, 0, np.arange(count))
-                if side > 0:
-                    figure.append(np.concatenate([rep[FIGURE_POSE], tru[FIGURE_POSE]], axis=0))
-                out.setdefault("psnr", []).extend(psnr(a, b) for a, b in zip(rep, tru))
-                out.setdefault("ssim", []).extend(ssim(a, b) for a, b in zip(rep, tru))
-                if controller is not None:
-                    dy_r = controller.predict(rep, commands)
-                    dy_t = controller.predict(tru, commands)
-                    out.setdefault("dy_diff", []).extend(np.abs(dy_r - dy_t).tolist())
-                    out.setdefault("dy_town", []).extend(dy_t.tolist())
-                    out.setdefault("dy_replay", []).extend(dy_r.tolist())
+        for d, psi in FIDELITY_CASES:
+            gx, gy, gyaw = shifted(x, y, yaw, d, psi)
+            tx, ty, tyaw = warp(gx, gy, gyaw)
+            rep, tru, hole, mat = [], [], [], []
+            for i in range(0, n, 32):
+                sl = slice(i, i + 32)
+                pr = camera.world_from_cam(_wfv(gx[sl], gy[sl], gyaw[sl]))
+                o = replay_r.render(pr, None, K=camera.K, width=size, height=size)
+                rep.append(observation(o.rgb))
+                hole.append(o.hole)
+                pt = camera.world_from_cam(_wfv(tx[sl], ty[sl], tyaw[sl]))
+                ot = town_r.render(
+                    pt,
+                    camera.weather(weather),
+                    seed=0,
+                    frame=np.arange(i, i + len(pt)),
+                    material=True,
+                    K=camera.K,
+                    width=size,
+                    height=size,
+                    eye=0,
+                )
+                tru.append(observation(ot.rgb))
+                mat.append(ot.material)
+            rep, tru, hole, mat = (np.concatenate(v) for v in (rep, tru, hole, mat))
+            figure.append(np.concatenate([rep[FIGURE_POSE], tru[FIGURE_POSE]], axis=0))
             row = {
                 "offset_m": d,
                 "yaw_deg": psi,
-                "psnr_db": float(np.mean(out["psnr"])),
-                "ssim": float(np.mean(out["ssim"])),
+                "psnr_db": float(np.mean([psnr(a, b) for a, b in zip(rep, tru)])),
+                "ssim": float(np.mean([ssim(a, b) for a, b in zip(rep, tru)])),
+                "hole_share": float(hole.mean()),
             }
             if controller is not None:
-                row["dy_diff_median_m"] = float(np.median(out["dy_diff"]))
-                row["dy_diff_p90_m"] = float(np.percentile(out["dy_diff"], 90))
-                a, b = np.array(out["dy_town"]), np.array(out["dy_replay"])
-                row["dy_corr"] = float(np.corrcoef(a, b)[0, 1]) if len(a) > 2 else math.nan
-            rows.append(row)
-            print(
-                f"  offset {d:.1f} m yaw {psi:4.1f} deg: PSNR {row['psnr_db']:.2f} dB, SSIM "
-                f"{row['ssim']:.3f}"
-                + (
-                    f", |dy diff| median {100 * row['dy_diff_median_m']:.1f} cm (p90 "
-                    f"{100 * row['dy_diff_p90_m']:.1f}), corr {row['dy_corr']:.2f}"
-                    if controller is not None
-                    else ""
+                dy_t = controller.predict(tru, commands)
+                dy_r = controller.predict(rep, commands)
+                e = dy_r - dy_t
+                per_case[(d, psi)] = (dy_t, dy_r)
+                row.update(
+                    dy_town_mean_m=float(dy_t.mean()),
+                    dy_replay_mean_m=float(dy_r.mean()),
+                    dy_bias_m=float(e.mean()),
+                    dy_scatter_m=float(e.std()),
+                    dy_diff_median_m=float(np.median(np.abs(e))),
+                    dy_corr=float(np.corrcoef(dy_t, dy_r)[0, 1]),
+                    dy_bias_corner_m=float(e[kinds == "corner"].mean()),
+                    dy_bias_straight_m=float(e[kinds == "straight"].mean()),
                 )
+                masks = region_masks(hole, mat)
+                diff = rep.astype(np.float64) - tru.astype(np.float64)
+                regions = {}
+                for name, m in masks.items():
+                    mm = m[..., None]
+                    d_in = controller.predict(np.where(mm, rep, tru), commands) - dy_t
+                    d_fix = controller.predict(np.where(mm, tru, rep), commands) - dy_r
+                    regions[name] = {
+                        "share": float(m.mean()),
+                        "abs_pixel_diff": float(np.abs(diff[m]).mean()) if m.any() else 0.0,
+                        "rgb_bias": [float(v) for v in diff[m].mean(axis=0)] if m.any() else [],
+                        "in_mean_m": float(d_in.mean()),
+                        "in_abs_m": float(np.abs(d_in).mean()),
+                        "fix_mean_m": float(d_fix.mean()),
+                        "fix_abs_m": float(np.abs(d_fix).mean()),
+                    }
+                row["regions"] = regions
+            rows.append(row)
+            line = (
+                f"  offset {d:+.1f} m yaw {psi:+5.1f} deg: PSNR {row['psnr_db']:.2f} dB, SSIM "
+                f"{row['ssim']:.3f}, holes {100 * row['hole_share']:.0f} %"
             )
+            if controller is not None:
+                line += (
+                    f"; dy town {100 * row['dy_town_mean_m']:+.1f} replay "
+                    f"{100 * row['dy_replay_mean_m']:+.1f} cm, bias {100 * row['dy_bias_m']:+.1f}"
+                    f" (corners {100 * row['dy_bias_corner_m']:+.1f}, straights "
+                    f"{100 * row['dy_bias_straight_m']:+.1f}) sd {100 * row['dy_scatter_m']:.1f}"
+                    f", |diff| median {100 * row['dy_diff_median_m']:.1f} cm, corr "
+                    f"{row['dy_corr']:.2f}\n    swaps (cm, in: town + replay's region, fix: "
+                    "replay + town's region): "
+                    + "; ".join(
+                        f"{k} {100 * v['share']:.0f} % in {100 * v['in_mean_m']:+.1f} "
+                        f"|{100 * v['in_abs_m']:.1f}| fix {100 * v['fix_mean_m']:+.1f}"
+                        for k, v in row["regions"].items()
+                    )
+                )
+            print(line + f"; {_load()}", flush=True)
     finally:
         replay_r.close()
         town_r.close()
+    out = {"stations": n, "episodes": episodes, "rows": rows}
+    if controller is not None:
+        gains = {}
+        for label, idx in (("town", 0), ("replay", 1)):
+            off = [(d, v[idx]) for (d, p), v in per_case.items() if p == 0 and abs(d) <= 1]
+            turn = [(p, v[idx]) for (d, p), v in per_case.items() if d == 0 and abs(p) <= 10]
+            gains[label] = {
+                "dy_per_m_offset": slope(
+                    np.concatenate([np.full(len(v), k) for k, v in off]),
+                    np.concatenate([v for _, v in off]),
+                ),
+                "dy_per_deg_yaw": slope(
+                    np.concatenate([np.full(len(v), k) for k, v in turn]),
+                    np.concatenate([v for _, v in turn]),
+                ),
+            }
+        out["gains"] = gains
+        g_t, g_r = gains["town"], gains["replay"]
+        print(
+            "  recovery gain (dy slope): against the offset (|d| <= 1 m) town "
+            f"{g_t['dy_per_m_offset']:+.3f} replay {g_r['dy_per_m_offset']:+.3f} m/m; against "
+            f"the yaw (|psi| <= 10 deg) town {100 * g_t['dy_per_deg_yaw']:+.2f} replay "
+            f"{100 * g_r['dy_per_deg_yaw']:+.2f} cm/deg"
+        )
     if figure_path:
         import cv2
 
@@ -318,7 +473,46 @@ def part_fidelity(
         grid = cv2.cvtColor(np.concatenate(figure, axis=1), cv2.COLOR_RGB2BGR)
         write_bytes(figure_path, cv2.imencode(".png", grid)[1].tobytes())
         print(f"  figure (top: replay, bottom: town; left to right the cases above): {figure_path}")
-    return {"poses": count, "rows": rows}
+        if controller is not None:
+            plot = figure_path.rsplit(".", 1)[0] + "-dy.png"
+            fidelity_plot(rows, plot)
+            print(f"  figure (dy, PSNR against offset and yaw): {plot}")
+    return out
+
+
+def fidelity_plot(rows: list[dict], path: str) -> None:
+    """Mean dy on town and replay, and PSNR, against the offset and the yaw (two panels each)."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from slamsteer.io.atomic import write_bytes
+
+    fig, ax = plt.subplots(2, 2, figsize=(9, 6), sharey="row")
+    for col, (key, unit, other) in enumerate(
+        (("offset_m", "m", "yaw_deg"), ("yaw_deg", "deg", "offset_m"))
+    ):
+        sel = sorted((r for r in rows if r[other] == 0), key=lambda r: r[key])
+        xs = [r[key] for r in sel]
+        for label, k, st in (
+            ("town", "dy_town_mean_m", "o-"),
+            ("replay", "dy_replay_mean_m", "s--"),
+        ):
+            ax[0, col].plot(xs, [100 * r[k] for r in sel], st, label=label)
+        ax[0, col].axhline(0, color="0.7", lw=0.5)
+        ax[1, col].plot(xs, [r["psnr_db"] for r in sel], "o-", label="PSNR (dB)")
+        ax[1, col].set_xlabel(f"{'lateral offset' if col == 0 else 'yaw'} ({unit}, + left)")
+    ax[0, 0].set_ylabel("controller dy, mean (cm)")
+    ax[1, 0].set_ylabel("PSNR replay vs town (dB)")
+    ax[0, 0].legend()
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    write_bytes(path, buf.getvalue())
 
 
 # ------------------------------------------------------------------------------- real data
@@ -778,6 +972,14 @@ def main(argv: list[str] | None = None) -> None:
     )
     ap.add_argument("--poses", type=int, default=64)
     ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument(
+        "--stations", type=int, default=3, help="fidelity: stations per episode (--episodes)"
+    )
+    ap.add_argument(
+        "--no-ground-texture",
+        action="store_true",
+        help="the replay without the map's ground texture (the mesh's vertex colours)",
+    )
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--leak-samples", type=int, default=640)
     ap.add_argument("--weather", default="CloudyNoon")
@@ -797,7 +999,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.real_run:
         build_real_map(args.real_run, args.map)
     t0 = time.perf_counter()
-    world = ReplayWorld(args.map)
+    world = ReplayWorld(args.map, ground_texture=not args.no_ground_texture)
     print(
         f"replay world {args.map}: {len(world.triangles)} triangles, route "
         f"{world.route.length:.0f} m, loaded in {time.perf_counter() - t0:.1f} s; {_load()}"
@@ -826,7 +1028,14 @@ def main(argv: list[str] | None = None) -> None:
             results[part] = part_real(world, args.poses, args.figure, controller)
         elif part == "fidelity":
             results[part] = part_fidelity(
-                world, town, T, controller, args.poses, args.weather, args.figure
+                world,
+                town,
+                T,
+                controller,
+                args.episodes,
+                args.stations,
+                args.weather,
+                args.figure,
             )
         elif part == "closed":
             specs = args.controllers.split(",")

@@ -238,8 +238,21 @@ def densify_command(
         "Run each run's depth step (the grid is integrated here, in map order)"
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
+    ground_only: bool = typer.Option(
+        False,
+        "--ground-only",
+        help="Only (re)make MAP/dense/ground.npz, the ground's texture, from the existing mesh.",
+    ),
 ) -> None:
     """Fuse the stereo depth of every run's keyframes (and the road planes where stereo fails)
-    into a coloured mesh, MAP/dense/mesh.ply, for the replay world. Without --ray it resumes
-    after the runs an interrupted call finished."""
+    into a coloured mesh, MAP/dense/mesh.ply, and the ground's top-down texture,
+    MAP/dense/ground.npz, for the replay world. Without --ray it resumes after the runs an
+    interrupted call finished."""
+    if ground_only:
+        from slamsteer.mapping.dense import texture_map
+
+        path, texture = texture_map(map_dir, _dense_config(config), progress=not quiet)
+        seen = int((texture.rgba[..., 3] > 0).sum())
+        typer.echo(f"wrote {path}: {seen} texels of {texture.resolution_m:g} m with a colour")
+        return
     typer.echo(_dense_line(_densify(map_dir, _dense_config(config), ray, quiet)))

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 import time
@@ -49,6 +50,8 @@ DENSE_DIR = "dense"
 MESH_FILE = "mesh.ply"
 #: The road planes of the fused keyframes and the backdrop colours (see :func:`densify`).
 ROAD_FILE = "road.npz"
+#: The ground's top-down colour raster (:func:`build_ground_texture`).
+GROUND_FILE = "ground.npz"
 
 
 class DenseConfig(StageConfig):
@@ -62,7 +65,15 @@ class DenseConfig(StageConfig):
     depths beyond ``depth_max_m`` ignored, every ``keyframe_stride``-th keyframe; the mesh keeps
     surfaces of a weight MORE than ``min_weight`` (Open3D's test is strict: the default 1.0
     drops what a single keyframe saw; 0.5 keeps it). A real street (KITTI) wants more range
-    than the town: :data:`REAL_STREET` (``eval/bench_replay.py --parts real``)."""
+    than the town: :data:`REAL_STREET` (``eval/bench_replay.py --parts real``).
+
+    Ground texture (:func:`build_ground_texture`, ``ground_texture``): the ground's colour as a
+    top-down raster of ``texture_m`` texels, each texel the mean of the full-size left images
+    that see it unoccluded within ``texture_max_m`` (weights ``depth ** -texture_power``: the
+    nearest views, the sharpest, dominate), occluded when the mesh cuts the ray more than
+    ``texture_occlusion_m`` before the texel. The fused mesh's vertex colours lose the lane
+    markings (a colour per 0.2 m voxel, smeared along the grazing rays); the replay draws the
+    ground from this raster instead."""
 
     scale: float = Field(0.5, gt=0.0, le=1.0)
     num_disparities: int = Field(64, ge=16, multiple_of=16)
@@ -80,6 +91,11 @@ class DenseConfig(StageConfig):
     keyframe_stride: int = Field(1, ge=1)
     min_weight: float = Field(1.0, ge=0.0)
     block_count: int = Field(50_000, ge=1000, description="initial hash map capacity (grows)")
+    ground_texture: bool = True
+    texture_m: float = Field(0.08, gt=0.0)
+    texture_max_m: float = Field(12.0, gt=0.0)
+    texture_power: float = Field(3.0, ge=0.0)
+    texture_occlusion_m: float = Field(0.5, ge=0.0)
 
 
 #: DenseConfig overrides for a real street like the KITTI excerpt (buildings and trees 15-30 m
@@ -106,6 +122,7 @@ class DenseReport:
     blocks: int = 0
     grid_bytes: int = 0
     road_fill_share: float = 0.0
+    texture_texels: int = 0
 
     def as_dict(self) -> dict:
         return {
@@ -120,6 +137,7 @@ class DenseReport:
             "blocks": self.blocks,
             "grid_bytes": self.grid_bytes,
             "road_fill_share": self.road_fill_share,
+            "texture_texels": self.texture_texels,
         }
 
 
@@ -551,6 +569,16 @@ def densify(
             backdrop_K=scale_intrinsics(m.calib.K, config.scale, config.scale),
             **road,
         )
+    if config.ground_texture:
+        t0 = time.perf_counter()
+        texture = build_ground_texture(
+            m, positions, mesh.triangle.indices.numpy(), config, progress=progress
+        )
+        write_ground_texture(map_path, texture)
+        report.seconds["ground_texture"] = time.perf_counter() - t0
+        report.texture_texels = int(np.count_nonzero(texture.rgba[..., 3]))
+    else:
+        (dense / GROUND_FILE).unlink(missing_ok=True)
     config.save(dense / "config.yaml")
     write_json(dense / "dense.json", report.as_dict())
     tmp = dense / f".mesh.tmp-{os.getpid()}.ply"  # last: the mesh marks a finished densify
@@ -564,6 +592,196 @@ def densify(
             tmp.unlink()
     shutil.rmtree(dense / "state", ignore_errors=True)  # the grid is only kept to resume
     return report
+
+
+# ---------------------------------------------------------------------------- ground texture
+
+
+@dataclass
+class GroundTexture:
+    """The ground's colour seen from above (:func:`build_ground_texture`).
+
+    TEX frame: x, y along the plane of all runs' camera positions
+    (:func:`slamsteer.paths.estimate_ground_plane`: ``e1``, ``e2``), z up along its normal,
+    origin at the raster's corner; ``tex_from_map`` (4, 4) takes MAP-frame points there. Texel
+    (row i, column j) covers x in [j, j + 1) * ``resolution_m``, y in [i, i + 1) *
+    ``resolution_m``. ``rgba`` (H, W, 4) uint8: the colour, alpha 255 where some keyframe saw
+    the texel (0: no colour, rgb 0); ``height`` (H, W) float32 metres (TEX z) of the mesh's
+    lowest upward-facing surface there (NaN where the mesh has none)."""
+
+    rgba: np.ndarray
+    height: np.ndarray
+    tex_from_map: np.ndarray
+    resolution_m: float
+
+
+def _tex_frame(m, margin_m: float, resolution_m: float) -> tuple[np.ndarray, tuple[int, int]]:
+    """``tex_from_map`` (4, 4) and the raster's (rows, columns): every camera position of the
+    map's runs at least ``margin_m`` inside it."""
+    from slamsteer.paths import estimate_ground_plane
+
+    plane = estimate_ground_plane([r.world_from_cam for r in m.runs.values()])
+    R = np.stack([plane.e1, plane.e2, plane.up])
+    p = np.concatenate([r.world_from_cam[:, :3, 3] for r in m.runs.values()]) @ R.T
+    lo = p[:, :2].min(axis=0) - margin_m
+    hi = p[:, :2].max(axis=0) + margin_m
+    out = np.eye(4)
+    out[:3, :3] = R
+    out[:2, 3] = -lo
+    cols, rows = np.ceil((hi - lo) / resolution_m).astype(int)
+    return out, (int(rows), int(cols))
+
+
+def _cast(scene, rays: np.ndarray, chunk: int = 1 << 20) -> tuple[np.ndarray, np.ndarray]:
+    """Open3D ray casting of ``rays`` (N, 6) float32 in chunks: (t_hit (N,), normal z (N,))."""
+    import open3d.core as o3c
+
+    t = np.empty(len(rays), np.float32)
+    nz = np.empty(len(rays), np.float32)
+    for i in range(0, len(rays), chunk):
+        hit = scene.cast_rays(o3c.Tensor(np.ascontiguousarray(rays[i : i + chunk])))
+        t[i : i + chunk] = hit["t_hit"].numpy()
+        nz[i : i + chunk] = hit["primitive_normals"].numpy()[:, 2]
+    return t, nz
+
+
+def build_ground_texture(
+    m, positions: np.ndarray, triangles: np.ndarray, config: DenseConfig, progress: bool = False
+) -> GroundTexture:
+    """The :class:`GroundTexture` of a loaded map ``m`` and its fused mesh (``positions`` (V, 3)
+    MAP frame, ``triangles`` (T, 3)): the height of each texel within ``texture_max_m`` of a
+    camera is the mesh's first hit of a ray cast upwards from 4 m below the lowest camera (kept
+    where that surface faces up or down within 45 deg of the plane's normal); its colour the
+    weighted mean over every ``keyframe_stride``-th keyframe of every run (see
+    :class:`DenseConfig`) of the left image, bilinear, at the texel's projection."""
+    import cv2
+    import open3d as o3d
+    import open3d.core as o3c
+
+    from slamsteer.io.sequence import open_sequence, read_image
+
+    res = config.texture_m
+    reach = config.texture_max_m
+    tex_from_map, (rows, cols) = _tex_frame(m, reach + 1.0, res)
+    R, t = tex_from_map[:3, :3], tex_from_map[:3, 3]
+    verts = (np.asarray(positions, np.float64) @ R.T + t).astype(np.float32)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3c.Tensor(verts), o3c.Tensor(np.ascontiguousarray(triangles, np.uint32)))
+    cams = {n: r.world_from_cam[:, :3, 3] @ R.T + t for n, r in m.runs.items()}
+    allc = np.concatenate(list(cams.values()))
+    near = np.zeros((rows, cols), np.uint8)  # texels within reach of a camera position
+    ij = np.floor(allc[:, [1, 0]] / res).astype(int)
+    near[ij[:, 0].clip(0, rows - 1), ij[:, 1].clip(0, cols - 1)] = 1
+    dist = cv2.distanceTransform(1 - near, cv2.DIST_L2, 5) * res
+    ii, jj = np.nonzero(dist <= reach)
+    z0 = float(allc[:, 2].min()) - 4.0
+    up = np.zeros((len(ii), 6), np.float32)
+    up[:, 0], up[:, 1], up[:, 2], up[:, 5] = (jj + 0.5) * res, (ii + 0.5) * res, z0, 1.0
+    hit_t, hit_nz = _cast(scene, up)
+    height = np.full((rows, cols), np.nan, np.float32)
+    ok = np.isfinite(hit_t) & (hit_t < 4.0) & (np.abs(hit_nz) > math.cos(math.radians(45)))
+    height[ii[ok], jj[ok]] = z0 + hit_t[ok]
+    acc = np.zeros((rows, cols, 3), np.float64)
+    wsum = np.zeros((rows, cols), np.float64)
+    K = m.calib.K
+    cells = int(math.ceil(reach / res))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        total = sum(len(r.keyframes[:: config.keyframe_stride]) for r in m.runs.values())
+        bar = tqdm(desc="ground texture", unit="kf", total=total, dynamic_ncols=True)
+    for run in m.runs.values():
+        seq = open_sequence(run.path, run.layout or None)
+        for kf in run.keyframes[:: config.keyframe_stride]:
+            f = int(kf.frame_index)
+            tex_from_cam = tex_from_map @ run.world_from_cam[f]
+            c = tex_from_cam[:3, 3]
+            ci, cj = int(c[1] // res), int(c[0] // res)
+            i0, i1 = max(ci - cells, 0), min(ci + cells + 1, rows)
+            j0, j1 = max(cj - cells, 0), min(cj + cells + 1, cols)
+            h = height[i0:i1, j0:j1]
+            wi, wj = np.nonzero(np.isfinite(h))
+            p = np.stack([(wj + j0 + 0.5) * res, (wi + i0 + 0.5) * res, h[wi, wj]], 1)
+            pc = (p - c) @ tex_from_cam[:3, :3]  # camera frame
+            z = pc[:, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = K[0, 0] * pc[:, 0] / z + K[0, 2]
+                v = K[1, 1] * pc[:, 1] / z + K[1, 2]
+            w, hgt = m.calib.width, m.calib.height
+            sel = (z > 0.3) & (z < reach) & (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= hgt - 1)
+            if not sel.any():
+                continue
+            p, z, u, v, wi, wj = p[sel], z[sel], u[sel], v[sel], wi[sel], wj[sel]
+            ray = (p - c).astype(np.float32)
+            length = np.linalg.norm(ray, axis=1)
+            rays = np.concatenate([np.broadcast_to(c, ray.shape), ray / length[:, None]], 1)
+            hit, _ = _cast(scene, rays.astype(np.float32))
+            seen = hit >= length - config.texture_occlusion_m
+            if not seen.any():
+                continue
+            image = read_image(seq.left_paths[f], color=True)
+            colour = cv2.remap(
+                image,
+                u[seen].astype(np.float32)[None],
+                v[seen].astype(np.float32)[None],
+                cv2.INTER_LINEAR,
+            )[0]
+            weight = z[seen] ** -config.texture_power
+            gi, gj = wi[seen] + i0, wj[seen] + j0
+            np.add.at(wsum, (gi, gj), weight)
+            np.add.at(acc, (gi, gj), colour * weight[:, None])
+            if bar:
+                bar.update()
+    if bar:
+        bar.close()
+    rgba = np.zeros((rows, cols, 4), np.uint8)
+    seen = wsum > 0
+    rgba[seen, :3] = np.clip(np.rint(acc[seen] / wsum[seen, None]), 0, 255).astype(np.uint8)
+    rgba[seen, 3] = 255
+    return GroundTexture(rgba, height, tex_from_map, res)
+
+
+def write_ground_texture(map_path: str | os.PathLike, texture: GroundTexture) -> Path:
+    """``<map>/dense/ground.npz`` (atomic, compressed) of a :class:`GroundTexture`."""
+    path = Path(map_path) / DENSE_DIR / GROUND_FILE
+    with atomic_open(path, "wb") as handle:
+        np.savez_compressed(
+            handle,
+            rgba=texture.rgba,
+            height=texture.height,
+            tex_from_map=texture.tex_from_map,
+            resolution_m=np.float64(texture.resolution_m),
+        )
+    return path
+
+
+def texture_map(
+    map_path: str | os.PathLike, config: DenseConfig | None = None, progress: bool = False
+) -> tuple[Path, GroundTexture]:
+    """(Re)make only ``<map>/dense/ground.npz`` of a densified map from its mesh (``slamsteer
+    densify MAP --ground-only``): a map densified before the ground texture gets one without
+    fusing again."""
+    from slamsteer.mapping.store import load_map
+
+    config = config or DenseConfig()
+    mesh = load_mesh(map_path)
+    texture = build_ground_texture(
+        load_map(map_path), mesh.positions, mesh.triangles, config, progress=progress
+    )
+    return write_ground_texture(map_path, texture), texture
+
+
+def load_ground_texture(map_path: str | os.PathLike) -> GroundTexture | None:
+    """The map's :class:`GroundTexture`, or None when it has none (densified before it or with
+    ``ground_texture: false``)."""
+    path = Path(map_path) / DENSE_DIR / GROUND_FILE
+    if not path.is_file():
+        return None
+    with np.load(path) as data:
+        return GroundTexture(
+            data["rgba"], data["height"], data["tex_from_map"], float(data["resolution_m"])
+        )
 
 
 # ---------------------------------------------------------------------------------- load
@@ -635,7 +853,10 @@ __all__ = [
     "DenseConfig",
     "DenseMesh",
     "DenseReport",
+    "GroundTexture",
     "densify",
+    "load_ground_texture",
+    "texture_map",
     "load_mesh",
     "mesh_path",
 ]

@@ -58,6 +58,79 @@ void main() {
 """
 
 
+#: The same program with the ground drawn from a top-down texture
+#: (:class:`slamsteer.mapping.dense.GroundTexture`, colours premultiplied by their alpha): a
+#: vertex's ``in_ground`` (1 on the ground, 0 elsewhere, interpolated over its triangles)
+#: blends the texture over its vertex colour where the texture has one.
+_VERTEX_GROUND = """
+#version 330
+uniform mat4 clip_from_world;
+uniform mat4 uv_from_world;
+in vec3 in_position;
+in vec3 in_color;
+in float in_ground;
+out vec3 v_color;
+out vec2 v_uv;
+out float v_ground;
+void main() {
+    v_color = in_color;
+    v_ground = in_ground;
+    v_uv = (uv_from_world * vec4(in_position, 1.0)).xy;
+    gl_Position = clip_from_world * vec4(in_position, 1.0);
+}
+"""
+
+_FRAGMENT_GROUND = """
+#version 330
+uniform sampler2D ground;
+in vec3 v_color;
+in vec2 v_uv;
+in float v_ground;
+out vec4 f_color;
+void main() {
+    vec4 t = texture(ground, v_uv);
+    f_color = vec4(v_color * (1.0 - v_ground * t.a) + v_ground * t.rgb, 1.0);
+}
+"""
+
+#: A vertex is on the ground (textured) when its normal is within this angle (deg) of the
+#: texture's up and it lies within ``GROUND_BAND_M`` of the texture's height there.
+GROUND_NORMAL_DEG = 45.0
+GROUND_BAND_M = 0.15
+
+
+def vertex_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(V, 3) unit area-weighted vertex normals of a mesh (zero for unused vertices)."""
+    p = np.asarray(positions, np.float64)
+    tri = np.asarray(triangles, np.int64)
+    face = np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]])
+    idx = tri.ravel()
+    out = np.stack(
+        [np.bincount(idx, np.repeat(face[:, c], 3), minlength=len(p)) for c in range(3)], 1
+    )
+    norm = np.linalg.norm(out, axis=1, keepdims=True)
+    return out / np.maximum(norm, 1e-12)
+
+
+def ground_weights(positions, triangles, texture, tex_from_world: np.ndarray) -> np.ndarray:
+    """(V,) float32 1 for the vertices the ground texture draws (normal within
+    :data:`GROUND_NORMAL_DEG` of its up, within :data:`GROUND_BAND_M` of its height, on a texel
+    it has a colour for), else 0. ``texture``: a :class:`slamsteer.mapping.dense.GroundTexture`;
+    ``tex_from_world`` (4, 4) from the vertices' frame to its TEX frame."""
+    T = np.asarray(tex_from_world, np.float64)
+    p = np.asarray(positions, np.float64) @ T[:3, :3].T + T[:3, 3]
+    n = vertex_normals(positions, triangles) @ T[:3, :3].T
+    rows, cols = texture.height.shape
+    i = np.floor(p[:, 1] / texture.resolution_m).astype(np.int64)
+    j = np.floor(p[:, 0] / texture.resolution_m).astype(np.int64)
+    inside = (i >= 0) & (i < rows) & (j >= 0) & (j < cols)
+    i, j = i.clip(0, rows - 1), j.clip(0, cols - 1)
+    with np.errstate(invalid="ignore"):
+        near = np.abs(p[:, 2] - texture.height[i, j]) < GROUND_BAND_M
+    up = np.abs(n[:, 2]) > np.cos(np.radians(GROUND_NORMAL_DEG))
+    return (inside & near & up & (texture.rgba[i, j, 3] > 0)).astype(np.float32)
+
+
 @dataclass
 class ReplayImages:
     """``rgb`` (B, H, W, 3) uint8 renders and ``hole`` (B, H, W) bool (no mesh there)."""
@@ -199,7 +272,10 @@ class MeshRenderer:
     camera positions (B, 2) giving (B, 3, 3) rotations (world frame, no yaw) applied to the
     cameras' orientations, the road's slope and the recorded car's roll and pitch there;
     ``lod_m``: a cell whose box is farther than this from the camera is drawn from a copy of the
-    mesh merged into ``lod_voxel_m`` cubes (:func:`simplify`; None: never)."""
+    mesh merged into ``lod_voxel_m`` cubes (:func:`simplify`; None: never); ``ground``: (a
+    :class:`slamsteer.mapping.dense.GroundTexture`, its ``tex_from_world`` (4, 4) from this
+    world frame) draws the ground's triangles (:func:`ground_weights`) from that texture,
+    trilinear, instead of their vertex colours (None: vertex colours everywhere)."""
 
     def __init__(
         self,
@@ -214,6 +290,7 @@ class MeshRenderer:
         tilt_at=None,
         lod_m: float | None = None,
         lod_voxel_m: float = 0.6,
+        ground=None,
     ) -> None:
         import moderngl
 
@@ -228,6 +305,8 @@ class MeshRenderer:
             ) from None
         self.lod_m = lod_m
         lod = None if lod_m is None else simplify(positions, colors, triangles, lod_voxel_m)
+        self.ground = None if ground is None else ground[0]
+        self.tex_from_world = None if ground is None else np.asarray(ground[1], np.float64)
         with self.ctx:
             self._setup(positions, colors, triangles, cell_m, range_m, max_stack_pixels, lod)
         self.backdrop = Backdrop(*backdrop) if backdrop[0] is not None else None
@@ -246,13 +325,29 @@ class MeshRenderer:
         self.cell_start = start * 3
         self.cell_count = count * 3
         self.max_stack_pixels = max_stack_pixels
-        self.prog = self.ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
+        g = self.ground
+        if g is None:
+            self.prog = self.ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
+            layout, names = "3f 3f", ("in_position", "in_color")
+        else:
+            self.prog = self.ctx.program(
+                vertex_shader=_VERTEX_GROUND, fragment_shader=_FRAGMENT_GROUND
+            )
+            layout, names = "3f 3f 1f", ("in_position", "in_color", "in_ground")
+            self._upload_ground(g)
         data = np.concatenate([positions, np.asarray(colors, np.float32)], axis=1)
+        if g is not None:
+            weight = ground_weights(positions, tri, g, self.tex_from_world)
+            self.ground_vertices = int(np.count_nonzero(weight))
+            data = np.concatenate([data, weight[:, None]], axis=1)
         if lod is not None:  # the simplified copy after the full mesh, in the same cells
             lp, lc, lt = lod
             ltri, lkeys, lstart, lcount, _ = sort_into_cells(lp, lt, cell_m)
             ltri, lorder = first_use_order(ltri, len(lp))
             lp, lc = lp[lorder], lc[lorder]
+            if g is not None:
+                lw = ground_weights(lp, ltri, g, self.tex_from_world)
+                lc = np.concatenate([lc, lw[:, None]], axis=1)
             where = {tuple(k): j for j, k in enumerate(keys)}
             self.lod_start = np.zeros(len(keys), np.int64)
             self.lod_count = np.zeros(len(keys), np.int64)
@@ -266,11 +361,26 @@ class MeshRenderer:
             self.lod_triangles = len(ltri)
         self.vbo = self.ctx.buffer(np.ascontiguousarray(data, np.float32).tobytes())
         self.ibo = self.ctx.buffer(np.ascontiguousarray(tri, np.int32).tobytes())
-        self.vao = self.ctx.vertex_array(
-            self.prog, [(self.vbo, "3f 3f", "in_position", "in_color")], self.ibo, 4
-        )
+        self.vao = self.ctx.vertex_array(self.prog, [(self.vbo, layout, *names)], self.ibo, 4)
         self._targets: dict[tuple[int, int, int], tuple] = {}
         self.triangles = len(tri)
+
+    def _upload_ground(self, g) -> None:
+        """The ground texture (premultiplied RGBA, trilinear mip-mapped) and the matrix taking
+        world points to its texture coordinates."""
+        rows, cols = g.height.shape
+        rgba = np.asarray(g.rgba, np.uint16)
+        rgba[..., :3] = (rgba[..., :3] * rgba[..., 3:] + 127) // 255  # premultiplied
+        self.ground_tex = self.ctx.texture((cols, rows), 4, rgba.astype(np.uint8).tobytes())
+        self.ground_tex.build_mipmaps()
+        self.ground_tex.filter = (self.ctx.LINEAR_MIPMAP_LINEAR, self.ctx.LINEAR)
+        self.ground_tex.repeat_x = self.ground_tex.repeat_y = False
+        uv = np.zeros((4, 4))
+        uv[0] = self.tex_from_world[0] / (g.resolution_m * cols)
+        uv[1] = self.tex_from_world[1] / (g.resolution_m * rows)
+        uv[3, 3] = 1.0
+        self.prog["uv_from_world"].write(uv.astype(np.float32).T.tobytes())
+        self.prog["ground"].value = 0
 
     def _target(self, width: int, height: int, tiles: int):
         key = (width, height, tiles)
@@ -348,6 +458,8 @@ class MeshRenderer:
             self.ctx.enable(self.ctx.DEPTH_TEST)
             self.ctx.disable(self.ctx.CULL_FACE)
             fbo.clear(*bg, 0.0, depth=1.0)
+            if self.ground is not None:
+                self.ground_tex.use(0)
             for b in range(len(group)):
                 fbo.viewport = (0, b * height, width, height)
                 clip = (P @ cam_from_world[g0 + b]).astype(np.float32)
@@ -379,6 +491,8 @@ class MeshRenderer:
             depth.release()
         self._targets.clear()
         self.vao.release()
+        if self.ground is not None:
+            self.ground_tex.release()
         self.vbo.release()
         self.ibo.release()
         self.prog.release()

@@ -122,7 +122,9 @@ class ReplayWorld:
     the :class:`Corridor`; ``range_m`` the renderer's view distance; ``lod_m``: cells farther
     than this are drawn from the renderer's simplified copy (None: the full mesh everywhere;
     on the 3-lap town1 map 15 m draws 95 cameras per CPU second instead of 39, its images
-    33 dB from the full mesh's: ``python -m eval.bench_replay --parts renderers``)."""
+    33 dB from the full mesh's: ``python -m eval.bench_replay --parts renderers``);
+    ``ground_texture``: draw the ground from the map's :class:`~slamsteer.mapping.dense.
+    GroundTexture` where it has one (False: the mesh's vertex colours everywhere)."""
 
     kind = "replay"
     off_road_reason = OFF_MAP_REASON
@@ -133,8 +135,9 @@ class ReplayWorld:
         corridor_config: CorridorConfig | None = None,
         range_m: float = 40.0,
         lod_m: float | None = 15.0,
+        ground_texture: bool = True,
     ) -> None:
-        from slamsteer.mapping.dense import load_mesh, mesh_path
+        from slamsteer.mapping.dense import load_ground_texture, load_mesh, mesh_path
         from slamsteer.mapping.store import load_map
         from slamsteer.sim.town import Route
         from slamsteer.sim.vehicle import VehicleParams
@@ -148,6 +151,12 @@ class ReplayWorld:
         self.positions = self.frame.to_ground(mesh.positions).astype(np.float32)
         self.colors = mesh.colors
         self.triangles = mesh.triangles
+        self.ground = load_ground_texture(self.path) if ground_texture else None
+        self.tex_from_ground = (
+            None
+            if self.ground is None
+            else self.ground.tex_from_map @ np.linalg.inv(self.frame.ground_from_map)
+        )
         self.range_m = range_m
         self.lod_m = lod_m
         self.config = corridor_config or CorridorConfig()
@@ -225,6 +234,7 @@ class ReplayWorld:
             height_at=self.height_at,
             tilt_at=self.tilt_at,
             lod_m=self.lod_m,
+            ground=None if self.ground is None else (self.ground, self.tex_from_ground),
         )
 
     def height_at(self, xy: np.ndarray) -> np.ndarray:
