@@ -980,6 +980,11 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="the replay without the map's ground texture (the mesh's vertex colours)",
     )
+    ap.add_argument(
+        "--no-far-views",
+        action="store_true",
+        help="the replay's holes in the row colours, not from the map's nearest recorded view",
+    )
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--leak-samples", type=int, default=640)
     ap.add_argument("--weather", default="CloudyNoon")
@@ -999,7 +1004,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.real_run:
         build_real_map(args.real_run, args.map)
     t0 = time.perf_counter()
-    world = ReplayWorld(args.map, ground_texture=not args.no_ground_texture)
+    world = ReplayWorld(
+        args.map, ground_texture=not args.no_ground_texture, far_views=not args.no_far_views
+    )
     print(
         f"replay world {args.map}: {len(world.triangles)} triangles, route "
         f"{world.route.length:.0f} m, loaded in {time.perf_counter() - t0:.1f} s; {_load()}"

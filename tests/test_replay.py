@@ -20,6 +20,10 @@ K = np.array([[128.0, 0.0, 127.5], [0.0, 128.0, 127.5], [0.0, 0.0, 1.0]])
 #: Measured on this fixture's map (2 runs of 6 s, 256 px; frames 10..40 of run_000):
 #: python -m pytest tests/test_replay.py -k recorded -s prints the values; floor a few dB below.
 PSNR_FLOOR_DB = 17.0
+#: The same with the map's ground texture and far views (what the replay world draws): measured
+#: 26.0 .. 35.3 dB (the vertex colours 18.6 .. 19.7); at a recorded pose the far views show the
+#: reference run's own keyframe images in the holes, so this floor is the easier one.
+PSNR_FLOOR_TEXTURED_DB = 23.0
 
 
 def test_a_map_without_dense_geometry_says_how_to_make_it(small_map):
@@ -55,25 +59,36 @@ def test_replay_at_a_recorded_pose_reproduces_the_recorded_image(world, dense_ma
     c, s = math.cos(math.radians(15)), math.sin(math.radians(15))
     moved[:, :3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ moved[:, :3, :3]
     moved[:, 1, 3] += 1.5
-    renderer = MeshRenderer(
-        world.positions,
-        world.colors,
-        world.triangles,
-        backdrop=(world.backdrop_rgb, world.backdrop_K),
-    )
-    try:
-        out = renderer.render(np.concatenate([poses, moved]), K=K, width=256, height=256)
-    finally:
-        renderer.close()
-    replay, replay_moved = np.split(observation(out.rgb), 2)
     recorded = observation(
         np.stack([read_image(runs[0] / "image_2" / f"{f:06d}.png", True) for f in frames])
     )
-    psnr = [_psnr(a, b) for a, b in zip(replay, recorded)]
-    print("replay PSNR (dB) at recorded poses:", [round(p, 2) for p in psnr])
-    assert min(psnr) >= PSNR_FLOOR_DB
-    # ... and a pose moved and turned is another image (the test can fail)
-    assert max(_psnr(a, b) for a, b in zip(replay_moved, recorded)) < min(psnr)
+    assert world.ground is not None and world.far_views is not None
+    for name, floor, extra in (
+        ("vertex colours, row backdrop", PSNR_FLOOR_DB, {}),
+        (
+            "ground texture, far views",
+            PSNR_FLOOR_TEXTURED_DB,
+            {"ground": (world.ground, world.tex_from_ground)},
+        ),
+    ):
+        views = () if not extra else (world.far_views,)
+        renderer = MeshRenderer(
+            world.positions,
+            world.colors,
+            world.triangles,
+            backdrop=(world.backdrop_rgb, world.backdrop_K, *views),
+            **extra,
+        )
+        try:
+            out = renderer.render(np.concatenate([poses, moved]), K=K, width=256, height=256)
+        finally:
+            renderer.close()
+        replay, replay_moved = np.split(observation(out.rgb), 2)
+        psnr = [_psnr(a, b) for a, b in zip(replay, recorded)]
+        print(f"replay PSNR (dB) at recorded poses, {name}:", [round(p, 2) for p in psnr])
+        assert min(psnr) >= floor
+        # ... and a pose moved and turned is another image (the test can fail)
+        assert max(_psnr(a, b) for a, b in zip(replay_moved, recorded)) < min(psnr)
 
 
 def test_the_corridor_contains_the_true_lane_centre(world, dense_map):
@@ -292,3 +307,31 @@ def test_vertices_renumbered_in_first_use_order_keep_the_same_triangles():
     _, first = np.unique(flat, return_index=True)
     np.testing.assert_array_equal(flat[np.sort(first)], np.arange(len(first)))
     assert set(order[len(first) :].tolist()) == set(range(50)) - set(tri.ravel().tolist())
+
+
+def test_the_backdrop_paints_holes_from_the_nearest_view_facing_the_same_way():
+    """With ``views``, a camera at a view's pose shows that view's own pixels in its holes (the
+    same intrinsics and size: a direction is its pixel), its other pixels untouched; a camera
+    facing away from every view gets the row colours (the test fails for a wrong frame)."""
+    from slamsteer.geometry import make_pose, rot_z
+    from slamsteer.replay.render import Backdrop
+
+    rng = np.random.default_rng(4)
+    h = w = 64
+    vk = np.array([[40.0, 0, 31.5], [0, 40.0, 31.5], [0, 0, 1]])
+    level = np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])  # OpenCV camera looking along +x
+    views = np.stack(
+        [make_pose(rot_z(a) @ level, [10.0 * k, 0, 1.5]) for k, a in enumerate((0.0, 0.3, -0.2))]
+    )
+    images = rng.integers(0, 256, (3, h, w, 3), dtype=np.uint8)
+    bd = Backdrop(rng.uniform(0, 255, (h, 3)), vk, (images, views, vk))
+    rgb = rng.integers(0, 256, (2, h, w, 3), dtype=np.uint8)
+    hole = rng.random((2, h, w)) < 0.5
+    before = rgb.copy()
+    cams = np.stack([views[1], make_pose(rot_z(math.pi) @ level, [10.2, 0.3, 1.5])])
+    bd.fill(rgb, hole, cams, vk)
+    np.testing.assert_array_equal(rgb[0][hole[0]], images[1][hole[0]])
+    np.testing.assert_array_equal(rgb[~hole], before[~hole])
+    rows = Backdrop(bd.rgb, vk)  # no views: the row colours
+    np.testing.assert_array_equal(rgb[1][hole[1]], rows.image(vk, w, h, cams[1])[hole[1]])
+    assert bd.nearest_view(cams[0]) == 1 and bd.nearest_view(cams[1]) is None

@@ -133,3 +133,65 @@ def test_build_map_dense_writes_what_build_map_then_densify_writes(small_map, de
         [*cmd[:-1], str(tmp_path / "other"), "--dense-config", str(cfg)], capture_output=True
     )
     assert bad.returncode == 1 and b"--dense" in bad.stderr and b"Traceback" not in bad.stderr
+
+
+def _town_from_map(m) -> np.ndarray:
+    """4x4 rigid fit (Kabsch) of every run's map camera positions to its gt/poses.txt."""
+    from slamsteer.io.recording import read_gt_poses
+
+    src = np.concatenate([r.world_from_cam[:, :3, 3] for r in m.runs.values()])
+    dst = np.concatenate(
+        [read_gt_poses(r.path / "gt" / "poses.txt", r.frames)[:, :3, 3] for r in m.runs.values()]
+    )
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((dst - mu_d).T @ (src - mu_s))
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = R, mu_d - R @ mu_s
+    return out
+
+
+def test_the_ground_texture_keeps_the_lane_markings_the_mesh_colours_lose(dense_map):
+    """dense/ground.npz (and far.npz) are written; on the town's painted markings (its ground
+    raster, the map brought into the town frame by a rigid fit of the camera positions to
+    gt/poses.txt) the texture is far brighter than on its asphalt, and by much more than the
+    fused mesh's vertex colours there are (a texture misplaced by a marking's width, or smeared
+    like the vertex colours, fails)."""
+    from slamsteer.mapping.dense import load_far_views, load_ground_texture
+    from slamsteer.mapping.store import load_map
+    from slamsteer.replay.render import ground_weights
+    from slamsteer.sim.scene import Material
+    from slamsteer.sim.town import load_town
+
+    _, path, report = dense_map
+    tex = load_ground_texture(path)
+    assert tex is not None and report.texture_texels == int((tex.rgba[..., 3] > 0).sum()) > 1000
+    far = load_far_views(path)
+    m = load_map(path)
+    assert far is not None and len(far.images) == len(m.reference.keyframes)
+    ground = load_town(json.loads((m.base.path / "meta.json").read_text())["town"]).scene().ground
+    town_from_map = _town_from_map(m) @ np.linalg.inv(tex.tex_from_map)
+
+    def material(p_tex):  # town material under TEX-frame points (P, 3)
+        p = p_tex @ town_from_map[:3, :3].T + town_from_map[:3, 3]
+        j = np.floor((p[:, 0] - ground.origin_xy[0]) / ground.resolution).astype(int)
+        i = np.floor((p[:, 1] - ground.origin_xy[1]) / ground.resolution).astype(int)
+        return ground.material[
+            i.clip(0, len(ground.material) - 1), j.clip(0, ground.material.shape[1] - 1)
+        ]
+
+    ii, jj = np.nonzero(tex.rgba[..., 3] > 0)
+    pts = np.stack([(jj + 0.5), (ii + 0.5), np.zeros_like(ii)], 1) * tex.resolution_m
+    pts[:, 2] = tex.height[ii, jj]
+    grey = tex.rgba[ii, jj, :3].mean(axis=1)
+    mat = material(pts)
+    tex_contrast = grey[mat == Material.MARKING].mean() - grey[mat == Material.ASPHALT].mean()
+    mesh = load_mesh(path)
+    on = ground_weights(mesh.positions, mesh.triangles, tex, tex.tex_from_map) > 0
+    p = mesh.positions[on] @ tex.tex_from_map[:3, :3].T + tex.tex_from_map[:3, 3]
+    vmat = material(p)
+    vgrey = 255 * mesh.colors[on].mean(axis=1)
+    mesh_contrast = vgrey[vmat == Material.MARKING].mean() - vgrey[vmat == Material.ASPHALT].mean()
+    print(f"marking - asphalt grey: texture {tex_contrast:.1f}, vertex colours {mesh_contrast:.1f}")
+    assert tex_contrast > 70.0  # measured 84.3
+    assert tex_contrast > mesh_contrast + 15.0  # measured 57.5 for the vertex colours

@@ -52,6 +52,8 @@ MESH_FILE = "mesh.ply"
 ROAD_FILE = "road.npz"
 #: The ground's top-down colour raster (:func:`build_ground_texture`).
 GROUND_FILE = "ground.npz"
+#: The reference run's keyframe images, small, for what the mesh leaves out (:func:`far_views`).
+FAR_FILE = "far.npz"
 
 
 class DenseConfig(StageConfig):
@@ -73,7 +75,10 @@ class DenseConfig(StageConfig):
     nearest views, the sharpest, dominate), occluded when the mesh cuts the ray more than
     ``texture_occlusion_m`` before the texel. The fused mesh's vertex colours lose the lane
     markings (a colour per 0.2 m voxel, smeared along the grazing rays); the replay draws the
-    ground from this raster instead."""
+    ground from this raster instead. Far views (:func:`far_views`, ``far_views``): the reference
+    run's keyframe images at ``far_size`` x ``far_size``, from which the replay paints the pixels
+    the mesh leaves out (the sky, the scene beyond ``depth_max_m``) as seen from the nearest
+    keyframe."""
 
     scale: float = Field(0.5, gt=0.0, le=1.0)
     num_disparities: int = Field(64, ge=16, multiple_of=16)
@@ -96,6 +101,8 @@ class DenseConfig(StageConfig):
     texture_max_m: float = Field(12.0, gt=0.0)
     texture_power: float = Field(3.0, ge=0.0)
     texture_occlusion_m: float = Field(0.5, ge=0.0)
+    far_views: bool = True
+    far_size: int = Field(128, ge=16)
 
 
 #: DenseConfig overrides for a real street like the KITTI excerpt (buildings and trees 15-30 m
@@ -579,6 +586,10 @@ def densify(
         report.texture_texels = int(np.count_nonzero(texture.rgba[..., 3]))
     else:
         (dense / GROUND_FILE).unlink(missing_ok=True)
+    if config.far_views:
+        write_far_views(map_path, far_views(m, config))
+    else:
+        (dense / FAR_FILE).unlink(missing_ok=True)
     config.save(dense / "config.yaml")
     write_json(dense / "dense.json", report.as_dict())
     tmp = dense / f".mesh.tmp-{os.getpid()}.ply"  # last: the mesh marks a finished densify
@@ -742,6 +753,57 @@ def build_ground_texture(
     return GroundTexture(rgba, height, tex_from_map, res)
 
 
+@dataclass
+class FarViews:
+    """Small images of the reference run's keyframes: ``images`` (K, S, S, 3) uint8 (the left
+    images resized to S x S, ``cv2.INTER_AREA``), ``map_from_cam`` (K, 4, 4) their optimised
+    poses (MAP frame), ``K`` (3, 3) the intrinsics at that size."""
+
+    images: np.ndarray
+    map_from_cam: np.ndarray
+    K: np.ndarray
+
+
+def far_views(m, config: DenseConfig) -> FarViews:
+    """The :class:`FarViews` of a loaded map: every ``keyframe_stride``-th keyframe of its
+    reference run."""
+    import cv2
+
+    from slamsteer.io.sequence import open_sequence, read_image
+
+    run = m.reference
+    seq = open_sequence(run.path, run.layout or None)
+    size = config.far_size
+    frames = [int(kf.frame_index) for kf in run.keyframes[:: config.keyframe_stride]]
+    images = np.stack(
+        [
+            cv2.resize(
+                read_image(seq.left_paths[f], True), (size, size), interpolation=cv2.INTER_AREA
+            )
+            for f in frames
+        ]
+    )
+    K = scale_intrinsics(m.calib.K, size / m.calib.width, size / m.calib.height)
+    return FarViews(images, np.asarray(run.world_from_cam)[frames], K)
+
+
+def write_far_views(map_path: str | os.PathLike, views: FarViews) -> Path:
+    """``<map>/dense/far.npz`` (atomic) of a :class:`FarViews`."""
+    path = Path(map_path) / DENSE_DIR / FAR_FILE
+    with atomic_open(path, "wb") as handle:
+        np.savez(handle, images=views.images, map_from_cam=views.map_from_cam, K=views.K)
+    return path
+
+
+def load_far_views(map_path: str | os.PathLike) -> FarViews | None:
+    """The map's :class:`FarViews`, or None when it has none."""
+    path = Path(map_path) / DENSE_DIR / FAR_FILE
+    if not path.is_file():
+        return None
+    with np.load(path) as data:
+        return FarViews(data["images"], data["map_from_cam"], data["K"])
+
+
 def write_ground_texture(map_path: str | os.PathLike, texture: GroundTexture) -> Path:
     """``<map>/dense/ground.npz`` (atomic, compressed) of a :class:`GroundTexture`."""
     path = Path(map_path) / DENSE_DIR / GROUND_FILE
@@ -759,16 +821,16 @@ def write_ground_texture(map_path: str | os.PathLike, texture: GroundTexture) ->
 def texture_map(
     map_path: str | os.PathLike, config: DenseConfig | None = None, progress: bool = False
 ) -> tuple[Path, GroundTexture]:
-    """(Re)make only ``<map>/dense/ground.npz`` of a densified map from its mesh (``slamsteer
-    densify MAP --ground-only``): a map densified before the ground texture gets one without
+    """(Re)make only ``<map>/dense/ground.npz`` (and ``far.npz``) of a densified map from its mesh
+    (``slamsteer densify MAP --ground-only``): a map densified before them gets them without
     fusing again."""
     from slamsteer.mapping.store import load_map
 
     config = config or DenseConfig()
     mesh = load_mesh(map_path)
-    texture = build_ground_texture(
-        load_map(map_path), mesh.positions, mesh.triangles, config, progress=progress
-    )
+    m = load_map(map_path)
+    texture = build_ground_texture(m, mesh.positions, mesh.triangles, config, progress=progress)
+    write_far_views(map_path, far_views(m, config))
     return write_ground_texture(map_path, texture), texture
 
 
@@ -853,8 +915,10 @@ __all__ = [
     "DenseConfig",
     "DenseMesh",
     "DenseReport",
+    "FarViews",
     "GroundTexture",
     "densify",
+    "load_far_views",
     "load_ground_texture",
     "texture_map",
     "load_mesh",

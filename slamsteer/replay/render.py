@@ -97,6 +97,10 @@ void main() {
 #: texture's up and it lies within ``GROUND_BAND_M`` of the texture's height there.
 GROUND_NORMAL_DEG = 45.0
 GROUND_BAND_M = 0.15
+#: The backdrop's views (:class:`Backdrop`): how many nearest by position are candidates, and
+#: the largest angle (deg) between a candidate's optical axis and the camera's.
+VIEW_CANDIDATES = 8
+VIEW_MAX_DEG = 40.0
 
 
 def vertex_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -196,9 +200,21 @@ class Backdrop:
     """What the holes of a render show: the recorded images' mean colour per image row of what
     the mesh left out (``rgb`` (H, 3), 0..255, rows of images of intrinsics ``K``; the sky and
     the far scene), looked up by each pixel's elevation above the camera's horizon (the
-    recording's camera was level on the car, so a row is an elevation angle)."""
+    recording's camera was level on the car, so a row is an elevation angle). With ``views``
+    ((N, S, S, 3) uint8 recorded images, their ``world_from_cam`` (N, 4, 4), their intrinsics
+    (3, 3); :class:`slamsteer.mapping.dense.FarViews`), a hole shows the pixel of the nearest
+    view facing within :data:`VIEW_MAX_DEG` of the camera (among the :data:`VIEW_CANDIDATES`
+    nearest by position) that looks the same way, as if the far scene were at infinity (beyond
+    the view's edges its edge pixel; behind it, or with no such view, the row colour)."""
 
-    def __init__(self, rgb: np.ndarray, K: np.ndarray) -> None:
+    def __init__(self, rgb: np.ndarray, K: np.ndarray, views=None) -> None:
+        self.views = None
+        if views is not None:  # (images (N, S, S, 3), world_from_cam (N, 4, 4), K (3, 3))
+            from scipy.spatial import cKDTree
+
+            images, poses, view_K = views
+            self.views = (np.asarray(images), np.asarray(poses, np.float64), np.asarray(view_K))
+            self._view_tree = cKDTree(self.views[1][:, :3, 3])
         self.rgb = np.asarray(rgb, np.float32).copy()
         empty = ~self.rgb.any(axis=1)  # rows where every recorded pixel was fused: no mean
         if empty.any() and not empty.all():  # take the nearest row that has one
@@ -250,15 +266,45 @@ class Backdrop:
 
     def fill(self, rgb: np.ndarray, hole: np.ndarray, poses: np.ndarray, K: np.ndarray) -> None:
         """Paint the ``hole`` pixels of ``rgb`` (B, H, W, 3) in place for cameras ``poses``
-        (B, 4, 4 world_from_cam, z up) of intrinsics ``K``: the pixels of :meth:`image`,
-        computed for the holes only."""
+        (B, 4, 4 world_from_cam, z up) of intrinsics ``K``: the pixels of :meth:`image` (with
+        ``views``: of the nearest view where it sees them), computed for the holes only."""
         b, h, w = hole.shape
         ray = self._grid(K, w, h).reshape(-1, 3)
         for i in range(b):
             where = np.flatnonzero(hole[i])
             if len(where):
                 _, R = self._key(K, w, h, poses[i])
-                rgb[i].reshape(-1, 3)[where] = self._colours(ray[where], R)
+                colour = self._colours(ray[where], R)
+                if self.views is not None:
+                    self._from_view(colour, ray[where], np.asarray(poses[i], np.float64))
+                rgb[i].reshape(-1, 3)[where] = colour
+
+    def nearest_view(self, pose: np.ndarray) -> int | None:
+        """Index of the view for a camera ``pose`` (4, 4 world_from_cam): the nearest by
+        position among :data:`VIEW_CANDIDATES` whose optical axis is within
+        :data:`VIEW_MAX_DEG` of the camera's; None when none is."""
+        _, idx = self._view_tree.query(pose[:3, 3], k=min(VIEW_CANDIDATES, len(self.views[1])))
+        idx = np.atleast_1d(idx)
+        cos = self.views[1][idx, :3, 2] @ pose[:3, 2]
+        ok = np.flatnonzero(cos > np.cos(np.radians(VIEW_MAX_DEG)))
+        return int(idx[ok[0]]) if len(ok) else None
+
+    def _from_view(self, colour: np.ndarray, ray: np.ndarray, pose: np.ndarray) -> None:
+        """Overwrite ``colour`` (P, 3) of camera rays ``ray`` (P, 3) of a camera ``pose`` with
+        the nearest view's pixels in the same world directions, where it sees them."""
+        k = self.nearest_view(pose)
+        if k is None:
+            return
+        images, poses, vk = self.views
+        d = ray @ (poses[k, :3, :3].T @ pose[:3, :3]).T  # the directions in the view's frame
+        size = images.shape[1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.rint(vk[0, 0] * d[:, 0] / d[:, 2] + vk[0, 2])
+            v = np.rint(vk[1, 1] * d[:, 1] / d[:, 2] + vk[1, 2])
+        ok = d[:, 2] > 0  # beyond the view's edges: its edge pixel (the far scene runs on)
+        u = u[ok].clip(0, images.shape[2] - 1).astype(np.int64)
+        v = v[ok].clip(0, size - 1).astype(np.int64)
+        colour[ok] = images[k, v, u]
 
 
 class MeshRenderer:
@@ -266,11 +312,12 @@ class MeshRenderer:
 
     ``positions`` (V, 3) float32 metres and ``colors`` (V, 3) float32 RGB in [0, 1] in a world
     frame whose ground is the plane of coordinates 0 and 1 (z up), ``triangles`` (T, 3).
-    ``backdrop``: (rgb, K) of a :class:`Backdrop` for the holes; ``height_at``: a function of
-    camera positions (B, 2) giving the road's height (B,) m there, added to the cameras' z (the
-    drive loop's poses are planar; a map's road is not exactly); ``tilt_at``: a function of
-    camera positions (B, 2) giving (B, 3, 3) rotations (world frame, no yaw) applied to the
-    cameras' orientations, the road's slope and the recorded car's roll and pitch there;
+    ``backdrop``: (rgb, K) or (rgb, K, views) of a :class:`Backdrop` for the holes;
+    ``height_at``: a function of camera positions (B, 2) giving the road's height (B,) m there,
+    added to the cameras' z (the drive loop's poses are planar; a map's road is not exactly);
+    ``tilt_at``: a function of camera positions (B, 2) giving (B, 3, 3) rotations (world
+    frame, no yaw) applied to the cameras' orientations, the road's slope and the recorded
+    car's roll and pitch there;
     ``lod_m``: a cell whose box is farther than this from the camera is drawn from a copy of the
     mesh merged into ``lod_voxel_m`` cubes (:func:`simplify`; None: never); ``ground``: (a
     :class:`slamsteer.mapping.dense.GroundTexture`, its ``tex_from_world`` (4, 4) from this
@@ -285,7 +332,7 @@ class MeshRenderer:
         cell_m: float = 8.0,
         range_m: float = 40.0,
         max_stack_pixels: int = 8192,
-        backdrop: tuple[np.ndarray | None, np.ndarray | None] = (None, None),
+        backdrop: tuple = (None, None),
         height_at=None,
         tilt_at=None,
         lod_m: float | None = None,

@@ -124,7 +124,9 @@ class ReplayWorld:
     on the 3-lap town1 map 15 m draws 95 cameras per CPU second instead of 39, its images
     33 dB from the full mesh's: ``python -m eval.bench_replay --parts renderers``);
     ``ground_texture``: draw the ground from the map's :class:`~slamsteer.mapping.dense.
-    GroundTexture` where it has one (False: the mesh's vertex colours everywhere)."""
+    GroundTexture` where it has one (False: the mesh's vertex colours everywhere);
+    ``far_views``: paint the mesh's holes from the map's nearest recorded view
+    (:class:`~slamsteer.mapping.dense.FarViews`) where it has them (False: the row colours)."""
 
     kind = "replay"
     off_road_reason = OFF_MAP_REASON
@@ -136,8 +138,14 @@ class ReplayWorld:
         range_m: float = 40.0,
         lod_m: float | None = 15.0,
         ground_texture: bool = True,
+        far_views: bool = True,
     ) -> None:
-        from slamsteer.mapping.dense import load_ground_texture, load_mesh, mesh_path
+        from slamsteer.mapping.dense import (
+            load_far_views,
+            load_ground_texture,
+            load_mesh,
+            mesh_path,
+        )
         from slamsteer.mapping.store import load_map
         from slamsteer.sim.town import Route
         from slamsteer.sim.vehicle import VehicleParams
@@ -152,6 +160,12 @@ class ReplayWorld:
         self.colors = mesh.colors
         self.triangles = mesh.triangles
         self.ground = load_ground_texture(self.path) if ground_texture else None
+        far = load_far_views(self.path) if far_views else None
+        self.far_views = (
+            None
+            if far is None
+            else (far.images, self.frame.ground_from_map @ far.map_from_cam, far.K)
+        )
         self.tex_from_ground = (
             None
             if self.ground is None
@@ -230,7 +244,7 @@ class ReplayWorld:
             self.colors,
             self.triangles,
             range_m=self.range_m,
-            backdrop=(self.backdrop_rgb, self.backdrop_K),
+            backdrop=(self.backdrop_rgb, self.backdrop_K, self.far_views),
             height_at=self.height_at,
             tilt_at=self.tilt_at,
             lod_m=self.lod_m,
