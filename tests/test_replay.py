@@ -325,13 +325,23 @@ def test_the_backdrop_paints_holes_from_the_nearest_view_facing_the_same_way():
     )
     images = rng.integers(0, 256, (3, h, w, 3), dtype=np.uint8)
     bd = Backdrop(rng.uniform(0, 255, (h, 3)), vk, (images, views, vk))
-    rgb = rng.integers(0, 256, (2, h, w, 3), dtype=np.uint8)
-    hole = rng.random((2, h, w)) < 0.5
+    rgb = rng.integers(0, 256, (3, h, w, 3), dtype=np.uint8)
+    hole = rng.random((3, h, w)) < 0.5
     before = rgb.copy()
-    cams = np.stack([views[1], make_pose(rot_z(math.pi) @ level, [10.2, 0.3, 1.5])])
+    turned = make_pose(rot_z(0.3 + 0.1) @ level, [10.3, 0.2, 1.5])  # 0.1 rad left of view 1
+    away = make_pose(rot_z(math.pi) @ level, [10.2, 0.3, 1.5])
+    cams = np.stack([views[1], turned, away])
     bd.fill(rgb, hole, cams, vk)
     np.testing.assert_array_equal(rgb[0][hole[0]], images[1][hole[0]])
     np.testing.assert_array_equal(rgb[~hole], before[~hole])
+    # the turned camera: each hole pixel's world direction, seen in view 1 (edge pixels beyond)
+    v, u = np.nonzero(hole[1])
+    ray = np.stack([(u - vk[0, 2]) / vk[0, 0], (v - vk[1, 2]) / vk[1, 1], np.ones(len(u))], 1)
+    d = (np.linalg.inv(views[1][:3, :3]) @ turned[:3, :3] @ ray.T).T
+    pu = np.clip(np.rint(vk[0, 0] * d[:, 0] / d[:, 2] + vk[0, 2]), 0, w - 1).astype(int)
+    pv = np.clip(np.rint(vk[1, 1] * d[:, 1] / d[:, 2] + vk[1, 2]), 0, h - 1).astype(int)
+    assert (pu == 0).any() and (pu > 0).any()  # part of it beyond the view's left edge
+    np.testing.assert_array_equal(rgb[1][v, u], images[1][pv, pu])
     rows = Backdrop(bd.rgb, vk)  # no views: the row colours
-    np.testing.assert_array_equal(rgb[1][hole[1]], rows.image(vk, w, h, cams[1])[hole[1]])
-    assert bd.nearest_view(cams[0]) == 1 and bd.nearest_view(cams[1]) is None
+    np.testing.assert_array_equal(rgb[2][hole[2]], rows.image(vk, w, h, away)[hole[2]])
+    assert bd.nearest_view(turned) == 1 and bd.nearest_view(away) is None
