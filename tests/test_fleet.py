@@ -347,7 +347,14 @@ def test_dense_depth_as_ray_tasks_gives_the_serial_mesh_byte_for_byte(
     b = densify_fleet(fleet, DENSE, executor)
     assert a.triangles > 1000 and (a.vertices, a.triangles) == (b.vertices, b.triangles)
     files = dense_files(serial)
-    assert set(files) == {"dense/config.yaml", "dense/mesh.ply", "dense/road.npz", "dense.json"}
+    assert set(files) == {
+        "dense/config.yaml",
+        "dense/mesh.ply",
+        "dense/road.npz",
+        "dense/ground.npz",
+        "dense/far.npz",
+        "dense.json",
+    }
     assert files == dense_files(fleet)
     assert not list(tmp_path.glob(".fleet.parts-*"))  # the depth parts are removed
     # the CLI's --ray: the same files again (a local cluster of one CPU)
