@@ -985,6 +985,11 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="the replay's holes in the row colours, not from the map's nearest recorded view",
     )
+    ap.add_argument(
+        "--no-ground-decimation",
+        action="store_true",
+        help="the textured ground from the fused triangles, not the map's decimated copy",
+    )
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--leak-samples", type=int, default=640)
     ap.add_argument("--weather", default="CloudyNoon")
@@ -1005,7 +1010,10 @@ def main(argv: list[str] | None = None) -> None:
         build_real_map(args.real_run, args.map)
     t0 = time.perf_counter()
     world = ReplayWorld(
-        args.map, ground_texture=not args.no_ground_texture, far_views=not args.no_far_views
+        args.map,
+        ground_texture=not args.no_ground_texture,
+        far_views=not args.no_far_views,
+        ground_decimated=not args.no_ground_decimation,
     )
     print(
         f"replay world {args.map}: {len(world.triangles)} triangles, route "

@@ -66,18 +66,15 @@ def test_replay_at_a_recorded_pose_reproduces_the_recorded_image(world, dense_ma
     for name, floor, extra in (
         ("vertex colours, row backdrop", PSNR_FLOOR_DB, {}),
         (
-            "ground texture, far views",
+            "ground texture (decimated ground), far views",
             PSNR_FLOOR_TEXTURED_DB,
             {"ground": (world.ground, world.tex_from_ground)},
         ),
     ):
         views = () if not extra else (world.far_views,)
+        mesh = world.render_mesh if extra else (world.positions, world.colors, world.triangles)
         renderer = MeshRenderer(
-            world.positions,
-            world.colors,
-            world.triangles,
-            backdrop=(world.backdrop_rgb, world.backdrop_K, *views),
-            **extra,
+            *mesh, backdrop=(world.backdrop_rgb, world.backdrop_K, *views), **extra
         )
         try:
             out = renderer.render(np.concatenate([poses, moved]), K=K, width=256, height=256)
@@ -345,3 +342,44 @@ def test_the_backdrop_paints_holes_from_the_nearest_view_facing_the_same_way():
     rows = Backdrop(bd.rgb, vk)  # no views: the row colours
     np.testing.assert_array_equal(rgb[2][hole[2]], rows.image(vk, w, h, away)[hole[2]])
     assert bd.nearest_view(turned) == 1 and bd.nearest_view(away) is None
+
+
+def test_the_decimated_ground_draws_the_images_of_the_fused_ground(world, dense_map):
+    """The replay world draws the textured ground from the map's decimated copy
+    (``DenseConfig.ground_keep``): far fewer triangles, nearly the same images as the fused
+    ground's (the texture gives the colour); a copy decimated to a few triangles does not look
+    the same (the test can fail)."""
+    from slamsteer.mapping.dense import decimate_ground
+    from slamsteer.replay.render import MeshRenderer
+    from slamsteer.replay.world import ReplayWorld
+
+    fused = ReplayWorld(dense_map[1], ground_decimated=False)
+    g = world.ground
+    assert g.replaced is not None and len(world.render_mesh[2]) < 0.85 * len(world.triangles)
+    assert len(fused.render_mesh[2]) == len(world.triangles)
+    run = world.map.runs["run_000"]
+    poses = world.frame.ground_from_map @ run.world_from_cam[np.arange(10, 41, 10)]
+    crude = decimate_ground(
+        world.positions, world.colors, world.triangles, g, world.tex_from_ground, 0.002
+    )
+    crude_mesh = (
+        np.concatenate([world.positions, crude[1]]),
+        np.concatenate([world.colors, crude[2]]),
+        np.concatenate([world.triangles[~crude[0]], crude[3] + len(world.positions)]),
+    )
+    images = {}
+    for name, mesh in (
+        ("fused", fused.render_mesh),
+        ("decimated", world.render_mesh),
+        ("crude", crude_mesh),
+    ):
+        r = MeshRenderer(*mesh, ground=(g, world.tex_from_ground))
+        try:
+            images[name] = r.render(poses, K=K, width=256, height=256).rgb
+        finally:
+            r.close()
+    dec = [_psnr(a, b) for a, b in zip(images["decimated"], images["fused"])]
+    crude = [_psnr(a, b) for a, b in zip(images["crude"], images["fused"])]
+    print("decimated ground PSNR (dB) against the fused:", [round(p, 1) for p in dec], crude)
+    assert min(dec) >= 30.0
+    assert np.mean(crude) < np.mean(dec) - 5.0

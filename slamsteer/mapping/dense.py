@@ -78,7 +78,8 @@ class DenseConfig(StageConfig):
     ground from this raster instead. Far views (:func:`far_views`, ``far_views``): the reference
     run's keyframe images at ``far_size`` x ``far_size``, from which the replay paints the pixels
     the mesh leaves out (the sky, the scene beyond ``depth_max_m``) as seen from the nearest
-    keyframe."""
+    keyframe. ``ground_keep``: the textured ground's triangles are drawn from a quadric
+    decimation to this share of them (:func:`decimate_ground`; 1: the fused triangles)."""
 
     scale: float = Field(0.5, gt=0.0, le=1.0)
     num_disparities: int = Field(64, ge=16, multiple_of=16)
@@ -103,6 +104,7 @@ class DenseConfig(StageConfig):
     texture_occlusion_m: float = Field(0.5, ge=0.0)
     far_views: bool = True
     far_size: int = Field(128, ge=16)
+    ground_keep: float = Field(0.15, gt=0.0, le=1.0)
 
 
 #: DenseConfig overrides for a real street like the KITTI excerpt (buildings and trees 15-30 m
@@ -578,8 +580,9 @@ def densify(
         )
     if config.ground_texture:
         t0 = time.perf_counter()
+        colors = mesh.vertex.colors.numpy() if "colors" in mesh.vertex else np.zeros_like(positions)
         texture = build_ground_texture(
-            m, positions, mesh.triangle.indices.numpy(), config, progress=progress
+            m, positions, colors, mesh.triangle.indices.numpy(), config, progress=progress
         )
         write_ground_texture(map_path, texture)
         report.seconds["ground_texture"] = time.perf_counter() - t0
@@ -608,6 +611,87 @@ def densify(
 # ---------------------------------------------------------------------------- ground texture
 
 
+#: A vertex is on the ground (textured) when its normal is within this angle (deg) of the
+#: texture's up and it lies within ``GROUND_BAND_M`` of the texture's height there.
+GROUND_NORMAL_DEG = 45.0
+GROUND_BAND_M = 0.15
+
+
+def vertex_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """(V, 3) unit area-weighted vertex normals of a mesh (zero for unused vertices)."""
+    p = np.asarray(positions, np.float64)
+    tri = np.asarray(triangles, np.int64)
+    face = np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]])
+    idx = tri.ravel()
+    out = np.stack(
+        [np.bincount(idx, np.repeat(face[:, c], 3), minlength=len(p)) for c in range(3)], 1
+    )
+    norm = np.linalg.norm(out, axis=1, keepdims=True)
+    return out / np.maximum(norm, 1e-12)
+
+
+def ground_weights(positions, triangles, texture, tex_from_world: np.ndarray) -> np.ndarray:
+    """(V,) float32 1 for the vertices the ground texture draws (normal within
+    :data:`GROUND_NORMAL_DEG` of its up, within :data:`GROUND_BAND_M` of its height, on a texel
+    it has a colour for), else 0. ``texture``: a :class:`GroundTexture`;
+    ``tex_from_world`` (4, 4) from the vertices' frame to its TEX frame."""
+    T = np.asarray(tex_from_world, np.float64)
+    p = np.asarray(positions, np.float64) @ T[:3, :3].T + T[:3, 3]
+    n = vertex_normals(positions, triangles) @ T[:3, :3].T
+    rows, cols = texture.height.shape
+    i = np.floor(p[:, 1] / texture.resolution_m).astype(np.int64)
+    j = np.floor(p[:, 0] / texture.resolution_m).astype(np.int64)
+    inside = (i >= 0) & (i < rows) & (j >= 0) & (j < cols)
+    i, j = i.clip(0, rows - 1), j.clip(0, cols - 1)
+    with np.errstate(invalid="ignore"):
+        near = np.abs(p[:, 2] - texture.height[i, j]) < GROUND_BAND_M
+    up = np.abs(n[:, 2]) > np.cos(np.radians(GROUND_NORMAL_DEG))
+    return (inside & near & up & (texture.rgba[i, j, 3] > 0)).astype(np.float32)
+
+
+def decimate_ground(
+    positions: np.ndarray,
+    colors: np.ndarray,
+    triangles: np.ndarray,
+    texture,
+    tex_from_world: np.ndarray,
+    keep: float,
+):
+    """The ground's triangles (every vertex textured: :func:`ground_weights`) merged by Open3D's
+    quadric decimation into ``keep`` of their number, their boundary held (weight 1e4) so they
+    still meet the rest of the mesh; the texture gives the ground its colour, so only its
+    shape must survive. Returns (``replaced`` (T,) bool: the triangles the copy stands for,
+    positions (G, 3) float32 and colours (G, 3) float32 (the nearest original vertex's) of the
+    copy, its triangles (Tg, 3) int32), in the frame of ``positions``."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    tri = np.asarray(triangles, np.int64)
+    weight = ground_weights(positions, tri, texture, tex_from_world)
+    replaced = weight[tri].min(axis=1) > 0
+    used, inverse = np.unique(tri[replaced].ravel(), return_inverse=True)
+    pos = np.asarray(positions, np.float64)[used]
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(pos),
+        o3d.utility.Vector3iVector(inverse.reshape(-1, 3).astype(np.int32)),
+    )
+    out = mesh.simplify_quadric_decimation(
+        max(1, int(keep * int(replaced.sum()))), boundary_weight=1e4
+    )
+    gp = np.asarray(out.vertices, np.float32)
+    _, near = cKDTree(pos).query(gp)
+    return (
+        replaced,
+        gp,
+        np.asarray(colors, np.float32)[used][near],
+        np.asarray(out.triangles, np.int32),
+    )
+
+
+#: The decimated ground's fields of a :class:`GroundTexture` (None without decimation).
+GROUND_MESH_KEYS = ("replaced", "ground_positions", "ground_colors", "ground_triangles")
+
+
 @dataclass
 class GroundTexture:
     """The ground's colour seen from above (:func:`build_ground_texture`).
@@ -618,12 +702,19 @@ class GroundTexture:
     (row i, column j) covers x in [j, j + 1) * ``resolution_m``, y in [i, i + 1) *
     ``resolution_m``. ``rgba`` (H, W, 4) uint8: the colour, alpha 255 where some keyframe saw
     the texel (0: no colour, rgb 0); ``height`` (H, W) float32 metres (TEX z) of the mesh's
-    lowest upward-facing surface there (NaN where the mesh has none)."""
+    lowest upward-facing surface there (NaN where the mesh has none). With ``ground_keep`` < 1
+    (:func:`decimate_ground`): ``replaced`` (T,) bool, the mesh's ground triangles, and the
+    decimated copy that stands for them, ``ground_positions`` (G, 3) MAP frame,
+    ``ground_colors`` (G, 3), ``ground_triangles`` (Tg, 3)."""
 
     rgba: np.ndarray
     height: np.ndarray
     tex_from_map: np.ndarray
     resolution_m: float
+    replaced: np.ndarray | None = None
+    ground_positions: np.ndarray | None = None
+    ground_colors: np.ndarray | None = None
+    ground_triangles: np.ndarray | None = None
 
 
 def _tex_frame(m, margin_m: float, resolution_m: float) -> tuple[np.ndarray, tuple[int, int]]:
@@ -657,14 +748,20 @@ def _cast(scene, rays: np.ndarray, chunk: int = 1 << 20) -> tuple[np.ndarray, np
 
 
 def build_ground_texture(
-    m, positions: np.ndarray, triangles: np.ndarray, config: DenseConfig, progress: bool = False
+    m,
+    positions: np.ndarray,
+    colors: np.ndarray,
+    triangles: np.ndarray,
+    config: DenseConfig,
+    progress: bool = False,
 ) -> GroundTexture:
     """The :class:`GroundTexture` of a loaded map ``m`` and its fused mesh (``positions`` (V, 3)
-    MAP frame, ``triangles`` (T, 3)): the height of each texel within ``texture_max_m`` of a
-    camera is the mesh's first hit of a ray cast upwards from 4 m below the lowest camera (kept
-    where that surface faces up or down within 45 deg of the plane's normal); its colour the
-    weighted mean over every ``keyframe_stride``-th keyframe of every run (see
-    :class:`DenseConfig`) of the left image, bilinear, at the texel's projection."""
+    MAP frame, ``colors`` (V, 3), ``triangles`` (T, 3)): the height of each texel within
+    ``texture_max_m`` of a camera is the mesh's first hit of a ray cast upwards from 4 m below
+    the lowest camera (kept where that surface faces up or down within 45 deg of the plane's
+    normal); its colour the weighted mean over every ``keyframe_stride``-th keyframe of every
+    run (see :class:`DenseConfig`) of the left image, bilinear, at the texel's projection; with
+    ``ground_keep`` < 1 the decimated ground (:func:`decimate_ground`)."""
     import cv2
     import open3d as o3d
     import open3d.core as o3c
@@ -750,7 +847,15 @@ def build_ground_texture(
     seen = wsum > 0
     rgba[seen, :3] = np.clip(np.rint(acc[seen] / wsum[seen, None]), 0, 255).astype(np.uint8)
     rgba[seen, 3] = 255
-    return GroundTexture(rgba, height, tex_from_map, res)
+    texture = GroundTexture(rgba, height, tex_from_map, res)
+    if config.ground_keep < 1.0:
+        (
+            texture.replaced,
+            texture.ground_positions,
+            texture.ground_colors,
+            texture.ground_triangles,
+        ) = decimate_ground(positions, colors, triangles, texture, tex_from_map, config.ground_keep)
+    return texture
 
 
 @dataclass
@@ -814,6 +919,7 @@ def write_ground_texture(map_path: str | os.PathLike, texture: GroundTexture) ->
             height=texture.height,
             tex_from_map=texture.tex_from_map,
             resolution_m=np.float64(texture.resolution_m),
+            **{k: getattr(texture, k) for k in GROUND_MESH_KEYS if getattr(texture, k) is not None},
         )
     return path
 
@@ -829,7 +935,9 @@ def texture_map(
     config = config or DenseConfig()
     mesh = load_mesh(map_path)
     m = load_map(map_path)
-    texture = build_ground_texture(m, mesh.positions, mesh.triangles, config, progress=progress)
+    texture = build_ground_texture(
+        m, mesh.positions, mesh.colors, mesh.triangles, config, progress=progress
+    )
     write_far_views(map_path, far_views(m, config))
     return write_ground_texture(map_path, texture), texture
 
@@ -842,7 +950,11 @@ def load_ground_texture(map_path: str | os.PathLike) -> GroundTexture | None:
         return None
     with np.load(path) as data:
         return GroundTexture(
-            data["rgba"], data["height"], data["tex_from_map"], float(data["resolution_m"])
+            data["rgba"],
+            data["height"],
+            data["tex_from_map"],
+            float(data["resolution_m"]),
+            **{k: data[k] for k in GROUND_MESH_KEYS if k in data.files},
         )
 
 

@@ -33,6 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from slamsteer.mapping.dense import ground_weights
+
 #: Background of the pixels no triangle covers (RGB uint8): a mid grey.
 BACKGROUND = (128, 128, 128)
 
@@ -93,46 +95,10 @@ void main() {
 }
 """
 
-#: A vertex is on the ground (textured) when its normal is within this angle (deg) of the
-#: texture's up and it lies within ``GROUND_BAND_M`` of the texture's height there.
-GROUND_NORMAL_DEG = 45.0
-GROUND_BAND_M = 0.15
 #: The backdrop's views (:class:`Backdrop`): how many nearest by position are candidates, and
 #: the largest angle (deg) between a candidate's optical axis and the camera's.
 VIEW_CANDIDATES = 8
 VIEW_MAX_DEG = 40.0
-
-
-def vertex_normals(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """(V, 3) unit area-weighted vertex normals of a mesh (zero for unused vertices)."""
-    p = np.asarray(positions, np.float64)
-    tri = np.asarray(triangles, np.int64)
-    face = np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]])
-    idx = tri.ravel()
-    out = np.stack(
-        [np.bincount(idx, np.repeat(face[:, c], 3), minlength=len(p)) for c in range(3)], 1
-    )
-    norm = np.linalg.norm(out, axis=1, keepdims=True)
-    return out / np.maximum(norm, 1e-12)
-
-
-def ground_weights(positions, triangles, texture, tex_from_world: np.ndarray) -> np.ndarray:
-    """(V,) float32 1 for the vertices the ground texture draws (normal within
-    :data:`GROUND_NORMAL_DEG` of its up, within :data:`GROUND_BAND_M` of its height, on a texel
-    it has a colour for), else 0. ``texture``: a :class:`slamsteer.mapping.dense.GroundTexture`;
-    ``tex_from_world`` (4, 4) from the vertices' frame to its TEX frame."""
-    T = np.asarray(tex_from_world, np.float64)
-    p = np.asarray(positions, np.float64) @ T[:3, :3].T + T[:3, 3]
-    n = vertex_normals(positions, triangles) @ T[:3, :3].T
-    rows, cols = texture.height.shape
-    i = np.floor(p[:, 1] / texture.resolution_m).astype(np.int64)
-    j = np.floor(p[:, 0] / texture.resolution_m).astype(np.int64)
-    inside = (i >= 0) & (i < rows) & (j >= 0) & (j < cols)
-    i, j = i.clip(0, rows - 1), j.clip(0, cols - 1)
-    with np.errstate(invalid="ignore"):
-        near = np.abs(p[:, 2] - texture.height[i, j]) < GROUND_BAND_M
-    up = np.abs(n[:, 2]) > np.cos(np.radians(GROUND_NORMAL_DEG))
-    return (inside & near & up & (texture.rgba[i, j, 3] > 0)).astype(np.float32)
 
 
 @dataclass

@@ -126,7 +126,10 @@ class ReplayWorld:
     ``ground_texture``: draw the ground from the map's :class:`~slamsteer.mapping.dense.
     GroundTexture` where it has one (False: the mesh's vertex colours everywhere);
     ``far_views``: paint the mesh's holes from the map's nearest recorded view
-    (:class:`~slamsteer.mapping.dense.FarViews`) where it has them (False: the row colours)."""
+    (:class:`~slamsteer.mapping.dense.FarViews`) where it has them (False: the row colours);
+    ``ground_decimated``: draw the textured ground from the map's decimated copy where it has
+    one (:func:`~slamsteer.mapping.dense.decimate_ground`; False: the fused triangles). The
+    corridor is always made from the fused mesh (``positions``, ``colors``, ``triangles``)."""
 
     kind = "replay"
     off_road_reason = OFF_MAP_REASON
@@ -139,6 +142,7 @@ class ReplayWorld:
         lod_m: float | None = 15.0,
         ground_texture: bool = True,
         far_views: bool = True,
+        ground_decimated: bool = True,
     ) -> None:
         from slamsteer.mapping.dense import (
             load_far_views,
@@ -160,6 +164,23 @@ class ReplayWorld:
         self.colors = mesh.colors
         self.triangles = mesh.triangles
         self.ground = load_ground_texture(self.path) if ground_texture else None
+        self.render_mesh = (self.positions, self.colors, self.triangles)
+        g = self.ground
+        if ground_decimated and g is not None and g.replaced is not None:
+            if len(g.replaced) != len(self.triangles):
+                raise UserError(
+                    f"{self.path}: dense/ground.npz belongs to another mesh; make it again with: "
+                    f"slamsteer densify {self.path} --ground-only"
+                )
+            self.render_mesh = (
+                np.concatenate([self.positions, self.frame.to_ground(g.ground_positions)]).astype(
+                    np.float32
+                ),
+                np.concatenate([self.colors, g.ground_colors]).astype(np.float32),
+                np.concatenate(
+                    [self.triangles[~g.replaced], g.ground_triangles + len(self.positions)]
+                ).astype(np.int32),
+            )
         far = load_far_views(self.path) if far_views else None
         self.far_views = (
             None
@@ -240,9 +261,7 @@ class ReplayWorld:
         from slamsteer.replay.render import MeshRenderer
 
         return MeshRenderer(
-            self.positions,
-            self.colors,
-            self.triangles,
+            *self.render_mesh,
             range_m=self.range_m,
             backdrop=(self.backdrop_rgb, self.backdrop_K, self.far_views),
             height_at=self.height_at,
