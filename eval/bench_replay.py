@@ -13,9 +13,15 @@ so the load average is printed beside every timing):
 - ``corridor``: the corridor's band (centre, left and right edges) against the true lane
   (town1's lane centre and edges, ``Town.lateral_of``) along the reference: mean / max
   difference;
-- ``fidelity``: replay against town render at the same pose, for lateral offsets 0..2 m and
-  yaws 0..15 deg from the reference run's poses: PSNR, SSIM and the controller's dy
-  difference (median |dy_replay - dy_town|), on the 128x128 observations;
+- ``fidelity``: replay against town render at the same pose, at ``--stations`` stations of
+  each of the closed part's first ``--episodes`` episodes (where the town episodes drive),
+  shifted -2..2 m and turned -15..15 deg: PSNR, SSIM and, with ``--checkpoint``, the
+  controller's dy on both (bias dy_replay - dy_town on corners and straights, scatter, median
+  |difference|, correlation, the recovery gain: dy's slope against offset and yaw on each) and
+  which image regions make the difference (swaps: the town image with the replay's pixels of
+  one region, the replay's with the town's: holes, markings, asphalt, sidewalk, grass, sky,
+  buildings, trees and poles by the town's material ids); ``--figure`` the images and a dy
+  plot, on the drive loop's observations (128x128 from 256 renders);
 - ``closed``: in-lane ratios of pure-pursuit, zero and the ``--controllers`` checkpoints on
   the replay's corridor episodes and on the same stretches in the town (the route brought into
   the town frame; the town's true lanes judge), side by side, and their Spearman rank
@@ -31,6 +37,39 @@ so the load average is printed beside every timing):
 
     python -m eval.bench_replay --map /tmp/replay/map --parts renderers,corridor,fidelity \\
         --checkpoint /tmp/lap3/t_vo_multi/best.pt
+
+Why gt_labels drove worse on the replay, and the fix (/tmp/replay4/map: /tmp/replay/map with
+``slamsteer densify MAP --ground-only``: the ground texture, 2.61 M texels of 8 cm, its ground
+decimated 870,724 -> 130,607 triangles, and 863 far views; 210 + 170 + 53 s, load 10-14):
+
+- fidelity (``--parts fidelity --episodes 40 --stations 3 --checkpoint t_gt_labels``, 120
+  stations, 57 on corners, load 13-18), before (``--no-ground-texture --no-far-views
+  --no-ground-decimation``) / after: PSNR at the station 19.29 / 26.64 dB (SSIM 0.699 /
+  0.895), at 1 m 19.21 / 22.67, at 2 m 18.64 / 20.23, at 15 deg 18.60 / 21.30; dy bias
+  (replay - town) at the station +7.0 / +0.4 cm, at +0.5 m +18.8 / +2.3, at -0.5 m -6.9 /
+  -2.1, at +5 deg +18.8 / +1.7, at -10 deg -11.3 / -1.3; median |difference| 7-23 / 1.5-4.1
+  cm; the recovery gain (dy's slope, |d| <= 1 m) town -0.326 m/m, replay -0.213 before
+  (65 %) / -0.302 after (93 %), against the yaw (|psi| <= 10 deg) -4.11 cm/deg, replay -2.70
+  (66 %) / -3.97 (97 %). So the cause was a replay that answered an offset with two thirds of
+  the town's dy (and a bias of up to 19 cm toward the left at small offsets): the car
+  recovered too little. The swaps say where (before): the lane markings (the town image with
+  the replay's markings moves dy by |12-16| cm at +-0.5 m, +-5 and -10 deg, the replay's image
+  with the town's markings removes 10-14 cm of it; the fused vertex colours have them 35-49
+  grey levels too dark and smeared), the holes (43 % of the pixels: the sky and everything
+  beyond the fused 15 m as a row-mean grey band; |5-14| cm, the most at +15 deg) and the
+  sidewalk (|3-8| cm at -1, -0.5 m and -15 deg); asphalt, grass, sky, buildings, trees
+  under 3 cm. The ground texture alone (markings fixed, holes not) took gt_labels'
+  closed-loop gap from -0.089 to -0.073 [-0.115, -0.034]; with the far views it is within
+  the target (the closed bullet below); after both every swap is under 3.8 cm;
+- closed (``--parts closed --episodes 40 --controllers
+  pure-pursuit,zero,/tmp/lap3/t_gt_labels/best.pt``, after, load 11-14): gt_labels replay
+  0.716 [0.619, 0.822] / town 0.725 [0.631, 0.833], replay - town -0.009 [-0.031, +0.016]
+  (before -0.089 [-0.133, -0.048]; its paths in the town's lanes 0.740); zero 0.397 / 0.355
+  (+0.041 [-0.012, +0.105], the same as before: it sees no image); pure-pursuit 1.000 /
+  1.000; Spearman 1.0; vo_multi (``--controllers /tmp/lap3/t_vo_multi/best.pt``, load
+  12-18) 0.774 [0.689, 0.849] / 0.760 [0.676, 0.849], +0.014 [-0.024, +0.057]: every
+  controller within 0.05, the same ranking over the four. Without the ground decimation the
+  same run gave gt_labels 0.717, -0.008 [-0.031, +0.017].
 
 Figures on /tmp/replay/map (the 3-lap town1 map of /tmp/lap3 densified with the defaults: 2.23 M
 triangles), load average 19-27 on the 2 shared cores, so per CPU second where it says so:
@@ -67,8 +106,8 @@ triangles), load average 19-27 on the 2 shared cores, so per CPU second where it
   raster took its height from the mesh, the far side's colour, and the lane width from roads of
   at most 8 m: width 3.75, centre 0.23 / 0.55 / 1.34, left 0.25 / 0.35 / 2.18, right 0.32 /
   0.60 / 1.70);
-- fidelity (``--poses 32``, vo_multi): PSNR 19.2 dB at the reference pose, 18.7 at 2 m, 19.0 at
-  15 deg; SSIM 0.68 / 0.65 / 0.67; median |dy replay - dy town| 7-12 cm at every offset (p90
+- fidelity (``--poses 32``, vo_multi; evenly spaced stations then): PSNR 19.2 dB at the
+  reference pose, 18.7 at 2 m, 19.0 at 15 deg; SSIM 0.68 / 0.65 / 0.67; median |dy replay - dy town| 7-12 cm at every offset (p90
   18-28 cm), correlation 0.92-0.97 (measured level; the reference's roll and pitch, now
   applied, are 0.26 deg median here: 19.54 against 19.50 dB level at 16 poses);
 - closed (``--episodes 15``, load 12-15, far cells simplified), in lane replay / town [95 %

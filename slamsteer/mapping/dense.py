@@ -12,6 +12,13 @@ For each keyframe of each run (DESIGN.md section 5 map, the run's images and ``c
 3. the depth and the left colours are integrated into Open3D's tensor ``VoxelBlockGrid`` (TSDF,
    weight, colour) along the keyframe's optimised pose ``map_from_cam``.
 
+After the mesh (``DenseConfig.ground_texture``, ``far_views``): the ground's top-down texture
+``dense/ground.npz`` (:func:`build_ground_texture`: every keyframe's full-size left image
+projected onto the mesh's ground, unoccluded, the nearest views weighted most; and the ground's
+triangles decimated, :func:`decimate_ground`) and the reference run's keyframe images, small,
+``dense/far.npz`` (:func:`far_views`), which the replay draws the ground and the holes from.
+``slamsteer densify MAP --ground-only`` makes just these two for a densified map.
+
 The runs of a map fill each other's holes: one grid for all of them. Marching cubes then gives
 a mesh in the MAP frame (the first left camera of the base run, OpenCV axes, metres), its
 vertices and triangles sorted (:func:`canonical_order`: the same mesh is the same file), written

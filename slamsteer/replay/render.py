@@ -8,7 +8,9 @@ camera frame, the centre of pixel (0, 0) at (0, 0); :func:`slamsteer.sim.render.
   ``cell_m`` squares of the ground plane so each camera draws only the cells whose boxes meet
   its frustum cut at ``range_m`` (the town renderer's frustum test), a glFlush after each
   camera so llvmpipe shades it while the next is set up, colours interpolated per vertex, no
-  lighting (the colours are the recorded images'); one ``glReadPixels`` per batch;
+  lighting (the colours are the recorded images'); one ``glReadPixels`` per batch; with a
+  map's ground texture (``ground``: :class:`slamsteer.mapping.dense.GroundTexture`) the
+  ground's triangles take their colour from it per pixel (trilinear) instead;
 - :class:`RaycastRenderer`: Open3D's Embree ``RaycastingScene``, the colour of a hit
   interpolated from its triangle's vertices by the hit's barycentric coordinates.
 
@@ -20,6 +22,14 @@ second against 39 for the full mesh in the same run, its images 33 dB from the f
 In the drive loop a camera costs about 10 ms of CPU in the GL draw (llvmpipe's geometry work
 for the ~54 k triangles it draws: the bound; the vertices numbered in first-use order save 10-12 %
 of it) and 1.9 ms in the backdrop of its holes (``eval/bench_replay.py``, the speed part).
+
+Why the texture and the views (``python -m eval.bench_replay --parts fidelity``, a learned
+controller's dy on the replay against on the town render at the closed loop's stations): the
+fused mesh's vertex colours (one per 0.2 m voxel, smeared along grazing rays) lose the lane
+markings, and the row-mean backdrop turns the sky and the scene beyond the fused 15 m into a
+grey band; both bias dy and halve its answer to an offset. Painting the holes from the nearest
+recorded keyframe (:class:`Backdrop`'s views) and the ground from its top-down texture remove
+most of it (the figures are in ``eval/bench_replay.py``).
 
 Both return :class:`ReplayImages`: ``rgb`` (B, H, W, 3) uint8 and ``hole`` (B, H, W) bool, the
 pixels no triangle covers (they show the :class:`Backdrop` when the renderer has one, else
