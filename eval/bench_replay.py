@@ -107,9 +107,10 @@ triangles), load average 19-27 on the 2 shared cores, so per CPU second where it
   at most 8 m: width 3.75, centre 0.23 / 0.55 / 1.34, left 0.25 / 0.35 / 2.18, right 0.32 /
   0.60 / 1.70);
 - fidelity (``--poses 32``, vo_multi; evenly spaced stations then): PSNR 19.2 dB at the
-  reference pose, 18.7 at 2 m, 19.0 at 15 deg; SSIM 0.68 / 0.65 / 0.67; median |dy replay - dy town| 7-12 cm at every offset (p90
-  18-28 cm), correlation 0.92-0.97 (measured level; the reference's roll and pitch, now
-  applied, are 0.26 deg median here: 19.54 against 19.50 dB level at 16 poses);
+  reference pose, 18.7 at 2 m, 19.0 at 15 deg; SSIM 0.68 / 0.65 / 0.67; median |dy replay -
+  dy town| 7-12 cm at every offset (p90 18-28 cm), correlation 0.92-0.97 (measured level;
+  the reference's roll and pitch, now applied, are 0.26 deg median here: 19.54 against 19.50
+  dB level at 16 poses);
 - closed (``--episodes 15``, load 12-15, far cells simplified), in lane replay / town [95 %
   intervals], and the paired difference replay - town [its interval, resampling the same
   episodes for both]: pure-pursuit 1.000 / 1.000 (+0.000); zero 0.416 [0.28, 0.58] / 0.443
