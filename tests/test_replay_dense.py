@@ -195,3 +195,27 @@ def test_the_ground_texture_keeps_the_lane_markings_the_mesh_colours_lose(dense_
     print(f"marking - asphalt grey: texture {tex_contrast:.1f}, vertex colours {mesh_contrast:.1f}")
     assert tex_contrast > 70.0  # measured 84.3
     assert tex_contrast > mesh_contrast + 15.0  # measured 57.5 for the vertex colours
+
+
+def test_densify_ground_only_adds_the_texture_and_views_to_a_densified_map(dense_map, tmp_path):
+    """``slamsteer densify MAP --ground-only`` on a map densified without them writes
+    dense/ground.npz and far.npz (the same texture as densify's) and leaves the mesh alone."""
+    from slamsteer.mapping.dense import load_ground_texture
+
+    _, path, _ = dense_map
+    copy = tmp_path / "map"
+    shutil.copytree(path, copy)
+    for name in ("ground.npz", "far.npz"):
+        (copy / "dense" / name).unlink()
+    mesh_before = (copy / "dense" / "mesh.ply").read_bytes()
+    cfg = tmp_path / "dense.yaml"
+    DENSE.save(cfg)
+    cmd = [sys.executable, "-m", "slamsteer.cli", "densify", str(copy), "--ground-only"]
+    done = subprocess.run([*cmd, "-c", str(cfg), "-q"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "ground.npz" in done.stdout and len(done.stdout.strip().splitlines()) == 1
+    assert (copy / "dense" / "far.npz").is_file()
+    assert (copy / "dense" / "mesh.ply").read_bytes() == mesh_before
+    a, b = load_ground_texture(copy), load_ground_texture(path)
+    np.testing.assert_array_equal(a.rgba, b.rgba)
+    np.testing.assert_array_equal(a.ground_triangles, b.ground_triangles)

@@ -249,11 +249,13 @@ class Backdrop:
         for i in range(b):
             where = np.flatnonzero(hole[i])
             if len(where):
-                _, R = self._key(K, w, h, poses[i])
-                colour = self._colours(ray[where], R)
-                if self.views is not None:
-                    self._from_view(colour, ray[where], np.asarray(poses[i], np.float64))
-                rgb[i].reshape(-1, 3)[where] = colour
+                out = rgb[i].reshape(-1, 3)
+                if self.views is not None:  # the view's pixels; the row colours for the rest
+                    rest = self._from_view(out, where, ray, np.asarray(poses[i], np.float64))
+                    where = where[rest]
+                if len(where):
+                    _, R = self._key(K, w, h, poses[i])
+                    out[where] = self._colours(ray[where], R)
 
     def nearest_view(self, pose: np.ndarray) -> int | None:
         """Index of the view for a camera ``pose`` (4, 4 world_from_cam): the nearest by
@@ -265,14 +267,17 @@ class Backdrop:
         ok = np.flatnonzero(cos > np.cos(np.radians(VIEW_MAX_DEG)))
         return int(idx[ok[0]]) if len(ok) else None
 
-    def _from_view(self, colour: np.ndarray, ray: np.ndarray, pose: np.ndarray) -> None:
-        """Overwrite ``colour`` (P, 3) of camera rays ``ray`` (P, 3) of a camera ``pose`` with
-        the nearest view's pixels in the same world directions, where it sees them."""
+    def _from_view(
+        self, out: np.ndarray, where: np.ndarray, ray: np.ndarray, pose: np.ndarray
+    ) -> np.ndarray:
+        """Paint the pixels ``where`` (P,) of ``out`` (H * W, 3) of a camera ``pose`` (its rays
+        ``ray`` (H * W, 3)) with the nearest view's pixels in the same world directions, where
+        it sees them; returns the (P,) bool mask of those it did not paint."""
         k = self.nearest_view(pose)
         if k is None:
-            return
+            return np.ones(len(where), bool)
         images, poses, vk = self.views
-        d = ray @ (poses[k, :3, :3].T @ pose[:3, :3]).T  # the directions in the view's frame
+        d = ray[where] @ (poses[k, :3, :3].T @ pose[:3, :3]).T  # directions in the view's frame
         size = images.shape[1]
         with np.errstate(divide="ignore", invalid="ignore"):
             u = np.rint(vk[0, 0] * d[:, 0] / d[:, 2] + vk[0, 2])
@@ -280,7 +285,8 @@ class Backdrop:
         ok = d[:, 2] > 0  # beyond the view's edges: its edge pixel (the far scene runs on)
         u = u[ok].clip(0, images.shape[2] - 1).astype(np.int64)
         v = v[ok].clip(0, size - 1).astype(np.int64)
-        colour[ok] = images[k, v, u]
+        out[where[ok]] = images[k, v, u]
+        return ~ok
 
 
 class MeshRenderer:
