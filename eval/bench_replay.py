@@ -69,7 +69,15 @@ decimated 870,724 -> 130,607 triangles, and 863 far views; 210 + 170 + 53 s, loa
   1.000; Spearman 1.0; vo_multi (``--controllers /tmp/lap3/t_vo_multi/best.pt``, load
   12-18) 0.774 [0.689, 0.849] / 0.760 [0.676, 0.849], +0.014 [-0.024, +0.057]: every
   controller within 0.05, the same ranking over the four. Without the ground decimation the
-  same run gave gt_labels 0.717, -0.008 [-0.031, +0.017].
+  same run gave gt_labels 0.717, -0.008 [-0.031, +0.017];
+- speed (``--parts speed --episodes 15 --checkpoint t_vo_multi``, before / after run
+  alternately, two rounds, load 9-11): CPU per step 13.40 / 12.80 and 12.91 / 14.00 ms
+  (27.0 / 34.2 and 30.6 / 27.0 steps/s): the same within the load's noise. The texture and
+  the views cost about what the ground's decimation saves: the fused ground textured
+  (``--no-ground-decimation``) 18.59 ms against 14.93 / 15.82 before / after in that round;
+  the holes' row colours only where no view paints them saves a little more, the pixels
+  bit-identical (64 shifted and turned renders). 200 steps/s stays out of reach on these
+  cores (llvmpipe's geometry work on the 1.49 M triangles left).
 
 Figures on /tmp/replay/map (the 3-lap town1 map of /tmp/lap3 densified with the defaults: 2.23 M
 triangles), load average 19-27 on the 2 shared cores, so per CPU second where it says so:
@@ -1026,6 +1034,12 @@ def main(argv: list[str] | None = None) -> None:
         help="the replay's holes in the row colours, not from the map's nearest recorded view",
     )
     ap.add_argument(
+        "--lod-m",
+        type=float,
+        default=8.0,
+        help="the replay world's far cells from the simplified copy beyond this (m; 0: never)",
+    )
+    ap.add_argument(
         "--no-ground-decimation",
         action="store_true",
         help="the textured ground from the fused triangles, not the map's decimated copy",
@@ -1054,6 +1068,7 @@ def main(argv: list[str] | None = None) -> None:
         ground_texture=not args.no_ground_texture,
         far_views=not args.no_far_views,
         ground_decimated=not args.no_ground_decimation,
+        lod_m=None if args.lod_m <= 0 else args.lod_m,
     )
     print(
         f"replay world {args.map}: {len(world.triangles)} triangles, route "

@@ -122,7 +122,10 @@ class ReplayWorld:
     the :class:`Corridor`; ``range_m`` the renderer's view distance; ``lod_m``: cells farther
     than this are drawn from the renderer's simplified copy (None: the full mesh everywhere;
     on the 3-lap town1 map 15 m draws 95 cameras per CPU second instead of 39, its images
-    33 dB from the full mesh's: ``python -m eval.bench_replay --parts renderers``);
+    33 dB from the full mesh's: ``python -m eval.bench_replay --parts renderers``; with the
+    ground textured the far cells change the images less, so 8 m: 10.35 ms of CPU per 256
+    camera against 14.32 at 15 m, its observations 42.7 dB from 15 m's, gt_labels' dy 0.22 cm
+    median apart, 1.25 max, 64 stations; without the texture 8 m was 35.1 dB);
     ``ground_texture``: draw the ground from the map's :class:`~slamsteer.mapping.dense.
     GroundTexture` where it has one (False: the mesh's vertex colours everywhere);
     ``far_views``: paint the mesh's holes from the map's nearest recorded view
@@ -139,7 +142,7 @@ class ReplayWorld:
         map_path: str | os.PathLike,
         corridor_config: CorridorConfig | None = None,
         range_m: float = 40.0,
-        lod_m: float | None = 15.0,
+        lod_m: float | None = 8.0,
         ground_texture: bool = True,
         far_views: bool = True,
         ground_decimated: bool = True,
