@@ -76,8 +76,15 @@ decimated 870,724 -> 130,607 triangles, and 863 far views; 210 + 170 + 53 s, loa
   the views cost about what the ground's decimation saves: the fused ground textured
   (``--no-ground-decimation``) 18.59 ms against 14.93 / 15.82 before / after in that round;
   the holes' row colours only where no view paints them saves a little more, the pixels
-  bit-identical (64 shifted and turned renders). 200 steps/s stays out of reach on these
-  cores (llvmpipe's geometry work on the 1.49 M triangles left).
+  bit-identical (64 shifted and turned renders). Then far cells from 8 m instead of 15
+  (``--lod-m``, the world's default since): the same command, alternately, ``--lod-m 15`` /
+  ``8``: 13.00 / 10.43 ms (17.4 / 27.3 steps/s, load 13-23) and 12.76 / 12.70 ms (30.1 /
+  59.8 steps/s, load 7.5-12, the 15 m run beside a closed-loop run of mine): in the loop the
+  CPU gain shows in one round of two; per 256 camera, 64 stations, best of two: 14.32 / 10.35
+  ms. The closed loop with it (the closed command above, load 8-24): gt_labels 0.715 [0.617,
+  0.819] / 0.725, -0.011 [-0.031, +0.012]; vo_multi 0.772 [0.686, 0.850] / 0.760, +0.012
+  [-0.025, +0.054]; zero and pure-pursuit as above; Spearman 1.0. 200 steps/s stays out of
+  reach on these shared cores (llvmpipe's geometry work).
 
 Figures on /tmp/replay/map (the 3-lap town1 map of /tmp/lap3 densified with the defaults: 2.23 M
 triangles), load average 19-27 on the 2 shared cores, so per CPU second where it says so:

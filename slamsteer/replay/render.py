@@ -18,7 +18,9 @@ camera frame, the centre of pixel (0, 0) at (0, 0); :func:`slamsteer.sim.render.
 the 3-lap town1 map (2.23 M triangles, 256x256) GL draws 47 cameras per CPU second, ray
 casting 25 (the town's renderer 129); the replay world uses :class:`MeshRenderer`, with the
 cells beyond 15 m drawn from a copy merged into 0.6 m cubes (``lod_m``): 95 cameras per CPU
-second against 39 for the full mesh in the same run, its images 33 dB from the full mesh's.
+second against 39 for the full mesh in the same run, its images 33 dB from the full mesh's
+(with the ground textured the world's default is 8 m: :class:`slamsteer.replay.world.
+ReplayWorld`).
 In the drive loop a camera costs about 10 ms of CPU in the GL draw (llvmpipe's geometry work
 for the ~54 k triangles it draws: the bound; the vertices numbered in first-use order save 10-12 %
 of it) and 1.9 ms in the backdrop of its holes (``eval/bench_replay.py``, the speed part).
