@@ -40,7 +40,8 @@ so the load average is printed beside every timing):
 
 Why gt_labels drove worse on the replay, and the fix (/tmp/replay4/map: /tmp/replay/map with
 ``slamsteer densify MAP --ground-only``: the ground texture, 2.61 M texels of 8 cm, its ground
-decimated 870,724 -> 130,607 triangles, and 863 far views; 210 + 170 + 53 s, load 10-14):
+decimated 870,724 -> 130,607 triangles, and 863 far views; 210 + 170 + 53 s, load 10-14;
+far cells from 15 m in the fidelity and the first closed runs, from 8 m in the last ones):
 
 - fidelity (``--parts fidelity --episodes 40 --stations 3 --checkpoint t_gt_labels``, 120
   stations, 57 on corners, load 13-18), before (``--no-ground-texture --no-far-views
