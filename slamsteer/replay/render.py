@@ -8,7 +8,9 @@ camera frame, the centre of pixel (0, 0) at (0, 0); :func:`slamsteer.sim.render.
   ``cell_m`` squares of the ground plane so each camera draws only the cells whose boxes meet
   its frustum cut at ``range_m`` (the town renderer's frustum test), a glFlush after each
   camera so llvmpipe shades it while the next is set up, colours interpolated per vertex, no
-  lighting (the colours are the recorded images'); one ``glReadPixels`` per batch;
+  lighting (the colours are the recorded images'); one ``glReadPixels`` per batch; with a
+  map's ground texture (``ground``: :class:`slamsteer.mapping.dense.GroundTexture`) the
+  ground's triangles take their colour from it per pixel (trilinear) instead;
 - :class:`RaycastRenderer`: Open3D's Embree ``RaycastingScene``, the colour of a hit
   interpolated from its triangle's vertices by the hit's barycentric coordinates.
 
@@ -16,10 +18,20 @@ camera frame, the centre of pixel (0, 0) at (0, 0); :func:`slamsteer.sim.render.
 the 3-lap town1 map (2.23 M triangles, 256x256) GL draws 47 cameras per CPU second, ray
 casting 25 (the town's renderer 129); the replay world uses :class:`MeshRenderer`, with the
 cells beyond 15 m drawn from a copy merged into 0.6 m cubes (``lod_m``): 95 cameras per CPU
-second against 39 for the full mesh in the same run, its images 33 dB from the full mesh's.
+second against 39 for the full mesh in the same run, its images 33 dB from the full mesh's
+(with the ground textured the world's default is 8 m: :class:`slamsteer.replay.world.
+ReplayWorld`).
 In the drive loop a camera costs about 10 ms of CPU in the GL draw (llvmpipe's geometry work
 for the ~54 k triangles it draws: the bound; the vertices numbered in first-use order save 10-12 %
 of it) and 1.9 ms in the backdrop of its holes (``eval/bench_replay.py``, the speed part).
+
+Why the texture and the views (``python -m eval.bench_replay --parts fidelity``, a learned
+controller's dy on the replay against on the town render at the closed loop's stations): the
+fused mesh's vertex colours (one per 0.2 m voxel, smeared along grazing rays) lose the lane
+markings, and the row-mean backdrop turns the sky and the scene beyond the fused 15 m into a
+grey band; both bias dy and halve its answer to an offset. Painting the holes from the nearest
+recorded keyframe (:class:`Backdrop`'s views) and the ground from its top-down texture remove
+most of it (the figures are in ``eval/bench_replay.py``).
 
 Both return :class:`ReplayImages`: ``rgb`` (B, H, W, 3) uint8 and ``hole`` (B, H, W) bool, the
 pixels no triangle covers (they show the :class:`Backdrop` when the renderer has one, else
@@ -32,6 +44,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from slamsteer.mapping.dense import ground_weights
 
 #: Background of the pixels no triangle covers (RGB uint8): a mid grey.
 BACKGROUND = (128, 128, 128)
@@ -56,6 +70,47 @@ void main() {
     f_color = vec4(v_color, 1.0);
 }
 """
+
+
+#: The same program with the ground drawn from a top-down texture
+#: (:class:`slamsteer.mapping.dense.GroundTexture`, colours premultiplied by their alpha): a
+#: vertex's ``in_ground`` (1 on the ground, 0 elsewhere, interpolated over its triangles)
+#: blends the texture over its vertex colour where the texture has one.
+_VERTEX_GROUND = """
+#version 330
+uniform mat4 clip_from_world;
+uniform mat4 uv_from_world;
+in vec3 in_position;
+in vec3 in_color;
+in float in_ground;
+out vec3 v_color;
+out vec2 v_uv;
+out float v_ground;
+void main() {
+    v_color = in_color;
+    v_ground = in_ground;
+    v_uv = (uv_from_world * vec4(in_position, 1.0)).xy;
+    gl_Position = clip_from_world * vec4(in_position, 1.0);
+}
+"""
+
+_FRAGMENT_GROUND = """
+#version 330
+uniform sampler2D ground;
+in vec3 v_color;
+in vec2 v_uv;
+in float v_ground;
+out vec4 f_color;
+void main() {
+    vec4 t = texture(ground, v_uv);
+    f_color = vec4(v_color * (1.0 - v_ground * t.a) + v_ground * t.rgb, 1.0);
+}
+"""
+
+#: The backdrop's views (:class:`Backdrop`): how many nearest by position are candidates, and
+#: the largest angle (deg) between a candidate's optical axis and the camera's.
+VIEW_CANDIDATES = 8
+VIEW_MAX_DEG = 40.0
 
 
 @dataclass
@@ -123,9 +178,21 @@ class Backdrop:
     """What the holes of a render show: the recorded images' mean colour per image row of what
     the mesh left out (``rgb`` (H, 3), 0..255, rows of images of intrinsics ``K``; the sky and
     the far scene), looked up by each pixel's elevation above the camera's horizon (the
-    recording's camera was level on the car, so a row is an elevation angle)."""
+    recording's camera was level on the car, so a row is an elevation angle). With ``views``
+    ((N, S, S, 3) uint8 recorded images, their ``world_from_cam`` (N, 4, 4), their intrinsics
+    (3, 3); :class:`slamsteer.mapping.dense.FarViews`), a hole shows the pixel of the nearest
+    view facing within :data:`VIEW_MAX_DEG` of the camera (among the :data:`VIEW_CANDIDATES`
+    nearest by position) that looks the same way, as if the far scene were at infinity (beyond
+    the view's edges its edge pixel; behind it, or with no such view, the row colour)."""
 
-    def __init__(self, rgb: np.ndarray, K: np.ndarray) -> None:
+    def __init__(self, rgb: np.ndarray, K: np.ndarray, views=None) -> None:
+        self.views = None
+        if views is not None:  # (images (N, S, S, 3), world_from_cam (N, 4, 4), K (3, 3))
+            from scipy.spatial import cKDTree
+
+            images, poses, view_K = views
+            self.views = (np.asarray(images), np.asarray(poses, np.float64), np.asarray(view_K))
+            self._view_tree = cKDTree(self.views[1][:, :3, 3])
         self.rgb = np.asarray(rgb, np.float32).copy()
         empty = ~self.rgb.any(axis=1)  # rows where every recorded pixel was fused: no mean
         if empty.any() and not empty.all():  # take the nearest row that has one
@@ -177,15 +244,51 @@ class Backdrop:
 
     def fill(self, rgb: np.ndarray, hole: np.ndarray, poses: np.ndarray, K: np.ndarray) -> None:
         """Paint the ``hole`` pixels of ``rgb`` (B, H, W, 3) in place for cameras ``poses``
-        (B, 4, 4 world_from_cam, z up) of intrinsics ``K``: the pixels of :meth:`image`,
-        computed for the holes only."""
+        (B, 4, 4 world_from_cam, z up) of intrinsics ``K``: the pixels of :meth:`image` (with
+        ``views``: of the nearest view where it sees them), computed for the holes only."""
         b, h, w = hole.shape
         ray = self._grid(K, w, h).reshape(-1, 3)
         for i in range(b):
             where = np.flatnonzero(hole[i])
             if len(where):
-                _, R = self._key(K, w, h, poses[i])
-                rgb[i].reshape(-1, 3)[where] = self._colours(ray[where], R)
+                out = rgb[i].reshape(-1, 3)
+                if self.views is not None:  # the view's pixels; the row colours for the rest
+                    rest = self._from_view(out, where, ray, np.asarray(poses[i], np.float64))
+                    where = where[rest]
+                if len(where):
+                    _, R = self._key(K, w, h, poses[i])
+                    out[where] = self._colours(ray[where], R)
+
+    def nearest_view(self, pose: np.ndarray) -> int | None:
+        """Index of the view for a camera ``pose`` (4, 4 world_from_cam): the nearest by
+        position among :data:`VIEW_CANDIDATES` whose optical axis is within
+        :data:`VIEW_MAX_DEG` of the camera's; None when none is."""
+        _, idx = self._view_tree.query(pose[:3, 3], k=min(VIEW_CANDIDATES, len(self.views[1])))
+        idx = np.atleast_1d(idx)
+        cos = self.views[1][idx, :3, 2] @ pose[:3, 2]
+        ok = np.flatnonzero(cos > np.cos(np.radians(VIEW_MAX_DEG)))
+        return int(idx[ok[0]]) if len(ok) else None
+
+    def _from_view(
+        self, out: np.ndarray, where: np.ndarray, ray: np.ndarray, pose: np.ndarray
+    ) -> np.ndarray:
+        """Paint the pixels ``where`` (P,) of ``out`` (H * W, 3) of a camera ``pose`` (its rays
+        ``ray`` (H * W, 3)) with the nearest view's pixels in the same world directions, where
+        it sees them; returns the (P,) bool mask of those it did not paint."""
+        k = self.nearest_view(pose)
+        if k is None:
+            return np.ones(len(where), bool)
+        images, poses, vk = self.views
+        d = ray[where] @ (poses[k, :3, :3].T @ pose[:3, :3]).T  # directions in the view's frame
+        size = images.shape[1]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.rint(vk[0, 0] * d[:, 0] / d[:, 2] + vk[0, 2])
+            v = np.rint(vk[1, 1] * d[:, 1] / d[:, 2] + vk[1, 2])
+        ok = d[:, 2] > 0  # beyond the view's edges: its edge pixel (the far scene runs on)
+        u = u[ok].clip(0, images.shape[2] - 1).astype(np.int64)
+        v = v[ok].clip(0, size - 1).astype(np.int64)
+        out[where[ok]] = images[k, v, u]
+        return ~ok
 
 
 class MeshRenderer:
@@ -193,13 +296,17 @@ class MeshRenderer:
 
     ``positions`` (V, 3) float32 metres and ``colors`` (V, 3) float32 RGB in [0, 1] in a world
     frame whose ground is the plane of coordinates 0 and 1 (z up), ``triangles`` (T, 3).
-    ``backdrop``: (rgb, K) of a :class:`Backdrop` for the holes; ``height_at``: a function of
-    camera positions (B, 2) giving the road's height (B,) m there, added to the cameras' z (the
-    drive loop's poses are planar; a map's road is not exactly); ``tilt_at``: a function of
-    camera positions (B, 2) giving (B, 3, 3) rotations (world frame, no yaw) applied to the
-    cameras' orientations, the road's slope and the recorded car's roll and pitch there;
+    ``backdrop``: (rgb, K) or (rgb, K, views) of a :class:`Backdrop` for the holes;
+    ``height_at``: a function of camera positions (B, 2) giving the road's height (B,) m there,
+    added to the cameras' z (the drive loop's poses are planar; a map's road is not exactly);
+    ``tilt_at``: a function of camera positions (B, 2) giving (B, 3, 3) rotations (world
+    frame, no yaw) applied to the cameras' orientations, the road's slope and the recorded
+    car's roll and pitch there;
     ``lod_m``: a cell whose box is farther than this from the camera is drawn from a copy of the
-    mesh merged into ``lod_voxel_m`` cubes (:func:`simplify`; None: never)."""
+    mesh merged into ``lod_voxel_m`` cubes (:func:`simplify`; None: never); ``ground``: (a
+    :class:`slamsteer.mapping.dense.GroundTexture`, its ``tex_from_world`` (4, 4) from this
+    world frame) draws the ground's triangles (:func:`ground_weights`) from that texture,
+    trilinear, instead of their vertex colours (None: vertex colours everywhere)."""
 
     def __init__(
         self,
@@ -209,11 +316,12 @@ class MeshRenderer:
         cell_m: float = 8.0,
         range_m: float = 40.0,
         max_stack_pixels: int = 8192,
-        backdrop: tuple[np.ndarray | None, np.ndarray | None] = (None, None),
+        backdrop: tuple = (None, None),
         height_at=None,
         tilt_at=None,
         lod_m: float | None = None,
         lod_voxel_m: float = 0.6,
+        ground=None,
     ) -> None:
         import moderngl
 
@@ -228,6 +336,8 @@ class MeshRenderer:
             ) from None
         self.lod_m = lod_m
         lod = None if lod_m is None else simplify(positions, colors, triangles, lod_voxel_m)
+        self.ground = None if ground is None else ground[0]
+        self.tex_from_world = None if ground is None else np.asarray(ground[1], np.float64)
         with self.ctx:
             self._setup(positions, colors, triangles, cell_m, range_m, max_stack_pixels, lod)
         self.backdrop = Backdrop(*backdrop) if backdrop[0] is not None else None
@@ -246,13 +356,29 @@ class MeshRenderer:
         self.cell_start = start * 3
         self.cell_count = count * 3
         self.max_stack_pixels = max_stack_pixels
-        self.prog = self.ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
+        g = self.ground
+        if g is None:
+            self.prog = self.ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
+            layout, names = "3f 3f", ("in_position", "in_color")
+        else:
+            self.prog = self.ctx.program(
+                vertex_shader=_VERTEX_GROUND, fragment_shader=_FRAGMENT_GROUND
+            )
+            layout, names = "3f 3f 1f", ("in_position", "in_color", "in_ground")
+            self._upload_ground(g)
         data = np.concatenate([positions, np.asarray(colors, np.float32)], axis=1)
+        if g is not None:
+            weight = ground_weights(positions, tri, g, self.tex_from_world)
+            self.ground_vertices = int(np.count_nonzero(weight))
+            data = np.concatenate([data, weight[:, None]], axis=1)
         if lod is not None:  # the simplified copy after the full mesh, in the same cells
             lp, lc, lt = lod
             ltri, lkeys, lstart, lcount, _ = sort_into_cells(lp, lt, cell_m)
             ltri, lorder = first_use_order(ltri, len(lp))
             lp, lc = lp[lorder], lc[lorder]
+            if g is not None:
+                lw = ground_weights(lp, ltri, g, self.tex_from_world)
+                lc = np.concatenate([lc, lw[:, None]], axis=1)
             where = {tuple(k): j for j, k in enumerate(keys)}
             self.lod_start = np.zeros(len(keys), np.int64)
             self.lod_count = np.zeros(len(keys), np.int64)
@@ -266,11 +392,26 @@ class MeshRenderer:
             self.lod_triangles = len(ltri)
         self.vbo = self.ctx.buffer(np.ascontiguousarray(data, np.float32).tobytes())
         self.ibo = self.ctx.buffer(np.ascontiguousarray(tri, np.int32).tobytes())
-        self.vao = self.ctx.vertex_array(
-            self.prog, [(self.vbo, "3f 3f", "in_position", "in_color")], self.ibo, 4
-        )
+        self.vao = self.ctx.vertex_array(self.prog, [(self.vbo, layout, *names)], self.ibo, 4)
         self._targets: dict[tuple[int, int, int], tuple] = {}
         self.triangles = len(tri)
+
+    def _upload_ground(self, g) -> None:
+        """The ground texture (premultiplied RGBA, trilinear mip-mapped) and the matrix taking
+        world points to its texture coordinates."""
+        rows, cols = g.height.shape
+        rgba = np.asarray(g.rgba, np.uint16)
+        rgba[..., :3] = (rgba[..., :3] * rgba[..., 3:] + 127) // 255  # premultiplied
+        self.ground_tex = self.ctx.texture((cols, rows), 4, rgba.astype(np.uint8).tobytes())
+        self.ground_tex.build_mipmaps()
+        self.ground_tex.filter = (self.ctx.LINEAR_MIPMAP_LINEAR, self.ctx.LINEAR)
+        self.ground_tex.repeat_x = self.ground_tex.repeat_y = False
+        uv = np.zeros((4, 4))
+        uv[0] = self.tex_from_world[0] / (g.resolution_m * cols)
+        uv[1] = self.tex_from_world[1] / (g.resolution_m * rows)
+        uv[3, 3] = 1.0
+        self.prog["uv_from_world"].write(uv.astype(np.float32).T.tobytes())
+        self.prog["ground"].value = 0
 
     def _target(self, width: int, height: int, tiles: int):
         key = (width, height, tiles)
@@ -348,6 +489,8 @@ class MeshRenderer:
             self.ctx.enable(self.ctx.DEPTH_TEST)
             self.ctx.disable(self.ctx.CULL_FACE)
             fbo.clear(*bg, 0.0, depth=1.0)
+            if self.ground is not None:
+                self.ground_tex.use(0)
             for b in range(len(group)):
                 fbo.viewport = (0, b * height, width, height)
                 clip = (P @ cam_from_world[g0 + b]).astype(np.float32)
@@ -379,6 +522,8 @@ class MeshRenderer:
             depth.release()
         self._targets.clear()
         self.vao.release()
+        if self.ground is not None:
+            self.ground_tex.release()
         self.vbo.release()
         self.ibo.release()
         self.prog.release()

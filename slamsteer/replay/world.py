@@ -122,7 +122,17 @@ class ReplayWorld:
     the :class:`Corridor`; ``range_m`` the renderer's view distance; ``lod_m``: cells farther
     than this are drawn from the renderer's simplified copy (None: the full mesh everywhere;
     on the 3-lap town1 map 15 m draws 95 cameras per CPU second instead of 39, its images
-    33 dB from the full mesh's: ``python -m eval.bench_replay --parts renderers``)."""
+    33 dB from the full mesh's: ``python -m eval.bench_replay --parts renderers``; with the
+    ground textured the far cells change the images less, so 8 m: 10.35 ms of CPU per 256
+    camera against 14.32 at 15 m, its observations 42.7 dB from 15 m's, gt_labels' dy 0.22 cm
+    median apart, 1.25 max, 64 stations; without the texture 8 m was 35.1 dB);
+    ``ground_texture``: draw the ground from the map's :class:`~slamsteer.mapping.dense.
+    GroundTexture` where it has one (False: the mesh's vertex colours everywhere);
+    ``far_views``: paint the mesh's holes from the map's nearest recorded view
+    (:class:`~slamsteer.mapping.dense.FarViews`) where it has them (False: the row colours);
+    ``ground_decimated``: draw the textured ground from the map's decimated copy where it has
+    one (:func:`~slamsteer.mapping.dense.decimate_ground`; False: the fused triangles). The
+    corridor is always made from the fused mesh (``positions``, ``colors``, ``triangles``)."""
 
     kind = "replay"
     off_road_reason = OFF_MAP_REASON
@@ -132,9 +142,17 @@ class ReplayWorld:
         map_path: str | os.PathLike,
         corridor_config: CorridorConfig | None = None,
         range_m: float = 40.0,
-        lod_m: float | None = 15.0,
+        lod_m: float | None = 8.0,
+        ground_texture: bool = True,
+        far_views: bool = True,
+        ground_decimated: bool = True,
     ) -> None:
-        from slamsteer.mapping.dense import load_mesh, mesh_path
+        from slamsteer.mapping.dense import (
+            load_far_views,
+            load_ground_texture,
+            load_mesh,
+            mesh_path,
+        )
         from slamsteer.mapping.store import load_map
         from slamsteer.sim.town import Route
         from slamsteer.sim.vehicle import VehicleParams
@@ -148,6 +166,35 @@ class ReplayWorld:
         self.positions = self.frame.to_ground(mesh.positions).astype(np.float32)
         self.colors = mesh.colors
         self.triangles = mesh.triangles
+        self.ground = load_ground_texture(self.path) if ground_texture else None
+        self.render_mesh = (self.positions, self.colors, self.triangles)
+        g = self.ground
+        if ground_decimated and g is not None and g.replaced is not None:
+            if len(g.replaced) != len(self.triangles):
+                raise UserError(
+                    f"{self.path}: dense/ground.npz belongs to another mesh; make it again with: "
+                    f"slamsteer densify {self.path} --ground-only"
+                )
+            self.render_mesh = (
+                np.concatenate([self.positions, self.frame.to_ground(g.ground_positions)]).astype(
+                    np.float32
+                ),
+                np.concatenate([self.colors, g.ground_colors]).astype(np.float32),
+                np.concatenate(
+                    [self.triangles[~g.replaced], g.ground_triangles + len(self.positions)]
+                ).astype(np.int32),
+            )
+        far = load_far_views(self.path) if far_views else None
+        self.far_views = (
+            None
+            if far is None
+            else (far.images, self.frame.ground_from_map @ far.map_from_cam, far.K)
+        )
+        self.tex_from_ground = (
+            None
+            if self.ground is None
+            else self.ground.tex_from_map @ np.linalg.inv(self.frame.ground_from_map)
+        )
         self.range_m = range_m
         self.lod_m = lod_m
         self.config = corridor_config or CorridorConfig()
@@ -217,14 +264,13 @@ class ReplayWorld:
         from slamsteer.replay.render import MeshRenderer
 
         return MeshRenderer(
-            self.positions,
-            self.colors,
-            self.triangles,
+            *self.render_mesh,
             range_m=self.range_m,
-            backdrop=(self.backdrop_rgb, self.backdrop_K),
+            backdrop=(self.backdrop_rgb, self.backdrop_K, self.far_views),
             height_at=self.height_at,
             tilt_at=self.tilt_at,
             lod_m=self.lod_m,
+            ground=None if self.ground is None else (self.ground, self.tex_from_ground),
         )
 
     def height_at(self, xy: np.ndarray) -> np.ndarray:
