@@ -153,6 +153,21 @@ def test_the_k_filter_leaves_out_the_other_k_values_and_run_refuses_bad_ones(cap
         assert rc == 1 and "expected k values" in capsys.readouterr().err
 
 
+def test_paired_change_compares_the_same_episodes_only():
+    def cell(names, inl, cnt):
+        return {"per_episode": {"name": names, "in_lane_steps": inl, "counted_steps": cnt}}
+
+    base = cell(["a", "b", "c", "d"], [10, 10, 5, 0], [10, 10, 10, 10])  # 340-episode cell
+    same = common.paired_change(base, base)
+    assert (same["value"], same["low"], same["high"], same["episodes"]) == (0.0, 0.0, 0.0, 4)
+    grid = cell(["a", "b"], [5, 10], [10, 10])  # a 68-episode prefix: a and b only
+    ch = common.paired_change(grid, base)
+    assert ch["episodes"] == 2 and ch["base"] == 1.0
+    assert ch["value"] == pytest.approx(0.75 - 1.0)  # not against base's 0.625 on all four
+    assert ch["low"] <= ch["value"] <= ch["high"] <= 0.0
+    assert common.paired_change(cell(["x"], [1], [2]), base)["episodes"] == 0
+
+
 def test_label_error_model(tmp_path):
     arc = np.arange(0.0, 400.0, 0.5)
     poses = to_map(line(arc), line(arc)[0])

@@ -91,6 +91,11 @@ def run(ctx: common.Context) -> dict:
                 "val_mae_dy_m": models[k]["val_mae_dy_m"],
                 "in_lane": {cam: c["in_lane"] for cam, c in grid[k].items()},
                 "pooled_over_cameras": common.pooled_in_lane(list(grid[k].values())),
+                "change_from_training_mount": {
+                    cam: common.paired_change(c, grid[k]["none=0"])
+                    for cam, c in grid[k].items()
+                    if cam != "none=0"
+                },
                 "by_road": common.split_by_road(grid[k]["none=0"], road),
             }
             for k in grid

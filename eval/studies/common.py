@@ -625,6 +625,32 @@ def pooled_in_lane(cells: list[dict], bootstrap: int = 2000, seed: int = 0) -> d
     }
 
 
+def paired_change(cell: dict, base: dict, draws: int = 2000, seed: int = 0) -> dict:
+    """The in-lane ratio of ``cell`` less ``base``'s over the episodes both drove (matched by
+    name: a grid cell's 68 are the first 68 of a headline cell's 340), with its 95 % interval
+    from resampling whole episodes, the same draw for both
+    (:func:`eval.bench_replay.paired_difference`): a camera change against the training mount on
+    the same episodes, not on another episode set. {"value", "low", "high", "episodes",
+    "base"}: ``base`` is ``base``'s in-lane ratio on those episodes."""
+    from eval.bench_replay import paired_difference
+
+    def rows(c: dict) -> dict[str, tuple[float, float]]:
+        per = c["per_episode"]
+        return {
+            n: (float(a), float(b))
+            for n, a, b in zip(per["name"], per["in_lane_steps"], per["counted_steps"])
+        }
+
+    a, b = rows(cell), rows(base)
+    names = [n for n in a if n in b]
+    if not names:
+        return {"value": math.nan, "low": math.nan, "high": math.nan, "episodes": 0}
+    xa, xb = np.array([a[n] for n in names]), np.array([b[n] for n in names])
+    value, low, high = paired_difference(xa, xb, draws, seed)
+    base_ratio = float(xb[:, 0].sum() / xb[:, 1].sum())
+    return {"value": value, "low": low, "high": high, "episodes": len(names), "base": base_ratio}
+
+
 def split_by_road(cell: dict, on_road: set[str] | frozenset[str]) -> dict:
     """The pooled in-lane ratio (:func:`pooled_in_lane`) of a drive cell's episodes whose
     lane stays on the road the training drives covered (``on_road``: episode names, from
