@@ -325,6 +325,12 @@ def test_split_by_road_pools_each_side_and_recorded_road_reads_the_runs(tmp_path
     road = ctx.recorded_road("town1")
     assert turn.name in road and len(road) < len(every) // 4
     assert ctx.recorded_road("oracle") == frozenset()  # no such runs: nothing is on its road
+    # the data step links the oracle's runs (oracle/runs/NN_W -> ../rec/NN_W/run_000)
+    links = tmp_path / "oracle_runs"
+    links.mkdir()
+    (links / "02_CloudyNoon").symlink_to(tmp_path / "runs" / "run_000")
+    linked = common.StudyData(tmp_path, {"town1": {}}, {"oracle": links})
+    assert linked.recorded_runs("oracle") == [links / "02_CloudyNoon"]
 
 
 def test_vo_multi_and_vo_single_are_the_vo_k_models_of_all_runs_and_of_one(tiny_data, tmp_path):

@@ -260,11 +260,17 @@ class StudyData:
 
     def recorded_runs(self, source: str) -> list[Path]:
         """The run folders of ``source`` (a town, or ``oracle``) that hold ``gt/vehicle.csv``
-        (the simulator's record of where the car drove); [] when there are none."""
+        (the simulator's record of where the car drove); [] when there are none. Symlinked
+        runs count (the data step links the oracle's runs; pathlib's ``**`` does not follow
+        links in Python 3.11)."""
         folder = self.run_dirs.get(source)
         if folder is None or not folder.is_dir():
             return []
-        runs = [p.parent.parent for p in folder.glob("**/gt/vehicle.csv")]
+        runs = [
+            Path(root).parent
+            for root, _, files in os.walk(folder, followlinks=True)
+            if Path(root).name == "gt" and "vehicle.csv" in files
+        ]
         return sorted(set(runs))
 
     def runs(self, town: str) -> int:
