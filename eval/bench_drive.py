@@ -16,11 +16,17 @@ numbers are noisy at a high load):
   unbatched episode, with a stand-in network of the paper's architecture (random weights; the
   network's cost, not its driving); per step the wall and the CPU time (all threads) of each
   stage, what 2 free cores would give at those CPU costs, and how long study (a) of issue 13
-  would take at the measured speed.
+  would take at the measured speed;
+- ``--identity CHECKPOINT``: a drive of the first ``--episodes`` town1 episodes with a trained
+  checkpoint (the studies' DriveConfig defaults, ``--batch`` episodes per render call): control
+  steps/s, the per-step wall/CPU split, and SHA-256 digests of every observation the network
+  saw (in order) and of every episode's status and step log, so that a change meant to be
+  speed-only is checked by running this before and after it (the digests must match).
 
     python -m eval.bench_drive [--speed --batches 1,8,32,64 --observations render256,native128]
     python -m eval.bench_drive --fidelity --poses 500 --checkpoint A.pt --checkpoint B.pt \\
         [--paths render256,native128] [--cache /tmp/speed/cache]
+    python -m eval.bench_drive --identity /tmp/lap3/t_vo_multi/best.pt --episodes 34
 """
 
 from __future__ import annotations
@@ -441,6 +447,52 @@ def speed(
     return out
 
 
+def identity(checkpoint: str, episodes: int, batch: int) -> dict:
+    """Drive town1's first ``episodes`` episodes with ``checkpoint`` (module docstring): the
+    loop's figures and the digests of what the network saw and of what happened."""
+    import hashlib
+
+    import slamsteer.drive.observe as observe_module
+    from slamsteer.drive import DriveConfig, load_controller, make_episodes, run_episodes
+    from slamsteer.sim.town import load_town
+
+    seen = hashlib.sha256()
+    original = observe_module.observe
+
+    def observe(*args, **kwargs):
+        images = original(*args, **kwargs)
+        seen.update(np.ascontiguousarray(images).tobytes())
+        return images
+
+    town = load_town("town1")
+    town.scene()
+    config = DriveConfig(episodes=episodes, batch=batch)
+    eps = make_episodes(town, config)
+    controller = load_controller(checkpoint, town.lane_width)
+    observe_module.observe = observe  # the loop imports it from the module at each run
+    try:
+        res = run_episodes(controller, eps, config, town)
+    finally:
+        observe_module.observe = original
+    logs = hashlib.sha256()
+    for r in res.results:
+        logs.update(f"{r.status}|{r.reason}|{r.nominal_steps}".encode())
+        for name in sorted(r.log):
+            logs.update(name.encode() + np.ascontiguousarray(r.log[name]).tobytes())
+    out = _split(res.stats, f"{checkpoint}, {len(eps)} episodes, batch {batch}")
+    out.update(
+        images_sha256=seen.hexdigest(),
+        logs_sha256=logs.hexdigest(),
+        in_lane=res.metrics["aggregate"].get("in_lane", {}).get("value"),
+        statuses={
+            s: sum(r.status == s for r in res.results) for s in {r.status for r in res.results}
+        },
+    )
+    print(f"    observations sha256 {out['images_sha256'][:16]}, episode logs sha256 "
+          f"{out['logs_sha256'][:16]}, in-lane {out['in_lane']}, {out['statuses']}")  # fmt: skip
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--fidelity", action="store_true", help="measure the observation paths")
@@ -476,9 +528,15 @@ def main(argv: list[str] | None = None) -> None:
         default=1,
         help="torch threads of the stand-in network (1: llvmpipe's threads keep the cores)",
     )
+    parser.add_argument(
+        "--identity", default=None, metavar="CHECKPOINT", help="drive digests with a checkpoint"
+    )
+    parser.add_argument("--batch", type=int, default=32, help="--identity: episodes per batch")
     args = parser.parse_args(argv)
     print(_load())
     out = {}
+    if args.identity:
+        out["identity"] = identity(args.identity, args.episodes, args.batch)
     if args.fidelity:
         out["fidelity"] = fidelity(
             args.poses,
@@ -489,7 +547,7 @@ def main(argv: list[str] | None = None) -> None:
         )
     if args.proxy:
         out["proxy"] = proxy_dy(args.proxy_train, args.poses, args.proxy_epochs)
-    if args.speed or not (args.fidelity or args.proxy):
+    if args.speed or not (args.fidelity or args.proxy or args.identity):
         out["speed"] = speed(
             args.episodes,
             [int(b) for b in args.batches.split(",")],

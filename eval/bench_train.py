@@ -11,15 +11,25 @@
    bottleneck.
 3. Controller latency for one image on one thread (torch and onnxruntime), and throughput at
    batch 32.
+4. ``--profile``: where a training step's time goes on a real dataset (the trainer's own
+   steps: memmap gather, uint8 -> float, forward with the loss, backward, Adam), wall and CPU
+   seconds (``time.process_time``: all threads) per batch, for each torch thread count and
+   precision asked, interleaved in rounds of 10 batches so that the load from other jobs hits
+   every setting alike; then one validation pass (fp32, batches of 256, as the trainer's).
 
 Without ``--data`` a synthetic dataset (random images, 3 runs) is written to a temp folder.
 
     python -m eval.bench_train [--data DATASET] [--epochs 3] [--frames 1500]
     python -m eval.bench_train --memory 10x6000   # peak RSS of a 60,000-frame dataset
+    python -m eval.bench_train --profile --data /tmp/studies/town1/ds --k 10 --threads 1,2
 """
 
 from __future__ import annotations
 
+# slamsteer first: it sets OMP_WAIT_POLICY=PASSIVE before torch loads, as for the trainer's CLI
+import slamsteer  # noqa: F401
+
+# isort: split
 import argparse
 import json
 import os
@@ -125,6 +135,113 @@ def memory_check(root: Path, runs: int, frames: int, batch: int) -> None:
           f"{time.perf_counter() - t0:.0f} s, peak RSS {peak:.2f} GB (target: 6 GB)")  # fmt: skip
 
 
+STAGES = ("gather", "to_tensor", "forward", "backward", "optimizer")
+
+
+def profile(
+    data_dir: Path,
+    k: int | None,
+    batches: int,
+    threads: list[int],
+    precisions: list[str],
+    batch: int = 64,
+    round_size: int = 10,
+) -> dict:
+    """Per-stage wall and CPU seconds of ``batches`` training steps for each (threads,
+    precision) setting on ``data_dir`` (``vo_k`` with ``k`` runs, or every run), the settings
+    interleaved ``round_size`` batches at a time, each with its own network and Adam seeded
+    alike and the same batches in the same order; then a validation pass per thread count."""
+    model = {"model": "vo_k", "k": k} if k else {"model": "vo_multi"}
+    cfg = TrainConfig(data=str(data_dir), weathers=None, progress=False, **model)
+    data = SteeringData(data_dir, cfg)
+    split = data.split(cfg)
+    perm = split.train[np.random.default_rng(0).permutation(len(split.train))]
+    settings = [(t, p) for t in threads for p in precisions]
+    nets = {}
+    for s in settings:
+        torch.manual_seed(0)
+        net = SteeringNet().to(memory_format=torch.channels_last)
+        nets[s] = (net, torch.optim.Adam(net.parameters(), lr=1e-4))
+    times = {s: {st: [0.0, 0.0] for st in STAGES} for s in settings}
+    n_batches = dict.fromkeys(settings, 0)
+    # every page the steps read, read once before timing (the trainer's first epoch pays that)
+    for r in range(len(data.images)):
+        np.asarray(data.images[r]).sum()
+    print(f"{_load()}; {len(perm)} training rows, {len(split.val)} validation rows; "
+          f"{len(settings)} settings x {batches} batches of {batch}")  # fmt: skip
+    done = 0
+    while done < batches:
+        todo = min(round_size, batches - done)
+        for s in settings:
+            nthreads, precision = s
+            torch.set_num_threads(nthreads)
+            net, opt = nets[s]
+            dtype = torch.bfloat16 if precision == "bf16" else None
+            acc = times[s]
+            for b in range(done, done + todo):
+                start = (b * batch) % max(len(perm) - batch, 1)
+                rows = perm[start : start + batch]
+                marks = [(time.perf_counter(), time.process_time())]
+                images = data.images_of(rows)
+                marks.append((time.perf_counter(), time.process_time()))
+                x, c = to_tensor(images), one_hot(data.command[rows])
+                y = torch.from_numpy(data.target[rows])
+                marks.append((time.perf_counter(), time.process_time()))
+                with torch.autocast("cpu", dtype=dtype, enabled=dtype is not None):
+                    pred = net(x, c)
+                loss = (pred.float() - y).abs().sum() / len(rows)
+                marks.append((time.perf_counter(), time.process_time()))
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                marks.append((time.perf_counter(), time.process_time()))
+                opt.step()
+                float(loss.detach())
+                marks.append((time.perf_counter(), time.process_time()))
+                for i, st in enumerate(STAGES):
+                    acc[st][0] += marks[i + 1][0] - marks[i][0]
+                    acc[st][1] += marks[i + 1][1] - marks[i][1]
+            n_batches[s] += todo
+        done += todo
+    out: dict = {"load_before": os.getloadavg(), "settings": {}}
+    for s in settings:
+        acc, n = times[s], n_batches[s] * batch
+        wall = sum(v[0] for v in acc.values())
+        cpu = sum(v[1] for v in acc.values())
+        per = {st: (1e3 * v[0] / n_batches[s], 1e3 * v[1] / n_batches[s]) for st, v in acc.items()}
+        out["settings"][f"threads={s[0]},{s[1]}"] = {
+            "samples_per_s": n / wall,
+            "samples_per_cpu_s": n / cpu,
+            "ms_per_batch_wall_cpu": per,
+        }
+        split_txt = ", ".join(f"{st} {w:.1f}/{c:.1f}" for st, (w, c) in per.items())
+        print(f"threads {s[0]}, {s[1]}: {n / wall:.0f} samples/s wall, {n / cpu:.0f} samples per "
+              f"CPU second; ms per batch (wall/CPU): {split_txt}")  # fmt: skip
+    for nthreads in threads:
+        torch.set_num_threads(nthreads)
+        net = nets[(nthreads, precisions[0])][0].eval()
+        t0, c0 = time.perf_counter(), time.process_time()
+        with torch.no_grad():
+            for start in range(0, len(split.val), 256):
+                r = split.val[start : start + 256]
+                net(to_tensor(data.images_of(r)), one_hot(data.command[r]))
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        train_cpu = (
+            len(perm) / out["settings"][f"threads={nthreads},{precisions[0]}"]["samples_per_cpu_s"]
+        )
+        out[f"validation_threads={nthreads}"] = {"wall_s": wall, "cpu_s": cpu}
+        print(f"validation, threads {nthreads}: {len(split.val)} rows in {wall:.1f} s wall, "
+              f"{cpu:.1f} s CPU ({100 * cpu / (cpu + train_cpu):.0f} % of an epoch's CPU at "
+              f"{precisions[0]})")  # fmt: skip
+    out["load_after"] = os.getloadavg()
+    print(_load())
+    return out
+
+
+def _load() -> str:
+    one, five, fifteen = os.getloadavg()
+    return f"load average {one:.2f} {five:.2f} {fifteen:.2f}"
+
+
 def latency(fn, repeats: int) -> float:
     fn()
     times = []
@@ -145,7 +262,26 @@ def main() -> None:
     ap.add_argument(
         "--memory", metavar="RUNSxFRAMES", help="only the memory check, e.g. 10x6000 (2.9 GB)"
     )
+    ap.add_argument("--profile", action="store_true", help="per-stage time of training steps")
+    ap.add_argument("--k", type=int, default=None, help="--profile: vo_k runs (default: all)")
+    ap.add_argument("--batches", type=int, default=60, help="--profile: batches per setting")
+    ap.add_argument("--threads", default="1,2", help="--profile: torch thread counts")
+    ap.add_argument("--precision", default="bf16,fp32", help="--profile: precisions")
     args = ap.parse_args()
+    if args.profile:
+        if args.data is None:
+            ap.error("--profile needs --data (a labels dataset)")
+        res = profile(
+            args.data,
+            args.k,
+            args.batches,
+            [int(t) for t in args.threads.split(",")],
+            args.precision.split(","),
+            args.batch,
+        )
+        if args.json:
+            args.json.write_text(json.dumps(res, indent=2))
+        return
     torch.set_num_threads(os.cpu_count() or 1)
     tmp = tempfile.TemporaryDirectory(prefix="bench_train.")
     if args.memory:
