@@ -183,6 +183,29 @@ def test_resume_gives_the_weights_of_an_uninterrupted_run(tmp_path):
     assert (tmp_path / "full" / "model.onnx").is_file() and one.keys() == a.keys()
 
 
+def test_training_exports_the_onnx_graph_once_and_it_matches_best_pt(tmp_path, monkeypatch):
+    """model.onnx is the best checkpoint's network, exported once (a controller on onnxruntime
+    would export a second time to build its session: a second or so per training)."""
+    import onnxruntime as ort
+
+    from slamsteer.learn.controller import Controller
+    from slamsteer.learn.trainer import train
+
+    calls = []
+    export = torch.onnx.export
+    monkeypatch.setattr(torch.onnx, "export", lambda *a, **k: calls.append(1) or export(*a, **k))
+    data = make_dataset(tmp_path / "d", runs=2, frames=40)
+    train(small_config(data, epochs=1), tmp_path / "t")
+    assert len(calls) == 1
+    ctl = Controller.load(tmp_path / "t" / "best.pt", backend="torch")
+    sess = ort.InferenceSession(
+        str(tmp_path / "t" / "model.onnx"), providers=["CPUExecutionProvider"]
+    )
+    images = np.random.default_rng(1).integers(0, 256, (4, 128, 128, 3), dtype=np.uint8)
+    out = sess.run(None, {"images": images, "command_one_hot": one_hot([0, 1, 2, 1]).numpy()})[0]
+    np.testing.assert_allclose(out, ctl.output(images, np.array([0, 1, 2, 1])), atol=1e-5, rtol=0)
+
+
 def test_onnx_matches_torch_and_controller_interface(tmp_path):
     import onnxruntime as ort
 

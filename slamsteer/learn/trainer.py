@@ -282,7 +282,8 @@ def train(config: TrainConfig, out_dir: str | os.PathLike, resume: bool = False)
     if dist_.rank == 0 and (out / "best.pt").is_file():
         from slamsteer.learn.controller import Controller
 
-        Controller.load(out / "best.pt").export_onnx(out / "model.onnx")
+        # torch backend: export once (onnxruntime would export a second time for its session)
+        Controller.load(out / "best.pt", backend="torch").export_onnx(out / "model.onnx")
     dist_.barrier()
     return last
 
