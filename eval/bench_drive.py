@@ -458,9 +458,12 @@ def identity(checkpoint: str, episodes: int, batch: int) -> dict:
 
     seen = hashlib.sha256()
     original = observe_module.observe
+    main_thread = [0.0]  # CPU seconds of this thread in observe(): draw calls, readback, resize
 
     def observe(*args, **kwargs):
+        t0 = time.thread_time()
         images = original(*args, **kwargs)
+        main_thread[0] += time.thread_time() - t0
         seen.update(np.ascontiguousarray(images).tobytes())
         return images
 
@@ -480,6 +483,12 @@ def identity(checkpoint: str, episodes: int, batch: int) -> dict:
         for name in sorted(r.log):
             logs.update(name.encode() + np.ascontiguousarray(r.log[name]).tobytes())
     out = _split(res.stats, f"{checkpoint}, {len(eps)} episodes, batch {batch}")
+    steps = max(res.stats.steps, 1)
+    out["render_main_thread_cpu_s"] = main_thread[0]
+    print(f"    render CPU per step: {1e3 * main_thread[0] / steps:.2f} ms in this thread (draw "
+          f"calls, vertex work, readback, downscale), "
+          f"{1e3 * (res.stats.render_cpu_s - main_thread[0]) / steps:.2f} ms in llvmpipe's "
+          "rasteriser threads (shading)")  # fmt: skip
     out.update(
         images_sha256=seen.hexdigest(),
         logs_sha256=logs.hexdigest(),
