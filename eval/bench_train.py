@@ -18,7 +18,7 @@
    every setting alike; then one validation pass (fp32, batches of 256, as the trainer's).
    Measured (``--k 10`` on the studies' town1 labels, nice 10, load 20): 1 thread bf16 940
    samples per CPU second (240/s wall), 2 threads 813 (239/s); fp32 606 and 546. Forward and
-   backward are 80 % of a step's CPU, gather 2 %, to_tensor 7 %, Adam 2 %; validation 7-9 % of
+   backward are 88 % of a step's CPU, gather 2 %, to_tensor 7 %, Adam 2 %; validation 7-9 % of
    an epoch. With ``OMP_WAIT_POLICY=ACTIVE`` (torch imported before slamsteer) 2 threads fall
    to 176 samples per CPU second (61/s wall): this module imports slamsteer first for that.
 
