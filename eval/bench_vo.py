@@ -144,8 +144,10 @@ def run_case(
     repeat: int,
     decode_ms: float | None = None,
     turn_dps: float = TURN_DPS,
+    poses_out: Path | None = None,
 ) -> dict:
-    """Time StereoOdometry over preloaded ``frames`` ``repeat`` times (best wall time kept)."""
+    """Time StereoOdometry over preloaded ``frames`` ``repeat`` times (best wall time kept);
+    ``poses_out``: write the estimated world_from_cam there (KITTI format)."""
     best = None
     for _ in range(repeat):
         odo = StereoOdometry(calib, config)
@@ -156,11 +158,16 @@ def run_case(
             t0 = time.perf_counter()
             odo.track(frame)
             frame_ms[i] = 1e3 * (time.perf_counter() - t0)
+        res = odo.result()  # its refine_frames of the last window is VO work too
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
         if best is None or wall < best[0]:
-            best = (wall, cpu, odo.result(), load0, frame_ms)
+            best = (wall, cpu, res, load0, frame_ms)
     wall, cpu, res, load, frame_ms = best
     n = len(frames)
+    if poses_out is not None:  # the estimate, to compare two versions to the last digit
+        from slamsteer.io.poses import write_kitti_poses
+
+        write_kitti_poses(poses_out, np.array([f.world_from_cam for f in res.frames]))
     out = {
         "case": name,
         "frames": n,
@@ -176,7 +183,14 @@ def run_case(
         "lost_reasons": res.stats["lost_reasons"],
         "mean_inliers": res.stats["mean_inliers"],
         "ms_per_frame_by_stage": {
-            k: 1e3 * v / n for k, v in res.stats["stage_s"].items() if k != "total"
+            k: 1e3 * v / n
+            for k, v in res.stats["stage_s"].items()
+            if not k.startswith("total") and not k.endswith("_cpu")
+        },
+        "cpu_ms_per_frame_by_stage": {
+            k[: -len("_cpu")]: 1e3 * v / n
+            for k, v in res.stats["stage_s"].items()
+            if k.endswith("_cpu") and not k.startswith("total")
         },
         "loadavg_1min": load,
     }
@@ -208,15 +222,26 @@ def fmt_turns(row: dict) -> str:
     return f"# {row['case']} (turn > {rep['turn_dps']:g} deg/s): " + "; ".join(parts)
 
 
-def kitti_case(config: VOConfig, repeat: int) -> dict:
+def _poses_path(poses_dir: Path | None, name: str) -> Path | None:
+    """``poses_dir/NAME.txt`` (the case name with "/" and spaces as "_"), or None."""
+    if poses_dir is None:
+        return None
+    return poses_dir / (name.replace("/", "_").replace(" ", "_") + ".txt")
+
+
+def kitti_case(config: VOConfig, repeat: int, poses_dir: Path | None = None) -> dict:
     seq = open_sequence(KITTI)
     t0 = time.perf_counter()
     frames = [seq[i] for i in range(len(seq))]
     decode = 1e3 * (time.perf_counter() - t0) / len(frames)
-    return run_case("kitti_seq1", frames, seq.calib, seq.gt_world_from_cam, config, repeat, decode)
+    gt = seq.gt_world_from_cam
+    out = _poses_path(poses_dir, "kitti_seq1")
+    return run_case("kitti_seq1", frames, seq.calib, gt, config, repeat, decode, poses_out=out)
 
 
-def synthetic_case(config: VOConfig, repeat: int, frames: int) -> dict:
+def synthetic_case(
+    config: VOConfig, repeat: int, frames: int, poses_dir: Path | None = None
+) -> dict:
     calib = StereoCalib.from_intrinsics(
         fx=256.0, cx=255.5, cy=255.5, baseline=0.5, width=512, height=512
     )
@@ -228,11 +253,17 @@ def synthetic_case(config: VOConfig, repeat: int, frames: int) -> dict:
         f"  (rendered {frames} synthetic frames in {time.perf_counter() - t0:.1f} s)",
         file=sys.stderr,
     )
-    return run_case("synthetic512", stereo, calib, poses, config, repeat)
+    out = _poses_path(poses_dir, "synthetic512")
+    return run_case("synthetic512", stereo, calib, poses, config, repeat, poses_out=out)
 
 
 def folder_case(
-    path: Path, config: VOConfig, repeat: int, limit: int | None, turn_dps: float = TURN_DPS
+    path: Path,
+    config: VOConfig,
+    repeat: int,
+    limit: int | None,
+    turn_dps: float = TURN_DPS,
+    poses_dir: Path | None = None,
 ) -> dict:
     seq = open_sequence(path)
     n = len(seq) if limit is None else min(limit, len(seq))
@@ -243,7 +274,35 @@ def folder_case(
     name = f"{path.parent.name}/{path.name}" + (
         f" {seq.meta.get('weather', '')}" if seq.meta else ""
     )
-    return run_case(name, frames, seq.calib, gt, config, repeat, decode, turn_dps)
+    out = _poses_path(poses_dir, name)
+    return run_case(name, frames, seq.calib, gt, config, repeat, decode, turn_dps, out)
+
+
+#: The stages of ``StereoOdometry`` in the order of a frame's work (``ba_*`` are parts of ``ba``).
+STAGES = (
+    "convert",
+    "klt",
+    "pnp",
+    "detect",
+    "stereo",
+    "describe",
+    "ba",
+    "ba_build",
+    "ba_optimize",
+    "ba_marginals",
+    "outliers",
+    "refine",
+)
+
+
+def fmt_stages(row: dict) -> str:
+    """CPU ms per frame by stage (the stages of :data:`STAGES`), and the rest of the CPU time
+    (bookkeeping between the timed stages, the benchmark's own loop)."""
+    cpu = row["cpu_ms_per_frame_by_stage"]
+    names = [k for k in STAGES if k in cpu] + [k for k in cpu if k not in STAGES]
+    rest = row["cpu_ms_per_frame"] - sum(v for k, v in cpu.items() if not k.startswith("ba_"))
+    parts = ", ".join(f"{k} {cpu[k]:.2f}" for k in names)
+    return f"CPU ms/frame by stage: {parts}; untimed {rest:.2f} (of {row['cpu_ms_per_frame']:.2f})"
 
 
 def fmt(row: dict) -> str:
@@ -287,6 +346,12 @@ def main() -> None:
     )
     ap.add_argument("--json", type=Path, default=None, help="write the rows here")
     ap.add_argument(
+        "--poses",
+        type=Path,
+        default=None,
+        help="write each case's estimated poses (KITTI format) into this folder",
+    )
+    ap.add_argument(
         "--turn-dps",
         type=float,
         default=TURN_DPS,
@@ -307,17 +372,18 @@ def main() -> None:
     )
     rows = []
     if not args.no_kitti:
-        rows.append(kitti_case(config, args.repeat))
+        rows.append(kitti_case(config, args.repeat, args.poses))
         print(fmt(rows[-1]), flush=True)
     if not args.no_synthetic:
-        rows.append(synthetic_case(config, args.repeat, args.synthetic_frames))
+        rows.append(synthetic_case(config, args.repeat, args.synthetic_frames, args.poses))
         print(fmt(rows[-1]), flush=True)
     for path in args.run:
-        rows.append(folder_case(path, config, args.repeat, args.limit, args.turn_dps))
+        rows.append(folder_case(path, config, args.repeat, args.limit, args.turn_dps, args.poses))
         print(fmt(rows[-1]), flush=True)
     for row in rows:
         if "turns" in row:
             print(fmt_turns(row))
+        print(f"# {row['case']}: {fmt_stages(row)}")
         stages = ", ".join(f"{k} {v:.1f}" for k, v in row["ms_per_frame_by_stage"].items())
         print(
             f"# {row['case']}: wall ms/frame by stage (ba_* are parts of ba): {stages}"

@@ -81,6 +81,7 @@ class BAResult:
     iterations: int
     factors: int
     relative_covariances: dict[tuple[int, int], np.ndarray] = field(default_factory=dict)
+    #: wall seconds of "build", "optimize", "marginals"; process CPU seconds as "NAME_cpu"
     timing_s: dict[str, float] = field(default_factory=dict)
 
 
@@ -253,7 +254,7 @@ def local_bundle_adjustment(
     relative poses of consecutive keyframes. ``config.ba_solver`` picks GTSAM's
     Levenberg-Marquardt (then one ``Marginals`` elimination for the covariances) or Gauss-Newton
     steps whose last elimination also gives the covariances (see :func:`_gauss_newton`)."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     kf_ids = sorted(kf_poses)
     if len(kf_ids) < 2:
         return None
@@ -267,7 +268,7 @@ def local_bundle_adjustment(
     for lk, p in zip((landmark_ids + _L0).tolist(), landmarks_world[landmark_ids]):
         values.insertPoint3(lk, p)
     error_before = graph.error(values)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     pose_keys = gtsam.KeyVector([X(k) for k in kf_ids])
     joint = None
     solved = None
@@ -278,7 +279,7 @@ def local_bundle_adjustment(
             solved = None  # indeterminant system: LM's damping copes with it
     if solved is not None:
         result, error_after, iterations, bayes_tree = solved
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         if covariances and bayes_tree is not None:
             try:
                 joint = bayes_tree.jointMarginalCovariance(pose_keys)
@@ -293,7 +294,7 @@ def local_bundle_adjustment(
         result = optimizer.optimize()
         error_after = graph.error(result)
         iterations = int(optimizer.iterations())
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         if covariances:
             try:
                 # one joint marginal over the whole window instead of one per pair
@@ -321,5 +322,7 @@ def local_bundle_adjustment(
                 joint.at(X(a), X(b)),
                 joint.at(X(b), X(b)),
             )
-    out.timing_s = {"build": t1 - t0, "optimize": t2 - t1, "marginals": time.perf_counter() - t2}
+    t3, c3 = time.perf_counter(), time.process_time()
+    out.timing_s = {"build": t1 - t0, "optimize": t2 - t1, "marginals": t3 - t2}
+    out.timing_s.update({"build_cpu": c1 - c0, "optimize_cpu": c2 - c1, "marginals_cpu": c3 - c2})
     return out

@@ -51,6 +51,11 @@ from slamsteer.vo.types import FrameEstimate, Keyframe, OdometryEdge, TrackStatu
 REFINE_STEPS = 1
 
 
+def _clock() -> tuple[float, float]:
+    """(wall, process CPU) seconds now: the stage timers read both (each ~1 us a call here)."""
+    return time.perf_counter(), time.process_time()
+
+
 def _scale_motion(a_from_b: np.ndarray, factor: float) -> np.ndarray:
     """The relative motion ``a_from_b`` scaled by ``factor`` (rotation vector and translation)."""
     if abs(factor - 1.0) < 1e-9:
@@ -108,7 +113,7 @@ class StereoOdometry:
     def track(self, frame: StereoFrame) -> FrameEstimate:
         """Estimate the pose of ``frame`` (the next stereo pair of the run) and return it."""
         cfg = self.config
-        t_start = time.perf_counter()
+        t_start = _clock()
         left, right = to_gray(frame.left), to_gray(frame.right)
         size = (self.calib.height, self.calib.width)
         if left.shape != size or right.shape != size:
@@ -120,7 +125,7 @@ class StereoOdometry:
             left = cv2.GaussianBlur(left, (0, 0), cfg.prefilter_sigma_px)
             right = cv2.GaussianBlur(right, (0, 0), cfg.prefilter_sigma_px)
         pyr = Pyramid.build(left, cfg.klt_window, max(cfg.klt_levels, cfg.stereo_levels))
-        self._timing["pyramid"] += time.perf_counter() - t_start
+        self._tick("convert", t_start)
 
         if not self._frames:
             pose = np.eye(4)
@@ -169,7 +174,7 @@ class StereoOdometry:
         )
         self._frames.append(estimate)
         self._prev_pyr, self._prev_pose, self._prev_time = pyr, pose, float(frame.timestamp)
-        self._timing["total"] += time.perf_counter() - t_start
+        self._tick("total", t_start)
         return estimate
 
     def result(self) -> VOResult:
@@ -178,9 +183,9 @@ class StereoOdometry:
         landmark table."""
         kf_world = {kf.id: kf.world_from_cam for kf in self._keyframes}
         refined = dict(self._refined)
-        t0 = time.perf_counter()
+        t0 = _clock()
         refined.update(self._refine_frames(self._pending))  # the frames of the last window
-        self._timing["refine"] += time.perf_counter() - t0
+        self._tick("refine", t0)
         frames = []
         for i, f in enumerate(self._frames):
             kf_from_cam = refined.get(i, f.kf_from_cam)
@@ -225,8 +230,8 @@ class StereoOdometry:
             "ba_error_after_mean": float(np.mean([e[1] for e in self._ba_errors]))
             if self._ba_errors
             else 0.0,
-            # wall seconds spent in each stage of track() (perf_counter: reading a CPU clock
-            # costs ~30 us a call on this VM, more than some stages)
+            # seconds spent in each stage of track(): wall (perf_counter) as "STAGE", process
+            # CPU time (both OpenCV threads) as "STAGE_cpu"; "ba_*" are parts of "ba"
             "stage_s": {k: float(v) for k, v in self._timing.items()},
             "track_ms_per_frame": 1e3 * self._timing["total"] / n_frames if n_frames else 0.0,
         }
@@ -240,6 +245,12 @@ class StereoOdometry:
         )
 
     # ------------------------------------------------------------------ motion
+    def _tick(self, stage: str, start: tuple[float, float]) -> None:
+        """Add the wall and CPU seconds since ``start`` (a :func:`_clock`) to ``stage``."""
+        wall, cpu = _clock()
+        self._timing[stage] += wall - start[0]
+        self._timing[f"{stage}_cpu"] += cpu - start[1]
+
     def _track_motion(
         self, pyr: Pyramid, predicted: np.ndarray, dt: float
     ) -> tuple[bool, np.ndarray, int, str]:
@@ -247,7 +258,7 @@ class StereoOdometry:
         pts, lm = self._tracks_pts, self._tracks_lm
         if len(pts) < cfg.min_inliers or self._prev_pyr is None:
             return False, predicted, 0, "too few tracks"
-        t0 = time.perf_counter()
+        t0 = _clock()
         world = self._lm_xyz[lm]
         cam_from_world = invert(predicted)
         cam = world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
@@ -256,10 +267,10 @@ class StereoOdometry:
         proj = cam[front] @ self.K.T
         guess[front] = (proj[:, :2] / proj[:, 2:3]).astype(np.float32)
         tracked, valid = track_features(self._prev_pyr, pyr, pts, guess, cfg)
-        self._timing["klt"] += time.perf_counter() - t0
+        self._tick("klt", t0)
         if valid.sum() < cfg.min_inliers:
             return False, predicted, int(valid.sum()), "too few tracks"
-        t0 = time.perf_counter()
+        t0 = _clock()
         obj = world[valid]
         img = tracked[valid].astype(np.float64)
         pnp = self._pnp(obj, img, cfg.pnp_reprojection_px)
@@ -269,7 +280,7 @@ class StereoOdometry:
             if wide is not None and (pnp is None or wide[2].sum() > pnp[2].sum()):
                 pnp = wide
                 self._n_wide_pnp += 1
-        self._timing["pnp"] += time.perf_counter() - t0
+        self._tick("pnp", t0)
         if pnp is None:
             return False, predicted, 0, "too few inliers"
         rvec, tvec, inliers = pnp
@@ -356,11 +367,13 @@ class StereoOdometry:
         stereo keypoints, or None (nothing changed) when a new segment would start with fewer
         than ``min_inliers`` of them and ``force`` is off."""
         cfg, c = self.config, self.calib
-        t0 = time.perf_counter()
-        right_pyr = Pyramid.build(right, cfg.klt_window, cfg.stereo_levels)
-        fxb = c.fx * c.baseline
+        t0 = _clock()
         tr_pts, tr_lm = self._tracks_pts, self._tracks_lm
         new_pts = detect_features(left, tr_pts, cfg)
+        self._tick("detect", t0)
+        t0 = _clock()
+        right_pyr = Pyramid.build(right, cfg.klt_window, cfg.stereo_levels)
+        fxb = c.fx * c.baseline
         if len(tr_pts):  # tracked landmarks: disparity predicted from their depth
             cam_from_world = invert(pose)
             z = self._lm_xyz[tr_lm] @ cam_from_world[2, :3] + cam_from_world[2, 3]
@@ -377,12 +390,12 @@ class StereoOdometry:
         else:  # the predicted disparities of tracked landmarks need a shallower search
             tr_disp, tr_ok = stereo_match(pyr, right_pyr, tr_pts, tr_guess, cfg, tr_levels)
             new_disp, new_ok = stereo_match(pyr, right_pyr, new_pts, new_guess, cfg)
-        self._timing["stereo"] += time.perf_counter() - t0
+        self._tick("stereo", t0)
         n_stereo = int(tr_ok.sum() + new_ok.sum())
         if new_segment and n_stereo < cfg.min_inliers and not force:
             return None
 
-        t0 = time.perf_counter()
+        t0 = _clock()
         new_pts, new_disp = new_pts[new_ok], new_disp[new_ok]
         new_ids = np.arange(self._n_lm, self._n_lm + len(new_pts), dtype=np.int64)
         new_cam = triangulate(new_pts, new_disp, c.fx, c.fy, c.cx, c.cy, c.baseline)
@@ -416,7 +429,7 @@ class StereoOdometry:
         self._tracks_lm = np.concatenate([tr_lm, new_ids])
         self._kf_track_count = len(self._tracks_lm)
         self._frames_since_kf = 0
-        self._timing["describe"] += time.perf_counter() - t0
+        self._tick("describe", t0)
 
         if new_segment:
             if self._pending:  # the old segment's keyframes are final
@@ -437,20 +450,20 @@ class StereoOdometry:
         for k in [k for k in self._kf_obs if k not in window]:  # no later window holds these
             del self._kf_obs[k]  # (nor their cached GTSAM factors)
         if self._pending and self._pending[0][1] < window[0]:  # their keyframes are final now
-            t0 = time.perf_counter()
+            t0 = _clock()
             done = [p for p in self._pending if p[1] < window[0]]
             self._pending = [p for p in self._pending if p[1] >= window[0]]
             self._refined.update(self._refine_frames(done))
-            self._timing["refine"] += time.perf_counter() - t0
+            self._tick("refine", t0)
         if not cfg.ba_enabled or len(window) < 2:
             return
-        t0 = time.perf_counter()
+        t0 = _clock()
         poses = {k: self._keyframes[k].world_from_cam for k in window}
         obs = {k: self._kf_obs[k] for k in window}
         res = local_bundle_adjustment(
             self.calib, poses, obs, self._lm_xyz, cfg, covariances=cfg.covariance == "marginals"
         )
-        self._timing["ba"] += time.perf_counter() - t0
+        self._tick("ba", t0)
         if res is None:
             return
         for key, value in res.timing_s.items():
@@ -476,7 +489,9 @@ class StereoOdometry:
         self._lm_refined[res.landmark_ids] = True
         self._edge_cov.update(res.relative_covariances)
         if cfg.ba_outlier_px is not None:
+            t0 = _clock()
             self._reject_outliers(window, cfg.ba_outlier_px)
+            self._tick("outliers", t0)
 
     def _refine_frames(
         self, pending: list[tuple[int, int, np.ndarray, np.ndarray]]
