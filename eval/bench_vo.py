@@ -16,10 +16,15 @@ Cases:
   textured corridor of :mod:`slamsteer.vo.synthetic`, rendered before timing.
 - ``--run PATH``: any recorded run (``slamsteer record``) or stereo folder with ground truth.
 
-Speed is end to end through ``StereoOdometry.track`` (front end + keyframes + local BA,
-amortised over every frame): wall time per frame, the process CPU time per frame (less
-sensitive to other jobs on a shared machine) and the wall time split by stage. The machine's load
-average is printed with the numbers: other jobs running at the same time slow every number.
+Speed is end to end through ``StereoOdometry.track`` and its final ``result()`` (front end +
+keyframes + local BA, amortised over every frame): wall time per frame, the process CPU time per
+frame (less sensitive to other jobs on a shared machine; ``--threads 1`` keeps OpenCV to one
+thread) and both split by stage (``CPU ms/frame by stage``: grey conversion, KLT tracking, PnP,
+FAST detection, stereo matching, descriptors and landmark bookkeeping, the BA window with its
+build / optimize / marginals parts, BA outlier rejection, refine_frames; "untimed" is the rest).
+The machine's load average is printed with the numbers: other jobs running at the same time slow
+every number, the CPU times too (by 10-20 % at load 15 on 2 cores): compare versions back to back.
+``--poses DIR`` writes each case's estimate, to compare two versions to the last digit.
 Accuracy from ``slamsteer.metrics.trajectory_metrics``: final drift = end-point error / GT path
 length (both start at the same pose); ATE = RMSE of positions after a rigid (SE3, no scale)
 Umeyama alignment; t_rel (%) and r_rel (deg/100 m) as KITTI's devkit computes them (100..800 m
