@@ -156,11 +156,17 @@ def build_graph(
     K = shared_stereo_calibration(calib)
     noise = shared_measurement_noise(config)
     graph = gtsam.NonlinearFactorGraph()
+    top = max(int(landmark_ids.max()) if len(landmark_ids) else -1, 0)
+    for k in kf_ids:
+        top = max(top, int(observations[k].landmark_ids.max(initial=-1)))
+    selected = np.zeros(top + 1, bool)  # a look-up table by landmark id (np.isin sorts)
+    selected[landmark_ids] = True
     for k in kf_ids:
         obs = observations[k]
         factors = obs.factors(k, K, noise)
-        for i in np.flatnonzero(np.isin(obs.landmark_ids, landmark_ids)).tolist():
-            graph.add(factors[i])
+        # in measurement order, as the loop over the selected indices added them
+        for _ in map(graph.add, itertools.compress(factors, selected[obs.landmark_ids].tolist())):
+            pass
     prior = gtsam.noiseModel.Isotropic.Sigma(6, GAUGE_SIGMA)
     graph.add(gtsam.PriorFactorPose3(X(kf_ids[0]), gtsam.Pose3(kf_poses[kf_ids[0]]), prior))
     return graph
