@@ -26,7 +26,9 @@ class VOConfig(StageConfig):
     )
 
     # --- features (FAST corners, one grid of buckets, oriented ORB descriptors on keyframes)
-    # more features than 800 keep enough tracks once the 1 px PnP threshold drops the sliding ones
+    # more features than 800 keep enough tracks once the 1 px PnP threshold drops the sliding ones;
+    # 1000 saves 13 % of the CPU time (town1 lap) but the 15 fps lap's t_rel goes 0.220 -> 0.269 %
+    # (python -m eval.bench_vo --run LAP --set max_features=1000)
     max_features: int = Field(
         1200, ge=10, description="target number of tracked features per frame"
     )
@@ -39,6 +41,9 @@ class VOConfig(StageConfig):
     )
 
     # --- KLT tracking (temporal, left(t-1) -> left(t))
+    # 9 px windows (and stereo_window 9) save 13 % of the CPU time, take the 15 fps lap's t_rel
+    # 0.220 -> 0.188 %, but the 51 KITTI frames' drift 0.895 -> 0.949 % and k_town1's t_rel
+    # 0.064 -> 0.076 % (bench_vo --set klt_window=9 --set stereo_window=9)
     klt_window: int = Field(11, ge=5, description="KLT window side (odd, px)")
     klt_levels: int = Field(3, ge=0, description="KLT pyramid levels for temporal tracking")
     klt_iterations: int = Field(10, ge=1)
@@ -93,6 +98,8 @@ class VOConfig(StageConfig):
     kf_max_rotation_deg: float = Field(8.0, gt=0)
     # with the 1 px PnP threshold fewer tracks survive; at 0.5 the 51 KITTI frames make 31
     # keyframes (python -m eval.bench_vo)
+    # (0.4: 25 keyframes, 19 % less CPU, but the lap's t_rel 0.220 -> 0.247 %, k_town1's 0.064 ->
+    # 0.108 %)
     kf_min_tracked_ratio: float = Field(0.5, gt=0, le=1, description="inliers / keyframe landmarks")
     kf_min_inliers: int = Field(50, ge=0, description="fewer inliers: a new keyframe")
 
