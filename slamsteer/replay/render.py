@@ -249,15 +249,14 @@ class Backdrop:
         b, h, w = hole.shape
         ray = self._grid(K, w, h).reshape(-1, 3)
         for i in range(b):
-            where = np.flatnonzero(hole[i])
+            mask = hole[i]
+            if self.views is not None and mask.any():  # the view's pixels; rows for the rest
+                mask = self._from_view(rgb[i], mask, K, np.asarray(poses[i], np.float64))
+            where = np.flatnonzero(mask)
             if len(where):
                 out = rgb[i].reshape(-1, 3)
-                if self.views is not None:  # the view's pixels; the row colours for the rest
-                    rest = self._from_view(out, where, ray, np.asarray(poses[i], np.float64))
-                    where = where[rest]
-                if len(where):
-                    _, R = self._key(K, w, h, poses[i])
-                    out[where] = self._colours(ray[where], R)
+                _, R = self._key(K, w, h, poses[i])
+                out[where] = self._colours(ray[where], R)
 
     def nearest_view(self, pose: np.ndarray) -> int | None:
         """Index of the view for a camera ``pose`` (4, 4 world_from_cam): the nearest by
@@ -270,25 +269,48 @@ class Backdrop:
         return int(idx[ok[0]]) if len(ok) else None
 
     def _from_view(
-        self, out: np.ndarray, where: np.ndarray, ray: np.ndarray, pose: np.ndarray
+        self, out: np.ndarray, hole: np.ndarray, K: np.ndarray, pose: np.ndarray
     ) -> np.ndarray:
-        """Paint the pixels ``where`` (P,) of ``out`` (H * W, 3) of a camera ``pose`` (its rays
-        ``ray`` (H * W, 3)) with the nearest view's pixels in the same world directions, where
-        it sees them; returns the (P,) bool mask of those it did not paint."""
+        """Paint the ``hole`` pixels (H, W) bool of ``out`` (H, W, 3) of a camera ``pose`` of
+        intrinsics ``K`` with the nearest view's pixels in the same world directions, where it
+        sees them (in front of it; beyond its edges its edge pixel); returns the (H, W) bool
+        mask of the holes it did not paint. A pixel's direction in the view's frame is
+        ``Rv^T Rc K^-1 (u, v, 1)``, so the view's pixel is the homography ``Kv Rv^T Rc K^-1`` of
+        it, rounded to the nearest (OpenCV's nearest-neighbour warp, its border replicated)."""
+        import cv2
+
         k = self.nearest_view(pose)
         if k is None:
-            return np.ones(len(where), bool)
+            return hole
         images, poses, vk = self.views
-        d = ray[where] @ (poses[k, :3, :3].T @ pose[:3, :3]).T  # directions in the view's frame
-        size = images.shape[1]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.rint(vk[0, 0] * d[:, 0] / d[:, 2] + vk[0, 2])
-            v = np.rint(vk[1, 1] * d[:, 1] / d[:, 2] + vk[1, 2])
-        ok = d[:, 2] > 0  # beyond the view's edges: its edge pixel (the far scene runs on)
-        u = u[ok].clip(0, images.shape[2] - 1).astype(np.int64)
-        v = v[ok].clip(0, size - 1).astype(np.int64)
-        out[where[ok]] = images[k, v, u]
-        return ~ok
+        R = poses[k, :3, :3].T @ pose[:3, :3]  # camera -> view directions
+        K = np.asarray(K, np.float64)
+        ray_from_pixel = np.array(
+            [[1 / K[0, 0], 0, -K[0, 2] / K[0, 0]], [0, 1 / K[1, 1], -K[1, 2] / K[1, 1]], [0, 0, 1]]
+        )
+        H = np.asarray(vk, np.float64) @ R @ ray_from_pixel
+        h, w = hole.shape
+        seen = cv2.warpPerspective(
+            images[k],
+            H,
+            (w, h),
+            flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+        front = _in_front(w, h, R[2] @ ray_from_pixel)  # the view's z of each pixel > 0
+        paint = hole & front
+        done = cv2.copyTo(seen, paint.view(np.uint8), out)  # in place when ``out`` fits
+        if not np.shares_memory(done, out):
+            out[...] = done
+        return hole & ~front
+
+
+def _in_front(width: int, height: int, row: np.ndarray) -> np.ndarray:
+    """(H, W) bool: ``row @ (u, v, 1) > 0`` over the pixels (u, v) of a W x H image (which side
+    of a plane through the camera each pixel's ray is)."""
+    u = np.arange(width, dtype=np.float64) * row[0]
+    v = np.arange(height, dtype=np.float64) * row[1] + row[2]
+    return (v[:, None] + u[None, :]) > 0
 
 
 class MeshRenderer:
