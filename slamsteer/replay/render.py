@@ -498,6 +498,8 @@ class MeshRenderer:
         return ReplayImages(rgb, hole)
 
     def _draw(self, poses, P, K, width, height, per, bg, rgb, hole) -> None:
+        import cv2
+
         from slamsteer.sim.render import _gl_flush, _visible_cells, gl_projection
 
         n = len(poses)
@@ -527,10 +529,19 @@ class MeshRenderer:
                 for first, count in self._ranges(cells, far):
                     self.vao.render(self.ctx.TRIANGLES, vertices=count, first=first)
                 _gl_flush()  # llvmpipe shades this camera while the next one's vertices go
-            raw = fbo.read(viewport=(0, 0, width, height * per), components=4)
-            img = np.frombuffer(raw, np.uint8).reshape(per, height, width, 4)[: len(group)]
-            rgb[g0 : g0 + len(group)] = img[..., :3]
-            hole[g0 : g0 + len(group)] = img[..., 3] == 0
+            m = len(group)
+            buf = self._readback(width, height, per)
+            fbo.read_into(buf, viewport=(0, 0, width, height * per), components=4)
+            img = buf[: m * height]  # (m * H, W, 4): the cameras' tiles, bottom first
+            cv2.cvtColor(img, cv2.COLOR_RGBA2RGB, dst=rgb[g0 : g0 + m].reshape(-1, width, 3))
+            np.equal(cv2.extractChannel(img, 3), 0, out=hole[g0 : g0 + m].reshape(-1, width))
+
+    def _readback(self, width: int, height: int, tiles: int) -> np.ndarray:
+        """A (tiles * H, W, 4) uint8 buffer for ``glReadPixels`` of a stack, kept per size."""
+        key = (width, height, tiles)
+        if getattr(self, "_buffers", {}).get(key) is None:
+            self._buffers = {key: np.empty((tiles * height, width, 4), np.uint8)}
+        return self._buffers[key]
 
     def close(self) -> None:
         with self.ctx:
