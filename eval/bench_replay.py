@@ -1044,7 +1044,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--lod-m",
         type=float,
-        default=8.0,
+        default=4.0,
         help="the replay world's far cells from the simplified copy beyond this (m; 0: never)",
     )
     ap.add_argument(

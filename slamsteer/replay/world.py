@@ -125,7 +125,9 @@ class ReplayWorld:
     33 dB from the full mesh's: ``python -m eval.bench_replay --parts renderers``; with the
     ground textured the far cells change the images less, so 8 m: 10.35 ms of CPU per 256
     camera against 14.32 at 15 m, its observations 42.7 dB from 15 m's, gt_labels' dy 0.22 cm
-    median apart, 1.25 max, 64 stations; without the texture 8 m was 35.1 dB);
+    median apart, 1.25 max, 64 stations; without the texture 8 m was 35.1 dB; 4 m: 6.04 ms
+    against main's 8.75 at 8 m, 90 shifted and turned cameras, its images 47.9 dB from 8 m's,
+    main's renderer and this one alternately in one process, load 16-18);
     ``ground_texture``: draw the ground from the map's :class:`~slamsteer.mapping.dense.
     GroundTexture` where it has one (False: the mesh's vertex colours everywhere);
     ``far_views``: paint the mesh's holes from the map's nearest recorded view
@@ -142,7 +144,7 @@ class ReplayWorld:
         map_path: str | os.PathLike,
         corridor_config: CorridorConfig | None = None,
         range_m: float = 40.0,
-        lod_m: float | None = 8.0,
+        lod_m: float | None = 4.0,
         ground_texture: bool = True,
         far_views: bool = True,
         ground_decimated: bool = True,
