@@ -82,7 +82,7 @@ def test_densify_resumes_after_an_interruption_to_the_same_mesh(small_map, dense
     _, straight, _ = dense_map
     path = tmp_path / "map"
     shutil.copytree(out, path)
-    first = densify(path, DENSE, stop_after=1)
+    first = densify(path, DENSE, stop_after=1, progress=True)  # the bars too (a crash once)
     assert first.runs_done == ["run_000"]
     dense = path / "dense"
     assert not (dense / "mesh.ply").exists()  # interrupted: no mesh, no temp files

@@ -197,16 +197,28 @@ def road_depth(
     """(H, W) float32 depth (m, camera z) where each pixel's ray meets the road plane
     ``normal_cam . x + height_m = 0`` (camera frame, normal up) in front of the camera and
     nearer than ``max_m`` (depth z); 0 elsewhere (above the horizon, too far)."""
-    h, w = shape
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    rx = (u - K[0, 2]) / K[0, 0]
-    ry = (v - K[1, 2]) / K[1, 1]
+    rx, ry = _pixel_rays(np.asarray(K, np.float64), tuple(shape))
     n = np.asarray(normal_cam, np.float64)
     denom = n[0] * rx + n[1] * ry + n[2]
     with np.errstate(divide="ignore", invalid="ignore"):
         z = -height_m / denom
     ok = (denom < 0) & (z > 0) & (z < max_m)
     return np.where(ok, z, 0.0).astype(np.float32)
+
+
+_RAYS: dict = {}
+
+
+def _pixel_rays(K: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) float64 ``x/z`` and ``y/z`` of the pixels' rays of intrinsics ``K``, kept for the
+    last (K, shape) asked (every keyframe of a run has the same)."""
+    key = (K.tobytes(), shape)
+    if key not in _RAYS:
+        h, w = shape
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        _RAYS.clear()
+        _RAYS[key] = ((u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1])
+    return _RAYS[key]
 
 
 def keyframe_road_planes(keyframes, ground_config) -> tuple[np.ndarray, np.ndarray]:
@@ -536,12 +548,14 @@ def densify(
             bar.refresh()
 
         if parts and name in parts:
-            counts = integrate_part(grid, Path(parts[name]), m.calib, config, tick if bar else None)
+            counts = integrate_part(
+                grid, Path(parts[name]), m.calib, config, tick if bar is not None else None
+            )
         else:
             counts = integrate_run(
-                grid, m.runs[name], m.calib, config, ground, tick if bar else None
+                grid, m.runs[name], m.calib, config, ground, tick if bar is not None else None
             )
-        if bar:
+        if bar is not None:
             bar.close()
         report.runs_done.append(name)
         report.keyframes += counts["keyframes"]

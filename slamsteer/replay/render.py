@@ -325,7 +325,9 @@ class MeshRenderer:
     frame, no yaw) applied to the cameras' orientations, the road's slope and the recorded
     car's roll and pitch there;
     ``lod_m``: a cell whose box is farther than this from the camera is drawn from a copy of the
-    mesh merged into ``lod_voxel_m`` cubes (:func:`simplify`; None: never); ``ground``: (a
+    mesh merged into ``lod_voxel_m`` cubes (:func:`simplify`; None: never); ``lod_far``:
+    (distance m > ``lod_m``, voxel m) a second, coarser copy for the cells beyond that
+    distance (None: none); ``ground``: (a
     :class:`slamsteer.mapping.dense.GroundTexture`, its ``tex_from_world`` (4, 4) from this
     world frame) draws the ground's triangles (:func:`ground_weights`) from that texture,
     trilinear, instead of their vertex colours (None: vertex colours everywhere)."""
@@ -344,6 +346,7 @@ class MeshRenderer:
         lod_m: float | None = None,
         lod_voxel_m: float = 0.6,
         ground=None,
+        lod_far: tuple[float, float] | None = None,
     ) -> None:
         import moderngl
 
@@ -357,7 +360,12 @@ class MeshRenderer:
                 "(Debian: libegl1 libgl1-mesa-dri)"
             ) from None
         self.lod_m = lod_m
-        lod = None if lod_m is None else simplify(positions, colors, triangles, lod_voxel_m)
+        levels = [] if lod_m is None else [(lod_m, lod_voxel_m)]
+        if lod_far is not None:
+            if lod_m is None or lod_far[0] <= lod_m:
+                raise ValueError("MeshRenderer: lod_far needs lod_m and a farther distance")
+            levels.append(tuple(lod_far))
+        lod = [(m, simplify(positions, colors, triangles, v)) for m, v in levels]
         self.ground = None if ground is None else ground[0]
         self.tex_from_world = None if ground is None else np.asarray(ground[1], np.float64)
         with self.ctx:
@@ -393,8 +401,10 @@ class MeshRenderer:
             weight = ground_weights(positions, tri, g, self.tex_from_world)
             self.ground_vertices = int(np.count_nonzero(weight))
             data = np.concatenate([data, weight[:, None]], axis=1)
-        if lod is not None:  # the simplified copy after the full mesh, in the same cells
-            lp, lc, lt = lod
+        self.lod_m_levels = np.array([m for m, _ in lod])  # (L,) from these distances
+        self.lod_starts = np.zeros((len(lod), len(keys)), np.int64)
+        self.lod_counts = np.zeros((len(lod), len(keys)), np.int64)
+        for level, (_, (lp, lc, lt)) in enumerate(lod):  # after the full mesh, in its cells
             ltri, lkeys, lstart, lcount, _ = sort_into_cells(lp, lt, cell_m)
             ltri, lorder = first_use_order(ltri, len(lp))
             lp, lc = lp[lorder], lc[lorder]
@@ -402,16 +412,15 @@ class MeshRenderer:
                 lw = ground_weights(lp, ltri, g, self.tex_from_world)
                 lc = np.concatenate([lc, lw[:, None]], axis=1)
             where = {tuple(k): j for j, k in enumerate(keys)}
-            self.lod_start = np.zeros(len(keys), np.int64)
-            self.lod_count = np.zeros(len(keys), np.int64)
             for k, s0, n in zip(lkeys, lstart, lcount):
                 j = where.get(tuple(k))
                 if j is not None:  # a simplified cell the full mesh has (else it is dropped)
-                    self.lod_start[j] = (len(tri) + s0) * 3
-                    self.lod_count[j] = n * 3
+                    self.lod_starts[level, j] = (len(tri) + s0) * 3
+                    self.lod_counts[level, j] = n * 3
+            tri = np.concatenate([tri, ltri + len(data)])
             data = np.concatenate([data, np.concatenate([lp, lc], axis=1)])
-            tri = np.concatenate([tri, ltri + len(positions)])
-            self.lod_triangles = len(ltri)
+            if level == 0:
+                self.lod_triangles = len(ltri)
         self.vbo = self.ctx.buffer(np.ascontiguousarray(data, np.float32).tobytes())
         self.ibo = self.ctx.buffer(np.ascontiguousarray(tri, np.int32).tobytes())
         self.vao = self.ctx.vertex_array(self.prog, [(self.vbo, layout, *names)], self.ibo, 4)
@@ -444,12 +453,14 @@ class MeshRenderer:
         return self._targets[key][0]
 
     def _ranges(self, cells: np.ndarray, far: np.ndarray | None = None) -> list[tuple[int, int]]:
-        """Contiguous (first index, count) ranges of the index buffer covering ``cells``; the
-        simplified copy's for the cells where ``far`` (bool, per cell of ``cells``) is set."""
+        """Contiguous (first index, count) ranges of the index buffer covering ``cells``; for
+        the cells where ``far`` (int, per cell of ``cells``: 0 the full mesh, ``l`` > 0 the
+        ``l``-th simplified copy) is set, that copy's."""
         out: list[tuple[int, int]] = []
         for j, c in enumerate(cells):
             if far is not None and far[j]:
-                s, n = int(self.lod_start[c]), int(self.lod_count[c])
+                level = int(far[j]) - 1
+                s, n = int(self.lod_starts[level, c]), int(self.lod_counts[level, c])
             else:
                 s, n = int(self.cell_start[c]), int(self.cell_count[c])
             if n == 0:
@@ -521,11 +532,12 @@ class MeshRenderer:
                 self.prog["clip_from_world"].write(clip.T.tobytes())
                 cells = np.flatnonzero(visible[g0 + b])
                 far = None
-                if self.lod_m is not None:  # the box's nearest point beyond lod_m
+                if len(self.lod_m_levels):  # the box's nearest point beyond each level's m
                     eye = poses[g0 + b, :3, 3]
                     box = self.cell_boxes[cells]
                     gap = np.maximum(box[:, 0] - eye, 0) + np.maximum(eye - box[:, 1], 0)
-                    far = np.linalg.norm(gap, axis=1) > self.lod_m
+                    dist = np.linalg.norm(gap, axis=1)
+                    far = (dist[:, None] > self.lod_m_levels[None, :]).sum(axis=1)
                 for first, count in self._ranges(cells, far):
                     self.vao.render(self.ctx.TRIANGLES, vertices=count, first=first)
                 _gl_flush()  # llvmpipe shades this camera while the next one's vertices go
