@@ -247,6 +247,33 @@ def test_far_cells_from_the_simplified_copy_look_like_the_full_mesh(world):
     assert np.mean(coarse) < np.mean(lod) - 2.0  # measured 23.9 against 28.3
 
 
+def test_a_second_coarser_copy_draws_the_cells_beyond_its_distance(world):
+    """``lod_far``: cells beyond its distance come from a second, coarser copy: its cells have
+    fewer triangles than the first copy's, and with 5 m clusters the images change from those
+    of the first copy alone (the test fails when the second copy is not drawn); a distance not
+    beyond ``lod_m`` is refused."""
+    from slamsteer.replay.render import MeshRenderer
+
+    run = world.map.runs["run_000"]
+    poses = world.frame.ground_from_map @ run.world_from_cam[np.arange(10, 41, 10)]
+    mesh = (world.positions, world.colors, world.triangles)
+    images = {}
+    for name, kw in (("one", {}), ("two", {"lod_far": (6.0, 5.0)})):
+        r = MeshRenderer(*mesh, cell_m=2.0, lod_m=3.0, lod_voxel_m=0.3, **kw)
+        try:
+            images[name] = r.render(poses, K=K, width=256, height=256).rgb
+            if name == "two":
+                assert r.lod_counts.shape[0] == 2
+                assert 0 < r.lod_counts[1].sum() < r.lod_counts[0].sum()
+        finally:
+            r.close()
+    two = [_psnr(a, b) for a, b in zip(images["two"], images["one"])]
+    print("second copy PSNR (dB) against the first copy alone:", [round(p, 1) for p in two])
+    assert max(two) < 99.0  # not the same pixels
+    with pytest.raises(ValueError, match="lod_far"):
+        MeshRenderer(*mesh, lod_m=8.0, lod_far=(8.0, 1.0))
+
+
 def _backdrop_as_whole_images(bd, K, width, height, poses):
     """The backdrop of each camera computed for every pixel (the first version's way)."""
     u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))

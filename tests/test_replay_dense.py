@@ -68,6 +68,10 @@ def test_densify_writes_a_mesh_with_its_report(dense_map):
     assert 0.0 <= mesh.colors.min() and mesh.colors.max() <= 1.0
     info = json.loads((path / "dense" / "dense.json").read_text())
     assert info["triangles"] == report.triangles and info["grid_bytes"] > 0
+    # CPU seconds of every step beside the wall seconds (a shared machine's wall is waiting)
+    steps = {"run_000", "run_001", "extract", "ground_texture", "ground_decimation", "far_views"}
+    assert set(info["cpu_seconds"]) == steps and set(info["seconds"]) == steps
+    assert all(v > 0 for v in info["cpu_seconds"].values())
     assert (path / "dense" / "config.yaml").is_file()
     # the road fill took part: the road is textureless in places
     assert 0.0 < report.road_fill_share < 1.0

@@ -125,13 +125,16 @@ REAL_STREET = {"depth_max_m": 30.0, "road_max_m": 25.0, "min_weight": 0.5}
 @dataclass
 class DenseReport:
     """What :func:`densify` did: the mesh path, runs integrated now and resumed from disk,
-    keyframes fused, seconds per run, the mesh's counts and bytes, the grid's blocks and bytes."""
+    keyframes fused, seconds per run, the mesh's counts and bytes, the grid's blocks and bytes.
+    ``seconds``: wall time of each run and step; ``cpu_seconds``: this process's CPU time (all
+    threads, user + system) of each (on a shared machine the wall time is mostly waiting)."""
 
     mesh: Path
     runs_done: list[str]
     runs_resumed: list[str]
     keyframes: int
     seconds: dict[str, float] = field(default_factory=dict)
+    cpu_seconds: dict[str, float] = field(default_factory=dict)
     vertices: int = 0
     triangles: int = 0
     mesh_bytes: int = 0
@@ -147,6 +150,7 @@ class DenseReport:
             "runs_resumed": self.runs_resumed,
             "keyframes": self.keyframes,
             "seconds": self.seconds,
+            "cpu_seconds": self.cpu_seconds,
             "vertices": self.vertices,
             "triangles": self.triangles,
             "mesh_bytes": self.mesh_bytes,
@@ -535,7 +539,7 @@ def densify(
     for k, name in enumerate(names[done:], start=done):
         if stop_after is not None and len(report.runs_done) >= stop_after:
             return report
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         bar = None
         if progress:
             from tqdm import tqdm
@@ -574,9 +578,11 @@ def densify(
             if old.stem.split("-")[1] != str(k + 1):
                 old.unlink()
         report.seconds[name] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+        report.cpu_seconds[name] = time.process_time() - c0
+    t0, c0 = time.perf_counter(), time.process_time()
     mesh = canonical_order(grid.extract_triangle_mesh(weight_threshold=config.min_weight))
     report.seconds["extract"] = time.perf_counter() - t0
+    report.cpu_seconds["extract"] = time.process_time() - c0
     positions = mesh.vertex.positions.numpy()
     report.vertices = len(positions)
     report.triangles = len(mesh.triangle.indices) if "indices" in mesh.triangle else 0
@@ -600,20 +606,30 @@ def densify(
             **road,
         )
     if config.ground_texture:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         colors = mesh.vertex.colors.numpy() if "colors" in mesh.vertex else np.zeros_like(positions)
         texture = build_ground_texture(
-            m, positions, colors, mesh.triangle.indices.numpy(), config, progress=progress
+            m,
+            positions,
+            colors,
+            mesh.triangle.indices.numpy(),
+            config,
+            progress=progress,
+            timings=(report.seconds, report.cpu_seconds),
         )
         write_ground_texture(map_path, texture)
         report.seconds["ground_texture"] = time.perf_counter() - t0
+        report.cpu_seconds["ground_texture"] = time.process_time() - c0
         report.texture_texels = int(np.count_nonzero(texture.rgba[..., 3]))
     else:
         (dense / GROUND_FILE).unlink(missing_ok=True)
+    t0, c0 = time.perf_counter(), time.process_time()
     if config.far_views:
         write_far_views(map_path, far_views(m, config))
     else:
         (dense / FAR_FILE).unlink(missing_ok=True)
+    report.seconds["far_views"] = time.perf_counter() - t0
+    report.cpu_seconds["far_views"] = time.process_time() - c0
     config.save(dense / "config.yaml")
     write_json(dense / "dense.json", report.as_dict())
     tmp = dense / f".mesh.tmp-{os.getpid()}.ply"  # last: the mesh marks a finished densify
@@ -775,6 +791,7 @@ def build_ground_texture(
     triangles: np.ndarray,
     config: DenseConfig,
     progress: bool = False,
+    timings: tuple[dict, dict] | None = None,
 ) -> GroundTexture:
     """The :class:`GroundTexture` of a loaded map ``m`` and its fused mesh (``positions`` (V, 3)
     MAP frame, ``colors`` (V, 3), ``triangles`` (T, 3)): the height of each texel within
@@ -782,7 +799,8 @@ def build_ground_texture(
     the lowest camera (kept where that surface faces up or down within 45 deg of the plane's
     normal); its colour the weighted mean over every ``keyframe_stride``-th keyframe of every
     run (see :class:`DenseConfig`) of the left image, bilinear, at the texel's projection; with
-    ``ground_keep`` < 1 the decimated ground (:func:`decimate_ground`)."""
+    ``ground_keep`` < 1 the decimated ground (:func:`decimate_ground`). ``timings``: (wall,
+    CPU) dicts that get the decimation's seconds as ``ground_decimation``."""
     import cv2
     import open3d as o3d
     import open3d.core as o3c
@@ -858,8 +876,8 @@ def build_ground_texture(
             )[0]
             weight = z[seen] ** -config.texture_power
             gi, gj = wi[seen] + i0, wj[seen] + j0
-            np.add.at(wsum, (gi, gj), weight)
-            np.add.at(acc, (gi, gj), colour * weight[:, None])
+            wsum[gi, gj] += weight  # a keyframe's texels are distinct: no np.add.at needed
+            acc[gi, gj] += colour * weight[:, None]
             if bar:
                 bar.update()
     if bar:
@@ -870,12 +888,16 @@ def build_ground_texture(
     rgba[seen, 3] = 255
     texture = GroundTexture(rgba, height, tex_from_map, res)
     if config.ground_keep < 1.0:
+        t0, c0 = time.perf_counter(), time.process_time()
         (
             texture.replaced,
             texture.ground_positions,
             texture.ground_colors,
             texture.ground_triangles,
         ) = decimate_ground(positions, colors, triangles, texture, tex_from_map, config.ground_keep)
+        if timings is not None:
+            timings[0]["ground_decimation"] = time.perf_counter() - t0
+            timings[1]["ground_decimation"] = time.process_time() - c0
     return texture
 
 

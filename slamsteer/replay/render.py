@@ -24,6 +24,14 @@ ReplayWorld`).
 In the drive loop a camera costs about 10 ms of CPU in the GL draw (llvmpipe's geometry work
 for the ~54 k triangles it draws: the bound; the vertices numbered in first-use order save 10-12 %
 of it) and 1.9 ms in the backdrop of its holes (``eval/bench_replay.py``, the speed part).
+Since: the backdrop's view pixels by one nearest-neighbour homography warp per camera (0.65 ms
+against 1.59 for the per-pixel version, 90 cameras, 13 of 5.9 M pixels apart: rounding ties),
+the readback split into RGB and holes by OpenCV (0.05 ms against 0.38), and the world's far
+cells from 4 m: 6.04 ms of CPU per 256 camera against 8.75 (main's code, far cells from 8 m),
+the same 90 shifted and turned cameras alternately in one process, load 16-18. llvmpipe's CPU
+splits about 46 % on the calling thread (vertex work, triangle setup and binning) and 54 % on
+its two rasteriser threads (``perf``); a 64x64 render of the same cameras costs 60 % of a
+256 one, drawing the cells front to back saves nothing (early depth test is not the bound).
 
 Why the texture and the views (``python -m eval.bench_replay --parts fidelity``, a learned
 controller's dy on the replay against on the town render at the closed loop's stations): the
