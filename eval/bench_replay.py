@@ -87,6 +87,39 @@ far cells from 15 m in the fidelity and the first closed runs, from 8 m in the l
   [-0.025, +0.054]; zero and pure-pursuit as above; Spearman 1.0. 200 steps/s stays out of
   reach on these shared cores (llvmpipe's geometry work).
 
+Speed, session 9 (/tmp/replay4/map; loads 16-23 on the 2 shared cores, so CPU per unit):
+
+- per camera (the world's renderer, 90 cameras shifted -2..2 m and turned -15..15 deg, batches
+  of 15, main's renderer and this one alternately in one process, 3 rounds, load 16-18): 8.75
+  ms of CPU per 256 camera on main (far cells from 8 m) against 6.04 now (far cells from 4 m,
+  the world's default since; its images 47.9 dB from 8 m's), 6.92 with far cells still from 8
+  m (13 of 5.9 M pixels apart: the backdrop's rounding ties). What went: the backdrop's view
+  pixels by one nearest-neighbour homography warp per camera (1.59 -> 0.65 ms), the readback
+  split by OpenCV (0.38 -> 0.05 ms), far cells from 4 m (about 1 ms). Where the rest goes
+  (``perf``): 46 % on the calling thread (llvmpipe's vertex work, setup and binning, 14 points
+  of it Python and numpy), 54 % on llvmpipe's two rasteriser threads; a camera that draws
+  nothing costs about 1 ms (clear, readback), a 64x64 render of the same cameras 60 % of a
+  256 one; drawing the cells front to back saved nothing. Measured and left off: a second,
+  coarser copy (``MeshRenderer(lod_far=(m, voxel))``) from 20 m at 1.2 m, 4.99 ms against 6.11
+  but 33.8 dB from 8 m's images (from 12 m: 4.47 ms, 32.0 dB); culling back or front faces
+  (38 dB or a broken image); the ground texture's nearest mip level (38 dB); 0.4 m clusters
+  for the copy (more triangles, slower);
+- the loop (``--parts speed --episodes 15 --checkpoint t_vo_multi``, main then this code back
+  to back, load 18-20): 9.88 / 8.26 ms of CPU per step (render 8.95 / 7.15, controller 0.73 /
+  0.88, lane 0.16 / 0.18), 101 / 121 steps per CPU second, 18.9 / 32.7 steps/s wall over the
+  same 1518 steps. **200 steps/s is not met**: it needs about 5 ms of CPU a step with both
+  cores free; llvmpipe's per-triangle work is the bound (fewer triangles per camera or a GPU);
+- the images with far cells from 4 m (``--parts fidelity --episodes 40 --stations 3
+  --checkpoint t_gt_labels``, load 15-18) / from 8 m (the same with ``--lod-m 8``, load
+  17-23; session 8's figures were from 15 m: 26.64 dB, SSIM 0.895): PSNR at the station 26.35
+  / 26.46 dB (SSIM 0.885 / 0.889), at +1 m 22.42 / 22.56, at +2 m 20.06 / 20.16, at +15 deg
+  21.17 / 21.27; dy bias at the station +0.4 / +0.4 cm; the recovery gain against the offset
+  -0.294 / -0.300 m/m (town -0.326: 90 / 92 %), against the yaw -3.94 / -3.95 cm/deg (town
+  -4.11: 96 / 96 %). Closed loop from 4 m (``--parts closed --episodes 40 --controllers
+  pure-pursuit,zero,t_gt_labels``, load 17-22): gt_labels 0.715 [0.618, 0.820] / town 0.725
+  [0.631, 0.833], replay - town -0.010 [-0.031, +0.012] (from 8 m last session: -0.011
+  [-0.031, +0.012]); zero +0.041 [-0.012, +0.105]; pure pursuit 0; Spearman 1.0 over 3.
+
 Figures on /tmp/replay/map (the 3-lap town1 map of /tmp/lap3 densified with the defaults: 2.23 M
 triangles), load average 19-27 on the 2 shared cores, so per CPU second where it says so:
 
