@@ -106,8 +106,8 @@ Speed, session 9 (/tmp/replay4/map; loads 16-23 on the 2 shared cores, so CPU pe
   for the copy (more triangles, slower);
 - the loop (``--parts speed --episodes 15 --checkpoint t_vo_multi``, main then this code back
   to back, load 18-20): 9.88 / 8.26 ms of CPU per step (render 8.95 / 7.15, controller 0.73 /
-  0.88, lane 0.16 / 0.18), 101 / 121 steps per CPU second, 18.9 / 32.7 steps/s wall over the
-  same 1518 steps. **200 steps/s is not met**: it needs about 5 ms of CPU a step with both
+  0.88, lane 0.16 / 0.18), 101 / 121 steps per CPU second, 18.9 / 32.7 steps/s wall, 1518
+  steps each. **200 steps/s is not met**: it needs about 5 ms of CPU a step with both
   cores free; llvmpipe's per-triangle work is the bound (fewer triangles per camera or a GPU);
 - the images with far cells from 4 m (``--parts fidelity --episodes 40 --stations 3
   --checkpoint t_gt_labels``, load 15-18) / from 8 m (the same with ``--lod-m 8``, load
@@ -119,6 +119,11 @@ Speed, session 9 (/tmp/replay4/map; loads 16-23 on the 2 shared cores, so CPU pe
   pure-pursuit,zero,t_gt_labels``, load 17-22): gt_labels 0.715 [0.618, 0.820] / town 0.725
   [0.631, 0.833], replay - town -0.010 [-0.031, +0.012] (from 8 m last session: -0.011
   [-0.031, +0.012]); zero +0.041 [-0.012, +0.105]; pure pursuit 0; Spearman 1.0 over 3.
+  The leak check from 8 m (``--parts fidelity,leak --lod-m 8 --episodes 40 --leak-samples
+  640``, load 18-21): the hole-mask regression's held-out R^2 0.466, in lane 0.522 against
+  zero's 0.397 and pure pursuit's 1.000 over 40 episodes: it does not keep its lane, but it
+  beats zero by more than before (R^2 0.29, 0.503 against 0.378 on 15 episodes, before the
+  corridor's fixes and the far views): the holes' outline tells the pose a little.
 
 Figures on /tmp/replay/map (the 3-lap town1 map of /tmp/lap3 densified with the defaults: 2.23 M
 triangles), load average 19-27 on the 2 shared cores, so per CPU second where it says so:
