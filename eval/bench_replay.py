@@ -121,9 +121,10 @@ Speed, session 9 (/tmp/replay4/map; loads 16-23 on the 2 shared cores, so CPU pe
   [-0.031, +0.012]); zero +0.041 [-0.012, +0.105]; pure pursuit 0; Spearman 1.0 over 3.
   The leak check from 8 m (``--parts fidelity,leak --lod-m 8 --episodes 40 --leak-samples
   640``, load 18-21): the hole-mask regression's held-out R^2 0.466, in lane 0.522 against
-  zero's 0.397 and pure pursuit's 1.000 over 40 episodes: it does not keep its lane, but it
-  beats zero by more than before (R^2 0.29, 0.503 against 0.378 on 15 episodes, before the
-  corridor's fixes and the far views): the holes' outline tells the pose a little.
+  zero's 0.397 and pure pursuit's 1.000 over 40 episodes: it does not keep its lane; it beats
+  zero by 0.125, as before (0.503 against 0.378 on 15 episodes, R^2 0.29, before the
+  corridor's fixes and the far views), the regression's R^2 higher: the holes' outline tells
+  the pose a little.
 
 Figures on /tmp/replay/map (the 3-lap town1 map of /tmp/lap3 densified with the defaults: 2.23 M
 triangles), load average 19-27 on the 2 shared cores, so per CPU second where it says so:
