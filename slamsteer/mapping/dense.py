@@ -31,6 +31,17 @@ densify`` starts after the last run it finished, if the config and runs are unch
 (``dense/state/identity.json``); the state is removed once the mesh is written. Every output
 is atomic. Mapping never imports the simulator:
 only the map and the runs' images and calibration are read here.
+
+Cost of a 1 km run (one town1 lap, 863 keyframes: run_000 of the 3-lap map alone; ``/usr/bin/
+time slamsteer densify MAP``, main's code and this one side by side, load 18-19, nice 10, the
+same files to the byte): 104 s of CPU in all (user 96.1, system 7.9; ``dense.json``'s
+``cpu_seconds``: fusion 48.1, of which about 11 the keyframes' road planes, marching cubes 4.2,
+the ground texture 24.1, its decimation 18.3, the far views 7.0), so under 3 minutes on 2
+cores whenever it gets one of them; the wall time there was 12 min 22 s (the process got 14 %
+of a core). Memory: the mesh 902,786 vertices and 1,575,690 triangles, 67 MiB (float32
+positions, colours and normals, int32 indices), the grid 39,928 blocks, 234 MiB; the process
+peaks at 2.2 GB (the texture's rasters over the map's 339 x 419 m box at 8 cm: 14.2 M texels,
+the colour sums alone 341 MB in float64).
 """
 
 from __future__ import annotations
