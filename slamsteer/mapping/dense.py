@@ -40,7 +40,7 @@ the ground texture 24.1, its decimation 18.3, the far views 7.0), so under 3 min
 cores whenever it gets one of them; the wall time there was 12 min 22 s (the process got 14 %
 of a core). Memory: the mesh 902,786 vertices and 1,575,690 triangles, 67 MiB (float32
 positions, colours and normals, int32 indices), the grid 39,928 blocks, 234 MiB; the process
-peaks at 2.2 GB (the texture's rasters over the map's 339 x 419 m box at 8 cm: 14.2 M texels,
+peaks at 2.2 GB (the texture's rasters over the map's 272 x 335 m box at 8 cm: 14.2 M texels,
 the colour sums alone 341 MB in float64).
 """
 
