@@ -68,6 +68,10 @@ def test_densify_writes_a_mesh_with_its_report(dense_map):
     assert 0.0 <= mesh.colors.min() and mesh.colors.max() <= 1.0
     info = json.loads((path / "dense" / "dense.json").read_text())
     assert info["triangles"] == report.triangles and info["grid_bytes"] > 0
+    # CPU seconds of every step beside the wall seconds (a shared machine's wall is waiting)
+    steps = {"run_000", "run_001", "extract", "ground_texture", "ground_decimation", "far_views"}
+    assert set(info["cpu_seconds"]) == steps and set(info["seconds"]) == steps
+    assert all(v > 0 for v in info["cpu_seconds"].values())
     assert (path / "dense" / "config.yaml").is_file()
     # the road fill took part: the road is textureless in places
     assert 0.0 < report.road_fill_share < 1.0
@@ -82,7 +86,7 @@ def test_densify_resumes_after_an_interruption_to_the_same_mesh(small_map, dense
     _, straight, _ = dense_map
     path = tmp_path / "map"
     shutil.copytree(out, path)
-    first = densify(path, DENSE, stop_after=1)
+    first = densify(path, DENSE, stop_after=1, progress=True)  # the bars too (a crash once)
     assert first.runs_done == ["run_000"]
     dense = path / "dense"
     assert not (dense / "mesh.ply").exists()  # interrupted: no mesh, no temp files

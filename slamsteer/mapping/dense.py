@@ -31,6 +31,17 @@ densify`` starts after the last run it finished, if the config and runs are unch
 (``dense/state/identity.json``); the state is removed once the mesh is written. Every output
 is atomic. Mapping never imports the simulator:
 only the map and the runs' images and calibration are read here.
+
+Cost of a 1 km run (one town1 lap, 863 keyframes: run_000 of the 3-lap map alone; ``/usr/bin/
+time slamsteer densify MAP``, main's code and this one side by side, load 18-19, nice 10, the
+same files to the byte): 104 s of CPU in all (user 96.1, system 7.9; ``dense.json``'s
+``cpu_seconds``: fusion 48.1, of which about 11 the keyframes' road planes, marching cubes 4.2,
+the ground texture 24.1, its decimation 18.3, the far views 7.0), so under 3 minutes on 2
+cores whenever it gets one of them; the wall time there was 12 min 22 s (the process got 14 %
+of a core). Memory: the mesh 902,786 vertices and 1,575,690 triangles, 67 MiB (float32
+positions, colours and normals, int32 indices), the grid 39,928 blocks, 234 MiB; the process
+peaks at 2.2 GB (the texture's rasters over the map's 272 x 335 m box at 8 cm: 14.2 M texels,
+the colour sums alone 341 MB in float64).
 """
 
 from __future__ import annotations
@@ -125,13 +136,16 @@ REAL_STREET = {"depth_max_m": 30.0, "road_max_m": 25.0, "min_weight": 0.5}
 @dataclass
 class DenseReport:
     """What :func:`densify` did: the mesh path, runs integrated now and resumed from disk,
-    keyframes fused, seconds per run, the mesh's counts and bytes, the grid's blocks and bytes."""
+    keyframes fused, seconds per run, the mesh's counts and bytes, the grid's blocks and bytes.
+    ``seconds``: wall time of each run and step; ``cpu_seconds``: this process's CPU time (all
+    threads, user + system) of each (on a shared machine the wall time is mostly waiting)."""
 
     mesh: Path
     runs_done: list[str]
     runs_resumed: list[str]
     keyframes: int
     seconds: dict[str, float] = field(default_factory=dict)
+    cpu_seconds: dict[str, float] = field(default_factory=dict)
     vertices: int = 0
     triangles: int = 0
     mesh_bytes: int = 0
@@ -147,6 +161,7 @@ class DenseReport:
             "runs_resumed": self.runs_resumed,
             "keyframes": self.keyframes,
             "seconds": self.seconds,
+            "cpu_seconds": self.cpu_seconds,
             "vertices": self.vertices,
             "triangles": self.triangles,
             "mesh_bytes": self.mesh_bytes,
@@ -197,16 +212,28 @@ def road_depth(
     """(H, W) float32 depth (m, camera z) where each pixel's ray meets the road plane
     ``normal_cam . x + height_m = 0`` (camera frame, normal up) in front of the camera and
     nearer than ``max_m`` (depth z); 0 elsewhere (above the horizon, too far)."""
-    h, w = shape
-    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    rx = (u - K[0, 2]) / K[0, 0]
-    ry = (v - K[1, 2]) / K[1, 1]
+    rx, ry = _pixel_rays(np.asarray(K, np.float64), tuple(shape))
     n = np.asarray(normal_cam, np.float64)
     denom = n[0] * rx + n[1] * ry + n[2]
     with np.errstate(divide="ignore", invalid="ignore"):
         z = -height_m / denom
     ok = (denom < 0) & (z > 0) & (z < max_m)
     return np.where(ok, z, 0.0).astype(np.float32)
+
+
+_RAYS: dict = {}
+
+
+def _pixel_rays(K: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) float64 ``x/z`` and ``y/z`` of the pixels' rays of intrinsics ``K``, kept for the
+    last (K, shape) asked (every keyframe of a run has the same)."""
+    key = (K.tobytes(), shape)
+    if key not in _RAYS:
+        h, w = shape
+        u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        _RAYS.clear()
+        _RAYS[key] = ((u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1])
+    return _RAYS[key]
 
 
 def keyframe_road_planes(keyframes, ground_config) -> tuple[np.ndarray, np.ndarray]:
@@ -523,7 +550,7 @@ def densify(
     for k, name in enumerate(names[done:], start=done):
         if stop_after is not None and len(report.runs_done) >= stop_after:
             return report
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         bar = None
         if progress:
             from tqdm import tqdm
@@ -536,12 +563,14 @@ def densify(
             bar.refresh()
 
         if parts and name in parts:
-            counts = integrate_part(grid, Path(parts[name]), m.calib, config, tick if bar else None)
+            counts = integrate_part(
+                grid, Path(parts[name]), m.calib, config, tick if bar is not None else None
+            )
         else:
             counts = integrate_run(
-                grid, m.runs[name], m.calib, config, ground, tick if bar else None
+                grid, m.runs[name], m.calib, config, ground, tick if bar is not None else None
             )
-        if bar:
+        if bar is not None:
             bar.close()
         report.runs_done.append(name)
         report.keyframes += counts["keyframes"]
@@ -560,9 +589,11 @@ def densify(
             if old.stem.split("-")[1] != str(k + 1):
                 old.unlink()
         report.seconds[name] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+        report.cpu_seconds[name] = time.process_time() - c0
+    t0, c0 = time.perf_counter(), time.process_time()
     mesh = canonical_order(grid.extract_triangle_mesh(weight_threshold=config.min_weight))
     report.seconds["extract"] = time.perf_counter() - t0
+    report.cpu_seconds["extract"] = time.process_time() - c0
     positions = mesh.vertex.positions.numpy()
     report.vertices = len(positions)
     report.triangles = len(mesh.triangle.indices) if "indices" in mesh.triangle else 0
@@ -586,20 +617,30 @@ def densify(
             **road,
         )
     if config.ground_texture:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         colors = mesh.vertex.colors.numpy() if "colors" in mesh.vertex else np.zeros_like(positions)
         texture = build_ground_texture(
-            m, positions, colors, mesh.triangle.indices.numpy(), config, progress=progress
+            m,
+            positions,
+            colors,
+            mesh.triangle.indices.numpy(),
+            config,
+            progress=progress,
+            timings=(report.seconds, report.cpu_seconds),
         )
         write_ground_texture(map_path, texture)
         report.seconds["ground_texture"] = time.perf_counter() - t0
+        report.cpu_seconds["ground_texture"] = time.process_time() - c0
         report.texture_texels = int(np.count_nonzero(texture.rgba[..., 3]))
     else:
         (dense / GROUND_FILE).unlink(missing_ok=True)
+    t0, c0 = time.perf_counter(), time.process_time()
     if config.far_views:
         write_far_views(map_path, far_views(m, config))
     else:
         (dense / FAR_FILE).unlink(missing_ok=True)
+    report.seconds["far_views"] = time.perf_counter() - t0
+    report.cpu_seconds["far_views"] = time.process_time() - c0
     config.save(dense / "config.yaml")
     write_json(dense / "dense.json", report.as_dict())
     tmp = dense / f".mesh.tmp-{os.getpid()}.ply"  # last: the mesh marks a finished densify
@@ -761,6 +802,7 @@ def build_ground_texture(
     triangles: np.ndarray,
     config: DenseConfig,
     progress: bool = False,
+    timings: tuple[dict, dict] | None = None,
 ) -> GroundTexture:
     """The :class:`GroundTexture` of a loaded map ``m`` and its fused mesh (``positions`` (V, 3)
     MAP frame, ``colors`` (V, 3), ``triangles`` (T, 3)): the height of each texel within
@@ -768,7 +810,8 @@ def build_ground_texture(
     the lowest camera (kept where that surface faces up or down within 45 deg of the plane's
     normal); its colour the weighted mean over every ``keyframe_stride``-th keyframe of every
     run (see :class:`DenseConfig`) of the left image, bilinear, at the texel's projection; with
-    ``ground_keep`` < 1 the decimated ground (:func:`decimate_ground`)."""
+    ``ground_keep`` < 1 the decimated ground (:func:`decimate_ground`). ``timings``: (wall,
+    CPU) dicts that get the decimation's seconds as ``ground_decimation``."""
     import cv2
     import open3d as o3d
     import open3d.core as o3c
@@ -844,8 +887,8 @@ def build_ground_texture(
             )[0]
             weight = z[seen] ** -config.texture_power
             gi, gj = wi[seen] + i0, wj[seen] + j0
-            np.add.at(wsum, (gi, gj), weight)
-            np.add.at(acc, (gi, gj), colour * weight[:, None])
+            wsum[gi, gj] += weight  # a keyframe's texels are distinct: no np.add.at needed
+            acc[gi, gj] += colour * weight[:, None]
             if bar:
                 bar.update()
     if bar:
@@ -856,12 +899,16 @@ def build_ground_texture(
     rgba[seen, 3] = 255
     texture = GroundTexture(rgba, height, tex_from_map, res)
     if config.ground_keep < 1.0:
+        t0, c0 = time.perf_counter(), time.process_time()
         (
             texture.replaced,
             texture.ground_positions,
             texture.ground_colors,
             texture.ground_triangles,
         ) = decimate_ground(positions, colors, triangles, texture, tex_from_map, config.ground_keep)
+        if timings is not None:
+            timings[0]["ground_decimation"] = time.perf_counter() - t0
+            timings[1]["ground_decimation"] = time.process_time() - c0
     return texture
 
 

@@ -24,6 +24,14 @@ ReplayWorld`).
 In the drive loop a camera costs about 10 ms of CPU in the GL draw (llvmpipe's geometry work
 for the ~54 k triangles it draws: the bound; the vertices numbered in first-use order save 10-12 %
 of it) and 1.9 ms in the backdrop of its holes (``eval/bench_replay.py``, the speed part).
+Since: the backdrop's view pixels by one nearest-neighbour homography warp per camera (0.65 ms
+against 1.59 for the per-pixel version, 90 cameras, 13 of 5.9 M pixels apart: rounding ties),
+the readback split into RGB and holes by OpenCV (0.05 ms against 0.38), and the world's far
+cells from 4 m: 6.04 ms of CPU per 256 camera against 8.75 (main's code, far cells from 8 m),
+the same 90 shifted and turned cameras alternately in one process, load 16-18. llvmpipe's CPU
+splits about 46 % on the calling thread (vertex work, triangle setup and binning) and 54 % on
+its two rasteriser threads (``perf``); a 64x64 render of the same cameras costs 60 % of a
+256 one, drawing the cells front to back saves nothing (early depth test is not the bound).
 
 Why the texture and the views (``python -m eval.bench_replay --parts fidelity``, a learned
 controller's dy on the replay against on the town render at the closed loop's stations): the
@@ -249,15 +257,14 @@ class Backdrop:
         b, h, w = hole.shape
         ray = self._grid(K, w, h).reshape(-1, 3)
         for i in range(b):
-            where = np.flatnonzero(hole[i])
+            mask = hole[i]
+            if self.views is not None and mask.any():  # the view's pixels; rows for the rest
+                mask = self._from_view(rgb[i], mask, K, np.asarray(poses[i], np.float64))
+            where = np.flatnonzero(mask)
             if len(where):
                 out = rgb[i].reshape(-1, 3)
-                if self.views is not None:  # the view's pixels; the row colours for the rest
-                    rest = self._from_view(out, where, ray, np.asarray(poses[i], np.float64))
-                    where = where[rest]
-                if len(where):
-                    _, R = self._key(K, w, h, poses[i])
-                    out[where] = self._colours(ray[where], R)
+                _, R = self._key(K, w, h, poses[i])
+                out[where] = self._colours(ray[where], R)
 
     def nearest_view(self, pose: np.ndarray) -> int | None:
         """Index of the view for a camera ``pose`` (4, 4 world_from_cam): the nearest by
@@ -270,25 +277,48 @@ class Backdrop:
         return int(idx[ok[0]]) if len(ok) else None
 
     def _from_view(
-        self, out: np.ndarray, where: np.ndarray, ray: np.ndarray, pose: np.ndarray
+        self, out: np.ndarray, hole: np.ndarray, K: np.ndarray, pose: np.ndarray
     ) -> np.ndarray:
-        """Paint the pixels ``where`` (P,) of ``out`` (H * W, 3) of a camera ``pose`` (its rays
-        ``ray`` (H * W, 3)) with the nearest view's pixels in the same world directions, where
-        it sees them; returns the (P,) bool mask of those it did not paint."""
+        """Paint the ``hole`` pixels (H, W) bool of ``out`` (H, W, 3) of a camera ``pose`` of
+        intrinsics ``K`` with the nearest view's pixels in the same world directions, where it
+        sees them (in front of it; beyond its edges its edge pixel); returns the (H, W) bool
+        mask of the holes it did not paint. A pixel's direction in the view's frame is
+        ``Rv^T Rc K^-1 (u, v, 1)``, so the view's pixel is the homography ``Kv Rv^T Rc K^-1`` of
+        it, rounded to the nearest (OpenCV's nearest-neighbour warp, its border replicated)."""
+        import cv2
+
         k = self.nearest_view(pose)
         if k is None:
-            return np.ones(len(where), bool)
+            return hole
         images, poses, vk = self.views
-        d = ray[where] @ (poses[k, :3, :3].T @ pose[:3, :3]).T  # directions in the view's frame
-        size = images.shape[1]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.rint(vk[0, 0] * d[:, 0] / d[:, 2] + vk[0, 2])
-            v = np.rint(vk[1, 1] * d[:, 1] / d[:, 2] + vk[1, 2])
-        ok = d[:, 2] > 0  # beyond the view's edges: its edge pixel (the far scene runs on)
-        u = u[ok].clip(0, images.shape[2] - 1).astype(np.int64)
-        v = v[ok].clip(0, size - 1).astype(np.int64)
-        out[where[ok]] = images[k, v, u]
-        return ~ok
+        R = poses[k, :3, :3].T @ pose[:3, :3]  # camera -> view directions
+        K = np.asarray(K, np.float64)
+        ray_from_pixel = np.array(
+            [[1 / K[0, 0], 0, -K[0, 2] / K[0, 0]], [0, 1 / K[1, 1], -K[1, 2] / K[1, 1]], [0, 0, 1]]
+        )
+        H = np.asarray(vk, np.float64) @ R @ ray_from_pixel
+        h, w = hole.shape
+        seen = cv2.warpPerspective(
+            images[k],
+            H,
+            (w, h),
+            flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+        front = _in_front(w, h, R[2] @ ray_from_pixel)  # the view's z of each pixel > 0
+        paint = hole & front
+        done = cv2.copyTo(seen, paint.view(np.uint8), out)  # in place when ``out`` fits
+        if not np.shares_memory(done, out):
+            out[...] = done
+        return hole & ~front
+
+
+def _in_front(width: int, height: int, row: np.ndarray) -> np.ndarray:
+    """(H, W) bool: ``row @ (u, v, 1) > 0`` over the pixels (u, v) of a W x H image (which side
+    of a plane through the camera each pixel's ray is)."""
+    u = np.arange(width, dtype=np.float64) * row[0]
+    v = np.arange(height, dtype=np.float64) * row[1] + row[2]
+    return (v[:, None] + u[None, :]) > 0
 
 
 class MeshRenderer:
@@ -303,7 +333,9 @@ class MeshRenderer:
     frame, no yaw) applied to the cameras' orientations, the road's slope and the recorded
     car's roll and pitch there;
     ``lod_m``: a cell whose box is farther than this from the camera is drawn from a copy of the
-    mesh merged into ``lod_voxel_m`` cubes (:func:`simplify`; None: never); ``ground``: (a
+    mesh merged into ``lod_voxel_m`` cubes (:func:`simplify`; None: never); ``lod_far``:
+    (distance m > ``lod_m``, voxel m) a second, coarser copy for the cells beyond that
+    distance (None: none); ``ground``: (a
     :class:`slamsteer.mapping.dense.GroundTexture`, its ``tex_from_world`` (4, 4) from this
     world frame) draws the ground's triangles (:func:`ground_weights`) from that texture,
     trilinear, instead of their vertex colours (None: vertex colours everywhere)."""
@@ -322,6 +354,7 @@ class MeshRenderer:
         lod_m: float | None = None,
         lod_voxel_m: float = 0.6,
         ground=None,
+        lod_far: tuple[float, float] | None = None,
     ) -> None:
         import moderngl
 
@@ -335,7 +368,12 @@ class MeshRenderer:
                 "(Debian: libegl1 libgl1-mesa-dri)"
             ) from None
         self.lod_m = lod_m
-        lod = None if lod_m is None else simplify(positions, colors, triangles, lod_voxel_m)
+        levels = [] if lod_m is None else [(lod_m, lod_voxel_m)]
+        if lod_far is not None:
+            if lod_m is None or lod_far[0] <= lod_m:
+                raise ValueError("MeshRenderer: lod_far needs lod_m and a farther distance")
+            levels.append(tuple(lod_far))
+        lod = [(m, simplify(positions, colors, triangles, v)) for m, v in levels]
         self.ground = None if ground is None else ground[0]
         self.tex_from_world = None if ground is None else np.asarray(ground[1], np.float64)
         with self.ctx:
@@ -371,8 +409,10 @@ class MeshRenderer:
             weight = ground_weights(positions, tri, g, self.tex_from_world)
             self.ground_vertices = int(np.count_nonzero(weight))
             data = np.concatenate([data, weight[:, None]], axis=1)
-        if lod is not None:  # the simplified copy after the full mesh, in the same cells
-            lp, lc, lt = lod
+        self.lod_m_levels = np.array([m for m, _ in lod])  # (L,) from these distances
+        self.lod_starts = np.zeros((len(lod), len(keys)), np.int64)
+        self.lod_counts = np.zeros((len(lod), len(keys)), np.int64)
+        for level, (_, (lp, lc, lt)) in enumerate(lod):  # after the full mesh, in its cells
             ltri, lkeys, lstart, lcount, _ = sort_into_cells(lp, lt, cell_m)
             ltri, lorder = first_use_order(ltri, len(lp))
             lp, lc = lp[lorder], lc[lorder]
@@ -380,16 +420,15 @@ class MeshRenderer:
                 lw = ground_weights(lp, ltri, g, self.tex_from_world)
                 lc = np.concatenate([lc, lw[:, None]], axis=1)
             where = {tuple(k): j for j, k in enumerate(keys)}
-            self.lod_start = np.zeros(len(keys), np.int64)
-            self.lod_count = np.zeros(len(keys), np.int64)
             for k, s0, n in zip(lkeys, lstart, lcount):
                 j = where.get(tuple(k))
                 if j is not None:  # a simplified cell the full mesh has (else it is dropped)
-                    self.lod_start[j] = (len(tri) + s0) * 3
-                    self.lod_count[j] = n * 3
+                    self.lod_starts[level, j] = (len(tri) + s0) * 3
+                    self.lod_counts[level, j] = n * 3
+            tri = np.concatenate([tri, ltri + len(data)])
             data = np.concatenate([data, np.concatenate([lp, lc], axis=1)])
-            tri = np.concatenate([tri, ltri + len(positions)])
-            self.lod_triangles = len(ltri)
+            if level == 0:
+                self.lod_triangles = len(ltri)
         self.vbo = self.ctx.buffer(np.ascontiguousarray(data, np.float32).tobytes())
         self.ibo = self.ctx.buffer(np.ascontiguousarray(tri, np.int32).tobytes())
         self.vao = self.ctx.vertex_array(self.prog, [(self.vbo, layout, *names)], self.ibo, 4)
@@ -422,12 +461,14 @@ class MeshRenderer:
         return self._targets[key][0]
 
     def _ranges(self, cells: np.ndarray, far: np.ndarray | None = None) -> list[tuple[int, int]]:
-        """Contiguous (first index, count) ranges of the index buffer covering ``cells``; the
-        simplified copy's for the cells where ``far`` (bool, per cell of ``cells``) is set."""
+        """Contiguous (first index, count) ranges of the index buffer covering ``cells``; for
+        the cells where ``far`` (int, per cell of ``cells``: 0 the full mesh, ``l`` > 0 the
+        ``l``-th simplified copy) is set, that copy's."""
         out: list[tuple[int, int]] = []
         for j, c in enumerate(cells):
             if far is not None and far[j]:
-                s, n = int(self.lod_start[c]), int(self.lod_count[c])
+                level = int(far[j]) - 1
+                s, n = int(self.lod_starts[level, c]), int(self.lod_counts[level, c])
             else:
                 s, n = int(self.cell_start[c]), int(self.cell_count[c])
             if n == 0:
@@ -476,6 +517,8 @@ class MeshRenderer:
         return ReplayImages(rgb, hole)
 
     def _draw(self, poses, P, K, width, height, per, bg, rgb, hole) -> None:
+        import cv2
+
         from slamsteer.sim.render import _gl_flush, _visible_cells, gl_projection
 
         n = len(poses)
@@ -497,18 +540,28 @@ class MeshRenderer:
                 self.prog["clip_from_world"].write(clip.T.tobytes())
                 cells = np.flatnonzero(visible[g0 + b])
                 far = None
-                if self.lod_m is not None:  # the box's nearest point beyond lod_m
+                if len(self.lod_m_levels):  # the box's nearest point beyond each level's m
                     eye = poses[g0 + b, :3, 3]
                     box = self.cell_boxes[cells]
                     gap = np.maximum(box[:, 0] - eye, 0) + np.maximum(eye - box[:, 1], 0)
-                    far = np.linalg.norm(gap, axis=1) > self.lod_m
+                    dist = np.linalg.norm(gap, axis=1)
+                    far = (dist[:, None] > self.lod_m_levels[None, :]).sum(axis=1)
                 for first, count in self._ranges(cells, far):
                     self.vao.render(self.ctx.TRIANGLES, vertices=count, first=first)
                 _gl_flush()  # llvmpipe shades this camera while the next one's vertices go
-            raw = fbo.read(viewport=(0, 0, width, height * per), components=4)
-            img = np.frombuffer(raw, np.uint8).reshape(per, height, width, 4)[: len(group)]
-            rgb[g0 : g0 + len(group)] = img[..., :3]
-            hole[g0 : g0 + len(group)] = img[..., 3] == 0
+            m = len(group)
+            buf = self._readback(width, height, per)
+            fbo.read_into(buf, viewport=(0, 0, width, height * per), components=4)
+            img = buf[: m * height]  # (m * H, W, 4): the cameras' tiles, bottom first
+            cv2.cvtColor(img, cv2.COLOR_RGBA2RGB, dst=rgb[g0 : g0 + m].reshape(-1, width, 3))
+            np.equal(cv2.extractChannel(img, 3), 0, out=hole[g0 : g0 + m].reshape(-1, width))
+
+    def _readback(self, width: int, height: int, tiles: int) -> np.ndarray:
+        """A (tiles * H, W, 4) uint8 buffer for ``glReadPixels`` of a stack, kept per size."""
+        key = (width, height, tiles)
+        if getattr(self, "_buffers", {}).get(key) is None:
+            self._buffers = {key: np.empty((tiles * height, width, 4), np.uint8)}
+        return self._buffers[key]
 
     def close(self) -> None:
         with self.ctx:
