@@ -153,6 +153,88 @@ def test_the_k_filter_leaves_out_the_other_k_values_and_run_refuses_bad_ones(cap
         assert rc == 1 and "expected k values" in capsys.readouterr().err
 
 
+def _count_cells(root: str, log: str, n: int) -> list[dict]:
+    """Compute cells 0..n-1 of a shared cache; each computation appends a line to ``log``."""
+    import os
+    import time
+
+    cache = common.Cache(Path(root), quiet=True)
+
+    def work(folder: Path, i: int) -> dict:
+        with open(log, "a") as out:
+            out.write(f"{os.getpid()} {i}\n")
+        time.sleep(0.3)  # long enough that the other process asks for the same cell meanwhile
+        return {"i": i}
+
+    return [cache.cell("s", {"i": i}, lambda f, i=i: work(f, i)) for i in range(n)]
+
+
+def test_two_processes_on_one_cache_compute_each_cell_once(tmp_path):
+    import multiprocessing
+
+    log = tmp_path / "log.txt"
+    with multiprocessing.get_context("fork").Pool(2) as pool:
+        outs = pool.starmap(_count_cells, [(str(tmp_path / "c"), str(log), 3)] * 2)
+    assert outs[0] == outs[1] == [{"i": 0}, {"i": 1}, {"i": 2}]
+    lines = log.read_text().split("\n")[:-1]
+    assert sorted(int(line.split()[1]) for line in lines) == [0, 1, 2]  # each cell once
+
+
+def test_a_non_waiting_cache_sets_a_locked_cell_aside(tmp_path):
+    import fcntl
+    import os
+
+    cache = common.Cache(tmp_path, quiet=True, wait=False)
+    path, _ = cache.paths("s", {"i": 0}, cache.key("s", {"i": 0}))
+    path.parent.mkdir(parents=True)
+    fd = os.open(path.with_suffix(".lock"), os.O_RDWR | os.O_CREAT)
+    fcntl.flock(fd, fcntl.LOCK_EX)  # another worker computes the cell
+    calls = []
+    with pytest.raises(common.CellBusy, match="s/i=0"):
+        cache.cell("s", {"i": 0}, lambda f: calls.append(1) or {"v": 1})
+    assert calls == []
+    os.close(fd)  # that worker died: its lock goes with it
+    assert cache.cell("s", {"i": 0}, lambda f: calls.append(1) or {"v": 1}) == {"v": 1}
+    assert calls == [1]
+
+
+def test_work_queue_comes_back_to_a_busy_study_and_rotates_its_start(capsys):
+    from eval.studies.run import work_queue
+
+    busy = {"a": 2}
+    ran = []
+
+    def run_one(name):
+        ran.append(name)
+        if busy.get(name, 0) > 0:
+            busy[name] -= 1
+            raise common.CellBusy(f"{name}/cell")
+
+    assert work_queue(["a", "b", "c"], run_one, poll_s=0.0) == ["b", "c", "a"]
+    assert ran == ["a", "b", "c", "a", "a"]
+    assert "a: set aside" in capsys.readouterr().err
+    assert work_queue(["a", "b", "c"], lambda n: None, poll_s=0.0, start=2) == ["c", "a", "b"]
+
+
+def test_the_report_counts_a_cell_where_a_worker_computed_it():
+    cache = common.Cache(Path("unused"), quiet=True)
+    cache.records += [  # worker 1 read the cell worker 2 computed; worker 2's record comes later
+        common.CellRecord("a", "x", "key", 5.0, True),
+        common.CellRecord("g", "x", "key", 5.0, False),
+        common.CellRecord("g", "y", "key2", 1.0, True),
+    ]
+    rep = cache.report()
+    assert (rep["cells"], rep["computed"], rep["computed_s"]) == (2, 1, 5.0)
+    assert rep["by_study_s"] == {"g": 6.0}
+
+
+def test_run_refuses_no_workers(capsys):
+    from eval.studies import run as suite
+
+    assert suite.main(["--data", "nowhere", "--cache", "nowhere", "--jobs", "0", "b"]) == 1
+    assert "--jobs 0" in capsys.readouterr().err
+
+
 def test_paired_change_compares_the_same_episodes_only():
     def cell(names, inl, cnt):
         return {"per_episode": {"name": names, "in_lane_steps": inl, "counted_steps": cnt}}

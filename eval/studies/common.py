@@ -14,6 +14,13 @@ bumped (or a fresh cache).
 Cells run in the order the studies call them (fixed loops over fixed parameter lists); each
 records its wall time, so :meth:`Cache.report` says which cells dominate.
 
+**Workers** (``python -m eval.studies.run --jobs N``): a cell is computed under an exclusive
+``flock`` on ``CACHE/<study>/<name>-<key16>.lock``, and the cache file is looked for again once
+the lock is held, so any number of processes may run studies on one cache: no cell is computed
+twice, no two trainers write one folder, and a lock dies with its process (a killed worker
+leaves no stale lock; the lock files stay, empty). ``Cache(wait=False)`` raises
+:class:`CellBusy` instead of waiting, so a worker can turn to another study meanwhile.
+
 **Study data** (``--data DIR``, :class:`StudyData`): ``DIR/manifest.json`` of the data step
 (``eval/studies/data.py``): ``"datasets"`` {town: labels folder, "oracle": the ``labels-gt``
 folder of the 15 weathers}, ``"maps"`` {town: map folder} (relative to DIR or absolute), and
@@ -25,13 +32,15 @@ as missing (its studies are skipped with the reason). Without a manifest, a fold
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import math
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -97,13 +106,39 @@ class CellRecord:
     cached: bool
 
 
+class CellBusy(RuntimeError):
+    """Another process is computing this cell (raised by a ``Cache(wait=False)``)."""
+
+
+@contextmanager
+def _cell_lock(lock: Path, wait: bool, name: str) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``lock`` (created if missing); released on exit or when
+    the process dies. ``wait=False``: raise :class:`CellBusy` if another process holds it."""
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if not wait:
+                raise CellBusy(name) from None
+            print(f"waiting for another worker's cell {name}", file=sys.stderr, flush=True)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
 @dataclass
 class Cache:
-    """The cell cache under ``root`` (module docstring). ``log``: a line per cell (stderr)."""
+    """The cell cache under ``root`` (module docstring). ``log``: a line per cell (stderr).
+    ``wait``: a cell another process is computing is waited for (True) or raises
+    :class:`CellBusy` (False)."""
 
     root: Path
     quiet: bool = False
     records: list[CellRecord] = field(default_factory=list)
+    wait: bool = True
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
@@ -145,9 +180,19 @@ class Cache:
         name = _slug(params)
         label = label or study
         if path.is_file():
-            stored = json.loads(path.read_text())
-            self.records.append(CellRecord(label, name, key, float(stored["wall_s"]), True))
-            return stored["result"]
+            return self._stored(path, label, name, key)
+        with _cell_lock(path.with_suffix(".lock"), self.wait, f"{study}/{name}"):
+            if path.is_file():  # another worker computed it while this one waited
+                return self._stored(path, label, name, key)
+            return self._compute(study, params, work, config, inputs, label, name, key)
+
+    def _stored(self, path: Path, label: str, name: str, key: str) -> dict:
+        stored = json.loads(path.read_text())
+        self.records.append(CellRecord(label, name, key, float(stored["wall_s"]), True))
+        return stored["result"]
+
+    def _compute(self, study, params, work, config, inputs, label, name, key) -> dict:
+        path, folder = self.paths(study, params, key)
         t0 = time.perf_counter()
         result = work(folder)
         wall = time.perf_counter() - t0
@@ -169,11 +214,13 @@ class Cache:
         return json.loads(path.read_text())["result"]
 
     def report(self, top: int = 10) -> dict:
-        """Cells of this session, each counted once (a cell several studies ask for goes to the
-        first): counts, computed and cached seconds, seconds per study, the ``top`` slowest."""
+        """Cells of this session, each counted once (where it was computed, else where it was
+        first asked for: a cell several studies or workers ask for counts once): counts,
+        computed and cached seconds, seconds per study, the ``top`` slowest."""
         unique: dict[str, CellRecord] = {}
         for r in self.records:
-            unique.setdefault(r.key, r)
+            if r.key not in unique or (unique[r.key].cached and not r.cached):
+                unique[r.key] = r
         cells = list(unique.values())
         done = [r for r in cells if not r.cached]
         slow = sorted(cells, key=lambda r: -r.wall_s)[:top]
@@ -296,7 +343,8 @@ class Settings:
     the config file's); ``seeds``: training seeds where a study has them (g); ``drive``:
     DriveConfig values of every drive (tests: a cheaper observation, shorter episodes);
     ``ks``: only these k values in the studies that run over k (b, c, e; None: each study's
-    own list), so that a long suite can be computed k by k."""
+    own list), so that a long suite can be computed k by k; ``threads``: torch threads of each
+    training (None: the config's; not in a cell's key, see ``_NOT_IN_KEY``)."""
 
     quick: bool = False
     episodes: int | None = None
@@ -305,6 +353,7 @@ class Settings:
     seeds: int = 2
     drive: dict = field(default_factory=dict)
     ks: tuple[int, ...] | None = None
+    threads: int | None = None
 
     def only_ks(self, ks) -> list[int]:
         """``ks`` (a study's k values, in its order) less those ``self.ks`` leaves out."""
@@ -333,6 +382,8 @@ def train_config(model: str, data: Path, settings: Settings, **overrides):
     update = {"data": str(data), "progress": False, **overrides}
     if settings.epochs is not None:
         update["epochs"] = settings.epochs
+    if settings.threads is not None:
+        update["threads"] = settings.threads
     return TrainConfig.model_validate({**cfg.model_dump(), **update})
 
 

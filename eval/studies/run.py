@@ -11,6 +11,15 @@ settings, the per-study seconds, the slowest cells). ``--k 1,5,10``: only those 
 holds). ``--checkpoint vo_multi=best.pt`` drives an existing checkpoint as that town1 model
 instead of training one (a lead's diagnosis model).
 
+``--jobs N`` (default 1): N worker processes share the cache (cells are locked, see
+:mod:`eval.studies.common`). Worker i starts its round of the studies at position i N/len of
+the order (two workers: one at (a), one at (g), the suite's largest block of trainings) and
+sets a study aside while another worker computes a cell it needs, coming back to it later; each
+worker's trainings use cores / N torch threads (a training on this network gains nothing from a
+second thread: 239 against 240 samples/s, ``python -m eval.bench_train --profile``). When
+every worker is done, one serial pass over the studies (every cell cached by then) writes the
+results, so the JSON and figures are those of a one-process run.
+
 Control rate: ``DriveConfig.control_hz`` (15 Hz, one control step every 2 recorded frames of
 the 30 fps recording): the network sees a new image every 0.37 m at 5.5 m/s; halving the rate
 halves the cost of a drive and doubles the delay between an error and its correction.
@@ -23,6 +32,11 @@ import importlib
 import os
 import sys
 import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, replace
+from multiprocessing import get_context
 from pathlib import Path
 
 from eval.studies import common
@@ -54,6 +68,60 @@ def resolve(names: list[str]) -> list[str]:
     return out
 
 
+def work_queue(
+    names: list[str], run_one: Callable[[str], None], poll_s: float = 30.0, start: int = 0
+) -> list[str]:
+    """Run every study of ``names`` once, beginning at index ``start`` and wrapping round; a
+    study whose ``run_one`` raises :class:`common.CellBusy` goes to the back of the queue and
+    is tried again (after ``poll_s`` once every study left was busy in a row). Returns the
+    order the studies finished in."""
+    pending = deque(names[start:] + names[:start])
+    done, busy_in_a_row = [], 0
+    while pending:
+        name = pending.popleft()
+        try:
+            run_one(name)
+        except common.CellBusy as busy:
+            print(f"{name}: set aside, {busy} is being computed", file=sys.stderr, flush=True)
+            pending.append(name)
+            busy_in_a_row += 1
+            if busy_in_a_row >= len(pending):
+                time.sleep(poll_s)
+                busy_in_a_row = 0
+            continue
+        done.append(name)
+        busy_in_a_row = 0
+    return done
+
+
+def _worker(
+    index: int,
+    jobs: int,
+    data: str,
+    cache: str,
+    names: list[str],
+    results: str,
+    settings: common.Settings,
+    checkpoints: dict[str, Path],
+    poll_s: float,
+) -> list[dict]:
+    """One of ``--jobs`` workers: its round of the studies (:func:`work_queue`) on a
+    non-waiting cache; returns its cells' records (dicts of :class:`common.CellRecord`)."""
+    ctx = common.Context(
+        common.Cache(Path(cache), wait=False),
+        common.StudyData.load(data),
+        settings,
+        Path(results),
+        dict(checkpoints),
+    )
+
+    def run_one(name: str) -> None:
+        importlib.import_module(f"eval.studies.{name}").run(ctx)
+
+    work_queue(names, run_one, poll_s, start=index * len(names) // jobs)
+    return [asdict(r) for r in ctx.cache.records]
+
+
 def run(
     data: str | os.PathLike,
     cache: str | os.PathLike,
@@ -63,11 +131,40 @@ def run(
     settings: common.Settings | None = None,
     checkpoints: dict[str, Path] | None = None,
     ks: list[int] | None = None,
+    jobs: int = 1,
+    poll_s: float = 30.0,
 ) -> dict:
     """Run ``studies`` (module names, a..i; None: all); returns {study: result, "suite": the
     cache report}. ``checkpoints``: model name -> a checkpoint used instead of training it;
-    ``ks``: only these k values in (b), (c), (e) (None: all of each study's)."""
+    ``ks``: only these k values in (b), (c), (e) (None: all of each study's); ``jobs``: worker
+    processes (module docstring), ``poll_s`` how long a worker whose studies are all busy
+    waits before trying again."""
     settings = settings or common.Settings.make(quick, tuple(ks) if ks else None)
+    names = resolve(list(studies or []))
+    t0 = time.perf_counter()
+    worker_records: list[common.CellRecord] = []
+    if jobs > 1:
+        if settings.threads is None:
+            settings = replace(settings, threads=max(1, (os.cpu_count() or 1) // jobs))
+        # spawn, not fork: torch and llvmpipe threads do not survive a fork
+        with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
+            futures = [
+                pool.submit(
+                    _worker,
+                    i,
+                    jobs,
+                    str(data),
+                    str(cache),
+                    names,
+                    str(results),
+                    settings,
+                    dict(checkpoints or {}),
+                    poll_s,
+                )
+                for i in range(jobs)
+            ]
+            for future in futures:
+                worker_records += [common.CellRecord(**r) for r in future.result()]
     ctx = common.Context(
         common.Cache(Path(cache)),
         common.StudyData.load(data),
@@ -75,9 +172,9 @@ def run(
         Path(results),
         dict(checkpoints or {}),
     )
+    ctx.cache.records.extend(worker_records)  # the report counts a cell where it was computed
     out = {}
-    t0 = time.perf_counter()
-    for name in resolve(list(studies or [])):
+    for name in names:
         t1 = time.perf_counter()
         module = importlib.import_module(f"eval.studies.{name}")
         out[name] = module.run(ctx)
@@ -90,6 +187,7 @@ def run(
         "epochs": settings.epochs,
         "seeds": settings.seeds,
         "only_ks": None if settings.ks is None else list(settings.ks),
+        "jobs": jobs,
     }
     report["control_hz"] = common.drive_config(settings).control_hz
     common.write_result("suite", report, Path(results))
@@ -119,6 +217,9 @@ def main(argv: list[str] | None = None) -> int:
         help="only these k values in (b), (c), (e), comma-separated (the rest of each is left "
         "for a later run)",
     )
+    parser.add_argument(
+        "--jobs", type=int, default=1, help="worker processes sharing the cache (default 1)"
+    )
     args = parser.parse_args(argv)
     try:
         given = {}
@@ -135,6 +236,8 @@ def main(argv: list[str] | None = None) -> int:
                 ks = [0]
             if any(k < 1 for k in ks):
                 raise UserError(f"--k {args.k!r}: expected k values 1, 2, ... separated by commas")
+        if args.jobs < 1:
+            raise UserError(f"--jobs {args.jobs}: expected 1 or more worker processes")
         out = run(
             args.data,
             args.cache,
@@ -143,6 +246,7 @@ def main(argv: list[str] | None = None) -> int:
             args.results,
             checkpoints=given,
             ks=ks,
+            jobs=args.jobs,
         )
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
