@@ -14,6 +14,8 @@ correlation) places them; a drive where the map has no keyframe must still place
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -78,10 +80,12 @@ def gray(frame: StereoFrame) -> np.ndarray:
     return cv2.cvtColor(frame.left, cv2.COLOR_RGB2GRAY)
 
 
-def relocalize(street, weather, config: RelocalizeConfig | None = None):
-    """The run in ``weather`` relocalized into the map: (RunRelocalization, its
-    MultiSessionResult, (N,) position error of each accepted placement against the truth, m)."""
-    renderer, index, map_gt, map_vo = street
+def relocalize(street, weather, config: RelocalizeConfig | None = None, index=None):
+    """The run in ``weather`` relocalized into the map (``index``, default the street's): the
+    (RunRelocalization, its MultiSessionResult, (N,) position error of each accepted placement
+    against the truth, m)."""
+    renderer, street_index, map_gt, map_vo = street
+    index = index or street_index
     seq, poses, vo = drive(renderer, weather, -2.4, seed=2)
     config = config or RelocalizeConfig()
     orb = make_orb(config)
@@ -138,6 +142,28 @@ def test_hard_rain_run_relocalizes_into_a_noon_map(hard_rain):
     assert out.accepted.mean() >= 0.8 and merged.relocalized, out.stats.as_dict()
     assert out.stats.flow_ok > 0
     assert np.median(err) < 0.1 and err.max() < 0.4, err
+
+
+def test_hard_rain_relocalizes_the_same_from_images_stored_in_the_map(street, hard_rain, tmp_path):
+    """The map's keyframe images stored as a map folder keeps them (keyframe_images.npz), and
+    the index read from them with no run image at hand: the same frames accepted, the same poses,
+    to the last bit."""
+    from slamsteer.mapping.flow import StoredKeyframeImages, write_keyframe_images
+
+    _, index, _, _ = street
+    path = tmp_path / "keyframe_images.npz"  # keyed by the keyframe's position in the index
+    write_keyframe_images(path, range(len(index)), index.images)
+    stored = StoredKeyframeImages(path)
+    from_store = dataclasses.replace(index, images=stored.gray, thumbnails=stored.thumbnail)
+    assert from_store.thumbnails(0, 32, 2.0) is not None
+    out, _, err = relocalize(street, "HardRainNoon", index=from_store)
+    want, _, want_err = hard_rain
+    assert out.stats.flow_ok > 0 and out.stats == want.stats, (out.stats, want.stats)
+    np.testing.assert_array_equal(out.accepted, want.accepted)
+    for a, b in zip(out.relocs, want.relocs, strict=True):
+        assert (a is None) == (b is None)
+        assert a is None or np.array_equal(a.world_from_cam, b.world_from_cam)
+    np.testing.assert_array_equal(err, want_err)
 
 
 def test_hard_rain_without_the_klt_fallback_is_refused(street):

@@ -228,6 +228,24 @@ def relocalize_command(
         raise typer.Exit(1)
 
 
+@app.command("keyframe-images")
+def keyframe_images_command(
+    map_dir: Path = typer.Argument(..., metavar="MAP", help="Map folder built by build-map."),
+) -> None:
+    """Store each run's keyframe images in the map (MAP/runs/<run>/keyframe_images.npz) while
+    the runs' images exist, so that relocalization's KLT fallback (hard rain) keeps working once
+    they are gone. Maps built now store them already; runs that have the file keep it."""
+    from slamsteer.errors import UserError
+    from slamsteer.mapping.store import add_keyframe_images
+
+    done = add_keyframe_images(map_dir)
+    for name, (what, size) in done.items():
+        typer.echo(f"{name}: {what}" + (f" ({size / 1e6:.1f} MB)" if size else ""))
+    missing = [name for name, (what, _) in done.items() if what == "no images"]
+    if missing:
+        raise UserError(f"{map_dir}: run {missing[0]!r} has no images on disk to store")
+
+
 @app.command("densify")
 def densify_command(
     map_dir: Path = typer.Argument(..., metavar="MAP", help="Map folder of 'slamsteer build-map'."),

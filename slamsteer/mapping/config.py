@@ -360,3 +360,9 @@ class MapConfig(StageConfig):
     relocalize: RelocalizeConfig = Field(default_factory=RelocalizeConfig)
     multisession: MultiSessionConfig = Field(default_factory=MultiSessionConfig)
     colmap_format: Literal["text", "binary"] = "text"
+    keyframe_images: bool = Field(
+        True,
+        description="store each run's keyframe images (grey, lossless PNG, ~148 KB a 512 x 512 "
+        "keyframe) in the map, runs/<run>/keyframe_images.npz: the KLT fallback of "
+        "relocalization then works once the runs' images are gone",
+    )

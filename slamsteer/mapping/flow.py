@@ -13,19 +13,44 @@ when there is one, else by place recognition on contrast-normalised thumbnails
 
 Frames: pixels of left images; poses ``map_from_cam`` 4x4 (see :mod:`slamsteer.mapping.matching`).
 No simulator, torch or rerun here.
+
+The keyframe images in the map folder (``runs/<run>/keyframe_images.npz``, written by
+:func:`write_keyframe_images` when the map is saved, or by ``slamsteer keyframe-images MAP`` for
+a map whose runs' images still exist), so that a map whose runs' images were discarded keeps the
+fallback. An uncompressed ``.npz`` (a zip: each member read on its own)::
+
+    frame_index     (K,) int64    the run frame of each keyframe, in the run's keyframe order
+    thumbs          (K, S*S) float32  each keyframe's :func:`thumbnail` (S = thumb_px)
+    thumb_px        () int64      S, the thumbnails' side (px)
+    thumb_sigma_px  () float64    their contrast normalisation's sigma (thumbnail px)
+    png_<f>         (B,) uint8    frame f's left image, grey (H, W) uint8 as read from the run
+                                  (cv2.IMREAD_GRAYSCALE), lossless PNG bytes; one member a frame
+
+The whole grey image is kept rather than patches around the landmark pixels: KLT reads 19 x 19
+px about each of up to ``flow_max_points`` = 400 landmarks at each of 4 pyramid levels (the 15 px
+window, its derivative and interpolation), about 190 KB raw a keyframe and the coarse levels
+built from the whole image, where the lossless PNG of the whole 512 x 512 grey image is about
+148 KB. Decoded, it is bit for bit the array the run's image gives, so the fallback's frames and
+poses are the same from either.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
+import sys
+import zipfile
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 from slamsteer.errors import UserError
+from slamsteer.io.atomic import atomic_open
 from slamsteer.io.calib import StereoCalib
 from slamsteer.mapping.config import RelocalizeConfig
 from slamsteer.mapping.map_index import MapIndex
@@ -113,12 +138,17 @@ class KeyframeImages:
         return img
 
     def thumbnails(self) -> np.ndarray:
-        """(K, S*S) float32: every keyframe's :func:`thumbnail`."""
+        """(K, S*S) float32: every keyframe's :func:`thumbnail` (the map's stored ones where it
+        has them for these settings, ``index.thumbnails``; else from each image)."""
         if self._thumbs is None:
             cfg = self.config
+            px, sigma = cfg.place_thumb_px, cfg.place_thumb_sigma_px
+            stored = self.index.thumbnails
             self._thumbs = np.stack(
                 [
-                    thumbnail(self.index.images(k), cfg.place_thumb_px, cfg.place_thumb_sigma_px)
+                    thumbnail(self.index.images(k), px, sigma)
+                    if stored is None or (t := stored(k, px, sigma)) is None
+                    else t
                     for k in range(len(self.index))
                 ]
             )
@@ -255,3 +285,95 @@ def flow_relocalize(
         if r is not None and (best is None or r.inliers > best.inliers):
             best = r
     return None if best is None else dataclasses.replace(best, method="klt")
+
+
+# ---------------------------------------------------------------- keyframe images in the map
+
+
+def write_keyframe_images(
+    path: str | os.PathLike,
+    frame_indices: Sequence[int],
+    gray_of: Callable[[int], np.ndarray],
+    thumb_px: int = 32,
+    thumb_sigma_px: float = 2.0,
+    workers: int = 2,
+) -> int:
+    """Write a run's ``keyframe_images.npz`` (module docstring) to ``path`` atomically:
+    ``gray_of(f)`` is run frame f's grey (H, W) uint8 left image, for each keyframe's frame
+    ``frame_indices`` (the run's keyframe order), read and encoded in ``workers`` threads. Returns
+    the file's size in bytes."""
+    frames = [int(f) for f in frame_indices]
+
+    def one(f: int) -> tuple[np.ndarray, np.ndarray]:
+        gray = np.ascontiguousarray(gray_of(f), dtype=np.uint8)
+        ok, png = cv2.imencode(".png", gray, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if not ok:
+            raise UserError(f"{path}: frame {f}'s image could not be PNG-encoded")
+        return png.reshape(-1), thumbnail(gray, thumb_px, thumb_sigma_px)
+
+    if workers > 0:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            done = list(pool.map(one, frames))
+    else:
+        done = [one(f) for f in frames]
+    thumbs = (
+        np.stack([t for _, t in done]) if done else np.zeros((0, thumb_px * thumb_px), np.float32)
+    )
+    arrays = {
+        "frame_index": np.array(frames, dtype=np.int64),
+        "thumbs": thumbs.astype(np.float32, copy=False),
+        "thumb_px": np.int64(thumb_px),
+        "thumb_sigma_px": np.float64(thumb_sigma_px),
+        **{f"png_{f}": png for f, (png, _) in zip(frames, done, strict=True)},
+    }
+    with atomic_open(path, "wb") as handle:
+        np.savez(handle, **arrays)
+    return Path(path).stat().st_size
+
+
+class StoredKeyframeImages:
+    """A run's ``keyframe_images.npz`` (module docstring) opened for reading: ``frame_index``
+    (K,), ``thumbs`` (K, S*S) float32; :meth:`gray` decodes one frame's image on demand.
+    Problems are UserErrors naming the file."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        try:
+            self._npz = np.load(self.path)
+            self.frame_index = np.asarray(self._npz["frame_index"], np.int64)
+            self.thumbs = np.asarray(self._npz["thumbs"], np.float32)
+            self.thumb_px = int(self._npz["thumb_px"])
+            self.thumb_sigma_px = float(self._npz["thumb_sigma_px"])
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+            raise UserError(f"{self.path}: unreadable keyframe images ({exc})") from None
+        self._row = {int(f): r for r, f in enumerate(self.frame_index)}
+        if len(self.thumbs) != len(self.frame_index) or any(
+            f"png_{f}" not in self._npz.files for f in self._row
+        ):
+            raise UserError(f"{self.path}: keyframe images incomplete (rewrite the file)")
+
+    def has(self, frame: int) -> bool:
+        """Whether run frame ``frame``'s image is stored."""
+        return int(frame) in self._row
+
+    def gray(self, frame: int) -> np.ndarray:
+        """Run frame ``frame``'s grey (H, W) uint8 left image, as stored."""
+        try:
+            img = cv2.imdecode(self._npz[f"png_{int(frame)}"], cv2.IMREAD_UNCHANGED)
+        except KeyError:
+            img = None
+        if img is None:
+            raise UserError(f"{self.path}: no readable image of frame {frame}")
+        return img
+
+    def thumbnail(self, frame: int, size_px: int, sigma_px: float) -> np.ndarray | None:
+        """The stored (S*S,) :func:`thumbnail` of ``frame`` when it was made with these settings,
+        else None."""
+        if (size_px, sigma_px) != (self.thumb_px, self.thumb_sigma_px) or not self.has(frame):
+            return None
+        return self.thumbs[self._row[int(frame)]]
+
+
+def fallback_off_note(reason: str) -> None:
+    """The one line on stderr that says the KLT fallback is off, and why."""
+    print(f"note: relocalization's KLT fallback (hard rain) is off: {reason}", file=sys.stderr)

@@ -69,6 +69,8 @@ class MapIndex:
     ``appearance(descriptors, k) -> keyframe indices`` proposes candidates when not locked on.
     ``images(k) -> (H, W) uint8``: keyframe k's left image, grey (None: the map's images are
     not at hand, and relocalization has no KLT fallback, :mod:`slamsteer.mapping.flow`).
+    ``thumbnails(k, size_px, sigma_px) -> (S*S,) float32 or None``: keyframe k's stored
+    place-recognition thumbnail for those settings (None: compute it from ``images``).
     """
 
     keyframe_ids: np.ndarray
@@ -80,6 +82,7 @@ class MapIndex:
     appearance: Callable[[np.ndarray, int], np.ndarray]
     keypoints: np.ndarray | None = None
     images: Callable[[int], np.ndarray] | None = None
+    thumbnails: Callable[[int, int, float], np.ndarray | None] | None = None
 
     @classmethod
     def from_keyframes(
@@ -88,10 +91,12 @@ class MapIndex:
         config: RelocalizeConfig | None = None,
         vocabulary: Vocabulary | None = None,
         image_of: Callable[[Keyframe], np.ndarray] | None = None,
+        thumbnail_of: Callable[[Keyframe, int, float], np.ndarray | None] | None = None,
     ) -> MapIndex:
         """Index map keyframes (their ``world_from_cam`` in the map frame). ``vocabulary``: a
         trained :class:`slamsteer.mapping.loops.Vocabulary` to reuse (else one is trained).
-        ``image_of(keyframe) -> (H, W) uint8``: its left image, grey (for the KLT fallback)."""
+        ``image_of(keyframe) -> (H, W) uint8``: its left image, grey (for the KLT fallback);
+        ``thumbnail_of(keyframe, size_px, sigma_px)``: its stored thumbnail or None."""
         config = config or RelocalizeConfig()
         if not keyframes:
             raise UserError("map: no keyframes to relocalize against")
@@ -127,6 +132,9 @@ class MapIndex:
             appearance=bow,
             keypoints=np.concatenate(kps).astype(np.float32),
             images=None if image_of is None else (lambda k: image_of(keyframes[int(k)])),
+            thumbnails=None
+            if thumbnail_of is None
+            else (lambda k, px, sigma: thumbnail_of(keyframes[int(k)], px, sigma)),
         )
 
     def __len__(self) -> int:
@@ -182,17 +190,66 @@ def map_index_from_map(
     vocabulary = (
         Vocabulary(slam_map.vocabulary_words) if slam_map.vocabulary_words is not None else None
     )
-    # the keyframes' left images, where the map's runs still are on disk (for the KLT fallback)
-    files = {
-        id(kf): Path(slam_map.runs[n].path) / slam_map.runs[n].image_names[kf.frame_index]
-        for n in names
-        for kf in slam_map.runs[n].keyframes
-        if 0 <= kf.frame_index < len(slam_map.runs[n].image_names)
-    }
-    image_of = None
-    if len(files) == len(keyframes) and all(f.is_file() for f in files.values()):
+    image_of, thumbnail_of, missing_images = keyframe_image_source(slam_map, names)
+    config = config or RelocalizeConfig()
+    if missing_images and config.flow_fallback:
+        from slamsteer.mapping.flow import fallback_off_note
 
-        def image_of(kf: Keyframe) -> np.ndarray:
-            return read_image(files[id(kf)], color=False)
+        fallback_off_note(missing_images)
+    return MapIndex.from_keyframes(
+        keyframes, config, vocabulary=vocabulary, image_of=image_of, thumbnail_of=thumbnail_of
+    )
 
-    return MapIndex.from_keyframes(keyframes, config, vocabulary=vocabulary, image_of=image_of)
+
+def run_keyframe_files(run) -> list[Path] | None:
+    """The left image file of each keyframe of a map run (:class:`slamsteer.mapping.store.RunMap`)
+    in keyframe order, or None when any is not on disk."""
+    files = [
+        Path(run.path) / run.image_names[kf.frame_index]
+        if 0 <= kf.frame_index < len(run.image_names)
+        else None
+        for kf in run.keyframes
+    ]
+    return files if all(f is not None and f.is_file() for f in files) else None
+
+
+def keyframe_image_source(slam_map, names: Sequence[str]) -> tuple:
+    """Where the keyframes of runs ``names`` of a loaded map find their grey left images, for
+    the KLT fallback (:mod:`slamsteer.mapping.flow`): a run's stored ``keyframe_images.npz``
+    first, else the run's own image files. Returns ``(image_of, thumbnail_of, why_not)``:
+    ``image_of(keyframe) -> (H, W) uint8`` and ``thumbnail_of(keyframe, size_px, sigma_px)``
+    (stored thumbnail or None), both None with ``why_not`` (a sentence) when some run has
+    neither."""
+    from slamsteer.mapping.flow import StoredKeyframeImages
+
+    sources: dict[int, Callable[[], np.ndarray]] = {}
+    stores: dict[int, tuple[StoredKeyframeImages, int]] = {}
+    for n in names:
+        run = slam_map.runs[n]
+        stored_path = getattr(run, "keyframe_images", None)
+        stored = StoredKeyframeImages(stored_path) if stored_path is not None else None
+        if stored is not None and all(stored.has(kf.frame_index) for kf in run.keyframes):
+            for kf in run.keyframes:
+                sources[id(kf)] = lambda s=stored, f=kf.frame_index: s.gray(f)
+                stores[id(kf)] = (stored, kf.frame_index)
+            continue
+        files = run_keyframe_files(run)
+        if files is None:
+            return (
+                None,
+                None,
+                f"map run {n!r} has neither its left images (under {run.path}) nor a "
+                f"keyframe_images.npz ('slamsteer keyframe-images MAP' adds it while the "
+                f"images exist)",
+            )
+        for kf, f in zip(run.keyframes, files, strict=True):
+            sources[id(kf)] = lambda f=f: read_image(f, color=False)
+
+    def image_of(kf: Keyframe) -> np.ndarray:
+        return sources[id(kf)]()
+
+    def thumbnail_of(kf: Keyframe, size_px: int, sigma_px: float) -> np.ndarray | None:
+        hit = stores.get(id(kf))
+        return None if hit is None else hit[0].thumbnail(hit[1], size_px, sigma_px)
+
+    return image_of, thumbnail_of, ""

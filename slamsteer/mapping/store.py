@@ -19,6 +19,10 @@ Layout written by :func:`save_map`::
     runs/<run>/frames.npz     exact per-frame arrays (poses, keyframe links, status, images)
     runs/<run>/keyframes.npz  keyframes (concatenated features with offsets) and VO edges
     runs/<run>/landmarks.npz  landmarks_world (M, 3) map frame, descriptors (M, 32) uint8
+    runs/<run>/keyframe_images.npz  each keyframe's grey left image (lossless PNG) and
+                              place thumbnail, for relocalization's KLT fallback once the run's
+                              images are gone (format: :mod:`slamsteer.mapping.flow`); written
+                              while the run's images exist (or kept from the map saved before)
 
 The map frame (DESIGN.md section 2) is the first left camera of the base run (the run whose VO
 built the map), OpenCV axes (x right, y down, z forward), metres; every pose of a map is
@@ -55,6 +59,8 @@ if TYPE_CHECKING:  # posegraph imports gtsam; a map loads without it
     from slamsteer.mapping.posegraph import MapGraph
 
 MAP_VERSION = 1
+#: A run's stored keyframe images (as :data:`slamsteer.mapping.flow.KEYFRAME_IMAGES_FILE`).
+KEYFRAME_IMAGES = "keyframe_images.npz"
 
 
 @dataclass
@@ -116,7 +122,8 @@ class RunMap:
     ``status`` (TrackStatus values), ``inliers``, ``frame_keyframe`` (keyframe id),
     ``kf_from_cam`` (N, 4, 4), ``image_names`` (left image path relative to ``path``).
     ``landmark_ids`` of the keyframes index ``landmarks_world`` (M, 3) / ``landmark_descriptors``
-    (M, 32) of this run."""
+    (M, 32) of this run. ``keyframe_images``: the run's stored ``keyframe_images.npz`` in the
+    map folder it was loaded from (None: not stored; :mod:`slamsteer.mapping.flow`)."""
 
     name: str
     path: Path
@@ -133,6 +140,7 @@ class RunMap:
     landmarks_world: np.ndarray
     landmark_descriptors: np.ndarray
     layout: str = ""
+    keyframe_images: Path | None = None
 
     @property
     def frames(self) -> int:
@@ -379,6 +387,58 @@ def write_run(folder: Path, run: RunMap) -> None:
     )
 
 
+def write_run_keyframe_images(folder: Path, run: RunMap, config=None) -> str:
+    """``keyframe_images.npz`` of one run into ``folder`` (``runs/<run>/``): a copy of the one
+    the run was loaded with when it holds every keyframe, else made from the run's left images
+    when they all exist. Returns what was done: ``"kept"``, ``"written"`` or ``"no images"``."""
+    from slamsteer.mapping.flow import StoredKeyframeImages, write_keyframe_images
+    from slamsteer.mapping.map_index import run_keyframe_files
+
+    frames = [kf.frame_index for kf in run.keyframes]
+    if run.keyframe_images is not None and run.keyframe_images.is_file():
+        stored = StoredKeyframeImages(run.keyframe_images)
+        if all(stored.has(f) for f in frames):
+            shutil.copyfile(run.keyframe_images, folder / KEYFRAME_IMAGES)
+            return "kept"
+    files = run_keyframe_files(run)
+    if files is None:
+        return "no images"
+    from slamsteer.io.sequence import read_image
+
+    reloc = getattr(config, "relocalize", None)
+    by_frame = dict(zip(frames, files, strict=True))
+    write_keyframe_images(
+        folder / KEYFRAME_IMAGES,
+        frames,
+        lambda f: read_image(by_frame[f], color=False),
+        thumb_px=reloc.place_thumb_px if reloc is not None else 32,
+        thumb_sigma_px=reloc.place_thumb_sigma_px if reloc is not None else 2.0,
+    )
+    return "written"
+
+
+def add_keyframe_images(map_dir: str | os.PathLike, config=None) -> dict[str, tuple[str, int]]:
+    """Store ``runs/<run>/keyframe_images.npz`` (:func:`write_run_keyframe_images`) in an existing
+    map folder for each run that lacks it, each file written atomically (the map's other files
+    untouched). Returns, per run, what was done and the file's size in bytes (0: none)."""
+    map_dir = Path(map_dir)
+    m = load_map(map_dir)
+    if config is None and (map_dir / "config.yaml").is_file():
+        from slamsteer.mapping.config import MapConfig
+
+        config = MapConfig.load(map_dir / "config.yaml")
+    done = {}
+    for name, run in m.runs.items():
+        folder = map_dir / "runs" / name
+        if run.keyframe_images is not None:
+            done[name] = ("kept", run.keyframe_images.stat().st_size)
+            continue
+        what = write_run_keyframe_images(folder, run, config)
+        path = folder / KEYFRAME_IMAGES
+        done[name] = (what, path.stat().st_size if path.is_file() else 0)
+    return done
+
+
 def check_map_destination(out: str | os.PathLike) -> Path:
     """``out`` as a Path if a map may be written there (absent, empty, or an existing map);
     otherwise a UserError, so a build can refuse before its work rather than after."""
@@ -415,9 +475,12 @@ def save_map(
         raise ValueError(f"base run {m.base_run!r} is not among the runs {list(m.runs)}")
     if not m.created:
         m.created = dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+    store_images = getattr(config, "keyframe_images", True)
     with map_folder(out) as tmp:
         for run in m.runs.values():
             write_run(tmp / "runs" / run.name, run)
+            if store_images:
+                write_run_keyframe_images(tmp / "runs" / run.name, run, config)
         write_map_extras(tmp, m, config, list(m.runs))
         graph = m.graph
         if graph is None:
@@ -641,6 +704,7 @@ def read_run(folder: Path, name: str, run_path: str | os.PathLike, layout: str =
         landmarks_world=lm["landmarks_world"],
         landmark_descriptors=lm["descriptors"],
         layout=layout,
+        keyframe_images=kf_images if (kf_images := folder / KEYFRAME_IMAGES).is_file() else None,
     )
 
 
