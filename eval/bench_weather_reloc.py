@@ -158,6 +158,17 @@ def weather_report(
     return rep
 
 
+def run_gt(path: Path, frames: int) -> np.ndarray:
+    """A run's ground truth (frames, 4, 4) world_from_cam: its ``gt/poses.txt``, read alone (the
+    map's base run may have lost its images: the KLT fallback then reads the map's stored ones)."""
+    from slamsteer.io.recording import read_gt_poses
+
+    gt = path / "gt" / "poses.txt"
+    if not gt.is_file():
+        raise SystemExit(f"{path}: no gt/poses.txt to measure against")
+    return read_gt_poses(gt, frames)
+
+
 def per_frame_relative(
     gt_ref: np.ndarray, est_ref: np.ndarray, gt: np.ndarray, est: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -257,9 +268,9 @@ def main() -> None:
     weathers = args.weather or [w for w in WEATHER_NAMES if (args.runs_root / w).is_dir()]
     m = load_map(args.map)
     base = m.base_run
-    base_seq = open_sequence(m.runs[base].path)
-    map_from_world = m.runs[base].world_from_cam[0] @ invert(base_seq.gt_world_from_cam[0])
-    base_gt = map_from_world @ base_seq.gt_world_from_cam
+    base_gt_world = run_gt(Path(m.runs[base].path), m.runs[base].frames)
+    map_from_world = m.runs[base].world_from_cam[0] @ invert(base_gt_world[0])
+    base_gt = map_from_world @ base_gt_world
     base_est = m.runs[base].world_from_cam
     index = map_index_from_map(m, rconf, runs=[base])
     print(
