@@ -102,9 +102,12 @@ def weather_report(
     rconf: RelocalizeConfig,
     mconf: MultiSessionConfig,
     cache: Path | None,
+    poses_out: Path | None = None,
 ) -> dict:
     """One run's relocalization into the map and its VO (module docstring). ``base_gt`` and
-    ``base_est`` (M, 4, 4): the base run's GT in the map frame and its map poses."""
+    ``base_est`` (M, 4, 4): the base run's GT in the map frame and its map poses. ``poses_out``:
+    also write ``<weather>.npz`` there (``accepted`` (N,) bool, ``pnp`` (N, 4, 4) map_from_cam
+    of the accepted placements, NaN elsewhere, ``graph`` (N, 4, 4) the merged poses or NaN)."""
     seq = open_sequence(run)
     gt_world = seq.gt_world_from_cam
     if gt_world is None:
@@ -123,6 +126,15 @@ def weather_report(
     res = optimize_multisession(vo, out.relocs, mconf)
     n = len(vo.frames)
     acc = out.accepted
+    if poses_out is not None:
+        from slamsteer.io.atomic import atomic_open
+
+        nan = np.full((4, 4), np.nan)
+        pnp = np.stack([nan if r is None else r.world_from_cam for r in out.relocs])
+        graph = res.world_from_cam if res.relocalized else np.full((n, 4, 4), np.nan)
+        poses_out.mkdir(parents=True, exist_ok=True)
+        with atomic_open(poses_out / f"{seq.meta.get('weather')}.npz", "wb") as handle:
+            np.savez(handle, accepted=acc, pnp=pnp, graph=np.asarray(graph))
     rep: dict = {
         "run": str(run),
         "weather": seq.meta.get("weather"),
@@ -236,6 +248,7 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, help="folder to cache each run's VO in")
     ap.add_argument("--json", type=Path, help="reports, one per weather (resumable)")
     ap.add_argument("--force", action="store_true", help="rerun weathers already in --json")
+    ap.add_argument("--poses", type=Path, help="folder: each weather's poses as <weather>.npz")
     ap.add_argument(
         "--table", action="store_true", help="print the Markdown table of --json and exit"
     )
@@ -285,7 +298,7 @@ def main() -> None:
             print(f"{w}: no complete run under {args.runs_root / w}; skipped", flush=True)
             continue
         done[w] = weather_report(
-            runs[0], index, base_gt, base_est, map_from_world, rconf, mconf, args.cache
+            runs[0], index, base_gt, base_est, map_from_world, rconf, mconf, args.cache, args.poses
         )
         print_row(done[w])
         if args.json:
