@@ -194,7 +194,10 @@ def _pairs_within(
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     band = np.zeros(len(radius), np.int64)
     band[ok] = np.floor(2.0 * np.log2(radius[ok] / radius[ok].min())).astype(np.int64)
-    kp32, uv32 = keypoints.astype(np.float32), uv.astype(np.float32)
+    # coordinates apart (float32, as compared below) and squared radii, gathered per pair
+    kx, ky = keypoints[:, 0].astype(np.float32), keypoints[:, 1].astype(np.float32)
+    ux, uy = uv[:, 0].astype(np.float32), uv[:, 1].astype(np.float32)
+    r2 = radius * radius
     big = np.int64(1 << 20)
     off = np.array([-1, 0, 1], np.int64)
     out_q, out_t = [], []
@@ -209,16 +212,16 @@ def _pairs_within(
         nb = (
             (lc[:, 0, None, None] + off[None, :, None]) * big
             + (lc[:, 1, None, None] + off[None, None, :])
-        ).reshape(len(lc), 9)
-        start = np.searchsorted(sorted_keys, nb, "left").ravel()
-        counts = np.searchsorted(sorted_keys, nb, "right").ravel() - start
+        ).reshape(-1)
+        start = np.searchsorted(sorted_keys, nb, "left")
+        counts = np.searchsorted(sorted_keys, nb, "right") - start
         total = int(counts.sum())
         if total == 0:
             continue
         ti = np.repeat(np.repeat(rows, 9), counts)
         qi = order[np.repeat(start - (np.cumsum(counts) - counts), counts) + np.arange(total)]
-        dxy = kp32[qi] - uv32[ti]
-        near = np.einsum("ij,ij->i", dxy, dxy) <= radius[ti] ** 2
+        dx, dy = kx[qi] - ux[ti], ky[qi] - uy[ti]
+        near = dx * dx + dy * dy <= r2[ti]
         out_q.append(qi[near])
         out_t.append(ti[near])
     if not out_q:
