@@ -14,6 +14,7 @@ from slamsteer.mapping.multisession import (
     build_graph,
     optimize_multisession,
     reloc_noise,
+    run_vo_sigma,
 )
 from slamsteer.mapping.relocalize import Relocalization
 from slamsteer.vo.types import FrameEstimate, TrackStatus, VOResult
@@ -178,3 +179,34 @@ def test_lost_vo_frame_is_bridged_by_relocalizations():
     res = optimize_multisession(run, relocs)
     pos, _ = errors(res.world_from_cam, gt)
     assert res.relocalized and pos.max() < 0.05
+
+
+def test_run_vo_sigma_recovers_the_runs_own_noise():
+    """A VO whose lateral step errs by 3 mm a frame (a random walk) and relocalizations 6 mm off
+    laterally (white): the fit from the run's own data finds both within 25 %, for a noisier VO
+    a larger sigma; the graph then uses it (in the report) unless told not to."""
+    rng = np.random.default_rng(4)
+    gt = gt_path(400)
+    for s_vo, s_rel in ((0.003, 0.006), (0.012, 0.006)):
+        poses = [gt[0].copy()]
+        for i in range(1, len(gt)):
+            step = invert(gt[i - 1]) @ gt[i]
+            step[0, 3] += rng.normal(0, s_vo)  # camera x: lateral
+            poses.append(poses[-1] @ step)
+        vo = np.stack(poses)
+        relocs = []
+        for p in gt:
+            q = p.copy()
+            q[:3, 3] += p[:3, 0] * rng.normal(0, s_rel)
+            relocs.append(reloc_at(q, sigma_t=s_rel))
+        fit = run_vo_sigma(vo, np.zeros(len(gt), bool), relocs)
+        assert fit is not None
+        assert abs(fit[0] / s_vo - 1) < 0.25 and abs(fit[1] / s_rel - 1) < 0.25, (fit, s_vo, s_rel)
+    run = vo_of(gt, np.eye(4))
+    relocs = [reloc_at(p) for p in gt]
+    assert "vo_sigma_fit_m" in optimize_multisession(run, relocs).report
+    off = MultiSessionConfig(vo_sigma_from_run=False)
+    assert "vo_sigma_fit_m" not in optimize_multisession(run, relocs, off).report
+    # too few accepted pairs: no fit
+    sparse = [r if i % 20 == 0 else None for i, r in enumerate(relocs)]
+    assert run_vo_sigma(vo, np.zeros(len(gt), bool), sparse) is None

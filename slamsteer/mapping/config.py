@@ -330,8 +330,15 @@ class MultiSessionConfig(StageConfig):
     lost_sigma_scale: float = Field(
         1000.0, ge=1, description="VO sigmas multiplied by this across a LOST frame"
     )
+    vo_sigma_from_run: bool = Field(
+        True,
+        description="the per-frame VO translation sigma from the run's own data (its VO motion "
+        "against its accepted relocalizations', multisession.run_vo_sigma) in place of "
+        "vo_sigma_trans_m + vo_sigma_trans_frac, where enough pairs exist",
+    )
+    vo_fit_max_lag: int = Field(8, ge=3, description="frame lags that fit")
     reloc_floor_trans_m: float = Field(
-        0.02, ge=0, description="added to the PnP sigma: error of the map itself"
+        0.005, ge=0, description="added to the PnP sigma: error of the map itself"
     )
     reloc_floor_rot_deg: float = Field(0.1, ge=0)
     reloc_cov_scale: float = Field(1.0, gt=0, description="PnP covariance multiplied by this")

@@ -5,8 +5,9 @@ Variables: the run's frames, keys ``gtsam.symbol(key_char, i)`` (i = position in
 ``run.frames``), values ``world_from_cam`` in the MAP frame. Factors:
 
 - ``BetweenFactorPose3(x_i, x_{i+1}, vo_cam_i_from_cam_{i+1})``: the run's VO motion, diagonal
-  sigmas (rotation rad, translation ``vo_sigma_trans_m + vo_sigma_trans_frac * step``), very
-  loose across a frame the VO marked LOST;
+  sigmas (rotation rad, translation ``vo_sigma_trans_m + vo_sigma_trans_frac * step``, or, with
+  ``vo_sigma_from_run``, the run's own per-frame sigma, :func:`run_vo_sigma`: a hard rain's VO
+  is not a clear day's), very loose across a frame the VO marked LOST;
 - ``PriorFactorPose3(x_i, map_from_cam_i)``: each accepted relocalization, its PnP covariance
   (GTSAM order and right/body frame, see ``matching.py``) plus a floor for the map's own error,
   inside a Cauchy or Huber kernel.
@@ -73,6 +74,42 @@ def reloc_noise(reloc: Relocalization, config: MultiSessionConfig):
     ]
     cov = reloc.covariance * config.reloc_cov_scale + np.diag(floor**2)
     return _robust(config, gtsam.noiseModel.Gaussian.Covariance(cov))
+
+
+def run_vo_sigma(
+    vo: np.ndarray,
+    lost: np.ndarray,
+    relocs: Sequence[Relocalization | None],
+    max_lag: int = 8,
+    min_pairs: int = 10,
+) -> tuple[float, float] | None:
+    """(per-frame VO sigma, relocalization sigma), metres, of one run's lateral (camera x)
+    translation, from its own data: the relative motion of frames i and i + k by VO (``vo``
+    (N, 4, 4) run VO frame) and by two accepted relocalizations differ in x by a variance of
+    ``2 s_reloc^2 + k s_vo^2`` (independent placements, VO error a random walk), fitted (least
+    squares) to the robust variance (median of squares / 0.455, chi-square of one degree) at the
+    lags k = 1 .. ``max_lag`` without a LOST frame between. None when fewer than three lags
+    have ``min_pairs`` pairs."""
+    acc = np.array([r is not None for r in relocs], dtype=bool)
+    lost_to = np.cumsum(lost)  # LOST frames up to and including each frame
+    lags, var = [], []
+    for k in range(1, max_lag + 1):
+        i = np.flatnonzero(acc[:-k] & acc[k:] & (lost_to[k:] == lost_to[:-k]))
+        if len(i) < min_pairs:
+            continue
+        e = np.array(
+            [
+                (invert(relocs[a].world_from_cam) @ relocs[a + k].world_from_cam)[0, 3]
+                - (invert(vo[a]) @ vo[a + k])[0, 3]
+                for a in i
+            ]
+        )
+        lags.append(k)
+        var.append(float(np.median(e * e)) / 0.4549)
+    if len(lags) < 3:
+        return None
+    slope, intercept = np.polyfit(np.array(lags, float), np.array(var), 1)
+    return float(np.sqrt(max(slope, 1e-10))), float(np.sqrt(max(intercept, 0.0) / 2.0))
 
 
 def build_graph(
@@ -196,6 +233,14 @@ def optimize_multisession(
 
     if (why := enough(int(use.sum()))) is not None:
         return refuse(why)
+    fitted = (
+        run_vo_sigma(vo, lost, relocs, config.vo_fit_max_lag) if config.vo_sigma_from_run else None
+    )
+    if fitted is not None:
+        report.update(vo_sigma_fit_m=fitted[0], reloc_sigma_fit_m=fitted[1])
+        config = config.model_copy(
+            update={"vo_sigma_trans_m": fitted[0], "vo_sigma_trans_frac": 0.0}
+        )
     graph = build_graph(vo, lost, relocs, config, use)
     poses, solve1 = _solve(graph, initial_poses(vo, relocs, use), config)
     report["solve_1"] = solve1
