@@ -215,7 +215,8 @@ def markdown_table(reports: dict) -> str:
 
     rows = [
         "| weather | frames | VO t_rel % | VO r_rel deg/100 m | VO drift % | VO lost | "
-        "accepted % | relocalized % | merged | lateral med mm (graph / PnP) | > 1 m | frames/s |",
+        "accepted % | relocalized % | merged | lateral med mm (graph / PnP) | > 1 m | "
+        "frames/s CPU / wall |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for w in [w for w in WEATHER_NAMES if w in reports]:
@@ -230,7 +231,8 @@ def markdown_table(reports: dict) -> str:
             f"| {w} | {r['frames']} | {v['t_rel_pct']:.2f} | {v['r_rel_deg_per_100m']:.3f} | "
             f"{v['drift_pct']:.2f} | {v['lost_frames']} | {r['accepted_pct']:.1f} | "
             f"{r['relocalized_pct']:.1f} | {'yes' if r['merged'] else 'no'} | {lat_s} | {false} | "
-            f"{r['reloc_frames_per_s']:.1f} (load {r['load_average']:.0f}) |"
+            f"{r['reloc_frames_per_cpu_s']:.1f} / {r['reloc_frames_per_s']:.1f} "
+            f"(load {r['load_average']:.0f}) |"
         )
     return "\n".join(rows)
 
@@ -242,8 +244,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--map", type=Path, required=True, help="map folder (read only)")
-    ap.add_argument("--runs-root", type=Path, required=True, help="<root>/<Weather>/run_000")
+    ap.add_argument("--map", type=Path, help="map folder (read only; required but for --table)")
+    ap.add_argument("--runs-root", type=Path, help="<root>/<Weather>/run_000 (the same)")
     ap.add_argument("--weather", action="append", default=[], help="only these (repeatable)")
     ap.add_argument("--cache", type=Path, help="folder to cache each run's VO in")
     ap.add_argument("--json", type=Path, help="reports, one per weather (resumable)")
@@ -265,6 +267,8 @@ def main() -> None:
             ap.error("--table reads --json FILE")
         print(markdown_table(json.loads(args.json.read_text())["weathers"]))
         return
+    if args.map is None or args.runs_root is None:
+        ap.error("--map and --runs-root are required (but for --table)")
     rset, mset = split_overrides(args.set, ap)
     rconf, mconf = RelocalizeConfig(**rset), MultiSessionConfig(**mset)
     settings = {
