@@ -332,9 +332,9 @@ class MultiSessionConfig(StageConfig):
     )
     vo_sigma_from_run: bool = Field(
         True,
-        description="the per-frame VO translation sigma from the run's own data (its VO motion "
-        "against its accepted relocalizations', multisession.run_vo_sigma) in place of "
-        "vo_sigma_trans_m + vo_sigma_trans_frac, where enough pairs exist",
+        description="raise the per-frame VO translation sigma to the run's own (its VO motion "
+        "against its accepted relocalizations', multisession.run_vo_sigma) where that is "
+        "larger than vo_sigma_trans_m + vo_sigma_trans_frac * step (a hard rain's VO)",
     )
     vo_fit_max_lag: int = Field(8, ge=3, description="frame lags that fit")
     reloc_floor_trans_m: float = Field(

@@ -5,9 +5,10 @@ Variables: the run's frames, keys ``gtsam.symbol(key_char, i)`` (i = position in
 ``run.frames``), values ``world_from_cam`` in the MAP frame. Factors:
 
 - ``BetweenFactorPose3(x_i, x_{i+1}, vo_cam_i_from_cam_{i+1})``: the run's VO motion, diagonal
-  sigmas (rotation rad, translation ``vo_sigma_trans_m + vo_sigma_trans_frac * step``, or, with
-  ``vo_sigma_from_run``, the run's own per-frame sigma, :func:`run_vo_sigma`: a hard rain's VO
-  is not a clear day's), very loose across a frame the VO marked LOST;
+  sigmas (rotation rad, translation ``vo_sigma_trans_m + vo_sigma_trans_frac * step``, raised
+  with ``vo_sigma_from_run`` to the run's own per-frame sigma where that is larger,
+  :func:`run_vo_sigma`: a hard rain's VO is not a clear day's), very loose across a frame the VO
+  marked LOST;
 - ``PriorFactorPose3(x_i, map_from_cam_i)``: each accepted relocalization, its PnP covariance
   (GTSAM order and right/body frame, see ``matching.py``) plus a floor for the map's own error,
   inside a Cauchy or Huber kernel.
@@ -118,9 +119,11 @@ def build_graph(
     relocs: Sequence[Relocalization | None],
     config: MultiSessionConfig,
     use: np.ndarray,
+    vo_sigma_floor_m: float = 0.0,
 ):
-    """The factor graph: VO between factors on consecutive frames, robust priors on relocalized
-    frames where ``use`` (N,) bool. ``vo`` (N, 4, 4) run VO frame. Returns
+    """The factor graph: VO between factors on consecutive frames (translation sigma at least
+    ``vo_sigma_floor_m``, e.g. the run's own from :func:`run_vo_sigma`), robust priors on
+    relocalized frames where ``use`` (N,) bool. ``vo`` (N, 4, 4) run VO frame. Returns
     ``gtsam.NonlinearFactorGraph``."""
     import gtsam
 
@@ -134,7 +137,11 @@ def build_graph(
         rel = invert(vo[i]) @ vo[i + 1]
         step = float(np.linalg.norm(rel[:3, 3]))
         sig = np.r_[
-            np.full(3, rot), np.full(3, config.vo_sigma_trans_m + config.vo_sigma_trans_frac * step)
+            np.full(3, rot),
+            np.full(
+                3,
+                max(config.vo_sigma_trans_m + config.vo_sigma_trans_frac * step, vo_sigma_floor_m),
+            ),
         ]
         if lost[i + 1]:
             sig = sig * config.lost_sigma_scale
@@ -236,12 +243,11 @@ def optimize_multisession(
     fitted = (
         run_vo_sigma(vo, lost, relocs, config.vo_fit_max_lag) if config.vo_sigma_from_run else None
     )
-    if fitted is not None:
+    floor = 0.0
+    if fitted is not None:  # raised where the run's own VO is worse than the configured sigma
         report.update(vo_sigma_fit_m=fitted[0], reloc_sigma_fit_m=fitted[1])
-        config = config.model_copy(
-            update={"vo_sigma_trans_m": fitted[0], "vo_sigma_trans_frac": 0.0}
-        )
-    graph = build_graph(vo, lost, relocs, config, use)
+        floor = fitted[0]
+    graph = build_graph(vo, lost, relocs, config, use, floor)
     poses, solve1 = _solve(graph, initial_poses(vo, relocs, use), config)
     report["solve_1"] = solve1
     outliers = []
@@ -254,7 +260,7 @@ def optimize_multisession(
         report.update(outliers=len(outliers), outlier_frames=outliers)
         if (why := enough(int(use.sum()))) is not None:
             return refuse(why + f" after removing {len(outliers)} outliers")
-        graph = build_graph(vo, lost, relocs, config, use)
+        graph = build_graph(vo, lost, relocs, config, use, floor)
         poses, report["solve_2"] = _solve(graph, poses, config)
     statuses = [TrackStatus.RELOCALIZED if u else TrackStatus.INTERPOLATED for u in use]
     residual = np.array(
