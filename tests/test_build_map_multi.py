@@ -131,7 +131,7 @@ def test_relocalize_command_adds_a_run(runs, tmp_path):
     # graph.g2o: the base run's graph read back from the file, the new run's appended
     dt_base, dr_base, dt_other, dr_other = check_graph_g2o(tmp_path / "map")
     assert dt_base < 1e-8 and dr_base < 1e-9, (dt_base, dr_base)
-    assert dt_other < 1e-4 and dr_other < 3e-6, (dt_other, dr_other)
+    assert dt_other < 3e-4 and dr_other < 3e-6, (dt_other, dr_other)
     again = subprocess.run(
         [*cli, "relocalize", str(tmp_path / "map"), str(runs[1]), "-q"],
         capture_output=True,
@@ -239,7 +239,9 @@ def check_graph_g2o(map_dir: Path) -> tuple[float, float, float, float]:
 def test_graph_g2o_is_the_joint_graph_and_reoptimises_to_the_saved_poses(shared_map):
     """Measured on this test's runs: base run 1.1e-9 m / 2.5e-11 rad, relocalized run
     1.9e-5 m / 3.1e-7 rad (the multi-session solve stops at LM's default relative tolerance,
-    1e-5, so its saved poses are that close to the optimum of its own graph)."""
+    1e-5, so its saved poses are that close to the optimum of its own graph; with the 5 mm
+    relocalization floor of session 9, a stiffer graph, up to 1.2e-4 m / 2.7e-6 rad in
+    test_relocalize_command_adds_a_run)."""
     dt_base, dr_base, dt_other, dr_other = check_graph_g2o(shared_map)
     assert dt_base < 1e-8 and dr_base < 1e-9, (dt_base, dr_base)
-    assert dt_other < 1e-4 and dr_other < 3e-6, (dt_other, dr_other)
+    assert dt_other < 3e-4 and dr_other < 3e-6, (dt_other, dr_other)
