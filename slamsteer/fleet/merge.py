@@ -318,12 +318,14 @@ def write_merged_map(
     :class:`~slamsteer.mapping.build.RunAddition` of every run tried."""
     from slamsteer.mapping.build import reference_choice, relocalization_summary, usable_poses
     from slamsteer.mapping.store import (
+        KEYFRAME_IMAGES,
         RUN_FILES,
         manifest,
         map_folder,
         read_run,
         run_entry,
         write_map_extras,
+        write_run_keyframe_images,
     )
 
     sources = old_sources(old_dir, entries) + list(added)
@@ -346,6 +348,11 @@ def write_merged_map(
             for index, s in enumerate(sources):
                 run = read_run(s.folder, s.name, s.path, s.layout)
                 link_files(s.folder, tmp / "runs" / s.name, RUN_FILES)
+                if getattr(config, "keyframe_images", True):  # as save_map stores them
+                    if run.keyframe_images is not None:
+                        link_files(s.folder, tmp / "runs" / s.name, [KEYFRAME_IMAGES])
+                    else:
+                        write_run_keyframe_images(tmp / "runs" / s.name, run, config)
                 if s.part is not None:
                     run_graph = tasks.read_part_graph(s.part)
                     g2o.add_run(index, run_graph, run.world_from_cam, key_char)
