@@ -369,7 +369,7 @@ class MapConfig(StageConfig):
     colmap_format: Literal["text", "binary"] = "text"
     keyframe_images: bool = Field(
         True,
-        description="store each run's keyframe images (grey, lossless PNG, ~148 KB a 512 x 512 "
+        description="store each run's keyframe images (grey, lossless PNG, ~150 KiB a 512 x 512 "
         "keyframe) in the map, runs/<run>/keyframe_images.npz: the KLT fallback of "
         "relocalization then works once the runs' images are gone",
     )

@@ -28,10 +28,10 @@ fallback. An uncompressed ``.npz`` (a zip: each member read on its own)::
 
 The whole grey image is kept rather than patches around the landmark pixels: KLT reads 19 x 19
 px about each of up to ``flow_max_points`` = 400 landmarks at each of 4 pyramid levels (the 15 px
-window, its derivative and interpolation), about 190 KB raw a keyframe and the coarse levels
-built from the whole image, where the lossless PNG of the whole 512 x 512 grey image is about
-148 KB. Decoded, it is bit for bit the array the run's image gives, so the fallback's frames and
-poses are the same from either.
+window, its derivative and interpolation), about 190 KB raw a keyframe by that count, and its
+coarse levels are built from the whole image; the lossless PNG of the whole 512 x 512 grey image
+is about 150 KiB (131-134 MB for the 852-868 keyframes of a 3-lap run). Decoded, it is bit for
+bit the array the run's image gives, so the fallback's frames and poses are the same from either.
 """
 
 from __future__ import annotations
