@@ -165,7 +165,7 @@ def test_the_driver_holds_one_run_at_a_time_and_reads_a_graph_back_as_the_local_
     (addition,) = relocalize_fleet(fleet, [again])
     assert addition.relocalized and addition.name == "again-run_000"
     assert len(counts) == 4 and max(counts) == 1, counts  # 4 runs read, one at a time
-    assert assert_same_files(local, fleet) == 4 * 7 + 11  # 7 files a run
+    assert assert_same_files(local, fleet) == 4 * 8 + 11  # 8 files a run (keyframe images too)
 
 
 def test_a_binary_colmap_model_is_the_local_one(runs, base, tmp_path):
