@@ -102,9 +102,12 @@ def weather_report(
     rconf: RelocalizeConfig,
     mconf: MultiSessionConfig,
     cache: Path | None,
+    poses_out: Path | None = None,
 ) -> dict:
     """One run's relocalization into the map and its VO (module docstring). ``base_gt`` and
-    ``base_est`` (M, 4, 4): the base run's GT in the map frame and its map poses."""
+    ``base_est`` (M, 4, 4): the base run's GT in the map frame and its map poses. ``poses_out``:
+    also write ``<weather>.npz`` there (``accepted`` (N,) bool, ``pnp`` (N, 4, 4) map_from_cam
+    of the accepted placements, NaN elsewhere, ``graph`` (N, 4, 4) the merged poses or NaN)."""
     seq = open_sequence(run)
     gt_world = seq.gt_world_from_cam
     if gt_world is None:
@@ -123,6 +126,15 @@ def weather_report(
     res = optimize_multisession(vo, out.relocs, mconf)
     n = len(vo.frames)
     acc = out.accepted
+    if poses_out is not None:
+        from slamsteer.io.atomic import atomic_open
+
+        nan = np.full((4, 4), np.nan)
+        pnp = np.stack([nan if r is None else r.world_from_cam for r in out.relocs])
+        graph = res.world_from_cam if res.relocalized else np.full((n, 4, 4), np.nan)
+        poses_out.mkdir(parents=True, exist_ok=True)
+        with atomic_open(poses_out / f"{seq.meta.get('weather')}.npz", "wb") as handle:
+            np.savez(handle, accepted=acc, pnp=pnp, graph=np.asarray(graph))
     rep: dict = {
         "run": str(run),
         "weather": seq.meta.get("weather"),
@@ -156,6 +168,17 @@ def weather_report(
     else:
         rep["relocalized_pct"] = 0.0
     return rep
+
+
+def run_gt(path: Path, frames: int) -> np.ndarray:
+    """A run's ground truth (frames, 4, 4) world_from_cam: its ``gt/poses.txt``, read alone (the
+    map's base run may have lost its images: the KLT fallback then reads the map's stored ones)."""
+    from slamsteer.io.recording import read_gt_poses
+
+    gt = path / "gt" / "poses.txt"
+    if not gt.is_file():
+        raise SystemExit(f"{path}: no gt/poses.txt to measure against")
+    return read_gt_poses(gt, frames)
 
 
 def per_frame_relative(
@@ -192,7 +215,8 @@ def markdown_table(reports: dict) -> str:
 
     rows = [
         "| weather | frames | VO t_rel % | VO r_rel deg/100 m | VO drift % | VO lost | "
-        "accepted % | relocalized % | merged | lateral med mm (graph / PnP) | > 1 m | frames/s |",
+        "accepted % | relocalized % | merged | lateral med mm (graph / PnP) | > 1 m | "
+        "frames/s CPU / wall |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for w in [w for w in WEATHER_NAMES if w in reports]:
@@ -207,7 +231,8 @@ def markdown_table(reports: dict) -> str:
             f"| {w} | {r['frames']} | {v['t_rel_pct']:.2f} | {v['r_rel_deg_per_100m']:.3f} | "
             f"{v['drift_pct']:.2f} | {v['lost_frames']} | {r['accepted_pct']:.1f} | "
             f"{r['relocalized_pct']:.1f} | {'yes' if r['merged'] else 'no'} | {lat_s} | {false} | "
-            f"{r['reloc_frames_per_s']:.1f} (load {r['load_average']:.0f}) |"
+            f"{r['reloc_frames_per_cpu_s']:.1f} / {r['reloc_frames_per_s']:.1f} "
+            f"(load {r['load_average']:.0f}) |"
         )
     return "\n".join(rows)
 
@@ -219,12 +244,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--map", type=Path, required=True, help="map folder (read only)")
-    ap.add_argument("--runs-root", type=Path, required=True, help="<root>/<Weather>/run_000")
+    ap.add_argument("--map", type=Path, help="map folder (read only; required but for --table)")
+    ap.add_argument("--runs-root", type=Path, help="<root>/<Weather>/run_000 (the same)")
     ap.add_argument("--weather", action="append", default=[], help="only these (repeatable)")
     ap.add_argument("--cache", type=Path, help="folder to cache each run's VO in")
     ap.add_argument("--json", type=Path, help="reports, one per weather (resumable)")
     ap.add_argument("--force", action="store_true", help="rerun weathers already in --json")
+    ap.add_argument("--poses", type=Path, help="folder: each weather's poses as <weather>.npz")
     ap.add_argument(
         "--table", action="store_true", help="print the Markdown table of --json and exit"
     )
@@ -241,6 +267,8 @@ def main() -> None:
             ap.error("--table reads --json FILE")
         print(markdown_table(json.loads(args.json.read_text())["weathers"]))
         return
+    if args.map is None or args.runs_root is None:
+        ap.error("--map and --runs-root are required (but for --table)")
     rset, mset = split_overrides(args.set, ap)
     rconf, mconf = RelocalizeConfig(**rset), MultiSessionConfig(**mset)
     settings = {
@@ -257,9 +285,9 @@ def main() -> None:
     weathers = args.weather or [w for w in WEATHER_NAMES if (args.runs_root / w).is_dir()]
     m = load_map(args.map)
     base = m.base_run
-    base_seq = open_sequence(m.runs[base].path)
-    map_from_world = m.runs[base].world_from_cam[0] @ invert(base_seq.gt_world_from_cam[0])
-    base_gt = map_from_world @ base_seq.gt_world_from_cam
+    base_gt_world = run_gt(Path(m.runs[base].path), m.runs[base].frames)
+    map_from_world = m.runs[base].world_from_cam[0] @ invert(base_gt_world[0])
+    base_gt = map_from_world @ base_gt_world
     base_est = m.runs[base].world_from_cam
     index = map_index_from_map(m, rconf, runs=[base])
     print(
@@ -274,7 +302,7 @@ def main() -> None:
             print(f"{w}: no complete run under {args.runs_root / w}; skipped", flush=True)
             continue
         done[w] = weather_report(
-            runs[0], index, base_gt, base_est, map_from_world, rconf, mconf, args.cache
+            runs[0], index, base_gt, base_est, map_from_world, rconf, mconf, args.cache, args.poses
         )
         print_row(done[w])
         if args.json:
