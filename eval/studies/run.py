@@ -12,8 +12,9 @@ holds). ``--checkpoint vo_multi=best.pt`` drives an existing checkpoint as that 
 instead of training one (a lead's diagnosis model).
 
 ``--jobs N`` (default 1): N worker processes share the cache (cells are locked, see
-:mod:`eval.studies.common`). Worker i starts its round of the studies at position i N/len of
-the order (two workers: one at (a), one at (g), the suite's largest block of trainings) and
+:mod:`eval.studies.common`). Worker i starts its round of the studies at position i len/N of
+the order and wraps round (two workers over the whole suite: one at (a), one at (f), which
+then reaches (g), the suite's largest block of trainings, while the first is in (b)) and
 sets a study aside while another worker computes a cell it needs, coming back to it later; each
 worker's trainings use cores / N torch threads (a training on this network gains nothing from a
 second thread: 239 against 240 samples/s, ``python -m eval.bench_train --profile``). When
