@@ -42,6 +42,7 @@ TIMING_KEYS = {
     "timings_s",
     "timing_s",
     "seconds",
+    "cpu_seconds",
     "fps",
     "stage_s",
     "wall_s",
