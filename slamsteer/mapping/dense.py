@@ -889,9 +889,9 @@ def build_ground_texture(
             gi, gj = wi[seen] + i0, wj[seen] + j0
             wsum[gi, gj] += weight  # a keyframe's texels are distinct: no np.add.at needed
             acc[gi, gj] += colour * weight[:, None]
-            if bar:
+            if bar is not None:
                 bar.update()
-    if bar:
+    if bar is not None:
         bar.close()
     rgba = np.zeros((rows, cols, 4), np.uint8)
     seen = wsum > 0
