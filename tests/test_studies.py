@@ -489,3 +489,89 @@ def test_b_headline_cells_probe_and_road_split_are_cached(
     b_headline.run(again, [3, 1])
     assert again.cache.records and all(r.cached for r in again.cache.records)
     assert (tmp_path / "results" / "b_headline.json").read_bytes() == saved
+
+
+def test_a_trains_its_robust_student_once_from_the_gan_given(tiny_data, tmp_path):
+    """With ``Settings.gan``, (a)'s models hold ``vo_multi_robust``: the student of the
+    vo_multi teacher, SAP bit for bit the teacher's, cached (a second context trains nothing),
+    its key holding the GAN's bytes; without a GAN it is listed as not run, with the reason."""
+    import torch
+
+    from eval.studies import a_weathers
+    from slamsteer.learn import gan as G
+    from slamsteer.learn.trainer import train
+    from tests.test_gan import TINY, _line, _write_dataset
+    from tests.test_learn import small_config
+
+    train(small_config(tiny_data / "ds", epochs=1), tmp_path / "t")
+    teacher = tmp_path / "t" / "best.pt"
+    tgt, tgt_runs = _write_dataset(
+        tmp_path / "tgt", {"rain": ("HardRainNoon", _line(90, y=50.0))}, seed=3
+    )
+    gan_cfg = G.GANConfig(
+        source=str(tiny_data / "ds"),
+        source_runs=str(tiny_data / "rec"),
+        data=str(tgt),
+        data_runs=str(tgt_runs),
+        weathers=["HardRainNoon"],
+        tile_m=5.0,
+        epochs=1,
+        steps_per_epoch=1,
+        val_images=2,
+        **TINY,
+    )
+    G.train_gan(gan_cfg, tmp_path / "g")
+    gan = tmp_path / "g" / "last.pt"
+
+    def context(settings: common.Settings) -> common.Context:
+        return common.Context(
+            common.Cache(tmp_path / "cache", quiet=True),
+            common.StudyData.load(tiny_data),
+            settings,
+            tmp_path / "results",
+            {"vo_multi": teacher},
+        )
+
+    ctx = context(tiny_settings())
+    _, missing = a_weathers.models(ctx)
+    assert "--gan" in missing[a_weathers.ROBUST]
+    settings = tiny_settings()
+    settings.gan, settings.student_steps, settings.threads = str(gan), 2, 1
+    ctx = context(settings)
+    trained, missing = a_weathers.models(ctx)
+    cell = trained[a_weathers.ROBUST]
+    assert a_weathers.ROBUST not in missing and np.isfinite(cell["val_feature_mse"])
+    assert set(cell["val_by_weather"]) == {"CloudyNoon", "HardRainNoon"}
+    t = torch.load(teacher, weights_only=False)["model"]
+    s = torch.load(cell["checkpoint"], weights_only=False)["model"]
+    sap = [k for k in t if k.startswith("sap.")]
+    assert sap and all(torch.equal(t[k], s[k]) for k in sap)
+    computed = [r.name for r in ctx.cache.records if not r.cached]
+    assert computed == ["model=vo_multi_robust,town=town1,teacher=vo_multi"]
+    again = context(settings)
+    assert a_weathers.models(again)[0][a_weathers.ROBUST]["checkpoint"] == cell["checkpoint"]
+    assert all(r.cached for r in again.cache.records)
+    other = tmp_path / "g2.pt"
+    other.write_bytes(gan.read_bytes() + b"\0")  # other bytes, another cell
+    p = {"model": "vo_multi_robust", "town": "town1", "teacher": "vo_multi"}
+    k1 = again.cache.key("models", p, inputs={"gan": common.file_sha256(gan)})
+    assert k1 != again.cache.key("models", p, inputs={"gan": common.file_sha256(other)})
+
+
+def test_robustness_compares_the_same_episodes_with_its_own_source_and_the_teacher():
+    from eval.studies.a_weathers import ROBUST, robustness
+
+    def cell(inl):
+        names = [f"e{i}" for i in range(len(inl))]
+        return {"per_episode": {"name": names, "in_lane_steps": inl, "counted_steps": [10] * 4}}
+
+    table = {
+        ROBUST: {"CloudyNoon": cell([9, 9, 8, 8]), "HardRainNoon": cell([8, 9, 8, 8])},
+        "vo_multi": {"CloudyNoon": cell([9, 9, 9, 9]), "HardRainNoon": cell([2, 3, 2, 1])},
+    }
+    r = robustness(table)
+    rain = r["per_weather"]["HardRainNoon"]
+    assert rain["vs_own_source"]["value"] == pytest.approx(-0.025)
+    assert rain["vs_teacher"]["value"] == pytest.approx(0.825 - 0.2)
+    assert r["weathers_within_0.05"] == 2 and r["weathers"] == 2
+    assert robustness({"vo_multi": table["vo_multi"]}) == {}

@@ -2,8 +2,11 @@
 trained in town1 CloudyNoon (the oracle on its 15-weather ``labels-gt`` data), driven in every
 weather; pure pursuit and zero steering beside them (they see no image: one drive each).
 
-The robust model (issue 10: the GAN-translated student) is listed and marked not run until a
-student checkpoint exists (``training/student.yaml``); its cells are not faked.
+The robust model (issue 14: ``vo_multi_robust``, the student of ``training/student.yaml``) is
+trained from the ``vo_multi`` teacher with the translation given as ``--gan PATH``
+(``Settings.gan``); without one it is listed as not run, its cells not faked. Its rows add, per
+weather and on the same episodes, its in-lane ratio less its own CloudyNoon one (issue 14's
+target: within 0.05 everywhere) and less the teacher's (the gain robustness buys).
 """
 
 from __future__ import annotations
@@ -14,6 +17,8 @@ from slamsteer.sim.weather import WEATHER_NAMES
 STUDY = "a_weathers"
 QUICK_WEATHERS = ("CloudyNoon", "HardRainNoon")
 REFERENCES = ("pure-pursuit", "zero")
+ROBUST = "vo_multi_robust"
+SOURCE_WEATHER = "CloudyNoon"
 
 
 def weathers(settings: common.Settings) -> tuple[str, ...]:
@@ -30,9 +35,13 @@ def models(ctx: common.Context) -> tuple[dict[str, dict], dict[str, str]]:
             missing[kind] = f"no town1 {what} dataset in the study data"
         else:
             out[kind] = cell
-    missing["vo_multi_robust"] = (
-        "issue 10 (the weather-robust student) has not landed: no student checkpoint to drive"
-    )
+    robust = ROBUST
+    if "vo_multi" not in out:
+        missing[robust] = "no vo_multi teacher to train the student from"
+    elif ctx.settings.gan is None:
+        missing[robust] = "no weather translation given (--gan PATH of slamsteer train gan)"
+    else:
+        out[robust] = ctx.student(STUDY, out["vo_multi"])
     return out, missing
 
 
@@ -41,6 +50,8 @@ def offline_online(ctx: common.Context) -> list[dict]:
     trained, _ = models(ctx)
     rows = []
     for name, cell in trained.items():
+        if name == ROBUST:  # validated against its teacher's features, not against labels
+            continue
         drive = ctx.drive(
             STUDY, name, cell["checkpoint"], common.drive_config(ctx.settings, weather="CloudyNoon")
         )
@@ -54,6 +65,32 @@ def _pair(cell: dict, drive: dict) -> dict:
         "val_std_dy_m": cell["val_std_dy_m"],
         "in_lane": drive["in_lane"],
     }
+
+
+#: A training cell's validation figures the JSON copies (those each kind of cell has).
+VALIDATION = (
+    "val_mae_dy_m", "val_std_dy_m", "val_feature_mse", "val_dy_mae_vs_teacher_m", "train_s",
+)  # fmt: skip
+
+
+def robustness(table: dict[str, dict[str, dict]]) -> dict:
+    """Per weather, on the episodes both drove (:func:`common.paired_change`): the robust
+    model's in-lane ratio less its own in CloudyNoon ("vs_own_source"; issue 14's target is
+    |value| <= 0.05 in every weather) and less the teacher's in that weather ("vs_teacher");
+    {} without a robust model."""
+    cells, teacher = table.get(ROBUST), table.get("vo_multi")
+    if cells is None or teacher is None or SOURCE_WEATHER not in cells:
+        return {}
+    own = cells[SOURCE_WEATHER]
+    rows = {
+        w: {
+            "vs_own_source": common.paired_change(c, own),
+            "vs_teacher": common.paired_change(c, teacher[w]),
+        }
+        for w, c in cells.items()
+    }
+    within = [abs(r["vs_own_source"]["value"]) <= 0.05 for w, r in rows.items()]
+    return {"per_weather": rows, "weathers_within_0.05": int(sum(within)), "weathers": len(rows)}
 
 
 def run(ctx: common.Context) -> dict:
@@ -80,8 +117,7 @@ def run(ctx: common.Context) -> dict:
         "trained_in": "town1 CloudyNoon (oracle: its labels-gt weathers)",
         "models": {
             name: {
-                "val_mae_dy_m": trained[name]["val_mae_dy_m"],
-                "val_std_dy_m": trained[name]["val_std_dy_m"],
+                **{k: trained[name][k] for k in VALIDATION if k in trained[name]},
                 "epochs": trained[name]["epochs"],
                 "in_lane": {w: c["in_lane"] for w, c in table[name].items()},
                 "left_road": {w: c["left_road"] for w, c in table[name].items()},
@@ -100,6 +136,7 @@ def run(ctx: common.Context) -> dict:
             }
             for r, c in refs.items()
         },
+        "robust": robustness(table),
         "not_run": missing,
     }  # fmt: skip
     common.write_result(STUDY, doc, ctx.results)

@@ -344,7 +344,10 @@ class Settings:
     DriveConfig values of every drive (tests: a cheaper observation, shorter episodes);
     ``ks``: only these k values in the studies that run over k (b, c, e; None: each study's
     own list), so that a long suite can be computed k by k; ``threads``: torch threads of each
-    training (None: the config's; not in a cell's key, see ``_NOT_IN_KEY``)."""
+    training (None: the config's; not in a cell's key, see ``_NOT_IN_KEY``); ``gan``: a
+    weather translation's checkpoint (``slamsteer train training/gan.yaml``), from which (a)
+    trains its robust model (None: that model is not run); ``student_steps``: its steps per
+    epoch (None: ``training/student.yaml``'s)."""
 
     quick: bool = False
     episodes: int | None = None
@@ -354,6 +357,8 @@ class Settings:
     drive: dict = field(default_factory=dict)
     ks: tuple[int, ...] | None = None
     threads: int | None = None
+    gan: str | None = None
+    student_steps: int | None = None
 
     def only_ks(self, ks) -> list[int]:
         """``ks`` (a study's k values, in its order) less those ``self.ks`` leaves out."""
@@ -362,7 +367,10 @@ class Settings:
     @classmethod
     def make(cls, quick: bool, ks: tuple[int, ...] | None = None) -> Settings:
         if quick:
-            return cls(quick=True, episodes=12, grid_episodes=12, epochs=3, seeds=1, ks=ks)
+            return cls(
+                quick=True, episodes=12, grid_episodes=12, epochs=3, seeds=1, ks=ks,
+                student_steps=20,
+            )  # fmt: skip
         return cls(ks=ks)
 
 
@@ -422,6 +430,52 @@ def train_cell(cache: Cache, study: str, params: dict, config, label: str | None
         study, params, work, config=cfg, inputs={"labels": labels_identity(data)}, label=label
     )
     # stored relative to the cache (a cache moved or committed still finds its checkpoints)
+    return {**result, "checkpoint": str(cache.root / result["checkpoint"])}
+
+
+def student_cell(cache: Cache, study: str, params: dict, config, label: str | None = None) -> dict:
+    """Train the weather-robust student of ``config`` (a
+    :class:`slamsteer.learn.student.StudentConfig`) once (cached): {"checkpoint" (best.pt),
+    "checkpoint_sha256", "val_feature_mse" (of best.pt: the student's features of the
+    translations against the teacher's of the source images), "val_dy_mae_vs_teacher_m",
+    "val_by_weather" (best.pt's per-weather figures), "best_epoch", "epochs", "train_s"}. The
+    key holds the config less its paths and the identities of what they name (the labels
+    table, the teacher's and the GAN's bytes); a killed run resumes."""
+    from slamsteer.learn.student import train_student
+
+    cfg = {
+        k: v
+        for k, v in config.model_dump(mode="json").items()
+        if k not in (*_NOT_IN_KEY, "teacher", "gan")
+    }
+    inputs = {
+        "labels": labels_identity(config.data),
+        "teacher": file_sha256(config.teacher),
+        "gan": file_sha256(config.gan),
+    }
+
+    def work(folder: Path) -> dict:
+        resume = (folder / "last.pt").is_file()
+        if not resume and folder.exists():
+            for name in ("metrics.jsonl", "config.yaml"):
+                (folder / name).unlink(missing_ok=True)
+        t0 = time.perf_counter()
+        train_student(config, folder, resume=resume)
+        history = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
+        best = min(history, key=lambda h: h["val_mae"])
+        (folder / "last.pt").unlink(missing_ok=True)
+        return {
+            "checkpoint": str((folder / "best.pt").relative_to(cache.root)),
+            "checkpoint_sha256": file_sha256(folder / "best.pt"),
+            "val_feature_mse": best["val_mae"],
+            "val_dy_mae_vs_teacher_m": best["val_dy_mae_vs_teacher_m"],
+            "val_by_weather": best["val"],
+            "best_epoch": best["epoch"],
+            "epochs": len(history),
+            "train_s": time.perf_counter() - t0,
+        }
+
+    result = cache.cell(study, params, work, config=cfg, inputs=inputs, label=label)
     return {**result, "checkpoint": str(cache.root / result["checkpoint"])}
 
 
@@ -603,6 +657,33 @@ class Context:
         cfg = train_config(kind, data, self.settings, **extra)
         params = {"model": name, "town": town, "seed": seed}
         return {"model": name, **train_cell(self.cache, MODELS, params, cfg, label=study)}
+
+    def student(self, study: str, teacher: dict, town: str = "town1") -> dict | None:
+        """The weather-robust student (``vo_multi_robust``, ``training/student.yaml``) of the
+        training cell ``teacher`` on ``town``'s labels, with the translation
+        ``settings.gan``; None without a GAN or labels."""
+        data = self.data.get(town, "labels")
+        if self.settings.gan is None or data is None:
+            return None
+        from slamsteer.learn.student import StudentConfig
+
+        cfg = StudentConfig.load(TRAINING / "student.yaml")
+        update = {
+            "data": str(data),
+            "teacher": teacher["checkpoint"],
+            "gan": str(Path(self.settings.gan).resolve()),
+            "progress": False,
+        }
+        if self.settings.epochs is not None:
+            update["epochs"] = self.settings.epochs
+        if self.settings.student_steps is not None:
+            update["steps_per_epoch"] = self.settings.student_steps
+        if self.settings.threads is not None:
+            update["threads"] = self.settings.threads
+        cfg = StudentConfig.model_validate({**cfg.model_dump(), **update})
+        name = "vo_multi_robust"
+        params = {"model": name, "town": town, "teacher": teacher["model"]}
+        return {"model": name, **student_cell(self.cache, MODELS, params, cfg, label=study)}
 
     def drive(
         self, study: str, model: str, controller: str, config, tag: dict | None = None, **kw

@@ -9,7 +9,9 @@ prints its wall time; the end prints the slowest cells and writes ``RESULTS/suit
 settings, the per-study seconds, the slowest cells). ``--k 1,5,10``: only those k values in
 (b), (c) and (e), so that the suite can be computed k by k (each study's JSON says which it
 holds). ``--checkpoint vo_multi=best.pt`` drives an existing checkpoint as that town1 model
-instead of training one (a lead's diagnosis model).
+instead of training one (a lead's diagnosis model). ``--gan last.pt``: the weather translation
+(``slamsteer train training/gan.yaml``) from which (a) trains and drives its robust model, the
+student of ``training/student.yaml`` (its cell's key holds the GAN's bytes).
 
 ``--jobs N`` (default 1): N worker processes share the cache (cells are locked, see
 :mod:`eval.studies.common`). Worker i starts its round of the studies at position i len/N of
@@ -134,13 +136,16 @@ def run(
     ks: list[int] | None = None,
     jobs: int = 1,
     poll_s: float = 30.0,
+    gan: str | os.PathLike | None = None,
 ) -> dict:
     """Run ``studies`` (module names, a..i; None: all); returns {study: result, "suite": the
     cache report}. ``checkpoints``: model name -> a checkpoint used instead of training it;
     ``ks``: only these k values in (b), (c), (e) (None: all of each study's); ``jobs``: worker
     processes (module docstring), ``poll_s`` how long a worker whose studies are all busy
-    waits before trying again."""
+    waits before trying again; ``gan``: the translation of (a)'s robust model."""
     settings = settings or common.Settings.make(quick, tuple(ks) if ks else None)
+    if gan is not None:
+        settings = replace(settings, gan=str(Path(gan).resolve()))
     names = resolve(list(studies or []))
     t0 = time.perf_counter()
     worker_records: list[common.CellRecord] = []
@@ -189,6 +194,7 @@ def run(
         "seeds": settings.seeds,
         "only_ks": None if settings.ks is None else list(settings.ks),
         "jobs": jobs,
+        "gan": settings.gan,
     }
     report["control_hz"] = common.drive_config(settings).control_hz
     common.write_result("suite", report, Path(results))
@@ -210,6 +216,13 @@ def main(argv: list[str] | None = None) -> int:
         metavar="NAME=PATH",
         help="drive this checkpoint as model NAME (vo_multi, gt_labels, vo_k3, ...) of town1, "
         "seed 0, instead of training it",
+    )
+    parser.add_argument(
+        "--gan",
+        default=None,
+        metavar="PATH",
+        help="the weather translation's checkpoint (slamsteer train training/gan.yaml): (a) "
+        "trains and drives the robust student from it",
     )
     parser.add_argument(
         "--k",
@@ -237,6 +250,8 @@ def main(argv: list[str] | None = None) -> int:
                 ks = [0]
             if any(k < 1 for k in ks):
                 raise UserError(f"--k {args.k!r}: expected k values 1, 2, ... separated by commas")
+        if args.gan is not None and not Path(args.gan).is_file():
+            raise UserError(f"--gan {args.gan}: no such checkpoint file")
         if args.jobs < 1:
             raise UserError(f"--jobs {args.jobs}: expected 1 or more worker processes")
         out = run(
@@ -248,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
             checkpoints=given,
             ks=ks,
             jobs=args.jobs,
+            gan=args.gan,
         )
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
