@@ -136,7 +136,7 @@ def test_one_step_lowers_losses(arch):
     d_dst = g_new.d if arch == "conditional" else g_new.ds
     d_dst.load_state_dict(d_src.state_dict())
     g1, parts = G.generator_loss(g_new, x, y, w, 10.0)
-    assert float(g1) < float(g0)
+    assert float(g1.detach()) < float(g0.detach())
     fy, fx = parts["fake_y"], parts["fake_x"]
     with torch.no_grad():
         d0 = G.discriminator_loss(g_new, x, y, w, fy, fx)  # old discriminators

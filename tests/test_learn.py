@@ -110,7 +110,7 @@ def test_network_overfits_a_tiny_dataset(one_thread):
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(loss) < 0.15 * first, (first, float(loss))
+    assert float(loss.detach()) < 0.15 * first, (first, float(loss.detach()))
 
 
 def test_split_has_no_road_segment_on_both_sides():
