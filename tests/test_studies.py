@@ -228,11 +228,16 @@ def test_the_report_counts_a_cell_where_a_worker_computed_it():
     assert rep["by_study_s"] == {"g": 6.0}
 
 
-def test_run_refuses_no_workers(capsys):
+def test_run_refuses_no_workers_a_missing_gan_and_no_student_steps(capsys, tmp_path):
     from eval.studies import run as suite
 
-    assert suite.main(["--data", "nowhere", "--cache", "nowhere", "--jobs", "0", "b"]) == 1
+    base = ["--data", "nowhere", "--cache", "nowhere"]
+    assert suite.main([*base, "--jobs", "0", "b"]) == 1
     assert "--jobs 0" in capsys.readouterr().err
+    assert suite.main([*base, "--gan", str(tmp_path / "g.pt"), "a"]) == 1
+    assert "g.pt: no such checkpoint file" in capsys.readouterr().err
+    assert suite.main([*base, "--student-steps", "0", "a"]) == 1
+    assert "--student-steps 0" in capsys.readouterr().err
 
 
 def test_paired_change_compares_the_same_episodes_only():

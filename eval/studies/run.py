@@ -11,7 +11,8 @@ settings, the per-study seconds, the slowest cells). ``--k 1,5,10``: only those 
 holds). ``--checkpoint vo_multi=best.pt`` drives an existing checkpoint as that town1 model
 instead of training one (a lead's diagnosis model). ``--gan last.pt``: the weather translation
 (``slamsteer train training/gan.yaml``) from which (a) trains and drives its robust model, the
-student of ``training/student.yaml`` (its cell's key holds the GAN's bytes).
+student of ``training/student.yaml`` (its cell's key holds the GAN's bytes); ``--student-steps N``
+its steps per epoch (default the config's: a longer schedule is another cell).
 
 ``--jobs N`` (default 1): N worker processes share the cache (cells are locked, see
 :mod:`eval.studies.common`). Worker i starts its round of the studies at position i len/N of
@@ -137,6 +138,7 @@ def run(
     jobs: int = 1,
     poll_s: float = 30.0,
     gan: str | os.PathLike | None = None,
+    student_steps: int | None = None,
 ) -> dict:
     """Run ``studies`` (module names, a..i; None: all); returns {study: result, "suite": the
     cache report}. ``checkpoints``: model name -> a checkpoint used instead of training it;
@@ -146,6 +148,8 @@ def run(
     settings = settings or common.Settings.make(quick, tuple(ks) if ks else None)
     if gan is not None:
         settings = replace(settings, gan=str(Path(gan).resolve()))
+    if student_steps is not None:
+        settings = replace(settings, student_steps=student_steps)
     names = resolve(list(studies or []))
     t0 = time.perf_counter()
     worker_records: list[common.CellRecord] = []
@@ -195,6 +199,7 @@ def run(
         "only_ks": None if settings.ks is None else list(settings.ks),
         "jobs": jobs,
         "gan": settings.gan,
+        "student_steps": settings.student_steps,
     }
     report["control_hz"] = common.drive_config(settings).control_hz
     common.write_result("suite", report, Path(results))
@@ -225,6 +230,13 @@ def main(argv: list[str] | None = None) -> int:
         "trains and drives the robust student from it",
     )
     parser.add_argument(
+        "--student-steps",
+        type=int,
+        default=None,
+        metavar="N",
+        help="the robust student's steps per epoch (default: training/student.yaml's)",
+    )
+    parser.add_argument(
         "--k",
         default=None,
         metavar="K,K,...",
@@ -252,6 +264,8 @@ def main(argv: list[str] | None = None) -> int:
                 raise UserError(f"--k {args.k!r}: expected k values 1, 2, ... separated by commas")
         if args.gan is not None and not Path(args.gan).is_file():
             raise UserError(f"--gan {args.gan}: no such checkpoint file")
+        if args.student_steps is not None and args.student_steps < 1:
+            raise UserError(f"--student-steps {args.student_steps}: expected 1 or more")
         if args.jobs < 1:
             raise UserError(f"--jobs {args.jobs}: expected 1 or more worker processes")
         out = run(
@@ -264,6 +278,7 @@ def main(argv: list[str] | None = None) -> int:
             ks=ks,
             jobs=args.jobs,
             gan=args.gan,
+            student_steps=args.student_steps,
         )
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
