@@ -30,7 +30,8 @@ training data).
 the source render against the true render (and of the untranslated source render, the
 baseline), the teacher's feature distance (L2 of the 30 FEM features) translation vs true
 render and source vs true render; a contact sheet per weather (rows: source input, translation,
-true render); ``OUT/quality.json`` and ``OUT/sheets/<weather>.png``.
+true render); ``OUT/quality.json``, ``OUT/sheets/<weather>.png`` and ``OUT/overview.jpg`` (every
+weather a row of three poses, for a report).
 
     python -m eval.bench_gan speed [--steps 2] [--rounds 2] [--variant t1:default:1:contiguous]
     python -m eval.bench_gan images /tmp/gan/runs/* --out /tmp/gan/wx_ds
@@ -419,6 +420,7 @@ def quality(args) -> dict:
 
     f_src = feats(src)
     report = {"gan": str(args.gan), "teacher": str(args.teacher), "poses": len(src), "weathers": {}}
+    strips = []
     for weather in tr.domains[1:]:
         if weather not in paired:
             continue
@@ -434,6 +436,9 @@ def quality(args) -> dict:
             "feature_l2_untranslated": float(np.linalg.norm(f_src - f_true, axis=1).mean()),
         }
         contact_sheet(out / "sheets" / f"{weather}.png", src, fake, true, args.sheet_columns)
+        strips.append(np.concatenate([np.concatenate(t, 1) for t in zip(src, fake, true)][:3], 1))
+    if strips:
+        overview(out / "overview.jpg", strips)
     write_json(out / "quality.json", report)
     print(f"{'weather':16s} {'PSNR dB':>14s} {'SSIM':>13s} {'teacher feat L2':>16s}")
     print(f"{'':16s} {'(untransl.)':>14s} {'(untransl.)':>13s} {'(untransl.)':>16s}")
@@ -456,6 +461,20 @@ def contact_sheet(path: Path, src, fake, true, columns: int) -> None:
     rows = [np.concatenate(list(a[:n]), axis=1) for a in (src, fake, true)]
     sheet = np.concatenate(rows, axis=0)
     ok, buf = cv2.imencode(".png", cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+    write_bytes(path, buf.tobytes())
+
+
+def overview(path: Path, strips: list[np.ndarray]) -> None:
+    """JPEG for a report: one row a weather (the order of ``strips``), each row three poses of
+    (source input, translation, true render)."""
+    import cv2
+
+    from slamsteer.io.atomic import write_bytes
+
+    sheet = np.concatenate(strips, axis=0)
+    ok, buf = cv2.imencode(
+        ".jpg", cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 80]
+    )
     write_bytes(path, buf.tobytes())
 
 

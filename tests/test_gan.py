@@ -330,3 +330,30 @@ def test_bench_speed_worker_times_every_family():
     assert B._parse_variant("a:passive:0:contiguous")["policy"] == "passive"
     with pytest.raises(Exception, match="POLICY"):
         B._parse_variant("a:spin:0:contiguous")
+
+
+def test_quality_report_scores_every_paired_weather_and_draws_the_overview(world, tmp_path):
+    from types import SimpleNamespace
+
+    import cv2
+
+    from eval import bench_gan as B
+
+    src = _images(4, 20, (1.0, 0.9, 0.8))
+    rain = _images(4, 20, (0.5, 0.6, 1.0))  # the same content in another cast: "the true render"
+    np.savez(tmp_path / "paired.npz", CloudyNoon=src, HardRainNoon=rain)
+    args = SimpleNamespace(
+        gan=world["root"] / "g" / "last.pt",
+        teacher=world["teacher"],
+        paired=tmp_path / "paired.npz",
+        out=tmp_path / "q",
+        sheet_columns=2,
+    )
+    report = B.quality(args)
+    assert set(report["weathers"]) == {"HardRainNoon"}  # WetNoon has no paired renders
+    q = report["weathers"]["HardRainNoon"]
+    assert q["psnr_db_untranslated"] == pytest.approx(G.psnr(src, rain))
+    assert np.isfinite(q["psnr_db"]) and 0 <= q["ssim"] <= 1 and q["feature_l2"] >= 0
+    sheet = cv2.imread(str(tmp_path / "q" / "overview.jpg"))
+    assert sheet.shape == (128, 9 * 128, 3)  # one weather, three poses of three images
+    assert (tmp_path / "q" / "sheets" / "HardRainNoon.png").is_file()
