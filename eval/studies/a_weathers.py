@@ -160,6 +160,7 @@ def run(ctx: common.Context) -> dict:
     ax.set_ylabel("in-lane ratio (95 % interval)")
     ax.set_ylim(0, 1.05)
     ax.set_title("(a) models trained in town1 CloudyNoon, driven in each weather")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.tight_layout()
     save(fig)
     return doc
