@@ -333,6 +333,14 @@ def test_quick_suite_end_to_end_and_cached(tiny_data, quick_suite):
     assert drift["label_dy_mae_m"] > clean["label_dy_mae_m"]
     i = json.loads((results / "i_recovery.json").read_text())
     assert i["grid"]["pure-pursuit"]["0m,0deg"]["recovered_3s"] == 1.0
+    h = json.loads((results / "h_offline_online.json").read_text())
+    names = [p["model"] for p in h["pairs"]]  # vo_single is the k = 1 model: one row
+    assert "vo_single = vo_k1" in names and "vo_k1" not in names
+    assert len({p["checkpoint_sha256"] for p in h["pairs"]}) == len(names) == h["checkpoints"]
+    assert all(p["rows"] > 0 and p["common_mae_dy_m"] >= 0 for p in h["pairs"])
+    # vo_multi trains on every run, so its own validation set is the shared one: same MAE
+    multi = next(p for p in h["pairs"] if p["model"].startswith("vo_multi"))
+    assert multi["common_mae_dy_m_vs_labels"] == pytest.approx(multi["val_mae_dy_m"], rel=0.02)
     assert first["suite"]["computed"] > 0
 
     saved = {p.name: p.read_bytes() for p in results.glob("*.json") if p.name != "suite.json"}

@@ -61,6 +61,8 @@ def offline_online(ctx: common.Context) -> list[dict]:
 
 def _pair(cell: dict, drive: dict) -> dict:
     return {
+        "checkpoint": cell["checkpoint"],
+        "checkpoint_sha256": cell["checkpoint_sha256"],
         "val_mae_dy_m": cell["val_mae_dy_m"],
         "val_std_dy_m": cell["val_std_dy_m"],
         "in_lane": drive["in_lane"],

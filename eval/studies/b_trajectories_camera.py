@@ -56,6 +56,8 @@ def offline_online(ctx: common.Context) -> list[dict]:
             {
                 "study": "b",
                 "model": f"vo_k{k}",
+                "checkpoint": cell["checkpoint"],
+                "checkpoint_sha256": cell["checkpoint_sha256"],
                 "val_mae_dy_m": cell["val_mae_dy_m"],
                 "val_std_dy_m": cell["val_std_dy_m"],
                 "in_lane": drive["in_lane"],
