@@ -402,8 +402,52 @@ def train_cell(cache: Cache, study: str, params: dict, config, label: str | None
     config (less progress/threads/data) and the labels table's hash; a killed run resumes."""
     from slamsteer.learn.trainer import train
 
-    data = Path(config.data)
     cfg = {k: v for k, v in config.model_dump(mode="json").items() if k not in _NOT_IN_KEY}
+
+    def figures(best: dict) -> dict:
+        return {
+            "val_mae_dy_m": best["val_mae_dy_m"],
+            "val_mae_steering_deg": best["val_mae_steering_deg"],
+            "val_std_dy_m": best["val_std_dy_m"],
+        }
+
+    inputs = {"labels": labels_identity(config.data)}
+    return _training_cell(cache, study, params, config, cfg, inputs, train, figures, label)
+
+
+def student_cell(cache: Cache, study: str, params: dict, config, label: str | None = None) -> dict:
+    """Train the weather-robust student of ``config`` (a
+    :class:`slamsteer.learn.student.StudentConfig`) once (cached): {"checkpoint" (best.pt),
+    "checkpoint_sha256", "val_feature_mse" (of best.pt: the student's features of the
+    translations against the teacher's of the source images), "val_dy_mae_vs_teacher_m",
+    "val_by_weather" (best.pt's per-weather figures), "best_epoch", "epochs", "train_s"}. The
+    key holds the config less its paths and the identities of what they name (the labels
+    table, the teacher's and the GAN's bytes); a killed run resumes."""
+    from slamsteer.learn.student import train_student
+
+    drop = (*_NOT_IN_KEY, "teacher", "gan")
+    cfg = {k: v for k, v in config.model_dump(mode="json").items() if k not in drop}
+    inputs = {
+        "labels": labels_identity(config.data),
+        "teacher": file_sha256(config.teacher),
+        "gan": file_sha256(config.gan),
+    }
+
+    def figures(best: dict) -> dict:
+        return {
+            "val_feature_mse": best["val_mae"],
+            "val_dy_mae_vs_teacher_m": best["val_dy_mae_vs_teacher_m"],
+            "val_by_weather": best["val"],
+        }
+
+    return _training_cell(cache, study, params, config, cfg, inputs, train_student, figures, label)
+
+
+def _training_cell(cache, study, params, config, key_config, inputs, train, figures, label):
+    """The cell of one training run ``train(config, folder, resume=...)`` (a killed run resumes
+    from its ``last.pt``): best.pt (by ``val_mae``), its hash, ``figures(best epoch)``, the
+    epochs and seconds; the checkpoint is stored relative to the cache (a cache moved or
+    committed still finds it) and returned absolute."""
 
     def work(folder: Path) -> dict:
         resume = (folder / "last.pt").is_file()
@@ -418,64 +462,13 @@ def train_cell(cache: Cache, study: str, params: dict, config, label: str | None
         return {
             "checkpoint": str((folder / "best.pt").relative_to(cache.root)),
             "checkpoint_sha256": file_sha256(folder / "best.pt"),
-            "val_mae_dy_m": best["val_mae_dy_m"],
-            "val_mae_steering_deg": best["val_mae_steering_deg"],
-            "val_std_dy_m": best["val_std_dy_m"],
+            **figures(best),
             "best_epoch": best["epoch"],
             "epochs": len(history),
             "train_s": time.perf_counter() - t0,
         }
 
-    result = cache.cell(
-        study, params, work, config=cfg, inputs={"labels": labels_identity(data)}, label=label
-    )
-    # stored relative to the cache (a cache moved or committed still finds its checkpoints)
-    return {**result, "checkpoint": str(cache.root / result["checkpoint"])}
-
-
-def student_cell(cache: Cache, study: str, params: dict, config, label: str | None = None) -> dict:
-    """Train the weather-robust student of ``config`` (a
-    :class:`slamsteer.learn.student.StudentConfig`) once (cached): {"checkpoint" (best.pt),
-    "checkpoint_sha256", "val_feature_mse" (of best.pt: the student's features of the
-    translations against the teacher's of the source images), "val_dy_mae_vs_teacher_m",
-    "val_by_weather" (best.pt's per-weather figures), "best_epoch", "epochs", "train_s"}. The
-    key holds the config less its paths and the identities of what they name (the labels
-    table, the teacher's and the GAN's bytes); a killed run resumes."""
-    from slamsteer.learn.student import train_student
-
-    cfg = {
-        k: v
-        for k, v in config.model_dump(mode="json").items()
-        if k not in (*_NOT_IN_KEY, "teacher", "gan")
-    }
-    inputs = {
-        "labels": labels_identity(config.data),
-        "teacher": file_sha256(config.teacher),
-        "gan": file_sha256(config.gan),
-    }
-
-    def work(folder: Path) -> dict:
-        resume = (folder / "last.pt").is_file()
-        if not resume and folder.exists():
-            for name in ("metrics.jsonl", "config.yaml"):
-                (folder / name).unlink(missing_ok=True)
-        t0 = time.perf_counter()
-        train_student(config, folder, resume=resume)
-        history = [json.loads(line) for line in (folder / "metrics.jsonl").read_text().splitlines()]
-        best = min(history, key=lambda h: h["val_mae"])
-        (folder / "last.pt").unlink(missing_ok=True)
-        return {
-            "checkpoint": str((folder / "best.pt").relative_to(cache.root)),
-            "checkpoint_sha256": file_sha256(folder / "best.pt"),
-            "val_feature_mse": best["val_mae"],
-            "val_dy_mae_vs_teacher_m": best["val_dy_mae_vs_teacher_m"],
-            "val_by_weather": best["val"],
-            "best_epoch": best["epoch"],
-            "epochs": len(history),
-            "train_s": time.perf_counter() - t0,
-        }
-
-    result = cache.cell(study, params, work, config=cfg, inputs=inputs, label=label)
+    result = cache.cell(study, params, work, config=key_config, inputs=inputs, label=label)
     return {**result, "checkpoint": str(cache.root / result["checkpoint"])}
 
 
