@@ -35,13 +35,12 @@ def models(ctx: common.Context) -> tuple[dict[str, dict], dict[str, str]]:
             missing[kind] = f"no town1 {what} dataset in the study data"
         else:
             out[kind] = cell
-    robust = ROBUST
     if "vo_multi" not in out:
-        missing[robust] = "no vo_multi teacher to train the student from"
+        missing[ROBUST] = "no vo_multi teacher to train the student from"
     elif ctx.settings.gan is None:
-        missing[robust] = "no weather translation given (--gan PATH of slamsteer train gan)"
+        missing[ROBUST] = "no weather translation given (--gan PATH of slamsteer train gan)"
     else:
-        out[robust] = ctx.student(STUDY, out["vo_multi"])
+        out[ROBUST] = ctx.student(STUDY, out["vo_multi"])
     return out, missing
 
 
@@ -91,7 +90,7 @@ def robustness(table: dict[str, dict[str, dict]]) -> dict:
         }
         for w, c in cells.items()
     }
-    within = [abs(r["vs_own_source"]["value"]) <= 0.05 for w, r in rows.items()]
+    within = [abs(r["vs_own_source"]["value"]) <= 0.05 for r in rows.values()]
     return {"per_weather": rows, "weathers_within_0.05": int(sum(within)), "weathers": len(rows)}
 
 
