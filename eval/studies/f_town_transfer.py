@@ -1,5 +1,6 @@
 """(f) Town transfer: VO multi and the oracle trained in town2, driven in town1 in every
-weather, beside the same models trained in town1 (the cells of (a))."""
+weather, beside the same models trained in town1 (the cells of (a): their drives carry (a)'s
+model names, so that (a)'s cached drives are these, not a second copy)."""
 
 from __future__ import annotations
 
@@ -21,9 +22,10 @@ def run(ctx: common.Context) -> dict:
             if cell is None:
                 missing[f"{kind}@{trained_in}"] = f"no {trained_in} data for {kind}"
                 continue
+            name = kind if trained_in == "town1" else f"{kind}@{trained_in}"  # (a)'s drives
             out[f"{kind}@{trained_in}"] = {
                 w: ctx.drive(
-                    STUDY, f"{kind}@{trained_in}", cell["checkpoint"],
+                    STUDY, name, cell["checkpoint"],
                     common.drive_config(settings, town="town1", weather=w),
                 )
                 for w in weathers(settings)
