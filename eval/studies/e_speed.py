@@ -1,7 +1,9 @@
 """(e) Throttle from 0.5 upwards: the mean speed driven (m/s, measured over the episodes'
 steps) and the in-lane ratio for k = 2, 4, 6, 8, 10 (those the data has), town1 CloudyNoon.
 The vehicle's steady-state speed is ``throttle x max_speed`` (11 m/s), reached with a 1 s
-time constant from the episode's start speed."""
+time constant from the episode's start speed. Each throttle's cell also gives its in-lane ratio
+less the lowest throttle's on the same episodes (``vs_lowest``, :func:`common.paired_change`:
+the grid's 68 are the first of the headline's 340)."""
 
 from __future__ import annotations
 
@@ -39,7 +41,11 @@ def run(ctx: common.Context) -> dict:
         "only_ks": None if settings.ks is None else list(settings.ks),
         "k": {
             str(k): {
-                f"{t:g}": {"mean_speed_mps": c["mean_speed_mps"], "in_lane": c["in_lane"]}
+                f"{t:g}": {
+                    "mean_speed_mps": c["mean_speed_mps"],
+                    "in_lane": c["in_lane"],
+                    "vs_lowest": common.paired_change(c, by_t[min(by_t)]),
+                }
                 for t, c in by_t.items()
             }
             for k, by_t in rows.items()
