@@ -432,3 +432,33 @@ def test_oracle_noise_injection_reaches_its_recordings_and_off_changes_nothing()
     towns_off = studies_data.town_steps(tiny(), out, "town1")
     towns_on = studies_data.town_steps(tiny(oracle_noise_share=0.2), out, "town1")
     assert [s.config for s in towns_off] == [s.config for s in towns_on]  # the towns: no noise
+
+
+def test_an_extra_oracle_town_adds_its_own_steps_and_leaves_the_others_unchanged(tmp_path):
+    """``extra_oracle_towns``: town2's oracle steps (its town in every recording, its own
+    folder) come after the towns, every other step keeps its name and hash, and the manifest's
+    ``oracle_town2`` dataset is read as town2's oracle."""
+    from eval.studies.common import StudyData
+
+    assert studies_data.DataConfig().extra_oracle_towns == ["town2"]  # the full data: (f)'s
+    base, more = tiny(), tiny(extra_oracle_towns=["town2"])
+    h0 = studies_data.hashes(studies_data.plan(base, tmp_path))
+    plan = studies_data.plan(more, tmp_path)
+    h1 = studies_data.hashes(plan)
+    added = [s for s in plan if s.name not in h0]
+    assert {k: h1[k] for k in h0} == h0
+    assert [s.name for s in added] == [
+        "oracle_town2/record/06_HardRainNoon", "oracle_town2/labels-gt",
+        "oracle_town2/discard-images",
+    ]  # fmt: skip
+    assert added[0].config["town"] == "town2" and added[0].outputs[0].startswith("oracle_town2/")
+    assert plan[-len(added) :] == added  # after the towns
+    (tmp_path / "oracle_town2" / "ds").mkdir(parents=True)
+    (tmp_path / "oracle_town2" / "ds" / "labels.parquet").write_bytes(b"")
+    m = studies_data.manifest(more, tmp_path, plan)
+    assert m["datasets"]["oracle_town2"] == "oracle_town2/ds"
+    (tmp_path / "manifest.json").write_text(json.dumps(m))
+    data = StudyData.load(tmp_path)
+    assert data.get("town2", "oracle") == tmp_path / "oracle_town2" / "ds"
+    assert data.get("town1", "oracle") is None  # not written
+    assert "oracle_town2" not in data.towns

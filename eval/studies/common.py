@@ -23,8 +23,9 @@ leaves no stale lock; the lock files stay, empty). ``Cache(wait=False)`` raises
 
 **Study data** (``--data DIR``, :class:`StudyData`): ``DIR/manifest.json`` of the data step
 (``eval/studies/data.py``): ``"datasets"`` {town: labels folder, "oracle": the ``labels-gt``
-folder of the 15 weathers}, ``"maps"`` {town: map folder} (relative to DIR or absolute), and
-``config.oracle_town`` (the town the oracle's drives are in). A folder not written yet counts
+folder of the 15 weathers, "oracle_<town>": another town's (the data step's
+``extra_oracle_towns``)}, ``"maps"`` {town: map folder} (relative to DIR or absolute), and
+``config.oracle_town`` (the town the "oracle" drives are in). A folder not written yet counts
 as missing (its studies are skipped with the reason). Without a manifest, a folder holding
 ``map/map.json`` and ``ds/labels.parquet`` (the layout of a ``record`` + ``build-map`` +
 ``labels`` session such as ``/tmp/lap3``) is read as town1's data.
@@ -271,15 +272,17 @@ class StudyData:
 
             datasets, maps = doc.get("datasets") or {}, doc.get("maps") or {}
             towns: dict[str, dict[str, Path]] = {}
-            for town in sorted(set(maps) | (set(datasets) - {"oracle"})):
+            oracles = {k for k in datasets if k == "oracle" or k.startswith("oracle_")}
+            for town in sorted(set(maps) | (set(datasets) - oracles)):
                 towns[town] = {}
                 if town in maps:
                     towns[town]["map"] = path(maps[town])
                 if town in datasets:
                     towns[town]["labels"] = path(datasets[town])
             oracle_town = (doc.get("config") or {}).get("oracle_town", "town1")
-            if "oracle" in datasets:
-                towns.setdefault(oracle_town, {})["oracle"] = path(datasets["oracle"])
+            for key in sorted(oracles):  # "oracle": oracle_town's; "oracle_<town>": <town>'s
+                town = oracle_town if key == "oracle" else key.removeprefix("oracle_")
+                towns.setdefault(town, {})["oracle"] = path(datasets[key])
             if not towns:
                 raise UserError(f"{manifest}: no 'datasets' or 'maps'")
             runs = {k: path(v) for k, v in (doc.get("runs") or {}).items()}

@@ -11,7 +11,8 @@ with its own lateral preference, up to +-0.6 m, and sway: ``meta.json`` ``driver
 placed in the town's shared map (``slamsteer build-map`` of the base run ``run_000``, every
 other run relocalized into it, as ``slamsteer relocalize`` does) and its right images dropped;
 then the map's ``metrics.json`` against the ground truth, and the labels (``slamsteer
-labels``).
+labels``); last the same oracle drives in each of ``extra_oracle_towns`` (town2: study (f)'s
+town2 oracle; about 50 min of recording and 1.6 GB, as town1's).
 
 Layout of ``DIR`` (paths relative to it; ``manifest.json`` lists every step's outputs)::
 
@@ -27,6 +28,7 @@ Layout of ``DIR`` (paths relative to it; ``manifest.json`` lists every step's ou
     oracle/ds/                     labels-gt dataset of all of them (labels.parquet, images/
                                    <NN>_<Weather>.npy 128x128, report.json, config.yaml): the
                                    oracle's data (training/oracle.yaml)
+    oracle_<town>/...              the same for each of ``extra_oracle_towns`` (after the towns)
     <town>/runs/run_000 ...        the town's drives (slamsteer record --runs town_runs)
     <town>/map/                    the shared map (build-map layout, map.json, metrics.json)
     <town>/ds/                     labels dataset (slamsteer labels layout, report.json holds
@@ -128,6 +130,12 @@ class DataConfig(StageConfig):
     town_seconds: float | None = Field(None, gt=0.0)
     town_seed: int = Field(0, ge=0)
     oracle_town: str = "town1"
+    extra_oracle_towns: list[str] = Field(
+        default_factory=lambda: ["town2"],
+        description="more towns with an oracle (the same drives, weathers and seeds in each; "
+        "folder oracle_<town>/): study (f) compares VO multi trained in town2 with town2's "
+        "oracle",
+    )
     oracle_weathers: list[str] | None = Field(None, description="null = all 15 weathers")
     oracle_fps: float = Field(7.5, gt=0.0)
     oracle_seconds: float | None = Field(None, gt=0.0)
@@ -177,6 +185,7 @@ class DataConfig(StageConfig):
             oracle_fps=5.0,
             oracle_seconds=3.0,
             oracle_noise_share=0.0,  # 3 s drives: shorter than one 1.5-3 s stretch
+            extra_oracle_towns=[],
             size=192,
         )
 
@@ -333,9 +342,24 @@ def _dataset_info(report: dict) -> dict:
     return info
 
 
-def oracle_steps(cfg: DataConfig, out: Path) -> list[Step]:
-    """The oracle's drives (one step per weather), their labels-gt dataset, the discard."""
+def oracle_folder(cfg: DataConfig, town: str) -> str:
+    """The data folder of ``town``'s oracle: ``oracle`` for ``oracle_town`` (the first; its
+    step names are unchanged), ``oracle_<town>`` for each of ``extra_oracle_towns``."""
+    return "oracle" if town == cfg.oracle_town else f"oracle_{town}"
+
+
+def oracle_towns(cfg: DataConfig) -> list[str]:
+    """``oracle_town`` then ``extra_oracle_towns`` (once each)."""
+    return list(dict.fromkeys([cfg.oracle_town, *cfg.extra_oracle_towns]))
+
+
+def oracle_steps(cfg: DataConfig, out: Path, town: str | None = None) -> list[Step]:
+    """The oracle's drives in ``town`` (default ``oracle_town``; one step per weather), their
+    labels-gt dataset, the discard; names and paths under :func:`oracle_folder`."""
     from slamsteer.sim.weather import WEATHERS
+
+    town = town or cfg.oracle_town
+    o = oracle_folder(cfg, town)
 
     names = list(WEATHERS)
     wanted = cfg.oracle_weathers or names
@@ -347,7 +371,7 @@ def oracle_steps(cfg: DataConfig, out: Path) -> list[Step]:
         i = names.index(w)
         tag = f"{i:02d}_{w}"
         rc = RecordConfig(
-            town=cfg.oracle_town,
+            town=town,
             runs=1,
             weather=w,
             seed=cfg.oracle_seed + i,
@@ -359,20 +383,20 @@ def oracle_steps(cfg: DataConfig, out: Path) -> list[Step]:
             noise_duration_s=cfg.oracle_noise_duration_s,
             noise_amplitude_rad=cfg.oracle_noise_amplitude_rad,
         )
-        rec = Recording(out / "oracle" / "rec" / tag, rc, drop_right=cfg.discard_images)
+        rec = Recording(out / o / "rec" / tag, rc, drop_right=cfg.discard_images)
         recs.append(rec)
-        links.append(out / "oracle" / "runs" / tag)
+        links.append(out / o / "runs" / tag)
         steps.append(
             Step(
-                f"oracle/record/{tag}",
+                f"{o}/record/{tag}",
                 rc.model_dump(mode="json"),
-                [f"oracle/rec/{tag}/run_000"],
+                [f"{o}/rec/{tag}/run_000"],
                 rec.record,
                 valid=rec.complete,
             )
         )
     record_names = tuple(s.name for s in steps)
-    ds = out / "oracle" / "ds"
+    ds = out / o / "ds"
 
     def labels() -> dict:
         from slamsteer.labels.config import LabelConfig
@@ -392,9 +416,9 @@ def oracle_steps(cfg: DataConfig, out: Path) -> list[Step]:
 
     steps.append(
         Step(
-            "oracle/labels-gt",
+            f"{o}/labels-gt",
             {"labels": "LabelConfig defaults", "runs": [p.name for p in links]},
-            ["oracle/ds"] + [f"oracle/runs/{p.name}" for p in links],
+            [f"{o}/ds"] + [f"{o}/runs/{p.name}" for p in links],
             labels,
             after=record_names,
             valid=lambda: (ds / "labels.parquet").is_file(),
@@ -404,11 +428,11 @@ def oracle_steps(cfg: DataConfig, out: Path) -> list[Step]:
         runs = [r for rec in recs for r in rec.runs]
         steps.append(
             Step(
-                "oracle/discard-images",
+                f"{o}/discard-images",
                 {"dirs": list(IMAGE_DIRS)},
-                [f"oracle/rec/{rec.folder.name}/run_000" for rec in recs],
+                [f"{o}/rec/{rec.folder.name}/run_000" for rec in recs],
                 lambda: _discard(runs),
-                after=("oracle/labels-gt",),
+                after=(f"{o}/labels-gt",),
                 valid=lambda: _discarded(runs),
             )
         )
@@ -582,6 +606,8 @@ def plan(cfg: DataConfig, out: Path) -> list[Step]:
     steps = oracle_steps(cfg, out)
     for town in cfg.towns:
         steps += town_steps(cfg, out, town)
+    for town in oracle_towns(cfg)[1:]:  # after the towns: the studies' first data comes first
+        steps += oracle_steps(cfg, out, town)
     return steps
 
 
@@ -659,11 +685,12 @@ def manifest(cfg: DataConfig, out: Path, steps: list[Step]) -> dict:
         "complete": all(r["status"] == "done" for r in rows),
         "total_bytes": total,
         "datasets": {
-            "oracle": "oracle/ds",
+            **{oracle_folder(cfg, t): f"{oracle_folder(cfg, t)}/ds" for t in oracle_towns(cfg)},
             **{t: f"{t}/ds" for t in cfg.towns},
         },
         "maps": {t: f"{t}/map" for t in cfg.towns},
-        "runs": {t: f"{t}/runs" for t in cfg.towns} | {"oracle": "oracle/runs"},
+        "runs": {t: f"{t}/runs" for t in cfg.towns}
+        | {oracle_folder(cfg, t): f"{oracle_folder(cfg, t)}/runs" for t in oracle_towns(cfg)},
         "steps": rows,
     }
 
