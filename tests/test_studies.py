@@ -564,11 +564,13 @@ def test_a_trains_its_robust_student_once_from_the_gan_given(tiny_data, tmp_path
     again = context(settings)
     assert a_weathers.models(again)[0][a_weathers.ROBUST]["checkpoint"] == cell["checkpoint"]
     assert all(r.cached for r in again.cache.records)
-    other = tmp_path / "g2.pt"
-    other.write_bytes(gan.read_bytes() + b"\0")  # other bytes, another cell
-    p = {"model": "vo_multi_robust", "town": "town1", "teacher": "vo_multi"}
-    k1 = again.cache.key("models", p, inputs={"gan": common.file_sha256(gan)})
-    assert k1 != again.cache.key("models", p, inputs={"gan": common.file_sha256(other)})
+    ckpt = torch.load(gan, weights_only=False)
+    ckpt["note"] = "the same weights, other bytes"
+    torch.save(ckpt, tmp_path / "g2.pt")
+    settings.gan = str(tmp_path / "g2.pt")
+    third = context(settings)  # another translation: another student cell, trained again
+    assert a_weathers.models(third)[0][a_weathers.ROBUST]["checkpoint"] != cell["checkpoint"]
+    assert [r.name for r in third.cache.records if not r.cached] == computed
 
 
 def test_robustness_compares_the_same_episodes_with_its_own_source_and_the_teacher():
