@@ -389,13 +389,19 @@ def train_config(model: str, data: Path, settings: Settings, **overrides):
     settings' epochs and ``overrides``."""
     from slamsteer.learn.config import TrainConfig
 
-    cfg = TrainConfig.load(TRAINING / f"{model}.yaml")
-    update = {"data": str(data), "progress": False, **overrides}
+    return stage_config(TrainConfig, model, data, settings, **overrides)
+
+
+def stage_config(cls, name: str, data: Path, settings: Settings, **overrides):
+    """``training/<name>.yaml`` as ``cls`` on ``data``, quiet, with the settings' epochs and
+    threads where they are set, then ``overrides``."""
+    update = {"data": str(data), "progress": False}
     if settings.epochs is not None:
         update["epochs"] = settings.epochs
     if settings.threads is not None:
         update["threads"] = settings.threads
-    return TrainConfig.model_validate({**cfg.model_dump(), **update})
+    cfg = cls.load(TRAINING / f"{name}.yaml")
+    return cls.model_validate({**cfg.model_dump(), **update, **overrides})
 
 
 def train_cell(cache: Cache, study: str, params: dict, config, label: str | None = None) -> dict:
@@ -663,20 +669,12 @@ class Context:
             return None
         from slamsteer.learn.student import StudentConfig
 
-        cfg = StudentConfig.load(TRAINING / "student.yaml")
-        update = {
-            "data": str(data),
-            "teacher": teacher["checkpoint"],
-            "gan": str(Path(self.settings.gan).resolve()),
-            "progress": False,
-        }
-        if self.settings.epochs is not None:
-            update["epochs"] = self.settings.epochs
-        if self.settings.student_steps is not None:
-            update["steps_per_epoch"] = self.settings.student_steps
-        if self.settings.threads is not None:
-            update["threads"] = self.settings.threads
-        cfg = StudentConfig.model_validate({**cfg.model_dump(), **update})
+        steps = self.settings.student_steps
+        cfg = stage_config(
+            StudentConfig, "student", data, self.settings,
+            teacher=teacher["checkpoint"], gan=str(Path(self.settings.gan).resolve()),
+            **({} if steps is None else {"steps_per_epoch": steps}),
+        )  # fmt: skip
         name = "vo_multi_robust"
         params = {"model": name, "town": town, "teacher": teacher["model"]}
         return {"model": name, **student_cell(self.cache, MODELS, params, cfg, label=study)}
