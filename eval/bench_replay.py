@@ -126,6 +126,19 @@ Speed, session 9 (/tmp/replay4/map; loads 16-23 on the 2 shared cores, so CPU pe
   corridor's fixes and the far views), the regression's R^2 higher: the holes' outline tells
   the pose a little.
 
+Speed on quiet cores, session 11 (the study jobs stopped for the run, load average 2.5 falling
+to 1.8, the minute's average still holding the jobs' load): ``--parts speed --episodes 15
+--rounds 3 --checkpoint t_vo_multi`` on /tmp/replay4/map, the replay and the town's own
+renderer alternating on the same stretches: replay 233.6 / 208.8 / 196.1 steps/s (6.61 /
+7.23 / 7.81 ms of CPU a step, render 5.69-6.73), median **208.8**; town 198.2 / 193.4 / 192.3,
+median 193.4; replay / town 1.08. So the 200 steps/s of the issue holds on the median round
+with the two cores free, without margin (the third round 196), and the replay is as fast as the
+town renderer of issue 8; the session-9 figures above were the load's, not the code's.
+``slamsteer densify`` of the 988 m one-run map (/tmp/replay5/map1b's copy without ``dense/``,
+863 keyframes, the same quiet cores, ``/usr/bin/time``): 87.8 s wall, 68.4 s user + 29.7 s
+system, peak RSS 2.2 GB (fusion 27 s, extraction 5, ground decimation 14, ground texture 47,
+far views 6); mesh 902,786 vertices, 1,575,690 triangles, 67 MiB; the grid 234 MiB.
+
 Figures on /tmp/replay/map (the 3-lap town1 map of /tmp/lap3 densified with the defaults: 2.23 M
 triangles), load average 19-27 on the 2 shared cores, so per CPU second where it says so:
 
@@ -1028,13 +1041,19 @@ def part_renderers(world, town, T, count: int, lod_m: float = 15.0) -> dict:
     return out
 
 
-def part_speed(world, checkpoint: str | None, episodes: int, batch: int) -> dict:
+def part_speed(world, town, checkpoint: str | None, episodes: int, batch: int, rounds: int) -> dict:
+    """Control steps/s of the drive loop on the replay and, as the baseline, on the town's own
+    renderer over the same stretches (:func:`town_episodes`), ``rounds`` rounds alternating the
+    two in this process so that both see the same load; the median round and every round."""
     from slamsteer.drive.api import run_episodes
     from slamsteer.drive.config import DriveConfig
     from slamsteer.drive.controllers import load_controller
 
     cfg = DriveConfig(episodes=episodes, batch=batch, bootstrap=200)
     eps = world.episodes(cfg)
+    teps = town_episodes(eps, LocalWarp(world), town, world.params)
+    names_t = {e.name for e in teps}
+    eps = [e for e in eps if e.name in names_t]
     ctrl = load_controller(checkpoint or "zero")
     if checkpoint is None:
         ctrl.needs_images = True  # time the renderer with a controller that ignores images
@@ -1043,17 +1062,34 @@ def part_speed(world, checkpoint: str | None, episodes: int, batch: int) -> dict
             return np.zeros(len(images))
 
         ctrl.predict = predict
-    res = run_episodes(ctrl, eps, cfg, world)
-    st = res.stats.as_dict()
-    per = {k: 1000.0 * st[k] / max(st["steps"], 1) for k in st if k.endswith("cpu_s")}
+    out: dict = {"episodes": len(eps), "rounds": {"replay": [], "town": []}}
+    for r in range(rounds):
+        for label, w, el in (("replay", world, eps), ("town", town, teps)):
+            st = run_episodes(ctrl, el, cfg, w).stats.as_dict()
+            st["steps_per_cpu_s"] = st["steps"] / max(st["cpu_s"], 1e-9)
+            st["load"] = _load()
+            out["rounds"][label].append(st)
+            per = {k: 1000.0 * st[k] / max(st["steps"], 1) for k in st if k.endswith("cpu_s")}
+            print(
+                f"  round {r + 1} {label}: {st['steps_per_s']:.1f} steps/s over {st['steps']} "
+                f"steps; CPU per step {per['cpu_s']:.2f} ms (render {per['render_cpu_s']:.2f}, "
+                f"controller {per['controller_cpu_s']:.2f}, lane {per['lane_cpu_s']:.2f}): "
+                f"{st['steps_per_cpu_s']:.1f} steps per CPU second; {st['load']}"
+            )
+    for label in ("replay", "town"):
+        rs = out["rounds"][label]
+        out[label] = {
+            k: float(np.median([x[k] for x in rs])) for k in ("steps_per_s", "steps_per_cpu_s")
+        }
+    ratio = out["replay"]["steps_per_s"] / out["town"]["steps_per_s"]
+    out["replay_over_town"] = ratio
     print(
-        f"  {st['steps_per_s']:.1f} steps/s over {st['steps']} steps (render {st['render_s']:.1f} "
-        f"s, controller {st['controller_s']:.1f} s, lane {st['lane_s']:.1f} s); CPU per step "
-        f"{per['cpu_s']:.2f} ms (render {per['render_cpu_s']:.2f}, controller "
-        f"{per['controller_cpu_s']:.2f}, lane {per['lane_cpu_s']:.2f}): "
-        f"{st['steps'] / max(st['cpu_s'], 1e-9):.1f} steps per CPU second; {_load()}"
+        f"  median of {rounds}: replay {out['replay']['steps_per_s']:.1f} steps/s "
+        f"({out['replay']['steps_per_cpu_s']:.1f} per CPU s), town "
+        f"{out['town']['steps_per_s']:.1f} ({out['town']['steps_per_cpu_s']:.1f}); "
+        f"replay / town {ratio:.2f}"
     )
-    return st
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -1092,6 +1128,9 @@ def main(argv: list[str] | None = None) -> None:
         help="the textured ground from the fused triangles, not the map's decimated copy",
     )
     ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument(
+        "--rounds", type=int, default=3, help="speed: rounds, replay and town alternating"
+    )
     ap.add_argument("--leak-samples", type=int, default=640)
     ap.add_argument("--weather", default="CloudyNoon")
     ap.add_argument("--json", default=None, help="write the results here")
@@ -1124,7 +1163,7 @@ def main(argv: list[str] | None = None) -> None:
     parts = args.parts.split(",")
     results: dict = {"map": args.map, "load": _load()}
     town = T = None
-    if set(parts) & {"fidelity", "closed", "renderers"}:
+    if set(parts) & {"fidelity", "closed", "renderers", "speed"}:
         town = load_town(json.loads((world.map.base.path / "meta.json").read_text())["town"])
         T = town_from_ground(world)
     controller = None
@@ -1138,7 +1177,9 @@ def main(argv: list[str] | None = None) -> None:
         if part == "renderers":
             results[part] = part_renderers(world, town, T, args.poses)
         elif part == "speed":
-            results[part] = part_speed(world, args.checkpoint, args.episodes, args.batch)
+            results[part] = part_speed(
+                world, town, args.checkpoint, args.episodes, args.batch, args.rounds
+            )
         elif part == "corridor":
             results[part] = part_corridor(world)
         elif part == "real":
