@@ -237,6 +237,7 @@ import json
 import math
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -831,13 +832,19 @@ def paired_difference(
     return float(value), float(np.percentile(d, 2.5)), float(np.percentile(d, 97.5))
 
 
-def part_closed(world, town, T, specs: list[str], episodes: int, batch: int) -> dict:
+def part_closed(
+    world, town, T, specs: list[str], episodes: int, batch: int, json_path: str | None = None
+) -> dict:
+    """In-lane ratios of every controller in ``specs`` on the replay and the town, paired. With
+    ``json_path``, each controller's row is written there as soon as it is measured and a rerun
+    with the same episodes takes the rows already there (a crash or a kill loses one row)."""
     from scipy.stats import spearmanr
 
     from slamsteer.drive.api import run_episodes
     from slamsteer.drive.config import DriveConfig
     from slamsteer.drive.controllers import load_controller
     from slamsteer.drive.metrics import episode_metrics
+    from slamsteer.io.atomic import write_json
 
     cfg = DriveConfig(episodes=episodes, batch=batch, bootstrap=200)
     eps = world.episodes(cfg)
@@ -845,8 +852,17 @@ def part_closed(world, town, T, specs: list[str], episodes: int, batch: int) -> 
     teps = town_episodes(eps, warp, town, world.params)
     names_t = {e.name for e in teps}
     eps = [e for e in eps if e.name in names_t]
+    done: dict[str, dict] = {}
+    if json_path and Path(json_path).is_file():
+        old = json.loads(Path(json_path).read_text()).get("closed", {})
+        if old.get("episodes") == len(eps):
+            done = {r["controller"]: r for r in old.get("rows", [])}
     rows = []
     for spec in specs:
+        if spec in done:
+            rows.append(done[spec])
+            print(f"  {spec}: measured before ({json_path})")
+            continue
         row = {"controller": spec}
         pooled = {}
         for label, w, el in (("replay", world, eps), ("town", town, teps)):
@@ -876,6 +892,8 @@ def part_closed(world, town, T, specs: list[str], episodes: int, batch: int) -> 
         diff, lo, hi = paired_difference(pooled["replay"], pooled["town"])
         row["difference"] = {"value": diff, "low": lo, "high": hi}
         rows.append(row)
+        if json_path:
+            write_json(json_path, {"closed": {"episodes": len(eps), "rows": rows}})
         print(
             f"  {spec}: in lane replay {row['replay']['in_lane']:.3f} "
             f"[{row['replay']['low']:.3f}, {row['replay']['high']:.3f}] town "
@@ -1197,7 +1215,7 @@ def main(argv: list[str] | None = None) -> None:
             )
         elif part == "closed":
             specs = args.controllers.split(",")
-            results[part] = part_closed(world, town, T, specs, args.episodes, args.batch)
+            results[part] = part_closed(world, town, T, specs, args.episodes, args.batch, args.json)
         elif part == "leak":
             results[part] = part_leak(world, args.leak_samples, args.episodes, args.batch)
         else:

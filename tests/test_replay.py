@@ -410,3 +410,33 @@ def test_the_decimated_ground_draws_the_images_of_the_fused_ground(world, dense_
     print("decimated ground PSNR (dB) against the fused:", [round(p, 1) for p in dec], crude)
     assert min(dec) >= 30.0
     assert np.mean(crude) < np.mean(dec) - 5.0
+
+
+def test_the_benchmarks_closed_part_resumes_from_its_json(world, tmp_path, monkeypatch):
+    """eval.bench_replay's closed part writes each controller's row as it is measured; a rerun
+    with the same episodes drives only the controllers not in the file yet."""
+    import slamsteer.drive.api as api
+    from eval import bench_replay as br
+    from slamsteer.sim.town import load_town
+
+    town = load_town("town1")
+    T = br.town_from_ground(world)
+    path = tmp_path / "closed.json"
+    first = br.part_closed(world, town, T, ["zero"], 1, 1, str(path))
+    assert first["episodes"] > 0
+    assert json.loads(path.read_text())["closed"]["rows"][0]["controller"] == "zero"
+    calls = []
+    real = api.run_episodes
+
+    def counting(ctrl, *args, **kwargs):
+        calls.append(type(ctrl).__name__)
+        return real(ctrl, *args, **kwargs)
+
+    monkeypatch.setattr(api, "run_episodes", counting)
+    second = br.part_closed(world, town, T, ["zero", "pure-pursuit"], 1, 1, str(path))
+    assert second["rows"][0] == first["rows"][0]
+    assert len(calls) == 2  # pure pursuit on the replay and on the town; zero read back
+    assert [r["controller"] for r in json.loads(path.read_text())["closed"]["rows"]] == [
+        "zero",
+        "pure-pursuit",
+    ]
