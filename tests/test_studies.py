@@ -574,7 +574,7 @@ def test_a_trains_its_robust_student_once_from_the_gan_given(tiny_data, tmp_path
 
 
 def test_robustness_compares_the_same_episodes_with_its_own_source_and_the_teacher():
-    from eval.studies.a_weathers import ROBUST, robustness
+    from eval.studies.a_weathers import ROBUST, robustness, weather_drops
 
     def cell(inl):
         names = [f"e{i}" for i in range(len(inl))]
@@ -590,3 +590,6 @@ def test_robustness_compares_the_same_episodes_with_its_own_source_and_the_teach
     assert rain["vs_teacher"]["value"] == pytest.approx(0.825 - 0.2)
     assert r["weathers_within_0.05"] == 2 and r["weathers"] == 2
     assert robustness({"vo_multi": table["vo_multi"]}) == {}
+    # every model's own weather drop, the same paired change: the teacher loses 0.9 - 0.2
+    assert weather_drops(table["vo_multi"])["HardRainNoon"]["value"] == pytest.approx(-0.7)
+    assert weather_drops({"HardRainNoon": table["vo_multi"]["HardRainNoon"]}) == {}

@@ -74,20 +74,28 @@ VALIDATION = (
 )  # fmt: skip
 
 
+def weather_drops(cells: dict[str, dict]) -> dict[str, dict]:
+    """One model's in-lane ratio in each weather less its own in CloudyNoon, on the episodes
+    both drove (:func:`common.paired_change`); {} without a CloudyNoon cell. For every model of
+    (a): how much a weather costs a model that saw it in training (the oracle) says what the
+    renderer's weather takes from the images, apart from what the labels miss."""
+    if SOURCE_WEATHER not in cells:
+        return {}
+    own = cells[SOURCE_WEATHER]
+    return {w: common.paired_change(c, own) for w, c in cells.items()}
+
+
 def robustness(table: dict[str, dict[str, dict]]) -> dict:
     """Per weather, on the episodes both drove (:func:`common.paired_change`): the robust
-    model's in-lane ratio less its own in CloudyNoon ("vs_own_source"; issue 14's target is
-    |value| <= 0.05 in every weather) and less the teacher's in that weather ("vs_teacher");
-    {} without a robust model."""
+    model's in-lane ratio less its own in CloudyNoon ("vs_own_source", :func:`weather_drops`;
+    issue 14's target is |value| <= 0.05 in every weather) and less the teacher's in that
+    weather ("vs_teacher"); {} without a robust model."""
     cells, teacher = table.get(ROBUST), table.get("vo_multi")
     if cells is None or teacher is None or SOURCE_WEATHER not in cells:
         return {}
-    own = cells[SOURCE_WEATHER]
+    drops = weather_drops(cells)
     rows = {
-        w: {
-            "vs_own_source": common.paired_change(c, own),
-            "vs_teacher": common.paired_change(c, teacher[w]),
-        }
+        w: {"vs_own_source": drops[w], "vs_teacher": common.paired_change(c, teacher[w])}
         for w, c in cells.items()
     }
     within = [abs(r["vs_own_source"]["value"]) <= 0.05 for r in rows.values()]
@@ -124,6 +132,7 @@ def run(ctx: common.Context) -> dict:
                 "left_road": {w: c["left_road"] for w, c in table[name].items()},
                 "by_manoeuvre": {w: c["by_manoeuvre"] for w, c in table[name].items()},
                 "pooled_all_weathers": common.pooled_in_lane(list(table[name].values())),
+                "vs_own_cloudynoon": weather_drops(table[name]),
                 "by_road": {w: common.split_by_road(c, road(name)) for w, c in table[name].items()},
             }
             for name in table
