@@ -792,10 +792,10 @@ def part_corridor(world) -> dict:
 # ------------------------------------------------------------------------------- closed loop
 
 
-def town_episodes(world_eps, warp, town, params):
+def town_episodes(world_eps, warp, town, params) -> tuple[list, list]:
     """The replay's episodes on the same stretches of the town (route points mapped into the
     town frame by ``warp``, a :class:`LocalWarp`); those whose start the town refuses are left
-    out."""
+    out of both: (the replay's episodes kept, the town's), paired by position."""
     import dataclasses
 
     from slamsteer.drive.episodes import check_start
@@ -803,7 +803,7 @@ def town_episodes(world_eps, warp, town, params):
     from slamsteer.sim.town import Route
 
     routes: dict[int, Route] = {}
-    out = []
+    kept, out = [], []
     for ep in world_eps:
         r = ep.route
         if id(r) not in routes:
@@ -814,8 +814,9 @@ def town_episodes(world_eps, warp, town, params):
             check_start(town, tep, params)
         except UserError:
             continue
+        kept.append(ep)
         out.append(tep)
-    return out
+    return kept, out
 
 
 def paired_difference(
@@ -847,11 +848,8 @@ def part_closed(
     from slamsteer.io.atomic import write_json
 
     cfg = DriveConfig(episodes=episodes, batch=batch, bootstrap=200)
-    eps = world.episodes(cfg)
     warp = LocalWarp(world)
-    teps = town_episodes(eps, warp, town, world.params)
-    names_t = {e.name for e in teps}
-    eps = [e for e in eps if e.name in names_t]
+    eps, teps = town_episodes(world.episodes(cfg), warp, town, world.params)
     done: dict[str, dict] = {}
     if json_path and Path(json_path).is_file():
         old = json.loads(Path(json_path).read_text()).get("closed", {})
@@ -1068,10 +1066,7 @@ def part_speed(world, town, checkpoint: str | None, episodes: int, batch: int, r
     from slamsteer.drive.controllers import load_controller
 
     cfg = DriveConfig(episodes=episodes, batch=batch, bootstrap=200)
-    eps = world.episodes(cfg)
-    teps = town_episodes(eps, LocalWarp(world), town, world.params)
-    names_t = {e.name for e in teps}
-    eps = [e for e in eps if e.name in names_t]
+    eps, teps = town_episodes(world.episodes(cfg), LocalWarp(world), town, world.params)
     ctrl = load_controller(checkpoint or "zero")
     if checkpoint is None:
         ctrl.needs_images = True  # time the renderer with a controller that ignores images
