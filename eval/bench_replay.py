@@ -1060,13 +1060,17 @@ def part_renderers(world, town, T, count: int, lod_m: float = 15.0) -> dict:
 def part_speed(world, town, checkpoint: str | None, episodes: int, batch: int, rounds: int) -> dict:
     """Control steps/s of the drive loop on the replay and, as the baseline, on the town's own
     renderer over the same stretches (:func:`town_episodes`), ``rounds`` rounds alternating the
-    two in this process so that both see the same load; the median round and every round."""
+    two in this process so that both see the same load; the median round and every round.
+    ``town`` None (a map of real data): the replay alone."""
     from slamsteer.drive.api import run_episodes
     from slamsteer.drive.config import DriveConfig
     from slamsteer.drive.controllers import load_controller
 
     cfg = DriveConfig(episodes=episodes, batch=batch, bootstrap=200)
-    eps, teps = town_episodes(world.episodes(cfg), LocalWarp(world), town, world.params)
+    eps = world.episodes(cfg)
+    teps: list = []
+    if town is not None:
+        eps, teps = town_episodes(eps, LocalWarp(world), town, world.params)
     ctrl = load_controller(checkpoint or "zero")
     if checkpoint is None:
         ctrl.needs_images = True  # time the renderer with a controller that ignores images
@@ -1076,8 +1080,9 @@ def part_speed(world, town, checkpoint: str | None, episodes: int, batch: int, r
 
         ctrl.predict = predict
     out: dict = {"episodes": len(eps), "rounds": {"replay": [], "town": []}}
+    worlds = [("replay", world, eps)] + ([("town", town, teps)] if town is not None else [])
     for r in range(rounds):
-        for label, w, el in (("replay", world, eps), ("town", town, teps)):
+        for label, w, el in worlds:
             st = run_episodes(ctrl, el, cfg, w).stats.as_dict()
             st["steps_per_cpu_s"] = st["steps"] / max(st["cpu_s"], 1e-9)
             st["load"] = _load()
@@ -1089,19 +1094,22 @@ def part_speed(world, town, checkpoint: str | None, episodes: int, batch: int, r
                 f"controller {per['controller_cpu_s']:.2f}, lane {per['lane_cpu_s']:.2f}): "
                 f"{st['steps_per_cpu_s']:.1f} steps per CPU second; {st['load']}"
             )
-    for label in ("replay", "town"):
+    for label, _, _ in worlds:
         rs = out["rounds"][label]
         out[label] = {
             k: float(np.median([x[k] for x in rs])) for k in ("steps_per_s", "steps_per_cpu_s")
         }
-    ratio = out["replay"]["steps_per_s"] / out["town"]["steps_per_s"]
-    out["replay_over_town"] = ratio
-    print(
+    line = (
         f"  median of {rounds}: replay {out['replay']['steps_per_s']:.1f} steps/s "
-        f"({out['replay']['steps_per_cpu_s']:.1f} per CPU s), town "
-        f"{out['town']['steps_per_s']:.1f} ({out['town']['steps_per_cpu_s']:.1f}); "
-        f"replay / town {ratio:.2f}"
+        f"({out['replay']['steps_per_cpu_s']:.1f} per CPU s)"
     )
+    if town is not None:
+        out["replay_over_town"] = out["replay"]["steps_per_s"] / out["town"]["steps_per_s"]
+        line += (
+            f", town {out['town']['steps_per_s']:.1f} ({out['town']['steps_per_cpu_s']:.1f}); "
+            f"replay / town {out['replay_over_town']:.2f}"
+        )
+    print(line if town is not None else line + " (no town: a map of real data)")
     return out
 
 
@@ -1176,8 +1184,11 @@ def main(argv: list[str] | None = None) -> None:
     parts = args.parts.split(",")
     results: dict = {"map": args.map, "load": _load()}
     town = T = None
-    if set(parts) & {"fidelity", "closed", "renderers", "speed"}:
-        town = load_town(json.loads((world.map.base.path / "meta.json").read_text())["town"])
+    meta = world.map.base.path / "meta.json"
+    town_name = json.loads(meta.read_text()).get("town") if meta.is_file() else None
+    if set(parts) & {"fidelity", "closed", "renderers"} or ("speed" in parts and town_name):
+        # a map of real data has no town: its speed part times the replay alone
+        town = load_town(town_name)
         T = town_from_ground(world)
     controller = None
     if args.checkpoint and {"fidelity", "real"} & set(parts):
