@@ -237,6 +237,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -834,32 +835,37 @@ def paired_difference(
 
 
 def part_closed(
-    world, town, T, specs: list[str], episodes: int, batch: int, json_path: str | None = None
+    world,
+    town,
+    T,
+    specs: list[str],
+    episodes: int,
+    batch: int,
+    before: dict | None = None,
+    save: Callable[[dict], None] | None = None,
 ) -> dict:
-    """In-lane ratios of every controller in ``specs`` on the replay and the town, paired. With
-    ``json_path``, each controller's row is written there as soon as it is measured and a rerun
-    with the same episodes takes the rows already there (a crash or a kill loses one row)."""
+    """In-lane ratios of every controller in ``specs`` on the replay and the town, paired.
+    ``before``: an earlier result of this part (its JSON); its rows are taken, not driven again,
+    when it had the same episodes. ``save`` is called with the part's result so far after each
+    controller (a crash or a kill loses one row)."""
     from scipy.stats import spearmanr
 
     from slamsteer.drive.api import run_episodes
     from slamsteer.drive.config import DriveConfig
     from slamsteer.drive.controllers import load_controller
     from slamsteer.drive.metrics import episode_metrics
-    from slamsteer.io.atomic import write_json
 
     cfg = DriveConfig(episodes=episodes, batch=batch, bootstrap=200)
     warp = LocalWarp(world)
     eps, teps = town_episodes(world.episodes(cfg), warp, town, world.params)
     done: dict[str, dict] = {}
-    if json_path and Path(json_path).is_file():
-        old = json.loads(Path(json_path).read_text()).get("closed", {})
-        if old.get("episodes") == len(eps):
-            done = {r["controller"]: r for r in old.get("rows", [])}
+    if before and before.get("episodes") == len(eps):
+        done = {r["controller"]: r for r in before.get("rows", [])}
     rows = []
     for spec in specs:
         if spec in done:
             rows.append(done[spec])
-            print(f"  {spec}: measured before ({json_path})")
+            print(f"  {spec}: measured before")
             continue
         row = {"controller": spec}
         pooled = {}
@@ -890,8 +896,8 @@ def part_closed(
         diff, lo, hi = paired_difference(pooled["replay"], pooled["town"])
         row["difference"] = {"value": diff, "low": lo, "high": hi}
         rows.append(row)
-        if json_path:
-            write_json(json_path, {"closed": {"episodes": len(eps), "rows": rows}})
+        if save is not None:
+            save({"episodes": len(eps), "rows": rows})
         print(
             f"  {spec}: in lane replay {row['replay']['in_lane']:.3f} "
             f"[{row['replay']['low']:.3f}, {row['replay']['high']:.3f}] town "
@@ -1079,8 +1085,8 @@ def part_speed(world, town, checkpoint: str | None, episodes: int, batch: int, r
             return np.zeros(len(images))
 
         ctrl.predict = predict
-    out: dict = {"episodes": len(eps), "rounds": {"replay": [], "town": []}}
     worlds = [("replay", world, eps)] + ([("town", town, teps)] if town is not None else [])
+    out: dict = {"episodes": len(eps), "rounds": {label: [] for label, _, _ in worlds}}
     for r in range(rounds):
         for label, w, el in worlds:
             st = run_episodes(ctrl, el, cfg, w).stats.as_dict()
@@ -1109,7 +1115,9 @@ def part_speed(world, town, checkpoint: str | None, episodes: int, batch: int, r
             f", town {out['town']['steps_per_s']:.1f} ({out['town']['steps_per_cpu_s']:.1f}); "
             f"replay / town {out['replay_over_town']:.2f}"
         )
-    print(line if town is not None else line + " (no town: a map of real data)")
+    else:
+        line += " (no town: a map of real data)"
+    print(line)
     return out
 
 
@@ -1181,8 +1189,13 @@ def main(argv: list[str] | None = None) -> None:
         f"replay world {args.map}: {len(world.triangles)} triangles, route "
         f"{world.route.length:.0f} m, loaded in {time.perf_counter() - t0:.1f} s; {_load()}"
     )
+    from slamsteer.io.atomic import write_json
+
     parts = args.parts.split(",")
     results: dict = {"map": args.map, "load": _load()}
+    previous = (
+        json.loads(Path(args.json).read_text()) if args.json and Path(args.json).is_file() else {}
+    )
     town = T = None
     meta = world.map.base.path / "meta.json"
     town_name = json.loads(meta.read_text()).get("town") if meta.is_file() else None
@@ -1221,15 +1234,26 @@ def main(argv: list[str] | None = None) -> None:
             )
         elif part == "closed":
             specs = args.controllers.split(",")
-            results[part] = part_closed(world, town, T, specs, args.episodes, args.batch, args.json)
+
+            def save(partial: dict) -> None:  # the run's parts so far, this one's rows so far
+                write_json(args.json, {**results, "closed": partial})
+
+            results[part] = part_closed(
+                world,
+                town,
+                T,
+                specs,
+                args.episodes,
+                args.batch,
+                before=previous.get("closed"),
+                save=save if args.json else None,
+            )
         elif part == "leak":
             results[part] = part_leak(world, args.leak_samples, args.episodes, args.batch)
         else:
             raise SystemExit(f"unknown part {part!r}")
         print(f"[{part}] {time.perf_counter() - t0:.1f} s; {_load()}")
     if args.json:
-        from slamsteer.io.atomic import write_json
-
         write_json(args.json, results)
 
 

@@ -413,30 +413,40 @@ def test_the_decimated_ground_draws_the_images_of_the_fused_ground(world, dense_
 
 
 def test_the_benchmarks_closed_part_resumes_from_its_json(world, tmp_path, monkeypatch):
-    """eval.bench_replay's closed part writes each controller's row as it is measured; a rerun
-    with the same episodes drives only the controllers not in the file yet."""
+    """eval.bench_replay's closed part saves its rows as each controller is measured, beside the
+    run's other parts; a rerun with the same episodes drives only the controllers not saved."""
     import slamsteer.drive.api as api
     from eval import bench_replay as br
-    from slamsteer.sim.town import load_town
 
-    town = load_town("town1")
-    T = br.town_from_ground(world)
-    path = tmp_path / "closed.json"
-    first = br.part_closed(world, town, T, ["zero"], 1, 1, str(path))
-    assert first["episodes"] > 0
-    assert json.loads(path.read_text())["closed"]["rows"][0]["controller"] == "zero"
+    monkeypatch.setattr(br, "part_corridor", lambda world: {"stub": "the corridor part"})
+    path = tmp_path / "bench.json"
+    args = ["--map", str(world.path), "--episodes", "1", "--batch", "1", "--json", str(path)]
+    br.main(["--parts", "corridor,closed", "--controllers", "zero", *args])
+    first = json.loads(path.read_text())
+    assert [r["controller"] for r in first["closed"]["rows"]] == ["zero"]
     calls = []
     real = api.run_episodes
 
-    def counting(ctrl, *args, **kwargs):
-        calls.append(type(ctrl).__name__)
-        return real(ctrl, *args, **kwargs)
+    def counting(ctrl, *a, **kw):
+        calls.append(ctrl)
+        return real(ctrl, *a, **kw)
 
     monkeypatch.setattr(api, "run_episodes", counting)
-    second = br.part_closed(world, town, T, ["zero", "pure-pursuit"], 1, 1, str(path))
-    assert second["rows"][0] == first["rows"][0]
+    import slamsteer.io.atomic as atomic
+
+    saved = []
+    write = atomic.write_json
+
+    def spy(p, doc):
+        saved.append(json.loads(json.dumps(doc)))
+        write(p, doc)
+
+    monkeypatch.setattr(atomic, "write_json", spy)
+    br.main(["--parts", "corridor,closed", "--controllers", "zero,pure-pursuit", *args])
+    second = json.loads(path.read_text())
+    assert second["closed"]["rows"][0] == first["closed"]["rows"][0]
     assert len(calls) == 2  # pure pursuit on the replay and on the town; zero read back
-    assert [r["controller"] for r in json.loads(path.read_text())["closed"]["rows"]] == [
-        "zero",
-        "pure-pursuit",
-    ]
+    assert [r["controller"] for r in second["closed"]["rows"]] == ["zero", "pure-pursuit"]
+    # the partial save after pure pursuit kept the corridor part measured before it
+    assert saved[0]["corridor"] == {"stub": "the corridor part"}
+    assert [r["controller"] for r in saved[0]["closed"]["rows"]] == ["zero", "pure-pursuit"]
